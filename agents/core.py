@@ -1,0 +1,137 @@
+"""One agent, transport-free: the delayed plant (1), the transformation (3)-(5), the observer
+(6), and for followers the predictor (7)-(8) and the protocol (9).
+
+Every driver (the in-process simulator, a Zenoh agent process, a packed process of many
+agents) calls the same three methods per step k, in the order the paper's timing fixes:
+
+1. :meth:`AgentCore.sense`   measure y(k) (k >= h2), form y~(k), update -> x^(k|k); returns the
+   packet {k, x^(k|k), u(k-1)} to send;
+2. :meth:`AgentCore.act`     take the packets the network delivered for step k, predict the
+   missing neighbours, compute u(k) by (9); returns the state record {x, z, x^, u};
+3. :meth:`AgentCore.advance` filter predict with B_bar u(k); the plant applies u(k-h1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Mapping
+
+import numpy as np
+
+from agents.noise import noise_rng, sqrt_factor
+from agents.observer import Observer
+from agents.predictor import NeighbourPredictor
+from agents.protocol import consensus_input
+from agents.transform import DelayFreeTransform
+from testudo.scenario import Scenario
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Packet:
+    """What agent `sender` sends at step k: its estimate x^(k|k) and its last input u(k-1)."""
+
+    step: int
+    sender: int
+    x_hat: np.ndarray
+    u_prev: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StateRecord:
+    """Agent i at step k, after it computed u(k): true x(k), z(k) (3), x^(k|k), u(k)."""
+
+    step: int
+    agent: int
+    x: np.ndarray
+    z: np.ndarray
+    x_hat: np.ndarray
+    u: np.ndarray
+
+
+class AgentCore:
+    """Agent `agent_id` of `scenario` in Monte Carlo run `run` (0 for a single run)."""
+
+    def __init__(self, scenario: Scenario, agent_id: int, *, run: int = 0) -> None:
+        self.scenario = scenario
+        self.id = agent_id
+        dyn = scenario.dynamics
+        spec = scenario.agents[agent_id]
+        self._dyn = dyn
+        self.transform = DelayFreeTransform(dyn)
+        self._rng = noise_rng(scenario.run.seed, run, agent_id)
+        self._Fq, self._Fr = sqrt_factor(dyn.Q), sqrt_factor(dyn.R)
+        # x(k), x(k-1), ..., x(k-h2): the output delay reads the oldest.
+        self._x_hist: deque[np.ndarray] = deque([np.array(spec.x0)], maxlen=dyn.h2 + 1)
+        # u(k-1), u(k-2), ..., u(k-h): zero before k = 0 (1).
+        zero_u = np.zeros(dyn.m)
+        self._u_hist: deque[np.ndarray] = deque(
+            [zero_u] * max(self.transform.h, 1), maxlen=max(self.transform.h, 1)
+        )
+        self.observer = Observer(dyn, self.transform.B_bar, self.transform.C_bar, spec.x0)
+        self._gain = spec.gain
+        self._offset = spec.offset
+        self._u0 = scenario.leader_input
+        self._neighbours = scenario.in_neighbours(agent_id)
+        self._offsets = {a.id: a.offset for a in scenario.agents}
+        self.predictor = NeighbourPredictor(
+            dyn.A, self.transform.B_bar, scenario.leader_input, scenario.compensation
+        )
+        self.step = 0
+        self._u = zero_u
+
+    @property
+    def is_leader(self) -> bool:
+        return self.id == 0
+
+    @property
+    def neighbours(self) -> tuple[tuple[int, float], ...]:
+        return self._neighbours
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x_hist[0]
+
+    def z(self) -> np.ndarray:
+        """The delay-free state (3) at the current step."""
+        return self.transform.z(self.x, self._u_hist)
+
+    def sense(self) -> Packet:
+        """Steps 1-2 of the timing: measure, update the filter, return the packet to send."""
+        k, dyn = self.step, self._dyn
+        v = self._Fr @ self._rng.standard_normal(dyn.l)  # drawn every step: streams stay aligned
+        if k >= dyn.h2:
+            y = dyn.C @ self._x_hist[-1] + v  # x(k-h2): the deque is full from k = h2 on
+            self.observer.update(self.transform.y_tilde(y, self._u_hist))
+        return Packet(k, self.id, self.observer.x_hat, self._u_hist[0].copy())
+
+    def act(self, delivered: Mapping[int, Packet]) -> StateRecord:
+        """Steps 3-4: packets delivered for this step in, u(k) by (9) out."""
+        k = self.step
+        x_hat = self.observer.x_hat
+        if self.is_leader:
+            u = np.array(self._u0)
+        else:
+            for sender, pkt in sorted(delivered.items()):
+                if pkt.step == k:
+                    self.predictor.receive(sender, k, pkt.x_hat, pkt.u_prev)
+            terms = []
+            for sender, weight in self._neighbours:
+                est = self.predictor.estimate(sender, k)
+                if est is not None:
+                    terms.append((weight, est, self._offsets[sender]))
+            assert self._gain is not None
+            u = consensus_input(self._gain, x_hat, self._offset, terms, self._u0)
+        self._u = u
+        return StateRecord(k, self.id, self.x.copy(), self.z(), x_hat, u.copy())
+
+    def advance(self) -> None:
+        """Step 5: filter predict with B_bar u(k); x(k+1) = A x(k) + B u(k-h1) + w(k)."""
+        dyn = self._dyn
+        w = self._Fq @ self._rng.standard_normal(dyn.n)
+        self.observer.predict(self._u)
+        applied = self._u if dyn.h1 == 0 else self._u_hist[dyn.h1 - 1]  # u(k-h1)
+        x_next = dyn.A @ self.x + dyn.B @ applied + w
+        self._u_hist.appendleft(self._u)
+        self._x_hist.appendleft(x_next)
+        self.step += 1

@@ -1,0 +1,53 @@
+"""The Kalman observer, eq. (6), on the transformed system (A, B_bar, C_bar, Q, R).
+
+    predict:  x^(k+1|k) = A x^(k|k) + B_bar u(k),   P(k+1|k) = A P(k|k) A^T + Q
+    update:   K = P(k|k-1) C_bar^T (C_bar P(k|k-1) C_bar^T + R)^-1
+              x^(k|k) = x^(k|k-1) + K (y~(k) - C_bar x^(k|k-1)),  P(k|k) = P(k|k-1) - K C_bar P
+
+filterpy's KalmanFilter does the arithmetic. As the paper does, the filter uses R as given,
+although the transformed measurement noise is coloured (see docs/paper-reading in README).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from testudo.scenario import Dynamics
+
+
+class Observer:
+    """One agent's estimate x^_i(k|k) of its delay-free state z_i(k)."""
+
+    def __init__(
+        self, dynamics: Dynamics, B_bar: np.ndarray, C_bar: np.ndarray, x0: np.ndarray
+    ) -> None:
+        n, m, l = dynamics.n, dynamics.m, dynamics.l
+        kf = KalmanFilter(dim_x=n, dim_z=l, dim_u=m)
+        kf.F = np.array(dynamics.A)
+        kf.B = np.array(B_bar)
+        kf.H = np.array(C_bar)
+        kf.Q = np.array(dynamics.Q)
+        kf.R = np.array(dynamics.R)
+        kf.P = np.array(dynamics.P0)  # P(0|-1): the paper's P_i(0|0) used as the first prior
+        kf.x = np.array(x0, dtype=float).reshape(n, 1)  # z(0) = x(0) (5)
+        self._kf = kf
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        return self._kf.x[:, 0].copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._kf.P.copy()
+
+    @property
+    def K(self) -> np.ndarray:
+        """The gain of the last update."""
+        return self._kf.K.copy()
+
+    def update(self, y_tilde: np.ndarray) -> None:
+        self._kf.update(np.asarray(y_tilde, dtype=float).reshape(-1, 1))
+
+    def predict(self, u: np.ndarray) -> None:
+        self._kf.predict(u=np.asarray(u, dtype=float).reshape(-1, 1))

@@ -1,0 +1,65 @@
+"""The neighbour predictor, eqs. (7)-(8): fill in a neighbour's estimate during DoS.
+
+When no packet from sender j arrives at step k, receiver i propagates j's last received
+estimate:  x^_j(k|k-t) = A x^_j(k-1|k-t) + B_bar u^_j, one step at a time, which is (13).
+The sender's input plan u^_j depends on the compensation mode:
+
+- "predict": the leader input u_0 (every follower applies it at consensus);
+- "hold":    the sender's last applied input, as carried in its last packet;
+- "none":    no propagation: the stale estimate is used as is (the naive baseline).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class _Track:
+    received_step: int
+    last_input: np.ndarray
+    estimate: np.ndarray  # propagated up to `step`
+    step: int
+
+
+class NeighbourPredictor:
+    """What receiver i believes of each in-neighbour at the current step."""
+
+    def __init__(
+        self,
+        A: np.ndarray,
+        B_bar: np.ndarray,
+        leader_input: np.ndarray,
+        mode: str,
+    ) -> None:
+        if mode not in ("predict", "hold", "none"):
+            raise ValueError(f"unknown compensation mode {mode!r}")
+        self._A, self._B_bar, self._u0, self._mode = A, B_bar, leader_input, mode
+        self._tracks: dict[int, _Track] = {}
+
+    def receive(self, sender: int, step: int, x_hat: np.ndarray, last_input: np.ndarray) -> None:
+        """A packet x^_j(k|k) from `sender` was delivered at `step`."""
+        self._tracks[sender] = _Track(
+            step, np.asarray(last_input, float), np.asarray(x_hat, float), step
+        )
+
+    def estimate(self, sender: int, step: int) -> np.ndarray | None:
+        """x*_j for step `step`: the delivered estimate, or its prediction (7); None if never heard."""
+        t = self._tracks.get(sender)
+        if t is None:
+            return None
+        if t.step < step:
+            if self._mode != "none":
+                u = self._u0 if self._mode == "predict" else t.last_input
+                drive = self._B_bar @ u
+                for _ in range(step - t.step):
+                    t.estimate = self._A @ t.estimate + drive
+            t.step = step
+        return t.estimate
+
+    def staleness(self, sender: int, step: int) -> int | None:
+        """How many steps ago the last packet of `sender` arrived (None: never)."""
+        t = self._tracks.get(sender)
+        return None if t is None else step - t.received_step

@@ -1,0 +1,100 @@
+"""Writing run.mcap: one channel per key, json messages with jsonschema schemas.
+
+The scenario's TOML text goes in as metadata ("scenario"), with the run's facts ("run").
+Chunks are small and every chunk is flushed, so a writer killed with -9 loses little: the
+non-seeking reader salvages everything up to the last complete chunk (see analysis/).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import BinaryIO
+
+from mcap.writer import CompressionType, Writer
+
+from network.codec import schema_for
+
+CHUNK_SIZE = 32 * 1024
+
+
+class _FlushingFile:
+    """A file wrapper that flushes to the OS after every write: a kill -9 keeps the bytes."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+
+    def write(self, data: bytes) -> int:
+        n = self._f.write(data)
+        self._f.flush()
+        return n
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class McapLog:
+    """An MCAP file being written; `write` takes the raw payload of one message."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        scenario_text: str,
+        run_info: dict[str, object],
+        chunk_size: int = CHUNK_SIZE,
+    ) -> None:
+        self.path = Path(path)
+        self._file = _FlushingFile(open(self.path, "wb"))  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="testudo", library="testudo")
+        self._writer.add_metadata("scenario", {"toml": scenario_text})
+        self._writer.add_metadata("run", {k: json.dumps(v) for k, v in run_info.items()})
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._seq = 0
+        self.count = 0
+        self._closed = False
+
+    def channel(self, key: str) -> int:
+        cid = self._channels.get(key)
+        if cid is None:
+            title, schema = schema_for(key)
+            sid = self._schemas.get(title)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=title, encoding="jsonschema", data=json.dumps(schema).encode()
+                )
+                self._schemas[title] = sid
+            cid = self._writer.register_channel(topic=key, message_encoding="json", schema_id=sid)
+            self._channels[key] = cid
+        return cid
+
+    def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None):
+        self._writer.add_message(
+            channel_id=self.channel(key),
+            log_time=log_time_ns,
+            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            data=payload,
+            sequence=self._seq,
+        )
+        self._seq += 1
+        self.count += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, data)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> McapLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,1 @@
+"""The subcommands of `testudo`, one module per job."""

@@ -1,0 +1,503 @@
+"""Scenario files: one TOML file describes a whole experiment.
+
+The loader is the edge of the system. It parses the file, checks every key once (types with
+pydantic, then shapes and the paper's preconditions by hand) and returns a frozen, typed
+:class:`Scenario` whose matrices are read-only numpy arrays. Every problem becomes one
+:class:`ScenarioError` line naming the file, the key and what is wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections import deque
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field
+
+COMPENSATION_MODES = ("predict", "hold", "none")
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message is one line: `file: key: problem`."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Raw schema (types and unknown keys); cross-field checks follow in `_build`.
+
+_STRICT = ConfigDict(extra="forbid", frozen=True, strict=False)
+Matrix = list[list[float]]
+Vector = list[float]
+
+
+class _Run(BaseModel):
+    model_config = _STRICT
+    steps: int = Field(200, ge=1)
+    dt: float = Field(0.1, gt=0)
+    seed: int = Field(1, ge=0)
+
+
+class _Dynamics(BaseModel):
+    model_config = _STRICT
+    A: Matrix
+    B: Matrix
+    C: Matrix
+    input_delay: int = 0
+    output_delay: int = 0
+    Q: Matrix
+    R: Matrix
+    P0: Matrix | None = None
+
+
+class _Leader(BaseModel):
+    model_config = _STRICT
+    x0: Vector
+    input: Vector | float = 0.0
+
+
+class _Follower(BaseModel):
+    model_config = _STRICT
+    x0: Vector
+    gain: Matrix
+    offset: Vector | None = None
+
+
+class _Topology(BaseModel):
+    model_config = _STRICT
+    edges: list[list[float]]
+    figure: str | None = None  # free text: where the topology comes from
+
+
+class _Window(BaseModel):
+    model_config = _STRICT
+    agents: list[int]
+    start: int = Field(ge=0)
+    stop: int = Field(ge=1)
+
+
+class _Periodic(BaseModel):
+    model_config = _STRICT
+    agents: list[int] | None = None
+    period: int = Field(ge=1)
+    length: int = Field(ge=1)
+    phase: int = Field(0, ge=0)
+
+
+class _Attack(BaseModel):
+    model_config = _STRICT
+    probability: float = Field(0.0, ge=0.0, le=1.0)
+    max_burst: int = Field(1, ge=0)
+    scope: Literal["receiver", "link"] = "receiver"
+    targets: list[int] | None = None
+    windows: list[_Window] = []
+    periodic: list[_Periodic] = []
+
+
+class _View(BaseModel):
+    model_config = _STRICT
+    speed_heading: list[int] | None = None
+    position: list[int] | None = None
+
+
+class _Protocol(BaseModel):
+    model_config = _STRICT
+    compensation: Literal["predict", "hold", "none"] = "predict"
+
+
+class _File(BaseModel):
+    model_config = _STRICT
+    name: str | None = None
+    description: str | None = None
+    run: _Run = _Run()
+    dynamics: _Dynamics
+    leader: _Leader
+    followers: list[_Follower] = Field(min_length=1)
+    topology: _Topology
+    attack: _Attack | None = None
+    view: _View | None = None
+    protocol: _Protocol = _Protocol()
+
+
+# ---------------------------------------------------------------------------------------------
+# The frozen model every other module receives.
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    steps: int
+    dt: float
+    seed: int
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Dynamics:
+    """The shared agent model (1): x(k+1) = A x(k) + B u(k-h1) + w, y(k) = C x(k-h2) + v."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    h1: int
+    h2: int
+    Q: np.ndarray
+    R: np.ndarray
+    P0: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def l(self) -> int:  # noqa: E743 - the paper's name for the output dimension
+        return self.C.shape[0]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Agent:
+    """Agent i: initial state, gain G_i (followers), formation offset f_i (zero for the leader)."""
+
+    id: int
+    x0: np.ndarray
+    gain: np.ndarray | None
+    offset: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Edge:
+    sender: int
+    receiver: int
+    weight: float
+
+
+@dataclasses.dataclass(frozen=True)
+class AttackWindow:
+    """Receivers in `agents` are attacked at every step in [start, stop), burst bound or not."""
+
+    agents: tuple[int, ...]
+    start: int
+    stop: int
+
+
+@dataclasses.dataclass(frozen=True)
+class PeriodicAttack:
+    """Receivers attacked for `length` steps out of every `period`, starting at `phase`."""
+
+    agents: tuple[int, ...]
+    period: int
+    length: int
+    phase: int
+
+
+@dataclasses.dataclass(frozen=True)
+class AttackConfig:
+    probability: float
+    max_burst: int
+    scope: Literal["receiver", "link"]
+    targets: tuple[int, ...]
+    windows: tuple[AttackWindow, ...]
+    periodic: tuple[PeriodicAttack, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewConfig:
+    kind: Literal["speed_heading", "position"]
+    components: tuple[int, int]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated scenario. Agent 0 is the leader, agents 1..N the followers in file order."""
+
+    name: str
+    path: str
+    text: str
+    run: RunConfig
+    dynamics: Dynamics
+    leader_input: np.ndarray
+    agents: tuple[Agent, ...]
+    edges: tuple[Edge, ...]
+    attack: AttackConfig
+    view: ViewConfig | None
+    compensation: Literal["predict", "hold", "none"]
+
+    @property
+    def n_followers(self) -> int:
+        return len(self.agents) - 1
+
+    @property
+    def agent_ids(self) -> tuple[int, ...]:
+        return tuple(a.id for a in self.agents)
+
+    @property
+    def adjacency(self) -> np.ndarray:
+        """a_ij for followers (N x N, row i receives from column j), as in (9)."""
+        n = self.n_followers
+        a = np.zeros((n, n))
+        for e in self.edges:
+            if e.sender > 0:
+                a[e.receiver - 1, e.sender - 1] = e.weight
+        return a
+
+    @property
+    def leader_weights(self) -> np.ndarray:
+        """b_i: the weight with which follower i hears the leader (0 when it does not)."""
+        b = np.zeros(self.n_followers)
+        for e in self.edges:
+            if e.sender == 0:
+                b[e.receiver - 1] = e.weight
+        return b
+
+    def in_neighbours(self, receiver: int) -> tuple[tuple[int, float], ...]:
+        """(sender, weight) pairs that `receiver` listens to, sorted by sender id."""
+        return tuple(sorted((e.sender, e.weight) for e in self.edges if e.receiver == receiver))
+
+    def with_overrides(self, *, steps: int | None = None, seed: int | None = None) -> Scenario:
+        run = dataclasses.replace(
+            self.run,
+            steps=self.run.steps if steps is None else steps,
+            seed=self.run.seed if seed is None else seed,
+        )
+        if run.steps < 1:
+            raise ScenarioError(f"{self.path}: run.steps: must be at least 1, got {run.steps}")
+        return dataclasses.replace(self, run=run)
+
+
+NO_ATTACK = AttackConfig(0.0, 0, "receiver", (), (), ())
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; raises ScenarioError with one line on any problem."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"{p}: no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{p}: cannot read: {exc}") from None
+    return parse_scenario(text, str(p))
+
+
+def parse_scenario(text: str, path: str = "<scenario>") -> Scenario:
+    """Validate scenario TOML text; `path` names it in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        raw = _File.model_validate(data)
+    except pydantic.ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        raise ScenarioError(f"{path}: {loc}: {msg}") from None
+    return _build(raw, text, path)
+
+
+def _matrix(path: str, key: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
+    rows = len(value)
+    cols = {len(r) for r in value}
+    if rows == 0 or len(cols) != 1 or 0 in cols:
+        raise ScenarioError(f"{path}: {key}: expected a non-empty rectangular matrix")
+    a = np.array(value, dtype=float)
+    want = tuple(s if s is not None else a.shape[i] for i, s in enumerate(shape))
+    if a.shape != want:
+        raise ScenarioError(
+            f"{path}: {key}: expected a {want[0]}x{want[1]} matrix, got {a.shape[0]}x{a.shape[1]}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise ScenarioError(f"{path}: {key}: entries must be finite numbers")
+    return a
+
+
+def _vector(path: str, key: str, value, size: int) -> np.ndarray:
+    a = np.atleast_1d(np.array(value, dtype=float))
+    if a.ndim != 1 or a.size != size:
+        raise ScenarioError(f"{path}: {key}: expected {size} numbers, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise ScenarioError(f"{path}: {key}: entries must be finite numbers")
+    return a
+
+
+def _covariance(path: str, key: str, value, size: int, *, definite: bool) -> np.ndarray:
+    a = _matrix(path, key, value, (size, size))
+    if not np.allclose(a, a.T, atol=1e-12, rtol=0):
+        raise ScenarioError(f"{path}: {key}: must be symmetric")
+    lo = float(np.linalg.eigvalsh(a).min())
+    scale = max(1.0, float(np.abs(a).max()))
+    if definite and lo <= 1e-12 * scale:
+        raise ScenarioError(
+            f"{path}: {key}: must be positive definite (smallest eigenvalue {lo:.3g})"
+        )
+    if lo < -1e-12 * scale:
+        raise ScenarioError(
+            f"{path}: {key}: must be positive semidefinite (smallest eigenvalue {lo:.3g})"
+        )
+    return a
+
+
+def _build(raw: _File, text: str, path: str) -> Scenario:
+    d = raw.dynamics
+    A = _matrix(path, "dynamics.A", d.A, (None, None))
+    n = A.shape[0]
+    if A.shape[1] != n:
+        raise ScenarioError(f"{path}: dynamics.A: must be square, got {A.shape[0]}x{A.shape[1]}")
+    B = _matrix(path, "dynamics.B", d.B, (n, None))
+    C = _matrix(path, "dynamics.C", d.C, (None, n))
+    m, l = B.shape[1], C.shape[0]
+    if abs(np.linalg.det(A)) < 1e-12 or np.linalg.cond(A) > 1e12:
+        raise ScenarioError(
+            f"{path}: dynamics.A: is singular; the delay-free transformation (3)-(5) needs A^-1"
+        )
+    for key, h in (("input_delay", d.input_delay), ("output_delay", d.output_delay)):
+        if h < 0:
+            raise ScenarioError(f"{path}: dynamics.{key}: must be >= 0, got {h}")
+    Q = _covariance(path, "dynamics.Q", d.Q, n, definite=False)
+    R = _covariance(path, "dynamics.R", d.R, l, definite=True)
+    P0 = (
+        _covariance(path, "dynamics.P0", d.P0, n, definite=False)
+        if d.P0 is not None
+        else 1e-3 * np.eye(n)
+    )
+    dyn = Dynamics(_ro(A), _ro(B), _ro(C), d.input_delay, d.output_delay, _ro(Q), _ro(R), _ro(P0))
+
+    u0 = _vector(path, "leader.input", raw.leader.input, m)
+    agents = [Agent(0, _ro(_vector(path, "leader.x0", raw.leader.x0, n)), None, _ro(np.zeros(n)))]
+    for i, f in enumerate(raw.followers, start=1):
+        key = f"followers[{i - 1}]"
+        x0 = _vector(path, f"{key}.x0", f.x0, n)
+        gain = _matrix(path, f"{key}.gain", f.gain, (m, n))
+        offset = _vector(path, f"{key}.offset", f.offset, n) if f.offset else np.zeros(n)
+        # Formation (title): consensus on x_i - f_i needs (A - I) f_i = 0 to hold without input.
+        residual = float(np.abs((A - np.eye(n)) @ offset).max())
+        if residual > 1e-9 * max(1.0, float(np.abs(offset).max())):
+            raise ScenarioError(
+                f"{path}: {key}.offset: infeasible formation offset: (A - I) f = "
+                f"{np.round((A - np.eye(n)) @ offset, 6).tolist()} is not zero"
+            )
+        agents.append(Agent(i, _ro(x0), _ro(gain), _ro(offset)))
+    ids = range(len(agents))
+    edges = _edges(path, raw.topology.edges, len(agents))
+    attack = _attack(path, raw.attack, ids)
+    view = _view(path, raw.view, n)
+    name = raw.name or Path(path).stem
+    del ids
+    return Scenario(
+        name=name,
+        path=path,
+        text=text,
+        run=RunConfig(raw.run.steps, raw.run.dt, raw.run.seed),
+        dynamics=dyn,
+        leader_input=_ro(u0),
+        agents=tuple(agents),
+        edges=edges,
+        attack=attack,
+        view=view,
+        compensation=raw.protocol.compensation,
+    )
+
+
+def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, ...]:
+    edges: list[Edge] = []
+    seen: set[tuple[int, int]] = set()
+    for idx, e in enumerate(raw_edges):
+        key = f"topology.edges[{idx}]"
+        if len(e) not in (2, 3):
+            raise ScenarioError(f"{path}: {key}: expected [sender, receiver] or [s, r, weight]")
+        s, r = e[0], e[1]
+        if s != int(s) or r != int(r):
+            raise ScenarioError(f"{path}: {key}: agent ids must be integers")
+        s, r = int(s), int(r)
+        w = float(e[2]) if len(e) == 3 else 1.0
+        for who in (s, r):
+            if not 0 <= who < count:
+                raise ScenarioError(
+                    f"{path}: {key}: names agent {who}, but the agents are 0..{count - 1}"
+                )
+        if s == r:
+            raise ScenarioError(f"{path}: {key}: self loop on agent {s}")
+        if r == 0:
+            raise ScenarioError(f"{path}: {key}: the leader (agent 0) receives nothing")
+        if not w > 0 or not np.isfinite(w):
+            raise ScenarioError(f"{path}: {key}: weight must be positive, got {w}")
+        if (s, r) in seen:
+            raise ScenarioError(f"{path}: {key}: duplicate edge {s} -> {r}")
+        seen.add((s, r))
+        edges.append(Edge(s, r, w))
+    # Every follower needs a directed path from the leader, or consensus is impossible.
+    reached, todo = {0}, deque([0])
+    while todo:
+        s = todo.popleft()
+        for e in edges:
+            if e.sender == s and e.receiver not in reached:
+                reached.add(e.receiver)
+                todo.append(e.receiver)
+    missing = sorted(set(range(count)) - reached)
+    if missing:
+        raise ScenarioError(
+            f"{path}: topology.edges: no path from the leader reaches follower(s) {missing}"
+        )
+    return tuple(edges)
+
+
+def _attack(path: str, raw: _Attack | None, ids: range) -> AttackConfig:
+    if raw is None:
+        return NO_ATTACK
+    followers = tuple(i for i in ids if i > 0)
+
+    def check_ids(key: str, agents: list[int]) -> tuple[int, ...]:
+        for a in agents:
+            if a not in followers:
+                raise ScenarioError(
+                    f"{path}: {key}: {a} is not a follower id (receivers are 1..{len(ids) - 1})"
+                )
+        return tuple(sorted(set(agents)))
+
+    targets = check_ids("attack.targets", raw.targets) if raw.targets is not None else followers
+    windows = []
+    for i, w in enumerate(raw.windows):
+        key = f"attack.windows[{i}]"
+        if w.stop <= w.start:
+            raise ScenarioError(f"{path}: {key}.stop: must be after start ({w.start})")
+        windows.append(AttackWindow(check_ids(f"{key}.agents", w.agents), w.start, w.stop))
+    periodic = []
+    for i, p in enumerate(raw.periodic):
+        key = f"attack.periodic[{i}]"
+        if p.length > p.period:
+            raise ScenarioError(f"{path}: {key}.length: must not exceed period ({p.period})")
+        agents = check_ids(f"{key}.agents", p.agents) if p.agents is not None else followers
+        periodic.append(PeriodicAttack(agents, p.period, p.length, p.phase))
+    return AttackConfig(
+        raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic)
+    )
+
+
+def _view(path: str, raw: _View | None, n: int) -> ViewConfig | None:
+    if raw is None:
+        return None
+    if (raw.speed_heading is None) == (raw.position is None):
+        raise ScenarioError(f"{path}: view: give exactly one of speed_heading or position")
+    kind = "speed_heading" if raw.speed_heading is not None else "position"
+    comps = raw.speed_heading if raw.speed_heading is not None else raw.position
+    assert comps is not None
+    if len(comps) != 2 or len(set(comps)) != 2 or not all(0 <= c < n for c in comps):
+        raise ScenarioError(
+            f"{path}: view.{kind}: expected two distinct state indices in 0..{n - 1}"
+        )
+    return ViewConfig(kind, (comps[0], comps[1]))
