@@ -46,7 +46,7 @@ class NeighbourPredictor:
         )
 
     def estimate(self, sender: int, step: int) -> np.ndarray | None:
-        """x*_j for step `step`: the delivered estimate, or its prediction (7); None if never heard."""
+        """x*_j at `step`: the delivered estimate or its prediction (7); None if never heard."""
         t = self._tracks.get(sender)
         if t is None:
             return None

@@ -83,7 +83,7 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
     from network import codec, names
     from network.mcap_log import McapLog
 
-    dt_ns = int(round(scenario.run.dt * 1e9))
+    dt_ns = round(scenario.run.dt * 1e9)
     info = {
         "run_id": run_id,
         "source": "simulate",

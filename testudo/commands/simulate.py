@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json as jsonlib
 import sys
 from pathlib import Path
@@ -57,10 +58,7 @@ def simulate(
     with Progress(transient=True, disable=json or runs < 20, console=None) as bar:
         task = bar.add_task("simulating", total=runs)
         for r in range(runs):
-            if record is not None:
-                tr = record_run(sc, record)
-            else:
-                tr = run_once(sc, run=r)
+            tr = record_run(sc, record) if record is not None else run_once(sc, run=r)
             with np.errstate(over="ignore", invalid="ignore"):
                 total += consensus_error(tr.z, offsets)
             attacked += float(tr.attacked[:, 1:].mean())
@@ -125,7 +123,7 @@ def _print_table(sc, res: dict) -> None:
 
 def _windows(T: int) -> list[tuple[int, int]]:
     edges = sorted({0, T // 10, T // 4, T // 2, 3 * T // 4, T})
-    return [(a, b) for a, b in zip(edges, edges[1:], strict=False) if b > a]
+    return [(a, b) for a, b in itertools.pairwise(edges) if b > a]
 
 
 def sweep() -> int:
