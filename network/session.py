@@ -1,0 +1,76 @@
+"""Zenoh sessions for every testudo process, from one helper (as in zenoh-python's examples).
+
+Defaults are safe and embedded: loopback only, multicast and gossip scouting off. A run's hub
+is a router-mode session listening on a free loopback port; every other process is a client
+connected to it (leaf-to-leaf traffic through a hub needs client leaves). Across machines the
+same processes take `--connect` / `--listen` endpoints instead.
+
+Publishers are declared RELIABLE with BLOCK congestion control: the attack proxy must be the
+only thing in a run that loses a message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import socket
+
+import zenoh
+
+from testudo.errors import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class Endpoints:
+    """Where a session connects and listens, and as what (`client` or `router`)."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str = "client"
+    config: tuple[tuple[str, str], ...] = ()  # extra (key, json5 value) pairs: --cfg KEY:VALUE
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zenoh_config(ep: Endpoints) -> zenoh.Config:
+    if ep.mode not in ("client", "peer", "router"):
+        raise UserError(f"--mode: {ep.mode!r} is not one of client, peer, router")
+    if ep.mode == "client" and not ep.connect:
+        raise UserError("--connect: a client needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(ep.mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
+    for key, value in ep.config:
+        try:
+            c.insert_json5(key, value)
+        except Exception as exc:  # zenoh raises its own ZError for a bad key or value
+            raise UserError(f"--cfg {key}:{value}: {exc}") from None
+    return c
+
+
+def open_session(ep: Endpoints) -> zenoh.Session:
+    """Open a session, or raise UserError naming the endpoint that could not be used."""
+    try:
+        return zenoh.open(zenoh_config(ep))
+    except UserError:
+        raise
+    except Exception as exc:
+        where = ", ".join(ep.listen or ep.connect) or "(no endpoint)"
+        raise UserError(f"cannot open a Zenoh {ep.mode} session at {where}: {exc}") from None
+
+
+def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher that never drops: reliable, and blocking when the network is congested."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
