@@ -1,13 +1,159 @@
-"""`testudo analyze` and `testudo compare` (not built yet)."""
+"""`testudo analyze` and `testudo compare`: read finished runs (run.mcap) and explain them."""
 
-from testudo.commands._todo import not_yet
+from __future__ import annotations
+
+import json as jsonlib
+import sys
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+RunPaths = Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN.mcap")]
 
 
-def analyze() -> int:
-    """Analyse a run.mcap."""
-    return not_yet("analyze")
+def _warn(run) -> None:
+    for w in run.warnings:
+        print(f"testudo: warning: {w}", file=sys.stderr)
 
 
-def compare() -> int:
-    """Compare runs."""
-    return not_yet("compare")
+def analyze(
+    run: RunPaths,
+    /,
+    *,
+    json: bool = False,
+    plots: Path | None = None,
+    report: Path | None = None,
+    export: Path | None = None,
+) -> int:
+    """Analyse one recorded run: formation, estimation, attacks, messages, Theorem 1.
+
+    Args:
+        run: run.mcap, or several segment files of one run, or a directory holding them.
+        json: print every number as JSON (ms_consensus_error per step, per_agent, ...).
+        plots: write PNG figures into this directory.
+        report: write one self-contained HTML report (tables, figures, scenario) to this file.
+        export: write tidy CSV tables (states.csv, messages.csv) into this directory.
+    """
+    from analysis import all_figures, analyse, blackout_errors, export_csv, read_run, write_html
+
+    data = read_run(list(run))
+    _warn(data)
+    blackout = blackout_errors(data)
+    metrics = analyse(data, blackout=blackout)
+    figures = {}
+    if plots is not None:
+        figures = all_figures(data, metrics, plots, blackout)
+    if report is not None:
+        if figures:
+            write_html(metrics, figures, data.scenario.text, report)
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                figs = all_figures(data, metrics, Path(tmp), blackout)
+                write_html(metrics, figs, data.scenario.text, report)
+    if export is not None:
+        export_csv(data, export)
+    if json:
+        jsonlib.dump(metrics, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        _print_run(metrics)
+        for label, p in (("figures", plots), ("report", report), ("tables", export)):
+            if p is not None:
+                print(f"{label}: {p}")
+    return 0
+
+
+def _print_run(m: dict) -> None:
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    from analysis.report import (
+        AGENT_HEADERS,
+        agent_rows,
+        summary_rows,
+        window_headers,
+        window_rows,
+    )
+
+    console = Console(width=max(120, _columns()))
+    for title, headers, rows in (
+        (f"run {m['run_id']}", ("", ""), summary_rows(m)),
+        ("mean-square formation error ||z_i - z_0 - f_i||^2", window_headers(m), window_rows(m)),
+        ("per agent", AGENT_HEADERS, agent_rows(m)),
+    ):
+        table = Table(title=title, show_header=any(headers), box=box.SIMPLE_HEAD, padding=(0, 1))
+        for c, h in enumerate(headers):
+            table.add_column(h, justify="left" if c == 0 else "right", no_wrap=True)
+        for r in rows:
+            table.add_row(*r)
+        console.print(table)
+
+
+def _columns() -> int:
+    import shutil
+
+    return shutil.get_terminal_size((120, 40)).columns
+
+
+def compare(
+    runs: RunPaths,
+    /,
+    *,
+    plots: Path | None = None,
+    json: bool = False,
+) -> int:
+    """Compare recorded runs side by side (e.g. predict vs hold vs none, one seed).
+
+    Args:
+        runs: two or more run files (a directory counts as one run with its segments).
+        plots: write compare.png (the consensus errors overlaid) into this directory.
+        json: print the metrics of every run as JSON ({"runs": [...]}).
+    """
+    import numpy as np
+
+    from analysis import analyse, compare_table, figure_compare, read_run
+    from testudo.errors import UserError
+
+    if len(runs) < 2:
+        raise UserError("compare: give at least two runs")
+    results, labels = [], []
+    for p in runs:
+        data = read_run([p])
+        _warn(data)
+        results.append(analyse(data))
+        labels.append(f"{p.stem if p.is_file() else p.name} ({data.scenario.compensation})")
+    if plots is not None:
+        series = [
+            np.array([np.nan if v is None else v for v in r["ms_consensus_error"]]) for r in results
+        ]
+        figure_compare(labels, series, [r["dt"] for r in results], Path(plots) / "compare.png")
+    if json:
+        jsonlib.dump({"runs": results}, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="runs side by side")
+    table.add_column("metric")
+    for label in labels:
+        table.add_column(label, justify="right")
+    for name, values in compare_table(results):
+        table.add_row(name, *[_cell(v) for v in values])
+    Console().print(table)
+    if plots is not None:
+        print(f"figure: {Path(plots) / 'compare.png'}")
+    return 0
+
+
+def _cell(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)

@@ -1,0 +1,52 @@
+"""Tidy CSV tables of a run, for pandas / polars users (`testudo analyze --export DIR`).
+
+- states.csv: one row per agent and step: step, t, agent, attacked, x0.., z0.., x_hat0.., u0..
+- messages.csv: one row per message fate: step, sender, receiver, fate (delivered / dropped /
+  missing when the inbox record was not recorded).
+
+Floats are written with repr(), which round-trips exactly through float().
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from analysis.reader import RunData
+
+FATES = {1: "delivered", 0: "dropped", -1: "missing"}
+
+
+def state_columns(run: RunData) -> list[str]:
+    n, m = run.x.shape[2], run.u.shape[2]
+    cols = ["step", "t", "agent", "attacked"]
+    for name, size in (("x", n), ("z", n), ("x_hat", n), ("u", m)):
+        cols += [f"{name}{c}" for c in range(size)]
+    return cols
+
+
+def export_csv(run: RunData, out_dir: Path) -> dict[str, Path]:
+    """Write states.csv and messages.csv into `out_dir`; returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dt = run.scenario.run.dt
+    states = out / "states.csv"
+    with open(states, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(state_columns(run))
+        arrays = (run.x, run.z, run.x_hat, run.u)
+        for k in range(run.steps):
+            for a in range(run.x.shape[1]):
+                row = [k, repr(k * dt), a, int(run.attacked[k, a])]
+                for arr in arrays:
+                    row += [repr(float(v)) for v in arr[k, a]]
+                w.writerow(row)
+    messages = out / "messages.csv"
+    with open(messages, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "sender", "receiver", "fate"])
+        edges = run.scenario.edges
+        for k in range(run.steps):
+            for j, e in enumerate(edges):
+                w.writerow([k, e.sender, e.receiver, FATES[int(run.fate[k, j])]])
+    return {"states": states, "messages": messages}

@@ -1,0 +1,215 @@
+"""Figures of one run (matplotlib, Agg backend: no display needed), and the compare overlay.
+
+- formation.png: the agents in the plane, drawn as the scenario's [view] says: `position =
+  [i, j]` takes the true state's components i, j; `speed_heading = [v, theta]` integrates
+  p(k+1) = p(k) + dt v(k) (cos theta(k), sin theta(k)) from the origin (dead reckoning);
+- states.png: each state component of every agent against time, the attacked steps shaded
+  (darker when more receivers are attacked), as in the paper's velocity and heading figures;
+- consensus.png: ms consensus error and every follower's e_i(k) on a log axis;
+- attacks.png: the raster alpha_i(k), agent x step;
+- blackout.png: the error of each receiver's belief x*_j (7) on dropped steps, against the
+  age of the last packet it has from j.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from analysis.reader import RunData
+
+FIGSIZE = (8.0, 4.5)
+DPI = 100
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plane_positions(run: RunData) -> tuple[np.ndarray, str]:
+    """Positions [step, agent, 2] in the plane from the true states, and how they were made."""
+    view = run.scenario.view
+    if view is None:
+        if run.x.shape[2] >= 2:
+            return run.x[:, :, :2], "no [view]: state components 0 and 1"
+        return np.concatenate([run.x, np.zeros_like(run.x)], axis=2), "no [view]: x[0]"
+    i, j = view.components
+    if view.kind == "position":
+        return run.x[:, :, [i, j]], f"position = state components [{i}, {j}]"
+    v, th = run.x[:, :, i], run.x[:, :, j]
+    dt = run.scenario.run.dt
+    step = dt * np.stack([v * np.cos(th), v * np.sin(th)], axis=-1)
+    p = np.zeros_like(step)
+    p[1:] = np.cumsum(step[:-1], axis=0)
+    return p, f"integrated from speed x{i} and heading x{j}, dt = {dt}"
+
+
+def _shade(ax, run: RunData) -> None:
+    """Attacked steps as a background band: darker when more receivers are attacked."""
+    count = run.attacked[:, 1:].sum(axis=1).astype(float)
+    if not count.any():
+        return
+    lo, hi = ax.get_ylim()
+    t = run.t
+    ax.imshow(
+        count[None, :],
+        extent=(t[0], t[-1] + run.scenario.run.dt, lo, hi),
+        aspect="auto",
+        cmap="Reds",
+        vmin=0,
+        vmax=max(1, run.attacked.shape[1] - 1) * 1.5,
+        alpha=0.5,
+        interpolation="nearest",
+        origin="lower",
+        zorder=0,
+    )
+    ax.set_ylim(lo, hi)
+
+
+def _finite_limits(ax, values: np.ndarray) -> None:
+    v = values[np.isfinite(values)]
+    if v.size:
+        lo, hi = float(v.min()), float(v.max())
+        pad = 0.05 * (hi - lo) or 1.0
+        ax.set_ylim(lo - pad, hi + pad)
+
+
+def figure_formation(run: RunData, path: Path) -> Path:
+    plt = _plt()
+    p, how = plane_positions(run)
+    fig, ax = plt.subplots(figsize=(6.0, 6.0), dpi=DPI)
+    colors = plt.cm.tab10(np.arange(p.shape[1]) % 10)
+    marks = np.linspace(0, run.steps - 1, min(run.steps, 6)).astype(int)
+    for a in range(p.shape[1]):
+        ax.plot(p[:, a, 0], p[:, a, 1], color=colors[a], lw=1.0, label=f"agent {a}")
+        ax.plot(p[marks, a, 0], p[marks, a, 1], "o", color=colors[a], ms=3)
+        ax.plot(p[-1, a, 0], p[-1, a, 1], "o", color=colors[a], ms=8, mec="k")
+    for k in marks[1:]:  # the formation's shape at a few instants
+        ax.plot(p[k, :, 0], p[k, :, 1], color="0.6", lw=0.6, ls=":")
+    ax.set_title(f"{run.scenario.name}: formation in the plane ({how})", fontsize=9)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def figure_states(run: RunData, path: Path) -> Path:
+    plt = _plt()
+    n = run.x.shape[2]
+    fig, axes = plt.subplots(n, 1, figsize=(8.0, 2.2 * n + 0.6), dpi=DPI, sharex=True)
+    axes = np.atleast_1d(axes)
+    for c, ax in enumerate(axes):
+        for a in range(run.x.shape[1]):
+            ax.plot(run.t, run.x[:, a, c], lw=0.9, label=f"agent {a}", zorder=2)
+        _finite_limits(ax, run.x[:, :, c])
+        _shade(ax, run)
+        ax.set_ylabel(f"x[{c}]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=min(run.x.shape[1], 7), loc="upper left")
+    axes[0].set_title(f"{run.scenario.name}: states (shaded: attacked steps)", fontsize=9)
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, path)
+
+
+def figure_consensus(run: RunData, metrics: dict, path: Path) -> Path:
+    from analysis.metrics import formation_errors
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
+    e = formation_errors(run)
+    for f in range(e.shape[1]):
+        ax.semilogy(run.t, e[:, f], lw=0.5, alpha=0.5, label=f"e_{f + 1}")
+    ms = np.array([np.nan if v is None else v for v in metrics["ms_consensus_error"]])
+    ax.semilogy(run.t, ms, "k", lw=1.4, label="mean over followers")
+    if metrics["noise_floor"] is not None and not metrics["diverged"]:
+        ax.axhline(metrics["noise_floor"], color="k", ls="--", lw=0.8, label="noise floor")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("||z_i - z_0 - f_i||^2")
+    ax.set_title(f"{run.scenario.name}: consensus error", fontsize=9)
+    ax.legend(fontsize=7, ncol=4)
+    ax.grid(alpha=0.3, which="both")
+    return _save(fig, path)
+
+
+def figure_attacks(run: RunData, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8.0, 0.4 * run.attacked.shape[1] + 1.2), dpi=DPI)
+    ax.imshow(
+        run.attacked.T,
+        aspect="auto",
+        cmap="Greys",
+        interpolation="nearest",
+        extent=(-0.5, run.steps - 0.5, run.attacked.shape[1] - 0.5, -0.5),
+    )
+    ax.set_yticks(range(run.attacked.shape[1]))
+    ax.set_xlabel("step k")
+    ax.set_ylabel("receiver i")
+    ax.set_title(f"{run.scenario.name}: attacked receivers alpha_i(k) (black)", fontsize=9)
+    return _save(fig, path)
+
+
+def figure_blackout(run: RunData, path: Path, blackout: dict | None = None) -> Path:
+    from analysis.metrics import blackout_errors
+
+    plt = _plt()
+    blackout = blackout_errors(run) if blackout is None else blackout
+    fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
+    for r, b in blackout.items():
+        if b["sq"].size:
+            ages = np.unique(b["age"])
+            rms = [np.sqrt(np.mean(b["sq"][b["age"] == a])) for a in ages]
+            ax.semilogy(ages, rms, "o-", ms=3, lw=1, label=f"receiver {r}")
+    ax.set_xlabel("steps since the last packet from the neighbour")
+    ax.set_ylabel("RMS ||x*_j - z_j||")
+    ax.set_title(
+        f"{run.scenario.name}: neighbour belief error during blackouts "
+        f"(compensation {run.scenario.compensation!r})",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3, which="both")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no packet was dropped", ha="center", transform=ax.transAxes)
+    return _save(fig, path)
+
+
+def figure_compare(labels: list[str], series: list[np.ndarray], dts: list[float], path: Path):
+    """Consensus errors of several runs on one log axis."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
+    for label, ms, dt in zip(labels, series, dts, strict=True):
+        ax.semilogy(np.arange(len(ms)) * dt, ms, lw=1.0, label=label)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("mean ||z_i - z_0 - f_i||^2")
+    ax.set_title("consensus error, run by run", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    _plt().close(fig)
+    return path
+
+
+def all_figures(run: RunData, metrics: dict, out_dir: Path, blackout: dict | None = None):
+    """Every figure of one run into `out_dir`; returns {name: path}."""
+    out = Path(out_dir)
+    return {
+        "formation": figure_formation(run, out / "formation.png"),
+        "states": figure_states(run, out / "states.png"),
+        "consensus": figure_consensus(run, metrics, out / "consensus.png"),
+        "attacks": figure_attacks(run, out / "attacks.png"),
+        "blackout": figure_blackout(run, out / "blackout.png", blackout),
+    }
