@@ -1,6 +1,36 @@
-"""Theorem 1 quantities (being built)."""
+"""Theorem 1 of the paper: the two Schur conditions for mean-square consensus under DoS.
+
+With the delay-free model (5), z_i(k+1) = A z_i(k) + B_bar u_i(k) + w_i(k), and the protocol (9),
+the consensus errors e_i = z_i - z_0 of the followers evolve (noise and estimation error aside) as
+e(k+1) = A_x e(k) with
+
+    A_x = A_d - B_a - B_b + B_c,      A_d = diag{A, ..., A},
+    B_a = diag{g_i B_bar G_i},  g_i = sum_j a_ij,     B_b = diag{b_i B_bar G_i},
+    B_c = [a_ij B_bar G_i]_ij,
+
+i.e. block (i, i) is A - (g_i + b_i) B_bar G_i and block (i, j) is a_ij B_bar G_i. Theorem 1 asks
+that A_x and A - K C_bar A be Schur, K the steady-state Kalman gain of (A, C_bar, Q, R):
+
+    P = A P A^T - A P C_bar^T (C_bar P C_bar^T + R)^-1 C_bar P A^T + Q    (P = P(k|k-1))
+    K = P C_bar^T (C_bar P C_bar^T + R)^-1,
+
+which makes the filter error e(k+1) = (A - K C_bar A) e(k) + noise, eq. (11).
+The DoS process (alpha, d) enters through its effective rate (a Markov chain on the run length).
+"""
 
 from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from agents.transform import DelayFreeTransform
+from testudo.scenario import Scenario
+
+# A spectral radius this close to 1 is not called Schur: it is below 1 only by rounding.
+SCHUR_MARGIN = 1e-9
 
 
 def effective_attack_rate(alpha: float, d: int) -> float:
@@ -11,3 +41,154 @@ def effective_attack_rate(alpha: float, d: int) -> float:
     """
     powers = [alpha**r for r in range(d + 1)]
     return sum(powers[1:]) / sum(powers)
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
+
+
+def interaction_matrix(scenario: Scenario) -> np.ndarray:
+    """L + diag(b): the follower Laplacian (row i: g_i on the diagonal, -a_ij off it) plus b_i."""
+    a = scenario.adjacency
+    return np.diag(a.sum(axis=1)) - a + np.diag(scenario.leader_weights)
+
+
+def closed_loop_matrix(
+    A: np.ndarray, B_bar: np.ndarray, gains: list[np.ndarray], adjacency: np.ndarray, b: np.ndarray
+) -> np.ndarray:
+    """A_x of Theorem 1 from its blocks (per-follower gains G_i)."""
+    N, n = len(gains), A.shape[0]
+    g = adjacency.sum(axis=1)
+    Ax = np.zeros((N * n, N * n))
+    for i in range(N):
+        BG = B_bar @ gains[i]
+        for j in range(N):
+            block = adjacency[i, j] * BG
+            if i == j:
+                block = block + A - (g[i] + b[i]) * BG
+            Ax[i * n : (i + 1) * n, j * n : (j + 1) * n] = block
+    return Ax
+
+
+def steady_state_kalman(
+    A: np.ndarray, C_bar: np.ndarray, Q: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(K, P) of the steady-state filter on (A, C_bar, Q, R); P is the predicted covariance."""
+    P = scipy.linalg.solve_discrete_are(A.T, C_bar.T, Q, R)
+    K = P @ C_bar.T @ np.linalg.inv(C_bar @ P @ C_bar.T + R)
+    return K, P
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TheoremCheck:
+    """Everything `testudo check` reports for one scenario."""
+
+    scenario: str
+    B_bar: np.ndarray
+    C_bar: np.ndarray
+    A_x: np.ndarray
+    rho_closed_loop: float
+    worst_follower: int  # follower whose diagonal block A - (g_i+b_i) B_bar G_i is least stable
+    rho_worst_block: float
+    dominant_follower: int  # follower carrying the largest share of A_x's slowest mode
+    K: np.ndarray | None
+    P: np.ndarray | None
+    rho_observer: float
+    eig_interaction: np.ndarray  # eigenvalues of L + diag(b)
+    abs_eig_A: np.ndarray  # noqa: N815 - named after the maths
+    attack_rate_nominal: float
+    attack_rate_effective: float
+    max_burst: int
+    failures: tuple[str, ...]
+
+    @property
+    def schur(self) -> bool:
+        return not self.failures
+
+    def to_json(self) -> dict[str, Any]:
+        def c(z: complex) -> list[float]:
+            return [float(np.real(z)), float(np.imag(z))]
+
+        return {
+            "scenario": self.scenario,
+            "B_bar": self.B_bar.tolist(),
+            "C_bar": self.C_bar.tolist(),
+            "rho_closed_loop": self.rho_closed_loop,
+            "rho_observer": self.rho_observer,
+            "schur": self.schur,
+            "closed_loop_schur": self.rho_closed_loop < 1 - SCHUR_MARGIN,
+            "observer_schur": self.rho_observer < 1 - SCHUR_MARGIN,
+            "worst_follower": self.worst_follower,
+            "rho_worst_block": self.rho_worst_block,
+            "dominant_follower": self.dominant_follower,
+            "kalman_gain": None if self.K is None else self.K.tolist(),
+            "eig_interaction": [c(z) for z in self.eig_interaction],
+            "abs_eig_A": [float(v) for v in self.abs_eig_A],
+            "attack_rate_nominal": self.attack_rate_nominal,
+            "attack_rate_effective": self.attack_rate_effective,
+            "max_burst": self.max_burst,
+            "failures": list(self.failures),
+        }
+
+
+def check_theorem1(scenario: Scenario) -> TheoremCheck:
+    """Theorem 1's two conditions for `scenario`, with an account of what fails and by how much."""
+    dyn = scenario.dynamics
+    tf = DelayFreeTransform(dyn)
+    A, B_bar, C_bar = np.array(dyn.A), tf.B_bar, tf.C_bar
+    gains = [np.array(a.gain) for a in scenario.agents[1:]]
+    adj, b = scenario.adjacency, scenario.leader_weights
+    Ax = closed_loop_matrix(A, B_bar, gains, adj, b)
+    rho_x = spectral_radius(Ax)
+    g = adj.sum(axis=1)
+    block_rho = [spectral_radius(A - (g[i] + b[i]) * B_bar @ G) for i, G in enumerate(gains)]
+    worst = int(np.argmax(block_rho))
+    eig, vecs = np.linalg.eig(Ax)
+    top_idx = int(np.argmax(np.abs(eig)))
+    top = eig[top_idx]
+    n = A.shape[0]
+    share = np.linalg.norm(vecs[:, top_idx].reshape(-1, n), axis=1)
+    dominant = int(np.argmax(share)) + 1
+    failures: list[str] = []
+    if rho_x >= 1 - SCHUR_MARGIN:
+        mode = f"{top.real:.4g}{top.imag:+.4g}j" if abs(top.imag) > 1e-12 else f"{top.real:.4g}"
+        failures.append(
+            f"rho(A_x) = {rho_x:.4g} >= 1: the closed loop is not Schur (excess {rho_x - 1:.3g}); "
+            f"worst mode {mode}, mostly on agent {dominant}; worst follower block: "
+            f"agent {worst + 1}, rho(A - (g+b) B_bar G) = {block_rho[worst]:.4g}"
+        )
+    try:
+        K, P = steady_state_kalman(A, C_bar, np.array(dyn.Q), np.array(dyn.R))
+        rho_o = spectral_radius(A - K @ C_bar @ A)
+        if rho_o >= 1 - SCHUR_MARGIN:
+            failures.append(
+                f"rho(A - K C_bar A) = {rho_o:.4g} >= 1: the observer error is not Schur "
+                f"(excess {rho_o - 1:.3g})"
+            )
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        # No stabilising DARE solution: (A, C_bar) not detectable or (A, Q) not stabilisable.
+        K = P = None
+        rho_o = float("inf")
+        failures.append(
+            f"no steady-state Kalman gain: the Riccati equation has no solution ({exc})"
+        )
+    alpha, d = scenario.attack.probability, scenario.attack.max_burst
+    return TheoremCheck(
+        scenario=scenario.name,
+        B_bar=B_bar,
+        C_bar=C_bar,
+        A_x=Ax,
+        rho_closed_loop=rho_x,
+        worst_follower=worst + 1,
+        rho_worst_block=block_rho[worst],
+        dominant_follower=dominant,
+        K=K,
+        P=P,
+        rho_observer=rho_o,
+        eig_interaction=np.linalg.eigvals(interaction_matrix(scenario)),
+        abs_eig_A=np.sort(np.abs(np.linalg.eigvals(A)))[::-1],
+        attack_rate_nominal=alpha,
+        attack_rate_effective=effective_attack_rate(alpha, d) if alpha > 0 else 0.0,
+        max_burst=d,
+        failures=tuple(failures),
+    )

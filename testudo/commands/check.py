@@ -1,13 +1,110 @@
-"""`testudo check` and `testudo design` (being built)."""
+"""`testudo check` (Theorem 1 for a scenario) and `testudo design` (gains that satisfy it)."""
 
-from testudo.commands._todo import not_yet
+from __future__ import annotations
+
+import json as jsonlib
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from testudo.commands.simulate import ScenarioPath
+from testudo.scenario import load_scenario
 
 
-def check() -> int:
-    """Theorem 1 for a scenario."""
-    return not_yet("check")
+def _mat(M: np.ndarray) -> str:
+    return np.array2string(np.asarray(M), precision=4, suppress_small=True, separator=", ")
 
 
-def design() -> int:
-    """Gains that satisfy Theorem 1."""
-    return not_yet("design")
+def _cplx(zs: np.ndarray) -> str:
+    parts = [f"{z.real:.4g}" if abs(z.imag) < 1e-9 else f"{z.real:.4g}{z.imag:+.4g}j" for z in zs]
+    return "[" + ", ".join(parts) + "]"
+
+
+def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
+    """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
+
+    Args:
+        scenario: the scenario TOML file.
+        json: print the report as JSON (keys B_bar, C_bar, rho_closed_loop, rho_observer,
+            schur, attack_rate_nominal, attack_rate_effective, failures, ...).
+    """
+    from agents.theory import check_theorem1
+
+    sc = load_scenario(scenario)
+    res = check_theorem1(sc)
+    if json:
+        jsonlib.dump(res.to_json(), sys.stdout, allow_nan=True)
+        sys.stdout.write("\n")
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console(highlight=False)
+    t = Table(title=f"Theorem 1: {sc.name}", show_header=False)
+    t.add_column("quantity")
+    t.add_column("value")
+    t.add_row("B_bar = A^-h1 B", _mat(res.B_bar))
+    t.add_row("C_bar = C A^-h2", _mat(res.C_bar))
+    t.add_row("|eig(A)|", _cplx(res.abs_eig_A))
+    t.add_row("eig(L + diag(b))", _cplx(res.eig_interaction))
+    t.add_row("rho(A_x)", f"{res.rho_closed_loop:.6g}")
+    t.add_row("K (steady-state Kalman)", "-" if res.K is None else _mat(res.K))
+    t.add_row("rho(A - K C_bar A)", f"{res.rho_observer:.6g}")
+    t.add_row(
+        "attack rate",
+        f"nominal alpha = {res.attack_rate_nominal:.4g}, effective "
+        f"{res.attack_rate_effective:.4g} (runs capped at d = {res.max_burst})",
+    )
+    con.print(t)
+    if res.schur:
+        con.print("verdict: [green]Schur[/green]: both conditions of Theorem 1 hold")
+    else:
+        con.print("verdict: [red]NOT Schur[/red]: Theorem 1 does not apply")
+        for f in res.failures:
+            con.print(f"  - {f}")
+    return 0
+
+
+def design(scenario: ScenarioPath, /, *, json: bool = False, write: Path | None = None) -> int:
+    """One common controller gain for all followers that makes A_x of Theorem 1 Schur.
+
+    Exit status 1 when no common gain is found (the report says why).
+
+    Args:
+        scenario: the scenario TOML file.
+        json: print the result as JSON (keys gains, rho_closed_loop, consensusable, ...).
+        write: save a copy of the scenario with the designed gains to this TOML file.
+    """
+    from agents.design import design_common_gain, write_designed
+
+    sc = load_scenario(scenario)
+    res = design_common_gain(sc)
+    out = res.to_json()
+    if res.consensusable and write is not None:
+        written = write_designed(sc, list(res.gains), write)
+        out["written"] = str(write)
+        out["written_name"] = written.name
+    if json:
+        jsonlib.dump(out, sys.stdout, allow_nan=True)
+        sys.stdout.write("\n")
+    else:
+        from rich.console import Console
+
+        con = Console(highlight=False)
+        con.print(f"design for {sc.name}: {res.reason}")
+        if res.consensusable:
+            con.print(f"  common gain G = {_mat(res.gains[0])} (every follower)")
+            con.print(
+                f"  from the Riccati gain K = {_mat(res.lqr_gain)} with Q_w = "
+                f"{res.state_weight:g} I, scaled by c = {res.scale:.4g}"
+            )
+        con.print(
+            f"  prod |unstable eig(A)| = {res.mahler_measure:.4g}; eig(L + diag(b)) = "
+            f"{_cplx(res.eig_interaction)}"
+        )
+        if res.consensusable and write is not None:
+            con.print(f"  wrote {write}")
+        elif write is not None:
+            con.print(f"  nothing written to {write}")
+    return 0 if res.consensusable else 1
