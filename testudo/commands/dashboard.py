@@ -1,8 +1,66 @@
-"""`testudo dashboard` (not built yet)."""
+"""`testudo dashboard`: the live viser dashboard of a run, as its own process."""
 
-from testudo.commands._todo import not_yet
+from __future__ import annotations
+
+from pathlib import Path
 
 
-def dashboard() -> int:
-    """The live viser dashboard."""
-    return not_yet("dashboard")
+def dashboard(
+    *,
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
+    run_id: str,
+    scenario: Path | None = None,
+    port: int = 8080,
+    host: str = "127.0.0.1",
+    fps: float = 20.0,
+    scenario_timeout: float = 20.0,
+) -> int:
+    """The live viser dashboard of a run: formation, plots, status, attack and clock controls.
+
+    Prints one line "dashboard: http://127.0.0.1:PORT" once it serves, then runs until
+    interrupted (Ctrl-C or SIGTERM).
+
+    Args:
+        connect: Zenoh endpoints of the run's router.
+        run_id: The run to watch and drive.
+        scenario: The run's scenario file; without it the dashboard asks the run for it.
+        port: Web port (0 = a free port; a taken port moves to the next free one).
+        host: Address to serve on (loopback by default).
+        fps: Frames drawn per second at most; intermediate states are skipped, never lost.
+        scenario_timeout: Seconds to wait for the run's scenario when no file is given.
+    """
+    import signal
+    import threading
+
+    from dashboard.app import DashboardApp
+    from dashboard.source import fetch_scenario
+    from network import names
+    from network.session import Endpoints, open_session
+    from testudo.errors import UserError
+    from testudo.scenario import load_scenario
+
+    try:
+        names.check_run_id(run_id)
+    except ValueError as exc:
+        raise UserError(f"--run-id: {exc}") from None
+    if not 0 <= port <= 65535:
+        raise UserError(f"--port: {port} is not a TCP port (0-65535)")
+    if fps <= 0:
+        raise UserError(f"--fps: must be positive, got {fps:g}")
+    spec = load_scenario(scenario) if scenario is not None else None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_session(Endpoints(connect=connect))
+    try:
+        if spec is None:
+            spec = fetch_scenario(session, run_id, timeout=scenario_timeout)
+        app = DashboardApp(spec, run_id, session, host=host, port=port, fps=fps)
+        try:
+            print(f"dashboard: http://{host}:{app.port}", flush=True)
+            stop.wait()
+        finally:
+            app.close()
+    finally:
+        session.close()
+    return 0

@@ -1,0 +1,209 @@
+"""The live dashboard of one run: a viser server fed over Zenoh, drawn at a steady frame rate.
+
+Zenoh callbacks only decode and store (dashboard/store.py); a render thread draws the newest
+snapshot every 1/fps seconds when something changed and skips the frames in between, so a fast
+run is never slowed by drawing. Scene and GUI live at server level: every browser sees the same
+state, a late joiner gets the current scene, a closed tab changes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import threading
+from typing import Any
+
+import viser
+import zenoh
+
+from dashboard.controls import Controls
+from dashboard.plots import LivePlots
+from dashboard.scene import FormationScene
+from dashboard.status import command_of, render_status, theorem1_verdict
+from dashboard.store import LiveStore, Snapshot
+from network import codec, names
+from network.session import reliable_publisher
+
+
+class DashboardApp:
+    """Dashboard of run `run_id` of `scenario`, on `session` (a client of the run's router)."""
+
+    def __init__(
+        self,
+        scenario,
+        run_id: str,
+        session: zenoh.Session,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        fps: float = 20.0,
+        history: int = 2000,
+        pace_hz: float = 10.0,
+    ) -> None:
+        self.scenario, self.run_id, self.fps = scenario, run_id, fps
+        self.store = LiveStore(scenario, history=history)
+        # viser prints a banner on stdout whatever `verbose` says; stdout is for our URL line.
+        with contextlib.redirect_stdout(sys.stderr):
+            self.server = viser.ViserServer(host=host, port=port, label="testudo", verbose=False)
+        self.server.gui.configure_theme(control_width="large")
+        self._attack_pub = reliable_publisher(session, names.attack_control(run_id))
+        self._clock_pub = reliable_publisher(session, names.clock_control(run_id))
+        self.status = self.server.gui.add_markdown("starting")
+        self.controls = Controls(
+            self.server.gui,
+            scenario,
+            attack=self._publish(self._attack_pub),
+            clock=self._publish(self._clock_pub),
+            pace_hz=pace_hz,
+        )
+        self.follow = self.server.gui.add_checkbox("Follow formation", initial_value=True)
+        self.plots = LivePlots(self.server.gui, scenario)
+        self.scene = FormationScene(self.server.scene, scenario)
+        self.verdict = theorem1_verdict(scenario)
+        self.modes = {a.id: "auto" for a in scenario.agents[1:]}
+        self.clock_state = "running"
+        self.pace_hz = pace_hz
+        self._applied_seen = 0
+        self.frames = 0
+        self.failed_frames = 0
+        self.drawn_version = -1
+        self._drawn = threading.Condition()
+        self._stop = threading.Event()
+        self._subs = [
+            session.declare_subscriber(names.state(run_id, "*"), self._cb(self.store.on_state)),
+            session.declare_subscriber(
+                names.proxy_step(run_id), self._cb(self.store.on_proxy_step)
+            ),
+            session.declare_subscriber(names.applied(run_id, "*"), self._on_applied),
+        ]
+        # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
+        self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
+        self._thread = threading.Thread(target=self._render_loop, name="dashboard-render")
+        self._thread.start()
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @staticmethod
+    def _publish(pub: zenoh.Publisher):
+        def send(cmd: dict[str, Any]) -> None:
+            pub.put(codec.encode(cmd))
+
+        return send
+
+    @staticmethod
+    def _cb(handler):
+        def on_sample(sample: zenoh.Sample) -> None:
+            # A bad message must not kill the Zenoh callback thread.
+            with contextlib.suppress(codec.CodecError, KeyError, TypeError, ValueError):
+                handler(codec.decode(sample.payload.to_bytes()))
+
+        return on_sample
+
+    def _on_applied(self, sample: zenoh.Sample) -> None:
+        try:
+            _run, parts = names.parse(str(sample.key_expr))
+            self.store.on_applied(parts[0], codec.decode(sample.payload.to_bytes()))
+        except (codec.CodecError, ValueError, IndexError):
+            pass
+
+    # ----------------------------------------------------------------------------- drawing
+    def _mirror(self, snap: Snapshot) -> None:
+        """Reflect applied commands (from any source, e.g. `testudo attack`) in the controls."""
+        new = snap.applied[self._applied_seen :] if self._applied_seen <= len(snap.applied) else ()
+        self._applied_seen = len(snap.applied)
+        c = self.controls
+        for role, msg in new:
+            cmd = command_of(msg)
+            op = cmd.get("op")
+            with c.quietly():
+                if role == "proxy" and op == "agent" and cmd.get("agent") in self.modes:
+                    self.modes[cmd["agent"]] = str(cmd.get("mode"))
+                    c.dos[cmd["agent"]].value = cmd.get("mode") == "force"
+                elif role == "proxy" and op == "stop_all":
+                    for i in self.modes:
+                        self.modes[i] = "auto"
+                        c.dos[i].value = False
+                elif role == "proxy" and op == "set":
+                    if "probability" in cmd:
+                        c.probability.value = float(cmd["probability"])
+                    if "max_burst" in cmd:
+                        c.max_burst.value = int(cmd["max_burst"])
+                elif role == "clock" and op in ("pause", "resume"):
+                    self.clock_state = "paused" if op == "pause" else "running"
+                elif role == "clock" and op == "pace" and "hz" in cmd:
+                    self.pace_hz = float(cmd["hz"])
+                    c.show_pace(self.pace_hz)
+
+    def draw(self, snap: Snapshot) -> None:
+        """Draw one frame from `snap` (the render thread calls this)."""
+        self._mirror(snap)
+        with self.server.atomic():
+            self.scene.draw(snap)
+            self.plots.draw(snap)
+            self.status.content = render_status(
+                self.scenario,
+                self.run_id,
+                snap,
+                verdict=self.verdict,
+                alpha=float(self.controls.probability.value),
+                max_burst=int(self.controls.max_burst.value),
+                modes=self.modes,
+                clock=self.clock_state,
+                pace_hz=self.pace_hz,
+            )
+        if self.follow.value:
+            self._follow(snap)
+
+    def _follow(self, snap: Snapshot) -> None:
+        cx, cy = self.scene.centre
+        h = 1.6 * self.scene.extent + 2.0
+        self.server.initial_camera.look_at = (cx, cy, 0.0)
+        self.server.initial_camera.position = (cx, cy - 0.3 * h, h)
+        for client in self.server.get_clients().values():
+            client.camera.look_at = (cx, cy, 0.0)
+            client.camera.position = (cx, cy - 0.3 * h, h)
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.fps
+        while not self._stop.wait(period):
+            if self.store.version == self.drawn_version:
+                continue
+            snap = self.store.snapshot()
+            try:
+                self.draw(snap)
+            except Exception as exc:  # keep drawing later frames; say what went wrong once
+                self.failed_frames += 1
+                if self.failed_frames == 1:
+                    print(f"dashboard: frame failed: {exc!r}", flush=True)
+            self.frames += 1
+            with self._drawn:
+                self.drawn_version = snap.version
+                self._drawn.notify_all()
+
+    def wait_drawn(self, version: int, timeout: float) -> bool:
+        """Block until a frame of store version >= `version` was drawn (tests, screenshots)."""
+        with self._drawn:
+            return self._drawn.wait_for(lambda: self.drawn_version >= version, timeout)
+
+    def close(self) -> None:
+        """Stop drawing, undeclare everything, stop the web server (frees its port)."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for s in self._subs:
+            s.undeclare()
+        self._token.undeclare()
+        self._attack_pub.undeclare()
+        self._clock_pub.undeclare()
+        self.server.stop()
+
+    def __enter__(self) -> DashboardApp:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

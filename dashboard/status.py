@@ -1,0 +1,97 @@
+"""The status panel: run id, step and time, pace, Theorem 1 verdict, attack rates and states.
+
+The nominal attack rate is alpha; the effective one is the stationary share of attacked steps
+of Bernoulli(alpha) with runs capped at d (agents.theory.effective_attack_rate), shown next to
+the share measured over the steps the dashboard holds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dashboard.store import Snapshot
+from testudo.scenario import Scenario
+
+
+def theorem1_verdict(scenario: Scenario) -> str:
+    """ "holds" / "fails" from agents.theory when it offers a Theorem 1 check, else "unknown"."""
+    try:
+        from agents import theory
+    except Exception:  # the module is being written by a teammate: never break the dashboard
+        return "unknown"
+    for name in ("theorem1", "check_theorem1", "check"):
+        fn = getattr(theory, name, None)
+        if not callable(fn):
+            continue
+        try:
+            result = fn(scenario)
+        except Exception:
+            return "unknown"
+        holds = result if isinstance(result, bool) else getattr(result, "holds", None)
+        if isinstance(result, dict):
+            holds = result.get("holds")
+        if isinstance(holds, bool | np.bool_):
+            return "holds" if holds else "fails"
+    return "unknown"
+
+
+def effective_rate(alpha: float, d: int) -> float | None:
+    try:
+        from agents.theory import effective_attack_rate
+    except Exception:
+        return None
+    return float(effective_attack_rate(alpha, d))
+
+
+def command_of(msg: dict[str, Any]) -> dict[str, Any]:
+    """The command inside an applied record ({"step", "command": {...}} or flat)."""
+    inner = msg.get("command")
+    return inner if isinstance(inner, dict) else msg
+
+
+def render_status(
+    scenario: Scenario,
+    run_id: str,
+    snap: Snapshot,
+    *,
+    verdict: str,
+    alpha: float,
+    max_burst: int,
+    modes: dict[int, str],
+    clock: str,
+    pace_hz: float,
+) -> str:
+    """The panel's markdown."""
+    k = snap.latest_step
+    t = f"{k * scenario.run.dt:.2f} s" if k >= 0 else "-"
+    eff = effective_rate(alpha, max_burst)
+    eff_s = f"{eff:.3f}" if eff is not None else "unknown"
+    seen = snap.has_proxy
+    measured = float(snap.attacked[seen, 1:].mean()) if seen.any() else float("nan")
+    newest = np.flatnonzero(snap.steps == snap.proxy_step)
+    now = snap.attacked[newest[0]] if len(newest) else np.zeros(len(scenario.agents), bool)
+    rows = []
+    for a in scenario.agents[1:]:
+        share = float(snap.attacked[seen, a.id].mean()) if seen.any() else float("nan")
+        state = "attacked" if now[a.id] else "delivered"
+        rows.append(f"| {a.id} | {modes.get(a.id, 'auto')} | {state} | {share:.2f} |")
+    pace = "unpaced" if pace_hz == 0 else f"{pace_hz:g} Hz"
+    lines = [
+        f"**run** `{run_id}` · **scenario** {scenario.name}",
+        f"**step** {k} / {scenario.run.steps} · **t** {t} · **clock** {clock}",
+        f"**pace** {pace} · measured {snap.step_rate:.1f} steps/s",
+        f"**Theorem 1** {verdict}",
+        f"**attack rate** nominal {alpha:.2f} (d = {max_burst}) · effective {eff_s}"
+        f" · measured {measured:.3f}",
+        "",
+        "| agent | mode | now | attacked share |",
+        "|---|---|---|---|",
+        *rows,
+    ]
+    if snap.applied:
+        lines += ["", "**applied commands** (newest last)"]
+        for role, msg in snap.applied[-4:]:
+            lines.append(f"- {role} step {msg.get('step', '?')}: `{command_of(msg)}`")
+    return "\n".join(lines)

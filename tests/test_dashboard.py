@@ -1,0 +1,379 @@
+"""The dashboard without a browser: fed over Zenoh by a small publisher, read through handles."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.simulate import consensus_error, offsets_of, run_once
+from agents.theory import effective_attack_rate
+from dashboard.app import DashboardApp
+from dashboard.scene import DELIVERED, DROPPED
+from dashboard.source import fetch_scenario
+from network import codec, names
+from network.session import Endpoints, free_port, open_session
+from testudo.errors import UserError
+from testudo.scenario import load_scenario, parse_scenario
+
+pytestmark = pytest.mark.zenoh
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper-example-1.toml"
+
+# Planar integrators (A = I): any offset is a feasible formation, the view is position.
+PLANAR = """
+name = "planar"
+[run]
+steps = 30
+dt = 0.1
+seed = 7
+[dynamics]
+A = [[1.0, 0.0], [0.0, 1.0]]
+B = [[1.0, 0.0], [0.0, 1.0]]
+C = [[1.0, 0.0], [0.0, 1.0]]
+Q = [[1e-4, 0.0], [0.0, 1e-4]]
+R = [[1e-4, 0.0], [0.0, 1e-4]]
+[leader]
+x0 = [0.0, 0.0]
+input = [0.1, 0.0]
+[[followers]]
+x0 = [-1.0, 1.0]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-1.0, 1.0]
+[[followers]]
+x0 = [-1.0, -1.0]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-1.0, -1.0]
+[topology]
+edges = [[0, 1], [1, 2]]
+[attack]
+probability = 0.5
+max_burst = 2
+[view]
+position = [0, 1]
+"""
+
+
+@pytest.fixture(scope="module")
+def net():
+    """A router and two clients on it: `dash` for the dashboard, `feed` for the test."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(Endpoints(listen=(ep,), mode="router"))
+    dash = open_session(Endpoints(connect=(ep,)))
+    feed = open_session(Endpoints(connect=(ep,)))
+    try:
+        yield ep, dash, feed
+    finally:
+        feed.close()
+        dash.close()
+        router.close()
+
+
+class Feeder:
+    """Publishes a simulated run as the runtime would: states and proxy steps."""
+
+    def __init__(self, session, run_id: str) -> None:
+        self.session, self.run_id, self.pubs = session, run_id, {}
+
+    def put(self, key: str, obj: dict) -> None:
+        if key not in self.pubs:
+            self.pubs[key] = self.session.declare_publisher(key)
+        self.pubs[key].put(codec.encode(obj))
+
+    def run(self, scenario):
+        def on_step(k, packets, decision, records):
+            for r in records:
+                self.put(names.state(self.run_id, r.agent), codec.state_msg(r))
+            self.put(
+                names.proxy_step(self.run_id),
+                codec.step_msg(decision, len(scenario.edges), 0, link=False),
+            )
+
+        return run_once(scenario, on_step=on_step)
+
+    def close(self) -> None:
+        for p in self.pubs.values():
+            p.undeclare()
+
+
+def wait_for(cond, timeout: float = 10.0) -> bool:
+    """Poll `cond` until true or the deadline; returns its last value."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def fed_and_drawn(app: DashboardApp, feeder: Feeder, scenario):
+    traj = feeder.run(scenario)
+    expected = scenario.run.steps * (len(scenario.agents) + 1)
+    assert wait_for(lambda: app.store.messages >= expected), app.store.messages
+    assert app.wait_drawn(app.store.version, 10.0)
+    return traj
+
+
+class Commands:
+    """Collects the commands published on one key, in order."""
+
+    def __init__(self, session, key: str) -> None:
+        self.q: queue.Queue = queue.Queue()
+        self.sub = session.declare_subscriber(
+            key, lambda s: self.q.put(codec.decode(s.payload.to_bytes()))
+        )
+
+    def take(self, n: int, timeout: float = 5.0) -> list[dict]:
+        return [self.q.get(timeout=timeout) for _ in range(n)]
+
+
+def test_speed_heading_run_is_drawn_as_computed(net):
+    _ep, dash, feed = net
+    sc = load_scenario(PAPER).with_overrides(steps=40)
+    feeder = Feeder(feed, "sh")
+    with DashboardApp(sc, "sh", dash, port=0) as app:
+        try:
+            traj = fed_and_drawn(app, feeder, sc)
+        finally:
+            feeder.close()
+        # Independent forward-Euler integration of (speed, heading) from (0, -i).
+        dt, v, th = sc.run.dt, traj.x[:, :, 0], traj.x[:, :, 1]
+        steps = np.stack([v * np.cos(th), v * np.sin(th)], axis=-1)[:-1].sum(axis=0) * dt
+        for i in sc.agent_ids:
+            want = np.array([0.0, -float(i)]) + steps[i]
+            np.testing.assert_allclose(np.asarray(app.scene.markers[i].position)[:2], want)
+            assert app.scene.markers[i].visible
+        assert app.scene.shape == {}  # no positional offsets for speed_heading
+        assert app.scene.labels[0].text == "leader 0" and app.scene.labels[3].text == "agent 3"
+        # Plots: every step of x and the consensus error (Definition 1), attack share behind.
+        t = np.arange(40) * dt
+        data = app.plots.components[1].data
+        np.testing.assert_allclose(data[0], t)
+        for a in sc.agent_ids:
+            np.testing.assert_allclose(data[1 + a], traj.x[:, a, 1])
+        np.testing.assert_allclose(data[-1], traj.attacked[:, 1:].mean(axis=1))
+        err = app.plots.error.data
+        np.testing.assert_allclose(err[1], consensus_error(traj.z, offsets_of(sc)), rtol=1e-12)
+        # Graph of the last step: exactly the in-edges of attacked receivers are red.
+        attacked = set(np.flatnonzero(traj.attacked[-1]))
+        colours = np.asarray(app.scene.graph.colors)
+        for e, edge in enumerate(sc.edges):
+            want = DROPPED if edge.receiver in attacked else DELIVERED
+            assert tuple(colours[e]) == want, (edge, attacked)
+        status = app.status.content
+        assert "`sh`" in status and "**step** 39 / 40" in status
+        assert f"effective {effective_attack_rate(0.6, 2):.3f}" in status
+        assert f"measured {traj.attacked[:, 1:].mean():.3f}" in status
+
+
+def test_position_view_draws_markers_and_formation_shape(net):
+    _ep, dash, feed = net
+    sc = parse_scenario(PLANAR, "planar.toml")
+    feeder = Feeder(feed, "pos")
+    with DashboardApp(sc, "pos", dash, port=0) as app:
+        try:
+            traj = fed_and_drawn(app, feeder, sc)
+        finally:
+            feeder.close()
+        last = traj.x[-1]
+        for i in sc.agent_ids:
+            np.testing.assert_allclose(np.asarray(app.scene.markers[i].position)[:2], last[i])
+        for a in sc.agents[1:]:
+            want = last[0] + a.offset
+            np.testing.assert_allclose(np.asarray(app.scene.shape[a.id].position)[:2], want)
+        # The trail ends at the marker and holds the last steps in order.
+        trail = np.asarray(app.scene.trails[2].points)
+        np.testing.assert_allclose(trail[-1, 1, :2], last[2], rtol=1e-6)
+        np.testing.assert_allclose(
+            trail[0, 0, :2], traj.x[-41 if len(traj.x) > 40 else 0, 2], rtol=1e-6
+        )
+
+
+def test_controls_publish_exactly_the_commands(net):
+    _ep, dash, feed = net
+    sc = load_scenario(PAPER)
+    attack = Commands(feed, names.attack_control("ctl"))
+    clock = Commands(feed, names.clock_control("ctl"))
+    with DashboardApp(sc, "ctl", dash, port=0) as app:
+        c = app.controls
+        assert sorted(b.label for b in c.dos.values()) == [f"DoS on agent {i}" for i in range(1, 7)]
+        c.dos[3].value = True
+        c.dos[3].value = False
+        c.probability.value = 0.25
+        c.max_burst.value = 4
+        assert attack.take(4) == [
+            {"op": "agent", "agent": 3, "mode": "force"},
+            {"op": "agent", "agent": 3, "mode": "auto"},
+            {"op": "set", "probability": 0.25},
+            {"op": "set", "max_burst": 4},
+        ]
+        # Stop all clears the boxes without sending "auto"; the next force re-arms first.
+        c.dos[5].value = True
+        for cb in c.stop_all_button._impl.update_cb:
+            cb(None)
+        assert c.dos[5].value is False
+        c.dos[2].value = True
+        assert attack.take(4) == [
+            {"op": "agent", "agent": 5, "mode": "force"},
+            {"op": "stop_all"},
+            {"op": "enable"},
+            {"op": "agent", "agent": 2, "mode": "force"},
+        ]
+        assert attack.q.empty()
+        for button in (c.pause_button, c.resume_button, c.step_button):
+            for cb in button._impl.update_cb:
+                cb(None)
+        c.pace.value = 0.0
+        assert clock.take(4) == [
+            {"op": "pause"},
+            {"op": "resume"},
+            {"op": "step"},
+            {"op": "pace", "hz": 0.0},
+        ]
+    attack.sub.undeclare()
+    clock.sub.undeclare()
+
+
+def test_applied_commands_show_in_controls_without_echo(net):
+    _ep, dash, feed = net
+    sc = load_scenario(PAPER)
+    attack = Commands(feed, names.attack_control("mir"))
+    clock = Commands(feed, names.clock_control("mir"))
+    feeder = Feeder(feed, "mir")
+    with DashboardApp(sc, "mir", dash, port=0) as app:
+        feeder.put(
+            names.applied("mir", "proxy"),
+            {"step": 5, "command": {"op": "agent", "agent": 4, "mode": "force"}},
+        )
+        feeder.put(names.applied("mir", "proxy"), {"step": 6, "op": "set", "probability": 0.3})
+        feeder.put(names.applied("mir", "clock"), {"step": 6, "command": {"op": "pace", "hz": 30}})
+        feeder.put(names.applied("mir", "clock"), {"step": 7, "command": {"op": "pause"}})
+        assert wait_for(lambda: app.store.messages >= 4)
+        assert app.wait_drawn(app.store.version, 5.0)
+        assert app.controls.dos[4].value is True
+        assert app.controls.probability.value == pytest.approx(0.3)
+        assert app.controls.pace.value == pytest.approx(30.0)
+        assert "**clock** paused" in app.status.content and "| 4 | force |" in app.status.content
+        assert "proxy step 5" in app.status.content
+        # A command sent now is the first thing on the wire: the mirroring sent nothing.
+        app.controls.dos[1].value = True
+        assert attack.take(1) == [{"op": "agent", "agent": 1, "mode": "force"}]
+        assert attack.q.empty() and clock.q.empty()
+    feeder.close()
+    attack.sub.undeclare()
+    clock.sub.undeclare()
+
+
+def test_fast_run_keeps_every_message_and_drops_frames(net):
+    _ep, dash, feed = net
+    sc = load_scenario(PAPER).with_overrides(steps=400)
+    feeder = Feeder(feed, "fast")
+    with DashboardApp(sc, "fast", dash, port=0, fps=10.0) as app:
+        t0 = time.monotonic()
+        try:
+            fed_and_drawn(app, feeder, sc)
+        finally:
+            feeder.close()
+        took = time.monotonic() - t0
+        snap = app.store.snapshot()
+        assert list(snap.steps) == list(range(400))
+        assert not np.isnan(snap.x).any() and snap.has_proxy.all()
+        # At most one frame per 1/fps (+1 for the last), far fewer than the 400 steps.
+        assert 1 <= app.frames <= took * 10.0 + 2, (app.frames, took)
+        assert app.failed_frames == 0
+
+
+def test_close_frees_the_web_port(net):
+    _ep, dash, _feed = net
+    app = DashboardApp(load_scenario(PAPER), "port", dash, port=0)
+    port = app.port
+    with urllib.request.urlopen(app.url, timeout=5) as r:
+        assert r.status == 200
+    app.close()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+def test_fetch_scenario_from_the_run_and_timeout(net):
+    _ep, dash, feed = net
+    text = PAPER.read_text()
+    q = feed.declare_queryable(
+        names.scenario_key("fetch"), lambda query: query.reply(query.key_expr, text)
+    )
+    try:
+        sc = fetch_scenario(dash, "fetch", timeout=5.0)
+        assert sc.name == "paper-example-1" and len(sc.agents) == 7
+    finally:
+        q.undeclare()
+    with pytest.raises(UserError, match=r"no scenario from run 'none'.*--scenario"):
+        fetch_scenario(dash, "none", timeout=0.5)
+
+
+def test_command_serves_prints_url_declares_token_and_stops(net):
+    ep, _dash, feed = net
+    text = PAPER.read_text()
+    up = threading.Event()
+    token = feed.liveliness().declare_subscriber(
+        names.alive("cmd", "dashboard"),
+        lambda s: up.set() if s.kind == s.kind.PUT else None,
+        history=True,
+    )
+    q = feed.declare_queryable(
+        names.scenario_key("cmd"), lambda query: query.reply(query.key_expr, text)
+    )
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "testudo.cli",
+            "dashboard",
+            "--connect",
+            ep,
+            "--run-id",
+            "cmd",
+            "--port",
+            "0",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    try:
+        line = proc.stdout.readline().strip()
+        assert line.startswith("dashboard: http://127.0.0.1:"), line
+        assert up.wait(10.0)
+        with urllib.request.urlopen(line.split(" ", 1)[1], timeout=5) as r:
+            assert r.status == 200
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        q.undeclare()
+        token.undeclare()
+
+
+def test_command_refuses_a_bad_run_id():
+    out = subprocess.run(
+        [sys.executable, "-m", "testudo.cli", "dashboard", "--run-id", "no/slash"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert out.returncode == 2
+    assert "--run-id" in out.stderr and "letters, digits" in out.stderr
