@@ -1,0 +1,357 @@
+"""The batched Monte Carlo engine: the whole closed loop of agents/core.py, vectorised over
+R runs and all agents at once with numpy.
+
+Per step k, for every run and agent, exactly what :class:`agents.core.AgentCore` and
+:class:`network.dos.AttackModel` do, in the paper's order:
+
+1. y(k) = C x(k-h2) + v(k) for k >= h2 (1); y~(k) by (4); Kalman update (6) -> x^(k|k);
+2. the DoS draw of step k: receiver or link chains with runs of at most d, targets, windows,
+   periodic (network/dos.py);
+3. the predictor (7)-(8) for every edge: a delivered packet replaces the receiver's copy of
+   x^_j, an undelivered one is propagated one step ("predict": A x + B_bar u_0, "hold":
+   A x + B_bar u_j(last packet), "none": kept); senders never heard from are left out of (9);
+4. u_i(k) by (9) with offsets and the leader input as feed-forward (u_0 for the leader);
+5. Kalman predict with B_bar u(k); x(k+1) = A x(k) + B u(k-h1) + w(k) (1).
+
+The covariance recursion of (6) is the same for every agent and run (same P0, same update
+schedule), so P(k|k-1), K(k) and P(k|k) are computed once per step, not per run.
+
+Random numbers come from a :class:`Draws`. :func:`reference_draws` reads the very streams the
+per-agent reference uses (agents/noise.py: one generator per (seed, run, agent), l normals
+for v(k) then n for w(k) per step; one uniform per attack chain and step), so that by default
+run r of the engine equals ``agents.simulate.run_once(scenario, run=r)`` to rounding.
+:func:`fast_draws` uses one generator per chunk of runs instead: statistically the same,
+not the reference's numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import numpy as np
+
+from agents.noise import attack_rng, link_rng, noise_rng, sqrt_factor
+from agents.transform import DelayFreeTransform
+from testudo.scenario import Scenario
+
+# Spawn-key tag of the fast draws (agents/noise.py uses 0, 1, 2 for the reference streams).
+_FAST = 3
+# Runs are simulated in chunks whose draws fit in about this many bytes.
+_CHUNK_BYTES = 256 * 2**20
+
+Progress = Callable[[int, int], None]  # (agent-steps done, agent-steps total)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Draws:
+    """The random inputs of R runs.
+
+    Attributes:
+        normals: [run, agent, step, l + n] standard normals: v(k) in the first l, w(k) in the
+            last n, the order in which AgentCore draws them.
+        uniforms: [run, chain, step] uniforms on [0, 1): one per attack chain and step, the
+            chains in :func:`attack_chains` order.
+    """
+
+    normals: np.ndarray
+    uniforms: np.ndarray
+
+    @property
+    def runs(self) -> int:
+        return self.normals.shape[0]
+
+    def take(self, lo: int, hi: int) -> Draws:
+        return Draws(self.normals[lo:hi], self.uniforms[lo:hi])
+
+
+def attack_chains(scenario: Scenario) -> tuple:
+    """The attack chains in AttackModel's order: followers 1..N (scope "receiver") or the
+    directed edges (sender, receiver) sorted by receiver, then sender (scope "link")."""
+    followers = [a.id for a in scenario.agents[1:]]
+    if scenario.attack.scope == "receiver":
+        return tuple(followers)
+    return tuple((s, r) for r in followers for s, _ in scenario.in_neighbours(r))
+
+
+def reference_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
+    """The reference streams (agents/noise.py) of the given Monte Carlo run indices."""
+    dyn, T, seed = scenario.dynamics, scenario.run.steps, scenario.run.seed
+    chains = attack_chains(scenario)
+    normals = np.empty((len(runs), len(scenario.agents), T, dyn.l + dyn.n))
+    uniforms = np.empty((len(runs), len(chains), T))
+    for a, r in enumerate(runs):
+        for i in scenario.agent_ids:
+            normals[a, i] = noise_rng(seed, r, i).standard_normal((T, dyn.l + dyn.n))
+        for c, key in enumerate(chains):
+            rng = attack_rng(seed, r, key) if isinstance(key, int) else link_rng(seed, r, *key)
+            uniforms[a, c] = rng.random(T)
+    return Draws(normals, uniforms)
+
+
+def fast_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
+    """Draws from one generator keyed by (seed, first run, count): not the reference streams."""
+    dyn, T = scenario.dynamics, scenario.run.steps
+    key = (_FAST, int(runs[0]) if len(runs) else 0, len(runs))
+    rng = np.random.default_rng(np.random.SeedSequence(scenario.run.seed, spawn_key=key))
+    normals = rng.standard_normal((len(runs), len(scenario.agents), T, dyn.l + dyn.n))
+    uniforms = rng.random((len(runs), len(attack_chains(scenario)), T))
+    return Draws(normals, uniforms)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BatchResult:
+    """R runs of one scenario.
+
+    Attributes:
+        ms: [run, step] mean over followers of ||z_i(k) - z_0(k) - f_i||^2 (Definition 1).
+        attack_share: [run] share of (step, follower) pairs attacked.
+        dropped: [run, step] number of directed edges whose packet was lost.
+        x, z, x_hat, u: [run, step, agent, component], only with ``trajectories=True``.
+        attacked: [run, step, agent] bool, only with ``trajectories=True``.
+    """
+
+    ms: np.ndarray
+    attack_share: np.ndarray
+    dropped: np.ndarray
+    x: np.ndarray | None = None
+    z: np.ndarray | None = None
+    x_hat: np.ndarray | None = None
+    u: np.ndarray | None = None
+    attacked: np.ndarray | None = None
+
+
+def simulate_batch(
+    scenario: Scenario,
+    runs: int,
+    *,
+    first_run: int = 0,
+    draws: Draws | Literal["reference", "fast"] = "reference",
+    trajectories: bool = False,
+    on_progress: Progress | None = None,
+) -> BatchResult:
+    """Runs first_run .. first_run + runs - 1 of `scenario` (its steps, seed, compensation).
+
+    Args:
+        scenario: the validated scenario.
+        runs: how many Monte Carlo runs.
+        first_run: the Monte Carlo index of the first run (selects the reference streams).
+        draws: explicit :class:`Draws` for exactly `runs` runs, or "reference" (the streams of
+            agents/noise.py, the default) or "fast" (:func:`fast_draws`), generated per chunk.
+        trajectories: also return x, z, x^, u and the attacked flags of every run and step.
+        on_progress: called now and then with (agent-steps done, agent-steps total).
+    """
+    if runs < 1:
+        raise ValueError(f"runs must be at least 1, got {runs}")
+    dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
+    if isinstance(draws, Draws):
+        want_n = (runs, n_agents, T, dyn.l + dyn.n)
+        want_u = (runs, len(attack_chains(scenario)), T)
+        if draws.normals.shape != want_n or draws.uniforms.shape != want_u:
+            raise ValueError(
+                f"draws: expected normals {want_n} and uniforms {want_u}, got "
+                f"{draws.normals.shape} and {draws.uniforms.shape}"
+            )
+    elif draws not in ("reference", "fast"):
+        raise ValueError(f"draws: {draws!r} is not 'reference', 'fast' or a Draws")
+    per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario))) * 8
+    chunk = max(1, min(runs, _CHUNK_BYTES // per_run))
+    engine = _Engine(scenario)
+    total, done = runs * T * n_agents, [0]
+
+    def tick(steps: int, width: int) -> None:
+        done[0] += steps * width * n_agents
+        if on_progress is not None:
+            on_progress(done[0], total)
+
+    parts = []
+    for lo in range(0, runs, chunk):
+        hi = min(runs, lo + chunk)
+        if isinstance(draws, Draws):
+            part = draws.take(lo, hi)
+        else:
+            make = reference_draws if draws == "reference" else fast_draws
+            part = make(scenario, range(first_run + lo, first_run + hi))
+        parts.append(engine.run(part, trajectories, lambda s, w=hi - lo: tick(s, w)))
+    if len(parts) == 1:
+        return parts[0]
+    fields = {}
+    for f in dataclasses.fields(BatchResult):
+        vals = [getattr(p, f.name) for p in parts]
+        fields[f.name] = None if vals[0] is None else np.concatenate(vals)
+    return BatchResult(**fields)
+
+
+class _Engine:
+    """The scenario's constant matrices and index arrays, shared by every chunk."""
+
+    def __init__(self, sc: Scenario) -> None:
+        dyn = sc.dynamics
+        tf = DelayFreeTransform(dyn)
+        self.sc, self.dyn, self.T = sc, dyn, sc.run.steps
+        self.h1, self.h2, self.h = dyn.h1, dyn.h2, tf.h
+        self.A, self.B, self.C = np.array(dyn.A), np.array(dyn.B), np.array(dyn.C)
+        self.Bb, self.Cb = tf.B_bar, tf.C_bar
+        self.AB = [np.linalg.matrix_power(self.A, p) @ self.Bb for p in range(max(self.h, 1))]
+        self.Fq, self.Fr = sqrt_factor(dyn.Q), sqrt_factor(dyn.R)
+        self.u0 = np.array(sc.leader_input)
+        n_agents = len(sc.agents)
+        self.x0 = np.array([a.x0 for a in sc.agents])
+        self.f = np.array([a.offset for a in sc.agents])
+        self.Gt = np.array([np.array(a.gain).T for a in sc.agents[1:]])  # [follower, n, m]
+        # Edges in attack-chain order (receiver, then sender): the link chains index them.
+        edges = [(s, r, w) for r in range(1, n_agents) for s, w in sc.in_neighbours(r)]
+        self.snd = np.array([e[0] for e in edges])
+        self.rcv = np.array([e[1] for e in edges])
+        self.wgt = np.array([e[2] for e in edges])
+        # Edge terms of each follower, as a padded table of edge indices; the pad points at an
+        # extra all-zero slot. Summing its columns in order adds the terms sender by sender,
+        # as agents/protocol.py does (and no 0 * inf from a matrix product in diverged runs).
+        per = [[e for e in range(len(edges)) if edges[e][1] == r] for r in range(1, n_agents)]
+        width = max(len(p) for p in per)
+        self.table = np.array([p + [len(edges)] * (width - len(p)) for p in per]).T
+        same = all(np.array_equal(a.gain, sc.agents[1].gain) for a in sc.agents[1:])
+        self.G_common = np.array(sc.agents[1].gain).T if same else None  # [n, m]
+        # DoS: followers' Bernoulli eligibility and scheduled (window/periodic) attacks.
+        att = sc.attack
+        followers = np.arange(1, n_agents)
+        self.active = np.isin(followers, att.targets)
+        self.forced = np.zeros((self.T, len(followers)), dtype=bool)
+        k = np.arange(self.T)
+        for w in att.windows:
+            for a in w.agents:
+                self.forced[w.start : w.stop, a - 1] = True
+        for p in att.periodic:
+            on = (k >= p.phase) & ((k - p.phase) % p.period < p.length)
+            for a in p.agents:
+                self.forced[on, a - 1] = True
+        self.link = att.scope == "link"
+
+    def run(self, draws: Draws, keep: bool, tick: Callable[[int], None]) -> BatchResult:
+        dyn, T, sc = self.dyn, self.T, self.sc
+        n, m, l = dyn.n, dyn.m, dyn.l
+        R, n_agents = draws.runs, len(sc.agents)
+        E, F = len(self.snd), n_agents - 1
+        A_T, B_T, C_T, Bb_T, Cb_T = self.A.T, self.B.T, self.C.T, self.Bb.T, self.Cb.T
+        ABt = [M.T for M in self.AB]
+        alpha, d = sc.attack.probability, sc.attack.max_burst
+        mode = sc.compensation
+        drive_u0 = self.Bb @ self.u0  # B_bar u_0, as NeighbourPredictor computes it
+        I_n = np.eye(n)
+        snd, rcv_f = self.snd, self.rcv - 1  # rcv_f: the receiver's index among followers
+
+        # Step-major noise: [step, run, agent, .] and [step, run, chain].
+        V = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., :l], self.Fr.T), 2, 0))
+        W = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., l:], self.Fq.T), 2, 0))
+        U = np.ascontiguousarray(np.moveaxis(draws.uniforms, 2, 0))
+
+        x = np.ascontiguousarray(np.broadcast_to(self.x0, (R, n_agents, n)), dtype=float)
+        x_hist: deque[np.ndarray] = deque([x], maxlen=self.h2 + 1)  # x(k), ..., x(k-h2)
+        zero_u = np.zeros((R, n_agents, m))
+        u_hist: deque[np.ndarray] = deque([zero_u] * max(self.h, 1), maxlen=max(self.h, 1))
+        x_hat = x.copy()  # z(0) = x(0) (5)
+        P = np.array(dyn.P0)  # P(0|-1), as agents/observer.py
+        est = np.zeros((R, E, n))  # the receiver's copy of x^_sender, per edge
+        last_u = np.zeros((R, E, m))
+        heard = np.zeros((R, E), dtype=bool)
+        burst = np.zeros((R, E if self.link else F), dtype=np.int64)
+        terms = np.zeros((R, E + 1, n))  # slot E stays zero: the pad of self.table
+        padded = np.zeros((R, E + 1), dtype=bool)
+
+        ms = np.empty((R, T))
+        dropped_n = np.empty((R, T), dtype=np.int64)
+        attacked_sum = np.zeros(R)
+        if keep:
+            out = {k: np.empty((R, T, n_agents, n)) for k in ("x", "z", "x_hat")}
+            out["u"] = np.empty((R, T, n_agents, m))
+            out["attacked"] = np.zeros((R, T, n_agents), dtype=bool)
+        every = max(1, T // 50)
+        for k in range(T):
+            x = x_hist[0]
+            # 1. measurement, y~ (4), Kalman update (6); P and K shared by every run and agent.
+            if k >= self.h2:
+                y = _mm(x_hist[-1], C_T) + V[k]
+                past = _input_sum(u_hist, ABt, self.h)
+                y_t = y if past is None else y + _mm(past, Cb_T)
+                PHT = P @ Cb_T
+                K = PHT @ np.linalg.inv(self.Cb @ PHT + dyn.R)
+                x_hat = x_hat + _mm(y_t - _mm(x_hat, Cb_T), K.T)
+                I_KH = I_n - K @ self.Cb
+                P = I_KH @ P @ I_KH.T + K @ dyn.R @ K.T  # filterpy's Joseph form
+            u_prev = u_hist[0]
+            # 2. DoS (network/dos.py): one uniform per chain and step, runs capped at d.
+            forced = self.forced[k]
+            if self.link:
+                hit = self.active[rcv_f] & (burst < d) & (U[k] < alpha)
+                drop = hit | forced[rcv_f]
+                padded[:, :E] = drop
+                attacked = padded[:, self.table].any(axis=1)  # any in-edge of the follower
+            else:
+                hit = self.active & (burst < d) & (U[k] < alpha)
+                attacked = hit | forced
+                drop = np.take(attacked, rcv_f, axis=1)
+            burst = np.where(hit, burst + 1, 0)
+            # 3. predictor (7)-(8) per edge: the delivered copy, or the last one propagated.
+            got = ~drop
+            if mode == "predict":
+                prop = _mm(est, A_T) + drive_u0
+            elif mode == "hold":
+                prop = _mm(est, A_T) + _mm(last_u, Bb_T)
+            else:
+                prop = est
+            g3 = got[..., None]
+            est = np.where(g3, np.take(x_hat, snd, axis=1), prop)
+            last_u = np.where(g3, np.take(u_prev, snd, axis=1), last_u)
+            heard |= got
+            # 4. protocol (9): G_i sum_j w_ij ((x*_j - f_j) - (x^_i - f_i)) + u_0.
+            me = x_hat - self.f
+            diff = (est - self.f[snd]) - np.take(me, self.rcv, axis=1)
+            terms[:, :E] = np.where(heard[..., None], self.wgt[:, None] * diff, 0.0)
+            drive = np.take(terms, self.table[0], axis=1)
+            for col in self.table[1:]:
+                drive = drive + np.take(terms, col, axis=1)
+            u = np.empty((R, n_agents, m))
+            u[:, 0] = self.u0
+            if self.G_common is not None:
+                u[:, 1:] = _mm(drive, self.G_common) + self.u0
+            else:
+                u[:, 1:] = (drive[..., None, :] @ self.Gt)[..., 0, :] + self.u0
+            # Consensus error on z (3), before this step's input enters the sums.
+            past1 = _input_sum(u_hist, ABt, self.h1)
+            z = x if past1 is None else x + past1
+            err = z[:, 1:] - z[:, :1] - self.f[1:]
+            ms[:, k] = np.einsum("rai,rai->r", err, err) / F
+            dropped_n[:, k] = drop.sum(axis=1)
+            attacked_sum += attacked.sum(axis=1)
+            if keep:
+                out["x"][:, k], out["z"][:, k], out["x_hat"][:, k] = x, z, x_hat
+                out["u"][:, k] = u
+                out["attacked"][:, k, 1:] = attacked
+            # 5. Kalman predict; the plant applies u(k-h1) (1).
+            x_hat = _mm(x_hat, A_T) + _mm(u, Bb_T)
+            P = self.A @ P @ A_T + dyn.Q
+            applied = u if self.h1 == 0 else u_hist[self.h1 - 1]
+            x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + W[k])
+            u_hist.appendleft(u)
+            if (k + 1) % every == 0 or k + 1 == T:
+                tick(every if (k + 1) % every == 0 else (k + 1) % every)
+        share = attacked_sum / (T * max(F, 1))
+        if not keep:
+            return BatchResult(ms, share, dropped_n)
+        return BatchResult(ms, share, dropped_n, **out)
+
+
+def _mm(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """X @ M over the last axis, as one 2-D product (much faster than numpy's stacked one)."""
+    return (X.reshape(-1, X.shape[-1]) @ M).reshape(*X.shape[:-1], M.shape[-1])
+
+
+def _input_sum(u_hist: deque, ABt: list[np.ndarray], count: int) -> np.ndarray | None:
+    """sum_{p<count} A^p B_bar u(k-1-p), the sums of (3) and (4); None when empty."""
+    total = None
+    for p in range(count):
+        term = _mm(u_hist[p], ABt[p])
+        total = term if total is None else total + term
+    return total
