@@ -1,0 +1,358 @@
+"""Who may join a run and what each process may say: credentials, access control, TLS.
+
+A run's router admits only sessions that present one of the run's usernames and passwords
+(Zenoh's usrpwd authentication; a wrong or missing password makes the client's `zenoh.open`
+fail). On the router, `access_control` with ``default_permission: "deny"`` then allows each
+username exactly its own keys (names.py), matched on the messages the router receives from
+that session (``ingress``) and sends to it (``egress``):
+
+- ``agent-<i>`` puts only names.packet(run, i) and names.state(run, i), holds the liveliness
+  token names.alive(run, "agent/<i>"), and subscribes only to its own inbox, the clock tick
+  and the scenario (which it may also query);
+- ``proxy`` alone puts on inbox keys and proxy/*; ``clock`` alone on clock/*;
+  ``dashboard`` and ``cli`` alone on control/*; ``launcher`` on events and serves the
+  scenario; ``recorder`` reads everything and publishes nothing but its liveliness token.
+
+A denied message vanishes silently for its sender. The router records it only in its log,
+at TRACE level of the access-control module (ACL_LOG); :func:`acl_denials` parses those lines.
+
+Secrets never appear on a command line (``ps`` shows it): the router gets a dictionary file,
+each child the path of its own credentials file (mode 0600) in the environment variable
+CREDENTIALS_ENV, read back by :func:`client_config_from_env`.
+
+TLS across machines: :func:`make_test_ca` makes a self-signed CA and a server certificate
+(with the ``openssl`` command; the ``cryptography`` package is not installed here);
+:func:`tls_listen_config` and :func:`tls_connect_config` are the matching config fragments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import ipaddress
+import json
+import os
+import re
+import secrets
+import subprocess
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from network import names
+from testudo.errors import UserError
+
+CREDENTIALS_ENV = "TESTUDO_CREDENTIALS"
+SERVICE_ROLES = ("proxy", "clock", "recorder", "dashboard", "cli", "launcher")
+# RUST_LOG filter under which the router logs every denied message and every refused login.
+ACL_LOG = (
+    "zenoh::net::routing::interceptor::access_control=trace,"
+    "zenoh_transport::unicast::establishment=debug"
+)
+_AGENT = re.compile(r"^agent-(\d+)$")
+Fragment = tuple[tuple[str, str], ...]  # (key, json5 value) pairs for Endpoints.config
+
+
+# --- credentials ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Credentials:
+    """A run's usernames and passwords, and where they are written."""
+
+    dictionary_file: Path  # "user:password" lines, read by the router only
+    passwords: Mapping[str, str] = dataclasses.field(repr=False)  # role -> password
+    files: Mapping[str, Path]  # role -> its own "user:password" file
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        return tuple(self.passwords)
+
+    def client_config(self, role: str) -> Fragment:
+        """Config fragment with `role`'s user and password (for a session in this process)."""
+        if role not in self.passwords:
+            raise UserError(f"role {role!r} has no credentials in this run")
+        return _user_fragment(role, self.passwords[role])
+
+    def env(self, role: str) -> dict[str, str]:
+        """Environment for a child process of `role`: the path of its credentials file."""
+        if role not in self.files:
+            raise UserError(f"role {role!r} has no credentials in this run")
+        return {CREDENTIALS_ENV: str(self.files[role])}
+
+
+def check_role(role: str) -> str:
+    if role in SERVICE_ROLES or _AGENT.match(role):
+        return role
+    raise ValueError(f"role {role!r}: use agent-<i> or one of {', '.join(SERVICE_ROLES)}")
+
+
+def _write_private(path: Path, text: str) -> None:
+    # Created 0600 from the start: the secret is never readable by others, not even briefly.
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.chmod(path, 0o600)  # O_CREAT keeps the mode of an existing file
+
+
+def make_credentials(run_dir: str | Path, roles: Iterable[str]) -> Credentials:
+    """One random password per role, written to `run_dir`/credentials/ (0700, files 0600).
+
+    Args:
+        run_dir: the run's directory.
+        roles: usernames, e.g. "agent-3", "proxy", "clock", "recorder", "dashboard", "cli",
+            "launcher".
+    """
+    roles = [check_role(r) for r in roles]
+    if len(set(roles)) != len(roles) or not roles:
+        raise ValueError(f"roles {roles}: give each role once, at least one")
+    d = Path(run_dir) / "credentials"
+    d.mkdir(parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    passwords = {r: secrets.token_urlsafe(24) for r in roles}  # [A-Za-z0-9_-]: no ':'
+    files = {}
+    for r, pw in passwords.items():
+        files[r] = d / f"{r}.cred"
+        _write_private(files[r], f"{r}:{pw}\n")
+    dictionary = d / "router.dict"
+    _write_private(dictionary, "".join(f"{r}:{pw}\n" for r, pw in passwords.items()))
+    return Credentials(dictionary, passwords, files)
+
+
+def _user_fragment(user: str, password: str) -> Fragment:
+    return (
+        ("transport/auth/usrpwd/user", json.dumps(user)),
+        ("transport/auth/usrpwd/password", json.dumps(password)),
+    )
+
+
+def client_config_from_file(path: str | Path) -> Fragment:
+    """Config fragment from a credentials file ("user:password")."""
+    try:
+        user, sep, password = Path(path).read_text(encoding="utf-8").strip().partition(":")
+    except OSError as exc:
+        raise UserError(f"{CREDENTIALS_ENV}={path}: cannot read: {exc.strerror}") from None
+    if not sep or not user or not password:
+        raise UserError(f"{CREDENTIALS_ENV}={path}: expected one line user:password")
+    return _user_fragment(user, password)
+
+
+def client_config_from_env(environ: Mapping[str, str] | None = None) -> Fragment:
+    """The fragment named by CREDENTIALS_ENV, or () when the variable is unset (open runs)."""
+    path = (os.environ if environ is None else environ).get(CREDENTIALS_ENV)
+    return client_config_from_file(path) if path else ()
+
+
+# --- access control ---------------------------------------------------------------------------
+
+
+def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], list[str]]]:
+    """(what, messages, flows, key expressions) the router allows `role`."""
+    everything = [names.name(run_id, "**")]
+    scenario = [names.scenario_key(run_id)]
+    alive_all = [names.alive(run_id, "**")]
+    m = _AGENT.match(role)
+    me = f"agent/{m.group(1)}" if m else role
+    g = [
+        ("token", ["liveliness_token"], ["ingress"], [names.alive(run_id, me)]),
+        # Fetching the scenario: a query out, replies back; also a subscription to it.
+        ("scenario-query", ["query"], ["ingress"], scenario),
+        ("scenario-reply", ["reply"], ["egress"], scenario),
+    ]
+
+    def publish(keys: list[str]) -> None:
+        g.append(("publish", ["put"], ["ingress"], keys))
+        # The router tells a publisher of the run's subscribers (matching, write filtering);
+        # a subscription may be wider than the keys (recorder: run/**), hence everything.
+        g.append(("publish-interest", ["declare_subscriber"], ["egress"], everything))
+
+    def subscribe(keys: list[str]) -> None:
+        g.append(("subscribe", ["declare_subscriber"], ["ingress"], keys))
+        g.append(("receive", ["put"], ["egress"], keys))
+
+    def watch() -> None:
+        msgs = ["declare_liveliness_subscriber", "liveliness_query"]
+        g.append(("watch", msgs, ["ingress"], alive_all))
+        g.append(("watch-tokens", ["liveliness_token", "reply"], ["egress"], alive_all))
+
+    if m:
+        i = int(m.group(1))
+        publish([names.packet(run_id, i), names.state(run_id, i)])
+        subscribe([names.inbox(run_id, i), names.clock_tick(run_id), *scenario])
+    elif role == "proxy":
+        publish([names.name(run_id, "agent", "*", "inbox"), names.name(run_id, "proxy", "**")])
+        subscribe(
+            [
+                names.name(run_id, "agent", "*", "packet"),
+                names.attack_control(run_id),
+                names.clock_tick(run_id),
+                *scenario,
+            ]
+        )
+    elif role == "clock":
+        publish([names.name(run_id, "clock", "**")])
+        subscribe([names.clock_control(run_id), names.proxy_step(run_id), *scenario])
+        watch()
+    elif role in ("dashboard", "cli"):
+        publish([names.name(run_id, "control", "**")])
+        subscribe(everything)
+        watch()
+    elif role == "recorder":
+        subscribe(everything)
+        watch()
+    elif role == "launcher":
+        publish([names.events(run_id)])
+        subscribe(everything)
+        watch()
+        g.append(("serve", ["declare_queryable", "reply"], ["ingress"], scenario))
+        g.append(("serve-query", ["query"], ["egress"], scenario))
+    return g
+
+
+def access_control(run_id: str, roles: Iterable[str]) -> dict[str, Any]:
+    """The router's `access_control` config: deny by default, each role its own keys."""
+    names.check_run_id(run_id)
+    rules, subjects, policies = [], [], []
+    for role in map(check_role, roles):
+        ids = []
+        for n, (what, messages, flows, keys) in enumerate(_grants(run_id, role)):
+            rid = f"{role}/{n}-{what}"
+            rules.append(
+                {
+                    "id": rid,
+                    "permission": "allow",
+                    "messages": messages,
+                    "flows": flows,
+                    "key_exprs": keys,
+                }
+            )
+            ids.append(rid)
+        subjects.append({"id": role, "usernames": [role]})
+        policies.append({"id": role, "rules": ids, "subjects": [role]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def router_config(creds: Credentials, run_id: str) -> Fragment:
+    """Config fragment for the run's router: the password dictionary and the ACL."""
+    return (
+        ("transport/auth/usrpwd/dictionary_file", json.dumps(str(creds.dictionary_file))),
+        ("access_control", json.dumps(access_control(run_id, creds.roles))),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Denial:
+    """One message the router's ACL refused (from its log, see ACL_LOG)."""
+
+    username: str
+    message: str  # as zenoh logs it: "Put", "Declare/Undeclare Subscriber", ...
+    flow: str  # "ingress" or "egress"
+    key: str
+
+
+_DENIAL = re.compile(
+    r"Username\((?P<user>[^)]*)\)\S* is unauthorized to (?P<msg>.+?) "
+    r"\((?P<flow>ingress|egress)\) on (?P<key>\S+)"
+)
+_REFUSED = re.compile(
+    r"UsrPwd extension - Recv \w+\. (?P<why>Invalid user|Invalid password|"
+    r"Expected extension)"
+)
+
+
+def acl_denials(log_text: str) -> list[Denial]:
+    """The ACL denials in a router's log (ANSI colours allowed)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", log_text)
+    return [Denial(m["user"], m["msg"], m["flow"], m["key"]) for m in _DENIAL.finditer(text)]
+
+
+def refused_logins(log_text: str) -> list[str]:
+    """Why the router refused sessions: "Invalid user", "Invalid password" or
+    "Expected extension" (a client without credentials), one entry per attempt."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", log_text)
+    return [m["why"] for m in _REFUSED.finditer(text)]
+
+
+# --- TLS --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TestCA:
+    """A self-signed CA and a server certificate for localhost / 127.0.0.1 (and `hosts`)."""
+
+    __test__ = False  # not a pytest test class, despite the name
+
+    ca_certificate: Path
+    server_key: Path
+    server_certificate: Path
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    try:
+        subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, text=True)
+    except FileNotFoundError:
+        raise UserError("TLS: the openssl command is not installed") from None
+    except subprocess.CalledProcessError as exc:
+        err = exc.stderr.strip().splitlines()[-1:] or ["?"]
+        raise UserError(f"TLS: openssl {args[0]} failed: {err[0]}") from None
+
+
+def _is_ip(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
+
+
+def make_test_ca(directory: str | Path, *, hosts: Iterable[str] = (), days: int = 30) -> TestCA:
+    """Create ca.pem, server.key and server.pem in `directory` (P-256 keys, files 0600 keys).
+
+    The server certificate names localhost and 127.0.0.1, plus `hosts` (DNS names or IPv4
+    addresses) for a router reached across machines.
+    """
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    _openssl(
+        "req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days),
+        "-subj", "/CN=testudo test CA",
+        "-addext", "basicConstraints=critical,CA:TRUE",
+        "-addext", "keyUsage=critical,keyCertSign,cRLSign",
+        cwd=d,
+    )  # fmt: skip
+    csr = ("-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost")
+    _openssl("req", *ec, *csr, cwd=d)
+    alt = ["DNS:localhost", "IP:127.0.0.1"]
+    for h in hosts:
+        alt.append(f"IP:{h}" if _is_ip(h) else f"DNS:{h}")
+    (d / "server.ext").write_text(
+        f"subjectAltName={','.join(alt)}\nbasicConstraints=CA:FALSE\n"
+        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n"
+    )
+    _openssl(
+        "x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+        "-CAcreateserial", "-out", "server.pem", "-days", str(days), "-extfile", "server.ext",
+        cwd=d,
+    )  # fmt: skip
+    for key in ("ca.key", "server.key"):
+        os.chmod(d / key, 0o600)
+    return TestCA(d / "ca.pem", d / "server.key", d / "server.pem")
+
+
+def tls_listen_config(ca: TestCA) -> Fragment:
+    """Config fragment for a router listening on a `tls/HOST:PORT` endpoint."""
+    return (
+        ("transport/link/tls/listen_private_key", json.dumps(str(ca.server_key))),
+        ("transport/link/tls/listen_certificate", json.dumps(str(ca.server_certificate))),
+    )
+
+
+def tls_connect_config(ca_certificate: str | Path) -> Fragment:
+    """Config fragment for a client that trusts only `ca_certificate` on `tls/...` endpoints."""
+    return (("transport/link/tls/root_ca_certificate", json.dumps(str(ca_certificate))),)
