@@ -40,7 +40,7 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    con = Console(highlight=False)
+    con = Console(highlight=False, soft_wrap=True)
     t = Table(title=f"Theorem 1: {sc.name}", show_header=False)
     t.add_column("quantity")
     t.add_column("value")
@@ -91,7 +91,7 @@ def design(scenario: ScenarioPath, /, *, json: bool = False, write: Path | None 
     else:
         from rich.console import Console
 
-        con = Console(highlight=False)
+        con = Console(highlight=False, soft_wrap=True)
         con.print(f"design for {sc.name}: {res.reason}")
         if res.consensusable:
             con.print(f"  common gain G = {_mat(res.gains[0])} (every follower)")
