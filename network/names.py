@@ -93,3 +93,8 @@ def parse(key: str) -> tuple[str, tuple[str, ...]]:
     if len(bits) < 3 or bits[0] != PREFIX:
         raise ValueError(f"{key!r} is not a testudo key")
     return bits[1], tuple(bits[2:])
+
+
+def proxy_summary(run_id: str) -> str:
+    """The proxy's end-of-run report: per receiver nominal / effective / measured attack rate."""
+    return name(run_id, "proxy", "summary")

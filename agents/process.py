@@ -1,0 +1,119 @@
+"""The agent process: one or more :class:`agents.core.AgentCore` driven over Zenoh.
+
+Per step k, exactly in agents/simulate.run_once's order (so states match to the last bit):
+wait until the clock allows k (clock/tick), `sense()` every hosted agent and publish its
+packet {k, x^_i(k|k), u_i(k-1)} on names.packet; for each hosted follower wait for its
+inbox of step k from the proxy (the delivered packets, and the dropped senders, which the
+predictor (7)-(8) fills in); `act(delivered)` -> u_i(k) by (9); publish the state record;
+`advance()`. The leader has no in-edges and gets no inbox. An agent subscribes to nothing of
+other agents: only to its own inbox and to the tick.
+"""
+
+from __future__ import annotations
+
+import queue
+from typing import Any
+
+import zenoh
+
+from agents.core import AgentCore, Packet
+from network import codec, names
+from network.role import Lifetime, declare_alive
+from network.session import reliable_publisher
+from testudo.scenario import Scenario
+
+
+class AgentHost:
+    """Agents `ids` of scenario `sc` in one process, on an open session."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        sc: Scenario,
+        ids: tuple[int, ...],
+        life: Lifetime,
+    ) -> None:
+        bad = [i for i in ids if not 0 <= i < len(sc.agents)]
+        if bad or not ids or len(set(ids)) != len(ids):
+            raise ValueError(f"agent ids {list(ids)}: use distinct ids in 0..{len(sc.agents) - 1}")
+        self.sc, self.life = sc, life
+        self.cores = [AgentCore(sc, i) for i in sorted(ids)]
+        self._events: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
+        self._inbox: dict[int, dict[int, dict[str, Any]]] = {}  # step -> receiver -> message
+        self._allowed = -1
+        self._pub_packet = {
+            c.id: reliable_publisher(session, names.packet(run_id, c.id)) for c in self.cores
+        }
+        self._pub_state = {
+            c.id: reliable_publisher(session, names.state(run_id, c.id)) for c in self.cores
+        }
+        self._subs = [session.declare_subscriber(names.clock_tick(run_id), self._on_tick)]
+        for c in self.cores:
+            if c.neighbours:
+                self._subs.append(
+                    session.declare_subscriber(names.inbox(run_id, c.id), self._on_inbox)
+                )
+        # After the subscribers: whoever sees these tokens may publish to us.
+        self._tokens = [declare_alive(session, run_id, f"agent/{c.id}") for c in self.cores]
+
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        self._events.put(("tick", -1, sample.payload.to_bytes()))
+
+    def _on_inbox(self, sample: zenoh.Sample) -> None:
+        self._events.put(("inbox", -1, sample.payload.to_bytes()))
+
+    def _pump(self) -> bool:
+        """Handle one event (waiting at most 0.2 s); False when the process must stop."""
+        try:
+            kind, _, payload = self._events.get(timeout=0.2)
+        except queue.Empty:
+            return not self.life.done()
+        try:
+            obj = codec.decode(payload)
+        except codec.CodecError:
+            return True
+        step = obj.get("step")
+        if not isinstance(step, int):
+            return True
+        if kind == "tick":
+            self._allowed = max(self._allowed, step)
+        else:
+            self._inbox.setdefault(step, {})[obj.get("receiver")] = obj
+        return not self.life.done()
+
+    def _delivered(self, msg: dict[str, Any]) -> dict[int, Packet]:
+        dyn = self.sc.dynamics
+        out = {}
+        for obj in msg["packets"]:
+            p = codec.packet_from(obj, dyn.n, dyn.m)
+            out[p.sender] = p
+        return out
+
+    def run(self) -> bool:
+        """Run every step; True when done, False when stopped early."""
+        for k in range(self.sc.run.steps):
+            while self._allowed < k:
+                if not self._pump():
+                    return False
+            for c in self.cores:
+                self._pub_packet[c.id].put(codec.encode(codec.packet_msg(c.sense())))
+            need = {c.id for c in self.cores if c.neighbours}
+            while not need <= self._inbox.get(k, {}).keys():
+                if not self._pump():
+                    return False
+            got = self._inbox.pop(k, {})
+            records = [
+                c.act(self._delivered(got[c.id]) if c.id in need else {}) for c in self.cores
+            ]
+            for c in self.cores:
+                c.advance()
+            for r in records:
+                self._pub_state[r.agent].put(codec.encode(codec.state_msg(r)))
+        return True
+
+    def close(self) -> None:
+        for t in self._tokens:
+            t.undeclare()
+        for s in self._subs:
+            s.undeclare()

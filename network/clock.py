@@ -1,0 +1,170 @@
+"""The step clock: publishes on names.clock_tick {"step": K}, the highest step agents may run.
+
+Step 0 is allowed only once every expected role is alive (liveliness), so no early message
+is lost. Lockstep itself comes from the proxy's barrier; the clock only caps the rate:
+
+- unpaced: K = done + LEAD, where done is the last step the proxy reported (proxy/step); the
+  small lead keeps the pipeline full while a pause still takes effect within LEAD steps;
+- `pace` HZ: K grows by one every 1/HZ seconds, never beyond done + 1.
+
+Commands on names.clock_control: {"op": "pause"}, {"op": "resume"}, {"op": "step"} (one more
+step while paused), {"op": "pace", "hz": float} (0 = unpaced). Each is published on
+names.applied(run, "clock") as {"step": K, "command": ...} with the permission K at that
+moment (or an "error"). The tick is re-sent every second: a late joiner catches up.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import time
+from typing import Any
+
+import zenoh
+
+from network import names
+from network.role import AliveWatch, Lifetime, declare_alive
+from network.session import reliable_publisher
+
+LEAD = 8
+RESEND_S = 1.0
+
+
+def _encode(obj: dict[str, Any]) -> bytes:
+    # plain json, as network/codec writes it: codec's imports (the agent core) slow start-up
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+def _decode(payload: bytes) -> dict[str, Any]:
+    try:
+        obj = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ValueError("not a JSON object")
+    return obj
+
+
+class ClockState:
+    """The permission logic, transport-free (unit-tested on its own)."""
+
+    def __init__(self, steps: int, *, hz: float = 0.0) -> None:
+        if hz < 0:
+            raise ValueError(f"pace: {hz!r} Hz is negative")
+        self.steps, self.hz = steps, hz
+        self.done = -1  # last step the proxy finished
+        self.allowed = -1
+        self.paused = False
+        self._next_tick = 0.0
+
+    def progress(self, step: int) -> None:
+        self.done = max(self.done, step)
+
+    def command(self, cmd: dict[str, Any]) -> dict[str, Any]:
+        """Apply one command; returns it normalised. Raises ValueError for a bad one."""
+        op = cmd.get("op")
+        if op == "pause":
+            self.paused = True
+        elif op == "resume":
+            self.paused = False
+        elif op == "step":
+            if not self.paused:
+                raise ValueError("step: only while paused")
+            self.allowed = min(self.allowed + 1, self.steps - 1)
+        elif op == "pace":
+            hz = cmd.get("hz")
+            if not isinstance(hz, int | float) or isinstance(hz, bool) or hz < 0:
+                raise ValueError(f"hz: {hz!r} is not a number >= 0")
+            self.hz = float(hz)
+            return {"op": "pace", "hz": self.hz}
+        else:
+            raise ValueError(f"op: {op!r} is not one of pause, resume, step, pace")
+        return {"op": op}
+
+    def update(self, now: float) -> int:
+        """The permission at time `now` (monotonic seconds)."""
+        if not self.paused:
+            if self.hz == 0:
+                self.allowed = max(self.allowed, self.done + LEAD)
+            elif now >= self._next_tick and self.allowed <= self.done:
+                self.allowed += 1
+                self._next_tick = now + 1.0 / self.hz
+        self.allowed = min(self.allowed, self.steps - 1)
+        return self.allowed
+
+    def wake_in(self, now: float) -> float:
+        if self.hz > 0 and not self.paused:
+            return max(0.0, min(self._next_tick - now, RESEND_S))
+        return RESEND_S
+
+    @property
+    def finished(self) -> bool:
+        return self.done >= self.steps - 1
+
+
+def run_clock(
+    session: zenoh.Session,
+    run_id: str,
+    steps: int,
+    expected: set[str],
+    life: Lifetime,
+    *,
+    hz: float = 0.0,
+) -> bool:
+    """Drive one run; True when the proxy reported the last step, False when stopped."""
+    state = ClockState(steps, hz=hz)
+    events: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    pub_tick = reliable_publisher(session, names.clock_tick(run_id))
+    pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
+    subs = [
+        session.declare_subscriber(
+            names.proxy_step(run_id), lambda s: events.put(("step", s.payload.to_bytes()))
+        ),
+        session.declare_subscriber(
+            names.clock_control(run_id), lambda s: events.put(("cmd", s.payload.to_bytes()))
+        ),
+    ]
+    token = declare_alive(session, run_id, "clock")
+    watch = AliveWatch(session, run_id)
+    try:
+        while watch.wait(expected, 1.0, life):  # no deadline: a hand-started agent may be slow
+            if life.done():
+                return False
+        last_sent, sent_at = None, 0.0
+        while not state.finished:
+            now = time.monotonic()
+            k = state.update(now)
+            if k != last_sent or now - sent_at >= RESEND_S:
+                pub_tick.put(_encode({"step": k}))
+                last_sent, sent_at = k, now
+            try:
+                kind, payload = events.get(timeout=state.wake_in(now))
+            except queue.Empty:
+                if life.done():
+                    return False
+                continue
+            try:
+                obj = _decode(payload)
+            except ValueError as exc:
+                obj, err = None, str(exc)
+            if kind == "step" and obj is not None:
+                step = obj.get("step")
+                if isinstance(step, int):
+                    state.progress(step)
+            elif kind == "cmd":
+                msg: dict[str, Any] = {"step": state.allowed}
+                try:
+                    if obj is None:
+                        raise ValueError(err)
+                    msg["command"] = state.command(obj)
+                    msg["step"] = state.update(time.monotonic())
+                except ValueError as exc:
+                    msg["command"] = payload.decode(errors="replace")
+                    msg["error"] = str(exc)
+                pub_applied.put(_encode(msg))
+        return True
+    finally:
+        watch.undeclare()
+        token.undeclare()
+        for s in subs:
+            s.undeclare()

@@ -1,0 +1,103 @@
+"""The recorder: every sample on testudo/<run_id>/** into run.mcap (network/mcap_log).
+
+A Zenoh callback only stamps the sample (log_time = time.time_ns() at receipt) and queues
+its raw payload; a writer thread puts it into the file, one channel per key, the scenario's
+TOML as metadata. When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps
+writing until it has seen the last step's messages (every agent's state of step T-1 and the
+proxy's summary) and the stream has settled for SETTLE_S, or until it has been quiet for
+QUIET_S (a run stopped mid-way), at most DRAIN_S, then finalises the file.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from network import names
+from network.mcap_log import McapLog
+from network.role import Lifetime, declare_alive
+from testudo.scenario import Scenario
+
+QUIET_S = 0.5
+SETTLE_S = 0.2
+DRAIN_S = 10.0
+
+
+class Recorder:
+    """Records run `run_id` to `path` from an open session until `finish()`."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, sc: Scenario, path: str | Path) -> None:
+        info = {
+            "run_id": run_id,
+            "source": "run",
+            "seed": sc.run.seed,
+            "steps": sc.run.steps,
+            "scenario_path": sc.path,
+        }
+        self.log = McapLog(path, scenario_text=sc.text, run_info=info)
+        self._last = sc.run.steps - 1
+        self._finals = {names.state(run_id, a.id) for a in sc.agents} | {
+            names.proxy_summary(run_id)
+        }
+        self._queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue()
+        self._seen_final: set[str] = set()
+        self.last_receipt = time.monotonic()
+        self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
+        self._stop = threading.Event()
+        self._thread.start()
+        self._sub = session.declare_subscriber(names.name(run_id, "**"), self._on_sample)
+        self._token = declare_alive(session, run_id, "recorder")
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def _write_loop(self) -> None:
+        while True:
+            try:
+                key, payload, t = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                if self._stop.is_set():
+                    return
+                continue
+            self.last_receipt = time.monotonic()
+            self.log.write(key, payload, t)
+            if key in self._finals and self._is_final(key, payload):
+                self._seen_final.add(key)
+
+    def _is_final(self, key: str, payload: bytes) -> bool:
+        if key.endswith("/summary"):
+            return True
+        return b'"step":%d,' % self._last in payload  # codec.encode writes no spaces
+
+    @property
+    def complete(self) -> bool:
+        """True once the last step's states and the proxy summary are in the file."""
+        return self._seen_final >= self._finals
+
+    def finish(self, *, drain: float = DRAIN_S) -> int:
+        """Wait for the last messages (or quiet), finalise the file; returns messages written."""
+        deadline = time.monotonic() + drain
+        self._token.undeclare()
+        while time.monotonic() < deadline:
+            quiet = time.monotonic() - self.last_receipt if self._queue.empty() else 0.0
+            # the last step is in and the launcher's last events are through, or nothing comes
+            if quiet > (SETTLE_S if self.complete else QUIET_S):
+                break
+            time.sleep(0.02)  # polling the writer's progress, bounded by the deadline
+        self._sub.undeclare()
+        self._stop.set()
+        self._thread.join()
+        self.log.close()
+        return self.log.count
+
+
+def record_until_stopped(recorder: Recorder, life: Lifetime) -> int:
+    """Block until SIGTERM / SIGINT / parent death, then finish."""
+    while not life.stop.wait(0.2):
+        if life.done():
+            break
+    return recorder.finish()

@@ -1,0 +1,156 @@
+"""What every runtime process (agent, proxy, clock, recorder, router) shares.
+
+- :class:`Lifetime`: a stop flag set by SIGTERM / SIGINT, and the parent watch: a process
+  started by the launcher exits when the launcher dies (even by kill -9), because its parent
+  pid changes when it is re-parented.
+- the scenario, either from a file or fetched from the run's queryable (names.scenario_key),
+  so that a process started by hand on another host needs only `--connect` and `--run-id`;
+- liveliness: a token per role, declared after the role's subscribers, and a wait for a set
+  of roles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from network import names
+from network.session import Endpoints, open_session
+from testudo.errors import UserError
+from testudo.scenario import Scenario, load_scenario, parse_scenario
+
+
+class Lifetime:
+    """Stop flag (SIGTERM, SIGINT, or the parent's death) for a role's main loop."""
+
+    def __init__(self, *, watch_parent: bool = True) -> None:
+        self.stop = threading.Event()
+        self._ppid = os.getppid() if watch_parent else None
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self.stop.set()
+
+    def done(self) -> bool:
+        """True once the process should wind down."""
+        if self._ppid is not None and os.getppid() != self._ppid:
+            self.stop.set()  # re-parented: the launcher is gone
+        return self.stop.is_set()
+
+
+def open_client(ep: Endpoints, *, timeout: float = 20.0, life: Lifetime | None = None):
+    """Open a session, retrying while the hub is not up yet (processes start in any order)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session(ep)
+        except UserError:
+            if time.monotonic() > deadline or (life is not None and life.done()):
+                raise
+            time.sleep(0.1)  # retry backoff, not synchronisation
+
+
+# --- the scenario ----------------------------------------------------------------------------
+
+
+def scenario_reply(sc: Scenario) -> bytes:
+    """What the scenario queryable answers: the TOML text and the run's overrides."""
+    obj = {"toml": sc.text, "path": sc.path, "steps": sc.run.steps, "seed": sc.run.seed}
+    return json.dumps(obj).encode()
+
+
+def scenario_from_reply(payload: bytes) -> Scenario:
+    obj = json.loads(payload)
+    sc = parse_scenario(obj["toml"], obj.get("path", "<network>"))
+    return sc.with_overrides(steps=obj["steps"], seed=obj["seed"])
+
+
+def serve_scenario(session: zenoh.Session, run_id: str, sc: Scenario) -> zenoh.Queryable:
+    reply = scenario_reply(sc)
+    key = names.scenario_key(run_id)
+
+    def on_query(query: zenoh.Query) -> None:
+        query.reply(key, reply)
+
+    return session.declare_queryable(key, on_query)
+
+
+def fetch_scenario(
+    session: zenoh.Session, run_id: str, *, timeout: float = 20.0, life: Lifetime | None = None
+) -> Scenario:
+    """The scenario of run `run_id` from the network, retrying until `timeout`."""
+    deadline = time.monotonic() + timeout
+    key = names.scenario_key(run_id)
+    while time.monotonic() < deadline and not (life is not None and life.done()):
+        for reply in session.get(key, timeout=1.0):
+            if reply.ok is not None:
+                return scenario_from_reply(reply.ok.payload.to_bytes())
+        time.sleep(0.1)  # nobody serves it yet: retry backoff
+    raise UserError(f"run {run_id}: no scenario served on {key} within {timeout:g} s")
+
+
+def resolve_scenario(
+    session: zenoh.Session,
+    run_id: str,
+    path: Path | None,
+    *,
+    steps: int | None,
+    seed: int | None,
+    life: Lifetime | None = None,
+) -> Scenario:
+    if path is not None:
+        return load_scenario(path).with_overrides(steps=steps, seed=seed)
+    return fetch_scenario(session, run_id, life=life).with_overrides(steps=steps, seed=seed)
+
+
+# --- liveliness ------------------------------------------------------------------------------
+
+
+def declare_alive(session: zenoh.Session, run_id: str, role: str) -> zenoh.LivelinessToken:
+    """Declare AFTER the role's subscribers: a peer that sees the token may publish to it."""
+    return session.liveliness().declare_token(names.alive(run_id, role))
+
+
+class AliveWatch:
+    """The set of roles of a run whose liveliness tokens are up right now."""
+
+    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+        self._prefix = names.alive(run_id, "")
+        self._cond = threading.Condition()
+        self.up: set[str] = set()
+        self.ever: set[str] = set()
+        self._sub = session.liveliness().declare_subscriber(
+            names.alive(run_id, "**"), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        role = str(sample.key_expr)[len(self._prefix) :]
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.up.add(role)
+                self.ever.add(role)
+            else:
+                self.up.discard(role)
+            self._cond.notify_all()
+
+    def wait(self, roles: set[str], timeout: float, life: Lifetime | None = None) -> set[str]:
+        """Wait until every role in `roles` is up; returns the missing ones (empty = all up)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not roles <= self.up:
+                left = deadline - time.monotonic()
+                if left <= 0 or (life is not None and life.done()):
+                    break
+                self._cond.wait(min(left, 0.2))
+            return roles - self.up
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()

@@ -1,0 +1,243 @@
+"""`testudo run` end to end: separate processes over Zenoh against the in-process simulator."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+from mcap.reader import make_reader
+
+from agents.simulate import record_run
+from network import names
+from network.dos import AttackModel
+from network.session import free_port
+from testudo.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+EX1 = ROOT / "scenarios" / "paper-example-1.toml"
+EX2 = ROOT / "scenarios" / "paper-example-2.toml"
+pytestmark = pytest.mark.zenoh
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "testudo.cli", *args]
+
+
+def launch(scenario: Path, out: Path, run_id: str, *extra: str) -> subprocess.Popen:
+    argv = cli("run", str(scenario), "--out", str(out), "--run-id", run_id, "--quiet", *extra)
+    return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 90.0) -> str:
+    out, _ = proc.communicate(timeout=timeout)
+    return out.decode()
+
+
+def read_mcap(path: Path) -> dict[tuple[str, ...], list[dict]]:
+    """Messages by key parts after the run id (e.g. ("agent", "3", "state")), in log order."""
+    msgs: dict[tuple[str, ...], list[dict]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            _, parts = names.parse(channel.topic)
+            msgs.setdefault(parts, []).append(json.loads(message.data))
+    return msgs
+
+
+def states(msgs) -> dict[str, np.ndarray]:
+    """Arrays [step, agent, comp] of x, z, x_hat, u from the state channels."""
+    agents = sorted(int(p[1]) for p in msgs if p[0] == "agent" and p[2] == "state")
+    out = {}
+    for field in ("x", "z", "x_hat", "u"):
+        per_agent = []
+        for i in agents:
+            recs = sorted(msgs[("agent", str(i), "state")], key=lambda m: m["step"])
+            assert [m["step"] for m in recs] == list(range(len(recs))), "steps missing"
+            per_agent.append([m[field] for m in recs])
+        out[field] = np.array(per_agent).transpose(1, 0, 2)
+    return out
+
+
+def reference(sc, tmp_path: Path) -> dict[str, np.ndarray]:
+    path = tmp_path / "sim.mcap"
+    record_run(sc, path)
+    return states(read_mcap(path))
+
+
+def assert_same_states(got: dict, want: dict) -> None:
+    for field in want:
+        assert got[field].shape == want[field].shape, field
+        scale = np.maximum(1.0, np.abs(want[field]))
+        err = float(np.max(np.abs(got[field] - want[field]) / scale))
+        assert err <= 1e-9, f"{field}: relative difference {err:.3g}"
+
+
+def leftovers(run_id: str) -> list[psutil.Process]:
+    """Processes whose command line names this run (they all take --run-id)."""
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        if run_id in cmd and p.pid != os.getpid():
+            found.append(p)
+    return [p for p in found if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+def no_attack_scenario(tmp_path: Path) -> Path:
+    text = EX1.read_text().replace("probability = 0.6", "probability = 0.0")
+    assert "probability = 0.0" in text
+    path = tmp_path / "no-attack.toml"
+    path.write_text(text)
+    return path
+
+
+def test_run_matches_simulator_with_attacks_and_leaves_nothing(tmp_path):
+    sc = load_scenario(EX1).with_overrides(steps=60)
+    proc = launch(EX1, tmp_path / "run", "eqattack", "--steps", "60")
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    # the attack decisions are the simulator's too, step by step
+    model = AttackModel(sc)
+    want = [list(model.decide(k).attacked) for k in range(60)]
+    assert [m["attacked"] for m in msgs[("proxy", "step")]] == want
+    assert any(want), "the seed attacks nobody: the comparison would be weak"
+    assert "messages recorded" in out and leftovers("eqattack") == []
+
+
+def test_run_without_attacks_packed_agents_matches_simulator(tmp_path):
+    scenario = no_attack_scenario(tmp_path)
+    sc = load_scenario(scenario).with_overrides(steps=60, seed=5)
+    proc = launch(
+        scenario, tmp_path / "run", "eqnone", "--steps", "60", "--seed", "5",
+        "--agents-per-process", "3",
+    )  # fmt: skip
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert all(m["dropped"] == 0 for m in msgs[("proxy", "step")])
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+
+
+def test_every_packet_logged_counts_add_up_and_window_is_exact(tmp_path):
+    T = 80
+    sc = load_scenario(EX2).with_overrides(steps=T)
+    proc = launch(EX2, tmp_path / "run", "counts", "--steps", str(T), "--agents-per-process", "4")
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    n_agents, n_edges = len(sc.agents), len(sc.edges)
+    for i in range(n_agents):
+        steps = [m["step"] for m in msgs[("agent", str(i), "packet")]]
+        assert sorted(steps) == list(range(T)), f"agent {i}: packets missing from the log"
+    records = msgs[("proxy", "step")]
+    assert [m["step"] for m in records] == list(range(T))
+    delivered_in_inboxes = np.zeros(T, dtype=int)
+    for r in range(1, n_agents):
+        for m in msgs[("agent", str(r), "inbox")]:
+            delivered_in_inboxes[m["step"]] += len(m["packets"])
+            assert sorted([p["sender"] for p in m["packets"]] + m["dropped"]) == [
+                j for j, _ in sc.in_neighbours(r)
+            ]
+    for m in records:
+        assert m["sent"] == n_edges == m["dropped"] + m["delivered"], m
+        assert m["delivered"] == delivered_in_inboxes[m["step"]], m
+    hit3 = [3 in m["attacked"] for m in records]
+    assert all(hit3[20:60]), "the window [20, 60) must attack agent 3 at every step"
+    # outside the window agent 3 obeys the burst bound d = 4
+    run = 0
+    for k in [*range(20), *range(60, T)]:
+        run = run + 1 if hit3[k] else 0
+        assert run <= sc.attack.max_burst, k
+    # delivered packets are the senders' payloads, bit for bit
+    sent = {
+        (p["sender"], p["step"]): p
+        for i in range(n_agents)
+        for p in msgs[("agent", str(i), "packet")]
+    }
+    for m in msgs[("agent", "2", "inbox")]:
+        for p in m["packets"]:
+            assert p == sent[(p["sender"], p["step"])]
+    summary = msgs[("proxy", "summary")][0]["receivers"]
+    assert summary["3"]["longest_burst"] >= 40
+    assert all(s["longest_burst"] <= 4 for r, s in summary.items() if r != "3")
+
+
+def test_an_agent_started_separately_fetches_the_scenario_and_matches(tmp_path):
+    sc = load_scenario(EX1).with_overrides(steps=50, seed=3)
+    port = free_port()
+    proc = launch(
+        EX1, tmp_path / "run", "external", "--steps", "50", "--seed", "3", "--port", str(port),
+        "--external", "3", "--agents-per-process", "6",
+    )  # fmt: skip
+    # as if on another host: only the endpoint and the run id, no scenario file
+    agent = subprocess.run(
+        cli("agent", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "external", "--id", "3"),
+        cwd=ROOT, capture_output=True, timeout=90,
+    )  # fmt: skip
+    out = finish(proc)
+    assert agent.returncode == 0, agent.stderr.decode()
+    assert proc.returncode == 0, out
+    assert_same_states(states(read_mcap(tmp_path / "run" / "run.mcap")), reference(sc, tmp_path))
+
+
+def test_sigint_mid_run_stops_everything_and_keeps_the_log(tmp_path):
+    import zenoh
+
+    from network.session import Endpoints, open_session
+
+    port = free_port()
+    proc = launch(
+        EX1, tmp_path / "run", "sigint", "--steps", "200", "--pace", "40", "--port", str(port),
+        "--agents-per-process", "7",
+    )  # fmt: skip
+    reached = threading.Event()
+
+    def on_step(sample: zenoh.Sample) -> None:
+        if json.loads(sample.payload.to_bytes())["step"] >= 5:
+            reached.set()
+
+    from network.role import open_client
+
+    session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=60)
+    try:
+        sub = session.declare_subscriber(names.proxy_step("sigint"), on_step)
+        assert reached.wait(60), "the run never reached step 5"
+        sub.undeclare()
+    finally:
+        session.close()
+    tree = psutil.Process(proc.pid).children(recursive=True)
+    assert len(tree) == 5  # router, recorder, proxy, clock, one process of 7 agents
+    proc.send_signal(signal.SIGINT)
+    out = finish(proc, timeout=60)
+    assert proc.returncode == 130, out
+    assert [p for p in tree if p.is_running() and p.status() != psutil.STATUS_ZOMBIE] == []
+    assert leftovers("sigint") == []
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")  # the seeking reader accepts it
+    done = len(msgs[("proxy", "step")])
+    assert 5 <= done < 200
+    del open_session
+
+
+def test_two_runs_at_once_stay_apart(tmp_path):
+    runs = {"twina": 1, "twinb": 2}
+    procs = {
+        r: launch(EX1, tmp_path / r, r, "--steps", "40", "--seed", str(seed),
+                  "--agents-per-process", "7")
+        for r, seed in runs.items()
+    }  # fmt: skip
+    outs = {r: finish(p) for r, p in procs.items()}
+    for r, seed in runs.items():
+        assert procs[r].returncode == 0, outs[r]
+        with open(tmp_path / r / "run.mcap", "rb") as f:
+            topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+        assert all(t.startswith(f"testudo/{r}/") for t in topics), topics
+        sc = load_scenario(EX1).with_overrides(steps=40, seed=seed)
+        assert_same_states(states(read_mcap(tmp_path / r / "run.mcap")), reference(sc, tmp_path))

@@ -1,0 +1,366 @@
+"""`testudo run`: one run as separate OS processes on one machine, then a summary.
+
+Order: the hub (a router-mode session on a free loopback port, also serving the scenario),
+then the recorder, the proxy, the clock and the agent processes, all as
+`python -m testudo.cli <role> --connect tcp/127.0.0.1:PORT --run-id R ...`, each in its own
+session (process group) with its output in DIR/logs/. The clock allows step 0 once every
+role is alive. The run ends by itself when the proxy, the clock and the agents have exited;
+then the recorder finalises DIR/run.mcap and the hub goes. Ctrl-C / SIGTERM take the same way
+down (terminate, kill after a deadline) and keep what was recorded. Every child also exits
+when the launcher dies (it watches its parent pid), so kill -9 leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from testudo.errors import UserError
+from testudo.scenario import Scenario, load_scenario
+
+TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
+RECORDER_S = 15.0  # the recorder may need to drain
+STARTUP_S = 60.0  # every local role alive by then
+
+
+@dataclasses.dataclass(frozen=True)
+class Launch:
+    scenario: Path
+    out: Path | None = None
+    steps: int | None = None
+    seed: int | None = None
+    pace: float = 0.0
+    dashboard: bool = True
+    agents_per_process: int = 1
+    run_id: str | None = None
+    port: int | None = None
+    external: tuple[int, ...] = ()
+    quiet: bool = False
+
+
+@dataclasses.dataclass
+class Child:
+    role: str
+    proc: subprocess.Popen
+    finite: bool  # ends by itself after the last step (agents, proxy, clock)
+    reported: bool = False
+
+
+def agent_groups(sc: Scenario, per_process: int, external: tuple[int, ...]) -> list[list[int]]:
+    """The agent ids of each agent process started here (the external ones excluded)."""
+    ids = [i for i in sc.agent_ids if i not in external]
+    return [ids[a : a + per_process] for a in range(0, len(ids), per_process)]
+
+
+def _check(cfg: Launch, sc: Scenario) -> None:
+    if cfg.agents_per_process < 1:
+        raise UserError(f"--agents-per-process: must be at least 1, got {cfg.agents_per_process}")
+    if cfg.pace < 0:
+        raise UserError(f"--pace: {cfg.pace} is negative")
+    bad = [i for i in cfg.external if i not in sc.agent_ids]
+    if bad:
+        raise UserError(f"--external: {bad} are not agent ids of {sc.name}")
+
+
+class _Run:
+    def __init__(self, cfg: Launch, sc: Scenario, run_id: str, out: Path, hub: str) -> None:
+        self.cfg, self.sc, self.run_id, self.out, self.hub = cfg, sc, run_id, out, hub
+        self.children: list[Child] = []
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        root = str(Path(__file__).resolve().parents[1])
+        self.env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (root, os.environ.get("PYTHONPATH")) if p
+        )
+        self.events_pub = None
+        self.held_events: list[dict] = []
+
+    def scenario_args(self) -> list[str]:
+        sc = self.sc
+        return ["--scenario", str(self.cfg.scenario), "--steps", str(sc.run.steps),
+                "--seed", str(sc.run.seed)]  # fmt: skip
+
+    def start(self, role: str, argv: list[str], *, finite: bool) -> Child:
+        log = open(self.logs / f"{role.replace('/', '-')}.log", "wb")  # noqa: SIM115
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "testudo.cli", *argv],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
+        )
+        log.close()
+        child = Child(role, proc, finite)
+        self.children.append(child)
+        self.event("started", child)
+        return child
+
+    def role_args(self, role: str) -> list[str]:
+        return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
+
+    def event(self, what: str, child: Child, **extra: object) -> None:
+        """Publish a lifecycle event; held back until the recorder is alive to keep it."""
+        msg = {
+            "event": what,
+            "role": child.role,
+            "pid": child.proc.pid,
+            "time": time.time(),
+            **extra,
+        }
+        self.held_events.append(msg)
+        self.flush_events()
+
+    def flush_events(self) -> None:
+        watch = getattr(self, "watch", None)
+        if self.events_pub is None or watch is None or "recorder" not in watch.up:
+            return
+        from network import codec
+
+        for msg in self.held_events:
+            self.events_pub.put(codec.encode(msg))
+        self.held_events.clear()
+
+    def reap(self) -> list[Child]:
+        """Children that exited since the last call (their 'exited' event is published)."""
+        gone = []
+        for c in self.children:
+            if not c.reported and c.proc.poll() is not None:
+                c.reported = True
+                self.event("exited", c, code=c.proc.returncode)
+                gone.append(c)
+        return gone
+
+    def stop(self, children: list[Child], deadline_s: float) -> None:
+        """SIGTERM, then SIGKILL of the whole process group after `deadline_s`."""
+        live = [c for c in children if c.proc.poll() is None]
+        for c in live:
+            c.proc.terminate()
+        deadline = time.monotonic() + deadline_s
+        for c in live:
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _kill_group(c.proc)
+                c.proc.wait()
+        self.reap()
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _start_dashboard(run: _Run) -> None:
+    """HOOK for issue 5: start `testudo dashboard --connect HUB --run-id R` here as a
+    non-finite child (run.start("dashboard", [...], finite=False)) once that command exists."""
+    return None
+
+
+def launch(cfg: Launch) -> int:
+    """Run `cfg` to the end (or to Ctrl-C); returns the exit status."""
+    from network import names
+    from network.role import Lifetime
+    from network.session import free_port
+
+    sc = load_scenario(cfg.scenario).with_overrides(steps=cfg.steps, seed=cfg.seed)
+    _check(cfg, sc)
+    run_id = cfg.run_id or names.new_run_id()
+    out = cfg.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{run_id}"
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "run.mcap").exists():
+        raise UserError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
+    hub = f"tcp/127.0.0.1:{cfg.port or free_port()}"
+    run = _Run(cfg, sc, run_id, out, hub)
+    life = Lifetime(watch_parent=False)  # SIGINT / SIGTERM set life.stop
+    status = 0
+    try:
+        status = _drive(run, life)
+    finally:
+        _shutdown(run)
+    if life.stop.is_set():
+        print("testudo run: interrupted; stopped every process", file=sys.stderr)
+        status = 130
+    _print_summary(run)
+    return status
+
+
+def _drive(run: _Run, life) -> int:
+    from network import codec, names
+    from network.role import AliveWatch
+    from network.session import reliable_publisher
+
+    cfg, sc, rid = run.cfg, run.sc, run.run_id
+    run.start("router", ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()],
+              finite=False)  # fmt: skip
+    session = _connect_hub(run, life)
+    run.session = session
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    subs = [
+        session.declare_subscriber(
+            names.proxy_step(rid), lambda s: inbox.put(("step", s.payload.to_bytes()))
+        ),
+        session.declare_subscriber(
+            names.proxy_summary(rid), lambda s: inbox.put(("summary", s.payload.to_bytes()))
+        ),
+    ]
+    run.subs = subs
+    run.events_pub = reliable_publisher(session, names.events(rid))
+    watch = AliveWatch(session, rid)
+    run.watch = watch
+    mcap = run.out / "run.mcap"
+    run.start("recorder", [*run.role_args("record"), "--out", str(mcap)], finite=False)
+    run.start("proxy", run.role_args("proxy"), finite=True)
+    clock = [*run.role_args("clock"), "--wait-for", "recorder", "--pace", str(cfg.pace)]
+    run.start("clock", clock, finite=True)
+    for group in agent_groups(sc, cfg.agents_per_process, cfg.external):
+        role = "agent/" + ",".join(map(str, group))
+        run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))], finite=True)
+    if cfg.dashboard:
+        _start_dashboard(run)
+    if cfg.external:
+        print(f"run {rid}: waiting for external agents {list(cfg.external)}: "
+              f"testudo agent --connect {run.hub} --run-id {rid} --id I", flush=True)  # fmt: skip
+
+    from rich.progress import Progress
+
+    local = {"proxy", "clock", "recorder"} | {
+        f"agent/{i}" for g in agent_groups(sc, cfg.agents_per_process, cfg.external) for i in g
+    }
+    t0 = time.monotonic()
+    started = False
+    with Progress(transient=False, disable=cfg.quiet) as bar:
+        task = bar.add_task(f"run {rid}", total=sc.run.steps)
+        while True:
+            try:
+                kind, payload = inbox.get(timeout=0.2)
+                obj = codec.decode(payload)
+                if kind == "step":
+                    bar.update(task, completed=obj["step"] + 1)
+                    run.first_step = getattr(run, "first_step", None) or time.monotonic()
+                    run.last_step = time.monotonic()
+                else:
+                    run.summary = obj
+            except queue.Empty:
+                pass
+            if life.stop.is_set():
+                return 130
+            run.flush_events()
+            if not started:
+                missing = local - watch.up
+                started = not missing
+                if missing and time.monotonic() - t0 > STARTUP_S:
+                    print(f"testudo run: not alive after {STARTUP_S:g} s: {sorted(missing)}",
+                          file=sys.stderr)  # fmt: skip
+                    return 1
+            gone = run.reap()
+            failed = [c for c in gone if c.proc.returncode != 0]
+            if failed:
+                for c in failed:
+                    print(f"testudo run: {c.role} exited with status {c.proc.returncode}; "
+                          f"see {run.logs}", file=sys.stderr)  # fmt: skip
+                return 1
+            if any(not c.finite for c in gone):
+                print("testudo run: the hub or the recorder died", file=sys.stderr)
+                return 1
+            if all(c.reported for c in run.children if c.finite):
+                run.ended = getattr(run, "ended", time.monotonic())
+                # the proxy's summary may still be on its way to us
+                if getattr(run, "summary", None) or time.monotonic() > run.ended + 2.0:
+                    return 0
+
+
+def _connect_hub(run: _Run, life):
+    """The launcher's own client session, once the hub listens (or the hub's error)."""
+    from network.session import Endpoints, open_session
+
+    router = run.children[0]
+    deadline = time.monotonic() + STARTUP_S
+    while True:
+        try:
+            return open_session(Endpoints(connect=(run.hub,)))
+        except UserError:
+            if router.proc.poll() is not None:
+                log = (run.logs / "router.log").read_text(errors="replace").strip()
+                raise UserError(f"the hub did not start: {log.splitlines()[-1:]}") from None
+            if time.monotonic() > deadline or life.stop.is_set():
+                raise
+            time.sleep(0.1)  # retry backoff while the hub starts
+
+
+def _shutdown(run: _Run) -> None:
+    """Finite roles first, then the recorder (it drains), then the hub."""
+    finite = [c for c in run.children if c.finite]
+    run.stop(finite, TERM_S)
+    run.stop([c for c in run.children if c.role == "recorder"], RECORDER_S)
+    session = getattr(run, "session", None)
+    if session is not None:
+        for s in getattr(run, "subs", []):
+            s.undeclare()
+        if getattr(run, "watch", None) is not None:
+            run.watch.undeclare()
+        run.events_pub = None
+        session.close()
+    run.stop([c for c in run.children if c.role == "router"], TERM_S)
+
+
+def read_outcome(path: Path, sc: Scenario) -> dict:
+    """Messages recorded, last complete step and its consensus error, from run.mcap."""
+    from mcap.reader import make_reader
+
+    from agents.simulate import consensus_error, offsets_of
+
+    n_agents, n = len(sc.agents), sc.dynamics.n
+    z: dict[int, np.ndarray] = {}
+    import json
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        stats = reader.get_summary().statistics
+        for _, channel, message in reader.iter_messages():
+            if channel.topic.endswith("/state"):
+                obj = json.loads(message.data)
+                row = z.setdefault(obj["step"], np.full((n_agents, n), np.nan))
+                row[obj["agent"]] = obj["z"]
+    full = [k for k, row in z.items() if np.all(np.isfinite(row))]
+    out = {"messages": stats.message_count if stats else 0, "last_step": None, "error": None}
+    if full:
+        k = max(full)
+        out["last_step"] = k
+        out["error"] = float(consensus_error(z[k][None], offsets_of(sc))[0])
+    return out
+
+
+def _print_summary(run: _Run) -> None:
+    path = run.out / "run.mcap"
+    print(f"run {run.run_id}: {path}")
+    try:
+        res = read_outcome(path, run.sc)
+    except Exception as exc:  # a killed recorder leaves a file the seeking reader refuses
+        print(f"  cannot read {path}: {exc}")
+        return
+    steps = "none" if res["last_step"] is None else res["last_step"] + 1
+    rate = ""
+    first, last = getattr(run, "first_step", None), getattr(run, "last_step", None)
+    if first is not None and last > first:
+        rate = f", {(res['last_step'] or 0) / (last - first):.0f} steps/s after start-up"
+    print(f"  steps completed: {steps} of {run.sc.run.steps}{rate}")
+    print(f"  messages recorded: {res['messages']}")
+    summary = getattr(run, "summary", None)
+    if summary:
+        for r, s in summary["receivers"].items():
+            print(f"  agent {r}: attack rate nominal {s['nominal']:.3f}, effective "
+                  f"{s['effective']:.3f}, measured {s['measured']:.3f}, "
+                  f"longest burst {s['longest_burst']}")  # fmt: skip
+    if res["error"] is not None:
+        print(f"  consensus error at step {res['last_step']}: {res['error']:.4g}")
