@@ -1,0 +1,151 @@
+"""The receiver's guard: decide whether one packet payload is a packet of protocol (9).
+
+A receiver of packets (the proxy) takes, for each step k, at most one packet
+{k, x^_j(k|k), u_j(k-1)} from each agent j, on j's own key names.packet(run, j). Whatever
+else arrives is rejected with a short stable code, counted per code, and never raises:
+
+============  ==================================================================
+code          what arrived
+============  ==================================================================
+too_large     more than `max_bytes` bytes (checked before parsing)
+not_json      bytes that are not one JSON object (garbage, bad UTF-8, too deep)
+schema        JSON that is not a packet (network/codec.packet_from names the field)
+non_finite    NaN or infinity in x_hat or u_prev (JSON allows them; (9) cannot use them)
+bad_key       a key that is not .../agent/<j>/packet
+unknown       a sender j that is not an agent of the scenario
+mismatch      a `sender` field other than the j of the key it came on
+past          a step before the one being collected
+future        a step after the newest one the clock allows
+duplicate     a second packet of one sender for one step
+============  ==================================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import Counter
+from typing import Any
+
+from agents.core import Packet
+from network import codec, names
+from testudo.scenario import Scenario
+
+CODES = (
+    "too_large",
+    "not_json",
+    "schema",
+    "non_finite",
+    "bad_key",
+    "unknown",
+    "mismatch",
+    "past",
+    "future",
+    "duplicate",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rejection:
+    code: str  # one of CODES
+    text: str  # one line for a log or the MCAP record
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Verdict:
+    """Either an accepted packet (with its decoded JSON object) or a rejection."""
+
+    packet: Packet | None = None
+    obj: dict[str, Any] | None = None
+    rejection: Rejection | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.rejection is None
+
+
+class PacketGuard:
+    """Validates packet payloads for one receiver; counts what it refuses.
+
+    Args:
+        scenario: gives the agent ids that may send.
+        n: state dimension of x_hat (the scenario's dynamics.n).
+        m: input dimension of u_prev (the scenario's dynamics.m).
+        max_bytes: larger payloads are refused before parsing.
+        finite: refuse NaN and infinities.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        n: int,
+        m: int,
+        *,
+        max_bytes: int = 65536,
+        finite: bool = True,
+    ) -> None:
+        self.n, self.m, self.max_bytes, self.finite = n, m, max_bytes, finite
+        self.senders = frozenset(scenario.agent_ids)
+        self.counts: Counter[str] = Counter()
+        self.accepted = 0
+        self._seen: dict[int, set[int]] = {}  # step -> senders accepted for it
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.counts.values())
+
+    def _no(self, code: str, text: str) -> Verdict:
+        self.counts[code] += 1
+        return Verdict(rejection=Rejection(code, text))
+
+    def check(self, payload: bytes, key: str, step: int, newest: int | None = None) -> Verdict:
+        """Judge `payload` received on `key` while collecting `step`.
+
+        Args:
+            payload: the sample's bytes.
+            key: the key it arrived on (names.packet(run, j)).
+            step: the step being collected; earlier steps are "past".
+            newest: the newest step senders may be at (the clock's permission), default
+                `step`; later steps are "future".
+        """
+        try:
+            return self._check(payload, key, step, step if newest is None else newest)
+        except Exception as exc:  # the guard never raises: anything unforeseen is "schema"
+            return self._no("schema", f"unreadable packet: {type(exc).__name__}")
+
+    def _check(self, payload: bytes, key: str, step: int, newest: int) -> Verdict:
+        if len(payload) > self.max_bytes:
+            return self._no("too_large", f"{len(payload)} bytes > {self.max_bytes}")
+        try:
+            obj = codec.decode(payload)
+        except (ValueError, RecursionError) as exc:  # int digit limit, nesting depth too
+            return self._no("not_json", str(exc).splitlines()[0][:120])
+        try:
+            p = codec.packet_from(obj, self.n, self.m)
+        except codec.CodecError as exc:
+            return self._no("schema", str(exc))
+        if self.finite and not all(map(math.isfinite, (*p.x_hat, *p.u_prev))):
+            return self._no("non_finite", "x_hat or u_prev holds NaN or infinity")
+        try:
+            _run, parts = names.parse(key)
+        except ValueError:
+            parts = ()
+        if len(parts) != 3 or parts[0] != "agent" or parts[2] != "packet":
+            return self._no("bad_key", f"{key!r} is not an agent's packet key")
+        j = int(parts[1]) if parts[1].isdecimal() else None
+        if j not in self.senders:
+            return self._no("unknown", f"sender {parts[1]!r} is not an agent of the scenario")
+        if p.sender != j:
+            return self._no("mismatch", f"sender {p.sender} on agent {j}'s key")
+        if p.step < step:
+            return self._no("past", f"step {p.step} < {step}")
+        if p.step > newest:
+            return self._no("future", f"step {p.step} > {newest}")
+        for old in [k for k in self._seen if k < step]:
+            del self._seen[old]  # past steps are refused anyway: keep memory flat
+        seen = self._seen.setdefault(p.step, set())
+        if j in seen:
+            return self._no("duplicate", f"second packet of agent {j} for step {p.step}")
+        seen.add(j)
+        self.accepted += 1
+        return Verdict(packet=p, obj=obj)

@@ -1,0 +1,115 @@
+"""PacketGuard: every rejection kind, with its code and counter, and it never raises."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agents.core import Packet
+from network import codec, names
+from network.guard import CODES, PacketGuard
+from testudo.scenario import load_scenario
+
+RUN = "g1"
+
+
+@pytest.fixture
+def guard(scenario_dir) -> PacketGuard:
+    sc = load_scenario(scenario_dir / "paper-example-1.toml")  # agents 0..6, n = 2, m = 1
+    return PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
+
+
+def _payload(step: int = 5, sender: int = 3, **over) -> bytes:
+    obj = codec.packet_msg(Packet(step, sender, np.array([0.5, -1.25]), np.array([0.1])))
+    obj.update(over)
+    return codec.encode(obj)
+
+
+def test_a_valid_packet_is_accepted_bit_for_bit(guard: PacketGuard) -> None:
+    v = guard.check(_payload(), names.packet(RUN, 3), 5)
+    assert v.ok and v.rejection is None
+    assert (v.packet.step, v.packet.sender) == (5, 3)
+    np.testing.assert_array_equal(v.packet.x_hat, [0.5, -1.25])
+    assert v.obj == json.loads(_payload())
+    assert (guard.accepted, guard.rejected) == (1, 0)
+
+
+CASES = [
+    ("too_large", b"{" + b" " * 70000 + b"}", 3, "70002 bytes > 65536"),
+    ("not_json", b"\x00\xff garbage", 3, "not JSON"),
+    ("not_json", b"[" * 30000 + b"]" * 30000, 3, "maximum recursion|not JSON"),
+    ("not_json", b'{"step": ' + b"9" * 5000 + b"}", 3, "digits|limit"),
+    ("not_json", b"[1, 2]", 3, "not a JSON object"),
+    ("schema", b'{"step": 5, "sender": 3}', 3, "x_hat: expected a list of 2"),
+    ("schema", _payload(x_hat=[1.0, "a"]), 3, "x_hat: expected numbers"),
+    ("schema", _payload(step=True), 3, "step: expected an integer"),
+    ("schema", _payload(u_prev=[0.0, 0.0]), 3, "u_prev: expected a list of 1"),
+    ("non_finite", b'{"step":5,"sender":3,"x_hat":[NaN,0],"u_prev":[0]}', 3, "NaN"),
+    ("non_finite", b'{"step":5,"sender":3,"x_hat":[0,0],"u_prev":[-Infinity]}', 3, "NaN"),
+    ("unknown", _payload(sender=7), 7, "sender '7' is not an agent"),
+    ("mismatch", _payload(sender=5), 3, "sender 5 on agent 3's key"),
+    ("past", _payload(step=4), 3, "step 4 < 5"),
+    ("future", _payload(step=6), 3, "step 6 > 5"),
+]
+
+
+@pytest.mark.parametrize(("code", "payload", "key_agent", "text"), CASES)
+def test_each_rejection_kind(guard, code, payload, key_agent, text) -> None:
+    v = guard.check(payload, names.packet(RUN, key_agent), 5)
+    assert not v.ok and v.packet is None
+    assert v.rejection.code == code
+    assert v.rejection.code in CODES
+    assert __import__("re").search(text, v.rejection.text), v.rejection.text
+    assert "\n" not in v.rejection.text
+    assert guard.counts == {code: 1} and guard.accepted == 0
+
+
+@pytest.mark.parametrize(
+    "key",
+    ["testudo/g1/agent/3/state", "other/g1/agent/3/packet", "testudo/g1/agent/x/packet", "k"],
+)
+def test_a_key_that_is_not_a_packet_key(guard: PacketGuard, key: str) -> None:
+    v = guard.check(_payload(), key, 5)
+    assert v.rejection.code in ("bad_key", "unknown")
+    want = "unknown" if "/agent/x/" in key else "bad_key"
+    assert v.rejection.code == want
+
+
+def test_duplicates_and_the_step_window(guard: PacketGuard) -> None:
+    key = names.packet(RUN, 3)
+    assert guard.check(_payload(step=5), key, 5).ok
+    assert guard.check(_payload(step=5), key, 5).rejection.code == "duplicate"
+    assert guard.check(_payload(step=5, sender=4), names.packet(RUN, 4), 5).ok  # other sender
+    assert guard.check(_payload(step=7), key, 5, newest=7).ok  # clock allows up to 7
+    assert guard.check(_payload(step=8), key, 5, newest=7).rejection.code == "future"
+    assert guard.check(_payload(step=7), key, 6, newest=7).rejection.code == "duplicate"
+    assert guard.check(_payload(step=5), key, 6, newest=7).rejection.code == "past"
+    assert dict(guard.counts) == {"duplicate": 2, "future": 1, "past": 1}
+    assert (guard.accepted, guard.rejected) == (3, 4)
+    assert set(guard._seen) == {7}  # steps before the collected one are forgotten
+
+
+def test_non_finite_allowed_when_asked(scenario_dir) -> None:
+    sc = load_scenario(scenario_dir / "paper-example-1.toml")
+    g = PacketGuard(sc, 2, 1, finite=False)
+    v = g.check(b'{"step":0,"sender":1,"x_hat":[NaN,0],"u_prev":[0]}', names.packet(RUN, 1), 0)
+    assert v.ok and np.isnan(v.packet.x_hat[0])
+
+
+def test_random_bytes_never_raise(guard: PacketGuard) -> None:
+    rng = np.random.default_rng(7)
+    good = _payload()
+    for _ in range(2000):
+        if rng.random() < 0.5:
+            payload = rng.bytes(int(rng.integers(0, 200)))
+        else:  # flip a few bytes of a valid packet
+            b = bytearray(good)
+            for i in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
+                b[i] = int(rng.integers(0, 256))
+            payload = bytes(b)
+        v = guard.check(payload, names.packet(RUN, 3), 5)
+        assert v.ok or v.rejection.code in CODES
+    assert guard.accepted + guard.rejected == 2000
+    assert guard.accepted <= 1  # at most the one intact packet of (5, 3): the rest duplicate
