@@ -1,8 +1,9 @@
 """Reading run.mcap back into numpy arrays indexed [step, agent, component].
 
-One sequential pass with mcap's StreamReader (the reader NonSeekingReader wraps) collects the
-metadata and every message at once. It needs no summary section, so a file cut short by a
-crash (kill -9 of the recorder) is read up to its last complete chunk; the run is then trimmed
+One sequential pass over the file collects the
+metadata and every message at once (the way mcap's NonSeekingReader reads, see `_read_file`).
+It needs no summary section, so a file cut short by a crash (kill -9 of the recorder) is read
+up to its last complete chunk; the run is then trimmed
 to the steps for which every agent's state and the proxy's record are present, and a warning
 says how much was salvaged. Channels follow the MCAP contract of issue 3: topics are parsed
 with :func:`network.names.parse`, never built here.
@@ -16,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import struct
 from collections import defaultdict
 from pathlib import Path
 
@@ -101,43 +103,96 @@ class _Raw:
         self.cut: list[str] = []
 
 
-def _read_file(path: Path, raw: _Raw) -> None:
-    from mcap.exceptions import InvalidMagic
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
+_MAGIC = b"\x89MCAP0\r\n"
+_CHANNEL, _MESSAGE, _CHUNK, _METADATA, _DATA_END, _FOOTER = 0x04, 0x05, 0x06, 0x0C, 0x0F, 0x02
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
+
+def _string(buf, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
+
+
+def _string_map(buf, pos: int) -> dict[str, str]:
+    (size,) = _U32.unpack_from(buf, pos)
+    pos, end, out = pos + 4, pos + 4 + size, {}
+    while pos < end:
+        k, pos = _string(buf, pos)
+        out[k], pos = _string(buf, pos)
+    return out
+
+
+def _decompress(compression: str, data, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(bytes(data))
+    raise ValueError(f"unknown chunk compression {compression!r}")
+
+
+def _read_file(path: Path, raw: _Raw) -> None:
+    """One sequential pass over the MCAP records of `path` (the spec's data section).
+
+    A small reader of our own rather than mcap's StreamReader: that one builds a Python
+    object per record and takes ~10 s for a 10,000-step run; this takes ~2 s. It reads what
+    StreamReader / NonSeekingReader read (tests/test_analysis.py checks the two agree) and
+    stops at the first record that runs past the end of a cut-short file.
+    """
+    data = path.read_bytes()
+    if len(data) < len(_MAGIC):
+        raise UserError(f"{path}: empty or not an MCAP file ({len(data)} bytes)")
+    if data[: len(_MAGIC)] != _MAGIC:
+        raise UserError(f"{path}: not an MCAP file")
     kinds: dict[int, tuple | None] = {}
-    loads = json.loads
-    by_kind = raw.by_kind
-    with open(path, "rb") as f:
-        head = f.read(8)
-        if len(head) < 8:
-            raise UserError(f"{path}: empty or not an MCAP file ({len(head)} bytes)")
-        f.seek(0)
-        reader = StreamReader(f, record_size_limit=1 << 30)
-        count = 0
-        try:
-            for rec in reader.records:
-                if type(rec) is Message:
-                    kind = kinds.get(rec.channel_id)
-                    if kind is not None:
-                        by_kind[kind].append(loads(rec.data))
-                        count += 1
-                elif type(rec) is Channel:
-                    kinds[rec.id] = _kind(rec.topic, raw)
-                elif type(rec) is Metadata:
-                    raw.metadata.setdefault(rec.name, dict(rec.metadata))
-        except InvalidMagic:
-            if count == 0 and not kinds:
-                raise UserError(f"{path}: not an MCAP file") from None
-            raw.cut.append(f"{path}: bad trailing magic")
-        except Exception as exc:  # a cut-short file ends in any of several decoder errors
-            if count == 0 and not kinds and not raw.metadata:
-                raise UserError(
-                    f"{path}: not a readable MCAP file ({type(exc).__name__})"
-                ) from None
-            raw.cut.append(f"{path}: cut short after {count} messages ({type(exc).__name__})")
-        raw.messages += count
+    state = {"count": 0, "kinds": kinds}
+    try:
+        done = _records(memoryview(data), len(_MAGIC), raw, state, top=True)
+    except Exception as exc:  # a corrupt record: keep what came before it
+        done = False
+        raw.cut.append(f"{path}: unreadable record after {state['count']} messages ({exc})")
+    else:
+        if not done:
+            raw.cut.append(f"{path}: cut short after {state['count']} messages")
+    raw.messages += state["count"]
+
+
+def _records(buf: memoryview, pos: int, raw: _Raw, state: dict, *, top: bool) -> bool:
+    """Parse records from `pos`; True when the data section ended properly (DataEnd/Footer)."""
+    kinds, by_kind, loads, end = state["kinds"], raw.by_kind, json.loads, len(buf)
+    while pos + 9 <= end:
+        op = buf[pos]
+        (length,) = _U64.unpack_from(buf, pos + 1)
+        body, pos = pos + 9, pos + 9 + length
+        if pos > end:
+            return False  # this record was cut off: everything before it is kept
+        if op == _MESSAGE:
+            (cid,) = _U16.unpack_from(buf, body)
+            kind = kinds.get(cid)
+            if kind is not None:
+                by_kind[kind].append(loads(bytes(buf[body + 22 : pos])))
+                state["count"] += 1
+        elif op == _CHUNK:
+            (size,) = _U64.unpack_from(buf, body + 16)
+            compression, p = _string(buf, body + 28)
+            (n,) = _U64.unpack_from(buf, p)
+            inner = _decompress(compression, buf[p + 8 : p + 8 + n], size)
+            _records(memoryview(inner), 0, raw, state, top=False)
+        elif op == _CHANNEL:
+            (cid,) = _U16.unpack_from(buf, body)
+            topic, _ = _string(buf, body + 4)
+            kinds[cid] = _kind(topic, raw)
+        elif op == _METADATA:
+            name, p = _string(buf, body)
+            raw.metadata.setdefault(name, _string_map(buf, p))
+        elif top and op in (_DATA_END, _FOOTER):
+            return True
+    return not top
 
 
 def _kind(topic: str, raw: _Raw) -> tuple | None:

@@ -36,7 +36,13 @@ def analyze(
         report: write one self-contained HTML report (tables, figures, scenario) to this file.
         export: write tidy CSV tables (states.csv, messages.csv) into this directory.
     """
-    from analysis import all_figures, analyse, blackout_errors, export_csv, read_run, write_html
+    # Submodules, not the package: the venv's editable install maps top-level packages as
+    # namespaces outside the repo's cwd, and then analysis/__init__.py is never run.
+    from analysis.export import export_csv
+    from analysis.metrics import analyse, blackout_errors
+    from analysis.plots import all_figures
+    from analysis.reader import read_run
+    from analysis.report import write_html
 
     data = read_run(list(run))
     _warn(data)
@@ -114,7 +120,9 @@ def compare(
     """
     import numpy as np
 
-    from analysis import analyse, compare_table, figure_compare, read_run
+    from analysis.metrics import analyse, compare_table
+    from analysis.plots import figure_compare
+    from analysis.reader import read_run
     from testudo.errors import UserError
 
     if len(runs) < 2:
