@@ -62,7 +62,7 @@ class DashboardApp:
         self.verdict = theorem1_verdict(scenario)
         self.modes = {a.id: "auto" for a in scenario.agents[1:]}
         self.clock_state = "running"
-        self.pace_hz = pace_hz
+        self.pace_hz: float | None = None  # as the clock last reported it
         self._applied_seen = 0
         self.frames = 0
         self.failed_frames = 0

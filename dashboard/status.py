@@ -16,25 +16,15 @@ from testudo.scenario import Scenario
 
 
 def theorem1_verdict(scenario: Scenario) -> str:
-    """ "holds" / "fails" from agents.theory when it offers a Theorem 1 check, else "unknown"."""
+    """Theorem 1 for the scenario (agents.theory.check_theorem1), or "unknown" without it."""
     try:
-        from agents import theory
-    except Exception:  # the module is being written by a teammate: never break the dashboard
+        from agents.theory import check_theorem1
+
+        check = check_theorem1(scenario)
+    except Exception:  # never let the check break the dashboard
         return "unknown"
-    for name in ("theorem1", "check_theorem1", "check"):
-        fn = getattr(theory, name, None)
-        if not callable(fn):
-            continue
-        try:
-            result = fn(scenario)
-        except Exception:
-            return "unknown"
-        holds = result if isinstance(result, bool) else getattr(result, "holds", None)
-        if isinstance(result, dict):
-            holds = result.get("holds")
-        if isinstance(holds, bool | np.bool_):
-            return "holds" if holds else "fails"
-    return "unknown"
+    rho = f"rho(A_x) {check.rho_closed_loop:.3f}, rho(observer) {check.rho_observer:.3f}"
+    return f"holds ({rho})" if check.schur else f"fails ({rho})"
 
 
 def effective_rate(alpha: float, d: int) -> float | None:
@@ -61,7 +51,7 @@ def render_status(
     max_burst: int,
     modes: dict[int, str],
     clock: str,
-    pace_hz: float,
+    pace_hz: float | None,
 ) -> str:
     """The panel's markdown."""
     k = snap.latest_step
@@ -77,7 +67,7 @@ def render_status(
         share = float(snap.attacked[seen, a.id].mean()) if seen.any() else float("nan")
         state = "attacked" if now[a.id] else "delivered"
         rows.append(f"| {a.id} | {modes.get(a.id, 'auto')} | {state} | {share:.2f} |")
-    pace = "unpaced" if pace_hz == 0 else f"{pace_hz:g} Hz"
+    pace = "not reported" if pace_hz is None else "unpaced" if pace_hz == 0 else f"{pace_hz:g} Hz"
     lines = [
         f"**run** `{run_id}` · **scenario** {scenario.name}",
         f"**step** {k} / {scenario.run.steps} · **t** {t} · **clock** {clock}",
@@ -85,11 +75,11 @@ def render_status(
         f"**Theorem 1** {verdict}",
         f"**attack rate** nominal {alpha:.2f} (d = {max_burst}) · effective {eff_s}"
         f" · measured {measured:.3f}",
-        "",
         "| agent | mode | now | attacked share |",
         "|---|---|---|---|",
         *rows,
     ]
+    lines = ["  \n".join(lines[:5]), "", *lines[5:]]  # hard line breaks in the header
     if snap.applied:
         lines += ["", "**applied commands** (newest last)"]
         for role, msg in snap.applied[-4:]:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agents.simulate import consensus_error, offsets_of, run_once
-from agents.theory import effective_attack_rate
+from agents.theory import check_theorem1, effective_attack_rate
 from dashboard.app import DashboardApp
 from dashboard.scene import DELIVERED, DROPPED
 from dashboard.source import fetch_scenario
@@ -173,6 +173,8 @@ def test_speed_heading_run_is_drawn_as_computed(net):
         status = app.status.content
         assert "`sh`" in status and "**step** 39 / 40" in status
         assert f"effective {effective_attack_rate(0.6, 2):.3f}" in status
+        check = check_theorem1(sc)  # the printed example fails Theorem 1
+        assert f"**Theorem 1** fails (rho(A_x) {check.rho_closed_loop:.3f}" in status
         assert f"measured {traj.attacked[:, 1:].mean():.3f}" in status
 
 
