@@ -424,3 +424,35 @@ def test_long_run_reads_in_seconds(tmp_path, capsys):
             f"\n[long run] read {t1 - t0:.2f} s, metrics {t2 - t1:.2f} s "
             f"({run.messages} messages, {path.stat().st_size / 1e6:.1f} MB)"
         )
+
+
+def test_a_run_recorded_by_the_runtime(tmp_path):
+    """`testudo run` (separate processes over Zenoh): the analysis equals the simulator's."""
+    import subprocess
+    import sys
+
+    from agents.simulate import run_once
+    from network.session import free_port
+
+    scenario = tmp_path / "plane.toml"
+    scenario.write_text(PLANE.replace("COMP", "predict"))
+    cmd = [sys.executable, "-m", "testudo.cli", "run", str(scenario), "--steps", "80"]
+    cmd += ["--out", str(tmp_path / "out"), "--no-dashboard", "--quiet"]
+    cmd += ["--port", str(free_port())]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    path = tmp_path / "out" / "run.mcap"
+    m = analyse(read_run(path))
+    assert m["source"] != "simulate" and m["steps"] == 80 and m["complete"]
+    sc = plane().with_overrides(steps=80)
+    np.testing.assert_allclose(
+        m["ms_consensus_error"], consensus_error(run_once(sc).z, offsets_of(sc)), atol=1e-9
+    )
+    steps = sorted(_decode(path)[names.proxy_step(m["run_id"])], key=lambda o: o["step"])
+    for i in (1, 2, 3):
+        flags = np.array([i in o["attacked"] for o in steps])
+        assert m["per_agent"][str(i)]["attack_rate"] == flags.mean()
+        assert m["per_agent"][str(i)]["max_burst"] == max(
+            (len(r) for r in re.findall("1+", "".join("1" if f else "0" for f in flags))),
+            default=0,
+        )
