@@ -192,3 +192,44 @@ def check_theorem1(scenario: Scenario) -> TheoremCheck:
         max_burst=d,
         failures=tuple(failures),
     )
+
+
+def attacked_growth(
+    scenario: Scenario, *, paths: int = 400, steps: int = 300, seed: int = 0
+) -> float | None:
+    """Per-step growth factor of the RMS consensus error under the scenario's Bernoulli DoS.
+
+    A seeded Monte Carlo of the noise-free loop with perfect estimates, (7) and (9) in error
+    coordinates e_j = z_j - z_0: an attacked receiver i uses p_ij = A p_ij(k-1) for follower j
+    (the leader's prediction is exact), otherwise p_ij = e_j(k). Above 1 the loop is not mean-
+    square stable under the attack although Theorem 1 may hold. Only for "predict" compensation
+    and receiver-scope attacks (windows and periodic attacks are left out); None otherwise.
+    """
+    if scenario.compensation != "predict" or scenario.attack.scope != "receiver":
+        return None
+    dyn = scenario.dynamics
+    A, B_bar = np.array(dyn.A), DelayFreeTransform(dyn).B_bar
+    adj, b = scenario.adjacency, scenario.leader_weights
+    N, n = len(b), dyn.n
+    BG = np.stack([B_bar @ a.gain for a in scenario.agents[1:]])  # [i, n, n]
+    targets = np.isin(np.arange(1, N + 1), scenario.attack.targets)
+    alpha, d = scenario.attack.probability, scenario.attack.max_burst
+    rng = np.random.default_rng(seed)
+    e = rng.standard_normal((paths, N, n))
+    p = np.repeat(e[:, None], N, axis=1)  # p[:, i, j]: what receiver i uses for follower j
+    run = np.zeros((paths, N), dtype=int)
+    log_scale, half = 0.0, 0.0
+    for k in range(steps):
+        hit = (rng.random((paths, N)) < alpha) & (run < d) & targets
+        run = np.where(hit, run + 1, 0)
+        p = np.where(hit[:, :, None, None], p @ A.T, e[:, None])
+        drive = np.einsum("ij,pijn->pin", adj, p) - (adj.sum(1) + b)[None, :, None] * e
+        e = e @ A.T + np.einsum("imn,pin->pim", BG, drive)
+        ms = float(np.mean(np.sum(e**2, axis=(1, 2))))
+        if not np.isfinite(ms) or ms == 0.0:
+            return float("inf") if not np.isfinite(ms) else 0.0
+        e, p = e / np.sqrt(ms), p / np.sqrt(ms)  # renormalise; the log keeps the scale
+        log_scale += np.log(ms)
+        if k == steps // 2 - 1:
+            half = log_scale
+    return float(np.exp((log_scale - half) / (steps - steps // 2) / 2))

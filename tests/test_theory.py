@@ -307,3 +307,27 @@ def test_check_missing_file_exit_2(tmp_path, capsys):
     assert main(["check", str(tmp_path / "nope.toml")]) == 2
     err = capsys.readouterr().err
     assert "no such scenario file" in err and len(err.strip().splitlines()) == 1
+
+
+def test_attacked_growth_without_attack_is_the_closed_loop_radius(scenario_dir):
+    import dataclasses
+
+    from agents.theory import attacked_growth
+    from testudo.scenario import NO_ATTACK, load_scenario
+
+    for name in ("paper-example-1", "paper-example-1-designed"):
+        sc = load_scenario(scenario_dir / f"{name}.toml")
+        rho = check_theorem1(sc).rho_closed_loop
+        # No attack: the RMS error of e(k+1) = A_x e(k) grows by rho(A_x) per step, in the limit.
+        quiet = attacked_growth(dataclasses.replace(sc, attack=NO_ATTACK))
+        assert quiet == pytest.approx(rho, rel=5e-3)
+        if name.endswith("designed"):
+            # The example's attack (alpha 0.6, d 2) makes the designed loop grow, rho < 1 or not.
+            assert rho < 1 < attacked_growth(sc)
+
+
+def test_check_json_reports_attacked_growth(scenario_dir, capsys):
+    assert main(["check", str(scenario_dir / "paper-example-1-designed.toml"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["schur"] is True
+    assert out["attack_ms_growth"] > 1

@@ -27,14 +27,18 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
     Args:
         scenario: the scenario TOML file.
         json: print the report as JSON (keys B_bar, C_bar, rho_closed_loop, rho_observer,
-            schur, attack_rate_nominal, attack_rate_effective, failures, ...).
+            schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth).
     """
-    from agents.theory import check_theorem1
+    from agents.theory import attacked_growth, check_theorem1
 
     sc = load_scenario(scenario)
     res = check_theorem1(sc)
+    # Beyond Theorem 1: does the loop stay mean-square stable under the Bernoulli attack?
+    growth = attacked_growth(sc) if sc.attack.probability > 0 else None
     if json:
-        jsonlib.dump(res.to_json(), sys.stdout, allow_nan=True)
+        out = res.to_json()
+        out["attack_ms_growth"] = growth
+        jsonlib.dump(out, sys.stdout, allow_nan=True)
         sys.stdout.write("\n")
         return 0
     from rich.console import Console
@@ -63,6 +67,12 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
         con.print("verdict: [red]NOT Schur[/red]: Theorem 1 does not apply")
         for f in res.failures:
             con.print(f"  - {f}")
+    if growth is not None:
+        verdict = "grows (not mean-square stable)" if growth >= 1 else "decays"
+        con.print(
+            f"under the Bernoulli attack (noise-free Monte Carlo, perfect estimates) the RMS "
+            f"consensus error changes by x{growth:.4f} per step: it {verdict}"
+        )
     return 0
 
 
