@@ -40,7 +40,7 @@ from testudo.scenario import Scenario
 # Spawn-key tag of the fast draws (agents/noise.py uses 0, 1, 2 for the reference streams).
 _FAST = 3
 # Runs are simulated in chunks whose draws fit in about this many bytes.
-_CHUNK_BYTES = 256 * 2**20
+_CHUNK_BYTES = 64 * 2**20
 
 Progress = Callable[[int, int], None]  # (agent-steps done, agent-steps total)
 
