@@ -1,0 +1,77 @@
+"""`testudo bench --quick --json`: it runs, has every key of issue 6, and its figures are
+consistent with each other (no speed thresholds: those belong to the bench, not the tests)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from testudo.bench import FIGURES, Context, Figure, run_all
+from testudo.cli import main
+from testudo.errors import UserError
+
+KEYS = (
+    "mc_speedup_vs_loop",
+    "mc_agent_steps_per_s",
+    "lockstep_steps_per_s",
+    "bare_chain_steps_per_s",
+    "lockstep_ratio_to_bare_chain",
+    "n100_steps_per_s",
+    "n1000_steps_per_s",
+    "recorder_msgs_per_s",
+    "recorder_lost",
+    "proxy_added_latency_us_p50",
+    "proxy_added_latency_us_p99",
+)
+
+
+def test_bench_quick_json(capsys):
+    assert main(["bench", "--quick", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in KEYS:
+        assert key in res and key in res["figures"]
+    assert res["quick"] is True
+    assert res["machine"]["cores"] >= 1 and res["machine"]["memory_gib"] > 0
+    rate = res["figures"]["mc_agent_steps_per_s"]
+    assert rate["value"] == res["mc_agent_steps_per_s"] > 0 and rate["baseline"] > 0
+    assert rate["ratio"] == pytest.approx(rate["value"] / rate["baseline"], rel=1e-12)
+    assert res["mc_speedup_vs_loop"] == pytest.approx(rate["ratio"], rel=1e-12)
+    # The rates are the measured work over the measured wall time.
+    mc = res["monte_carlo"]
+    b = mc["batched"]
+    work = b["runs"] * b["steps"] * mc["agents"]
+    assert res["mc_agent_steps_per_s"] == pytest.approx(work / b["wall_s"], rel=1e-12)
+    # Figures not built yet are null, never a made-up number.
+    for key in KEYS:
+        fig = res["figures"][key]
+        assert (fig is None) == (res[key] is None)
+
+
+def test_registry_functions_return_figures_or_none(scenario_dir):
+    ctx = Context(quick=True, scenario=scenario_dir / "paper-example-1-designed.toml")
+    ctx.cache["mc"] = {  # a canned measurement: the figure arithmetic, not the timing
+        "scenario": "s",
+        "agents": 7,
+        "loop": {"runs": 1, "steps": 10, "wall_s": 1.0, "cpu_s": 1.0},
+        "batched": {"runs": 1000, "steps": 1000, "wall_s": 5.0, "cpu_s": 4.0},
+        "loop_rate": 70.0,
+        "batched_rate": 7e6 / 5.0,
+        "loop_rate_cpu": 70.0,
+        "batched_rate_cpu": 7e6 / 4.0,
+    }
+    figs = run_all(ctx)
+    assert list(figs) == list(FIGURES)
+    assert all(f is None or isinstance(f, Figure) for f in figs.values())
+    assert figs["mc_speedup_vs_loop"].value == pytest.approx(2e4)
+    t = figs["mc_1000x7x1000_s"]
+    assert t.value == 5.0 and t.baseline == pytest.approx(1e5) and "measured" in t.note
+
+
+def test_bench_text_and_errors(tmp_path, capsys):
+    with pytest.raises(UserError, match="--scenario: no such scenario file"):
+        from testudo.commands.bench import bench
+
+        bench(scenario=tmp_path / "missing.toml")
+    assert main(["bench", "--scenario", str(tmp_path / "missing.toml")]) == 2
+    assert "no such scenario file" in capsys.readouterr().err
