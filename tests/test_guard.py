@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -61,7 +62,7 @@ def test_each_rejection_kind(guard, code, payload, key_agent, text) -> None:
     assert not v.ok and v.packet is None
     assert v.rejection.code == code
     assert v.rejection.code in CODES
-    assert __import__("re").search(text, v.rejection.text), v.rejection.text
+    assert re.search(text, v.rejection.text), v.rejection.text
     assert "\n" not in v.rejection.text
     assert guard.counts == {code: 1} and guard.accepted == 0
 

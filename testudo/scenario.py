@@ -9,6 +9,7 @@ pydantic, then shapes and the paper's preconditions by hand) and returns a froze
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from collections import deque
 from pathlib import Path
@@ -421,7 +422,7 @@ def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, .
         if len(e) not in (2, 3):
             raise ScenarioError(f"{path}: {key}: expected [sender, receiver] or [s, r, weight]")
         s, r = e[0], e[1]
-        if s != int(s) or r != int(r):
+        if not (math.isfinite(s) and math.isfinite(r)) or s != int(s) or r != int(r):
             raise ScenarioError(f"{path}: {key}: agent ids must be integers")
         s, r = int(s), int(r)
         w = float(e[2]) if len(e) == 3 else 1.0
