@@ -19,6 +19,7 @@ import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -84,6 +85,13 @@ class _Run:
         )
         self.events_pub = None
         self.held_events: list[dict] = []
+        # filled in while the run goes
+        self.session = self.watch = None
+        self.subs: list = []
+        self.summary: dict | None = None
+        self.first_step: float | None = None
+        self.last_step: float | None = None
+        self.ended: float | None = None
 
     def scenario_args(self) -> list[str]:
         sc = self.sc
@@ -122,8 +130,7 @@ class _Run:
         self.flush_events()
 
     def flush_events(self) -> None:
-        watch = getattr(self, "watch", None)
-        if self.events_pub is None or watch is None or "recorder" not in watch.up:
+        if self.events_pub is None or self.watch is None or "recorder" not in self.watch.up:
             return
         from network import codec
 
@@ -162,9 +169,20 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 
 def _start_dashboard(run: _Run) -> None:
-    """HOOK for issue 5: start `testudo dashboard --connect HUB --run-id R` here as a
-    non-finite child (run.start("dashboard", [...], finite=False)) once that command exists."""
-    return None
+    """Start `testudo dashboard` (issue 5) and print its URL line once it serves."""
+    run.start("dashboard", run.role_args("dashboard"), finite=False)
+    log = run.logs / "dashboard.log"
+
+    def announce() -> None:  # the URL is in the child's log; never hold up the run for it
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            for line in log.read_text(errors="replace").splitlines():
+                if line.startswith("dashboard: http"):
+                    print(line, flush=True)
+                    return
+            time.sleep(0.2)
+
+    threading.Thread(target=announce, name="dashboard-url", daemon=True).start()
 
 
 def launch(cfg: Launch) -> int:
@@ -247,7 +265,7 @@ def _drive(run: _Run, life) -> int:
                 obj = codec.decode(payload)
                 if kind == "step":
                     bar.update(task, completed=obj["step"] + 1)
-                    run.first_step = getattr(run, "first_step", None) or time.monotonic()
+                    run.first_step = run.first_step or time.monotonic()
                     run.last_step = time.monotonic()
                 else:
                     run.summary = obj
@@ -274,9 +292,9 @@ def _drive(run: _Run, life) -> int:
                 print("testudo run: the hub or the recorder died", file=sys.stderr)
                 return 1
             if all(c.reported for c in run.children if c.finite):
-                run.ended = getattr(run, "ended", time.monotonic())
+                run.ended = run.ended or time.monotonic()
                 # the proxy's summary may still be on its way to us
-                if getattr(run, "summary", None) or time.monotonic() > run.ended + 2.0:
+                if run.summary or time.monotonic() > run.ended + 2.0:
                     return 0
 
 
@@ -303,14 +321,13 @@ def _shutdown(run: _Run) -> None:
     finite = [c for c in run.children if c.finite]
     run.stop(finite, TERM_S)
     run.stop([c for c in run.children if c.role == "recorder"], RECORDER_S)
-    session = getattr(run, "session", None)
-    if session is not None:
-        for s in getattr(run, "subs", []):
+    if run.session is not None:
+        for s in run.subs:
             s.undeclare()
-        if getattr(run, "watch", None) is not None:
+        if run.watch is not None:
             run.watch.undeclare()
         run.events_pub = None
-        session.close()
+        run.session.close()
     run.stop([c for c in run.children if c.role == "router"], TERM_S)
 
 
@@ -351,14 +368,13 @@ def _print_summary(run: _Run) -> None:
         return
     steps = "none" if res["last_step"] is None else res["last_step"] + 1
     rate = ""
-    first, last = getattr(run, "first_step", None), getattr(run, "last_step", None)
-    if first is not None and last > first:
+    first, last = run.first_step, run.last_step
+    if first is not None and last is not None and last > first:
         rate = f", {(res['last_step'] or 0) / (last - first):.0f} steps/s after start-up"
     print(f"  steps completed: {steps} of {run.sc.run.steps}{rate}")
     print(f"  messages recorded: {res['messages']}")
-    summary = getattr(run, "summary", None)
-    if summary:
-        for r, s in summary["receivers"].items():
+    if run.summary:
+        for r, s in run.summary["receivers"].items():
             print(f"  agent {r}: attack rate nominal {s['nominal']:.3f}, effective "
                   f"{s['effective']:.3f}, measured {s['measured']:.3f}, "
                   f"longest burst {s['longest_burst']}")  # fmt: skip

@@ -10,6 +10,8 @@ def dashboard(
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
     run_id: str,
     scenario: Path | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
     port: int = 8080,
     host: str = "127.0.0.1",
     fps: float = 20.0,
@@ -24,6 +26,8 @@ def dashboard(
         connect: Zenoh endpoints of the run's router.
         run_id: The run to watch and drive.
         scenario: The run's scenario file; without it the dashboard asks the run for it.
+        steps: The run's override of the scenario's run.steps (as `testudo run --steps`).
+        seed: The run's override of the scenario's run.seed (shown, not used).
         port: Web port (0 = a free port; a taken port moves to the next free one).
         host: Address to serve on (loopback by default).
         fps: Frames drawn per second at most; intermediate states are skipped, never lost.
@@ -55,6 +59,7 @@ def dashboard(
     try:
         if spec is None:
             spec = fetch_scenario(session, run_id, timeout=scenario_timeout)
+        spec = spec.with_overrides(steps=steps, seed=seed)
         app = DashboardApp(spec, run_id, session, host=host, port=port, fps=fps)
         try:
             print(f"dashboard: http://{host}:{app.port}", flush=True)
