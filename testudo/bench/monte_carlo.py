@@ -35,7 +35,7 @@ def measure(ctx: Context) -> dict[str, Any]:
 
     sc = load_scenario(ctx.scenario)
     agents = len(sc.agents)
-    loop_runs, loop_steps = (2, 60) if ctx.quick else (3, 300)
+    loop_runs, loop_steps = (2, 150) if ctx.quick else (3, 300)
     batch_runs, batch_steps = (500, 200) if ctx.quick else (1000, 1000)
     loop_sc = sc.with_overrides(steps=loop_steps)
     batch_sc = sc.with_overrides(steps=batch_steps)
