@@ -39,7 +39,7 @@ class AgentHost:
             raise ValueError(f"agent ids {list(ids)}: use distinct ids in 0..{len(sc.agents) - 1}")
         self.sc, self.life = sc, life
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
-        self._events: queue.Queue[tuple[str, int, bytes]] = queue.Queue()
+        self._events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self._inbox: dict[int, dict[int, dict[str, Any]]] = {}  # step -> receiver -> message
         self._allowed = -1
         self._pub_packet = {
@@ -58,15 +58,15 @@ class AgentHost:
         self._tokens = [declare_alive(session, run_id, f"agent/{c.id}") for c in self.cores]
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        self._events.put(("tick", -1, sample.payload.to_bytes()))
+        self._events.put(("tick", sample.payload.to_bytes()))
 
     def _on_inbox(self, sample: zenoh.Sample) -> None:
-        self._events.put(("inbox", -1, sample.payload.to_bytes()))
+        self._events.put(("inbox", sample.payload.to_bytes()))
 
     def _pump(self) -> bool:
         """Handle one event (waiting at most 0.2 s); False when the process must stop."""
         try:
-            kind, _, payload = self._events.get(timeout=0.2)
+            kind, payload = self._events.get(timeout=0.2)
         except queue.Empty:
             return not self.life.done()
         try:

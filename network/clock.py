@@ -10,7 +10,8 @@ is lost. Lockstep itself comes from the proxy's barrier; the clock only caps the
 Commands on names.clock_control: {"op": "pause"}, {"op": "resume"}, {"op": "step"} (one more
 step while paused), {"op": "pace", "hz": float} (0 = unpaced). Each is published on
 names.applied(run, "clock") as {"step": K, "command": ...} with the permission K at that
-moment (or an "error"). The tick is re-sent every second: a late joiner catches up.
+moment (or an "error"). Unpaced, a tick goes out every LEAD/2 steps (fewer messages); it is
+re-sent every second, so a late joiner catches up.
 """
 
 from __future__ import annotations
@@ -130,13 +131,17 @@ def run_clock(
         while watch.wait(expected, 1.0, life):  # no deadline: a hand-started agent may be slow
             if life.done():
                 return False
-        last_sent, sent_at = None, 0.0
+        last_sent, sent_at, urgent = -1, 0.0, True
         while not state.finished:
             now = time.monotonic()
             k = state.update(now)
-            if k != last_sent or now - sent_at >= RESEND_S:
+            # unpaced, the agents are >= LEAD/2 steps from a stall: one tick per LEAD/2 steps
+            batch = 1 if state.hz > 0 or k == steps - 1 else LEAD // 2
+            if (k != last_sent and (urgent or k - last_sent >= batch)) or (
+                now - sent_at >= RESEND_S
+            ):
                 pub_tick.put(_encode({"step": k}))
-                last_sent, sent_at = k, now
+                last_sent, sent_at, urgent = k, now, False
             try:
                 kind, payload = events.get(timeout=state.wake_in(now))
             except queue.Empty:
@@ -157,6 +162,7 @@ def run_clock(
                     if obj is None:
                         raise ValueError(err)
                     msg["command"] = state.command(obj)
+                    urgent = True
                     msg["step"] = state.update(time.monotonic())
                 except ValueError as exc:
                     msg["command"] = payload.decode(errors="replace")

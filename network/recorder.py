@@ -82,8 +82,11 @@ class Recorder:
         """Wait for the last messages (or quiet), finalise the file; returns messages written."""
         deadline = time.monotonic() + drain
         self._token.undeclare()
+        asked = time.monotonic()
         while time.monotonic() < deadline:
-            quiet = time.monotonic() - self.last_receipt if self._queue.empty() else 0.0
+            now = time.monotonic()
+            # quiet since the later of the last sample and the stop request (in-flight ones)
+            quiet = now - max(self.last_receipt, asked) if self._queue.empty() else 0.0
             # the last step is in and the launcher's last events are through, or nothing comes
             if quiet > (SETTLE_S if self.complete else QUIET_S):
                 break

@@ -31,8 +31,11 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "testudo.cli", *args]
 
 
-def launch(scenario: Path, out: Path, run_id: str, *extra: str) -> subprocess.Popen:
+def launch(
+    scenario: Path, out: Path, run_id: str, *extra: str, dashboard: bool = False
+) -> subprocess.Popen:
     argv = cli("run", str(scenario), "--out", str(out), "--run-id", run_id, "--quiet", *extra)
+    argv += [] if dashboard else ["--no-dashboard"]
     return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
@@ -99,7 +102,7 @@ def no_attack_scenario(tmp_path: Path) -> Path:
 
 def test_run_matches_simulator_with_attacks_and_leaves_nothing(tmp_path):
     sc = load_scenario(EX1).with_overrides(steps=60)
-    proc = launch(EX1, tmp_path / "run", "eqattack", "--steps", "60")
+    proc = launch(EX1, tmp_path / "run", "eqattack", "--steps", "60", dashboard=True)
     out = finish(proc)
     assert proc.returncode == 0, out
     msgs = read_mcap(tmp_path / "run" / "run.mcap")

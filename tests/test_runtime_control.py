@@ -67,6 +67,7 @@ class Watch:
     def __init__(self, port: int, run_id: str, keys: list[str]) -> None:
         self.session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=60)
         self.q: dict[str, queue.Queue] = {k: queue.Queue() for k in keys}
+        self.last: dict[str, dict] = {}  # the last message taken per key
         self.subs = [
             self.session.declare_subscriber(
                 k, lambda s, k=k: self.q[k].put(json.loads(s.payload.to_bytes()))
@@ -77,6 +78,7 @@ class Watch:
     def until(self, key: str, pred, timeout: float = 30.0) -> dict:
         while True:
             msg = self.q[key].get(timeout=timeout)  # raises queue.Empty on the deadline
+            self.last[key] = msg
             if pred(msg):
                 return msg
 
@@ -117,7 +119,9 @@ def test_attack_cli_and_clock_commands_act_on_a_live_run(tmp_path):
         assert "error" in w.until(c_app, lambda m: True)
         pub.put(b'{"op":"pause"}')
         k_pause = w.until(c_app, lambda m: True)["step"]
-        w.until(step_key, lambda m: m["step"] == k_pause)
+        if w.last[step_key]["step"] < k_pause:
+            w.until(step_key, lambda m: m["step"] == k_pause)
+        assert w.last[step_key]["step"] == k_pause
         with pytest.raises(queue.Empty):
             w.until(step_key, lambda m: True, timeout=1.0)  # paused: nothing beyond k_pause
         pub.put(b'{"op":"step"}')
@@ -126,6 +130,9 @@ def test_attack_cli_and_clock_commands_act_on_a_live_run(tmp_path):
         pub.put(b'{"op":"pace","hz":0}')
         pub.put(b'{"op":"resume"}')
         w.until(step_key, lambda m: m["step"] == 149)
+    except BaseException:
+        proc.terminate()  # a failed test must not leave its run going
+        raise
     finally:
         w.close()
     out = finish(proc)

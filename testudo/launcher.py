@@ -317,9 +317,10 @@ def _connect_hub(run: _Run, life):
 
 
 def _shutdown(run: _Run) -> None:
-    """Finite roles first, then the recorder (it drains), then the hub."""
-    finite = [c for c in run.children if c.finite]
-    run.stop(finite, TERM_S)
+    """Finite roles first, then the others (the dashboard), the recorder (it drains), the hub."""
+    run.stop([c for c in run.children if c.finite], TERM_S)
+    last = ("recorder", "router")
+    run.stop([c for c in run.children if not c.finite and c.role not in last], TERM_S)
     run.stop([c for c in run.children if c.role == "recorder"], RECORDER_S)
     if run.session is not None:
         for s in run.subs:
