@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 
 import numpy as np
 
@@ -105,8 +105,12 @@ class AgentCore:
             self.observer.update(self.transform.y_tilde(y, self._u_hist))
         return Packet(k, self.id, self.observer.x_hat, self._u_hist[0].copy())
 
-    def act(self, delivered: Mapping[int, Packet]) -> StateRecord:
-        """Steps 3-4: packets delivered for this step in, u(k) by (9) out."""
+    def act(self, delivered: Mapping[int, Packet], lost: Collection[int] = ()) -> StateRecord:
+        """Steps 3-4: packets delivered for this step in, u(k) by (9) out.
+
+        `lost`: neighbours the network reports gone for good (a dead process): left out of
+        (9) instead of predicted by (7).
+        """
         k = self.step
         x_hat = self.observer.x_hat
         if self.is_leader:
@@ -117,6 +121,8 @@ class AgentCore:
                     self.predictor.receive(sender, k, pkt.x_hat, pkt.u_prev)
             terms = []
             for sender, weight in self._neighbours:
+                if sender in lost:
+                    continue
                 est = self.predictor.estimate(sender, k)
                 if est is not None:
                     terms.append((weight, est, self._offsets[sender]))
@@ -135,3 +141,23 @@ class AgentCore:
         self._u_hist.appendleft(self._u)
         self._x_hist.appendleft(x_next)
         self.step += 1
+
+    def restore(self, record: Mapping[str, object], step: int) -> None:
+        """Rejoin at `step` from a state record {x, x_hat, u} of an earlier step (a restart).
+
+        Approximate by design: the plant resumes from the recorded x (as if frozen meanwhile),
+        the delay lines hold x and u, the filter restarts from x^ with P0, the noise comes
+        from a fresh stream (seed, run, agent, step), and the predictor has heard nobody yet.
+        """
+        dyn = self._dyn
+        x = np.array(record["x"], dtype=float)
+        u = np.array(record["u"], dtype=float)
+        self._x_hist = deque([x] * (dyn.h2 + 1), maxlen=dyn.h2 + 1)
+        h = max(self.transform.h, 1)
+        self._u_hist = deque([u] * h, maxlen=h)
+        self.observer = Observer(
+            dyn, self.transform.B_bar, self.transform.C_bar, np.array(record["x_hat"], float)
+        )
+        self._rng = np.random.default_rng([self.scenario.run.seed, self.id, step])
+        self._u = u
+        self.step = step

@@ -98,3 +98,9 @@ def parse(key: str) -> tuple[str, tuple[str, ...]]:
 def proxy_summary(run_id: str) -> str:
     """The proxy's end-of-run report: per receiver nominal / effective / measured attack rate."""
     return name(run_id, "proxy", "summary")
+
+
+def rejected(run_id: str) -> str:
+    """Payloads the proxy refused (network/guard codes), one record each with key and step."""
+    return name(run_id, "proxy", "rejected")
+
