@@ -174,3 +174,17 @@ class ProxyWatch:
     def wait_step(self, k: int, timeout: float = 30.0) -> None:
         with self.cond:
             assert self.cond.wait_for(lambda: self.step >= k, timeout), (self.step, k)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+
+    def wait_applied(self, match, timeout: float = 30.0) -> int:
+        """The step at which the first applied command satisfying `match` took effect."""
+
+        def found():
+            return next((k for k, c in self.applied if match(c)), None)
+
+        with self.cond:
+            assert self.cond.wait_for(lambda: found() is not None, timeout), self.applied
+            return found()
