@@ -3,15 +3,24 @@
 Per step k, exactly in agents/simulate.run_once's order (so states match to the last bit):
 wait until the clock allows k (clock/tick), `sense()` every hosted agent and publish its
 packet {k, x^_i(k|k), u_i(k-1)} on names.packet; for each hosted follower wait for its
-inbox of step k from the proxy (the delivered packets, and the dropped senders, which the
-predictor (7)-(8) fills in); `act(delivered)` -> u_i(k) by (9); publish the state record;
-`advance()`. The leader has no in-edges and gets no inbox. An agent subscribes to nothing of
-other agents: only to its own inbox and to the tick.
+inbox of step k from the proxy (the delivered packets, and the dropped or missing senders,
+which the predictor (7)-(8) fills in; "lost" ones are left out of (9)); `act(delivered)` ->
+u_i(k) by (9); publish the state record; `advance()`. The leader has no in-edges and gets no
+inbox. An agent subscribes to nothing of other agents: only to its own inbox, the tick, and
+the proxy's liveliness token.
+
+Faults: when the proxy's token comes back after going away (a restarted proxy), the packets
+of the last RESEND steps are sent again (the new proxy refuses those it does not need as past
+or duplicate). An inbox of a step already done (sent twice around a proxy restart) is
+ignored. A restarted agent (`resume`: its last state records) joins at the first step the
+clock allows, from those records (AgentCore.restore).
 """
 
 from __future__ import annotations
 
+import collections
 import queue
+from collections.abc import Mapping
 from typing import Any
 
 import zenoh
@@ -21,6 +30,8 @@ from network import codec, names
 from network.role import Lifetime, declare_alive
 from network.session import reliable_publisher
 from testudo.scenario import Scenario
+
+RESEND = 32  # steps of packets kept for a restarted proxy (the clock's lead is 8)
 
 
 class AgentHost:
@@ -33,15 +44,22 @@ class AgentHost:
         sc: Scenario,
         ids: tuple[int, ...],
         life: Lifetime,
+        *,
+        resume: Mapping[int, Mapping[str, Any]] | None = None,
     ) -> None:
         bad = [i for i in ids if not 0 <= i < len(sc.agents)]
         if bad or not ids or len(set(ids)) != len(ids):
             raise ValueError(f"agent ids {list(ids)}: use distinct ids in 0..{len(sc.agents) - 1}")
         self.sc, self.life = sc, life
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
+        self._resume = dict(resume or {})
         self._events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self._inbox: dict[int, dict[int, dict[str, Any]]] = {}  # step -> receiver -> message
         self._allowed = -1
+        self._step = 0  # the step being run: older inboxes are stale
+        self._sent: collections.deque[tuple[int, bytes]] = collections.deque(
+            maxlen=RESEND * len(self.cores)
+        )
         self._pub_packet = {
             c.id: reliable_publisher(session, names.packet(run_id, c.id)) for c in self.cores
         }
@@ -54,6 +72,12 @@ class AgentHost:
                 self._subs.append(
                     session.declare_subscriber(names.inbox(run_id, c.id), self._on_inbox)
                 )
+        self._proxy_seen = self._proxy_gone = False
+        self._subs.append(
+            session.liveliness().declare_subscriber(
+                names.alive(run_id, "proxy"), self._on_proxy, history=True
+            )
+        )
         # After the subscribers: whoever sees these tokens may publish to us.
         self._tokens = [declare_alive(session, run_id, f"agent/{c.id}") for c in self.cores]
 
@@ -63,11 +87,22 @@ class AgentHost:
     def _on_inbox(self, sample: zenoh.Sample) -> None:
         self._events.put(("inbox", sample.payload.to_bytes()))
 
+    def _on_proxy(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._proxy_gone = True
+        elif self._proxy_seen and self._proxy_gone:
+            self._events.put(("proxy", b"{}"))  # a new proxy: it missed what we sent
+        self._proxy_seen = True
+
     def _pump(self) -> bool:
         """Handle one event (waiting at most 0.2 s); False when the process must stop."""
         try:
             kind, payload = self._events.get(timeout=0.2)
         except queue.Empty:
+            return not self.life.done()
+        if kind == "proxy":
+            for agent, data in list(self._sent):
+                self._pub_packet[agent].put(data)
             return not self.life.done()
         try:
             obj = codec.decode(payload)
@@ -78,7 +113,7 @@ class AgentHost:
             return True
         if kind == "tick":
             self._allowed = max(self._allowed, step)
-        else:
+        elif step >= self._step:
             self._inbox.setdefault(step, {})[obj.get("receiver")] = obj
         return not self.life.done()
 
@@ -90,21 +125,42 @@ class AgentHost:
             out[p.sender] = p
         return out
 
+    def _first_step(self) -> int | None:
+        """0, or for a restarted agent the first step the clock allows (None: stopped)."""
+        if not self._resume:
+            return 0
+        while self._allowed < 0:
+            if not self._pump():
+                return None
+        k = self._allowed
+        for c in self.cores:
+            c.restore(self._resume[c.id], k)
+        return k
+
     def run(self) -> bool:
         """Run every step; True when done, False when stopped early."""
-        for k in range(self.sc.run.steps):
+        start = self._first_step()
+        if start is None:
+            return False
+        for k in range(start, self.sc.run.steps):
+            self._step = k
             while self._allowed < k:
                 if not self._pump():
                     return False
             for c in self.cores:
-                self._pub_packet[c.id].put(codec.encode(codec.packet_msg(c.sense())))
+                data = codec.encode(codec.packet_msg(c.sense()))
+                self._pub_packet[c.id].put(data)
+                self._sent.append((c.id, data))
             need = {c.id for c in self.cores if c.neighbours}
             while not need <= self._inbox.get(k, {}).keys():
                 if not self._pump():
                     return False
             got = self._inbox.pop(k, {})
             records = [
-                c.act(self._delivered(got[c.id]) if c.id in need else {}) for c in self.cores
+                c.act(self._delivered(got[c.id]), got[c.id].get("lost", ()))
+                if c.id in need
+                else c.act({})
+                for c in self.cores
             ]
             for c in self.cores:
                 c.advance()

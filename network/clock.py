@@ -111,9 +111,15 @@ def run_clock(
     life: Lifetime,
     *,
     hz: float = 0.0,
+    done: int = -1,
 ) -> bool:
-    """Drive one run; True when the proxy reported the last step, False when stopped."""
+    """Drive one run; True when the proxy reported the last step, False when stopped.
+
+    `done`: the last step the proxy finished before this clock started (a restarted clock).
+    """
     state = ClockState(steps, hz=hz)
+    state.progress(done)
+    state.allowed = max(state.allowed, done)  # paced: continue from there, not from step 0
     events: queue.Queue[tuple[str, bytes]] = queue.Queue()
     pub_tick = reliable_publisher(session, names.clock_tick(run_id))
     pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))

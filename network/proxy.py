@@ -1,19 +1,35 @@
 """The attack proxy: the only path between agents, and the only place a packet is lost.
 
-It subscribes to every agent's packet key. When all N+1 packets of step k are in, it applies
-the live commands that arrived meanwhile (names.attack_control, recorded on
+It subscribes to every agent's packet key and checks each payload with
+:class:`network.guard.PacketGuard` (garbage, wrong schema, unknown or mismatched sender, past or
+future step, duplicate): a refused payload is counted and recorded on names.rejected(run) with
+its code, key and step, and never reaches an agent. When the packets of step k are in, it
+applies the live commands that arrived meanwhile (names.attack_control, recorded on
 names.applied(run, "proxy") with the step), asks :class:`network.dos.AttackModel` for the
 paper's alpha_i(k) (and the windows, periodic attacks, link scope), and publishes one inbox per
 follower with the ORIGINAL packet objects it received (floats round-trip exactly through
-JSON), then one proxy/step record with sent = dropped + delivered. Steps are processed in
-order, so a run is deterministic whatever the machine load. At the end it publishes a summary:
-per receiver the nominal and effective attack rate (the burst bound lowers alpha), the
-measured rate and the longest burst.
+JSON), then one proxy/step record. Steps are processed in order, so a run without faults is
+deterministic whatever the machine load.
+
+Faults: a sender whose liveliness token goes away (kill -9: within milliseconds), or whose
+packet of step k has not come `step_timeout` seconds after the proxy began collecting k (a
+frozen process), is *down*: step k and the following ones are processed without it, its
+receivers predict it by (7)-(8) (inbox "missing"), and after `lost_after` consecutive missing
+steps they leave it out of (9) altogether (inbox "lost"). proxy/step lists the missing senders
+and counts sent = dropped + delivered over the packets that came. A down sender is waited for
+again from the first step it sends a valid packet for. At the end the proxy publishes a
+summary: per receiver the nominal and effective attack rate (the burst bound lowers alpha), the
+measured rate and the longest burst; the rejections per code; the missing steps per sender.
+
+A restarted proxy (`start_step` K) re-creates the attack model and fast-forwards it by deciding
+steps 0..K-1 (one uniform per chain and step): exact unless live commands were applied before
+the restart (those are not replayed).
 """
 
 from __future__ import annotations
 
 import queue
+import time
 from typing import Any
 
 import zenoh
@@ -21,9 +37,14 @@ import zenoh
 from agents.theory import effective_attack_rate
 from network import codec, names
 from network.dos import AttackModel, CommandError
+from network.guard import PacketGuard
 from network.role import Lifetime, declare_alive
 from network.session import reliable_publisher
 from testudo.scenario import Scenario
+
+STEP_TIMEOUT_S = 2.0
+LOST_AFTER = 10  # consecutive missing steps before receivers drop a sender from (9)
+FUTURE_STEPS = 32  # the clock allows at most done + LEAD (8); the rest is "future"
 
 
 class AttackStats:
@@ -61,41 +82,78 @@ class AttackStats:
 class Proxy:
     """The proxy of one run on an open session; `run()` returns after the last step."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, sc: Scenario, life: Lifetime) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        sc: Scenario,
+        life: Lifetime,
+        *,
+        step_timeout: float = STEP_TIMEOUT_S,
+        lost_after: int = LOST_AFTER,
+        start_step: int = 0,
+    ) -> None:
         self.sc, self.run_id, self.life = sc, run_id, life
+        self.step_timeout, self.lost_after = step_timeout, lost_after
         self.model = AttackModel(sc)
         self.stats = AttackStats(self.model.followers)
+        for k in range(start_step):  # fast-forward the random streams (see the module doc)
+            self.stats.add(self.model.decide(k).attacked)
+        self.start_step = start_step
+        self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
-        self._events: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._everyone = frozenset(sc.agent_ids)
+        self._events: queue.Queue[tuple[str, Any, bytes]] = queue.Queue()
         self._pending: dict[int, dict[int, dict[str, Any]]] = {}
         self._commands: list[bytes] = []
+        self.down: set[int] = set()  # senders not waited for
+        self._rejoin: dict[int, int] = {}  # down sender -> first step it sent again
+        self._missing_run = dict.fromkeys(sc.agent_ids, 0)
+        self.missing_steps = dict.fromkeys(sc.agent_ids, 0)
         self._pub_inbox = {
             r: reliable_publisher(session, names.inbox(run_id, r)) for r in self._senders
         }
         self._pub_step = reliable_publisher(session, names.proxy_step(run_id))
         self._pub_applied = reliable_publisher(session, names.applied(run_id, "proxy"))
         self._pub_summary = reliable_publisher(session, names.proxy_summary(run_id))
+        self._pub_rejected = reliable_publisher(session, names.rejected(run_id))
         self._subs = [
             session.declare_subscriber(names.name(run_id, "agent", "*", "packet"), self._on_packet),
             session.declare_subscriber(names.attack_control(run_id), self._on_command),
+            session.liveliness().declare_subscriber(
+                names.alive(run_id, "agent/*"), self._on_alive, history=True
+            ),
         ]
         self._token = declare_alive(session, run_id, "proxy")
 
     def _on_packet(self, sample: zenoh.Sample) -> None:
-        self._events.put(("packet", sample.payload.to_bytes()))
+        self._events.put(("packet", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        self._events.put(("command", sample.payload.to_bytes()))
+        self._events.put(("command", "", sample.payload.to_bytes()))
 
-    def _take(self, payload: bytes) -> None:
-        sc = self.sc
-        try:
-            obj = codec.decode(payload)
-            p = codec.packet_from(obj, sc.dynamics.n, sc.dynamics.m)
-        except codec.CodecError:
-            return  # not ours to deliver; agents only ever send valid packets
-        if 0 <= p.sender < len(sc.agents):
-            self._pending.setdefault(p.step, {})[p.sender] = obj
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._events.put(("gone", str(sample.key_expr), b""))
+
+    def _take(self, key: str, payload: bytes, k: int) -> None:
+        v = self.guard.check(payload, key, k, k + FUTURE_STEPS)
+        if not v.ok:
+            assert v.rejection is not None
+            msg = {"step": k, "code": v.rejection.code, "key": key, "text": v.rejection.text}
+            self._pub_rejected.put(codec.encode(msg))
+            return
+        assert v.packet is not None and v.obj is not None
+        p = v.packet
+        self._pending.setdefault(p.step, {})[p.sender] = v.obj
+        if p.sender in self.down:
+            self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
+
+    def _gone(self, key: str) -> None:
+        role = key.rsplit("/", 1)[-1]
+        if role.isdecimal() and int(role) in self._everyone:
+            self.down.add(int(role))
+            self._rejoin.pop(int(role), None)
 
     def _apply_commands(self, k: int) -> None:
         for raw in self._commands:
@@ -109,46 +167,87 @@ class Proxy:
             self._pub_applied.put(codec.encode(msg))
         self._commands.clear()
 
+    def _awaited(self, k: int) -> set[int]:
+        """Senders whose packet of step k is still awaited."""
+        have = self._pending.get(k, {})
+        return {
+            j
+            for j in self._everyone
+            if j not in have and (j not in self.down or self._rejoin.get(j, k + 1) <= k)
+        }
+
     def _deliver(self, k: int, packets: dict[int, dict[str, Any]]) -> None:
         self._apply_commands(k)
-        decision = self.model.decide(k)
+        decision = self.model.decide(k)  # drawn whatever is missing: streams stay aligned
+        missing = sorted(self._everyone - packets.keys())
+        for j in self._everyone:
+            if j in packets:
+                self._missing_run[j] = 0
+                self.down.discard(j)
+                self._rejoin.pop(j, None)
+            else:
+                self._missing_run[j] += 1
+                self.missing_steps[j] += 1
+                self.down.add(j)
         lost = set(decision.dropped_edges)
-        delivered = 0
+        sent = delivered = dropped = 0
         for r, senders in self._senders.items():
-            got = [j for j in senders if (j, r) not in lost]
-            delivered += len(got)
+            present = [j for j in senders if j in packets]
+            got = [j for j in present if (j, r) not in lost]
+            sent, delivered = sent + len(present), delivered + len(got)
+            dropped += len(present) - len(got)
             inbox = {
                 "step": k,
                 "receiver": r,
                 "packets": [packets[j] for j in got],
-                "dropped": [j for j in senders if (j, r) in lost],
+                "dropped": [j for j in present if (j, r) in lost],
             }
+            if missing:
+                gone = [j for j in senders if j not in packets]
+                inbox["missing"] = gone
+                inbox["lost"] = [j for j in gone if self._missing_run[j] > self.lost_after]
             self._pub_inbox[r].put(codec.encode(inbox))
-        sent = len(self.sc.edges)
-        assert sent == delivered + len(decision.dropped_edges), "sent != dropped + delivered"
+        assert sent == delivered + dropped, "sent != dropped + delivered"
         step = codec.step_msg(decision, sent, delivered, link=self.model.scope == "link")
+        step["dropped"] = dropped  # the attack's drops among the packets that came
+        if missing:
+            step["missing"] = missing
         self._pub_step.put(codec.encode(step))
         self.stats.add(decision.attacked)
 
     def run(self) -> bool:
         """Process every step; True when all were done, False when stopped early."""
-        everyone = len(self.sc.agents)
-        k = 0
+        k = self.start_step
+        began: float | None = None  # when the first packet of step k came (the timeout's start)
         while k < self.sc.run.steps:
+            wait = 0.2 if began is None else began + self.step_timeout - time.monotonic()
             try:
-                kind, payload = self._events.get(timeout=0.2)
+                kind, key, payload = self._events.get(timeout=max(0.0, min(0.2, wait)))
             except queue.Empty:
                 if self.life.done():
                     return False
-                continue
-            if kind == "command":
-                self._commands.append(payload)
             else:
-                self._take(payload)
-            while len(self._pending.get(k, ())) == everyone:
-                self._deliver(k, self._pending.pop(k))
-                k += 1
-        self._pub_summary.put(codec.encode(self.stats.summary(self.sc)))
+                if kind == "command":
+                    self._commands.append(payload)
+                elif kind == "gone":
+                    self._gone(key)
+                else:
+                    self._take(key, payload, k)
+            while k < self.sc.run.steps:
+                if began is None and k in self._pending:
+                    began = time.monotonic()
+                awaited = self._awaited(k)
+                timed_out = began is not None and time.monotonic() - began >= self.step_timeout
+                if awaited and not timed_out:
+                    break
+                # all in, or the step timed out: the awaited ones are down from now on
+                self._deliver(k, self._pending.pop(k, {}))
+                k, began = k + 1, None
+        summary = self.stats.summary(self.sc)
+        summary["rejected"] = dict(self.guard.counts)
+        summary["missing_steps"] = {str(j): n for j, n in self.missing_steps.items() if n}
+        summary["start_step"] = self.start_step
+        self._pub_summary.put(codec.encode(summary))
         return True
 
     def close(self) -> None:

@@ -6,12 +6,14 @@ fail). On the router, `access_control` with ``default_permission: "deny"`` then 
 username exactly its own keys (names.py), matched on the messages the router receives from
 that session (``ingress``) and sends to it (``egress``):
 
-- ``agent-<i>`` puts only names.packet(run, i) and names.state(run, i), holds the liveliness
-  token names.alive(run, "agent/<i>"), and subscribes only to its own inbox, the clock tick
-  and the scenario (which it may also query);
-- ``proxy`` alone puts on inbox keys and proxy/*; ``clock`` alone on clock/*;
-  ``dashboard`` and ``cli`` alone on control/*; ``launcher`` on events and serves the
-  scenario; ``recorder`` reads everything and publishes nothing but its liveliness token.
+- ``agent-<i>`` (``agent-<i>-<j>-...`` for a process hosting several agents) puts only
+  names.packet(run, i) and names.state(run, i) of its agents, holds their liveliness tokens
+  names.alive(run, "agent/<i>"), subscribes only to their inboxes, the clock tick and the
+  scenario (which it may also query), and watches the proxy's token;
+- ``proxy`` alone puts on inbox keys and proxy/* (it watches the agents' tokens);
+  ``clock`` alone on clock/*; ``dashboard`` and ``cli`` alone on control/*; ``launcher`` on
+  events and serves the scenario; ``recorder`` reads everything and publishes nothing but
+  its liveliness token.
 
 A denied message vanishes silently for its sender. The router records it only in its log,
 at TRACE level of the access-control module (ACL_LOG); :func:`acl_denials` parses those lines.
@@ -48,7 +50,7 @@ ACL_LOG = (
     "zenoh::net::routing::interceptor::access_control=trace,"
     "zenoh_transport::unicast::establishment=debug"
 )
-_AGENT = re.compile(r"^agent-(\d+)$")
+_AGENT = re.compile(r"^agent-(\d+(?:-\d+)*)$")  # agent-3, or agent-1-2-3 for a packed process
 Fragment = tuple[tuple[str, str], ...]  # (key, json5 value) pairs for Endpoints.config
 
 
@@ -78,6 +80,11 @@ class Credentials:
         if role not in self.files:
             raise UserError(f"role {role!r} has no credentials in this run")
         return {CREDENTIALS_ENV: str(self.files[role])}
+
+
+def agent_role(ids: Iterable[int]) -> str:
+    """The username of an agent process hosting `ids`: agent-3, or agent-1-2-3 (packed)."""
+    return "agent-" + "-".join(str(i) for i in ids)
 
 
 def check_role(role: str) -> str:
@@ -118,6 +125,27 @@ def make_credentials(run_dir: str | Path, roles: Iterable[str]) -> Credentials:
     return Credentials(dictionary, passwords, files)
 
 
+def load_dictionary(path: str | Path) -> Credentials:
+    """The credentials of a router dictionary file ("user:password" lines), for the router."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").split()
+    except OSError as exc:
+        raise UserError(f"--auth {path}: cannot read: {exc.strerror}") from None
+    passwords = {}
+    for line in lines:
+        user, sep, password = line.partition(":")
+        try:
+            check_role(user)
+        except ValueError as exc:
+            raise UserError(f"--auth {path}: {exc}") from None
+        if not sep or not password:
+            raise UserError(f"--auth {path}: expected user:password lines")
+        passwords[user] = password
+    if not passwords:
+        raise UserError(f"--auth {path}: no users")
+    return Credentials(Path(path), passwords, {})
+
+
 def _user_fragment(user: str, password: str) -> Fragment:
     return (
         ("transport/auth/usrpwd/user", json.dumps(user)),
@@ -151,9 +179,10 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
     scenario = [names.scenario_key(run_id)]
     alive_all = [names.alive(run_id, "**")]
     m = _AGENT.match(role)
-    me = f"agent/{m.group(1)}" if m else role
+    ids = [int(a) for a in m.group(1).split("-")] if m else []
+    mine = [names.alive(run_id, f"agent/{i}") for i in ids] if m else [names.alive(run_id, role)]
     g = [
-        ("token", ["liveliness_token"], ["ingress"], [names.alive(run_id, me)]),
+        ("token", ["liveliness_token"], ["ingress"], mine),
         # Fetching the scenario: a query out, replies back; also a subscription to it.
         ("scenario-query", ["query"], ["ingress"], scenario),
         ("scenario-reply", ["reply"], ["egress"], scenario),
@@ -169,15 +198,15 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
         g.append(("subscribe", ["declare_subscriber"], ["ingress"], keys))
         g.append(("receive", ["put"], ["egress"], keys))
 
-    def watch() -> None:
+    def watch(keys: list[str] = alive_all) -> None:
         msgs = ["declare_liveliness_subscriber", "liveliness_query"]
-        g.append(("watch", msgs, ["ingress"], alive_all))
-        g.append(("watch-tokens", ["liveliness_token", "reply"], ["egress"], alive_all))
+        g.append(("watch", msgs, ["ingress"], keys))
+        g.append(("watch-tokens", ["liveliness_token", "reply"], ["egress"], keys))
 
     if m:
-        i = int(m.group(1))
-        publish([names.packet(run_id, i), names.state(run_id, i)])
-        subscribe([names.inbox(run_id, i), names.clock_tick(run_id), *scenario])
+        publish([k for i in ids for k in (names.packet(run_id, i), names.state(run_id, i))])
+        subscribe([*(names.inbox(run_id, i) for i in ids), names.clock_tick(run_id), *scenario])
+        watch([names.alive(run_id, "proxy")])  # a restarted proxy: resend (agents/process)
     elif role == "proxy":
         publish([names.name(run_id, "agent", "*", "inbox"), names.name(run_id, "proxy", "**")])
         subscribe(
@@ -188,6 +217,7 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
                 *scenario,
             ]
         )
+        watch([names.alive(run_id, "agent/*")])  # a dead agent is not waited for
     elif role == "clock":
         publish([names.name(run_id, "clock", "**")])
         subscribe([names.clock_control(run_id), names.proxy_step(run_id), *scenario])

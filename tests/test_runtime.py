@@ -35,6 +35,7 @@ def launch(
     scenario: Path, out: Path, run_id: str, *extra: str, dashboard: bool = False
 ) -> subprocess.Popen:
     argv = cli("run", str(scenario), "--out", str(out), "--run-id", run_id, "--quiet", *extra)
+    argv += ["--no-auth"]  # these tests open their own sessions without credentials
     argv += [] if dashboard else ["--no-dashboard"]
     return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 

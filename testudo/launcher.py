@@ -46,6 +46,10 @@ class Launch:
     port: int | None = None
     external: tuple[int, ...] = ()
     quiet: bool = False
+    restart: bool = False  # start a dead agent process again (services are always restarted)
+    step_timeout: float = 2.0
+    auth: bool = True  # per-run credentials and the router's access control
+    acl_log: bool = False  # the router logs every ACL decision (TRACE: large; for audits)
 
 
 @dataclasses.dataclass
@@ -54,6 +58,9 @@ class Child:
     proc: subprocess.Popen
     finite: bool  # ends by itself after the last step (agents, proxy, clock)
     reported: bool = False
+    user: str | None = None  # its username on the run's router
+    argv: tuple[str, ...] = ()
+    restarts: int = 0
 
 
 def agent_groups(sc: Scenario, per_process: int, external: tuple[int, ...]) -> list[list[int]]:
@@ -85,6 +92,11 @@ class _Run:
         )
         self.events_pub = None
         self.held_events: list[dict] = []
+        self.creds = None  # network.security.Credentials when cfg.auth
+        self.done = -1  # the last step the proxy reported
+        self.missing: set[int] = set()  # senders the last proxy/step reported missing
+        self.last_state: dict[int, bytes] = {}  # agent -> its last state record (--restart)
+        self.segments = 0  # recorder files after run.mcap
         # filled in while the run goes
         self.session = self.watch = None
         self.subs: list = []
@@ -98,20 +110,27 @@ class _Run:
         return ["--scenario", str(self.cfg.scenario), "--steps", str(sc.run.steps),
                 "--seed", str(sc.run.seed)]  # fmt: skip
 
-    def start(self, role: str, argv: list[str], *, finite: bool) -> Child:
-        log = open(self.logs / f"{role.replace('/', '-')}.log", "wb")  # noqa: SIM115
+    def start(
+        self, role: str, argv: list[str], *, finite: bool, user: str | None = None,
+        env: dict[str, str] | None = None, restarts: int = 0,
+    ) -> Child:  # fmt: skip
+        suffix = f".{restarts}" if restarts else ""
+        log = open(self.logs / f"{role.replace('/', '-')}{suffix}.log", "wb")  # noqa: SIM115
+        child_env = dict(self.env, **(env or {}))
+        if self.creds is not None and user is not None:
+            child_env.update(self.creds.env(user))  # the path of its own file, no secret
         proc = subprocess.Popen(
             [sys.executable, "-m", "testudo.cli", *argv],
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
-            env=self.env,
+            env=child_env,
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
         )
         log.close()
-        child = Child(role, proc, finite)
+        child = Child(role, proc, finite, user=user, argv=tuple(argv), restarts=restarts)
         self.children.append(child)
-        self.event("started", child)
+        self.event("restarted" if restarts else "started", child, step=self.done + 1)
         return child
 
     def role_args(self, role: str) -> list[str]:
@@ -170,7 +189,7 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 def _start_dashboard(run: _Run) -> None:
     """Start `testudo dashboard` (issue 5) and print its URL line once it serves."""
-    run.start("dashboard", run.role_args("dashboard"), finite=False)
+    run.start("dashboard", run.role_args("dashboard"), finite=False, user="dashboard")
     log = run.logs / "dashboard.log"
 
     def announce() -> None:  # the URL is in the child's log; never hold up the run for it
@@ -213,14 +232,30 @@ def launch(cfg: Launch) -> int:
     return status
 
 
+def _users(sc: Scenario, cfg: Launch) -> list[str]:
+    """The run's usernames: one per agent process (external agents one each) and service."""
+    from network import security
+
+    groups = agent_groups(sc, cfg.agents_per_process, cfg.external)
+    agents = [security.agent_role(g) for g in groups] + [f"agent-{i}" for i in cfg.external]
+    return [*agents, "proxy", "clock", "recorder", "dashboard", "cli", "launcher"]
+
+
 def _drive(run: _Run, life) -> int:
-    from network import codec, names
+    from network import codec, names, security
     from network.role import AliveWatch
     from network.session import reliable_publisher
 
     cfg, sc, rid = run.cfg, run.sc, run.run_id
-    run.start("router", ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()],
-              finite=False)  # fmt: skip
+    router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()]
+    router_env = None
+    if cfg.auth:
+        run.creds = security.make_credentials(run.out, _users(sc, cfg))
+        router += ["--auth", str(run.creds.dictionary_file)]
+        # refused logins always in router.log; every ACL decision only on request (TRACE)
+        log = security.ACL_LOG if cfg.acl_log else security.ACL_LOG.split(",")[1]
+        router_env = {"RUST_LOG": log, "NO_COLOR": "1"}
+    run.start("router", router, finite=False, env=router_env)
     session = _connect_hub(run, life)
     run.session = session
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
@@ -232,22 +267,34 @@ def _drive(run: _Run, life) -> int:
             names.proxy_summary(rid), lambda s: inbox.put(("summary", s.payload.to_bytes()))
         ),
     ]
+    if cfg.restart:
+
+        def keep_state(sample) -> None:  # the newest state of each agent, for a restart
+            key = str(sample.key_expr)
+            run.last_state[int(key.split("/")[-2])] = sample.payload.to_bytes()
+
+        subs.append(session.declare_subscriber(names.state(rid, "*"), keep_state))
     run.subs = subs
     run.events_pub = reliable_publisher(session, names.events(rid))
     watch = AliveWatch(session, rid)
     run.watch = watch
-    mcap = run.out / "run.mcap"
-    run.start("recorder", [*run.role_args("record"), "--out", str(mcap)], finite=False)
-    run.start("proxy", run.role_args("proxy"), finite=True)
+    run.start("recorder", [*run.role_args("record"), "--out", str(run.out / "run.mcap")],
+              finite=False, user="recorder")  # fmt: skip
+    run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
+              finite=True, user="proxy")  # fmt: skip
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "--pace", str(cfg.pace)]
-    run.start("clock", clock, finite=True)
+    run.start("clock", clock, finite=True, user="clock")
     for group in agent_groups(sc, cfg.agents_per_process, cfg.external):
         role = "agent/" + ",".join(map(str, group))
-        run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))], finite=True)
+        run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))],
+                  finite=True, user=security.agent_role(group))  # fmt: skip
     if cfg.dashboard:
         _start_dashboard(run)
     if cfg.external:
-        print(f"run {rid}: waiting for external agents {list(cfg.external)}: "
+        cred = ""
+        if run.creds is not None:
+            cred = f"TESTUDO_CREDENTIALS={run.out / 'credentials'}/agent-I.cred "
+        print(f"run {rid}: waiting for external agents {list(cfg.external)}: {cred}"
               f"testudo agent --connect {run.hub} --run-id {rid} --id I", flush=True)  # fmt: skip
 
     from rich.progress import Progress
@@ -257,6 +304,7 @@ def _drive(run: _Run, life) -> int:
     }
     t0 = time.monotonic()
     started = False
+    finished_at: float | None = None  # when the proxy finished the last step
     with Progress(transient=False, disable=cfg.quiet) as bar:
         task = bar.add_task(f"run {rid}", total=sc.run.steps)
         while True:
@@ -267,6 +315,7 @@ def _drive(run: _Run, life) -> int:
                     bar.update(task, completed=obj["step"] + 1)
                     run.first_step = run.first_step or time.monotonic()
                     run.last_step = time.monotonic()
+                    _note_step(run, obj)
                 else:
                     run.summary = obj
             except queue.Empty:
@@ -281,21 +330,77 @@ def _drive(run: _Run, life) -> int:
                     print(f"testudo run: not alive after {STARTUP_S:g} s: {sorted(missing)}",
                           file=sys.stderr)  # fmt: skip
                     return 1
-            gone = run.reap()
-            failed = [c for c in gone if c.proc.returncode != 0]
-            if failed:
-                for c in failed:
+            for c in run.reap():
+                if c.proc.returncode == 0 and c.role == "proxy":
+                    finished_at = time.monotonic()
+                if c.proc.returncode == 0 or c.role == "dashboard":
+                    continue
+                if c.role == "router":
+                    print("testudo run: the hub died", file=sys.stderr)
+                    return 1
+                if not started and c.restarts == 0:
                     print(f"testudo run: {c.role} exited with status {c.proc.returncode}; "
                           f"see {run.logs}", file=sys.stderr)  # fmt: skip
-                return 1
-            if any(not c.finite for c in gone):
-                print("testudo run: the hub or the recorder died", file=sys.stderr)
-                return 1
+                    return 1
+                run.event("died", c, code=c.proc.returncode, step=run.done + 1)
+                if finished_at is None:
+                    _restart(run, c)
+            if finished_at is not None and time.monotonic() > finished_at + 5.0:
+                # the last step is done: a frozen agent must not hold the run open
+                run.stop([c for c in run.children if c.finite], TERM_S)
             if all(c.reported for c in run.children if c.finite):
                 run.ended = run.ended or time.monotonic()
                 # the proxy's summary may still be on its way to us
                 if run.summary or time.monotonic() > run.ended + 2.0:
                     return 0
+
+
+def _note_step(run: _Run, step: dict) -> None:
+    """Track the proxy's progress; put a change in the missing senders on the record."""
+    run.done = max(run.done, step["step"])
+    missing = set(step.get("missing", ()))
+    for what, ids in (("missing", missing - run.missing), ("rejoined", run.missing - missing)):
+        for i in sorted(ids):
+            run.held_events.append(
+                {"event": what, "role": f"agent/{i}", "agent": i, "step": step["step"],
+                 "time": time.time()}
+            )  # fmt: skip
+    run.missing = missing
+
+
+def _restart(run: _Run, dead: Child) -> None:
+    """Start `dead`'s role again where the run is now (services always, agents on --restart)."""
+    import json
+
+    argv = list(dead.argv)
+    n = dead.restarts + 1
+    if dead.role == "proxy":
+        argv = _set_option(argv, "--start-step", str(run.done + 1))
+    elif dead.role == "clock":
+        argv = _set_option(argv, "--done", str(run.done))
+    elif dead.role == "recorder":
+        run.segments += 1
+        argv = _set_option(argv, "--out", str(run.out / f"run.{run.segments:03d}.mcap"))
+    elif dead.role.startswith("agent/"):
+        if not run.cfg.restart:
+            return
+        ids = [int(i) for i in dead.role.split("/")[1].split(",")]
+        if any(i not in run.last_state for i in ids):
+            return  # it died before its first state: nothing to rejoin from
+        states = {str(i): json.loads(run.last_state[i]) for i in ids}
+        path = run.out / "logs" / f"resume-{'-'.join(map(str, ids))}.{n}.json"
+        path.write_text(json.dumps(states))
+        argv = _set_option(argv, "--resume", str(path))
+    else:
+        return
+    run.start(dead.role, argv, finite=dead.finite, user=dead.user, restarts=n)
+
+
+def _set_option(argv: list[str], option: str, value: str) -> list[str]:
+    if option in argv:
+        i = argv.index(option)
+        return [*argv[:i], option, value, *argv[i + 2 :]]
+    return [*argv, option, value]
 
 
 def _connect_hub(run: _Run, life):
@@ -304,9 +409,10 @@ def _connect_hub(run: _Run, life):
 
     router = run.children[0]
     deadline = time.monotonic() + STARTUP_S
+    config = run.creds.client_config("launcher") if run.creds is not None else ()
     while True:
         try:
-            return open_session(Endpoints(connect=(run.hub,)))
+            return open_session(Endpoints(connect=(run.hub,), config=config))
         except UserError:
             if router.proc.poll() is not None:
                 log = (run.logs / "router.log").read_text(errors="replace").strip()

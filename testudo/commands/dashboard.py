@@ -33,12 +33,10 @@ def dashboard(
         fps: Frames drawn per second at most; intermediate states are skipped, never lost.
         scenario_timeout: Seconds to wait for the run's scenario when no file is given.
     """
-    import signal
-    import threading
-
     from dashboard.app import DashboardApp
     from dashboard.source import fetch_scenario
-    from network import names
+    from network import names, security
+    from network.role import Lifetime
     from network.session import Endpoints, open_session
     from testudo.errors import UserError
     from testudo.scenario import load_scenario
@@ -52,10 +50,8 @@ def dashboard(
     if fps <= 0:
         raise UserError(f"--fps: must be positive, got {fps:g}")
     spec = load_scenario(scenario) if scenario is not None else None
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(Endpoints(connect=connect))
+    life = Lifetime()  # SIGINT / SIGTERM, and the launcher's death (the parent watch)
+    session = open_session(Endpoints(connect=connect, config=security.client_config_from_env()))
     try:
         if spec is None:
             spec = fetch_scenario(session, run_id, timeout=scenario_timeout)
@@ -63,7 +59,9 @@ def dashboard(
         app = DashboardApp(spec, run_id, session, host=host, port=port, fps=fps)
         try:
             print(f"dashboard: http://{host}:{app.port}", flush=True)
-            stop.wait()
+            while not life.stop.wait(0.5):
+                if life.done():
+                    break
         finally:
             app.close()
     finally:

@@ -19,10 +19,36 @@ ScenarioPath = Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SCEN
 EndpointList = Annotated[tuple[str, ...], tyro.conf.UseAppendAction]
 
 
-def _endpoints(connect: tuple[str, ...], listen: tuple[str, ...], mode: str = "client"):
+def _cfg_pairs(cfg: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+    """--cfg KEY:VALUE (zenoh-python style: VALUE is JSON5) into (key, value) pairs."""
+    out = []
+    for item in cfg:
+        key, sep, value = item.partition(":")
+        if not sep or not key or not value:
+            raise UserError(
+                f"--cfg {item!r}: expected KEY:VALUE, e.g. transport/link/tx/lease:2000"
+            )
+        out.append((key, value))
+    return tuple(out)
+
+
+def _endpoints(
+    connect: tuple[str, ...],
+    listen: tuple[str, ...],
+    mode: str = "client",
+    *,
+    cfg: tuple[str, ...] = (),
+    tls_ca: Path | None = None,
+):
+    """Endpoints plus this process's credentials (TESTUDO_CREDENTIALS), --tls-ca and --cfg."""
+    from network import security
     from network.session import Endpoints
 
-    return Endpoints(connect=tuple(connect), listen=tuple(listen), mode=mode)
+    config = security.client_config_from_env() if mode == "client" else ()
+    if tls_ca is not None:
+        config += security.tls_connect_config(tls_ca)
+    config += _cfg_pairs(cfg)
+    return Endpoints(connect=tuple(connect), listen=tuple(listen), mode=mode, config=config)
 
 
 def _run_id(run_id: str) -> str:
@@ -34,13 +60,14 @@ def _run_id(run_id: str) -> str:
         raise UserError(f"--run-id: {exc}") from None
 
 
-def _role(connect, listen, run_id, scenario, steps, seed, body) -> int:
+def _role(connect, listen, run_id, scenario, steps, seed, body, *, cfg=(), tls_ca=None) -> int:
     """Open the client session, resolve the scenario, run `body(session, sc, life)`, close."""
     from network.role import Lifetime, open_client, resolve_scenario
 
     run_id = _run_id(run_id)
     life = Lifetime()
-    session = open_client(_endpoints(connect, listen), life=life)
+    ep = _endpoints(connect, listen, cfg=cfg, tls_ca=tls_ca)
+    session = open_client(ep, life=life)
     try:
         sc = resolve_scenario(session, run_id, scenario, steps=steps, seed=seed, life=life)
         return 0 if body(session, sc, life) else 1
@@ -62,6 +89,10 @@ def run(
     port: int | None = None,
     external: tuple[int, ...] = (),
     quiet: bool = False,
+    restart: bool = False,
+    step_timeout: float = 2.0,
+    no_auth: bool = False,
+    acl_log: bool = False,
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -77,10 +108,16 @@ def run(
         port: the hub's loopback TCP port (default: a free one).
         external: agent ids NOT started here: they join with `testudo agent --connect`.
         quiet: no progress bar.
+        restart: start a dead agent process again; it rejoins from its last state.
+        step_timeout: seconds the proxy waits for a silent agent before stepping without it.
+        no_auth: an open router (no per-run credentials, no access control): debugging only.
+        acl_log: the router logs every access decision to DIR/logs/router.log (large).
     """
     from testudo.launcher import Launch, launch
 
     _run_id(run_id or "x")
+    if step_timeout <= 0:
+        raise UserError(f"--step-timeout: must be positive, got {step_timeout:g}")
     return launch(
         Launch(
             scenario=scenario,
@@ -94,6 +131,10 @@ def run(
             port=port,
             external=tuple(external),
             quiet=quiet,
+            restart=restart,
+            step_timeout=step_timeout,
+            auth=not no_auth,
+            acl_log=acl_log,
         )
     )
 
@@ -106,6 +147,10 @@ def router(
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
+    auth: Path | None = None,
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+    cfg: EndpointList = (),
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.
@@ -117,17 +162,38 @@ def router(
         scenario: the scenario TOML file to serve.
         steps: override the scenario's run.steps.
         seed: override the scenario's run.seed.
+        auth: the run's user:password dictionary: admit only those users, each on its own keys
+            (network/security access control; needs --run-id).
+        tls_cert: server certificate for tls/HOST:PORT endpoints (with --tls-key).
+        tls_key: the certificate's private key.
+        cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
+    import zenoh
+
+    from network import security
     from network.role import Lifetime, declare_alive, serve_scenario
     from network.session import open_session
     from testudo.scenario import load_scenario
 
     if scenario is not None and run_id is None:
         raise UserError("--scenario: needs --run-id (the run it belongs to)")
+    if auth is not None and run_id is None:
+        raise UserError("--auth: needs --run-id (the run whose keys it guards)")
+    if (tls_cert is None) != (tls_key is None):
+        raise UserError("--tls-cert and --tls-key: give both or neither")
+    zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed) if scenario else None
     life = Lifetime()
     listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
-    session = open_session(_endpoints(connect, listen, mode="router"))
+    ep = _endpoints(connect, listen, mode="router", cfg=cfg)
+    extra: tuple[tuple[str, str], ...] = ()
+    if auth is not None:
+        extra += security.router_config(security.load_dictionary(auth), _run_id(run_id))
+    if tls_cert is not None and tls_key is not None:
+        extra += security.tls_listen_config(security.TestCA(Path(), tls_key, tls_cert))
+    import dataclasses
+
+    session = open_session(dataclasses.replace(ep, config=extra + ep.config))
     try:
         held = []
         if run_id is not None:
@@ -155,6 +221,9 @@ def agent(
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
+    resume: Path | None = None,
+    tls_ca: Path | None = None,
+    cfg: EndpointList = (),
 ) -> int:
     """One agent process hosting agent --id I, or several (--ids 1,2,3).
 
@@ -167,7 +236,12 @@ def agent(
         scenario: the scenario file (default: fetched from the run).
         steps: override the scenario's run.steps.
         seed: override the scenario's run.seed.
+        resume: a JSON file {agent id: its last state record}: rejoin a running run from it.
+        tls_ca: trust only this CA certificate on tls/ endpoints.
+        cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
+    import json
+
     from agents.process import AgentHost
 
     if (id is None) == (ids is None):
@@ -176,10 +250,18 @@ def agent(
         hosted = (id,) if id is not None else tuple(int(s) for s in ids.split(","))
     except ValueError:
         raise UserError(f"--ids: {ids!r} is not a comma-separated list of integers") from None
+    states = None
+    if resume is not None:
+        try:
+            states = {int(k): v for k, v in json.loads(resume.read_text()).items()}
+        except (OSError, ValueError, AttributeError) as exc:
+            raise UserError(f"--resume {resume}: {exc}") from None
+        if set(states) != set(hosted):
+            raise UserError(f"--resume {resume}: needs the states of agents {list(hosted)}")
 
     def body(session, sc, life):
         try:
-            host = AgentHost(session, run_id, sc, hosted, life)
+            host = AgentHost(session, run_id, sc, hosted, life, resume=states)
         except ValueError as exc:
             raise UserError(str(exc)) from None
         try:
@@ -187,7 +269,7 @@ def agent(
         finally:
             host.close()
 
-    return _role(connect, listen, run_id, scenario, steps, seed, body)
+    return _role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
 
 
 def proxy(
@@ -198,6 +280,11 @@ def proxy(
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
+    step_timeout: float = 2.0,
+    lost_after: int = 10,
+    start_step: int = 0,
+    tls_ca: Path | None = None,
+    cfg: EndpointList = (),
 ) -> int:
     """The attack proxy: the only path between agents (Bernoulli DoS with bounded bursts).
 
@@ -208,17 +295,26 @@ def proxy(
         scenario: the scenario file (default: fetched from the run).
         steps: override the scenario's run.steps.
         seed: override the scenario's run.seed.
+        step_timeout: seconds to wait for a silent agent's packet before stepping without it.
+        lost_after: consecutive missing steps after which receivers leave a sender out of (9).
+        start_step: the first step to process (a restarted proxy; the attack is fast-forwarded).
+        tls_ca: trust only this CA certificate on tls/ endpoints.
+        cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
     from network.proxy import Proxy
 
+    if step_timeout <= 0 or lost_after < 0 or start_step < 0:
+        raise UserError("proxy: --step-timeout > 0, --lost-after >= 0, --start-step >= 0")
+
     def body(session, sc, life):
-        p = Proxy(session, run_id, sc, life)
+        p = Proxy(session, run_id, sc, life, step_timeout=step_timeout, lost_after=lost_after,
+                  start_step=start_step)  # fmt: skip
         try:
             return p.run()
         finally:
             p.close()
 
-    return _role(connect, listen, run_id, scenario, steps, seed, body)
+    return _role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
 
 
 def clock(
@@ -231,6 +327,9 @@ def clock(
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
+    done: int = -1,
+    tls_ca: Path | None = None,
+    cfg: EndpointList = (),
 ) -> int:
     """The step clock: allows step 0 once every role is alive, then caps the step rate.
 
@@ -243,6 +342,9 @@ def clock(
         scenario: the scenario file (default: fetched from the run).
         steps: override the scenario's run.steps.
         seed: override the scenario's run.seed.
+        done: the last step the proxy finished (a restarted clock continues from it).
+        tls_ca: trust only this CA certificate on tls/ endpoints.
+        cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
     from network.clock import run_clock
 
@@ -251,9 +353,11 @@ def clock(
 
     def body(session, sc, life):
         expected = {"proxy", *(f"agent/{a.id}" for a in sc.agents), *wait_for}
-        return run_clock(session, run_id, sc.run.steps, expected, life, hz=pace)
+        if done >= 0:
+            expected = {"proxy"}  # a restart: agents may be down, the run goes on anyway
+        return run_clock(session, run_id, sc.run.steps, expected, life, hz=pace, done=done)
 
-    return _role(connect, listen, run_id, scenario, steps, seed, body)
+    return _role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
 
 
 def record(
@@ -265,6 +369,8 @@ def record(
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
+    tls_ca: Path | None = None,
+    cfg: EndpointList = (),
 ) -> int:
     """Record every message of a run into an MCAP file until SIGTERM / Ctrl-C.
 
@@ -276,6 +382,8 @@ def record(
         scenario: the scenario file (default: fetched from the run).
         steps: override the scenario's run.steps.
         seed: override the scenario's run.seed.
+        tls_ca: trust only this CA certificate on tls/ endpoints.
+        cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
     from network.recorder import Recorder, record_until_stopped
 
@@ -285,7 +393,7 @@ def record(
         print(f"recorded {n} messages to {out}", flush=True)
         return True
 
-    return _role(connect, listen, run_id, scenario, steps, seed, body)
+    return _role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
 
 
 def attack(
@@ -338,7 +446,7 @@ def attack(
             "--probability/--max-burst, --stop-all, --enable"
         )
     run_id = _run_id(run_id)
-    session = open_client(_endpoints(connect, ()), timeout=5.0)
+    session = open_client(_endpoints(connect, ()), timeout=5.0)  # TESTUDO_CREDENTIALS: cli
     try:
         pub = reliable_publisher(session, names.attack_control(run_id))
         pub.put(codec.encode(cmds[0]))
