@@ -1,0 +1,423 @@
+"""Attack-aware gains: the exact mean-square growth of the attacked loop, and gains minimising it.
+
+Theorem 1 looks at A_x only; the attack rate alpha does not enter it. Under DoS the error system
+is a Markov jump linear system. Noise-free, with perfect estimates and "predict" compensation
+((7)-(8) with u^ = u_0, so the leader's prediction is exact), in error coordinates
+e_i = z_i - z_0 and for receiver-scope attacks:
+
+    p_ij(k) = A p_ij(k-1)  if receiver i is attacked at step k,  e_j(k) otherwise   (7)
+    e_i(k+1) = A e_i(k) + B_bar G_i (sum_j a_ij p_ij(k) - (g_i + b_i) e_i(k))       (9), (5)
+
+for each follower-to-follower edge j -> i. The state x(k) = (e(k), p(k-1)) jumps as
+x(k+1) = M_theta x(k), theta(k) the attack pattern drawn at step k. Receiver i's attacks are a
+Markov chain on its run length r_i = 0..d (r -> r+1 with probability alpha while r < d, else
+-> 0); theta is the vector of runs. With S_theta(k) = E[x(k) x(k)^T 1{theta(k-1) = theta}]
+
+    S_theta'(k+1) = M_theta' (sum_theta P(theta -> theta') S_theta(k)) M_theta'^T,
+
+a linear map on the second moments. Its spectral radius rho is the per-step growth of
+E||e||^2 (Costa, Fragoso, Marques, "Discrete-time Markov jump linear systems", ch. 3); the loop
+is mean-square stable iff rho < 1, and sqrt(rho) is the RMS factor that
+`agents.theory.attacked_growth` estimates by Monte Carlo.
+
+The followers split into groups that exchange no packets (weakly connected components of the
+follower graph): each evolves on its own, and the loop's growth is the largest of theirs. That
+keeps the chain small ((d + 1)^3 modes per branch of the paper's topology).
+
+The design minimises that growth over per-follower gains G_i (N m n numbers, the graph's weights
+fixed), by Nelder-Mead from the common Theorem 1 gain, keeping rho(A_x) < 1 as a constraint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse.linalg
+
+from agents.theory import SCHUR_MARGIN, closed_loop_matrix, spectral_radius
+from agents.transform import DelayFreeTransform
+from testudo.scenario import Scenario
+
+
+def follower_groups(adjacency: np.ndarray) -> list[list[int]]:
+    """Strongly connected components of the follower graph (0-based), senders before receivers."""
+    N = adjacency.shape[0]
+    reach = (adjacency.T != 0) | np.eye(N, dtype=bool)  # reach[j, i]: j's packets reach i
+    for k in range(N):  # Warshall's transitive closure
+        reach |= reach[:, [k]] & reach[[k], :]
+    groups: list[list[int]] = []
+    for i in range(N):
+        if not any(i in g for g in groups):
+            groups.append([j for j in range(N) if reach[i, j] and reach[j, i]])
+    # An upstream group reaches a downstream one: sort by how many followers reach each group.
+    return sorted(groups, key=lambda g: int(reach[:, g[0]].sum()))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class JumpSystem:
+    """The attacked error system of one follower group as a Markov jump linear system.
+
+    Attributes:
+        M: [mode, s, s] the jump matrices, one per run-length vector theta.
+        P: [member, d+1, d+1] each receiver's run-length transition matrix (rows: from); a
+            receiver that is no target goes to run 0 from anywhere.
+        chains: per group member, whether its receiver chain is attacked (target) or not.
+        members: the group's 0-based follower indices; the state is their e_i, then p_ij.
+    """
+
+    M: np.ndarray
+    P: np.ndarray
+    chains: tuple[bool, ...]
+    members: tuple[int, ...]
+    d: int
+
+    @property
+    def size(self) -> int:
+        return self.M.shape[1]
+
+    def step(self, S: np.ndarray) -> np.ndarray:
+        """One step of the second-moment recursion; S is [mode, s, s] in mode order."""
+        c = len(self.chains)
+        T = S.reshape((self.d + 1,) * c + (self.size, self.size))
+        for axis in range(c):
+            # sum over the old run of this receiver: new[r'] = sum_r P[r, r'] old[r]
+            T = np.moveaxis(np.tensordot(self.P[axis], T, axes=([0], [axis])), 0, axis)
+        T = T.reshape(S.shape)
+        return self.M @ T @ np.transpose(self.M, (0, 2, 1))
+
+
+def jump_system(
+    A: np.ndarray,
+    BG: Sequence[np.ndarray],
+    adjacency: np.ndarray,
+    b: np.ndarray,
+    members: Sequence[int],
+    alpha: float,
+    d: int,
+    targets: Sequence[bool],
+) -> JumpSystem:
+    """The MJLS of one follower group; BG[i] = B_bar G_i for every follower i."""
+    n = A.shape[0]
+    members = tuple(members)
+    pos = {f: k for k, f in enumerate(members)}
+    # Edges into the group; an upstream sender's error is zero in the homogeneous system.
+    edges = [(j, i) for i in members for j in range(len(b)) if adjacency[i, j] != 0]
+    ne, s = len(members), (len(members) + len(edges)) * n
+    g = adjacency.sum(axis=1)
+    chains = tuple(bool(targets[i]) and alpha > 0 and d > 0 for i in members)
+    D = d if any(chains) else 0
+    P = np.zeros((ne, D + 1, D + 1))
+    for k in range(ne):
+        for r in range(D + 1):
+            up = alpha if chains[k] and r < D else 0.0
+            if up:
+                P[k, r, r + 1] = up
+            P[k, r, 0] = 1.0 - up
+    Ms = []
+    for theta in itertools.product(range(D + 1), repeat=ne):
+        hit = [theta[k] > 0 and chains[k] for k in range(ne)]
+        # p(k) as a function of x(k) = (e(k), p(k-1)): rows of edge q.
+        Pk = np.zeros((len(edges) * n, s))
+        for q, (j, i) in enumerate(edges):
+            rows = slice(q * n, (q + 1) * n)
+            if hit[pos[i]]:
+                Pk[rows, (ne + q) * n : (ne + q + 1) * n] = A
+            elif j in pos:
+                Pk[rows, pos[j] * n : (pos[j] + 1) * n] = np.eye(n)
+        M = np.zeros((s, s))
+        M[ne * n :] = Pk
+        for k, i in enumerate(members):
+            rows = slice(k * n, (k + 1) * n)
+            M[rows, rows] = A - (g[i] + b[i]) * BG[i]
+            for q, (_j, r) in enumerate(edges):
+                if r == i:
+                    M[rows] += adjacency[i, _j] * BG[i] @ Pk[q * n : (q + 1) * n]
+        Ms.append(M)
+    return JumpSystem(np.array(Ms), P, chains, members, D)
+
+
+def second_moment_matrix(sys: JumpSystem) -> np.ndarray:
+    """The second-moment map as a matrix on the stacked row-major vec(S_theta).
+
+    Block (theta', theta) is P(theta -> theta') M_theta' (x) M_theta', since the row-major
+    vec(M X M^T) = (M (x) M) vec(X).
+    """
+    P = np.ones((1, 1))
+    for Pk in sys.P:  # itertools.product order: the first member's run varies slowest
+        P = np.kron(P, Pk)
+    KM = np.einsum("tai,tbj->tabij", sys.M, sys.M).reshape(len(sys.M), sys.size**2, -1)
+    L = P.T[:, :, None, None] * KM[:, None]  # [theta', theta, s*s, s*s]
+    return L.transpose(0, 2, 1, 3).reshape(P.size * sys.size**2 // P.shape[0], -1)
+
+
+def group_growth(sys: JumpSystem, *, tol: float = 1e-12) -> float:
+    """Spectral radius of the second-moment map: per-step growth of E||x||^2 (exact)."""
+    modes, s = sys.M.shape[0], sys.size
+    dim = modes * s * s
+    if dim <= 64:
+        return spectral_radius(second_moment_matrix(sys))
+    if dim <= 1024:
+        op = second_moment_matrix(sys)
+    else:
+        op = scipy.sparse.linalg.LinearOperator(
+            (dim, dim), matvec=lambda v: sys.step(v.reshape(modes, s, s)).ravel(), dtype=float
+        )
+    # The map keeps the cone of PSD tuples: start inside it, where its Perron vector lives.
+    v0 = np.broadcast_to(np.eye(s), (modes, s, s)).ravel() / modes
+    vals = scipy.sparse.linalg.eigs(op, k=1, which="LM", v0=v0, tol=tol, return_eigenvectors=False)
+    return float(np.abs(vals).max())
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AttackedLoop:
+    """The scenario's data the growth depends on (gains aside)."""
+
+    A: np.ndarray
+    B_bar: np.ndarray
+    adjacency: np.ndarray
+    b: np.ndarray
+    alpha: float
+    d: int
+    targets: np.ndarray  # [follower] bool
+    groups: tuple[tuple[int, ...], ...]
+    m: int
+    n: int
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> AttackedLoop:
+        if scenario.compensation != "predict" or scenario.attack.scope != "receiver":
+            raise ValueError(
+                "the exact attacked growth covers 'predict' compensation and receiver-scope "
+                f"attacks only (got {scenario.compensation!r}, {scenario.attack.scope!r})"
+            )
+        dyn = scenario.dynamics
+        adj = scenario.adjacency
+        N = adj.shape[0]
+        return cls(
+            np.array(dyn.A),
+            DelayFreeTransform(dyn).B_bar,
+            adj,
+            scenario.leader_weights,
+            scenario.attack.probability,
+            scenario.attack.max_burst,
+            np.isin(np.arange(1, N + 1), scenario.attack.targets),
+            tuple(tuple(g) for g in follower_groups(adj)),
+            dyn.m,
+            dyn.n,
+        )
+
+    def system(self, gains: Sequence[np.ndarray], group: Sequence[int]) -> JumpSystem:
+        BG = [self.B_bar @ G for G in gains]
+        return jump_system(
+            self.A, BG, self.adjacency, self.b, group, self.alpha, self.d, self.targets
+        )
+
+    def ms_growth(self, gains: Sequence[np.ndarray]) -> float:
+        """Per-step growth of E||e||^2 of the whole loop: the worst group's."""
+        return max(group_growth(self.system(gains, g)) for g in self.groups)
+
+    def rho_closed_loop(self, gains: Sequence[np.ndarray]) -> float:
+        return spectral_radius(
+            closed_loop_matrix(self.A, self.B_bar, list(gains), self.adjacency, self.b)
+        )
+
+    def group_rho(self, gains: Sequence[np.ndarray], group: Sequence[int]) -> float:
+        """rho of A_x's diagonal block of one group (A_x is block triangular over groups)."""
+        idx = list(group)
+        sub = closed_loop_matrix(
+            self.A,
+            self.B_bar,
+            [gains[i] for i in idx],
+            self.adjacency[np.ix_(idx, idx)],
+            self.b[idx]
+            + self.adjacency[np.ix_(idx, [j for j in range(len(self.b)) if j not in idx])].sum(
+                axis=1
+            ),
+        )
+        return spectral_radius(sub)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RobustDesign:
+    """Per-follower gains minimising the attacked loop's mean-square growth."""
+
+    gains: tuple[np.ndarray, ...]
+    ms_growth: float  # exact per-step factor of E||e||^2 under the attack (< 1: stable)
+    start_gains: tuple[np.ndarray, ...]
+    start_ms_growth: float
+    rho_closed_loop: float  # Theorem 1's rho(A_x) of the result
+    groups: tuple[tuple[int, ...], ...]  # 1-based follower ids per strongly connected group
+    group_ms_growth: tuple[float, ...]
+    evaluations: int
+
+    @property
+    def stable(self) -> bool:
+        return self.ms_growth < 1 - SCHUR_MARGIN and self.rho_closed_loop < 1 - SCHUR_MARGIN
+
+    @property
+    def reason(self) -> str:
+        r = (
+            f"E||e||^2 changes by x{self.ms_growth:.6g} per step under the attack (RMS "
+            f"x{np.sqrt(self.ms_growth):.6g}; from x{self.start_ms_growth:.6g} at the start "
+            f"gains), rho(A_x) = {self.rho_closed_loop:.6g}"
+        )
+        if self.stable:
+            return "mean-square stable under the attack: " + r
+        return "no mean-square stable gains found: " + r
+
+    def to_json(self) -> dict:
+        return {
+            "gains": [G.tolist() for G in self.gains],
+            "rho_closed_loop": self.rho_closed_loop,
+            "ms_growth": self.ms_growth,
+            "rms_growth": float(np.sqrt(self.ms_growth)),
+            "start_gains": [G.tolist() for G in self.start_gains],
+            "start_ms_growth": self.start_ms_growth,
+            "groups": [list(g) for g in self.groups],
+            "group_ms_growth": list(self.group_ms_growth),
+            "stable": self.stable,
+            "evaluations": self.evaluations,
+            "reason": self.reason,
+        }
+
+
+def _group_key(loop: AttackedLoop, group: Sequence[int]) -> tuple:
+    """What a group's jump system depends on besides its gains (equal keys: equal problems)."""
+    idx = list(group)
+    outside = [j for j in range(len(loop.b)) if j not in idx]
+    upstream = tuple(
+        tuple(sorted(loop.adjacency[i, outside][loop.adjacency[i, outside] != 0])) for i in idx
+    )
+    return (
+        loop.adjacency[np.ix_(idx, idx)].tobytes(),
+        loop.b[idx].tobytes(),
+        loop.targets[idx].tobytes(),
+        upstream,
+    )
+
+
+def design_attack_aware(
+    scenario: Scenario,
+    *,
+    start: Sequence[np.ndarray] | None = None,
+    restarts: int = 2,
+    maxiter: int = 400,
+) -> RobustDesign:
+    """Minimise the exact attacked growth over per-follower gains, group by group.
+
+    Args:
+        scenario: a scenario with "predict" compensation and a receiver-scope attack.
+        start: gains to start from; by default the common Theorem 1 gain of agents/design.py.
+        restarts: Nelder-Mead runs per group after the first, each from the previous best.
+        maxiter: iterations per Nelder-Mead run and gain entry.
+    """
+    loop = AttackedLoop.of(scenario)
+    if start is None:
+        from agents.design import design_common_gain
+
+        start = design_common_gain(scenario).gains
+    start = [np.array(G, dtype=float) for G in start]
+    gains = list(start)
+    m, n = loop.m, loop.n
+    solved: dict[tuple, np.ndarray] = {}
+    count = [0]
+    start_growth = {g: group_growth(loop.system(start, g)) for g in loop.groups}
+    worst = 0.0  # the slowest group optimised so far sets the loop's rate
+    # Worst groups first; a group already faster than that keeps its start gains (pushing it
+    # further only buys aggressive, noise-amplifying gains, e.g. deadbeat for a leaf).
+    for group in sorted(loop.groups, key=lambda g: -start_growth[g]):
+        key = _group_key(loop, group)
+        if start_growth[group] <= worst:
+            continue
+        if key in solved:
+            for k, i in enumerate(group):
+                gains[i] = solved[key][k]
+            continue
+
+        def unpack(x: np.ndarray, group=group) -> list[np.ndarray]:
+            out = list(gains)
+            for k, i in enumerate(group):
+                out[i] = x[k * m * n : (k + 1) * m * n].reshape(m, n)
+            return out
+
+        def cost(x: np.ndarray, group=group) -> float:
+            count[0] += 1
+            trial = unpack(x)
+            rho = loop.group_rho(trial, group)
+            if not rho < 1 - 1e-6:  # Theorem 1 as a constraint (and NaN-safe)
+                return 10.0 + min(rho, 1e6)
+            try:
+                return group_growth(loop.system(trial, group))
+            except (np.linalg.LinAlgError, scipy.sparse.linalg.ArpackError):
+                return 20.0
+
+        x = np.concatenate([gains[i].ravel() for i in group])
+        best = cost(x)
+        for _ in range(restarts + 1):
+            res = scipy.optimize.minimize(
+                cost,
+                x,
+                method="Nelder-Mead",
+                options={
+                    "maxiter": maxiter * len(x),
+                    "xatol": 1e-7,
+                    "fatol": 1e-10,
+                    "adaptive": True,
+                },
+            )
+            if res.fun < best:
+                x, best = res.x, float(res.fun)
+        new = unpack(x)
+        for i in group:
+            gains[i] = new[i]
+        solved[key] = [new[i] for i in group]
+        worst = max(worst, best)
+    gains = [np.array([[float(format(v, ".8g")) for v in r] for r in G]) for G in gains]
+    per_group = tuple(group_growth(loop.system(gains, g)) for g in loop.groups)
+    return RobustDesign(
+        gains=tuple(gains),
+        ms_growth=max(per_group),
+        start_gains=tuple(start),
+        start_ms_growth=loop.ms_growth(start),
+        rho_closed_loop=loop.rho_closed_loop(gains),
+        groups=tuple(tuple(i + 1 for i in g) for g in loop.groups),
+        group_ms_growth=per_group,
+        evaluations=count[0],
+    )
+
+
+def write_robust(scenario: Scenario, design: RobustDesign, out_path: str | Path) -> Scenario:
+    """Write `scenario` with the design's gains to `out_path`; return the reloaded copy."""
+    import tomllib
+
+    from agents.design import designed_text
+    from testudo.scenario import parse_scenario
+
+    out = Path(out_path)
+    note = (
+        f"Generated by `testudo design --attacks` from {scenario.path} ({scenario.name}):\n"
+        f"per-follower gains minimising the exact mean-square growth under the file's attack\n"
+        f"(alpha = {scenario.attack.probability:g}, d = {scenario.attack.max_burst}): E||e||^2 "
+        f"x{design.ms_growth:.6g} per step (< 1: mean-square stable),\n"
+        f"rho(A_x) = {design.rho_closed_loop:.6g} (Theorem 1 needs < 1); docs/robust-design.md.\n"
+        "Everything below is the source file, comments included, except the follower gains\n"
+        "(marked `# designed`), name and description."
+    )
+    old = tomllib.loads(scenario.text).get("description")
+    desc = (
+        f"{old}; attack-aware gains by testudo design --attacks, E||e||^2 "
+        f"x{design.ms_growth:.4g} per step under the attack"
+        if old
+        else None
+    )
+    text = designed_text(scenario, list(design.gains), name=out.stem, note=note, description=desc)
+    reloaded = parse_scenario(text, str(out))
+    for want, agent in zip(design.gains, reloaded.agents[1:], strict=True):
+        assert np.array_equal(agent.gain, want), "gain round trip through TOML"
+    out.write_text(text, encoding="utf-8")
+    return reloaded
