@@ -55,12 +55,12 @@ class LiveRun:
         self.q: dict[str, queue.Queue] = {}
         self.subs: list = []
         try:
-            cred = self.out / "credentials" / "cli.cred"
-            wait_for(cred.exists, 30, "the run's credentials")
-            ep = Endpoints(
-                connect=(f"tcp/127.0.0.1:{self.port}",),
-                config=security.client_config_from_file(cred),
-            )
+            config: security.Fragment = ()
+            if "--no-auth" not in extra:
+                cred = self.out / "credentials" / "cli.cred"
+                wait_for(cred.exists, 30, "the run's credentials")
+                config = security.client_config_from_file(cred)
+            ep = Endpoints(connect=(f"tcp/127.0.0.1:{self.port}",), config=config)
             self.session = open_client(ep, timeout=30)
         except BaseException:
             self.kill()
@@ -123,7 +123,6 @@ def salvage(path: Path) -> dict[tuple[str, ...], list[dict]]:
     """read_mcap for a file cut by kill -9: every message up to the break."""
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
-    from mcap.stream_reader import StreamReader  # noqa: F401  (the non-seeking reader's base)
 
     msgs: dict[tuple[str, ...], list[dict]] = {}
     with open(path, "rb") as f:

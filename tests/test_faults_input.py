@@ -1,0 +1,144 @@
+"""Bad input and intruders on a live `testudo run` (issue 7): malformed packets refused and
+recorded by the proxy's guard, a rogue session refused by the run's router (credentials and
+access control), loopback-only defaults, and clear one-line CLI errors."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+
+import psutil
+import pytest
+from test_faults import LiveRun, runs  # noqa: F401  (the fixture)
+from test_runtime import ROOT, assert_same_states, cli, read_mcap, reference, states
+
+from network import codec, names, security
+from network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.errors import UserError
+from testudo.scenario import load_scenario
+
+EX1 = ROOT / "scenarios" / "paper-example-1.toml"
+pytestmark = pytest.mark.zenoh
+
+
+def read_tolerant(path) -> dict:
+    """read_mcap that keeps the keys of payloads that are not JSON under "undecodable"."""
+    import json
+
+    from mcap.reader import make_reader
+
+    msgs: dict = {"undecodable": []}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            try:
+                obj = json.loads(message.data)
+            except ValueError:
+                msgs["undecodable"].append(channel.topic)
+                continue
+            msgs.setdefault(names.parse(channel.topic)[1], []).append(obj)
+    return msgs
+
+
+def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, runs):  # noqa: F811
+    T, rid = 300, "fbad"
+    sc = load_scenario(EX1).with_overrides(steps=T)
+    r = LiveRun(tmp_path, rid, "--steps", str(T), "--no-auth", scenario=EX1)
+    runs.append(r)
+    leader = r.watch(names.packet(rid, 0))
+    first = leader.get(timeout=60)
+    pub2 = reliable_publisher(r.session, names.packet(rid, 2))
+    pub0 = reliable_publisher(r.session, names.packet(rid, 0))
+    pub99 = reliable_publisher(r.session, names.name(rid, "agent", 99, "packet"))
+    good = {"step": 0, "sender": 2, "x_hat": [0.0] * sc.dynamics.n, "u_prev": [0.0]}
+    sent = {
+        "not_json": (pub2, b"\xff\x00garbage"),
+        "schema": (pub2, b'{"step": 1}'),
+        "non_finite": (pub2, codec.encode({**good, "step": 10**6, "x_hat": [float("nan")] * 2})),
+        "mismatch": (pub2, codec.encode({**good, "sender": 3, "step": 10**6})),
+        "unknown": (pub99, codec.encode({**good, "sender": 99, "step": 10**6})),
+        "future": (pub2, codec.encode({**good, "step": 10**6})),
+    }
+    for pub, payload in sent.values():
+        pub.put(payload)
+    pub0.put(codec.encode(first))  # step 0 again: long done, or a duplicate
+    for _ in range(5):  # the leader runs ahead of the proxy: a copy of its newest is a duplicate
+        pub0.put(codec.encode(leader.get(timeout=30)))
+    out = r.finish()
+    assert r.proc.returncode == 0, out
+    msgs = read_tolerant(r.out / "run.mcap")
+    assert msgs.pop("undecodable") == [names.packet(rid, 2)]  # the garbage is on the record too
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    rejected = msgs[("proxy", "rejected")]
+    codes = [m["code"] for m in rejected]
+    for code in sent:
+        assert code in codes, (code, codes)
+    assert "duplicate" in codes and set(codes) <= {*sent, "past", "duplicate"}, codes
+    assert len(codes) == len(sent) + 6
+    assert all(m["key"].startswith(f"testudo/{rid}/agent/") for m in rejected)
+    summary = msgs[("proxy", "summary")][0]
+    assert sum(summary["rejected"].values()) == len(codes)
+
+
+def test_rogue_session_cannot_inject_impersonate_or_stop_attacks(tmp_path, runs):  # noqa: F811
+    T, rid = 250, "frogue"
+    sc = load_scenario(EX1).with_overrides(steps=T)
+    r = LiveRun(tmp_path, rid, "--steps", str(T), "--pace", "50", "--acl-log", scenario=EX1)
+    runs.append(r)
+    step_key = names.proxy_step(rid)
+    r.watch(step_key)
+    r.until(step_key, lambda m: m["step"] >= 5, timeout=60)
+    hub = f"tcp/127.0.0.1:{r.port}"
+    router = r.child("router")
+    listening = [c.laddr.ip for c in router.net_connections() if c.status == psutil.CONN_LISTEN]
+    assert listening == ["127.0.0.1"], listening
+    # no credentials, a guessed password: the router refuses the session
+    with pytest.raises(UserError, match="cannot open a Zenoh client session"):
+        open_session(Endpoints(connect=(hub,)))
+    guess = security._user_fragment("agent-5", "guess")
+    with pytest.raises(UserError, match="cannot open"):
+        open_session(Endpoints(connect=(hub,), config=guess))
+    # agent 5's own credentials (a stolen file): only its own keys
+    cred = security.client_config_from_file(r.out / "credentials" / "agent-5.cred")
+    rogue = open_session(Endpoints(connect=(hub,), config=cred))
+    try:
+        fake = {"step": 0, "receiver": 4, "packets": [], "dropped": []}
+        rogue.put(names.inbox(rid, 4), codec.encode(fake))
+        rogue.put(names.packet(rid, 2), codec.encode({"step": 30, "sender": 2,
+                  "x_hat": [1e6, 1e6], "u_prev": [0.0]}))  # fmt: skip
+        rogue.put(names.attack_control(rid), codec.encode({"op": "stop_all"}))
+    finally:
+        rogue.close()
+    out = r.finish()
+    assert r.proc.returncode == 0, out
+    msgs = read_mcap(r.out / "run.mcap")
+    assert_same_states(states(msgs), reference(sc, tmp_path))  # nothing arrived
+    assert ("proxy", "applied") not in msgs and ("proxy", "rejected") not in msgs
+    log = (r.out / "logs" / "router.log").read_text(errors="replace")
+    denied = {(d.username, d.key) for d in security.acl_denials(log) if d.message == "Put"}
+    for key in (names.inbox(rid, 4), names.packet(rid, 2), names.attack_control(rid)):
+        assert ("agent-5", key) in denied, key
+    refused = security.refused_logins(log)
+    assert "Expected extension" in refused and "Invalid password" in refused
+
+
+def one_line_error(argv: list[str], match: str, timeout: float = 60) -> None:
+    res = subprocess.run(cli(*argv), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert res.returncode != 0, res.stdout
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_cli_faults_fail_with_one_line(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        one_line_error(["run", str(EX1), "--out", str(tmp_path / "r"), "--port", str(port),
+                        "--no-dashboard", "--quiet"], "the hub did not start")  # fmt: skip
+    dead = f"tcp/127.0.0.1:{free_port()}"
+    one_line_error(["attack", "--connect", dead, "--run-id", "x", "--stop-all"], dead)
+    one_line_error(["run", str(tmp_path / "nope.toml"), "--no-dashboard"], "nope.toml")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    one_line_error(["analyze", str(junk)], "junk.mcap")
