@@ -8,6 +8,7 @@ state, a late joiner gets the current scene, a closed tab changes nothing.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import sys
 import threading
@@ -68,6 +69,7 @@ class DashboardApp:
         self.failed_frames = 0
         self.drawn_version = -1
         self._drawn = threading.Condition()
+        self.faults: collections.deque[str] = collections.deque(maxlen=6)  # names.events
         self._stop = threading.Event()
         self._subs = [
             session.declare_subscriber(names.state(run_id, "*"), self._cb(self.store.on_state)),
@@ -75,6 +77,7 @@ class DashboardApp:
                 names.proxy_step(run_id), self._cb(self.store.on_proxy_step)
             ),
             session.declare_subscriber(names.applied(run_id, "*"), self._on_applied),
+            session.declare_subscriber(names.events(run_id), self._cb(self._on_event)),
         ]
         # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
         self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
@@ -104,6 +107,13 @@ class DashboardApp:
                 handler(codec.decode(sample.payload.to_bytes()))
 
         return on_sample
+
+    def _on_event(self, msg: dict[str, Any]) -> None:
+        """Process deaths, restarts and missing agents from the launcher (names.events)."""
+        if msg.get("event") in ("died", "restarted", "missing", "rejoined"):
+            code = f" (exit {msg['code']})" if "code" in msg else ""
+            self.faults.append(f"- step {msg.get('step', '?')}: {msg['role']} {msg['event']}{code}")
+            self.store.version += 1  # redraw
 
     def _on_applied(self, sample: zenoh.Sample) -> None:
         try:
@@ -157,6 +167,9 @@ class DashboardApp:
                 clock=self.clock_state,
                 pace_hz=self.pace_hz,
             )
+            if self.faults:
+                faults = "\n".join(["", "", "**process faults** (newest last)", *self.faults])
+                self.status.content += faults
         if self.follow.value:
             self._follow(snap)
 
