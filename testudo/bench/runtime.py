@@ -1,59 +1,222 @@
-"""Figures of the Zenoh runtime (issue 6), filled in by the runtime's owner.
+"""Figures of the Zenoh runtime (issue 6), each with its baseline measured in the same bench run.
 
-Each function returns a :class:`testudo.bench.figures.Figure` with its baseline measured in the
-same bench run, or None while the part it measures is not built. Use ``ctx.quick`` to keep the
-quick mode under a minute and ``ctx.cache`` to share one measurement between keys.
+- lockstep: `testudo run` of the 7-agent fleet (testudo/bench/fleet.py: 6 followers; its runs
+  stay bounded under attack, so any number of steps is safe), one process per agent, proxy,
+  clock, recorder, router, no dashboard; steady-state steps/s from the recording
+  (testudo/bench/runs.py). Baseline: the bare peer-to-peer chain with the same HOPS
+  sequential hops per step (testudo/bench/wire.py). The packed run (7 agents, 1 process)
+  is in the note.
+- scale: the fleets of 100 and 1000 followers, packed (runs.per_process); peak memory.
+  Baseline: the 7-agent lockstep rate (the ratio shows what N costs).
+- recorder and proxy: testudo/bench/wire.py.
+
+``--quick`` shrinks every count and stands smaller fleets in for N = 100 and 1000 (the note
+says which N was measured).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from testudo.bench.figures import Context, Figure
+
+QUICK = {"lockstep_steps": 300, "chain_steps": 1000, "n100": (25, 40), "n1000": (25, 40),
+         "recorder_count": 50_000, "proxy_samples": 500}  # fmt: skip
+FULL = {"lockstep_steps": 3000, "chain_steps": 5000, "n100": (100, 300), "n1000": (1000, 60),
+        "recorder_count": 200_000, "proxy_samples": 3000}  # fmt: skip
+
+
+def _sizes(ctx: Context) -> dict[str, Any]:
+    return QUICK if ctx.quick else FULL
+
+
+def _workdir(ctx: Context) -> Path:
+    if "workdir" not in ctx.cache:
+        ctx.cache["_tmp"] = tmp = tempfile.TemporaryDirectory(prefix="testudo-bench-")
+        ctx.cache["workdir"] = Path(tmp.name)
+    return ctx.cache["workdir"]
+
+
+def _lockstep(ctx: Context) -> dict[str, Any]:
+    if "lockstep" not in ctx.cache:
+        import dataclasses
+
+        from testudo.bench import runs, wire
+
+        n = _sizes(ctx)["lockstep_steps"]
+        one = runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=1)
+        # quick: no packed run (each run costs seconds of start-up)
+        packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
+        chain = wire.bare_chain(_sizes(ctx)["chain_steps"])
+        ctx.cache["lockstep"] = {
+            "per_agent": dataclasses.asdict(one),
+            "packed": None if packed is None else dataclasses.asdict(packed),
+            "bare_chain": chain,
+        }
+    return ctx.cache["lockstep"]
 
 
 def lockstep_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s of `testudo run` (7 agents, proxy and recorder, no dashboard); baseline: the bare
     Zenoh chain with the same number of sequential hops per step."""
-    return None
+    from testudo.bench.figures import Figure
+
+    m = _lockstep(ctx)
+    one, packed, chain = m["per_agent"], m["packed"], m["bare_chain"]
+    also = (
+        ""
+        if packed is None
+        else f"; all 7 agents in 1 process: {packed['steps_per_s']:.0f} steps/s"
+    )
+    return Figure(
+        value=one["steps_per_s"],
+        unit="steps/s",
+        baseline=chain["steps_per_s"],
+        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
+        ratio=one["steps_per_s"] / chain["steps_per_s"],
+        note=f"7 agent processes, {one['steps']} steps, start-up {one['startup_s']:.1f} s{also}",
+    )
 
 
 def bare_chain_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s of a direct peer-to-peer Zenoh chain making the lockstep run's hops per step."""
-    return None
+    from testudo.bench.figures import Figure
+
+    c = _lockstep(ctx)["bare_chain"]
+    return Figure(
+        value=c["steps_per_s"],
+        unit="steps/s",
+        note=f"{c['steps']} steps of {c['hops_per_step']} hops, one hop "
+        f"{c['hop_us_p50']:.0f} us (median)",
+    )
 
 
 def lockstep_ratio_to_bare_chain(ctx: Context) -> Figure | None:
     """lockstep_steps_per_s / bare_chain_steps_per_s (target >= 1/5, aiming for 1/3)."""
-    return None
+    from testudo.bench.figures import Figure
+
+    m = _lockstep(ctx)
+    chain = m["bare_chain"]["steps_per_s"]
+    r = m["per_agent"]["steps_per_s"] / chain
+    also = "" if m["packed"] is None else f"; packed: 1 in {chain / m['packed']['steps_per_s']:.0f}"
+    return Figure(
+        value=r,
+        unit="",
+        baseline=0.2,
+        baseline_name="target 1/5",
+        ratio=r / 0.2,
+        note=f"1 in {1 / r:.0f}{also}; aim 1/3",
+    )
+
+
+def _scale(ctx: Context, key: str) -> Figure:
+    from testudo.bench import runs
+    from testudo.bench.figures import Figure
+
+    followers, steps = _sizes(ctx)[key]
+    cache = ctx.cache.setdefault("scale", {})
+    if followers not in cache:
+        import dataclasses
+
+        cache[followers] = dataclasses.asdict(runs.fleet_run(followers, _workdir(ctx), steps=steps))
+    t = cache[followers]
+    base = _lockstep(ctx)["per_agent"]["steps_per_s"]
+    stand_in = f"quick: N = {followers} stands in; " if ctx.quick else ""
+    return Figure(
+        value=t["steps_per_s"],
+        unit="steps/s",
+        baseline=base,
+        baseline_name="7-agent lockstep",
+        ratio=t["steps_per_s"] / base,
+        note=f"{stand_in}N = {followers} followers in {t['processes']} agent processes, "
+        f"{t['steps']} steps, start-up {t['startup_s']:.1f} s, peak memory "
+        f"{t['peak_rss_mib']:.0f} MiB (sum of RSS)",
+    )
 
 
 def n100_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s with N = 100 followers end to end (target >= 20), peak memory in the note."""
-    return None
+    return _scale(ctx, "n100")
 
 
 def n1000_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s with N = 1000 followers end to end (target >= 1), peak memory in the note."""
-    return None
+    return _scale(ctx, "n1000")
+
+
+def _recorder(ctx: Context) -> dict[str, Any]:
+    if "recorder" not in ctx.cache:
+        from testudo.bench import wire
+        from testudo.bench.fleet import write_fleet
+
+        sc = write_fleet(1, _workdir(ctx) / "fleet-1.toml")
+        count = _sizes(ctx)["recorder_count"]
+        ctx.cache["recorder"] = wire.recorder_throughput(count, sc, _workdir(ctx))
+    return ctx.cache["recorder"]
 
 
 def recorder_msgs_per_s(ctx: Context) -> Figure | None:
     """Messages/s the MCAP recorder keeps up with (target >= 50,000) against a bare subscriber."""
-    return None
+    from testudo.bench.figures import Figure
+
+    r = _recorder(ctx)
+    return Figure(
+        value=r["recorder_msgs_per_s"],
+        unit="msg/s",
+        baseline=r["bare_msgs_per_s"],
+        baseline_name="bare subscriber, same router",
+        ratio=r["recorder_msgs_per_s"] / r["bare_msgs_per_s"],
+        note=f"receipt rate of {r['count']} messages; into the finalised file "
+        f"{r['sustained_msgs_per_s']:.0f} msg/s (the writer thread drains after receipt)",
+    )
 
 
 def recorder_lost(ctx: Context) -> Figure | None:
     """Messages published but not in the recording at that rate (target 0)."""
-    return None
+    from testudo.bench.figures import Figure
+
+    r = _recorder(ctx)
+    return Figure(
+        value=float(r["lost"]),
+        unit="msgs",
+        note=f"{r['recorded']} of {r['count']} in the file; bare subscriber got "
+        f"{r['bare_received']}",
+    )
+
+
+def _proxy(ctx: Context) -> dict[str, Any]:
+    if "proxy" not in ctx.cache:
+        from testudo.bench import wire
+        from testudo.bench.fleet import write_fleet
+
+        sc = write_fleet(1, _workdir(ctx) / "fleet-1.toml")
+        ctx.cache["proxy"] = wire.proxy_latency(_sizes(ctx)["proxy_samples"], sc)
+    return ctx.cache["proxy"]
+
+
+def _latency(ctx: Context, q: str) -> Figure:
+    from testudo.bench.figures import Figure
+
+    p = _proxy(ctx)
+    return Figure(
+        value=p[f"added_us_{q}"],
+        unit="us",
+        baseline=p[f"direct_rtt_us_{q}"] / 2,
+        baseline_name="one hop via the router (half an echo round trip)",
+        ratio=p[f"added_us_{q}"] / (p[f"direct_rtt_us_{q}"] / 2),
+        note=f"{p['samples']} round trips: via proxy {p[f'proxy_rtt_us_{q}']:.0f} us, via a "
+        f"bare echo {p[f'direct_rtt_us_{q}']:.0f} us; per hop = half the difference",
+    )
 
 
 def proxy_added_latency_us_p50(ctx: Context) -> Figure | None:
     """Median per-hop latency through the attack proxy minus a direct publication's."""
-    return None
+    return _latency(ctx, "p50")
 
 
 def proxy_added_latency_us_p99(ctx: Context) -> Figure | None:
     """99th percentile of the same."""
-    return None
+    return _latency(ctx, "p99")

@@ -1,0 +1,127 @@
+"""Timed `testudo run`s for the bench: steady-state steps/s from the recording, peak memory.
+
+A run is `testudo run SCENARIO --no-dashboard --quiet` in a child process (proxy, clock,
+recorder, router, agent processes: the real thing, credentials and ACL included). Its rate is
+read back from run.mcap: the recorder stamps every proxy/step record on receipt, and the
+steady-state rate is (k_b - k_a) / (t_b - t_a) over the steps after the first WARM fraction
+(start-up excluded: imports, sessions, liveliness). Peak memory is the largest sum of RSS over
+the launcher and all its descendants, sampled every 0.1 s.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+WARM = 0.1  # leading fraction of the steps left out of the steady-state rate
+MAX_PER_PROCESS = 39  # the launcher names a packed process's log and credential files by its ids
+RUN_TIMEOUT_S = 600.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RunTiming:
+    agents: int
+    processes: int
+    steps: int
+    steps_per_s: float
+    startup_s: float
+    wall_s: float
+    peak_rss_mib: float
+
+
+def per_process(agents: int) -> int:
+    """Agents per agent process: all in one up to MAX_PER_PROCESS, else spread (2 cores)."""
+    if agents <= MAX_PER_PROCESS:
+        return agents
+    procs = max(2, math.ceil(agents / MAX_PER_PROCESS))
+    return math.ceil(agents / procs)
+
+
+def steady_rate(stamps_ns: dict[int, int], warm: float = WARM) -> float:
+    """Steps/s between the first step after the warm-up and the last (receipt stamps, ns)."""
+    ks = sorted(stamps_ns)
+    if len(ks) < 3:
+        raise ValueError(f"{len(ks)} steps recorded: too few for a rate")
+    a = ks[min(int(len(ks) * warm), len(ks) - 2)]
+    b = ks[-1]
+    return (b - a) / ((stamps_ns[b] - stamps_ns[a]) / 1e9)
+
+
+def proxy_step_stamps(mcap: Path) -> dict[int, int]:
+    """step -> log_time of its proxy/step record."""
+    import json
+
+    from mcap.reader import make_reader
+
+    out = {}
+    with open(mcap, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            if ch.topic.endswith("/proxy/step"):
+                out[json.loads(m.data)["step"]] = m.log_time
+    return out
+
+
+def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: int) -> RunTiming:
+    """One `testudo run` to the end; raises RuntimeError with its output if it fails."""
+    import psutil
+
+    root = Path(__file__).resolve().parents[2]
+    argv = [sys.executable, "-m", "testudo.cli", "run", str(scenario), "--out", str(out),
+            "--steps", str(steps), "--agents-per-process", str(per_proc),
+            "--no-dashboard", "--quiet"]  # fmt: skip
+    t0_ns, t0 = time.time_ns(), time.perf_counter()
+    proc = subprocess.Popen(argv, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    peak = 0
+    try:
+        top = psutil.Process(proc.pid)
+        while proc.poll() is None:
+            rss = 0
+            with contextlib.suppress(psutil.Error):  # a child may exit while we look
+                for p in [top, *top.children(recursive=True)]:
+                    with contextlib.suppress(psutil.Error):
+                        rss += p.memory_info().rss
+            peak = max(peak, rss)
+            try:
+                proc.wait(timeout=0.1)  # the sampling period
+            except subprocess.TimeoutExpired:
+                if time.perf_counter() - t0 > RUN_TIMEOUT_S:
+                    msg = f"testudo run {scenario} did not end in {RUN_TIMEOUT_S:g} s"
+                    raise RuntimeError(msg) from None
+    finally:
+        if proc.poll() is None:
+            proc.terminate()  # the launcher stops its children in order
+            proc.wait(timeout=30)
+    wall = time.perf_counter() - t0
+    text = proc.stdout.read().decode(errors="replace")
+    proc.stdout.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"testudo run {scenario} exited {proc.returncode}: {text[-800:]}")
+    stamps = proxy_step_stamps(out / "run.mcap")
+    if len(stamps) != steps:
+        raise RuntimeError(f"{len(stamps)} of {steps} proxy steps recorded")
+    return RunTiming(
+        agents=agents,
+        processes=math.ceil(agents / per_proc),
+        steps=steps,
+        steps_per_s=steady_rate(stamps),
+        startup_s=(min(stamps.values()) - t0_ns) / 1e9,
+        wall_s=wall,
+        peak_rss_mib=peak / 2**20,
+    )
+
+
+def fleet_run(followers: int, workdir: Path, *, steps: int, per_proc: int | None = None):
+    """A timed run of the fleet of `followers` followers (testudo/bench/fleet.py)."""
+    from testudo.bench.fleet import write_fleet
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = write_fleet(followers, workdir / f"fleet-{followers}.toml", steps=steps)
+    agents = followers + 1
+    k = per_proc or per_process(agents)
+    out = workdir / f"run-{followers}-k{k}"
+    return timed_run(path, out, steps=steps, per_proc=k, agents=agents)
