@@ -1,0 +1,170 @@
+"""The runtime bench (testudo/bench/runtime, runs, wire, fleet): fleets that pass Theorem 1 for
+any N, packed runs equal to the simulator, and measurements that count what they claim. No speed
+thresholds: those are the bench's, not the tests'."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from agents.simulate import run_once
+from agents.theory import check_theorem1, interaction_matrix
+from network import names
+from testudo.bench import Context, fleet, runs, runtime, wire
+from testudo.cli import main
+from testudo.scenario import load_scenario, parse_scenario
+
+pytestmark = pytest.mark.zenoh
+
+
+# --- fleets -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 6, 40])
+def test_fleet_is_a_tree_whose_interaction_spectrum_is_all_ones(n):
+    sc = parse_scenario(fleet.fleet_toml(n, gain=fleet.designed_gain()), "<fleet>")
+    assert len(sc.agents) == n + 1
+    for i in range(1, n + 1):
+        assert [j for j, _ in sc.in_neighbours(i)] == [(i - 1) // fleet.FANOUT]
+    M = interaction_matrix(sc)
+    assert np.allclose(np.tril(M), M) and np.allclose(np.diag(M), 1.0)
+    assert np.allclose(np.linalg.eigvals(M), 1.0)
+    res = check_theorem1(sc)
+    assert res.schur, res.failures
+    # what the module relies on: A_x = I (x) A - M (x) B_bar G is block lower triangular with
+    # diagonal blocks A - B_bar G, so rho(A_x) = rho(A - B_bar G) exactly, for every N. (A
+    # numerical eig of A_x itself is off by ~eps^(1/depth): the eigenvalue 1 of M is defective.)
+    A, BG = np.asarray(sc.dynamics.A), res.B_bar @ fleet.designed_gain()
+    A_x = np.kron(np.eye(n), A) - np.kron(M, BG)
+    k = A.shape[0]
+    for i in range(n):
+        assert np.array_equal(A_x[i * k : (i + 1) * k, i * k : (i + 1) * k], A - BG)
+        assert not np.any(A_x[i * k : (i + 1) * k, (i + 1) * k :])
+    assert max(abs(np.linalg.eigvals(A - BG))) < 0.9
+
+
+def test_fleet_file_passes_testudo_check(tmp_path, capsys):
+    path = fleet.write_fleet(12, tmp_path / "f.toml", steps=50, seed=3)
+    assert load_scenario(path).run.steps == 50
+    assert main(["check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "verdict: Schur" in out and "decays" in out
+
+
+def test_fleet_stays_bounded_under_its_attack():
+    sc = parse_scenario(fleet.fleet_toml(6, gain=fleet.designed_gain(), steps=1500), "<fleet>")
+    tr = run_once(sc)
+    assert np.all(np.isfinite(tr.x)) and np.max(np.abs(tr.x[:, :, 2:])) < 10.0
+    with pytest.raises(ValueError, match="n_followers: 0 < 1"):
+        fleet.fleet_toml(0, gain=fleet.designed_gain())
+
+
+# --- arithmetic -------------------------------------------------------------------------------
+
+
+def test_steady_rate_leaves_the_warm_up_out():
+    # 10 slow warm-up steps (1 s each), then 90 steps at 200 steps/s
+    t, stamps = 0.0, {}
+    for k in range(100):
+        t += 1.0 if k <= 10 else 1 / 200
+        stamps[k] = round(t * 1e9)
+    assert runs.steady_rate(stamps) == pytest.approx(200.0, rel=1e-6)
+    assert runs.steady_rate(stamps, warm=0.0) == pytest.approx(99 / (t - 1.0), rel=1e-6)
+    with pytest.raises(ValueError, match="too few"):
+        runs.steady_rate({0: 0, 1: 10})
+
+
+def test_per_process_respects_the_file_name_bound():
+    assert runs.per_process(7) == 7
+    assert runs.per_process(101) == 34  # 3 processes
+    k = runs.per_process(1001)
+    assert k <= runs.MAX_PER_PROCESS and -(-1001 // k) == 26
+
+
+def test_figures_from_canned_measurements(tmp_path):
+    ctx = Context(quick=True, scenario=tmp_path / "unused.toml")
+    timing = {"agents": 7, "processes": 7, "steps": 300, "steps_per_s": 250.0,
+              "startup_s": 5.0, "wall_s": 7.0, "peak_rss_mib": 900.0}  # fmt: skip
+    ctx.cache["lockstep"] = {
+        "per_agent": timing,
+        "packed": dict(timing, processes=1, steps_per_s=400.0),
+        "bare_chain": {"steps": 10, "hops_per_step": 4, "steps_per_s": 5000.0, "hop_us_p50": 50},
+    }
+    ctx.cache["scale"] = {25: dict(timing, agents=26, steps_per_s=100.0)}
+    ctx.cache["recorder"] = {"count": 10, "recorded": 9, "lost": 1, "bare_received": 10,
+                             "recorder_msgs_per_s": 60e3, "bare_msgs_per_s": 600e3,
+                             "sustained_msgs_per_s": 50e3}  # fmt: skip
+    ctx.cache["proxy"] = {"samples": 5, "direct_rtt_us_p50": 100.0, "direct_rtt_us_p99": 200.0,
+                          "proxy_rtt_us_p50": 300.0, "proxy_rtt_us_p99": 600.0,
+                          "added_us_p50": 100.0, "added_us_p99": 200.0}  # fmt: skip
+    f = runtime.lockstep_steps_per_s(ctx)
+    assert (f.value, f.baseline, f.ratio) == (250.0, 5000.0, 0.05) and "400 steps/s" in f.note
+    r = runtime.lockstep_ratio_to_bare_chain(ctx)
+    assert r.value == pytest.approx(0.05) and "1 in 20" in r.note and "1 in 12" in r.note
+    n = runtime.n1000_steps_per_s(ctx)
+    assert n.value == 100.0 and n.ratio == pytest.approx(0.4) and "N = 25 stands in" in n.note
+    assert runtime.recorder_lost(ctx).value == 1.0
+    assert runtime.recorder_msgs_per_s(ctx).ratio == pytest.approx(0.1)
+    p = runtime.proxy_added_latency_us_p99(ctx)
+    assert p.value == 200.0 and p.baseline == 100.0 and p.ratio == 2.0
+
+
+# --- measurements on real processes ----------------------------------------------------------
+
+
+def test_bare_chain_makes_its_round_trips():
+    c = wire.bare_chain(200)
+    assert c["hops_per_step"] == wire.HOPS == 4 and c["steps"] == 200
+    assert c["steps_per_s"] > 0 and c["hop_us_p50"] > 0
+    # a step is HOPS one-way hops: the rate cannot beat one hop at its median
+    assert c["steps_per_s"] < 1e6 / (c["hop_us_p50"] * 0.25 * c["hops_per_step"])
+
+
+def test_recorder_throughput_counts_what_is_in_the_file(tmp_path):
+    sc = fleet.write_fleet(1, tmp_path / "f1.toml")
+    r = wire.recorder_throughput(3000, sc, tmp_path)
+    assert r["bare_received"] == 3000
+    assert r["recorded"] == 3000 and r["lost"] == 0
+    # the file holds exactly the published payloads, on the one key
+    with open(tmp_path / "recorder-bench.mcap", "rb") as f:
+        topics = {ch.topic for _, ch, _m in make_reader(f).iter_messages()}
+    assert topics == {names.state("benchrec", 1)}
+    assert r["recorder_msgs_per_s"] > 0 and r["sustained_msgs_per_s"] > 0
+
+
+def test_proxy_latency_goes_through_the_proxy(tmp_path):
+    sc = fleet.write_fleet(1, tmp_path / "f1.toml")
+    p = wire.proxy_latency(100, sc)
+    assert p["samples"] == 100
+    assert 0 < p["proxy_rtt_us_p50"] <= p["proxy_rtt_us_p99"]
+    assert 0 < p["direct_rtt_us_p50"] <= p["direct_rtt_us_p99"]
+    assert p["added_us_p50"] == pytest.approx((p["proxy_rtt_us_p50"] - p["direct_rtt_us_p50"]) / 2)
+
+
+def _states(mcap: Path, agents: int, steps: int) -> np.ndarray:
+    x = np.full((steps, agents, 4), np.nan)
+    with open(mcap, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            if ch.topic.endswith("/state"):
+                obj = json.loads(m.data)
+                x[obj["step"], obj["agent"]] = obj["x"]
+    return x
+
+
+def test_packed_fleet_run_with_attacks_equals_the_simulator(tmp_path):
+    """The bench's packed runs (2 agent processes of 21 and 20) give run_once's states."""
+    steps = 30
+    t = runs.fleet_run(40, tmp_path, steps=steps)
+    assert (t.agents, t.processes, t.steps) == (41, 2, steps)
+    assert t.steps_per_s > 0 and t.peak_rss_mib > 0 and t.startup_s > 0
+    sc = load_scenario(tmp_path / "fleet-40.toml")
+    want = run_once(sc).x
+    got = _states(tmp_path / "run-40-k21" / "run.mcap", 41, steps)
+    assert got.shape == want.shape
+    err = np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want)))
+    assert err <= 1e-9, f"relative difference {err:.3g}"
+    assert any(runs.proxy_step_stamps(tmp_path / "run-40-k21" / "run.mcap"))
