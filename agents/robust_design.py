@@ -20,12 +20,16 @@ E||e||^2 (Costa, Fragoso, Marques, "Discrete-time Markov jump linear systems", c
 is mean-square stable iff rho < 1, and sqrt(rho) is the RMS factor that
 `agents.theory.attacked_growth` estimates by Monte Carlo.
 
-The followers split into groups that exchange no packets (weakly connected components of the
-follower graph): each evolves on its own, and the loop's growth is the largest of theirs. That
-keeps the chain small ((d + 1)^3 modes per branch of the paper's topology).
+The followers split into strongly connected groups of the follower graph. Every jump matrix is
+block triangular over them (a group hears only itself and upstream groups), so the map's
+spectral radius is the largest of the groups' own maps, each with only its own receivers'
+chains, its e_i and the p_ij of the edges into it (an upstream e_j is zero there). That keeps
+the chain small: (d + 1)^2 modes for the loop 1 <-> 2 of the paper's topology.
 
-The design minimises that growth over per-follower gains G_i (N m n numbers, the graph's weights
-fixed), by Nelder-Mead from the common Theorem 1 gain, keeping rho(A_x) < 1 as a constraint.
+The design minimises that growth over per-follower gains G_i (m n numbers per follower, the
+graph's weights fixed), group by group, by Nelder-Mead from the common Theorem 1 gain, keeping
+rho(A_x) < 1 (Theorem 1) as a constraint. Noise and estimation error are not in the objective:
+the floor they leave is measured by simulation (docs/robust-design.md).
 """
 
 from __future__ import annotations

@@ -76,7 +76,14 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
     return 0
 
 
-def design(scenario: ScenarioPath, /, *, json: bool = False, write: Path | None = None) -> int:
+def design(
+    scenario: ScenarioPath,
+    /,
+    *,
+    json: bool = False,
+    write: Path | None = None,
+    attacks: bool = False,
+) -> int:
     """One common controller gain for all followers that makes A_x of Theorem 1 Schur.
 
     Exit status 1 when no common gain is found (the report says why).
@@ -85,10 +92,16 @@ def design(scenario: ScenarioPath, /, *, json: bool = False, write: Path | None 
         scenario: the scenario TOML file.
         json: print the result as JSON (keys gains, rho_closed_loop, consensusable, ...).
         write: save a copy of the scenario with the designed gains to this TOML file.
+        attacks: attack-aware design instead: per-follower gains minimising the exact
+            mean-square growth under the file's Bernoulli DoS, starting from the common gain
+            (JSON keys gains, rho_closed_loop, ms_growth, stable, ...); exit status 1 when the
+            result is not mean-square stable. See docs/robust-design.md.
     """
     from agents.design import design_common_gain, write_designed
 
     sc = load_scenario(scenario)
+    if attacks:
+        return _design_attacks(sc, json=json, write=write)
     res = design_common_gain(sc)
     out = res.to_json()
     if res.consensusable and write is not None:
@@ -118,3 +131,38 @@ def design(scenario: ScenarioPath, /, *, json: bool = False, write: Path | None 
         elif write is not None:
             con.print(f"  nothing written to {write}")
     return 0 if res.consensusable else 1
+
+
+def _design_attacks(sc, *, json: bool, write: Path | None) -> int:
+    from agents.robust_design import design_attack_aware, write_robust
+    from testudo.errors import UserError
+
+    if sc.attack.probability <= 0:
+        raise UserError(f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0)")
+    try:
+        res = design_attack_aware(sc)
+    except ValueError as exc:
+        raise UserError(f"--attacks: {exc}") from exc
+    out = res.to_json()
+    if res.stable and write is not None:
+        out["written"] = str(write)
+        out["written_name"] = write_robust(sc, res, write).name
+    if json:
+        jsonlib.dump(out, sys.stdout, allow_nan=True)
+        sys.stdout.write("\n")
+    else:
+        from rich.console import Console
+
+        con = Console(highlight=False, soft_wrap=True)
+        con.print(f"attack-aware design for {sc.name}: {res.reason}")
+        for i, G in enumerate(res.gains, start=1):
+            con.print(f"  G_{i} = {_mat(G)}")
+        groups = ", ".join(
+            f"{list(g)}: x{v:.4g}" for g, v in zip(res.groups, res.group_ms_growth, strict=True)
+        )
+        con.print(f"  per follower group, E||e||^2 per step: {groups}")
+        if res.stable and write is not None:
+            con.print(f"  wrote {write}")
+        elif write is not None:
+            con.print(f"  nothing written to {write}")
+    return 0 if res.stable else 1
