@@ -99,7 +99,8 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
     run_id, out, hub_port = "browser", tmp_path / "run", free_port()
     launcher = subprocess.Popen(
         [sys.executable, "-m", "testudo.cli", "run", str(path), "--pace", str(PACE_HZ),
-         "--out", str(out), "--run-id", run_id, "--port", str(hub_port), "--quiet"],
+         "--out", str(out), "--run-id", run_id, "--port", str(hub_port), "--quiet",
+         "--no-auth"],  # the test opens its own session, without the run's credentials
         cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
     ep = None
