@@ -31,13 +31,33 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "testudo.cli", *args]
 
 
+_LAUNCHED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_launcher_outlives_its_test():
+    """A failing test must not leave a run behind (the launcher stops its children on SIGINT)."""
+    yield
+    while _LAUNCHED:
+        proc = _LAUNCHED.pop()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()  # its children watch their parent and exit too
+                proc.wait(timeout=10)
+
+
 def launch(
     scenario: Path, out: Path, run_id: str, *extra: str, dashboard: bool = False
 ) -> subprocess.Popen:
     argv = cli("run", str(scenario), "--out", str(out), "--run-id", run_id, "--quiet", *extra)
     argv += ["--no-auth"]  # these tests open their own sessions without credentials
     argv += [] if dashboard else ["--no-dashboard"]
-    return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    _LAUNCHED.append(proc)
+    return proc
 
 
 def finish(proc: subprocess.Popen, timeout: float = 90.0) -> str:
