@@ -53,7 +53,7 @@ class AgentHost:
         self.sc, self.life = sc, life
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
         self._resume = dict(resume or {})
-        self._events: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._events: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()  # C hand-off
         self._inbox: dict[int, dict[int, dict[str, Any]]] = {}  # step -> receiver -> message
         self._allowed = -1
         self._step = 0  # the step being run: older inboxes are stale

@@ -103,7 +103,7 @@ class Proxy:
         self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
         self._everyone = frozenset(sc.agent_ids)
-        self._events: queue.Queue[tuple[str, Any, bytes]] = queue.Queue()
+        self._events: queue.SimpleQueue[tuple[str, Any, bytes]] = queue.SimpleQueue()  # C hand-off
         self._pending: dict[int, dict[int, dict[str, Any]]] = {}
         self._commands: list[bytes] = []
         self.down: set[int] = set()  # senders not waited for
