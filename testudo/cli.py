@@ -37,7 +37,11 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     try:
         result = tyro.extras.subcommand_cli_from_dict(
-            COMMANDS, prog="testudo", args=argv, description=__doc__.splitlines()[0]
+            COMMANDS,
+            prog="testudo",
+            args=argv,
+            description=__doc__.splitlines()[0],
+            config=(tyro.conf.FlagCreatePairsOff,),  # `--json`, not `--json/--no-json`
         )
     except (ScenarioError, UserError) as exc:
         print(f"testudo: error: {exc}", file=sys.stderr)
