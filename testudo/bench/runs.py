@@ -75,7 +75,10 @@ def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: i
             "--steps", str(steps), "--agents-per-process", str(per_proc),
             "--no-dashboard", "--quiet"]  # fmt: skip
     t0_ns, t0 = time.time_ns(), time.perf_counter()
-    proc = subprocess.Popen(argv, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "launcher.log"  # a file, not a pipe: the summary has a line per agent
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(argv, cwd=root, stdout=f, stderr=subprocess.STDOUT)
     peak = 0
     try:
         top = psutil.Process(proc.pid)
@@ -97,8 +100,7 @@ def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: i
             proc.terminate()  # the launcher stops its children in order
             proc.wait(timeout=30)
     wall = time.perf_counter() - t0
-    text = proc.stdout.read().decode(errors="replace")
-    proc.stdout.close()
+    text = log.read_text(errors="replace")
     if proc.returncode != 0:
         raise RuntimeError(f"testudo run {scenario} exited {proc.returncode}: {text[-800:]}")
     stamps = proxy_step_stamps(out / "run.mcap")
