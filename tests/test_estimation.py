@@ -50,3 +50,16 @@ def test_without_output_delay_the_filter_is_the_optimal_one(scenario_dir) -> Non
     gap = estimation_gap(dyn)
     assert gap.actual == pytest.approx(gap.believed, rel=1e-9)
     assert gap.optimal == pytest.approx(gap.believed, rel=1e-9)
+
+
+def test_check_reports_the_gap(scenario_dir, capsys) -> None:
+    import json
+
+    from testudo.cli import main
+
+    path = scenario_dir / "paper-example-2.toml"
+    assert main(["check", str(path), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)["estimation"]
+    want = estimation_gap(load_scenario(path).dynamics)
+    assert got["mse_actual"] == pytest.approx(want.actual, rel=1e-12)
+    assert got["mse_believed"] < got["mse_optimal"] <= got["mse_actual"]

@@ -27,17 +27,21 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
     Args:
         scenario: the scenario TOML file.
         json: print the report as JSON (keys B_bar, C_bar, rho_closed_loop, rho_observer,
-            schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth).
+            schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth,
+            estimation: the observer's steady-state error as believed, actual and optimal).
     """
+    from agents.estimation import estimation_gap
     from agents.theory import attacked_growth, check_theorem1
 
     sc = load_scenario(scenario)
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the Bernoulli attack?
     growth = attacked_growth(sc) if sc.attack.probability > 0 else None
+    gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
     if json:
         out = res.to_json()
         out["attack_ms_growth"] = growth
+        out["estimation"] = None if gap is None else gap.to_json()
         jsonlib.dump(out, sys.stdout, allow_nan=True)
         sys.stdout.write("\n")
         return 0
@@ -72,6 +76,12 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
         con.print(
             f"under the Bernoulli attack (noise-free Monte Carlo, perfect estimates) the RMS "
             f"consensus error changes by x{growth:.4f} per step: it {verdict}"
+        )
+    if gap is not None:
+        con.print(
+            f"observer (6), steady state E||z - x^||^2: believes {gap.believed:.4g}, actually "
+            f"{gap.actual:.4g} (coloured noise of the output delay), optimal {gap.optimal:.4g} "
+            f"(+{100 * gap.excess:.2f} % for the paper's filter)"
         )
     return 0
 
