@@ -50,6 +50,9 @@ class Launch:
     step_timeout: float = 2.0
     auth: bool = True  # per-run credentials and the router's access control
     acl_log: bool = False  # the router logs every ACL decision (TRACE: large; for audits)
+    listen: tuple[str, ...] = ()  # extra hub endpoints for agents on other hosts
+    tls_cert: Path | None = None  # the hub's certificate and key for tls/ endpoints
+    tls_key: Path | None = None
 
 
 @dataclasses.dataclass
@@ -248,6 +251,10 @@ def _drive(run: _Run, life) -> int:
 
     cfg, sc, rid = run.cfg, run.sc, run.run_id
     router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()]
+    for endpoint in cfg.listen:
+        router += ["--listen", endpoint]
+    if cfg.tls_cert is not None and cfg.tls_key is not None:
+        router += ["--tls-cert", str(cfg.tls_cert), "--tls-key", str(cfg.tls_key)]
     router_env = None
     if cfg.auth:
         run.creds = security.make_credentials(run.out, _users(sc, cfg))

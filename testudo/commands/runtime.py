@@ -93,6 +93,9 @@ def run(
     step_timeout: float = 2.0,
     no_auth: bool = False,
     acl_log: bool = False,
+    listen: EndpointList = (),
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -112,8 +115,15 @@ def run(
         step_timeout: seconds the proxy waits for a silent agent before stepping without it.
         no_auth: an open router (no per-run credentials, no access control): debugging only.
         acl_log: the router logs every access decision to DIR/logs/router.log (large).
+        listen: extra endpoints the hub listens on, for agents on other hosts, e.g.
+            tls/0.0.0.0:7448 (repeatable; the run's own processes stay on loopback).
+        tls_cert: the hub's certificate for tls/ endpoints (with --tls-key).
+        tls_key: the certificate's private key.
     """
     from testudo.launcher import Launch, launch
+
+    if (tls_cert is None) != (tls_key is None):
+        raise UserError("--tls-cert and --tls-key go together")
 
     _run_id(run_id or "x")
     if step_timeout <= 0:
@@ -135,6 +145,9 @@ def run(
             step_timeout=step_timeout,
             auth=not no_auth,
             acl_log=acl_log,
+            listen=tuple(listen),
+            tls_cert=tls_cert,
+            tls_key=tls_key,
         )
     )
 

@@ -1,0 +1,59 @@
+"""An agent on "another host": it reaches the hub on an extra --listen address, with its own
+per-run credentials (access control on), fetches the scenario and gives the simulator's states.
+
+127.0.0.2 stands in for the other host's view of the hub: the run's own processes stay on
+127.0.0.1, the external agent can only use the extra endpoint.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+
+import pytest
+from test_runtime import (
+    ROOT,
+    assert_same_states,
+    cli,
+    finish,
+    leftovers,
+    read_mcap,
+    reference,
+    states,
+)
+
+from network.session import free_port
+from testudo.scenario import load_scenario
+
+WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
+
+pytestmark = pytest.mark.zenoh
+
+
+def test_external_agent_joins_through_an_extra_listen_endpoint_with_its_credentials(tmp_path):
+    sc = load_scenario(WEDGE).with_overrides(steps=40, seed=5)
+    out, port = tmp_path / "run", free_port()
+    proc = subprocess.Popen(
+        cli("run", str(WEDGE), "--steps", "40", "--seed", "5", "--out", str(out),
+            "--run-id", "farhost", "--no-dashboard", "--quiet", "--external", "3",
+            "--listen", f"tcp/127.0.0.2:{port}"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    try:
+        cred = out / "credentials" / "agent-3.cred"
+        line = proc.stdout.readline().decode()  # printed once the run waits for agent 3
+        assert "waiting for external agents [3]" in line, line
+        assert cred.exists()
+        argv = cli("agent", "--connect", f"tcp/127.0.0.2:{port}", "--run-id", "farhost",
+                   "--id", "3")  # fmt: skip
+        env = {**os.environ, "TESTUDO_CREDENTIALS": str(cred)}
+        agent = subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=120, env=env)
+        text = finish(proc)
+    finally:
+        if proc.poll() is None:  # a failed wait must not leave the run behind
+            proc.kill()
+            proc.wait(timeout=30)
+    assert agent.returncode == 0, agent.stderr.decode()
+    assert proc.returncode == 0, text
+    assert_same_states(states(read_mcap(out / "run.mcap")), reference(sc, tmp_path))
+    assert leftovers("farhost") == []
