@@ -87,7 +87,8 @@ def test_per_process_respects_the_file_name_bound():
 
 def test_figures_from_canned_measurements(tmp_path):
     ctx = Context(quick=True, scenario=tmp_path / "unused.toml")
-    timing = {"agents": 7, "processes": 7, "steps": 300, "steps_per_s": 250.0,
+    timing = {"agents": 7, "processes": 7, "steps": 300, "steps_recorded": 300,
+              "steps_per_s": 250.0,
               "startup_s": 5.0, "wall_s": 7.0, "peak_rss_mib": 900.0}  # fmt: skip
     ctx.cache["lockstep"] = {
         "per_agent": timing,
@@ -159,7 +160,7 @@ def test_packed_fleet_run_with_attacks_equals_the_simulator(tmp_path):
     """The bench's packed runs (2 agent processes of 21 and 20) give run_once's states."""
     steps = 30
     t = runs.fleet_run(40, tmp_path, steps=steps)
-    assert (t.agents, t.processes, t.steps) == (41, 2, steps)
+    assert (t.agents, t.processes, t.steps, t.steps_recorded) == (41, 2, steps, steps)
     assert t.steps_per_s > 0 and t.peak_rss_mib > 0 and t.startup_s > 0
     sc = load_scenario(tmp_path / "fleet-40.toml")
     want = run_once(sc).x

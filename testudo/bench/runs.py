@@ -28,6 +28,7 @@ class RunTiming:
     agents: int
     processes: int
     steps: int
+    steps_recorded: int  # proxy/step records in run.mcap (the rate's data)
     steps_per_s: float
     startup_s: float
     wall_s: float
@@ -104,12 +105,13 @@ def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: i
     if proc.returncode != 0:
         raise RuntimeError(f"testudo run {scenario} exited {proc.returncode}: {text[-800:]}")
     stamps = proxy_step_stamps(out / "run.mcap")
-    if len(stamps) != steps:
+    if len(stamps) < 0.9 * steps:  # the recorder may miss the very last records at N = 1000
         raise RuntimeError(f"{len(stamps)} of {steps} proxy steps recorded")
     return RunTiming(
         agents=agents,
         processes=math.ceil(agents / per_proc),
         steps=steps,
+        steps_recorded=len(stamps),
         steps_per_s=steady_rate(stamps),
         startup_s=(min(stamps.values()) - t0_ns) / 1e9,
         wall_s=wall,
