@@ -16,34 +16,18 @@ re-sent every second, so a late joiner catches up.
 
 from __future__ import annotations
 
-import json
 import queue
 import time
 from typing import Any
 
 import zenoh
 
-from network import names
+from network import codec, names
 from network.role import AliveWatch, Lifetime, declare_alive
 from network.session import reliable_publisher
 
 LEAD = 8
 RESEND_S = 1.0
-
-
-def _encode(obj: dict[str, Any]) -> bytes:
-    # plain json, as network/codec writes it: codec's imports (the agent core) slow start-up
-    return json.dumps(obj, separators=(",", ":")).encode()
-
-
-def _decode(payload: bytes) -> dict[str, Any]:
-    try:
-        obj = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"not JSON: {exc}") from None
-    if not isinstance(obj, dict):
-        raise ValueError("not a JSON object")
-    return obj
 
 
 class ClockState:
@@ -146,7 +130,7 @@ def run_clock(
             if (k != last_sent and (urgent or k - last_sent >= batch)) or (
                 now - sent_at >= RESEND_S
             ):
-                pub_tick.put(_encode({"step": k}))
+                pub_tick.put(codec.encode({"step": k}))
                 last_sent, sent_at, urgent = k, now, False
             try:
                 kind, payload = events.get(timeout=state.wake_in(now))
@@ -155,7 +139,7 @@ def run_clock(
                     return False
                 continue
             try:
-                obj = _decode(payload)
+                obj = codec.decode(payload)
             except ValueError as exc:
                 obj, err = None, str(exc)
             if kind == "step" and obj is not None:
@@ -173,7 +157,7 @@ def run_clock(
                 except ValueError as exc:
                     msg["command"] = payload.decode(errors="replace")
                     msg["error"] = str(exc)
-                pub_applied.put(_encode(msg))
+                pub_applied.put(codec.encode(msg))
         return True
     finally:
         watch.undeclare()

@@ -7,12 +7,13 @@ by a receiver holds bit-for-bit the estimate its sender computed.
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agents.core import Packet, StateRecord
-from network.dos import AttackDecision
+if TYPE_CHECKING:  # the agent core pulls in scipy and filterpy: roles that only relay skip it
+    from agents.core import Packet, StateRecord
+    from network.dos import AttackDecision
 
 
 class CodecError(ValueError):
@@ -75,6 +76,8 @@ def _int(obj: dict[str, Any], key: str) -> int:
 
 def packet_from(obj: dict[str, Any], n: int, m: int) -> Packet:
     """A validated Packet; raises CodecError naming the bad field."""
+    from agents.core import Packet
+
     return Packet(
         _int(obj, "step"), _int(obj, "sender"), _vec(obj, "x_hat", n), _vec(obj, "u_prev", m)
     )
