@@ -103,4 +103,3 @@ def proxy_summary(run_id: str) -> str:
 def rejected(run_id: str) -> str:
     """Payloads the proxy refused (network/guard codes), one record each with key and step."""
     return name(run_id, "proxy", "rejected")
-
