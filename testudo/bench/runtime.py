@@ -47,10 +47,15 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         from testudo.bench import runs, wire
 
         n = _sizes(ctx)["lockstep_steps"]
+        # the chain before and after the run (the 2 cores are shared; load drifts): the faster
+        # of the two is the messaging limit the ratio is taken against
+        before = wire.bare_chain(_sizes(ctx)["chain_steps"])
         one = runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=1)
         # quick: no packed run (each run costs seconds of start-up)
         packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
-        chain = wire.bare_chain(_sizes(ctx)["chain_steps"])
+        after = wire.bare_chain(_sizes(ctx)["chain_steps"])
+        chain = max(before, after, key=lambda c: c["steps_per_s"])
+        chain["both_steps_per_s"] = [before["steps_per_s"], after["steps_per_s"]]
         ctx.cache["lockstep"] = {
             "per_agent": dataclasses.asdict(one),
             "packed": None if packed is None else dataclasses.asdict(packed),
@@ -90,7 +95,8 @@ def bare_chain_steps_per_s(ctx: Context) -> Figure | None:
         value=c["steps_per_s"],
         unit="steps/s",
         note=f"{c['steps']} steps of {c['hops_per_step']} hops, one hop "
-        f"{c['hop_us_p50']:.0f} us (median)",
+        f"{c['hop_us_p50']:.0f} us (median); before/after the run: "
+        + "/".join(f"{v:.0f}" for v in c.get("both_steps_per_s", [c["steps_per_s"]])),
     )
 
 
