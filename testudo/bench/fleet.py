@@ -92,3 +92,12 @@ def write_fleet(n_followers: int, path: str | Path, *, steps: int = 200, seed: i
     path = Path(path)
     path.write_text(fleet_toml(n_followers, gain=designed_gain(), steps=steps, seed=seed))
     return path
+
+
+if __name__ == "__main__":  # python -m testudo.bench.fleet N OUT.toml [STEPS]
+    import sys
+
+    if len(sys.argv) not in (3, 4):
+        sys.exit("usage: python -m testudo.bench.fleet N OUT.toml [STEPS]")
+    steps = int(sys.argv[3]) if len(sys.argv) == 4 else 200
+    print(write_fleet(int(sys.argv[1]), sys.argv[2], steps=steps))
