@@ -50,7 +50,8 @@ ACL_LOG = (
     "zenoh::net::routing::interceptor::access_control=trace,"
     "zenoh_transport::unicast::establishment=debug"
 )
-_AGENT = re.compile(r"^agent-(\d+(?:-\d+)*)$")  # agent-3, or agent-1-2-3 for a packed process
+# agent-3; agent-1-2-5 or, with runs, agent-1..40-45 for a packed process (short for any N)
+_AGENT = re.compile(r"^agent-(\d+(?:\.\.\d+)?(?:-\d+(?:\.\.\d+)?)*)$")
 Fragment = tuple[tuple[str, str], ...]  # (key, json5 value) pairs for Endpoints.config
 
 
@@ -82,9 +83,36 @@ class Credentials:
         return {CREDENTIALS_ENV: str(self.files[role])}
 
 
+def compact_ids(ids: Iterable[int]) -> str:
+    """Agent ids as runs: [1, 2, 3, 7] -> "1..3-7" (names of packed processes stay short)."""
+    out: list[str] = []
+    ordered = sorted(set(ids))
+    start = prev = None
+    for i in [*ordered, None]:
+        if start is not None and (i is None or i != prev + 1):
+            out.append(str(start) if start == prev else f"{start}..{prev}")
+            start = None
+        if i is not None and start is None:
+            start = i
+        prev = i
+    return "-".join(out)
+
+
+def role_ids(role: str) -> list[int]:
+    """The agent ids of an agent username (inverse of agent_role); [] for a service."""
+    m = _AGENT.match(role)
+    if not m:
+        return []
+    ids: list[int] = []
+    for part in m.group(1).split("-"):
+        lo, _, hi = part.partition("..")
+        ids.extend(range(int(lo), int(hi or lo) + 1))
+    return ids
+
+
 def agent_role(ids: Iterable[int]) -> str:
-    """The username of an agent process hosting `ids`: agent-3, or agent-1-2-3 (packed)."""
-    return "agent-" + "-".join(str(i) for i in ids)
+    """The username of an agent process hosting `ids`: agent-3, agent-1..3 (packed)."""
+    return "agent-" + compact_ids(ids)
 
 
 def check_role(role: str) -> str:
@@ -179,7 +207,7 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
     scenario = [names.scenario_key(run_id)]
     alive_all = [names.alive(run_id, "**")]
     m = _AGENT.match(role)
-    ids = [int(a) for a in m.group(1).split("-")] if m else []
+    ids = role_ids(role)
     mine = [names.alive(run_id, f"agent/{i}") for i in ids] if m else [names.alive(run_id, role)]
     g = [
         ("token", ["liveliness_token"], ["ingress"], mine),

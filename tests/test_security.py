@@ -390,3 +390,12 @@ def test_make_test_ca_names_extra_hosts(tmp_path: Path) -> None:
         text=True,
     )
     assert verify.returncode == 0, verify.stderr
+
+
+def test_packed_agent_usernames_stay_short_and_round_trip() -> None:
+    for ids in ([3], [1, 2, 3], [1, 2, 3, 7], [1, 3, 5], list(range(1, 1001))):
+        role = security.agent_role(ids)
+        assert security.role_ids(role) == sorted(ids)
+        assert security.check_role(role) == role
+    assert security.agent_role(range(1, 1001)) == "agent-1..1000"
+    assert security.agent_role([1, 2, 3, 7]) == "agent-1..3-7"

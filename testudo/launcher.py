@@ -292,7 +292,7 @@ def _drive(run: _Run, life) -> int:
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "--pace", str(cfg.pace)]
     run.start("clock", clock, finite=True, user="clock")
     for group in agent_groups(sc, cfg.agents_per_process, cfg.external):
-        role = "agent/" + ",".join(map(str, group))
+        role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
         run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))],
                   finite=True, user=security.agent_role(group))  # fmt: skip
     if cfg.dashboard:
@@ -379,6 +379,8 @@ def _restart(run: _Run, dead: Child) -> None:
     """Start `dead`'s role again where the run is now (services always, agents on --restart)."""
     import json
 
+    from network import security
+
     argv = list(dead.argv)
     n = dead.restarts + 1
     if dead.role == "proxy":
@@ -391,11 +393,11 @@ def _restart(run: _Run, dead: Child) -> None:
     elif dead.role.startswith("agent/"):
         if not run.cfg.restart:
             return
-        ids = [int(i) for i in dead.role.split("/")[1].split(",")]
+        ids = security.role_ids("agent-" + dead.role.split("/")[1])
         if any(i not in run.last_state for i in ids):
             return  # it died before its first state: nothing to rejoin from
         states = {str(i): json.loads(run.last_state[i]) for i in ids}
-        path = run.out / "logs" / f"resume-{'-'.join(map(str, ids))}.{n}.json"
+        path = run.out / "logs" / f"resume-{security.compact_ids(ids)}.{n}.json"
         path.write_text(json.dumps(states))
         argv = _set_option(argv, "--resume", str(path))
     else:
