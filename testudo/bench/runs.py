@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 WARM = 0.1  # leading fraction of the steps left out of the steady-state rate
-MAX_PER_PROCESS = 39  # the launcher names a packed process's log and credential files by its ids
+MAX_PER_PROCESS = 39  # bigger fleets spread over processes: both cores do agent work
 RUN_TIMEOUT_S = 600.0
 
 
