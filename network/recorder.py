@@ -40,8 +40,11 @@ class Recorder:
         }
         self.log = McapLog(path, scenario_text=sc.text, run_info=info)
         self._last = sc.run.steps - 1
+        # The last step is complete when every state, the proxy's step record and its summary
+        # are in: waiting for the summary alone once ended an N = 1000 run one record short.
         self._finals = {names.state(run_id, a.id) for a in sc.agents} | {
-            names.proxy_summary(run_id)
+            names.proxy_step(run_id),
+            names.proxy_summary(run_id),
         }
         self._queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue()
         self._seen_final: set[str] = set()
@@ -75,7 +78,7 @@ class Recorder:
 
     @property
     def complete(self) -> bool:
-        """True once the last step's states and the proxy summary are in the file."""
+        """True once the last step's states, proxy step record and summary are in the file."""
         return self._seen_final >= self._finals
 
     def finish(self, *, drain: float = DRAIN_S) -> int:
