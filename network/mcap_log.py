@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import BinaryIO
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from network.codec import schema_for
 
@@ -49,7 +49,14 @@ class McapLog:
     ) -> None:
         self.path = Path(path)
         self._file = _FlushingFile(open(self.path, "wb"))  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        # Chunk indexes only: the writer must keep every index in memory until finish(), and
+        # per-chunk message indexes cost 3-4x more per chunk; readers seek by chunk all the same.
+        self._writer = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.CHUNK,
+        )
         self._writer.start(profile="testudo", library="testudo")
         self._writer.add_metadata("scenario", {"toml": scenario_text})
         self._writer.add_metadata("run", {k: json.dumps(v) for k, v in run_info.items()})

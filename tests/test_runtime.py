@@ -219,7 +219,8 @@ def test_sigint_mid_run_stops_everything_and_keeps_the_log(tmp_path):
 
     port = free_port()
     proc = launch(
-        EX1, tmp_path / "run", "sigint", "--steps", "200", "--pace", "40", "--port", str(port),
+        # 1000 steps at 40/s: time enough to interrupt it mid-run on a loaded machine
+        EX1, tmp_path / "run", "sigint", "--steps", "1000", "--pace", "40", "--port", str(port),
         "--agents-per-process", "7",
     )  # fmt: skip
     reached = threading.Event()
@@ -246,7 +247,7 @@ def test_sigint_mid_run_stops_everything_and_keeps_the_log(tmp_path):
     assert leftovers("sigint") == []
     msgs = read_mcap(tmp_path / "run" / "run.mcap")  # the seeking reader accepts it
     done = len(msgs[("proxy", "step")])
-    assert 5 <= done < 200
+    assert 5 <= done < 1000
     del open_session
 
 
