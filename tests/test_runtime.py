@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -108,7 +109,8 @@ def leftovers(run_id: str) -> list[psutil.Process]:
     found = []
     for p in psutil.process_iter(["cmdline"]):
         cmd = p.info["cmdline"] or []
-        if run_id in cmd and p.pid != os.getpid():
+        named = any(a == "--run-id" and b == run_id for a, b in itertools.pairwise(cmd))
+        if named and p.pid != os.getpid():
             found.append(p)
     return [p for p in found if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
 
