@@ -19,7 +19,7 @@ from collections.abc import Collection, Mapping
 
 import numpy as np
 
-from agents.noise import noise_rng, sqrt_factor
+from agents.noise import noise_rng, restart_rng, sqrt_factor
 from agents.observer import Observer
 from agents.predictor import NeighbourPredictor
 from agents.protocol import consensus_input
@@ -158,6 +158,6 @@ class AgentCore:
         self.observer = Observer(
             dyn, self.transform.B_bar, self.transform.C_bar, np.array(record["x_hat"], float)
         )
-        self._rng = np.random.default_rng([self.scenario.run.seed, self.id, step])
+        self._rng = restart_rng(self.scenario.run.seed, self.id, step)
         self._u = u
         self.step = step

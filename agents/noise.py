@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 # Spawn-key tags keep the noise and attack streams of one seed independent of each other.
-_NOISE, _ATTACK, _LINK = 0, 1, 2
+_NOISE, _ATTACK, _LINK, _RESTART = 0, 1, 2, 3
 
 
 def noise_rng(seed: int, run: int, agent: int) -> np.random.Generator:
@@ -28,6 +28,11 @@ def link_rng(seed: int, run: int, sender: int, receiver: int) -> np.random.Gener
     return np.random.default_rng(
         np.random.SeedSequence(seed, spawn_key=(_LINK, run, sender, receiver))
     )
+
+
+def restart_rng(seed: int, agent: int, step: int) -> np.random.Generator:
+    """A fresh stream for an agent restarted at `step` (its old stream's state is lost)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_RESTART, agent, step)))
 
 
 def sqrt_factor(cov: np.ndarray) -> np.ndarray:
