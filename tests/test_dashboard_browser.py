@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from network import codec, names
+from network import codec, names, security
 from network.session import Endpoints, free_port, open_session
 from testudo.scenario import parse_scenario
 
@@ -99,14 +99,16 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
     run_id, out, hub_port = "browser", tmp_path / "run", free_port()
     launcher = subprocess.Popen(
         [sys.executable, "-m", "testudo.cli", "run", str(path), "--pace", str(PACE_HZ),
-         "--out", str(out), "--run-id", run_id, "--port", str(hub_port), "--quiet",
-         "--no-auth"],  # the test opens its own session, without the run's credentials
+         "--out", str(out), "--run-id", run_id, "--port", str(hub_port), "--quiet"],
+        # as a user runs it: per-run credentials and access control on (the dashboard's
+        # commands must pass the router's ACL)
         cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
     ep = None
     try:
         url = next(ln for ln in launcher.stdout if ln.startswith("dashboard: http")).split()[1]
-        ep = open_session(Endpoints(connect=(f"tcp/127.0.0.1:{hub_port}",)))
+        cli_cred = security.client_config_from_file(out / "credentials" / "cli.cred")
+        ep = open_session(Endpoints(connect=(f"tcp/127.0.0.1:{hub_port}",), config=cli_cred))
         watch = ProxyWatch(ep, run_id)
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
