@@ -164,3 +164,24 @@ def test_kill_9_of_the_launcher_leaves_no_process(tmp_path):
     _, alive = psutil.wait_procs(tree, timeout=20)
     assert alive == [] and leftovers(rid) == []
     read_mcap(tmp_path / "run" / "run.mcap")  # the orphaned recorder still finalised it
+
+
+@pytest.mark.zenoh
+def test_attack_cli_refuses_a_run_without_a_proxy():
+    """A command nobody would apply is an error, not a silent no-op."""
+    from network.session import open_session
+
+    port = free_port()
+    hub = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{port}",), mode="router"))
+    try:
+        done = subprocess.run(
+            cli("attack", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", "noproxy",
+                "--force", "2", "--wait", "1"),
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    finally:
+        hub.close()
+    assert done.returncode == 2
+    err = done.stderr.strip()
+    assert err.startswith("testudo: error: attack: no proxy of run noproxy is up"), err
+    assert "\n" not in err

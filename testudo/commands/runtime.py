@@ -420,6 +420,7 @@ def attack(
     max_burst: int | None = None,
     stop_all: bool = False,
     enable: bool = False,
+    wait: float = 10.0,
 ) -> int:
     """Send one live attack command to a run's proxy and exit.
 
@@ -433,9 +434,11 @@ def attack(
         max_burst: set d, the longest attack burst.
         stop_all: switch every attack off.
         enable: switch attacks back on after --stop-all.
+        wait: seconds to wait for the run's proxy to be up (a command sent to no proxy
+            would be recorded but never applied).
     """
     from network import codec, names
-    from network.role import open_client
+    from network.role import AliveWatch, open_client
     from network.session import reliable_publisher
 
     cmds = []
@@ -461,6 +464,14 @@ def attack(
     run_id = _run_id(run_id)
     session = open_client(_endpoints(connect, ()), timeout=5.0)  # TESTUDO_CREDENTIALS: cli
     try:
+        watch = AliveWatch(session, run_id)
+        missing = watch.wait({"proxy"}, timeout=wait)
+        watch.undeclare()
+        if missing:
+            raise UserError(
+                f"attack: no proxy of run {run_id} is up at {', '.join(connect)} after "
+                f"{wait:g} s (is the run started, and are --run-id and --connect right?)"
+            )
         pub = reliable_publisher(session, names.attack_control(run_id))
         pub.put(codec.encode(cmds[0]))
         pub.undeclare()
