@@ -45,6 +45,8 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     r = LiveRun(tmp_path, rid, "--steps", str(T), "--no-auth", scenario=EX1)
     runs.append(r)
     leader = r.watch(names.packet(rid, 0))
+    step_key = names.proxy_step(rid)
+    r.watch(step_key)
     first = leader.get(timeout=60)
     pub2 = reliable_publisher(r.session, names.packet(rid, 2))
     pub0 = reliable_publisher(r.session, names.packet(rid, 0))
@@ -60,8 +62,13 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     }
     for pub, payload in sent.values():
         pub.put(payload)
-    pub0.put(codec.encode(first))  # step 0 again: long done, or a duplicate
-    for _ in range(5):  # the leader runs ahead of the proxy: a copy of its newest is a duplicate
+    r.until(step_key, lambda m: m["step"] >= 1, timeout=60)
+    pub0.put(codec.encode(first))  # step 0 again, once the proxy is past it: "past"
+    # Copies of the leader's newest packets: it runs up to 8 steps ahead of the proxy, so a
+    # copy is a "duplicate" while the proxy still collects that step and "past" after; which
+    # one is timing (tests/test_guard.py pins each code). Either way it is refused and the
+    # run is unchanged.
+    for _ in range(5):
         pub0.put(codec.encode(leader.get(timeout=30)))
     out = r.finish()
     assert r.proc.returncode == 0, out
@@ -70,10 +77,10 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     assert_same_states(states(msgs), reference(sc, tmp_path))
     rejected = msgs[("proxy", "rejected")]
     codes = [m["code"] for m in rejected]
+    rest = list(codes)
     for code in sent:
-        assert code in codes, (code, codes)
-    assert "duplicate" in codes and set(codes) <= {*sent, "past", "duplicate"}, codes
-    assert len(codes) == len(sent) + 6
+        rest.remove(code)  # each malformed payload refused exactly once, with its code
+    assert len(rest) == 6 and "past" in rest and set(rest) <= {"past", "duplicate"}, codes
     assert all(m["key"].startswith(f"testudo/{rid}/agent/") for m in rejected)
     summary = msgs[("proxy", "summary")][0]
     assert sum(summary["rejected"].values()) == len(codes)
