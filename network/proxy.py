@@ -234,7 +234,11 @@ class Proxy:
                 else:
                     self._take(key, payload, k)
             while k < self.sc.run.steps:
-                if began is None and k in self._pending:
+                if k not in self._pending:
+                    # No packet of step k yet: nothing to step on. When every agent is gone
+                    # (a shutdown), stepping on would fake the rest of the run, all "missing".
+                    break
+                if began is None:
                     began = time.monotonic()
                 awaited = self._awaited(k)
                 timed_out = began is not None and time.monotonic() - began >= self.step_timeout
