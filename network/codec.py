@@ -38,6 +38,43 @@ def _floats(v: np.ndarray) -> list[float]:
     return [float(a) for a in v]
 
 
+def _json_floats(v: np.ndarray) -> str | None:
+    """The numbers of `v` as encode() writes them (repr), or None if one is NaN or infinite."""
+    text = ",".join(map(repr, v.tolist()))
+    return None if "n" in text else text  # "nan", "inf": json writes NaN, Infinity
+
+
+def packet_bytes(p: Packet) -> bytes:
+    """encode(packet_msg(p)), byte for byte, at a fraction of the cost (every step, every agent)."""
+    x, u = _json_floats(p.x_hat), _json_floats(p.u_prev)
+    if x is None or u is None:
+        return encode(packet_msg(p))
+    return b'{"step":%d,"sender":%d,"x_hat":[%s],"u_prev":[%s]}' % (
+        p.step, p.sender, x.encode(), u.encode(),
+    )  # fmt: skip
+
+
+def state_bytes(r: StateRecord) -> bytes:
+    """encode(state_msg(r)), byte for byte."""
+    parts = [_json_floats(v) for v in (r.x, r.z, r.x_hat, r.u)]
+    if None in parts:
+        return encode(state_msg(r))
+    x, z, x_hat, u = (s.encode() for s in parts)  # type: ignore[union-attr]
+    return b'{"step":%d,"agent":%d,"x":[%s],"z":[%s],"x_hat":[%s],"u":[%s]}' % (
+        r.step, r.agent, x, z, x_hat, u,
+    )  # fmt: skip
+
+
+def inbox_bytes(head: dict[str, Any], packets: list[bytes], tail: dict[str, Any]) -> bytes:
+    """An inbox with the senders' packets as they came (JSON objects, spliced in unparsed).
+
+    Equal, once decoded, to encode({**head, "packets": [decoded packets], **tail}); each of
+    `packets` must be the UTF-8 text of one JSON object (the proxy checks that it starts "{").
+    """
+    h, t = encode(head), encode(tail)
+    return b'%s,"packets":[%s],%s' % (h[:-1], b",".join(packets), t[1:])
+
+
 def packet_msg(p: Packet) -> dict[str, Any]:
     return {
         "step": p.step,
