@@ -5,9 +5,10 @@ wait until the clock allows k (clock/tick), `sense()` every hosted agent and pub
 packet {k, x^_i(k|k), u_i(k-1)} on names.packet; for each hosted follower wait for its
 inbox of step k from the proxy (the delivered packets, and the dropped or missing senders,
 which the predictor (7)-(8) fills in; "lost" ones are left out of (9)); `act(delivered)` ->
-u_i(k) by (9); publish the state record; `advance()`. The leader has no in-edges and gets no
-inbox. An agent subscribes to nothing of other agents: only to its own inbox, the tick, and
-the proxy's liveliness token.
+u_i(k) by (9); `advance()`. The state records of step k are published right after the
+packets of step k+1 (or before waiting for the clock): off the sequential path of a step.
+The leader has no in-edges and gets no inbox. An agent subscribes to nothing of other
+agents: only to its own inbox, the tick, and the proxy's liveliness token.
 
 Faults: when the proxy's token comes back after going away (a restarted proxy), the packets
 of the last RESEND steps are sent again (the new proxy refuses those it does not need as past
@@ -25,7 +26,7 @@ from typing import Any
 
 import zenoh
 
-from agents.core import AgentCore, Packet
+from agents.core import AgentCore, Packet, StateRecord
 from network import codec, names
 from network.role import Lifetime, declare_alive
 from network.session import reliable_publisher
@@ -142,31 +143,42 @@ class AgentHost:
         start = self._first_step()
         if start is None:
             return False
-        for k in range(start, self.sc.run.steps):
-            self._step = k
-            while self._allowed < k:
-                if not self._pump():
-                    return False
-            for c in self.cores:
-                data = codec.encode(codec.packet_msg(c.sense()))
-                self._pub_packet[c.id].put(data)
-                self._sent.append((c.id, data))
-            need = {c.id for c in self.cores if c.neighbours}
-            while not need <= self._inbox.get(k, {}).keys():
-                if not self._pump():
-                    return False
-            got = self._inbox.pop(k, {})
-            records = [
-                c.act(self._delivered(got[c.id]), got[c.id].get("lost", ()))
-                if c.id in need
-                else c.act({})
-                for c in self.cores
-            ]
-            for c in self.cores:
-                c.advance()
-            for r in records:
-                self._pub_state[r.agent].put(codec.encode(codec.state_msg(r)))
-        return True
+        records: list[StateRecord] = []  # of the step before, not yet published
+        need = {c.id for c in self.cores if c.neighbours}
+        try:
+            for k in range(start, self.sc.run.steps):
+                self._step = k
+                if self._allowed < k:
+                    self._publish(records)  # we wait for the clock anyway
+                while self._allowed < k:
+                    if not self._pump():
+                        return False
+                for c in self.cores:
+                    data = codec.packet_bytes(c.sense())
+                    self._pub_packet[c.id].put(data)
+                    self._sent.append((c.id, data))
+                # the records of step k-1 after the packets of step k: off the step's path
+                self._publish(records)
+                while not need <= self._inbox.get(k, {}).keys():
+                    if not self._pump():
+                        return False
+                got = self._inbox.pop(k, {})
+                records = [
+                    c.act(self._delivered(got[c.id]), got[c.id].get("lost", ()))
+                    if c.id in need
+                    else c.act({})
+                    for c in self.cores
+                ]
+                for c in self.cores:
+                    c.advance()
+            return True
+        finally:
+            self._publish(records)  # stopped early too: a finished step stays on the record
+
+    def _publish(self, records: list[StateRecord]) -> None:
+        for r in records:
+            self._pub_state[r.agent].put(codec.state_bytes(r))
+        records.clear()
 
     def close(self) -> None:
         for t in self._tokens:
