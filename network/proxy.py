@@ -7,9 +7,9 @@ its code, key and step, and never reaches an agent. When the packets of step k a
 applies the live commands that arrived meanwhile (names.attack_control, recorded on
 names.applied(run, "proxy") with the step), asks :class:`network.dos.AttackModel` for the
 paper's alpha_i(k) (and the windows, periodic attacks, link scope), and publishes one inbox per
-follower with the ORIGINAL packet objects it received (floats round-trip exactly through
-JSON), then one proxy/step record. Steps are processed in order, so a run without faults is
-deterministic whatever the machine load.
+follower with the ORIGINAL packets it received (their bytes spliced in unparsed; floats
+round-trip exactly through JSON), then one proxy/step record. Steps are processed in order,
+so a run without faults is deterministic whatever the machine load.
 
 Faults: a sender whose liveliness token goes away (kill -9: within milliseconds), or whose
 packet of step k has not come `step_timeout` seconds after the proxy began collecting k (a
@@ -104,7 +104,7 @@ class Proxy:
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
         self._everyone = frozenset(sc.agent_ids)
         self._events: queue.SimpleQueue[tuple[str, Any, bytes]] = queue.SimpleQueue()  # C hand-off
-        self._pending: dict[int, dict[int, dict[str, Any]]] = {}
+        self._pending: dict[int, dict[int, bytes]] = {}  # step -> sender -> packet
         self._commands: list[bytes] = []
         self.down: set[int] = set()  # senders not waited for
         self._rejoin: dict[int, int] = {}  # down sender -> first step it sent again
@@ -145,7 +145,9 @@ class Proxy:
             return
         assert v.packet is not None and v.obj is not None
         p = v.packet
-        self._pending.setdefault(p.step, {})[p.sender] = v.obj
+        # forwarded as it came (spliced into the inbox unparsed) when it is plain UTF-8 JSON
+        raw = payload if payload[:1] == b"{" else codec.encode(v.obj)
+        self._pending.setdefault(p.step, {})[p.sender] = raw
         if p.sender in self.down:
             self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
 
@@ -176,7 +178,7 @@ class Proxy:
             if j not in have and (j not in self.down or self._rejoin.get(j, k + 1) <= k)
         }
 
-    def _deliver(self, k: int, packets: dict[int, dict[str, Any]]) -> None:
+    def _deliver(self, k: int, packets: dict[int, bytes]) -> None:
         self._apply_commands(k)
         decision = self.model.decide(k)  # drawn whatever is missing: streams stay aligned
         missing = sorted(self._everyone - packets.keys())
@@ -196,17 +198,13 @@ class Proxy:
             got = [j for j in present if (j, r) not in lost]
             sent, delivered = sent + len(present), delivered + len(got)
             dropped += len(present) - len(got)
-            inbox = {
-                "step": k,
-                "receiver": r,
-                "packets": [packets[j] for j in got],
-                "dropped": [j for j in present if (j, r) in lost],
-            }
+            tail: dict[str, Any] = {"dropped": [j for j in present if (j, r) in lost]}
             if missing:
                 gone = [j for j in senders if j not in packets]
-                inbox["missing"] = gone
-                inbox["lost"] = [j for j in gone if self._missing_run[j] > self.lost_after]
-            self._pub_inbox[r].put(codec.encode(inbox))
+                tail["missing"] = gone
+                tail["lost"] = [j for j in gone if self._missing_run[j] > self.lost_after]
+            head = {"step": k, "receiver": r}
+            self._pub_inbox[r].put(codec.inbox_bytes(head, [packets[j] for j in got], tail))
         assert sent == delivered + dropped, "sent != dropped + delivered"
         step = codec.step_msg(decision, sent, delivered, link=self.model.scope == "link")
         step["dropped"] = dropped  # the attack's drops among the packets that came
