@@ -1,16 +1,16 @@
 """The recorder: every sample on testudo/<run_id>/** into run.mcap (network/mcap_log).
 
-A Zenoh callback only stamps the sample (log_time = time.time_ns() at receipt) and queues
-its raw payload; a writer thread puts it into the file, one channel per key, the scenario's
-TOML as metadata. When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps
-writing until it has seen the last step's messages (every agent's state of step T-1 and the
-proxy's summary) and the stream has settled for SETTLE_S, or until it has been quiet for
-QUIET_S (a run stopped mid-way), at most DRAIN_S, then finalises the file.
+The writer thread takes the samples straight from the subscriber's FIFO channel (no Python
+callback on Zenoh's thread, no second hand-off: the recorder sees ~20 samples per step),
+stamps each (log_time = time.time_ns() when taken) and puts it into the file, one channel per
+key, the scenario's TOML as metadata. When told to stop (SIGTERM / SIGINT / the launcher's
+death) it keeps writing until it has seen the last step's messages (every agent's state of
+step T-1 and the proxy's summary) and the stream has settled for SETTLE_S, or until it has
+been quiet for QUIET_S (a run stopped mid-way), at most DRAIN_S, then finalises the file.
 """
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
 from pathlib import Path
@@ -25,6 +25,7 @@ from testudo.scenario import Scenario
 QUIET_S = 0.5
 SETTLE_S = 0.2
 DRAIN_S = 10.0
+CHANNEL_CAPACITY = 1 << 16
 
 
 class Recorder:
@@ -46,27 +47,27 @@ class Recorder:
             names.proxy_step(run_id),
             names.proxy_summary(run_id),
         }
-        self._queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue()
         self._seen_final: set[str] = set()
         self.last_receipt = time.monotonic()
+        # Bounded: a writer that falls this far behind slows the router's link to us (BLOCK)
+        # instead of growing without limit; nothing is dropped either way.
+        self._sub = session.declare_subscriber(
+            names.name(run_id, "**"), zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
+        )
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
-        self._stop = threading.Event()
         self._thread.start()
-        self._sub = session.declare_subscriber(names.name(run_id, "**"), self._on_sample)
         self._token = declare_alive(session, run_id, "recorder")
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
     def _write_loop(self) -> None:
+        recv = self._sub.handler.recv
         while True:
             try:
-                key, payload, t = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                if self._stop.is_set():
-                    return
-                continue
+                sample = recv()
+            except zenoh.ZError:  # undeclared, and every sample taken
+                return
+            t = time.time_ns()
             self.last_receipt = time.monotonic()
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
             self.log.write(key, payload, t)
             if key in self._finals and self._is_final(key, payload):
                 self._seen_final.add(key)
@@ -89,13 +90,12 @@ class Recorder:
         while time.monotonic() < deadline:
             now = time.monotonic()
             # quiet since the later of the last sample and the stop request (in-flight ones)
-            quiet = now - max(self.last_receipt, asked) if self._queue.empty() else 0.0
+            quiet = now - max(self.last_receipt, asked)
             # the last step is in and the launcher's last events are through, or nothing comes
             if quiet > (SETTLE_S if self.complete else QUIET_S):
                 break
             time.sleep(0.02)  # polling the writer's progress, bounded by the deadline
-        self._sub.undeclare()
-        self._stop.set()
+        self._sub.undeclare()  # closes the channel: the writer takes what is left, then ends
         self._thread.join()
         self.log.close()
         return self.log.count
