@@ -104,7 +104,7 @@ def run_clock(
     state = ClockState(steps, hz=hz)
     state.progress(done)
     state.allowed = max(state.allowed, done)  # paced: continue from there, not from step 0
-    events: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    events: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()  # C hand-off
     pub_tick = reliable_publisher(session, names.clock_tick(run_id))
     pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
     subs = [

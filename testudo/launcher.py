@@ -31,6 +31,7 @@ from testudo.scenario import Scenario, load_scenario
 TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
 RECORDER_S = 15.0  # the recorder may need to drain
 STARTUP_S = 60.0  # every local role alive by then
+HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,7 +266,7 @@ def _drive(run: _Run, life) -> int:
     run.start("router", router, finite=False, env=router_env)
     session = _connect_hub(run, life)
     run.session = session
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
     subs = [
         session.declare_subscriber(
             names.proxy_step(rid), lambda s: inbox.put(("step", s.payload.to_bytes()))
@@ -314,21 +315,30 @@ def _drive(run: _Run, life) -> int:
     finished_at: float | None = None  # when the proxy finished the last step
     with Progress(transient=False, disable=cfg.quiet) as bar:
         task = bar.add_task(f"run {rid}", total=sc.run.steps)
+        checked = 0.0
         while True:
-            try:
-                kind, payload = inbox.get(timeout=0.2)
+            # every record queued so far, then the housekeeping at most every HOUSEKEEP_S: a
+            # poll of each child per proxy/step record cost more CPU than a step's agent
+            batch = []
+            with contextlib.suppress(queue.Empty):
+                batch.append(inbox.get(timeout=0.2))
+                while len(batch) < 10_000:
+                    batch.append(inbox.get_nowait())
+            for kind, payload in batch:
                 obj = codec.decode(payload)
                 if kind == "step":
-                    bar.update(task, completed=obj["step"] + 1)
                     run.first_step = run.first_step or time.monotonic()
                     run.last_step = time.monotonic()
                     _note_step(run, obj)
                 else:
                     run.summary = obj
-            except queue.Empty:
-                pass
+            if batch:
+                bar.update(task, completed=run.done + 1)
             if life.stop.is_set():
                 return 130
+            if time.monotonic() - checked < HOUSEKEEP_S:
+                continue
+            checked = time.monotonic()
             run.flush_events()
             if not started:
                 missing = local - watch.up
