@@ -3,15 +3,21 @@
 It subscribes to every agent's packet key and checks each payload with
 :class:`network.guard.PacketGuard` (garbage, wrong schema, unknown or mismatched sender, past or
 future step, duplicate): a refused payload is counted and recorded on names.rejected(run) with
-its code, key and step, and never reaches an agent. When the packets of step k are in, it
-applies the live commands that arrived meanwhile (names.attack_control, recorded on
-names.applied(run, "proxy") with the step), asks :class:`network.dos.AttackModel` for the
-paper's alpha_i(k) (and the windows, periodic attacks, link scope), and publishes one inbox per
-follower with the ORIGINAL packets it received (their bytes spliced in unparsed; floats
-round-trip exactly through JSON), then one proxy/step record. Steps are processed in order,
-so a run without faults is deterministic whatever the machine load.
+its code, key and step, and never reaches an agent.
 
-Faults: a sender whose liveliness token goes away (kill -9: within milliseconds), or whose
+The attack of step k is drawn in step order, the live commands that arrived before it applied
+first (names.attack_control, recorded on names.applied(run, "proxy") with the step):
+:class:`network.dos.AttackModel` gives the paper's alpha_i(k) (and the windows, periodic
+attacks, link scope). A follower's inbox of step k goes out as soon as the packets of step k
+of all its in-neighbours are in: the ORIGINAL packets it received (their bytes spliced in
+unparsed; floats round-trip exactly through JSON), less the dropped ones. Its content cannot
+change after that, so a follower need not wait for the slowest agent of the step: the steps
+of a run pipeline, which is what makes a lockstep run CPU-bound instead of latency-bound (see
+docs/performance.md). Step k is over when every packet of it is in (or its senders are down,
+below): the inboxes still owed go out, then one proxy/step record. Without faults a run is
+deterministic whatever the machine load.
+
+Faults: a sender whose liveliness token goes away (kill -9: GONE_GRACE_S later), or whose
 packet of step k has not come `step_timeout` seconds after the proxy began collecting k (a
 frozen process), is *down*: step k and the following ones are processed without it, its
 receivers predict it by (7)-(8) (inbox "missing"), and after `lost_after` consecutive missing
@@ -36,7 +42,8 @@ import zenoh
 
 from agents.theory import effective_attack_rate
 from network import codec, names
-from network.dos import AttackModel, CommandError
+from network.clock import LEAD
+from network.dos import AttackDecision, AttackModel, CommandError
 from network.guard import PacketGuard
 from network.role import Lifetime, declare_alive
 from network.session import reliable_publisher
@@ -44,7 +51,10 @@ from testudo.scenario import Scenario
 
 STEP_TIMEOUT_S = 2.0
 LOST_AFTER = 10  # consecutive missing steps before receivers drop a sender from (9)
-FUTURE_STEPS = 32  # the clock allows at most done + LEAD (8); the rest is "future"
+FUTURE_STEPS = 2 * LEAD  # the clock allows at most done + LEAD; the rest is "future"
+# A token's removal can overtake the owner's last packets (declarations travel at a higher
+# priority): a sender whose token went is down only this long after.
+GONE_GRACE_S = 0.25
 
 
 class AttackStats:
@@ -102,11 +112,17 @@ class Proxy:
         self.start_step = start_step
         self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
+        self._hears = {j: [r for r, ss in self._senders.items() if j in ss] for j in sc.agent_ids}
+        # decided, step not finished yet: the decision and its dropped edges as a set
+        self._decisions: dict[int, tuple[AttackDecision, frozenset[tuple[int, int]]]] = {}
+        self._next_decision = start_step
+        self._early: dict[int, set[int]] = {}  # step -> receivers whose inbox went out
         self._everyone = frozenset(sc.agent_ids)
         self._events: queue.SimpleQueue[tuple[str, Any, bytes]] = queue.SimpleQueue()  # C hand-off
         self._pending: dict[int, dict[int, bytes]] = {}  # step -> sender -> packet
         self._commands: list[bytes] = []
         self.down: set[int] = set()  # senders not waited for
+        self._gone_at: dict[int, float] = {}  # sender -> when its token went (not down yet)
         self._rejoin: dict[int, int] = {}  # down sender -> first step it sent again
         self._missing_run = dict.fromkeys(sc.agent_ids, 0)
         self.missing_steps = dict.fromkeys(sc.agent_ids, 0)
@@ -147,15 +163,33 @@ class Proxy:
         p = v.packet
         # forwarded as it came (spliced into the inbox unparsed) when it is plain UTF-8 JSON
         raw = payload if payload[:1] == b"{" else codec.encode(v.obj)
-        self._pending.setdefault(p.step, {})[p.sender] = raw
+        packets = self._pending.setdefault(p.step, {})
+        packets[p.sender] = raw
         if p.sender in self.down:
             self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
+        # A receiver all of whose senders are in gets its inbox now, before the step is over
+        # (its content cannot change: the step's decision is fixed, packets only come).
+        for r in self._hears[p.sender]:
+            if r not in self._early.get(p.step, ()) and all(j in packets for j in self._senders[r]):
+                self._early.setdefault(p.step, set()).add(r)
+                self._send_inbox(p.step, r, packets, self._decision(p.step)[1], [])
 
     def _gone(self, key: str) -> None:
         role = key.rsplit("/", 1)[-1]
         if role.isdecimal() and int(role) in self._everyone:
-            self.down.add(int(role))
-            self._rejoin.pop(int(role), None)
+            self._gone_at.setdefault(int(role), time.monotonic())
+
+    def _settle_gone(self) -> float:
+        """Senders gone GONE_GRACE_S ago are down; returns the seconds to the next such."""
+        now, wait = time.monotonic(), 0.2
+        for j, t in list(self._gone_at.items()):
+            if now - t >= GONE_GRACE_S:
+                del self._gone_at[j]
+                self.down.add(j)
+                self._rejoin.pop(j, None)
+            else:
+                wait = min(wait, t + GONE_GRACE_S - now)
+        return wait
 
     def _apply_commands(self, k: int) -> None:
         for raw in self._commands:
@@ -178,9 +212,37 @@ class Proxy:
             if j not in have and (j not in self.down or self._rejoin.get(j, k + 1) <= k)
         }
 
+    def _decision(self, k: int) -> tuple[AttackDecision, frozenset[tuple[int, int]]]:
+        """The attack at step k, drawn in step order (whatever is missing: streams stay aligned),
+        the live commands that came before applied first."""
+        while self._next_decision <= k:
+            self._apply_commands(self._next_decision)
+            d = self.model.decide(self._next_decision)
+            self._decisions[self._next_decision] = d, frozenset(d.dropped_edges)
+            self._next_decision += 1
+        return self._decisions[k]
+
+    def _send_inbox(
+        self, k: int, r: int, packets: dict[int, bytes], lost: frozenset, missing: list[int]
+    ) -> tuple[int, int]:
+        """Publish receiver r's inbox of step k; returns (sent, delivered) of its senders."""
+        senders = self._senders[r]
+        present = [j for j in senders if j in packets]
+        got = [j for j in present if (j, r) not in lost]
+        tail: dict[str, Any] = {"dropped": [j for j in present if (j, r) in lost]}
+        if missing:
+            gone = [j for j in senders if j not in packets]
+            tail["missing"] = gone
+            tail["lost"] = [j for j in gone if self._missing_run[j] > self.lost_after]
+        head = {"step": k, "receiver": r}
+        self._pub_inbox[r].put(codec.inbox_bytes(head, [packets[j] for j in got], tail))
+        return len(present), len(got)
+
     def _deliver(self, k: int, packets: dict[int, bytes]) -> None:
-        self._apply_commands(k)
-        decision = self.model.decide(k)  # drawn whatever is missing: streams stay aligned
+        """Finish step k: the inboxes not sent yet, then the proxy/step record."""
+        self._decision(k)
+        decision, lost = self._decisions.pop(k)
+        early = self._early.pop(k, set())
         missing = sorted(self._everyone - packets.keys())
         for j in self._everyone:
             if j in packets:
@@ -191,21 +253,15 @@ class Proxy:
                 self._missing_run[j] += 1
                 self.missing_steps[j] += 1
                 self.down.add(j)
-        lost = set(decision.dropped_edges)
-        sent = delivered = dropped = 0
+        sent = delivered = 0
         for r, senders in self._senders.items():
-            present = [j for j in senders if j in packets]
-            got = [j for j in present if (j, r) not in lost]
-            sent, delivered = sent + len(present), delivered + len(got)
-            dropped += len(present) - len(got)
-            tail: dict[str, Any] = {"dropped": [j for j in present if (j, r) in lost]}
-            if missing:
-                gone = [j for j in senders if j not in packets]
-                tail["missing"] = gone
-                tail["lost"] = [j for j in gone if self._missing_run[j] > self.lost_after]
-            head = {"step": k, "receiver": r}
-            self._pub_inbox[r].put(codec.inbox_bytes(head, [packets[j] for j in got], tail))
-        assert sent == delivered + dropped, "sent != dropped + delivered"
+            if r in early:  # all its senders were in: the same counts as when it went out
+                n = len(senders)
+                sent, delivered = sent + n, delivered + sum((j, r) not in lost for j in senders)
+                continue
+            a, b = self._send_inbox(k, r, packets, lost, missing)
+            sent, delivered = sent + a, delivered + b
+        dropped = sent - delivered
         step = codec.step_msg(decision, sent, delivered, link=self.model.scope == "link")
         step["dropped"] = dropped  # the attack's drops among the packets that came
         if missing:
@@ -218,7 +274,9 @@ class Proxy:
         k = self.start_step
         began: float | None = None  # when the first packet of step k came (the timeout's start)
         while k < self.sc.run.steps:
-            wait = 0.2 if began is None else began + self.step_timeout - time.monotonic()
+            wait = self._settle_gone()
+            if began is not None:
+                wait = min(wait, began + self.step_timeout - time.monotonic())
             try:
                 kind, key, payload = self._events.get(timeout=max(0.0, min(0.2, wait)))
             except queue.Empty:
@@ -231,6 +289,7 @@ class Proxy:
                     self._gone(key)
                 else:
                     self._take(key, payload, k)
+            self._settle_gone()
             while k < self.sc.run.steps:
                 if k not in self._pending:
                     # No packet of step k yet: nothing to step on. When every agent is gone

@@ -64,7 +64,7 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
         pub.put(payload)
     r.until(step_key, lambda m: m["step"] >= 1, timeout=60)
     pub0.put(codec.encode(first))  # step 0 again, once the proxy is past it: "past"
-    # Copies of the leader's newest packets: it runs up to 8 steps ahead of the proxy, so a
+    # Copies of the leader's newest packets: it runs up to LEAD steps ahead of the proxy, so a
     # copy is a "duplicate" while the proxy still collects that step and "past" after; which
     # one is timing (tests/test_guard.py pins each code). Either way it is refused and the
     # run is unchanged.

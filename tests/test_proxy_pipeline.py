@@ -1,0 +1,103 @@
+"""The proxy sends a follower its inbox as soon as the follower's in-neighbours are in: no
+barrier on the slowest agent of the step (network/proxy.py), with the same content."""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agents.core import Packet
+from network import codec, names
+from network.dos import AttackModel
+from network.proxy import Proxy
+from network.role import Lifetime
+from network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.scenario import load_scenario
+
+pytestmark = pytest.mark.zenoh
+RUN = "pipe1"
+
+
+@pytest.fixture
+def net():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_session(Endpoints(listen=(ep,), mode="router"))
+    clients = [open_session(Endpoints(connect=(ep,))) for _ in range(2)]
+    yield clients
+    for s in [*clients, hub]:
+        s.close()
+
+
+def _packet(sc, k: int, j: int) -> bytes:
+    rng = np.random.default_rng([k, j])  # any numbers: the proxy forwards them as they are
+    return codec.packet_bytes(
+        Packet(k, j, rng.standard_normal(sc.dynamics.n), rng.standard_normal(sc.dynamics.m))
+    )
+
+
+def test_inboxes_go_out_before_the_slowest_sender(net, scenario_dir) -> None:
+    sc = load_scenario(scenario_dir / "paper-example-1.toml").with_overrides(steps=1)
+    quiet = 6  # agent 6 sends to nobody: every inbox of a step can go out without it
+    assert all(j != quiet for r in sc.agent_ids for j, _ in sc.in_neighbours(r))
+    proxy_session, me = net
+    got: queue.SimpleQueue = queue.SimpleQueue()
+    subs = [
+        me.declare_subscriber(names.name(RUN, "agent", "*", "inbox"), lambda s: got.put(s)),
+        me.declare_subscriber(names.proxy_step(RUN), lambda s: got.put(s)),
+    ]
+    life = Lifetime(watch_parent=False)
+    proxy = Proxy(proxy_session, RUN, sc, life, step_timeout=120.0)  # no timeout in this test
+    ran = threading.Thread(target=proxy.run, daemon=True)
+    ran.start()
+    try:
+        pubs = {j: reliable_publisher(me, names.packet(RUN, j)) for j in sc.agent_ids}
+        raw = {j: _packet(sc, 0, j) for j in sc.agent_ids}
+        followers = [r for r in sc.agent_ids if sc.in_neighbours(r)]
+        # The subscription may not reach the proxy at once: the first packets are re-sent
+        # until an inbox comes (the guard refuses the copies as duplicates).
+        inboxes: dict[int, dict] = {}
+        deadline = time.monotonic() + 30.0
+        while not inboxes:
+            assert time.monotonic() < deadline, "no inbox without the slowest sender's packet"
+            for j in sc.agent_ids:
+                if j != quiet:
+                    pubs[j].put(raw[j])
+            try:
+                s = got.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            assert str(s.key_expr).endswith("/inbox"), "a step record before the last packet"
+            inboxes[codec.decode(s.payload.to_bytes())["receiver"]] = codec.decode(
+                s.payload.to_bytes()
+            )
+        while len(inboxes) < len(followers):
+            s = got.get(timeout=30.0)
+            assert str(s.key_expr).endswith("/inbox"), "a step record before the last packet"
+            obj = codec.decode(s.payload.to_bytes())
+            inboxes[obj["receiver"]] = obj
+        # every follower has its inbox of step 0 and agent 6 has not sent anything yet
+        lost = set(AttackModel(sc).decide(0).dropped_edges)
+        for r in followers:
+            senders = [j for j, _ in sc.in_neighbours(r)]
+            want = [codec.decode(raw[j]) for j in senders if (j, r) not in lost]
+            assert inboxes[r]["packets"] == want
+            assert inboxes[r]["dropped"] == [j for j in senders if (j, r) in lost]
+            assert "missing" not in inboxes[r]
+        pubs[quiet].put(raw[quiet])
+        s = got.get(timeout=30.0)
+        assert str(s.key_expr) == names.proxy_step(RUN)
+        step = codec.decode(s.payload.to_bytes())
+        edges = sum(len(sc.in_neighbours(r)) for r in followers)
+        assert (step["step"], step["sent"], "missing" in step) == (0, edges, False)
+        assert step["delivered"] == edges - len(lost) and step["dropped"] == len(lost)
+        ran.join(timeout=30.0)
+        assert not ran.is_alive()
+    finally:
+        life.stop.set()
+        proxy.close()
+        for sub in subs:
+            sub.undeclare()
