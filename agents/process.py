@@ -28,11 +28,12 @@ import zenoh
 
 from agents.core import AgentCore, Packet, StateRecord
 from network import codec, names
+from network.clock import LEAD
 from network.role import Lifetime, declare_alive
 from network.session import reliable_publisher
 from testudo.scenario import Scenario
 
-RESEND = 32  # steps of packets kept for a restarted proxy (the clock's lead is 8)
+RESEND = 2 * LEAD  # steps of packets kept for a restarted proxy (agents run <= LEAD ahead)
 
 
 class AgentHost:

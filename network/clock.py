@@ -1,10 +1,13 @@
 """The step clock: publishes on names.clock_tick {"step": K}, the highest step agents may run.
 
 Step 0 is allowed only once every expected role is alive (liveliness), so no early message
-is lost. Lockstep itself comes from the proxy's barrier; the clock only caps the rate:
+is lost. Lockstep itself comes from the data (an agent's step k needs its inbox of step k);
+the clock only caps how far ahead of the slowest agent anyone may run:
 
-- unpaced: K = done + LEAD, where done is the last step the proxy reported (proxy/step); the
-  small lead keeps the pipeline full while a pause still takes effect within LEAD steps;
+- unpaced: K = done + LEAD, where done is the last step the proxy reported (proxy/step). The
+  lead is the pipeline's depth: each process wakes up for several steps' messages at once
+  (fewer, warmer wake-ups). Measured in one session here, 7 agent processes: LEAD 8 -> ~400
+  steps/s, 16 -> ~500, 32 -> ~640, 64 -> ~730; 32 keeps a pause within 32 steps (~50 ms);
 - `pace` HZ: K grows by one every 1/HZ seconds, never beyond done + 1.
 
 Commands on names.clock_control: {"op": "pause"}, {"op": "resume"}, {"op": "step"} (one more
@@ -26,7 +29,7 @@ from network import codec, names
 from network.role import AliveWatch, Lifetime, declare_alive
 from network.session import reliable_publisher
 
-LEAD = 8
+LEAD = 32  # see above
 RESEND_S = 1.0
 
 
