@@ -116,7 +116,8 @@ class Proxy:
         # decided, step not finished yet: the decision and its dropped edges as a set
         self._decisions: dict[int, tuple[AttackDecision, frozenset[tuple[int, int]]]] = {}
         self._next_decision = start_step
-        self._early: dict[int, set[int]] = {}  # step -> receivers whose inbox went out
+        # step -> receiver whose inbox went out -> its (sent, delivered)
+        self._early: dict[int, dict[int, tuple[int, int]]] = {}
         self._everyone = frozenset(sc.agent_ids)
         self._events: queue.SimpleQueue[tuple[str, Any, bytes]] = queue.SimpleQueue()  # C hand-off
         self._pending: dict[int, dict[int, bytes]] = {}  # step -> sender -> packet
@@ -169,10 +170,10 @@ class Proxy:
             self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
         # A receiver all of whose senders are in gets its inbox now, before the step is over
         # (its content cannot change: the step's decision is fixed, packets only come).
+        early = self._early.setdefault(p.step, {})
         for r in self._hears[p.sender]:
-            if r not in self._early.get(p.step, ()) and all(j in packets for j in self._senders[r]):
-                self._early.setdefault(p.step, set()).add(r)
-                self._send_inbox(p.step, r, packets, self._decision(p.step)[1], [])
+            if r not in early and all(j in packets for j in self._senders[r]):
+                early[r] = self._send_inbox(p.step, r, packets, self._decision(p.step)[1], False)
 
     def _gone(self, key: str) -> None:
         role = key.rsplit("/", 1)[-1]
@@ -223,9 +224,11 @@ class Proxy:
         return self._decisions[k]
 
     def _send_inbox(
-        self, k: int, r: int, packets: dict[int, bytes], lost: frozenset, missing: list[int]
+        self, k: int, r: int, packets: dict[int, bytes], lost: frozenset, missing: bool
     ) -> tuple[int, int]:
-        """Publish receiver r's inbox of step k; returns (sent, delivered) of its senders."""
+        """Publish receiver r's inbox of step k; returns (sent, delivered) of its senders.
+
+        `missing`: some sender of the step is missing (the inbox then says which of r's are)."""
         senders = self._senders[r]
         present = [j for j in senders if j in packets]
         got = [j for j in present if (j, r) not in lost]
@@ -242,7 +245,7 @@ class Proxy:
         """Finish step k: the inboxes not sent yet, then the proxy/step record."""
         self._decision(k)
         decision, lost = self._decisions.pop(k)
-        early = self._early.pop(k, set())
+        early = self._early.pop(k, {})
         missing = sorted(self._everyone - packets.keys())
         for j in self._everyone:
             if j in packets:
@@ -254,12 +257,8 @@ class Proxy:
                 self.missing_steps[j] += 1
                 self.down.add(j)
         sent = delivered = 0
-        for r, senders in self._senders.items():
-            if r in early:  # all its senders were in: the same counts as when it went out
-                n = len(senders)
-                sent, delivered = sent + n, delivered + sum((j, r) not in lost for j in senders)
-                continue
-            a, b = self._send_inbox(k, r, packets, lost, missing)
+        for r in self._senders:
+            a, b = early[r] if r in early else self._send_inbox(k, r, packets, lost, bool(missing))
             sent, delivered = sent + a, delivered + b
         dropped = sent - delivered
         step = codec.step_msg(decision, sent, delivered, link=self.model.scope == "link")
