@@ -1,12 +1,12 @@
 """The batched Monte Carlo engine: the whole closed loop of agents/core.py, vectorised over
 R runs and all agents at once with numpy.
 
-Per step k, for every run and agent, exactly what :class:`agents.core.AgentCore` and
-:class:`network.dos.AttackModel` do, in the paper's order:
+Per step k, for every run and agent, exactly what :class:`testudo.agents.core.AgentCore` does,
+in the paper's order, with the attack and the delivery rule of the other drivers:
 
 1. y(k) = C x(k-h2) + v(k) for k >= h2 (1); y~(k) by (4); Kalman update (6) -> x^(k|k);
-2. the DoS draw of step k: receiver or link chains with runs of at most d, targets, windows,
-   periodic (network/dos.py);
+2. the DoS of step k: :class:`testudo.agents.dos.AttackProcess` over all runs at once, and
+   each edge's fate by :func:`testudo.agents.delivery.fates`;
 3. the predictor (7)-(8) for every edge: a delivered packet replaces the receiver's copy of
    x^_j, an undelivered one is propagated one step ("predict": A x + B_bar u_0, "hold":
    A x + B_bar u_j(last packet), "none": kept); senders never heard from are left out of (9);
@@ -17,7 +17,7 @@ The covariance recursion of (6) is the same for every agent and run (same P0, sa
 schedule), so P(k|k-1), K(k) and P(k|k) are computed once per step, not per run.
 
 Random numbers come from a :class:`Draws`. :func:`reference_draws` reads the very streams the
-per-agent reference uses (agents/noise.py: one generator per (seed, run, agent), l normals
+per-agent reference uses (testudo.agents.noise: one generator per (seed, run, agent), l normals
 for v(k) then n for w(k) per step; one uniform per attack chain and step), so that by default
 run r of the engine equals ``agents.simulate.run_once(scenario, run=r)`` to rounding.
 :func:`fast_draws` uses one generator per chunk of runs instead: statistically the same,
@@ -33,12 +33,13 @@ from typing import Literal
 
 import numpy as np
 
-from agents.noise import attack_rng, link_rng, noise_rng, sqrt_factor
-from agents.transform import DelayFreeTransform
+from testudo.agents.delivery import DELIVERED, Links, fates
+from testudo.agents.dos import AttackProcess, attack_chains, chain_rng
+from testudo.agents.measures import consensus_error
+from testudo.agents.noise import Stream, noise_rng, sqrt_factor, stream
+from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Scenario
 
-# Spawn-key tag of the fast draws (agents/noise.py uses 0, 1, 2 for the reference streams).
-_FAST = 3
 # Runs are simulated in chunks whose draws fit in about this many bytes.
 _CHUNK_BYTES = 64 * 2**20
 
@@ -67,15 +68,6 @@ class Draws:
         return Draws(self.normals[lo:hi], self.uniforms[lo:hi])
 
 
-def attack_chains(scenario: Scenario) -> tuple:
-    """The attack chains in AttackModel's order: followers 1..N (scope "receiver") or the
-    directed edges (sender, receiver) sorted by receiver, then sender (scope "link")."""
-    followers = [a.id for a in scenario.agents[1:]]
-    if scenario.attack.scope == "receiver":
-        return tuple(followers)
-    return tuple((s, r) for r in followers for s, _ in scenario.in_neighbours(r))
-
-
 def reference_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
     """The reference streams (agents/noise.py) of the given Monte Carlo run indices."""
     dyn, T, seed = scenario.dynamics, scenario.run.steps, scenario.run.seed
@@ -86,16 +78,14 @@ def reference_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
         for i in scenario.agent_ids:
             normals[a, i] = noise_rng(seed, r, i).standard_normal((T, dyn.l + dyn.n))
         for c, key in enumerate(chains):
-            rng = attack_rng(seed, r, key) if isinstance(key, int) else link_rng(seed, r, *key)
-            uniforms[a, c] = rng.random(T)
+            uniforms[a, c] = chain_rng(scenario, r, key).random(T)
     return Draws(normals, uniforms)
 
 
 def fast_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
     """Draws from one generator keyed by (seed, first run, count): not the reference streams."""
     dyn, T = scenario.dynamics, scenario.run.steps
-    key = (_FAST, int(runs[0]) if len(runs) else 0, len(runs))
-    rng = np.random.default_rng(np.random.SeedSequence(scenario.run.seed, spawn_key=key))
+    rng = stream(Stream.FAST, scenario.run.seed, int(runs[0]) if len(runs) else 0, len(runs))
     normals = rng.standard_normal((len(runs), len(scenario.agents), T, dyn.l + dyn.n))
     uniforms = rng.random((len(runs), len(attack_chains(scenario)), T))
     return Draws(normals, uniforms)
@@ -201,33 +191,17 @@ class _Engine:
         self.x0 = np.array([a.x0 for a in sc.agents])
         self.f = np.array([a.offset for a in sc.agents])
         self.Gt = np.array([np.array(a.gain).T for a in sc.agents[1:]])  # [follower, n, m]
-        # Edges in attack-chain order (receiver, then sender): the link chains index them.
-        edges = [(s, r, w) for r in range(1, n_agents) for s, w in sc.in_neighbours(r)]
-        self.snd = np.array([e[0] for e in edges])
-        self.rcv = np.array([e[1] for e in edges])
-        self.wgt = np.array([e[2] for e in edges])
+        # Edges in Links order (receiver, then sender): the link chains index them.
+        self.links = links = Links.of(sc)
+        self.snd, self.rcv, self.wgt = links.sender, links.receiver, links.weight
         # Edge terms of each follower, as a padded table of edge indices; the pad points at an
         # extra all-zero slot. Summing its columns in order adds the terms sender by sender,
         # as agents/protocol.py does (and no 0 * inf from a matrix product in diverged runs).
-        per = [[e for e in range(len(edges)) if edges[e][1] == r] for r in range(1, n_agents)]
+        per = [list(range(links.into(r).start, links.into(r).stop)) for r in range(1, n_agents)]
         width = max(len(p) for p in per)
-        self.table = np.array([p + [len(edges)] * (width - len(p)) for p in per]).T
+        self.table = np.array([p + [len(links)] * (width - len(p)) for p in per]).T
         same = all(np.array_equal(a.gain, sc.agents[1].gain) for a in sc.agents[1:])
         self.G_common = np.array(sc.agents[1].gain).T if same else None  # [n, m]
-        # DoS: followers' Bernoulli eligibility and scheduled (window/periodic) attacks.
-        att = sc.attack
-        followers = np.arange(1, n_agents)
-        self.active = np.isin(followers, att.targets)
-        self.forced = np.zeros((self.T, len(followers)), dtype=bool)
-        k = np.arange(self.T)
-        for w in att.windows:
-            for a in w.agents:
-                self.forced[w.start : w.stop, a - 1] = True
-        for p in att.periodic:
-            on = (k >= p.phase) & ((k - p.phase) % p.period < p.length)
-            for a in p.agents:
-                self.forced[on, a - 1] = True
-        self.link = att.scope == "link"
 
     def run(self, draws: Draws, keep: bool, tick: Callable[[int], None]) -> BatchResult:
         dyn, T, sc = self.dyn, self.T, self.sc
@@ -236,11 +210,12 @@ class _Engine:
         E, F = len(self.snd), n_agents - 1
         A_T, B_T, C_T, Bb_T, Cb_T = self.A.T, self.B.T, self.C.T, self.Bb.T, self.Cb.T
         ABt = [M.T for M in self.AB]
-        alpha, d = sc.attack.probability, sc.attack.max_burst
         mode = sc.compensation
         drive_u0 = self.Bb @ self.u0  # B_bar u_0, as NeighbourPredictor computes it
         I_n = np.eye(n)
-        snd, rcv_f = self.snd, self.rcv - 1  # rcv_f: the receiver's index among followers
+        snd = self.snd
+        attack = AttackProcess(sc, runs=R)
+        everyone = np.ones((R, n_agents), dtype=bool)  # in process every packet comes
 
         # Step-major noise: [step, run, agent, .] and [step, run, chain].
         V = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., :l], self.Fr.T), 2, 0))
@@ -256,9 +231,7 @@ class _Engine:
         est = np.zeros((R, E, n))  # the receiver's copy of x^_sender, per edge
         last_u = np.zeros((R, E, m))
         heard = np.zeros((R, E), dtype=bool)
-        burst = np.zeros((R, E if self.link else F), dtype=np.int64)
         terms = np.zeros((R, E + 1, n))  # slot E stays zero: the pad of self.table
-        padded = np.zeros((R, E + 1), dtype=bool)
 
         ms = np.empty((R, T))
         dropped_n = np.empty((R, T), dtype=np.int64)
@@ -281,20 +254,10 @@ class _Engine:
                 I_KH = I_n - K @ self.Cb
                 P = I_KH @ P @ I_KH.T + K @ dyn.R @ K.T  # filterpy's Joseph form
             u_prev = u_hist[0]
-            # 2. DoS (network/dos.py): one uniform per chain and step, runs capped at d.
-            forced = self.forced[k]
-            if self.link:
-                hit = self.active[rcv_f] & (burst < d) & (U[k] < alpha)
-                drop = hit | forced[rcv_f]
-                padded[:, :E] = drop
-                attacked = padded[:, self.table].any(axis=1)  # any in-edge of the follower
-            else:
-                hit = self.active & (burst < d) & (U[k] < alpha)
-                attacked = hit | forced
-                drop = np.take(attacked, rcv_f, axis=1)
-            burst = np.where(hit, burst + 1, 0)
+            # 2. DoS: one uniform per chain and step, runs capped at d; each edge's fate.
+            attacked, drop = attack.step(k, U[k])
+            got = fates(self.links, everyone, drop) == DELIVERED
             # 3. predictor (7)-(8) per edge: the delivered copy, or the last one propagated.
-            got = ~drop
             if mode == "predict":
                 prop = _mm(est, A_T) + drive_u0
             elif mode == "hold":
@@ -321,9 +284,8 @@ class _Engine:
             # Consensus error on z (3), before this step's input enters the sums.
             past1 = _input_sum(u_hist, ABt, self.h1)
             z = x if past1 is None else x + past1
-            err = z[:, 1:] - z[:, :1] - self.f[1:]
-            ms[:, k] = np.einsum("rai,rai->r", err, err) / F
-            dropped_n[:, k] = drop.sum(axis=1)
+            ms[:, k] = consensus_error(z, self.f)
+            dropped_n[:, k] = (~got).sum(axis=1)
             attacked_sum += attacked.sum(axis=1)
             if keep:
                 out["x"][:, k], out["z"][:, k], out["x_hat"][:, k] = x, z, x_hat

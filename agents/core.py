@@ -5,48 +5,27 @@ Every driver (the in-process simulator, a Zenoh agent process, a packed process 
 agents) calls the same three methods per step k, in the order the paper's timing fixes:
 
 1. :meth:`AgentCore.sense`   measure y(k) (k >= h2), form y~(k), update -> x^(k|k); returns the
-   packet {k, x^(k|k), u(k-1)} to send;
+   packet {k, x^(k|k), u(k-1)} to send (testudo.messages.Packet);
 2. :meth:`AgentCore.act`     take the packets the network delivered for step k, predict the
-   missing neighbours, compute u(k) by (9); returns the state record {x, z, x^, u};
+   missing neighbours, compute u(k) by (9); returns the state record {x, z, x^, u}
+   (testudo.messages.State);
 3. :meth:`AgentCore.advance` filter predict with B_bar u(k); the plant applies u(k-h1).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections import deque
 from collections.abc import Collection, Mapping
 
 import numpy as np
 
-from agents.noise import noise_rng, restart_rng, sqrt_factor
-from agents.observer import Observer
-from agents.predictor import NeighbourPredictor
-from agents.protocol import consensus_input
-from agents.transform import DelayFreeTransform
+from testudo.agents.noise import noise_rng, restart_rng, sqrt_factor
+from testudo.agents.observer import Observer
+from testudo.agents.predictor import NeighbourPredictor
+from testudo.agents.protocol import consensus_input
+from testudo.agents.transform import DelayFreeTransform
+from testudo.messages import Packet, State, vector
 from testudo.scenario import Scenario
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Packet:
-    """What agent `sender` sends at step k: its estimate x^(k|k) and its last input u(k-1)."""
-
-    step: int
-    sender: int
-    x_hat: np.ndarray
-    u_prev: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class StateRecord:
-    """Agent i at step k, after it computed u(k): true x(k), z(k) (3), x^(k|k), u(k)."""
-
-    step: int
-    agent: int
-    x: np.ndarray
-    z: np.ndarray
-    x_hat: np.ndarray
-    u: np.ndarray
 
 
 class AgentCore:
@@ -103,9 +82,9 @@ class AgentCore:
         if k >= dyn.h2:
             y = dyn.C @ self._x_hist[-1] + v  # x(k-h2): the deque is full from k = h2 on
             self.observer.update(self.transform.y_tilde(y, self._u_hist))
-        return Packet(k, self.id, self.observer.x_hat, self._u_hist[0].copy())
+        return Packet(k, self.id, self.observer.x_hat.tolist(), self._u_hist[0].tolist())
 
-    def act(self, delivered: Mapping[int, Packet], lost: Collection[int] = ()) -> StateRecord:
+    def act(self, delivered: Mapping[int, Packet], lost: Collection[int] = ()) -> State:
         """Steps 3-4: packets delivered for this step in, u(k) by (9) out.
 
         `lost`: neighbours the network reports gone for good (a dead process): left out of
@@ -118,7 +97,7 @@ class AgentCore:
         else:
             for sender, pkt in sorted(delivered.items()):
                 if pkt.step == k:
-                    self.predictor.receive(sender, k, pkt.x_hat, pkt.u_prev)
+                    self.predictor.receive(sender, k, vector(pkt.x_hat), vector(pkt.u_prev))
             terms = []
             for sender, weight in self._neighbours:
                 if sender in lost:
@@ -129,7 +108,7 @@ class AgentCore:
             assert self._gain is not None
             u = consensus_input(self._gain, x_hat, self._offset, terms, self._u0)
         self._u = u
-        return StateRecord(k, self.id, self.x.copy(), self.z(), x_hat, u.copy())
+        return State(k, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(), u.tolist())
 
     def advance(self) -> None:
         """Step 5: filter predict with B_bar u(k); x(k+1) = A x(k) + B u(k-h1) + w(k)."""
@@ -142,21 +121,20 @@ class AgentCore:
         self._x_hist.appendleft(x_next)
         self.step += 1
 
-    def restore(self, record: Mapping[str, object], step: int) -> None:
-        """Rejoin at `step` from a state record {x, x_hat, u} of an earlier step (a restart).
+    def restore(self, record: State, step: int) -> None:
+        """Rejoin at `step` from a state record of an earlier step (a restart).
 
         Approximate by design: the plant resumes from the recorded x (as if frozen meanwhile),
         the delay lines hold x and u, the filter restarts from x^ with P0, the noise comes
         from a fresh stream (seed, run, agent, step), and the predictor has heard nobody yet.
         """
         dyn = self._dyn
-        x = np.array(record["x"], dtype=float)
-        u = np.array(record["u"], dtype=float)
+        x, u = vector(record.x), vector(record.u)
         self._x_hist = deque([x] * (dyn.h2 + 1), maxlen=dyn.h2 + 1)
         h = max(self.transform.h, 1)
         self._u_hist = deque([u] * h, maxlen=h)
         self.observer = Observer(
-            dyn, self.transform.B_bar, self.transform.C_bar, np.array(record["x_hat"], float)
+            dyn, self.transform.B_bar, self.transform.C_bar, vector(record.x_hat)
         )
         self._rng = restart_rng(self.scenario.run.seed, self.id, step)
         self._u = u

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -30,14 +29,15 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 import scipy.optimize
+import tomlkit
 
-from agents.theory import (
+from testudo.agents.theory import (
     SCHUR_MARGIN,
     closed_loop_matrix,
     interaction_matrix,
     spectral_radius,
 )
-from agents.transform import DelayFreeTransform
+from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Scenario, parse_scenario
 
 STATE_WEIGHTS = (1e-6, 1e-4, 1e-2, 1.0, 1e2)
@@ -204,19 +204,6 @@ def design_common_gain(scenario: Scenario) -> Design:
 # ---------------------------------------------------------------------------------------------
 # Writing a designed copy of a scenario file.
 
-_TABLE = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\-]+)\s*\]\]?")
-_GAIN = re.compile(r"^(\s*gain\s*=\s*)")
-_TOP_KEY = re.compile(r"^(\s*)(name|description)(\s*=\s*).*$")
-
-
-def _fmt(G: np.ndarray) -> str:
-    rows = ", ".join("[" + ", ".join(format(float(v), ".8g") for v in r) + "]" for r in G)
-    return f"[{rows}]"
-
-
-def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
 
 def designed_text(
     scenario: Scenario,
@@ -226,48 +213,23 @@ def designed_text(
     note: str,
     description: str | None = None,
 ) -> str:
-    """The scenario's text with the follower `gain` values replaced, comments kept.
+    """The scenario's text with the follower `gain` values replaced, comments kept (tomlkit).
 
-    The top-level `name` (and `description`, when given) are replaced, a header comment with
-    `note` is prepended; multi-line gain arrays are replaced whole. Single-line name and
-    description values only.
+    The top-level `name` (and `description`, when given) are set and a header comment with
+    `note` is prepended; every other line of the source stays as it was.
     """
-    lines = scenario.text.splitlines(keepends=True)
-    out: list[str] = []
-    table: str | None = None
-    follower = -1
-    i = 0
-    while i < len(lines):
-        line = lines[i]
-        mt = _TABLE.match(line)
-        if mt:
-            table = mt.group(1)
-            if table == "followers" and line.lstrip().startswith("[["):
-                follower += 1
-        mg = _GAIN.match(line)
-        if table == "followers" and mg and 0 <= follower < len(gains):
-            # Skip to the end of the value: brackets balanced (comments have none of ours).
-            depth, j = 0, i
-            while True:
-                body = lines[j].split("#", 1)[0]
-                depth += body.count("[") - body.count("]")
-                if depth <= 0 or j == len(lines) - 1:
-                    break
-                j += 1
-            out.append(f"{mg.group(1)}{_fmt(gains[follower])}  # designed\n")
-            i = j + 1
-            continue
-        mk = _TOP_KEY.match(line) if table is None else None
-        if mk and mk.group(2) == "name":
-            line = f"{mk.group(1)}name{mk.group(3)}{_toml_str(name)}\n"
-        elif mk and description is not None:
-            line = f"{mk.group(1)}description{mk.group(3)}{_toml_str(description)}\n"
-        out.append(line)
-        i += 1
-    if follower + 1 != len(gains):
-        raise ValueError(f"found {follower + 1} [[followers]] tables, expected {len(gains)}")
+    doc = tomlkit.parse(scenario.text)
+    followers = doc.get("followers", [])
+    if len(followers) != len(gains):
+        raise ValueError(f"found {len(followers)} [[followers]] tables, expected {len(gains)}")
+    doc["name"] = name
+    if description is not None:
+        doc["description"] = description
+    for table, G in zip(followers, gains, strict=True):
+        table["gain"] = tomlkit.array([[float(v) for v in row] for row in np.asarray(G)])
+        table["gain"].comment("designed")
     header = "".join(f"# {t}\n" for t in note.splitlines())
-    return header + "".join(out)
+    return header + tomlkit.dumps(doc)
 
 
 def write_designed(scenario: Scenario, gains: list[np.ndarray], out_path: str | Path) -> Scenario:

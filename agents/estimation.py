@@ -26,7 +26,7 @@ import dataclasses
 import numpy as np
 import scipy.linalg as sl
 
-from agents.transform import DelayFreeTransform
+from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Dynamics
 
 

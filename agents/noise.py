@@ -1,38 +1,55 @@
-"""Seeded randomness: one generator per (seed, run, agent), shared by every driver.
+"""Seeded randomness: every random stream of testudo, each with its own spawn-key tag.
 
-Each agent draws, at every step k, first l standard normals for v(k) and then n for w(k).
-The simulator, the batched engine and the agent processes all use these streams, which is
-what lets a run over Zenoh reproduce the in-process run to the last bit.
+A stream is ``SeedSequence(seed, spawn_key=(tag, *key))``: one seed gives independent streams
+per tag and key. Each agent draws, at every step k, first l standard normals for v(k) and then
+n for w(k) (stream NOISE, key (run, agent)). The simulator, the batched engine and the agent
+processes all use these streams, which is what lets a run over Zenoh reproduce the in-process
+run to the last bit. Every generator of testudo comes from :func:`stream`; the tags are
+distinct (tests/test_streams.py lists them all).
 """
 
 from __future__ import annotations
 
+import enum
+
 import numpy as np
 
-# Spawn-key tags keep the noise and attack streams of one seed independent of each other.
-_NOISE, _ATTACK, _LINK, _RESTART = 0, 1, 2, 3
+
+class Stream(enum.IntEnum):
+    """The spawn-key tag of each kind of random stream (its first key element)."""
+
+    NOISE = 0  # (run, agent): v(k) then w(k) of one agent
+    ATTACK = 1  # (run, receiver): the Bernoulli DoS chain of a receiver
+    LINK = 2  # (run, sender, receiver): the Bernoulli DoS chain of a directed link
+    RESTART = 3  # (agent, step): an agent restarted at a step (its old stream is lost)
+    FAST = 4  # (first run, runs): the batched engine's one generator per chunk of runs
+    GROWTH = 5  # (): the noise-free Monte Carlo of testudo.agents.theory.attacked_growth
+    FLEET = 6  # (followers,): initial states of the bench's generated fleets
+
+
+def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:
+    """The generator of stream `tag` with `key` under `seed`."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(int(tag), *key)))
 
 
 def noise_rng(seed: int, run: int, agent: int) -> np.random.Generator:
     """The generator of agent `agent`'s w and v in Monte Carlo run `run`."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_NOISE, run, agent)))
+    return stream(Stream.NOISE, seed, run, agent)
 
 
 def attack_rng(seed: int, run: int, receiver: int) -> np.random.Generator:
     """The generator of the Bernoulli attack draws against `receiver`."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_ATTACK, run, receiver)))
+    return stream(Stream.ATTACK, seed, run, receiver)
 
 
 def link_rng(seed: int, run: int, sender: int, receiver: int) -> np.random.Generator:
     """The generator of the Bernoulli attack draws on the directed link sender -> receiver."""
-    return np.random.default_rng(
-        np.random.SeedSequence(seed, spawn_key=(_LINK, run, sender, receiver))
-    )
+    return stream(Stream.LINK, seed, run, sender, receiver)
 
 
 def restart_rng(seed: int, agent: int, step: int) -> np.random.Generator:
     """A fresh stream for an agent restarted at `step` (its old stream's state is lost)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_RESTART, agent, step)))
+    return stream(Stream.RESTART, seed, agent, step)
 
 
 def sqrt_factor(cov: np.ndarray) -> np.ndarray:

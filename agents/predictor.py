@@ -15,6 +15,8 @@ import dataclasses
 
 import numpy as np
 
+from testudo.scenario import COMPENSATION_MODES
+
 
 @dataclasses.dataclass
 class _Track:
@@ -34,7 +36,7 @@ class NeighbourPredictor:
         leader_input: np.ndarray,
         mode: str,
     ) -> None:
-        if mode not in ("predict", "hold", "none"):
+        if mode not in COMPENSATION_MODES:
             raise ValueError(f"unknown compensation mode {mode!r}")
         self._A, self._B_bar, self._u0, self._mode = A, B_bar, leader_input, mode
         self._tracks: dict[int, _Track] = {}

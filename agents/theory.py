@@ -26,21 +26,13 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from agents.transform import DelayFreeTransform
+from testudo.agents.dos import effective_attack_rate
+from testudo.agents.noise import Stream, stream
+from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Scenario
 
 # A spectral radius this close to 1 is not called Schur: it is below 1 only by rounding.
 SCHUR_MARGIN = 1e-9
-
-
-def effective_attack_rate(alpha: float, d: int) -> float:
-    """Stationary share of attacked steps of Bernoulli(alpha) with runs capped at d.
-
-    The run length r = 0..d is a Markov chain with stationary weights alpha^r, so the rate is
-    (alpha + ... + alpha^d) / (1 + alpha + ... + alpha^d).
-    """
-    powers = [alpha**r for r in range(d + 1)]
-    return sum(powers[1:]) / sum(powers)
 
 
 def spectral_radius(M: np.ndarray) -> float:
@@ -214,7 +206,7 @@ def attacked_growth(
     BG = np.stack([B_bar @ a.gain for a in scenario.agents[1:]])  # [i, n, n]
     targets = np.isin(np.arange(1, N + 1), scenario.attack.targets)
     alpha, d = scenario.attack.probability, scenario.attack.max_burst
-    rng = np.random.default_rng(seed)
+    rng = stream(Stream.GROWTH, seed)
     e = rng.standard_normal((paths, N, n))
     p = np.repeat(e[:, None], N, axis=1)  # p[:, i, j]: what receiver i uses for follower j
     run = np.zeros((paths, N), dtype=int)

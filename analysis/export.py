@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from analysis.reader import RunData
+from testudo.analysis.reader import RunData
 
 FATES = {1: "delivered", 0: "dropped", -1: "missing"}
 

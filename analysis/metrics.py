@@ -17,28 +17,24 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
 
-from analysis.reader import RunData
+from testudo.agents.dos import effective_attack_rate
+from testudo.agents.measures import diverged, noise_floor, offsets_of, windows
+from testudo.agents.measures import formation_errors as _formation_errors
+from testudo.agents.predictor import NeighbourPredictor
+from testudo.agents.theory import check_theorem1
+from testudo.agents.transform import DelayFreeTransform
+from testudo.analysis.reader import RunData
 
 OUT_FACTOR = 10.0
 
 
-def windows(T: int) -> list[tuple[int, int]]:
-    """Step windows [lo, hi) of the tables: 0, T/10, T/4, T/2, 3T/4, T."""
-    edges = sorted({0, T // 10, T // 4, T // 2, 3 * T // 4, T})
-    return [(a, b) for a, b in itertools.pairwise(edges) if b > a]
-
-
 def formation_errors(run: RunData) -> np.ndarray:
     """e_i(k) = ||z_i - z_0 - f_i||^2, [step, follower] (column 0 is agent 1)."""
-    offsets = np.array([a.offset for a in run.scenario.agents])
-    with np.errstate(over="ignore", invalid="ignore"):
-        err = run.z[:, 1:, :] - run.z[:, :1, :] - offsets[1:]
-        return np.sum(err**2, axis=-1)
+    return _formation_errors(run.z, offsets_of(run.scenario))
 
 
 def longest_run(flags: np.ndarray) -> int:
@@ -57,14 +53,7 @@ def intervals(flags: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
 
 
-def diverged(ms: np.ndarray) -> bool:
-    """The criterion of `testudo simulate`: non-finite, or the end 1e6 x above the start."""
-    return (not bool(np.all(np.isfinite(ms)))) or bool(ms[-1] > 1e6 * max(ms[0], 1e-12))
-
-
 def _reference(e: np.ndarray, run_diverged: bool) -> float:
-    from testudo.commands.simulate import noise_floor
-
     if not run_diverged:
         return noise_floor(e)
     w = max(1, len(e) // 20)
@@ -90,12 +79,9 @@ def formation_events(e: np.ndarray, threshold: float) -> dict:
 def blackout_errors(run: RunData) -> dict[int, dict]:
     """Per receiver: squared error of its belief x*_j against z_j(k), on dropped steps.
 
-    Replays :class:`agents.predictor.NeighbourPredictor` (the agents' own code) on the
+    Replays :class:`testudo.agents.predictor.NeighbourPredictor` (the agents' own code) on the
     recorded packets; returns {receiver: {"sq": [...], "age": [...], "steps": [...]}}.
     """
-    from agents.predictor import NeighbourPredictor
-    from agents.transform import DelayFreeTransform
-
     sc = run.scenario
     b_bar = DelayFreeTransform(sc.dynamics).B_bar
     out: dict[int, dict] = {}
@@ -136,10 +122,6 @@ THEOREM_KEYS = (
 
 def theorem1(scenario) -> dict:
     """The scenario's Theorem 1 verdict as `testudo check` computes it (agents.theory)."""
-    try:
-        from agents.theory import check_theorem1
-    except ImportError:  # agents/theory.py without its checker: say so, analyse the rest
-        return {"available": False, "note": "agents.theory.check_theorem1 is missing"}
     res = check_theorem1(scenario).to_json()
     return {"available": True, **{k: res[k] for k in THEOREM_KEYS if k in res}}
 
@@ -152,9 +134,6 @@ def _f(v: float) -> float | None:
 
 def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | None = None) -> dict:
     """Every number of one run, JSON-ready (the keys `testudo analyze --json` prints)."""
-    from agents.theory import effective_attack_rate
-    from testudo.commands.simulate import noise_floor
-
     sc, T = run.scenario, run.steps
     e = formation_errors(run)
     with np.errstate(invalid="ignore"):

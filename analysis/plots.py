@@ -15,21 +15,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 
-from analysis.reader import RunData
+from testudo.analysis.metrics import blackout_errors, formation_errors
+from testudo.analysis.reader import RunData
+
+matplotlib.use("Agg")  # before pyplot: files only, no display
+import matplotlib.pyplot as plt
 
 FIGSIZE = (8.0, 4.5)
 DPI = 100
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def plane_positions(run: RunData) -> tuple[np.ndarray, str]:
@@ -81,7 +77,6 @@ def _finite_limits(ax, values: np.ndarray) -> None:
 
 
 def figure_formation(run: RunData, path: Path) -> Path:
-    plt = _plt()
     p, how = plane_positions(run)
     fig, ax = plt.subplots(figsize=(6.0, 6.0), dpi=DPI)
     colors = plt.cm.tab10(np.arange(p.shape[1]) % 10)
@@ -100,7 +95,6 @@ def figure_formation(run: RunData, path: Path) -> Path:
 
 
 def figure_states(run: RunData, path: Path) -> Path:
-    plt = _plt()
     n = run.x.shape[2]
     fig, axes = plt.subplots(n, 1, figsize=(8.0, 2.2 * n + 0.6), dpi=DPI, sharex=True)
     axes = np.atleast_1d(axes)
@@ -118,9 +112,7 @@ def figure_states(run: RunData, path: Path) -> Path:
 
 
 def figure_consensus(run: RunData, metrics: dict, path: Path) -> Path:
-    from analysis.metrics import formation_errors
 
-    plt = _plt()
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     e = formation_errors(run)
     for f in range(e.shape[1]):
@@ -138,7 +130,6 @@ def figure_consensus(run: RunData, metrics: dict, path: Path) -> Path:
 
 
 def figure_attacks(run: RunData, path: Path) -> Path:
-    plt = _plt()
     fig, ax = plt.subplots(figsize=(8.0, 0.4 * run.attacked.shape[1] + 1.2), dpi=DPI)
     ax.imshow(
         run.attacked.T,
@@ -155,9 +146,7 @@ def figure_attacks(run: RunData, path: Path) -> Path:
 
 
 def figure_blackout(run: RunData, path: Path, blackout: dict | None = None) -> Path:
-    from analysis.metrics import blackout_errors
 
-    plt = _plt()
     blackout = blackout_errors(run) if blackout is None else blackout
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     for r, b in blackout.items():
@@ -182,7 +171,6 @@ def figure_blackout(run: RunData, path: Path, blackout: dict | None = None) -> P
 
 def figure_compare(labels: list[str], series: list[np.ndarray], dts: list[float], path: Path):
     """Consensus errors of several runs on one log axis."""
-    plt = _plt()
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     for label, ms, dt in zip(labels, series, dts, strict=True):
         ax.semilogy(np.arange(len(ms)) * dt, ms, lw=1.0, label=label)
@@ -199,7 +187,7 @@ def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    _plt().close(fig)
+    plt.close(fig)
     return path
 
 
@@ -213,3 +201,43 @@ def all_figures(run: RunData, metrics: dict, out_dir: Path, blackout: dict | Non
         "attacks": figure_attacks(run, out / "attacks.png"),
         "blackout": figure_blackout(run, out / "blackout.png", blackout),
     }
+
+
+def figure_sweep(res: dict, directory: Path) -> list[Path]:
+    """One heat map of log10(noise floor) over (alpha, d) per mode; diverged cells marked."""
+    matplotlib.use("Agg")
+
+    directory.mkdir(parents=True, exist_ok=True)
+    alphas, bursts = res["alpha"], res["max_burst"]
+    finite = [
+        v
+        for g in res["modes"].values()
+        for row, div in zip(g["noise_floor"], g["diverged"], strict=True)
+        for v, bad in zip(row, div, strict=True)
+        if v is not None and not bad and v > 0
+    ]
+    # One colour scale for all modes, so the figures compare at a glance.
+    lo, hi = (np.log10(min(finite)), np.log10(max(finite))) if finite else (0.0, 1.0)
+    paths = []
+    for mode, g in res["modes"].items():
+        floor = np.array([[np.nan if v is None else v for v in row] for row in g["noise_floor"]])
+        div = np.array(g["diverged"])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            img = np.where(div | ~(floor > 0), np.nan, np.log10(floor))
+        fig, ax = plt.subplots(figsize=(max(5.0, 1.5 + 0.9 * len(bursts)), 1.5 + 0.4 * len(alphas)))
+        cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")  # diverged: grey, red x
+        mesh = ax.imshow(img, origin="lower", aspect="auto", cmap=cmap, vmin=lo, vmax=hi)
+        for i, j in zip(*np.nonzero(div), strict=True):
+            ax.text(j, i, "x", ha="center", va="center", color="red", fontweight="bold")
+        ax.set_xticks(range(len(bursts)), [str(d) for d in bursts])
+        ax.set_yticks(range(len(alphas)), [f"{a:.2f}" for a in alphas])
+        ax.set_xlabel("max burst d")
+        ax.set_ylabel("attack probability alpha")
+        ax.set_title(f"{res['scenario']}\ncompensation {mode!r} (x: diverges)", fontsize=10)
+        fig.colorbar(mesh, ax=ax, label="log10 noise floor")
+        fig.tight_layout()
+        path = directory / f"sweep-{mode}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths

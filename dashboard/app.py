@@ -12,18 +12,34 @@ import collections
 import contextlib
 import sys
 import threading
-from typing import Any
+from collections.abc import Callable
 
 import viser
 import zenoh
 
-from dashboard.controls import Controls
-from dashboard.plots import LivePlots
-from dashboard.scene import FormationScene
-from dashboard.status import command_of, render_status, theorem1_verdict
-from dashboard.store import LiveStore, Snapshot
-from network import codec, names
-from network.session import reliable_publisher
+from testudo.dashboard.controls import Controls
+from testudo.dashboard.plots import LivePlots
+from testudo.dashboard.scene import FormationScene
+from testudo.dashboard.status import render_status, theorem1_verdict
+from testudo.dashboard.store import LiveStore, Snapshot
+from testudo.errors import MessageError
+from testudo.messages import (
+    Applied,
+    Event,
+    Message,
+    Pace,
+    Pause,
+    ProxyStep,
+    Resume,
+    SetAttack,
+    SetMode,
+    State,
+    StopAll,
+    decode,
+    encode,
+)
+from testudo.network import names
+from testudo.network.session import reliable_publisher
 
 
 class DashboardApp:
@@ -72,12 +88,14 @@ class DashboardApp:
         self.faults: collections.deque[str] = collections.deque(maxlen=6)  # names.events
         self._stop = threading.Event()
         self._subs = [
-            session.declare_subscriber(names.state(run_id, "*"), self._cb(self.store.on_state)),
             session.declare_subscriber(
-                names.proxy_step(run_id), self._cb(self.store.on_proxy_step)
+                names.state(run_id, "*"), self._cb(State, self.store.on_state)
+            ),
+            session.declare_subscriber(
+                names.proxy_step(run_id), self._cb(ProxyStep, self.store.on_proxy_step)
             ),
             session.declare_subscriber(names.applied(run_id, "*"), self._on_applied),
-            session.declare_subscriber(names.events(run_id), self._cb(self._on_event)),
+            session.declare_subscriber(names.events(run_id), self._cb(Event, self._on_event)),
         ]
         # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
         self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
@@ -93,34 +111,33 @@ class DashboardApp:
         return f"http://127.0.0.1:{self.port}"
 
     @staticmethod
-    def _publish(pub: zenoh.Publisher):
-        def send(cmd: dict[str, Any]) -> None:
-            pub.put(codec.encode(cmd))
+    def _publish(pub: zenoh.Publisher) -> Callable[[Message], None]:
+        def send(cmd: Message) -> None:
+            pub.put(encode(cmd))
 
         return send
 
     @staticmethod
-    def _cb(handler):
+    def _cb(kind: type, handler: Callable) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             # A bad message must not kill the Zenoh callback thread.
-            with contextlib.suppress(codec.CodecError, KeyError, TypeError, ValueError):
-                handler(codec.decode(sample.payload.to_bytes()))
+            with contextlib.suppress(MessageError):
+                handler(decode(sample.payload.to_bytes(), kind))
 
         return on_sample
 
-    def _on_event(self, msg: dict[str, Any]) -> None:
+    def _on_event(self, msg: Event) -> None:
         """Process deaths, restarts and missing agents from the launcher (names.events)."""
-        if msg.get("event") in ("died", "restarted", "missing", "rejoined"):
-            code = f" (exit {msg['code']})" if "code" in msg else ""
-            self.faults.append(f"- step {msg.get('step', '?')}: {msg['role']} {msg['event']}{code}")
+        if msg.event in ("died", "restarted", "missing", "rejoined"):
+            code = f" (exit {msg.code})" if msg.code is not None else ""
+            step = "?" if msg.step is None else msg.step
+            self.faults.append(f"- step {step}: {msg.role} {msg.event}{code}")
             self.store.version += 1  # redraw
 
     def _on_applied(self, sample: zenoh.Sample) -> None:
-        try:
+        with contextlib.suppress(MessageError, ValueError, IndexError):
             _run, parts = names.parse(str(sample.key_expr))
-            self.store.on_applied(parts[0], codec.decode(sample.payload.to_bytes()))
-        except (codec.CodecError, ValueError, IndexError):
-            pass
+            self.store.on_applied(parts[0], decode(sample.payload.to_bytes(), Applied))
 
     # ----------------------------------------------------------------------------- drawing
     def _mirror(self, snap: Snapshot) -> None:
@@ -128,26 +145,25 @@ class DashboardApp:
         new = snap.applied[self._applied_seen :] if self._applied_seen <= len(snap.applied) else ()
         self._applied_seen = len(snap.applied)
         c = self.controls
-        for role, msg in new:
-            cmd = command_of(msg)
-            op = cmd.get("op")
+        for _role, msg in new:
+            cmd = msg.command
             with c.quietly():
-                if role == "proxy" and op == "agent" and cmd.get("agent") in self.modes:
-                    self.modes[cmd["agent"]] = str(cmd.get("mode"))
-                    c.dos[cmd["agent"]].value = cmd.get("mode") == "force"
-                elif role == "proxy" and op == "stop_all":
+                if isinstance(cmd, SetMode) and cmd.agent in self.modes:
+                    self.modes[cmd.agent] = cmd.mode
+                    c.dos[cmd.agent].value = cmd.mode == "force"
+                elif isinstance(cmd, StopAll):
                     for i in self.modes:
                         self.modes[i] = "auto"
                         c.dos[i].value = False
-                elif role == "proxy" and op == "set":
-                    if "probability" in cmd:
-                        c.probability.value = float(cmd["probability"])
-                    if "max_burst" in cmd:
-                        c.max_burst.value = int(cmd["max_burst"])
-                elif role == "clock" and op in ("pause", "resume"):
-                    self.clock_state = "paused" if op == "pause" else "running"
-                elif role == "clock" and op == "pace" and "hz" in cmd:
-                    self.pace_hz = float(cmd["hz"])
+                elif isinstance(cmd, SetAttack):
+                    if cmd.probability is not None:
+                        c.probability.value = float(cmd.probability)
+                    if cmd.max_burst is not None:
+                        c.max_burst.value = int(cmd.max_burst)
+                elif isinstance(cmd, Pause | Resume):
+                    self.clock_state = "paused" if isinstance(cmd, Pause) else "running"
+                elif isinstance(cmd, Pace):
+                    self.pace_hz = float(cmd.hz)
                     c.show_pace(self.pace_hz)
 
     def draw(self, snap: Snapshot) -> None:

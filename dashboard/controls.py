@@ -1,6 +1,6 @@
 """The dashboard's controls: attack commands to the proxy, clock commands to the clock.
 
-The commands are those `network.dos.AttackModel.apply` and the clock take, published on
+The commands are testudo.messages' attack and clock commands, published on
 names.attack_control / names.clock_control; the receiver applies them at a step boundary and
 records them (with that step) on names.applied. The GUI handles live at server level, so every
 browser shows and drives the same controls, and a late joiner sees their current values.
@@ -11,13 +11,24 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Callable, Iterator
-from typing import Any
 
 import viser
 
+from testudo.messages import (
+    AttackCommand,
+    ClockCommand,
+    Enable,
+    Pace,
+    Pause,
+    Resume,
+    SetAttack,
+    SetMode,
+    StepOnce,
+    StopAll,
+)
 from testudo.scenario import Scenario
 
-Publish = Callable[[dict[str, Any]], None]
+Publish = Callable[[AttackCommand | ClockCommand], None]
 
 MAX_BURST_LIMIT = 20
 PACE_LIMIT_HZ = 200.0
@@ -70,20 +81,16 @@ class Controls:
         for i, box in self.dos.items():
             box.on_update(lambda _e, i=i, box=box: self._on_dos(i, box.value))
         self.probability.on_update(
-            lambda _e: self._send_attack(
-                {"op": "set", "probability": float(self.probability.value)}
-            )
+            lambda _e: self._send_attack(SetAttack(probability=float(self.probability.value)))
         )
         self.max_burst.on_update(
-            lambda _e: self._send_attack({"op": "set", "max_burst": int(self.max_burst.value)})
+            lambda _e: self._send_attack(SetAttack(max_burst=int(self.max_burst.value)))
         )
         self.stop_all_button.on_click(lambda _e: self.stop_all())
-        self.pause_button.on_click(lambda _e: self._send_clock({"op": "pause"}))
-        self.resume_button.on_click(lambda _e: self._send_clock({"op": "resume"}))
-        self.step_button.on_click(lambda _e: self._send_clock({"op": "step"}))
-        self.pace.on_update(
-            lambda _e: self._send_clock({"op": "pace", "hz": float(self.pace.value)})
-        )
+        self.pause_button.on_click(lambda _e: self._send_clock(Pause()))
+        self.resume_button.on_click(lambda _e: self._send_clock(Resume()))
+        self.step_button.on_click(lambda _e: self._send_clock(StepOnce()))
+        self.pace.on_update(lambda _e: self._send_clock(Pace(float(self.pace.value))))
 
     @contextlib.contextmanager
     def quietly(self) -> Iterator[None]:
@@ -97,24 +104,25 @@ class Controls:
     def _muted(self) -> bool:
         return getattr(self._quiet, "on", False)
 
-    def _send_attack(self, cmd: dict[str, Any]) -> None:
+    def _send_attack(self, cmd: AttackCommand) -> None:
         if self._muted():
             return
-        if self._stopped and (cmd["op"] == "set" or cmd.get("mode") == "force"):
-            self._attack({"op": "enable"})  # re-arm the proxy after `Stop all attacks`
+        arms = isinstance(cmd, SetAttack) or (isinstance(cmd, SetMode) and cmd.mode == "force")
+        if self._stopped and arms:
+            self._attack(Enable())  # re-arm the proxy after `Stop all attacks`
             self._stopped = False
         self._attack(cmd)
 
-    def _send_clock(self, cmd: dict[str, Any]) -> None:
+    def _send_clock(self, cmd: ClockCommand) -> None:
         if not self._muted():
             self._clock(cmd)
 
     def _on_dos(self, agent: int, checked: bool) -> None:
-        self._send_attack({"op": "agent", "agent": agent, "mode": "force" if checked else "auto"})
+        self._send_attack(SetMode(agent, "force" if checked else "auto"))
 
     def stop_all(self) -> None:
         """`Stop all attacks`: the proxy disables every attack; the checkboxes clear."""
-        self._attack({"op": "stop_all"})
+        self._attack(StopAll())
         self._stopped = True
         with self.quietly():
             for box in self.dos.values():

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from agents.simulate import consensus_error, offsets_of
-from dashboard.store import Snapshot
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.dashboard.store import Snapshot
 from testudo.scenario import Scenario
 
 PALETTE = ("#e6a014", "#2a6edc", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf")

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from dashboard.store import Snapshot
-from network import names
+from testudo.dashboard.store import Snapshot
+from testudo.network import names
 from testudo.scenario import Scenario
 
 LEADER = (230, 160, 20)

@@ -1,44 +1,26 @@
 """The status panel: run id, step and time, pace, Theorem 1 verdict, attack rates and states.
 
 The nominal attack rate is alpha; the effective one is the stationary share of attacked steps
-of Bernoulli(alpha) with runs capped at d (agents.theory.effective_attack_rate), shown next to
-the share measured over the steps the dashboard holds.
+of Bernoulli(alpha) with runs capped at d (testudo.agents.dos.effective_attack_rate), shown
+next to the share measured over the steps the dashboard holds.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from dashboard.store import Snapshot
+from testudo.agents.dos import effective_attack_rate
+from testudo.agents.theory import check_theorem1
+from testudo.dashboard.store import Snapshot
+from testudo.messages import encode
 from testudo.scenario import Scenario
 
 
 def theorem1_verdict(scenario: Scenario) -> str:
-    """Theorem 1 for the scenario (agents.theory.check_theorem1), or "unknown" without it."""
-    try:
-        from agents.theory import check_theorem1
-
-        check = check_theorem1(scenario)
-    except Exception:  # never let the check break the dashboard
-        return "unknown"
+    """Theorem 1 for the scenario (testudo.agents.theory.check_theorem1)."""
+    check = check_theorem1(scenario)
     rho = f"rho(A_x) {check.rho_closed_loop:.3f}, rho(observer) {check.rho_observer:.3f}"
     return f"holds ({rho})" if check.schur else f"fails ({rho})"
-
-
-def effective_rate(alpha: float, d: int) -> float | None:
-    try:
-        from agents.theory import effective_attack_rate
-    except Exception:
-        return None
-    return float(effective_attack_rate(alpha, d))
-
-
-def command_of(msg: dict[str, Any]) -> dict[str, Any]:
-    """The command inside an applied record ({"step", "command": {...}} or flat)."""
-    inner = msg.get("command")
-    return inner if isinstance(inner, dict) else msg
 
 
 def render_status(
@@ -56,8 +38,7 @@ def render_status(
     """The panel's markdown."""
     k = snap.latest_step
     t = f"{k * scenario.run.dt:.2f} s" if k >= 0 else "-"
-    eff = effective_rate(alpha, max_burst)
-    eff_s = f"{eff:.3f}" if eff is not None else "unknown"
+    eff_s = f"{effective_attack_rate(alpha, max_burst):.3f}"
     seen = snap.has_proxy
     measured = float(snap.attacked[seen, 1:].mean()) if seen.any() else float("nan")
     newest = np.flatnonzero(snap.steps == snap.proxy_step)
@@ -83,5 +64,6 @@ def render_status(
     if snap.applied:
         lines += ["", "**applied commands** (newest last)"]
         for role, msg in snap.applied[-4:]:
-            lines.append(f"- {role} step {msg.get('step', '?')}: `{command_of(msg)}`")
+            what = encode(msg.command).decode() if msg.command is not None else msg.raw
+            lines.append(f"- {role} step {msg.step}: `{what}`")
     return "\n".join(lines)

@@ -17,10 +17,10 @@ import dataclasses
 import threading
 import time
 from collections import deque
-from typing import Any
 
 import numpy as np
 
+from testudo.messages import Applied, ProxyStep, State, vector
 from testudo.scenario import Scenario
 
 
@@ -38,7 +38,7 @@ class Snapshot:
     latest_step: int  # newest step with any agent state, -1 before the first
     dropped_edges: tuple[tuple[int, int], ...]  # of the newest proxy step
     proxy_step: int  # step of the newest proxy record, -1 before the first
-    applied: tuple[tuple[str, dict[str, Any]], ...]  # newest last
+    applied: tuple[tuple[str, Applied], ...]  # (role, record), newest last
     step_rate: float  # steps per second over the last few seconds of arrivals
 
 
@@ -69,7 +69,7 @@ class LiveStore:
         self._dropped: tuple[tuple[int, int], ...] = ()
         self._proxy_step = -1
         self._latest = -1
-        self._applied: deque[tuple[str, dict[str, Any]]] = deque(maxlen=50)
+        self._applied: deque[tuple[str, Applied]] = deque(maxlen=50)
         self._arrivals: deque[tuple[float, int]] = deque(maxlen=200)
         self.version = 0
         self.messages = 0  # every message stored, for tests and the status panel
@@ -97,12 +97,12 @@ class LiveStore:
         self._int_step[agent], self._int_state[agent] = step, x
         return self._int_point[agent]
 
-    def on_state(self, msg: dict[str, Any]) -> None:
-        """An agent state {"step", "agent", "x", "z", "x_hat", "u"} (names.state)."""
-        step, agent = int(msg["step"]), int(msg["agent"])
-        if step < 0 or not 0 <= agent < len(self.scenario.agents):
+    def on_state(self, msg: State) -> None:
+        """An agent's state record (names.state)."""
+        step, agent, n = msg.step, msg.agent, self.scenario.dynamics.n
+        if step < 0 or not 0 <= agent < len(self.scenario.agents) or len(msg.x) != n:
             return
-        x, z = np.asarray(msg["x"], dtype=float), np.asarray(msg["z"], dtype=float)
+        x, z = vector(msg.x), vector(msg.z)
         with self._lock:
             s = self._slot(step)
             self._x[s, agent], self._z[s, agent] = x, z
@@ -113,12 +113,11 @@ class LiveStore:
             self.messages += 1
             self.version += 1
 
-    def on_proxy_step(self, msg: dict[str, Any]) -> None:
-        """A proxy step {"step", "attacked", ..., "dropped_edges"?} (names.proxy_step)."""
-        step = int(msg["step"])
-        attacked = [int(r) for r in msg.get("attacked", ())]
-        if "dropped_edges" in msg:
-            dropped = tuple((int(s), int(r)) for s, r in msg["dropped_edges"])
+    def on_proxy_step(self, msg: ProxyStep) -> None:
+        """The proxy's record of a step (names.proxy_step)."""
+        step, attacked = msg.step, msg.attacked
+        if msg.dropped_edges is not None:
+            dropped = tuple((s, r) for s, r in msg.dropped_edges)
         else:  # receiver scope: every in-edge of an attacked receiver is dropped
             dropped = tuple((s, r) for r in attacked for s in self._in_edges.get(r, ()))
         with self._lock:
@@ -130,7 +129,7 @@ class LiveStore:
             self.messages += 1
             self.version += 1
 
-    def on_applied(self, role: str, msg: dict[str, Any]) -> None:
+    def on_applied(self, role: str, msg: Applied) -> None:
         """A command as the proxy or the clock applied it (names.applied)."""
         with self._lock:
             self._applied.append((role, msg))

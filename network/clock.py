@@ -10,24 +10,37 @@ the clock only caps how far ahead of the slowest agent anyone may run:
   steps/s, 16 -> ~500, 32 -> ~640, 64 -> ~730; 32 keeps a pause within 32 steps (~50 ms);
 - `pace` HZ: K grows by one every 1/HZ seconds, never beyond done + 1.
 
-Commands on names.clock_control: {"op": "pause"}, {"op": "resume"}, {"op": "step"} (one more
-step while paused), {"op": "pace", "hz": float} (0 = unpaced). Each is published on
-names.applied(run, "clock") as {"step": K, "command": ...} with the permission K at that
-moment (or an "error"). Unpaced, a tick goes out every LEAD/2 steps (fewer messages); it is
-re-sent every second, so a late joiner catches up.
+Commands on names.clock_control (testudo.messages.ClockCommand): Pause, Resume, StepOnce (one
+more step while paused), Pace (0 Hz = unpaced). Each is published on names.applied(run,
+"clock") as an Applied record with the permission K at that moment (or an error). Unpaced,
+a tick goes out every LEAD/2 steps (fewer messages); it is re-sent every second, so a late
+joiner catches up.
 """
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import time
-from typing import Any
 
 import zenoh
 
-from network import codec, names
-from network.role import AliveWatch, Lifetime, declare_alive
-from network.session import reliable_publisher
+from testudo.errors import CommandError, MessageError
+from testudo.messages import (
+    Applied,
+    ClockCommand,
+    Pace,
+    Pause,
+    ProxyStep,
+    Resume,
+    StepOnce,
+    Tick,
+    decode,
+    encode,
+)
+from testudo.network import names
+from testudo.network.role import AliveWatch, Lifetime, declare_alive
+from testudo.network.session import reliable_publisher
 
 LEAD = 32  # see above
 RESEND_S = 1.0
@@ -48,26 +61,23 @@ class ClockState:
     def progress(self, step: int) -> None:
         self.done = max(self.done, step)
 
-    def command(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        """Apply one command; returns it normalised. Raises ValueError for a bad one."""
-        op = cmd.get("op")
-        if op == "pause":
+    def command(self, cmd: ClockCommand) -> ClockCommand:
+        """Apply one command; returns it as applied. Raises CommandError for a bad one."""
+        if isinstance(cmd, Pause):
             self.paused = True
-        elif op == "resume":
+        elif isinstance(cmd, Resume):
             self.paused = False
-        elif op == "step":
+        elif isinstance(cmd, StepOnce):
             if not self.paused:
-                raise ValueError("step: only while paused")
+                raise CommandError("step: only while paused")
             self.allowed = min(self.allowed + 1, self.steps - 1)
-        elif op == "pace":
-            hz = cmd.get("hz")
-            if not isinstance(hz, int | float) or isinstance(hz, bool) or hz < 0:
-                raise ValueError(f"hz: {hz!r} is not a number >= 0")
-            self.hz = float(hz)
-            return {"op": "pace", "hz": self.hz}
+        elif isinstance(cmd, Pace):
+            if not cmd.hz >= 0:
+                raise CommandError(f"hz: {cmd.hz!r} is not a number >= 0")
+            self.hz = float(cmd.hz)
         else:
-            raise ValueError(f"op: {op!r} is not one of pause, resume, step, pace")
-        return {"op": op}
+            raise CommandError(f"{cmd!r} is not a clock command")
+        return cmd
 
     def update(self, now: float) -> int:
         """The permission at time `now` (monotonic seconds)."""
@@ -133,7 +143,7 @@ def run_clock(
             if (k != last_sent and (urgent or k - last_sent >= batch)) or (
                 now - sent_at >= RESEND_S
             ):
-                pub_tick.put(codec.encode({"step": k}))
+                pub_tick.put(encode(Tick(k)))
                 last_sent, sent_at, urgent = k, now, False
             try:
                 kind, payload = events.get(timeout=state.wake_in(now))
@@ -141,26 +151,17 @@ def run_clock(
                 if life.done():
                     return False
                 continue
+            if kind == "step":
+                with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
+                    state.progress(decode(payload, ProxyStep).step)
+                continue
             try:
-                obj = codec.decode(payload)
-            except ValueError as exc:
-                obj, err = None, str(exc)
-            if kind == "step" and obj is not None:
-                step = obj.get("step")
-                if isinstance(step, int):
-                    state.progress(step)
-            elif kind == "cmd":
-                msg: dict[str, Any] = {"step": state.allowed}
-                try:
-                    if obj is None:
-                        raise ValueError(err)
-                    msg["command"] = state.command(obj)
-                    urgent = True
-                    msg["step"] = state.update(time.monotonic())
-                except ValueError as exc:
-                    msg["command"] = payload.decode(errors="replace")
-                    msg["error"] = str(exc)
-                pub_applied.put(codec.encode(msg))
+                cmd = state.command(decode(payload, ClockCommand))
+                urgent = True
+                msg = Applied(state.update(time.monotonic()), cmd)
+            except (MessageError, CommandError) as exc:
+                msg = Applied(state.allowed, error=str(exc), raw=payload.decode(errors="replace"))
+            pub_applied.put(encode(msg))
         return True
     finally:
         watch.undeclare()

@@ -8,9 +8,10 @@ else arrives is rejected with a short stable code, counted per code, and never r
 code          what arrived
 ============  ==================================================================
 too_large     more than `max_bytes` bytes (checked before parsing)
-not_json      bytes that are not one JSON object (garbage, bad UTF-8, too deep)
-schema        JSON that is not a packet (network/codec.packet_from names the field)
-non_finite    NaN or infinity in x_hat or u_prev (JSON allows them; (9) cannot use them)
+not_json      bytes that are not JSON (garbage, bad UTF-8, a NaN literal)
+schema        JSON that is not a packet (testudo.messages names the field), a number out of
+              float64 range, or vectors of the wrong length
+non_finite    null (a non-finite number, see testudo.messages) in x_hat or u_prev
 bad_key       a key that is not .../agent/<j>/packet
 unknown       a sender j that is not an agent of the scenario
 mismatch      a `sender` field other than the j of the key it came on
@@ -23,40 +24,28 @@ duplicate     a second packet of one sender for one step
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections import Counter
-from typing import Any
+from typing import get_args
 
-from agents.core import Packet
-from network import codec, names
+from testudo.errors import InvalidMessageError, MalformedMessageError
+from testudo.messages import Packet, RejectionCode, decode
+from testudo.network import names
 from testudo.scenario import Scenario
 
-CODES = (
-    "too_large",
-    "not_json",
-    "schema",
-    "non_finite",
-    "bad_key",
-    "unknown",
-    "mismatch",
-    "past",
-    "future",
-    "duplicate",
-)
+CODES: tuple[str, ...] = get_args(RejectionCode)
 
 
 @dataclasses.dataclass(frozen=True)
 class Rejection:
-    code: str  # one of CODES
+    code: RejectionCode
     text: str  # one line for a log or the MCAP record
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Verdict:
-    """Either an accepted packet (with its decoded JSON object) or a rejection."""
+    """Either an accepted packet or a rejection."""
 
     packet: Packet | None = None
-    obj: dict[str, Any] | None = None
     rejection: Rejection | None = None
 
     @property
@@ -117,15 +106,16 @@ class PacketGuard:
         if len(payload) > self.max_bytes:
             return self._no("too_large", f"{len(payload)} bytes > {self.max_bytes}")
         try:
-            obj = codec.decode(payload)
-        except (ValueError, RecursionError) as exc:  # int digit limit, nesting depth too
+            p = decode(payload, Packet)
+        except MalformedMessageError as exc:
             return self._no("not_json", str(exc).splitlines()[0][:120])
-        try:
-            p = codec.packet_from(obj, self.n, self.m)
-        except codec.CodecError as exc:
-            return self._no("schema", str(exc))
-        if self.finite and not all(map(math.isfinite, (*p.x_hat, *p.u_prev))):
-            return self._no("non_finite", "x_hat or u_prev holds NaN or infinity")
+        except InvalidMessageError as exc:
+            return self._no("schema", str(exc).splitlines()[0][:120])
+        for field, v, size in (("x_hat", p.x_hat, self.n), ("u_prev", p.u_prev, self.m)):
+            if len(v) != size:
+                return self._no("schema", f"{field}: expected a list of {size} numbers")
+        if self.finite and (None in p.x_hat or None in p.u_prev):
+            return self._no("non_finite", "x_hat or u_prev holds null (NaN or infinity)")
         try:
             _run, parts = names.parse(key)
         except ValueError:
@@ -148,4 +138,4 @@ class PacketGuard:
             return self._no("duplicate", f"second packet of agent {j} for step {p.step}")
         seen.add(j)
         self.accepted += 1
-        return Verdict(packet=p, obj=obj)
+        return Verdict(packet=p)

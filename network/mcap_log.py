@@ -1,5 +1,8 @@
 """Writing run.mcap: one channel per key, json messages with jsonschema schemas.
 
+Each channel's schema comes from its message type (testudo.network.names.message_type and
+testudo.messages.json_schema).
+
 The scenario's TOML text goes in as metadata ("scenario"), with the run's facts ("run").
 Chunks are small and every chunk is flushed, so a writer killed with -9 loses little: the
 non-seeking reader salvages everything up to the last complete chunk (see analysis/).
@@ -13,9 +16,18 @@ from typing import BinaryIO
 
 from mcap.writer import CompressionType, IndexType, Writer
 
-from network.codec import schema_for
+from testudo.messages import json_schema
+from testudo.network.names import message_type
 
 CHUNK_SIZE = 32 * 1024
+GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
+
+
+def schema_for(key: str) -> tuple[str, dict]:
+    """(schema name, JSON schema) of the messages on `key`."""
+    kind = message_type(key)
+    schema = GENERIC_SCHEMA if kind is None else json_schema(kind)
+    return schema.get("title", "testudo.Message"), schema
 
 
 class _FlushingFile:

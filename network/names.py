@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import re
 import secrets
+from typing import Any
+
+from testudo import messages
 
 PREFIX = "testudo"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -103,3 +106,24 @@ def proxy_summary(run_id: str) -> str:
 def rejected(run_id: str) -> str:
     """Payloads the proxy refused (network/guard codes), one record each with key and step."""
     return name(run_id, "proxy", "rejected")
+
+
+# The message type of each stream, by the last part of its key (testudo.messages).
+_TYPES: dict[str, Any] = {
+    "packet": messages.Packet,
+    "inbox": messages.Inbox,
+    "state": messages.State,
+    "step": messages.ProxyStep,
+    "tick": messages.Tick,
+    "applied": messages.Applied,
+    "events": messages.Event,
+    "rejected": messages.Rejected,
+    "summary": messages.ProxySummary,
+    "attack": messages.AttackCommand,
+    "clock": messages.ClockCommand,
+}
+
+
+def message_type(key: str) -> Any:
+    """The testudo.messages type of the messages on `key`, or None for a key of no stream."""
+    return _TYPES.get(key.rsplit("/", 1)[-1])

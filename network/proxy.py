@@ -1,16 +1,17 @@
 """The attack proxy: the only path between agents, and the only place a packet is lost.
 
 It subscribes to every agent's packet key and checks each payload with
-:class:`network.guard.PacketGuard` (garbage, wrong schema, unknown or mismatched sender, past or
-future step, duplicate): a refused payload is counted and recorded on names.rejected(run) with
-its code, key and step, and never reaches an agent.
+:class:`testudo.network.guard.PacketGuard` (garbage, wrong schema, unknown or mismatched
+sender, past or future step, duplicate): a refused payload is counted and recorded on
+names.rejected(run) with its code, key and step, and never reaches an agent.
 
 The attack of step k is drawn in step order, the live commands that arrived before it applied
 first (names.attack_control, recorded on names.applied(run, "proxy") with the step):
-:class:`network.dos.AttackModel` gives the paper's alpha_i(k) (and the windows, periodic
+:class:`testudo.network.dos.AttackModel` gives the paper's alpha_i(k) (and the windows, periodic
 attacks, link scope). A follower's inbox of step k goes out as soon as the packets of step k
 of all its in-neighbours are in: the ORIGINAL packets it received (their bytes spliced in
-unparsed; floats round-trip exactly through JSON), less the dropped ones. Its content cannot
+re-encoded; floats round-trip exactly through JSON), less the dropped ones: delivery is
+decided by :func:`testudo.agents.delivery.inbox`, as in the simulator. Its content cannot
 change after that, so a follower need not wait for the slowest agent of the step: the steps
 of a run pipeline, which is what makes a lockstep run CPU-bound instead of latency-bound (see
 docs/performance.md). Step k is over when every packet of it is in (or its senders are down,
@@ -36,17 +37,30 @@ from __future__ import annotations
 
 import queue
 import time
-from typing import Any
+from collections.abc import Iterable
 
 import zenoh
 
-from agents.theory import effective_attack_rate
-from network import codec, names
-from network.clock import LEAD
-from network.dos import AttackDecision, AttackModel, CommandError
-from network.guard import PacketGuard
-from network.role import Lifetime, declare_alive
-from network.session import reliable_publisher
+from testudo.agents.delivery import Delivery, Links, inbox
+from testudo.agents.dos import AttackDecision, AttackModel, effective_attack_rate
+from testudo.errors import CommandError, MessageError
+from testudo.messages import (
+    Applied,
+    AttackCommand,
+    Inbox,
+    Packet,
+    ProxyStep,
+    ProxySummary,
+    ReceiverAttack,
+    Rejected,
+    decode,
+    encode,
+)
+from testudo.network import names
+from testudo.network.clock import LEAD
+from testudo.network.guard import PacketGuard
+from testudo.network.role import Lifetime, declare_alive
+from testudo.network.session import reliable_publisher
 from testudo.scenario import Scenario
 
 STEP_TIMEOUT_S = 2.0
@@ -55,6 +69,24 @@ FUTURE_STEPS = 2 * LEAD  # the clock allows at most done + LEAD; the rest is "fu
 # A token's removal can overtake the owner's last packets (declarations travel at a higher
 # priority): a sender whose token went is down only this long after.
 GONE_GRACE_S = 0.25
+
+
+def step_record(
+    decision: AttackDecision, boxes: Iterable[Delivery], *, link: bool, missing: list[int]
+) -> ProxyStep:
+    """The proxy/step record of one step from its inboxes (the simulator's recorder too)."""
+    boxes = list(boxes)
+    sent = sum(b.sent for b in boxes)
+    delivered = sum(len(b.delivered) for b in boxes)
+    return ProxyStep(
+        step=decision.step,
+        attacked=list(decision.attacked),
+        sent=sent,
+        dropped=sent - delivered,  # the attack's drops among the packets that came
+        delivered=delivered,
+        dropped_edges=list(decision.dropped_edges) if link else None,
+        missing=missing,
+    )
 
 
 class AttackStats:
@@ -74,19 +106,19 @@ class AttackStats:
             self.attacked[r] += r in hit
             self.longest[r] = max(self.longest[r], self._run[r])
 
-    def summary(self, sc: Scenario) -> dict[str, Any]:
+    def receivers(self, sc: Scenario) -> dict[str, ReceiverAttack]:
         cfg = sc.attack
         alpha, d = cfg.probability, cfg.max_burst
-        receivers = {}
+        out = {}
         for r in self.attacked:
             targeted = r in cfg.targets
-            receivers[str(r)] = {
-                "nominal": alpha if targeted else 0.0,
-                "effective": effective_attack_rate(alpha, d) if targeted else 0.0,
-                "measured": self.attacked[r] / self.steps if self.steps else 0.0,
-                "longest_burst": self.longest[r],
-            }
-        return {"steps": self.steps, "max_burst": d, "receivers": receivers}
+            out[str(r)] = ReceiverAttack(
+                nominal=alpha if targeted else 0.0,
+                effective=effective_attack_rate(alpha, d) if targeted else 0.0,
+                measured=self.attacked[r] / self.steps if self.steps else 0.0,
+                longest_burst=self.longest[r],
+            )
+        return out
 
 
 class Proxy:
@@ -111,16 +143,15 @@ class Proxy:
             self.stats.add(self.model.decide(k).attacked)
         self.start_step = start_step
         self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
+        self.links = Links.of(sc)
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
         self._hears = {j: [r for r, ss in self._senders.items() if j in ss] for j in sc.agent_ids}
-        # decided, step not finished yet: the decision and its dropped edges as a set
-        self._decisions: dict[int, tuple[AttackDecision, frozenset[tuple[int, int]]]] = {}
+        self._decisions: dict[int, AttackDecision] = {}  # decided, step not finished yet
         self._next_decision = start_step
-        # step -> receiver whose inbox went out -> its (sent, delivered)
-        self._early: dict[int, dict[int, tuple[int, int]]] = {}
+        self._early: dict[int, dict[int, Delivery]] = {}  # step -> receiver -> inbox sent
         self._everyone = frozenset(sc.agent_ids)
-        self._events: queue.SimpleQueue[tuple[str, Any, bytes]] = queue.SimpleQueue()  # C hand-off
-        self._pending: dict[int, dict[int, bytes]] = {}  # step -> sender -> packet
+        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()  # C hand-off
+        self._pending: dict[int, dict[int, Packet]] = {}  # step -> sender -> packet
         self._commands: list[bytes] = []
         self.down: set[int] = set()  # senders not waited for
         self._gone_at: dict[int, float] = {}  # sender -> when its token went (not down yet)
@@ -157,15 +188,13 @@ class Proxy:
         v = self.guard.check(payload, key, k, k + FUTURE_STEPS)
         if not v.ok:
             assert v.rejection is not None
-            msg = {"step": k, "code": v.rejection.code, "key": key, "text": v.rejection.text}
-            self._pub_rejected.put(codec.encode(msg))
+            rej = Rejected(k, v.rejection.code, key, v.rejection.text)
+            self._pub_rejected.put(encode(rej))
             return
-        assert v.packet is not None and v.obj is not None
+        assert v.packet is not None
         p = v.packet
-        # forwarded as it came (spliced into the inbox unparsed) when it is plain UTF-8 JSON
-        raw = payload if payload[:1] == b"{" else codec.encode(v.obj)
         packets = self._pending.setdefault(p.step, {})
-        packets[p.sender] = raw
+        packets[p.sender] = p
         if p.sender in self.down:
             self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
         # A receiver all of whose senders are in gets its inbox now, before the step is over
@@ -173,7 +202,7 @@ class Proxy:
         early = self._early.setdefault(p.step, {})
         for r in self._hears[p.sender]:
             if r not in early and all(j in packets for j in self._senders[r]):
-                early[r] = self._send_inbox(p.step, r, packets, self._decision(p.step)[1], False)
+                early[r] = self._send_inbox(p.step, r, packets, self._decision(p.step), False)
 
     def _gone(self, key: str) -> None:
         role = key.rsplit("/", 1)[-1]
@@ -194,14 +223,11 @@ class Proxy:
 
     def _apply_commands(self, k: int) -> None:
         for raw in self._commands:
-            msg: dict[str, Any] = {"step": k}
             try:
-                cmd = codec.decode(raw)
-                msg["command"] = self.model.apply(cmd)
-            except (codec.CodecError, CommandError) as exc:
-                msg["command"] = raw.decode(errors="replace")
-                msg["error"] = str(exc)
-            self._pub_applied.put(codec.encode(msg))
+                msg = Applied(k, self.model.apply(decode(raw, AttackCommand)))
+            except (MessageError, CommandError) as exc:
+                msg = Applied(k, error=str(exc), raw=raw.decode(errors="replace"))
+            self._pub_applied.put(encode(msg))
         self._commands.clear()
 
     def _awaited(self, k: int) -> set[int]:
@@ -213,38 +239,32 @@ class Proxy:
             if j not in have and (j not in self.down or self._rejoin.get(j, k + 1) <= k)
         }
 
-    def _decision(self, k: int) -> tuple[AttackDecision, frozenset[tuple[int, int]]]:
+    def _decision(self, k: int) -> AttackDecision:
         """The attack at step k, drawn in step order (whatever is missing: streams stay aligned),
         the live commands that came before applied first."""
         while self._next_decision <= k:
             self._apply_commands(self._next_decision)
-            d = self.model.decide(self._next_decision)
-            self._decisions[self._next_decision] = d, frozenset(d.dropped_edges)
+            self._decisions[self._next_decision] = self.model.decide(self._next_decision)
             self._next_decision += 1
         return self._decisions[k]
 
     def _send_inbox(
-        self, k: int, r: int, packets: dict[int, bytes], lost: frozenset, missing: bool
-    ) -> tuple[int, int]:
-        """Publish receiver r's inbox of step k; returns (sent, delivered) of its senders.
+        self, k: int, r: int, packets: dict[int, Packet], decision: AttackDecision, missing: bool
+    ) -> Delivery:
+        """Publish receiver r's inbox of step k (and return it).
 
         `missing`: some sender of the step is missing (the inbox then says which of r's are)."""
-        senders = self._senders[r]
-        present = [j for j in senders if j in packets]
-        got = [j for j in present if (j, r) not in lost]
-        tail: dict[str, Any] = {"dropped": [j for j in present if (j, r) in lost]}
-        if missing:
-            gone = [j for j in senders if j not in packets]
-            tail["missing"] = gone
-            tail["lost"] = [j for j in gone if self._missing_run[j] > self.lost_after]
-        head = {"step": k, "receiver": r}
-        self._pub_inbox[r].put(codec.inbox_bytes(head, [packets[j] for j in got], tail))
-        return len(present), len(got)
+        d = inbox(self.links, r, packets, decision.drop)
+        gone = list(d.missing) if missing else []
+        lost = [j for j in gone if self._missing_run[j] > self.lost_after]
+        box = Inbox(k, r, list(d.delivered), list(d.dropped), gone, lost)
+        self._pub_inbox[r].put(encode(box))
+        return d
 
-    def _deliver(self, k: int, packets: dict[int, bytes]) -> None:
+    def _deliver(self, k: int, packets: dict[int, Packet]) -> None:
         """Finish step k: the inboxes not sent yet, then the proxy/step record."""
-        self._decision(k)
-        decision, lost = self._decisions.pop(k)
+        decision = self._decision(k)
+        del self._decisions[k]
         early = self._early.pop(k, {})
         missing = sorted(self._everyone - packets.keys())
         for j in self._everyone:
@@ -256,16 +276,12 @@ class Proxy:
                 self._missing_run[j] += 1
                 self.missing_steps[j] += 1
                 self.down.add(j)
-        sent = delivered = 0
-        for r in self._senders:
-            a, b = early[r] if r in early else self._send_inbox(k, r, packets, lost, bool(missing))
-            sent, delivered = sent + a, delivered + b
-        dropped = sent - delivered
-        step = codec.step_msg(decision, sent, delivered, link=self.model.scope == "link")
-        step["dropped"] = dropped  # the attack's drops among the packets that came
-        if missing:
-            step["missing"] = missing
-        self._pub_step.put(codec.encode(step))
+        boxes = [
+            early[r] if r in early else self._send_inbox(k, r, packets, decision, bool(missing))
+            for r in self._senders
+        ]
+        step = step_record(decision, boxes, link=self.model.scope == "link", missing=missing)
+        self._pub_step.put(encode(step))
         self.stats.add(decision.attacked)
 
     def run(self) -> bool:
@@ -303,11 +319,15 @@ class Proxy:
                 # all in, or the step timed out: the awaited ones are down from now on
                 self._deliver(k, self._pending.pop(k, {}))
                 k, began = k + 1, None
-        summary = self.stats.summary(self.sc)
-        summary["rejected"] = dict(self.guard.counts)
-        summary["missing_steps"] = {str(j): n for j, n in self.missing_steps.items() if n}
-        summary["start_step"] = self.start_step
-        self._pub_summary.put(codec.encode(summary))
+        summary = ProxySummary(
+            steps=self.stats.steps,
+            max_burst=self.sc.attack.max_burst,
+            receivers=self.stats.receivers(self.sc),
+            rejected=dict(self.guard.counts),
+            missing_steps={str(j): n for j, n in self.missing_steps.items() if n},
+            start_step=self.start_step,
+        )
+        self._pub_summary.put(encode(summary))
         return True
 
     def close(self) -> None:

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import zenoh
 
-from network import names
-from network.mcap_log import McapLog
-from network.role import Lifetime, declare_alive
+from testudo.network import names
+from testudo.network.mcap_log import McapLog
+from testudo.network.role import Lifetime, declare_alive
 from testudo.scenario import Scenario
 
 QUIET_S = 0.5
@@ -75,7 +75,7 @@ class Recorder:
     def _is_final(self, key: str, payload: bytes) -> bool:
         if key.endswith("/summary"):
             return True
-        return b'"step":%d,' % self._last in payload  # codec.encode writes no spaces
+        return b'"step":%d,' % self._last in payload  # testudo.messages: step first, no spaces
 
     @property
     def complete(self) -> bool:

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import threading
@@ -20,9 +19,10 @@ from pathlib import Path
 
 import zenoh
 
-from network import names
-from network.session import Endpoints, open_session
-from testudo.errors import UserError
+from testudo.errors import EndpointError
+from testudo.messages import ScenarioReply, decode, encode
+from testudo.network import names
+from testudo.network.session import Endpoints, open_session
 from testudo.scenario import Scenario, load_scenario, parse_scenario
 
 
@@ -52,7 +52,7 @@ def open_client(ep: Endpoints, *, timeout: float = 20.0, life: Lifetime | None =
     while True:
         try:
             return open_session(ep)
-        except UserError:
+        except EndpointError:
             if time.monotonic() > deadline or (life is not None and life.done()):
                 raise
             time.sleep(0.1)  # retry backoff, not synchronisation
@@ -63,14 +63,13 @@ def open_client(ep: Endpoints, *, timeout: float = 20.0, life: Lifetime | None =
 
 def scenario_reply(sc: Scenario) -> bytes:
     """What the scenario queryable answers: the TOML text and the run's overrides."""
-    obj = {"toml": sc.text, "path": sc.path, "steps": sc.run.steps, "seed": sc.run.seed}
-    return json.dumps(obj).encode()
+    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed))
 
 
 def scenario_from_reply(payload: bytes) -> Scenario:
-    obj = json.loads(payload)
-    sc = parse_scenario(obj["toml"], obj.get("path", "<network>"))
-    return sc.with_overrides(steps=obj["steps"], seed=obj["seed"])
+    reply = decode(payload, ScenarioReply)
+    sc = parse_scenario(reply.toml, reply.path)
+    return sc.with_overrides(steps=reply.steps, seed=reply.seed)
 
 
 def serve_scenario(session: zenoh.Session, run_id: str, sc: Scenario) -> zenoh.Queryable:
@@ -94,7 +93,9 @@ def fetch_scenario(
             if reply.ok is not None:
                 return scenario_from_reply(reply.ok.payload.to_bytes())
         time.sleep(0.1)  # nobody serves it yet: retry backoff
-    raise UserError(f"run {run_id}: no scenario served on {key} within {timeout:g} s")
+    raise EndpointError(
+        f"run {run_id}: no scenario served on {key} within {timeout:g} s (pass --scenario FILE)"
+    )
 
 
 def resolve_scenario(

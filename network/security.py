@@ -40,8 +40,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from network import names
-from testudo.errors import UserError
+from testudo.errors import EndpointError
+from testudo.network import names
 
 CREDENTIALS_ENV = "TESTUDO_CREDENTIALS"
 SERVICE_ROLES = ("proxy", "clock", "recorder", "dashboard", "cli", "launcher")
@@ -73,13 +73,13 @@ class Credentials:
     def client_config(self, role: str) -> Fragment:
         """Config fragment with `role`'s user and password (for a session in this process)."""
         if role not in self.passwords:
-            raise UserError(f"role {role!r} has no credentials in this run")
+            raise EndpointError(f"role {role!r} has no credentials in this run")
         return _user_fragment(role, self.passwords[role])
 
     def env(self, role: str) -> dict[str, str]:
         """Environment for a child process of `role`: the path of its credentials file."""
         if role not in self.files:
-            raise UserError(f"role {role!r} has no credentials in this run")
+            raise EndpointError(f"role {role!r} has no credentials in this run")
         return {CREDENTIALS_ENV: str(self.files[role])}
 
 
@@ -158,19 +158,19 @@ def load_dictionary(path: str | Path) -> Credentials:
     try:
         lines = Path(path).read_text(encoding="utf-8").split()
     except OSError as exc:
-        raise UserError(f"--auth {path}: cannot read: {exc.strerror}") from None
+        raise EndpointError(f"--auth {path}: cannot read: {exc.strerror}") from None
     passwords = {}
     for line in lines:
         user, sep, password = line.partition(":")
         try:
             check_role(user)
         except ValueError as exc:
-            raise UserError(f"--auth {path}: {exc}") from None
+            raise EndpointError(f"--auth {path}: {exc}") from None
         if not sep or not password:
-            raise UserError(f"--auth {path}: expected user:password lines")
+            raise EndpointError(f"--auth {path}: expected user:password lines")
         passwords[user] = password
     if not passwords:
-        raise UserError(f"--auth {path}: no users")
+        raise EndpointError(f"--auth {path}: no users")
     return Credentials(Path(path), passwords, {})
 
 
@@ -186,9 +186,9 @@ def client_config_from_file(path: str | Path) -> Fragment:
     try:
         user, sep, password = Path(path).read_text(encoding="utf-8").strip().partition(":")
     except OSError as exc:
-        raise UserError(f"{CREDENTIALS_ENV}={path}: cannot read: {exc.strerror}") from None
+        raise EndpointError(f"{CREDENTIALS_ENV}={path}: cannot read: {exc.strerror}") from None
     if not sep or not user or not password:
-        raise UserError(f"{CREDENTIALS_ENV}={path}: expected one line user:password")
+        raise EndpointError(f"{CREDENTIALS_ENV}={path}: expected one line user:password")
     return _user_fragment(user, password)
 
 
@@ -354,10 +354,10 @@ def _openssl(*args: str, cwd: Path) -> None:
     try:
         subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, text=True)
     except FileNotFoundError:
-        raise UserError("TLS: the openssl command is not installed") from None
+        raise EndpointError("TLS: the openssl command is not installed") from None
     except subprocess.CalledProcessError as exc:
         err = exc.stderr.strip().splitlines()[-1:] or ["?"]
-        raise UserError(f"TLS: openssl {args[0]} failed: {err[0]}") from None
+        raise EndpointError(f"TLS: openssl {args[0]} failed: {err[0]}") from None
 
 
 def _is_ip(host: str) -> bool:

@@ -17,7 +17,7 @@ import socket
 
 import zenoh
 
-from testudo.errors import UserError
+from testudo.errors import EndpointError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,9 +39,11 @@ def free_port() -> int:
 
 def zenoh_config(ep: Endpoints) -> zenoh.Config:
     if ep.mode not in ("client", "peer", "router"):
-        raise UserError(f"--mode: {ep.mode!r} is not one of client, peer, router")
+        raise EndpointError(f"--mode: {ep.mode!r} is not one of client, peer, router")
     if ep.mode == "client" and not ep.connect:
-        raise UserError("--connect: a client needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
+        raise EndpointError(
+            "--connect: a client needs at least one endpoint, e.g. tcp/127.0.0.1:7447"
+        )
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(ep.mode))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -52,19 +54,19 @@ def zenoh_config(ep: Endpoints) -> zenoh.Config:
         try:
             c.insert_json5(key, value)
         except Exception as exc:  # zenoh raises its own ZError for a bad key or value
-            raise UserError(f"--cfg {key}:{value}: {exc}") from None
+            raise EndpointError(f"--cfg {key}:{value}: {exc}") from None
     return c
 
 
 def open_session(ep: Endpoints) -> zenoh.Session:
-    """Open a session, or raise UserError naming the endpoint that could not be used."""
+    """Open a session, or raise EndpointError naming the endpoint that could not be used."""
     try:
         return zenoh.open(zenoh_config(ep))
-    except UserError:
+    except EndpointError:
         raise
     except Exception as exc:
         where = ", ".join(ep.listen or ep.connect) or "(no endpoint)"
-        raise UserError(f"cannot open a Zenoh {ep.mode} session at {where}: {exc}") from None
+        raise EndpointError(f"cannot open a Zenoh {ep.mode} session at {where}: {exc}") from None
 
 
 def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -19,15 +19,16 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import Writer
 
-from agents.simulate import consensus_error, offsets_of, record_run
-from analysis.export import export_csv
-from analysis.metrics import analyse
-from analysis.plots import all_figures, plane_positions
-from analysis.reader import read_run
-from network import names
-from network.mcap_log import McapLog
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.analysis.export import export_csv
+from testudo.analysis.metrics import analyse
+from testudo.analysis.plots import all_figures, plane_positions
+from testudo.analysis.reader import read_run
 from testudo.cli import main
-from testudo.errors import UserError
+from testudo.errors import RunFileError
+from testudo.network import names
+from testudo.network.mcap_log import McapLog
+from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -345,11 +346,11 @@ def test_segments_are_read_together(recorded, tmp_path):
 def test_not_mcap_and_foreign_mcap_are_one_line_errors(tmp_path, capsys):
     text = tmp_path / "notes.mcap"
     text.write_text("hello, this is not a recording\n")
-    with pytest.raises(UserError, match=r"notes\.mcap: not an MCAP file"):
+    with pytest.raises(RunFileError, match=r"notes\.mcap: not an MCAP file"):
         read_run(text)
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
-    with pytest.raises(UserError, match=r"empty or not an MCAP file \(0 bytes\)"):
+    with pytest.raises(RunFileError, match=r"empty or not an MCAP file \(0 bytes\)"):
         read_run(empty)
     foreign = tmp_path / "camera.mcap"
     with open(foreign, "wb") as f:
@@ -359,9 +360,9 @@ def test_not_mcap_and_foreign_mcap_are_one_line_errors(tmp_path, capsys):
         cid = w.register_channel(topic="/camera/image", message_encoding="json", schema_id=sid)
         w.add_message(channel_id=cid, log_time=1, publish_time=1, data=b'{"w": 2}')
         w.finish()
-    with pytest.raises(UserError, match="no testudo channels"):
+    with pytest.raises(RunFileError, match="no testudo channels"):
         read_run(foreign)
-    with pytest.raises(UserError, match="no such file"):
+    with pytest.raises(RunFileError, match="no such file"):
         read_run(tmp_path / "missing.mcap")
     assert main(["analyze", str(foreign)]) == 2
     err = capsys.readouterr().err
@@ -431,8 +432,8 @@ def test_a_run_recorded_by_the_runtime(tmp_path):
     import subprocess
     import sys
 
-    from agents.simulate import run_once
-    from network.session import free_port
+    from testudo.agents.simulate import run_once
+    from testudo.network.session import free_port
 
     scenario = tmp_path / "plane.toml"
     scenario.write_text(PLANE.replace("COMP", "predict"))

@@ -11,9 +11,11 @@ import itertools
 import numpy as np
 import pytest
 
-from agents.batched import Draws, attack_chains, fast_draws, reference_draws, simulate_batch
-from agents.noise import attack_rng, link_rng, noise_rng
-from agents.simulate import consensus_error, offsets_of, run_once
+from testudo.agents.batched import Draws, fast_draws, reference_draws, simulate_batch
+from testudo.agents.dos import attack_chains
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.noise import attack_rng, link_rng, noise_rng
+from testudo.agents.simulate import run_once
 from testudo.scenario import parse_scenario
 
 # The paper's A and B with gains for which A_x is Schur on this topology (rho ~ 0.97).
@@ -209,7 +211,7 @@ def test_fast_draws_are_seeded_and_differ_from_reference():
 
 
 def test_chunks_do_not_change_results(monkeypatch):
-    import agents.batched as batched
+    import testudo.agents.batched as batched
 
     sc = make_scenario(attack=BERNOULLI, steps=25)
     whole = simulate_batch(sc, 5, trajectories=True)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from agents.simulate import run_once
-from agents.theory import check_theorem1, interaction_matrix
-from network import names
+from testudo.agents.simulate import run_once
+from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.bench import Context, fleet, runs, runtime, wire
 from testudo.cli import main
+from testudo.network import names
 from testudo.scenario import load_scenario, parse_scenario
 
 pytestmark = pytest.mark.zenoh
@@ -165,7 +165,5 @@ def test_packed_fleet_run_with_attacks_equals_the_simulator(tmp_path):
     sc = load_scenario(tmp_path / "fleet-40.toml")
     want = run_once(sc).x
     got = _states(tmp_path / "run-40-k21" / "run.mcap", 41, steps)
-    assert got.shape == want.shape
-    err = np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want)))
-    assert err <= 1e-9, f"relative difference {err:.3g}"
+    np.testing.assert_array_equal(got, want)  # bit for bit
     assert any(runs.proxy_step_stamps(tmp_path / "run-40-k21" / "run.mcap"))

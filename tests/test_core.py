@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.predictor import NeighbourPredictor
-from agents.protocol import consensus_input
-from agents.simulate import consensus_error, offsets_of, run_once
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.predictor import NeighbourPredictor
+from testudo.agents.protocol import consensus_input
+from testudo.agents.simulate import run_once
 from testudo.scenario import load_scenario
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -16,14 +17,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.simulate import consensus_error, offsets_of, run_once
-from agents.theory import check_theorem1, effective_attack_rate
-from dashboard.app import DashboardApp
-from dashboard.scene import DELIVERED, DROPPED
-from dashboard.source import fetch_scenario
-from network import codec, names
-from network.session import Endpoints, free_port, open_session
-from testudo.errors import UserError
+from testudo.agents.dos import effective_attack_rate
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.simulate import run_once
+from testudo.agents.theory import check_theorem1
+from testudo.dashboard.app import DashboardApp
+from testudo.dashboard.scene import DELIVERED, DROPPED
+from testudo.errors import EndpointError
+from testudo.messages import Message, encode
+from testudo.network import names
+from testudo.network.proxy import step_record
+from testudo.network.role import fetch_scenario, scenario_reply
+from testudo.network.session import Endpoints, free_port, open_session
 from testudo.scenario import load_scenario, parse_scenario
 
 pytestmark = pytest.mark.zenoh
@@ -85,19 +90,17 @@ class Feeder:
     def __init__(self, session, run_id: str) -> None:
         self.session, self.run_id, self.pubs = session, run_id, {}
 
-    def put(self, key: str, obj: dict) -> None:
+    def put(self, key: str, msg: Message | dict) -> None:
         if key not in self.pubs:
             self.pubs[key] = self.session.declare_publisher(key)
-        self.pubs[key].put(codec.encode(obj))
+        self.pubs[key].put(encode(msg) if isinstance(msg, Message) else json.dumps(msg).encode())
 
     def run(self, scenario):
-        def on_step(k, packets, decision, records):
-            for r in records:
-                self.put(names.state(self.run_id, r.agent), codec.state_msg(r))
-            self.put(
-                names.proxy_step(self.run_id),
-                codec.step_msg(decision, len(scenario.edges), 0, link=False),
-            )
+        def on_step(rec):
+            for r in rec.states:
+                self.put(names.state(self.run_id, r.agent), r)
+            step = step_record(rec.decision, rec.inboxes, link=False, missing=[])
+            self.put(names.proxy_step(self.run_id), step)
 
         return run_once(scenario, on_step=on_step)
 
@@ -130,7 +133,7 @@ class Commands:
     def __init__(self, session, key: str) -> None:
         self.q: queue.Queue = queue.Queue()
         self.sub = session.declare_subscriber(
-            key, lambda s: self.q.put(codec.decode(s.payload.to_bytes()))
+            key, lambda s: self.q.put(json.loads(s.payload.to_bytes()))
         )
 
     def take(self, n: int, timeout: float = 5.0) -> list[dict]:
@@ -257,7 +260,9 @@ def test_applied_commands_show_in_controls_without_echo(net):
             names.applied("mir", "proxy"),
             {"step": 5, "command": {"op": "agent", "agent": 4, "mode": "force"}},
         )
-        feeder.put(names.applied("mir", "proxy"), {"step": 6, "op": "set", "probability": 0.3})
+        feeder.put(
+            names.applied("mir", "proxy"), {"step": 6, "command": {"op": "set", "probability": 0.3}}
+        )
         feeder.put(names.applied("mir", "clock"), {"step": 6, "command": {"op": "pace", "hz": 30}})
         feeder.put(names.applied("mir", "clock"), {"step": 7, "command": {"op": "pause"}})
         assert wait_for(lambda: app.store.messages >= 4)
@@ -310,14 +315,15 @@ def test_fetch_scenario_from_the_run_and_timeout(net):
     _ep, dash, feed = net
     text = PAPER.read_text()
     q = feed.declare_queryable(
-        names.scenario_key("fetch"), lambda query: query.reply(query.key_expr, text)
+        names.scenario_key("fetch"),
+        lambda query: query.reply(query.key_expr, scenario_reply(parse_scenario(text, "p.toml"))),
     )
     try:
         sc = fetch_scenario(dash, "fetch", timeout=5.0)
         assert sc.name == "paper-example-1" and len(sc.agents) == 7
     finally:
         q.undeclare()
-    with pytest.raises(UserError, match=r"no scenario from run 'none'.*--scenario"):
+    with pytest.raises(EndpointError, match=r"run none: no scenario served.*--scenario FILE"):
         fetch_scenario(dash, "none", timeout=0.5)
 
 
@@ -330,12 +336,14 @@ def test_command_serves_prints_url_declares_token_and_stops(net):
         lambda s: up.set() if s.kind == s.kind.PUT else None,
         history=True,
     )
+    reply = scenario_reply(parse_scenario(text, "p.toml"))
     q = feed.declare_queryable(
-        names.scenario_key("cmd"), lambda query: query.reply(query.key_expr, text)
+        names.scenario_key("cmd"), lambda query: query.reply(query.key_expr, reply)
     )
     proc = subprocess.Popen(
         [
             sys.executable,
+            "-P",
             "-m",
             "testudo.cli",
             "dashboard",
@@ -350,7 +358,6 @@ def test_command_serves_prints_url_declares_token_and_stops(net):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     try:
         line = proc.stdout.readline().strip()

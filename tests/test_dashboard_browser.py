@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from network import codec, names, security
-from network.session import Endpoints, free_port, open_session
+from testudo.network import names, security
+from testudo.network.session import Endpoints, free_port, open_session
 from testudo.scenario import parse_scenario
 
 pytestmark = [pytest.mark.browser, pytest.mark.zenoh]
@@ -98,11 +98,11 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
     _sc, path = wedge
     run_id, out, hub_port = "browser", tmp_path / "run", free_port()
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "testudo.cli", "run", str(path), "--pace", str(PACE_HZ),
+        [sys.executable, "-P", "-m", "testudo.cli", "run", str(path), "--pace", str(PACE_HZ),
          "--out", str(out), "--run-id", run_id, "--port", str(hub_port), "--quiet"],
         # as a user runs it: per-run credentials and access control on (the dashboard's
         # commands must pass the router's ACL)
-        cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     ep = None
     try:
@@ -160,11 +160,11 @@ class ProxyWatch:
 
         def on_step(s):
             with self.cond:
-                self.step = max(self.step, codec.decode(s.payload.to_bytes())["step"])
+                self.step = max(self.step, json.loads(s.payload.to_bytes())["step"])
                 self.cond.notify_all()
 
         def on_applied(s):
-            obj = codec.decode(s.payload.to_bytes())
+            obj = json.loads(s.payload.to_bytes())
             with self.cond:
                 self.applied.append((obj["step"], obj.get("command", {})))
                 self.cond.notify_all()

@@ -9,8 +9,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from agents.design import design_common_gain, mahler_measure, radius_bound, spread_bound
-from agents.theory import check_theorem1
+from testudo.agents.design import design_common_gain, mahler_measure, radius_bound, spread_bound
+from testudo.agents.theory import check_theorem1
 from testudo.cli import main
 from testudo.scenario import load_scenario, parse_scenario
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.theory import effective_attack_rate
-from network.dos import AttackModel, CommandError
+from testudo.agents.dos import AttackModel, effective_attack_rate
+from testudo.errors import CommandError, MessageError
+from testudo.messages import AttackCommand, SetMode, StopAll, decode
 from testudo.scenario import load_scenario, parse_scenario
 
 BASE = (
@@ -96,9 +97,9 @@ def test_live_commands_apply_and_never_shift_the_random_streams() -> None:
     b = np.zeros_like(a)
     for k in range(100):
         if k == 30:
-            toggled.apply({"op": "agent", "agent": 3, "mode": "force"})
+            toggled.apply(SetMode(3, "force"))
         if k == 50:
-            toggled.apply({"op": "agent", "agent": 3, "mode": "auto"})
+            toggled.apply(SetMode(3, "auto"))
         b[k, list(toggled.decide(k).attacked)] = True
     assert b[30:50, 3].all()
     assert np.array_equal(a[:30], b[:30])
@@ -106,24 +107,24 @@ def test_live_commands_apply_and_never_shift_the_random_streams() -> None:
     # common miss; had a stream shifted, the rasters would differ for good.
     assert np.array_equal(a[60:], b[60:])
     assert np.array_equal(a[:, 1:3], b[:, 1:3])
-    assert toggled.apply({"op": "stop_all"}) == {"op": "stop_all"}
+    assert toggled.apply(StopAll()) == StopAll()
     assert not any(toggled.decide(k).attacked for k in range(100, 200))
 
 
 @pytest.mark.parametrize(
-    ("command", "match"),
+    ("command", "error", "match"),
     [
-        ({"op": "agent", "agent": 0, "mode": "force"}, "0 is not a follower"),
-        ({"op": "agent", "agent": 2, "mode": "loud"}, "'loud' is not one of"),
-        ({"op": "set", "probability": 1.5}, r"1.5 is not in \[0, 1\]"),
-        ({"op": "set", "max_burst": -1}, "-1 is not a whole number"),
-        ({"op": "explode"}, "'explode' is not a known attack command"),
+        (b'{"op":"agent","agent":0,"mode":"force"}', CommandError, "0 is not a follower"),
+        (b'{"op":"agent","agent":2,"mode":"loud"}', MessageError, "Invalid enum value 'loud'"),
+        (b'{"op":"set","probability":1.5}', CommandError, r"1.5 is not in \[0, 1\]"),
+        (b'{"op":"set","max_burst":-1}', CommandError, "-1 is not a whole number"),
+        (b'{"op":"explode"}', MessageError, "Invalid value 'explode' - at `\\$.op`"),
     ],
 )
-def test_bad_commands_are_refused_with_a_reason(command, match) -> None:
+def test_bad_commands_are_refused_with_a_reason(command, error, match) -> None:
     model = AttackModel(_scenario("[attack]\nprobability = 0.4\n"))
-    with pytest.raises(CommandError, match=match):
-        model.apply(command)
+    with pytest.raises(error, match=match):
+        model.apply(decode(command, AttackCommand))
 
 
 def test_paper_example_2_straggler_window(scenario_dir) -> None:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.core import AgentCore
-from agents.estimation import estimation_gap
+from testudo.agents.core import AgentCore
+from testudo.agents.estimation import estimation_gap
+from testudo.messages import vector
 from testudo.scenario import load_scenario
 
 
@@ -20,7 +21,7 @@ def _monte_carlo_mse(sc, runs: int, steps: int, tail: int) -> tuple[float, float
             core.sense()
             rec = core.act({})
             if k >= steps - tail:
-                errs.append(float(np.sum((rec.z - rec.x_hat) ** 2)))
+                errs.append(float(np.sum((vector(rec.z) - vector(rec.x_hat)) ** 2)))
             core.advance()
         per_run.append(np.mean(errs))
     per_run = np.array(per_run)

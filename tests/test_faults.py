@@ -16,11 +16,11 @@ import psutil
 import pytest
 from test_runtime import ROOT, cli, leftovers, read_mcap, reference
 
-from agents.simulate import consensus_error, offsets_of
-from network import names, security
-from network.dos import AttackModel
-from network.role import open_client
-from network.session import Endpoints, free_port
+from testudo.agents.dos import AttackModel
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.network import names, security
+from testudo.network.role import open_client
+from testudo.network.session import Endpoints, free_port
 from testudo.scenario import load_scenario
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
@@ -36,6 +36,12 @@ def wait_for(cond, timeout: float, what: str):
             return got
         time.sleep(0.05)  # polling a condition with a deadline, not synchronisation
     pytest.fail(f"not within {timeout:g} s: {what}")
+
+
+def role_argv(p: psutil.Process) -> list[str]:
+    """A child's arguments after `python -P -m testudo.cli`: [ROLE, ...] ([] if none)."""
+    full = p.cmdline()
+    return full[full.index("testudo.cli") + 1 :] if "testudo.cli" in full else []
 
 
 class LiveRun:
@@ -83,7 +89,7 @@ class LiveRun:
     def child(self, role: str) -> psutil.Process:
         """The launcher's child of `role`: "proxy", "clock", ... or "agent/2" (its --ids)."""
         for p in psutil.Process(self.proc.pid).children():
-            cmd = p.cmdline()[3:]  # python -m testudo.cli ROLE ...
+            cmd = role_argv(p)
             if role.startswith("agent/"):
                 if cmd[:1] == ["agent"] and cmd[cmd.index("--ids") + 1] == role[6:]:
                     return p
@@ -175,7 +181,7 @@ def test_agent_killed_is_predicted_then_lost_and_rejoins_with_restart(tmp_path, 
     assert receivers, "agent 2 has no out-neighbours: the test would be weak"
     inbox = {m["step"]: m for m in msgs[("agent", str(receivers[0]), "inbox")]}
     k0 = missing[0]
-    assert 2 in inbox[k0]["missing"] and 2 not in inbox[k0]["lost"]
+    assert 2 in inbox[k0]["missing"] and 2 not in inbox[k0].get("lost", [])
     assert 2 in inbox[k0 + 11]["lost"]
     ev = events_of(msgs)
     died = [e for e in ev if e["event"] == "died" and e["role"] == "agent/2"]
@@ -234,7 +240,7 @@ def test_killed_proxy_clock_and_recorder_are_restarted_and_the_run_completes(tmp
     assert r.proc.returncode == 0, out
     segments = sorted(p.name for p in r.out.glob("*.mcap"))
     assert segments == ["run.001.mcap", "run.mcap"]
-    from analysis.reader import read_run
+    from testudo.analysis.reader import read_run
 
     data = read_run(r.out)  # both segments, in order
     first = salvage(r.out / "run.mcap")  # its recorder was killed
@@ -274,7 +280,7 @@ def test_kill_9_of_the_launcher_takes_every_child_down_dashboard_included(tmp_pa
     alive.get(timeout=60)  # the dashboard serves
     sub.undeclare()
     tree = psutil.Process(r.proc.pid).children(recursive=True)
-    roles = sorted(p.cmdline()[3] for p in tree)
+    roles = sorted(role_argv(p)[0] for p in tree)
     assert roles == ["agent"] * 7 + ["clock", "dashboard", "proxy", "record", "router"], roles
     r.close()
     r.proc.send_signal(signal.SIGKILL)

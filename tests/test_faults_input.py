@@ -4,28 +4,31 @@ access control), loopback-only defaults, and clear one-line CLI errors."""
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 
 import psutil
 import pytest
+from mcap.reader import make_reader
 from test_faults import LiveRun, runs  # noqa: F401  (the fixture)
 from test_runtime import ROOT, assert_same_states, cli, read_mcap, reference, states
 
-from network import codec, names, security
-from network.session import Endpoints, free_port, open_session, reliable_publisher
-from testudo.errors import UserError
+from testudo.errors import EndpointError
+from testudo.network import names, security
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import load_scenario
 
 EX1 = ROOT / "scenarios" / "paper-example-1.toml"
 pytestmark = pytest.mark.zenoh
 
 
+def _json(obj) -> bytes:  # hand-built payloads: an intruder sends whatever it likes
+    return json.dumps(obj).encode()
+
+
 def read_tolerant(path) -> dict:
     """read_mcap that keeps the keys of payloads that are not JSON under "undecodable"."""
-    import json
-
-    from mcap.reader import make_reader
 
     msgs: dict = {"undecodable": []}
     with open(path, "rb") as f:
@@ -55,21 +58,21 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     sent = {
         "not_json": (pub2, b"\xff\x00garbage"),
         "schema": (pub2, b'{"step": 1}'),
-        "non_finite": (pub2, codec.encode({**good, "step": 10**6, "x_hat": [float("nan")] * 2})),
-        "mismatch": (pub2, codec.encode({**good, "sender": 3, "step": 10**6})),
-        "unknown": (pub99, codec.encode({**good, "sender": 99, "step": 10**6})),
-        "future": (pub2, codec.encode({**good, "step": 10**6})),
+        "non_finite": (pub2, _json({**good, "step": 10**6, "x_hat": [None] * 2})),
+        "mismatch": (pub2, _json({**good, "sender": 3, "step": 10**6})),
+        "unknown": (pub99, _json({**good, "sender": 99, "step": 10**6})),
+        "future": (pub2, _json({**good, "step": 10**6})),
     }
     for pub, payload in sent.values():
         pub.put(payload)
     r.until(step_key, lambda m: m["step"] >= 1, timeout=60)
-    pub0.put(codec.encode(first))  # step 0 again, once the proxy is past it: "past"
+    pub0.put(_json(first))  # step 0 again, once the proxy is past it: "past"
     # Copies of the leader's newest packets: it runs up to LEAD steps ahead of the proxy, so a
     # copy is a "duplicate" while the proxy still collects that step and "past" after; which
     # one is timing (tests/test_guard.py pins each code). Either way it is refused and the
     # run is unchanged.
     for _ in range(5):
-        pub0.put(codec.encode(leader.get(timeout=30)))
+        pub0.put(_json(leader.get(timeout=30)))
     out = r.finish()
     assert r.proc.returncode == 0, out
     msgs = read_tolerant(r.out / "run.mcap")
@@ -99,20 +102,20 @@ def test_rogue_session_cannot_inject_impersonate_or_stop_attacks(tmp_path, runs)
     listening = [c.laddr.ip for c in router.net_connections() if c.status == psutil.CONN_LISTEN]
     assert listening == ["127.0.0.1"], listening
     # no credentials, a guessed password: the router refuses the session
-    with pytest.raises(UserError, match="cannot open a Zenoh client session"):
+    with pytest.raises(EndpointError, match="cannot open a Zenoh client session"):
         open_session(Endpoints(connect=(hub,)))
     guess = security._user_fragment("agent-5", "guess")
-    with pytest.raises(UserError, match="cannot open"):
+    with pytest.raises(EndpointError, match="cannot open"):
         open_session(Endpoints(connect=(hub,), config=guess))
     # agent 5's own credentials (a stolen file): only its own keys
     cred = security.client_config_from_file(r.out / "credentials" / "agent-5.cred")
     rogue = open_session(Endpoints(connect=(hub,), config=cred))
     try:
         fake = {"step": 0, "receiver": 4, "packets": [], "dropped": []}
-        rogue.put(names.inbox(rid, 4), codec.encode(fake))
-        rogue.put(names.packet(rid, 2), codec.encode({"step": 30, "sender": 2,
+        rogue.put(names.inbox(rid, 4), _json(fake))
+        rogue.put(names.packet(rid, 2), _json({"step": 30, "sender": 2,
                   "x_hat": [1e6, 1e6], "u_prev": [0.0]}))  # fmt: skip
-        rogue.put(names.attack_control(rid), codec.encode({"op": "stop_all"}))
+        rogue.put(names.attack_control(rid), _json({"op": "stop_all"}))
     finally:
         rogue.close()
     out = r.finish()

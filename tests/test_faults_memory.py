@@ -8,9 +8,9 @@ import numpy as np
 import psutil
 import pytest
 from mcap.reader import make_reader
-from test_faults import WEDGE, LiveRun, runs  # noqa: F401  (the fixture)
+from test_faults import WEDGE, LiveRun, role_argv, runs  # noqa: F401  (the fixture)
 
-from network import names
+from testudo.network import names
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 T = 100_000
@@ -42,7 +42,7 @@ def test_100k_steps_memory_flat_nothing_lost(tmp_path, runs):  # noqa: F811
         k = r.until(step_key, lambda m, k=k: m["step"] >= min(k + 2000, T - 1), timeout=120)["step"]
         for p in psutil.Process(r.proc.pid).children():
             try:
-                role = p.cmdline()[3]
+                role = role_argv(p)[0]
                 samples.setdefault(role, []).append((k, p.memory_info().rss))
             except (psutil.NoSuchProcess, IndexError):
                 pass

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import re
 
 import numpy as np
 import pytest
 
-from agents.core import Packet
-from network import codec, names
-from network.guard import CODES, PacketGuard
+from testudo.messages import Packet, encode, vector
+from testudo.network import names
+from testudo.network.guard import CODES, PacketGuard
 from testudo.scenario import load_scenario
 
 RUN = "g1"
@@ -23,9 +22,9 @@ def guard(scenario_dir) -> PacketGuard:
 
 
 def _payload(step: int = 5, sender: int = 3, **over) -> bytes:
-    obj = codec.packet_msg(Packet(step, sender, np.array([0.5, -1.25]), np.array([0.1])))
-    obj.update(over)
-    return codec.encode(obj)
+    fields = {"step": step, "sender": sender, "x_hat": [0.5, -1.25], "u_prev": [0.1], **over}
+    text = ",".join(f'"{k}":{v}' for k, v in fields.items())  # built by hand: any shape
+    return ("{" + text.replace("'", '"').replace("True", "true") + "}").encode()
 
 
 def test_a_valid_packet_is_accepted_bit_for_bit(guard: PacketGuard) -> None:
@@ -33,22 +32,25 @@ def test_a_valid_packet_is_accepted_bit_for_bit(guard: PacketGuard) -> None:
     assert v.ok and v.rejection is None
     assert (v.packet.step, v.packet.sender) == (5, 3)
     np.testing.assert_array_equal(v.packet.x_hat, [0.5, -1.25])
-    assert v.obj == json.loads(_payload())
+    assert encode(v.packet) == encode(Packet(5, 3, [0.5, -1.25], [0.1]))
     assert (guard.accepted, guard.rejected) == (1, 0)
 
 
 CASES = [
     ("too_large", b"{" + b" " * 70000 + b"}", 3, "70002 bytes > 65536"),
-    ("not_json", b"\x00\xff garbage", 3, "not JSON"),
-    ("not_json", b"[" * 30000 + b"]" * 30000, 3, "maximum recursion|not JSON"),
-    ("not_json", b'{"step": ' + b"9" * 5000 + b"}", 3, "digits|limit"),
-    ("not_json", b"[1, 2]", 3, "not a JSON object"),
-    ("schema", b'{"step": 5, "sender": 3}', 3, "x_hat: expected a list of 2"),
-    ("schema", _payload(x_hat=[1.0, "a"]), 3, "x_hat: expected numbers"),
-    ("schema", _payload(step=True), 3, "step: expected an integer"),
+    ("not_json", b"\x00\xff garbage", 3, "malformed"),
+    ("not_json", b'{"step":5,"sender":3,"x_hat":[NaN,0],"u_prev":[0]}', 3, "malformed"),
+    ("schema", b"[" * 30000 + b"]" * 30000, 3, "Expected `object`"),
+    ("schema", b"[1, 2]", 3, "Expected `object`, got `array`"),
+    ("schema", b'{"step": 5, "sender": 3}', 3, "missing required field `x_hat`"),
+    ("schema", _payload(x_hat=[1.0, "a"]), 3, r"Expected `float \| null`, got `str`"),
+    ("schema", _payload(step=True), 3, r"Expected `int`, got `bool` - at `\$.step`"),
     ("schema", _payload(u_prev=[0.0, 0.0]), 3, "u_prev: expected a list of 1"),
-    ("non_finite", b'{"step":5,"sender":3,"x_hat":[NaN,0],"u_prev":[0]}', 3, "NaN"),
-    ("non_finite", b'{"step":5,"sender":3,"x_hat":[0,0],"u_prev":[-Infinity]}', 3, "NaN"),
+    ("schema", _payload(x_hat=[0.5]), 3, "x_hat: expected a list of 2"),
+    ("schema", _payload(x_hat=["1e400", 0]).replace(b'"1e400"', b"1e400"), 3, "out of range"),
+    ("schema", _payload(extra=1), 3, "unknown field `extra`"),
+    ("non_finite", _payload(x_hat=[None, 0]).replace(b"None", b"null"), 3, "null"),
+    ("non_finite", _payload(u_prev=[None]).replace(b"None", b"null"), 3, "null"),
     ("unknown", _payload(sender=7), 7, "sender '7' is not an agent"),
     ("mismatch", _payload(sender=5), 3, "sender 5 on agent 3's key"),
     ("past", _payload(step=4), 3, "step 4 < 5"),
@@ -95,8 +97,8 @@ def test_duplicates_and_the_step_window(guard: PacketGuard) -> None:
 def test_non_finite_allowed_when_asked(scenario_dir) -> None:
     sc = load_scenario(scenario_dir / "paper-example-1.toml")
     g = PacketGuard(sc, 2, 1, finite=False)
-    v = g.check(b'{"step":0,"sender":1,"x_hat":[NaN,0],"u_prev":[0]}', names.packet(RUN, 1), 0)
-    assert v.ok and np.isnan(v.packet.x_hat[0])
+    v = g.check(b'{"step":0,"sender":1,"x_hat":[null,0],"u_prev":[0]}', names.packet(RUN, 1), 0)
+    assert v.ok and np.isnan(vector(v.packet.x_hat)[0])
 
 
 def test_random_bytes_never_raise(guard: PacketGuard) -> None:

@@ -14,8 +14,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agents.simulate import consensus_error, offsets_of, run_once
-from agents.theory import check_theorem1
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.simulate import run_once
+from testudo.agents.theory import check_theorem1
 from testudo.scenario import NO_ATTACK, load_scenario
 
 RUNS = 6

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.transform import DelayFreeTransform
+from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import load_scenario
 
 

@@ -1,5 +1,5 @@
 """The proxy sends a follower its inbox as soon as the follower's in-neighbours are in: no
-barrier on the slowest agent of the step (network/proxy.py), with the same content."""
+barrier on the slowest agent of the step (testudo.network.proxy), with the same content."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import time
 import numpy as np
 import pytest
 
-from agents.core import Packet
-from network import codec, names
-from network.dos import AttackModel
-from network.proxy import Proxy
-from network.role import Lifetime
-from network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.agents.dos import AttackModel
+from testudo.messages import Inbox, Packet, ProxyStep, decode, encode
+from testudo.network import names
+from testudo.network.proxy import Proxy
+from testudo.network.role import Lifetime
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
@@ -34,9 +34,8 @@ def net():
 
 def _packet(sc, k: int, j: int) -> bytes:
     rng = np.random.default_rng([k, j])  # any numbers: the proxy forwards them as they are
-    return codec.packet_bytes(
-        Packet(k, j, rng.standard_normal(sc.dynamics.n), rng.standard_normal(sc.dynamics.m))
-    )
+    n, m = sc.dynamics.n, sc.dynamics.m
+    return encode(Packet(k, j, rng.standard_normal(n).tolist(), rng.standard_normal(m).tolist()))
 
 
 def test_inboxes_go_out_before_the_slowest_sender(net, scenario_dir) -> None:
@@ -59,7 +58,7 @@ def test_inboxes_go_out_before_the_slowest_sender(net, scenario_dir) -> None:
         followers = [r for r in sc.agent_ids if sc.in_neighbours(r)]
         # The subscription may not reach the proxy at once: the first packets are re-sent
         # until an inbox comes (the guard refuses the copies as duplicates).
-        inboxes: dict[int, dict] = {}
+        inboxes: dict[int, Inbox] = {}
         deadline = time.monotonic() + 30.0
         while not inboxes:
             assert time.monotonic() < deadline, "no inbox without the slowest sender's packet"
@@ -71,29 +70,28 @@ def test_inboxes_go_out_before_the_slowest_sender(net, scenario_dir) -> None:
             except queue.Empty:
                 continue
             assert str(s.key_expr).endswith("/inbox"), "a step record before the last packet"
-            inboxes[codec.decode(s.payload.to_bytes())["receiver"]] = codec.decode(
-                s.payload.to_bytes()
-            )
+            box = decode(s.payload.to_bytes(), Inbox)
+            inboxes[box.receiver] = box
         while len(inboxes) < len(followers):
             s = got.get(timeout=30.0)
             assert str(s.key_expr).endswith("/inbox"), "a step record before the last packet"
-            obj = codec.decode(s.payload.to_bytes())
-            inboxes[obj["receiver"]] = obj
+            box = decode(s.payload.to_bytes(), Inbox)
+            inboxes[box.receiver] = box
         # every follower has its inbox of step 0 and agent 6 has not sent anything yet
         lost = set(AttackModel(sc).decide(0).dropped_edges)
         for r in followers:
             senders = [j for j, _ in sc.in_neighbours(r)]
-            want = [codec.decode(raw[j]) for j in senders if (j, r) not in lost]
-            assert inboxes[r]["packets"] == want
-            assert inboxes[r]["dropped"] == [j for j in senders if (j, r) in lost]
-            assert "missing" not in inboxes[r]
+            want = [decode(raw[j], Packet) for j in senders if (j, r) not in lost]
+            assert inboxes[r].packets == want  # the senders' numbers, bit for bit
+            assert inboxes[r].dropped == [j for j in senders if (j, r) in lost]
+            assert inboxes[r].missing == []
         pubs[quiet].put(raw[quiet])
         s = got.get(timeout=30.0)
         assert str(s.key_expr) == names.proxy_step(RUN)
-        step = codec.decode(s.payload.to_bytes())
+        step = decode(s.payload.to_bytes(), ProxyStep)
         edges = sum(len(sc.in_neighbours(r)) for r in followers)
-        assert (step["step"], step["sent"], "missing" in step) == (0, edges, False)
-        assert step["delivered"] == edges - len(lost) and step["dropped"] == len(lost)
+        assert (step.step, step.sent, step.missing) == (0, edges, [])
+        assert step.delivered == edges - len(lost) and step.dropped == len(lost)
         ran.join(timeout=30.0)
         assert not ran.is_alive()
     finally:

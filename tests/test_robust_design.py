@@ -11,17 +11,18 @@ import json
 import numpy as np
 import pytest
 
-from agents import robust_design
-from agents.batched import simulate_batch
-from agents.robust_design import (
+from testudo.agents import robust_design
+from testudo.agents.batched import simulate_batch
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.robust_design import (
     AttackedLoop,
     design_attack_aware,
     follower_groups,
     group_growth,
     second_moment_matrix,
 )
-from agents.simulate import consensus_error, offsets_of, run_once
-from agents.theory import attacked_growth, check_theorem1, spectral_radius
+from testudo.agents.simulate import run_once
+from testudo.agents.theory import attacked_growth, check_theorem1, spectral_radius
 from testudo.cli import main
 from testudo.scenario import NO_ATTACK, load_scenario, parse_scenario
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,10 +17,10 @@ import psutil
 import pytest
 from mcap.reader import make_reader
 
-from agents.simulate import record_run
-from network import names
-from network.dos import AttackModel
-from network.session import free_port
+from testudo.agents.dos import AttackModel
+from testudo.network import names
+from testudo.network.session import free_port
+from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,7 +30,7 @@ pytestmark = pytest.mark.zenoh
 
 
 def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "testudo.cli", *args]
+    return [sys.executable, "-P", "-m", "testudo.cli", *args]
 
 
 _LAUNCHED: list[subprocess.Popen] = []
@@ -97,11 +98,10 @@ def reference(sc, tmp_path: Path) -> dict[str, np.ndarray]:
 
 
 def assert_same_states(got: dict, want: dict) -> None:
+    """Bit for bit: the processes run the simulator's code on the same numbers."""
     for field in want:
         assert got[field].shape == want[field].shape, field
-        scale = np.maximum(1.0, np.abs(want[field]))
-        err = float(np.max(np.abs(got[field] - want[field]) / scale))
-        assert err <= 1e-9, f"{field}: relative difference {err:.3g}"
+        np.testing.assert_array_equal(got[field], want[field], err_msg=field)
 
 
 def leftovers(run_id: str) -> list[psutil.Process]:
@@ -217,7 +217,7 @@ def test_an_agent_started_separately_fetches_the_scenario_and_matches(tmp_path):
 def test_sigint_mid_run_stops_everything_and_keeps_the_log(tmp_path):
     import zenoh
 
-    from network.session import Endpoints, open_session
+    from testudo.network.session import Endpoints, open_session
 
     port = free_port()
     proc = launch(
@@ -231,7 +231,7 @@ def test_sigint_mid_run_stops_everything_and_keeps_the_log(tmp_path):
         if json.loads(sample.payload.to_bytes())["step"] >= 5:
             reached.set()
 
-    from network.role import open_client
+    from testudo.network.role import open_client
 
     session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=60)
     try:
@@ -268,3 +268,20 @@ def test_two_runs_at_once_stay_apart(tmp_path):
         assert all(t.startswith(f"testudo/{r}/") for t in topics), topics
         sc = load_scenario(EX1).with_overrides(steps=40, seed=seed)
         assert_same_states(states(read_mcap(tmp_path / r / "run.mcap")), reference(sc, tmp_path))
+
+
+def test_a_role_that_dies_while_starting_is_one_line(tmp_path):
+    """The terminal names the role, its exit status and the last line of its log."""
+    env = {**os.environ, "TESTUDO_CREDENTIALS": str(tmp_path / "nowhere.cred")}
+    argv = cli("run", "formation-wedge", "--steps", "20", "--no-dashboard", "--no-auth",
+               "--quiet", "--out", str(tmp_path / "run"))  # fmt: skip
+    proc = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("testudo run:")]
+    assert len(lines) == 1, proc.stderr
+    assert re.search(
+        r"testudo run: (recorder|proxy|clock|agent/\d+) exited with status 2 while the run "
+        r"started: testudo: error: TESTUDO_CREDENTIALS=.*nowhere.cred: cannot read",
+        lines[0],
+    ), lines[0]
+    assert "Traceback" not in proc.stderr + proc.stdout

@@ -12,10 +12,12 @@ import psutil
 import pytest
 from test_runtime import EX1, ROOT, cli, finish, launch, leftovers, read_mcap
 
-from network import names
-from network.clock import LEAD, ClockState
-from network.role import open_client
-from network.session import Endpoints, free_port, reliable_publisher
+from testudo.errors import CommandError, MessageError
+from testudo.messages import ClockCommand, Pace, Pause, Resume, StepOnce, decode
+from testudo.network import names
+from testudo.network.clock import LEAD, ClockState
+from testudo.network.role import open_client
+from testudo.network.session import Endpoints, free_port, reliable_publisher
 
 
 def test_clock_unpaced_runs_lead_steps_ahead_and_pauses():
@@ -23,12 +25,12 @@ def test_clock_unpaced_runs_lead_steps_ahead_and_pauses():
     assert c.update(0.0) == LEAD - 1  # done = -1
     c.progress(10)
     assert c.update(0.0) == 10 + LEAD
-    assert c.command({"op": "pause"}) == {"op": "pause"}
+    assert c.command(Pause()) == Pause()
     c.progress(30)
     assert c.update(1.0) == 10 + LEAD  # frozen while paused
-    c.command({"op": "step"})
+    c.command(StepOnce())
     assert c.update(1.0) == 11 + LEAD
-    c.command({"op": "resume"})
+    c.command(Resume())
     assert c.update(1.0) == 30 + LEAD
     c.progress(99)
     assert c.update(2.0) == 99 and c.finished  # never beyond the last step
@@ -43,22 +45,22 @@ def test_clock_paced_is_one_step_per_period_and_one_ahead_at_most():
     assert c.update(0.11) == 1
     c.progress(1)
     assert c.update(0.15) == 1 and c.update(0.22) == 2
-    assert c.command({"op": "pace", "hz": 0}) == {"op": "pace", "hz": 0.0}
+    assert c.command(decode(b'{"op":"pace","hz":0}', ClockCommand)) == Pace(0.0)
     assert c.update(0.23) == 1 + LEAD
 
 
 @pytest.mark.parametrize(
-    ("cmd", "match"),
+    ("cmd", "error", "match"),
     [
-        ({"op": "pace", "hz": -1}, "hz"),
-        ({"op": "pace", "hz": True}, "hz"),
-        ({"op": "jump"}, "op"),
-        ({"op": "step"}, "only while paused"),
+        (b'{"op":"pace","hz":-1}', CommandError, "hz: -1.0 is not a number >= 0"),
+        (b'{"op":"pace","hz":true}', MessageError, r"got `bool` - at `\$.hz`"),
+        (b'{"op":"jump"}', MessageError, r"Invalid value 'jump' - at `\$.op`"),
+        (b'{"op":"step"}', CommandError, "only while paused"),
     ],
 )
-def test_clock_rejects_bad_commands(cmd, match):
-    with pytest.raises(ValueError, match=match):
-        ClockState(10).command(cmd)
+def test_clock_rejects_bad_commands(cmd, error, match):
+    with pytest.raises(error, match=match):
+        ClockState(10).command(decode(cmd, ClockCommand))
 
 
 class Watch:
@@ -169,7 +171,7 @@ def test_kill_9_of_the_launcher_leaves_no_process(tmp_path):
 @pytest.mark.zenoh
 def test_attack_cli_refuses_a_run_without_a_proxy():
     """A command nobody would apply is an error, not a silent no-op."""
-    from network.session import open_session
+    from testudo.network.session import open_session
 
     port = free_port()
     hub = open_session(Endpoints(listen=(f"tcp/127.0.0.1:{port}",), mode="router"))

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from network import names, security
-from network.session import Endpoints, free_port, open_session, reliable_publisher
-from testudo.errors import UserError
+from testudo.errors import EndpointError
+from testudo.network import names, security
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 pytestmark = pytest.mark.zenoh
 
@@ -37,7 +37,7 @@ DEADLINE = 10.0
 ROUTER = r"""
 import json, os, sys
 import zenoh
-from network.session import Endpoints, open_session
+from testudo.network.session import Endpoints, open_session
 zenoh.init_log_from_env_or("error")
 frags = json.load(open(sys.argv[2]))
 ep = Endpoints(listen=(sys.argv[1],), mode="router", config=tuple(map(tuple, frags)))
@@ -191,13 +191,13 @@ def test_bad_roles_and_credentials_files_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="each role once"):
         security.make_credentials(tmp_path, ["proxy", "proxy"])
     creds = security.make_credentials(tmp_path, ["proxy"])
-    with pytest.raises(UserError, match="'clock' has no credentials"):
+    with pytest.raises(EndpointError, match="'clock' has no credentials"):
         creds.client_config("clock")
     bad = tmp_path / "bad.cred"
     bad.write_text("no-colon-here\n")
-    with pytest.raises(UserError, match="expected one line user:password"):
+    with pytest.raises(EndpointError, match="expected one line user:password"):
         security.client_config_from_env({security.CREDENTIALS_ENV: str(bad)})
-    with pytest.raises(UserError, match="cannot read"):
+    with pytest.raises(EndpointError, match="cannot read"):
         security.client_config_from_file(tmp_path / "missing.cred")
 
 
@@ -233,7 +233,7 @@ def test_refused_logins(router: tuple[Router, str], creds: security.Credentials)
     unknown = Endpoints(connect=(endpoint,), config=security._user_fragment("mallory", "x"))
     anonymous = Endpoints(connect=(endpoint,))
     for ep in (wrong, unknown, anonymous):
-        with pytest.raises(UserError, match="cannot open a Zenoh client session at tcp/127"):
+        with pytest.raises(EndpointError, match="cannot open a Zenoh client session at tcp/127"):
             open_session(ep).close()
     want = ["Invalid password", "Invalid user", "Expected extension"]
     text = r.wait_log(lambda t: len(security.refused_logins(t)) >= 3, "three refused logins")
@@ -364,7 +364,7 @@ def test_tls_router_admits_only_clients_that_trust_its_ca(tmp_path: Path) -> Non
         assert inbox.next() == b"over tls"
         for ca_file in (None, other.ca_certificate):
             with pytest.raises(
-                UserError, match=f"cannot open a Zenoh client session at {endpoint}"
+                EndpointError, match=f"cannot open a Zenoh client session at {endpoint}"
             ):
                 client("agent-1", ca_file)
     finally:

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from testudo.cli import main
-from testudo.commands.simulate import parse_alpha, parse_bursts, simulate, sweep
-from testudo.errors import UserError
+from testudo.commands.simulate import simulate
+from testudo.commands.sweep import parse_alpha, parse_bursts, sweep
+from testudo.errors import UsageError
 from testudo.scenario import load_scenario
 
 # Planar-ish double integrators (position, velocity) holding offsets along the position, with
@@ -178,11 +179,11 @@ def test_printed_example_diverges(scenario_dir, capsys):
 
 
 def test_simulate_flag_errors(stable_path):
-    with pytest.raises(UserError, match="--runs: must be at least 1"):
+    with pytest.raises(UsageError, match="--runs: must be at least 1"):
         simulate(stable_path, runs=0)
-    with pytest.raises(UserError, match="--record: needs --runs 1"):
+    with pytest.raises(UsageError, match="--record: needs --runs 1"):
         simulate(stable_path, runs=2, record=Path("x.mcap"))
-    with pytest.raises(UserError, match="--fast-draws: only the batched engine"):
+    with pytest.raises(UsageError, match="--fast-draws: only the batched engine"):
         simulate(stable_path, fast_draws=True, engine="reference")
 
 
@@ -199,13 +200,13 @@ def test_grid_parsing():
     assert parse_alpha("0:0.9:10") == pytest.approx([0.1 * i for i in range(10)])
     assert parse_alpha("0.2,0.5") == [0.2, 0.5]
     assert parse_bursts("1,2,4,8") == [1, 2, 4, 8]
-    with pytest.raises(UserError, match="--alpha: expected START:STOP:COUNT"):
+    with pytest.raises(UsageError, match="--alpha: expected START:STOP:COUNT"):
         parse_alpha("0:1")
-    with pytest.raises(UserError, match=r"--alpha: probabilities must lie in \[0, 1\]"):
+    with pytest.raises(UsageError, match=r"--alpha: probabilities must lie in \[0, 1\]"):
         parse_alpha("0:1.5:3")
-    with pytest.raises(UserError, match="--max-burst: expected a comma list"):
+    with pytest.raises(UsageError, match="--max-burst: expected a comma list"):
         parse_bursts("1,two")
-    with pytest.raises(UserError, match="--max-burst: must be >= 0"):
+    with pytest.raises(UsageError, match="--max-burst: must be >= 0"):
         parse_bursts("-1")
 
 

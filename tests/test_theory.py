@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from agents.observer import Observer
-from agents.theory import check_theorem1, effective_attack_rate, interaction_matrix
-from network.dos import AttackModel
+from testudo.agents.dos import AttackModel, effective_attack_rate
+from testudo.agents.observer import Observer
+from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.cli import main
 from testudo.scenario import parse_scenario
 
@@ -312,7 +312,7 @@ def test_check_missing_file_exit_2(tmp_path, capsys):
 def test_attacked_growth_without_attack_is_the_closed_loop_radius(scenario_dir):
     import dataclasses
 
-    from agents.theory import attacked_growth
+    from testudo.agents.theory import attacked_growth
     from testudo.scenario import NO_ATTACK, load_scenario
 
     for name in ("paper-example-1", "paper-example-1-designed"):

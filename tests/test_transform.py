@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.core import AgentCore
-from agents.transform import DelayFreeTransform
+from testudo.agents.core import AgentCore
+from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Dynamics, load_scenario
 
 

@@ -1,49 +1,64 @@
 """The `testudo` command: one subcommand per job, parsed by tyro from typed signatures.
 
-Each subcommand lives in testudo/commands/; heavy imports (zenoh, viser, matplotlib) happen
-inside the commands, so `testudo check` starts fast. A user's mistake (bad scenario file, bad
-flag value, missing file) ends as one line on stderr and exit status 2, never a traceback.
+Each subcommand lives in testudo/commands/ and is imported only when it is the one asked for,
+so a role's process (`testudo proxy`, `testudo agent`, ...) loads just what that role uses.
+A user's mistake (a bad scenario file, flag value or file) ends as one line on stderr and
+exit status 2 (any testudo.errors.TestudoError), never a traceback.
 """
 
 from __future__ import annotations
 
+import importlib
 import sys
+from collections.abc import Callable
 
 import tyro
 
-from testudo.commands import analysis, bench, check, dashboard, runtime, simulate
-from testudo.errors import UserError
-from testudo.scenario import ScenarioError
+from testudo.errors import TestudoError
 
-COMMANDS = {
-    "check": check.check,
-    "design": check.design,
-    "simulate": simulate.simulate,
-    "sweep": simulate.sweep,
-    "run": runtime.run,
-    "router": runtime.router,
-    "agent": runtime.agent,
-    "proxy": runtime.proxy,
-    "clock": runtime.clock,
-    "record": runtime.record,
-    "attack": runtime.attack,
-    "dashboard": dashboard.dashboard,
-    "analyze": analysis.analyze,
-    "compare": analysis.compare,
-    "bench": bench.bench,
+# name -> (module, function) under testudo.commands, in the order `testudo --help` lists them
+COMMANDS: dict[str, tuple[str, str]] = {
+    "scenarios": ("scenarios", "scenarios"),
+    "check": ("check", "check"),
+    "design": ("check", "design"),
+    "simulate": ("simulate", "simulate"),
+    "sweep": ("sweep", "sweep"),
+    "run": ("run", "run"),
+    "router": ("router", "router"),
+    "agent": ("agent", "agent"),
+    "proxy": ("proxy", "proxy"),
+    "clock": ("clock", "clock"),
+    "record": ("record", "record"),
+    "attack": ("attack", "attack"),
+    "dashboard": ("dashboard", "dashboard"),
+    "analyze": ("analysis", "analyze"),
+    "compare": ("analysis", "compare"),
+    "bench": ("bench", "bench"),
 }
+_CONFIG = (tyro.conf.FlagCreatePairsOff,)  # `--json`, not `--json/--no-json`
+
+
+def command(name: str) -> Callable[..., int]:
+    """The function of subcommand `name` (its module imported now)."""
+    module, fn = COMMANDS[name]
+    return getattr(importlib.import_module(f"testudo.commands.{module}"), fn)
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
-        result = tyro.extras.subcommand_cli_from_dict(
-            COMMANDS,
-            prog="testudo",
-            args=argv,
-            description=__doc__.splitlines()[0],
-            config=(tyro.conf.FlagCreatePairsOff,),  # `--json`, not `--json/--no-json`
-        )
-    except (ScenarioError, UserError) as exc:
+        if args and args[0] in COMMANDS:
+            fn = command(args[0])
+            result = tyro.cli(fn, prog=f"testudo {args[0]}", args=args[1:], config=_CONFIG)
+        else:  # no command, --help or a typo: the whole list
+            result = tyro.extras.subcommand_cli_from_dict(
+                {name: command(name) for name in COMMANDS},
+                prog="testudo",
+                args=args,
+                description=__doc__.splitlines()[0],
+                config=_CONFIG,
+            )
+    except TestudoError as exc:
         print(f"testudo: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

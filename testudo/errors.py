@@ -1,7 +1,46 @@
-"""Errors that are the user's to fix: the CLI prints them as one line and exits with status 2."""
+"""testudo's one error hierarchy: every error testudo raises on purpose is a TestudoError.
+
+Each layer raises its own domain error; the CLI (testudo/cli.py) maps any TestudoError to
+one line on stderr and exit status 2. The messages are one line that names the file, the key
+or the flag, and what is wrong.
+"""
 
 from __future__ import annotations
 
 
-class UserError(Exception):
-    """Bad input from the user (a flag, a file, an endpoint); the message is one line."""
+class TestudoError(Exception):
+    """The root: something the user (a file, a flag, a peer) got wrong; the message is one line."""
+
+    __test__ = False  # not a pytest test class, despite the name
+
+
+class ScenarioError(TestudoError, ValueError):
+    """A scenario file that cannot be used: `file: key: problem`."""
+
+
+class MessageError(TestudoError, ValueError):
+    """A payload that is not a valid testudo message (testudo.messages names the field)."""
+
+
+class MalformedMessageError(MessageError):
+    """Bytes that are not JSON at all."""
+
+
+class InvalidMessageError(MessageError):
+    """JSON of the wrong shape: a missing, unknown or mistyped field."""
+
+
+class CommandError(TestudoError, ValueError):
+    """A live command (attack or clock) that cannot be applied."""
+
+
+class EndpointError(TestudoError):
+    """A Zenoh endpoint, config or credential that cannot be used, or a peer that never came."""
+
+
+class RunFileError(TestudoError):
+    """A recorded run (MCAP) that cannot be read or holds no testudo run."""
+
+
+class UsageError(TestudoError):
+    """A command-line flag or combination of flags that makes no sense (the CLI's own)."""

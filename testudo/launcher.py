@@ -2,8 +2,11 @@
 
 Order: the hub (a router-mode session on a free loopback port, also serving the scenario),
 then the recorder, the proxy, the clock and the agent processes, all as
-`python -m testudo.cli <role> --connect tcp/127.0.0.1:PORT --run-id R ...`, each in its own
-session (process group) with its output in DIR/logs/. The clock allows step 0 once every
+`python -P -m testudo.cli <role> --connect tcp/127.0.0.1:PORT --run-id R ...`, each in its own
+session (process group) with its output in DIR/logs/. `-P` keeps the working directory off
+sys.path: a user's own `agents/` or `network/` folder cannot shadow testudo's modules. A role
+that dies while the run starts ends the run with one line: the role, its exit status and the
+last line of its log. The clock allows step 0 once every
 role is alive. The run ends by itself when the proxy, the clock and the agents have exited;
 then the recorder finalises DIR/run.mcap and the hub goes. Ctrl-C / SIGTERM take the same way
 down (terminate, kill after a deadline) and keep what was recorded. Every child also exits
@@ -23,9 +26,15 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
+from rich.progress import Progress
 
-from testudo.errors import UserError
+from testudo.agents.measures import consensus_error, offsets_of
+from testudo.analysis.reader import read_run
+from testudo.errors import EndpointError, RunFileError, UsageError
+from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
+from testudo.network import names, security
+from testudo.network.role import AliveWatch, Lifetime
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import Scenario, load_scenario
 
 TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
@@ -75,12 +84,12 @@ def agent_groups(sc: Scenario, per_process: int, external: tuple[int, ...]) -> l
 
 def _check(cfg: Launch, sc: Scenario) -> None:
     if cfg.agents_per_process < 1:
-        raise UserError(f"--agents-per-process: must be at least 1, got {cfg.agents_per_process}")
+        raise UsageError(f"--agents-per-process: must be at least 1, got {cfg.agents_per_process}")
     if cfg.pace < 0:
-        raise UserError(f"--pace: {cfg.pace} is negative")
+        raise UsageError(f"--pace: {cfg.pace} is negative")
     bad = [i for i in cfg.external if i not in sc.agent_ids]
     if bad:
-        raise UserError(f"--external: {bad} are not agent ids of {sc.name}")
+        raise UsageError(f"--external: {bad} are not agent ids of {sc.name}")
 
 
 class _Run:
@@ -90,12 +99,8 @@ class _Run:
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")
-        root = str(Path(__file__).resolve().parents[1])
-        self.env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (root, os.environ.get("PYTHONPATH")) if p
-        )
         self.events_pub = None
-        self.held_events: list[dict] = []
+        self.held_events: list[Event] = []
         self.creds = None  # network.security.Credentials when cfg.auth
         self.done = -1  # the last step the proxy reported
         self.missing: set[int] = set()  # senders the last proxy/step reported missing
@@ -104,14 +109,15 @@ class _Run:
         # filled in while the run goes
         self.session = self.watch = None
         self.subs: list = []
-        self.summary: dict | None = None
+        self.summary: ProxySummary | None = None
         self.first_step: float | None = None
         self.last_step: float | None = None
         self.ended: float | None = None
 
     def scenario_args(self) -> list[str]:
         sc = self.sc
-        return ["--scenario", str(self.cfg.scenario), "--steps", str(sc.run.steps),
+        # the resolved file (a shipped scenario's name resolves here, once)
+        return ["--scenario", sc.path, "--steps", str(sc.run.steps),
                 "--seed", str(sc.run.seed)]  # fmt: skip
 
     def start(
@@ -124,7 +130,7 @@ class _Run:
         if self.creds is not None and user is not None:
             child_env.update(self.creds.env(user))  # the path of its own file, no secret
         proc = subprocess.Popen(
-            [sys.executable, "-m", "testudo.cli", *argv],
+            [sys.executable, "-P", "-m", "testudo.cli", *argv],
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -140,26 +146,30 @@ class _Run:
     def role_args(self, role: str) -> list[str]:
         return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
 
-    def event(self, what: str, child: Child, **extra: object) -> None:
+    def event(
+        self, what: str, child: Child, *, code: int | None = None, step: int | None = None
+    ) -> None:
         """Publish a lifecycle event; held back until the recorder is alive to keep it."""
-        msg = {
-            "event": what,
-            "role": child.role,
-            "pid": child.proc.pid,
-            "time": time.time(),
-            **extra,
-        }
+        msg = Event(what, child.role, time.time(), pid=child.proc.pid, code=code, step=step)
         self.held_events.append(msg)
         self.flush_events()
 
     def flush_events(self) -> None:
         if self.events_pub is None or self.watch is None or "recorder" not in self.watch.up:
             return
-        from network import codec
-
         for msg in self.held_events:
-            self.events_pub.put(codec.encode(msg))
+            self.events_pub.put(encode(msg))
         self.held_events.clear()
+
+    def last_log_line(self, child: Child) -> str:
+        """The last non-empty line of a child's log (why it died), or a pointer to the log."""
+        suffix = f".{child.restarts}" if child.restarts else ""
+        log = self.logs / f"{child.role.replace('/', '-')}{suffix}.log"
+        try:
+            lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            lines = []
+        return lines[-1].strip() if lines else f"(nothing in {log})"
 
     def reap(self) -> list[Child]:
         """Children that exited since the last call (their 'exited' event is published)."""
@@ -210,17 +220,13 @@ def _start_dashboard(run: _Run) -> None:
 
 def launch(cfg: Launch) -> int:
     """Run `cfg` to the end (or to Ctrl-C); returns the exit status."""
-    from network import names
-    from network.role import Lifetime
-    from network.session import free_port
-
     sc = load_scenario(cfg.scenario).with_overrides(steps=cfg.steps, seed=cfg.seed)
     _check(cfg, sc)
     run_id = cfg.run_id or names.new_run_id()
     out = cfg.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{run_id}"
     out.mkdir(parents=True, exist_ok=True)
     if (out / "run.mcap").exists():
-        raise UserError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
+        raise UsageError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
     hub = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     run = _Run(cfg, sc, run_id, out, hub)
     life = Lifetime(watch_parent=False)  # SIGINT / SIGTERM set life.stop
@@ -238,17 +244,12 @@ def launch(cfg: Launch) -> int:
 
 def _users(sc: Scenario, cfg: Launch) -> list[str]:
     """The run's usernames: one per agent process (external agents one each) and service."""
-    from network import security
-
     groups = agent_groups(sc, cfg.agents_per_process, cfg.external)
     agents = [security.agent_role(g) for g in groups] + [f"agent-{i}" for i in cfg.external]
     return [*agents, "proxy", "clock", "recorder", "dashboard", "cli", "launcher"]
 
 
 def _drive(run: _Run, life) -> int:
-    from network import codec, names, security
-    from network.role import AliveWatch
-    from network.session import reliable_publisher
 
     cfg, sc, rid = run.cfg, run.sc, run.run_id
     router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()]
@@ -305,8 +306,6 @@ def _drive(run: _Run, life) -> int:
         print(f"run {rid}: waiting for external agents {list(cfg.external)}: {cred}"
               f"testudo agent --connect {run.hub} --run-id {rid} --id I", flush=True)  # fmt: skip
 
-    from rich.progress import Progress
-
     local = {"proxy", "clock", "recorder"} | {
         f"agent/{i}" for g in agent_groups(sc, cfg.agents_per_process, cfg.external) for i in g
     }
@@ -325,13 +324,12 @@ def _drive(run: _Run, life) -> int:
                 while len(batch) < 10_000:
                     batch.append(inbox.get_nowait())
             for kind, payload in batch:
-                obj = codec.decode(payload)
                 if kind == "step":
                     run.first_step = run.first_step or time.monotonic()
                     run.last_step = time.monotonic()
-                    _note_step(run, obj)
+                    _note_step(run, decode(payload, ProxyStep))
                 else:
-                    run.summary = obj
+                    run.summary = decode(payload, ProxySummary)
             if batch:
                 bar.update(task, completed=run.done + 1)
             if life.stop.is_set():
@@ -356,8 +354,8 @@ def _drive(run: _Run, life) -> int:
                     print("testudo run: the hub died", file=sys.stderr)
                     return 1
                 if not started and c.restarts == 0:
-                    print(f"testudo run: {c.role} exited with status {c.proc.returncode}; "
-                          f"see {run.logs}", file=sys.stderr)  # fmt: skip
+                    print(f"testudo run: {c.role} exited with status {c.proc.returncode} while "
+                          f"the run started: {run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
                     return 1
                 run.event("died", c, code=c.proc.returncode, step=run.done + 1)
                 if finished_at is None:
@@ -372,25 +370,18 @@ def _drive(run: _Run, life) -> int:
                     return 0
 
 
-def _note_step(run: _Run, step: dict) -> None:
+def _note_step(run: _Run, step: ProxyStep) -> None:
     """Track the proxy's progress; put a change in the missing senders on the record."""
-    run.done = max(run.done, step["step"])
-    missing = set(step.get("missing", ()))
+    run.done = max(run.done, step.step)
+    missing = set(step.missing)
     for what, ids in (("missing", missing - run.missing), ("rejoined", run.missing - missing)):
         for i in sorted(ids):
-            run.held_events.append(
-                {"event": what, "role": f"agent/{i}", "agent": i, "step": step["step"],
-                 "time": time.time()}
-            )  # fmt: skip
+            run.held_events.append(Event(what, f"agent/{i}", time.time(), step=step.step, agent=i))
     run.missing = missing
 
 
 def _restart(run: _Run, dead: Child) -> None:
     """Start `dead`'s role again where the run is now (services always, agents on --restart)."""
-    import json
-
-    from network import security
-
     argv = list(dead.argv)
     n = dead.restarts + 1
     if dead.role == "proxy":
@@ -406,9 +397,9 @@ def _restart(run: _Run, dead: Child) -> None:
         ids = security.role_ids("agent-" + dead.role.split("/")[1])
         if any(i not in run.last_state for i in ids):
             return  # it died before its first state: nothing to rejoin from
-        states = {str(i): json.loads(run.last_state[i]) for i in ids}
+        states = {i: decode(run.last_state[i], State) for i in ids}
         path = run.out / "logs" / f"resume-{security.compact_ids(ids)}.{n}.json"
-        path.write_text(json.dumps(states))
+        path.write_text(json_text(states))
         argv = _set_option(argv, "--resume", str(path))
     else:
         return
@@ -424,18 +415,15 @@ def _set_option(argv: list[str], option: str, value: str) -> list[str]:
 
 def _connect_hub(run: _Run, life):
     """The launcher's own client session, once the hub listens (or the hub's error)."""
-    from network.session import Endpoints, open_session
-
     router = run.children[0]
     deadline = time.monotonic() + STARTUP_S
     config = run.creds.client_config("launcher") if run.creds is not None else ()
     while True:
         try:
             return open_session(Endpoints(connect=(run.hub,), config=config))
-        except UserError:
+        except EndpointError:
             if router.proc.poll() is not None:
-                log = (run.logs / "router.log").read_text(errors="replace").strip()
-                raise UserError(f"the hub did not start: {log.splitlines()[-1:]}") from None
+                raise EndpointError(f"the hub did not start: {run.last_log_line(router)}") from None
             if time.monotonic() > deadline or life.stop.is_set():
                 raise
             time.sleep(0.1)  # retry backoff while the hub starts
@@ -457,52 +445,25 @@ def _shutdown(run: _Run) -> None:
     run.stop([c for c in run.children if c.role == "router"], TERM_S)
 
 
-def read_outcome(path: Path, sc: Scenario) -> dict:
-    """Messages recorded, last complete step and its consensus error, from run.mcap."""
-    from mcap.reader import make_reader
-
-    from agents.simulate import consensus_error, offsets_of
-
-    n_agents, n = len(sc.agents), sc.dynamics.n
-    z: dict[int, np.ndarray] = {}
-    import json
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        stats = reader.get_summary().statistics
-        for _, channel, message in reader.iter_messages():
-            if channel.topic.endswith("/state"):
-                obj = json.loads(message.data)
-                row = z.setdefault(obj["step"], np.full((n_agents, n), np.nan))
-                row[obj["agent"]] = obj["z"]
-    full = [k for k, row in z.items() if np.all(np.isfinite(row))]
-    out = {"messages": stats.message_count if stats else 0, "last_step": None, "error": None}
-    if full:
-        k = max(full)
-        out["last_step"] = k
-        out["error"] = float(consensus_error(z[k][None], offsets_of(sc))[0])
-    return out
-
-
 def _print_summary(run: _Run) -> None:
-    path = run.out / "run.mcap"
-    print(f"run {run.run_id}: {path}")
+    """What the record holds (testudo.analysis.reader, the one reader of run files)."""
+    print(f"run {run.run_id}: {run.out / 'run.mcap'}")
     try:
-        res = read_outcome(path, run.sc)
-    except Exception as exc:  # a killed recorder leaves a file the seeking reader refuses
-        print(f"  cannot read {path}: {exc}")
+        data = read_run(run.out)
+    except RunFileError as exc:
+        print(f"  steps completed: none of {run.sc.run.steps} ({exc})")
         return
-    steps = "none" if res["last_step"] is None else res["last_step"] + 1
     rate = ""
     first, last = run.first_step, run.last_step
     if first is not None and last is not None and last > first:
-        rate = f", {(res['last_step'] or 0) / (last - first):.0f} steps/s after start-up"
-    print(f"  steps completed: {steps} of {run.sc.run.steps}{rate}")
-    print(f"  messages recorded: {res['messages']}")
+        rate = f", {(data.steps - 1) / (last - first):.0f} steps/s after start-up"
+    print(f"  steps completed: {data.steps} of {run.sc.run.steps}{rate}")
+    print(f"  messages recorded: {data.messages}")
     if run.summary:
-        for r, s in run.summary["receivers"].items():
-            print(f"  agent {r}: attack rate nominal {s['nominal']:.3f}, effective "
-                  f"{s['effective']:.3f}, measured {s['measured']:.3f}, "
-                  f"longest burst {s['longest_burst']}")  # fmt: skip
-    if res["error"] is not None:
-        print(f"  consensus error at step {res['last_step']}: {res['error']:.4g}")
+        for r, a in run.summary.receivers.items():
+            print(f"  agent {r}: attack rate nominal {a.nominal:.3f}, effective "
+                  f"{a.effective:.3f}, measured {a.measured:.3f}, "
+                  f"longest burst {a.longest_burst}")  # fmt: skip
+    k = data.steps - 1
+    error = float(consensus_error(data.z[k], offsets_of(run.sc)))
+    print(f"  consensus error at step {k}: {error:.4g}")

@@ -9,21 +9,21 @@ pydantic, then shapes and the paper's preconditions by hand) and returns a froze
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 from collections import deque
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-COMPENSATION_MODES = ("predict", "hold", "none")
+from testudo.errors import ScenarioError
 
-
-class ScenarioError(ValueError):
-    """A scenario file that cannot be used; the message is one line: `file: key: problem`."""
+Compensation = Literal["predict", "hold", "none"]
+COMPENSATION_MODES: tuple[str, ...] = get_args(Compensation)  # the one list of them
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,7 +105,7 @@ class _View(BaseModel):
 
 class _Protocol(BaseModel):
     model_config = _STRICT
-    compensation: Literal["predict", "hold", "none"] = "predict"
+    compensation: Compensation = "predict"
 
 
 class _File(BaseModel):
@@ -222,6 +222,7 @@ class Scenario:
     """A validated scenario. Agent 0 is the leader, agents 1..N the followers in file order."""
 
     name: str
+    description: str
     path: str
     text: str
     run: RunConfig
@@ -231,7 +232,7 @@ class Scenario:
     edges: tuple[Edge, ...]
     attack: AttackConfig
     view: ViewConfig | None
-    compensation: Literal["predict", "hold", "none"]
+    compensation: Compensation
 
     @property
     def n_followers(self) -> int:
@@ -281,9 +282,40 @@ NO_ATTACK = AttackConfig(0.0, 0, "receiver", (), (), ())
 # ---------------------------------------------------------------------------------------------
 
 
+def shipped_dir() -> Path:
+    """The folder of the scenarios that ship with testudo (the package testudo.scenarios)."""
+    return Path(str(importlib.resources.files("testudo.scenarios")))
+
+
+def shipped_scenarios() -> list[Path]:
+    """Every shipped scenario file, by name."""
+    return sorted(shipped_dir().glob("*.toml"))
+
+
+def find_scenario(name_or_path: str | Path) -> Path:
+    """A scenario file: the path if it exists, else the shipped scenario of that name.
+
+    "paper-example-1" and "paper-example-1.toml" both name the shipped file; a path that
+    exists always wins over a shipped name.
+    """
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    stem = p.name[: -len(".toml")] if p.name.endswith(".toml") else p.name
+    if p.parent == Path() and stem:
+        shipped = shipped_dir() / f"{stem}.toml"
+        if shipped.is_file():
+            return shipped
+    raise ScenarioError(
+        f"{p}: no such scenario file, and no shipped scenario of that name "
+        "(`testudo scenarios` lists them)"
+    )
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; raises ScenarioError with one line on any problem."""
-    p = Path(path)
+    """Read and validate a scenario file (or a shipped scenario's name, see find_scenario);
+    raises ScenarioError with one line on any problem."""
+    p = find_scenario(path)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -401,6 +433,7 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
     del ids
     return Scenario(
         name=name,
+        description=raw.description or "",
         path=path,
         text=text,
         run=RunConfig(raw.run.steps, raw.run.dt, raw.run.seed),

@@ -19,9 +19,10 @@ import sys
 import threading
 import time
 
+from testudo.network.session import Endpoints, open_session, reliable_publisher
+
 
 def main(spec: dict) -> int:
-    from network.session import Endpoints, open_session, reliable_publisher
 
     s = spec["session"]
     ep = Endpoints(connect=tuple(s.get("connect", ())), listen=tuple(s.get("listen", ())),

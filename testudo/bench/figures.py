@@ -8,38 +8,17 @@ and its baseline) store the measurement in ``ctx.cache`` so it is taken only onc
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import platform
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import psutil
+
 from testudo.bench import monte_carlo, runtime
-
-SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
-
-
-@dataclasses.dataclass(frozen=True)
-class Figure:
-    """One measured figure and the baseline it is compared with (ratio = value / baseline)."""
-
-    value: float
-    unit: str
-    baseline: float | None = None
-    baseline_name: str = ""
-    ratio: float | None = None
-    note: str = ""
-
-
-@dataclasses.dataclass
-class Context:
-    """What every figure function sees: the mode, the scenario and measurements so far."""
-
-    quick: bool
-    scenario: Path
-    cache: dict[str, Any] = dataclasses.field(default_factory=dict)
-
+from testudo.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
 
@@ -73,9 +52,6 @@ def run_all(
 
 def machine() -> dict[str, Any]:
     """The machine the bench ran on (load matters: the 2 cores are shared)."""
-    import numpy as np
-    import psutil
-
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -21,6 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from testudo.agents.design import design_common_gain
+from testudo.agents.noise import Stream, stream
+from testudo.scenario import parse_scenario
+
 FANOUT = 4
 ALPHA, MAX_BURST = 0.3, 3
 
@@ -53,7 +57,7 @@ def fleet_toml(n_followers: int, *, gain: np.ndarray, steps: int = 200, seed: in
     """The TOML text of a fleet of `n_followers` followers with common gain `gain` (m x n)."""
     if n_followers < 1:
         raise ValueError(f"n_followers: {n_followers} < 1")
-    rng = np.random.default_rng(seed)  # initial states: spread around the leader's
+    rng = stream(Stream.FLEET, seed, n_followers)  # initial states around the leader's
     pos = rng.uniform(-5.0, 5.0, size=(n_followers, 2))
     x0 = np.hstack([pos, np.zeros((n_followers, 2))])  # at rest, around the leader's start
     g = ", ".join("[" + ", ".join(f"{v:.10g}" for v in row) + "]" for row in np.atleast_2d(gain))
@@ -78,9 +82,6 @@ def fleet_toml(n_followers: int, *, gain: np.ndarray, steps: int = 200, seed: in
 @functools.cache
 def designed_gain() -> np.ndarray:
     """The common gain of agents/design.py for the tree (the same for every N, see above)."""
-    from agents.design import design_common_gain
-    from testudo.scenario import parse_scenario
-
     probe = fleet_toml(FANOUT + 1, gain=np.zeros((2, 4)))
     res = design_common_gain(parse_scenario(probe, "<fleet probe>"))
     assert res.consensusable, res.reason

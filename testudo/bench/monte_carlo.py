@@ -1,6 +1,6 @@
-"""Monte Carlo figures: the batched engine (agents/batched.py) against the per-agent loop.
+"""Monte Carlo figures: the batched engine (testudo.agents.batched) against the per-agent loop.
 
-The baseline is the reference path itself: :func:`agents.simulate.run_once` (one AgentCore
+The baseline is the reference path itself: :func:`testudo.agents.simulate.run_once` (one AgentCore
 per agent, filterpy's KalmanFilter, the AttackModel), run after run, on the same scenario
 and in the same bench run. Rates are agent-steps per second of wall-clock time; the CPU
 seconds are kept too, because the machine's cores are shared.
@@ -9,10 +9,14 @@ seconds are kept too, because the machine's cores are shared.
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from testudo.bench.figures import Context, Figure
+import numpy as np
+
+from testudo.agents.batched import simulate_batch
+from testudo.agents.simulate import run_once
+from testudo.bench.figure import Context, Figure
+from testudo.scenario import load_scenario
 
 TARGET_SECONDS = 10.0  # issue 6: 1000 runs x 7 agents x 1000 steps in under 10 s
 
@@ -27,11 +31,6 @@ def measure(ctx: Context) -> dict[str, Any]:
     """Both rates, measured once per bench run (cached in ctx)."""
     if "mc" in ctx.cache:
         return ctx.cache["mc"]
-    import numpy as np
-
-    from agents.batched import simulate_batch
-    from agents.simulate import run_once
-    from testudo.scenario import load_scenario
 
     sc = load_scenario(ctx.scenario)
     agents = len(sc.agents)
@@ -64,7 +63,6 @@ def measure(ctx: Context) -> dict[str, Any]:
 
 
 def agent_steps_per_s(ctx: Context) -> Figure:
-    from testudo.bench.figures import Figure
 
     m = measure(ctx)
     b = m["batched"]
@@ -79,7 +77,6 @@ def agent_steps_per_s(ctx: Context) -> Figure:
 
 
 def speedup_vs_loop(ctx: Context) -> Figure:
-    from testudo.bench.figures import Figure
 
     m = measure(ctx)
     speedup = m["batched_rate"] / m["loop_rate"]
@@ -96,8 +93,6 @@ def speedup_vs_loop(ctx: Context) -> Figure:
 
 def target_case_seconds(ctx: Context) -> Figure:
     """Seconds for 1000 runs x N agents x 1000 steps: measured (full) or projected (quick)."""
-    from testudo.bench.figures import Figure
-
     m = measure(ctx)
     work = 1000 * m["agents"] * 1000
     b = m["batched"]

@@ -18,6 +18,11 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
+
+from testudo.analysis.reader import read_run
+from testudo.bench.fleet import write_fleet
+
 WARM = 0.1  # leading fraction of the steps left out of the steady-state rate
 MAX_PER_PROCESS = 39  # bigger fleets spread over processes: both cores do agent work
 RUN_TIMEOUT_S = 600.0
@@ -54,32 +59,20 @@ def steady_rate(stamps_ns: dict[int, int], warm: float = WARM) -> float:
 
 
 def proxy_step_stamps(mcap: Path) -> dict[int, int]:
-    """step -> log_time of its proxy/step record."""
-    import json
-
-    from mcap.reader import make_reader
-
-    out = {}
-    with open(mcap, "rb") as f:
-        for _, ch, m in make_reader(f).iter_messages():
-            if ch.topic.endswith("/proxy/step"):
-                out[json.loads(m.data)["step"]] = m.log_time
-    return out
+    """step -> log_time of its proxy/step record (the complete steps of the run)."""
+    return dict(enumerate(read_run(mcap).step_log_ns.tolist()))
 
 
 def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: int) -> RunTiming:
     """One `testudo run` to the end; raises RuntimeError with its output if it fails."""
-    import psutil
-
-    root = Path(__file__).resolve().parents[2]
-    argv = [sys.executable, "-m", "testudo.cli", "run", str(scenario), "--out", str(out),
+    argv = [sys.executable, "-P", "-m", "testudo.cli", "run", str(scenario), "--out", str(out),
             "--steps", str(steps), "--agents-per-process", str(per_proc),
             "--no-dashboard", "--quiet"]  # fmt: skip
     t0_ns, t0 = time.time_ns(), time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     log = out / "launcher.log"  # a file, not a pipe: the summary has a line per agent
     with open(log, "wb") as f:
-        proc = subprocess.Popen(argv, cwd=root, stdout=f, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT)
     peak = 0
     try:
         top = psutil.Process(proc.pid)
@@ -121,8 +114,6 @@ def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: i
 
 def fleet_run(followers: int, workdir: Path, *, steps: int, per_proc: int | None = None):
     """A timed run of the fleet of `followers` followers (testudo/bench/fleet.py)."""
-    from testudo.bench.fleet import write_fleet
-
     workdir.mkdir(parents=True, exist_ok=True)
     path = write_fleet(followers, workdir / f"fleet-{followers}.toml", steps=steps)
     agents = followers + 1

@@ -16,12 +16,14 @@ says which N was measured).
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from testudo.bench.figures import Context, Figure
+from testudo.bench import runs, wire
+from testudo.bench.figure import Context, Figure
+from testudo.bench.fleet import write_fleet
 
 QUICK = {"lockstep_steps": 300, "chain_steps": 1000, "n100": (25, 40), "n1000": (25, 40),
          "recorder_count": 50_000, "proxy_samples": 500}  # fmt: skip
@@ -42,10 +44,6 @@ def _workdir(ctx: Context) -> Path:
 
 def _lockstep(ctx: Context) -> dict[str, Any]:
     if "lockstep" not in ctx.cache:
-        import dataclasses
-
-        from testudo.bench import runs, wire
-
         n = _sizes(ctx)["lockstep_steps"]
         # the chain before and after the run (the 2 cores are shared; load drifts): the faster
         # of the two is the messaging limit the ratio is taken against
@@ -67,8 +65,6 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
 def lockstep_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s of `testudo run` (7 agents, proxy and recorder, no dashboard); baseline: the bare
     Zenoh chain with the same number of sequential hops per step."""
-    from testudo.bench.figures import Figure
-
     m = _lockstep(ctx)
     one, packed, chain = m["per_agent"], m["packed"], m["bare_chain"]
     also = (
@@ -88,8 +84,6 @@ def lockstep_steps_per_s(ctx: Context) -> Figure | None:
 
 def bare_chain_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s of a direct peer-to-peer Zenoh chain making the lockstep run's hops per step."""
-    from testudo.bench.figures import Figure
-
     c = _lockstep(ctx)["bare_chain"]
     return Figure(
         value=c["steps_per_s"],
@@ -102,8 +96,6 @@ def bare_chain_steps_per_s(ctx: Context) -> Figure | None:
 
 def lockstep_ratio_to_bare_chain(ctx: Context) -> Figure | None:
     """lockstep_steps_per_s / bare_chain_steps_per_s (target >= 1/5, aiming for 1/3)."""
-    from testudo.bench.figures import Figure
-
     m = _lockstep(ctx)
     chain = m["bare_chain"]["steps_per_s"]
     r = m["per_agent"]["steps_per_s"] / chain
@@ -119,14 +111,10 @@ def lockstep_ratio_to_bare_chain(ctx: Context) -> Figure | None:
 
 
 def _scale(ctx: Context, key: str) -> Figure:
-    from testudo.bench import runs
-    from testudo.bench.figures import Figure
 
     followers, steps = _sizes(ctx)[key]
     cache = ctx.cache.setdefault("scale", {})
     if followers not in cache:
-        import dataclasses
-
         cache[followers] = dataclasses.asdict(runs.fleet_run(followers, _workdir(ctx), steps=steps))
     t = cache[followers]
     base = _lockstep(ctx)["per_agent"]["steps_per_s"]
@@ -155,9 +143,6 @@ def n1000_steps_per_s(ctx: Context) -> Figure | None:
 
 def _recorder(ctx: Context) -> dict[str, Any]:
     if "recorder" not in ctx.cache:
-        from testudo.bench import wire
-        from testudo.bench.fleet import write_fleet
-
         sc = write_fleet(1, _workdir(ctx) / "fleet-1.toml")
         count = _sizes(ctx)["recorder_count"]
         ctx.cache["recorder"] = wire.recorder_throughput(count, sc, _workdir(ctx))
@@ -166,8 +151,6 @@ def _recorder(ctx: Context) -> dict[str, Any]:
 
 def recorder_msgs_per_s(ctx: Context) -> Figure | None:
     """Messages/s the MCAP recorder keeps up with (target >= 50,000) against a bare subscriber."""
-    from testudo.bench.figures import Figure
-
     r = _recorder(ctx)
     return Figure(
         value=r["recorder_msgs_per_s"],
@@ -182,8 +165,6 @@ def recorder_msgs_per_s(ctx: Context) -> Figure | None:
 
 def recorder_lost(ctx: Context) -> Figure | None:
     """Messages published but not in the recording at that rate (target 0)."""
-    from testudo.bench.figures import Figure
-
     r = _recorder(ctx)
     return Figure(
         value=float(r["lost"]),
@@ -195,16 +176,12 @@ def recorder_lost(ctx: Context) -> Figure | None:
 
 def _proxy(ctx: Context) -> dict[str, Any]:
     if "proxy" not in ctx.cache:
-        from testudo.bench import wire
-        from testudo.bench.fleet import write_fleet
-
         sc = write_fleet(1, _workdir(ctx) / "fleet-1.toml")
         ctx.cache["proxy"] = wire.proxy_latency(_sizes(ctx)["proxy_samples"], sc)
     return ctx.cache["proxy"]
 
 
 def _latency(ctx: Context, q: str) -> Figure:
-    from testudo.bench.figures import Figure
 
     p = _proxy(ctx)
     return Figure(

@@ -15,11 +15,15 @@ import sys
 import tempfile
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
+
+from testudo.bench.runs import fleet_run
+
 SIZES = {7: 1500, 25: 600, 100: 300, 250: 120, 1000: 50}  # followers -> steps (~10 s each)
 
 
 def measure(sizes: dict[int, int] = SIZES) -> list[dict]:
-    from testudo.bench.runs import fleet_run
 
     out = []
     with tempfile.TemporaryDirectory(prefix="testudo-scale-") as tmp:
@@ -32,10 +36,8 @@ def measure(sizes: dict[int, int] = SIZES) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     n = [r["followers"] for r in rows]
     ms = [1e3 / r["steps_per_s"] for r in rows]

@@ -32,8 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
+from testudo.analysis.mcap_scan import log_times
+from testudo.messages import Packet, encode
+from testudo.network import names
+from testudo.network.recorder import QUIET_S
+from testudo.network.role import AliveWatch, open_client
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.scenario import load_scenario
+
 HOPS = 4  # agent -> router -> proxy -> router -> agent: see docs/performance.md
-ROOT = Path(__file__).resolve().parents[2]
 READY_S = 30.0
 
 
@@ -44,10 +51,9 @@ def _payload(size: int = 160) -> bytes:
 
 @contextlib.contextmanager
 def helper(argv: list[str], *, ready: str | None = None) -> Iterator[subprocess.Popen]:
-    """A child process (python argv...), stopped on exit; waits for a `ready` stdout line."""
+    """A child process (python -P argv...), stopped on exit; waits for a `ready` stdout line."""
     proc = subprocess.Popen(
-        [sys.executable, *argv],
-        cwd=ROOT,
+        [sys.executable, "-P", *argv],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -83,7 +89,7 @@ def _wait_line(proc: subprocess.Popen, want: str, timeout: float = READY_S) -> s
         if line.startswith(want):
             return line
     raise RuntimeError(
-        f"{proc.args[1:3]} not {want!r} within {timeout:g} s: {''.join(seen)[-500:]}"
+        f"{proc.args[2:4]} not {want!r} within {timeout:g} s: {''.join(seen)[-500:]}"
     )
 
 
@@ -92,8 +98,6 @@ def _echo(spec: dict) -> list[str]:
 
 
 def _session(**kw):
-    from network.session import Endpoints, open_session
-
     return open_session(Endpoints(**kw))
 
 
@@ -102,8 +106,6 @@ def _roundtrips(session, puts: list[tuple[str, bytes]], in_key: str, n: int) -> 
 
     '"step":0' in a payload becomes the round trip's number (the proxy wants step order).
     """
-    from network.session import reliable_publisher
-
     got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     sub = session.declare_subscriber(in_key, lambda s: got.put(b""))
     pubs = {key: reliable_publisher(session, key) for key, _ in puts}
@@ -128,8 +130,6 @@ def _roundtrips(session, puts: list[tuple[str, bytes]], in_key: str, n: int) -> 
 
 def _warm(session, out_key: str, in_key: str) -> None:
     """Until the other end answers (its subscriber may not be matched yet), at most READY_S."""
-    from network.session import reliable_publisher
-
     got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     sub = session.declare_subscriber(in_key, lambda s: got.put(b""))
     pub = reliable_publisher(session, out_key)
@@ -153,8 +153,6 @@ def _warm(session, out_key: str, in_key: str) -> None:
 
 def bare_chain(steps: int) -> dict:
     """Steps/s of a direct peer-to-peer chain making HOPS sequential hops per step."""
-    from network.session import free_port
-
     ep = f"tcp/127.0.0.1:{free_port()}"
     spec = {"mode": "echo", "session": {"mode": "peer", "listen": [ep]},
             "sub": "bench/ping", "pub": "bench/pong"}  # fmt: skip
@@ -179,14 +177,11 @@ def _router(port: int):
 
 
 def _client(port: int):
-    from network.role import open_client
-    from network.session import Endpoints
 
     return open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=READY_S)
 
 
 def _blast(session, key: str, count: int, payload: bytes) -> float:
-    from network.session import reliable_publisher
 
     pub = reliable_publisher(session, key)
     t = time.perf_counter()
@@ -199,12 +194,6 @@ def _blast(session, key: str, count: int, payload: bytes) -> float:
 
 def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
     """Messages/s into run.mcap and the number lost, with a bare subscriber as baseline."""
-    from mcap.reader import make_reader
-
-    from network import names
-    from network.recorder import QUIET_S
-    from network.session import free_port
-
     rid = "benchrec"
     key = names.state(rid, 1)
     payload = _payload(260)  # a state record's size
@@ -235,8 +224,7 @@ def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
                 out["recorder_drained_s"] = time.perf_counter() - t0
         finally:
             s.close()
-    with open(mcap, "rb") as f:
-        stamps = [m.log_time for _, ch, m in make_reader(f).iter_messages() if ch.topic == key]
+    stamps = log_times(mcap, key)
     recorded = len(stamps)
     span = (max(stamps) - min(stamps)) / 1e9 if recorded > 1 else float("nan")
     out["recorded"] = recorded
@@ -261,7 +249,6 @@ def _warm_sub(session, key: str) -> None:
 
 
 def _wait_alive(session, rid: str, role: str) -> None:
-    from network.role import AliveWatch
 
     watch = AliveWatch(session, rid)
     try:
@@ -273,22 +260,16 @@ def _wait_alive(session, rid: str, role: str) -> None:
 
 def proxy_latency(samples: int, scenario: Path) -> dict:
     """Round trips through `testudo proxy` and through a bare echo on the same router (us)."""
-    from agents.core import Packet
-    from network import codec, names
-    from network.session import free_port
-
     rid = "benchproxy"
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
 
-    from testudo.scenario import load_scenario
-
     dyn = load_scenario(scenario).dynamics
 
     def packet(i: int) -> bytes:  # the proxy's guard wants the scenario's dimensions
-        p = Packet(step=0, sender=i, x_hat=np.linspace(-1.25, 1.5, dyn.n),
-                   u_prev=np.linspace(0.5, 0.75, dyn.m))  # fmt: skip
-        return codec.encode(codec.packet_msg(p))
+        p = Packet(step=0, sender=i, x_hat=np.linspace(-1.25, 1.5, dyn.n).tolist(),
+                   u_prev=np.linspace(0.5, 0.75, dyn.m).tolist())  # fmt: skip
+        return encode(p)
 
     with _router(port):
         s = _client(port)

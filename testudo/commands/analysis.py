@@ -2,13 +2,32 @@
 
 from __future__ import annotations
 
-import json as jsonlib
+import shutil
 import sys
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import tyro
+from rich import box
+from rich.console import Console
+from rich.table import Table
+
+from testudo.analysis.export import export_csv
+from testudo.analysis.metrics import analyse, blackout_errors, compare_table
+from testudo.analysis.plots import all_figures, figure_compare
+from testudo.analysis.reader import read_run
+from testudo.analysis.report import (
+    AGENT_HEADERS,
+    agent_rows,
+    summary_rows,
+    window_headers,
+    window_rows,
+    write_html,
+)
+from testudo.errors import UsageError
+from testudo.messages import json_text
 
 RunPaths = Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN.mcap")]
 
@@ -38,11 +57,6 @@ def analyze(
     """
     # Submodules, not the package: the venv's editable install maps top-level packages as
     # namespaces outside the repo's cwd, and then analysis/__init__.py is never run.
-    from analysis.export import export_csv
-    from analysis.metrics import analyse, blackout_errors
-    from analysis.plots import all_figures
-    from analysis.reader import read_run
-    from analysis.report import write_html
 
     data = read_run(list(run))
     _warn(data)
@@ -61,8 +75,7 @@ def analyze(
     if export is not None:
         export_csv(data, export)
     if json:
-        jsonlib.dump(metrics, sys.stdout)
-        sys.stdout.write("\n")
+        print(json_text(metrics))
     else:
         _print_run(metrics)
         for label, p in (("figures", plots), ("report", report), ("tables", export)):
@@ -72,17 +85,6 @@ def analyze(
 
 
 def _print_run(m: dict) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
-
-    from analysis.report import (
-        AGENT_HEADERS,
-        agent_rows,
-        summary_rows,
-        window_headers,
-        window_rows,
-    )
 
     console = Console(width=max(120, _columns()))
     for title, headers, rows in (
@@ -99,7 +101,6 @@ def _print_run(m: dict) -> None:
 
 
 def _columns() -> int:
-    import shutil
 
     return shutil.get_terminal_size((120, 40)).columns
 
@@ -118,15 +119,8 @@ def compare(
         plots: write compare.png (the consensus errors overlaid) into this directory.
         json: print the metrics of every run as JSON ({"runs": [...]}).
     """
-    import numpy as np
-
-    from analysis.metrics import analyse, compare_table
-    from analysis.plots import figure_compare
-    from analysis.reader import read_run
-    from testudo.errors import UserError
-
     if len(runs) < 2:
-        raise UserError("compare: give at least two runs")
+        raise UsageError("compare: give at least two runs")
     results, labels = [], []
     for p in runs:
         data = read_run([p])
@@ -139,11 +133,8 @@ def compare(
         ]
         figure_compare(labels, series, [r["dt"] for r in results], Path(plots) / "compare.png")
     if json:
-        jsonlib.dump({"runs": results}, sys.stdout)
-        sys.stdout.write("\n")
+        print(json_text({"runs": results}))
         return 0
-    from rich.console import Console
-    from rich.table import Table
 
     table = Table(title="runs side by side")
     table.add_column("metric")

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
-import json as jsonlib
-import sys
 import time
 from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from testudo.bench import FIGURES, Context, machine, run_all
+from testudo.messages import json_text
+from testudo.scenario import find_scenario
 
 
 def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = None) -> int:
@@ -22,15 +27,7 @@ def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = No
         scenario: the scenario for the Monte Carlo figures (default: the 7-agent
             scenarios/paper-example-1-designed.toml).
     """
-    from rich.console import Console
-
-    from testudo.bench import Context, machine, run_all
-    from testudo.bench.figures import SCENARIOS
-    from testudo.errors import UserError
-
-    path = scenario or SCENARIOS / "paper-example-1-designed.toml"
-    if not path.is_file():
-        raise UserError(f"--scenario: no such scenario file: {path}")
+    path = find_scenario(scenario or "paper-example-1-designed")
     ctx = Context(quick=quick, scenario=path)
     t0 = time.perf_counter()
     with Console(stderr=True).status("benchmarking", spinner="dots") as status:
@@ -46,18 +43,13 @@ def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = No
     if "mc" in ctx.cache:
         result["monte_carlo"] = ctx.cache["mc"]
     if json:
-        jsonlib.dump(result, sys.stdout)
-        sys.stdout.write("\n")
+        print(json_text(result))
     else:
         _print(figures, info, result["elapsed_s"], quick)
     return 0
 
 
 def _print(figures: dict, info: dict, elapsed: float, quick: bool) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    from testudo.bench import FIGURES
 
     table = Table(title=f"testudo bench{' --quick' if quick else ''}")
     table.add_column("figure", no_wrap=True)

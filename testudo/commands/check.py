@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-import json as jsonlib
-import sys
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
+from rich.table import Table
 
-from testudo.commands.simulate import ScenarioPath
+from testudo.agents.design import design_common_gain, write_designed
+from testudo.agents.estimation import estimation_gap
+from testudo.agents.robust_design import design_attack_aware, write_robust
+from testudo.agents.theory import attacked_growth, check_theorem1
+from testudo.commands.flags import ScenarioArg
+from testudo.errors import UsageError
+from testudo.messages import json_text
 from testudo.scenario import load_scenario
 
 
@@ -21,7 +27,7 @@ def _cplx(zs: np.ndarray) -> str:
     return "[" + ", ".join(parts) + "]"
 
 
-def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
+def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
     Args:
@@ -30,9 +36,6 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
             schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth,
             estimation: the observer's steady-state error as believed, actual and optimal).
     """
-    from agents.estimation import estimation_gap
-    from agents.theory import attacked_growth, check_theorem1
-
     sc = load_scenario(scenario)
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the Bernoulli attack?
@@ -42,11 +45,8 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
         out = res.to_json()
         out["attack_ms_growth"] = growth
         out["estimation"] = None if gap is None else gap.to_json()
-        jsonlib.dump(out, sys.stdout, allow_nan=True)
-        sys.stdout.write("\n")
+        print(json_text(out))
         return 0
-    from rich.console import Console
-    from rich.table import Table
 
     con = Console(highlight=False, soft_wrap=True)
     t = Table(title=f"Theorem 1: {sc.name}", show_header=False)
@@ -87,7 +87,7 @@ def check(scenario: ScenarioPath, /, *, json: bool = False) -> int:
 
 
 def design(
-    scenario: ScenarioPath,
+    scenario: ScenarioArg,
     /,
     *,
     json: bool = False,
@@ -107,8 +107,6 @@ def design(
             (JSON keys gains, rho_closed_loop, ms_growth, stable, ...); exit status 1 when the
             result is not mean-square stable. See docs/robust-design.md.
     """
-    from agents.design import design_common_gain, write_designed
-
     sc = load_scenario(scenario)
     if attacks:
         return _design_attacks(sc, json=json, write=write)
@@ -119,11 +117,8 @@ def design(
         out["written"] = str(write)
         out["written_name"] = written.name
     if json:
-        jsonlib.dump(out, sys.stdout, allow_nan=True)
-        sys.stdout.write("\n")
+        print(json_text(out))
     else:
-        from rich.console import Console
-
         con = Console(highlight=False, soft_wrap=True)
         con.print(f"design for {sc.name}: {res.reason}")
         if res.consensusable:
@@ -144,25 +139,20 @@ def design(
 
 
 def _design_attacks(sc, *, json: bool, write: Path | None) -> int:
-    from agents.robust_design import design_attack_aware, write_robust
-    from testudo.errors import UserError
 
     if sc.attack.probability <= 0:
-        raise UserError(f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0)")
+        raise UsageError(f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0)")
     try:
         res = design_attack_aware(sc)
     except ValueError as exc:
-        raise UserError(f"--attacks: {exc}") from exc
+        raise UsageError(f"--attacks: {exc}") from exc
     out = res.to_json()
     if res.stable and write is not None:
         out["written"] = str(write)
         out["written_name"] = write_robust(sc, res, write).name
     if json:
-        jsonlib.dump(out, sys.stdout, allow_nan=True)
-        sys.stdout.write("\n")
+        print(json_text(out))
     else:
-        from rich.console import Console
-
         con = Console(highlight=False, soft_wrap=True)
         con.print(f"attack-aware design for {sc.name}: {res.reason}")
         for i, G in enumerate(res.gains, start=1):

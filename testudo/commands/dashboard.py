@@ -4,6 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from testudo.commands.flags import run_id_flag
+from testudo.dashboard.app import DashboardApp
+from testudo.errors import UsageError
+from testudo.network import security
+from testudo.network.role import Lifetime, fetch_scenario
+from testudo.network.session import Endpoints, open_session
+from testudo.scenario import load_scenario
+
 
 def dashboard(
     *,
@@ -33,22 +41,11 @@ def dashboard(
         fps: Frames drawn per second at most; intermediate states are skipped, never lost.
         scenario_timeout: Seconds to wait for the run's scenario when no file is given.
     """
-    from dashboard.app import DashboardApp
-    from dashboard.source import fetch_scenario
-    from network import names, security
-    from network.role import Lifetime
-    from network.session import Endpoints, open_session
-    from testudo.errors import UserError
-    from testudo.scenario import load_scenario
-
-    try:
-        names.check_run_id(run_id)
-    except ValueError as exc:
-        raise UserError(f"--run-id: {exc}") from None
+    run_id_flag(run_id)
     if not 0 <= port <= 65535:
-        raise UserError(f"--port: {port} is not a TCP port (0-65535)")
+        raise UsageError(f"--port: {port} is not a TCP port (0-65535)")
     if fps <= 0:
-        raise UserError(f"--fps: must be positive, got {fps:g}")
+        raise UsageError(f"--fps: must be positive, got {fps:g}")
     spec = load_scenario(scenario) if scenario is not None else None
     life = Lifetime()  # SIGINT / SIGTERM, and the launcher's death (the parent watch)
     session = open_session(Endpoints(connect=connect, config=security.client_config_from_env()))

@@ -1,6 +1,6 @@
-"""The agent process: one or more :class:`agents.core.AgentCore` driven over Zenoh.
+"""The agent host process: one or more :class:`testudo.agents.core.AgentCore` over Zenoh.
 
-Per step k, exactly in agents/simulate.run_once's order (so states match to the last bit):
+Per step k, exactly in testudo.agents.simulate.run_once's order (so states match bit for bit):
 wait until the clock allows k (clock/tick), `sense()` every hosted agent and publish its
 packet {k, x^_i(k|k), u_i(k-1)} on names.packet; for each hosted follower wait for its
 inbox of step k from the proxy (the delivered packets, and the dropped or missing senders,
@@ -22,15 +22,16 @@ from __future__ import annotations
 import collections
 import queue
 from collections.abc import Mapping
-from typing import Any
 
 import zenoh
 
-from agents.core import AgentCore, Packet, StateRecord
-from network import codec, names
-from network.clock import LEAD
-from network.role import Lifetime, declare_alive
-from network.session import reliable_publisher
+from testudo.agents.core import AgentCore
+from testudo.errors import MessageError
+from testudo.messages import Inbox, Packet, State, Tick, decode, encode
+from testudo.network import names
+from testudo.network.clock import LEAD
+from testudo.network.role import Lifetime, declare_alive
+from testudo.network.session import reliable_publisher
 from testudo.scenario import Scenario
 
 RESEND = 2 * LEAD  # steps of packets kept for a restarted proxy (agents run <= LEAD ahead)
@@ -47,7 +48,7 @@ class AgentHost:
         ids: tuple[int, ...],
         life: Lifetime,
         *,
-        resume: Mapping[int, Mapping[str, Any]] | None = None,
+        resume: Mapping[int, State] | None = None,
     ) -> None:
         bad = [i for i in ids if not 0 <= i < len(sc.agents)]
         if bad or not ids or len(set(ids)) != len(ids):
@@ -56,7 +57,7 @@ class AgentHost:
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
         self._resume = dict(resume or {})
         self._events: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()  # C hand-off
-        self._inbox: dict[int, dict[int, dict[str, Any]]] = {}  # step -> receiver -> message
+        self._inbox: dict[int, dict[int, Inbox]] = {}  # step -> receiver -> its inbox
         self._allowed = -1
         self._step = 0  # the step being run: older inboxes are stale
         self._sent: collections.deque[tuple[int, bytes]] = collections.deque(
@@ -107,25 +108,19 @@ class AgentHost:
                 self._pub_packet[agent].put(data)
             return not self.life.done()
         try:
-            obj = codec.decode(payload)
-        except codec.CodecError:
-            return True
-        step = obj.get("step")
-        if not isinstance(step, int):
-            return True
-        if kind == "tick":
-            self._allowed = max(self._allowed, step)
-        elif step >= self._step:
-            self._inbox.setdefault(step, {})[obj.get("receiver")] = obj
+            if kind == "tick":
+                self._allowed = max(self._allowed, decode(payload, Tick).step)
+            else:
+                box = decode(payload, Inbox)
+                if box.step >= self._step:
+                    self._inbox.setdefault(box.step, {})[box.receiver] = box
+        except MessageError:
+            return True  # only the proxy and the clock may publish here (the ACL); never happens
         return not self.life.done()
 
-    def _delivered(self, msg: dict[str, Any]) -> dict[int, Packet]:
-        dyn = self.sc.dynamics
-        out = {}
-        for obj in msg["packets"]:
-            p = codec.packet_from(obj, dyn.n, dyn.m)
-            out[p.sender] = p
-        return out
+    def _delivered(self, box: Inbox) -> dict[int, Packet]:
+        n, m = self.sc.dynamics.n, self.sc.dynamics.m
+        return {p.sender: p for p in box.packets if len(p.x_hat) == n and len(p.u_prev) == m}
 
     def _first_step(self) -> int | None:
         """0, or for a restarted agent the first step the clock allows (None: stopped)."""
@@ -144,7 +139,7 @@ class AgentHost:
         start = self._first_step()
         if start is None:
             return False
-        records: list[StateRecord] = []  # of the step before, not yet published
+        records: list[State] = []  # of the step before, not yet published
         need = {c.id for c in self.cores if c.neighbours}
         try:
             for k in range(start, self.sc.run.steps):
@@ -155,7 +150,7 @@ class AgentHost:
                     if not self._pump():
                         return False
                 for c in self.cores:
-                    data = codec.packet_bytes(c.sense())
+                    data = encode(c.sense())
                     self._pub_packet[c.id].put(data)
                     self._sent.append((c.id, data))
                 # the records of step k-1 after the packets of step k: off the step's path
@@ -165,9 +160,7 @@ class AgentHost:
                         return False
                 got = self._inbox.pop(k, {})
                 records = [
-                    c.act(self._delivered(got[c.id]), got[c.id].get("lost", ()))
-                    if c.id in need
-                    else c.act({})
+                    c.act(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else c.act({})
                     for c in self.cores
                 ]
                 for c in self.cores:
@@ -176,9 +169,9 @@ class AgentHost:
         finally:
             self._publish(records)  # stopped early too: a finished step stays on the record
 
-    def _publish(self, records: list[StateRecord]) -> None:
+    def _publish(self, records: list[State]) -> None:
         for r in records:
-            self._pub_state[r.agent].put(codec.state_bytes(r))
+            self._pub_state[r.agent].put(encode(r))
         records.clear()
 
     def close(self) -> None:

@@ -1,0 +1,173 @@
+"""The package's shape: one namespace, imports in one direction, light relay roles.
+
+Layers, bottom to top (the README's layout table):
+
+1. the scenario model, the messages and the errors (testudo, .errors, .messages, .scenario);
+2. the control maths (testudo.agents);
+3. the wire (testudo.network);
+4. analysis and the dashboard (testudo.analysis, testudo.dashboard);
+5. the CLI: commands, launcher, bench (testudo.commands, .launcher, .bench, .cli).
+
+No module imports from a layer above its own, no import of a testudo module sits inside a
+function (that is how cycles used to be dodged), and the modules form no import cycle.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# package -> folder of the checkout (pyproject.toml's package-dir mapping)
+FOLDERS = {
+    "testudo": ROOT / "testudo",
+    "testudo.agents": ROOT / "agents",
+    "testudo.network": ROOT / "network",
+    "testudo.analysis": ROOT / "analysis",
+    "testudo.dashboard": ROOT / "dashboard",
+    "testudo.scenarios": ROOT / "scenarios",
+}
+BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
+
+
+def layer(module: str) -> int:
+    parts = module.split(".")
+    if parts[0] != "testudo":
+        raise ValueError(module)
+    top = parts[1] if len(parts) > 1 else ""
+    if top in ("", "errors", "messages", "scenario", "scenarios"):
+        return 1
+    if top == "agents":
+        return 2
+    if top == "network":
+        return 3
+    if top in ("analysis", "dashboard"):
+        return 4
+    if top in ("commands", "launcher", "bench", "cli"):
+        return 5
+    raise AssertionError(f"{module}: no layer assigned; add it to tests/test_layers.py")
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg, folder in FOLDERS.items():
+        for path in folder.rglob("*.py"):
+            rel = path.relative_to(folder).with_suffix("")
+            if pkg == "testudo" and rel.parts[0] in ("agents", "network"):
+                continue
+            parts = [p for p in rel.parts if p != "__init__"]
+            out[".".join([pkg, *parts])] = path
+    return out
+
+
+def _imports(module: str, path: Path) -> list[tuple[str, int, bool]]:
+    """(imported module, line, inside a function) for every import of `path`."""
+    tree = ast.parse(path.read_text(), str(path))
+    found = []
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            inner = in_function or isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef)
+            if isinstance(child, ast.Import):
+                found.extend((a.name, child.lineno, in_function) for a in child.names)
+            elif isinstance(child, ast.ImportFrom):
+                base = child.module or ""
+                if child.level:
+                    found.append((f"relative import (level {child.level})", child.lineno, False))
+                    continue
+                for a in child.names:  # `from testudo.network import names` imports a module
+                    full = f"{base}.{a.name}"
+                    found.append((full if full in ALL else base, child.lineno, in_function))
+            visit(child, inner)
+
+    visit(tree, False)
+    return found
+
+
+ALL = modules()
+
+
+def test_the_map_of_modules_is_complete():
+    assert len(ALL) > 60 and "testudo.network.proxy" in ALL and "testudo.agents.core" in ALL
+    for name in ALL:
+        layer(name)  # every module has a layer
+
+
+def test_imports_point_down_and_never_hide_in_functions():
+    problems = []
+    for name, path in ALL.items():
+        for target, line, in_function in _imports(name, path):
+            where = f"{path.relative_to(ROOT)}:{line}"
+            if target.startswith("relative import"):
+                problems.append(f"{where}: {target}: testudo imports absolutely")
+                continue
+            if target.split(".")[0] in BARE:
+                problems.append(f"{where}: bare `{target}` (use testudo.{target})")
+            if not target.startswith("testudo"):
+                continue
+            if in_function:
+                problems.append(f"{where}: imports {target} inside a function")
+            if layer(target) > layer(name):
+                problems.append(
+                    f"{where}: {name} (layer {layer(name)}) imports {target} "
+                    f"(layer {layer(target)})"
+                )
+    assert problems == []
+
+
+def test_no_import_cycles():
+    graph = {
+        name: {t for t, _l, _f in _imports(name, path) if t in ALL and t != name}
+        for name, path in ALL.items()
+    }
+    state: dict[str, int] = {}
+
+    def visit(n: str, trail: list[str]) -> None:
+        state[n] = 1
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*trail, n, m]))
+            if m not in state:
+                visit(m, [*trail, n])
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n, [])
+
+
+def test_library_layers_raise_their_own_errors_not_the_clis():
+    offenders = [
+        str(path.relative_to(ROOT))
+        for name, path in ALL.items()
+        if layer(name) < 5 and "UsageError" in path.read_text() and name != "testudo.errors"
+    ]
+    assert offenders == []
+
+
+def test_tests_and_docs_use_the_namespace():
+    bare = []
+    for path in (ROOT / "tests").glob("*.py"):
+        for target, line, _f in _imports("tests", path):
+            if target.split(".")[0] in BARE:
+                bare.append(f"{path.name}:{line}: {target}")
+    assert bare == []
+
+
+@pytest.mark.parametrize(
+    "module",
+    ["testudo.network.proxy", "testudo.network.recorder", "testudo.network.clock"],
+)
+def test_relay_roles_load_neither_scipy_nor_filterpy(module):
+    code = (
+        f"import sys, {module}; "
+        "print(','.join(m for m in ('scipy', 'filterpy') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"

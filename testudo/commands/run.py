@@ -1,0 +1,84 @@
+"""`testudo run`: a whole run as separate processes over Zenoh (testudo.launcher)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from testudo.commands.flags import EndpointList, ScenarioArg, run_id_flag
+from testudo.errors import UsageError
+from testudo.launcher import Launch, launch
+
+
+def run(
+    scenario: ScenarioArg,
+    /,
+    *,
+    out: Path | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    pace: float = 0.0,
+    no_dashboard: bool = False,
+    agents_per_process: int = 1,
+    run_id: str | None = None,
+    port: int | None = None,
+    external: tuple[int, ...] = (),
+    quiet: bool = False,
+    restart: bool = False,
+    step_timeout: float = 2.0,
+    no_auth: bool = False,
+    acl_log: bool = False,
+    listen: EndpointList = (),
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+) -> int:
+    """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
+
+    Args:
+        scenario: the scenario TOML file.
+        out: the run's folder (default: a fresh runs/<timestamp>-<run_id>/).
+        steps: override the scenario's run.steps.
+        seed: override the scenario's run.seed.
+        pace: cap the step rate at this many steps per second (0 = as fast as lockstep goes).
+        no_dashboard: do not start the dashboard.
+        agents_per_process: host this many agents in each agent process.
+        run_id: the run id (default: a fresh one).
+        port: the hub's loopback TCP port (default: a free one).
+        external: agent ids NOT started here: they join with `testudo agent --connect`.
+        quiet: no progress bar.
+        restart: start a dead agent process again; it rejoins from its last state.
+        step_timeout: seconds the proxy waits for a silent agent before stepping without it.
+        no_auth: an open router (no per-run credentials, no access control): debugging only.
+        acl_log: the router logs every access decision to DIR/logs/router.log (large).
+        listen: extra endpoints the hub listens on, for agents on other hosts, e.g.
+            tls/0.0.0.0:7448 (repeatable; the run's own processes stay on loopback).
+        tls_cert: the hub's certificate for tls/ endpoints (with --tls-key).
+        tls_key: the certificate's private key.
+    """
+    if (tls_cert is None) != (tls_key is None):
+        raise UsageError("--tls-cert and --tls-key go together")
+
+    run_id_flag(run_id or "x")
+    if step_timeout <= 0:
+        raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
+    return launch(
+        Launch(
+            scenario=scenario,
+            out=out,
+            steps=steps,
+            seed=seed,
+            pace=pace,
+            dashboard=not no_dashboard,
+            agents_per_process=agents_per_process,
+            run_id=run_id,
+            port=port,
+            external=tuple(external),
+            quiet=quiet,
+            restart=restart,
+            step_timeout=step_timeout,
+            auth=not no_auth,
+            acl_log=acl_log,
+            listen=tuple(listen),
+            tls_cert=tls_cert,
+            tls_key=tls_key,
+        )
+    )

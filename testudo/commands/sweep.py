@@ -1,0 +1,116 @@
+"""`testudo sweep`: the noise floor over a grid of attack settings (testudo.agents.sweep)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from testudo.agents.sweep import sweep_grid
+from testudo.analysis.plots import figure_sweep
+from testudo.commands.flags import ScenarioArg
+from testudo.errors import UsageError
+from testudo.messages import json_text
+from testudo.scenario import COMPENSATION_MODES, load_scenario
+
+
+def parse_alpha(text: str) -> list[float]:
+    """ "a:b:n" (n evenly spaced values from a to b inclusive) or a comma list, all in [0, 1]."""
+    try:
+        if ":" in text:
+            lo, hi, count = text.split(":")
+            if int(count) < 1:
+                raise ValueError
+            values = [float(v) for v in np.linspace(float(lo), float(hi), int(count))]
+        else:
+            values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(
+            f"--alpha: expected START:STOP:COUNT or a comma list, got {text!r}"
+        ) from None
+    if not all(0.0 <= v <= 1.0 for v in values):
+        raise UsageError(f"--alpha: probabilities must lie in [0, 1], got {text!r}")
+    return values
+
+
+def parse_bursts(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(
+            f"--max-burst: expected a comma list of whole numbers, got {text!r}"
+        ) from None
+    if any(v < 0 for v in values):
+        raise UsageError(f"--max-burst: must be >= 0, got {text!r}")
+    return values
+
+
+def sweep(
+    scenario: ScenarioArg,
+    /,
+    *,
+    alpha: str = "0:0.9:10",
+    max_burst: str = "1,2,4,8",
+    runs: int = 100,
+    steps: int | None = None,
+    seed: int | None = None,
+    modes: str = ",".join(COMPENSATION_MODES),
+    plots: Path | None = None,
+    json: bool = False,
+) -> int:
+    """The noise floor over a grid of attack settings, per compensation mode: where the
+    formation breaks.
+
+    Args:
+        scenario: the scenario TOML file (its scope, targets and schedules are kept).
+        alpha: attack probabilities, START:STOP:COUNT (inclusive) or a comma list.
+        max_burst: the burst bounds d, a comma list.
+        runs: Monte Carlo runs per cell (the same draws in every cell).
+        steps: override the scenario's run.steps.
+        seed: override the scenario's run.seed.
+        modes: compensation modes to sweep, a comma list (default: all of them).
+        plots: write one heat map per mode to this directory (sweep-MODE.png).
+        json: print the grid as JSON (noise_floor[alpha][d], null where not finite).
+    """
+    alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
+    mode_list = [m.strip() for m in modes.split(",")]
+    bad = [m for m in mode_list if m not in COMPENSATION_MODES]
+    if bad:
+        raise UsageError(f"--modes: {bad[0]!r} is not one of {', '.join(COMPENSATION_MODES)}")
+    if runs < 1:
+        raise UsageError(f"--runs: must be at least 1, got {runs}")
+    sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    cells = len(alphas) * len(bursts) * len(mode_list)
+    with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:
+        task = bar.add_task("sweeping", total=cells)
+        result = sweep_grid(sc, alphas, bursts, mode_list, runs, on_cell=lambda: bar.advance(task))
+    if plots is not None:
+        result["plots"] = [str(p) for p in figure_sweep(result, plots)]
+    if json:
+        print(json_text(result))
+    else:
+        _print_sweep(result)
+    return 0
+
+
+def _print_sweep(res: dict) -> None:
+    console = Console()
+    for mode, grid in res["modes"].items():
+        table = Table(
+            title=f"{res['scenario']}: noise floor, compensation {mode!r}, {res['runs']} runs"
+        )
+        table.add_column("alpha \\ d")
+        for d in res["max_burst"]:
+            table.add_column(str(d), justify="right")
+        for a, row, div in zip(res["alpha"], grid["noise_floor"], grid["diverged"], strict=True):
+            cells = [
+                "[red]diverges[/red]" if bad else f"{v:.3g}"
+                for v, bad in zip(row, div, strict=True)
+            ]
+            table.add_row(f"{a:.2f}", *cells)
+        console.print(table)
+    for p in res.get("plots", []):
+        console.print(f"wrote {p}")

@@ -1,0 +1,297 @@
+"""Every message on the wire and in MCAP, each with one typed definition (a msgspec Struct).
+
+Encoding (:func:`encode`), decoding with validation (:func:`decode`) and each channel's JSON
+schema (:func:`json_schema`) all come from the classes below; nothing else in testudo writes
+or parses a message by hand. msgspec was picked by measured speed on this machine: a packet
+decodes and validates in 1.6 us (json.loads alone: 7.5 us) and encodes in 0.8 us
+(json.dumps: 12 us).
+
+Numbers. Floats are written as the shortest text that reads back to the same float64, so a
+packet decoded by a receiver holds bit for bit the estimate its sender computed. RFC 8259 JSON
+has no NaN or infinity: they are written as ``null``, and a :data:`Num` field reads ``null``
+back as None, which :func:`vector` turns into NaN (a diverged state stays NaN in the record).
+
+Field order matters in one place: every message that has a step puts it first, so a recorder
+can spot the last step's messages by the prefix ``{"step":K,`` without decoding them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import msgspec
+import numpy as np
+
+from testudo.errors import InvalidMessageError, MalformedMessageError
+
+Num = float | None  # a number; None (JSON null) stands for NaN or infinity (RFC 8259)
+
+
+class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
+    """Base of every message: immutable, unknown fields refused, defaults left out."""
+
+
+def vector(values: Sequence[Num]) -> np.ndarray:
+    """A float array of a message's numbers, null read back as NaN."""
+    return np.array(values, dtype=float)
+
+
+# --- the control loop (eq. (9)'s data) ---------------------------------------------------------
+
+
+class Packet(Message):
+    """What agent `sender` sends at step k: its estimate x^(k|k) (6) and its last input u(k-1)."""
+
+    step: int
+    sender: int
+    x_hat: list[Num]
+    u_prev: list[Num]
+
+
+class Inbox(Message):
+    """What the proxy delivers to `receiver` for step k.
+
+    `packets` are the delivered ones (as their senders sent them); `dropped` the senders whose
+    packet the attack dropped; `missing` senders that sent nothing (a dead or frozen process);
+    `lost` those missing so long that the receiver leaves them out of (9).
+    """
+
+    step: int
+    receiver: int
+    packets: list[Packet]
+    dropped: list[int]
+    missing: list[int] = []
+    lost: list[int] = []
+
+
+class State(Message):
+    """Agent i at step k after it computed u(k): true x(k), z(k) (3), x^(k|k) (6), u(k) (9)."""
+
+    step: int
+    agent: int
+    x: list[Num]
+    z: list[Num]
+    x_hat: list[Num]
+    u: list[Num]
+
+
+class ProxyStep(Message):
+    """The proxy's record of step k: receivers attacked, packets sent = dropped + delivered.
+
+    `dropped_edges` ([sender, receiver]) only for link-scope attacks; `missing` senders whose
+    packet never came.
+    """
+
+    step: int
+    attacked: list[int]
+    sent: int
+    dropped: int
+    delivered: int
+    dropped_edges: list[tuple[int, int]] | None = None
+    missing: list[int] = []
+
+
+class Tick(Message):
+    """The clock's permission: agents may run every step up to `step`."""
+
+    step: int
+
+
+# --- live commands -------------------------------------------------------------------------------
+
+Mode = Literal["auto", "force", "off"]
+
+
+class SetMode(Message, tag_field="op", tag="agent"):
+    """Receiver `agent`: attacked as the scenario says (auto), at every step (force), or never."""
+
+    agent: int
+    mode: Mode
+
+
+class SetAttack(Message, tag_field="op", tag="set"):
+    """New Bernoulli parameters: alpha and / or the burst bound d."""
+
+    probability: float | None = None
+    max_burst: int | None = None
+
+
+class StopAll(Message, tag_field="op", tag="stop_all"):
+    """Every attack off (and every receiver back to auto) until Enable."""
+
+
+class Enable(Message, tag_field="op", tag="enable"):
+    """Attacks on again after StopAll."""
+
+
+AttackCommand = SetMode | SetAttack | StopAll | Enable
+
+
+class Pause(Message, tag_field="op", tag="pause"):
+    """Hold the clock's permission where it is."""
+
+
+class Resume(Message, tag_field="op", tag="resume"):
+    """Let the clock run again."""
+
+
+class StepOnce(Message, tag_field="op", tag="step"):
+    """One more step while paused."""
+
+
+class Pace(Message, tag_field="op", tag="pace"):
+    """Steps per second (0: as fast as lockstep goes)."""
+
+    hz: float
+
+
+ClockCommand = Pause | Resume | StepOnce | Pace
+
+
+class Applied(Message):
+    """A command as its receiver (the proxy or the clock) applied it, at step `step`.
+
+    A command that could not be applied keeps its text in `raw` and the reason in `error`.
+    """
+
+    step: int
+    command: SetMode | SetAttack | StopAll | Enable | Pause | Resume | StepOnce | Pace | None = None
+    error: str | None = None
+    raw: str | None = None
+
+
+# --- the run's own record ------------------------------------------------------------------------
+
+RejectionCode = Literal[
+    "too_large",
+    "not_json",
+    "schema",
+    "non_finite",
+    "bad_key",
+    "unknown",
+    "mismatch",
+    "past",
+    "future",
+    "duplicate",
+]
+
+
+class Rejected(Message):
+    """A payload the proxy refused (testudo.network.guard), with its key and code."""
+
+    step: int
+    code: RejectionCode
+    key: str
+    text: str
+
+
+class ReceiverAttack(Message):
+    """One receiver's attack rates: nominal alpha, effective (burst bound), measured."""
+
+    nominal: float
+    effective: float
+    measured: float
+    longest_burst: int
+
+
+class ProxySummary(Message):
+    """The proxy's end-of-run report."""
+
+    steps: int
+    max_burst: int
+    receivers: dict[str, ReceiverAttack]
+    rejected: dict[str, int] = {}
+    missing_steps: dict[str, int] = {}
+    start_step: int = 0
+
+
+EventKind = Literal["started", "exited", "died", "restarted", "missing", "rejoined"]
+
+
+class Event(Message):
+    """A process of the run came or went (from the launcher), or an agent went missing."""
+
+    event: EventKind
+    role: str
+    time: float
+    pid: int | None = None
+    code: int | None = None
+    step: int | None = None
+    agent: int | None = None
+
+
+class ScenarioReply(Message):
+    """What the run's scenario queryable answers: the TOML text and the run's overrides."""
+
+    toml: str
+    path: str
+    steps: int
+    seed: int
+
+
+# --- encoding, decoding, schemas -----------------------------------------------------------------
+
+_ENCODER = msgspec.json.Encoder()
+_DECODERS: dict[Any, msgspec.json.Decoder] = {}
+
+
+def encode(msg: Message) -> bytes:
+    """The JSON bytes of one message."""
+    return _ENCODER.encode(msg)
+
+
+def decode(payload: bytes, kind: Any) -> Any:
+    """Decode and validate `payload` as `kind` (a Message class or a union of them).
+
+    Raises InvalidMessageError naming the field ("Expected `int`, got `str` - at `$.step`"), or
+    MalformedMessageError for bytes that are not JSON (both are testudo.errors.MessageError).
+    """
+    dec = _DECODERS.get(kind)
+    if dec is None:
+        dec = _DECODERS[kind] = msgspec.json.Decoder(kind)
+    try:
+        return dec.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise InvalidMessageError(str(exc)) from None
+    except msgspec.DecodeError as exc:
+        raise MalformedMessageError(str(exc)) from None
+
+
+_UNION_TITLES = {AttackCommand: "testudo.AttackCommand", ClockCommand: "testudo.ClockCommand"}
+
+
+def json_schema(kind: Any) -> dict[str, Any]:
+    """The JSON schema of `kind` with every $ref inlined (MCAP viewers want no $ref)."""
+    raw = msgspec.json.schema(kind)
+    if kind in _UNION_TITLES:
+        raw["title"] = _UNION_TITLES[kind]
+    defs = raw.pop("$defs", {})
+
+    def inline(node: Any) -> Any:
+        if isinstance(node, dict):
+            if "$ref" in node:
+                name = node["$ref"].rsplit("/", 1)[-1]
+                return inline({**defs[name], "title": f"testudo.{name}"})
+            return {k: inline(v) for k, v in node.items() if k != "discriminator"}
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        return node
+
+    return inline(raw)
+
+
+def _plain(obj: Any) -> Any:
+    """numpy scalars and arrays as Python numbers and lists (for json_text)."""
+    if isinstance(obj, np.ndarray | np.generic):
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON")
+
+
+_TEXT_ENCODER = msgspec.json.Encoder(enc_hook=_plain)
+
+
+def json_text(obj: Any) -> str:
+    """Any JSON-like value (a command's --json report) as RFC 8259 text: NaN and infinity
+    become null, as on the wire."""
+    return _TEXT_ENCODER.encode(obj).decode()
