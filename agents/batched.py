@@ -215,7 +215,6 @@ class _Engine:
         I_n = np.eye(n)
         snd = self.snd
         attack = AttackProcess(sc, runs=R)
-        everyone = np.ones((R, n_agents), dtype=bool)  # in process every packet comes
 
         # Step-major noise: [step, run, agent, .] and [step, run, chain].
         V = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., :l], self.Fr.T), 2, 0))
@@ -256,7 +255,7 @@ class _Engine:
             u_prev = u_hist[0]
             # 2. DoS: one uniform per chain and step, runs capped at d; each edge's fate.
             attacked, drop = attack.step(k, U[k])
-            got = fates(self.links, everyone, drop) == DELIVERED
+            got = fates(self.links, None, drop) == DELIVERED  # in process every packet comes
             # 3. predictor (7)-(8) per edge: the delivered copy, or the last one propagated.
             if mode == "predict":
                 prop = _mm(est, A_T) + drive_u0

@@ -75,16 +75,19 @@ class Links:
         return out
 
 
-def fates(links: Links, present: np.ndarray, drop: np.ndarray) -> np.ndarray:
+def fates(links: Links, present: np.ndarray | None, drop: np.ndarray) -> np.ndarray:
     """The fate of every edge's packet at one step, [..., edge] int8.
 
     Args:
         links: the edges.
-        present: [..., agent] bool, the sender's packet of the step came.
+        present: [..., agent] bool, the sender's packet of the step came; None: every packet
+            came (an in-process driver).
         drop: [..., edge] bool, the attack drops the edge at the step.
     """
-    came = np.take(present, links.sender, axis=-1)
-    return np.where(came, np.where(drop, DROPPED, DELIVERED), MISSING).astype(np.int8)
+    fate = np.where(drop, np.int8(DROPPED), np.int8(DELIVERED))
+    if present is not None:
+        fate[~np.take(present, links.sender, axis=-1)] = MISSING
+    return fate
 
 
 @dataclasses.dataclass(frozen=True)

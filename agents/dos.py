@@ -80,6 +80,7 @@ class AttackProcess:
         self.enabled = True
         self.followers = tuple(a.id for a in scenario.agents[1:])
         self.mode: dict[int, Mode] = dict.fromkeys(self.followers, "auto")
+        self._masks = self._mode_masks()
         self._targeted = np.isin(self.followers, cfg.targets)
         self._windows, self._periodic = cfg.windows, cfg.periodic
         self._rcv = self.links.receiver - 1  # each edge's receiver among the followers
@@ -94,6 +95,8 @@ class AttackProcess:
     def scheduled(self, step: int) -> np.ndarray:
         """[follower] bool: attacked at `step` by a window or a periodic attack."""
         on = np.zeros(len(self.followers), dtype=bool)
+        if not (self._windows or self._periodic):
+            return on
         for w in self._windows:
             if w.start <= step < w.stop:
                 on[[a - 1 for a in w.agents]] = True
@@ -107,9 +110,9 @@ class AttackProcess:
 
         Returns (attacked [run, follower], drop [run, edge]) and advances the burst counters.
         """
-        modes = np.array([self.mode[r] for r in self.followers])
-        active = self.enabled & (modes == "auto") & self._targeted
-        forced = self.enabled & (modes != "off") & ((modes == "force") | self.scheduled(k))
+        auto, force, off = self._masks
+        active = self.enabled & auto & self._targeted
+        forced = self.enabled & ~off & (force | self.scheduled(k))
         alpha, d = self.probability, self.max_burst
         if self.scope == "receiver":
             hit = active & (self.burst < d) & (uniforms < alpha)
@@ -144,7 +147,13 @@ class AttackProcess:
             self.enabled = True
         else:
             raise CommandError(f"{command!r} is not an attack command")
+        self._masks = self._mode_masks()
         return command
+
+    def _mode_masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """[follower] bool masks of the modes auto, force and off."""
+        modes = np.array([self.mode[r] for r in self.followers])
+        return modes == "auto", modes == "force", modes == "off"
 
 
 class AttackModel(AttackProcess):

@@ -25,13 +25,14 @@ def formation_errors(z: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """e_i(k) = ||z_i(k) - z_0(k) - f_i||^2, [..., follower] from z [..., agent, n]."""
     with np.errstate(over="ignore", invalid="ignore"):
         err = z[..., 1:, :] - z[..., :1, :] - offsets[1:]
-        return np.sum(err**2, axis=-1)
+        return np.einsum("...i,...i->...", err, err)
 
 
 def consensus_error(z: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Mean over followers of e_i(k), from z [..., agent, n] (Definition 1 with offsets)."""
     with np.errstate(over="ignore", invalid="ignore"):
-        return np.mean(formation_errors(z, offsets), axis=-1)
+        err = z[..., 1:, :] - z[..., :1, :] - offsets[1:]
+        return np.einsum("...ai,...ai->...", err, err) / err.shape[-2]
 
 
 def noise_floor(ms: np.ndarray) -> float:
