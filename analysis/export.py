@@ -1,6 +1,7 @@
 """Tidy CSV tables of a run, for pandas / polars users (`testudo analyze --export DIR`).
 
 - states.csv: one row per agent and step: step, t, agent, attacked, x0.., z0.., x_hat0.., u0..
+  (with [view] state_names = ["speed", ...]: x_speed.., z_speed.., x_hat_speed.. instead)
 - messages.csv: one row per message fate: step, sender, receiver, fate (delivered / dropped /
   missing when the inbox record was not recorded).
 
@@ -18,11 +19,14 @@ FATES = {1: "delivered", 0: "dropped", -1: "missing"}
 
 
 def state_columns(run: RunData) -> list[str]:
-    n, m = run.x.shape[2], run.u.shape[2]
+    named = run.scenario.state_names
     cols = ["step", "t", "agent", "attacked"]
-    for name, size in (("x", n), ("z", n), ("x_hat", n), ("u", m)):
-        cols += [f"{name}{c}" for c in range(size)]
-    return cols
+    for prefix in ("x", "z", "x_hat"):
+        if named is None:
+            cols += [f"{prefix}{c}" for c in range(run.x.shape[2])]
+        else:
+            cols += [f"{prefix}_{name}" for name in named]
+    return cols + [f"u{c}" for c in range(run.u.shape[2])]
 
 
 def export_csv(run: RunData, out_dir: Path) -> dict[str, Path]:

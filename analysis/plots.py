@@ -5,6 +5,7 @@
   p(k+1) = p(k) + dt v(k) (cos theta(k), sin theta(k)) from the origin (dead reckoning);
 - states.png: each state component of every agent against time, the attacked steps shaded
   (darker when more receivers are attacked), as in the paper's velocity and heading figures;
+  each axis is labelled with the scenario's [view] state_names (default x[c]);
 - consensus.png: ms consensus error and every follower's e_i(k) on a log axis;
 - attacks.png: the raster alpha_i(k), agent x step;
 - blackout.png: the error of each receiver's belief x*_j (7) on dropped steps, against the
@@ -103,7 +104,7 @@ def figure_states(run: RunData, path: Path) -> Path:
             ax.plot(run.t, run.x[:, a, c], lw=0.9, label=f"agent {a}", zorder=2)
         _finite_limits(ax, run.x[:, :, c])
         _shade(ax, run)
-        ax.set_ylabel(f"x[{c}]")
+        ax.set_ylabel(run.scenario.state_labels[c])
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=min(run.x.shape[1], 7), loc="upper left")
     axes[0].set_title(f"{run.scenario.name}: states (shaded: attacked steps)", fontsize=9)

@@ -27,10 +27,10 @@ SCALES = {"x": {"time": False}, "att": {"range": (0.0, 1.0)}}
 
 
 def component_names(scenario: Scenario) -> list[str]:
-    n = scenario.dynamics.n
-    names = [f"x[{c}]" for c in range(n)]
+    """Chart titles: [view] state_names, else x[c] (with speed / heading from the view)."""
+    names = list(scenario.state_labels)
     view = scenario.view
-    if view is not None and view.kind == "speed_heading":
+    if scenario.state_names is None and view is not None and view.kind == "speed_heading":
         v, th = view.components
         names[v], names[th] = f"x[{v}] speed", f"x[{th}] heading"
     return names

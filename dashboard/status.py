@@ -11,8 +11,8 @@ import numpy as np
 
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.theory import check_theorem1
+from testudo.dashboard.sentences import command_sentence
 from testudo.dashboard.store import Snapshot
-from testudo.messages import encode
 from testudo.scenario import Scenario
 
 
@@ -63,7 +63,5 @@ def render_status(
     lines = ["  \n".join(lines[:5]), "", *lines[5:]]  # hard line breaks in the header
     if snap.applied:
         lines += ["", "**applied commands** (newest last)"]
-        for role, msg in snap.applied[-4:]:
-            what = encode(msg.command).decode() if msg.command is not None else msg.raw
-            lines.append(f"- {role} step {msg.step}: `{what}`")
+        lines += [f"- {command_sentence(msg)}" for _role, msg in snap.applied[-4:]]
     return "\n".join(lines)

@@ -14,6 +14,7 @@ import struct
 import time
 from pathlib import Path
 
+import matplotlib.axes
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
@@ -22,7 +23,7 @@ from mcap.writer import Writer
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.analysis.export import export_csv
 from testudo.analysis.metrics import analyse
-from testudo.analysis.plots import all_figures, plane_positions
+from testudo.analysis.plots import all_figures, figure_states, plane_positions
 from testudo.analysis.reader import read_run
 from testudo.cli import main
 from testudo.errors import RunFileError
@@ -457,3 +458,27 @@ def test_a_run_recorded_by_the_runtime(tmp_path):
             (len(r) for r in re.findall("1+", "".join("1" if f else "0" for f in flags))),
             default=0,
         )
+
+
+def test_named_states_label_tables_and_figures(tmp_path, monkeypatch):
+    text = PLANE.replace("COMP", "predict").replace("steps = 400", "steps = 20")
+    text = text.replace("position = [0, 1]", 'position = [0, 1]\nstate_names = ["east", "north"]')
+    sc = parse_scenario(text, "named")
+    record_run(sc, tmp_path / "run.mcap")
+    run = read_run(tmp_path / "run.mcap")
+    assert run.scenario.state_labels == ("east", "north")  # the names travel in the record
+    files = export_csv(run, tmp_path / "csv")
+    with open(files["states"]) as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[4:] == [
+        *("x_east", "x_north", "z_east", "z_north", "x_hat_east", "x_hat_north"),
+        *("u0", "u1"),
+    ]
+    assert float(rows[5]["x_north"]) == run.x[int(rows[5]["step"]), int(rows[5]["agent"]), 1]
+    labels: list[str] = []
+    real = matplotlib.axes.Axes.set_ylabel
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "set_ylabel", lambda ax, s, **kw: labels.append(s) or real(ax, s)
+    )
+    figure_states(run, tmp_path / "states.png")
+    assert labels == ["east", "north"]

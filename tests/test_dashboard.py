@@ -23,8 +23,21 @@ from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1
 from testudo.dashboard.app import DashboardApp
 from testudo.dashboard.scene import DELIVERED, DROPPED
+from testudo.dashboard.sentences import command_sentence
 from testudo.errors import EndpointError
-from testudo.messages import Message, encode
+from testudo.messages import (
+    Applied,
+    Enable,
+    Message,
+    Pace,
+    Pause,
+    Resume,
+    SetAttack,
+    SetMode,
+    StepOnce,
+    StopAll,
+    encode,
+)
 from testudo.network import names
 from testudo.network.proxy import step_record
 from testudo.network.role import fetch_scenario, scenario_reply
@@ -271,7 +284,9 @@ def test_applied_commands_show_in_controls_without_echo(net):
         assert app.controls.probability.value == pytest.approx(0.3)
         assert app.controls.pace.value == pytest.approx(30.0)
         assert "**clock** paused" in app.status.content and "| 4 | force |" in app.status.content
-        assert "proxy step 5" in app.status.content
+        assert "- step 5: DoS forced on agent 4\n" in app.status.content
+        assert "- step 6: attack probability set to 0.3\n" in app.status.content
+        assert "- step 6: pace set to 30 Hz\n- step 7: clock paused" in app.status.content
         # A command sent now is the first thing on the wire: the mirroring sent nothing.
         app.controls.dos[1].value = True
         assert attack.take(1) == [{"op": "agent", "agent": 1, "mode": "force"}]
@@ -386,3 +401,30 @@ def test_command_refuses_a_bad_run_id():
     )
     assert out.returncode == 2
     assert "--run-id" in out.stderr and "letters, digits" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("applied", "sentence"),
+    [
+        (Applied(393, SetMode(3, "force")), "step 393: DoS forced on agent 3"),
+        (Applied(4, SetMode(2, "auto")), "step 4: agent 2 back to the scenario's attacks"),
+        (Applied(4, SetMode(2, "off")), "step 4: attacks off for agent 2"),
+        (
+            Applied(9, SetAttack(probability=0.25, max_burst=3)),
+            "step 9: attack probability set to 0.25, max burst set to 3",
+        ),
+        (Applied(1, StopAll()), "step 1: every attack stopped"),
+        (Applied(2, Enable()), "step 2: attacks enabled again"),
+        (Applied(3, Pause()), "step 3: clock paused"),
+        (Applied(3, Resume()), "step 3: clock resumed"),
+        (Applied(3, StepOnce()), "step 3: one step while paused"),
+        (Applied(5, Pace(0.0)), "step 5: pace set to as fast as lockstep"),
+        (Applied(5, Pace(12.5)), "step 5: pace set to 12.5 Hz"),
+        (
+            Applied(6, error="hz: -1 is not a number >= 0", raw='{"op":"pace","hz":-1}'),
+            'step 6: refused `{"op":"pace","hz":-1}`: hz: -1 is not a number >= 0',
+        ),
+    ],
+)
+def test_commands_read_as_sentences(applied, sentence):
+    assert command_sentence(applied) == sentence

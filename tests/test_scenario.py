@@ -135,6 +135,16 @@ BAD = [
         r"attack\.windows\[0\]\.agents: 0 is not a follower id",
     ),
     (GOOD + "[view]\nposition = [0, 0]\n", r"view\.position: expected two distinct state indices"),
+    (
+        GOOD + '[view]\nstate_names = ["speed"]\n',
+        r"view\.state_names: expected 2 names \(one per state\), got 1",
+    ),
+    (
+        GOOD + '[view]\nstate_names = ["v", 3]\n',
+        r"view\.state_names\.1: Input should be a valid str",
+    ),
+    (GOOD + '[view]\nstate_names = ["v", "v"]\n', r"view\.state_names: names must be non-empty"),
+    (GOOD + '[view]\nstate_names = "speed"\n', r"view\.state_names: Input should be a valid list"),
     (GOOD + '[protocol]\ncompensation = "guess"\n', r"protocol\.compensation: Input should be"),
     ("this is = not [toml", r"not valid TOML"),
 ]
@@ -163,3 +173,14 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, capsys) -> None:
     assert err == f"testudo: error: {bad}: dynamics.input_delay: must be >= 0, got -1"
     assert main(["simulate", str(tmp_path / "missing.toml")]) == 2
     assert "no such scenario file" in capsys.readouterr().err
+
+
+def test_state_names_name_the_components() -> None:
+    named = parse_scenario(
+        GOOD + '[view]\nspeed_heading = [0, 1]\nstate_names = ["speed", "heading"]\n'
+    )
+    assert named.state_labels == ("speed", "heading")
+    assert named.view is not None and named.view.kind == "speed_heading"
+    alone = parse_scenario(GOOD + '[view]\nstate_names = [" v ", "theta"]\n')
+    assert alone.state_labels == ("v", "theta") and alone.view is None
+    assert parse_scenario(GOOD).state_labels == ("x[0]", "x[1]")

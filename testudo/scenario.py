@@ -101,6 +101,7 @@ class _View(BaseModel):
     model_config = _STRICT
     speed_heading: list[int] | None = None
     position: list[int] | None = None
+    state_names: list[str] | None = None
 
 
 class _Protocol(BaseModel):
@@ -233,6 +234,14 @@ class Scenario:
     attack: AttackConfig
     view: ViewConfig | None
     compensation: Compensation
+    state_names: tuple[str, ...] | None = None  # [view] state_names, one per component of x
+
+    @property
+    def state_labels(self) -> tuple[str, ...]:
+        """A name per state component: [view] state_names, else "x[c]" (plots, tables)."""
+        if self.state_names is not None:
+            return self.state_names
+        return tuple(f"x[{c}]" for c in range(self.dynamics.n))
 
     @property
     def n_followers(self) -> int:
@@ -429,6 +438,7 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
     edges = _edges(path, raw.topology.edges, len(agents))
     attack = _attack(path, raw.attack, ids)
     view = _view(path, raw.view, n)
+    state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
     del ids
     return Scenario(
@@ -444,6 +454,7 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
         attack=attack,
         view=view,
         compensation=raw.protocol.compensation,
+        state_names=state_names,
     )
 
 
@@ -522,9 +533,22 @@ def _attack(path: str, raw: _Attack | None, ids: range) -> AttackConfig:
     )
 
 
-def _view(path: str, raw: _View | None, n: int) -> ViewConfig | None:
-    if raw is None:
+def _state_names(path: str, raw: _View | None, n: int) -> tuple[str, ...] | None:
+    if raw is None or raw.state_names is None:
         return None
+    got = [s.strip() for s in raw.state_names]
+    if len(got) != n:
+        raise ScenarioError(
+            f"{path}: view.state_names: expected {n} names (one per state), got {len(got)}"
+        )
+    if not all(got) or len(set(got)) != n:
+        raise ScenarioError(f"{path}: view.state_names: names must be non-empty and distinct")
+    return tuple(got)
+
+
+def _view(path: str, raw: _View | None, n: int) -> ViewConfig | None:
+    if raw is None or (raw.speed_heading is None and raw.position is None and raw.state_names):
+        return None  # no drawing rule given: the default (components 0 and 1)
     if (raw.speed_heading is None) == (raw.position is None):
         raise ScenarioError(f"{path}: view: give exactly one of speed_heading or position")
     kind = "speed_heading" if raw.speed_heading is not None else "position"
