@@ -19,7 +19,7 @@ import zenoh
 
 from testudo.dashboard.controls import Controls
 from testudo.dashboard.plots import LivePlots
-from testudo.dashboard.scene import FormationScene
+from testudo.dashboard.scene import FRAMES, FormationScene, default_frame, follow, leader_grows
 from testudo.dashboard.status import render_status, theorem1_verdict
 from testudo.dashboard.store import LiveStore, Snapshot
 from testudo.errors import MessageError
@@ -35,11 +35,35 @@ from testudo.messages import (
     SetMode,
     State,
     StopAll,
+    Tick,
     decode,
     encode,
 )
 from testudo.network import names
 from testudo.network.session import reliable_publisher
+
+
+def add_frame_control(gui: viser.GuiApi, scenario) -> viser.GuiDropdownHandle:
+    """The `Frame` dropdown (World / Leader), Leader by default when rho(A) > 1."""
+    return gui.add_dropdown("Frame", FRAMES, initial_value=default_frame(scenario))
+
+
+def frame_note(scenario, frame: str, scene: FormationScene) -> str:
+    """The status line of the frame: which one, why it is the default, the scene's scale."""
+    rho = leader_grows(scenario)
+    if frame == "Leader":
+        note = "**frame** Leader: positions relative to agent 0"
+        view = scenario.view
+        if view is not None and view.kind == "speed_heading":
+            note += " (x_i - x_0 in speed and heading)"
+    else:
+        note = "**frame** World"
+    if rho is not None:
+        note += f" · the leader's state grows without bound (rho(A) = {rho:.3f})"
+    if scene.unit != 1.0 or scene.origin.any():
+        o = scene.origin
+        note += f" · 1 grid cell = {scene.unit:.0e}, centred on ({o[0]:.3g}, {o[1]:.3g})"
+    return note
 
 
 class DashboardApp:
@@ -74,12 +98,15 @@ class DashboardApp:
             pace_hz=pace_hz,
         )
         self.follow = self.server.gui.add_checkbox("Follow formation", initial_value=True)
+        self.frame = add_frame_control(self.server.gui, scenario)
+        self.frame.on_update(lambda _e: self._redraw())
         self.plots = LivePlots(self.server.gui, scenario)
         self.scene = FormationScene(self.server.scene, scenario)
         self.verdict = theorem1_verdict(scenario)
         self.modes = {a.id: "auto" for a in scenario.agents[1:]}
         self.clock_state = "running"
-        self.pace_hz: float | None = None  # as the clock last reported it
+        self.pace_hz: float | None = None  # as the clock last reported it (ticks, applied)
+        self._pace_shown = False  # the slider was set from the clock's first report
         self._applied_seen = 0
         self.frames = 0
         self.failed_frames = 0
@@ -96,6 +123,7 @@ class DashboardApp:
             ),
             session.declare_subscriber(names.applied(run_id, "*"), self._on_applied),
             session.declare_subscriber(names.events(run_id), self._cb(Event, self._on_event)),
+            session.declare_subscriber(names.clock_tick(run_id), self._cb(Tick, self._on_tick)),
         ]
         # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
         self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
@@ -134,6 +162,15 @@ class DashboardApp:
             self.faults.append(f"- step {step}: {msg.role} {msg.event}{code}")
             self.store.version += 1  # redraw
 
+    def _on_tick(self, msg: Tick) -> None:
+        """The clock's pace, from its ticks: the truth, whatever the slider said before."""
+        if msg.hz != self.pace_hz:
+            self.pace_hz = msg.hz
+            self.store.version += 1  # redraw
+
+    def _redraw(self) -> None:
+        self.store.version += 1
+
     def _on_applied(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(MessageError, ValueError, IndexError):
             _run, parts = names.parse(str(sample.key_expr))
@@ -169,8 +206,11 @@ class DashboardApp:
     def draw(self, snap: Snapshot) -> None:
         """Draw one frame from `snap` (the render thread calls this)."""
         self._mirror(snap)
+        if self.pace_hz is not None and not self._pace_shown:
+            self._pace_shown = True
+            self.controls.show_pace(self.pace_hz)  # the slider starts at the real pace
         with self.server.atomic():
-            self.scene.draw(snap)
+            self.scene.draw(snap, str(self.frame.value))
             self.plots.draw(snap)
             self.status.content = render_status(
                 self.scenario,
@@ -183,20 +223,12 @@ class DashboardApp:
                 clock=self.clock_state,
                 pace_hz=self.pace_hz,
             )
+            self.status.content += "\n\n" + frame_note(self.scenario, self.frame.value, self.scene)
             if self.faults:
                 faults = "\n".join(["", "", "**process faults** (newest last)", *self.faults])
                 self.status.content += faults
         if self.follow.value:
-            self._follow(snap)
-
-    def _follow(self, snap: Snapshot) -> None:
-        cx, cy = self.scene.centre
-        h = 1.6 * self.scene.extent + 2.0
-        self.server.initial_camera.look_at = (cx, cy, 0.0)
-        self.server.initial_camera.position = (cx, cy - 0.3 * h, h)
-        for client in self.server.get_clients().values():
-            client.camera.look_at = (cx, cy, 0.0)
-            client.camera.position = (cx, cy - 0.3 * h, h)
+            follow(self.server, self.scene.centre, self.scene.extent)
 
     def _render_loop(self) -> None:
         period = 1.0 / self.fps

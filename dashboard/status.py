@@ -48,7 +48,13 @@ def render_status(
         share = float(snap.attacked[seen, a.id].mean()) if seen.any() else float("nan")
         state = "attacked" if now[a.id] else "delivered"
         rows.append(f"| {a.id} | {modes.get(a.id, 'auto')} | {state} | {share:.2f} |")
-    pace = "not reported" if pace_hz is None else "unpaced" if pace_hz == 0 else f"{pace_hz:g} Hz"
+    pace = (
+        "not reported"
+        if pace_hz is None
+        else "as fast as lockstep"
+        if pace_hz == 0
+        else f"{pace_hz:g} steps/s"
+    )
     lines = [
         f"**run** `{run_id}` · **scenario** {scenario.name}",
         f"**step** {k} / {scenario.run.steps} · **t** {t} · **clock** {clock}",

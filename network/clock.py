@@ -143,7 +143,7 @@ def run_clock(
             if (k != last_sent and (urgent or k - last_sent >= batch)) or (
                 now - sent_at >= RESEND_S
             ):
-                pub_tick.put(encode(Tick(k)))
+                pub_tick.put(encode(Tick(k, state.hz)))
                 last_sent, sent_at, urgent = k, now, False
             try:
                 kind, payload = events.get(timeout=state.wake_in(now))

@@ -22,7 +22,7 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1
 from testudo.dashboard.app import DashboardApp
-from testudo.dashboard.scene import DELIVERED, DROPPED
+from testudo.dashboard.scene import DELIVERED, DROPPED, camera_sees
 from testudo.dashboard.sentences import command_sentence
 from testudo.errors import EndpointError
 from testudo.messages import (
@@ -36,12 +36,13 @@ from testudo.messages import (
     SetMode,
     StepOnce,
     StopAll,
+    Tick,
     encode,
 )
 from testudo.network import names
 from testudo.network.proxy import step_record
 from testudo.network.role import fetch_scenario, scenario_reply
-from testudo.network.session import Endpoints, free_port, open_session
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import load_scenario, parse_scenario
 
 pytestmark = pytest.mark.zenoh
@@ -105,7 +106,7 @@ class Feeder:
 
     def put(self, key: str, msg: Message | dict) -> None:
         if key not in self.pubs:
-            self.pubs[key] = self.session.declare_publisher(key)
+            self.pubs[key] = reliable_publisher(self.session, key)  # BLOCK: none dropped
         self.pubs[key].put(encode(msg) if isinstance(msg, Message) else json.dumps(msg).encode())
 
     def run(self, scenario):
@@ -158,6 +159,8 @@ def test_speed_heading_run_is_drawn_as_computed(net):
     sc = load_scenario(PAPER).with_overrides(steps=40)
     feeder = Feeder(feed, "sh")
     with DashboardApp(sc, "sh", dash, port=0) as app:
+        assert app.frame.value == "Leader"  # rho(A) = 1.118 > 1
+        app.frame.value = "World"
         try:
             traj = fed_and_drawn(app, feeder, sc)
         finally:
@@ -166,10 +169,11 @@ def test_speed_heading_run_is_drawn_as_computed(net):
         dt, v, th = sc.run.dt, traj.x[:, :, 0], traj.x[:, :, 1]
         steps = np.stack([v * np.cos(th), v * np.sin(th)], axis=-1)[:-1].sum(axis=0) * dt
         for i in sc.agent_ids:
-            want = np.array([0.0, -float(i)]) + steps[i]
+            want = app.scene.to_scene(np.array([0.0, -float(i)]) + steps[i])
             np.testing.assert_allclose(np.asarray(app.scene.markers[i].position)[:2], want)
             assert app.scene.markers[i].visible
-        assert app.scene.shape == {}  # no positional offsets for speed_heading
+        # no positional offsets for speed_heading in the World frame
+        assert not any(h.visible for h in app.scene.shape.values())
         assert app.scene.labels[0].text == "leader 0" and app.scene.labels[3].text == "agent 3"
         # Plots: every step of x and the consensus error (Definition 1), attack share behind.
         t = np.arange(40) * dt
@@ -428,3 +432,87 @@ def test_command_refuses_a_bad_run_id():
 )
 def test_commands_read_as_sentences(applied, sentence):
     assert command_sentence(applied) == sentence
+
+
+def _sees_every_agent(app: DashboardApp, aspect: float = 1400 / 1100) -> bool:
+    cam = app.server.initial_camera
+    pts = [np.asarray(m.position, float) for m in app.scene.markers.values()]
+    seen = camera_sees(
+        np.array(pts), position=cam.position, look_at=cam.look_at, fov=cam.fov,
+        aspect=aspect, near=cam.near, far=cam.far,
+    )  # fmt: skip
+    return bool(seen.all())
+
+
+def test_leader_frame_draws_the_formation_relative_to_agent_0(net):
+    _ep, dash, feed = net
+    sc = load_scenario(PAPER).with_overrides(steps=60)
+    feeder = Feeder(feed, "lead")
+    with DashboardApp(sc, "lead", dash, port=0) as app:
+        try:
+            traj = fed_and_drawn(app, feeder, sc)
+        finally:
+            feeder.close()
+        assert app.frame.value == "Leader"
+        d = traj.x[-1] - traj.x[-1, 0]  # speed and heading differences, an independent sum
+        for i in sc.agent_ids:
+            got = app.scene.to_scene(d[i, [0, 1]])
+            np.testing.assert_allclose(np.asarray(app.scene.markers[i].position)[:2], got)
+        for a in sc.agents[1:]:  # the desired shape: f_i itself
+            want = app.scene.to_scene(a.offset[[0, 1]])
+            np.testing.assert_allclose(np.asarray(app.scene.shape[a.id].position)[:2], want)
+        status = app.status.content
+        assert "**frame** Leader: positions relative to agent 0" in status
+        assert "grows without bound (rho(A) = 1.118)" in status
+        assert _sees_every_agent(app)
+        # per-follower formation error (log) and the attacked strip, against the trajectory
+        e = app.plots.formation.data
+        want = ((traj.z[:, 1:] - traj.z[:, :1] - offsets_of(sc)[1:]) ** 2).sum(axis=2)
+        for f in range(sc.n_followers):
+            np.testing.assert_allclose(e[1 + f], want[:, f], rtol=1e-12)
+        strip = app.plots.strip.data
+        for f in range(sc.n_followers):
+            np.testing.assert_array_equal(strip[1 + f], f + 1 + 0.7 * traj.attacked[:, f + 1])
+        assert app.plots.formation.scales["y"] == {"distr": 3}  # log10 in uPlot
+
+
+def test_world_is_the_default_for_a_bounded_leader(net):
+    _ep, dash, _feed = net
+    sc = parse_scenario(PLANAR, "planar")
+    with DashboardApp(sc, "w", dash, port=0) as app:
+        assert app.frame.value == "World"
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scenarios").glob("paper*.toml")))
+def test_paper_scenarios_keep_every_agent_in_view_at_step_500(net, name):
+    _ep, dash, feed = net
+    sc = load_scenario(ROOT / "scenarios" / f"{name}.toml").with_overrides(steps=501)
+    feeder = Feeder(feed, f"v{len(name)}")
+    with DashboardApp(sc, f"v{len(name)}", dash, port=0) as app:
+        try:
+            fed_and_drawn(app, feeder, sc)
+        finally:
+            feeder.close()
+        assert app.scene.shown_step == 500 and app.frame.value == "Leader"
+        pos = np.array([m.position for m in app.scene.markers.values()])
+        assert np.isfinite(pos).all() and np.abs(pos).max() < 1e6  # float32-safe in WebGL
+        assert _sees_every_agent(app)
+
+
+def test_clock_panel_shows_the_real_pace(net):
+    _ep, dash, feed = net
+    sc = parse_scenario(PLANAR, "planar")
+    feeder = Feeder(feed, "pace")
+    with DashboardApp(sc, "pace", dash, port=0) as app:
+        assert app.controls.pace.value == 10.0
+        feeder.put(names.clock_tick("pace"), Tick(3, 20.0))
+        assert wait_for(lambda: app.pace_hz == 20.0)
+        v = app.store.version
+        assert app.wait_drawn(v, 5.0)
+        assert app.controls.pace.value == 20.0  # the slider starts at the real value
+        assert "**pace** 20 steps/s · measured" in app.status.content
+        feeder.put(names.clock_tick("pace"), Tick(4))  # hz left out: unpaced
+        assert wait_for(lambda: app.pace_hz == 0.0), app.pace_hz
+        assert app.wait_drawn(app.store.version, 5.0)
+        assert "**pace** as fast as lockstep" in app.status.content
+    feeder.close()

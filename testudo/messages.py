@@ -93,9 +93,14 @@ class ProxyStep(Message):
 
 
 class Tick(Message):
-    """The clock's permission: agents may run every step up to `step`."""
+    """The clock's permission: agents may run every step up to `step`.
+
+    `hz` is the clock's pace at that moment (0, left out on the wire: as fast as lockstep
+    goes), so a dashboard or a replay knows the run's real pace from any tick.
+    """
 
     step: int
+    hz: float = 0.0
 
 
 # --- live commands -------------------------------------------------------------------------------
