@@ -13,6 +13,15 @@ in the paper's order, with the attack and the delivery rule of the other drivers
 4. u_i(k) by (9) with offsets and the leader input as feed-forward (u_0 for the leader);
 5. Kalman predict with B_bar u(k); x(k+1) = A x(k) + B u(k-h1) + w(k) (1).
 
+In the leader frame (``frame="leader"``) every quantity is taken relative to the leader's true
+state: x_i - x_0, z_i - z_0, x^_i - z_0, u_i - u_0 (u_0 from step 0 on). For these linear
+agents that is exact: the differences in (9), the filter's innovations (6) and the predictor
+(7) do not see a common shift, and the leader's own noise enters every agent as a common
+disturbance (-w_0(k) in the plant and the filter's predict, -C_bar sum_p A^p w_0(k-1-p) in the
+innovation of (4), the leader's step z_0(k) - A z_0(k-1) in the predictor's). The numbers stay
+at the size of the floor, however far an unstable leader goes; in absolute coordinates they
+carry the rounding of |x_0(k)| (agents/precision.py). The consensus error is the same in both.
+
 The covariance recursion of (6) is the same for every agent and run (same P0, same update
 schedule), so P(k|k-1), K(k) and P(k|k) are computed once per step, not per run.
 
@@ -44,6 +53,8 @@ from testudo.scenario import Scenario
 _CHUNK_BYTES = 64 * 2**20
 
 Progress = Callable[[int, int], None]  # (agent-steps done, agent-steps total)
+Frame = Literal["absolute", "leader"]
+FRAMES: tuple[str, ...] = ("absolute", "leader")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,6 +112,7 @@ class BatchResult:
         dropped: [run, step] number of directed edges whose packet was lost.
         x, z, x_hat, u: [run, step, agent, component], only with ``trajectories=True``.
         attacked: [run, step, agent] bool, only with ``trajectories=True``.
+        frame: "absolute" or "leader" (then x, z, x_hat are relative to z_0 and u to u_0).
     """
 
     ms: np.ndarray
@@ -111,6 +123,7 @@ class BatchResult:
     x_hat: np.ndarray | None = None
     u: np.ndarray | None = None
     attacked: np.ndarray | None = None
+    frame: Frame = "absolute"
 
 
 def simulate_batch(
@@ -121,6 +134,7 @@ def simulate_batch(
     draws: Draws | Literal["reference", "fast"] = "reference",
     trajectories: bool = False,
     on_progress: Progress | None = None,
+    frame: Frame = "absolute",
 ) -> BatchResult:
     """Runs first_run .. first_run + runs - 1 of `scenario` (its steps, seed, compensation).
 
@@ -132,7 +146,12 @@ def simulate_batch(
             agents/noise.py, the default) or "fast" (:func:`fast_draws`), generated per chunk.
         trajectories: also return x, z, x^, u and the attacked flags of every run and step.
         on_progress: called now and then with (agent-steps done, agent-steps total).
+        frame: "absolute" (the agents' own coordinates, bit for bit the reference) or
+            "leader" (relative to the leader's true state: exact, and free of the float64
+            horizon of an unstable A).
     """
+    if frame not in FRAMES:
+        raise ValueError(f"frame: {frame!r} is not one of {', '.join(FRAMES)}")
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
@@ -148,7 +167,7 @@ def simulate_batch(
         raise ValueError(f"draws: {draws!r} is not 'reference', 'fast' or a Draws")
     per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario))) * 8
     chunk = max(1, min(runs, _CHUNK_BYTES // per_run))
-    engine = _Engine(scenario)
+    engine = _Engine(scenario, leader_frame=frame == "leader")
     total, done = runs * T * n_agents, [0]
 
     def tick(steps: int, width: int) -> None:
@@ -170,15 +189,16 @@ def simulate_batch(
     fields = {}
     for f in dataclasses.fields(BatchResult):
         vals = [getattr(p, f.name) for p in parts]
-        fields[f.name] = None if vals[0] is None else np.concatenate(vals)
+        fields[f.name] = vals[0] if vals[0] is None or f.name == "frame" else np.concatenate(vals)
     return BatchResult(**fields)
 
 
 class _Engine:
     """The scenario's constant matrices and index arrays, shared by every chunk."""
 
-    def __init__(self, sc: Scenario) -> None:
+    def __init__(self, sc: Scenario, *, leader_frame: bool = False) -> None:
         dyn = sc.dynamics
+        self.lead = leader_frame
         tf = DelayFreeTransform(dyn)
         self.sc, self.dyn, self.T = sc, dyn, sc.run.steps
         self.h1, self.h2, self.h = dyn.h1, dyn.h2, tf.h
@@ -189,6 +209,8 @@ class _Engine:
         self.u0 = np.array(sc.leader_input)
         n_agents = len(sc.agents)
         self.x0 = np.array([a.x0 for a in sc.agents])
+        if leader_frame:
+            self.x0 = self.x0 - self.x0[0]
         self.f = np.array([a.offset for a in sc.agents])
         self.Gt = np.array([np.array(a.gain).T for a in sc.agents[1:]])  # [follower, n, m]
         # Edges in Links order (receiver, then sender): the link chains index them.
@@ -231,6 +253,16 @@ class _Engine:
         last_u = np.zeros((R, E, m))
         heard = np.zeros((R, E), dtype=bool)
         terms = np.zeros((R, E + 1, n))  # slot E stays zero: the pad of self.table
+        lead = self.lead
+        if lead:
+            # The leader's true z_0(k), its last step and w_0(k-1), ..., w_0(k-h2) per run.
+            z0 = np.broadcast_to(np.array(sc.agents[0].x0, dtype=float), (R, n)).copy()
+            z0_prev, z0_step = z0, np.zeros((R, n))
+            w0_hist: deque[np.ndarray] = deque(maxlen=max(self.h2, 1))
+            Ap_T = [np.linalg.matrix_power(self.A, p).T for p in range(self.h2)]
+            ff = np.zeros(m)  # the feed-forward u_0 cancels in the leader frame
+        else:
+            ff = self.u0
 
         ms = np.empty((R, T))
         dropped_n = np.empty((R, T), dtype=np.int64)
@@ -247,6 +279,9 @@ class _Engine:
                 y = _mm(x_hist[-1], C_T) + V[k]
                 past = _input_sum(u_hist, ABt, self.h)
                 y_t = y if past is None else y + _mm(past, Cb_T)
+                if lead and self.h2 > 0:  # the leader's coloured noise of (4), common to all
+                    omega = sum(_mm(w0, Ap_T[p]) for p, w0 in enumerate(w0_hist))
+                    y_t = y_t - _mm(omega, Cb_T)[:, None]
                 PHT = P @ Cb_T
                 K = PHT @ np.linalg.inv(self.Cb @ PHT + dyn.R)
                 x_hat = x_hat + _mm(y_t - _mm(x_hat, Cb_T), K.T)
@@ -263,9 +298,15 @@ class _Engine:
                 prop = _mm(est, A_T) + _mm(last_u, Bb_T)
             else:
                 prop = est
+            if lead:  # the copies are relative to z_0: take off the leader's own step
+                shift = z0_step if mode != "none" else z0 - z0_prev
+                prop = prop - shift[:, None]
             g3 = got[..., None]
             est = np.where(g3, np.take(x_hat, snd, axis=1), prop)
-            last_u = np.where(g3, np.take(u_prev, snd, axis=1), last_u)
+            sent_u = np.take(u_prev, snd, axis=1)
+            if lead and k >= 1:  # hold propagates the sender's absolute u(k-1) = u' + u_0
+                sent_u = sent_u + self.u0
+            last_u = np.where(g3, sent_u, last_u)
             heard |= got
             # 4. protocol (9): G_i sum_j w_ij ((x*_j - f_j) - (x^_i - f_i)) + u_0.
             me = x_hat - self.f
@@ -275,11 +316,11 @@ class _Engine:
             for col in self.table[1:]:
                 drive = drive + np.take(terms, col, axis=1)
             u = np.empty((R, n_agents, m))
-            u[:, 0] = self.u0
+            u[:, 0] = ff
             if self.G_common is not None:
-                u[:, 1:] = _mm(drive, self.G_common) + self.u0
+                u[:, 1:] = _mm(drive, self.G_common) + ff
             else:
-                u[:, 1:] = (drive[..., None, :] @ self.Gt)[..., 0, :] + self.u0
+                u[:, 1:] = (drive[..., None, :] @ self.Gt)[..., 0, :] + ff
             # Consensus error on z (3), before this step's input enters the sums.
             past1 = _input_sum(u_hist, ABt, self.h1)
             z = x if past1 is None else x + past1
@@ -294,14 +335,23 @@ class _Engine:
             x_hat = _mm(x_hat, A_T) + _mm(u, Bb_T)
             P = self.A @ P @ A_T + dyn.Q
             applied = u if self.h1 == 0 else u_hist[self.h1 - 1]
-            x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + W[k])
+            if lead:  # the leader's w_0(k) moves the origin: every agent sees -w_0(k)
+                w0 = W[k][:, 0]
+                x_hat = x_hat - w0[:, None]
+                x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + (W[k] - w0[:, None]))
+                z0_step = drive_u0 + w0  # z_0(k+1) - A z_0(k), (5) with u_0(k)
+                z0_prev, z0 = z0, _mm(z0, A_T) + z0_step
+                w0_hist.appendleft(w0)
+            else:
+                x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + W[k])
             u_hist.appendleft(u)
             if (k + 1) % every == 0 or k + 1 == T:
                 tick(every if (k + 1) % every == 0 else (k + 1) % every)
         share = attacked_sum / (T * max(F, 1))
+        frame = "leader" if lead else "absolute"
         if not keep:
-            return BatchResult(ms, share, dropped_n)
-        return BatchResult(ms, share, dropped_n, **out)
+            return BatchResult(ms, share, dropped_n, frame=frame)
+        return BatchResult(ms, share, dropped_n, **out, frame=frame)
 
 
 def _mm(X: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -14,6 +14,9 @@ import numpy as np
 from testudo.scenario import Scenario
 
 DIVERGENCE_FACTOR = 1e6  # the end this many times above the start: diverged
+GROWTH_TOLERANCE = 1e-3  # a fitted per-step factor above 1 + this, sustained: growth
+GROWTH_WINDOW_GAIN = 10.0  # ... and growing at least this much across the fit window
+MIN_WINDOW = 8  # fewer finite steps than this: no fit
 
 
 def offsets_of(scenario: Scenario) -> np.ndarray:
@@ -42,11 +45,44 @@ def noise_floor(ms: np.ndarray) -> float:
         return float(np.mean(tail))
 
 
-def diverged(ms: np.ndarray) -> bool:
-    """Not finite, or the final error DIVERGENCE_FACTOR times the initial one."""
+def growth_factor(ms: np.ndarray) -> float:
+    """Per-step factor of a mean-square series: exp of the least-squares slope of log(ms).
+
+    inf when a value is not finite, nan for fewer than MIN_WINDOW steps or a zero value.
+    """
+    ms = np.asarray(ms, dtype=float)
+    if not bool(np.all(np.isfinite(ms))):
+        return float("inf")
+    if ms.size < MIN_WINDOW or not bool(np.all(ms > 0)):
+        return float("nan")
+    k = np.arange(ms.size, dtype=float)
+    slope = np.polyfit(k - k.mean(), np.log(ms), 1)[0]
+    return float(np.exp(slope))
+
+
+def growing(ms: np.ndarray) -> bool:
+    """The series grows as a trend: infinite, or a fitted factor above 1 + GROWTH_TOLERANCE
+    that compounds to GROWTH_WINDOW_GAIN or more over the series."""
+    g = growth_factor(ms)
+    if not np.isfinite(g):
+        return bool(np.isinf(g))
+    return g > 1 + GROWTH_TOLERANCE and g ** (len(ms) - 1) >= GROWTH_WINDOW_GAIN
+
+
+def diverged(ms: np.ndarray, *, valid: int | None = None) -> bool:
+    """Divergence of the loop, by the growth rate of the error.
+
+    Over the first `valid` steps (all when None: the precision horizon of an absolute-frame
+    run, see agents/precision.py; what lies past it measures rounding, not the loop): the
+    error is not finite, or its log grows as a trend over the second half of the steps
+    (:func:`growing`), or the last step is DIVERGENCE_FACTOR times the first.
+    """
+    ms = np.asarray(ms, dtype=float)[: len(ms) if valid is None else max(valid, 1)]
     if not bool(np.all(np.isfinite(ms))):
         return True
-    return bool(ms[-1] > DIVERGENCE_FACTOR * max(ms[0], 1e-12))
+    if ms[-1] > DIVERGENCE_FACTOR * max(ms[0], 1e-12):
+        return True
+    return growing(ms[len(ms) // 2 :])
 
 
 def windows(T: int) -> list[tuple[int, int]]:

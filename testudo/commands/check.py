@@ -10,6 +10,7 @@ from rich.table import Table
 
 from testudo.agents.design import design_common_gain, write_designed
 from testudo.agents.estimation import estimation_gap
+from testudo.agents.precision import precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
 from testudo.commands.flags import ScenarioArg
@@ -34,17 +35,22 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         scenario: the scenario TOML file.
         json: print the report as JSON (keys B_bar, C_bar, rho_closed_loop, rho_observer,
             schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth,
-            estimation: the observer's steady-state error as believed, actual and optimal).
+            estimation: the observer's steady-state error as believed, actual and optimal,
+            precision_horizon: the float64 horizon K of absolute coordinates, null when A is
+            stable, precision: K with the floor it refers to and how that was obtained).
     """
     sc = load_scenario(scenario)
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the Bernoulli attack?
     growth = attacked_growth(sc) if sc.attack.probability > 0 else None
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
+    horizon = precision_horizon(sc)
     if json:
         out = res.to_json()
         out["attack_ms_growth"] = growth
         out["estimation"] = None if gap is None else gap.to_json()
+        out["precision_horizon"] = horizon.step
+        out["precision"] = horizon.to_json()
         print(json_text(out))
         return 0
 
@@ -82,6 +88,15 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             f"observer (6), steady state E||z - x^||^2: believes {gap.believed:.4g}, actually "
             f"{gap.actual:.4g} (coloured noise of the output delay), optimal {gap.optimal:.4g} "
             f"(+{100 * gap.excess:.2f} % for the paper's filter)"
+        )
+    if horizon.step is None:
+        con.print(f"float64 precision horizon: none (rho(A) = {horizon.rho_A:.4g})")
+    else:
+        con.print(
+            f"float64 precision horizon: step {horizon.step}: from there the rounding of the "
+            f"absolute states (eps |x_0(k)|, rho(A) = {horizon.rho_A:.4g}) exceeds 1 % of the "
+            f"RMS floor {horizon.floor:.4g} ({horizon.note}); absolute-frame results past it "
+            "are rounding: use `simulate --frame leader` (the default) for long horizons"
         )
     return 0
 

@@ -2,7 +2,9 @@
 
 It runs the batched engine (testudo.agents.batched), which equals the per-agent reference
 (testudo.agents.simulate) run by run; `--record` and `--engine reference` take the reference
-path.
+path. With an unstable A it runs in the leader frame by default (exact, no float64 horizon);
+in the absolute frame the steps past the precision horizon K (testudo.agents.precision) are
+reported as "precision lost from step K", and the verdict looks only at the steps before K.
 """
 
 from __future__ import annotations
@@ -16,10 +18,19 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from testudo.agents.batched import simulate_batch
+from testudo.agents.batched import Frame, simulate_batch
 from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import consensus_error, diverged, noise_floor, offsets_of, windows
+from testudo.agents.measures import (
+    consensus_error,
+    diverged,
+    growth_factor,
+    noise_floor,
+    offsets_of,
+    windows,
+)
+from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
+from testudo.agents.theory import spectral_radius
 from testudo.commands.flags import ScenarioArg
 from testudo.errors import UsageError
 from testudo.messages import json_text
@@ -35,6 +46,7 @@ def monte_carlo(
     fast_draws: bool = False,
     progress: bool = False,
     record: Path | None = None,
+    frame: Frame = "absolute",
 ) -> tuple[np.ndarray, np.ndarray]:
     """[run, step] mean-square consensus errors and [run] attacked shares of `runs` runs."""
     total = runs * sc.run.steps * len(sc.agents)
@@ -47,6 +59,7 @@ def monte_carlo(
                     runs,
                     draws="fast" if fast_draws else "reference",
                     on_progress=lambda done, _t: bar.update(task, completed=done),
+                    frame=frame,
                 )
                 return res.ms, res.attack_share
 
@@ -71,6 +84,7 @@ def simulate(
     record: Path | None = None,
     engine: Literal["auto", "batched", "reference"] = "auto",
     fast_draws: bool = False,
+    frame: Literal["auto", "absolute", "leader"] = "auto",
 ) -> int:
     """In-process Monte Carlo of the whole closed loop with attacks.
 
@@ -85,6 +99,9 @@ def simulate(
             or "auto" (batched unless --record). Both give the same numbers.
         fast_draws: batched engine only: draw all noise from one generator (faster; not the
             agents' own streams, so not comparable run by run with `testudo run`).
+        frame: "absolute" (the agents' own coordinates, as `testudo run`), "leader" (relative
+            to the leader's true state: exact, no float64 horizon) or "auto" (leader when
+            rho(A) > 1, absolute otherwise; absolute with --record).
     """
     if runs < 1:
         raise UsageError(f"--runs: must be at least 1, got {runs}")
@@ -94,15 +111,24 @@ def simulate(
         raise UsageError("--record: records the reference path; drop --engine batched")
     if fast_draws and engine == "reference":
         raise UsageError("--fast-draws: only the batched engine has fast draws")
+    if record is not None and frame == "leader":
+        raise UsageError("--record: records the runtime's absolute coordinates; drop --frame")
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
     chosen = "reference" if record is not None or engine == "reference" else "batched"
+    chosen_frame = resolve_frame(sc, frame, absolute=record is not None)
     big = runs * sc.run.steps * len(sc.agents) > 200_000
     t0 = time.perf_counter()
     ms_runs, share = monte_carlo(
-        sc, runs, engine=chosen, fast_draws=fast_draws, progress=big and not json, record=record
+        sc,
+        runs,
+        engine=chosen,
+        fast_draws=fast_draws,
+        progress=big and not json,
+        record=record,
+        frame=chosen_frame,
     )
     elapsed = time.perf_counter() - t0
-    result = _summary(sc, ms_runs, float(share.mean()))
+    result = _summary(sc, ms_runs, float(share.mean()), frame=chosen_frame)
     result.update(
         engine=chosen,
         draws="fast" if fast_draws else "reference",
@@ -116,12 +142,41 @@ def simulate(
     return 0
 
 
-def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float) -> dict:
+def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
+    """--frame auto: the leader frame when rho(A) > 1 (unless `absolute` is forced)."""
+    if frame != "auto":
+        return frame  # type: ignore[return-value]
+    if absolute:
+        return "absolute"
+    return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
+
+
+def judge(ms: np.ndarray, horizon: int | None, frame: Frame) -> dict:
+    """The verdict on a mean-square error series: divergence by its growth rate, and where
+    an absolute-frame result loses its digits (steps at and after the horizon)."""
+    T = len(ms)
+    lost = horizon if frame == "absolute" and horizon is not None and horizon < T else None
+    valid = T if lost is None else max(lost, 1)
+    body = ms[:valid]
+    with np.errstate(over="ignore", invalid="ignore"):
+        growth = growth_factor(body[len(body) // 2 :])
+    return {
+        "precision_horizon": horizon,
+        "precision_lost_from": lost,
+        "valid_steps": valid,
+        "diverged": diverged(ms, valid=valid),
+        "growth_per_step": growth if np.isfinite(growth) else None,
+    }
+
+
+def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Frame) -> dict:
     runs = ms_runs.shape[0]
+    verdict = judge(ms_runs.mean(axis=0), precision_horizon(sc).step, frame)
+    valid = ms_runs[:, : verdict["valid_steps"]]
     with np.errstate(over="ignore", invalid="ignore"):
         ms = ms_runs.mean(axis=0)
-        tail = max(1, sc.run.steps // 4)
-        floors = ms_runs[:, -tail:].mean(axis=1)
+        tail = max(1, valid.shape[1] // 4)
+        floors = valid[:, -tail:].mean(axis=1)
         if runs > 1:
             se = ms_runs.std(axis=0, ddof=1) / np.sqrt(runs)
             floor_se = float(floors.std(ddof=1) / np.sqrt(runs))
@@ -131,12 +186,13 @@ def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float) -> dict:
         "steps": sc.run.steps,
         "seed": sc.run.seed,
         "compensation": sc.compensation,
+        "frame": frame,
         "ms_consensus_error": [float(v) for v in ms],
         "ms_std_error": [float(v) for v in se] if runs > 1 else None,
-        "noise_floor": noise_floor(ms),
+        "noise_floor": noise_floor(ms[: verdict["valid_steps"]]),
         "noise_floor_std_error": floor_se if runs > 1 else None,
         "final": float(ms[-1]),
-        "diverged": diverged(ms),
+        **verdict,
         "attack_rate_nominal": sc.attack.probability,
         "attack_rate_effective": effective_attack_rate(sc.attack.probability, sc.attack.max_burst),
         "attack_rate_measured": attack_rate,
@@ -152,8 +208,10 @@ def _print_table(sc: Scenario, res: dict) -> None:
     table.add_column("E||z_i - z_0 - f_i||^2", justify="right")
     if se is not None:
         table.add_column("± std error", justify="right")
+    lost = res["precision_lost_from"]
     for lo, hi in windows(T):
-        row = [f"{lo}..{hi - 1}", f"{np.mean(ms[lo:hi]):.4g}"]
+        mark = " (precision lost)" if lost is not None and hi > lost else ""
+        row = [f"{lo}..{hi - 1}", f"{np.mean(ms[lo:hi]):.4g}{mark}"]
         if se is not None:
             row.append(f"{np.sqrt(np.mean(np.square(se[lo:hi]))):.2g}")
         table.add_row(*row)
@@ -164,16 +222,30 @@ def _print_table(sc: Scenario, res: dict) -> None:
         f"{res['attack_rate_effective']:.3f}, measured {res['attack_rate_measured']:.3f}"
     )
     console.print(
-        f"{res['engine']} engine: {res['elapsed_s']:.2f} s, "
+        f"{res['engine']} engine, {res['frame']} frame: {res['elapsed_s']:.2f} s, "
         f"{res['agent_steps_per_s']:.3g} agent-steps/s"
     )
+    K = res["precision_horizon"]
+    if K is not None:
+        console.print(
+            f"float64 precision horizon of absolute coordinates: step {K}"
+            + (" (the leader frame has none)" if res["frame"] == "leader" else "")
+        )
+    g = res["growth_per_step"]
+    rate = "" if g is None else f", x{g:.4g} per step"
     if res["diverged"]:
-        console.print(f"verdict: DIVERGES (final error {res['final']:.3g})")
+        console.print(f"verdict: DIVERGES (the error grows{rate}; final error {res['final']:.3g})")
     else:
         pm = (
             "" if res["noise_floor_std_error"] is None else f" ± {res['noise_floor_std_error']:.2g}"
         )
+        where = "the last quarter" if lost is None else f"the last quarter of steps 0..{lost - 1}"
         console.print(
             f"verdict: settles at a noise floor of {res['noise_floor']:.4g}{pm} "
-            "(mean of the last quarter; a floor, not zero)"
+            f"(mean of {where}; a floor, not zero)"
+        )
+    if lost is not None:
+        console.print(
+            f"precision lost from step {lost}: absolute coordinates grow as rho(A)^k and the "
+            "error past it is rounding, not the loop (--frame leader has no such limit)"
         )
