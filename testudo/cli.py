@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("record", "record"),
     "attack": ("attack", "attack"),
     "dashboard": ("dashboard", "dashboard"),
+    "replay": ("replay", "replay"),
     "analyze": ("analysis", "analyze"),
     "compare": ("analysis", "compare"),
     "bench": ("bench", "bench"),

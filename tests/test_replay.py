@@ -1,0 +1,218 @@
+"""`testudo replay` without a browser: the replay app on recorded runs, read through handles."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from testudo.analysis.reader import read_run
+from testudo.cli import main
+from testudo.commands.replay import group_runs
+from testudo.dashboard.replay import ReplayApp, planar_track, recorded_pace
+from testudo.dashboard.scene import camera_sees
+from testudo.messages import Applied, SetMode, Tick, encode
+from testudo.network import names
+from testudo.network.mcap_log import McapLog
+from testudo.network.simulated import record_run
+from testudo.scenario import load_scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+
+PLANE = """
+name = "plane"
+[run]
+steps = 120
+dt = 0.1
+seed = 7
+[dynamics]
+A = [[1.0, 0.0], [0.0, 1.0]]
+B = [[1.0, 0.0], [0.0, 1.0]]
+C = [[1.0, 0.0], [0.0, 1.0]]
+input_delay = 1
+output_delay = 1
+Q = [[1e-4, 0.0], [0.0, 1e-4]]
+R = [[1e-4, 0.0], [0.0, 1e-4]]
+[leader]
+x0 = [0.0, 0.0]
+input = [0.05, 0.02]
+[[followers]]
+x0 = [1.0, 2.0]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-1.0, 1.0]
+[[followers]]
+x0 = [-2.0, 1.0]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-1.0, -1.0]
+[[followers]]
+x0 = [0.5, -1.5]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-2.0, 0.0]
+[topology]
+edges = [[0, 1], [0, 2], [1, 3], [2, 3]]
+[attack]
+probability = 0.3
+max_burst = 3
+windows = [{agents = [3], start = 50, stop = 70}]
+[view]
+position = [0, 1]
+[protocol]
+compensation = "COMP"
+"""
+
+
+def plane(comp: str = "predict"):
+    return parse_scenario(PLANE.replace("COMP", comp), f"plane-{comp}")
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A simulated run, plus a recorder segment with clock ticks (20 steps/s) and a command."""
+    sc = plane()
+    folder = tmp_path_factory.mktemp("run")
+    record_run(sc, folder / "run.mcap", run_id="rp")
+    info = {"run_id": "rp", "source": "run", "steps": sc.run.steps}
+    with McapLog(folder / "run.001.mcap", scenario_text=sc.text, run_info=info) as log:
+        for k in range(0, sc.run.steps, 10):
+            log.write(names.clock_tick("rp"), encode(Tick(k, 20.0)), 1_000 + k)
+        force = Applied(40, SetMode(2, "force"))
+        log.write(names.applied("rp", "proxy"), encode(force), 2_000)
+    return sc, folder
+
+
+def wait_for(cond, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def seek(app: ReplayApp, k: int) -> None:
+    app.step.value = k
+    assert app.wait_drawn(app.version, 10.0)
+
+
+def test_the_step_slider_draws_the_record(recorded):
+    sc, folder = recorded
+    run = read_run(folder)
+    assert recorded_pace(run) == (20.0, "the clock's pace, 20 steps/s")
+    with ReplayApp([run], port=0) as app:
+        assert app.step.label == "Step" and app.step.max == sc.run.steps - 1
+        assert app.speed.value == 20.0  # the recorded pace
+        assert app.frame.value == "World"  # rho(A) = 1
+        for k in (0, 57, 119):
+            seek(app, k)
+            for i in sc.agent_ids:
+                got = np.asarray(app.tracks[0].scene.markers[i].position)[:2]
+                np.testing.assert_allclose(got, run.x[k, i, [0, 1]])
+            status = app.status.content
+            assert f"**step** {k} / {sc.run.steps}" in status
+            assert f"{int(run.sent[k])} sent, {int(run.dropped[k])} dropped" in status
+            for a in (1, 2, 3):
+                now = "attacked" if run.attacked[k, a] else "delivered"
+                assert f"| {a} | " in status and f"| {now} |" in status.split(f"| {a} | ")[1]
+        seek(app, 57)  # inside the window of agent 3: attacked, its in-links dropped
+        assert "| 3 | auto | attacked |" in app.status.content
+        assert "dropped 1→3, 2→3" in app.status.content
+        seek(app, 40)
+        assert "**commands at step 40**: step 40: DoS forced on agent 2" in app.status.content
+        assert "| 2 | force |" in app.status.content
+        seek(app, 39)
+        assert "| 2 | auto |" in app.status.content  # not yet applied at step 39
+
+
+def test_play_runs_to_the_end_and_pause_holds(recorded):
+    sc, folder = recorded
+    with ReplayApp([read_run(folder)], port=0) as app:
+        app.speed.value = 1000.0
+        assert (app.play_button.label, app.pause_button.label) == ("Play", "Pause")
+        app.play()
+        assert wait_for(lambda: not app.playing), app.step.value
+        assert app.step.value == sc.run.steps - 1
+        seek(app, 10)
+        app.speed.value = 1.0
+        app.play()
+        app.pause()
+        k = app.step.value
+        assert app.wait_drawn(app.version, 5.0) and app.step.value == k
+        assert "replay, paused" in app.status.content
+
+
+def test_several_runs_overlay_one_colour_each(tmp_path):
+    paths = []
+    for comp in ("predict", "hold", "none"):
+        p = tmp_path / f"{comp}.mcap"
+        record_run(plane(comp), p, run_id=comp)
+        paths.append(p)
+    runs = [read_run(p) for p in paths]
+    np.testing.assert_array_equal(runs[0].attacked, runs[1].attacked)  # one attack sequence
+    with ReplayApp(runs, port=0) as app:
+        seek(app, 80)
+        colours = {tuple(np.asarray(t.scene.markers[1].color)) for t in app.tracks}
+        assert len(colours) == 3
+        for t, run in zip(app.tracks, runs, strict=True):
+            for i in run.scenario.agent_ids:
+                got = np.asarray(t.scene.markers[i].position)[:2]
+                np.testing.assert_allclose(got, t.scene.to_scene(run.x[80, i, [0, 1]]))
+        for comp in ("predict", "hold", "none"):
+            assert f"| {comp} {comp} |" in app.status.content
+
+
+@pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2-robust"])
+def test_paper_scenarios_in_view_at_step_500_in_replay(tmp_path, name):
+    sc = load_scenario(name).with_overrides(steps=501)
+    record_run(sc, tmp_path / "run.mcap")
+    with ReplayApp([read_run(tmp_path / "run.mcap")], port=0) as app:
+        assert app.frame.value == "Leader"
+        seek(app, 500)
+        scene = app.tracks[0].scene
+        pos = np.array([m.position for m in scene.markers.values()])
+        assert np.isfinite(pos).all() and np.abs(pos).max() < 1e6
+        cam = app.server.initial_camera
+        seen = camera_sees(
+            pos, position=cam.position, look_at=cam.look_at, fov=cam.fov,
+            aspect=1400 / 1100, near=cam.near, far=cam.far,
+        )  # fmt: skip
+        assert seen.all()
+        assert "the leader's state grows without bound" in app.status.content
+
+
+def test_planar_track_integrates_speed_and_heading_as_the_store():
+    sc = load_scenario("paper-example-1").with_overrides(steps=5)
+
+    class Run:
+        scenario = sc
+        x = np.random.default_rng(3).normal(size=(5, 7, 2))
+
+    p = planar_track(Run)
+    v, th = Run.x[:, :, 0], Run.x[:, :, 1]
+    want = np.zeros((5, 7, 2))
+    want[:, :, 1] = -np.arange(7)
+    for k in range(1, 5):
+        want[k] = want[k - 1] + 0.1 * np.stack([v[k - 1] * np.cos(th[k - 1]),
+                                                v[k - 1] * np.sin(th[k - 1])], axis=-1)  # fmt: skip
+    np.testing.assert_allclose(p, want, rtol=1e-12, atol=1e-12)
+
+
+def test_runs_and_segments_are_grouped(tmp_path):
+    (tmp_path / "d").mkdir()
+    got = group_runs(
+        (tmp_path / "a.mcap", tmp_path / "a.001.mcap", tmp_path / "b.mcap", tmp_path / "d")
+    )
+    assert got == [
+        [tmp_path / "a.mcap", tmp_path / "a.001.mcap"],
+        [tmp_path / "b.mcap"],
+        [tmp_path / "d"],
+    ]
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "nothing.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "nothing.mcap: no such file" in err
+    assert main(["replay", str(tmp_path), "--speed", "-1"]) == 2
+    assert "--speed: must be positive" in capsys.readouterr().err
