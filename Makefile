@@ -15,13 +15,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job: what Theorem 1 says of the paper's example, then a live multi-process run with
-# its dashboard (open the printed URL; 300 steps at 20 steps/s), then the analysis of its log.
+# its dashboard (open the printed URL; 300 steps at 20 steps/s), then the analysis of its log,
+# then the dashboard replays the run until Ctrl-C (not with CI=true or without a terminal).
 demo: $(STAMP)
 	$(BIN)/testudo check scenarios/paper-example-1.toml
 	@out=runs/demo-$$(date +%Y%m%d-%H%M%S); \
 	$(BIN)/testudo run scenarios/formation-wedge.toml --pace 20 --out $$out && \
 	$(BIN)/testudo analyze $$out/run.mcap --plots $$out/figures --report $$out/report.html && \
-	echo "demo: figures in $$out/figures, report $$out/report.html"
+	echo "demo: figures in $$out/figures, report $$out/report.html" && \
+	$(BIN)/testudo replay $$out --after-run
 
 test: $(STAMP)
 	bash scripts/ensure-chromium.sh

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import pty
+import signal
+import subprocess
+import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +22,7 @@ from testudo.dashboard.scene import camera_sees
 from testudo.messages import Applied, SetMode, Tick, encode
 from testudo.network import names
 from testudo.network.mcap_log import McapLog
+from testudo.network.session import free_port
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario, parse_scenario
 
@@ -216,3 +223,45 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     assert err.count("\n") == 1 and "nothing.mcap: no such file" in err
     assert main(["replay", str(tmp_path), "--speed", "-1"]) == 2
     assert "--speed: must be positive" in capsys.readouterr().err
+
+
+def test_after_run_ends_by_itself_without_a_terminal(recorded, capsys, monkeypatch):
+    _sc, folder = recorded
+    monkeypatch.delenv("CI", raising=False)
+    t0 = time.monotonic()
+    assert main(["replay", str(folder), "--after-run"]) == 0  # pytest's stdin: no terminal
+    monkeypatch.setenv("CI", "true")
+    assert main(["replay", str(folder), "--after-run"]) == 0
+    assert time.monotonic() - t0 < 5.0  # nothing was served in between
+    out = capsys.readouterr().out.splitlines()
+    assert out == [f"replay: skipped (CI or no terminal); later: testudo replay {folder}"] * 2
+
+
+def test_after_run_takes_over_the_dashboards_port_until_ctrl_c(recorded, tmp_path):
+    _sc, folder = recorded
+    run = tmp_path / "run"
+    run.mkdir()
+    for f in folder.glob("*.mcap"):
+        (run / f.name).write_bytes(f.read_bytes())
+    port = free_port()
+    (run / "logs").mkdir()
+    (run / "logs" / "dashboard.log").write_text(f"noise\ndashboard: http://127.0.0.1:{port}\n")
+    env = {k: v for k, v in os.environ.items() if k != "CI"}
+    primary, secondary = pty.openpty()  # a terminal on stdin: someone could press Ctrl-C
+    proc = subprocess.Popen(
+        [sys.executable, "-P", "-m", "testudo.cli", "replay", str(run), "--after-run"],
+        stdin=secondary, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert line == f"replay: http://127.0.0.1:{port}\n"
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}", timeout=10) as r:
+            assert r.status == 200
+        assert proc.poll() is None  # still serving
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(primary)
+        os.close(secondary)
