@@ -61,13 +61,18 @@ class McapLog:
     ) -> None:
         self.path = Path(path)
         self._file = _FlushingFile(open(self.path, "wb"))  # noqa: SIM115 - closed in close()
-        # Chunk indexes only: the writer must keep every index in memory until finish(), and
-        # per-chunk message indexes cost 3-4x more per chunk; readers seek by chunk all the same.
+        # The full summary: chunk and message indexes, statistics. The reference TypeScript
+        # reader (@mcap/core, used by Foxglove and Lichtblick) refuses chunk indexes that come
+        # without message indexes, and Lichtblick then loads the whole file into memory.
+        # CRCs of each chunk and of the data section: CRC-checking readers verify both.
         self._writer = Writer(
             self._file,
             chunk_size=chunk_size,
             compression=CompressionType.ZSTD,
-            index_types=IndexType.CHUNK,
+            index_types=IndexType.ALL,
+            use_statistics=True,
+            enable_crcs=True,
+            enable_data_crcs=True,
         )
         self._writer.start(profile="testudo", library="testudo")
         self._writer.add_metadata("scenario", {"toml": scenario_text})

@@ -67,9 +67,11 @@ def test_100k_steps_memory_flat_nothing_lost(tmp_path, runs):  # noqa: F811
     assert counts[names.proxy_step(rid)] == T
     assert names.rejected(rid) not in counts
     # The recorder's only growth is the MCAP writer's in-memory chunk index (one ChunkIndex,
-    # with per-channel offsets, per 32 KiB chunk, kept for the summary section): measured
-    # 114 bytes/step = 11.4 MB over 8839 chunks, i.e. ~1.3 KB per chunk. Bound it per chunk.
+    # with per-channel message index offsets, per 32 KiB chunk, kept for the summary section).
+    # RSS with chunk indexes alone was ~1.3 KB per chunk; the message index offsets that
+    # Foxglove's reader needs (issue 17) add ~1 KB per chunk (tracemalloc: 405 -> 1385 B per
+    # chunk, docs/faults-and-security.md). Bound it per chunk.
     chunks = len(summary.chunk_indexes)
-    assert slopes.pop("record") * T < 1500 * chunks, "the recorder grows beyond its index"
+    assert slopes.pop("record") * T < 3000 * chunks, "the recorder grows beyond its index"
     for role, slope in slopes.items():
         assert slope < 100, f"{role}: RSS grows {slope:.1f} bytes/step"  # < 10 MB per 100k
