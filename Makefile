@@ -27,6 +27,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	bash scripts/ensure-chromium.sh
+	bash scripts/ensure-mcap-ts.sh
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
