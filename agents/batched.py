@@ -43,7 +43,14 @@ from typing import Literal
 import numpy as np
 
 from testudo.agents.delivery import DELIVERED, Links, fates
-from testudo.agents.dos import AttackProcess, attack_chains, chain_rng
+from testudo.agents.dos import (
+    AttackProcess,
+    attack_chains,
+    chain_rng,
+    model_streams,
+    model_units,
+    model_widths,
+)
 from testudo.agents.measures import consensus_error
 from testudo.agents.noise import Stream, noise_rng, sqrt_factor, stream
 from testudo.agents.transform import DelayFreeTransform
@@ -66,17 +73,22 @@ class Draws:
             last n, the order in which AgentCore draws them.
         uniforms: [run, chain, step] uniforms on [0, 1): one per attack chain and step, the
             chains in :func:`attack_chains` order.
+        models: per fault model (scenario.attack.models order), [run, unit, step, width]
+            uniforms (testudo.agents.attack_models).
     """
 
     normals: np.ndarray
     uniforms: np.ndarray
+    models: tuple[np.ndarray, ...] = ()
 
     @property
     def runs(self) -> int:
         return self.normals.shape[0]
 
     def take(self, lo: int, hi: int) -> Draws:
-        return Draws(self.normals[lo:hi], self.uniforms[lo:hi])
+        return Draws(
+            self.normals[lo:hi], self.uniforms[lo:hi], tuple(m[lo:hi] for m in self.models)
+        )
 
 
 def reference_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
@@ -90,7 +102,19 @@ def reference_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
             normals[a, i] = noise_rng(seed, r, i).standard_normal((T, dyn.l + dyn.n))
         for c, key in enumerate(chains):
             uniforms[a, c] = chain_rng(scenario, r, key).random(T)
-    return Draws(normals, uniforms)
+    models = _model_arrays(scenario, len(runs))
+    for a, r in enumerate(runs):
+        for arr, gens in zip(models, model_streams(scenario, r), strict=True):
+            for u, g in enumerate(gens):
+                arr[a, u] = g.random((T, arr.shape[-1]))
+    return Draws(normals, uniforms, tuple(models))
+
+
+def _model_arrays(scenario: Scenario, runs: int) -> list[np.ndarray]:
+    T, models = scenario.run.steps, scenario.attack.models
+    widths = model_widths(scenario)
+    return [np.empty((runs, len(model_units(scenario, m)), T, w))
+            for m, w in zip(models, widths, strict=True)]  # fmt: skip
 
 
 def fast_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
@@ -99,7 +123,8 @@ def fast_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
     rng = stream(Stream.FAST, scenario.run.seed, int(runs[0]) if len(runs) else 0, len(runs))
     normals = rng.standard_normal((len(runs), len(scenario.agents), T, dyn.l + dyn.n))
     uniforms = rng.random((len(runs), len(attack_chains(scenario)), T))
-    return Draws(normals, uniforms)
+    models = tuple(rng.random(a.shape) for a in _model_arrays(scenario, len(runs)))
+    return Draws(normals, uniforms, models)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -152,6 +177,9 @@ def simulate_batch(
     """
     if frame not in FRAMES:
         raise ValueError(f"frame: {frame!r} is not one of {', '.join(FRAMES)}")
+    if frame == "leader" and scenario.attack.delay:
+        # a late packet is relative to z_0 of its own step: not covered yet
+        raise ValueError("frame: the leader frame does not cover [[attack.delay]] models yet")
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
@@ -165,7 +193,9 @@ def simulate_batch(
             )
     elif draws not in ("reference", "fast"):
         raise ValueError(f"draws: {draws!r} is not 'reference', 'fast' or a Draws")
-    per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario))) * 8
+    per_model = sum(len(model_units(scenario, m)) * w for m, w in
+                    zip(scenario.attack.models, model_widths(scenario), strict=True))  # fmt: skip
+    per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario)) + per_model) * 8
     chunk = max(1, min(runs, _CHUNK_BYTES // per_run))
     engine = _Engine(scenario, leader_frame=frame == "leader")
     total, done = runs * T * n_agents, [0]
@@ -242,6 +272,8 @@ class _Engine:
         V = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., :l], self.Fr.T), 2, 0))
         W = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., l:], self.Fq.T), 2, 0))
         U = np.ascontiguousarray(np.moveaxis(draws.uniforms, 2, 0))
+        MU = [np.ascontiguousarray(np.moveaxis(a, 2, 0)) for a in draws.models]  # [step, ...]
+        late = _Late(self.sc.attack.max_delay, R, E, n, m) if attack.has_delay else None
 
         x = np.ascontiguousarray(np.broadcast_to(self.x0, (R, n_agents, n)), dtype=float)
         x_hist: deque[np.ndarray] = deque([x], maxlen=self.h2 + 1)  # x(k), ..., x(k-h2)
@@ -289,8 +321,8 @@ class _Engine:
                 P = I_KH @ P @ I_KH.T + K @ dyn.R @ K.T  # filterpy's Joseph form
             u_prev = u_hist[0]
             # 2. DoS: one uniform per chain and step, runs capped at d; each edge's fate.
-            attacked, drop = attack.step(k, U[k])
-            got = fates(self.links, None, drop) == DELIVERED  # in process every packet comes
+            att = attack.step(k, U[k], [a[k] for a in MU])
+            attacked, drop = att.attacked, att.drop
             # 3. predictor (7)-(8) per edge: the delivered copy, or the last one propagated.
             if mode == "predict":
                 prop = _mm(est, A_T) + drive_u0
@@ -298,15 +330,25 @@ class _Engine:
                 prop = _mm(est, A_T) + _mm(last_u, Bb_T)
             else:
                 prop = est
-            if lead:  # the copies are relative to z_0: take off the leader's own step
-                shift = z0_step if mode != "none" else z0 - z0_prev
-                prop = prop - shift[:, None]
-            g3 = got[..., None]
-            est = np.where(g3, np.take(x_hat, snd, axis=1), prop)
-            sent_u = np.take(u_prev, snd, axis=1)
-            if lead and k >= 1:  # hold propagates the sender's absolute u(k-1) = u' + u_0
-                sent_u = sent_u + self.u0
-            last_u = np.where(g3, sent_u, last_u)
+            if late is None:
+                got = fates(self.links, None, drop) == DELIVERED  # in process every packet comes
+                if lead:  # the copies are relative to z_0: take off the leader's own step
+                    shift = z0_step if mode != "none" else z0 - z0_prev
+                    prop = prop - shift[:, None]
+                g3 = got[..., None]
+                est = np.where(g3, np.take(x_hat, snd, axis=1), prop)
+                sent_u = np.take(u_prev, snd, axis=1)
+                if lead and k >= 1:  # hold propagates the sender's absolute u(k-1) = u' + u_0
+                    sent_u = sent_u + self.u0
+                last_u = np.where(g3, sent_u, last_u)
+                lost_n = (~got).sum(axis=1)
+            else:  # delay models (absolute frame only, see simulate_batch)
+                sent_u = np.take(u_prev, snd, axis=1)
+                late.send(k, att.tau, np.take(x_hat, snd, axis=1), sent_u)
+                got, x_new, u_new, lost_n = late.arrive(k, drop, A_T, Bb_T, drive_u0, mode)
+                g3 = got[..., None]
+                est = np.where(g3, x_new, prop)
+                last_u = np.where(g3, u_new, last_u)
             heard |= got
             # 4. protocol (9): G_i sum_j w_ij ((x*_j - f_j) - (x^_i - f_i)) + u_0.
             me = x_hat - self.f
@@ -325,7 +367,7 @@ class _Engine:
             past1 = _input_sum(u_hist, ABt, self.h1)
             z = x if past1 is None else x + past1
             ms[:, k] = consensus_error(z, self.f)
-            dropped_n[:, k] = (~got).sum(axis=1)
+            dropped_n[:, k] = lost_n
             attacked_sum += attacked.sum(axis=1)
             if keep:
                 out["x"][:, k], out["z"][:, k], out["x_hat"][:, k] = x, z, x_hat
@@ -352,6 +394,51 @@ class _Engine:
         if not keep:
             return BatchResult(ms, share, dropped_n, frame=frame)
         return BatchResult(ms, share, dropped_n, **out, frame=frame)
+
+
+class _Late:
+    """Packets in flight under delay models, per edge: slot (k + tau) mod (D + 1) holds the
+    newest packet arriving at step k + tau (an older one there would be ignored anyway) and
+    how many arrive then."""
+
+    def __init__(self, depth: int, R: int, E: int, n: int, m: int) -> None:
+        S = depth + 1
+        self.S = S
+        self.has = np.zeros((S, R, E), dtype=bool)
+        self.count = np.zeros((S, R, E), dtype=np.int64)
+        self.step = np.zeros((S, R, E), dtype=np.int64)
+        self.x = np.zeros((S, R, E, n))
+        self.u = np.zeros((S, R, E, m))
+        self.used = np.full((R, E), -1, dtype=np.int64)  # step of the packet last used
+        self._r, self._e = np.indices((R, E))
+
+    def send(self, k: int, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> None:
+        slot = (k + tau) % self.S
+        r, e = self._r, self._e
+        self.has[slot, r, e] = True
+        self.count[slot, r, e] += 1
+        self.step[slot, r, e] = k
+        self.x[slot, r, e] = x
+        self.u[slot, r, e] = u
+
+    def arrive(self, k, drop, A_T, Bb_T, drive_u0, mode):
+        """(used [R, E], x* at k, u of the packet, dropped packets [R]) for step k's arrivals.
+
+        A delivered packet newer than the one last used is predicted forward by its age with
+        (7), one step at a time as NeighbourPredictor does."""
+        s = k % self.S
+        newer = self.has[s] & ~drop & (self.step[s] > self.used)
+        age = k - self.step[s]
+        x, u = self.x[s].copy(), self.u[s].copy()
+        if mode != "none":
+            drive = drive_u0 if mode == "predict" else _mm(u, Bb_T)
+            for a in range(int(age.max(initial=0))):
+                x = np.where((newer & (age > a))[..., None], _mm(x, A_T) + drive, x)
+        self.used = np.where(newer, self.step[s], self.used)
+        lost = (self.count[s] * drop).sum(axis=1)
+        self.has[s] = False
+        self.count[s] = 0
+        return newer, x, u, lost
 
 
 def _mm(X: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ agents) calls the same three methods per step k, in the order the paper's timing
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Iterable
 
 import numpy as np
 
@@ -84,20 +84,28 @@ class AgentCore:
             self.observer.update(self.transform.y_tilde(y, self._u_hist))
         return Packet(k, self.id, self.observer.x_hat.tolist(), self._u_hist[0].tolist())
 
-    def act(self, delivered: Mapping[int, Packet], lost: Collection[int] = ()) -> State:
-        """Steps 3-4: packets delivered for this step in, u(k) by (9) out.
+    def act(self, delivered: Iterable[Packet] = (), lost: Collection[int] = ()) -> State:
+        """Steps 3-4: the packets delivered at this step in, u(k) by (9) out.
 
-        `lost`: neighbours the network reports gone for good (a dead process): left out of
-        (9) instead of predicted by (7).
+        With delay models a packet may be of an earlier step, and one sender may have several:
+        the newest is kept, and predicted forward by its age with (7); one older than a packet
+        already used is ignored (so jitter reorders nothing). `lost`: neighbours the network
+        reports gone for good (a dead process): left out of (9) instead of predicted by (7).
         """
         k = self.step
         x_hat = self.observer.x_hat
         if self.is_leader:
             u = np.array(self._u0)
         else:
-            for sender, pkt in sorted(delivered.items()):
-                if pkt.step == k:
-                    self.predictor.receive(sender, k, vector(pkt.x_hat), vector(pkt.u_prev))
+            newest: dict[int, Packet] = {}
+            for pkt in delivered:
+                if pkt.step <= k and (
+                    pkt.sender not in newest or pkt.step > newest[pkt.sender].step
+                ):
+                    newest[pkt.sender] = pkt
+            for sender, pkt in sorted(newest.items()):
+                if self.predictor.newer(sender, pkt.step):
+                    self.predictor.receive(sender, pkt.step, vector(pkt.x_hat), vector(pkt.u_prev))
             terms = []
             for sender, weight in self._neighbours:
                 if sender in lost:

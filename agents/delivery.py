@@ -8,7 +8,9 @@ directed edge j -> i has one fate:
 - DROPPED:   it came and the attack (testudo.agents.dos) dropped it;
 - MISSING:   no packet of j came (a dead or frozen sender; only the proxy sees this).
 
-Counts follow: sent = dropped + delivered over the packets that came. Edges are kept in one
+With delay models (:class:`Transit`) a packet of step k joins the inbox of step k + tau and
+meets the attack of that step there; over steps 0..k, sent = dropped + delivered + in flight.
+Without them, sent = dropped + delivered at every step. Edges are kept in one
 order everywhere (:class:`Links`): by receiver, then by sender, the order of the attack chains.
 """
 
@@ -17,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Mapping
-from typing import Generic, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -92,35 +94,113 @@ def fates(links: Links, present: np.ndarray | None, drop: np.ndarray) -> np.ndar
 
 @dataclasses.dataclass(frozen=True)
 class Delivery(Generic[P]):
-    """One receiver's share of a step: the delivered packets and the senders of the others."""
+    """One receiver's share of a step.
+
+    Attributes:
+        delivered: the packets it gets (with delay models, some of earlier steps).
+        dropped: the senders of the packets the attack dropped (one per packet).
+        missing: senders whose packet of the step never came.
+        drops: (sender, packet step, attacking sources) per dropped packet.
+        delayed: (sender, tau) per packet of this step still in flight.
+        sent: the packets of this step that came for this receiver.
+    """
 
     receiver: int
     delivered: tuple[P, ...]
     dropped: tuple[int, ...]
     missing: tuple[int, ...]
-
-    @property
-    def sent(self) -> int:
-        """Packets that came for this receiver (dropped or delivered)."""
-        return len(self.delivered) + len(self.dropped)
+    drops: tuple[tuple[int, int, tuple[str, ...]], ...] = ()
+    delayed: tuple[tuple[int, int], ...] = ()
+    sent: int = 0
 
 
-def inbox(links: Links, receiver: int, packets: Mapping[int, P], drop: np.ndarray) -> Delivery[P]:
-    """What `receiver` gets at one step, by :func:`fates`.
+class Decision(Protocol):
+    """What delivery needs of an attack decision (testudo.agents.dos.AttackDecision)."""
+
+    step: int
+    drop: np.ndarray
+    tau: np.ndarray | None
+
+    def droppers(self, edge: int) -> list[str]: ...
+
+
+def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decision) -> Delivery[P]:
+    """What `receiver` gets at one step without delays, by :func:`fates`.
 
     Args:
         links: the edges.
         receiver: the receiving agent.
         packets: sender -> its packet of the step, for the senders whose packet came.
-        drop: [edge] bool, the attack's decision for the step.
+        decision: the attack's decision for the step.
     """
     sl, senders, sub = links._into[receiver]
     present = np.zeros(links.agents, dtype=bool)
     present[[s for s in senders if s in packets]] = True
-    fate = fates(sub, present, drop[sl]).tolist()
+    fate = fates(sub, present, decision.drop[sl]).tolist()
+    k, lo = decision.step, sl.start
+    pairs = list(zip(senders, fate, strict=True))
     return Delivery(
         receiver,
-        tuple(packets[s] for s, f in zip(senders, fate, strict=True) if f == DELIVERED),
-        tuple(s for s, f in zip(senders, fate, strict=True) if f == DROPPED),
-        tuple(s for s, f in zip(senders, fate, strict=True) if f == MISSING),
+        tuple(packets[s] for s, f in pairs if f == DELIVERED),
+        tuple(s for s, f in pairs if f == DROPPED),
+        tuple(s for s, f in pairs if f == MISSING),
+        tuple(
+            (s, k, tuple(decision.droppers(lo + e)))
+            for e, (s, f) in enumerate(pairs)
+            if f == DROPPED
+        ),
+        (),
+        sum(f != MISSING for f in fate),
     )
+
+
+class Transit(Generic[P]):
+    """Delivery with delay models: packets in flight, per receiver and arrival step.
+
+    The packet that j sends at step k to i with delay tau joins i's inbox of step k + tau,
+    where the attack of that step may still drop it. Call :meth:`inbox` once per receiver
+    and step, in step order.
+    """
+
+    def __init__(self, links: Links) -> None:
+        self.links = links
+        self._flight: dict[tuple[int, int], list[tuple[int, int, P]]] = {}  # (step, rcv) ->
+        self.in_flight = 0
+
+    def inbox(
+        self, receiver: int, packets: Mapping[int, P], decision: Decision, step_of
+    ) -> Delivery[P]:
+        """What `receiver` gets at `decision.step`: earlier packets arriving now and this
+        step's packets with tau 0, less what the step's attack drops. `step_of(packet)` gives
+        a packet's step."""
+        if decision.tau is None:
+            return inbox(self.links, receiver, packets, decision)
+        sl, senders, _ = self.links._into[receiver]
+        k = decision.step
+        arriving = self._flight.pop((k, receiver), [])
+        self.in_flight -= len(arriving)
+        missing, delayed, sent = [], [], 0
+        for e, s in enumerate(senders, start=sl.start):
+            if s not in packets:
+                missing.append(s)
+                continue
+            sent += 1
+            tau = int(decision.tau[e])
+            if tau == 0:
+                arriving.append((e, s, packets[s]))
+            else:
+                self._flight.setdefault((k + tau, receiver), []).append((e, s, packets[s]))
+                self.in_flight += 1
+                delayed.append((s, tau))
+        arriving.sort(key=lambda t: (t[0], step_of(t[2])))
+        delivered = tuple(p for e, _, p in arriving if not decision.drop[e])
+        lost = [(e, s, p) for e, s, p in arriving if decision.drop[e]]
+        return Delivery(
+            receiver,
+            delivered,
+            tuple(s for _, s, _ in lost),
+            tuple(missing),
+            tuple((s, step_of(p), tuple(decision.droppers(e))) for e, s, p in lost),
+            tuple(delayed),
+            sent,
+        )

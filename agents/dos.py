@@ -24,11 +24,24 @@ import dataclasses
 
 import numpy as np
 
+from testudo.agents.attack_models import DelayDraw, process_of
 from testudo.agents.delivery import Links
-from testudo.agents.noise import attack_rng, link_rng
+from testudo.agents.noise import Stream, attack_rng, link_rng, model_rng
+from testudo.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
 from testudo.errors import CommandError
-from testudo.messages import AttackCommand, Enable, Mode, SetAttack, SetMode, StopAll
+from testudo.messages import (
+    AttackCommand,
+    Enable,
+    Mode,
+    SetAttack,
+    SetMode,
+    StopAll,
+    SwitchModel,
+    TuneModel,
+)
 from testudo.scenario import Scenario
+
+_TAGS = {MarkovLoss: Stream.MARKOV, BudgetDoS: Stream.BUDGET, DelayModel: Stream.DELAY}
 
 
 def effective_attack_rate(alpha: float, d: int) -> float:
@@ -55,6 +68,47 @@ def chain_rng(scenario: Scenario, run: int, chain) -> np.random.Generator:
     return attack_rng(seed, run, chain) if isinstance(chain, int) else link_rng(seed, run, *chain)
 
 
+def model_units(scenario: Scenario, cfg: FaultModel) -> tuple:
+    """The units of a fault model: its receivers or links; a delay model's are always edges
+    (in :class:`Links` order)."""
+    if not isinstance(cfg, DelayModel) or cfg.reach.scope == "link":
+        return cfg.reach.units
+    return tuple(p for p in Links.of(scenario).pairs if p[1] in cfg.reach.targets)
+
+
+def model_streams(scenario: Scenario, run: int) -> list[list[np.random.Generator]]:
+    """The reference streams of every fault model (scenario.attack.models order), per unit."""
+    out, index = [], dict.fromkeys(_TAGS, 0)
+    for cfg in scenario.attack.models:
+        kind = type(cfg)
+        out.append([model_rng(_TAGS[kind], scenario.run.seed, run, index[kind], u)
+                    for u in model_units(scenario, cfg)])  # fmt: skip
+        index[kind] += 1
+    return out
+
+
+def model_widths(scenario: Scenario) -> list[int]:
+    """Uniforms per unit and step of every fault model."""
+    return [process_of(cfg, 1, 1).width for cfg in scenario.attack.models]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StepAttack:
+    """The network's decision at one step, over runs.
+
+    Attributes:
+        attacked: [run, follower] bool: some attack hit the receiver (or one of its links).
+        drop: [run, edge] bool in :class:`Links` order.
+        tau: [run, edge] int, each packet's delay (None: no delay model).
+        parts: (name, [run, edge] bool) per attacking source, only when asked for.
+    """
+
+    attacked: np.ndarray
+    drop: np.ndarray
+    tau: np.ndarray | None
+    parts: tuple[tuple[str, np.ndarray], ...] = ()
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class AttackDecision:
     """What the network does at one step: receivers attacked and directed edges dropped.
@@ -66,18 +120,30 @@ class AttackDecision:
     attacked: tuple[int, ...]
     dropped_edges: tuple[tuple[int, int], ...]
     drop: np.ndarray
+    tau: np.ndarray | None = None  # [edge] delays, None without delay models
+    parts: tuple[tuple[str, np.ndarray], ...] = ()  # (source, [edge] bool)
+
+    def droppers(self, edge: int) -> list[str]:
+        """The sources that attack `edge` at this step."""
+        return [name for name, mask in self.parts if mask[edge]]
 
 
 class AttackProcess:
-    """The DoS of one scenario for `runs` runs at once (arrays [run, chain])."""
+    """The DoS of one scenario for `runs` runs at once (arrays [run, chain]).
 
-    def __init__(self, scenario: Scenario, *, runs: int = 1) -> None:
+    The Bernoulli chains as the paper has them, and every fault model of the scenario's
+    [attack] tables (testudo.agents.attack_models); a receiver (or link) is attacked at a step
+    when any of them attacks it. `detail` keeps each source's own drops (for the records).
+    """
+
+    def __init__(self, scenario: Scenario, *, runs: int = 1, detail: bool = False) -> None:
         cfg = scenario.attack
         self.links = Links.of(scenario)
         self.scope = cfg.scope
         self.probability = cfg.probability
         self.max_burst = cfg.max_burst
         self.enabled = True
+        self.detail = detail
         self.followers = tuple(a.id for a in scenario.agents[1:])
         self.mode: dict[int, Mode] = dict.fromkeys(self.followers, "auto")
         self._masks = self._mode_masks()
@@ -91,6 +157,23 @@ class AttackProcess:
         self._table = np.array([p + [len(self.links)] * (width - len(p)) for p in per])
         chains = len(self.followers) if self.scope == "receiver" else len(self.links)
         self.burst = np.zeros((runs, chains), dtype=np.int64)
+        # Fault models: config, process, unit -> follower index or edge index, live switches.
+        self.models: list[FaultModel] = list(cfg.models)
+        edge_of = {p: e for e, p in enumerate(self.links.pairs)}
+        self._units, self._unit_rcv, self._procs, self._switch = [], [], [], []
+        for m in self.models:
+            units = model_units(scenario, m)
+            on_edges = isinstance(m, DelayModel) or m.reach.scope == "link"
+            idx = [edge_of[u] for u in units] if on_edges else [u - 1 for u in units]
+            rcv = [u[1] - 1 for u in units] if on_edges else [u - 1 for u in units]
+            self._units.append((on_edges, np.array(idx, dtype=np.int64)))
+            self._unit_rcv.append(np.array(rcv, dtype=np.int64))
+            self._procs.append(process_of(m, runs, len(units)))
+            self._switch.append(np.ones(len(units), dtype=bool))
+        self.has_delay = any(isinstance(m, DelayModel) for m in self.models)
+
+    def model_names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.models)
 
     def scheduled(self, step: int) -> np.ndarray:
         """[follower] bool: attacked at `step` by a window or a periodic attack."""
@@ -105,26 +188,70 @@ class AttackProcess:
                 on[[a - 1 for a in p.agents]] = True
         return on
 
-    def step(self, k: int, uniforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The attack at step k from one uniform per run and chain, [run, chain].
-
-        Returns (attacked [run, follower], drop [run, edge]) and advances the burst counters.
-        """
+    def step(
+        self, k: int, uniforms: np.ndarray, extra: list[np.ndarray] | None = None
+    ) -> StepAttack:
+        """The attack at step k from one uniform per run and Bernoulli chain, [run, chain], and
+        each fault model's uniforms of the step, [run, unit, width] (scenario.attack.models
+        order). Advances every chain."""
         auto, force, off = self._masks
         active = self.enabled & auto & self._targeted
-        forced = self.enabled & ~off & (force | self.scheduled(k))
+        scheduled = self.scheduled(k)
+        forced = self.enabled & ~off & (force | scheduled)
         alpha, d = self.probability, self.max_burst
+        parts: list[tuple[str, np.ndarray]] = []
         if self.scope == "receiver":
             hit = active & (self.burst < d) & (uniforms < alpha)
-            attacked = hit | forced
-            drop = np.take(attacked, self._rcv, axis=-1)
+            rec_hit, edge_hit = hit | forced, None
+            if self.detail:
+                parts.append(("bernoulli", np.take(hit, self._rcv, axis=-1)))
         else:
             hit = active[self._rcv] & (self.burst < d) & (uniforms < alpha)
-            drop = hit | forced[self._rcv]
-            padded = np.concatenate([drop, np.zeros((*drop.shape[:-1], 1), bool)], axis=-1)
-            attacked = np.take(padded, self._table, axis=-1).any(axis=-1)
+            rec_hit, edge_hit = forced, hit
+            if self.detail:
+                parts.append(("bernoulli", hit))
+        if self.detail:
+            shape = (*hit.shape[:-1], len(self._rcv))
+            sched = (self.enabled & ~off & scheduled)[self._rcv]
+            parts.append(("schedule", np.broadcast_to(sched, shape)))
+            parts.append(("forced", np.broadcast_to((self.enabled & force)[self._rcv], shape)))
         self.burst = np.where(hit, self.burst + 1, 0)
-        return attacked, drop
+        lead = hit.shape[:-1]  # the runs
+        tau = None
+        if self.models:
+            rec_hit = np.array(rec_hit, copy=True)
+            exempt = off | (not self.enabled)
+            for i, (m, proc) in enumerate(zip(self.models, self._procs, strict=True)):
+                on_edges, idx = self._units[i]
+                on = self._switch[i] & ~exempt[self._unit_rcv[i]] & m.reach.active(k)
+                u = extra[i] if extra is not None else None
+                out = proc.step(u, on)
+                if isinstance(proc, DelayDraw):
+                    if tau is None:
+                        tau = np.zeros((*lead, len(self.links)), dtype=np.int64)
+                    tau[..., idx] = np.maximum(tau[..., idx], out)
+                    continue
+                if on_edges:
+                    if edge_hit is None:
+                        edge_hit = np.zeros((*lead, len(self.links)), dtype=bool)
+                    edge_hit[..., idx] |= out
+                    if self.detail:
+                        mask = np.zeros((*lead, len(self.links)), dtype=bool)
+                        mask[..., idx] = out
+                        parts.append((m.name, mask))
+                else:
+                    rec_hit[..., idx] |= out
+                    if self.detail:
+                        full = np.zeros((*lead, len(self.followers)), dtype=bool)
+                        full[..., idx] = out
+                        parts.append((m.name, np.take(full, self._rcv, axis=-1)))
+        drop = np.take(rec_hit, self._rcv, axis=-1)
+        attacked = rec_hit
+        if edge_hit is not None:
+            drop = drop | edge_hit
+            padded = np.concatenate([edge_hit, np.zeros((*edge_hit.shape[:-1], 1), bool)], axis=-1)
+            attacked = attacked | np.take(padded, self._table, axis=-1).any(axis=-1)
+        return StepAttack(attacked, drop, tau, tuple(parts))
 
     def apply(self, command: AttackCommand) -> AttackCommand:
         """Apply one live command; returns it as it took effect (what gets recorded)."""
@@ -145,10 +272,37 @@ class AttackProcess:
             self.mode = dict.fromkeys(self.mode, "auto")
         elif isinstance(command, Enable):
             self.enabled = True
+        elif isinstance(command, SwitchModel):
+            i = self._model_index(command.model)
+            if command.target is None:
+                self._switch[i][:] = command.on
+            elif command.target not in self.followers:
+                raise CommandError(f"target: {command.target!r} is not a follower id")
+            else:
+                hit = self._unit_rcv[i] == command.target - 1
+                if not hit.any():
+                    raise CommandError(
+                        f"target: model {command.model} does not reach agent {command.target}"
+                    )
+                self._switch[i][hit] = command.on
+        elif isinstance(command, TuneModel):
+            i = self._model_index(command.model)
+            try:
+                self.models[i] = retune(self.models[i], dict(command.values))
+            except ValueError as exc:
+                raise CommandError(str(exc)) from None
+            self._procs[i].cfg = self.models[i]
         else:
             raise CommandError(f"{command!r} is not an attack command")
         self._masks = self._mode_masks()
         return command
+
+    def _model_index(self, name: str) -> int:
+        for i, m in enumerate(self.models):
+            if m.name == name:
+                return i
+        known = ", ".join(m.name for m in self.models) or "none in this scenario"
+        raise CommandError(f"model: {name!r} is not a fault model of the scenario ({known})")
 
     def _mode_masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """[follower] bool masks of the modes auto, force and off."""
@@ -160,14 +314,20 @@ class AttackModel(AttackProcess):
     """One run of the attack, drawing from the reference streams (testudo.agents.noise)."""
 
     def __init__(self, scenario: Scenario, *, run: int = 0) -> None:
-        super().__init__(scenario, runs=1)
+        super().__init__(scenario, runs=1, detail=True)
         self._rngs = [chain_rng(scenario, run, c) for c in attack_chains(scenario)]
+        self._model_rngs = model_streams(scenario, run)
+        self._widths = model_widths(scenario)
 
     def decide(self, step: int) -> AttackDecision:
         """The attack at `step` (steps must be decided in order: the streams advance)."""
         u = np.array([[g.random() for g in self._rngs]])
-        attacked, drop = self.step(step, u)
-        hit = [r for r, a in zip(self.followers, attacked[0].tolist(), strict=True) if a]
+        extra = [np.array([[g.random(w) for g in gs]]).reshape(1, len(gs), w)
+                 for gs, w in zip(self._model_rngs, self._widths, strict=True)]  # fmt: skip
+        att = self.step(step, u, extra)
+        hit = [r for r, a in zip(self.followers, att.attacked[0].tolist(), strict=True) if a]
         pairs = self.links.pairs
-        edges = tuple(pairs[e] for e in np.flatnonzero(drop[0]).tolist())
-        return AttackDecision(step, tuple(hit), edges, drop[0])
+        edges = tuple(pairs[e] for e in np.flatnonzero(att.drop[0]).tolist())
+        tau = None if att.tau is None else att.tau[0]
+        parts = tuple((name, mask[0]) for name, mask in att.parts)
+        return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts)

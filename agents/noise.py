@@ -25,6 +25,9 @@ class Stream(enum.IntEnum):
     FAST = 4  # (first run, runs): the batched engine's one generator per chunk of runs
     GROWTH = 5  # (): the noise-free Monte Carlo of testudo.agents.theory.attacked_growth
     FLEET = 6  # (followers,): initial states of the bench's generated fleets
+    MARKOV = 7  # (run, model, unit...): a Gilbert-Elliott chain (unit: receiver or link)
+    BUDGET = 8  # (run, model, unit...): a budget DoS chain's "random" strategy draws
+    DELAY = 9  # (run, model, sender, receiver): a delay model's draws on one edge
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:
@@ -45,6 +48,14 @@ def attack_rng(seed: int, run: int, receiver: int) -> np.random.Generator:
 def link_rng(seed: int, run: int, sender: int, receiver: int) -> np.random.Generator:
     """The generator of the Bernoulli attack draws on the directed link sender -> receiver."""
     return stream(Stream.LINK, seed, run, sender, receiver)
+
+
+def model_rng(
+    tag: Stream, seed: int, run: int, model: int, unit: int | tuple
+) -> np.random.Generator:
+    """The generator of fault model `model` (its index within its kind) on one unit."""
+    key = (unit,) if isinstance(unit, int) else tuple(unit)
+    return stream(tag, seed, run, model, *key)
 
 
 def restart_rng(seed: int, agent: int, step: int) -> np.random.Generator:

@@ -158,7 +158,8 @@ def measured_floor(scenario: Scenario) -> float | None:
         return None
     sc = scenario.with_overrides(steps=MEASURE_STEPS)
     with np.errstate(over="ignore", invalid="ignore"):
-        ms = simulate_batch(sc, MEASURE_RUNS, draws="fast", frame="leader").ms.mean(axis=0)
+        frame = "absolute" if sc.attack.delay else "leader"  # the leader frame has no delays
+        ms = simulate_batch(sc, MEASURE_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
     half = ms[MEASURE_STEPS // 2 :]
     if not np.all(np.isfinite(ms)) or growth_factor(half) > 1 + GROWTH_TOLERANCE:
         return None

@@ -41,8 +41,14 @@ class NeighbourPredictor:
         self._A, self._B_bar, self._u0, self._mode = A, B_bar, leader_input, mode
         self._tracks: dict[int, _Track] = {}
 
+    def newer(self, sender: int, step: int) -> bool:
+        """A packet of `step` from `sender` is newer than the one last used."""
+        t = self._tracks.get(sender)
+        return t is None or step > t.received_step
+
     def receive(self, sender: int, step: int, x_hat: np.ndarray, last_input: np.ndarray) -> None:
-        """A packet x^_j(k|k) from `sender` was delivered at `step`."""
+        """A packet x^_j(s|s) from `sender`, sent at step s = `step`, was delivered (at s, or
+        later with a delay: :meth:`estimate` then predicts it forward by its age)."""
         self._tracks[sender] = _Track(
             step, np.asarray(last_input, float), np.asarray(x_hat, float), step
         )

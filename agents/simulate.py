@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from testudo.agents.core import AgentCore
-from testudo.agents.delivery import Delivery, Links, inbox
+from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel
 from testudo.messages import Packet, State
 from testudo.scenario import Scenario
@@ -42,6 +42,7 @@ class StepRecord:
     decision: AttackDecision
     inboxes: tuple[Delivery[Packet], ...]
     states: tuple[State, ...]
+    in_flight: int = 0
 
 
 StepHook = Callable[[StepRecord], None]
@@ -59,13 +60,14 @@ def run_once(scenario: Scenario, *, run: int = 0, on_step: StepHook | None = Non
     u = np.empty((T, n_agents, dyn.m))
     attacked = np.zeros((T, n_agents), dtype=bool)
     sent, dropped = np.zeros(T, dtype=int), np.zeros(T, dtype=int)
+    transit: Transit[Packet] = Transit(links)
     for k in range(T):
         packets = {c.id: c.sense() for c in cores}
         decision = attack.decide(k)
-        boxes = tuple(inbox(links, c.id, packets, decision.drop) for c in cores[1:])
-        records = [cores[0].act({})]
+        boxes = tuple(transit.inbox(c.id, packets, decision, _step_of) for c in cores[1:])
+        records = [cores[0].act()]
         for c, b in zip(cores[1:], boxes, strict=True):
-            records.append(c.act({p.sender: p for p in b.delivered}))
+            records.append(c.act(b.delivered))
         for c in cores:
             c.advance()
         for r in records:
@@ -74,5 +76,9 @@ def run_once(scenario: Scenario, *, run: int = 0, on_step: StepHook | None = Non
         sent[k] = sum(b.sent for b in boxes)
         dropped[k] = sum(len(b.dropped) for b in boxes)
         if on_step is not None:
-            on_step(StepRecord(k, packets, decision, boxes, tuple(records)))
+            on_step(StepRecord(k, packets, decision, boxes, tuple(records), transit.in_flight))
     return Trajectory(x, z, x_hat, u, attacked, sent, dropped)
+
+
+def _step_of(p: Packet) -> int:
+    return p.step

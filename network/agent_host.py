@@ -118,9 +118,9 @@ class AgentHost:
             return True  # only the proxy and the clock may publish here (the ACL); never happens
         return not self.life.done()
 
-    def _delivered(self, box: Inbox) -> dict[int, Packet]:
+    def _delivered(self, box: Inbox) -> list[Packet]:
         n, m = self.sc.dynamics.n, self.sc.dynamics.m
-        return {p.sender: p for p in box.packets if len(p.x_hat) == n and len(p.u_prev) == m}
+        return [p for p in box.packets if len(p.x_hat) == n and len(p.u_prev) == m]
 
     def _first_step(self) -> int | None:
         """0, or for a restarted agent the first step the clock allows (None: stopped)."""
@@ -160,7 +160,7 @@ class AgentHost:
                         return False
                 got = self._inbox.pop(k, {})
                 records = [
-                    c.act(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else c.act({})
+                    c.act(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else c.act()
                     for c in self.cores
                 ]
                 for c in self.cores:

@@ -41,12 +41,14 @@ from collections.abc import Iterable
 
 import zenoh
 
-from testudo.agents.delivery import Delivery, Links, inbox
+from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel, effective_attack_rate
 from testudo.errors import CommandError, MessageError
 from testudo.messages import (
     Applied,
     AttackCommand,
+    Delay,
+    Drop,
     Inbox,
     Packet,
     ProxyStep,
@@ -72,21 +74,50 @@ GONE_GRACE_S = 0.25
 
 
 def step_record(
-    decision: AttackDecision, boxes: Iterable[Delivery], *, link: bool, missing: list[int]
+    decision: AttackDecision,
+    boxes: Iterable[Delivery],
+    *,
+    link: bool,
+    missing: list[int],
+    in_flight: int = 0,
 ) -> ProxyStep:
     """The proxy/step record of one step from its inboxes (the simulator's recorder too)."""
     boxes = list(boxes)
-    sent = sum(b.sent for b in boxes)
-    delivered = sum(len(b.delivered) for b in boxes)
+    by: dict[str, int] = {}
+    for b in boxes:
+        for _, _, sources in b.drops:
+            for name in sources:
+                by[name] = by.get(name, 0) + 1
     return ProxyStep(
         step=decision.step,
         attacked=list(decision.attacked),
-        sent=sent,
-        dropped=sent - delivered,  # the attack's drops among the packets that came
-        delivered=delivered,
+        sent=sum(b.sent for b in boxes),
+        dropped=sum(len(b.dropped) for b in boxes),
+        delivered=sum(len(b.delivered) for b in boxes),
         dropped_edges=list(decision.dropped_edges) if link else None,
         missing=missing,
+        delayed=sum(len(b.delayed) for b in boxes),
+        in_flight=in_flight,
+        dropped_by=dict(sorted(by.items())),
     )
+
+
+def inbox_record(step: int, d: Delivery[Packet], missing: list[int], lost: list[int]) -> Inbox:
+    """The inbox message of one receiver's delivery (the simulator's recorder too)."""
+    return Inbox(
+        step,
+        d.receiver,
+        list(d.delivered),
+        list(d.dropped),
+        missing,
+        lost,
+        [Drop(s, k, list(by)) for s, k, by in d.drops],
+        [Delay(s, t) for s, t in d.delayed],
+    )
+
+
+def _step_of(p: Packet) -> int:
+    return p.step
 
 
 class AttackStats:
@@ -144,6 +175,10 @@ class Proxy:
         self.start_step = start_step
         self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
         self.links = Links.of(sc)
+        self.transit: Transit[Packet] = Transit(self.links)
+        # Early inboxes need every packet that can arrive at a step to be in; with delay
+        # models inboxes go out in step order instead (Transit's contract).
+        self._pipelined = not self.model.has_delay
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
         self._hears = {j: [r for r, ss in self._senders.items() if j in ss] for j in sc.agent_ids}
         self._decisions: dict[int, AttackDecision] = {}  # decided, step not finished yet
@@ -199,6 +234,8 @@ class Proxy:
             self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
         # A receiver all of whose senders are in gets its inbox now, before the step is over
         # (its content cannot change: the step's decision is fixed, packets only come).
+        if not self._pipelined:
+            return
         early = self._early.setdefault(p.step, {})
         for r in self._hears[p.sender]:
             if r not in early and all(j in packets for j in self._senders[r]):
@@ -254,11 +291,10 @@ class Proxy:
         """Publish receiver r's inbox of step k (and return it).
 
         `missing`: some sender of the step is missing (the inbox then says which of r's are)."""
-        d = inbox(self.links, r, packets, decision.drop)
+        d = self.transit.inbox(r, packets, decision, _step_of)
         gone = list(d.missing) if missing else []
         lost = [j for j in gone if self._missing_run[j] > self.lost_after]
-        box = Inbox(k, r, list(d.delivered), list(d.dropped), gone, lost)
-        self._pub_inbox[r].put(encode(box))
+        self._pub_inbox[r].put(encode(inbox_record(k, d, gone, lost)))
         return d
 
     def _deliver(self, k: int, packets: dict[int, Packet]) -> None:
@@ -280,7 +316,13 @@ class Proxy:
             early[r] if r in early else self._send_inbox(k, r, packets, decision, bool(missing))
             for r in self._senders
         ]
-        step = step_record(decision, boxes, link=self.model.scope == "link", missing=missing)
+        step = step_record(
+            decision,
+            boxes,
+            link=self.model.scope == "link",
+            missing=missing,
+            in_flight=self.transit.in_flight,
+        )
         self._pub_step.put(encode(step))
         self.stats.add(decision.attacked)
 

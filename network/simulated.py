@@ -11,10 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from testudo.agents.simulate import StepRecord, Trajectory, run_once
-from testudo.messages import Inbox, Message, encode
+from testudo.messages import Message, encode
 from testudo.network import names
 from testudo.network.mcap_log import McapLog
-from testudo.network.proxy import step_record
+from testudo.network.proxy import inbox_record, step_record
 from testudo.scenario import Scenario
 
 
@@ -40,9 +40,10 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
             for i, p in rec.packets.items():
                 write(names.packet(run_id, i), p)
             for b in rec.inboxes:
-                box = Inbox(rec.step, b.receiver, list(b.delivered), list(b.dropped))
-                write(names.inbox(run_id, b.receiver), box)
-            step = step_record(rec.decision, rec.inboxes, link=link, missing=[])
+                write(names.inbox(run_id, b.receiver), inbox_record(rec.step, b, [], []))
+            step = step_record(
+                rec.decision, rec.inboxes, link=link, missing=[], in_flight=rec.in_flight
+            )
             write(names.proxy_step(run_id), step)
             for r in rec.states:
                 write(names.state(run_id, r.agent), r)

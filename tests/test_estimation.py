@@ -19,7 +19,7 @@ def _monte_carlo_mse(sc, runs: int, steps: int, tail: int) -> tuple[float, float
         errs = []
         for k in range(steps):
             core.sense()
-            rec = core.act({})
+            rec = core.act()
             if k >= steps - tail:
                 errs.append(float(np.sum((vector(rec.z) - vector(rec.x_hat)) ** 2)))
             core.advance()

@@ -2,7 +2,8 @@
 
 Layers, bottom to top (the README's layout table):
 
-1. the scenario model, the messages and the errors (testudo, .errors, .messages, .scenario);
+1. the scenario model, the messages and the errors (testudo, .errors, .messages, .scenario,
+   .attack_config);
 2. the control maths (testudo.agents);
 3. the wire (testudo.network);
 4. analysis and the dashboard (testudo.analysis, testudo.dashboard);
@@ -39,7 +40,7 @@ def layer(module: str) -> int:
     if parts[0] != "testudo":
         raise ValueError(module)
     top = parts[1] if len(parts) > 1 else ""
-    if top in ("", "errors", "messages", "scenario", "scenarios"):
+    if top in ("", "errors", "messages", "scenario", "scenarios", "attack_config"):
         return 1
     if top == "agents":
         return 2

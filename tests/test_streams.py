@@ -19,6 +19,9 @@ EXPECTED = {
     "FAST": 4,
     "GROWTH": 5,
     "FLEET": 6,
+    "MARKOV": 7,
+    "BUDGET": 8,
+    "DELAY": 9,
 }
 
 

@@ -67,7 +67,7 @@ def test_agent_core_records_a_z_that_follows_the_delay_free_model(scenario_dir) 
     recs = []
     for _ in range(40):
         core.sense()
-        recs.append(core.act({}))
+        recs.append(core.act())
         core.advance()
     dyn, tr = sc.dynamics, core.transform
     for k in range(39):

@@ -49,12 +49,29 @@ class Packet(Message):
     u_prev: list[Num]
 
 
+class Drop(Message, array_like=True):
+    """A packet the attack dropped: its sender and step, and the models that attacked it."""
+
+    sender: int
+    step: int
+    by: list[str]
+
+
+class Delay(Message, array_like=True):
+    """A packet of this step sent late: it arrives `steps` steps later (a delay model)."""
+
+    sender: int
+    steps: int
+
+
 class Inbox(Message):
     """What the proxy delivers to `receiver` for step k.
 
-    `packets` are the delivered ones (as their senders sent them); `dropped` the senders whose
-    packet the attack dropped; `missing` senders that sent nothing (a dead or frozen process);
-    `lost` those missing so long that the receiver leaves them out of (9).
+    `packets` are the delivered ones (as their senders sent them; with delay models some are
+    of earlier steps); `dropped` the senders whose packet the attack dropped and `drops` those
+    packets with the models that dropped them; `delayed` this step's packets to `receiver`
+    still in flight; `missing` senders that sent nothing (a dead or frozen process); `lost`
+    those missing so long that the receiver leaves them out of (9).
     """
 
     step: int
@@ -63,6 +80,8 @@ class Inbox(Message):
     dropped: list[int]
     missing: list[int] = []
     lost: list[int] = []
+    drops: list[Drop] = []
+    delayed: list[Delay] = []
 
 
 class State(Message):
@@ -77,10 +96,15 @@ class State(Message):
 
 
 class ProxyStep(Message):
-    """The proxy's record of step k: receivers attacked, packets sent = dropped + delivered.
+    """The proxy's record of step k: receivers attacked, packets sent, dropped and delivered.
 
-    `dropped_edges` ([sender, receiver]) only for link-scope attacks; `missing` senders whose
-    packet never came.
+    `sent` counts the packets of step k that came; `dropped` and `delivered` the packets that
+    reached their receiver's step k (with delays, some were sent earlier), `delayed` the
+    packets of step k sent late and `in_flight` those still on their way after step k, so that
+    over steps 0..k: sent = dropped + delivered + in_flight. `dropped_by` counts the drops per
+    attacking model ("bernoulli", "schedule", "forced", or a model's name; a packet two models
+    attacked counts for both). `dropped_edges` ([sender, receiver]) only for link-scope
+    attacks; `missing` senders whose packet never came.
     """
 
     step: int
@@ -90,6 +114,9 @@ class ProxyStep(Message):
     delivered: int
     dropped_edges: list[tuple[int, int]] | None = None
     missing: list[int] = []
+    delayed: int = 0
+    in_flight: int = 0
+    dropped_by: dict[str, int] = {}
 
 
 class Tick(Message):
@@ -130,7 +157,22 @@ class Enable(Message, tag_field="op", tag="enable"):
     """Attacks on again after StopAll."""
 
 
-AttackCommand = SetMode | SetAttack | StopAll | Enable
+class SwitchModel(Message, tag_field="op", tag="model"):
+    """A fault model ([[attack.markov]], ...) on or off, for one receiver or (None) all."""
+
+    model: str
+    on: bool
+    target: int | None = None
+
+
+class TuneModel(Message, tag_field="op", tag="tune"):
+    """New parameters of a fault model, checked by the scenario file's rules."""
+
+    model: str
+    values: dict[str, float | str]
+
+
+AttackCommand = SetMode | SetAttack | StopAll | Enable | SwitchModel | TuneModel
 
 
 class Pause(Message, tag_field="op", tag="pause"):
@@ -161,7 +203,19 @@ class Applied(Message):
     """
 
     step: int
-    command: SetMode | SetAttack | StopAll | Enable | Pause | Resume | StepOnce | Pace | None = None
+    command: (
+        SetMode
+        | SetAttack
+        | StopAll
+        | Enable
+        | SwitchModel
+        | TuneModel
+        | Pause
+        | Resume
+        | StepOnce
+        | Pace
+        | None
+    ) = None
     error: str | None = None
     raw: str | None = None
 

@@ -20,6 +20,15 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
+from testudo.attack_config import (
+    BudgetDoS,
+    DelayModel,
+    MarkovLoss,
+    RawBudget,
+    RawDelay,
+    RawMarkov,
+    build_models,
+)
 from testudo.errors import ScenarioError
 
 Compensation = Literal["predict", "hold", "none"]
@@ -95,6 +104,9 @@ class _Attack(BaseModel):
     targets: list[int] | None = None
     windows: list[_Window] = []
     periodic: list[_Periodic] = []
+    markov: list[RawMarkov] = []
+    budget: list[RawBudget] = []
+    delay: list[RawDelay] = []
 
 
 class _View(BaseModel):
@@ -210,6 +222,18 @@ class AttackConfig:
     targets: tuple[int, ...]
     windows: tuple[AttackWindow, ...]
     periodic: tuple[PeriodicAttack, ...]
+    markov: tuple[MarkovLoss, ...] = ()
+    budget: tuple[BudgetDoS, ...] = ()
+    delay: tuple[DelayModel, ...] = ()
+
+    @property
+    def models(self) -> tuple[MarkovLoss | BudgetDoS | DelayModel, ...]:
+        """The fault models beyond Bernoulli, in file order per kind (testudo.attack_config)."""
+        return (*self.markov, *self.budget, *self.delay)
+
+    @property
+    def max_delay(self) -> int:
+        return max((d.max_delay for d in self.delay), default=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -436,7 +460,7 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
         agents.append(Agent(i, _ro(x0), _ro(gain), _ro(offset)))
     ids = range(len(agents))
     edges = _edges(path, raw.topology.edges, len(agents))
-    attack = _attack(path, raw.attack, ids)
+    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges})
     view = _view(path, raw.view, n)
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
@@ -501,7 +525,7 @@ def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, .
     return tuple(edges)
 
 
-def _attack(path: str, raw: _Attack | None, ids: range) -> AttackConfig:
+def _attack(path: str, raw: _Attack | None, ids: range, edges: set) -> AttackConfig:
     if raw is None:
         return NO_ATTACK
     followers = tuple(i for i in ids if i > 0)
@@ -528,9 +552,11 @@ def _attack(path: str, raw: _Attack | None, ids: range) -> AttackConfig:
             raise ScenarioError(f"{path}: {key}.length: must not exceed period ({p.period})")
         agents = check_ids(f"{key}.agents", p.agents) if p.agents is not None else followers
         periodic.append(PeriodicAttack(agents, p.period, p.length, p.phase))
+    models = build_models(path, raw.markov, raw.budget, raw.delay, followers, edges)
     return AttackConfig(
-        raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic)
-    )
+        raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic),
+        *models,
+    )  # fmt: skip
 
 
 def _state_names(path: str, raw: _View | None, n: int) -> tuple[str, ...] | None:

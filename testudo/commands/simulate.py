@@ -146,7 +146,7 @@ def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
     """--frame auto: the leader frame when rho(A) > 1 (unless `absolute` is forced)."""
     if frame != "auto":
         return frame  # type: ignore[return-value]
-    if absolute:
+    if absolute or sc.attack.delay:  # the leader frame does not cover delay models
         return "absolute"
     return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
 

@@ -1,0 +1,275 @@
+"""The fault models beyond Bernoulli: their laws, their bounds, delay semantics, bad input."""
+
+from __future__ import annotations
+
+import itertools
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from testudo.agents.attack_models import BudgetAttack, DelayDraw, GilbertElliott
+from testudo.agents.batched import simulate_batch
+from testudo.agents.core import AgentCore
+from testudo.agents.delivery import Links
+from testudo.agents.noise import Stream, stream
+from testudo.agents.simulate import run_once
+from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
+from testudo.errors import ScenarioError
+from testudo.messages import Packet
+from testudo.scenario import parse_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+EX1 = (ROOT / "scenarios" / "paper-example-1.toml").read_text()
+EVERYONE = Reach("receiver", (1,), (), 0, None)
+
+
+def with_models(tail: str, base: str = EX1) -> str:
+    return base.replace("probability = 0.6", "probability = 0.0") + tail
+
+
+def bursts(lost: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of True in a 1-D bool array."""
+    padded = np.concatenate([[False], lost, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return edges[1::2] - edges[::2]
+
+
+def test_gilbert_elliott_matches_its_closed_forms_over_100000_steps():
+    cfg = MarkovLoss("ge", EVERYONE, p=0.05, r=0.4)
+    T = 100_000
+    proc = GilbertElliott(cfg, 1, 1)
+    u = stream(Stream.MARKOV, 3, 0, 0, 1).random((T, 2))
+    lost = np.array([proc.step(u[k][None, None], np.ones(1, bool))[0, 0] for k in range(T)])
+    pi = cfg.loss_rate
+    assert pi == pytest.approx(0.05 / 0.45)
+    # the loss indicator is a two-state chain: its variance of the mean has the factor
+    # (1 + lambda) / (1 - lambda), lambda = 1 - p - r the chain's second eigenvalue
+    lam = 1 - cfg.p - cfg.r
+    se = np.sqrt(pi * (1 - pi) / T * (1 + lam) / (1 - lam))
+    assert abs(lost.mean() - pi) < 3 * se
+    runs = bursts(lost)
+    assert abs(runs.mean() - cfg.mean_burst) < 3 * runs.std() / np.sqrt(len(runs))
+    # burst lengths are geometric: P(L = l) = r (1 - r)^(l - 1); chi-square over 1..12, 13+
+    top = 13
+    observed = np.array([np.sum(runs == k) for k in range(1, top)] + [np.sum(runs >= top)])
+    law = np.array([cfg.r * (1 - cfg.r) ** (k - 1) for k in range(1, top)] + [(1 - cfg.r) ** 12])
+    chi2, p_value = scipy.stats.chisquare(observed, law * len(runs))
+    assert p_value > 0.01, (chi2, observed)
+
+
+def test_gilbert_elliott_with_leaky_states_matches_the_stationary_loss():
+    cfg = MarkovLoss("ge", EVERYONE, p=0.2, r=0.3, loss_good=0.1, loss_bad=0.7)
+    proc = GilbertElliott(cfg, 4000, 1)
+    rng = stream(Stream.MARKOV, 5, 0, 0, 1)
+    for _ in range(200):  # to stationarity
+        proc.step(rng.random((4000, 1, 2)), np.ones(1, bool))
+    lost = np.mean(
+        [proc.step(rng.random((4000, 1, 2)), np.ones(1, bool)).mean() for _ in range(50)]
+    )
+    assert cfg.loss_rate == pytest.approx(0.6 * 0.1 + 0.4 * 0.7)
+    assert abs(lost - cfg.loss_rate) < 4 * np.sqrt(0.5 * 0.5 / (4000 * 50) * 5)
+
+
+def windows_hold(a: np.ndarray, kappa: float, T: float, eta: float, tau_d: float) -> tuple:
+    """Over every window [s, t): the largest excess of attacked steps over kappa + (t - s)/T,
+    and of onsets over eta + (t - s)/tau_D (an exhaustive, independent check)."""
+    onset = a & ~np.concatenate([[False], a[:-1]])
+    ca = np.concatenate([[0], np.cumsum(a)])
+    co = np.concatenate([[0], np.cumsum(onset)])
+    worst_a = worst_o = -np.inf
+    n = len(a)
+    for length in range(1, n + 1):
+        na = ca[length:] - ca[:-length]
+        no = co[length:] - co[:-length]
+        worst_a = max(worst_a, float(na.max()) - length / T - kappa)
+        worst_o = max(worst_o, float(no.max()) - length / tau_d - eta)
+    return worst_a, worst_o
+
+
+@pytest.mark.parametrize(
+    ("strategy", "kappa", "T", "eta", "tau_d"),
+    [("greedy", 3, 4.0, 1, 20.0), ("random", 2, 2.5, 2, 6.0), ("greedy", 1, 1.5, np.inf, np.inf)],
+)
+def test_budget_holds_both_bounds_over_every_window(strategy, kappa, T, eta, tau_d):
+    cfg = BudgetDoS("b", EVERYONE, kappa, T, eta, tau_d, strategy, 0.6)
+    proc = BudgetAttack(cfg, 1, 1)
+    u = stream(Stream.BUDGET, 11, 0, 0, 1).random((10_000, 1))
+    a = np.array([proc.step(u[k][None, None], np.ones(1, bool))[0, 0] for k in range(10_000)])
+    worst_a, worst_o = windows_hold(a, kappa, T, eta, tau_d)
+    assert worst_a <= 1e-6 and worst_o <= 1e-6
+    if strategy == "greedy" and not np.isfinite(tau_d):
+        # greedy reaches the duration bound: the long-run share is 1/T, and some window
+        # comes within one step of kappa + length/T
+        assert abs(a.mean() - 1 / T) < 2e-3
+        assert worst_a > -1.0
+    assert a.any()
+
+
+def test_greedy_budget_reaches_the_duration_bound_when_frequency_allows():
+    # bursts of kappa + 1 - 1/T ... steps, onsets limited: the frequency budget binds, and
+    # the greedy attacker still uses all of it
+    cfg = BudgetDoS("b", EVERYONE, 3, 4.0, 1, 20.0)
+    proc = BudgetAttack(cfg, 1, 1)
+    a = np.array([proc.step(np.zeros((1, 1, 1)), np.ones(1, bool))[0, 0] for _ in range(10_000)])
+    worst_a, worst_o = windows_hold(a, 3, 4.0, 1, 20.0)
+    assert worst_o > -1.0  # the onsets' budget is used up to within one onset
+    assert worst_a > -1.0  # and within every burst the duration budget too
+
+
+def test_delay_draws_follow_their_laws():
+    u = stream(Stream.DELAY, 2, 0, 0, 1, 2).random((200_000, 1, 1))
+    on = np.ones(1, bool)
+    geo = DelayDraw(DelayModel("d", EVERYONE, "geometric", 0, 50, 1.5), 1, 1).step(
+        u[:, :, 0, None], on
+    )
+    assert abs(geo.mean() - 1.5) < 0.02  # the cap at 50 cuts off (0.6)^51 of the mass
+    q = 1.5 / 2.5
+    for t in range(4):
+        assert np.mean(geo == t) == pytest.approx((1 - q) * q**t, abs=4e-3)
+    uni = DelayDraw(DelayModel("d", EVERYONE, "uniform", 0, 4), 1, 1).step(u[:, :, 0, None], on)
+    np.testing.assert_allclose(np.bincount(uni.ravel()) / uni.size, 0.2, atol=4e-3)
+    fixed = DelayDraw(DelayModel("d", EVERYONE, "fixed", 2), 1, 1).step(u[:, :, 0, None], on)
+    assert (fixed == 2).all()
+
+
+DELAYED = """
+[[attack.delay]]
+max_steps = 4
+distribution = "uniform"
+[[attack.markov]]
+p = 0.2
+r = 0.5
+targets = [2, 4]
+"""
+
+
+def test_each_packet_used_is_the_newest_arrived_and_its_age_is_its_tau():
+    sc = parse_scenario(with_models(DELAYED), "delayed.toml").with_overrides(steps=120)
+    pairs = Links.of(sc).pairs
+    taus: dict[tuple[int, int, int], int] = {}  # (sender, receiver, step) -> tau drawn
+    arrived: dict[tuple[int, int], list[int]] = {}  # (sender, receiver) -> steps delivered
+    used: dict[tuple[int, int], int] = {}  # the newest step delivered so far
+
+    def on_step(rec):
+        k = rec.step
+        for e, (s, r) in enumerate(pairs):
+            taus[(s, r, k)] = int(rec.decision.tau[e])
+        for b in rec.inboxes:
+            for p in b.delivered:
+                assert k - p.step == taus[(p.sender, b.receiver, p.step)]  # age = its tau
+                arrived.setdefault((p.sender, b.receiver), []).append(p.step)
+                used[(p.sender, b.receiver)] = max(used.get((p.sender, b.receiver), -1), p.step)
+            for s, t in b.delayed:
+                assert taus[(s, b.receiver, k)] == t
+        # what each receiver's predictor holds is the newest packet that had arrived
+        for c in cores:
+            for (s, r), step in used.items():
+                if r == c.id:
+                    assert c.predictor._tracks[s].received_step == step
+
+    cores = []
+    original = AgentCore.__init__
+
+    def spy(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        cores.append(self)
+
+    AgentCore.__init__ = spy
+    try:
+        run_once(sc, on_step=on_step)
+    finally:
+        AgentCore.__init__ = original
+    assert max(taus.values()) == 4 and len(cores) == len(sc.agents)
+    # jitter reorders: some packet arrived after a newer one from the same sender
+    assert any(any(b < a for a, b in itertools.pairwise(v)) for v in arrived.values())
+
+
+def test_the_predictor_keeps_the_newest_packet_and_ignores_older_ones():
+    sc = parse_scenario(with_models(DELAYED), "delayed.toml")
+    core = AgentCore(sc, 1)
+    for _ in range(6):
+        core.sense()
+        core.act()
+        core.advance()
+    x = [1.0] * sc.dynamics.n
+    u = [0.0] * sc.dynamics.m
+    core.sense()
+    newest = Packet(4, 2, x, u)
+    core.act(
+        [Packet(2, 2, [9.0] * sc.dynamics.n, u), newest, Packet(3, 2, [7.0] * sc.dynamics.n, u)]
+    )
+    track = core.predictor._tracks[2]
+    assert track.received_step == 4
+    core.advance()
+    core.sense()
+    core.act([Packet(3, 2, [5.0] * sc.dynamics.n, u)])  # older than the one used: ignored
+    assert core.predictor._tracks[2].received_step == 4
+    # its estimate is packet 4 predicted forward by its age with (7): A^3 x + ... at step 7
+    A, drive = np.array(sc.dynamics.A), core.predictor._B_bar @ np.array(sc.leader_input)
+    want = np.array(x)
+    for _ in range(7 - 4):
+        want = A @ want + drive
+    np.testing.assert_array_equal(core.predictor.estimate(2, 7), want)
+
+
+@pytest.mark.parametrize(
+    "tail",
+    [
+        DELAYED,
+        '[[attack.budget]]\nkappa = 2\nT = 3.0\nstrategy = "random"\nprobability = 0.4\n',
+        '[[attack.markov]]\nmean_loss = 0.2\nmean_burst = 2\nscope = "link"\n'
+        "links = [[2, 1], [1, 2]]\nstart = 10\nstop = 60\n",
+    ],
+)
+def test_the_batched_engine_equals_the_per_agent_loop_for_each_model(tail):
+    sc = parse_scenario(with_models(tail), "m.toml").with_overrides(steps=80)
+    batch = simulate_batch(sc, 3, trajectories=True)
+    for r in range(3):
+        ref = run_once(sc, run=r)
+        np.testing.assert_allclose(batch.x[r], ref.x, rtol=1e-9, atol=1e-9)  # to rounding
+        np.testing.assert_array_equal(batch.attacked[r], ref.attacked)
+        np.testing.assert_array_equal(batch.dropped[r], ref.dropped)
+    assert batch.dropped.sum() > 0
+
+
+MK, BU, DE = "[[attack.markov]]\n", "[[attack.budget]]\n", "[[attack.delay]]\n"
+M0, B0, D0 = r"attack\.markov\.0\.", r"attack\.budget\.0\.", r"attack\.delay\.0\."
+M_, B_, D_ = r"attack\.markov\[0\]", r"attack\.budget\[0\]", r"attack\.delay\[0\]"
+LINK = 'scope = "link"\n'
+BAD = [
+    (MK + "p = 1.5\nr = 0.2\n", M0 + "p: .*less than or equal to 1"),
+    (MK + "p = -0.1\nr = 0.2\n", M0 + "p: .*greater than or equal to 0"),
+    (MK + "p = 0.1\n", M_ + ": give p and r"),
+    (MK + "mean_loss = 0.9\nmean_burst = 1\n", M_ + r"\.mean_loss: .*p = 9 > 1"),
+    (BU + "kappa = 1\nT = 0\n", B0 + "T: .*greater than 0"),
+    (DE + "steps = -1\n", D0 + "steps: .*greater than or equal to 0"),
+    (DE + 'max_steps = 3\ndistribution = "geometric"\n', D_ + r"\.mean: "),
+    (MK + "p = 0.1\nr = 0.2\nburst = 3\n", M0 + "burst: unknown key"),
+    ("[[attack.gremlin]]\np = 0.1\n", r"attack\.gremlin: unknown key"),
+    (MK + "p = 0.1\nr = 0.2\ntargets = [9]\n", M_ + r"\.targets: 9 is not a follower"),
+    (BU + "kappa = 1\nT = 2\n" + LINK + "links = [[5, 1]]\n", B_ + r"\.links: \[5, 1\] is not"),
+    (DE + "steps = 1\nstart = 5\nstop = 5\n", D_ + r"\.stop: must be after start"),
+]
+
+
+@pytest.mark.parametrize(("tail", "match"), BAD)
+def test_bad_model_keys_name_the_file_and_the_key(tail, match):
+    with pytest.raises(ScenarioError, match=r"^bad\.toml: " + match):
+        parse_scenario(with_models(tail), "bad.toml")
+
+
+def test_bad_model_input_is_one_line_and_exit_status_2(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(with_models("[[attack.budget]]\nkappa = 1\nT = -2\n"))
+    for cmd in ("check", "simulate"):
+        proc = subprocess.run(
+            [sys.executable, "-P", "-m", "testudo.cli", cmd, str(path)],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert proc.returncode == 2, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(path) in lines[0] and "attack.budget.0.T" in lines[0]

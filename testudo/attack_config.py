@@ -1,0 +1,319 @@
+"""The fault models beyond the paper's Bernoulli DoS: their scenario keys and frozen configs.
+
+Each model is a list of tables under ``[attack]`` (docs/attacks.md):
+
+- ``[[attack.markov]]``: Gilbert-Elliott loss, one two-state chain per receiver (or link);
+- ``[[attack.budget]]``: DoS bounded in duration and frequency (De Persis & Tesi), discrete time;
+- ``[[attack.delay]]``:  packets arrive a fixed or a random number of steps late.
+
+Every model reaches its `targets` (receivers; default all followers) or, with
+``scope = "link"``, its `links`, within the optional steps [start, stop). This module is the
+edge: raw keys are checked here once (pydantic types, then the cross-field rules by hand), and
+:func:`retune` checks a live parameter change by the same rules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field
+
+from testudo.errors import ScenarioError
+
+_STRICT = ConfigDict(extra="forbid", frozen=True, strict=False)
+Scope = Literal["receiver", "link"]
+MODEL_KINDS = ("markov", "budget", "delay")
+
+
+class _Reach(BaseModel):
+    model_config = _STRICT
+    name: str | None = None
+    scope: Scope = "receiver"
+    targets: list[int] | None = None
+    links: list[list[int]] | None = None
+    start: int = Field(0, ge=0)
+    stop: int | None = Field(None, ge=1)
+
+
+class RawMarkov(_Reach):
+    p: float | None = Field(None, ge=0.0, le=1.0)
+    r: float | None = Field(None, ge=0.0, le=1.0)
+    mean_loss: float | None = Field(None, ge=0.0, lt=1.0)
+    mean_burst: float | None = Field(None, ge=1.0)
+    loss_good: float = Field(0.0, ge=0.0, le=1.0)
+    loss_bad: float = Field(1.0, ge=0.0, le=1.0)
+
+
+class RawBudget(_Reach):
+    kappa: float = Field(ge=0.0)
+    T: float = Field(gt=0.0)
+    eta: float | None = Field(None, ge=0.0)
+    tau_D: float | None = Field(None, gt=0.0)  # noqa: N815 - De Persis & Tesi's name
+    strategy: Literal["greedy", "random"] = "greedy"
+    probability: float = Field(0.5, ge=0.0, le=1.0)
+
+
+class RawDelay(_Reach):
+    steps: int | None = Field(None, ge=0)
+    max_steps: int | None = Field(None, ge=0)
+    distribution: Literal["uniform", "geometric"] | None = None
+    mean: float | None = Field(None, ge=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Reach:
+    """Who a model attacks and when: receivers (`targets`) or directed `links`, steps
+    [start, stop) (stop None: to the end)."""
+
+    scope: Scope
+    targets: tuple[int, ...]
+    links: tuple[tuple[int, int], ...]
+    start: int
+    stop: int | None
+
+    def active(self, step: int) -> bool:
+        return self.start <= step and (self.stop is None or step < self.stop)
+
+    @property
+    def units(self) -> tuple:
+        """The model's chains: receiver ids, or (sender, receiver) pairs."""
+        return self.targets if self.scope == "receiver" else self.links
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkovLoss:
+    """Gilbert-Elliott: good -> bad with p, bad -> good with r per step; a packet is lost
+    with loss_good or loss_bad in the state of its step. Chains start good."""
+
+    name: str
+    reach: Reach
+    p: float
+    r: float
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+
+    @property
+    def bad_share(self) -> float:
+        """Stationary probability of the bad state, p / (p + r) (0 when the chain never moves)."""
+        return self.p / (self.p + self.r) if self.p + self.r > 0 else 0.0
+
+    @property
+    def loss_rate(self) -> float:
+        """Stationary loss probability: (r loss_good + p loss_bad) / (p + r)."""
+        pi = self.bad_share
+        return (1 - pi) * self.loss_good + pi * self.loss_bad
+
+    @property
+    def mean_burst(self) -> float | None:
+        """Mean run of consecutive lost steps, 1/r, exact when loss_good = 0 and loss_bad = 1."""
+        if self.loss_good == 0.0 and self.loss_bad == 1.0 and self.r > 0:
+            return 1.0 / self.r
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class BudgetDoS:
+    """In every window [s, t): attacked steps <= kappa + (t - s)/T and onsets (an attacked
+    step after one that was not) <= eta + (t - s)/tau_D. "greedy" attacks whenever both
+    budgets allow; "random" with `probability` when they allow."""
+
+    name: str
+    reach: Reach
+    kappa: float
+    T: float
+    eta: float = math.inf
+    tau_D: float = math.inf  # noqa: N815 - De Persis & Tesi's name
+    strategy: Literal["greedy", "random"] = "greedy"
+    probability: float = 0.5
+
+    @property
+    def rate_bound(self) -> float:
+        """The long-run share of attacked steps the duration budget allows: min(1, 1/T)."""
+        return min(1.0, 1.0 / self.T)
+
+
+@dataclasses.dataclass(frozen=True)
+class DelayModel:
+    """Packets arrive tau steps late: fixed (`steps`), uniform on 0..max_steps, or geometric
+    on 0, 1, ... with `mean`, capped at max_steps."""
+
+    name: str
+    reach: Reach
+    distribution: Literal["fixed", "uniform", "geometric"]
+    steps: int = 0
+    max_steps: int = 0
+    mean: float = 0.0
+
+    @property
+    def max_delay(self) -> int:
+        return self.steps if self.distribution == "fixed" else self.max_steps
+
+
+FaultModel = MarkovLoss | BudgetDoS | DelayModel
+
+
+def _reach(path: str, key: str, raw: _Reach, followers: tuple[int, ...], edges: set) -> Reach:
+    if raw.stop is not None and raw.stop <= raw.start:
+        raise ScenarioError(f"{path}: {key}.stop: must be after start ({raw.start})")
+    if raw.scope == "receiver":
+        if raw.links is not None:
+            raise ScenarioError(f'{path}: {key}.links: needs scope = "link"')
+        targets = followers if raw.targets is None else tuple(sorted(set(raw.targets)))
+        for a in targets:
+            if a not in followers:
+                raise ScenarioError(
+                    f"{path}: {key}.targets: {a} is not a follower id "
+                    f"(receivers are 1..{len(followers)})"
+                )
+        return Reach("receiver", targets, (), raw.start, raw.stop)
+    if raw.targets is not None:
+        raise ScenarioError(f'{path}: {key}.targets: scope "link" takes links, not targets')
+    if not raw.links:
+        raise ScenarioError(f'{path}: {key}.links: scope "link" needs links = [[s, r], ...]')
+    links = []
+    for pair in raw.links:
+        if len(pair) != 2 or tuple(pair) not in edges:
+            raise ScenarioError(f"{path}: {key}.links: {pair} is not an edge of topology.edges")
+        links.append((pair[0], pair[1]))
+    return Reach("link", (), tuple(sorted(set(links))), raw.start, raw.stop)
+
+
+def markov_rates(path: str, key: str, raw: RawMarkov) -> tuple[float, float]:
+    """(p, r) from p and r, or from mean_loss and mean_burst (r = 1/mean_burst,
+    p = mean_loss r / (1 - mean_loss))."""
+    pr, means = (raw.p, raw.r), (raw.mean_loss, raw.mean_burst)
+    if None not in pr and means == (None, None):
+        return float(raw.p), float(raw.r)  # type: ignore[arg-type]
+    if None not in means and pr == (None, None):
+        r = 1.0 / raw.mean_burst  # type: ignore[operator]
+        p = raw.mean_loss * r / (1.0 - raw.mean_loss)  # type: ignore[operator]
+        if p > 1.0:
+            raise ScenarioError(
+                f"{path}: {key}.mean_loss: {raw.mean_loss} with mean_burst {raw.mean_burst} "
+                f"needs p = {p:.3g} > 1"
+            )
+        return p, r
+    raise ScenarioError(f"{path}: {key}: give p and r, or mean_loss and mean_burst")
+
+
+def _delay(path: str, key: str, raw: RawDelay) -> tuple[str, int, int, float]:
+    if raw.distribution is None:
+        if raw.steps is None or raw.max_steps is not None or raw.mean is not None:
+            raise ScenarioError(
+                f"{path}: {key}: give steps, or max_steps with distribution = "
+                '"uniform" | "geometric"'
+            )
+        return "fixed", raw.steps, raw.steps, 0.0
+    if raw.steps is not None:
+        raise ScenarioError(f"{path}: {key}.steps: not with a distribution (use max_steps)")
+    if raw.max_steps is None:
+        raise ScenarioError(f"{path}: {key}.max_steps: a distribution needs max_steps")
+    if raw.distribution == "geometric":
+        if raw.mean is None:
+            raise ScenarioError(f"{path}: {key}.mean: a geometric delay needs its mean")
+        return "geometric", 0, raw.max_steps, float(raw.mean)
+    if raw.mean is not None:
+        raise ScenarioError(f"{path}: {key}.mean: a uniform delay has no mean key")
+    return "uniform", 0, raw.max_steps, raw.max_steps / 2
+
+
+def build_models(
+    path: str,
+    markov: list[RawMarkov],
+    budget: list[RawBudget],
+    delay: list[RawDelay],
+    followers: tuple[int, ...],
+    edges: set[tuple[int, int]],
+) -> tuple[tuple[MarkovLoss, ...], tuple[BudgetDoS, ...], tuple[DelayModel, ...]]:
+    """The validated models of one scenario; ScenarioError names the file and the key."""
+    seen: set[str] = set()
+
+    def named(kind: str, i: int, raw: _Reach) -> tuple[str, str, Reach]:
+        key = f"attack.{kind}[{i}]"
+        name = raw.name or f"{kind}[{i}]"
+        if name in seen or name in ("bernoulli", "schedule", "forced"):
+            raise ScenarioError(f"{path}: {key}.name: {name!r} is taken by another model")
+        seen.add(name)
+        return key, name, _reach(path, key, raw, followers, edges)
+
+    ms = []
+    for i, m in enumerate(markov):
+        key, name, reach = named("markov", i, m)
+        p, r = markov_rates(path, key, m)
+        ms.append(MarkovLoss(name, reach, p, r, m.loss_good, m.loss_bad))
+    bs = []
+    for i, b in enumerate(budget):
+        key, name, reach = named("budget", i, b)
+        # No frequency keys: no frequency bound; tau_D alone allows one burst at the start.
+        tau_d = math.inf if b.tau_D is None else b.tau_D
+        eta = (math.inf if b.tau_D is None else 1.0) if b.eta is None else b.eta
+        bs.append(BudgetDoS(name, reach, b.kappa, b.T, eta, tau_d, b.strategy, b.probability))
+    ds = []
+    for i, d in enumerate(delay):
+        key, name, reach = named("delay", i, d)
+        ds.append(DelayModel(name, reach, *_delay(path, key, d)))
+    return tuple(ms), tuple(bs), tuple(ds)
+
+
+_TUNABLE = {
+    MarkovLoss: (RawMarkov, ("p", "r", "mean_loss", "mean_burst", "loss_good", "loss_bad")),
+    BudgetDoS: (RawBudget, ("kappa", "T", "eta", "tau_D", "strategy", "probability")),
+    DelayModel: (RawDelay, ("steps", "max_steps", "mean")),
+}
+
+
+def tunable(model: FaultModel) -> tuple[str, ...]:
+    """The parameter names a live command may change on `model`."""
+    return _TUNABLE[type(model)][1]
+
+
+def retune(model: FaultModel, values: dict[str, float | str]) -> FaultModel:
+    """`model` with some parameters changed live, checked by the file's rules.
+
+    Raises ValueError with one line naming the key on a bad value or an unknown key.
+    """
+    keys = _TUNABLE[type(model)][1]
+    for k in values:
+        if k not in keys:
+            raise ValueError(f"{k}: not a parameter of {model.name} (one of {', '.join(keys)})")
+    here = f"model {model.name}"
+    try:
+        if isinstance(model, MarkovLoss):
+            if {"mean_loss", "mean_burst"} & values.keys():
+                rates = {
+                    "mean_loss": values.get("mean_loss", model.bad_share),
+                    "mean_burst": values.get("mean_burst", 1.0 / model.r if model.r else 1.0),
+                }
+            else:
+                rates = {"p": values.get("p", model.p), "r": values.get("r", model.r)}
+            raw = RawMarkov(
+                **rates,
+                loss_good=values.get("loss_good", model.loss_good),
+                loss_bad=values.get("loss_bad", model.loss_bad),
+            )
+            p, r = markov_rates(here, "set", raw)
+            return dataclasses.replace(
+                model, p=p, r=r, loss_good=raw.loss_good, loss_bad=raw.loss_bad
+            )
+        if isinstance(model, BudgetDoS):
+            fields = {k: getattr(model, k) for k in keys} | values
+            raw_b = RawBudget(**fields)
+            return dataclasses.replace(model, **{k: getattr(raw_b, k) for k in keys})
+        fields = {"steps": model.steps, "max_steps": model.max_steps, "mean": model.mean} | values
+        if model.distribution == "fixed":
+            raw_d = RawDelay(steps=fields["steps"])
+        else:
+            mean = fields["mean"] if model.distribution == "geometric" else None
+            raw_d = RawDelay(
+                distribution=model.distribution, max_steps=fields["max_steps"], mean=mean
+            )
+        _, steps, max_steps, mean_ = _delay(here, "set", raw_d)
+        return dataclasses.replace(model, steps=steps, max_steps=max_steps, mean=mean_)
+    except pydantic.ValidationError as exc:
+        err = exc.errors()[0]
+        raise ValueError(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}") from None
+    except ScenarioError as exc:
+        raise ValueError(str(exc).split(": ", 1)[-1]) from None
