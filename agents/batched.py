@@ -42,7 +42,7 @@ from typing import Literal
 
 import numpy as np
 
-from testudo.agents.delivery import DELIVERED, Links, fates
+from testudo.agents.delivery import DELIVERED, DelayLine, Links, fates
 from testudo.agents.dos import (
     AttackProcess,
     attack_chains,
@@ -273,7 +273,7 @@ class _Engine:
         W = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., l:], self.Fq.T), 2, 0))
         U = np.ascontiguousarray(np.moveaxis(draws.uniforms, 2, 0))
         MU = [np.ascontiguousarray(np.moveaxis(a, 2, 0)) for a in draws.models]  # [step, ...]
-        late = _Late(self.sc.attack.max_delay, R, E, n, m) if attack.has_delay else None
+        late = DelayLine(self.sc.attack.max_delay, R, E, n, m) if attack.has_delay else None
 
         x = np.ascontiguousarray(np.broadcast_to(self.x0, (R, n_agents, n)), dtype=float)
         x_hist: deque[np.ndarray] = deque([x], maxlen=self.h2 + 1)  # x(k), ..., x(k-h2)
@@ -394,51 +394,6 @@ class _Engine:
         if not keep:
             return BatchResult(ms, share, dropped_n, frame=frame)
         return BatchResult(ms, share, dropped_n, **out, frame=frame)
-
-
-class _Late:
-    """Packets in flight under delay models, per edge: slot (k + tau) mod (D + 1) holds the
-    newest packet arriving at step k + tau (an older one there would be ignored anyway) and
-    how many arrive then."""
-
-    def __init__(self, depth: int, R: int, E: int, n: int, m: int) -> None:
-        S = depth + 1
-        self.S = S
-        self.has = np.zeros((S, R, E), dtype=bool)
-        self.count = np.zeros((S, R, E), dtype=np.int64)
-        self.step = np.zeros((S, R, E), dtype=np.int64)
-        self.x = np.zeros((S, R, E, n))
-        self.u = np.zeros((S, R, E, m))
-        self.used = np.full((R, E), -1, dtype=np.int64)  # step of the packet last used
-        self._r, self._e = np.indices((R, E))
-
-    def send(self, k: int, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> None:
-        slot = (k + tau) % self.S
-        r, e = self._r, self._e
-        self.has[slot, r, e] = True
-        self.count[slot, r, e] += 1
-        self.step[slot, r, e] = k
-        self.x[slot, r, e] = x
-        self.u[slot, r, e] = u
-
-    def arrive(self, k, drop, A_T, Bb_T, drive_u0, mode):
-        """(used [R, E], x* at k, u of the packet, dropped packets [R]) for step k's arrivals.
-
-        A delivered packet newer than the one last used is predicted forward by its age with
-        (7), one step at a time as NeighbourPredictor does."""
-        s = k % self.S
-        newer = self.has[s] & ~drop & (self.step[s] > self.used)
-        age = k - self.step[s]
-        x, u = self.x[s].copy(), self.u[s].copy()
-        if mode != "none":
-            drive = drive_u0 if mode == "predict" else _mm(u, Bb_T)
-            for a in range(int(age.max(initial=0))):
-                x = np.where((newer & (age > a))[..., None], _mm(x, A_T) + drive, x)
-        self.used = np.where(newer, self.step[s], self.used)
-        lost = (self.count[s] * drop).sum(axis=1)
-        self.has[s] = False
-        self.count[s] = 0
-        return newer, x, u, lost
 
 
 def _mm(X: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -204,3 +204,53 @@ class Transit(Generic[P]):
             tuple(delayed),
             sent,
         )
+
+
+class DelayLine:
+    """:class:`Transit` vectorised over R runs, for the batched engine and the growth Monte
+    Carlo: per edge, slot (k + tau) mod (D + 1) holds the newest packet arriving at step
+    k + tau (an older one there would be ignored anyway) and how many arrive then."""
+
+    def __init__(self, depth: int, R: int, E: int, n: int, m: int) -> None:
+        S = depth + 1
+        self.S = S
+        self.has = np.zeros((S, R, E), dtype=bool)
+        self.count = np.zeros((S, R, E), dtype=np.int64)
+        self.step = np.zeros((S, R, E), dtype=np.int64)
+        self.x = np.zeros((S, R, E, n))
+        self.u = np.zeros((S, R, E, m))
+        self.used = np.full((R, E), -1, dtype=np.int64)  # step of the packet last used
+        self._r, self._e = np.indices((R, E))
+
+    def send(self, k: int, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> None:
+        slot = (k + tau) % self.S
+        r, e = self._r, self._e
+        self.has[slot, r, e] = True
+        self.count[slot, r, e] += 1
+        self.step[slot, r, e] = k
+        self.x[slot, r, e] = x
+        self.u[slot, r, e] = u
+
+    def arrive(self, k, drop, A_T, Bb_T, drive_u0, mode):
+        """(used [R, E], x* at k, u of the packet, dropped packets [R]) for step k's arrivals.
+
+        A delivered packet newer than the one last used is predicted forward by its age with
+        (7), one step at a time as NeighbourPredictor does."""
+        s = k % self.S
+        newer = self.has[s] & ~drop & (self.step[s] > self.used)
+        age = k - self.step[s]
+        x, u = self.x[s].copy(), self.u[s].copy()
+        if mode != "none":
+            drive = drive_u0 if mode == "predict" else _matmul(u, Bb_T)
+            for a in range(int(age.max(initial=0))):
+                x = np.where((newer & (age > a))[..., None], _matmul(x, A_T) + drive, x)
+        self.used = np.where(newer, self.step[s], self.used)
+        lost = (self.count[s] * drop).sum(axis=1)
+        self.has[s] = False
+        self.count[s] = 0
+        return newer, x, u, lost
+
+
+def _matmul(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """X @ M over the last axis, as one 2-D product."""
+    return (X.reshape(-1, X.shape[-1]) @ M).reshape(*X.shape[:-1], M.shape[-1])

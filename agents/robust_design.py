@@ -64,23 +64,61 @@ def follower_groups(adjacency: np.ndarray) -> list[list[int]]:
     return sorted(groups, key=lambda g: int(reach[:, g[0]].sum()))
 
 
+@dataclasses.dataclass(frozen=True)
+class Chain:
+    """One receiver's attack as a Markov chain: P[s, s'] (rows: from) and whether the
+    receiver is attacked in each state. The run length of the Bernoulli attack is one such
+    chain; a Gilbert-Elliott chain (with its loss draw folded into the state) is another."""
+
+    P: np.ndarray
+    hit: np.ndarray
+
+    @classmethod
+    def none(cls) -> Chain:
+        return cls(np.ones((1, 1)), np.zeros(1, dtype=bool))
+
+    @classmethod
+    def bernoulli(cls, alpha: float, d: int) -> Chain:
+        """Run length r = 0..d: r -> r+1 with alpha while r < d, else -> 0; attacked iff r > 0."""
+        if alpha <= 0 or d <= 0:
+            return cls.none()
+        P = np.zeros((d + 1, d + 1))
+        for r in range(d + 1):
+            up = alpha if r < d else 0.0
+            if up:
+                P[r, r + 1] = up
+            P[r, 0] = 1.0 - up
+        return cls(P, np.arange(d + 1) > 0)
+
+    @classmethod
+    def gilbert_elliott(cls, p: float, r: float, loss_good: float, loss_bad: float) -> Chain:
+        """States (good|bad, lost?): P((s, h) -> (s', h')) = P(s -> s') L(s', h')."""
+        T = np.array([[1 - p, p], [r, 1 - r]])
+        if loss_good == 0.0 and loss_bad == 1.0:
+            return cls(T, np.array([False, True]))
+        L = np.array([[1 - loss_good, loss_good], [1 - loss_bad, loss_bad]])
+        P = np.einsum("ab,bh->abh", T, L)  # from state a to (b, h)
+        P = np.repeat(P.reshape(2, 4), 2, axis=0)  # the same from (a, 0) and (a, 1)
+        return cls(P, np.array([False, True, False, True]))
+
+    def combined(self, other: Chain) -> Chain:
+        """Both chains at once (independent): attacked when either attacks."""
+        return Chain(np.kron(self.P, other.P), np.logical_or.outer(self.hit, other.hit).ravel())
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class JumpSystem:
     """The attacked error system of one follower group as a Markov jump linear system.
 
     Attributes:
-        M: [mode, s, s] the jump matrices, one per run-length vector theta.
-        P: [member, d+1, d+1] each receiver's run-length transition matrix (rows: from); a
-            receiver that is no target goes to run 0 from anywhere.
-        chains: per group member, whether its receiver chain is attacked (target) or not.
+        M: [mode, s, s] the jump matrices, one per joint chain state theta.
+        P: per group member, its receiver chain's transition matrix (rows: from).
         members: the group's 0-based follower indices; the state is their e_i, then p_ij.
     """
 
     M: np.ndarray
-    P: np.ndarray
-    chains: tuple[bool, ...]
+    P: tuple[np.ndarray, ...]
     members: tuple[int, ...]
-    d: int
 
     @property
     def size(self) -> int:
@@ -88,11 +126,11 @@ class JumpSystem:
 
     def step(self, S: np.ndarray) -> np.ndarray:
         """One step of the second-moment recursion; S is [mode, s, s] in mode order."""
-        c = len(self.chains)
-        T = S.reshape((self.d + 1,) * c + (self.size, self.size))
-        for axis in range(c):
-            # sum over the old run of this receiver: new[r'] = sum_r P[r, r'] old[r]
-            T = np.moveaxis(np.tensordot(self.P[axis], T, axes=([0], [axis])), 0, axis)
+        sizes = tuple(len(P) for P in self.P)
+        T = S.reshape((*sizes, self.size, self.size))
+        for axis, P in enumerate(self.P):
+            # sum over the old state of this receiver: new[r'] = sum_r P[r, r'] old[r]
+            T = np.moveaxis(np.tensordot(P, T, axes=([0], [axis])), 0, axis)
         T = T.reshape(S.shape)
         return self.M @ T @ np.transpose(self.M, (0, 2, 1))
 
@@ -107,7 +145,20 @@ def jump_system(
     d: int,
     targets: Sequence[bool],
 ) -> JumpSystem:
-    """The MJLS of one follower group; BG[i] = B_bar G_i for every follower i."""
+    """The MJLS of one follower group under Bernoulli DoS; BG[i] = B_bar G_i per follower."""
+    chains = [Chain.bernoulli(alpha, d) if targets[i] else Chain.none() for i in range(len(b))]
+    return chain_jump_system(A, BG, adjacency, b, members, chains)
+
+
+def chain_jump_system(
+    A: np.ndarray,
+    BG: Sequence[np.ndarray],
+    adjacency: np.ndarray,
+    b: np.ndarray,
+    members: Sequence[int],
+    chains: Sequence[Chain],
+) -> JumpSystem:
+    """The MJLS of one follower group, receiver i attacked by `chains[i]` (every follower)."""
     n = A.shape[0]
     members = tuple(members)
     pos = {f: k for k, f in enumerate(members)}
@@ -115,18 +166,10 @@ def jump_system(
     edges = [(j, i) for i in members for j in range(len(b)) if adjacency[i, j] != 0]
     ne, s = len(members), (len(members) + len(edges)) * n
     g = adjacency.sum(axis=1)
-    chains = tuple(bool(targets[i]) and alpha > 0 and d > 0 for i in members)
-    D = d if any(chains) else 0
-    P = np.zeros((ne, D + 1, D + 1))
-    for k in range(ne):
-        for r in range(D + 1):
-            up = alpha if chains[k] and r < D else 0.0
-            if up:
-                P[k, r, r + 1] = up
-            P[k, r, 0] = 1.0 - up
+    own = [chains[i] for i in members]
     Ms = []
-    for theta in itertools.product(range(D + 1), repeat=ne):
-        hit = [theta[k] > 0 and chains[k] for k in range(ne)]
+    for theta in itertools.product(*(range(len(c.hit)) for c in own)):
+        hit = [bool(own[k].hit[theta[k]]) for k in range(ne)]
         # p(k) as a function of x(k) = (e(k), p(k-1)): rows of edge q.
         Pk = np.zeros((len(edges) * n, s))
         for q, (j, i) in enumerate(edges):
@@ -144,7 +187,7 @@ def jump_system(
                 if r == i:
                     M[rows] += adjacency[i, _j] * BG[i] @ Pk[q * n : (q + 1) * n]
         Ms.append(M)
-    return JumpSystem(np.array(Ms), P, chains, members, D)
+    return JumpSystem(np.array(Ms), tuple(c.P for c in own), members)
 
 
 def second_moment_matrix(sys: JumpSystem) -> np.ndarray:

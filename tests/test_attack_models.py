@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,10 +14,12 @@ import pytest
 import scipy.stats
 
 from testudo.agents.attack_models import BudgetAttack, DelayDraw, GilbertElliott
+from testudo.agents.attack_theory import attacked_growth, exact_growth
 from testudo.agents.batched import simulate_batch
 from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Links
 from testudo.agents.noise import Stream, stream
+from testudo.agents.robust_design import AttackedLoop, Chain
 from testudo.agents.simulate import run_once
 from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
 from testudo.errors import ScenarioError
@@ -273,3 +277,49 @@ def test_bad_model_input_is_one_line_and_exit_status_2(tmp_path):
         assert proc.returncode == 2, proc.stderr
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and str(path) in lines[0] and "attack.budget.0.T" in lines[0]
+
+
+LEAKY = "\n[[attack.markov]]\np = 0.3\nr = 0.6\nloss_good = 0.1\nloss_bad = 0.6\n"
+
+
+@pytest.mark.parametrize("tail", ["\n[[attack.markov]]\np = 0.1\nr = 0.6\n", LEAKY])
+def test_markov_jump_growth_matches_a_monte_carlo(tail):
+    base = (ROOT / "scenarios" / "paper-example-1-designed.toml").read_text()
+    sc = parse_scenario(re.sub(r"probability = [0-9.]+", "probability = 0.0", base) + tail, "m")
+    exact = exact_growth(sc)
+    mc = attacked_growth(sc, paths=2000, steps=300, seed=1)
+    assert exact is not None and mc == pytest.approx(exact, abs=2e-3)
+
+
+def test_the_jump_system_with_bernoulli_chains_is_the_old_one():
+    sc = parse_scenario((ROOT / "scenarios" / "paper-example-1-designed.toml").read_text(), "d")
+    gains = [np.array(a.gain) for a in sc.agents[1:]]
+    assert exact_growth(sc) == pytest.approx(
+        np.sqrt(AttackedLoop.of(sc).ms_growth(gains)), rel=1e-9
+    )
+
+
+def test_a_leaky_gilbert_elliott_chain_has_the_stationary_loss_of_the_closed_form():
+    chain = Chain.gilbert_elliott(0.3, 0.6, 0.1, 0.6)
+    vals, vecs = np.linalg.eig(chain.P.T)
+    pi = np.real(vecs[:, np.argmin(np.abs(vals - 1))])
+    pi /= pi.sum()
+    assert float(pi[chain.hit].sum()) == pytest.approx(
+        MarkovLoss("m", EVERYONE, 0.3, 0.6, 0.1, 0.6).loss_rate
+    )
+
+
+def test_check_reports_every_model_in_closed_form(tmp_path):
+    path = tmp_path / "m.toml"
+    path.write_text(with_models(LEAKY + "[[attack.budget]]\nkappa = 2\nT = 4.0\ntargets = [3]\n"))
+    proc = subprocess.run(
+        [sys.executable, "-P", "-m", "testudo.cli", "check", str(path), "--json"],
+        capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    out = json.loads(proc.stdout)
+    ge, budget = out["attack_models"]
+    assert ge["loss_rate"] == pytest.approx((0.6 * 0.1 + 0.3 * 0.6) / 0.9)
+    assert ge["bad_share"] == pytest.approx(1 / 3) and ge["mean_burst"] is None
+    assert budget["rate_bound"] == 0.25 and budget["tau_D"] is None
+    assert out["attack_ms_growth_exact"] is None  # a budget model is no Markov chain
+    assert out["budget_greedy_growth"] > 0 and out["attack_ms_growth"] > 0

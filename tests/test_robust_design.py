@@ -110,7 +110,7 @@ def test_matrix_form_equals_the_recursion():
     L = second_moment_matrix(sys)
     assert np.allclose(L @ S.ravel(), sys.step(S).ravel(), atol=1e-12)
     # The chains conserve probability: the all-ones functional is invariant under the P part.
-    assert np.allclose(sys.P.sum(axis=2), 1.0)
+    assert all(np.allclose(P.sum(axis=1), 1.0) for P in sys.P)
     assert group_growth(sys) == pytest.approx(spectral_radius(L), rel=1e-8)
 
 

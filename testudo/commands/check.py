@@ -8,6 +8,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from testudo.agents import attack_theory
 from testudo.agents.design import design_common_gain, write_designed
 from testudo.agents.estimation import estimation_gap
 from testudo.agents.precision import precision_horizon
@@ -37,17 +38,31 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth,
             estimation: the observer's steady-state error as believed, actual and optimal,
             precision_horizon: the float64 horizon K of absolute coordinates, null when A is
-            stable, precision: K with the floor it refers to and how that was obtained).
+            stable, precision: K with the floor it refers to and how that was obtained; with
+            fault models also attack_models (each model's closed forms),
+            attack_ms_growth_exact (Markov jump linear system, or null) and
+            budget_greedy_growth).
     """
     sc = load_scenario(scenario)
     res = check_theorem1(sc)
-    # Beyond Theorem 1: does the loop stay mean-square stable under the Bernoulli attack?
-    growth = attacked_growth(sc) if sc.attack.probability > 0 else None
+    # Beyond Theorem 1: does the loop stay mean-square stable under the attack?
+    models = sc.attack.models
+    if models:
+        growth = attack_theory.attacked_growth(sc)
+        exact = attack_theory.exact_growth(sc)
+        greedy = attack_theory.attacked_growth(sc, greedy=True) if sc.attack.budget else None
+    else:
+        growth = attacked_growth(sc) if sc.attack.probability > 0 else None
+        exact = greedy = None
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
     horizon = precision_horizon(sc)
     if json:
         out = res.to_json()
         out["attack_ms_growth"] = growth
+        if models:
+            out["attack_models"] = attack_theory.model_rates(sc)
+            out["attack_ms_growth_exact"] = exact
+            out["budget_greedy_growth"] = greedy
         out["estimation"] = None if gap is None else gap.to_json()
         out["precision_horizon"] = horizon.step
         out["precision"] = horizon.to_json()
@@ -77,12 +92,21 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         con.print("verdict: [red]NOT Schur[/red]: Theorem 1 does not apply")
         for f in res.failures:
             con.print(f"  - {f}")
+    for line in attack_theory.rate_lines(sc):
+        con.print(line)
     if growth is not None:
         verdict = "grows (not mean-square stable)" if growth >= 1 else "decays"
+        what = "every attack of the file" if models else "the Bernoulli attack"
         con.print(
-            f"under the Bernoulli attack (noise-free Monte Carlo, perfect estimates) the RMS "
+            f"under {what} (noise-free Monte Carlo, perfect estimates) the RMS "
             f"consensus error changes by x{growth:.4f} per step: it {verdict}"
         )
+    if exact is not None:
+        con.print(
+            f"exact (Markov jump linear system over the attack chains): x{exact:.4f} per step"
+        )
+    if greedy is not None:
+        con.print(f"budget models attacking greedily (their worst case): x{greedy:.4f} per step")
     if gap is not None:
         con.print(
             f"observer (6), steady state E||z - x^||^2: believes {gap.believed:.4g}, actually "
