@@ -18,6 +18,7 @@ import lz4.frame
 import zstandard
 
 from testudo.errors import RunFileError
+from testudo.network.mcap_log import segment_files
 
 MAGIC = b"\x89MCAP0\r\n"
 _CHANNEL, _MESSAGE, _CHUNK, _METADATA, _DATA_END, _FOOTER = 0x04, 0x05, 0x06, 0x0C, 0x0F, 0x02
@@ -110,13 +111,15 @@ class McapScan:
 
 
 def log_times(path: str | Path, topic: str) -> list[int]:
-    """The log times (ns) of every message on `topic` in the file, in file order."""
-    scan = McapScan(path)
-    ids: set[int] = set()
+    """The log times (ns) of every message on `topic` in a file, or in every segment of a run's
+    folder in segment order (network.mcap_log.segment_files), in file order."""
+    path = Path(path)
     out = []
-    for rec in scan.records():
-        if rec[0] == "channel" and rec[2] == topic:
-            ids.add(rec[1])
-        elif rec[0] == "message" and rec[1] in ids:
-            out.append(rec[2])
+    for f in segment_files(path) if path.is_dir() else [path]:
+        ids: set[int] = set()  # channel ids are per file
+        for rec in McapScan(f).records():
+            if rec[0] == "channel" and rec[2] == topic:
+                ids.add(rec[1])
+            elif rec[0] == "message" and rec[1] in ids:
+                out.append(rec[2])
     return out

@@ -10,15 +10,15 @@ validated as its type (testudo.network.names.message_type); null numbers read ba
 
 This is testudo's one reader of run files: analysis, the launcher's summary and the bench
 all read through :func:`read_run`. Several files of one run (segments run.mcap, run.001.mcap,
-... or a directory holding them) are read together: every message carries its step, so their
-order does not matter.
+... written when the recorder rolls over (`--segment-mib`) or is restarted, or the run's
+folder holding them) are read together, in segment order (network.mcap_log.segment_files);
+every message carries its step, so a step split across two segments is whole again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -30,9 +30,8 @@ from testudo.analysis.mcap_scan import McapScan
 from testudo.errors import RunFileError, ScenarioError
 from testudo.messages import vector
 from testudo.network import names
+from testudo.network.mcap_log import segment_files
 from testudo.scenario import Scenario, parse_scenario
-
-_SEGMENT = re.compile(r"\.(\d+)\.mcap$")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -81,7 +80,7 @@ def run_files(paths: list[Path] | tuple[Path, ...]) -> list[Path]:
     for p in paths:
         p = Path(p)
         if p.is_dir():
-            found = sorted(p.glob("*.mcap"), key=_segment_key)
+            found = segment_files(p)
             if not found:
                 raise RunFileError(f"{p}: no .mcap files in this directory")
             files.extend(found)
@@ -92,11 +91,6 @@ def run_files(paths: list[Path] | tuple[Path, ...]) -> list[Path]:
     if not files:
         raise RunFileError("no run file given")
     return files
-
-
-def _segment_key(p: Path) -> tuple[str, int]:
-    m = _SEGMENT.search(p.name)
-    return (p.name[: m.start()] if m else p.name[: -len(".mcap")], int(m.group(1)) if m else 0)
 
 
 class _Raw:

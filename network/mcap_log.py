@@ -6,11 +6,20 @@ testudo.messages.json_schema).
 The scenario's TOML text goes in as metadata ("scenario"), with the run's facts ("run").
 Chunks are small and every chunk is flushed, so a writer killed with -9 loses little: the
 non-seeking reader salvages everything up to the last complete chunk (see analysis/).
+
+The writer keeps one chunk index (with its per-channel message index offsets) per chunk in
+memory until the file is finished: ~1.4 KB per 32 KiB chunk, 11.6 MiB for 100,000 steps of a
+4-agent run (docs/faults-and-security.md). For longer runs `segment_bytes` rolls to a new
+file, run.mcap -> run.001.mcap -> run.002.mcap ..., each finished and whole (summary,
+scenario and run metadata of its own), so that the memory stays bounded and each segment
+opens alone in Foxglove; testudo.analysis reads a run's folder as one run.
 """
 
 from __future__ import annotations
 
+import glob
 import json
+import re
 from pathlib import Path
 from typing import BinaryIO
 
@@ -21,6 +30,28 @@ from testudo.network.names import message_type
 
 CHUNK_SIZE = 32 * 1024
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
+_SEGMENT = re.compile(r"\.(\d+)\.mcap$")
+
+
+def segment_key(path: Path) -> tuple[str, int]:
+    """(stem, index) of a segment file: run.mcap -> ("run", 0), run.012.mcap -> ("run", 12)."""
+    m = _SEGMENT.search(path.name)
+    return (path.name[: m.start()] if m else path.name.removesuffix(".mcap"),
+            int(m.group(1)) if m else 0)  # fmt: skip
+
+
+def segment_files(folder: Path) -> list[Path]:
+    """The *.mcap files of a run's folder in segment order (run.mcap, run.001.mcap, ...)."""
+    return sorted(Path(folder).glob("*.mcap"), key=segment_key)
+
+
+def next_segment(path: Path) -> Path:
+    """The segment after `path` and after every segment of its stem already on disk."""
+    path = Path(path)
+    stem, index = segment_key(path)
+    taken = [segment_key(p)[1] for p in path.parent.glob(f"{glob.escape(stem)}*.mcap")
+             if segment_key(p)[0] == stem]  # fmt: skip
+    return path.with_name(f"{stem}.{max([index, *taken]) + 1:03d}.mcap")
 
 
 def schema_for(key: str) -> tuple[str, dict]:
@@ -58,16 +89,30 @@ class McapLog:
         scenario_text: str,
         run_info: dict[str, object],
         chunk_size: int = CHUNK_SIZE,
+        segment_bytes: int = 0,
     ) -> None:
+        if segment_bytes < 0:
+            raise ValueError(f"segment_bytes must be 0 (off) or positive, got {segment_bytes}")
         self.path = Path(path)
-        self._file = _FlushingFile(open(self.path, "wb"))  # noqa: SIM115 - closed in close()
+        self.paths = [self.path]  # every segment written, in order
+        self._scenario_text = scenario_text
+        self._run_info = {k: json.dumps(v) for k, v in run_info.items()}
+        self._chunk_size = chunk_size
+        self._segment_bytes = segment_bytes
+        self._seq = 0
+        self.count = 0
+        self._closed = False
+        self._open(self.path)
+
+    def _open(self, path: Path) -> None:
+        self._file = _FlushingFile(open(path, "wb"))  # noqa: SIM115 - closed in close()
         # The full summary: chunk and message indexes, statistics. The reference TypeScript
         # reader (@mcap/core, used by Foxglove and Lichtblick) refuses chunk indexes that come
         # without message indexes, and Lichtblick then loads the whole file into memory.
         # CRCs of each chunk and of the data section: CRC-checking readers verify both.
         self._writer = Writer(
             self._file,
-            chunk_size=chunk_size,
+            chunk_size=self._chunk_size,
             compression=CompressionType.ZSTD,
             index_types=IndexType.ALL,
             use_statistics=True,
@@ -75,13 +120,18 @@ class McapLog:
             enable_data_crcs=True,
         )
         self._writer.start(profile="testudo", library="testudo")
-        self._writer.add_metadata("scenario", {"toml": scenario_text})
-        self._writer.add_metadata("run", {k: json.dumps(v) for k, v in run_info.items()})
+        self._writer.add_metadata("scenario", {"toml": self._scenario_text})
+        self._writer.add_metadata("run", self._run_info)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._seq = 0
-        self.count = 0
-        self._closed = False
+
+    def _roll(self) -> None:
+        """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
+        self._writer.finish()
+        self._file.close()
+        self.path = next_segment(self.path)
+        self.paths.append(self.path)
+        self._open(self.path)
 
     def channel(self, key: str) -> int:
         cid = self._channels.get(key)
@@ -107,6 +157,8 @@ class McapLog:
         )
         self._seq += 1
         self.count += 1
+        if self._segment_bytes and self._file.tell() >= self._segment_bytes:
+            self._roll()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, data)

@@ -3,10 +3,12 @@
 The writer thread takes the samples straight from the subscriber's FIFO channel (no Python
 callback on Zenoh's thread, no second hand-off: the recorder sees ~20 samples per step),
 stamps each (log_time = time.time_ns() when taken) and puts it into the file, one channel per
-key, the scenario's TOML as metadata. When told to stop (SIGTERM / SIGINT / the launcher's
-death) it keeps writing until it has seen the last step's messages (every agent's state of
-step T-1 and the proxy's summary) and the stream has settled for SETTLE_S, or until it has
-been quiet for QUIET_S (a run stopped mid-way), at most DRAIN_S, then finalises the file.
+key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.mcap, ... once a
+file holds that many bytes (network/mcap_log: bounded index memory for very long runs).
+When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps writing until it has seen
+the last step's messages (every agent's state of step T-1 and the proxy's summary) and the
+stream has settled for SETTLE_S, or until it has been quiet for QUIET_S (a run stopped
+mid-way), at most DRAIN_S, then finalises the file.
 """
 
 from __future__ import annotations
@@ -31,7 +33,15 @@ CHANNEL_CAPACITY = 1 << 16
 class Recorder:
     """Records run `run_id` to `path` from an open session until `finish()`."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, sc: Scenario, path: str | Path) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        sc: Scenario,
+        path: str | Path,
+        *,
+        segment_bytes: int = 0,
+    ) -> None:
         info = {
             "run_id": run_id,
             "source": "run",
@@ -39,7 +49,7 @@ class Recorder:
             "steps": sc.run.steps,
             "scenario_path": sc.path,
         }
-        self.log = McapLog(path, scenario_text=sc.text, run_info=info)
+        self.log = McapLog(path, scenario_text=sc.text, run_info=info, segment_bytes=segment_bytes)
         self._last = sc.run.steps - 1
         # The last step is complete when every state, the proxy's step record and its summary
         # are in: waiting for the summary alone once ended an N = 1000 run one record short.

@@ -7,17 +7,23 @@ an independent count of the file's messages (analysis/mcap_scan, which reads no 
 
 from __future__ import annotations
 
+import gc
+import tracemalloc
 import zlib
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.records import DataEnd
 from mcap.stream_reader import CRCValidationError, StreamReader
 from test_analysis import plane
 
-from testudo.analysis.mcap_scan import McapScan
+from testudo.analysis.mcap_scan import McapScan, log_times
+from testudo.analysis.reader import read_run
+from testudo.network import names
+from testudo.network.mcap_log import McapLog, next_segment, segment_files, segment_key
 from testudo.network.simulated import record_run
 
 
@@ -93,3 +99,109 @@ def test_data_section_crc_is_written_and_checked(tmp_path):
     refused = pytest.raises(CRCValidationError, match="crc validation failed in DataEnd")
     with open(tmp_path / "bad.mcap", "rb") as f, refused:
         list(StreamReader(f, validate_crcs=True).records)
+
+
+# ---------------------------------------------------------------------------------------------
+# Segments: a long run rolls to run.001.mcap, ... each a whole file
+
+
+def test_segment_names_follow_the_files_on_disk(tmp_path):
+    first = tmp_path / "run.mcap"
+    assert segment_key(first) == ("run", 0)
+    assert segment_key(tmp_path / "run.012.mcap") == ("run", 12)
+    assert next_segment(first) == tmp_path / "run.001.mcap"
+    for name in ("run.mcap", "run.001.mcap", "run.003.mcap", "other.007.mcap"):
+        (tmp_path / name).write_bytes(b"")
+    # after every segment of the stem already there (a restarted recorder), not other stems
+    assert next_segment(first) == tmp_path / "run.004.mcap"
+    assert next_segment(tmp_path / "other.007.mcap") == tmp_path / "other.008.mcap"
+    (tmp_path / "run.010.mcap").write_bytes(b"")
+    names_in_order = [p.name for p in segment_files(tmp_path)]
+    assert names_in_order == [
+        "other.007.mcap", "run.mcap", "run.001.mcap", "run.003.mcap", "run.010.mcap",
+    ]  # fmt: skip
+
+
+def _replay(src: Path, log: McapLog) -> None:
+    """Every message of `src` into `log`, in file order."""
+    with open(src, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            log.write(channel.topic, msg.data, msg.log_time)
+
+
+def test_rolled_segments_are_whole_files_and_read_as_one_run(tmp_path):
+    sc = plane()
+    whole = tmp_path / "whole.mcap"
+    record_run(sc, whole)
+    folder = tmp_path / "run"
+    folder.mkdir()
+    info = {"run_id": "sim", "steps": sc.run.steps}
+    with McapLog(folder / "run.mcap", scenario_text=sc.text, run_info=info,
+                 segment_bytes=96 * 1024) as log:  # fmt: skip
+        _replay(whole, log)
+    files = segment_files(folder)
+    assert files == log.paths and len(files) >= 3
+    assert [p.name for p in files[:3]] == ["run.mcap", "run.001.mcap", "run.002.mcap"]
+    total: Counter = Counter()
+    for f in files[:-1]:
+        assert 96 * 1024 <= f.stat().st_size < 96 * 1024 + 32 * 1024 + 16 * 1024
+    for f in files:
+        with open(f, "rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["scenario"]["toml"] == sc.text and meta["run"]["run_id"] == '"sim"'
+        counted = scanned_counts(f)
+        stats = summary.statistics.channel_message_counts
+        assert {summary.channels[c].topic: n for c, n in stats.items()} == dict(counted)
+        assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
+        total += counted
+    assert total == scanned_counts(whole)
+    one, parts = read_run(whole), read_run(folder)
+    assert parts.steps == sc.run.steps and parts.complete and parts.warnings == ()
+    np.testing.assert_array_equal(parts.z, one.z)
+    np.testing.assert_array_equal(parts.fate, one.fate)
+    topic = names.proxy_step("sim")
+    assert log_times(folder, topic) == log_times(whole, topic)
+    with pytest.raises(ValueError, match="segment_bytes must be 0"):
+        McapLog(tmp_path / "x.mcap", scenario_text="", run_info={}, segment_bytes=-1)
+
+
+def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]:
+    """(bytes the writer holds just before close, chunks written): tracemalloc of McapLog."""
+    with open(src, "rb") as f:
+        msgs = [(c.topic, m.data, m.log_time) for _, c, m in make_reader(f).iter_messages()]
+    gc.collect()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        log = McapLog(out, scenario_text="", run_info={}, segment_bytes=segment_bytes)
+        for topic, data, t in msgs:
+            log.write(topic, data, t)
+        gc.collect()
+        held = tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
+    log.close()
+    chunks = 0
+    for p in log.paths:
+        with open(p, "rb") as f:
+            chunks += len(make_reader(f).get_summary().chunk_indexes)
+    return held, chunks
+
+
+def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
+    """What the writer keeps until finish(): ~1.4 KB per chunk (12 channels), docs/faults-and-
+    security.md; with segments, only the current segment's chunks."""
+    src = tmp_path / "src.mcap"
+    record_run(plane().with_overrides(steps=2000), src)
+    held, chunks = _held_by_writer(src, tmp_path / "one.mcap", 0)
+    assert chunks > 100
+    assert held < 2000 * chunks, f"{held / chunks:.0f} bytes per chunk"
+    (tmp_path / "seg").mkdir()
+    rolled, chunks_rolled = _held_by_writer(src, tmp_path / "seg" / "run.mcap", 128 * 1024)
+    assert chunks_rolled >= chunks
+    print(f"held {held} B ({held / chunks:.0f} B/chunk, {chunks} chunks); segments {rolled} B")
+    per_segment = 128 * 1024 // 4000 + 2  # chunks of >= 4 KB compressed in a 128 KiB segment
+    assert rolled < 2000 * per_segment + 64 * 1024, f"{rolled} bytes held with segments"
+    assert rolled < held / 3

@@ -25,6 +25,7 @@ from test_runtime import ROOT, cli
 from testudo.analysis.mcap_scan import McapScan
 from testudo.cli import main
 from testudo.network import names
+from testudo.network.mcap_log import segment_files
 
 TS = ROOT / "tests" / "mcap_ts"
 
@@ -149,3 +150,26 @@ def test_recorder_killed_stream_reader_reads_to_the_break(node_reader, tmp_path,
     assert json.loads(capsys.readouterr().out)["steps"] == complete
     # The restarted recorder's segment is whole and opens on its own.
     assert_opens_whole(node_reader, second)
+
+
+@pytest.mark.zenoh
+def test_each_recorder_segment_opens_alone(node_reader, tmp_path, capsys):
+    T, out = 2000, tmp_path / "run"
+    done = subprocess.run(
+        cli("run", str(WEDGE), "--steps", str(T), "--out", str(out), "--run-id", "tsseg",
+            "--quiet", "--no-dashboard", "--segment-mib", "1"),
+        cwd=ROOT, capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    files = segment_files(out)
+    assert [f.name for f in files[:2]] == ["run.mcap", "run.001.mcap"]
+    total: dict[str, int] = defaultdict(int)
+    for f in files:
+        for topic, n in assert_opens_whole(node_reader, f).items():
+            total[topic] += n
+    for i in range(7):
+        assert total[names.state("tsseg", i)] == T
+    assert total[names.proxy_step("tsseg")] == T
+    capsys.readouterr()
+    assert main(["analyze", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == T

@@ -33,6 +33,7 @@ from testudo.analysis.reader import read_run
 from testudo.errors import EndpointError, RunFileError, UsageError
 from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
 from testudo.network import names, security
+from testudo.network.mcap_log import next_segment
 from testudo.network.role import AliveWatch, Lifetime
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import Scenario, load_scenario
@@ -63,6 +64,7 @@ class Launch:
     listen: tuple[str, ...] = ()  # extra hub endpoints for agents on other hosts
     tls_cert: Path | None = None  # the hub's certificate and key for tls/ endpoints
     tls_key: Path | None = None
+    segment_mib: int = 0  # the recorder rolls to run.001.mcap, ... at this size (0: off)
 
 
 @dataclasses.dataclass
@@ -105,7 +107,6 @@ class _Run:
         self.done = -1  # the last step the proxy reported
         self.missing: set[int] = set()  # senders the last proxy/step reported missing
         self.last_state: dict[int, bytes] = {}  # agent -> its last state record (--restart)
-        self.segments = 0  # recorder files after run.mcap
         # filled in while the run goes
         self.session = self.watch = None
         self.subs: list = []
@@ -287,8 +288,9 @@ def _drive(run: _Run, life) -> int:
     run.events_pub = reliable_publisher(session, names.events(rid))
     watch = AliveWatch(session, rid)
     run.watch = watch
-    run.start("recorder", [*run.role_args("record"), "--out", str(run.out / "run.mcap")],
-              finite=False, user="recorder")  # fmt: skip
+    record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
+              "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
+    run.start("recorder", record, finite=False, user="recorder")
     run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
               finite=True, user="proxy")  # fmt: skip
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "--pace", str(cfg.pace)]
@@ -389,8 +391,8 @@ def _restart(run: _Run, dead: Child) -> None:
     elif dead.role == "clock":
         argv = _set_option(argv, "--done", str(run.done))
     elif dead.role == "recorder":
-        run.segments += 1
-        argv = _set_option(argv, "--out", str(run.out / f"run.{run.segments:03d}.mcap"))
+        # after every segment on disk, those the dead recorder rolled to included
+        argv = _set_option(argv, "--out", str(next_segment(run.out / "run.mcap")))
     elif dead.role.startswith("agent/"):
         if not run.cfg.restart:
             return

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from testudo.commands.flags import EndpointList, run_role
+from testudo.errors import UsageError
 from testudo.network.recorder import Recorder, record_until_stopped
 
 
@@ -19,6 +20,7 @@ def record(
     seed: int | None = None,
     tls_ca: Path | None = None,
     cfg: EndpointList = (),
+    segment_mib: int = 0,
 ) -> int:
     """Record every message of a run into an MCAP file until SIGTERM / Ctrl-C.
 
@@ -32,12 +34,18 @@ def record(
         seed: override the scenario's run.seed.
         tls_ca: trust only this CA certificate on tls/ endpoints.
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
+        segment_mib: roll to the next segment file (OUT.001.mcap, ...) once a file holds this
+            many MiB; each segment is a whole MCAP file (0 = one file).
     """
+    if segment_mib < 0:
+        raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
 
     def body(session, sc, life):
-        rec = Recorder(session, run_id, sc, out)
+        rec = Recorder(session, run_id, sc, out, segment_bytes=segment_mib << 20)
         n = record_until_stopped(rec, life)
-        print(f"recorded {n} messages to {out}", flush=True)
+        files = rec.log.paths
+        where = str(out) if len(files) == 1 else f"{out} and {len(files) - 1} more segments"
+        print(f"recorded {n} messages to {where}", flush=True)
         return True
 
     return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)

@@ -30,6 +30,7 @@ def run(
     listen: EndpointList = (),
     tls_cert: Path | None = None,
     tls_key: Path | None = None,
+    segment_mib: int = 0,
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -53,11 +54,16 @@ def run(
             tls/0.0.0.0:7448 (repeatable; the run's own processes stay on loopback).
         tls_cert: the hub's certificate for tls/ endpoints (with --tls-key).
         tls_key: the certificate's private key.
+        segment_mib: the recorder rolls to DIR/run.001.mcap, ... once a file holds this many
+            MiB (bounded recorder memory for very long runs; 0 = one run.mcap). Each segment
+            opens alone; `testudo analyze DIR` reads them all.
     """
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key go together")
 
     run_id_flag(run_id or "x")
+    if segment_mib < 0:
+        raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
     if step_timeout <= 0:
         raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
     return launch(
@@ -80,5 +86,6 @@ def run(
             listen=tuple(listen),
             tls_cert=tls_cert,
             tls_key=tls_key,
+            segment_mib=segment_mib,
         )
     )
