@@ -10,6 +10,9 @@ agents) calls the same three methods per step k, in the order the paper's timing
    missing neighbours, compute u(k) by (9); returns the state record {x, z, x^, u}
    (testudo.messages.State);
 3. :meth:`AgentCore.advance` filter predict with B_bar u(k); the plant applies u(k-h1).
+
+With a :class:`testudo.agents.frame.LeaderFrame` the core keeps its numbers relative to the
+leader's true state (exact; an in-process driver's choice, never a process's).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from collections.abc import Collection, Iterable
 
 import numpy as np
 
+from testudo.agents.frame import LeaderFrame
 from testudo.agents.noise import noise_rng, restart_rng, sqrt_factor
 from testudo.agents.observer import Observer
 from testudo.agents.predictor import NeighbourPredictor
@@ -31,8 +35,11 @@ from testudo.scenario import Scenario
 class AgentCore:
     """Agent `agent_id` of `scenario` in Monte Carlo run `run` (0 for a single run)."""
 
-    def __init__(self, scenario: Scenario, agent_id: int, *, run: int = 0) -> None:
+    def __init__(
+        self, scenario: Scenario, agent_id: int, *, run: int = 0, frame: LeaderFrame | None = None
+    ) -> None:
         self.scenario = scenario
+        self._frame = frame
         self.id = agent_id
         dyn = scenario.dynamics
         spec = scenario.agents[agent_id]
@@ -41,20 +48,28 @@ class AgentCore:
         self._rng = noise_rng(scenario.run.seed, run, agent_id)
         self._Fq, self._Fr = sqrt_factor(dyn.Q), sqrt_factor(dyn.R)
         # x(k), x(k-1), ..., x(k-h2): the output delay reads the oldest.
-        self._x_hist: deque[np.ndarray] = deque([np.array(spec.x0)], maxlen=dyn.h2 + 1)
+        x0 = np.array(spec.x0) if frame is None else spec.x0 - frame.leader_x0
+        self._x_hist: deque[np.ndarray] = deque([x0], maxlen=dyn.h2 + 1)
         # u(k-1), u(k-2), ..., u(k-h): zero before k = 0 (1).
         zero_u = np.zeros(dyn.m)
         self._u_hist: deque[np.ndarray] = deque(
             [zero_u] * max(self.transform.h, 1), maxlen=max(self.transform.h, 1)
         )
-        self.observer = Observer(dyn, self.transform.B_bar, self.transform.C_bar, spec.x0)
+        self.observer = Observer(
+            dyn, self.transform.B_bar, self.transform.C_bar, spec.x0 if frame is None else x0
+        )
         self._gain = spec.gain
         self._offset = spec.offset
-        self._u0 = scenario.leader_input
+        # The feed-forward u_0 of (9) cancels in the leader frame.
+        self._u0 = scenario.leader_input if frame is None else np.zeros(dyn.m)
         self._neighbours = scenario.in_neighbours(agent_id)
         self._offsets = {a.id: a.offset for a in scenario.agents}
         self.predictor = NeighbourPredictor(
-            dyn.A, self.transform.B_bar, scenario.leader_input, scenario.compensation
+            dyn.A,
+            self.transform.B_bar,
+            scenario.leader_input,
+            scenario.compensation,
+            shift=None if frame is None else frame.predictor_shift(scenario.compensation),
         )
         self.step = 0
         self._u = zero_u
@@ -81,7 +96,10 @@ class AgentCore:
         v = self._Fr @ self._rng.standard_normal(dyn.l)  # drawn every step: streams stay aligned
         if k >= dyn.h2:
             y = dyn.C @ self._x_hist[-1] + v  # x(k-h2): the deque is full from k = h2 on
-            self.observer.update(self.transform.y_tilde(y, self._u_hist))
+            y_tilde = self.transform.y_tilde(y, self._u_hist)
+            if self._frame is not None and dyn.h2 > 0:
+                y_tilde = y_tilde - self._frame.measurement_shift(k)
+            self.observer.update(y_tilde)
         return Packet(k, self.id, self.observer.x_hat.tolist(), self._u_hist[0].tolist())
 
     def act(self, delivered: Iterable[Packet] = (), lost: Collection[int] = ()) -> State:
@@ -105,7 +123,10 @@ class AgentCore:
                     newest[pkt.sender] = pkt
             for sender, pkt in sorted(newest.items()):
                 if self.predictor.newer(sender, pkt.step):
-                    self.predictor.receive(sender, pkt.step, vector(pkt.x_hat), vector(pkt.u_prev))
+                    u_prev = vector(pkt.u_prev)
+                    if self._frame is not None and pkt.step >= 1:  # "hold": u(s-1) = u' + u_0
+                        u_prev = u_prev + self.scenario.leader_input
+                    self.predictor.receive(sender, pkt.step, vector(pkt.x_hat), u_prev)
             terms = []
             for sender, weight in self._neighbours:
                 if sender in lost:
@@ -125,6 +146,10 @@ class AgentCore:
         self.observer.predict(self._u)
         applied = self._u if dyn.h1 == 0 else self._u_hist[dyn.h1 - 1]  # u(k-h1)
         x_next = dyn.A @ self.x + dyn.B @ applied + w
+        if self._frame is not None:  # the origin moves with the leader's own w_0(k)
+            w0 = self._frame.w0(self.step)
+            self.observer.shift(w0)
+            x_next = x_next - w0
         self._u_hist.appendleft(self._u)
         self._x_hist.appendleft(x_next)
         self.step += 1

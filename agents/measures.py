@@ -85,6 +85,70 @@ def diverged(ms: np.ndarray, *, valid: int | None = None) -> bool:
     return growing(ms[len(ms) // 2 :])
 
 
+def judge(ms: np.ndarray, horizon: int | None, frame: str) -> dict:
+    """The verdict on a mean-square error series: divergence by its growth rate, and where
+    an absolute-frame result loses its digits (steps at and after the horizon)."""
+    T = len(ms)
+    lost = horizon if frame == "absolute" and horizon is not None and horizon < T else None
+    valid = T if lost is None else max(lost, 1)
+    body = ms[:valid]
+    with np.errstate(over="ignore", invalid="ignore"):
+        growth = growth_factor(body[len(body) // 2 :])
+    return {
+        "precision_horizon": horizon,
+        "precision_lost_from": lost,
+        "valid_steps": valid,
+        "diverged": diverged(ms, valid=valid),
+        "growth_per_step": growth if np.isfinite(growth) else None,
+    }
+
+
+def growth_cause(ms: np.ndarray, horizon: int | None, rho_A: float) -> dict:
+    """Why an absolute-frame error grows, told by the growth rate: "loop" (it grows before the
+    precision horizon), "precision" (it grows only past the horizon, at rho(A)^2 per step: the
+    rounding of |x| squared), "unclear" (past the horizon, at another rate) or None.
+
+    Returns {cause, growth_before, growth_after, digits_rate, text}.
+    """
+    v = judge(ms, horizon, "absolute")
+    lost, digits = v["precision_lost_from"], float(rho_A) ** 2
+    after = float("nan")
+    if lost is not None:
+        tail = np.asarray(ms[lost:], dtype=float)
+        tail = tail[len(tail) // 2 :]  # past the transition from the floor to the rounding
+        finite = tail[np.isfinite(tail)]
+        after = growth_factor(finite) if finite.size else float("inf")
+    before = v["growth_per_step"]
+    if v["diverged"]:
+        cause = "loop"
+        rate = "" if before is None else f" x{before:.4g} per step"
+        text = f"the loop diverges: the error grows{rate} within the precision horizon"
+    elif lost is not None and np.isfinite(after) and growing(finite):
+        if abs(after / digits - 1) < 0.1:
+            cause = "precision"
+            text = (
+                f"precision lost from step {lost}: past it the error grows x{after:.4g} per step, "
+                f"rho(A)^2 = {digits:.4g}: the rounding of the absolute states, not the loop"
+            )
+        else:
+            cause = "unclear"
+            text = (
+                f"past the precision horizon (step {lost}) the error grows x{after:.4g} per step, "
+                f"not rho(A)^2 = {digits:.4g}: rerun with `testudo simulate --frame leader`"
+            )
+    elif lost is not None:
+        cause, text = None, f"precision lost from step {lost} (absolute coordinates)"
+    else:
+        cause, text = None, None
+    return {
+        "cause": cause,
+        "growth_before": before,
+        "growth_after": after if np.isfinite(after) else None,
+        "digits_rate": digits,
+        "text": text,
+    }
+
+
 def windows(T: int) -> list[tuple[int, int]]:
     """Step windows [lo, hi) of the report tables: 0, T/10, T/4, T/2, 3T/4, T."""
     edges = sorted({0, T // 10, T // 4, T // 2, 3 * T // 4, T})

@@ -51,3 +51,7 @@ class Observer:
 
     def predict(self, u: np.ndarray) -> None:
         self._kf.predict(u=np.asarray(u, dtype=float).reshape(-1, 1))
+
+    def shift(self, d: np.ndarray) -> None:
+        """Move the estimate by -d (the leader frame's common disturbance)."""
+        self._kf.x = self._kf.x - np.asarray(d, dtype=float).reshape(-1, 1)

@@ -39,7 +39,7 @@ import numpy as np
 import scipy.linalg
 
 from testudo.agents.batched import simulate_batch
-from testudo.agents.measures import GROWTH_TOLERANCE, growth_factor
+from testudo.agents.measures import growing
 from testudo.agents.theory import spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Scenario
@@ -47,8 +47,8 @@ from testudo.scenario import Scenario
 EPS = float(np.finfo(float).eps)
 FRACTION = 0.01  # rounding above this share of the RMS floor: precision lost
 MAX_MODEL = 400  # states of the Lyapunov model beyond which the 2 tr(Q) bound is used
-MAX_STEPS = 1_000_000  # the search for K stops here (None with a note beyond)
-MEASURE_RUNS, MEASURE_STEPS, MEASURE_AGENTS = 32, 400, 64  # the attacked floor's Monte Carlo
+MAX_STEPS = 100_000  # the search for K stops here (None with a note beyond)
+MEASURE_RUNS, MEASURE_STEPS, MEASURE_AGENTS = 16, 300, 64  # the attacked floor's Monte Carlo
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,19 +161,27 @@ def measured_floor(scenario: Scenario) -> float | None:
         frame = "absolute" if sc.attack.delay else "leader"  # the leader frame has no delays
         ms = simulate_batch(sc, MEASURE_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
     half = ms[MEASURE_STEPS // 2 :]
-    if not np.all(np.isfinite(ms)) or growth_factor(half) > 1 + GROWTH_TOLERANCE:
+    if not np.all(np.isfinite(ms)) or growing(half):
         return None
     return float(half.mean())
 
 
-def precision_horizon(scenario: Scenario, *, fraction: float = FRACTION) -> PrecisionHorizon:
-    """K for `scenario`: the first step with EPS |x_0(k)| > fraction sqrt(floor)."""
+def precision_horizon(
+    scenario: Scenario, *, fraction: float = FRACTION, floor: float | None = None
+) -> PrecisionHorizon:
+    """K for `scenario`: the first step with EPS |x_0(k)| > fraction sqrt(floor).
+
+    `floor`: use this floor instead of the model's (e.g. the 2 tr(Q) bound, for a cheap early
+    estimate of K).
+    """
     dyn, att = scenario.dynamics, scenario.attack
     rho = spectral_radius(np.array(dyn.A))
     if rho <= 1:
         return PrecisionHorizon(None, None, "none", rho, "A is stable: no horizon")
     attacked = att.probability > 0 or bool(att.windows or att.periodic)
-    if attacked:
+    if floor is not None:
+        model, note = "given", "the floor given by the caller"
+    elif attacked:
         floor, model = measured_floor(scenario), "monte carlo"
         note = f"attacked floor measured in the leader frame ({MEASURE_RUNS} x {MEASURE_STEPS})"
     else:

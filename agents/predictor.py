@@ -7,11 +7,15 @@ The sender's input plan u^_j depends on the compensation mode:
 - "predict": the leader input u_0 (every follower applies it at consensus);
 - "hold":    the sender's last applied input, as carried in its last packet;
 - "none":    no propagation: the stale estimate is used as is (the naive baseline).
+
+In the leader frame (testudo.agents.frame) a copy also loses the leader's step at each step s
+it is carried to: `shift(s)`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -35,10 +39,13 @@ class NeighbourPredictor:
         B_bar: np.ndarray,
         leader_input: np.ndarray,
         mode: str,
+        *,
+        shift: Callable[[int], np.ndarray] | None = None,
     ) -> None:
         if mode not in COMPENSATION_MODES:
             raise ValueError(f"unknown compensation mode {mode!r}")
         self._A, self._B_bar, self._u0, self._mode = A, B_bar, leader_input, mode
+        self._shift = shift
         self._tracks: dict[int, _Track] = {}
 
     def newer(self, sender: int, step: int) -> bool:
@@ -62,8 +69,13 @@ class NeighbourPredictor:
             if self._mode != "none":
                 u = self._u0 if self._mode == "predict" else t.last_input
                 drive = self._B_bar @ u
-                for _ in range(step - t.step):
+                for s in range(t.step + 1, step + 1):
                     t.estimate = self._A @ t.estimate + drive
+                    if self._shift is not None:
+                        t.estimate = t.estimate - self._shift(s)
+            elif self._shift is not None:
+                for s in range(t.step + 1, step + 1):
+                    t.estimate = t.estimate - self._shift(s)
             t.step = step
         return t.estimate
 

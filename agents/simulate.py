@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 
 from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel
+from testudo.agents.frame import LeaderFrame
 from testudo.messages import Packet, State
 from testudo.scenario import Scenario
 
@@ -48,11 +50,24 @@ class StepRecord:
 StepHook = Callable[[StepRecord], None]
 
 
-def run_once(scenario: Scenario, *, run: int = 0, on_step: StepHook | None = None) -> Trajectory:
-    """One closed-loop run of `scenario` (its steps and seed), Monte Carlo index `run`."""
+def run_once(
+    scenario: Scenario,
+    *,
+    run: int = 0,
+    on_step: StepHook | None = None,
+    frame: Literal["absolute", "leader"] = "absolute",
+) -> Trajectory:
+    """One closed-loop run of `scenario` (its steps and seed), Monte Carlo index `run`.
+
+    frame "leader": x, z, x^ relative to the leader's true z_0 (x to x_0), u to u_0
+    (testudo.agents.frame); exact, and free of the float64 horizon of an unstable A.
+    """
+    if frame not in ("absolute", "leader"):
+        raise ValueError(f"frame: {frame!r} is not one of absolute, leader")
     T, n_agents = scenario.run.steps, len(scenario.agents)
     dyn = scenario.dynamics
-    cores = [AgentCore(scenario, i, run=run) for i in scenario.agent_ids]
+    shared = LeaderFrame(scenario, run=run) if frame == "leader" else None
+    cores = [AgentCore(scenario, i, run=run, frame=shared) for i in scenario.agent_ids]
     attack = AttackModel(scenario, run=run)
     links = Links.of(scenario)
     x = np.empty((T, n_agents, dyn.n))

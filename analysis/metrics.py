@@ -22,10 +22,11 @@ import math
 import numpy as np
 
 from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import diverged, noise_floor, offsets_of, windows
 from testudo.agents.measures import formation_errors as _formation_errors
+from testudo.agents.measures import growth_cause, judge, noise_floor, offsets_of, windows
+from testudo.agents.precision import precision_horizon
 from testudo.agents.predictor import NeighbourPredictor
-from testudo.agents.theory import check_theorem1
+from testudo.agents.theory import check_theorem1, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
 from testudo.analysis.reader import RunData
 
@@ -138,7 +139,14 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
     e = formation_errors(run)
     with np.errstate(invalid="ignore"):
         ms = e.mean(axis=1)
-    run_div = diverged(ms)
+    # Runs are in absolute coordinates: past the float64 horizon K the error is rounding.
+    if "precision_horizon" in run.run_info:
+        horizon = run.run_info["precision_horizon"]
+    else:  # a file from before the key existed
+        horizon = precision_horizon(sc).step
+    verdict = judge(ms, horizon, "absolute")
+    valid, run_div = verdict["valid_steps"], verdict["diverged"]
+    growth = growth_cause(ms, horizon, spectral_radius(np.array(sc.dynamics.A)))
     wins = windows(T)
     est_sq = np.sum((run.x_hat - run.z) ** 2, axis=-1)  # [step, agent]
     blackout = blackout_errors(run) if blackout is None else blackout
@@ -164,13 +172,13 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         }
         if i > 0:
             ei = e[:, i - 1]
-            ref = _reference(ei, run_div)
+            ref = _reference(ei[:valid], run_div)
             b = blackout.get(i, {"sq": np.array([]), "age": np.array([], dtype=int)})
             row.update(
                 {
                     "formation_error_windows": [_f(np.mean(ei[lo:hi])) for lo, hi in wins],
                     "final_error": _f(ei[-1]),
-                    "noise_floor": _f(noise_floor(ei)),
+                    "noise_floor": _f(noise_floor(ei[:valid])),
                     "formation": formation_events(ei, out_factor * ref),
                     "blackout": {
                         "dropped_packets": int(b["sq"].size),
@@ -196,9 +204,12 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         "ms_consensus_error": [_f(v) for v in ms],
         "windows": [[lo, hi] for lo, hi in wins],
         "ms_windows": [_f(np.mean(ms[lo:hi])) for lo, hi in wins],
-        "noise_floor": _f(noise_floor(ms)),
+        "noise_floor": _f(noise_floor(ms[:valid])),
         "final": _f(ms[-1]),
         "diverged": run_div,
+        "precision_horizon": horizon,
+        "precision_lost_from": verdict["precision_lost_from"],
+        "growth": growth,
         "out_factor": out_factor,
         "attack": {
             "probability": att.probability,

@@ -98,6 +98,17 @@ def summary_rows(m: dict) -> list[list[str]]:
         ["final ms error", _g(m["final"])],
         ["diverged", _g(m["diverged"])],
         [
+            "float64 precision horizon",
+            "none"
+            if m.get("precision_horizon") is None
+            else f"step {m['precision_horizon']}"
+            + (
+                f": precision lost from step {m['precision_lost_from']}"
+                if m.get("precision_lost_from") is not None
+                else ""
+            ),
+        ],
+        [
             "attack rate: nominal / effective / measured",
             f"{att['probability']:.3f} / {att['rate_effective']:.3f} / {att['rate_measured']:.3f}",
         ],
@@ -126,9 +137,12 @@ def summary_rows(m: dict) -> list[list[str]]:
 
 def _did(m: dict, th: dict) -> str:
     """What the run did, next to what Theorem 1 predicts."""
+    said = (m.get("growth") or {}).get("text")
     if m["diverged"]:
-        return "diverged" + (" (as Theorem 1's failure suggests)" if not th["schur"] else "")
-    return f"settled at a noise floor of {_g(m['noise_floor'])} (a floor, not zero)"
+        out = "diverged" + (" (as Theorem 1's failure suggests)" if not th["schur"] else "")
+        return out + (f"; {said}" if said else "")
+    out = f"settled at a noise floor of {_g(m['noise_floor'])} (a floor, not zero)"
+    return out + (f"; {said}" if said else "")
 
 
 def _table(headers, rows) -> str:

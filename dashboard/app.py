@@ -20,7 +20,7 @@ import zenoh
 from testudo.dashboard.controls import Controls
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FRAMES, FormationScene, default_frame, follow, leader_grows
-from testudo.dashboard.status import render_status, theorem1_verdict
+from testudo.dashboard.status import horizon_step, render_status, theorem1_verdict
 from testudo.dashboard.store import LiveStore, Snapshot
 from testudo.errors import MessageError
 from testudo.messages import (
@@ -103,6 +103,7 @@ class DashboardApp:
         self.plots = LivePlots(self.server.gui, scenario)
         self.scene = FormationScene(self.server.scene, scenario)
         self.verdict = theorem1_verdict(scenario)
+        self.horizon = horizon_step(scenario)
         self.modes = {a.id: "auto" for a in scenario.agents[1:]}
         self.clock_state = "running"
         self.pace_hz: float | None = None  # as the clock last reported it (ticks, applied)
@@ -222,6 +223,7 @@ class DashboardApp:
                 modes=self.modes,
                 clock=self.clock_state,
                 pace_hz=self.pace_hz,
+                precision_horizon=self.horizon,
             )
             self.status.content += "\n\n" + frame_note(self.scenario, self.frame.value, self.scene)
             if self.faults:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from testudo.agents.dos import effective_attack_rate
+from testudo.agents.precision import precision_horizon
 from testudo.agents.theory import check_theorem1
 from testudo.dashboard.sentences import command_sentence
 from testudo.dashboard.store import Snapshot
@@ -23,6 +24,11 @@ def theorem1_verdict(scenario: Scenario) -> str:
     return f"holds ({rho})" if check.schur else f"fails ({rho})"
 
 
+def horizon_step(scenario: Scenario) -> int | None:
+    """The float64 precision horizon K of the run's absolute states (None: A is stable)."""
+    return precision_horizon(scenario).step
+
+
 def render_status(
     scenario: Scenario,
     run_id: str,
@@ -34,8 +40,10 @@ def render_status(
     modes: dict[int, str],
     clock: str,
     pace_hz: float | None,
+    precision_horizon: int | None = None,
 ) -> str:
-    """The panel's markdown."""
+    """The panel's markdown; past `precision_horizon` (agents/precision.py) it says that the
+    absolute states have lost the digits of the consensus error."""
     k = snap.latest_step
     t = f"{k * scenario.run.dt:.2f} s" if k >= 0 else "-"
     eff_s = f"{effective_attack_rate(alpha, max_burst):.3f}"
@@ -66,6 +74,11 @@ def render_status(
         "|---|---|---|---|",
         *rows,
     ]
+    if precision_horizon is not None and k >= precision_horizon:
+        lines[3] += (
+            f" · **precision lost from step {precision_horizon}** (float64 rounding of the "
+            "absolute states, not the loop)"
+        )
     lines = ["  \n".join(lines[:5]), "", *lines[5:]]  # hard line breaks in the header
     if snap.applied:
         lines += ["", "**applied commands** (newest last)"]

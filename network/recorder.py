@@ -41,6 +41,7 @@ class Recorder:
         path: str | Path,
         *,
         segment_bytes: int = 0,
+        precision_horizon: int | None = None,
     ) -> None:
         info = {
             "run_id": run_id,
@@ -48,6 +49,8 @@ class Recorder:
             "seed": sc.run.seed,
             "steps": sc.run.steps,
             "scenario_path": sc.path,
+            # The float64 horizon K of these absolute coordinates (agents/precision.py).
+            "precision_horizon": precision_horizon,
         }
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, segment_bytes=segment_bytes)
         self._last = sc.run.steps - 1

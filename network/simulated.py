@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import StepRecord, Trajectory, run_once
 from testudo.messages import Message, encode
 from testudo.network import names
@@ -27,6 +28,7 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
         "seed": scenario.run.seed,
         "steps": scenario.run.steps,
         "scenario_path": scenario.path,
+        "precision_horizon": precision_horizon(scenario).step,  # as `testudo run` records it
     }
     link = scenario.attack.scope == "link"
     with McapLog(path, scenario_text=scenario.text, run_info=info) as log:

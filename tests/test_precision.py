@@ -9,14 +9,23 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from testudo.agents.batched import simulate_batch
-from testudo.agents.measures import diverged, growing, growth_factor
+from testudo.agents.measures import consensus_error, diverged, growing, growth_factor, offsets_of
 from testudo.agents.precision import EPS, attack_free_floor, leader_scale, precision_horizon
+from testudo.agents.simulate import run_once
+from testudo.analysis.metrics import analyse
+from testudo.analysis.reader import read_run
+from testudo.analysis.report import _did
 from testudo.cli import main
+from testudo.dashboard.status import horizon_step, render_status
+from testudo.dashboard.store import Snapshot
+from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
 
@@ -163,3 +172,99 @@ def test_simulate_reports_precision_lost_not_divergence(robust, capsys):
     assert main([*argv[:-1], "--frame", "absolute"]) == 0
     text = capsys.readouterr().out
     assert f"precision lost from step {K}" in text and "DIVERGES" not in text
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold", "none"])
+def test_per_agent_loop_in_the_leader_frame_equals_the_batched_engine(robust, mode):
+    sc = dataclasses.replace(robust, compensation=mode).with_overrides(steps=120)
+    b = simulate_batch(sc, 2, trajectories=True, frame="leader")
+    for r in range(2):
+        tr = run_once(sc, run=r, frame="leader")
+        ms = consensus_error(tr.z, offsets_of(sc))
+        np.testing.assert_allclose(ms, b.ms[r], rtol=1e-11)
+        scale = np.abs(b.x[r]).max()
+        assert np.abs(tr.x - b.x[r]).max() < 1e-12 * scale
+        assert np.array_equal(tr.attacked, b.attacked[r])
+    absolute = run_once(sc, run=1)
+    assert np.abs((absolute.x - absolute.x[:, :1]) - tr.x).max() < 1e-9 * np.abs(absolute.x).max()
+
+
+def test_sweep_uses_the_leader_frame_by_default(robust, capsys):
+    argv = ["sweep", robust.path, "--alpha", "0.6", "--max-burst", "2", "--runs", "8"]
+    argv += ["--steps", "400", "--modes", "predict", "--json"]
+    assert main(argv) == 0
+    lead = json.loads(capsys.readouterr().out)
+    assert main([*argv, "--frame", "absolute"]) == 0
+    absolute = json.loads(capsys.readouterr().out)
+    K = precision_horizon(robust).step
+    assert lead["frame"] == "leader" and lead["modes"]["predict"]["precision_lost_from"] == [[None]]
+    assert absolute["modes"]["predict"]["precision_lost_from"] == [[K]]
+    assert (
+        lead["modes"]["predict"]["diverged"]
+        == [[False]]
+        == absolute["modes"]["predict"]["diverged"]
+    )
+
+
+def test_recorded_run_carries_the_horizon_and_analyze_says_digits_not_divergence(
+    robust, scenario_dir, tmp_path, capsys
+):
+    K = precision_horizon(robust).step
+    path = tmp_path / "long.mcap"
+    assert main(["simulate", robust.path, "--steps", str(K + 160), "--record", str(path)]) == 0
+    capsys.readouterr()
+    run = read_run(path)
+    assert run.run_info["precision_horizon"] == K
+    m = analyse(run)
+    assert m["precision_lost_from"] == K and not m["diverged"]
+    assert m["growth"]["cause"] == "precision"
+    assert m["growth"]["growth_after"] == pytest.approx(1.118034**2, rel=0.1)
+    assert "precision lost from step" in _did(m, m["theorem1"])
+    # The printed gains diverge within the horizon: the loop, by its growth rate.
+    printed = load_scenario(scenario_dir / "paper-example-1.toml").with_overrides(steps=150)
+    record_run(printed, tmp_path / "printed.mcap")
+    p = analyse(read_run(tmp_path / "printed.mcap"))
+    assert p["diverged"] and p["growth"]["cause"] == "loop" and p["precision_lost_from"] is None
+    assert p["growth"]["growth_before"] > 1.3
+
+
+def test_dashboard_status_marks_precision_lost(robust):
+    def snap(k: int) -> Snapshot:
+        n = len(robust.agents)
+        return Snapshot(
+            version=0,
+            steps=np.array([k]),
+            x=np.zeros((1, n, 2)),
+            z=np.zeros((1, n, 2)),
+            planar=np.zeros((1, n, 2)),
+            attacked=np.zeros((1, n), dtype=bool),
+            has_proxy=np.array([True]),
+            latest_step=k,
+            dropped_edges=(),
+            proxy_step=k,
+            applied=(),
+            step_rate=0.0,
+        )
+
+    kw = dict(verdict="holds", alpha=0.6, max_burst=2, modes={}, clock="running", pace_hz=None)
+    K = horizon_step(robust)
+    late = render_status(robust, "r", snap(K), precision_horizon=K, **kw)
+    assert f"precision lost from step {K}" in late
+    assert "precision lost" not in render_status(
+        robust, "r", snap(K - 1), precision_horizon=K, **kw
+    )
+
+
+@pytest.mark.zenoh
+def test_run_past_the_horizon_warns_once_and_records_it(robust, tmp_path):
+    K = precision_horizon(robust).step
+    argv = [sys.executable, "-P", "-m", "testudo.cli", "run", "paper-example-1-robust"]
+    argv += ["--steps", str(K + 5), "--no-dashboard", "--no-auth", "--quiet"]
+    argv += ["--out", str(tmp_path / "run")]
+    proc = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    warnings = [ln for ln in proc.stderr.splitlines() if "precision horizon" in ln]
+    assert len(warnings) == 1 and f"(step {K})" in warnings[0], proc.stderr
+    assert "simulate --frame leader" in warnings[0]
+    assert read_run(tmp_path / "run").run_info["precision_horizon"] == K
+    assert f"(precision lost from step {K})" in proc.stdout

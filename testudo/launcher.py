@@ -29,6 +29,7 @@ from pathlib import Path
 from rich.progress import Progress
 
 from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.precision import precision_horizon
 from testudo.analysis.reader import read_run
 from testudo.errors import EndpointError, RunFileError, UsageError
 from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
@@ -114,6 +115,7 @@ class _Run:
         self.first_step: float | None = None
         self.last_step: float | None = None
         self.ended: float | None = None
+        self.horizon: int | None = None  # the float64 precision horizon (agents/precision.py)
 
     def scenario_args(self) -> list[str]:
         sc = self.sc
@@ -230,6 +232,9 @@ def launch(cfg: Launch) -> int:
         raise UsageError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
     hub = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     run = _Run(cfg, sc, run_id, out, hub)
+    run.horizon = precision_horizon(sc).step
+    if run.horizon is not None and sc.run.steps > run.horizon:
+        print(horizon_warning(sc.run.steps, run.horizon), file=sys.stderr, flush=True)
     life = Lifetime(watch_parent=False)  # SIGINT / SIGTERM set life.stop
     status = 0
     try:
@@ -241,6 +246,16 @@ def launch(cfg: Launch) -> int:
         status = 130
     _print_summary(run)
     return status
+
+
+def horizon_warning(steps: int, horizon: int) -> str:
+    """The one warning of a run longer than its float64 precision horizon."""
+    return (
+        f"testudo run: warning: --steps {steps} exceeds the float64 precision horizon of this "
+        f"scenario (step {horizon}): the agents run in absolute coordinates, which grow as "
+        f"rho(A)^k, and from step {horizon} on the consensus error is rounding, not the loop; "
+        "for long horizons use `testudo simulate --frame leader`"
+    )
 
 
 def _users(sc: Scenario, cfg: Launch) -> list[str]:
@@ -290,6 +305,8 @@ def _drive(run: _Run, life) -> int:
     run.watch = watch
     record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
               "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
+    if run.horizon is not None:
+        record += ["--precision-horizon", str(run.horizon)]
     run.start("recorder", record, finite=False, user="recorder")
     run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
               finite=True, user="proxy")  # fmt: skip
@@ -468,4 +485,9 @@ def _print_summary(run: _Run) -> None:
                   f"longest burst {a.longest_burst}")  # fmt: skip
     k = data.steps - 1
     error = float(consensus_error(data.z[k], offsets_of(run.sc)))
-    print(f"  consensus error at step {k}: {error:.4g}")
+    lost = (
+        ""
+        if run.horizon is None or k < run.horizon
+        else f" (precision lost from step {run.horizon})"
+    )
+    print(f"  consensus error at step {k}: {error:.4g}{lost}")

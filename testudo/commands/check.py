@@ -2,22 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
 from testudo.agents import attack_theory
+from testudo.agents.batched import Frame, simulate_batch
 from testudo.agents.design import design_common_gain, write_designed
 from testudo.agents.estimation import estimation_gap
+from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
 from testudo.commands.flags import ScenarioArg
+from testudo.commands.simulate import resolve_frame
 from testudo.errors import UsageError
 from testudo.messages import json_text
-from testudo.scenario import load_scenario
+from testudo.scenario import Scenario, load_scenario
+
+CHECK_RUNS = 100  # runs of the Monte Carlo that checks an attack-aware design
 
 
 def _mat(M: np.ndarray) -> str:
@@ -132,6 +139,7 @@ def design(
     json: bool = False,
     write: Path | None = None,
     attacks: bool = False,
+    frame: Literal["auto", "absolute", "leader"] = "auto",
 ) -> int:
     """One common controller gain for all followers that makes A_x of Theorem 1 Schur.
 
@@ -145,10 +153,13 @@ def design(
             mean-square growth under the file's Bernoulli DoS, starting from the common gain
             (JSON keys gains, rho_closed_loop, ms_growth, stable, ...); exit status 1 when the
             result is not mean-square stable. See docs/robust-design.md.
+        frame: with --attacks, the frame of the Monte Carlo that checks a stable result (JSON
+            key simulated: the floor the gains leave and the verdict by growth rate over
+            max(steps, 1000) steps): "absolute", "leader" or "auto" (leader when rho(A) > 1).
     """
     sc = load_scenario(scenario)
     if attacks:
-        return _design_attacks(sc, json=json, write=write)
+        return _design_attacks(sc, json=json, write=write, frame=resolve_frame(sc, frame))
     res = design_common_gain(sc)
     out = res.to_json()
     if res.consensusable and write is not None:
@@ -177,7 +188,28 @@ def design(
     return 0 if res.consensusable else 1
 
 
-def _design_attacks(sc, *, json: bool, write: Path | None) -> int:
+def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -> dict:
+    """The designed gains in a Monte Carlo of CHECK_RUNS runs (fast draws): floor and verdict."""
+    agents = (
+        sc.agents[0],
+        *(dataclasses.replace(a, gain=G) for a, G in zip(sc.agents[1:], gains, strict=True)),
+    )
+    cell = dataclasses.replace(sc, agents=agents).with_overrides(steps=max(sc.run.steps, 1000))
+    with np.errstate(over="ignore", invalid="ignore"):
+        ms = simulate_batch(cell, CHECK_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
+    horizon = precision_horizon(cell).step if frame == "absolute" else None
+    verdict = judge(ms, horizon, frame)
+    floor = noise_floor(ms[: verdict["valid_steps"]])
+    return {
+        "frame": frame,
+        "runs": CHECK_RUNS,
+        "steps": cell.run.steps,
+        "noise_floor": floor,
+        **verdict,
+    }
+
+
+def _design_attacks(sc, *, json: bool, write: Path | None, frame: Frame = "absolute") -> int:
 
     if sc.attack.probability <= 0:
         raise UsageError(f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0)")
@@ -186,6 +218,7 @@ def _design_attacks(sc, *, json: bool, write: Path | None) -> int:
     except ValueError as exc:
         raise UsageError(f"--attacks: {exc}") from exc
     out = res.to_json()
+    out["simulated"] = simulated_check(sc, res.gains, frame) if res.stable else None
     if res.stable and write is not None:
         out["written"] = str(write)
         out["written_name"] = write_robust(sc, res, write).name
@@ -200,6 +233,17 @@ def _design_attacks(sc, *, json: bool, write: Path | None) -> int:
             f"{list(g)}: x{v:.4g}" for g, v in zip(res.groups, res.group_ms_growth, strict=True)
         )
         con.print(f"  per follower group, E||e||^2 per step: {groups}")
+        sim = out["simulated"]
+        if sim is not None:
+            said = (
+                "diverges" if sim["diverged"] else f"settles at a floor of {sim['noise_floor']:.4g}"
+            )
+            lost = sim["precision_lost_from"]
+            con.print(
+                f"  Monte Carlo ({sim['runs']} x {sim['steps']} steps, {sim['frame']} frame): "
+                + said
+                + ("" if lost is None else f" (steps before {lost}; precision lost from there)")
+            )
         if res.stable and write is not None:
             con.print(f"  wrote {write}")
         elif write is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from testudo.agents.precision import precision_horizon as horizon_of
 from testudo.commands.flags import EndpointList, run_role
 from testudo.errors import UsageError
 from testudo.network.recorder import Recorder, record_until_stopped
@@ -21,6 +22,7 @@ def record(
     tls_ca: Path | None = None,
     cfg: EndpointList = (),
     segment_mib: int = 0,
+    precision_horizon: int | None = None,
 ) -> int:
     """Record every message of a run into an MCAP file until SIGTERM / Ctrl-C.
 
@@ -36,12 +38,17 @@ def record(
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
         segment_mib: roll to the next segment file (OUT.001.mcap, ...) once a file holds this
             many MiB; each segment is a whole MCAP file (0 = one file).
+        precision_horizon: the scenario's float64 horizon K for the file's metadata, as the
+            launcher computed it (default: computed here, agents/precision.py).
     """
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
 
     def body(session, sc, life):
-        rec = Recorder(session, run_id, sc, out, segment_bytes=segment_mib << 20)
+        K = precision_horizon if precision_horizon is not None else horizon_of(sc).step
+        rec = Recorder(
+            session, run_id, sc, out, segment_bytes=segment_mib << 20, precision_horizon=K
+        )
         n = record_until_stopped(rec, life)
         files = rec.log.paths
         where = str(out) if len(files) == 1 else f"{out} and {len(files) - 1} more segments"

@@ -20,14 +20,7 @@ from rich.table import Table
 
 from testudo.agents.batched import Frame, simulate_batch
 from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import (
-    consensus_error,
-    diverged,
-    growth_factor,
-    noise_floor,
-    offsets_of,
-    windows,
-)
+from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of, windows
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import spectral_radius
@@ -66,7 +59,10 @@ def monte_carlo(
             offsets = offsets_of(sc)
             ms, share = np.empty((runs, sc.run.steps)), np.empty(runs)
             for r in range(runs):
-                tr = record_run(sc, record) if record is not None else run_once(sc, run=r)
+                if record is not None:
+                    tr = record_run(sc, record)
+                else:
+                    tr = run_once(sc, run=r, frame=frame)
                 ms[r] = consensus_error(tr.z, offsets)
                 share[r] = float(tr.attacked[:, 1:].mean())
                 bar.advance(task, sc.run.steps * len(sc.agents))
@@ -149,24 +145,6 @@ def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
     if absolute or sc.attack.delay:  # the leader frame does not cover delay models
         return "absolute"
     return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
-
-
-def judge(ms: np.ndarray, horizon: int | None, frame: Frame) -> dict:
-    """The verdict on a mean-square error series: divergence by its growth rate, and where
-    an absolute-frame result loses its digits (steps at and after the horizon)."""
-    T = len(ms)
-    lost = horizon if frame == "absolute" and horizon is not None and horizon < T else None
-    valid = T if lost is None else max(lost, 1)
-    body = ms[:valid]
-    with np.errstate(over="ignore", invalid="ignore"):
-        growth = growth_factor(body[len(body) // 2 :])
-    return {
-        "precision_horizon": horizon,
-        "precision_lost_from": lost,
-        "valid_steps": valid,
-        "diverged": diverged(ms, valid=valid),
-        "growth_per_step": growth if np.isfinite(growth) else None,
-    }
 
 
 def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Frame) -> dict:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from rich.console import Console
@@ -12,6 +13,7 @@ from rich.table import Table
 from testudo.agents.sweep import sweep_grid
 from testudo.analysis.plots import figure_sweep
 from testudo.commands.flags import ScenarioArg
+from testudo.commands.simulate import resolve_frame
 from testudo.errors import UsageError
 from testudo.messages import json_text
 from testudo.scenario import COMPENSATION_MODES, load_scenario
@@ -60,6 +62,7 @@ def sweep(
     modes: str = ",".join(COMPENSATION_MODES),
     plots: Path | None = None,
     json: bool = False,
+    frame: Literal["auto", "absolute", "leader"] = "auto",
 ) -> int:
     """The noise floor over a grid of attack settings, per compensation mode: where the
     formation breaks.
@@ -73,7 +76,10 @@ def sweep(
         seed: override the scenario's run.seed.
         modes: compensation modes to sweep, a comma list (default: all of them).
         plots: write one heat map per mode to this directory (sweep-MODE.png).
-        json: print the grid as JSON (noise_floor[alpha][d], null where not finite).
+        json: print the grid as JSON (noise_floor[alpha][d], null where not finite;
+            precision_lost_from[alpha][d]: the horizon K of an absolute-frame cell, or null).
+        frame: "absolute", "leader" (relative to the leader's true state: exact, no float64
+            horizon) or "auto" (leader when rho(A) > 1).
     """
     alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
     mode_list = [m.strip() for m in modes.split(",")]
@@ -86,7 +92,15 @@ def sweep(
     cells = len(alphas) * len(bursts) * len(mode_list)
     with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:
         task = bar.add_task("sweeping", total=cells)
-        result = sweep_grid(sc, alphas, bursts, mode_list, runs, on_cell=lambda: bar.advance(task))
+        result = sweep_grid(
+            sc,
+            alphas,
+            bursts,
+            mode_list,
+            runs,
+            on_cell=lambda: bar.advance(task),
+            frame=resolve_frame(sc, frame),
+        )
     if plots is not None:
         result["plots"] = [str(p) for p in figure_sweep(result, plots)]
     if json:
@@ -100,17 +114,27 @@ def _print_sweep(res: dict) -> None:
     console = Console()
     for mode, grid in res["modes"].items():
         table = Table(
-            title=f"{res['scenario']}: noise floor, compensation {mode!r}, {res['runs']} runs"
+            title=f"{res['scenario']}: noise floor, compensation {mode!r}, {res['runs']} runs, "
+            f"{res['frame']} frame"
         )
         table.add_column("alpha \\ d")
         for d in res["max_burst"]:
             table.add_column(str(d), justify="right")
-        for a, row, div in zip(res["alpha"], grid["noise_floor"], grid["diverged"], strict=True):
+        rows = zip(
+            res["alpha"], grid["noise_floor"], grid["diverged"], grid["precision_lost_from"],
+            strict=True,
+        )  # fmt: skip
+        for a, row, div, lost in rows:
             cells = [
-                "[red]diverges[/red]" if bad else f"{v:.3g}"
-                for v, bad in zip(row, div, strict=True)
+                "[red]diverges[/red]" if bad else f"{v:.3g}" + ("" if k is None else f" (<{k})")
+                for v, bad, k in zip(row, div, lost, strict=True)
             ]
             table.add_row(f"{a:.2f}", *cells)
         console.print(table)
+        if any(k is not None for row in grid["precision_lost_from"] for k in row):
+            console.print(
+                "(<K): absolute frame, precision lost from step K; floor and verdict from the "
+                "steps before it (--frame leader has no such limit)"
+            )
     for p in res.get("plots", []):
         console.print(f"wrote {p}")
