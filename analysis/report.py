@@ -103,9 +103,9 @@ def summary_rows(m: dict) -> list[list[str]]:
             if m.get("precision_horizon") is None
             else f"step {m['precision_horizon']}"
             + (
-                f": precision lost from step {m['precision_lost_from']}"
+                ": precision lost from there (rounding of the absolute states)"
                 if m.get("precision_lost_from") is not None
-                else ""
+                else " (after the run's last step)"
             ),
         ],
         [

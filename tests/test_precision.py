@@ -11,6 +11,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,8 +24,10 @@ from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.report import _did
 from testudo.cli import main
+from testudo.commands.simulate import simulate
 from testudo.dashboard.status import horizon_step, render_status
 from testudo.dashboard.store import Snapshot
+from testudo.errors import UsageError
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
@@ -268,3 +271,10 @@ def test_run_past_the_horizon_warns_once_and_records_it(robust, tmp_path):
     assert "simulate --frame leader" in warnings[0]
     assert read_run(tmp_path / "run").run_info["precision_horizon"] == K
     assert f"(precision lost from step {K})" in proc.stdout
+
+
+def test_record_stays_absolute(robust, tmp_path):
+    with pytest.raises(UsageError, match="--record: records the runtime's absolute coordinates"):
+        simulate(Path(robust.path), record=tmp_path / "x.mcap", frame="leader")
+    with pytest.raises(ValueError, match="frame: 'world' is not one of absolute, leader"):
+        run_once(robust, frame="world")
