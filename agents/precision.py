@@ -178,12 +178,13 @@ def precision_horizon(
     rho = spectral_radius(np.array(dyn.A))
     if rho <= 1:
         return PrecisionHorizon(None, None, "none", rho, "A is stable: no horizon")
-    attacked = att.probability > 0 or bool(att.windows or att.periodic)
+    attacked = att.probability > 0 or bool(att.windows or att.periodic or att.models)
     if floor is not None:
         model, note = "given", "the floor given by the caller"
     elif attacked:
         floor, model = measured_floor(scenario), "monte carlo"
-        note = f"attacked floor measured in the leader frame ({MEASURE_RUNS} x {MEASURE_STEPS})"
+        where = "absolute (delay models)" if att.delay else "leader"
+        note = f"attacked floor measured in the {where} frame ({MEASURE_RUNS} x {MEASURE_STEPS})"
     else:
         floor, model = attack_free_floor(scenario), "lyapunov"
         note = "stationary floor of the attack-free loop (Lyapunov)"
