@@ -28,6 +28,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	bash scripts/ensure-chromium.sh
 	bash scripts/ensure-mcap-ts.sh
+	bash scripts/ensure-foxglove-schemas.sh
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

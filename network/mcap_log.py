@@ -26,6 +26,7 @@ from typing import BinaryIO
 from mcap.writer import CompressionType, IndexType, Writer
 
 from testudo.messages import json_schema
+from testudo.network.foxglove import derived_schema
 from testudo.network.names import message_type
 
 CHUNK_SIZE = 32 * 1024
@@ -55,7 +56,10 @@ def next_segment(path: Path) -> Path:
 
 
 def schema_for(key: str) -> tuple[str, dict]:
-    """(schema name, JSON schema) of the messages on `key`."""
+    """(schema name, JSON schema) of the messages on `key` (derived topics: network/foxglove)."""
+    derived = derived_schema(key)
+    if derived is not None:
+        return derived
     kind = message_type(key)
     schema = GENERIC_SCHEMA if kind is None else json_schema(kind)
     return schema.get("title", "testudo.Message"), schema

@@ -108,6 +108,14 @@ def rejected(run_id: str) -> str:
     return name(run_id, "proxy", "rejected")
 
 
+# Channels the recorder derives from the streams for Foxglove / Lichtblick (network/foxglove):
+# fixed topics, outside the run's key space (never on Zenoh), so that the layout shipped in
+# docs/foxglove-layout.json finds them in every run's file.
+SCENE_TOPIC = "/testudo/scene"  # foxglove.SceneUpdate: the formation in the leader's frame
+FORMATION_TOPIC = "/testudo/formation"  # testudo.Formation: errors and attack state per step
+DERIVED_TOPICS = (SCENE_TOPIC, FORMATION_TOPIC)
+
+
 # The message type of each stream, by the last part of its key (testudo.messages).
 _TYPES: dict[str, Any] = {
     "packet": messages.Packet,

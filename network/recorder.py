@@ -4,7 +4,9 @@ The writer thread takes the samples straight from the subscriber's FIFO channel 
 callback on Zenoh's thread, no second hand-off: the recorder sees ~20 samples per step),
 stamps each (log_time = time.time_ns() when taken) and puts it into the file, one channel per
 key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.mcap, ... once a
-file holds that many bytes (network/mcap_log: bounded index memory for very long runs).
+file holds that many bytes (network/mcap_log: bounded index memory for very long runs). From
+the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
+the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
 When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps writing until it has seen
 the last step's messages (every agent's state of step T-1 and the proxy's summary) and the
 stream has settled for SETTLE_S, or until it has been quiet for QUIET_S (a run stopped
@@ -20,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from testudo.network import names
+from testudo.network.foxglove import DerivedChannels
 from testudo.network.mcap_log import McapLog
 from testudo.network.role import Lifetime, declare_alive
 from testudo.scenario import Scenario
@@ -53,6 +56,7 @@ class Recorder:
             "precision_horizon": precision_horizon,
         }
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, segment_bytes=segment_bytes)
+        self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
         self._last = sc.run.steps - 1
         # The last step is complete when every state, the proxy's step record and its summary
         # are in: waiting for the summary alone once ended an N = 1000 run one record short.
@@ -82,6 +86,8 @@ class Recorder:
             self.last_receipt = time.monotonic()
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
             self.log.write(key, payload, t)
+            for topic, data in self.derived.feed(key, payload, t):
+                self.log.write(topic, data, t)
             if key in self._finals and self._is_final(key, payload):
                 self._seen_final.add(key)
 

@@ -2,8 +2,8 @@
 
 The simulator (testudo.agents.simulate) reports every step; this writes what the processes
 of a `testudo run` would have published for it, on the same keys with the same messages:
-packets, inboxes, the proxy's step record and the agents' states. The file reads back with
-testudo.analysis like any run.
+packets, inboxes, the proxy's step record and the agents' states, and the recorder's derived
+Foxglove channels (network/foxglove). The file reads back with testudo.analysis like any run.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import StepRecord, Trajectory, run_once
 from testudo.messages import Message, encode
 from testudo.network import names
+from testudo.network.foxglove import DerivedChannels
 from testudo.network.mcap_log import McapLog
 from testudo.network.proxy import inbox_record, step_record
 from testudo.scenario import Scenario
@@ -31,13 +32,17 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
         "precision_horizon": precision_horizon(scenario).step,  # as `testudo run` records it
     }
     link = scenario.attack.scope == "link"
+    derived = DerivedChannels(scenario, run_id)  # the Foxglove channels, as the recorder's
     with McapLog(path, scenario_text=scenario.text, run_info=info) as log:
 
         def on_step(rec: StepRecord) -> None:
             seq = iter(range(1 << 30))  # log times within a step keep the write order
 
             def write(key: str, msg: Message) -> None:
-                log.write(key, encode(msg), rec.step * dt_ns + next(seq))
+                t, data = rec.step * dt_ns + next(seq), encode(msg)
+                log.write(key, data, t)
+                for topic, more in derived.feed(key, data, t):
+                    log.write(topic, more, t)
 
             for i, p in rec.packets.items():
                 write(names.packet(run_id, i), p)

@@ -308,7 +308,8 @@ def test_writer_never_closed_is_salvaged(recorded, tmp_path, capsys):
     log = McapLog(tmp_path / "open.mcap", scenario_text=sc.text, run_info={"run_id": "sim"})
     with open(path, "rb") as f:
         for _, channel, msg in make_reader(f).iter_messages():
-            log.write(channel.topic, msg.data, msg.log_time)
+            if channel.topic not in names.DERIVED_TOPICS:  # the run's own channels only
+                log.write(channel.topic, msg.data, msg.log_time)
     # Independent count: what mcap's own non-seeking reader gets before the break.
     got = 0
     with open(tmp_path / "open.mcap", "rb") as f, pytest.raises(Exception):  # noqa: B017
@@ -333,6 +334,8 @@ def test_segments_are_read_together(recorded, tmp_path):
     ]
     with open(path, "rb") as f:
         for _, channel, msg in make_reader(f).iter_messages():
+            if channel.topic in names.DERIVED_TOPICS:
+                continue  # derived for Foxglove; a SceneUpdate has its step in its metadata
             step = json.loads(msg.data)["step"]
             logs[min(step // 150, 2)].write(channel.topic, msg.data, msg.log_time)
     for log in logs:
@@ -408,6 +411,7 @@ def test_long_run_reads_in_seconds(tmp_path, capsys):
             msgs = [
                 (c.topic, json.loads(m.data), m.log_time)
                 for _, c, m in make_reader(f).iter_messages()
+                if c.topic not in names.DERIVED_TOPICS
             ]
         for r in range(10):
             for topic, obj, t in msgs:

@@ -134,6 +134,8 @@ def salvage(path: Path) -> dict[tuple[str, ...], list[dict]]:
     with open(path, "rb") as f:
         try:
             for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                if channel.topic in names.DERIVED_TOPICS:
+                    continue  # the recorder's Foxglove channels
                 _, parts = names.parse(channel.topic)
                 msgs.setdefault(parts, []).append(json.loads(message.data))
         except (McapError, EOFError, ValueError):

@@ -33,6 +33,8 @@ def read_tolerant(path) -> dict:
     msgs: dict = {"undecodable": []}
     with open(path, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            if channel.topic in names.DERIVED_TOPICS:
+                continue  # the recorder's Foxglove channels
             try:
                 obj = json.loads(message.data)
             except ValueError:

@@ -72,6 +72,8 @@ def read_mcap(path: Path) -> dict[tuple[str, ...], list[dict]]:
     msgs: dict[tuple[str, ...], list[dict]] = {}
     with open(path, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            if channel.topic in names.DERIVED_TOPICS:
+                continue  # the recorder's Foxglove channels (tests/test_foxglove.py)
             _, parts = names.parse(channel.topic)
             msgs.setdefault(parts, []).append(json.loads(message.data))
     return msgs
@@ -265,7 +267,8 @@ def test_two_runs_at_once_stay_apart(tmp_path):
         assert procs[r].returncode == 0, outs[r]
         with open(tmp_path / r / "run.mcap", "rb") as f:
             topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
-        assert all(t.startswith(f"testudo/{r}/") for t in topics), topics
+        own = topics - set(names.DERIVED_TOPICS)  # the derived ones have fixed names
+        assert own and all(t.startswith(f"testudo/{r}/") for t in own), topics
         sc = load_scenario(EX1).with_overrides(steps=40, seed=seed)
         assert_same_states(states(read_mcap(tmp_path / r / "run.mcap")), reference(sc, tmp_path))
 

@@ -62,6 +62,7 @@ def test_the_wheel_installs_one_top_level_package_with_its_scenarios(installed):
     for sub in ("agents", "network", "analysis", "dashboard", "commands", "bench"):
         assert f"testudo/{sub}/__init__.py" in names
     assert "testudo/scenarios/paper-example-1.toml" in names
+    assert "testudo/network/schemas/foxglove.SceneUpdate.json" in names  # the recorder reads it
     assert not any(n.startswith("tests/") for n in names)
 
 

@@ -236,6 +236,20 @@ RejectionCode = Literal[
 ]
 
 
+class Formation(Message):
+    """The formation at step k, derived by the recorder for plots (Foxglove's Plot panel).
+
+    `errors[f]` is e_i(k) = ||z_i(k) - z_0(k) - f_i||^2 of follower i = f + 1 on z (3),
+    `mean_error` their mean (Definition 1), `attacked[i]` is alpha_i(k) of agent i (1: the
+    proxy dropped its inbound packets).
+    """
+
+    step: int
+    errors: list[Num]
+    mean_error: Num
+    attacked: list[int]
+
+
 class Rejected(Message):
     """A payload the proxy refused (testudo.network.guard), with its key and code."""
 
