@@ -49,7 +49,8 @@ def test_simulate_record_writes_message_indexes_and_true_statistics(tmp_path):
     counted = scanned_counts(path)
     by_topic = {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()}
     assert by_topic == dict(counted)
-    assert stats.message_count == sum(counted.values()) == sc.run.steps * 12
+    # 12 run messages per step, and the recorder's 2 derived ones (network/foxglove)
+    assert stats.message_count == sum(counted.values()) == sc.run.steps * (12 + 2)
     assert stats.chunk_count == len(summary.chunk_indexes) > 1
     assert stats.channel_count == len(summary.channels) == len(counted)
     # Every chunk index points at one message index per channel in that chunk, and the
