@@ -101,12 +101,14 @@ class StepAttack:
         drop: [run, edge] bool in :class:`Links` order.
         tau: [run, edge] int, each packet's delay (None: no delay model).
         parts: (name, [run, edge] bool) per attacking source, only when asked for.
+        hits: (name, [run, unit] bool) per loss model (markov, budget), only when asked for.
     """
 
     attacked: np.ndarray
     drop: np.ndarray
     tau: np.ndarray | None
     parts: tuple[tuple[str, np.ndarray], ...] = ()
+    hits: tuple[tuple[str, np.ndarray], ...] = ()
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -122,6 +124,7 @@ class AttackDecision:
     drop: np.ndarray
     tau: np.ndarray | None = None  # [edge] delays, None without delay models
     parts: tuple[tuple[str, np.ndarray], ...] = ()  # (source, [edge] bool)
+    hits: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)  # model -> units
 
     def droppers(self, edge: int) -> list[str]:
         """The sources that attack `edge` at this step."""
@@ -171,6 +174,11 @@ class AttackProcess:
             self._procs.append(process_of(m, runs, len(units)))
             self._switch.append(np.ones(len(units), dtype=bool))
         self.has_delay = any(isinstance(m, DelayModel) for m in self.models)
+        # each unit as the record names it: [receiver] or [sender, receiver]
+        self._unit_names = [
+            [[u] if isinstance(u, int) else list(u) for u in model_units(scenario, m)]
+            for m in self.models
+        ]
 
     def model_names(self) -> tuple[str, ...]:
         return tuple(m.name for m in self.models)
@@ -200,6 +208,7 @@ class AttackProcess:
         forced = self.enabled & ~off & (force | scheduled)
         alpha, d = self.probability, self.max_burst
         parts: list[tuple[str, np.ndarray]] = []
+        hits: list[tuple[str, np.ndarray]] = []  # per loss model, [run, unit]
         if self.scope == "receiver":
             hit = active & (self.burst < d) & (uniforms < alpha)
             rec_hit, edge_hit = hit | forced, None
@@ -239,19 +248,21 @@ class AttackProcess:
                         mask = np.zeros((*lead, len(self.links)), dtype=bool)
                         mask[..., idx] = out
                         parts.append((m.name, mask))
+                        hits.append((m.name, out))
                 else:
                     rec_hit[..., idx] |= out
                     if self.detail:
                         full = np.zeros((*lead, len(self.followers)), dtype=bool)
                         full[..., idx] = out
                         parts.append((m.name, np.take(full, self._rcv, axis=-1)))
+                        hits.append((m.name, out))
         drop = np.take(rec_hit, self._rcv, axis=-1)
         attacked = rec_hit
         if edge_hit is not None:
             drop = drop | edge_hit
             padded = np.concatenate([edge_hit, np.zeros((*edge_hit.shape[:-1], 1), bool)], axis=-1)
             attacked = attacked | np.take(padded, self._table, axis=-1).any(axis=-1)
-        return StepAttack(attacked, drop, tau, tuple(parts))
+        return StepAttack(attacked, drop, tau, tuple(parts), tuple(hits))
 
     def apply(self, command: AttackCommand) -> AttackCommand:
         """Apply one live command; returns it as it took effect (what gets recorded)."""
@@ -330,4 +341,9 @@ class AttackModel(AttackProcess):
         edges = tuple(pairs[e] for e in np.flatnonzero(att.drop[0]).tolist())
         tau = None if att.tau is None else att.tau[0]
         parts = tuple((name, mask[0]) for name, mask in att.parts)
-        return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts)
+        units = {m.name: self._unit_names[i] for i, m in enumerate(self.models)}
+        hits = {
+            name: [units[name][u] for u in np.flatnonzero(mask[0]).tolist()]
+            for name, mask in att.hits
+        }
+        return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts, hits)

@@ -2,8 +2,9 @@
 
 - states.csv: one row per agent and step: step, t, agent, attacked, x0.., z0.., x_hat0.., u0..
   (with [view] state_names = ["speed", ...]: x_speed.., z_speed.., x_hat_speed.. instead)
-- messages.csv: one row per message fate: step, sender, receiver, fate (delivered / dropped /
-  missing when the inbox record was not recorded).
+- messages.csv: one row per packet: step (sent), sender, receiver, fate (delivered / dropped /
+  in_flight at the end / missing when the inbox record was not recorded), delay (steps late,
+  delivered packets only) and dropped_by (the attacking models, "+"-joined).
 
 Floats are written with repr(), which round-trips exactly through float().
 """
@@ -15,7 +16,7 @@ from pathlib import Path
 
 from testudo.analysis.reader import RunData
 
-FATES = {1: "delivered", 0: "dropped", -1: "missing"}
+FATES = {1: "delivered", 0: "dropped", 2: "in_flight", -1: "missing"}
 
 
 def state_columns(run: RunData) -> list[str]:
@@ -48,9 +49,12 @@ def export_csv(run: RunData, out_dir: Path) -> dict[str, Path]:
     messages = out / "messages.csv"
     with open(messages, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["step", "sender", "receiver", "fate"])
+        w.writerow(["step", "sender", "receiver", "fate", "delay", "dropped_by"])
         edges = run.scenario.edges
+        by = {(k, e): "+".join(names) for k, e, _, names in run.drops}
         for k in range(run.steps):
             for j, e in enumerate(edges):
-                w.writerow([k, e.sender, e.receiver, FATES[int(run.fate[k, j])]])
+                fate = int(run.fate[k, j])
+                late = int(run.delay[k, j]) if fate == 1 else ""
+                w.writerow([k, e.sender, e.receiver, FATES[fate], late, by.get((k, j), "")])
     return {"states": states, "messages": messages}

@@ -28,6 +28,7 @@ from testudo.agents.precision import precision_horizon
 from testudo.agents.predictor import NeighbourPredictor
 from testudo.agents.theory import check_theorem1, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
+from testudo.analysis.attack_report import model_report
 from testudo.analysis.reader import RunData
 
 OUT_FACTOR = 10.0
@@ -89,14 +90,19 @@ def blackout_errors(run: RunData) -> dict[int, dict]:
     edges_to: dict[int, list[tuple[int, int]]] = {}
     for idx, e in enumerate(sc.edges):
         edges_to.setdefault(e.receiver, []).append((idx, e.sender))
+    arrivals: dict[tuple[int, int], int] = {}  # (edge, step it arrived) -> newest step sent
+    for sent, idx in zip(*np.nonzero(run.fate == 1), strict=True):
+        key = (int(idx), int(sent + run.delay[sent, idx]))
+        arrivals[key] = max(arrivals.get(key, -1), int(sent))
     for r, ins in sorted(edges_to.items()):
         pred = NeighbourPredictor(sc.dynamics.A, b_bar, sc.leader_input, sc.compensation)
         sq, age, steps = [], [], []
         for k in range(run.steps):
             for idx, s in ins:
                 fate = run.fate[k, idx]
-                if fate == 1:
-                    pred.receive(s, k, run.packet_x_hat[k, s], run.packet_u_prev[k, s])
+                got = arrivals.get((idx, k))
+                if got is not None and pred.newer(s, got):
+                    pred.receive(s, got, run.packet_x_hat[got, s], run.packet_u_prev[got, s])
                 est = pred.estimate(s, k)
                 if fate == 0 and est is not None:
                     d = est - run.z[k, s]
@@ -168,6 +174,7 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
                 "delivered": int(np.sum(fates == 1)),
                 "dropped": int(np.sum(fates == 0)),
                 "missing": int(np.sum(fates < 0)),
+                "in_flight": int(np.sum(fates == 2)),
             },
         }
         if i > 0:
@@ -222,9 +229,16 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
             "sent": int(run.sent.sum()),
             "dropped": int(run.dropped.sum()),
             "delivered": int(run.delivered.sum()),
-            "balanced": bool(np.all(run.sent == run.dropped + run.delivered)),
+            "in_flight": int(run.in_flight[-1]),
+            "balanced": bool(
+                np.all(
+                    np.cumsum(run.sent)
+                    == np.cumsum(run.dropped) + np.cumsum(run.delivered) + run.in_flight
+                )
+            ),
         },
         "per_agent": per_agent,
+        "attack_models": model_report(run, ms),
         "theorem1": theorem1(sc),
     }
 

@@ -39,8 +39,11 @@ class RunData:
     """One recorded run, trimmed to its `steps` complete steps.
 
     State arrays are [step, agent, component]; `attacked[k, i]` is the proxy's alpha_i(k);
-    `fate[k, e]` is 1 when the packet on `scenario.edges[e]` was delivered at step k, 0 when
-    it was dropped and -1 when the inbox record is missing; `packet_x_hat` / `packet_u_prev`
+    `fate[k, e]` is the fate of the packet of step k on `scenario.edges[e]`: 1 delivered (at
+    step k + delay[k, e]), 0 dropped (`drops` has by which models), 2 still in flight when the
+    run ended (delay models), -1 no record of it; `in_flight[k]` the packets on their way
+    after step k (so that sent = dropped + delivered + in flight over steps 0..k);
+    `packet_x_hat` / `packet_u_prev`
     are what each sender put on the wire (NaN where not recorded); `step_log_ns[k]` is when
     the recorder received the proxy's record of step k (its log time, ns).
     """
@@ -59,6 +62,10 @@ class RunData:
     dropped: np.ndarray
     delivered: np.ndarray
     fate: np.ndarray
+    delay: np.ndarray
+    drops: tuple[tuple[int, int, int, tuple[str, ...]], ...]  # (step sent, edge, step, by)
+    in_flight: np.ndarray
+    model_hits: dict[str, list[tuple[int, tuple[int, ...]]]]  # model -> (step, unit) attacked
     packet_x_hat: np.ndarray
     packet_u_prev: np.ndarray
     packets_sent: np.ndarray
@@ -217,12 +224,15 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
         x_hat[k, i] = vector([o.x_hat for o in objs])
         u[k, i] = vector([o.u for o in objs])
     attacked = np.zeros((top, A), dtype=bool)
-    counts = np.zeros((top, 3), dtype=int)
+    counts = np.zeros((top, 4), dtype=int)
+    hits: dict[str, list[tuple[int, tuple[int, ...]]]] = {}
     for o in steps_msgs:
         k = o.step
         have[k, A] = True
         attacked[k, o.attacked] = True
-        counts[k] = (o.sent, o.dropped, o.delivered)
+        counts[k] = (o.sent, o.dropped, o.delivered, o.in_flight)
+        for name, units in o.hits.items():
+            hits.setdefault(name, []).extend((k, tuple(u)) for u in units)
     missing = np.flatnonzero(~have.all(axis=1))
     T = int(missing[0]) if missing.size else top
     warnings = list(raw.cut)
@@ -238,14 +248,27 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
         raise RunFileError(f"{files[0]}: no complete step recorded (salvage found nothing usable)")
     edge_index = {(e.sender, e.receiver): j for j, e in enumerate(sc.edges)}
     fate = np.full((T, len(sc.edges)), -1, dtype=np.int8)
+    delay = np.full((T, len(sc.edges)), -1, dtype=np.int16)
+    drops = []
     for r in range(1, A):
         for o in raw.by_kind.get(("inbox", r), []):
             k = o.step
-            if k < T:
-                for p in o.packets:
-                    fate[k, edge_index[(p.sender, r)]] = 1
+            if k >= T:
+                continue
+            for d in o.delayed:  # in flight until an inbox says otherwise
+                fate[k, edge_index[(d.sender, r)]] = 2
+            for p in o.packets:
+                e = edge_index[(p.sender, r)]
+                fate[p.step, e], delay[p.step, e] = 1, k - p.step
+            if o.drops:
+                for d in o.drops:
+                    e = edge_index[(d.sender, r)]
+                    fate[d.step, e] = 0
+                    drops.append((d.step, e, k, tuple(d.by)))
+            else:  # a record of before the fault models: the dropped packets are of step k
                 for s in o.dropped:
                     fate[k, edge_index[(s, r)]] = 0
+                    drops.append((k, edge_index[(s, r)], k, ()))
     pk_x = np.full((T, A, n), np.nan)
     pk_u = np.full((T, A, m), np.nan)
     sent_by = np.zeros(A, dtype=int)
@@ -276,6 +299,10 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
         dropped=counts[:T, 1],
         delivered=counts[:T, 2],
         fate=fate,
+        delay=delay,
+        drops=tuple(sorted(drops)),
+        in_flight=counts[:T, 3],
+        model_hits={n: sorted(h for h in v if h[0] < T) for n, v in hits.items()},
         packet_x_hat=pk_x,
         packet_u_prev=pk_u,
         packets_sent=sent_by,

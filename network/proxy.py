@@ -99,6 +99,7 @@ def step_record(
         delayed=sum(len(b.delayed) for b in boxes),
         in_flight=in_flight,
         dropped_by=dict(sorted(by.items())),
+        hits={name: units for name, units in decision.hits.items() if units},
     )
 
 

@@ -18,12 +18,16 @@ from testudo.agents.attack_theory import attacked_growth, exact_growth
 from testudo.agents.batched import simulate_batch
 from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Links
+from testudo.agents.dos import AttackModel
 from testudo.agents.noise import Stream, stream
 from testudo.agents.robust_design import AttackedLoop, Chain
 from testudo.agents.simulate import run_once
+from testudo.analysis.metrics import analyse
+from testudo.analysis.reader import read_run
 from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
 from testudo.errors import ScenarioError
 from testudo.messages import Packet
+from testudo.network.simulated import record_run
 from testudo.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -323,3 +327,39 @@ def test_check_reports_every_model_in_closed_form(tmp_path):
     assert budget["rate_bound"] == 0.25 and budget["tau_D"] is None
     assert out["attack_ms_growth_exact"] is None  # a budget model is no Markov chain
     assert out["budget_greedy_growth"] > 0 and out["attack_ms_growth"] > 0
+
+
+def test_the_record_holds_every_packets_fate_and_analyze_reports_each_model(tmp_path):
+    tail = DELAYED + "[[attack.budget]]\nkappa = 1\nT = 3.0\ntargets = [5]\n"
+    sc = parse_scenario(with_models(tail), "rec.toml").with_overrides(steps=400)
+    decisions = []
+    original = AttackModel.decide
+
+    def spy(self, step):
+        d = original(self, step)
+        decisions.append(d)
+        return d
+
+    AttackModel.decide = spy
+    try:
+        record_run(sc, tmp_path / "rec.mcap")
+    finally:
+        AttackModel.decide = original
+    run = read_run(tmp_path / "rec.mcap")
+    links = Links.of(sc)
+    col = {(e.sender, e.receiver): j for j, e in enumerate(sc.edges)}
+    for d in decisions:  # each delivered packet's delay is the tau drawn for it
+        for e, pair in enumerate(links.pairs):
+            j = col[pair]
+            if run.fate[d.step, j] == 1:
+                assert run.delay[d.step, j] == d.tau[e]
+    assert set(np.unique(run.fate)) == {0, 1, 2} and (run.fate == 2).sum() == run.in_flight[-1]
+    sent = np.cumsum(run.sent)
+    assert np.all(sent == np.cumsum(run.dropped) + np.cumsum(run.delivered) + run.in_flight)
+    report = {m["name"]: m for m in analyse(run)["attack_models"]}
+    ge = report["markov[0]"]
+    hits = np.array([[[r] in d.hits.get("markov[0]", []) for r in (2, 4)] for d in decisions])
+    assert ge["measured_rate"] == pytest.approx(hits.mean())
+    assert report["budget[0]"]["bounds_held"] and report["budget[0]"]["measured_rate"] > 0.3
+    delivered = run.delay[run.fate == 1]
+    assert sum(report["delay[0]"]["delay_histogram"]) == delivered.size

@@ -103,7 +103,9 @@ class ProxyStep(Message):
     packets of step k sent late and `in_flight` those still on their way after step k, so that
     over steps 0..k: sent = dropped + delivered + in_flight. `dropped_by` counts the drops per
     attacking model ("bernoulli", "schedule", "forced", or a model's name; a packet two models
-    attacked counts for both). `dropped_edges` ([sender, receiver]) only for link-scope
+    attacked counts for both). `hits`: per loss model the units it attacked at step k,
+    [receiver] or [sender, receiver], whether or not a packet was there to drop.
+    `dropped_edges` ([sender, receiver]) only for link-scope
     attacks; `missing` senders whose packet never came.
     """
 
@@ -117,6 +119,7 @@ class ProxyStep(Message):
     delayed: int = 0
     in_flight: int = 0
     dropped_by: dict[str, int] = {}
+    hits: dict[str, list[list[int]]] = {}
 
 
 class Tick(Message):

@@ -14,6 +14,7 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
+from testudo.analysis.attack_report import report_rows
 from testudo.analysis.export import export_csv
 from testudo.analysis.metrics import analyse, blackout_errors, compare_table
 from testudo.analysis.plots import all_figures, figure_compare
@@ -91,7 +92,10 @@ def _print_run(m: dict) -> None:
         (f"run {m['run_id']}", ("", ""), summary_rows(m)),
         ("mean-square formation error ||z_i - z_0 - f_i||^2", window_headers(m), window_rows(m)),
         ("per agent", AGENT_HEADERS, agent_rows(m)),
+        ("fault models", ("", ""), report_rows(m["attack_models"])),
     ):
+        if not rows:
+            continue
         table = Table(title=title, show_header=any(headers), box=box.SIMPLE_HEAD, padding=(0, 1))
         for c, h in enumerate(headers):
             table.add_column(h, justify="left" if c == 0 else "right", no_wrap=True)
