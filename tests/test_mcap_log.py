@@ -22,6 +22,7 @@ from test_analysis import plane
 
 from testudo.analysis.mcap_scan import McapScan, log_times
 from testudo.analysis.reader import read_run
+from testudo.cli import main
 from testudo.network import names
 from testudo.network.mcap_log import McapLog, next_segment, segment_files, segment_key
 from testudo.network.simulated import record_run
@@ -206,3 +207,14 @@ def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
     per_segment = 128 * 1024 // 4000 + 2  # chunks of >= 4 KB compressed in a 128 KiB segment
     assert rolled < 2000 * per_segment + 64 * 1024, f"{rolled} bytes held with segments"
     assert rolled < held / 3
+
+
+def test_negative_segment_size_is_a_one_line_usage_error(tmp_path, capsys):
+    wedge = str(Path(__file__).resolve().parents[1] / "scenarios" / "formation-wedge.toml")
+    record = ["record", "--connect", "tcp/127.0.0.1:9", "--run-id", "x", "--out",
+              str(tmp_path / "x.mcap")]  # fmt: skip
+    for argv in (["run", wedge, "--out", str(tmp_path / "run")], record):
+        assert main([*argv, "--segment-mib", "-1"]) == 2
+        err = capsys.readouterr().err
+        assert err == "testudo: error: --segment-mib: must be 0 (off) or positive, got -1\n"
+    assert not (tmp_path / "run").exists() and not (tmp_path / "x.mcap").exists()
