@@ -177,9 +177,6 @@ def simulate_batch(
     """
     if frame not in FRAMES:
         raise ValueError(f"frame: {frame!r} is not one of {', '.join(FRAMES)}")
-    if frame == "leader" and scenario.attack.delay:
-        # a late packet is relative to z_0 of its own step: not covered yet
-        raise ValueError("frame: the leader frame does not cover [[attack.delay]] models yet")
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
@@ -293,6 +290,8 @@ class _Engine:
             w0_hist: deque[np.ndarray] = deque(maxlen=max(self.h2, 1))
             Ap_T = [np.linalg.matrix_power(self.A, p).T for p in range(self.h2)]
             ff = np.zeros(m)  # the feed-forward u_0 cancels in the leader frame
+            # shifts[j]: what a copy loses when carried to step j (late packets need the past)
+            shifts = np.zeros((self.T + 1, R, n)) if late is not None else None
         else:
             ff = self.u0
 
@@ -330,11 +329,13 @@ class _Engine:
                 prop = _mm(est, A_T) + _mm(last_u, Bb_T)
             else:
                 prop = est
+            if lead:  # the copies are relative to z_0: take off the leader's own step
+                shift = z0_step if mode != "none" else z0 - z0_prev
+                prop = prop - shift[:, None]
+                if late is not None:
+                    shifts[k] = shift
             if late is None:
                 got = fates(self.links, None, drop) == DELIVERED  # in process every packet comes
-                if lead:  # the copies are relative to z_0: take off the leader's own step
-                    shift = z0_step if mode != "none" else z0 - z0_prev
-                    prop = prop - shift[:, None]
                 g3 = got[..., None]
                 est = np.where(g3, np.take(x_hat, snd, axis=1), prop)
                 sent_u = np.take(u_prev, snd, axis=1)
@@ -342,10 +343,14 @@ class _Engine:
                     sent_u = sent_u + self.u0
                 last_u = np.where(g3, sent_u, last_u)
                 lost_n = (~got).sum(axis=1)
-            else:  # delay models (absolute frame only, see simulate_batch)
+            else:  # delay models: packets of earlier steps, predicted forward by their age
                 sent_u = np.take(u_prev, snd, axis=1)
+                if lead and k >= 1:
+                    sent_u = sent_u + self.u0
                 late.send(k, att.tau, np.take(x_hat, snd, axis=1), sent_u)
-                got, x_new, u_new, lost_n = late.arrive(k, drop, A_T, Bb_T, drive_u0, mode)
+                got, x_new, u_new, lost_n = late.arrive(
+                    k, drop, A_T, Bb_T, drive_u0, mode, shift=shifts if lead else None
+                )
                 g3 = got[..., None]
                 est = np.where(g3, x_new, prop)
                 last_u = np.where(g3, u_new, last_u)

@@ -231,19 +231,23 @@ class DelayLine:
         self.x[slot, r, e] = x
         self.u[slot, r, e] = u
 
-    def arrive(self, k, drop, A_T, Bb_T, drive_u0, mode):
+    def arrive(self, k, drop, A_T, Bb_T, drive_u0, mode, shift=None):
         """(used [R, E], x* at k, u of the packet, dropped packets [R]) for step k's arrivals.
 
         A delivered packet newer than the one last used is predicted forward by its age with
-        (7), one step at a time as NeighbourPredictor does."""
+        (7), one step at a time as NeighbourPredictor does. `shift` [step, R, n] (the leader
+        frame): what a copy loses when carried to each step (testudo.agents.frame)."""
         s = k % self.S
         newer = self.has[s] & ~drop & (self.step[s] > self.used)
         age = k - self.step[s]
         x, u = self.x[s].copy(), self.u[s].copy()
-        if mode != "none":
-            drive = drive_u0 if mode == "predict" else _matmul(u, Bb_T)
+        if mode != "none" or shift is not None:
+            drive = drive_u0 if mode == "predict" else _matmul(u, Bb_T)  # unused for "none"
             for a in range(int(age.max(initial=0))):
-                x = np.where((newer & (age > a))[..., None], _matmul(x, A_T) + drive, x)
+                nxt = x if mode == "none" else _matmul(x, A_T) + drive
+                if shift is not None:  # the step a packet of step j is carried to: j + a + 1
+                    nxt = nxt - shift[np.minimum(self.step[s] + a + 1, k), self._r]
+                x = np.where((newer & (age > a))[..., None], nxt, x)
         self.used = np.where(newer, self.step[s], self.used)
         lost = (self.count[s] * drop).sum(axis=1)
         self.has[s] = False

@@ -10,6 +10,8 @@ leader's own noise enters every agent as a common disturbance:
   measurement noise;
 - predictor (7)-(8): a propagated copy loses the leader's step z_0(s) - A z_0(s-1) (for "none",
   which does not propagate, z_0(s) - z_0(s-1)); "hold" propagates the sender's absolute input.
+  A late packet (delay models) is relative to z_0 of its own step s and loses the shifts of
+  the steps it is carried over, s+1 .. k, as a dropped one does.
 
 :class:`LeaderFrame` computes those from a copy of the leader's reference stream
 (testudo.agents.noise), so every core of one run shares them whatever order it runs in. The

@@ -158,8 +158,7 @@ def measured_floor(scenario: Scenario) -> float | None:
         return None
     sc = scenario.with_overrides(steps=MEASURE_STEPS)
     with np.errstate(over="ignore", invalid="ignore"):
-        frame = "absolute" if sc.attack.delay else "leader"  # the leader frame has no delays
-        ms = simulate_batch(sc, MEASURE_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
+        ms = simulate_batch(sc, MEASURE_RUNS, draws="fast", frame="leader").ms.mean(axis=0)
     half = ms[MEASURE_STEPS // 2 :]
     if not np.all(np.isfinite(ms)) or growing(half):
         return None
@@ -183,8 +182,7 @@ def precision_horizon(
         model, note = "given", "the floor given by the caller"
     elif attacked:
         floor, model = measured_floor(scenario), "monte carlo"
-        where = "absolute (delay models)" if att.delay else "leader"
-        note = f"attacked floor measured in the {where} frame ({MEASURE_RUNS} x {MEASURE_STEPS})"
+        note = f"attacked floor measured in the leader frame ({MEASURE_RUNS} x {MEASURE_STEPS})"
     else:
         floor, model = attack_free_floor(scenario), "lyapunov"
         note = "stationary floor of the attack-free loop (Lyapunov)"

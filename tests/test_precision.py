@@ -24,12 +24,12 @@ from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.report import _did
 from testudo.cli import main
-from testudo.commands.simulate import simulate
+from testudo.commands.simulate import resolve_frame, simulate
 from testudo.dashboard.status import horizon_step, render_status
 from testudo.dashboard.store import Snapshot
 from testudo.errors import UsageError
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario
+from testudo.scenario import load_scenario, parse_scenario
 
 
 @pytest.fixture
@@ -278,3 +278,25 @@ def test_record_stays_absolute(robust, tmp_path):
         simulate(Path(robust.path), record=tmp_path / "x.mcap", frame="leader")
     with pytest.raises(ValueError, match="frame: 'world' is not one of absolute, leader"):
         run_once(robust, frame="world")
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold", "none"])
+def test_leader_frame_with_delay_models_is_exact_in_both_engines(robust, mode):
+    text = Path(robust.path).read_text() + DELAY
+    sc = dataclasses.replace(parse_scenario(text, "delayed.toml"), compensation=mode)
+    sc = sc.with_overrides(steps=150)
+    a = simulate_batch(sc, 3, trajectories=True)
+    b = simulate_batch(sc, 3, trajectories=True, frame="leader")
+    scale = np.abs(a.x).max(axis=(2, 3))
+    assert (np.abs((a.x - a.x[:, :, :1]) - b.x).max(axis=(2, 3)) / scale).max() < 1e-9
+    np.testing.assert_allclose(a.ms[:, :60], b.ms[:, :60], rtol=1e-9)
+    tr = run_once(sc, run=2, frame="leader")
+    np.testing.assert_allclose(consensus_error(tr.z, offsets_of(sc)), b.ms[2], rtol=1e-11)
+    assert resolve_frame(sc, "auto") == "leader"
+
+
+DELAY = """
+[[attack.delay]]
+max_steps = 4
+distribution = "uniform"
+"""

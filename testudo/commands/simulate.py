@@ -140,11 +140,9 @@ def simulate(
 
 def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
     """--frame auto: the leader frame when rho(A) > 1 (unless `absolute` is forced)."""
-    if frame == "leader" and sc.attack.delay:
-        raise UsageError(f"--frame leader: {sc.path} has [[attack.delay]] models (absolute only)")
     if frame != "auto":
         return frame  # type: ignore[return-value]
-    if absolute or sc.attack.delay:  # the leader frame does not cover delay models
+    if absolute:
         return "absolute"
     return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
 
