@@ -25,8 +25,8 @@ from testudo.agents.simulate import run_once
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
-from testudo.errors import ScenarioError
-from testudo.messages import Packet
+from testudo.errors import CommandError, ScenarioError
+from testudo.messages import Packet, SwitchModel, TuneModel
 from testudo.network.simulated import record_run
 from testudo.scenario import parse_scenario
 
@@ -363,3 +363,23 @@ def test_the_record_holds_every_packets_fate_and_analyze_reports_each_model(tmp_
     assert report["budget[0]"]["bounds_held"] and report["budget[0]"]["measured_rate"] > 0.3
     delivered = run.delay[run.fate == 1]
     assert sum(report["delay[0]"]["delay_histogram"]) == delivered.size
+
+
+def test_live_model_commands_are_checked_by_the_files_rules():
+    sc = parse_scenario(with_models(DELAYED), "live.toml")
+    model = AttackModel(sc)
+    with pytest.raises(CommandError, match=r"model: 'gremlin' is not a fault model .*markov\[0\]"):
+        model.apply(SwitchModel("gremlin", False))
+    with pytest.raises(CommandError, match=r"target: model markov\[0\] does not reach agent 1"):
+        model.apply(SwitchModel("markov[0]", False, 1))
+    with pytest.raises(CommandError, match=r"r: .*less than or equal to 1"):
+        model.apply(TuneModel("markov[0]", {"r": 3.0}))
+    with pytest.raises(CommandError, match=r"kappa: not a parameter of delay\[0\]"):
+        model.apply(TuneModel("delay[0]", {"kappa": 3.0}))
+    model.apply(TuneModel("delay[0]", {"max_steps": 0.0}))
+    model.apply(SwitchModel("markov[0]", False, 4))
+    d = model.decide(0)
+    assert not d.tau.any()  # max_steps 0: nothing late any more
+    for _ in range(200):
+        d = model.decide(d.step + 1)
+        assert [4] not in d.hits.get("markov[0]", [])

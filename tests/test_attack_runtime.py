@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import pytest
-from test_runtime import ROOT, assert_same_states, finish, launch, read_mcap, states
+from test_runtime import ROOT, assert_same_states, cli, finish, launch, read_mcap, states
+from test_runtime_control import Watch
 
+from testudo.network import names
+from testudo.network.session import free_port, reliable_publisher
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
@@ -99,3 +103,54 @@ def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
     assert dropped > 0, "the model attacked nothing: the comparison would be weak"
     if "delay" in MODELS[name]:
         assert sum(s.get("delayed", 0) for s in steps) > 0
+
+
+def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
+    path = scenario_with(tmp_path, "combined")
+    port, rid = free_port(), "livemodel"
+    proc = launch(path, tmp_path / "run", rid, "--steps", "300", "--pace", "10",
+                  "--port", str(port))  # fmt: skip
+    step_key, applied = names.proxy_step(rid), names.applied(rid, "proxy")
+    w = Watch(port, rid, [step_key, applied])
+    hub = f"tcp/127.0.0.1:{port}"
+
+    def send(*flags: str) -> dict:
+        sent = subprocess.run(
+            cli("attack", "--connect", hub, "--run-id", rid, *flags),
+            cwd=ROOT, capture_output=True, timeout=60,
+        )  # fmt: skip
+        assert sent.returncode == 0, sent.stderr.decode()
+        return w.until(applied, lambda m: True)
+
+    try:
+        w.until(step_key, lambda m: m["step"] >= 3)
+        # straight onto the control key: the change must land well before the model's stop
+        pub = reliable_publisher(w.session, names.attack_control(rid))
+        pub.put(b'{"op":"tune","model":"markov[0]","values":{"p":1,"r":0}}')
+        tuned = w.until(applied, lambda m: True)
+        assert tuned["command"]["values"] == {"p": 1.0, "r": 0.0}
+        off = send("--model", "budget[0]", "--off", "--target", "3")
+        assert off["command"] == {"op": "model", "model": "budget[0]", "on": False, "target": 3}
+        bad = send("--model", "markov[0]", "--set", "p=2")
+        assert "p" in bad["error"] and "less than or equal to 1" in bad["error"]
+        w.until(step_key, lambda m: m["step"] == 299, timeout=120)
+    except BaseException:
+        proc.terminate()
+        raise
+    finally:
+        w.close()
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    recorded = msgs[("proxy", "applied")]
+    assert [m.get("error") is None for m in recorded] == [True, True, False]
+    k_tune, k_off = recorded[0]["step"], recorded[1]["step"]
+    steps = {m["step"]: m for m in msgs[("proxy", "step")]}
+    assert any("budget[0]" in steps[k].get("hits", {}) for k in range(k_off))
+    assert all("budget[0]" not in steps[k].get("hits", {}) for k in range(k_off, 300))
+    # p = 1, r = 0: from the step after the change every target is in the bad state for good
+    # (within the model's window [5, 40))
+    assert k_tune + 1 < 40
+    n = load_scenario(path).n_followers
+    assert all(len(steps[k]["hits"]["markov[0]"]) == n for k in range(max(k_tune + 1, 5), 40))
+    assert all("markov[0]" not in steps[k].get("hits", {}) for k in range(40, 300))
