@@ -18,6 +18,7 @@ import viser
 import zenoh
 
 from testudo.dashboard.controls import Controls
+from testudo.dashboard.model_controls import ModelControls
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FRAMES, FormationScene, default_frame, follow, leader_grows
 from testudo.dashboard.status import horizon_step, render_status, theorem1_verdict
@@ -96,6 +97,9 @@ class DashboardApp:
             attack=self._publish(self._attack_pub),
             clock=self._publish(self._clock_pub),
             pace_hz=pace_hz,
+        )
+        self.model_controls = ModelControls(
+            self.server.gui, scenario, self.controls, self._publish(self._attack_pub)
         )
         self.follow = self.server.gui.add_checkbox("Follow formation", initial_value=True)
         self.frame = add_frame_control(self.server.gui, scenario)
@@ -185,6 +189,7 @@ class DashboardApp:
         c = self.controls
         for _role, msg in new:
             cmd = msg.command
+            self.model_controls.mirror(msg)
             with c.quietly():
                 if isinstance(cmd, SetMode) and cmd.agent in self.modes:
                     self.modes[cmd.agent] = cmd.mode

@@ -16,6 +16,8 @@ from testudo.messages import (
     SetMode,
     StepOnce,
     StopAll,
+    SwitchModel,
+    TuneModel,
 )
 
 _MODES = {
@@ -49,6 +51,13 @@ def command_sentence(msg: Applied) -> str:
         what = "clock resumed"
     elif isinstance(cmd, StepOnce):
         what = "one step while paused"
+    elif isinstance(cmd, SwitchModel):
+        who = "all its receivers" if cmd.target is None else f"agent {cmd.target}"
+        what = f"model {cmd.model} switched {'on' if cmd.on else 'off'} for {who}"
+    elif isinstance(cmd, TuneModel):
+        values = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
+                           for k, v in cmd.values.items())  # fmt: skip
+        what = f"model {cmd.model} set to {values}"
     elif isinstance(cmd, Pace):
         what = "pace set to as fast as lockstep" if cmd.hz == 0 else f"pace set to {cmd.hz:g} Hz"
     else:  # a new command type: say so rather than hide it

@@ -516,3 +516,43 @@ def test_clock_panel_shows_the_real_pace(net):
         assert app.wait_drawn(app.store.version, 5.0)
         assert "**pace** as fast as lockstep" in app.status.content
     feeder.close()
+
+
+def test_fault_model_controls_publish_and_mirror(net):
+    _ep, dash, feed = net
+    text = (
+        PAPER.read_text() + "\n[[attack.markov]]\np = 0.1\nr = 0.5\n[[attack.delay]]\nsteps = 2\n"
+    )
+    sc = parse_scenario(text, "models.toml")
+    attack = Commands(feed, names.attack_control("fm"))
+    feeder = Feeder(feed, "fm")
+    with DashboardApp(sc, "fm", dash, port=0) as app:
+        mc = app.model_controls
+        assert sorted(mc.switch) == ["delay[0]", "markov[0]"]
+        assert sorted(mc.params["markov[0]"]) == ["loss_bad", "loss_good", "p", "r"]
+        mc.switch["markov[0]"].value = False
+        mc.params["markov[0]"]["p"].value = 0.3
+        mc.params["delay[0]"]["steps"].value = 1.0
+        assert attack.take(3) == [
+            {"op": "model", "model": "markov[0]", "on": False},
+            {"op": "tune", "model": "markov[0]", "values": {"p": 0.3}},
+            {"op": "tune", "model": "delay[0]", "values": {"steps": 1.0}},
+        ]
+        # from elsewhere (testudo attack --model): shown, not sent back
+        feeder.put(
+            names.applied("fm", "proxy"),
+            {"step": 9, "command": {"op": "tune", "model": "markov[0]", "values": {"r": 0.25}}},
+        )
+        feeder.put(
+            names.applied("fm", "proxy"),
+            {"step": 9, "command": {"op": "model", "model": "markov[0]", "on": True}},
+        )
+        assert wait_for(lambda: app.store.messages >= 2)
+        assert app.wait_drawn(app.store.version, 5.0)
+        assert mc.params["markov[0]"]["r"].value == pytest.approx(0.25)
+        assert mc.switch["markov[0]"].value is True
+        assert "- step 9: model markov[0] set to r = 0.25\n" in app.status.content
+        assert "- step 9: model markov[0] switched on for all its receivers" in app.status.content
+        assert attack.q.empty()
+    feeder.close()
+    attack.sub.undeclare()

@@ -1,0 +1,84 @@
+"""The dashboard's controls of the fault models ([[attack.markov]], [[attack.budget]],
+[[attack.delay]]): per model a switch for all its receivers, and its numeric parameters.
+
+A switch publishes SwitchModel, a changed number TuneModel: the proxy checks it by the
+scenario file's rules and records it (names.applied); an error comes back on the record and in
+the applied-commands panel, and the control returns to the value in force. Commands from
+elsewhere (`testudo attack --model`) are mirrored here without being sent back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import viser
+
+from testudo.attack_config import FaultModel, MarkovLoss, retune, tunable
+from testudo.dashboard.controls import Controls, Publish
+from testudo.messages import Applied, SwitchModel, TuneModel
+from testudo.scenario import Scenario
+
+
+def model_label(name: str) -> str:
+    return f"{name} on"
+
+
+def _numbers(model: FaultModel) -> dict[str, float]:
+    """The model's numeric parameters as the controls show them (finite ones only)."""
+    keys = [k for k in tunable(model) if k not in ("mean_loss", "mean_burst", "strategy")]
+    if isinstance(model, MarkovLoss):
+        keys = ["p", "r", "loss_good", "loss_bad"]
+    out = {}
+    for k in keys:
+        v = getattr(model, k)
+        if isinstance(v, int | float) and math.isfinite(v):
+            out[k] = float(v)
+    return out
+
+
+class ModelControls:
+    """One folder per fault model: `<name> on` and a number per parameter."""
+
+    def __init__(self, gui: viser.GuiApi, scenario: Scenario, controls: Controls,
+                 attack: Publish) -> None:  # fmt: skip
+        self._controls, self._attack = controls, attack
+        self.models = {m.name: m for m in scenario.attack.models}
+        self.switch: dict[str, viser.GuiInputHandle] = {}
+        self.params: dict[str, dict[str, viser.GuiInputHandle]] = {}
+        for name, m in self.models.items():
+            with gui.add_folder(f"Fault model {name}"):
+                self.switch[name] = gui.add_checkbox(model_label(name), initial_value=True)
+                self.params[name] = {
+                    k: gui.add_number(k, initial_value=v, step=0.01 if v < 10 else 1.0)
+                    for k, v in _numbers(m).items()
+                }
+            self.switch[name].on_update(lambda _e, n=name: self._on_switch(n))
+            for k, h in self.params[name].items():
+                h.on_update(lambda _e, n=name, k=k, h=h: self._on_number(n, k, float(h.value)))
+
+    def _on_switch(self, name: str) -> None:
+        if not self._controls._muted():
+            self._attack(SwitchModel(name, bool(self.switch[name].value)))
+
+    def _on_number(self, name: str, key: str, value: float) -> None:
+        if not self._controls._muted():
+            self._attack(TuneModel(name, {key: value}))
+
+    def mirror(self, msg: Applied) -> None:
+        """Show an applied model command (or undo a refused one) without sending it again."""
+        cmd = msg.command
+        with self._controls.quietly():
+            if isinstance(cmd, SwitchModel) and cmd.model in self.switch and cmd.target is None:
+                self.switch[cmd.model].value = cmd.on
+            elif isinstance(cmd, TuneModel) and cmd.model in self.models:
+                with contextlib.suppress(ValueError):  # the proxy applied it by these rules
+                    self.models[cmd.model] = retune(self.models[cmd.model], dict(cmd.values))
+                self._show(cmd.model)
+            elif msg.error is not None:  # a refused change: back to the values in force
+                for name in self.models:
+                    self._show(name)
+
+    def _show(self, name: str) -> None:
+        for k, v in _numbers(self.models[name]).items():
+            self.params[name][k].value = v
