@@ -416,6 +416,9 @@ def test_long_run_reads_in_seconds(tmp_path, capsys):
         for r in range(10):
             for topic, obj, t in msgs:
                 obj = dict(obj, step=obj["step"] + 1000 * r)
+                if "packets" in obj:  # an inbox: its packets are of the same steps
+                    obj["packets"] = [dict(p, step=p["step"] + 1000 * r) for p in obj["packets"]]
+                    obj["drops"] = [[s, k + 1000 * r, by] for s, k, by in obj.get("drops", [])]
                 log.write(topic, json.dumps(obj).encode(), t + r * 10**11)
     t0 = time.perf_counter()
     run = read_run(path)
