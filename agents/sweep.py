@@ -17,6 +17,7 @@ from testudo.agents.batched import Frame, reference_draws, simulate_batch
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import precision_horizon
+from testudo.attack_config import MarkovLoss, Reach
 from testudo.scenario import NO_ATTACK, Scenario
 
 
@@ -40,7 +41,6 @@ def sweep_grid(
     base = sc.attack
     if base == NO_ATTACK:  # no [attack] section: let the Bernoulli attack reach everyone
         base = dataclasses.replace(base, targets=tuple(a.id for a in sc.agents[1:]))
-    draws = reference_draws(sc, range(runs))
     out: dict = {
         "scenario": sc.name,
         "runs": runs,
@@ -50,18 +50,79 @@ def sweep_grid(
         "alpha": alphas,
         "max_burst": bursts,
         "attack_rate_effective": [[effective_attack_rate(a, d) for d in bursts] for a in alphas],
+        "rows": "alpha",
+        "cols": "max_burst",
         "modes": {},
     }
+    cells = {
+        (i, j): dataclasses.replace(
+            sc, attack=dataclasses.replace(base, probability=a, max_burst=d)
+        )
+        for (i, a), (j, d) in itertools.product(enumerate(alphas), enumerate(bursts))
+    }
+    return _sweep(sc, out, modes, runs, cells, on_cell, frame)
+
+
+def sweep_markov(
+    sc: Scenario,
+    mean_losses: list[float],
+    mean_bursts: list[float],
+    modes: list[str],
+    runs: int,
+    *,
+    on_cell: Callable[[], None] | None = None,
+    frame: Frame = "absolute",
+) -> dict:
+    """The floor over Gilbert-Elliott (mean_loss, mean_burst): r = 1/mean_burst,
+    p = mean_loss r / (1 - mean_loss), loss_good 0, loss_bad 1 (agents/attack_models.py).
+
+    The scenario's first [[attack.markov]] table is swept (its reach kept); without one a
+    chain per follower is added; the Bernoulli attack is switched off. Every cell runs on the
+    same draws. A cell no chain can realise (p > 1, e.g. mean_loss 0.6 with mean_burst 1) is
+    left out: null floor, listed in `infeasible`.
+    """
+    reach = sc.attack.markov[0].reach if sc.attack.markov else Reach(
+        "receiver", tuple(a.id for a in sc.agents[1:]), (), 0, None
+    )  # fmt: skip
+
+    def cell(ml: float, mb: float) -> Scenario | None:
+        """None where no chain has these means: p = mean_loss r / (1 - mean_loss) > 1."""
+        r = 1.0 / mb
+        if ml * r / (1.0 - ml) > 1.0:
+            return None
+        ge = MarkovLoss("markov[0]", reach, ml * r / (1.0 - ml), r)
+        attack = dataclasses.replace(sc.attack, probability=0.0, markov=(ge, *sc.attack.markov[1:]))
+        return dataclasses.replace(sc, attack=attack)
+
+    out: dict = {
+        "scenario": sc.name,
+        "runs": runs,
+        "steps": sc.run.steps,
+        "seed": sc.run.seed,
+        "frame": frame,
+        "rows": "mean_loss",
+        "cols": "mean_burst",
+        "mean_loss": mean_losses,
+        "mean_burst": mean_bursts,
+        "modes": {},
+    }
+    cells = {(i, j): cell(ml, mb) for (i, ml), (j, mb) in
+             itertools.product(enumerate(mean_losses), enumerate(mean_bursts))}  # fmt: skip
+    return _sweep(sc, out, modes, runs, cells, on_cell, frame)
+
+
+def _sweep(sc, out, modes, runs, cells, on_cell, frame) -> dict:
+    """Every (row, col) cell scenario, per mode, on one set of reference draws."""
+    shape = (len(out[out["rows"]]), len(out[out["cols"]]))
+    live = {ij: c for ij, c in cells.items() if c is not None}
+    out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
+    draws = reference_draws(next(iter(live.values())), range(runs)) if live else None
     for mode in modes:
-        floor = np.empty((len(alphas), len(bursts)))
+        floor = np.full(shape, np.nan)
         grew = np.zeros_like(floor, dtype=bool)
         lost = np.full(floor.shape, None, dtype=object)
-        for (i, a), (j, d) in itertools.product(enumerate(alphas), enumerate(bursts)):
-            cell = dataclasses.replace(
-                sc,
-                attack=dataclasses.replace(base, probability=a, max_burst=d),
-                compensation=mode,
-            )
+        for (i, j), base_cell in live.items():
+            cell = dataclasses.replace(base_cell, compensation=mode)
             with np.errstate(over="ignore", invalid="ignore"):
                 ms = simulate_batch(cell, runs, draws=draws, frame=frame).ms.mean(axis=0)
             horizon = horizon_of(cell) if frame == "absolute" else None

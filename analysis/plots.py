@@ -204,12 +204,22 @@ def all_figures(run: RunData, metrics: dict, out_dir: Path, blackout: dict | Non
     }
 
 
+_AXIS_LABELS = {
+    "alpha": "attack probability alpha",
+    "max_burst": "max burst d",
+    "mean_loss": "Gilbert-Elliott mean loss",
+    "mean_burst": "Gilbert-Elliott mean burst",
+}
+
+
 def figure_sweep(res: dict, directory: Path) -> list[Path]:
-    """One heat map of log10(noise floor) over (alpha, d) per mode; diverged cells marked."""
+    """One heat map of log10(noise floor) over the sweep's two axes (alpha and d, or the
+    Gilbert-Elliott mean loss and burst) per mode; diverged cells marked."""
     matplotlib.use("Agg")
 
     directory.mkdir(parents=True, exist_ok=True)
-    alphas, bursts = res["alpha"], res["max_burst"]
+    rows, cols = res.get("rows", "alpha"), res.get("cols", "max_burst")
+    alphas, bursts = res[rows], res[cols]
     finite = [
         v
         for g in res["modes"].values()
@@ -230,10 +240,10 @@ def figure_sweep(res: dict, directory: Path) -> list[Path]:
         mesh = ax.imshow(img, origin="lower", aspect="auto", cmap=cmap, vmin=lo, vmax=hi)
         for i, j in zip(*np.nonzero(div), strict=True):
             ax.text(j, i, "x", ha="center", va="center", color="red", fontweight="bold")
-        ax.set_xticks(range(len(bursts)), [str(d) for d in bursts])
+        ax.set_xticks(range(len(bursts)), [f"{d:g}" for d in bursts])
         ax.set_yticks(range(len(alphas)), [f"{a:.2f}" for a in alphas])
-        ax.set_xlabel("max burst d")
-        ax.set_ylabel("attack probability alpha")
+        ax.set_xlabel(_AXIS_LABELS.get(cols, cols))
+        ax.set_ylabel(_AXIS_LABELS.get(rows, rows))
         ax.set_title(f"{res['scenario']}\ncompensation {mode!r} (x: diverges)", fontsize=10)
         fig.colorbar(mesh, ax=ax, label="log10 noise floor")
         fig.tight_layout()

@@ -19,9 +19,11 @@ from testudo.agents.batched import simulate_batch
 from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Links
 from testudo.agents.dos import AttackModel
+from testudo.agents.measures import noise_floor
 from testudo.agents.noise import Stream, stream
 from testudo.agents.robust_design import AttackedLoop, Chain
 from testudo.agents.simulate import run_once
+from testudo.agents.sweep import sweep_markov
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
@@ -383,3 +385,20 @@ def test_live_model_commands_are_checked_by_the_files_rules():
     for _ in range(200):
         d = model.decide(d.step + 1)
         assert [4] not in d.hits.get("markov[0]", [])
+
+
+def test_sweep_over_gilbert_elliott_means_equals_each_cell_run_alone():
+    base = (ROOT / "scenarios" / "paper-example-1-designed.toml").read_text()
+    sc = parse_scenario(base, "designed.toml").with_overrides(steps=120)
+    res = sweep_markov(sc, [0.0, 0.2, 0.6], [1.0, 2.0], ["predict"], 8)
+    assert res["infeasible"] == [[2, 0]]  # 0.6 in bursts of 1 needs p = 1.5
+    grid = res["modes"]["predict"]["noise_floor"]
+    assert grid[2][0] is None
+    # the cell (0.2, 2): r = 1/2, p = 0.2 * 0.5 / 0.8, run on its own
+    ge = "\n[[attack.markov]]\np = 0.125\nr = 0.5\n"
+    text = re.sub(r"probability = [0-9.]+", "probability = 0.0", base) + ge
+    alone = parse_scenario(text, "cell.toml").with_overrides(steps=120)
+    ms = simulate_batch(alone, 8, frame=res["frame"]).ms.mean(axis=0)
+    assert grid[1][1] == pytest.approx(noise_floor(ms), rel=1e-9)
+    # no loss at all: every burst column is the attack-free floor
+    assert grid[0][0] == pytest.approx(grid[0][1], rel=1e-12)

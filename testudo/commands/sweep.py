@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from testudo.agents.sweep import sweep_grid
+from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.commands.flags import ScenarioArg
 from testudo.commands.simulate import resolve_frame
@@ -19,7 +19,7 @@ from testudo.messages import json_text
 from testudo.scenario import COMPENSATION_MODES, load_scenario
 
 
-def parse_alpha(text: str) -> list[float]:
+def parse_alpha(text: str, flag: str = "--alpha") -> list[float]:
     """ "a:b:n" (n evenly spaced values from a to b inclusive) or a comma list, all in [0, 1]."""
     try:
         if ":" in text:
@@ -31,10 +31,21 @@ def parse_alpha(text: str) -> list[float]:
             values = [float(v) for v in text.split(",")]
     except ValueError:
         raise UsageError(
-            f"--alpha: expected START:STOP:COUNT or a comma list, got {text!r}"
+            f"{flag}: expected START:STOP:COUNT or a comma list, got {text!r}"
         ) from None
     if not all(0.0 <= v <= 1.0 for v in values):
-        raise UsageError(f"--alpha: probabilities must lie in [0, 1], got {text!r}")
+        raise UsageError(f"{flag}: probabilities must lie in [0, 1], got {text!r}")
+    return values
+
+
+def parse_means(text: str) -> list[float]:
+    """--mean-burst: a comma list of mean burst lengths, each >= 1."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--mean-burst: expected a comma list of numbers, got {text!r}") from None
+    if not all(v >= 1.0 for v in values):
+        raise UsageError(f"--mean-burst: mean bursts must be >= 1, got {text!r}")
     return values
 
 
@@ -63,6 +74,8 @@ def sweep(
     plots: Path | None = None,
     json: bool = False,
     frame: Literal["auto", "absolute", "leader"] = "auto",
+    mean_loss: str | None = None,
+    mean_burst: str = "1,2,4,8",
 ) -> int:
     """The noise floor over a grid of attack settings, per compensation mode: where the
     formation breaks.
@@ -80,8 +93,18 @@ def sweep(
             precision_lost_from[alpha][d]: the horizon K of an absolute-frame cell, or null).
         frame: "absolute", "leader" (relative to the leader's true state: exact, no float64
             horizon) or "auto" (leader when rho(A) > 1).
+        mean_loss: sweep Gilbert-Elliott loss instead of Bernoulli: the stationary loss
+            rates, START:STOP:COUNT or a comma list in [0, 1) (with --mean-burst; the
+            scenario's first [[attack.markov]] keeps its reach, else every follower).
+        mean_burst: the Gilbert-Elliott mean bursts 1/r for --mean-loss, a comma list (>= 1).
     """
-    alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
+    markov = mean_loss is not None
+    if markov:
+        alphas, bursts = parse_alpha(mean_loss, "--mean-loss"), parse_means(mean_burst)
+        if any(v >= 1.0 for v in alphas):
+            raise UsageError(f"--mean-loss: rates must be below 1, got {mean_loss!r}")
+    else:
+        alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
     mode_list = [m.strip() for m in modes.split(",")]
     bad = [m for m in mode_list if m not in COMPENSATION_MODES]
     if bad:
@@ -92,15 +115,19 @@ def sweep(
     cells = len(alphas) * len(bursts) * len(mode_list)
     with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:
         task = bar.add_task("sweeping", total=cells)
-        result = sweep_grid(
-            sc,
-            alphas,
-            bursts,
-            mode_list,
-            runs,
-            on_cell=lambda: bar.advance(task),
-            frame=resolve_frame(sc, frame),
-        )
+        grid = sweep_markov if markov else sweep_grid
+        try:
+            result = grid(
+                sc,
+                alphas,
+                bursts,
+                mode_list,
+                runs,
+                on_cell=lambda: bar.advance(task),
+                frame=resolve_frame(sc, frame),
+            )
+        except ValueError as exc:  # an argument the engine refuses (e.g. --frame)
+            raise UsageError(f"sweep: {exc}") from None
     if plots is not None:
         result["plots"] = [str(p) for p in figure_sweep(result, plots)]
     if json:
@@ -117,16 +144,21 @@ def _print_sweep(res: dict) -> None:
             title=f"{res['scenario']}: noise floor, compensation {mode!r}, {res['runs']} runs, "
             f"{res['frame']} frame"
         )
-        table.add_column("alpha \\ d")
-        for d in res["max_burst"]:
-            table.add_column(str(d), justify="right")
+        row_key, col_key = res["rows"], res["cols"]
+        table.add_column(f"{row_key} \\ {col_key}")
+        for d in res[col_key]:
+            table.add_column(f"{d:g}", justify="right")
         rows = zip(
-            res["alpha"], grid["noise_floor"], grid["diverged"], grid["precision_lost_from"],
+            res[row_key], grid["noise_floor"], grid["diverged"], grid["precision_lost_from"],
             strict=True,
         )  # fmt: skip
         for a, row, div, lost in rows:
             cells = [
-                "[red]diverges[/red]" if bad else f"{v:.3g}" + ("" if k is None else f" (<{k})")
+                "n/a"
+                if v is None and not bad
+                else "[red]diverges[/red]"
+                if bad
+                else f"{v:.3g}" + ("" if k is None else f" (<{k})")
                 for v, bad, k in zip(row, div, lost, strict=True)
             ]
             table.add_row(f"{a:.2f}", *cells)
@@ -136,5 +168,8 @@ def _print_sweep(res: dict) -> None:
                 "(<K): absolute frame, precision lost from step K; floor and verdict from the "
                 "steps before it (--frame leader has no such limit)"
             )
+    if res.get("infeasible"):
+        console.print("n/a: no Gilbert-Elliott chain has these means (p = mean_loss r / (1 - "
+                      "mean_loss) would exceed 1)")  # fmt: skip
     for p in res.get("plots", []):
         console.print(f"wrote {p}")
