@@ -62,7 +62,7 @@ def frame_note(scenario, frame: str, scene: FormationScene) -> str:
     if rho is not None:
         note += f" · the leader's state grows without bound (rho(A) = {rho:.3f})"
     if scene.unit != 1.0 or scene.origin.any():
-        o = scene.origin
+        o = scene.origin + 0.0  # no "-0"
         note += f" · 1 grid cell = {scene.unit:.0e}, centred on ({o[0]:.3g}, {o[1]:.3g})"
     return note
 

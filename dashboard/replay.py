@@ -227,7 +227,7 @@ class ReplayApp:
     def render(self, k: int, snaps: list[Snapshot]) -> str:
         """The status markdown of step K (the live panel's, plus the replay's own lines)."""
         t0 = self.tracks[0]
-        sc = t0.run.scenario
+        sc = _as_run(t0.run)
         alpha, burst, modes = _attack_state(sc, t0.applied, k)
         text = render_status(
             sc,
@@ -301,6 +301,12 @@ class ReplayApp:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _as_run(run: RunData):
+    """The scenario as the run ran it: its recorded step count (`--steps`), not the file's."""
+    steps = run.run_info.get("steps")
+    return run.scenario.with_overrides(steps=steps if isinstance(steps, int) else run.steps)
 
 
 def _label(run: RunData) -> str:

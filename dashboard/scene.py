@@ -287,5 +287,6 @@ def follow(server: viser.ViserServer, centre: np.ndarray, extent: float) -> None
     cams = [server.initial_camera, *(c.camera for c in server.get_clients().values())]
     for cam in cams:
         cam.near, cam.far = near, far
-        cam.look_at = look_at
+        # position first: a client camera's position setter drags look_at along with it
         cam.position = position
+        cam.look_at = look_at

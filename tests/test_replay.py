@@ -169,7 +169,7 @@ def test_several_runs_overlay_one_colour_each(tmp_path):
             assert f"| {comp} {comp} |" in app.status.content
 
 
-@pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2-robust"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scenarios").glob("paper*.toml")))
 def test_paper_scenarios_in_view_at_step_500_in_replay(tmp_path, name):
     sc = load_scenario(name).with_overrides(steps=501)
     record_run(sc, tmp_path / "run.mcap")
@@ -186,6 +186,7 @@ def test_paper_scenarios_in_view_at_step_500_in_replay(tmp_path, name):
         )  # fmt: skip
         assert seen.all()
         assert "the leader's state grows without bound" in app.status.content
+        assert "**step** 500 / 501 · **t** 50.00 s" in app.status.content  # the run's --steps
 
 
 def test_planar_track_integrates_speed_and_heading_as_the_store():
