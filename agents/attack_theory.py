@@ -27,7 +27,12 @@ import numpy as np
 from testudo.agents.delivery import DelayLine, Links
 from testudo.agents.dos import AttackProcess, model_units, model_widths
 from testudo.agents.noise import Stream, stream
-from testudo.agents.robust_design import Chain, chain_jump_system, follower_groups, group_growth
+from testudo.agents.robust_design import (
+    chain_jump_system,
+    follower_groups,
+    group_growth,
+    receiver_chains,
+)
 from testudo.agents.transform import DelayFreeTransform
 from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss
 from testudo.scenario import Scenario
@@ -85,27 +90,6 @@ def delay_mean(m: DelayModel) -> float:
 
 def _finite(v: float) -> float | None:
     return v if math.isfinite(v) else None
-
-
-def receiver_chains(scenario: Scenario) -> list[Chain] | None:
-    """Per follower, its attack as one Markov chain; None when some attack is not one
-    (link scope, windows, periodic, start/stop, budget, delay, or another compensation)."""
-    cfg = scenario.attack
-    if scenario.compensation != "predict" or cfg.scope != "receiver":
-        return None
-    if cfg.windows or cfg.periodic or cfg.budget or cfg.delay:
-        return None
-    if any(m.reach.scope != "receiver" or m.reach.start or m.reach.stop for m in cfg.markov):
-        return None
-    chains = []
-    for a in scenario.agents[1:]:
-        c = Chain.bernoulli(cfg.probability, cfg.max_burst) if a.id in cfg.targets else None
-        for m in cfg.markov:
-            if a.id in m.reach.targets:
-                ge = Chain.gilbert_elliott(m.p, m.r, m.loss_good, m.loss_bad)
-                c = ge if c is None else c.combined(ge)
-        chains.append(Chain.none() if c is None else c)
-    return chains
 
 
 def exact_growth(scenario: Scenario) -> float | None:

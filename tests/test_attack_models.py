@@ -21,7 +21,7 @@ from testudo.agents.delivery import Links
 from testudo.agents.dos import AttackModel
 from testudo.agents.measures import noise_floor
 from testudo.agents.noise import Stream, stream
-from testudo.agents.robust_design import AttackedLoop, Chain
+from testudo.agents.robust_design import AttackedLoop, Chain, design_attack_aware, write_robust
 from testudo.agents.simulate import run_once
 from testudo.agents.sweep import sweep_markov
 from testudo.analysis.metrics import analyse
@@ -402,3 +402,15 @@ def test_sweep_over_gilbert_elliott_means_equals_each_cell_run_alone():
     assert grid[1][1] == pytest.approx(noise_floor(ms), rel=1e-9)
     # no loss at all: every burst column is the attack-free floor
     assert grid[0][0] == pytest.approx(grid[0][1], rel=1e-12)
+
+
+def test_design_against_markov_loss_gives_gains_the_exact_growth_calls_stable(tmp_path):
+    text = with_models("\n[[attack.markov]]\nmean_loss = 0.15\nmean_burst = 2\n")
+    sc = parse_scenario(text, str(tmp_path / "ge.toml"))
+    printed = exact_growth(sc)
+    res = design_attack_aware(sc, restarts=0)
+    written = write_robust(sc, res, tmp_path / "ge-robust.toml")
+    again = exact_growth(written)  # recomputed from the written file alone
+    assert printed is not None and printed > 1.0  # the printed gains grow under this loss
+    assert res.stable and again == pytest.approx(np.sqrt(res.ms_growth), rel=1e-9)
+    assert again < 1.0 and "Gilbert-Elliott p = 0.0882353, r = 0.5" in written.text
