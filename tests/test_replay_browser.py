@@ -187,10 +187,14 @@ def test_paper_scenario_in_view_at_step_500_in_replay(browser, tmp_path, name):
         assert wait_for(lambda: camera_settled(app.server, scene)), "camera did not follow"
         assert browser_camera_sees_all(app.server, scene.markers)
         assert wait_for(lambda: "step 500 / 501 · t 50.00 s" in page.inner_text("body"))
-        shot = os.environ.get("TESTUDO_SCREENSHOT_REPLAY")
-        if shot and name == "paper-example-2-robust":
-            save_screenshot(page, Path(shot))
         assert colour_pixels(page.screenshot(), FOLLOWER) > 20  # the markers are on screen
+        shot = os.environ.get("TESTUDO_SCREENSHOT_REPLAY")
+        if shot and name == "paper-example-2-robust":  # the README's figure, at step 150
+            app.step.value = 150
+            assert wait_for(lambda: scene.shown_step == 150)
+            assert wait_for(lambda: camera_settled(app.server, scene))
+            assert wait_for(lambda: "step 150 / 501 · t 15.00 s" in page.inner_text("body"))
+            save_screenshot(page, Path(shot))
         page.close()
 
 
