@@ -38,6 +38,7 @@ ARGS = [
     "--no-first-run",
 ]
 PACE_HZ = 20.0
+UI_TIMEOUT_MS = 120_000
 
 
 def read_log(path: Path, run_id: str) -> tuple[dict[int, list[int]], list[dict]]:
@@ -113,11 +114,14 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            # software WebGL on a loaded machine: an animation frame can take seconds, and
+            # playwright waits for two of them before a click
+            page.set_default_timeout(UI_TIMEOUT_MS)
             page.goto(url)
             box = page.get_by_label("DoS on agent 3")
-            expect(box).to_be_visible(timeout=30_000)
+            expect(box).to_be_visible(timeout=UI_TIMEOUT_MS)
             # The agents are drawn: follower-blue markers appear in the rendered scene.
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + UI_TIMEOUT_MS / 1000
             while blue_pixels(page.screenshot()) < 50:
                 assert time.monotonic() < deadline, "no follower marker on screen"
             box.check()
@@ -127,8 +131,9 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
                 save_screenshot(page, Path(os.environ["TESTUDO_SCREENSHOT"]))
             # A second browser joining late sees the same state.
             late = browser.new_page()
+            late.set_default_timeout(UI_TIMEOUT_MS)
             late.goto(url)
-            expect(late.get_by_label("DoS on agent 3")).to_be_checked(timeout=30_000)
+            expect(late.get_by_label("DoS on agent 3")).to_be_checked(timeout=UI_TIMEOUT_MS)
             late.close()  # a closed tab changes nothing
             box.uncheck()
             released = watch.wait_applied(lambda c: c.get("mode") == "auto")

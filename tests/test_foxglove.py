@@ -8,9 +8,11 @@ numbers are checked against the run's own record.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import subprocess
+import sys
 from pathlib import Path
 
 import jsonschema
@@ -22,6 +24,7 @@ from testudo.analysis.reader import read_run
 from testudo.messages import Formation, ProxyStep, State, encode, json_schema
 from testudo.network import names
 from testudo.network.foxglove import FRAME_ID, SCENE_HZ, DerivedChannels, scene_schema
+from testudo.network.session import free_port
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
@@ -156,3 +159,30 @@ def test_the_shipped_layout_shows_the_derived_channels():
     for p in paths:
         topic, _, field = p.partition(".")
         assert topic == names.FORMATION_TOPIC and field.split("[")[0] in fields | {""}, p
+
+
+@pytest.mark.zenoh
+def test_the_recorder_of_a_real_run_writes_valid_derived_channels(published, tmp_path):
+    """`testudo run` (processes over Zenoh, the recorder's own clock): every message valid."""
+    cmd = [sys.executable, "-P", "-m", "testudo.cli", "run", "paper-example-1-robust"]
+    cmd += ["--steps", "60", "--out", str(tmp_path / "out"), "--no-dashboard", "--quiet"]
+    cmd += ["--port", str(free_port())]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    path = tmp_path / "out" / "run.mcap"
+    msgs = derived_messages(path)
+    run = read_run(path)
+    scene = jsonschema.Draft202012Validator(published["SceneUpdate"])
+    formation = jsonschema.Draft202012Validator(json_schema(Formation))
+    assert [m[3]["step"] for m in msgs[names.FORMATION_TOPIC]] == list(range(60))
+    for _n, _e, _t, m in msgs[names.FORMATION_TOPIC]:
+        formation.validate(m)
+        assert m["attacked"] == run.attacked[m["step"]].astype(int).tolist()
+    times = [t for _n, _e, t, _m in msgs[names.SCENE_TOPIC]]
+    assert 1 <= len(times) <= 60
+    assert all(b - a >= 1e9 / SCENE_HZ - 1 for a, b in itertools.pairwise(times[:-1]))
+    steps = []
+    for _n, _e, _t, m in msgs[names.SCENE_TOPIC]:
+        scene.validate(m)
+        steps.append(int(m["entities"][0]["metadata"][0]["value"]))
+    assert steps[-1] == 59  # the last step always has its scene
