@@ -7,13 +7,16 @@ Alongside the run's own channels, the recorder (and `simulate --record`) writes
   agent, the desired shape f_i and the graph's links (green delivered, red dropped), in the
   leader's frame ("leader": every agent at (x_i - x_0) in the [view]'s two components), which
   stays bounded where the absolute states grow like rho(A)^k. Foxglove's 3D panel shows it
-  with no custom code. At most SCENE_HZ scenes per second of log time (the panel draws no
-  faster), and always the last step;
-- names.FORMATION_TOPIC, a testudo.messages.Formation per step: each follower's formation
-  error e_i(k) = ||z_i - z_0 - f_i||^2, their mean (Definition 1) and alpha_i(k), for plots.
+  with no custom code;
+- names.FORMATION_TOPIC, a testudo.messages.Formation: each follower's formation error
+  e_i(k) = ||z_i - z_0 - f_i||^2, their mean (Definition 1) and alpha_i(k), for plots.
 
-The derivation needs every agent's state of a step and the proxy's record of it; steps that
-never complete (a dead agent) are forgotten after PENDING steps.
+Both for at most SCENE_HZ steps per second of log time (the panel draws no faster), and always
+the last step. A step is chosen at its first message, from the {"step":K, prefix alone: the
+other steps cost the recorder no decoding (a 100,000-step soak's recorder fell behind its
+FIFO and grew when every step was derived). A chosen step needs every agent's state and the
+proxy's record of it; chosen steps that never complete (a dead agent) are forgotten after
+PENDING of them.
 """
 
 from __future__ import annotations
@@ -56,6 +59,17 @@ def derived_schema(topic: str) -> tuple[str, dict] | None:
         schema = json_schema(Formation)
         return schema.get("title", "testudo.Formation"), schema
     return None
+
+
+def _step_of(payload: bytes) -> int | None:
+    """K of a message that starts {"step":K, (testudo.messages puts the step first)."""
+    if not payload.startswith(b'{"step":'):
+        return None
+    end = payload.find(b",", 8)
+    try:
+        return int(payload[8:end])
+    except ValueError:
+        return None
 
 
 def _time(ns: int) -> dict:
@@ -107,41 +121,49 @@ class DerivedChannels:
         self._step_key = names.proxy_step(run_id)
         self._dec_state = msgspec.json.Decoder(State)
         self._dec_step = msgspec.json.Decoder(ProxyStep)
-        self._next_scene_ns = -1
+        self._next_ns = -1  # log time from which the next step may be chosen
+        self._newest = -1  # the newest step chosen
         self.scenes = self.formations = 0
+
+    def _chosen(self, step: int, log_ns: int) -> bool:
+        """Whether `step` is derived: at most SCENE_HZ steps per second of log time, chosen at
+        the first message of a step (no decoding for the others), and always the last."""
+        if step in self._states:
+            return True
+        if step == self.last or (step > self._newest and log_ns >= self._next_ns):
+            self._states[step] = {}
+            self._newest = step
+            self._next_ns = log_ns + round(1e9 / SCENE_HZ)
+            if len(self._states) > PENDING:  # steps that never completed (a dead agent)
+                for k in sorted(self._states)[: len(self._states) - PENDING]:
+                    del self._states[k]
+                    self._proxy.pop(k, None)
+            return True
+        return False
 
     def feed(self, key: str, payload: bytes, log_ns: int) -> list[tuple[str, bytes]]:
         """The derived (topic, payload) pairs this message completes (mostly none)."""
-        if key in self._state_key:
-            try:
-                s = self._dec_state.decode(payload)
-            except msgspec.DecodeError:
-                return []
-            if len(s.x) != self.scenario.dynamics.n:
-                return []
-            self._states.setdefault(s.step, {})[s.agent] = (vector(s.x), vector(s.z))
-            step = s.step
-        elif key == self._step_key:
-            try:
-                p = self._dec_step.decode(payload)
-            except msgspec.DecodeError:
-                return []
-            self._proxy[p.step] = p
-            step = p.step
-        else:
+        is_state = key in self._state_key
+        if not is_state and key != self._step_key:
             return []
-        have = self._states.get(step, {})
+        step = _step_of(payload)
+        if step is None or not self._chosen(step, log_ns):
+            return []
+        try:
+            if is_state:
+                s = self._dec_state.decode(payload)
+                if len(s.x) != self.scenario.dynamics.n:
+                    return []
+                self._states[step][s.agent] = (vector(s.x), vector(s.z))
+            else:
+                self._proxy[step] = self._dec_step.decode(payload)
+        except msgspec.DecodeError:
+            return []
+        have = self._states[step]
         if len(have) < self.n_agents or step not in self._proxy:
-            self._forget(step)
             return []
         del self._states[step]
         return self._derive(step, have, self._proxy.pop(step), log_ns)
-
-    def _forget(self, newest: int) -> None:
-        for pending in (self._states, self._proxy):
-            if len(pending) > PENDING:
-                for k in [k for k in pending if k < newest - PENDING]:
-                    del pending[k]
 
     def _derive(self, step: int, have: dict, proxy: ProxyStep, ns: int) -> list[tuple[str, bytes]]:
         x = np.array([have[i][0] for i in range(self.n_agents)])
@@ -157,12 +179,10 @@ class DerivedChannels:
         rec = Formation(step, errors, mean if math.isfinite(mean) else None, attacked)
         out = [(names.FORMATION_TOPIC, encode(rec))]
         self.formations += 1
-        if ns >= self._next_scene_ns or step == self.last:
-            scene = self._scene(step, x, proxy, attacked, ns)
-            if scene is not None:
-                out.append((names.SCENE_TOPIC, scene))
-                self.scenes += 1
-                self._next_scene_ns = ns + round(1e9 / SCENE_HZ)
+        scene = self._scene(step, x, proxy, attacked, ns)
+        if scene is not None:
+            out.append((names.SCENE_TOPIC, scene))
+            self.scenes += 1
         return out
 
     def _scene(self, step: int, x: np.ndarray, proxy: ProxyStep, attacked: list[int], ns: int):

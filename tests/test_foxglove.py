@@ -106,7 +106,7 @@ def test_scenes_are_rate_limited_to_60_per_second_of_log_time(published):
     d = DerivedChannels(sc, "r")
     validator = jsonschema.Draft202012Validator(published["SceneUpdate"])
     x = [0.0] * sc.dynamics.n
-    scene_steps = []
+    scene_steps, formation_steps = [], []
     for k in range(1000):  # one step per millisecond: far above 60 Hz
         ns = k * 1_000_000
         out = d.feed(names.proxy_step("r"), encode(ProxyStep(k, [], 0, 0, 0)), ns)
@@ -117,13 +117,15 @@ def test_scenes_are_rate_limited_to_60_per_second_of_log_time(published):
             if topic == names.SCENE_TOPIC:
                 validator.validate(json.loads(data))
                 scene_steps.append(k)
+            else:
+                formation_steps.append(json.loads(data)["step"])
     period = 1e9 / SCENE_HZ
     want, next_ns = [], -1.0
     for k in range(1000):
         if k * 1e6 >= next_ns or k == 999:
             want.append(k)
             next_ns = k * 1e6 + round(period)
-    assert scene_steps == want and len(want) <= 1 * SCENE_HZ + 1
+    assert scene_steps == want == formation_steps and len(want) <= 1 * SCENE_HZ + 1
 
 
 def test_a_diverged_step_writes_no_scene_but_its_formation(published):
@@ -174,15 +176,25 @@ def test_the_recorder_of_a_real_run_writes_valid_derived_channels(published, tmp
     run = read_run(path)
     scene = jsonschema.Draft202012Validator(published["SceneUpdate"])
     formation = jsonschema.Draft202012Validator(json_schema(Formation))
-    assert [m[3]["step"] for m in msgs[names.FORMATION_TOPIC]] == list(range(60))
+    chosen = [m[3]["step"] for m in msgs[names.FORMATION_TOPIC]]
+    assert 1 <= len(chosen) <= 60 and chosen[-1] == 59  # the last step always
+    assert all(a < b for a, b in itertools.pairwise(chosen))
+    # the chosen steps' first messages are >= 1/60 s of log time apart (all but the last)
+    first = {}
+    with open(path, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages(log_time_order=True):
+            if ch.topic in (
+                names.proxy_step(run.run_id),
+                *(names.state(run.run_id, i) for i in range(7)),
+            ):
+                first.setdefault(json.loads(m.data)["step"], m.log_time)
+    starts = [first[k] for k in chosen[:-1]]
+    assert all(b - a >= round(1e9 / SCENE_HZ) for a, b in itertools.pairwise(starts))
     for _n, _e, _t, m in msgs[names.FORMATION_TOPIC]:
         formation.validate(m)
         assert m["attacked"] == run.attacked[m["step"]].astype(int).tolist()
-    times = [t for _n, _e, t, _m in msgs[names.SCENE_TOPIC]]
-    assert 1 <= len(times) <= 60
-    assert all(b - a >= 1e9 / SCENE_HZ - 1 for a, b in itertools.pairwise(times[:-1]))
     steps = []
     for _n, _e, _t, m in msgs[names.SCENE_TOPIC]:
         scene.validate(m)
         steps.append(int(m["entities"][0]["metadata"][0]["value"]))
-    assert steps[-1] == 59  # the last step always has its scene
+    assert steps == chosen  # a scene for every chosen step
