@@ -225,12 +225,13 @@ def group_growth(sys: JumpSystem, *, tol: float = 1e-12) -> float:
 def receiver_chains(scenario: Scenario) -> list[Chain] | None:
     """Per follower, its whole attack as one Markov chain: the Bernoulli run length combined
     with every Gilbert-Elliott chain ([[attack.markov]]) that reaches it; None when some
-    attack is no such chain (link scope, windows, periodic, start/stop, budget, delay, or a
-    compensation other than "predict")."""
+    attack is no such chain (link scope, periodic, start/stop, budget, delay, or a
+    compensation other than "predict"). Windows ([[attack.windows]]) end, so they leave the
+    growth as it is and are left out."""
     cfg = scenario.attack
     if scenario.compensation != "predict" or cfg.scope != "receiver":
         return None
-    if cfg.windows or cfg.periodic or cfg.budget or cfg.delay:
+    if cfg.periodic or cfg.budget or cfg.delay:
         return None
     if any(m.reach.scope != "receiver" or m.reach.start or m.reach.stop for m in cfg.markov):
         return None
@@ -264,8 +265,8 @@ class AttackedLoop:
         if chains is None:
             raise ValueError(
                 "the exact attacked growth covers 'predict' compensation and receiver-scope "
-                "Bernoulli and Gilbert-Elliott attacks only, with no windows, periodic "
-                f"attacks, budget or delay models (got {scenario.compensation!r}, "
+                "Bernoulli and Gilbert-Elliott attacks only, with no periodic attacks, "
+                f"budget or delay models (got {scenario.compensation!r}, "
                 f"{scenario.attack.scope!r})"
             )
         dyn = scenario.dynamics

@@ -479,10 +479,14 @@ def _print_summary(run: _Run) -> None:
     print(f"  steps completed: {data.steps} of {run.sc.run.steps}{rate}")
     print(f"  messages recorded: {data.messages}")
     if run.summary:
+        models = run.sc.attack.models
         for r, a in run.summary.receivers.items():
-            print(f"  agent {r}: attack rate nominal {a.nominal:.3f}, effective "
-                  f"{a.effective:.3f}, measured {a.measured:.3f}, "
-                  f"longest burst {a.longest_burst}")  # fmt: skip
+            bern = f"nominal {a.nominal:.3f}, effective {a.effective:.3f}, "
+            print(f"  agent {r}: attack rate {'' if models else bern}measured "
+                  f"{a.measured:.3f}, longest burst {a.longest_burst}")  # fmt: skip
+        if models:
+            names = ", ".join(m.name for m in models)
+            print(f"  fault models {names}: `testudo analyze` compares each with its law")
     k = data.steps - 1
     error = float(consensus_error(data.z[k], offsets_of(run.sc)))
     lost = (
