@@ -161,7 +161,14 @@ def test_tests_and_docs_use_the_namespace():
 
 @pytest.mark.parametrize(
     "module",
-    ["testudo.network.proxy", "testudo.network.recorder", "testudo.network.clock"],
+    [
+        "testudo.network.proxy",
+        "testudo.network.recorder",
+        "testudo.network.clock",
+        "testudo.commands.record",
+        "testudo.commands.proxy",
+        "testudo.commands.clock",
+    ],
 )
 def test_relay_roles_load_neither_scipy_nor_filterpy(module):
     code = (

@@ -155,6 +155,9 @@ class _Run:
         """Publish a lifecycle event; held back until the recorder is alive to keep it."""
         msg = Event(what, child.role, time.time(), pid=child.proc.pid, code=code, step=step)
         self.held_events.append(msg)
+        if child.role == "recorder" and what in ("exited", "died") and self.watch is not None:
+            # its liveliness token may outlive it a moment: hold this until the next recorder
+            self.watch.up.discard("recorder")
         self.flush_events()
 
     def flush_events(self) -> None:

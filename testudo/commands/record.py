@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.agents.precision import precision_horizon as horizon_of
 from testudo.commands.flags import EndpointList, run_role
 from testudo.errors import UsageError
 from testudo.network.recorder import Recorder, record_until_stopped
@@ -39,15 +38,20 @@ def record(
         segment_mib: roll to the next segment file (OUT.001.mcap, ...) once a file holds this
             many MiB; each segment is a whole MCAP file (0 = one file).
         precision_horizon: the scenario's float64 horizon K for the file's metadata, as the
-            launcher computed it (default: computed here, agents/precision.py).
+            launcher computed it (agents/precision.py; default: none, as for a stable A). A
+            relay role loads no SciPy: computing K here would slow every (re)start.
     """
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
 
     def body(session, sc, life):
-        K = precision_horizon if precision_horizon is not None else horizon_of(sc).step
         rec = Recorder(
-            session, run_id, sc, out, segment_bytes=segment_mib << 20, precision_horizon=K
+            session,
+            run_id,
+            sc,
+            out,
+            segment_bytes=segment_mib << 20,
+            precision_horizon=precision_horizon,
         )
         n = record_until_stopped(rec, life)
         files = rec.log.paths
