@@ -20,12 +20,12 @@ Both return the per-step factor of the RMS consensus error (sqrt of the mean-squ
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
 from testudo.agents.delivery import DelayLine, Links
 from testudo.agents.dos import AttackProcess, model_units, model_widths
+from testudo.agents.measures import finite_or_none
 from testudo.agents.noise import Stream, stream
 from testudo.agents.robust_design import (
     chain_jump_system,
@@ -50,7 +50,7 @@ def model_rates(scenario: Scenario) -> list[dict]:
                         "mean_burst": m.mean_burst})  # fmt: skip
         elif isinstance(m, BudgetDoS):
             out.append({"name": m.name, "kind": "budget", **reach, "kappa": m.kappa, "T": m.T,
-                        "eta": _finite(m.eta), "tau_D": _finite(m.tau_D),
+                        "eta": finite_or_none(m.eta), "tau_D": finite_or_none(m.tau_D),
                         "strategy": m.strategy, "rate_bound": m.rate_bound})  # fmt: skip
         else:
             out.append({"name": m.name, "kind": "delay", **reach,
@@ -86,10 +86,6 @@ def delay_mean(m: DelayModel) -> float:
         return m.max_steps / 2
     q = m.mean / (1 + m.mean)
     return float(sum(q**t for t in range(1, m.max_steps + 1)))  # sum of P(tau >= t)
-
-
-def _finite(v: float) -> float | None:
-    return v if math.isfinite(v) else None
 
 
 def exact_growth(scenario: Scenario) -> float | None:

@@ -38,6 +38,11 @@ def consensus_error(z: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         return np.einsum("...ai,...ai->...", err, err) / err.shape[-2]
 
 
+def finite_or_none(v: float) -> float | None:
+    """A float for strict JSON: None stands for NaN and infinity."""
+    return float(v) if np.isfinite(v) else None
+
+
 def noise_floor(ms: np.ndarray) -> float:
     """The level a mean-square error series settles at: its mean over the last quarter."""
     tail = ms[-max(1, len(ms) // 4) :]

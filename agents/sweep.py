@@ -15,7 +15,7 @@ import numpy as np
 
 from testudo.agents.batched import Frame, reference_draws, simulate_batch
 from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import judge, noise_floor
+from testudo.agents.measures import finite_or_none, judge, noise_floor
 from testudo.agents.precision import precision_horizon
 from testudo.attack_config import MarkovLoss, Reach
 from testudo.scenario import NO_ATTACK, Scenario
@@ -41,19 +41,8 @@ def sweep_grid(
     base = sc.attack
     if base == NO_ATTACK:  # no [attack] section: let the Bernoulli attack reach everyone
         base = dataclasses.replace(base, targets=tuple(a.id for a in sc.agents[1:]))
-    out: dict = {
-        "scenario": sc.name,
-        "runs": runs,
-        "steps": sc.run.steps,
-        "seed": sc.run.seed,
-        "frame": frame,
-        "alpha": alphas,
-        "max_burst": bursts,
-        "attack_rate_effective": [[effective_attack_rate(a, d) for d in bursts] for a in alphas],
-        "rows": "alpha",
-        "cols": "max_burst",
-        "modes": {},
-    }
+    out = _header(sc, runs, frame, ("alpha", alphas), ("max_burst", bursts))
+    out["attack_rate_effective"] = [[effective_attack_rate(a, d) for d in bursts] for a in alphas]
     cells = {
         (i, j): dataclasses.replace(
             sc, attack=dataclasses.replace(base, probability=a, max_burst=d)
@@ -94,25 +83,38 @@ def sweep_markov(
         attack = dataclasses.replace(sc.attack, probability=0.0, markov=(ge, *sc.attack.markov[1:]))
         return dataclasses.replace(sc, attack=attack)
 
-    out: dict = {
-        "scenario": sc.name,
-        "runs": runs,
-        "steps": sc.run.steps,
-        "seed": sc.run.seed,
-        "frame": frame,
-        "rows": "mean_loss",
-        "cols": "mean_burst",
-        "mean_loss": mean_losses,
-        "mean_burst": mean_bursts,
-        "modes": {},
-    }
+    out = _header(sc, runs, frame, ("mean_loss", mean_losses), ("mean_burst", mean_bursts))
     cells = {(i, j): cell(ml, mb) for (i, ml), (j, mb) in
              itertools.product(enumerate(mean_losses), enumerate(mean_bursts))}  # fmt: skip
     return _sweep(sc, out, modes, runs, cells, on_cell, frame)
 
 
-def _sweep(sc, out, modes, runs, cells, on_cell, frame) -> dict:
-    """Every (row, col) cell scenario, per mode, on one set of reference draws."""
+def _header(sc: Scenario, runs: int, frame: Frame, rows: tuple, cols: tuple) -> dict:
+    """The result's fixed keys; `rows` and `cols` are (axis name, values)."""
+    return {
+        "scenario": sc.name,
+        "runs": runs,
+        "steps": sc.run.steps,
+        "seed": sc.run.seed,
+        "frame": frame,
+        "rows": rows[0],
+        "cols": cols[0],
+        rows[0]: rows[1],
+        cols[0]: cols[1],
+        "modes": {},
+    }
+
+
+def _sweep(
+    sc: Scenario,
+    out: dict,
+    modes: list[str],
+    runs: int,
+    cells: dict[tuple[int, int], Scenario | None],
+    on_cell: Callable[[], None] | None,
+    frame: Frame,
+) -> dict:
+    """Every (row, col) cell scenario (None: infeasible), per mode, on one set of draws."""
     shape = (len(out[out["rows"]]), len(out[out["cols"]]))
     live = {ij: c for ij, c in cells.items() if c is not None}
     out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
@@ -132,7 +134,7 @@ def _sweep(sc, out, modes, runs, cells, on_cell, frame) -> dict:
             if on_cell is not None:
                 on_cell()
         out["modes"][mode] = {
-            "noise_floor": [[_finite(v) for v in row] for row in floor],
+            "noise_floor": [[finite_or_none(v) for v in row] for row in floor],
             "diverged": grew.tolist(),
             "precision_lost_from": lost.tolist(),
         }
@@ -146,7 +148,3 @@ def horizon_of(sc: Scenario) -> int | None:
     if bound is None or bound >= sc.run.steps:
         return None
     return precision_horizon(sc).step
-
-
-def _finite(v: float) -> float | None:
-    return float(v) if np.isfinite(v) else None

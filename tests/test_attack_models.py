@@ -414,3 +414,25 @@ def test_design_against_markov_loss_gives_gains_the_exact_growth_calls_stable(tm
     assert printed is not None and printed > 1.0  # the printed gains grow under this loss
     assert res.stable and again == pytest.approx(np.sqrt(res.ms_growth), rel=1e-9)
     assert again < 1.0 and "Gilbert-Elliott p = 0.0882353, r = 0.5" in written.text
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["attack", "--run-id", "x", "--model", "markov[0]"], "--model takes one of --on"),
+        (["attack", "--run-id", "x", "--model", "m", "--on", "--set", "p=1"], "--model takes one"),
+        (["attack", "--run-id", "x", "--model", "m", "--set", "p"], "expected KEY=VALUE"),
+        (["attack", "--run-id", "x", "--on"], "--on, --off, --target and --set need --model"),
+        (["sweep", "formation-wedge", "--mean-loss", "0:1:3"], "rates must be below 1"),
+        (["sweep", "formation-wedge", "--mean-loss", "0.1", "--mean-burst", "0.5"],
+         "--mean-burst: mean bursts must be >= 1"),
+    ],
+)  # fmt: skip
+def test_model_flags_refuse_bad_use_in_one_line(argv, match):
+    proc = subprocess.run(
+        [sys.executable, "-P", "-m", "testudo.cli", *argv, *(["--connect", "tcp/127.0.0.1:1"]
+                                                            if argv[0] == "attack" else [])],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and match in lines[0], proc.stderr
