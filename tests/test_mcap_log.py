@@ -174,16 +174,18 @@ def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]
     with open(src, "rb") as f:
         msgs = [(c.topic, m.data, m.log_time) for _, c, m in make_reader(f).iter_messages()]
     gc.collect()
-    tracemalloc.start()
+    tracemalloc.start(64)
     try:
-        base = tracemalloc.get_traced_memory()[0]
         log = McapLog(out, scenario_text="", run_info={}, segment_bytes=segment_bytes)
         for topic, data, t in msgs:
             log.write(topic, data, t)
         gc.collect()
-        held = tracemalloc.get_traced_memory()[0] - base
+        snapshot = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
+    # Only what this loop allocated (a frame of this file on the stack): threads left by
+    # earlier tests in the same process allocate meanwhile, and CI once counted 3.9 MB.
+    held = sum(t.size for t in snapshot.traces if any(f.filename == __file__ for f in t.traceback))
     log.close()
     chunks = 0
     for p in log.paths:
