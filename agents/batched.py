@@ -54,7 +54,15 @@ from testudo.agents.dos import (
 from testudo.agents.measures import consensus_error
 from testudo.agents.noise import Stream, noise_rng, sqrt_factor, stream
 from testudo.agents.transform import DelayFreeTransform
+from testudo.errors import ScenarioError
 from testudo.scenario import Scenario
+
+
+def batchable(scenario: Scenario) -> bool:
+    """The batched engine covers `scenario`: no deception attacks (those run per agent, by
+    testudo.agents.simulate, which `simulate` then picks)."""
+    return not scenario.attack.deceptions
+
 
 # Runs are simulated in chunks whose draws fit in about this many bytes.
 _CHUNK_BYTES = 64 * 2**20
@@ -179,6 +187,11 @@ def simulate_batch(
         raise ValueError(f"frame: {frame!r} is not one of {', '.join(FRAMES)}")
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
+    if not batchable(scenario):
+        raise ScenarioError(
+            f"{scenario.path}: attack.inject/replay: the batched engine has no deception "
+            "attacks; the reference engine has (simulate --engine reference)"
+        )
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
     if isinstance(draws, Draws):
         want_n = (runs, n_agents, T, dyn.l + dyn.n)

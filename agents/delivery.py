@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Mapping
-from typing import Generic, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -103,6 +103,8 @@ class Delivery(Generic[P]):
         drops: (sender, packet step, attacking sources) per dropped packet.
         delayed: (sender, tau) per packet of this step still in flight.
         sent: the packets of this step that came for this receiver.
+        deceived: the ground truth of this step's packets a deception attack changed
+            (testudo.messages.Deceived), whatever their fate.
     """
 
     receiver: int
@@ -112,6 +114,7 @@ class Delivery(Generic[P]):
     drops: tuple[tuple[int, int, tuple[str, ...]], ...] = ()
     delayed: tuple[tuple[int, int], ...] = ()
     sent: int = 0
+    deceived: tuple = ()
 
 
 class Decision(Protocol):
@@ -120,6 +123,7 @@ class Decision(Protocol):
     step: int
     drop: np.ndarray
     tau: np.ndarray | None
+    deception: Any  # testudo.agents.deception.DeceptionStep | None
 
     def droppers(self, edge: int) -> list[str]: ...
 
@@ -133,6 +137,7 @@ def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decis
         packets: sender -> its packet of the step, for the senders whose packet came.
         decision: the attack's decision for the step.
     """
+    packets, deceived = _deceive(receiver, packets, decision)
     sl, senders, sub = links._into[receiver]
     present = np.zeros(links.agents, dtype=bool)
     present[[s for s in senders if s in packets]] = True
@@ -151,7 +156,16 @@ def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decis
         ),
         (),
         sum(f != MISSING for f in fate),
+        deceived,
     )
+
+
+def _deceive(receiver: int, packets: Mapping, decision: Decision) -> tuple[Mapping, tuple]:
+    """The step's packets as the deception attacks change them for `receiver`, before the DoS
+    and the delays decide their fate (testudo.agents.deception)."""
+    if decision.deception is None:
+        return packets, ()
+    return decision.deception.apply(receiver, packets)
 
 
 class Transit(Generic[P]):
@@ -175,6 +189,7 @@ class Transit(Generic[P]):
         a packet's step."""
         if decision.tau is None:
             return inbox(self.links, receiver, packets, decision)
+        packets, deceived = _deceive(receiver, packets, decision)
         sl, senders, _ = self.links._into[receiver]
         k = decision.step
         arriving = self._flight.pop((k, receiver), [])
@@ -203,6 +218,7 @@ class Transit(Generic[P]):
             tuple((s, step_of(p), tuple(decision.droppers(e))) for e, s, p in lost),
             tuple(delayed),
             sent,
+            deceived,
         )
 
 

@@ -25,6 +25,7 @@ import dataclasses
 import numpy as np
 
 from testudo.agents.attack_models import DelayDraw, process_of
+from testudo.agents.deception import Deceiver, DeceptionStep
 from testudo.agents.delivery import Links
 from testudo.agents.noise import Stream, attack_rng, link_rng, model_rng
 from testudo.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
@@ -125,6 +126,7 @@ class AttackDecision:
     tau: np.ndarray | None = None  # [edge] delays, None without delay models
     parts: tuple[tuple[str, np.ndarray], ...] = ()  # (source, [edge] bool)
     hits: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)  # model -> units
+    deception: DeceptionStep | None = None  # injections and replays (testudo.agents.deception)
 
     def droppers(self, edge: int) -> list[str]:
         """The sources that attack `edge` at this step."""
@@ -174,6 +176,7 @@ class AttackProcess:
             self._procs.append(process_of(m, runs, len(units)))
             self._switch.append(np.ones(len(units), dtype=bool))
         self.has_delay = any(isinstance(m, DelayModel) for m in self.models)
+        self._deception_names = tuple(d.name for d in cfg.deceptions)
         # each unit as the record names it: [receiver] or [sender, receiver]
         self._unit_names = [
             [[u] if isinstance(u, int) else list(u) for u in model_units(scenario, m)]
@@ -312,7 +315,8 @@ class AttackProcess:
         for i, m in enumerate(self.models):
             if m.name == name:
                 return i
-        known = ", ".join(m.name for m in self.models) or "none in this scenario"
+        known = ", ".join([m.name for m in self.models] + list(self._deception_names))
+        known = known or "none in this scenario"
         raise CommandError(f"model: {name!r} is not a fault model of the scenario ({known})")
 
     def _mode_masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -329,6 +333,20 @@ class AttackModel(AttackProcess):
         self._rngs = [chain_rng(scenario, run, c) for c in attack_chains(scenario)]
         self._model_rngs = model_streams(scenario, run)
         self._widths = model_widths(scenario)
+        self.deceiver = Deceiver(scenario, run=run) if scenario.attack.deceptions else None
+
+    def apply(self, command: AttackCommand) -> AttackCommand:
+        """Apply one live command (a deception attack's switch or retune included)."""
+        if (
+            isinstance(command, SwitchModel | TuneModel)
+            and self.deceiver is not None
+            and command.model in self.deceiver.names
+        ):
+            target = command.target if isinstance(command, SwitchModel) else None
+            if target is not None and target not in self.followers:
+                raise CommandError(f"target: {target!r} is not a follower id")
+            return self.deceiver.command(command)
+        return super().apply(command)
 
     def decide(self, step: int) -> AttackDecision:
         """The attack at `step` (steps must be decided in order: the streams advance)."""
@@ -346,4 +364,10 @@ class AttackModel(AttackProcess):
             name: [units[name][u] for u in np.flatnonzero(mask[0]).tolist()]
             for name, mask in att.hits
         }
-        return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts, hits)
+        deception = None
+        if self.deceiver is not None:
+            _, _, off = self._masks
+            exempt = frozenset(r for r, o in zip(self.followers, off.tolist(), strict=True)
+                               if o or not self.enabled)  # fmt: skip
+            deception = self.deceiver.draw(step, exempt=exempt)
+        return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts, hits, deception)

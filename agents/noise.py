@@ -28,6 +28,7 @@ class Stream(enum.IntEnum):
     MARKOV = 7  # (run, model, unit...): a Gilbert-Elliott chain (unit: receiver or link)
     BUDGET = 8  # (run, model, unit...): a budget DoS chain's "random" strategy draws
     DELAY = 9  # (run, model, sender, receiver): a delay model's draws on one edge
+    INJECT = 10  # (run, model, sender, receiver): an injection's draws on one edge
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:

@@ -114,6 +114,7 @@ def inbox_record(step: int, d: Delivery[Packet], missing: list[int], lost: list[
         lost,
         [Drop(s, k, list(by)) for s, k, by in d.drops],
         [Delay(s, t) for s, t in d.delayed],
+        list(d.deceived),
     )
 
 

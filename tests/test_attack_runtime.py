@@ -57,6 +57,32 @@ max_steps = 4
 distribution = "geometric"
 mean = 1.5
 """,
+    "deception": """
+[[attack.inject]]
+targets = [2]
+start = 5
+stop = 30
+value = [0.5, -0.25]
+[[attack.inject]]
+senders = [4]
+mode = "noise"
+value = [0.01, 0.02]
+probability = 0.5
+[[attack.inject]]
+scope = "link"
+links = [[2, 1]]
+mode = "scale"
+value = [1.1, 0.9]
+start = 10
+[[attack.replay]]
+senders = [5]
+capture = [3, 8]
+start = 20
+stop = 45
+[[attack.delay]]
+steps = 1
+targets = [6]
+""",
 }
 
 
@@ -74,7 +100,7 @@ def by_step(msgs, key) -> list[dict]:
 @pytest.mark.parametrize(
     ("name", "packed"),
     [("markov", False), ("budget-link", False), ("delay", True), ("combined", False),
-     ("combined", True)],
+     ("combined", True), ("deception", False), ("deception", True)],
 )  # fmt: skip
 def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
     T = 50
@@ -103,6 +129,10 @@ def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
     assert dropped > 0, "the model attacked nothing: the comparison would be weak"
     if "delay" in MODELS[name]:
         assert sum(s.get("delayed", 0) for s in steps) > 0
+    if name == "deception":  # the ground truth of every changed packet is on both records
+        truth = [m.get("deceived", []) for r in range(1, 7) for m in got[("agent", str(r),
+                 "inbox")]]  # fmt: skip
+        assert sum(map(len, truth)) > 50
 
 
 def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):

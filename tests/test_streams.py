@@ -22,6 +22,7 @@ EXPECTED = {
     "MARKOV": 7,
     "BUDGET": 8,
     "DELAY": 9,
+    "INJECT": 10,
 }
 
 

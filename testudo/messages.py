@@ -64,6 +64,19 @@ class Delay(Message, array_like=True):
     steps: int
 
 
+class Deceived(Message):
+    """Ground truth of a packet a deception attack changed (testudo.agents.deception): the
+    packet as its sender sent it, as it was delivered, the attacks that changed it, and for a
+    replay the step the delivered content comes from (`source`)."""
+
+    sender: int
+    step: int
+    attacks: list[str]
+    sent: Packet
+    delivered: Packet
+    source: int | None = None
+
+
 class Inbox(Message):
     """What the proxy delivers to `receiver` for step k.
 
@@ -82,6 +95,7 @@ class Inbox(Message):
     lost: list[int] = []
     drops: list[Drop] = []
     delayed: list[Delay] = []
+    deceived: list[Deceived] = []
 
 
 class State(Message):

@@ -23,10 +23,15 @@ from pydantic import BaseModel, ConfigDict, Field
 from testudo.attack_config import (
     BudgetDoS,
     DelayModel,
+    Inject,
     MarkovLoss,
     RawBudget,
     RawDelay,
+    RawInject,
     RawMarkov,
+    RawReplay,
+    Replay,
+    build_deceptions,
     build_models,
 )
 from testudo.errors import ScenarioError
@@ -107,6 +112,8 @@ class _Attack(BaseModel):
     markov: list[RawMarkov] = []
     budget: list[RawBudget] = []
     delay: list[RawDelay] = []
+    inject: list[RawInject] = []
+    replay: list[RawReplay] = []
 
 
 class _View(BaseModel):
@@ -225,6 +232,13 @@ class AttackConfig:
     markov: tuple[MarkovLoss, ...] = ()
     budget: tuple[BudgetDoS, ...] = ()
     delay: tuple[DelayModel, ...] = ()
+    inject: tuple[Inject, ...] = ()
+    replay: tuple[Replay, ...] = ()
+
+    @property
+    def deceptions(self) -> tuple[Inject | Replay, ...]:
+        """The deception attacks (testudo.attack_config), injections then replays."""
+        return (*self.inject, *self.replay)
 
     @property
     def models(self) -> tuple[MarkovLoss | BudgetDoS | DelayModel, ...]:
@@ -307,6 +321,11 @@ class Scenario:
         if run.steps < 1:
             raise ScenarioError(f"{self.path}: run.steps: must be at least 1, got {run.steps}")
         return dataclasses.replace(self, run=run)
+
+    def without_deception(self) -> Scenario:
+        """The scenario less its injections and replays: the DoS-only network."""
+        attack = dataclasses.replace(self.attack, inject=(), replay=())
+        return dataclasses.replace(self, attack=attack)
 
 
 NO_ATTACK = AttackConfig(0.0, 0, "receiver", (), (), ())
@@ -460,7 +479,7 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
         agents.append(Agent(i, _ro(x0), _ro(gain), _ro(offset)))
     ids = range(len(agents))
     edges = _edges(path, raw.topology.edges, len(agents))
-    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges})
+    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges}, n)
     view = _view(path, raw.view, n)
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
@@ -525,7 +544,7 @@ def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, .
     return tuple(edges)
 
 
-def _attack(path: str, raw: _Attack | None, ids: range, edges: set) -> AttackConfig:
+def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> AttackConfig:
     if raw is None:
         return NO_ATTACK
     followers = tuple(i for i in ids if i > 0)
@@ -553,9 +572,11 @@ def _attack(path: str, raw: _Attack | None, ids: range, edges: set) -> AttackCon
         agents = check_ids(f"{key}.agents", p.agents) if p.agents is not None else followers
         periodic.append(PeriodicAttack(agents, p.period, p.length, p.phase))
     models = build_models(path, raw.markov, raw.budget, raw.delay, followers, edges)
+    taken = {m.name for kind in models for m in kind}
+    deceive = build_deceptions(path, raw.inject, raw.replay, followers, edges, n, taken)
     return AttackConfig(
         raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic),
-        *models,
+        *models, *deceive,
     )  # fmt: skip
 
 

@@ -194,7 +194,8 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
         sc.agents[0],
         *(dataclasses.replace(a, gain=G) for a, G in zip(sc.agents[1:], gains, strict=True)),
     )
-    cell = dataclasses.replace(sc, agents=agents).with_overrides(steps=max(sc.run.steps, 1000))
+    cell = dataclasses.replace(sc.without_deception(), agents=agents)  # the DoS-only network
+    cell = cell.with_overrides(steps=max(sc.run.steps, 1000))
     with np.errstate(over="ignore", invalid="ignore"):
         ms = simulate_batch(cell, CHECK_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
     horizon = precision_horizon(cell).step if frame == "absolute" else None

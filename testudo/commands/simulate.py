@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from testudo.agents.batched import Frame, simulate_batch
+from testudo.agents.batched import Frame, batchable, simulate_batch
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of, windows
 from testudo.agents.precision import precision_horizon
@@ -110,8 +110,14 @@ def simulate(
     if record is not None and frame == "leader":
         raise UsageError("--record: records the runtime's absolute coordinates; drop --frame")
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
-    chosen = "reference" if record is not None or engine == "reference" else "batched"
-    chosen_frame = resolve_frame(sc, frame, absolute=record is not None)
+    if engine == "batched" and not batchable(sc):
+        raise UsageError("--engine batched: has no deception attacks; use --engine reference")
+    per_agent = record is not None or engine == "reference" or not batchable(sc)
+    chosen = "reference" if per_agent else "batched"
+    if frame == "leader" and sc.attack.deceptions:
+        # a replayed or scaled estimate is not the same shift of the leader's state
+        raise UsageError("--frame leader: not with deception attacks (they act on absolute x^)")
+    chosen_frame = resolve_frame(sc, frame, absolute=record is not None or not batchable(sc))
     big = runs * sc.run.steps * len(sc.agents) > 200_000
     t0 = time.perf_counter()
     ms_runs, share = monte_carlo(
