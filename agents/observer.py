@@ -10,10 +10,65 @@ although the transformed measurement noise is coloured (see docs/paper-reading i
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from testudo.scenario import Dynamics
+
+
+def _logpdf(*args, **kwargs):
+    """filterpy.stats.logpdf on first use (only the filter's log-likelihood needs it)."""
+    from filterpy.stats import logpdf
+
+    return logpdf(*args, **kwargs)
+
+
+def _kalman_filter_class() -> type:
+    """filterpy.kalman.kalman_filter.KalmanFilter, loaded without filterpy's package __init__.
+
+    Those import all of filterpy and scipy.stats (0.8-1.5 s per process, issue 12), while
+    kalman_filter.py needs numpy, filterpy.common.helpers and, lazily, logpdf. The stand-in
+    parents are removed again, so a later `import filterpy` runs the real package (which then
+    reuses this module object).
+    """
+    name = "filterpy.kalman.kalman_filter"
+    if name in sys.modules:
+        return sys.modules[name].KalmanFilter
+    root = Path(importlib.util.find_spec("filterpy").submodule_search_locations[0])
+    saved = {k: sys.modules.get(k) for k in ("filterpy", "filterpy.kalman", "filterpy.common",
+                                             "filterpy.stats")}  # fmt: skip
+    try:
+        for k in saved:
+            sys.modules[k] = mod = types.ModuleType(k)
+            mod.__path__ = [str(root.joinpath(*k.split(".")[1:]))]
+        helpers = _load("filterpy.common.helpers", root / "common" / "helpers.py")
+        sys.modules["filterpy.common"].__dict__.update(
+            pretty_str=helpers.pretty_str, reshape_z=helpers.reshape_z
+        )
+        sys.modules["filterpy.stats"].logpdf = _logpdf
+        module = _load(name, root / "kalman" / "kalman_filter.py")
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+    return module.KalmanFilter
+
+
+def _load(name: str, path: Path) -> types.ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+KalmanFilter = _kalman_filter_class()
 
 
 class Observer:

@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
+from testudo.analysis.reader import read_run
 from testudo.bench import Context, fleet, runs, runtime, wire
 from testudo.cli import main
 from testudo.network import names
@@ -93,6 +94,7 @@ def test_figures_from_canned_measurements(tmp_path):
     ctx.cache["lockstep"] = {
         "per_agent": timing,
         "packed": dict(timing, processes=1, steps_per_s=400.0),
+        "cyclic": dict(timing, steps_per_s=1000.0),
         "bare_chain": {"steps": 10, "hops_per_step": 4, "steps_per_s": 5000.0, "hop_us_p50": 50},
     }
     ctx.cache["scale"] = {25: dict(timing, agents=26, steps_per_s=100.0)}
@@ -106,6 +108,16 @@ def test_figures_from_canned_measurements(tmp_path):
     assert (f.value, f.baseline, f.ratio) == (250.0, 5000.0, 0.05) and "400 steps/s" in f.note
     r = runtime.lockstep_ratio_to_bare_chain(ctx)
     assert r.value == pytest.approx(0.05) and "1 in 20" in r.note and "1 in 12" in r.note
+    c = runtime.lockstep_cyclic_steps_per_s(ctx)
+    assert (c.value, c.baseline, c.ratio) == (1000.0, 5000.0, 0.2)
+    cr = runtime.lockstep_cyclic_ratio_to_bare_chain(ctx)
+    assert cr.value == pytest.approx(0.2) and cr.ratio == pytest.approx(0.6)
+    assert "1 in 5.0" in cr.note and "the tree: 1 in 20.0" in cr.note
+    ctx.cache["startup"] = {"s": 3.0, "baseline_s": 1.5, "processes": 12, "all_s": [3.0, 4.0],
+                            "all_baseline_s": [1.5, 2.0]}  # fmt: skip
+    st = runtime.startup_s(ctx)
+    assert (st.value, st.baseline, st.ratio) == (3.0, 1.5, 2.0) and "3.0/4.0 s" in st.note
+    assert runtime.startup_baseline_s(ctx).value == 1.5
     n = runtime.n1000_steps_per_s(ctx)
     assert n.value == 100.0 and n.ratio == pytest.approx(0.4) and "N = 25 stands in" in n.note
     assert runtime.recorder_lost(ctx).value == 1.0
@@ -115,6 +127,15 @@ def test_figures_from_canned_measurements(tmp_path):
 
 
 # --- measurements on real processes ----------------------------------------------------------
+
+
+def test_startup_measures_real_runs_and_their_baseline(tmp_path):
+    wall, processes = runs.startup_wall(tmp_path)
+    assert processes == 12  # launcher, hub, proxy, clock, recorder, 7 agents
+    (run,) = tmp_path.glob("startup-*")
+    assert read_run(run / "run.mcap").steps == 1 and wall > 0
+    base = runs.baseline_startup(3)
+    assert 0 < base < wall
 
 
 def test_bare_chain_makes_its_round_trips():

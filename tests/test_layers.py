@@ -20,6 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -168,6 +169,7 @@ def test_tests_and_docs_use_the_namespace():
         "testudo.commands.record",
         "testudo.commands.proxy",
         "testudo.commands.clock",
+        "testudo.commands.router",
     ],
 )
 def test_relay_roles_load_neither_scipy_nor_filterpy(module):
@@ -179,3 +181,34 @@ def test_relay_roles_load_neither_scipy_nor_filterpy(module):
         [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
+
+
+def test_agent_role_loads_the_kalman_module_alone():
+    """filterpy's package __init__ pulls in scipy.stats (issue 12: ~1 s per agent process)."""
+    code = (
+        "import sys, testudo.commands.agent, testudo.network.agent_host as h; "
+        "from testudo.agents.observer import KalmanFilter; "
+        "print(KalmanFilter.__module__, sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('scipy', 'filterpy')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == [
+        "filterpy.kalman.kalman_filter",
+        "['filterpy.common.helpers',",
+        "'filterpy.kalman.kalman_filter']",
+    ]
+
+
+def test_the_real_filterpy_still_imports_after_the_kalman_module_alone():
+    code = (
+        "from testudo.agents.observer import KalmanFilter; import filterpy.kalman as k; "
+        "import filterpy; print(k.KalmanFilter is KalmanFilter, filterpy.__version__, "
+        "k.UnscentedKalmanFilter.__name__, filterpy.stats.logpdf([0.0], [0.0], [[1.0]]))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split()[:3] == ["True", "2.0.0", "UnscentedKalmanFilter"]
+    assert float(out.stdout.split()[3]) == pytest.approx(-0.5 * np.log(2 * np.pi), rel=1e-12)

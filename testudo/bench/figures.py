@@ -30,6 +30,13 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "lockstep_steps_per_s": ("lockstep", runtime.lockstep_steps_per_s),
     "bare_chain_steps_per_s": ("lockstep", runtime.bare_chain_steps_per_s),
     "lockstep_ratio_to_bare_chain": ("lockstep", runtime.lockstep_ratio_to_bare_chain),
+    "lockstep_cyclic_steps_per_s": ("lockstep", runtime.lockstep_cyclic_steps_per_s),
+    "lockstep_cyclic_ratio_to_bare_chain": (
+        "lockstep",
+        runtime.lockstep_cyclic_ratio_to_bare_chain,
+    ),
+    "startup_s": ("start-up", runtime.startup_s),
+    "startup_baseline_s": ("start-up", runtime.startup_baseline_s),
     "n100_steps_per_s": ("scale", runtime.n100_steps_per_s),
     "n1000_steps_per_s": ("scale", runtime.n1000_steps_per_s),
     "recorder_msgs_per_s": ("recorder and proxy", runtime.recorder_msgs_per_s),

@@ -22,6 +22,7 @@ import psutil
 
 from testudo.analysis.reader import read_run
 from testudo.bench.fleet import write_fleet
+from testudo.scenario import load_scenario, shipped_dir
 
 WARM = 0.1  # leading fraction of the steps left out of the steady-state rate
 MAX_PER_PROCESS = 39  # bigger fleets spread over processes: both cores do agent work
@@ -120,3 +121,39 @@ def fleet_run(followers: int, workdir: Path, *, steps: int, per_proc: int | None
     k = per_proc or per_process(agents)
     out = workdir / f"run-{followers}-k{k}"
     return timed_run(path, out, steps=steps, per_proc=k, agents=agents)
+
+
+def cyclic_run(workdir: Path, *, steps: int, per_proc: int = 1) -> RunTiming:
+    """A timed run of the shipped formation-wedge: the paper's graph, with its cycles 1 <-> 2 and
+    4 <-> 5 (every step of an agent on a cycle waits for a round trip through the proxy)."""
+    path = shipped_dir() / "formation-wedge.toml"
+    agents = len(load_scenario(path).agents)
+    out = workdir / f"run-wedge-k{per_proc}"
+    return timed_run(path, out, steps=steps, per_proc=per_proc, agents=agents)
+
+
+def startup_wall(workdir: Path) -> tuple[float, int]:
+    """(wall seconds, processes) of `testudo run formation-wedge --steps 1 --no-dashboard`: the
+    launcher, hub, proxy, clock, recorder and one process per agent, from exec to exit."""
+    path = shipped_dir() / "formation-wedge.toml"
+    out = workdir / f"startup-{time.time_ns()}"
+    argv = [sys.executable, "-P", "-m", "testudo.cli", "run", str(path), "--out", str(out),
+            "--steps", "1", "--no-dashboard", "--quiet"]  # fmt: skip
+    t0 = time.perf_counter()
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        raise RuntimeError(f"testudo run --steps 1 exited {done.returncode}: {done.stderr[-800:]}")
+    return wall, 5 + len(load_scenario(path).agents)
+
+
+def baseline_startup(processes: int) -> float:
+    """Wall seconds for `processes` interpreters, started together, that import zenoh and numpy
+    and exit: what any Python role costs before testudo's own imports."""
+    argv = [sys.executable, "-P", "-c", "import numpy, zenoh"]
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen(argv) for _ in range(processes)]
+    codes = [p.wait(timeout=RUN_TIMEOUT_S) for p in procs]
+    if any(codes):
+        raise RuntimeError(f"import numpy, zenoh exited {codes}")
+    return time.perf_counter() - t0

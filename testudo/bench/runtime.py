@@ -49,6 +49,7 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         # of the two is the messaging limit the ratio is taken against
         before = wire.bare_chain(_sizes(ctx)["chain_steps"])
         one = runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=1)
+        cyclic = runs.cyclic_run(_workdir(ctx), steps=n)
         # quick: no packed run (each run costs seconds of start-up)
         packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
         after = wire.bare_chain(_sizes(ctx)["chain_steps"])
@@ -56,6 +57,7 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         chain["both_steps_per_s"] = [before["steps_per_s"], after["steps_per_s"]]
         ctx.cache["lockstep"] = {
             "per_agent": dataclasses.asdict(one),
+            "cyclic": dataclasses.asdict(cyclic),
             "packed": None if packed is None else dataclasses.asdict(packed),
             "bare_chain": chain,
         }
@@ -79,6 +81,74 @@ def lockstep_steps_per_s(ctx: Context) -> Figure | None:
         baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
         ratio=one["steps_per_s"] / chain["steps_per_s"],
         note=f"7 agent processes, {one['steps']} steps, start-up {one['startup_s']:.1f} s{also}",
+    )
+
+
+def lockstep_cyclic_steps_per_s(ctx: Context) -> Figure | None:
+    """Steps/s of `testudo run` of formation-wedge (the paper's graph, with cycles; 7 agent
+    processes); baseline: the bare chain of the lockstep figure."""
+    m = _lockstep(ctx)
+    cyc, chain = m["cyclic"], m["bare_chain"]
+    return Figure(
+        value=cyc["steps_per_s"],
+        unit="steps/s",
+        baseline=chain["steps_per_s"],
+        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
+        ratio=cyc["steps_per_s"] / chain["steps_per_s"],
+        note=f"formation-wedge (cycles 1<->2, 4<->5), 7 agent processes, {cyc['steps']} steps, "
+        f"start-up {cyc['startup_s']:.1f} s",
+    )
+
+
+def lockstep_cyclic_ratio_to_bare_chain(ctx: Context) -> Figure | None:
+    """lockstep_cyclic_steps_per_s / bare_chain_steps_per_s (floor 1/5, target 1/3)."""
+    m = _lockstep(ctx)
+    r = m["cyclic"]["steps_per_s"] / m["bare_chain"]["steps_per_s"]
+    return Figure(
+        value=r,
+        unit="",
+        baseline=1 / 3,
+        baseline_name="target 1/3",
+        ratio=r * 3,
+        note=f"1 in {1 / r:.1f}; the floor is 1/5; the tree: 1 in "
+        f"{m['bare_chain']['steps_per_s'] / m['per_agent']['steps_per_s']:.1f}",
+    )
+
+
+def _startup(ctx: Context) -> dict[str, Any]:
+    if "startup" not in ctx.cache:
+        # the run and its baseline alternate, best of each (load on the 2 cores drifts)
+        walls, base = [], []
+        for _ in range(1 if ctx.quick else 3):
+            wall, processes = runs.startup_wall(_workdir(ctx))
+            walls.append(wall)
+            base.append(runs.baseline_startup(processes))
+        ctx.cache["startup"] = {"s": min(walls), "baseline_s": min(base), "processes": processes,
+                                "all_s": walls, "all_baseline_s": base}  # fmt: skip
+    return ctx.cache["startup"]
+
+
+def startup_s(ctx: Context) -> Figure | None:
+    """Wall time of a 7-agent `testudo run --steps 1 --no-dashboard` (target <= 3 x baseline)."""
+    st = _startup(ctx)
+    return Figure(
+        value=st["s"],
+        unit="s",
+        baseline=st["baseline_s"],
+        baseline_name=f"{st['processes']} processes importing zenoh and numpy",
+        ratio=st["s"] / st["baseline_s"],
+        note=f"formation-wedge, {st['processes']} processes (launcher, hub, proxy, clock, "
+        f"recorder, 7 agents); runs " + "/".join(f"{v:.1f}" for v in st["all_s"]) + " s",
+    )
+
+
+def startup_baseline_s(ctx: Context) -> Figure | None:
+    """The processes of startup_s, started together, importing only zenoh and numpy."""
+    st = _startup(ctx)
+    return Figure(
+        value=st["baseline_s"],
+        unit="s",
+        note="/".join(f"{v:.2f}" for v in st["all_baseline_s"]) + " s",
     )
 
 
