@@ -26,5 +26,6 @@ from testudo.agents.measures import formation_errors as formation_errors
 from testudo.agents.measures import noise_floor as noise_floor
 from testudo.agents.noise import Stream as Stream
 from testudo.agents.predictor import NeighbourPredictor as NeighbourPredictor
+from testudo.agents.protocol import PaperProtocol as PaperProtocol
 from testudo.agents.protocol import consensus_input as consensus_input
 from testudo.agents.transform import DelayFreeTransform as DelayFreeTransform

@@ -7,8 +7,9 @@ agents) calls the same three methods per step k, in the order the paper's timing
 1. :meth:`AgentCore.sense`   measure y(k) (k >= h2), form y~(k), update -> x^(k|k); returns the
    packet {k, x^(k|k), u(k-1)} to send (testudo.messages.Packet);
 2. :meth:`AgentCore.act`     take the packets the network delivered for step k, predict the
-   missing neighbours, compute u(k) by (9); returns the state record {x, z, x^, u}
-   (testudo.messages.State);
+   missing neighbours, ask the follower's controller for u(k) (testudo.controller: an
+   Observation in, u out; the paper's (9), testudo.agents.protocol.PaperProtocol, unless the
+   scenario names another); returns the state record {x, z, x^, u} (testudo.messages.State);
 3. :meth:`AgentCore.advance` filter predict with B_bar u(k); the plant applies u(k-h1).
 
 With a :class:`testudo.agents.frame.LeaderFrame` the core keeps its numbers relative to the
@@ -23,11 +24,18 @@ from collections.abc import Collection, Iterable
 import numpy as np
 
 from testudo.agents.frame import LeaderFrame
-from testudo.agents.noise import noise_rng, restart_rng, sqrt_factor
+from testudo.agents.noise import controller_seed, noise_rng, restart_rng, sqrt_factor
 from testudo.agents.observer import Observer
 from testudo.agents.predictor import NeighbourPredictor
-from testudo.agents.protocol import consensus_input
+from testudo.agents.protocol import PaperProtocol
 from testudo.agents.transform import DelayFreeTransform
+from testudo.controller import (
+    ControllerContext,
+    NeighbourView,
+    Observation,
+    build_controller,
+    checked_control,
+)
 from testudo.messages import Packet, State, vector
 from testudo.scenario import Scenario
 
@@ -61,7 +69,7 @@ class AgentCore:
         self._gain = spec.gain
         self._offset = spec.offset
         # The feed-forward u_0 of (9) cancels in the leader frame.
-        self._u0 = scenario.leader_input if frame is None else np.zeros(dyn.m)
+        self._u0 = _ro(scenario.leader_input if frame is None else np.zeros(dyn.m))
         self._neighbours = scenario.in_neighbours(agent_id)
         self._offsets = {a.id: a.offset for a in scenario.agents}
         self.predictor = NeighbourPredictor(
@@ -73,6 +81,35 @@ class AgentCore:
         )
         self.step = 0
         self._u = zero_u
+        self.controller = None if self.is_leader else self._make_controller(run)
+
+    def _make_controller(self, run: int):
+        """The follower's controller, built once (the leader keeps its own input u_0)."""
+        sc, dyn = self.scenario, self._dyn
+        spec = sc.controller
+        if spec is not None and self._frame is not None:
+            raise ValueError(
+                f"the leader frame is exact only for the built-in protocol (9), not for "
+                f"{spec.name}: run it in the absolute frame"
+            )
+        ctx = ControllerContext(
+            agent=self.id,
+            scenario=sc,
+            A=dyn.A,
+            B=dyn.B,
+            B_bar=_ro(self.transform.B_bar),
+            C_bar=_ro(self.transform.C_bar),
+            gain=self._gain,
+            offset=self._offset,
+            neighbours=self._neighbours,
+            leader_input=self._u0,
+            dt=sc.run.dt,
+            run=run,
+            seed=controller_seed(sc.run.seed, run, self.id),
+        )
+        if spec is None:
+            return build_controller(PaperProtocol, {}, ctx)
+        return build_controller(spec.cls, spec.kwargs, ctx)
 
     @property
     def is_leader(self) -> bool:
@@ -121,21 +158,32 @@ class AgentCore:
                     pkt.sender not in newest or pkt.step > newest[pkt.sender].step
                 ):
                     newest[pkt.sender] = pkt
+            fresh = set()
             for sender, pkt in sorted(newest.items()):
                 if self.predictor.newer(sender, pkt.step):
                     u_prev = vector(pkt.u_prev)
                     if self._frame is not None and pkt.step >= 1:  # "hold": u(s-1) = u' + u_0
                         u_prev = u_prev + self.scenario.leader_input
                     self.predictor.receive(sender, pkt.step, vector(pkt.x_hat), u_prev)
-            terms = []
+                    fresh.add(sender)
+            views = []
             for sender, weight in self._neighbours:
-                if sender in lost:
-                    continue
-                est = self.predictor.estimate(sender, k)
-                if est is not None:
-                    terms.append((weight, est, self._offsets[sender]))
-            assert self._gain is not None
-            u = consensus_input(self._gain, x_hat, self._offset, terms, self._u0)
+                gone = sender in lost
+                # a lost neighbour is not predicted (it is left out of (9) for good)
+                est = None if gone else self.predictor.estimate(sender, k)
+                views.append(
+                    NeighbourView(
+                        sender,
+                        weight,
+                        self._offsets[sender],
+                        None if est is None else _ro_view(est),
+                        self.predictor.staleness(sender, k),
+                        sender in fresh and not gone,
+                        gone,
+                    )
+                )
+            obs = Observation(k, _ro_view(x_hat), self._u0, tuple(views))
+            u = checked_control(self.controller, obs, self.id, self._dyn.m)
         self._u = u
         return State(k, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(), u.tolist())
 
@@ -172,3 +220,16 @@ class AgentCore:
         self._rng = restart_rng(self.scenario.run.seed, self.id, step)
         self._u = u
         self.step = step
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _ro_view(a: np.ndarray) -> np.ndarray:
+    """A read-only view: a controller cannot write into the filter's or predictor's arrays."""
+    v = a.view()
+    v.flags.writeable = False
+    return v

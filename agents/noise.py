@@ -29,6 +29,7 @@ class Stream(enum.IntEnum):
     BUDGET = 8  # (run, model, unit...): a budget DoS chain's "random" strategy draws
     DELAY = 9  # (run, model, sender, receiver): a delay model's draws on one edge
     INJECT = 10  # (run, model, sender, receiver): an injection's draws on one edge
+    CONTROLLER = 11  # (run, agent): the seed a follower's controller gets (ControllerContext)
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:
@@ -57,6 +58,11 @@ def model_rng(
     """The generator of fault model `model` (its index within its kind) on one unit."""
     key = (unit,) if isinstance(unit, int) else tuple(unit)
     return stream(tag, seed, run, model, *key)
+
+
+def controller_seed(seed: int, run: int, agent: int) -> int:
+    """ControllerContext.seed of follower `agent`: a 63-bit integer from its own stream."""
+    return int(stream(Stream.CONTROLLER, seed, run, agent).integers(1 << 63))
 
 
 def restart_rng(seed: int, agent: int, step: int) -> np.random.Generator:

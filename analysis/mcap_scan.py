@@ -22,6 +22,7 @@ from testudo.network.mcap_log import segment_files
 
 MAGIC = b"\x89MCAP0\r\n"
 _CHANNEL, _MESSAGE, _CHUNK, _METADATA, _DATA_END, _FOOTER = 0x04, 0x05, 0x06, 0x0C, 0x0F, 0x02
+_ATTACHMENT = 0x09
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
 
@@ -53,7 +54,8 @@ class McapScan:
     """The records of one MCAP file, in file order.
 
     Iterate :meth:`records` for ("channel", id, topic), ("message", channel id, log time ns,
-    payload) and ("metadata", name, {key: value}) tuples. Afterwards `complete` says whether
+    payload), ("metadata", name, {key: value}) and ("attachment", name, media type, data)
+    tuples. Afterwards `complete` says whether
     the data section ended properly and `problem` why not (cut short or a corrupt record).
     """
 
@@ -105,6 +107,11 @@ class McapScan:
             elif op == _METADATA:
                 name, p = _string(buf, body)
                 yield ("metadata", name, _string_map(buf, p))
+            elif op == _ATTACHMENT:  # log time, create time, name, media type, data, crc
+                name, p = _string(buf, body + 16)
+                media, p = _string(buf, p)
+                (n,) = _U64.unpack_from(buf, p)
+                yield ("attachment", name, media, bytes(buf[p + 8 : p + 8 + n]))
             elif top and op in (_DATA_END, _FOOTER):
                 return True
         return not top

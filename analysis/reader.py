@@ -105,6 +105,7 @@ class _Raw:
 
     def __init__(self) -> None:
         self.metadata: dict[str, dict[str, str]] = {}
+        self.attachments: dict[str, bytes] = {}
         self.run_ids: set[str] = set()
         self.by_kind: dict[tuple, list[Any]] = defaultdict(list)
         self.step_log_ns: dict[int, int] = {}  # proxy/step: step -> log time
@@ -135,6 +136,8 @@ def _read_file(path: Path, raw: _Raw) -> None:
         elif rec[0] == "channel":
             kind = _kind(rec[2], raw)
             kinds[rec[1]] = None if kind is None else (kind, _decoder(rec[2]))
+        elif rec[0] == "attachment":
+            raw.attachments.setdefault(rec[1], rec[3])
         else:
             raw.metadata.setdefault(rec[1], rec[2])
     if scan.problem is not None:
@@ -190,10 +193,22 @@ def read_run(paths: list[Path] | tuple[Path, ...] | Path | str) -> RunData:
             raise RunFileError(f"{label}: several runs in these files: {sorted(raw.run_ids)}")
         run_id = next(iter(raw.run_ids))
     try:
-        scenario = parse_scenario(raw.metadata["scenario"]["toml"], f"{label} [scenario]")
+        scenario = parse_scenario(
+            raw.metadata["scenario"]["toml"],
+            f"{label} [scenario]",
+            controller_source=_controller_source(raw),
+        )
     except ScenarioError as exc:
         raise RunFileError(f"recorded scenario is unusable: {exc}") from None
     return _assemble(files, run_id, scenario, info, raw)
+
+
+def _controller_source(raw: _Raw) -> str | None:
+    """The recorded source of the run's controller file (network/mcap_log): the record is
+    read without the folder it was run from."""
+    name = raw.metadata.get("controller", {}).get("source", "")
+    data = raw.attachments.get(name) if name else None
+    return None if data is None else data.decode()
 
 
 def _json_or_text(v: str) -> object:

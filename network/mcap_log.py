@@ -3,7 +3,10 @@
 Each channel's schema comes from its message type (testudo.network.names.message_type and
 testudo.messages.json_schema).
 
-The scenario's TOML text goes in as metadata ("scenario"), with the run's facts ("run").
+The scenario's TOML text goes in as metadata ("scenario"), with the run's facts ("run"); a
+scenario's own [protocol] controller is named with its params in metadata "controller", and
+its source file is stored as an attachment ("controller/<file name>", text/x-python), so that
+the record can be analysed and the run reproduced without the original folder.
 Chunks are small and every chunk is flushed, so a writer killed with -9 loses little: the
 non-seeking reader salvages everything up to the last complete chunk (see analysis/).
 
@@ -20,11 +23,13 @@ from __future__ import annotations
 import glob
 import json
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import BinaryIO
 
 from mcap.writer import CompressionType, IndexType, Writer
 
+from testudo.controller import ControllerSpec
 from testudo.messages import json_schema
 from testudo.network.foxglove import derived_schema
 from testudo.network.names import message_type
@@ -32,6 +37,26 @@ from testudo.network.names import message_type
 CHUNK_SIZE = 32 * 1024
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
 _SEGMENT = re.compile(r"\.(\d+)\.mcap$")
+CONTROLLER_MEDIA_TYPE = "text/x-python"
+
+
+def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
+    """The "controller" metadata record: reference, class, params (JSON), attachment name."""
+    return {
+        "ref": spec.ref,
+        "class": spec.name,
+        "params": json.dumps(spec.kwargs, default=_plain),
+        "source": controller_attachment(spec) if spec.source else "",
+    }
+
+
+def _plain(value: object) -> object:
+    """JSON for the frozen forms of TOML params (ControllerSpec): tables as objects."""
+    return dict(value) if isinstance(value, Mapping) else list(value)  # type: ignore[call-overload]
+
+
+def controller_attachment(spec: ControllerSpec) -> str:
+    return f"controller/{spec.source_name}"
 
 
 def segment_key(path: Path) -> tuple[str, int]:
@@ -92,6 +117,7 @@ class McapLog:
         *,
         scenario_text: str,
         run_info: dict[str, object],
+        controller: ControllerSpec | None = None,
         chunk_size: int = CHUNK_SIZE,
         segment_bytes: int = 0,
     ) -> None:
@@ -101,6 +127,7 @@ class McapLog:
         self.paths = [self.path]  # every segment written, in order
         self._scenario_text = scenario_text
         self._run_info = {k: json.dumps(v) for k, v in run_info.items()}
+        self._controller = controller
         self._chunk_size = chunk_size
         self._segment_bytes = segment_bytes
         self._seq = 0
@@ -126,6 +153,17 @@ class McapLog:
         self._writer.start(profile="testudo", library="testudo")
         self._writer.add_metadata("scenario", {"toml": self._scenario_text})
         self._writer.add_metadata("run", self._run_info)
+        spec = self._controller
+        if spec is not None:
+            self._writer.add_metadata("controller", controller_metadata(spec))
+            if spec.source:
+                self._writer.add_attachment(
+                    create_time=0,
+                    log_time=0,
+                    name=controller_attachment(spec),
+                    media_type=CONTROLLER_MEDIA_TYPE,
+                    data=spec.source.encode(),
+                )
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
 

@@ -55,7 +55,8 @@ class Recorder:
             # The float64 horizon K of these absolute coordinates (agents/precision.py).
             "precision_horizon": precision_horizon,
         }
-        self.log = McapLog(path, scenario_text=sc.text, run_info=info, segment_bytes=segment_bytes)
+        self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
+                           segment_bytes=segment_bytes)  # fmt: skip
         self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
         self._last = sc.run.steps - 1
         # The last step is complete when every state, the proxy's step record and its summary

@@ -4,7 +4,8 @@
   started by the launcher exits when the launcher dies (even by kill -9), because its parent
   pid changes when it is re-parented.
 - the scenario, either from a file or fetched from the run's queryable (names.scenario_key),
-  so that a process started by hand on another host needs only `--connect` and `--run-id`;
+  so that a process started by hand on another host needs only `--connect` and `--run-id`
+  (the source of a [protocol] controller file travels in the same reply);
 - liveliness: a token per role, declared after the role's subscribers, and a wait for a set
   of roles.
 """
@@ -63,12 +64,16 @@ def open_client(ep: Endpoints, *, timeout: float = 20.0, life: Lifetime | None =
 
 def scenario_reply(sc: Scenario) -> bytes:
     """What the scenario queryable answers: the TOML text and the run's overrides."""
-    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed))
+    spec = sc.controller
+    source = spec.source if spec is not None and spec.is_file else None
+    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source))
 
 
 def scenario_from_reply(payload: bytes) -> Scenario:
+    """The served scenario; its controller file's code comes with it (the file need not
+    exist on this host). A module controller ("pkg.mod:Class") must be importable here."""
     reply = decode(payload, ScenarioReply)
-    sc = parse_scenario(reply.toml, reply.path)
+    sc = parse_scenario(reply.toml, reply.path, controller_source=reply.controller_source)
     return sc.with_overrides(steps=reply.steps, seed=reply.seed)
 
 

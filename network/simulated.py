@@ -33,7 +33,9 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
     }
     link = scenario.attack.scope == "link"
     derived = DerivedChannels(scenario, run_id)  # the Foxglove channels, as the recorder's
-    with McapLog(path, scenario_text=scenario.text, run_info=info) as log:
+    with McapLog(
+        path, scenario_text=scenario.text, run_info=info, controller=scenario.controller
+    ) as log:
 
         def on_step(rec: StepRecord) -> None:
             seq = iter(range(1 << 30))  # log times within a step keep the write order

@@ -3,7 +3,7 @@
 Layers, bottom to top (the README's layout table):
 
 1. the scenario model, the messages and the errors (testudo, .errors, .messages, .scenario,
-   .attack_config);
+   .attack_config, .controller: the public controller API);
 2. the control maths (testudo.agents);
 3. the wire (testudo.network);
 4. analysis and the dashboard (testudo.analysis, testudo.dashboard);
@@ -41,7 +41,7 @@ def layer(module: str) -> int:
     if parts[0] != "testudo":
         raise ValueError(module)
     top = parts[1] if len(parts) > 1 else ""
-    if top in ("", "errors", "messages", "scenario", "scenarios", "attack_config"):
+    if top in ("", "errors", "messages", "scenario", "scenarios", "attack_config", "controller"):
         return 1
     if top == "agents":
         return 2

@@ -18,6 +18,7 @@ import pytest
 from mcap.reader import make_reader
 
 from testudo.agents.dos import AttackModel
+from testudo.analysis.reader import read_run
 from testudo.network import names
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
@@ -288,3 +289,42 @@ def test_a_role_that_dies_while_starting_is_one_line(tmp_path):
         lines[0],
     ), lines[0]
     assert "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_a_user_controller_in_processes_equals_the_built_in_simulation(tmp_path):
+    """scenarios/paper_protocol.py, run by every agent process, against the built-in (9)."""
+    user = ROOT / "scenarios" / "wedge-controller-paper.toml"
+    builtin = load_scenario(ROOT / "scenarios" / "formation-wedge.toml").with_overrides(steps=40)
+    proc = launch(user, tmp_path / "run", "byoc", "--steps", "40", "--agents-per-process", "2")
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    assert_same_states(
+        states(read_mcap(tmp_path / "run" / "run.mcap")), reference(builtin, tmp_path)
+    )
+    with open(tmp_path / "run" / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        names_ = [a.name for a in reader.iter_attachments()]
+    assert meta["controller"]["class"] == "PaperProtocol" and names_ == [
+        "controller/paper_protocol.py"
+    ]
+
+
+def test_a_failing_controller_ends_the_run_cleanly_and_keeps_the_record(tmp_path):
+    (tmp_path / "bad.py").write_text(
+        "class Bad:\n    def __init__(self, ctx):\n        self.ctx = ctx\n"
+        "    def control(self, obs):\n"
+        "        if self.ctx.agent == 2 and obs.step == 12:\n"
+        "            raise RuntimeError('boom')\n"
+        "        return obs.leader_input\n"
+    )
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(EX1.read_text() + '\n[protocol]\ncontroller = "bad.py:Bad"\n')
+    proc = launch(scenario, tmp_path / "run", "byocbad", "--steps", "200")
+    out = finish(proc)
+    assert proc.returncode == 1, out
+    line = "testudo run: agent/2 stopped: testudo: error: Bad: agent 2, step 12: control() raised"
+    assert line + " RuntimeError: boom; ending the run" in out, out
+    data = read_run(tmp_path / "run" / "run.mcap")
+    assert 12 <= data.steps < 200  # every step done before it is on the record
+    assert leftovers("byocbad") == []

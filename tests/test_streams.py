@@ -23,6 +23,7 @@ EXPECTED = {
     "BUDGET": 8,
     "DELAY": 9,
     "INJECT": 10,
+    "CONTROLLER": 11,
 }
 
 

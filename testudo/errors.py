@@ -42,5 +42,10 @@ class RunFileError(TestudoError):
     """A recorded run (MCAP) that cannot be read or holds no testudo run."""
 
 
+class ControllerError(TestudoError):
+    """A controller (testudo.controller) that failed while running: it raised, or returned a
+    wrong shape or a non-finite value. `Class: agent i, step k: problem`."""
+
+
 class UsageError(TestudoError):
     """A command-line flag or combination of flags that makes no sense (the CLI's own)."""

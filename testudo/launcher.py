@@ -6,11 +6,13 @@ then the recorder, the proxy, the clock and the agent processes, all as
 session (process group) with its output in DIR/logs/. `-P` keeps the working directory off
 sys.path: a user's own `agents/` or `network/` folder cannot shadow testudo's modules. A role
 that dies while the run starts ends the run with one line: the role, its exit status and the
-last line of its log. The clock allows step 0 once every
-role is alive. The run ends by itself when the proxy, the clock and the agents have exited;
-then the recorder finalises DIR/run.mcap and the hub goes. Ctrl-C / SIGTERM take the same way
-down (terminate, kill after a deadline) and keep what was recorded. Every child also exits
-when the launcher dies (it watches its parent pid), so kill -9 leaves nothing behind.
+last line of its log; so does an agent that stops with a testudo error later (a failing
+[protocol] controller: exit status 2), and the record keeps every step done. The clock allows
+step 0 once every role is alive. The run ends by itself when the proxy, the clock and the
+agents have exited; then the recorder finalises DIR/run.mcap and the hub goes. Ctrl-C /
+SIGTERM take the same way down (terminate, kill after a deadline) and keep what was recorded.
+Every child also exits when the launcher dies (it watches its parent pid), so kill -9 leaves
+nothing behind.
 """
 
 from __future__ import annotations
@@ -380,6 +382,12 @@ def _drive(run: _Run, life) -> int:
                           f"the run started: {run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
                     return 1
                 run.event("died", c, code=c.proc.returncode, step=run.done + 1)
+                if c.role.startswith("agent/") and c.proc.returncode == 2:
+                    # a testudo error (a failing controller): no restart can mend it
+                    why = run.last_log_line(c)
+                    print(f"testudo run: {c.role} stopped: {why}; ending the run (the record "
+                          "keeps every step done)", file=sys.stderr)  # fmt: skip
+                    return 1
                 if finished_at is None:
                     _restart(run, c)
             if finished_at is not None and time.monotonic() > finished_at + 5.0:

@@ -312,12 +312,14 @@ class Event(Message):
 
 
 class ScenarioReply(Message):
-    """What the run's scenario queryable answers: the TOML text and the run's overrides."""
+    """What the run's scenario queryable answers: the TOML text and the run's overrides, and
+    the source of its [protocol] controller file (so an agent on another host runs it too)."""
 
     toml: str
     path: str
     steps: int
     seed: int
+    controller_source: str | None = None
 
 
 # --- encoding, decoding, schemas -----------------------------------------------------------------

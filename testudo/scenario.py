@@ -14,7 +14,7 @@ import math
 import tomllib
 from collections import deque
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import pydantic
@@ -34,6 +34,7 @@ from testudo.attack_config import (
     build_deceptions,
     build_models,
 )
+from testudo.controller import ControllerSpec, load_controller
 from testudo.errors import ScenarioError
 
 Compensation = Literal["predict", "hold", "none"]
@@ -126,6 +127,9 @@ class _View(BaseModel):
 class _Protocol(BaseModel):
     model_config = _STRICT
     compensation: Compensation = "predict"
+    # "file.py:Class" (next to the scenario) or "pkg.mod:Class"; None: the paper's (9)
+    controller: str | None = None
+    params: dict[str, Any] | None = None  # [protocol.params]: the class's keyword arguments
 
 
 class _File(BaseModel):
@@ -273,6 +277,7 @@ class Scenario:
     view: ViewConfig | None
     compensation: Compensation
     state_names: tuple[str, ...] | None = None  # [view] state_names, one per component of x
+    controller: ControllerSpec | None = None  # [protocol] controller; None: the paper's (9)
 
     @property
     def state_labels(self) -> tuple[str, ...]:
@@ -377,8 +382,12 @@ def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(text, str(p))
 
 
-def parse_scenario(text: str, path: str = "<scenario>") -> Scenario:
-    """Validate scenario TOML text; `path` names it in error messages."""
+def parse_scenario(
+    text: str, path: str = "<scenario>", *, controller_source: str | None = None
+) -> Scenario:
+    """Validate scenario TOML text; `path` names it in error messages (and anchors a relative
+    [protocol] controller file). `controller_source`: that file's text, when the scenario
+    came over the network (testudo.network.role) and the file may not exist here."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -392,7 +401,7 @@ def parse_scenario(text: str, path: str = "<scenario>") -> Scenario:
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
         raise ScenarioError(f"{path}: {loc}: {msg}") from None
-    return _build(raw, text, path)
+    return _build(raw, text, path, controller_source)
 
 
 def _matrix(path: str, key: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -437,7 +446,7 @@ def _covariance(path: str, key: str, value, size: int, *, definite: bool) -> np.
     return a
 
 
-def _build(raw: _File, text: str, path: str) -> Scenario:
+def _build(raw: _File, text: str, path: str, controller_source: str | None = None) -> Scenario:
     d = raw.dynamics
     A = _matrix(path, "dynamics.A", d.A, (None, None))
     n = A.shape[0]
@@ -484,6 +493,7 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
     del ids
+    controller = _controller(path, raw.protocol, controller_source)
     return Scenario(
         name=name,
         description=raw.description or "",
@@ -498,7 +508,16 @@ def _build(raw: _File, text: str, path: str) -> Scenario:
         view=view,
         compensation=raw.protocol.compensation,
         state_names=state_names,
+        controller=controller,
     )
+
+
+def _controller(path: str, raw: _Protocol, source: str | None) -> ControllerSpec | None:
+    if raw.controller is None:
+        if raw.params:
+            raise ScenarioError(f"{path}: protocol.params: given without protocol.controller")
+        return None
+    return load_controller(path, raw.controller, raw.params, source=source)
 
 
 def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, ...]:

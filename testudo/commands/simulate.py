@@ -2,13 +2,17 @@
 
 It runs the batched engine (testudo.agents.batched), which equals the per-agent reference
 (testudo.agents.simulate) run by run; `--record` and `--engine reference` take the reference
-path. With an unstable A it runs in the leader frame by default (exact, no float64 horizon);
+path. A scenario with its own [protocol] controller (testudo.controller) runs on the reference
+path in absolute coordinates: the batched engine and the leader frame are exact only for the
+built-in protocol (9); simulate says so once, on stderr. With an unstable A it runs in the
+leader frame by default (exact, no float64 horizon);
 in the absolute frame the steps past the precision horizon K (testudo.agents.precision) are
 reported as "precision lost from step K", and the verdict looks only at the steps before K.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Literal
@@ -112,12 +116,18 @@ def simulate(
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
     if engine == "batched" and not batchable(sc):
         raise UsageError("--engine batched: has no deception attacks; use --engine reference")
-    per_agent = record is not None or engine == "reference" or not batchable(sc)
+    own = sc.controller is not None  # a user's controller: the per-agent loop (it says so)
+    if fast_draws and own:
+        raise UsageError(f"--fast-draws: the batched engine cannot run {sc.controller.name}")
+    per_agent = record is not None or engine == "reference" or not batchable(sc) or own
     chosen = "reference" if per_agent else "batched"
     if frame == "leader" and sc.attack.deceptions:
         # a replayed or scaled estimate is not the same shift of the leader's state
         raise UsageError("--frame leader: not with deception attacks (they act on absolute x^)")
-    chosen_frame = resolve_frame(sc, frame, absolute=record is not None or not batchable(sc))
+    absolute = record is not None or not batchable(sc) or own
+    chosen_frame = resolve_frame(sc, frame, absolute=absolute)
+    if own:
+        print(controller_note(sc, engine, frame), file=sys.stderr, flush=True)
     big = runs * sc.run.steps * len(sc.agents) > 200_000
     t0 = time.perf_counter()
     ms_runs, share = monte_carlo(
@@ -142,6 +152,19 @@ def simulate(
     else:
         _print_table(sc, result)
     return 0
+
+
+def controller_note(sc: Scenario, engine: str, frame: str) -> str:
+    """The one line a driver prints when the scenario's own controller makes it fall back."""
+    spec = sc.controller
+    assert spec is not None
+    asked = [f"--engine {engine}" if engine == "batched" else "",
+             f"--frame {frame}" if frame == "leader" else ""]  # fmt: skip
+    over = " (instead of " + " and ".join(a for a in asked if a) + ")" if any(asked) else ""
+    return (
+        f"testudo: controller {spec.name} ({spec.ref}): per-agent reference loop, absolute "
+        f"frame{over}; the batched engine and the leader frame run only the built-in (9)"
+    )
 
 
 def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
@@ -170,6 +193,8 @@ def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Fr
         "steps": sc.run.steps,
         "seed": sc.run.seed,
         "compensation": sc.compensation,
+        "controller": None if sc.controller is None else sc.controller.ref,
+        "controller_params": None if sc.controller is None else sc.controller.kwargs,
         "frame": frame,
         "ms_consensus_error": [float(v) for v in ms],
         "ms_std_error": [float(v) for v in se] if runs > 1 else None,
