@@ -258,13 +258,16 @@ def test_killed_proxy_clock_and_recorder_are_restarted_and_the_run_completes(tmp
     rows = first[("proxy", "step")] + second[("proxy", "step")]
     assert all(m["attacked"] == want[m["step"]] and "missing" not in m for m in rows)
     ref = reference(sc, tmp_path)
-    recorded = 0
-    for msgs in (first, second):
-        for a in sc.agents:
+    for a in sc.agents:
+        steps = set()
+        for msgs in (first, second):
             for m in msgs.get(("agent", str(a.id), "state"), []):
                 np.testing.assert_allclose(m["z"], ref["z"][m["step"], a.id], rtol=1e-9)
-                recorded += 1
-    assert recorded > 0.8 * T * len(sc.agents), recorded  # the recorder's gap is the rest
+                steps.add(m["step"])
+        # the one gap is the recorder's down time (its length depends on the machine's load)
+        gap = sorted(set(range(T)) - steps)
+        assert {0, T - 1} <= steps, (a.id, min(steps), max(steps))
+        assert not gap or gap == list(range(gap[0], gap[-1] + 1)), (a.id, gap)
     assert data is not None
     assert leftovers(rid) == []
 

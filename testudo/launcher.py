@@ -37,7 +37,7 @@ from testudo.errors import EndpointError, RunFileError, UsageError
 from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
 from testudo.network import names, security
 from testudo.network.mcap_log import next_segment
-from testudo.network.role import AliveWatch, Lifetime
+from testudo.network.role import AliveWatch, Lifetime, declare_alive
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import Scenario, load_scenario
 
@@ -113,6 +113,7 @@ class _Run:
         # filled in while the run goes
         self.session = self.watch = None
         self.subs: list = []
+        self.held: list = []  # the launcher's liveliness token
         self.summary: ProxySummary | None = None
         self.first_step: float | None = None
         self.last_step: float | None = None
@@ -286,6 +287,9 @@ def _drive(run: _Run, life) -> int:
         log = security.ACL_LOG if cfg.acl_log else security.ACL_LOG.split(",")[1]
         router_env = {"RUST_LOG": log, "NO_COLOR": "1"}
     run.start("router", router, finite=False, env=router_env)
+    # The roles start while the hub starts (each retries until it listens): their imports
+    # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.
+    _start_roles(run)
     session = _connect_hub(run, life)
     run.session = session
     inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
@@ -308,19 +312,8 @@ def _drive(run: _Run, life) -> int:
     run.events_pub = reliable_publisher(session, names.events(rid))
     watch = AliveWatch(session, rid)
     run.watch = watch
-    record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
-              "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
-    if run.horizon is not None:
-        record += ["--precision-horizon", str(run.horizon)]
-    run.start("recorder", record, finite=False, user="recorder")
-    run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
-              finite=True, user="proxy")  # fmt: skip
-    clock = [*run.role_args("clock"), "--wait-for", "recorder", "--pace", str(cfg.pace)]
-    run.start("clock", clock, finite=True, user="clock")
-    for group in agent_groups(sc, cfg.agents_per_process, cfg.external):
-        role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
-        run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))],
-                  finite=True, user=security.agent_role(group))  # fmt: skip
+    run.held.append(declare_alive(session, rid, "launcher"))  # after its subscribers
+    run.flush_events()
     if cfg.dashboard:
         _start_dashboard(run)
     if cfg.external:
@@ -400,6 +393,25 @@ def _drive(run: _Run, life) -> int:
                     return 0
 
 
+def _start_roles(run: _Run) -> None:
+    """The recorder, proxy, clock and agent processes of a run."""
+    cfg, sc = run.cfg, run.sc
+    record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
+              "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
+    if run.horizon is not None:
+        record += ["--precision-horizon", str(run.horizon)]
+    run.start("recorder", record, finite=False, user="recorder")
+    run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
+              finite=True, user="proxy")  # fmt: skip
+    clock = [*run.role_args("clock"), "--wait-for", "recorder", "launcher",
+             "--pace", str(cfg.pace)]  # fmt: skip
+    run.start("clock", clock, finite=True, user="clock")
+    for group in agent_groups(sc, cfg.agents_per_process, cfg.external):
+        role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
+        run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))],
+                  finite=True, user=security.agent_role(group))  # fmt: skip
+
+
 def _note_step(run: _Run, step: ProxyStep) -> None:
     """Track the proxy's progress; put a change in the missing senders on the record."""
     run.done = max(run.done, step.step)
@@ -470,6 +482,8 @@ def _shutdown(run: _Run) -> None:
             s.undeclare()
         if run.watch is not None:
             run.watch.undeclare()
+        for h in run.held:
+            h.undeclare()
         run.events_pub = None
         run.session.close()
     run.stop([c for c in run.children if c.role == "router"], TERM_S)

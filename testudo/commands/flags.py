@@ -70,6 +70,9 @@ def run_id_flag(run_id: str) -> str:
 RoleBody = Callable[[zenoh.Session, Scenario, Lifetime], bool]
 
 
+CONNECT_S = 60.0  # a role retries the hub this long (the launcher's own start-up deadline)
+
+
 def run_role(
     connect: tuple[str, ...],
     listen: tuple[str, ...],
@@ -85,7 +88,10 @@ def run_role(
     """Open the client session, resolve the scenario, run `body(session, sc, life)`, close."""
     run_id = run_id_flag(run_id)
     life = Lifetime()
-    session = open_client(endpoints(connect, listen, cfg=cfg, tls_ca=tls_ca), life=life)
+    # the launcher starts the roles with the hub: under load the hub may take a while to listen
+    session = open_client(
+        endpoints(connect, listen, cfg=cfg, tls_ca=tls_ca), timeout=CONNECT_S, life=life
+    )
     try:
         sc = resolve_scenario(session, run_id, scenario, steps=steps, seed=seed, life=life)
         return 0 if body(session, sc, life) else 1
