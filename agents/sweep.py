@@ -2,7 +2,9 @@
 
 Every cell runs the batched engine (testudo.agents.batched) on the same reference draws
 (common random numbers), so differences between cells come from the attack settings, not
-from sampling noise.
+from sampling noise. A scenario with its own [protocol] controller (testudo.controller) runs
+each cell on the per-agent reference loop instead (absolute frame), whose run r draws the
+agents' own streams: the same draws in every cell again.
 """
 
 from __future__ import annotations
@@ -13,10 +15,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from testudo.agents.batched import Frame, reference_draws, simulate_batch
+from testudo.agents.batched import Frame, batchable, reference_draws, simulate_batch
 from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import finite_or_none, judge, noise_floor
+from testudo.agents.measures import consensus_error, finite_or_none, judge, noise_floor, offsets_of
 from testudo.agents.precision import precision_horizon
+from testudo.agents.simulate import run_once
 from testudo.attack_config import MarkovLoss, Reach
 from testudo.scenario import NO_ATTACK, Scenario
 
@@ -118,7 +121,14 @@ def _sweep(
     shape = (len(out[out["rows"]]), len(out[out["cols"]]))
     live = {ij: c for ij, c in cells.items() if c is not None}
     out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
-    draws = reference_draws(next(iter(live.values())), range(runs)) if live else None
+    per_agent = not (sc.controller is None and batchable(sc))
+    if per_agent and frame != "absolute":
+        raise ValueError(
+            f"--frame {frame}: this scenario runs on the per-agent loop, absolute only"
+        )
+    draws = (
+        reference_draws(next(iter(live.values())), range(runs)) if live and not per_agent else None
+    )
     for mode in modes:
         floor = np.full(shape, np.nan)
         grew = np.zeros_like(floor, dtype=bool)
@@ -126,7 +136,10 @@ def _sweep(
         for (i, j), base_cell in live.items():
             cell = dataclasses.replace(base_cell, compensation=mode)
             with np.errstate(over="ignore", invalid="ignore"):
-                ms = simulate_batch(cell, runs, draws=draws, frame=frame).ms.mean(axis=0)
+                if per_agent:
+                    ms = _reference_ms(cell, runs)
+                else:
+                    ms = simulate_batch(cell, runs, draws=draws, frame=frame).ms.mean(axis=0)
             horizon = horizon_of(cell) if frame == "absolute" else None
             v = judge(ms, horizon, frame)
             floor[i, j] = noise_floor(ms[: v["valid_steps"]])
@@ -139,6 +152,12 @@ def _sweep(
             "precision_lost_from": lost.tolist(),
         }
     return out
+
+
+def _reference_ms(sc: Scenario, runs: int) -> np.ndarray:
+    """The mean-square formation error per step over `runs` runs of the per-agent loop."""
+    offsets = offsets_of(sc)
+    return np.mean([consensus_error(run_once(sc, run=r).z, offsets) for r in range(runs)], axis=0)
 
 
 def horizon_of(sc: Scenario) -> int | None:

@@ -30,6 +30,7 @@ from testudo.agents.theory import check_theorem1, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
 from testudo.analysis.attack_report import model_report
 from testudo.analysis.reader import RunData
+from testudo.controller import describe
 
 OUT_FACTOR = 10.0
 
@@ -202,6 +203,8 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         "source": run.run_info.get("source"),
         "scenario": sc.name,
         "compensation": sc.compensation,
+        "controller": describe(sc.controller),
+        "controller_params": {} if sc.controller is None else sc.controller.plain_params,
         "seed": sc.run.seed,
         "dt": sc.run.dt,
         "steps": T,
@@ -244,6 +247,7 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
 
 
 COMPARE_ROWS = (
+    ("controller", lambda r: r["controller"]),
     ("compensation", lambda r: r["compensation"]),
     ("seed", lambda r: r["seed"]),
     ("steps", lambda r: r["steps"]),

@@ -21,6 +21,7 @@ import numpy as np
 import viser
 
 from testudo.analysis.reader import RunData
+from testudo.controller import describe
 from testudo.dashboard.app import add_frame_control, frame_note
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FormationScene, follow, scene_transform
@@ -257,13 +258,17 @@ class ReplayApp:
         if now:
             lines.append(f"**commands at step {k}**: " + "; ".join(map(command_sentence, now)))
         if len(self.tracks) > 1:
-            lines += ["", "| run | colour | compensation | mean formation error at K |"]
-            lines.append("|---|---|---|---|")
+            lines += [
+                "",
+                "| run | colour | controller | compensation | mean formation error at K |",
+            ]
+            lines.append("|---|---|---|---|---|")
             for t in self.tracks:
                 err = _mean_error(t.run, k)
                 rgb = "#%02x%02x%02x" % (t.colour or (0, 0, 0))
                 lines.append(
-                    f"| {_label(t.run)} | {rgb} | {t.run.scenario.compensation} | {err:.3g} |"
+                    f"| {_label(t.run)} | {rgb} | {describe(t.run.scenario.controller)} | "
+                    f"{t.run.scenario.compensation} | {err:.3g} |"
                 )
         lines.append("")
         lines.append(frame_note(sc, str(self.frame.value), t0.scene))

@@ -12,6 +12,7 @@ import numpy as np
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.precision import precision_horizon
 from testudo.agents.theory import check_theorem1
+from testudo.controller import describe
 from testudo.dashboard.sentences import command_sentence
 from testudo.dashboard.store import Snapshot
 from testudo.scenario import Scenario
@@ -21,7 +22,10 @@ def theorem1_verdict(scenario: Scenario) -> str:
     """Theorem 1 for the scenario (testudo.agents.theory.check_theorem1)."""
     check = check_theorem1(scenario)
     rho = f"rho(A_x) {check.rho_closed_loop:.3f}, rho(observer) {check.rho_observer:.3f}"
-    return f"holds ({rho})" if check.schur else f"fails ({rho})"
+    verdict = f"holds ({rho})" if check.schur else f"fails ({rho})"
+    if scenario.controller is not None:  # the theorem speaks of (9) with the file's gains
+        verdict += f" for the built-in (9), not for {scenario.controller.name}"
+    return verdict
 
 
 def horizon_step(scenario: Scenario) -> int | None:
@@ -64,7 +68,8 @@ def render_status(
         else f"{pace_hz:g} steps/s"
     )
     lines = [
-        f"**run** `{run_id}` · **scenario** {scenario.name}",
+        f"**run** `{run_id}` · **scenario** {scenario.name} · **controller** "
+        f"{describe(scenario.controller)}",
         f"**step** {k} / {scenario.run.steps} · **t** {t} · **clock** {clock}",
         f"**pace** {pace} · measured {snap.step_rate:.1f} steps/s",
         f"**Theorem 1** {verdict}",

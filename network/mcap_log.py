@@ -23,7 +23,6 @@ from __future__ import annotations
 import glob
 import json
 import re
-from collections.abc import Mapping
 from pathlib import Path
 from typing import BinaryIO
 
@@ -45,14 +44,9 @@ def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
     return {
         "ref": spec.ref,
         "class": spec.name,
-        "params": json.dumps(spec.kwargs, default=_plain),
+        "params": json.dumps(spec.plain_params),
         "source": controller_attachment(spec) if spec.source else "",
     }
-
-
-def _plain(value: object) -> object:
-    """JSON for the frozen forms of TOML params (ControllerSpec): tables as objects."""
-    return dict(value) if isinstance(value, Mapping) else list(value)  # type: ignore[call-overload]
 
 
 def controller_attachment(spec: ControllerSpec) -> str:

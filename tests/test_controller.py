@@ -4,6 +4,7 @@ paper's (9) as a user controller equal bit for bit to the built-in, and the run-
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -17,8 +18,11 @@ from testudo import cli
 from testudo.agents.core import AgentCore
 from testudo.agents.noise import controller_seed
 from testudo.agents.simulate import run_once
+from testudo.agents.sweep import sweep_grid
 from testudo.analysis.reader import read_run
-from testudo.controller import ControllerSpec
+from testudo.commands import compare as compare_cmd
+from testudo.controller import ControllerSpec, describe
+from testudo.dashboard.status import theorem1_verdict
 from testudo.errors import ControllerError, ScenarioError
 from testudo.network.role import scenario_from_reply, scenario_reply
 from testudo.network.simulated import record_run
@@ -303,3 +307,67 @@ def test_the_scenario_served_to_a_run_carries_the_controller_source(tmp_path):
     got = scenario_from_reply(reply)
     assert got.controller.source == sc.controller.source and "# served" in got.controller.source
     assert_same_run(run_once(got), run_once(sc))
+
+
+def test_sweep_runs_a_user_controller_on_the_per_agent_loop():
+    """(9) from the user's file on the reference loop against the built-in on the batched
+    engine: two engines, one number per cell (to rounding)."""
+    kw = {"alphas": [0.0, 0.6], "bursts": [1, 3], "modes": ["predict", "none"], "runs": 2}
+    builtin = load_scenario(SCENARIOS / "formation-wedge.toml").with_overrides(steps=60)
+    user = load_scenario(SCENARIOS / "wedge-controller-paper.toml").with_overrides(steps=60)
+    want, got = sweep_grid(builtin, **kw), sweep_grid(user, **kw)
+    for mode in kw["modes"]:
+        np.testing.assert_allclose(
+            got["modes"][mode]["noise_floor"], want["modes"][mode]["noise_floor"], rtol=1e-9
+        )
+    assert got["modes"]["none"]["noise_floor"][1][1] > got["modes"]["none"]["noise_floor"][0][0]
+    with pytest.raises(ValueError, match="per-agent loop, absolute only"):
+        sweep_grid(user, **kw, frame="leader")
+
+
+def test_compare_puts_controllers_under_one_attack_in_one_table(tmp_path, capsys):
+    shipped = ["wedge-controller-paper", "wedge-controller-consensus", "wedge-controller-triggered"]
+    record = tmp_path / "builtin.mcap"
+    record_run(load_scenario(SCENARIOS / "formation-wedge.toml").with_overrides(steps=60), record)
+    args = ["compare", *shipped, str(record), "--steps", "60", "--out", str(tmp_path / "recs")]
+    assert cli.main([*args, "--json"]) == 0
+    runs = json.loads(capsys.readouterr().out)["runs"]
+    assert [r["controller"] for r in runs] == [
+        "PaperProtocol()",
+        "DeliveredConsensus(gain_scale=1.0)",
+        "EventTriggered(threshold=0.3, u_max=2.0)",
+        "(9) built-in",
+    ]
+    assert len({json.dumps(r["per_agent"]["3"]["attack_rate"]) for r in runs}) == 1  # one attack
+    assert runs[0]["ms_consensus_error"] == runs[3]["ms_consensus_error"]  # (9) is (9)
+    assert runs[1]["ms_consensus_error"] != runs[0]["ms_consensus_error"]
+    assert sorted(p.name for p in (tmp_path / "recs").iterdir()) == [
+        f"{s}.mcap" for s in sorted(shipped)
+    ]
+    # --attack: every scenario gets that file's [attack]; the table names the controllers
+    hostile = SCENARIOS / "wedge-hostile-network.toml"
+    assert cli.main(["compare", *shipped[:2], "--attack", str(hostile), "--steps", "60"]) == 0
+    table = capsys.readouterr().out
+    assert "controller" in table and "DeliveredConsensus" in table and "PaperProtocol" in table
+    want = record_run(
+        compare_cmd.with_attack(load_scenario(shipped[0]), hostile).with_overrides(steps=60),
+        tmp_path / "hostile.mcap",
+    )
+    assert want.attacked.any() and read_run(tmp_path / "hostile.mcap").scenario.attack.markov
+    assert cli.main(["compare", shipped[0]]) == 2
+    assert "at least two" in capsys.readouterr().err
+    assert cli.main(["compare", str(record), str(record), "--attack", str(hostile)]) == 2
+    assert "every input is a record" in capsys.readouterr().err
+    calm = write(tmp_path, "calm.toml", SMALL[: SMALL.index("[attack]")])
+    assert cli.main(["compare", *shipped[:2], "--attack", str(calm)]) == 2
+    assert "calm.toml: has no [attack] table" in capsys.readouterr().err
+
+
+def test_the_dashboard_names_the_controller_and_what_theorem_1_covers():
+    sc = load_scenario(SCENARIOS / "wedge-controller-triggered.toml")
+    assert describe(sc.controller) == "EventTriggered(threshold=0.3, u_max=2.0)"
+    assert describe(None) == "(9) built-in"
+    verdict = theorem1_verdict(sc)
+    assert verdict.startswith("holds (rho(A_x) ")
+    assert verdict.endswith(" for the built-in (9), not for EventTriggered")
+    assert "for the built-in" not in theorem1_verdict(load_scenario("formation-wedge"))

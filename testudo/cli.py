@@ -33,7 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dashboard": ("dashboard", "dashboard"),
     "replay": ("replay", "replay"),
     "analyze": ("analysis", "analyze"),
-    "compare": ("analysis", "compare"),
+    "compare": ("compare", "compare"),
     "bench": ("bench", "bench"),
 }
 _CONFIG = (tyro.conf.FlagCreatePairsOff,)  # `--json`, not `--json/--no-json`

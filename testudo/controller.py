@@ -170,8 +170,20 @@ class ControllerSpec:
         return dict(self.params)
 
     @property
+    def plain_params(self) -> dict[str, Any]:
+        """The params as plain JSON values (tables as dicts, arrays as lists)."""
+        return {k: _thawed(v) for k, v in self.params}
+
+    @property
     def is_file(self) -> bool:
         return _split(self.ref)[0].endswith(".py")
+
+
+def describe(spec: ControllerSpec | None) -> str:
+    """A controller's name for tables and the dashboard: class(params), or the built-in (9)."""
+    if spec is None:
+        return "(9) built-in"
+    return f"{spec.name}({', '.join(f'{k}={v}' for k, v in spec.params)})"
 
 
 def _split(ref: str) -> tuple[str, str]:
@@ -184,6 +196,14 @@ def _frozen(value: Any) -> Any:
         return tuple(_frozen(v) for v in value)
     if isinstance(value, dict):
         return types.MappingProxyType({k: _frozen(v) for k, v in value.items()})
+    return value
+
+
+def _thawed(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return [_thawed(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _thawed(v) for k, v in value.items()}
     return value
 
 

@@ -1,4 +1,4 @@
-"""`testudo analyze` and `testudo compare`: read finished runs (run.mcap) and explain them."""
+"""`testudo analyze`: read a finished run (run.mcap) and explain it (compare: commands/compare)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import tempfile
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import tyro
 from rich import box
 from rich.console import Console
@@ -16,8 +15,8 @@ from rich.table import Table
 
 from testudo.analysis.attack_report import report_rows
 from testudo.analysis.export import export_csv
-from testudo.analysis.metrics import analyse, blackout_errors, compare_table
-from testudo.analysis.plots import all_figures, figure_compare
+from testudo.analysis.metrics import analyse, blackout_errors
+from testudo.analysis.plots import all_figures
 from testudo.analysis.reader import read_run
 from testudo.analysis.report import (
     AGENT_HEADERS,
@@ -27,7 +26,6 @@ from testudo.analysis.report import (
     window_rows,
     write_html,
 )
-from testudo.errors import UsageError
 from testudo.messages import json_text
 
 RunPaths = Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN.mcap")]
@@ -107,56 +105,3 @@ def _print_run(m: dict) -> None:
 def _columns() -> int:
 
     return shutil.get_terminal_size((120, 40)).columns
-
-
-def compare(
-    runs: RunPaths,
-    /,
-    *,
-    plots: Path | None = None,
-    json: bool = False,
-) -> int:
-    """Compare recorded runs side by side (e.g. predict vs hold vs none, one seed).
-
-    Args:
-        runs: two or more run files (a directory counts as one run with its segments).
-        plots: write compare.png (the consensus errors overlaid) into this directory.
-        json: print the metrics of every run as JSON ({"runs": [...]}).
-    """
-    if len(runs) < 2:
-        raise UsageError("compare: give at least two runs")
-    results, labels = [], []
-    for p in runs:
-        data = read_run([p])
-        _warn(data)
-        results.append(analyse(data))
-        labels.append(f"{p.stem if p.is_file() else p.name} ({data.scenario.compensation})")
-    if plots is not None:
-        series = [
-            np.array([np.nan if v is None else v for v in r["ms_consensus_error"]]) for r in results
-        ]
-        figure_compare(labels, series, [r["dt"] for r in results], Path(plots) / "compare.png")
-    if json:
-        print(json_text({"runs": results}))
-        return 0
-
-    table = Table(title="runs side by side")
-    table.add_column("metric")
-    for label in labels:
-        table.add_column(label, justify="right")
-    for name, values in compare_table(results):
-        table.add_row(name, *[_cell(v) for v in values])
-    Console().print(table)
-    if plots is not None:
-        print(f"figure: {Path(plots) / 'compare.png'}")
-    return 0
-
-
-def _cell(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)

@@ -194,7 +194,7 @@ def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Fr
         "seed": sc.run.seed,
         "compensation": sc.compensation,
         "controller": None if sc.controller is None else sc.controller.ref,
-        "controller_params": None if sc.controller is None else sc.controller.kwargs,
+        "controller_params": None if sc.controller is None else sc.controller.plain_params,
         "frame": frame,
         "ms_consensus_error": [float(v) for v in ms],
         "ms_std_error": [float(v) for v in se] if runs > 1 else None,

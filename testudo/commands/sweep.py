@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -13,7 +14,7 @@ from rich.table import Table
 from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.commands.flags import ScenarioArg
-from testudo.commands.simulate import resolve_frame
+from testudo.commands.simulate import controller_note, resolve_frame
 from testudo.errors import UsageError
 from testudo.messages import json_text
 from testudo.scenario import COMPENSATION_MODES, load_scenario
@@ -112,6 +113,9 @@ def sweep(
     if runs < 1:
         raise UsageError(f"--runs: must be at least 1, got {runs}")
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    own = sc.controller is not None
+    if own:
+        print(controller_note(sc, "auto", frame), file=sys.stderr, flush=True)
     cells = len(alphas) * len(bursts) * len(mode_list)
     with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:
         task = bar.add_task("sweeping", total=cells)
@@ -124,7 +128,7 @@ def sweep(
                 mode_list,
                 runs,
                 on_cell=lambda: bar.advance(task),
-                frame=resolve_frame(sc, frame),
+                frame=resolve_frame(sc, "absolute" if own else frame),
             )
         except ValueError as exc:  # an argument the engine refuses (e.g. --frame)
             raise UsageError(f"sweep: {exc}") from None
