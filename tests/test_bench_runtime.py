@@ -95,6 +95,7 @@ def test_figures_from_canned_measurements(tmp_path):
         "per_agent": timing,
         "packed": dict(timing, processes=1, steps_per_s=400.0),
         "cyclic": dict(timing, steps_per_s=1000.0),
+        "cyclic_hub": dict(timing, steps_per_s=1200.0),
         "bare_chain": {"steps": 10, "hops_per_step": 4, "steps_per_s": 5000.0, "hop_us_p50": 50},
     }
     ctx.cache["scale"] = {25: dict(timing, agents=26, steps_per_s=100.0)}
@@ -110,6 +111,7 @@ def test_figures_from_canned_measurements(tmp_path):
     assert r.value == pytest.approx(0.05) and "1 in 20" in r.note and "1 in 12" in r.note
     c = runtime.lockstep_cyclic_steps_per_s(ctx)
     assert (c.value, c.baseline, c.ratio) == (1000.0, 5000.0, 0.2)
+    assert "proxy in the hub: 1200 steps/s" in c.note
     cr = runtime.lockstep_cyclic_ratio_to_bare_chain(ctx)
     assert cr.value == pytest.approx(0.2) and cr.ratio == pytest.approx(0.6)
     assert "1 in 5.0" in cr.note and "the tree: 1 in 20.0" in cr.note

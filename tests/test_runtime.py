@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -10,6 +11,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -328,3 +330,32 @@ def test_a_failing_controller_ends_the_run_cleanly_and_keeps_the_record(tmp_path
     data = read_run(tmp_path / "run" / "run.mcap")
     assert 12 <= data.steps < 200  # every step done before it is on the record
     assert leftovers("byocbad") == []
+
+
+def test_a_proxy_hosted_in_the_hub_matches_the_simulator_on_a_cyclic_graph(tmp_path):
+    """--proxy-in-hub (issue 12): formation-wedge's cycles 1 <-> 2 and 4 <-> 5, under attack,
+    with auth on (the hub's own session is trusted, the agents' links are not)."""
+    wedge = ROOT / "scenarios" / "formation-wedge.toml"
+    sc = load_scenario(wedge).with_overrides(steps=60)
+    assert {(1, 2), (2, 1)} <= {(e.sender, e.receiver) for e in sc.edges}
+    argv = cli("run", str(wedge), "--out", str(tmp_path / "run"), "--run-id", "eqhub",
+               "--steps", "60", "--quiet", "--no-dashboard", "--proxy-in-hub")  # fmt: skip
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    _LAUNCHED.append(proc)
+    roles: set[str] = set()
+    deadline = time.monotonic() + 60
+    while "agent" not in roles and time.monotonic() < deadline:  # until the agents start
+        with contextlib.suppress(psutil.Error):
+            roles = {c.cmdline()[4] for c in psutil.Process(proc.pid).children() if c.cmdline()}
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=0.05)  # the poll period
+            break  # it ended
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    assert "proxy" not in roles and {"router", "clock", "record"} <= roles, roles
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    model = AttackModel(sc)
+    want = [list(model.decide(k).attacked) for k in range(60)]
+    assert [m["attacked"] for m in msgs[("proxy", "step")]] == want and any(want)
+    assert leftovers("eqhub") == []

@@ -68,6 +68,7 @@ class Launch:
     tls_cert: Path | None = None  # the hub's certificate and key for tls/ endpoints
     tls_key: Path | None = None
     segment_mib: int = 0  # the recorder rolls to run.001.mcap, ... at this size (0: off)
+    proxy_in_hub: bool = False  # the hub's process hosts the proxy (2 hops a packet, not 4)
 
 
 @dataclasses.dataclass
@@ -286,6 +287,8 @@ def _drive(run: _Run, life) -> int:
         # refused logins always in router.log; every ACL decision only on request (TRACE)
         log = security.ACL_LOG if cfg.acl_log else security.ACL_LOG.split(",")[1]
         router_env = {"RUST_LOG": log, "NO_COLOR": "1"}
+    if cfg.proxy_in_hub:
+        router += ["--proxy", "--step-timeout", str(cfg.step_timeout)]
     run.start("router", router, finite=False, env=router_env)
     # The roles start while the hub starts (each retries until it listens): their imports
     # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.
@@ -347,6 +350,8 @@ def _drive(run: _Run, life) -> int:
                     _note_step(run, decode(payload, ProxyStep))
                 else:
                     run.summary = decode(payload, ProxySummary)
+                    if cfg.proxy_in_hub:  # no proxy process to exit: its summary ends it
+                        finished_at = finished_at or time.monotonic()
             if batch:
                 bar.update(task, completed=run.done + 1)
             if life.stop.is_set():
@@ -401,8 +406,9 @@ def _start_roles(run: _Run) -> None:
     if run.horizon is not None:
         record += ["--precision-horizon", str(run.horizon)]
     run.start("recorder", record, finite=False, user="recorder")
-    run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
-              finite=True, user="proxy")  # fmt: skip
+    if not cfg.proxy_in_hub:
+        run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
+                  finite=True, user="proxy")  # fmt: skip
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "launcher",
              "--pace", str(cfg.pace)]  # fmt: skip
     run.start("clock", clock, finite=True, user="clock")

@@ -64,11 +64,13 @@ def proxy_step_stamps(mcap: Path) -> dict[int, int]:
     return dict(enumerate(read_run(mcap).step_log_ns.tolist()))
 
 
-def timed_run(scenario: Path, out: Path, *, steps: int, per_proc: int, agents: int) -> RunTiming:
+def timed_run(
+    scenario: Path, out: Path, *, steps: int, per_proc: int, agents: int, extra: tuple = ()
+) -> RunTiming:
     """One `testudo run` to the end; raises RuntimeError with its output if it fails."""
     argv = [sys.executable, "-P", "-m", "testudo.cli", "run", str(scenario), "--out", str(out),
             "--steps", str(steps), "--agents-per-process", str(per_proc),
-            "--no-dashboard", "--quiet"]  # fmt: skip
+            "--no-dashboard", "--quiet", *extra]  # fmt: skip
     t0_ns, t0 = time.time_ns(), time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     log = out / "launcher.log"  # a file, not a pipe: the summary has a line per agent
@@ -123,13 +125,15 @@ def fleet_run(followers: int, workdir: Path, *, steps: int, per_proc: int | None
     return timed_run(path, out, steps=steps, per_proc=k, agents=agents)
 
 
-def cyclic_run(workdir: Path, *, steps: int, per_proc: int = 1) -> RunTiming:
+def cyclic_run(workdir: Path, *, steps: int, proxy_in_hub: bool = False) -> RunTiming:
     """A timed run of the shipped formation-wedge: the paper's graph, with its cycles 1 <-> 2 and
-    4 <-> 5 (every step of an agent on a cycle waits for a round trip through the proxy)."""
+    4 <-> 5 (every step of an agent on a cycle waits for a round trip through the proxy); with
+    `proxy_in_hub`, the hub's process hosts the proxy (`run --proxy-in-hub`)."""
     path = shipped_dir() / "formation-wedge.toml"
     agents = len(load_scenario(path).agents)
-    out = workdir / f"run-wedge-k{per_proc}"
-    return timed_run(path, out, steps=steps, per_proc=per_proc, agents=agents)
+    out = workdir / f"run-wedge{'-hub' if proxy_in_hub else ''}"
+    extra = ("--proxy-in-hub",) if proxy_in_hub else ()
+    return timed_run(path, out, steps=steps, per_proc=1, agents=agents, extra=extra)
 
 
 def startup_wall(workdir: Path) -> tuple[float, int]:

@@ -50,6 +50,7 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         before = wire.bare_chain(_sizes(ctx)["chain_steps"])
         one = runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=1)
         cyclic = runs.cyclic_run(_workdir(ctx), steps=n)
+        hub = None if ctx.quick else runs.cyclic_run(_workdir(ctx), steps=n, proxy_in_hub=True)
         # quick: no packed run (each run costs seconds of start-up)
         packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
         after = wire.bare_chain(_sizes(ctx)["chain_steps"])
@@ -58,6 +59,7 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         ctx.cache["lockstep"] = {
             "per_agent": dataclasses.asdict(one),
             "cyclic": dataclasses.asdict(cyclic),
+            "cyclic_hub": None if hub is None else dataclasses.asdict(hub),
             "packed": None if packed is None else dataclasses.asdict(packed),
             "bare_chain": chain,
         }
@@ -88,7 +90,8 @@ def lockstep_cyclic_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s of `testudo run` of formation-wedge (the paper's graph, with cycles; 7 agent
     processes); baseline: the bare chain of the lockstep figure."""
     m = _lockstep(ctx)
-    cyc, chain = m["cyclic"], m["bare_chain"]
+    cyc, chain, hub = m["cyclic"], m["bare_chain"], m.get("cyclic_hub")
+    also = "" if hub is None else f"; proxy in the hub: {hub['steps_per_s']:.0f} steps/s"
     return Figure(
         value=cyc["steps_per_s"],
         unit="steps/s",
@@ -96,7 +99,7 @@ def lockstep_cyclic_steps_per_s(ctx: Context) -> Figure | None:
         baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
         ratio=cyc["steps_per_s"] / chain["steps_per_s"],
         note=f"formation-wedge (cycles 1<->2, 4<->5), 7 agent processes, {cyc['steps']} steps, "
-        f"start-up {cyc['startup_s']:.1f} s",
+        f"start-up {cyc['startup_s']:.1f} s{also}",
     )
 
 

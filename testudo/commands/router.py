@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 from pathlib import Path
 
 import zenoh
@@ -10,6 +11,7 @@ import zenoh
 from testudo.commands.flags import EndpointList, endpoints, run_id_flag
 from testudo.errors import UsageError
 from testudo.network import security
+from testudo.network.proxy import Proxy
 from testudo.network.role import Lifetime, declare_alive, serve_scenario
 from testudo.network.session import open_session
 from testudo.scenario import load_scenario
@@ -26,6 +28,8 @@ def router(
     auth: Path | None = None,
     tls_cert: Path | None = None,
     tls_key: Path | None = None,
+    proxy: bool = False,
+    step_timeout: float = 2.0,
     cfg: EndpointList = (),
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
@@ -42,12 +46,20 @@ def router(
             (network/security access control; needs --run-id).
         tls_cert: server certificate for tls/HOST:PORT endpoints (with --tls-key).
         tls_key: the certificate's private key.
+        proxy: host the run's attack proxy in the hub's own session (needs --run-id and
+            --scenario): a packet then takes 2 hops, agent -> hub -> agent, instead of 4. The
+            hub's session is trusted; the access control sits on its links.
+        step_timeout: the hosted proxy's --step-timeout.
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
     if scenario is not None and run_id is None:
         raise UsageError("--scenario: needs --run-id (the run it belongs to)")
     if auth is not None and run_id is None:
         raise UsageError("--auth: needs --run-id (the run whose keys it guards)")
+    if proxy and (run_id is None or scenario is None):
+        raise UsageError("--proxy: needs --run-id and --scenario (the run it serves)")
+    if step_timeout <= 0:
+        raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key: give both or neither")
     zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
@@ -68,9 +80,15 @@ def router(
             if sc is not None:
                 held.append(serve_scenario(session, run_id, sc))
             held.append(declare_alive(session, run_id, "router"))
+        hosted = None
+        if proxy and sc is not None and run_id is not None:
+            hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout)
+            threading.Thread(target=hosted.run, name="proxy", daemon=True).start()
         while not life.stop.wait(0.2):
             if life.done():
                 break
+        if hosted is not None:
+            hosted.close()
         for h in held:
             h.undeclare()
         return 0

@@ -31,6 +31,7 @@ def run(
     tls_cert: Path | None = None,
     tls_key: Path | None = None,
     segment_mib: int = 0,
+    proxy_in_hub: bool = False,
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -57,6 +58,9 @@ def run(
         segment_mib: the recorder rolls to DIR/run.001.mcap, ... once a file holds this many
             MiB (bounded recorder memory for very long runs; 0 = one run.mcap). Each segment
             opens alone; `testudo analyze DIR` reads them all.
+        proxy_in_hub: the hub's process hosts the attack proxy: a packet takes 2 hops instead
+            of 4 (faster lockstep on graphs with cycles); a dead hub then ends the run, where a
+            proxy process of its own is restarted.
     """
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key go together")
@@ -87,5 +91,6 @@ def run(
             tls_cert=tls_cert,
             tls_key=tls_key,
             segment_mib=segment_mib,
+            proxy_in_hub=proxy_in_hub,
         )
     )
