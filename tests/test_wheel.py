@@ -3,7 +3,8 @@
 
 The wheel is built from the checkout's files (tracked and new, not ignored ones) and installed
 with pip into a venv outside the checkout; its dependencies come from the package index (pip's
-cache makes a second run fast).
+cache makes a second run fast). A user's controller beside a scenario in that folder runs
+through `simulate --record` and `run` to equal records.
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ import sys
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from testudo.analysis.reader import read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SHADOWS = ("agents", "network", "analysis", "dashboard")
@@ -99,3 +103,60 @@ def test_bench_runs_from_the_wheel(installed):
     figures = json.loads(bench.stdout)
     assert figures["lockstep_steps_per_s"] > 0 and figures["mc_speedup_vs_loop"] > 1
     assert figures["recorder_lost"] == 0
+
+
+USER_CONTROLLER = '''
+import numpy as np
+from testudo import Controller, ControllerContext, Observation
+
+
+class Dithered(Controller):
+    """(9) scaled by k, plus a small dither drawn from the context's seed."""
+
+    def __init__(self, ctx: ControllerContext, *, k: float = 1.0, dither: float = 0.0) -> None:
+        super().__init__(ctx)
+        self.k, self.dither = k, dither
+        self.rng = np.random.default_rng(ctx.seed)
+
+    def control(self, obs: Observation) -> np.ndarray:
+        me = obs.x_hat - self.ctx.offset
+        drive = np.zeros_like(me)
+        for nb in obs.neighbours:
+            if nb.x_hat is not None:
+                drive = drive + nb.weight * ((nb.x_hat - nb.offset) - me)
+        noise = self.dither * self.rng.standard_normal(self.ctx.m)
+        return self.k * (self.ctx.gain @ drive) + obs.leader_input + noise
+'''
+
+
+def test_a_users_controller_next_to_a_scenario_runs_in_simulate_and_run_alike(installed):
+    """A controller in a file beside a scenario in the user's folder (whose own agents/ and
+    network/ would shadow testudo's), through `simulate --record` and `run`: equal records."""
+    names = zipfile.ZipFile(installed["wheel"]).namelist()
+    assert "testudo/scenarios/paper_protocol.py" in names  # the shipped examples
+    bin_, project = installed["venv"] / "bin", installed["project"]
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    exp = project / "experiment"
+    exp.mkdir()
+    (exp / "my_controller.py").write_text(USER_CONTROLLER)
+    wedge = (ROOT / "scenarios" / "formation-wedge.toml").read_text()
+    (exp / "mine.toml").write_text(
+        wedge + '\n[protocol]\ncontroller = "my_controller.py:Dithered"\n'
+        "[protocol.params]\nk = 0.8\ndither = 0.001\n"
+    )
+    sim = _sh(bin_ / "testudo", "simulate", "experiment/mine.toml", "--steps", "30",
+              "--record", exp / "sim.mcap", cwd=project, env=env)  # fmt: skip
+    assert "controller Dithered (my_controller.py:Dithered): per-agent reference loop" in sim.stderr
+    run = _sh(bin_ / "testudo", "run", "experiment/mine.toml", "--no-dashboard", "--steps", "30",
+              "--quiet", "--out", exp / "run", cwd=project, env=env)  # fmt: skip
+    assert "steps completed: 30 of 30" in run.stdout, run.stdout
+    got, want = read_run(exp / "run" / "run.mcap"), read_run(exp / "sim.mcap")
+    for field in ("x", "z", "x_hat", "u"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
+    assert got.scenario.controller.kwargs == {"k": 0.8, "dither": 0.001}
+    # the dither is there (k = 0.8 alone would give other inputs than (9), but not noise)
+    plain = (exp / "mine.toml").read_text().replace("dither = 0.001", "dither = 0.0")
+    (exp / "plain.toml").write_text(plain)
+    _sh(bin_ / "testudo", "simulate", "experiment/plain.toml", "--steps", "30",
+        "--record", exp / "plain.mcap", cwd=project, env=env)  # fmt: skip
+    assert not np.array_equal(read_run(exp / "plain.mcap").u, want.u)
