@@ -371,3 +371,37 @@ def test_the_dashboard_names_the_controller_and_what_theorem_1_covers():
     assert verdict.startswith("holds (rho(A_x) ")
     assert verdict.endswith(" for the built-in (9), not for EventTriggered")
     assert "for the built-in" not in theorem1_verdict(load_scenario("formation-wedge"))
+
+
+def test_check_says_theorem_1_covers_the_built_in_protocol_only(capsys):
+    assert cli.main(["check", "wedge-controller-consensus", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)["covers"]
+    assert got == "built-in protocol (9) with the file's gains, not DeliveredConsensus"
+    assert cli.main(["check", "formation-wedge", "--json"]) == 0
+    assert (
+        json.loads(capsys.readouterr().out)["covers"]
+        == "built-in protocol (9) with the file's gains"
+    )
+
+
+def test_event_triggered_counts_its_triggers_and_saturates():
+    sc = load_scenario(SCENARIOS / "wedge-controller-triggered.toml")
+    ctx = AgentCore(sc, 3).controller.ctx  # agent 3 hears agent 2 only, weight 1
+    ctl = sc.controller.cls(ctx, threshold=0.3, u_max=2.0)
+    G, f3, f2 = ctx.gain, ctx.offset, sc.agents[2].offset
+    u0 = np.zeros(2)
+
+    def obs(k, x_hat_2):
+        view = testudo.NeighbourView(2, 1.0, f2, np.array(x_hat_2), 0, True, False)
+        return testudo.Observation(k, np.array(f3, dtype=float), u0, (view,))
+
+    # agent 3 sits at its offset; agent 2 at f2 + d: (9) gives G d
+    d1 = np.array([0.01, 0.0, 0.02, 0.0])
+    u1 = ctl.control(obs(0, f2 + d1))
+    np.testing.assert_allclose(u1, G @ d1)
+    d2 = d1 + np.array([0.0, 0.0, 0.05, 0.0])  # G moves by 0.25 < 0.3: held
+    np.testing.assert_array_equal(ctl.control(obs(1, f2 + d2)), u1)
+    assert ctl.triggers == 1
+    d3 = np.array([1.0, -1.0, 0.0, 0.0])  # G d3 = (3.9, -3.9): a trigger, clipped at 2
+    np.testing.assert_array_equal(ctl.control(obs(2, f2 + d3)), [2.0, -2.0])
+    assert ctl.triggers == 2

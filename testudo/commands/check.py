@@ -36,6 +36,9 @@ def _cplx(zs: np.ndarray) -> str:
     return "[" + ", ".join(parts) + "]"
 
 
+COVERS = "built-in protocol (9) with the file's gains"  # what every figure of `check` is about
+
+
 def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
@@ -73,6 +76,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         out["estimation"] = None if gap is None else gap.to_json()
         out["precision_horizon"] = horizon.step
         out["precision"] = horizon.to_json()
+        out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
         print(json_text(out))
         return 0
 
@@ -99,6 +103,9 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         con.print("verdict: [red]NOT Schur[/red]: Theorem 1 does not apply")
         for f in res.failures:
             con.print(f"  - {f}")
+    if sc.controller is not None:
+        con.print(f"note: Theorem 1 and the growth figures are of the {COVERS}; the scenario's "
+                  f"controller {sc.controller.name} is not covered (simulate it)")  # fmt: skip
     for line in attack_theory.rate_lines(sc):
         con.print(line)
     if growth is not None:
