@@ -25,11 +25,12 @@ import dataclasses
 import hashlib
 import importlib
 import inspect
+import math
 import sys
 import types
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -84,9 +85,8 @@ class ControllerContext:
         return self.A.shape[0]
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class NeighbourView:
-    """One in-neighbour j as follower i sees it at step k.
+class NeighbourView(NamedTuple):
+    """One in-neighbour j as follower i sees it at step k (immutable).
 
     Attributes:
         id: j (0 is the leader).
@@ -110,9 +110,10 @@ class NeighbourView:
     lost: bool
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class Observation:
-    """What follower i knows at step k, after its filter update (timing: docs/controllers.md).
+class Observation(NamedTuple):
+    """What follower i knows at step k, after its filter update (immutable; timing:
+    docs/controllers.md). Named tuples, not frozen dataclasses: one of each per follower and
+    step, and a tuple is built in a third of the time.
 
     Attributes:
         step: k.
@@ -386,7 +387,8 @@ def checked_control(controller: Any, obs: Observation, agent: int, m: int) -> np
             f"{name}: agent {agent}, step {obs.step}: control() returned shape {u.shape}, "
             f"expected ({m},)"
         )
-    if not np.isfinite(u).all() and _finite(obs):
+    # math.isfinite over the list: a fifth of the cost of np.isfinite(u).all() for small m
+    if not all(map(math.isfinite, u.tolist())) and _finite(obs):
         raise ControllerError(
             f"{name}: agent {agent}, step {obs.step}: control() returned a non-finite value "
             f"{u.tolist()} from finite observations"
