@@ -59,9 +59,9 @@ from testudo.scenario import Scenario
 
 
 def batchable(scenario: Scenario) -> bool:
-    """The batched engine covers `scenario`: no deception attacks (those run per agent, by
-    testudo.agents.simulate, which `simulate` then picks)."""
-    return not scenario.attack.deceptions
+    """The batched engine covers `scenario`: no deception attacks and no detector (those run
+    per agent, by testudo.agents.simulate, which `simulate` then picks)."""
+    return not scenario.attack.deceptions and scenario.detector.kind == "none"
 
 
 # Runs are simulated in chunks whose draws fit in about this many bytes.
@@ -189,8 +189,8 @@ def simulate_batch(
         raise ValueError(f"runs must be at least 1, got {runs}")
     if not batchable(scenario):
         raise ScenarioError(
-            f"{scenario.path}: attack.inject/replay: the batched engine has no deception "
-            "attacks; the reference engine has (simulate --engine reference)"
+            f"{scenario.path}: attack.inject/replay, protocol.detector: the batched engine has "
+            "neither deception attacks nor the detector; the reference engine has"
         )
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
     if isinstance(draws, Draws):

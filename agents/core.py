@@ -23,6 +23,7 @@ from collections.abc import Collection, Iterable
 
 import numpy as np
 
+from testudo.agents.detector import Chi2Detector, ResidualModel
 from testudo.agents.frame import LeaderFrame
 from testudo.agents.noise import controller_seed, noise_rng, restart_rng, sqrt_factor
 from testudo.agents.observer import Observer
@@ -79,6 +80,12 @@ class AgentCore:
             scenario.compensation,
             shift=None if frame is None else frame.predictor_shift(scenario.compensation),
         )
+        # [protocol] detector: absolute coordinates only (its test is of the packets as sent)
+        self.detector = None
+        if scenario.detector.kind == "chi2" and agent_id != 0:
+            if frame is not None:
+                raise ValueError("the chi-square detector runs in absolute coordinates only")
+            self.detector = Chi2Detector(ResidualModel.of(scenario), scenario.leader_input)
         self.step = 0
         self._u = zero_u
         self.controller = None if self.is_leader else self._make_controller(run)
@@ -149,6 +156,7 @@ class AgentCore:
         """
         k = self.step
         x_hat = self.observer.x_hat
+        verdicts = []
         if self.is_leader:
             u = np.array(self._u0)
         else:
@@ -161,6 +169,10 @@ class AgentCore:
             fresh = set()
             for sender, pkt in sorted(newest.items()):
                 if self.predictor.newer(sender, pkt.step):
+                    if self.detector is not None:  # a rejected packet counts as not delivered
+                        verdicts.append(self.detector.test(pkt))
+                        if not verdicts[-1].accepted:
+                            continue
                     u_prev = vector(pkt.u_prev)
                     if self._frame is not None and pkt.step >= 1:  # "hold": u(s-1) = u' + u_0
                         u_prev = u_prev + self.scenario.leader_input
@@ -185,7 +197,9 @@ class AgentCore:
             obs = Observation(k, _ro_view(x_hat), self._u0, tuple(views))
             u = checked_control(self.controller, obs, self.id, self._dyn.m)
         self._u = u
-        return State(k, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(), u.tolist())
+        return State(
+            k, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(), u.tolist(), verdicts
+        )
 
     def advance(self) -> None:
         """Step 5: filter predict with B_bar u(k); x(k+1) = A x(k) + B u(k-h1) + w(k)."""

@@ -98,3 +98,18 @@ def estimation_gap(dyn: Dynamics) -> EstimationGap:
         actual=float(np.trace(Sigma_post[:n, :n])),
         optimal=float(np.trace(Pa_post[:n, :n])),
     )
+
+
+def innovation_covariances(dyn: Dynamics) -> tuple[np.ndarray, np.ndarray]:
+    """(S as the filter (6) believes it, S as it is) in steady state: the innovation
+    y~(k) - C_bar x^(k|k-1) has covariance H Sigma_pred H^T + R under the coloured noise."""
+    tr = DelayFreeTransform(dyn)
+    A, Q, R, n = np.asarray(dyn.A), np.asarray(dyn.Q), np.asarray(dyn.R), dyn.n
+    P = sl.solve_discrete_are(A.T, tr.C_bar.T, Q, R)
+    _, K = _filtered(P, tr.C_bar, R)
+    F, G, H = _augmented(dyn)
+    Ka = np.zeros((F.shape[0], K.shape[1]))
+    Ka[:n] = K
+    M = F @ (np.eye(F.shape[0]) - Ka @ H)
+    Sigma_pred = sl.solve_discrete_lyapunov(M, F @ Ka @ R @ Ka.T @ F.T + G @ Q @ G.T)
+    return tr.C_bar @ P @ tr.C_bar.T + R, H @ Sigma_pred @ H.T + R

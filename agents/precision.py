@@ -157,7 +157,7 @@ def measured_floor(scenario: Scenario) -> float | None:
     if len(scenario.agents) > MEASURE_AGENTS:
         return None
     # the DoS floor: deception attacks are outside the batched engine (and of this estimate)
-    sc = scenario.without_deception().with_overrides(steps=MEASURE_STEPS)
+    sc = scenario.dos_only().with_overrides(steps=MEASURE_STEPS)
     with np.errstate(over="ignore", invalid="ignore"):
         ms = simulate_batch(sc, MEASURE_RUNS, draws="fast", frame="leader").ms.mean(axis=0)
     half = ms[MEASURE_STEPS // 2 :]

@@ -29,6 +29,7 @@ from testudo.agents.predictor import NeighbourPredictor
 from testudo.agents.theory import check_theorem1, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
 from testudo.analysis.attack_report import model_report
+from testudo.analysis.detector_report import deception_report, detector_report
 from testudo.analysis.reader import RunData
 from testudo.controller import describe
 
@@ -242,6 +243,8 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         },
         "per_agent": per_agent,
         "attack_models": model_report(run, ms),
+        "deception": deception_report(run),
+        "detector": detector_report(run),
         "theorem1": theorem1(sc),
     }
 
@@ -261,6 +264,10 @@ COMPARE_ROWS = (
         "times out of formation",
         lambda r: sum(len(a["formation"]["lost"]) for a in _followers(r)),
     ),
+    ("detector", lambda r: (r.get("detector") or {}).get("kind", "none")),
+    ("packets deceived", lambda r: sum(d["changed"] for d in r.get("deception", {}).values())),
+    ("false-alarm rate", lambda r: (r.get("detector") or {}).get("false_alarm_rate")),
+    ("detection rate", lambda r: (r.get("detector") or {}).get("detection_rate")),
     ("estimation RMSE (mean)", lambda r: _mean([a["estimation_rmse"] for a in _followers(r)])),
     (
         "blackout prediction RMSE (mean)",

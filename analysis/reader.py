@@ -74,6 +74,10 @@ class RunData:
     complete: bool
     warnings: tuple[str, ...]
     other: dict[str, list[Any]]
+    # (receiver, sender, packet step, attacks, replay source step or None) per changed packet
+    deceived: tuple[tuple[int, int, int, tuple[str, ...], int | None], ...] = ()
+    # (receiver, sender, packet step, age, statistic or None, accepted) per detector verdict
+    verdicts: tuple[tuple[int, int, int, int, float | None, bool], ...] = ()
 
     @property
     def t(self) -> np.ndarray:
@@ -229,9 +233,12 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
     x = np.full((top, A, n), np.nan)
     z, x_hat = np.full_like(x, np.nan), np.full_like(x, np.nan)
     u = np.full((top, A, m), np.nan)
+    verdicts = []
     for i, objs in enumerate(states):
         if not objs:
             continue
+        verdicts.extend((i, v.sender, v.step, v.age, v.statistic, v.accepted)
+                        for o in objs for v in o.verdicts)  # fmt: skip
         k = np.fromiter((o.step for o in objs), int, len(objs))
         have[k, i] = True
         x[k, i] = vector([o.x for o in objs])
@@ -265,11 +272,13 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
     fate = np.full((T, len(sc.edges)), -1, dtype=np.int8)
     delay = np.full((T, len(sc.edges)), -1, dtype=np.int16)
     drops = []
+    deceived = []
     for r in range(1, A):
         for o in raw.by_kind.get(("inbox", r), []):
             k = o.step
             if k >= T:
                 continue
+            deceived.extend((r, d.sender, d.step, tuple(d.attacks), d.source) for d in o.deceived)
             for d in o.delayed:  # in flight until an inbox says otherwise
                 fate[k, edge_index[(d.sender, r)]] = 2
             for p in o.packets:
@@ -326,4 +335,6 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
         complete=not raw.cut,
         warnings=tuple(warnings),
         other=other,
+        deceived=tuple(sorted(deceived)),
+        verdicts=tuple(sorted(v for v in verdicts if v[2] < T)),
     )

@@ -84,6 +84,8 @@ steps = 1
 targets = [6]
 """,
 }
+# the detector on top of the deception attacks (tests/test_detector.py scores it)
+MODELS["detector"] = MODELS["deception"] + '[protocol]\ndetector = "chi2"\nfalse_alarm = 0.05\n'
 
 
 def scenario_with(tmp_path: Path, name: str) -> Path:
@@ -100,7 +102,8 @@ def by_step(msgs, key) -> list[dict]:
 @pytest.mark.parametrize(
     ("name", "packed"),
     [("markov", False), ("budget-link", False), ("delay", True), ("combined", False),
-     ("combined", True), ("deception", False), ("deception", True)],
+     ("combined", True), ("deception", False), ("deception", True),
+     ("detector", False)],
 )  # fmt: skip
 def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
     T = 50
@@ -129,7 +132,13 @@ def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
     assert dropped > 0, "the model attacked nothing: the comparison would be weak"
     if "delay" in MODELS[name]:
         assert sum(s.get("delayed", 0) for s in steps) > 0
-    if name == "deception":  # the ground truth of every changed packet is on both records
+    if name == "detector":  # every verdict, the same on both records
+        for r in range(1, 7):
+            key = ("agent", str(r), "state")
+            verdicts = [m.get("verdicts", []) for m in by_step(got, key)]
+            assert verdicts == [m.get("verdicts", []) for m in by_step(want, key)]
+            assert sum(map(len, verdicts)) >= 25
+    if name in ("deception", "detector"):  # the ground truth of every changed packet
         truth = [m.get("deceived", []) for r in range(1, 7) for m in got[("agent", str(r),
                  "inbox")]]  # fmt: skip
         assert sum(map(len, truth)) > 50

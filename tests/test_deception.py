@@ -128,6 +128,6 @@ def test_injection_moves_the_loop_and_is_reproducible(tmp_path):
     sc = load_scenario(scenario(tmp_path, extra)).with_overrides(steps=80)
     a, b = run_once(sc), run_once(sc)
     np.testing.assert_array_equal(a.x, b.x)
-    plain = run_once(sc.without_deception())
+    plain = run_once(sc.dos_only())
     np.testing.assert_array_equal(plain.x[:1], a.x[:1])
     assert not np.array_equal(plain.x, a.x)

@@ -24,6 +24,7 @@ EXPECTED = {
     "DELAY": 9,
     "INJECT": 10,
     "CONTROLLER": 11,
+    "THEORY": 12,
 }
 
 

@@ -98,6 +98,20 @@ class Inbox(Message):
     deceived: list[Deceived] = []
 
 
+class Verdict(Message):
+    """Receiver i's chi-square test of one packet (testudo.agents.detector): the sender, the
+    packet's step, its age against the last accepted packet, the statistic, the threshold,
+    the residual's rank, and whether it was accepted (a first packet: untested, accepted)."""
+
+    sender: int
+    step: int
+    age: int
+    statistic: Num
+    threshold: Num
+    accepted: bool
+    rank: int | None = None
+
+
 class State(Message):
     """Agent i at step k after it computed u(k): true x(k), z(k) (3), x^(k|k) (6), u(k) (9)."""
 
@@ -107,6 +121,7 @@ class State(Message):
     z: list[Num]
     x_hat: list[Num]
     u: list[Num]
+    verdicts: list[Verdict] = []  # [protocol] detector: its test of each packet it used
 
 
 class ProxyStep(Message):

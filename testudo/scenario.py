@@ -130,6 +130,8 @@ class _Protocol(BaseModel):
     # "file.py:Class" (next to the scenario) or "pkg.mod:Class"; None: the paper's (9)
     controller: str | None = None
     params: dict[str, Any] | None = None  # [protocol.params]: the class's keyword arguments
+    detector: Literal["none", "chi2"] = "none"
+    false_alarm: float = Field(0.01, gt=0.0, lt=1.0)
 
 
 class _File(BaseModel):
@@ -255,6 +257,15 @@ class AttackConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DetectorConfig:
+    """[protocol] detector: "chi2" tests each packet against its prediction (7)
+    (testudo.agents.detector) at nominal false-alarm probability `false_alarm` per packet."""
+
+    kind: Literal["none", "chi2"] = "none"
+    false_alarm: float = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
 class ViewConfig:
     kind: Literal["speed_heading", "position"]
     components: tuple[int, int]
@@ -278,6 +289,7 @@ class Scenario:
     compensation: Compensation
     state_names: tuple[str, ...] | None = None  # [view] state_names, one per component of x
     controller: ControllerSpec | None = None  # [protocol] controller; None: the paper's (9)
+    detector: DetectorConfig = dataclasses.field(default_factory=lambda: DetectorConfig())
 
     @property
     def state_labels(self) -> tuple[str, ...]:
@@ -327,10 +339,10 @@ class Scenario:
             raise ScenarioError(f"{self.path}: run.steps: must be at least 1, got {run.steps}")
         return dataclasses.replace(self, run=run)
 
-    def without_deception(self) -> Scenario:
-        """The scenario less its injections and replays: the DoS-only network."""
+    def dos_only(self) -> Scenario:
+        """The scenario less its injections, replays and detector: the DoS-only network."""
         attack = dataclasses.replace(self.attack, inject=(), replay=())
-        return dataclasses.replace(self, attack=attack)
+        return dataclasses.replace(self, attack=attack, detector=DetectorConfig())
 
 
 NO_ATTACK = AttackConfig(0.0, 0, "receiver", (), (), ())
@@ -507,6 +519,7 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
         attack=attack,
         view=view,
         compensation=raw.protocol.compensation,
+        detector=DetectorConfig(raw.protocol.detector, raw.protocol.false_alarm),
         state_names=state_names,
         controller=controller,
     )

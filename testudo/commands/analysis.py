@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from testudo.analysis.attack_report import report_rows
+from testudo.analysis.detector_report import detector_rows
 from testudo.analysis.export import export_csv
 from testudo.analysis.metrics import analyse, blackout_errors
 from testudo.analysis.plots import all_figures
@@ -91,6 +92,7 @@ def _print_run(m: dict) -> None:
         ("mean-square formation error ||z_i - z_0 - f_i||^2", window_headers(m), window_rows(m)),
         ("per agent", AGENT_HEADERS, agent_rows(m)),
         ("fault models", ("", ""), report_rows(m["attack_models"])),
+        ("deception and detection (against the record's ground truth)", ("", ""), detector_rows(m)),
     ):
         if not rows:
             continue

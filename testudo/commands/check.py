@@ -13,6 +13,7 @@ from rich.table import Table
 from testudo.agents import attack_theory
 from testudo.agents.batched import Frame, simulate_batch
 from testudo.agents.design import design_common_gain, write_designed
+from testudo.agents.detector_theory import detector_summary
 from testudo.agents.estimation import estimation_gap
 from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import precision_horizon
@@ -66,6 +67,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         exact = greedy = None
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
     horizon = precision_horizon(sc)
+    detector = detector_summary(sc)
     if json:
         out = res.to_json()
         out["attack_ms_growth"] = growth
@@ -77,6 +79,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         out["precision_horizon"] = horizon.step
         out["precision"] = horizon.to_json()
         out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
+        out["detector"] = detector
         print(json_text(out))
         return 0
 
@@ -135,6 +138,16 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             f"absolute states (eps |x_0(k)|, rho(A) = {horizon.rho_A:.4g}) exceeds 1 % of the "
             f"RMS floor {horizon.floor:.4g} ({horizon.note}); absolute-frame results past it "
             "are rounding: use `simulate --frame leader` (the default) for long horizons"
+        )
+    if detector is not None:
+        d = detector
+        con.print(
+            f"chi2 detector: threshold {d['threshold_age1']:.4g} (age 1, {d['dof_age1']} dof); "
+            f"false-alarm rate nominal {d['nominal_false_alarm']:.4g}, true at age 1 "
+            f"{d['true_false_alarm_age1']:.4g} (closed form, the filter's real innovations), "
+            f"measured {d['measured_false_alarm']:.4g} over {d['measured_packets']} tested "
+            f"packets ({d['measured_runs']} seeded runs of {d['measured_steps']} steps, this "
+            f"DoS; age 1 only: {d['measured_false_alarm_age1']:.4g})"
         )
     return 0
 
@@ -201,7 +214,7 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
         sc.agents[0],
         *(dataclasses.replace(a, gain=G) for a, G in zip(sc.agents[1:], gains, strict=True)),
     )
-    cell = dataclasses.replace(sc.without_deception(), agents=agents)  # the DoS-only network
+    cell = dataclasses.replace(sc.dos_only(), agents=agents)  # the DoS-only network
     cell = cell.with_overrides(steps=max(sc.run.steps, 1000))
     with np.errstate(over="ignore", invalid="ignore"):
         ms = simulate_batch(cell, CHECK_RUNS, draws="fast", frame=frame).ms.mean(axis=0)

@@ -115,15 +115,17 @@ def simulate(
         raise UsageError("--record: records the runtime's absolute coordinates; drop --frame")
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
     if engine == "batched" and not batchable(sc):
-        raise UsageError("--engine batched: has no deception attacks; use --engine reference")
+        raise UsageError(
+            "--engine batched: has no deception attacks nor detector; use --engine reference"
+        )
     own = sc.controller is not None  # a user's controller: the per-agent loop (it says so)
     if fast_draws and own:
         raise UsageError(f"--fast-draws: the batched engine cannot run {sc.controller.name}")
     per_agent = record is not None or engine == "reference" or not batchable(sc) or own
     chosen = "reference" if per_agent else "batched"
-    if frame == "leader" and sc.attack.deceptions:
+    if frame == "leader" and not batchable(sc):
         # a replayed or scaled estimate is not the same shift of the leader's state
-        raise UsageError("--frame leader: not with deception attacks (they act on absolute x^)")
+        raise UsageError("--frame leader: not with deception attacks or the detector (absolute)")
     absolute = record is not None or not batchable(sc) or own
     chosen_frame = resolve_frame(sc, frame, absolute=absolute)
     if own:
