@@ -1,5 +1,7 @@
 """The dashboard's controls of the fault models ([[attack.markov]], [[attack.budget]],
-[[attack.delay]]): per model a switch for all its receivers, and its numeric parameters.
+[[attack.delay]]) and of the deception attacks ([[attack.inject]], [[attack.replay]]): per
+model a switch for all its receivers, and its numeric parameters (an injection's probability
+and value[c], so "inject +0.5 on x[0] now" is one number).
 
 A switch publishes SwitchModel, a changed number TuneModel: the proxy checks it by the
 scenario file's rules and records it (names.applied); an error comes back on the record and in
@@ -14,7 +16,16 @@ import math
 
 import viser
 
-from testudo.attack_config import FaultModel, MarkovLoss, retune, tunable
+from testudo.attack_config import (
+    Deception,
+    FaultModel,
+    Inject,
+    MarkovLoss,
+    Replay,
+    retune,
+    retune_deception,
+    tunable,
+)
 from testudo.dashboard.controls import Controls, Publish
 from testudo.messages import Applied, SwitchModel, TuneModel
 from testudo.scenario import Scenario
@@ -24,8 +35,14 @@ def model_label(name: str) -> str:
     return f"{name} on"
 
 
-def _numbers(model: FaultModel) -> dict[str, float]:
+def _numbers(model: FaultModel | Deception) -> dict[str, float]:
     """The model's numeric parameters as the controls show them (finite ones only)."""
+    if isinstance(model, Inject):
+        return {"probability": model.probability} | {
+            f"value[{c}]": float(v) for c, v in enumerate(model.value)
+        }
+    if isinstance(model, Replay):
+        return {}
     keys = [k for k in tunable(model) if k not in ("mean_loss", "mean_burst", "strategy")]
     if isinstance(model, MarkovLoss):
         keys = ["p", "r", "loss_good", "loss_bad"]
@@ -43,11 +60,14 @@ class ModelControls:
     def __init__(self, gui: viser.GuiApi, scenario: Scenario, controls: Controls,
                  attack: Publish) -> None:  # fmt: skip
         self._controls, self._attack = controls, attack
-        self.models = {m.name: m for m in scenario.attack.models}
+        self.models: dict[str, FaultModel | Deception] = {
+            m.name: m for m in (*scenario.attack.models, *scenario.attack.deceptions)
+        }
         self.switch: dict[str, viser.GuiInputHandle] = {}
         self.params: dict[str, dict[str, viser.GuiInputHandle]] = {}
         for name, m in self.models.items():
-            with gui.add_folder(f"Fault model {name}"):
+            kind = "Attack" if isinstance(m, Inject | Replay) else "Fault model"
+            with gui.add_folder(f"{kind} {name}"):
                 self.switch[name] = gui.add_checkbox(model_label(name), initial_value=True)
                 self.params[name] = {
                     k: gui.add_number(k, initial_value=v, step=0.01 if v < 10 else 1.0)
@@ -73,7 +93,13 @@ class ModelControls:
                 self.switch[cmd.model].value = cmd.on
             elif isinstance(cmd, TuneModel) and cmd.model in self.models:
                 with contextlib.suppress(ValueError):  # the proxy applied it by these rules
-                    self.models[cmd.model] = retune(self.models[cmd.model], dict(cmd.values))
+                    m = self.models[cmd.model]
+                    values = dict(cmd.values)
+                    self.models[cmd.model] = (
+                        retune_deception(m, values)
+                        if isinstance(m, Inject | Replay)
+                        else retune(m, values)
+                    )
                 self._show(cmd.model)
             elif msg.error is not None:  # a refused change: back to the values in force
                 for name in self.models:

@@ -556,3 +556,36 @@ def test_fault_model_controls_publish_and_mirror(net):
         assert attack.q.empty()
     feeder.close()
     attack.sub.undeclare()
+
+
+def test_deception_controls_publish_and_mirror(net):
+    _ep, dash, feed = net
+    text = PAPER.read_text() + (
+        "\n[[attack.inject]]\ntargets = [4]\nvalue = [0.0, 0.0]\n"
+        "[[attack.replay]]\nsenders = [2]\ncapture = [5, 10]\nstart = 20\n"
+    )
+    sc = parse_scenario(text, "deceive.toml")
+    attack = Commands(feed, names.attack_control("dc"))
+    feeder = Feeder(feed, "dc")
+    with DashboardApp(sc, "dc", dash, port=0) as app:
+        mc = app.model_controls
+        assert sorted(mc.switch) == ["inject[0]", "replay[0]"]
+        assert sorted(mc.params["inject[0]"]) == ["probability", "value[0]", "value[1]"]
+        mc.params["inject[0]"]["value[0]"].value = 0.5  # "inject +0.5 on agent 4 now"
+        mc.switch["replay[0]"].value = False
+        assert attack.take(2) == [
+            {"op": "tune", "model": "inject[0]", "values": {"value[0]": 0.5}},
+            {"op": "model", "model": "replay[0]", "on": False},
+        ]
+        feeder.put(
+            names.applied("dc", "proxy"),
+            {"step": 4, "command": {"op": "tune", "model": "inject[0]",
+                                    "values": {"probability": 0.25, "value[0]": 0.5}}},
+        )  # fmt: skip
+        assert wait_for(lambda: app.store.messages >= 1)
+        assert app.wait_drawn(app.store.version, 5.0)
+        assert mc.params["inject[0]"]["probability"].value == pytest.approx(0.25)
+        assert mc.params["inject[0]"]["value[0]"].value == pytest.approx(0.5)
+        assert attack.q.empty()
+    feeder.close()
+    attack.sub.undeclare()

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from test_runtime import ROOT, cli, read_mcap
 
+from testudo.agents.dos import AttackModel
 from testudo.agents.simulate import run_once
-from testudo.errors import ScenarioError
+from testudo.errors import CommandError, ScenarioError
+from testudo.messages import Packet, SwitchModel, TuneModel
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
@@ -131,3 +133,45 @@ def test_injection_moves_the_loop_and_is_reproducible(tmp_path):
     plain = run_once(sc.dos_only())
     np.testing.assert_array_equal(plain.x[:1], a.x[:1])
     assert not np.array_equal(plain.x, a.x)
+
+
+def test_live_commands_start_stop_and_retune_each_attack(tmp_path):
+    path = scenario(tmp_path, """
+[[attack.inject]]
+name = "push"
+targets = [4]
+value = [0.0, 0.0]
+[[attack.replay]]
+senders = [2]
+targets = [3]
+capture = [0, 3]
+start = 5
+""")  # fmt: skip
+    sc = load_scenario(path)
+    model = AttackModel(sc)
+    packets = {j: Packet(0, j, [1.0, 2.0], [0.5]) for j in sc.agent_ids}
+
+    def changed(k: int) -> dict[int, list]:
+        """Every receiver's changed packets at step k (as a driver does: all, each step)."""
+        d = model.decide(k)
+        live = {j: Packet(k, j, p.x_hat, p.u_prev) for j, p in packets.items()}
+        return {r: list(d.deception.apply(r, live)[1]) for r in range(1, 7)}
+
+    assert [t.delivered.x_hat for t in changed(0)[4]] == [[1.0, 2.0], [1.0, 2.0]]  # + 0
+    model.apply(TuneModel("push", {"value[0]": 0.5}))  # "inject +0.5 on agent 4 now"
+    assert [t.delivered.x_hat for t in changed(1)[4]] == [[1.5, 2.0], [1.5, 2.0]]
+    model.apply(SwitchModel("push", False, 4))
+    assert all(v == [] for k in (2, 3, 4) for v in changed(k).values())
+    got = changed(5)
+    assert [(t.sender, t.source, t.delivered.step) for t in got[3]] == [(2, 0, 5)]
+    assert sum(map(len, got.values())) == 1
+    model.apply(SwitchModel("replay[0]", False))
+    assert changed(6)[3] == []
+    model.apply(SwitchModel("replay[0]", True))
+    assert [t.source for t in changed(7)[3]] == [2]  # (7 - 5) mod 3: still in order
+    with pytest.raises(CommandError, match=r"value\[7\]: no such component"):
+        model.apply(TuneModel("push", {"value[7]": 1.0}))
+    with pytest.raises(CommandError, match=r"target: attack push does not reach agent 2"):
+        model.apply(SwitchModel("push", True, 2))
+    with pytest.raises(CommandError, match=r"not a fault model.*push, replay\[0\]"):
+        model.apply(SwitchModel("nope", True))
