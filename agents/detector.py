@@ -36,11 +36,7 @@ import dataclasses
 import functools
 
 import numpy as np
-import scipy.linalg as sl
-from scipy.stats import chi2, ncx2
 
-from testudo.agents.estimation import innovation_covariances
-from testudo.agents.noise import Stream, stream
 from testudo.agents.transform import DelayFreeTransform
 from testudo.messages import Packet, Verdict, vector
 from testudo.scenario import Scenario
@@ -73,16 +69,25 @@ class ResidualModel:
     K: np.ndarray
     S: np.ndarray
     false_alarm: float
+    thresholds: tuple[float, ...]  # the chi-square quantile at 1 - false_alarm per dof 0..n
 
     @classmethod
     def of(cls, scenario: Scenario) -> ResidualModel:
+        # SciPy only with a detector on: an agent process without one never loads it (issue 12)
+        # all of it at construction, before the run: a first import mid-run stalled an agent
+        # past the proxy's step timeout
+        import scipy.linalg as sl
+        from scipy.stats import chi2
+
         dyn = scenario.dynamics
         tr = DelayFreeTransform(dyn)
         A, C, Q, R = np.asarray(dyn.A), tr.C_bar, np.asarray(dyn.Q), np.asarray(dyn.R)
         P = sl.solve_discrete_are(A.T, C.T, Q, R)  # P(k|k-1) in steady state
         S = C @ P @ C.T + R
         K = np.linalg.solve(S, C @ P).T
-        return cls(A, tr.B_bar, K, S, scenario.detector.false_alarm)
+        fa = scenario.detector.false_alarm
+        thresholds = tuple(float(chi2.ppf(1.0 - fa, d)) for d in range(dyn.n + 1))
+        return cls(A, tr.B_bar, K, S, fa, thresholds)
 
     @property
     def step_cov(self) -> np.ndarray:
@@ -114,7 +119,7 @@ class ResidualModel:
             M = pinv - pinv @ Bu @ np.linalg.pinv(G, rcond=_RANK_TOL, hermitian=True) @ Bu.T @ pinv
             rank -= _rank(G)
         rank = max(rank, 0)
-        threshold = float(chi2.ppf(1.0 - self.false_alarm, rank)) if rank else None
+        threshold = self.thresholds[rank] if rank else None
         return Test(cov, M, rank, threshold)
 
     def residual(self, ref: Packet, pkt: Packet, inputs: dict[int, np.ndarray]) -> np.ndarray:
@@ -125,44 +130,6 @@ class ResidualModel:
         for t in range(ref.step, pkt.step):
             x = self.A @ x + self.B_bar @ inputs.get(t, plan)
         return vector(pkt.x_hat) - x
-
-
-def sigma_offset(model: ResidualModel, sigmas: float) -> np.ndarray:
-    """An x^ offset of `sigmas` standard deviations of the age-1 residual, along its largest
-    direction (delta^T Sigma_1^+ delta = sigmas^2)."""
-    vals, vecs = np.linalg.eigh(model.step_cov)
-    return sigmas * np.sqrt(vals[-1]) * vecs[:, -1]
-
-
-def age1_rates(scenario: Scenario, offset: np.ndarray | None = None) -> dict[str, float]:
-    """The test of an age-1 packet (its reference the sender's previous one), closed form.
-
-    r = K nu(k) (+ an injected `offset` delta in the range of K), so g = |w + d|^2 with
-    w = S^-1/2 nu and d = S^-1/2 K^+ delta. The filter believes nu ~ N(0, S); under the
-    coloured noise of the output delay it is N(0, S_true) (testudo.agents.estimation), so w
-    ~ N(0, L), L = S^-1/2 S_true S^-T/2. Returns the threshold, the nominal false-alarm rate,
-    the true one and the rate with the offset (the non-central chi-square; with one output
-    exact, with more a seeded Monte Carlo of 400,000 draws)."""
-    model = ResidualModel.of(scenario)
-    fa = scenario.detector.false_alarm
-    S, S_true = innovation_covariances(scenario.dynamics)
-    size = S.shape[0]
-    thr = float(chi2.ppf(1.0 - fa, size))
-    Wi = np.linalg.inv(np.linalg.cholesky(S))
-    L = Wi @ S_true @ Wi.T
-    vals, vecs = np.linalg.eigh(L)
-    d = np.zeros(size) if offset is None else Wi @ np.linalg.pinv(model.K) @ offset
-    if size == 1:
-        lam = float(vals[0])
-        true = float(chi2.sf(thr / lam, 1))
-        hit = float(ncx2.sf(thr / lam, 1, float(d @ d) / lam)) if d.any() else true
-    else:
-        rng = stream(Stream.THEORY, scenario.run.seed, 14)
-        w = (rng.standard_normal((400_000, size)) * np.sqrt(vals)) @ vecs.T
-        true = float(((w**2).sum(axis=1) > thr).mean())
-        hit = float((((w + d) ** 2).sum(axis=1) > thr).mean())
-    return {"threshold": thr, "nominal_false_alarm": fa, "true_false_alarm": true,
-            "detection_rate": hit, "largest_variance_ratio": float(vals.max())}  # fmt: skip
 
 
 def _rank(M: np.ndarray) -> int:

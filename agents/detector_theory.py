@@ -2,7 +2,7 @@
 
 The nominal false-alarm rate is the scenario's `false_alarm`. The rate the test really has
 differs: the output delay colours the measurement noise, so the filter (6) misjudges its own
-innovations (closed form at age 1, testudo.agents.detector.age1_rates), and packets older than
+innovations (closed form at age 1, age1_rates below), and packets older than
 one step carry the sender's input changes. So the rate is also measured: MEASURE_RUNS seeded
 runs of the scenario's DoS network (no deception) on the reference path, every tested packet
 after BURN_IN steps (the filter's gain has settled by then).
@@ -12,13 +12,56 @@ from __future__ import annotations
 
 import dataclasses
 
-from testudo.agents.detector import ResidualModel, age1_rates
+import numpy as np
+from scipy.stats import chi2, ncx2
+
+from testudo.agents.detector import ResidualModel
+from testudo.agents.estimation import innovation_covariances
+from testudo.agents.noise import Stream, stream
 from testudo.agents.simulate import StepRecord, run_once
 from testudo.scenario import Scenario
 
 MEASURE_RUNS = 4
 MEASURE_STEPS = 200
 BURN_IN = 30
+
+
+def sigma_offset(model: ResidualModel, sigmas: float) -> np.ndarray:
+    """An x^ offset of `sigmas` standard deviations of the age-1 residual, along its largest
+    direction (delta^T Sigma_1^+ delta = sigmas^2)."""
+    vals, vecs = np.linalg.eigh(model.step_cov)
+    return sigmas * np.sqrt(vals[-1]) * vecs[:, -1]
+
+
+def age1_rates(scenario: Scenario, offset: np.ndarray | None = None) -> dict[str, float]:
+    """The test of an age-1 packet (its reference the sender's previous one), closed form.
+
+    r = K nu(k) (+ an injected `offset` delta in the range of K), so g = |w + d|^2 with
+    w = S^-1/2 nu and d = S^-1/2 K^+ delta. The filter believes nu ~ N(0, S); under the
+    coloured noise of the output delay it is N(0, S_true) (testudo.agents.estimation), so w
+    ~ N(0, L), L = S^-1/2 S_true S^-T/2. Returns the threshold, the nominal false-alarm rate,
+    the true one and the rate with the offset (the non-central chi-square; with one output
+    exact, with more a seeded Monte Carlo of 400,000 draws)."""
+    model = ResidualModel.of(scenario)
+    fa = scenario.detector.false_alarm
+    S, S_true = innovation_covariances(scenario.dynamics)
+    size = S.shape[0]
+    thr = float(chi2.ppf(1.0 - fa, size))
+    Wi = np.linalg.inv(np.linalg.cholesky(S))
+    L = Wi @ S_true @ Wi.T
+    vals, vecs = np.linalg.eigh(L)
+    d = np.zeros(size) if offset is None else Wi @ np.linalg.pinv(model.K) @ offset
+    if size == 1:
+        lam = float(vals[0])
+        true = float(chi2.sf(thr / lam, 1))
+        hit = float(ncx2.sf(thr / lam, 1, float(d @ d) / lam)) if d.any() else true
+    else:
+        rng = stream(Stream.THEORY, scenario.run.seed, 14)
+        w = (rng.standard_normal((400_000, size)) * np.sqrt(vals)) @ vecs.T
+        true = float(((w**2).sum(axis=1) > thr).mean())
+        hit = float((((w + d) ** 2).sum(axis=1) > thr).mean())
+    return {"threshold": thr, "nominal_false_alarm": fa, "true_false_alarm": true,
+            "detection_rate": hit, "largest_variance_ratio": float(vals.max())}  # fmt: skip
 
 
 def detector_summary(scenario: Scenario) -> dict | None:

@@ -30,7 +30,7 @@ class Stream(enum.IntEnum):
     DELAY = 9  # (run, model, sender, receiver): a delay model's draws on one edge
     INJECT = 10  # (run, model, sender, receiver): an injection's draws on one edge
     CONTROLLER = 11  # (run, agent): the seed a follower's controller gets (ControllerContext)
-    THEORY = 12  # (issue,): a closed form's own Monte Carlo (14: agents/detector.age1_rates)
+    THEORY = 12  # (issue,): a closed form's own Monte Carlo (14: agents/detector_theory.age1_rates)
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:

@@ -9,7 +9,8 @@ import pytest
 import scipy.linalg as sl
 from test_runtime import ROOT, cli
 
-from testudo.agents.detector import ResidualModel, age1_rates, sigma_offset
+from testudo.agents.detector import ResidualModel
+from testudo.agents.detector_theory import age1_rates, sigma_offset
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.observer import Observer
 from testudo.agents.simulate import StepRecord, run_once
