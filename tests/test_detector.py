@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 
 import numpy as np
@@ -147,3 +149,37 @@ def test_detector_brings_a_large_injection_closer_to_dos_only(tmp_path):
         err[name] = float(consensus_error(tr.z, offsets_of(sc))[100:200].mean())
     assert err["detector"] < err["inject"]
     assert err["detector"] - err["dos"] < 0.5 * (err["inject"] - err["dos"]), err
+
+
+def test_compare_and_analyze_show_the_detector_against_dos_only(tmp_path):
+    extra = "\n[[attack.inject]]\nsenders = [0]\nstart = 100\nvalue = [1.0, -1.0, 0.0, 0.0]\n"
+    det = '\n[protocol]\ndetector = "chi2"\nfalse_alarm = 0.01\n'
+    paths = []
+    for name, text in (("dos", ""), ("inject", extra), ("guarded", extra + det)):
+        p = tmp_path / f"{name}.toml"
+        p.write_text(WEDGE.read_text() + text)
+        paths.append(str(p))
+    out = subprocess.run(cli("compare", *paths, "--steps", "200", "--json"), capture_output=True,
+                         text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    dos, inj, guarded = json.loads(out.stdout)["runs"]
+    assert dos["detector"] is None and inj["detector"] is None
+    d = guarded["detector"]
+    assert d["nominal_false_alarm"] == 0.01
+    assert set(d["per_receiver"]) == {"1", "2", "3", "4", "5", "6"}
+    assert {"false_alarm_rate", "detection_rate"} <= d.keys()
+    assert d["detection_rate"] > 0.5 and d["false_alarm_rate"] < 0.05
+    assert guarded["deception"]["inject[0]"]["changed"] == inj["deception"]["inject[0]"]["changed"]
+
+    def mean(r, lo, hi):
+        return float(np.mean(r["ms_consensus_error"][lo:hi]))
+
+    assert mean(guarded, 100, 200) - mean(dos, 100, 200) < 0.2 * (
+        mean(inj, 100, 200) - mean(dos, 100, 200)
+    )
+    wide = {**os.environ, "COLUMNS": "200"}
+    table = subprocess.run(cli("compare", *paths, "--steps", "200"), capture_output=True,
+                           text=True, timeout=300, cwd=ROOT, env=wide)  # fmt: skip
+    assert table.returncode == 0, table.stderr
+    for row in ("detector", "packets deceived", "false-alarm rate", "detection rate"):
+        assert row in table.stdout

@@ -101,7 +101,9 @@ def compare(
                 print(f"testudo: warning: {w}", file=sys.stderr)
             results.append(analyse(data))
             name = path.stem if path.is_file() else path.name
-            labels.append(f"{name} ({data.scenario.compensation})")
+            det = data.scenario.detector.kind  # the detector's columns: COMPARE_ROWS
+            extra = f", {det} detector" if det != "none" else ""
+            labels.append(f"{name} ({data.scenario.compensation}{extra})")
     if plots is not None:
         series = [
             np.array([np.nan if v is None else v for v in r["ms_consensus_error"]]) for r in results
