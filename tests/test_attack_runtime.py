@@ -193,3 +193,63 @@ def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
     n = load_scenario(path).n_followers
     assert all(len(steps[k]["hits"]["markov[0]"]) == n for k in range(max(k_tune + 1, 5), 40))
     assert all("markov[0]" not in steps[k].get("hits", {}) for k in range(40, 300))
+
+
+def test_deceptions_start_stop_and_retune_live_and_are_recorded(tmp_path):
+    path = tmp_path / "live-deception.toml"
+    path.write_text(EX1.read_text().replace("probability = 0.6", "probability = 0.0") + """
+[[attack.inject]]
+targets = [4]
+value = [0.0, 0.0]
+[[attack.replay]]
+senders = [2]
+targets = [3]
+capture = [0, 4]
+start = 5
+""")  # fmt: skip
+    port, rid = free_port(), "livedec"
+    proc = launch(path, tmp_path / "run", rid, "--steps", "200", "--pace", "10",
+                  "--port", str(port))  # fmt: skip
+    step_key, applied = names.proxy_step(rid), names.applied(rid, "proxy")
+    w = Watch(port, rid, [step_key, applied])
+    hub = f"tcp/127.0.0.1:{port}"
+
+    def send(*flags: str) -> dict:
+        sent = subprocess.run(
+            cli("attack", "--connect", hub, "--run-id", rid, *flags),
+            cwd=ROOT, capture_output=True, timeout=60,
+        )  # fmt: skip
+        assert sent.returncode == 0, sent.stderr.decode()
+        return w.until(applied, lambda m: True)
+
+    try:
+        w.until(step_key, lambda m: m["step"] >= 8)
+        tuned = send("--model", "inject[0]", "--set", "value[0]=0.5")  # +0.5 on agent 4 now
+        assert tuned["command"] == {"op": "tune", "model": "inject[0]",
+                                    "values": {"value[0]": 0.5}}  # fmt: skip
+        off = send("--model", "replay[0]", "--off")
+        assert off.get("error") is None
+        bad = send("--model", "inject[0]", "--set", "value[5]=1")
+        assert "value[5]: no such component" in bad["error"]
+        w.until(step_key, lambda m: m["step"] == 199, timeout=120)
+    except BaseException:
+        proc.terminate()
+        raise
+    finally:
+        w.close()
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    recorded = msgs[("proxy", "applied")]
+    assert [m.get("error") is None for m in recorded] == [True, True, False]
+    k_tune, k_off = recorded[0]["step"], recorded[1]["step"]
+    assert 8 <= k_tune < k_off < 199
+    for m in msgs[("agent", "4", "inbox")]:  # agent 4 hears 0 and 5: both packets changed
+        truth = m["deceived"]
+        assert len(truth) == 2
+        added = 0.5 if m["step"] >= k_tune else 0.0
+        for t in truth:
+            want = [t["sent"]["x_hat"][0] + added, t["sent"]["x_hat"][1]]
+            assert t["delivered"]["x_hat"] == want, (m["step"], k_tune)
+    replayed = {m["step"] for m in msgs[("agent", "3", "inbox")] if m.get("deceived")}
+    assert replayed == set(range(5, k_off))
