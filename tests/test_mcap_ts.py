@@ -76,7 +76,9 @@ def python_digests(path: Path) -> tuple[dict[str, str], bool]:
     return {t: hashlib.sha256(v).hexdigest() for t, v in joined.items()}, whole
 
 
-def assert_opens_whole(node_reader, path: Path) -> dict[str, int]:
+def assert_opens_whole(
+    node_reader, path: Path, metadata: tuple[str, ...] = ("scenario", "run")
+) -> dict[str, int]:
     """The indexed and the stream reader both read all of `path`, as the Python readers do."""
     counts = scanned_counts(path)
     digests, whole = python_digests(path)
@@ -84,7 +86,7 @@ def assert_opens_whole(node_reader, path: Path) -> dict[str, int]:
     [ix] = node_reader("indexed", path)
     assert ix["ok"], ix.get("error")
     assert ix["withMessageIndexes"] == ix["chunks"] == ix["statistics"]["chunkCount"] > 0
-    assert ix["metadata"] == ["scenario", "run"]
+    assert ix["metadata"] == list(metadata)
     assert {t: c["count"] for t, c in ix["channels"].items()} == counts
     assert ix["statistics"]["channels"] == counts
     assert ix["statistics"]["messageCount"] == sum(counts.values())
@@ -100,6 +102,15 @@ def test_simulate_record_opens_in_the_reference_readers(node_reader, tmp_path):
     assert main(["simulate", str(WEDGE), "--steps", "300", "--record", str(path)]) == 0
     counts = assert_opens_whole(node_reader, path)
     assert counts[names.state("sim", 6)] == counts[names.proxy_step("sim")] == 300
+
+
+def test_a_record_with_a_user_controller_opens_in_the_reference_readers(node_reader, tmp_path):
+    """Its "controller" metadata and the source attachment (CRC checked by the stream reader)."""
+    path = tmp_path / "byoc.mcap"
+    scenario = ROOT / "scenarios" / "wedge-controller-triggered.toml"
+    assert main(["simulate", str(scenario), "--steps", "100", "--record", str(path)]) == 0
+    counts = assert_opens_whole(node_reader, path, ("scenario", "run", "controller"))
+    assert counts[names.state("sim", 6)] == 100
 
 
 @pytest.mark.zenoh
