@@ -103,7 +103,7 @@ def by_step(msgs, key) -> list[dict]:
     ("name", "packed"),
     [("markov", False), ("budget-link", False), ("delay", True), ("combined", False),
      ("combined", True), ("deception", False), ("deception", True),
-     ("detector", False)],
+     ("detector", False), ("detector", True)],
 )  # fmt: skip
 def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
     T = 50

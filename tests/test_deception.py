@@ -175,3 +175,33 @@ start = 5
         model.apply(SwitchModel("push", True, 2))
     with pytest.raises(CommandError, match=r"not a fault model.*push, replay\[0\]"):
         model.apply(SwitchModel("nope", True))
+
+
+def test_scale_is_exact_and_noise_has_the_given_variances(tmp_path):
+    path = scenario(tmp_path, """
+[[attack.inject]]
+scope = "link"
+links = [[2, 1]]
+mode = "scale"
+value = [1.5, -0.5]
+[[attack.inject]]
+targets = [5]
+mode = "noise"
+value = [0.04, 0.25]
+""")  # fmt: skip
+    # 200 steps: inside the float64 horizon of this unstable A (step 239), where a difference
+    # of two absolute estimates still resolves the noise
+    sc = load_scenario(path).with_overrides(steps=200)
+    record_run(sc, tmp_path / "sim.mcap")
+    msgs = read_mcap(tmp_path / "sim.mcap")
+    scaled = [t for t in inbox_truth(msgs, 1) if t["sender"] == 2]
+    assert len(scaled) == 200
+    for t in scaled:
+        a, b = t["sent"]["x_hat"]
+        assert t["delivered"]["x_hat"] == [a * 1.5, b * -0.5]
+    noise = np.array([np.subtract(t["delivered"]["x_hat"], t["sent"]["x_hat"])
+                      for t in inbox_truth(msgs, 5)])  # fmt: skip
+    assert noise.shape == (200, 2)
+    # sample variance of 200 normals: relative standard error sqrt(2/199) = 0.1
+    np.testing.assert_allclose(noise.var(axis=0, ddof=1), [0.04, 0.25], rtol=0.35)
+    assert abs(np.corrcoef(noise.T)[0, 1]) < 0.2

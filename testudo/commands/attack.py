@@ -50,13 +50,15 @@ def attack(
         stop_all: switch every attack off.
         enable: switch attacks back on after --stop-all.
         model: a fault model of the scenario ([[attack.markov]], [[attack.budget]],
-            [[attack.delay]]) by its name (its `name` key, or e.g. "markov[0]"): with --on or
-            --off (for --target only, or all its receivers), or --set KEY=VALUE.
+            [[attack.delay]]) or a deception attack ([[attack.inject]], [[attack.replay]]) by
+            its name (its `name` key, or e.g. "markov[0]", "inject[0]"): with --on or --off
+            (for --target only, or all its receivers), or --set KEY=VALUE.
         on: switch --model on.
         off: switch --model off.
         target: the receiver --on / --off applies to.
         set: KEY=VALUE parameters of --model (repeatable), checked by the file's rules, e.g.
-            --set p=0.2 --set r=0.5.
+            --set p=0.2 --set r=0.5, or for an injection --set value[0]=0.5 --set
+            probability=0.3.
         wait: seconds to wait for the run's proxy to be up (a command sent to no proxy
             would be recorded but never applied).
     """
