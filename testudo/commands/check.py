@@ -52,7 +52,8 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             stable, precision: K with the floor it refers to and how that was obtained; with
             fault models also attack_models (each model's closed forms),
             attack_ms_growth_exact (Markov jump linear system, or null) and
-            budget_greedy_growth).
+            budget_greedy_growth; detector: null, or the [protocol] detector's threshold at
+            age 1, nominal, closed-form true and measured false-alarm rates).
     """
     sc = load_scenario(scenario)
     res = check_theorem1(sc)
