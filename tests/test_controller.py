@@ -405,3 +405,25 @@ def test_event_triggered_counts_its_triggers_and_saturates():
     d3 = np.array([1.0, -1.0, 0.0, 0.0])  # G d3 = (3.9, -3.9): a trigger, clipped at 2
     np.testing.assert_array_equal(ctl.control(obs(2, f2 + d3)), [2.0, -2.0])
     assert ctl.triggers == 2
+
+
+def test_a_packet_the_detector_rejects_is_not_delivered_to_the_controller(tmp_path):
+    write(tmp_path, "rec.py", RECORDING.replace("SEEN = []", "SEEN = []  # detector"))
+    wedge = (SCENARIOS / "formation-wedge.toml").read_text()
+    bias = "\n[[attack.inject]]\nsenders = [0]\nstart = 100\nvalue = [1.0, -1.0, 0.0, 0.0]\n"
+    seen = {}
+    for name, extra in (("plain", ""), ("guarded", 'detector = "chi2"\nfalse_alarm = 0.01\n')):
+        text = wedge + bias + f'\n[protocol]\ncontroller = "rec.py:Recording"\n{extra}'
+        sc = parse_scenario(text, str(tmp_path / f"{name}.toml")).with_overrides(steps=140)
+        module = sys.modules[sc.controller.cls.__module__]
+        module.SEEN.clear()
+        tr = run_once(sc)
+        views = [o.neighbours[0] for agent, o in module.SEEN if agent == 1]  # 1 hears 0
+        seen[name] = np.array([v.delivered for v in views])
+        free = ~tr.attacked[:, 1]  # steps the DoS leaves agent 1 alone
+    np.testing.assert_array_equal(seen["plain"], free)  # without a detector: the DoS alone
+    before = seen["guarded"][:100]
+    assert not (before & ~free[:100]).any()  # never delivered through the DoS
+    assert (free[:100] & ~before).sum() <= 5  # before the bias: a few false alarms only (1%)
+    late = free[100:]
+    assert seen["guarded"][100:][late].mean() < 0.2 < seen["plain"][100:][late].mean()
