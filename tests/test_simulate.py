@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from testudo.analysis.reader import read_run
 from testudo.cli import main
 from testudo.commands.simulate import simulate
 from testudo.commands.sweep import parse_alpha, parse_bursts, sweep
@@ -256,3 +257,17 @@ def test_sweep_text_table(stable_path, capsys):
     sweep(stable_path, alpha="0,0.5", max_burst="2", runs=5, steps=30, modes="none")
     out = capsys.readouterr().out
     assert "'none'" in out and "0.50" in out and "alpha" in out
+
+
+def test_record_makes_its_folder_or_says_why_in_one_line(tmp_path, capsys):
+    path = tmp_path / "new" / "deeper" / "run.mcap"
+    assert main(["simulate", "formation-wedge", "--steps", "5", "--record", str(path)]) == 0
+    assert read_run(path).steps == 5
+    (tmp_path / "file").write_text("")
+    blocked = tmp_path / "file" / "run.mcap"  # its folder would be a file
+    with pytest.raises(UsageError, match=r"--record: cannot make .*file"):
+        simulate("formation-wedge", steps=5, record=blocked)
+    capsys.readouterr()
+    assert main(["simulate", "formation-wedge", "--steps", "5", "--record", str(blocked)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--record: cannot make" in err, err

@@ -114,6 +114,11 @@ def simulate(
     if record is not None and frame == "leader":
         raise UsageError("--record: records the runtime's absolute coordinates; drop --frame")
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    if record is not None:
+        try:  # as `run --out` does: the record's folder is made
+            record.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UsageError(f"--record: cannot make {record.parent}: {e.strerror}") from None
     if engine == "batched" and not batchable(sc):
         raise UsageError(
             "--engine batched: has no deception attacks nor detector; use --engine reference"
