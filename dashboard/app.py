@@ -165,16 +165,16 @@ class DashboardApp:
             code = f" (exit {msg.code})" if msg.code is not None else ""
             step = "?" if msg.step is None else msg.step
             self.faults.append(f"- step {step}: {msg.role} {msg.event}{code}")
-            self.store.version += 1  # redraw
+            self.store.bump()
 
     def _on_tick(self, msg: Tick) -> None:
         """The clock's pace, from its ticks: the truth, whatever the slider said before."""
         if msg.hz != self.pace_hz:
             self.pace_hz = msg.hz
-            self.store.version += 1  # redraw
+            self.store.bump()
 
     def _redraw(self) -> None:
-        self.store.version += 1
+        self.store.bump()
 
     def _on_applied(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(MessageError, ValueError, IndexError):

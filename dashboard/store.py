@@ -129,6 +129,11 @@ class LiveStore:
             self.messages += 1
             self.version += 1
 
+    def bump(self) -> None:
+        """Ask for a redraw (the app's own state changed; the callbacks' threads race here)."""
+        with self._lock:
+            self.version += 1
+
     def on_applied(self, role: str, msg: Applied) -> None:
         """A command as the proxy or the clock applied it (names.applied)."""
         with self._lock:

@@ -507,14 +507,12 @@ def test_clock_panel_shows_the_real_pace(net):
         assert app.controls.pace.value == 10.0
         feeder.put(names.clock_tick("pace"), Tick(3, 20.0))
         assert wait_for(lambda: app.pace_hz == 20.0)
-        v = app.store.version
-        assert app.wait_drawn(v, 5.0)
+        # a frame drawn after the tick (pace_hz is set a moment before the store's version)
+        assert wait_for(lambda: "**pace** 20 steps/s · measured" in app.status.content)
         assert app.controls.pace.value == 20.0  # the slider starts at the real value
-        assert "**pace** 20 steps/s · measured" in app.status.content
         feeder.put(names.clock_tick("pace"), Tick(4))  # hz left out: unpaced
         assert wait_for(lambda: app.pace_hz == 0.0), app.pace_hz
-        assert app.wait_drawn(app.store.version, 5.0)
-        assert "**pace** as fast as lockstep" in app.status.content
+        assert wait_for(lambda: "**pace** as fast as lockstep" in app.status.content)
     feeder.close()
 
 
