@@ -21,6 +21,8 @@ from mcap.reader import make_reader
 
 from testudo.agents.dos import AttackModel
 from testudo.analysis.reader import read_run
+from testudo.commands.router import router
+from testudo.errors import UsageError
 from testudo.network import names
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
@@ -359,3 +361,14 @@ def test_a_proxy_hosted_in_the_hub_matches_the_simulator_on_a_cyclic_graph(tmp_p
     want = [list(model.decide(k).attacked) for k in range(60)]
     assert [m["attacked"] for m in msgs[("proxy", "step")]] == want and any(want)
     assert leftovers("eqhub") == []
+
+
+def test_router_proxy_flags_are_checked_in_one_line(tmp_path):
+    with pytest.raises(UsageError, match=r"--proxy: needs --run-id and --scenario"):
+        router(proxy=True, run_id="x")
+    wedge = ROOT / "scenarios" / "formation-wedge.toml"
+    with pytest.raises(UsageError, match=r"--step-timeout: must be positive, got -1"):
+        router(proxy=True, run_id="x", scenario=wedge, step_timeout=-1.0)
+    done = subprocess.run(cli("router", "--proxy"), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr
+    assert "--proxy: needs --run-id" in done.stderr
