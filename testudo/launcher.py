@@ -1,7 +1,8 @@
 """`testudo run`: one run as separate OS processes on one machine, then a summary.
 
 Order: the hub (a router-mode session on a free loopback port, also serving the scenario),
-then the recorder, the proxy, the clock and the agent processes, all as
+then at once, without waiting for the hub to listen, the recorder, the proxy (unless the hub
+hosts it: --proxy-in-hub), the clock and the agent processes, all as
 `python -P -m testudo.cli <role> --connect tcp/127.0.0.1:PORT --run-id R ...`, each in its own
 session (process group) with its output in DIR/logs/. `-P` keeps the working directory off
 sys.path: a user's own `agents/` or `network/` folder cannot shadow testudo's modules. A role
