@@ -98,6 +98,17 @@ def net():
         router.close()
 
 
+def matched_publisher(session, key: str, timeout: float = 30.0):
+    """A reliable publisher, once the router has told it of a subscriber (declarations travel
+    asynchronously, and a client drops a put that no subscriber it knows of matches); one that
+    never matches is returned at the deadline (its puts then go nowhere, as they would)."""
+    pub = reliable_publisher(session, key)
+    deadline = time.monotonic() + timeout
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)  # polling a status with a deadline, not synchronisation
+    return pub
+
+
 class Feeder:
     """Publishes a simulated run as the runtime would: states and proxy steps."""
 
@@ -106,7 +117,7 @@ class Feeder:
 
     def put(self, key: str, msg: Message | dict) -> None:
         if key not in self.pubs:
-            self.pubs[key] = reliable_publisher(self.session, key)  # BLOCK: none dropped
+            self.pubs[key] = matched_publisher(self.session, key)  # BLOCK: none dropped
         self.pubs[key].put(encode(msg) if isinstance(msg, Message) else json.dumps(msg).encode())
 
     def run(self, scenario):

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_dashboard import matched_publisher
 
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
@@ -29,7 +30,7 @@ from testudo.dashboard.scene import FOLLOWER, camera_pose, camera_sees
 from testudo.messages import encode
 from testudo.network import names
 from testudo.network.proxy import step_record
-from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.network.session import Endpoints, free_port, open_session
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
@@ -206,7 +207,7 @@ class Feeder:
 
     def put(self, key: str, msg) -> None:
         if key not in self.pubs:
-            self.pubs[key] = reliable_publisher(self.session, key)
+            self.pubs[key] = matched_publisher(self.session, key)
         self.pubs[key].put(encode(msg))
 
     def run(self, scenario) -> None:
