@@ -30,7 +30,9 @@ from testudo.scenario import Scenario
 QUIET_S = 0.5
 SETTLE_S = 0.2
 DRAIN_S = 10.0
-CHANNEL_CAPACITY = 1 << 16
+# Samples the writer may lag behind: beyond, BLOCK back-pressure slows the run instead of the
+# recorder growing (1 << 16 held ~70 MB of backlog when the cores were loaded, a soak found).
+CHANNEL_CAPACITY = 1 << 13
 
 
 class Recorder:
