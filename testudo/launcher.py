@@ -363,7 +363,8 @@ def _drive(run: _Run, life) -> int:
             run.flush_events()
             if not started:
                 missing = local - watch.up
-                started = not missing
+                # a step done means the clock saw every role alive (the tokens may lag here)
+                started = not missing or run.first_step is not None
                 if missing and time.monotonic() - t0 > STARTUP_S:
                     print(f"testudo run: not alive after {STARTUP_S:g} s: {sorted(missing)}",
                           file=sys.stderr)  # fmt: skip
