@@ -144,6 +144,16 @@ def test_run_equals_simulate_for_each_model(tmp_path, name, packed):
         assert sum(map(len, truth)) > 50
 
 
+def attack_cli(port: int, rid: str, w: Watch, *flags: str) -> dict:
+    """`testudo attack FLAGS` on the run's hub; the proxy's applied record that answers it."""
+    sent = subprocess.run(
+        cli("attack", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", rid, *flags),
+        cwd=ROOT, capture_output=True, timeout=60,
+    )  # fmt: skip
+    assert sent.returncode == 0, sent.stderr.decode()
+    return w.until(names.applied(rid, "proxy"), lambda m: True)
+
+
 def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
     path = scenario_with(tmp_path, "combined")
     port, rid = free_port(), "livemodel"
@@ -151,15 +161,9 @@ def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
                   "--port", str(port))  # fmt: skip
     step_key, applied = names.proxy_step(rid), names.applied(rid, "proxy")
     w = Watch(port, rid, [step_key, applied])
-    hub = f"tcp/127.0.0.1:{port}"
 
     def send(*flags: str) -> dict:
-        sent = subprocess.run(
-            cli("attack", "--connect", hub, "--run-id", rid, *flags),
-            cwd=ROOT, capture_output=True, timeout=60,
-        )  # fmt: skip
-        assert sent.returncode == 0, sent.stderr.decode()
-        return w.until(applied, lambda m: True)
+        return attack_cli(port, rid, w, *flags)
 
     try:
         w.until(step_key, lambda m: m["step"] >= 3)
@@ -212,15 +216,9 @@ start = 5
                   "--port", str(port))  # fmt: skip
     step_key, applied = names.proxy_step(rid), names.applied(rid, "proxy")
     w = Watch(port, rid, [step_key, applied])
-    hub = f"tcp/127.0.0.1:{port}"
 
     def send(*flags: str) -> dict:
-        sent = subprocess.run(
-            cli("attack", "--connect", hub, "--run-id", rid, *flags),
-            cwd=ROOT, capture_output=True, timeout=60,
-        )  # fmt: skip
-        assert sent.returncode == 0, sent.stderr.decode()
-        return w.until(applied, lambda m: True)
+        return attack_cli(port, rid, w, *flags)
 
     try:
         w.until(step_key, lambda m: m["step"] >= 8)
