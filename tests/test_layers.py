@@ -3,7 +3,7 @@
 Layers, bottom to top (the README's layout table):
 
 1. the scenario model, the messages and the errors (testudo, .errors, .messages, .scenario,
-   .attack_config, .controller: the public controller API);
+   .schema, .attack_config, .controller: the public controller API);
 2. the control maths (testudo.agents);
 3. the wire (testudo.network);
 4. analysis and the dashboard (testudo.analysis, testudo.dashboard);
@@ -36,12 +36,16 @@ FOLDERS = {
 BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 
 
+LAYER_1 = ("", "errors", "messages", "scenario", "scenarios", "schema", "attack_config",
+           "controller")  # fmt: skip
+
+
 def layer(module: str) -> int:
     parts = module.split(".")
     if parts[0] != "testudo":
         raise ValueError(module)
     top = parts[1] if len(parts) > 1 else ""
-    if top in ("", "errors", "messages", "scenario", "scenarios", "attack_config", "controller"):
+    if top in LAYER_1:
         return 1
     if top == "agents":
         return 2
@@ -181,6 +185,21 @@ def test_relay_roles_load_neither_scipy_nor_filterpy(module):
         [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
+
+
+LAUNCHED_ROLES = ["proxy", "clock", "record", "router", "agent"]
+
+
+@pytest.mark.parametrize("role", LAUNCHED_ROLES)
+def test_launched_roles_load_no_pydantic(role):
+    """pydantic cost ~280 ms of start-up per role process (issue 12): the scenario schema is
+    msgspec's (testudo/schema.py). The role is loaded as the launcher starts it."""
+    module = f"testudo.commands.{role}"
+    code = f"import sys, testudo.cli, {module}; print('pydantic' in sys.modules)"
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "False", f"{module} loads pydantic"
 
 
 def test_agent_role_loads_the_kalman_module_alone():

@@ -145,7 +145,31 @@ BAD = [
     ),
     (GOOD + '[view]\nstate_names = ["v", "v"]\n', r"view\.state_names: names must be non-empty"),
     (GOOD + '[view]\nstate_names = "speed"\n', r"view\.state_names: Input should be a valid list"),
-    (GOOD + '[protocol]\ncompensation = "guess"\n', r"protocol\.compensation: Input should be"),
+    (
+        GOOD + '[protocol]\ncompensation = "guess"\n',
+        r"protocol\.compensation: Input should be one of 'hold', 'none', 'predict', got 'guess'$",
+    ),
+    (
+        _sub("steps = 50", "steps = true"),
+        r"run\.steps: Input should be a valid integer, got a bool",
+    ),
+    (_sub("steps = 50", "steps = 0"), r"run\.steps: Input should be greater than or equal to 1$"),
+    (_sub("dt = 0.1", "dt = 0"), r"run\.dt: Input should be greater than 0$"),
+    (_sub("seed = 1", "seed = 1\n[runs]"), r"runs: unknown key"),
+    (_sub("gain = [[-0.2, 0.4]]\n", ""), r"followers\.0\.gain: required key missing$"),
+    (GOOD.split("[[followers]]")[0] + "[topology]\nedges = []\n", r"followers: required key"),
+    (
+        GOOD + "[attack]\nwindows = 3\n",
+        r"attack\.windows: Input should be a valid list, got an int",
+    ),
+    (
+        GOOD + "[[attack.budget]]\nkappa = 1\nT = 2\nstrategy = 'lazy'\n",
+        r"attack\.budget\.0\.strategy: Input should be one of 'greedy', 'random', got 'lazy'$",
+    ),
+    (
+        GOOD + "[[attack.replay]]\nsenders = []\ncapture = [0, 2]\nstart = 3\n",
+        r"attack\.replay\.0\.senders: List should have at least 1 item$",
+    ),
     ("this is = not [toml", r"not valid TOML"),
 ]
 

@@ -8,7 +8,8 @@ Each model is a list of tables under ``[attack]`` (docs/attacks.md):
 
 Every model reaches its `targets` (receivers; default all followers) or, with
 ``scope = "link"``, its `links`, within the optional steps [start, stop). This module is the
-edge: raw keys are checked here once (pydantic types, then the cross-field rules by hand), and
+edge: raw keys are checked here once (msgspec types, testudo/schema.py, then the cross-field
+rules by hand), and
 :func:`retune` checks a live parameter change by the same rules.
 """
 
@@ -16,51 +17,56 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
-import pydantic
-from pydantic import BaseModel, ConfigDict, Field
+from msgspec import Meta
 
 from testudo.errors import ScenarioError
+from testudo.schema import Table, validate
 
-_STRICT = ConfigDict(extra="forbid", frozen=True, strict=False)
 Scope = Literal["receiver", "link"]
 MODEL_KINDS = ("markov", "budget", "delay")
 
 
-class _Reach(BaseModel):
-    model_config = _STRICT
+Unit = Annotated[float, Meta(ge=0.0, le=1.0)]  # a probability
+NonNegInt = Annotated[int, Meta(ge=0)]
+NonNeg = Annotated[float, Meta(ge=0.0)]
+Positive = Annotated[float, Meta(gt=0.0)]
+StopStep = Annotated[int, Meta(ge=1)]
+
+
+class _Reach(Table, kw_only=True):
     name: str | None = None
     scope: Scope = "receiver"
     targets: list[int] | None = None
     links: list[list[int]] | None = None
-    start: int = Field(0, ge=0)
-    stop: int | None = Field(None, ge=1)
+    start: NonNegInt = 0
+    stop: StopStep | None = None
 
 
-class RawMarkov(_Reach):
-    p: float | None = Field(None, ge=0.0, le=1.0)
-    r: float | None = Field(None, ge=0.0, le=1.0)
-    mean_loss: float | None = Field(None, ge=0.0, lt=1.0)
-    mean_burst: float | None = Field(None, ge=1.0)
-    loss_good: float = Field(0.0, ge=0.0, le=1.0)
-    loss_bad: float = Field(1.0, ge=0.0, le=1.0)
+class RawMarkov(_Reach, kw_only=True):
+    p: Unit | None = None
+    r: Unit | None = None
+    mean_loss: Annotated[float, Meta(ge=0.0, lt=1.0)] | None = None
+    mean_burst: Annotated[float, Meta(ge=1.0)] | None = None
+    loss_good: Unit = 0.0
+    loss_bad: Unit = 1.0
 
 
-class RawBudget(_Reach):
-    kappa: float = Field(ge=0.0)
-    T: float = Field(gt=0.0)
-    eta: float | None = Field(None, ge=0.0)
-    tau_D: float | None = Field(None, gt=0.0)  # noqa: N815 - De Persis & Tesi's name
+class RawBudget(_Reach, kw_only=True):
+    kappa: NonNeg
+    T: Positive
+    eta: NonNeg | None = None
+    tau_D: Positive | None = None  # noqa: N815 - De Persis & Tesi's name
     strategy: Literal["greedy", "random"] = "greedy"
-    probability: float = Field(0.5, ge=0.0, le=1.0)
+    probability: Unit = 0.5
 
 
-class RawDelay(_Reach):
-    steps: int | None = Field(None, ge=0)
-    max_steps: int | None = Field(None, ge=0)
+class RawDelay(_Reach, kw_only=True):
+    steps: NonNegInt | None = None
+    max_steps: NonNegInt | None = None
     distribution: Literal["uniform", "geometric"] | None = None
-    mean: float | None = Field(None, ge=0.0)
+    mean: NonNeg | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,9 +228,9 @@ def _delay(path: str, key: str, raw: RawDelay) -> tuple[str, int, int, float]:
 
 def build_models(
     path: str,
-    markov: list[RawMarkov],
-    budget: list[RawBudget],
-    delay: list[RawDelay],
+    markov: tuple[RawMarkov, ...],
+    budget: tuple[RawBudget, ...],
+    delay: tuple[RawDelay, ...],
     followers: tuple[int, ...],
     edges: set[tuple[int, int]],
 ) -> tuple[tuple[MarkovLoss, ...], tuple[BudgetDoS, ...], tuple[DelayModel, ...]]:
@@ -289,10 +295,13 @@ def retune(model: FaultModel, values: dict[str, float | str]) -> FaultModel:
                 }
             else:
                 rates = {"p": values.get("p", model.p), "r": values.get("r", model.r)}
-            raw = RawMarkov(
-                **rates,
-                loss_good=values.get("loss_good", model.loss_good),
-                loss_bad=values.get("loss_bad", model.loss_bad),
+            raw = validate(
+                rates
+                | {
+                    "loss_good": values.get("loss_good", model.loss_good),
+                    "loss_bad": values.get("loss_bad", model.loss_bad),
+                },
+                RawMarkov,
             )
             p, r = markov_rates(here, "set", raw)
             return dataclasses.replace(
@@ -300,21 +309,20 @@ def retune(model: FaultModel, values: dict[str, float | str]) -> FaultModel:
             )
         if isinstance(model, BudgetDoS):
             fields = {k: getattr(model, k) for k in keys} | values
-            raw_b = RawBudget(**fields)
+            raw_b = validate(fields, RawBudget)
             return dataclasses.replace(model, **{k: getattr(raw_b, k) for k in keys})
         fields = {"steps": model.steps, "max_steps": model.max_steps, "mean": model.mean} | values
         if model.distribution == "fixed":
-            raw_d = RawDelay(steps=fields["steps"])
+            raw_d = validate({"steps": fields["steps"]}, RawDelay)
         else:
             mean = fields["mean"] if model.distribution == "geometric" else None
-            raw_d = RawDelay(
-                distribution=model.distribution, max_steps=fields["max_steps"], mean=mean
-            )
+            raw_d = validate(
+                {"distribution": model.distribution, "max_steps": fields["max_steps"],
+                 "mean": mean},
+                RawDelay,
+            )  # fmt: skip
         _, steps, max_steps, mean_ = _delay(here, "set", raw_d)
         return dataclasses.replace(model, steps=steps, max_steps=max_steps, mean=mean_)
-    except pydantic.ValidationError as exc:
-        err = exc.errors()[0]
-        raise ValueError(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}") from None
     except ScenarioError as exc:
         raise ValueError(str(exc).split(": ", 1)[-1]) from None
 
@@ -326,21 +334,20 @@ DECEPTION_KINDS = ("inject", "replay")
 InjectMode = Literal["offset", "ramp", "scale", "noise"]
 
 
-class RawInject(_Reach):
+class RawInject(_Reach, kw_only=True):
     senders: list[int] | None = None
-    probability: float = Field(1.0, ge=0.0, le=1.0)
+    probability: Unit = 1.0
     mode: InjectMode = "offset"
     value: list[float]
 
 
-class RawReplay(BaseModel):
-    model_config = _STRICT
+class RawReplay(Table, kw_only=True):
     name: str | None = None
-    senders: list[int] = Field(min_length=1)
+    senders: Annotated[list[int], Meta(min_length=1)]
     targets: list[int] | None = None
-    capture: list[int] = Field(min_length=2, max_length=2)
-    start: int = Field(ge=0)
-    stop: int | None = Field(None, ge=1)
+    capture: Annotated[list[int], Meta(min_length=2, max_length=2)]
+    start: NonNegInt
+    stop: StopStep | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,8 +391,8 @@ Deception = Inject | Replay
 
 def build_deceptions(
     path: str,
-    inject: list[RawInject],
-    replay: list[RawReplay],
+    inject: tuple[RawInject, ...],
+    replay: tuple[RawReplay, ...],
     followers: tuple[int, ...],
     edges: set[tuple[int, int]],
     n: int,

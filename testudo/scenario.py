@@ -1,9 +1,9 @@
 """Scenario files: one TOML file describes a whole experiment.
 
 The loader is the edge of the system. It parses the file, checks every key once (types with
-pydantic, then shapes and the paper's preconditions by hand) and returns a frozen, typed
-:class:`Scenario` whose matrices are read-only numpy arrays. Every problem becomes one
-:class:`ScenarioError` line naming the file, the key and what is wrong.
+msgspec, testudo/schema.py, then shapes and the paper's preconditions by hand) and returns a
+frozen, typed :class:`Scenario` whose matrices are read-only numpy arrays. Every problem becomes
+one :class:`ScenarioError` line naming the file, the key and what is wrong.
 """
 
 from __future__ import annotations
@@ -14,11 +14,10 @@ import math
 import tomllib
 from collections import deque
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
-import pydantic
-from pydantic import BaseModel, ConfigDict, Field
+from msgspec import Meta
 
 from testudo.attack_config import (
     BudgetDoS,
@@ -36,6 +35,7 @@ from testudo.attack_config import (
 )
 from testudo.controller import ControllerSpec, load_controller
 from testudo.errors import ScenarioError
+from testudo.schema import Table, validate
 
 Compensation = Literal["predict", "hold", "none"]
 COMPENSATION_MODES: tuple[str, ...] = get_args(Compensation)  # the one list of them
@@ -44,20 +44,19 @@ COMPENSATION_MODES: tuple[str, ...] = get_args(Compensation)  # the one list of 
 # ---------------------------------------------------------------------------------------------
 # Raw schema (types and unknown keys); cross-field checks follow in `_build`.
 
-_STRICT = ConfigDict(extra="forbid", frozen=True, strict=False)
 Matrix = list[list[float]]
 Vector = list[float]
+Count = Annotated[int, Meta(ge=1)]
+Step = Annotated[int, Meta(ge=0)]
 
 
-class _Run(BaseModel):
-    model_config = _STRICT
-    steps: int = Field(200, ge=1)
-    dt: float = Field(0.1, gt=0)
-    seed: int = Field(1, ge=0)
+class _Run(Table, kw_only=True):
+    steps: Count = 200
+    dt: Annotated[float, Meta(gt=0)] = 0.1
+    seed: Step = 1
 
 
-class _Dynamics(BaseModel):
-    model_config = _STRICT
+class _Dynamics(Table, kw_only=True):
     A: Matrix
     B: Matrix
     C: Matrix
@@ -68,80 +67,71 @@ class _Dynamics(BaseModel):
     P0: Matrix | None = None
 
 
-class _Leader(BaseModel):
-    model_config = _STRICT
+class _Leader(Table, kw_only=True):
     x0: Vector
     input: Vector | float = 0.0
 
 
-class _Follower(BaseModel):
-    model_config = _STRICT
+class _Follower(Table, kw_only=True):
     x0: Vector
     gain: Matrix
     offset: Vector | None = None
 
 
-class _Topology(BaseModel):
-    model_config = _STRICT
+class _Topology(Table, kw_only=True):
     edges: list[list[float]]
     figure: str | None = None  # free text: where the topology comes from
 
 
-class _Window(BaseModel):
-    model_config = _STRICT
+class _Window(Table, kw_only=True):
     agents: list[int]
-    start: int = Field(ge=0)
-    stop: int = Field(ge=1)
+    start: Step
+    stop: Count
 
 
-class _Periodic(BaseModel):
-    model_config = _STRICT
+class _Periodic(Table, kw_only=True):
     agents: list[int] | None = None
-    period: int = Field(ge=1)
-    length: int = Field(ge=1)
-    phase: int = Field(0, ge=0)
+    period: Count
+    length: Count
+    phase: Step = 0
 
 
-class _Attack(BaseModel):
-    model_config = _STRICT
-    probability: float = Field(0.0, ge=0.0, le=1.0)
-    max_burst: int = Field(1, ge=0)
+class _Attack(Table, kw_only=True):
+    probability: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.0
+    max_burst: Step = 1
     scope: Literal["receiver", "link"] = "receiver"
     targets: list[int] | None = None
-    windows: list[_Window] = []
-    periodic: list[_Periodic] = []
-    markov: list[RawMarkov] = []
-    budget: list[RawBudget] = []
-    delay: list[RawDelay] = []
-    inject: list[RawInject] = []
-    replay: list[RawReplay] = []
+    windows: tuple[_Window, ...] = ()
+    periodic: tuple[_Periodic, ...] = ()
+    markov: tuple[RawMarkov, ...] = ()
+    budget: tuple[RawBudget, ...] = ()
+    delay: tuple[RawDelay, ...] = ()
+    inject: tuple[RawInject, ...] = ()
+    replay: tuple[RawReplay, ...] = ()
 
 
-class _View(BaseModel):
-    model_config = _STRICT
+class _View(Table, kw_only=True):
     speed_heading: list[int] | None = None
     position: list[int] | None = None
     state_names: list[str] | None = None
 
 
-class _Protocol(BaseModel):
-    model_config = _STRICT
+class _Protocol(Table, kw_only=True):
     compensation: Compensation = "predict"
     # "file.py:Class" (next to the scenario) or "pkg.mod:Class"; None: the paper's (9)
     controller: str | None = None
     params: dict[str, Any] | None = None  # [protocol.params]: the class's keyword arguments
     detector: Literal["none", "chi2"] = "none"
-    false_alarm: float = Field(0.01, gt=0.0, lt=1.0)
+    false_alarm: Annotated[float, Meta(gt=0.0, lt=1.0)] = 0.01
 
 
-class _File(BaseModel):
-    model_config = _STRICT
+class _File(Table, kw_only=True):
     name: str | None = None
     description: str | None = None
     run: _Run = _Run()
     dynamics: _Dynamics
     leader: _Leader
-    followers: list[_Follower] = Field(min_length=1)
+    followers: Annotated[list[_Follower], Meta(min_length=1)]
     topology: _Topology
     attack: _Attack | None = None
     view: _View | None = None
@@ -405,14 +395,9 @@ def parse_scenario(
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     try:
-        raw = _File.model_validate(data)
-    except pydantic.ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(x) for x in err["loc"]) or "(top level)"
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-        raise ScenarioError(f"{path}: {loc}: {msg}") from None
+        raw = validate(data, _File)
+    except ValueError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
     return _build(raw, text, path, controller_source)
 
 
