@@ -191,15 +191,19 @@ LAUNCHED_ROLES = ["proxy", "clock", "record", "router", "agent"]
 
 
 @pytest.mark.parametrize("role", LAUNCHED_ROLES)
-def test_launched_roles_load_no_pydantic(role):
-    """pydantic cost ~280 ms of start-up per role process (issue 12): the scenario schema is
-    msgspec's (testudo/schema.py). The role is loaded as the launcher starts it."""
+def test_launched_roles_load_neither_pydantic_nor_tyro(role):
+    """Issue 12: pydantic cost ~280 ms of each role's start-up (the scenario schema is now
+    msgspec's, testudo/schema.py), tyro ~160 ms (the launcher's argv is parsed by
+    testudo/commands/argv.py). The role is loaded as the launcher starts it, through the CLI."""
     module = f"testudo.commands.{role}"
-    code = f"import sys, testudo.cli, {module}; print('pydantic' in sys.modules)"
+    code = (
+        f"import sys, testudo.cli, {module}; "
+        "print(','.join(m for m in ('pydantic', 'tyro') if m in sys.modules))"
+    )
     out = subprocess.run(
         [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
     )
-    assert out.stdout.strip() == "False", f"{module} loads pydantic"
+    assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
 
 
 def test_agent_role_loads_the_kalman_module_alone():

@@ -2,6 +2,8 @@
 
 Each subcommand lives in testudo/commands/ and is imported only when it is the one asked for,
 so a role's process (`testudo proxy`, `testudo agent`, ...) loads just what that role uses.
+A role's argv in the launcher's plain form is parsed without tyro (testudo/commands/argv.py);
+anything else (a person's command line, --help, a mistake) goes to tyro.
 A user's mistake (a bad scenario file, flag value or file) ends as one line on stderr and
 exit status 2 (any testudo.errors.TestudoError), never a traceback.
 """
@@ -11,9 +13,9 @@ from __future__ import annotations
 import importlib
 import sys
 from collections.abc import Callable
+from typing import Any
 
-import tyro
-
+from testudo.commands.argv import parse_plain
 from testudo.errors import TestudoError
 
 # name -> (module, function) under testudo.commands, in the order `testudo --help` lists them
@@ -36,7 +38,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("compare", "compare"),
     "bench": ("bench", "bench"),
 }
-_CONFIG = (tyro.conf.FlagCreatePairsOff,)  # `--json`, not `--json/--no-json`
+# the roles the launcher starts: every tuple flag of theirs is repeatable (--connect A
+# --connect B), so their signatures need no tyro annotation (testudo/commands/flags.py)
+ROLES = ("router", "agent", "proxy", "clock", "record")
 
 
 def command(name: str) -> Callable[..., int]:
@@ -45,19 +49,38 @@ def command(name: str) -> Callable[..., int]:
     return getattr(importlib.import_module(f"testudo.commands.{module}"), fn)
 
 
+def _tyro() -> Any:
+    # imported here, not at the top: a role started by the launcher never needs it (~80 ms)
+    import tyro
+
+    return tyro
+
+
+def tyro_cli(name: str, args: list[str], fn: Callable[..., Any] | None = None) -> Any:
+    """tyro's parse of subcommand `name` (calls `fn`, by default the subcommand)."""
+    tyro = _tyro()
+    config: tuple[Any, ...] = (tyro.conf.FlagCreatePairsOff,)  # `--json`, not `--json/--no-json`
+    if name in ROLES:
+        config += (tyro.conf.UseAppendAction,)
+    return tyro.cli(fn or command(name), prog=f"testudo {name}", args=args, config=config)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     try:
-        if args and args[0] in COMMANDS:
-            fn = command(args[0])
-            result = tyro.cli(fn, prog=f"testudo {args[0]}", args=args[1:], config=_CONFIG)
+        plain = parse_plain(command(args[0]), args[1:]) if args and args[0] in ROLES else None
+        if plain is not None:  # a role as the launcher starts it
+            result = command(args[0])(**plain)
+        elif args and args[0] in COMMANDS:
+            result = tyro_cli(args[0], args[1:])
         else:  # no command, --help or a typo: the whole list
+            tyro = _tyro()
             result = tyro.extras.subcommand_cli_from_dict(
                 {name: command(name) for name in COMMANDS},
                 prog="testudo",
                 args=args,
                 description=__doc__.splitlines()[0],
-                config=_CONFIG,
+                config=(tyro.conf.FlagCreatePairsOff,),
             )
     except TestudoError as exc:
         print(f"testudo: error: {exc}", file=sys.stderr)

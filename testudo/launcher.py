@@ -411,7 +411,7 @@ def _start_roles(run: _Run) -> None:
     if not cfg.proxy_in_hub:
         run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
                   finite=True, user="proxy")  # fmt: skip
-    clock = [*run.role_args("clock"), "--wait-for", "recorder", "launcher",
+    clock = [*run.role_args("clock"), "--wait-for", "recorder", "--wait-for", "launcher",
              "--pace", str(cfg.pace)]  # fmt: skip
     run.start("clock", clock, finite=True, user="clock")
     for group in agent_groups(sc, cfg.agents_per_process, cfg.external):

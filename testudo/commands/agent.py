@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import EndpointList, run_role
+from testudo.commands.flags import Repeatable, run_role
 from testudo.errors import MessageError, UsageError
 from testudo.messages import State, decode
 from testudo.network.agent_host import AgentHost
@@ -12,17 +12,17 @@ from testudo.network.agent_host import AgentHost
 
 def agent(
     *,
-    connect: EndpointList,
+    connect: Repeatable,
     run_id: str,
     id: int | None = None,
     ids: str | None = None,
-    listen: EndpointList = (),
+    listen: Repeatable = (),
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
     resume: Path | None = None,
     tls_ca: Path | None = None,
-    cfg: EndpointList = (),
+    cfg: Repeatable = (),
 ) -> int:
     """One agent process hosting agent --id I, or several (--ids 1,2,3).
 

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from testudo.commands.flags import EndpointList, endpoints, run_id_flag
+from testudo.commands.arg_types import EndpointList
+from testudo.commands.flags import endpoints, run_id_flag
 from testudo.errors import EndpointError, UsageError
 from testudo.messages import (
     AttackCommand,

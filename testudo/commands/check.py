@@ -19,7 +19,7 @@ from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
-from testudo.commands.flags import ScenarioArg
+from testudo.commands.arg_types import ScenarioArg
 from testudo.commands.simulate import resolve_frame
 from testudo.errors import UsageError
 from testudo.messages import json_text

@@ -4,24 +4,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import EndpointList, run_role
+from testudo.commands.flags import Repeatable, run_role
 from testudo.errors import UsageError
 from testudo.network.clock import run_clock
 
 
 def clock(
     *,
-    connect: EndpointList,
+    connect: Repeatable,
     run_id: str,
     pace: float = 0.0,
-    wait_for: tuple[str, ...] = (),
-    listen: EndpointList = (),
+    wait_for: Repeatable = (),
+    listen: Repeatable = (),
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
     done: int = -1,
     tls_ca: Path | None = None,
-    cfg: EndpointList = (),
+    cfg: Repeatable = (),
 ) -> int:
     """The step clock: allows step 0 once every role is alive, then caps the step rate.
 
@@ -29,7 +29,7 @@ def clock(
         connect: the hub's endpoint(s) (repeatable).
         run_id: the run to drive.
         pace: steps per second (0 = unpaced lockstep).
-        wait_for: roles to wait for besides the proxy and every agent (e.g. recorder).
+        wait_for: a role to wait for besides the proxy and every agent, e.g. recorder.
         listen: endpoints to listen on (repeatable).
         scenario: the scenario file (default: fetched from the run).
         steps: override the scenario's run.steps.

@@ -5,15 +5,16 @@ Every role is a Zenoh client of the run's hub (`testudo router`), names its run 
 name) or, when that is omitted, from the run's scenario queryable: an agent started by hand on
 another host needs only `--connect` and `--run-id`. Roles exit 0 after the last step, 1 when
 stopped early.
+
+No tyro here: a role imports this module (the commands' tyro annotations are in
+testudo/commands/arg_types.py).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
 
-import tyro
 import zenoh
 
 from testudo.errors import UsageError
@@ -22,12 +23,9 @@ from testudo.network.role import Lifetime, open_client, resolve_scenario
 from testudo.network.session import Endpoints
 from testudo.scenario import Scenario
 
-ScenarioArg = Annotated[
-    Path,
-    tyro.conf.Positional,
-    tyro.conf.arg(metavar="SCENARIO", help="a scenario file, or a shipped scenario's name"),
-]
-EndpointList = Annotated[tuple[str, ...], tyro.conf.UseAppendAction]
+# A repeatable flag of a role (--connect A --connect B): testudo.cli parses the roles' tuple
+# flags as repeatable (tyro's UseAppendAction), so the roles need no tyro annotation.
+Repeatable = tuple[str, ...]
 
 
 def cfg_pairs(cfg: tuple[str, ...]) -> tuple[tuple[str, str], ...]:

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import EndpointList, run_role
+from testudo.commands.flags import Repeatable, run_role
 from testudo.errors import UsageError
 from testudo.network.proxy import Proxy
 
 
 def proxy(
     *,
-    connect: EndpointList,
+    connect: Repeatable,
     run_id: str,
-    listen: EndpointList = (),
+    listen: Repeatable = (),
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
@@ -21,7 +21,7 @@ def proxy(
     lost_after: int = 10,
     start_step: int = 0,
     tls_ca: Path | None = None,
-    cfg: EndpointList = (),
+    cfg: Repeatable = (),
 ) -> int:
     """The attack proxy: the only path between agents (Bernoulli DoS with bounded bursts).
 

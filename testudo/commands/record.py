@@ -4,22 +4,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import EndpointList, run_role
+from testudo.commands.flags import Repeatable, run_role
 from testudo.errors import UsageError
 from testudo.network.recorder import Recorder, record_until_stopped
 
 
 def record(
     *,
-    connect: EndpointList,
+    connect: Repeatable,
     run_id: str,
     out: Path,
-    listen: EndpointList = (),
+    listen: Repeatable = (),
     scenario: Path | None = None,
     steps: int | None = None,
     seed: int | None = None,
     tls_ca: Path | None = None,
-    cfg: EndpointList = (),
+    cfg: Repeatable = (),
     segment_mib: int = 0,
     precision_horizon: int | None = None,
 ) -> int:

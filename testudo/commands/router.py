@@ -8,7 +8,7 @@ from pathlib import Path
 
 import zenoh
 
-from testudo.commands.flags import EndpointList, endpoints, run_id_flag
+from testudo.commands.flags import Repeatable, endpoints, run_id_flag
 from testudo.errors import UsageError
 from testudo.network import security
 from testudo.network.proxy import Proxy
@@ -19,8 +19,8 @@ from testudo.scenario import load_scenario
 
 def router(
     *,
-    listen: EndpointList = (),
-    connect: EndpointList = (),
+    listen: Repeatable = (),
+    connect: Repeatable = (),
     run_id: str | None = None,
     scenario: Path | None = None,
     steps: int | None = None,
@@ -30,7 +30,7 @@ def router(
     tls_key: Path | None = None,
     proxy: bool = False,
     step_timeout: float = 2.0,
-    cfg: EndpointList = (),
+    cfg: Repeatable = (),
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.

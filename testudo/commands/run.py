@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import EndpointList, ScenarioArg, run_id_flag
+from testudo.commands.arg_types import EndpointList, ScenarioArg
+from testudo.commands.flags import run_id_flag
 from testudo.errors import UsageError
 from testudo.launcher import Launch, launch
 

@@ -28,7 +28,7 @@ from testudo.agents.measures import consensus_error, judge, noise_floor, offsets
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import spectral_radius
-from testudo.commands.flags import ScenarioArg
+from testudo.commands.arg_types import ScenarioArg
 from testudo.errors import UsageError
 from testudo.messages import json_text
 from testudo.network.simulated import record_run

@@ -13,7 +13,7 @@ from rich.table import Table
 
 from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
-from testudo.commands.flags import ScenarioArg
+from testudo.commands.arg_types import ScenarioArg
 from testudo.commands.simulate import controller_note, resolve_frame
 from testudo.errors import UsageError
 from testudo.messages import json_text
