@@ -36,7 +36,6 @@ import dataclasses
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from testudo.agents.batched import simulate_batch
 from testudo.agents.measures import growing
@@ -143,6 +142,9 @@ def attack_free_floor(scenario: Scenario) -> float | None:
     G = step(np.zeros((size, V)), np.eye(V))
     if spectral_radius(F) >= 1:
         return None
+    # SciPy only for an unstable A: the launcher computes K before every run (issue 12)
+    import scipy.linalg
+
     sigma = scipy.linalg.block_diag(*([R] * (N + 1) + [Q] * (N + 1)))
     P = scipy.linalg.solve_discrete_lyapunov(F, G @ sigma @ G.T)
     return float(np.trace(P[: N * n, : N * n]) / N)

@@ -24,7 +24,6 @@ import dataclasses
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.noise import Stream, stream
@@ -66,6 +65,10 @@ def steady_state_kalman(
     A: np.ndarray, C_bar: np.ndarray, Q: np.ndarray, R: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, P) of the steady-state filter on (A, C_bar, Q, R); P is the predicted covariance."""
+    # SciPy only when a gain is computed: importing scipy.linalg costs ~0.45 s, and the
+    # launcher (agents/precision.py) needs none for a stable A (issue 12, start-up)
+    import scipy.linalg
+
     P = scipy.linalg.solve_discrete_are(A.T, C_bar.T, Q, R)
     K = P @ C_bar.T @ np.linalg.inv(C_bar @ P @ C_bar.T + R)
     return K, P

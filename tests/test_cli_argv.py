@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from testudo import cli, launcher
+from testudo.agents.precision import precision_horizon
 from testudo.commands.argv import parse_plain
 from testudo.messages import State, encode
 from testudo.scenario import load_scenario
@@ -24,17 +25,16 @@ HUB = "tcp/127.0.0.1:7447"
 
 def _launcher_argvs(tmp_path: Path) -> list[list[str]]:
     """Every role argv the launcher writes, over the Launch options that change them."""
-    sc = load_scenario("formation-wedge").with_overrides(steps=5, seed=3)
-    path = Path(sc.path)
+    wedge = load_scenario("formation-wedge").with_overrides(steps=5, seed=3)
+    unstable = load_scenario("paper-example-1").with_overrides(steps=5)  # a precision horizon
     out: list[list[str]] = []
     cases = [
-        (launcher.Launch(scenario=path), None),
-        (launcher.Launch(scenario=path, proxy_in_hub=True, agents_per_process=3, segment_mib=4,
-                         pace=12.5, step_timeout=0.5, restart=True), 40),
+        (launcher.Launch(scenario=Path(wedge.path)), wedge),
+        (launcher.Launch(scenario=Path(unstable.path), proxy_in_hub=True, agents_per_process=3,
+                         segment_mib=4, pace=12.5, step_timeout=0.5, restart=True), unstable),
     ]  # fmt: skip
-    for n, (cfg, horizon) in enumerate(cases):
+    for n, (cfg, sc) in enumerate(cases):
         run = launcher._Run(cfg, sc, f"run-{n}", tmp_path / str(n), HUB)
-        run.horizon = horizon
         started: list[launcher.Child] = []
 
         def start(role, argv, *, finite, user=None, env=None, restarts=0, started=started):
@@ -43,9 +43,13 @@ def _launcher_argvs(tmp_path: Path) -> list[list[str]]:
 
         run.start = start  # type: ignore[method-assign]
         launcher._start_roles(run)
+        # the recorder last, with the horizon computed while the others start
+        assert started[-1].role == "recorder" and run.horizon == precision_horizon(sc).step
+        assert ("--precision-horizon" in started[-1].argv) == (sc is unstable)
         run.done = 2
         for i in sc.agent_ids:
-            run.last_state[i] = encode(State(2, i, [0.0] * 4, [0.0] * 4, [0.0] * 4, [0.0]))
+            zero = [0.0] * sc.dynamics.n
+            run.last_state[i] = encode(State(2, i, zero, zero, zero, [0.0]))
         for dead in list(started):  # a restart of each: --start-step, --done, --out, --resume
             launcher._restart(run, dead)
         # the hub's argv, as launcher._drive writes it with every option

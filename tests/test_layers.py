@@ -187,6 +187,21 @@ def test_relay_roles_load_neither_scipy_nor_filterpy(module):
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
 
 
+def test_the_launcher_loads_no_scipy_for_a_stable_a():
+    """scipy.linalg cost the launcher ~0.45 s before it started the hub (issue 12); the
+    precision horizon needs it only for an unstable A (agents/precision.py)."""
+    code = (
+        "import sys, testudo.commands.run; from testudo.launcher import precision_horizon; "
+        "from testudo.scenario import load_scenario; "
+        "h = precision_horizon(load_scenario('formation-wedge')); "
+        "print(h.step, 'scipy' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["None", "False"]
+
+
 LAUNCHED_ROLES = ["proxy", "clock", "record", "router", "agent"]
 
 

@@ -240,9 +240,6 @@ def launch(cfg: Launch) -> int:
         raise UsageError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
     hub = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     run = _Run(cfg, sc, run_id, out, hub)
-    run.horizon = precision_horizon(sc).step
-    if run.horizon is not None and sc.run.steps > run.horizon:
-        print(horizon_warning(sc.run.steps, run.horizon), file=sys.stderr, flush=True)
     life = Lifetime(watch_parent=False)  # SIGINT / SIGTERM set life.stop
     status = 0
     try:
@@ -401,13 +398,12 @@ def _drive(run: _Run, life) -> int:
 
 
 def _start_roles(run: _Run) -> None:
-    """The recorder, proxy, clock and agent processes of a run."""
+    """The proxy, clock, agent and recorder processes of a run.
+
+    The recorder last: its argv carries the float64 precision horizon, computed here while
+    the other roles start (up to ~0.4 s for an unstable A; the clock waits for the recorder).
+    """
     cfg, sc = run.cfg, run.sc
-    record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
-              "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
-    if run.horizon is not None:
-        record += ["--precision-horizon", str(run.horizon)]
-    run.start("recorder", record, finite=False, user="recorder")
     if not cfg.proxy_in_hub:
         run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
                   finite=True, user="proxy")  # fmt: skip
@@ -418,6 +414,14 @@ def _start_roles(run: _Run) -> None:
         role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
         run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))],
                   finite=True, user=security.agent_role(group))  # fmt: skip
+    run.horizon = precision_horizon(sc).step
+    if run.horizon is not None and sc.run.steps > run.horizon:
+        print(horizon_warning(sc.run.steps, run.horizon), file=sys.stderr, flush=True)
+    record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
+              "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
+    if run.horizon is not None:
+        record += ["--precision-horizon", str(run.horizon)]
+    run.start("recorder", record, finite=False, user="recorder")
 
 
 def _note_step(run: _Run, step: ProxyStep) -> None:
