@@ -346,7 +346,8 @@ def test_a_proxy_hosted_in_the_hub_matches_the_simulator_on_a_cyclic_graph(tmp_p
     _LAUNCHED.append(proc)
     roles: set[str] = set()
     deadline = time.monotonic() + 60
-    while "agent" not in roles and time.monotonic() < deadline:  # until the agents start
+    # until the recorder starts: the launcher starts it last (testudo.launcher._start_roles)
+    while "record" not in roles and time.monotonic() < deadline:
         with contextlib.suppress(psutil.Error):
             roles = {c.cmdline()[4] for c in psutil.Process(proc.pid).children() if c.cmdline()}
         with contextlib.suppress(subprocess.TimeoutExpired):

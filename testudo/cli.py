@@ -11,6 +11,7 @@ exit status 2 (any testudo.errors.TestudoError), never a traceback.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -91,5 +92,24 @@ def main(argv: list[str] | None = None) -> int:
     return int(result or 0)
 
 
+# the processes of a run that skip the interpreter's teardown at exit (see `exit_now`): those
+# that end after the last message is recorded. Not the agents, the proxy or the clock: with
+# os._exit right after session.close(), their last few steps' records were lost (Zenoh's
+# queue had not gone out; tests/test_runtime.py, a failing controller, 6 steps of 12 kept).
+FAST_EXIT = ("record", "router", "run")
+
+
+def exit_now(status: int) -> None:
+    """End the process at once: the files and the Zenoh session are closed by now, and the
+    interpreter's own teardown (numpy, zenoh) cost each process of a run ~0.1 s at the end,
+    which the run waits for (issue 12)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    if sys.argv[1:2] and sys.argv[1] in FAST_EXIT:
+        exit_now(status)
+    sys.exit(status)

@@ -338,7 +338,8 @@ def _drive(run: _Run, life) -> int:
             # poll of each child per proxy/step record cost more CPU than a step's agent
             batch = []
             with contextlib.suppress(queue.Empty):
-                batch.append(inbox.get(timeout=0.2))
+                # once the summary is in, the roles' exits are what the run waits for
+                batch.append(inbox.get(timeout=0.2 if run.summary is None else HOUSEKEEP_S))
                 while len(batch) < 10_000:
                     batch.append(inbox.get_nowait())
             for kind, payload in batch:
