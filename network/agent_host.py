@@ -10,16 +10,16 @@ packets of step k+1 (or before waiting for the clock): off the sequential path o
 The leader has no in-edges and gets no inbox. An agent subscribes to nothing of other
 agents: only to its own inbox, the tick, and the proxy's liveliness token.
 
-Faults: when the proxy's token comes back after going away (a restarted proxy), the packets
-of the last RESEND steps are sent again (the new proxy refuses those it does not need as past
-or duplicate). An inbox of a step already done (sent twice around a proxy restart) is
-ignored. A restarted agent (`resume`: its last state records) joins at the first step the
-clock allows, from those records (AgentCore.restore).
+Faults: when the proxy's token comes back after going away (a restarted proxy), and when any
+token comes back after the hub's death (network/reconnect.py), the packets and state records
+of the last RESEND steps are put again (marked as copies: the proxy ignores those it does not
+need, the recorder those it has). An inbox of a step already done (sent twice around a proxy
+restart) is ignored. A restarted agent (`resume`: its last state records) joins at the first
+step the clock allows, from those records (AgentCore.restore).
 """
 
 from __future__ import annotations
 
-import collections
 import queue
 from collections.abc import Mapping
 
@@ -30,6 +30,7 @@ from testudo.errors import MessageError
 from testudo.messages import Inbox, Packet, State, Tick, decode, encode
 from testudo.network import names
 from testudo.network.clock import LEAD
+from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
 from testudo.scenario import Scenario
@@ -60,9 +61,7 @@ class AgentHost:
         self._inbox: dict[int, dict[int, Inbox]] = {}  # step -> receiver -> its inbox
         self._allowed = -1
         self._step = 0  # the step being run: older inboxes are stale
-        self._sent: collections.deque[tuple[int, bytes]] = collections.deque(
-            maxlen=RESEND * len(self.cores)
-        )
+        self._out = Resend(2 * RESEND * len(self.cores))  # packets and state records
         self._pub_packet = {
             c.id: reliable_publisher(session, names.packet(run_id, c.id)) for c in self.cores
         }
@@ -75,6 +74,7 @@ class AgentHost:
                 self._subs.append(
                     session.declare_subscriber(names.inbox(run_id, c.id), self._on_inbox)
                 )
+        self.hub = HubWatch(session, run_id, lambda: self._events.put(("hub", b"")))
         self._proxy_seen = self._proxy_gone = False
         self._subs.append(
             session.liveliness().declare_subscriber(
@@ -103,9 +103,10 @@ class AgentHost:
             kind, payload = self._events.get(timeout=0.2)
         except queue.Empty:
             return not self.life.done()
-        if kind == "proxy":
-            for agent, data in list(self._sent):
-                self._pub_packet[agent].put(data)
+        if kind == "proxy" or (kind == "hub" and self.hub.resend_due()):
+            self._out.again()
+            return not self.life.done()
+        if kind == "hub":
             return not self.life.done()
         try:
             if kind == "tick":
@@ -150,9 +151,7 @@ class AgentHost:
                     if not self._pump():
                         return False
                 for c in self.cores:
-                    data = encode(c.sense())
-                    self._pub_packet[c.id].put(data)
-                    self._sent.append((c.id, data))
+                    self._out.put(self._pub_packet[c.id], encode(c.sense()))
                 # the records of step k-1 after the packets of step k: off the step's path
                 self._publish(records)
                 while not need <= self._inbox.get(k, {}).keys():
@@ -171,10 +170,11 @@ class AgentHost:
 
     def _publish(self, records: list[State]) -> None:
         for r in records:
-            self._pub_state[r.agent].put(encode(r))
+            self._out.put(self._pub_state[r.agent], encode(r))
         records.clear()
 
     def close(self) -> None:
+        self.hub.undeclare()
         for t in self._tokens:
             t.undeclare()
         for s in self._subs:

@@ -14,7 +14,8 @@ Commands on names.clock_control (testudo.messages.ClockCommand): Pause, Resume, 
 more step while paused), Pace (0 Hz = unpaced). Each is published on names.applied(run,
 "clock") as an Applied record with the permission K at that moment (or an error). Unpaced,
 a tick goes out every LEAD/2 steps (fewer messages); it is re-sent every second, so a late
-joiner catches up.
+joiner catches up, and at once when a token comes back after the hub's death
+(network/reconnect.py).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from testudo.messages import (
     encode,
 )
 from testudo.network import names
+from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import AliveWatch, Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
 
@@ -130,6 +132,8 @@ def run_clock(
     ]
     token = declare_alive(session, run_id, "clock")
     watch = AliveWatch(session, run_id)
+    hub = HubWatch(session, run_id, lambda: events.put(("hub", b"")))
+    out = Resend(1)  # the last tick
     try:
         while watch.wait(expected, 1.0, life):  # no deadline: a hand-started agent may be slow
             if life.done():
@@ -143,7 +147,7 @@ def run_clock(
             if (k != last_sent and (urgent or k - last_sent >= batch)) or (
                 now - sent_at >= RESEND_S
             ):
-                pub_tick.put(encode(Tick(k, state.hz)))
+                out.put(pub_tick, encode(Tick(k, state.hz)))
                 last_sent, sent_at, urgent = k, now, False
             try:
                 kind, payload = events.get(timeout=state.wake_in(now))
@@ -155,6 +159,10 @@ def run_clock(
                 with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
                     state.progress(decode(payload, ProxyStep).step)
                 continue
+            if kind == "hub":
+                if hub.resend_due():
+                    out.again()
+                continue
             try:
                 cmd = state.command(decode(payload, ClockCommand))
                 urgent = True
@@ -164,6 +172,7 @@ def run_clock(
             pub_applied.put(encode(msg))
         return True
     finally:
+        hub.undeclare()
         watch.undeclare()
         token.undeclare()
         for s in subs:

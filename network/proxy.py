@@ -31,6 +31,12 @@ measured rate and the longest burst; the rejections per code; the missing steps 
 A restarted proxy (`start_step` K) re-creates the attack model and fast-forwards it by deciding
 steps 0..K-1 (one uniform per chain and step): exact unless live commands were applied before
 the restart (those are not replayed).
+
+The hub's death (network/reconnect.py) is not a fault of the agents: while the hub's token is
+gone, vanished agent tokens are not deaths and no step times out; after its return the step
+timeout starts again only once every agent not down has its token back (at most HOLD_S). The
+inboxes and step records of the last steps are put again each time a token comes back, and a
+copy of a packet the proxy has or no longer needs is ignored (no rejection).
 """
 
 from __future__ import annotations
@@ -61,6 +67,7 @@ from testudo.messages import (
 from testudo.network import names
 from testudo.network.clock import LEAD
 from testudo.network.guard import PacketGuard
+from testudo.network.reconnect import HubWatch, Resend, is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
 from testudo.scenario import Scenario
@@ -71,6 +78,7 @@ FUTURE_STEPS = 2 * LEAD  # the clock allows at most done + LEAD; the rest is "fu
 # A token's removal can overtake the owner's last packets (declarations travel at a higher
 # priority): a sender whose token went is down only this long after.
 GONE_GRACE_S = 0.25
+HOLD_S = 30.0  # after the hub's return, the longest wait for the agents to reconnect
 
 
 def step_record(
@@ -202,6 +210,10 @@ class Proxy:
         self._pub_applied = reliable_publisher(session, names.applied(run_id, "proxy"))
         self._pub_summary = reliable_publisher(session, names.proxy_summary(run_id))
         self._pub_rejected = reliable_publisher(session, names.rejected(run_id))
+        # the inboxes and step records of the steps that can be in flight (agents lead <= LEAD)
+        self._out = Resend((len(self._senders) + 1) * (FUTURE_STEPS + 2))
+        self.hub = HubWatch(session, run_id, lambda: self._events.put(("hub", "", b"")))
+        self._settled: float | None = None  # the hub return after which all agents were back
         self._subs = [
             session.declare_subscriber(names.name(run_id, "agent", "*", "packet"), self._on_packet),
             session.declare_subscriber(names.attack_control(run_id), self._on_command),
@@ -212,7 +224,8 @@ class Proxy:
         self._token = declare_alive(session, run_id, "proxy")
 
     def _on_packet(self, sample: zenoh.Sample) -> None:
-        self._events.put(("packet", str(sample.key_expr), sample.payload.to_bytes()))
+        kind = "copy" if is_copy(sample) else "packet"
+        self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         self._events.put(("command", "", sample.payload.to_bytes()))
@@ -220,6 +233,14 @@ class Proxy:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
             self._events.put(("gone", str(sample.key_expr), b""))
+
+    def _needless(self, payload: bytes, k: int) -> bool:
+        """A resent packet of a step done, or one the proxy holds already (not a rejection)."""
+        try:
+            p = decode(payload, Packet)
+        except MessageError:
+            return False  # the guard refuses it, on the record
+        return p.step < k or self._pending.get(p.step, {}).get(p.sender) == p
 
     def _take(self, key: str, payload: bytes, k: int) -> None:
         v = self.guard.check(payload, key, k, k + FUTURE_STEPS)
@@ -251,6 +272,9 @@ class Proxy:
     def _settle_gone(self) -> float:
         """Senders gone GONE_GRACE_S ago are down; returns the seconds to the next such."""
         now, wait = time.monotonic(), 0.2
+        if self._holding():
+            self._gone_at.clear()  # the tokens went with the hub's: nobody died
+            return wait
         for j, t in list(self._gone_at.items()):
             if now - t >= GONE_GRACE_S:
                 del self._gone_at[j]
@@ -296,7 +320,7 @@ class Proxy:
         d = self.transit.inbox(r, packets, decision, _step_of)
         gone = list(d.missing) if missing else []
         lost = [j for j in gone if self._missing_run[j] > self.lost_after]
-        self._pub_inbox[r].put(encode(inbox_record(k, d, gone, lost)))
+        self._out.put(self._pub_inbox[r], encode(inbox_record(k, d, gone, lost)))
         return d
 
     def _deliver(self, k: int, packets: dict[int, Packet]) -> None:
@@ -325,7 +349,7 @@ class Proxy:
             missing=missing,
             in_flight=self.transit.in_flight,
         )
-        self._pub_step.put(encode(step))
+        self._out.put(self._pub_step, encode(step))
         self.stats.add(decision.attacked)
 
     def run(self) -> bool:
@@ -346,15 +370,20 @@ class Proxy:
                     self._commands.append(payload)
                 elif kind == "gone":
                     self._gone(key)
-                else:
+                elif kind == "hub":
+                    if self.hub.resend_due():
+                        self._out.again()
+                elif kind == "packet" or not self._needless(payload, k):
                     self._take(key, payload, k)
             self._settle_gone()
+            if self._holding():
+                began = None  # the step timeout starts once the agents have reconnected
             while k < self.sc.run.steps:
                 if k not in self._pending:
                     # No packet of step k yet: nothing to step on. When every agent is gone
                     # (a shutdown), stepping on would fake the rest of the run, all "missing".
                     break
-                if began is None:
+                if began is None and not self._holding():
                     began = time.monotonic()
                 awaited = self._awaited(k)
                 timed_out = began is not None and time.monotonic() - began >= self.step_timeout
@@ -374,7 +403,24 @@ class Proxy:
         self._pub_summary.put(encode(summary))
         return True
 
+    def _holding(self) -> bool:
+        """True while the hub is gone, and after its return until every agent not down is
+        back (at most HOLD_S): no step times out meanwhile."""
+        hub = self.hub
+        if hub.lost_at is None or (hub.back_at is not None and hub.back_at == self._settled):
+            return False  # no loss, or this return settled already (per event: keep it cheap)
+        if hub.down:
+            return True
+        assert hub.back_at is not None
+        if time.monotonic() - hub.back_at <= HOLD_S and any(
+            f"agent/{j}" not in hub.up for j in self._everyone - self.down
+        ):
+            return True
+        self._settled = hub.back_at
+        return False
+
     def close(self) -> None:
+        self.hub.undeclare()
         self._token.undeclare()
         for s in self._subs:
             s.undeclare()

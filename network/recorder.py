@@ -7,6 +7,9 @@ key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.m
 file holds that many bytes (network/mcap_log: bounded index memory for very long runs). From
 the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
 the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
+A copy put again after the hub's death (network/reconnect.py) is written only if this key's
+last RECENT messages do not hold it already: nothing lost in the outage is missing from the
+file, and nothing is in it twice.
 When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps writing until it has seen
 the last step's messages (every agent's state of step T-1 and the proxy's summary) and the
 stream has settled for SETTLE_S, or until it has been quiet for QUIET_S (a run stopped
@@ -15,6 +18,7 @@ mid-way), at most DRAIN_S, then finalises the file.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from pathlib import Path
@@ -24,6 +28,7 @@ import zenoh
 from testudo.network import names
 from testudo.network.foxglove import DerivedChannels
 from testudo.network.mcap_log import McapLog
+from testudo.network.reconnect import is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.scenario import Scenario
 
@@ -33,6 +38,7 @@ DRAIN_S = 10.0
 # Samples the writer may lag behind: beyond, BLOCK back-pressure slows the run instead of the
 # recorder growing (1 << 16 held ~70 MB of backlog when the cores were loaded, a soak found).
 CHANNEL_CAPACITY = 1 << 13
+RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
 
 
 class Recorder:
@@ -68,6 +74,8 @@ class Recorder:
             names.proxy_summary(run_id),
         }
         self._seen_final: set[str] = set()
+        self._recent: dict[str, collections.deque[int]] = {}  # key -> hashes of its last ones
+        self.copies = 0  # copies not written: they were in the file already
         self.last_receipt = time.monotonic()
         # Bounded: a writer that falls this far behind slows the router's link to us (BLOCK)
         # instead of growing without limit; nothing is dropped either way.
@@ -88,6 +96,14 @@ class Recorder:
             t = time.time_ns()
             self.last_receipt = time.monotonic()
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            recent = self._recent.get(key)
+            if recent is None:
+                recent = self._recent[key] = collections.deque(maxlen=RECENT)
+            h = hash(payload)
+            if is_copy(sample) and h in recent:
+                self.copies += 1
+                continue
+            recent.append(h)
             self.log.write(key, payload, t)
             for topic, data in self.derived.feed(key, payload, t):
                 self.log.write(topic, data, t)

@@ -9,8 +9,9 @@ that session (``ingress``) and sends to it (``egress``):
 - ``agent-<i>`` (``agent-<i>-<j>-...`` for a process hosting several agents) puts only
   names.packet(run, i) and names.state(run, i) of its agents, holds their liveliness tokens
   names.alive(run, "agent/<i>"), subscribes only to their inboxes, the clock tick and the
-  scenario (which it may also query), and watches the proxy's token;
-- ``proxy`` alone puts on inbox keys and proxy/* (it watches the agents' tokens);
+  scenario (which it may also query), and watches the run's tokens (the proxy's and the
+  hub's: network/reconnect.py);
+- ``proxy`` alone puts on inbox keys and proxy/* (it watches the run's tokens);
   ``clock`` alone on clock/*; ``dashboard`` and ``cli`` alone on control/*; ``launcher`` on
   events and serves the scenario; ``recorder`` reads everything and publishes nothing but
   its liveliness token.
@@ -234,7 +235,7 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
     if m:
         publish([k for i in ids for k in (names.packet(run_id, i), names.state(run_id, i))])
         subscribe([*(names.inbox(run_id, i) for i in ids), names.clock_tick(run_id), *scenario])
-        watch([names.alive(run_id, "proxy")])  # a restarted proxy: resend (agents/process)
+        watch()  # a restarted proxy or hub: resend (network/reconnect.py)
     elif role == "proxy":
         publish([names.name(run_id, "agent", "*", "inbox"), names.name(run_id, "proxy", "**")])
         subscribe(
@@ -245,7 +246,7 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
                 *scenario,
             ]
         )
-        watch([names.alive(run_id, "agent/*")])  # a dead agent is not waited for
+        watch()  # a dead agent is not waited for; the hub's return: resend
     elif role == "clock":
         publish([names.name(run_id, "clock", "**")])
         subscribe([names.clock_control(run_id), names.proxy_step(run_id), *scenario])

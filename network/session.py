@@ -7,6 +7,10 @@ same processes take `--connect` / `--listen` endpoints instead.
 
 Publishers are declared RELIABLE with BLOCK congestion control: the attack proxy must be the
 only thing in a run that loses a message.
+
+A client that loses its hub retries it every 0.1 s, growing to 0.5 s (Zenoh's default grows
+1 s -> 4 s): measured here, a client of a hub killed and started again 0.2 s later got its
+first message through 1.4-1.9 s after the kill, 3-7 s with the default (network/reconnect.py).
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ import socket
 import zenoh
 
 from testudo.errors import EndpointError
+
+CLIENT_RETRY = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 1.5}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +56,8 @@ def zenoh_config(ep: Endpoints) -> zenoh.Config:
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
+    if ep.mode == "client":
+        c.insert_json5("connect/retry", CLIENT_RETRY)  # before --cfg: a user may override it
     for key, value in ep.config:
         try:
             c.insert_json5(key, value)

@@ -296,3 +296,61 @@ def test_kill_9_of_the_launcher_takes_every_child_down_dashboard_included(tmp_pa
     assert time.monotonic() - t0 < 10
     msgs = read_mcap(r.out / "run.mcap")  # the orphaned recorder finalised what it had
     assert len(msgs[("proxy", "step")]) >= 3
+
+
+@pytest.mark.parametrize("in_hub", [False, True], ids=["proxy-process", "proxy-in-hub"])
+def test_kill_9_of_the_hub_is_survived_and_the_run_equals_the_simulator(tmp_path, runs, in_hub):
+    T, rid = 600, f"fhub{int(in_hub)}"
+    sc = load_scenario(WEDGE).with_overrides(steps=T)
+    extra = ("--proxy-in-hub",) if in_hub else ()
+    r = LiveRun(tmp_path, rid, "--steps", str(T), "--pace", "60", *extra)
+    runs.append(r)
+    step_key = names.proxy_step(rid)
+    r.watch(step_key)
+    k = r.until(step_key, lambda m: m["step"] >= 120, timeout=60)["step"]
+    hub = r.child("router")
+    argv = role_argv(hub)
+    hub.send_signal(signal.SIGKILL)
+    again = wait_for(lambda: _other_router(r, hub.pid), 30, "the hub started again")
+    assert _without_start_step(role_argv(again)) == _without_start_step(argv), "same endpoint"
+    # the watching session (a client, like every role) reconnected: the run goes on
+    r.until(step_key, lambda m: m["step"] >= k + 120, timeout=60)
+    out = r.finish()
+    assert r.proc.returncode == 0, out
+    assert sorted(p.name for p in r.out.glob("*.mcap")) == ["run.mcap"]
+    msgs = read_mcap(r.out / "run.mcap")
+    ev = events_of(msgs)
+    assert [e["code"] for e in ev if e["event"] == "died" and e["role"] == "router"] == [-9]
+    seen = [e["event"] for e in ev if e["role"] == "router"]
+    assert seen == ["started", "exited", "died", "restarted"]
+    # every step once (the copies put again after the outage are not on the record twice),
+    # none with a missing sender, the attack as drawn by the simulator's model
+    model = AttackModel(sc)
+    rows = sorted(msgs[("proxy", "step")], key=lambda m: m["step"])
+    assert [m["step"] for m in rows] == list(range(T))
+    assert all(m["attacked"] == list(model.decide(m["step"]).attacked) for m in rows)
+    assert all("missing" not in m for m in rows), [m["step"] for m in rows if "missing" in m]
+    (summary,) = msgs[("proxy", "summary")]
+    assert summary.get("rejected", {}) == {}, "a copy was taken for a rejection"
+    ref = reference(sc, tmp_path)
+    for a in sc.agents:
+        got = msgs[("agent", str(a.id), "state")]
+        got = sorted(got, key=lambda m: m["step"])  # a copy of a lost one comes later
+        assert [m["step"] for m in got] == list(range(T)), f"agent {a.id}: a state lost or twice"
+        np.testing.assert_array_equal(np.array([m["z"] for m in got]), ref["z"][:, a.id])
+    assert leftovers(rid) == []
+
+
+def _other_router(r: LiveRun, dead: int) -> psutil.Process | None:
+    try:
+        p = r.child("router")
+    except (AssertionError, psutil.Error):
+        return None  # between the death and the restart (the dead one a zombie a moment)
+    return p if p.pid != dead else None
+
+
+def _without_start_step(argv: list[str]) -> list[str]:
+    if "--start-step" not in argv:
+        return argv
+    i = argv.index("--start-step")
+    return argv[:i] + argv[i + 2 :]

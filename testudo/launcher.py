@@ -10,7 +10,10 @@ that dies while the run starts ends the run with one line: the role, its exit st
 last line of its log; so does an agent that stops with a testudo error later (a failing
 [protocol] controller: exit status 2), and the record keeps every step done. The clock allows
 step 0 once every role is alive. The run ends by itself when the proxy, the clock and the
-agents have exited; then the recorder finalises DIR/run.mcap and the hub goes. Ctrl-C /
+agents have exited; then the recorder finalises DIR/run.mcap and the hub goes. A hub that
+dies (kill -9) is started again on the same endpoint, with the same credentials, at most
+HUB_RESTARTS times: the clients reconnect by themselves and put again what the outage may have
+lost (network/reconnect.py), so the run goes on as if nothing happened. Ctrl-C /
 SIGTERM take the same way down (terminate, kill after a deadline) and keep what was recorded.
 Every child also exits when the launcher dies (it watches its parent pid), so kill -9 leaves
 nothing behind.
@@ -38,6 +41,7 @@ from testudo.errors import EndpointError, RunFileError, UsageError
 from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
 from testudo.network import names, security
 from testudo.network.mcap_log import next_segment
+from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import AliveWatch, Lifetime, declare_alive
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 from testudo.scenario import Scenario, load_scenario
@@ -46,6 +50,7 @@ TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
 RECORDER_S = 15.0  # the recorder may need to drain
 STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
+HUB_RESTARTS = 5  # a hub that dies more often ends the run
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +86,7 @@ class Child:
     user: str | None = None  # its username on the run's router
     argv: tuple[str, ...] = ()
     restarts: int = 0
+    env: dict[str, str] | None = None  # its own environment variables (the hub's RUST_LOG)
 
 
 def agent_groups(sc: Scenario, per_process: int, external: tuple[int, ...]) -> list[list[int]]:
@@ -107,6 +113,8 @@ class _Run:
         self.logs.mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.events_pub = None
+        self.events_out = Resend(64)  # the last events, put again after the hub's return
+        self.hub_watch: HubWatch | None = None
         self.held_events: list[Event] = []
         self.creds = None  # network.security.Credentials when cfg.auth
         self.done = -1  # the last step the proxy reported
@@ -146,7 +154,7 @@ class _Run:
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
         )
         log.close()
-        child = Child(role, proc, finite, user=user, argv=tuple(argv), restarts=restarts)
+        child = Child(role, proc, finite, user=user, argv=tuple(argv), restarts=restarts, env=env)
         self.children.append(child)
         self.event("restarted" if restarts else "started", child, step=self.done + 1)
         return child
@@ -160,8 +168,9 @@ class _Run:
         """Publish a lifecycle event; held back until the recorder is alive to keep it."""
         msg = Event(what, child.role, time.time(), pid=child.proc.pid, code=code, step=step)
         self.held_events.append(msg)
-        if child.role == "recorder" and what in ("exited", "died") and self.watch is not None:
-            # its liveliness token may outlive it a moment: hold this until the next recorder
+        if child.role in ("recorder", "router") and what in ("exited", "died") and self.watch:
+            # the recorder's token may outlive it (or the hub) a moment: hold this until the
+            # recorder's token is back
             self.watch.up.discard("recorder")
         self.flush_events()
 
@@ -169,7 +178,7 @@ class _Run:
         if self.events_pub is None or self.watch is None or "recorder" not in self.watch.up:
             return
         for msg in self.held_events:
-            self.events_pub.put(encode(msg))
+            self.events_out.put(self.events_pub, encode(msg))
         self.held_events.clear()
 
     def last_log_line(self, child: Child) -> str:
@@ -313,6 +322,7 @@ def _drive(run: _Run, life) -> int:
     run.events_pub = reliable_publisher(session, names.events(rid))
     watch = AliveWatch(session, rid)
     run.watch = watch
+    run.hub_watch = HubWatch(session, rid)
     run.held.append(declare_alive(session, rid, "launcher"))  # after its subscribers
     run.flush_events()
     if cfg.dashboard:
@@ -359,6 +369,8 @@ def _drive(run: _Run, life) -> int:
                 continue
             checked = time.monotonic()
             run.flush_events()
+            if run.hub_watch.resend_due() and "recorder" in watch.up:
+                run.events_out.again()
             if not started:
                 missing = local - watch.up
                 # a step done means the clock saw every role alive (the tokens may lag here)
@@ -372,14 +384,18 @@ def _drive(run: _Run, life) -> int:
                     finished_at = time.monotonic()
                 if c.proc.returncode == 0 or c.role == "dashboard":
                     continue
-                if c.role == "router":
-                    print("testudo run: the hub died", file=sys.stderr)
+                if c.role == "router" and c.restarts >= HUB_RESTARTS:
+                    print(f"testudo run: the hub died {c.restarts + 1} times: "
+                          f"{run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
                     return 1
                 if not started and c.restarts == 0:
                     print(f"testudo run: {c.role} exited with status {c.proc.returncode} while "
                           f"the run started: {run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
                     return 1
                 run.event("died", c, code=c.proc.returncode, step=run.done + 1)
+                if c.role == "router":
+                    _restart(run, c)  # before the run finished too: the recorder is draining
+                    continue
                 if c.role.startswith("agent/") and c.proc.returncode == 2:
                     # a testudo error (a failing controller): no restart can mend it
                     why = run.last_log_line(c)
@@ -439,13 +455,15 @@ def _restart(run: _Run, dead: Child) -> None:
     """Start `dead`'s role again where the run is now (services always, agents on --restart)."""
     argv = list(dead.argv)
     n = dead.restarts + 1
-    if dead.role == "proxy":
+    if dead.role == "proxy" or (dead.role == "router" and run.cfg.proxy_in_hub):
         argv = _set_option(argv, "--start-step", str(run.done + 1))
     elif dead.role == "clock":
         argv = _set_option(argv, "--done", str(run.done))
     elif dead.role == "recorder":
         # after every segment on disk, those the dead recorder rolled to included
         argv = _set_option(argv, "--out", str(next_segment(run.out / "run.mcap")))
+    elif dead.role == "router":
+        pass  # the same endpoint, credentials and scenario
     elif dead.role.startswith("agent/"):
         if not run.cfg.restart:
             return
@@ -458,7 +476,7 @@ def _restart(run: _Run, dead: Child) -> None:
         argv = _set_option(argv, "--resume", str(path))
     else:
         return
-    run.start(dead.role, argv, finite=dead.finite, user=dead.user, restarts=n)
+    run.start(dead.role, argv, finite=dead.finite, user=dead.user, env=dead.env, restarts=n)
 
 
 def _set_option(argv: list[str], option: str, value: str) -> list[str]:
@@ -495,6 +513,8 @@ def _shutdown(run: _Run) -> None:
             s.undeclare()
         if run.watch is not None:
             run.watch.undeclare()
+        if run.hub_watch is not None:
+            run.hub_watch.undeclare()
         for h in run.held:
             h.undeclare()
         run.events_pub = None

@@ -56,7 +56,8 @@ def record(
         n = record_until_stopped(rec, life)
         files = rec.log.paths
         where = str(out) if len(files) == 1 else f"{out} and {len(files) - 1} more segments"
-        print(f"recorded {n} messages to {where}", flush=True)
+        copies = f" ({rec.copies} copies put again after the hub's return were in it)"
+        print(f"recorded {n} messages to {where}{copies if rec.copies else ''}", flush=True)
         return True
 
     return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)

@@ -30,6 +30,7 @@ def router(
     tls_key: Path | None = None,
     proxy: bool = False,
     step_timeout: float = 2.0,
+    start_step: int = 0,
     cfg: Repeatable = (),
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
@@ -50,6 +51,8 @@ def router(
             --scenario): a packet then takes 2 hops, agent -> hub -> agent, instead of 4. The
             hub's session is trusted; the access control sits on its links.
         step_timeout: the hosted proxy's --step-timeout.
+        start_step: the hosted proxy's first step (a restarted hub; the attack is
+            fast-forwarded).
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
     """
     if scenario is not None and run_id is None:
@@ -60,6 +63,8 @@ def router(
         raise UsageError("--proxy: needs --run-id and --scenario (the run it serves)")
     if step_timeout <= 0:
         raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
+    if start_step < 0:
+        raise UsageError(f"--start-step: must be at least 0, got {start_step}")
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key: give both or neither")
     zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
@@ -82,7 +87,8 @@ def router(
             held.append(declare_alive(session, run_id, "router"))
         hosted = None
         if proxy and sc is not None and run_id is not None:
-            hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout)
+            hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
+                           start_step=start_step)  # fmt: skip
             threading.Thread(target=hosted.run, name="proxy", daemon=True).start()
         while not life.stop.wait(0.2):
             if life.done():
