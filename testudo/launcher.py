@@ -369,7 +369,7 @@ def _drive(run: _Run, life) -> int:
                 continue
             checked = time.monotonic()
             run.flush_events()
-            if run.hub_watch.resend_due() and "recorder" in watch.up:
+            if "recorder" in watch.up and run.hub_watch.resend_due():  # the flag waits for it
                 run.events_out.again()
             if not started:
                 missing = local - watch.up
