@@ -50,12 +50,15 @@ def _launcher_argvs(tmp_path: Path) -> list[list[str]]:
         for i in sc.agent_ids:
             zero = [0.0] * sc.dynamics.n
             run.last_state[i] = encode(State(2, i, zero, zero, zero, [0.0]))
-        for dead in list(started):  # a restart of each: --start-step, --done, --out, --resume
-            launcher._restart(run, dead)
         # the hub's argv, as launcher._drive writes it with every option
-        out.append(["router", "--listen", HUB, "--run-id", run.run_id, *run.scenario_args(),
-                    "--listen", "tls/0.0.0.0:7448", "--tls-cert", "c.pem", "--tls-key", "k.pem",
-                    "--auth", "users.txt", "--proxy", "--step-timeout", "0.5"])  # fmt: skip
+        hub = ["router", "--listen", HUB, "--run-id", run.run_id, *run.scenario_args(),
+               "--listen", "tls/0.0.0.0:7448", "--tls-cert", "c.pem", "--tls-key", "k.pem",
+               "--auth", "users.txt", "--proxy", "--step-timeout", "0.5"]  # fmt: skip
+        out.append(hub)
+        started.append(launcher.Child("router", None, False, argv=tuple(hub)))
+        # a restart of each: --start-step (proxy; the hub hosting it), --done, --out, --resume
+        for dead in list(started):
+            launcher._restart(run, dead)
     return out
 
 
@@ -77,6 +80,8 @@ def test_both_parsers_agree_on_every_argv_the_launcher_writes(tmp_path):
     for flag in ("--start-step", "--done", "--resume", "--precision-horizon", "--wait-for",
                  "--proxy", "--ids", "--segment-mib"):  # fmt: skip
         assert flag in flags
+    hub_restarts = [a for a in argvs if a[0] == "router" and "--start-step" in a]
+    assert hub_restarts and all("--proxy" in a for a in hub_restarts)
     for argv in argvs:
         plain = parse_plain(cli.command(argv[0]), argv[1:])
         assert plain is not None, argv
