@@ -7,7 +7,8 @@ key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.m
 file holds that many bytes (network/mcap_log: bounded index memory for very long runs). From
 the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
 the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
-A copy put again after the hub's death (network/reconnect.py) is written only if this key's
+A copy put again (network/reconnect.py: after the hub's death, or by the agents for a restarted
+proxy) is written only if this key's
 last RECENT messages do not hold it already: nothing lost in the outage is missing from the
 file, and nothing is in it twice.
 When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps writing until it has seen

@@ -56,7 +56,7 @@ def record(
         n = record_until_stopped(rec, life)
         files = rec.log.paths
         where = str(out) if len(files) == 1 else f"{out} and {len(files) - 1} more segments"
-        copies = f" ({rec.copies} copies put again after the hub's return were in it)"
+        copies = f" ({rec.copies} messages put again were in it already: not written twice)"
         print(f"recorded {n} messages to {where}{copies if rec.copies else ''}", flush=True)
         return True
 
