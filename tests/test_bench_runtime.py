@@ -81,9 +81,10 @@ def test_steady_rate_leaves_the_warm_up_out():
 
 def test_per_process_respects_the_file_name_bound():
     assert runs.per_process(7) == 7
-    assert runs.per_process(101) == 34  # 3 processes
+    assert runs.per_process(80) == 80  # one process
+    assert runs.per_process(101) == 51  # 2 processes, never 1 beyond the bound
     k = runs.per_process(1001)
-    assert k <= runs.MAX_PER_PROCESS and -(-1001 // k) == 26
+    assert k == 77 and k <= runs.MAX_PER_PROCESS and -(-1001 // k) == 13
 
 
 def test_figures_from_canned_measurements(tmp_path):
@@ -182,7 +183,7 @@ def _states(mcap: Path, agents: int, steps: int) -> np.ndarray:
 def test_packed_fleet_run_with_attacks_equals_the_simulator(tmp_path):
     """The bench's packed runs (2 agent processes of 21 and 20) give run_once's states."""
     steps = 30
-    t = runs.fleet_run(40, tmp_path, steps=steps)
+    t = runs.fleet_run(40, tmp_path, steps=steps, per_proc=21)
     assert (t.agents, t.processes, t.steps, t.steps_recorded) == (41, 2, steps, steps)
     assert t.steps_per_s > 0 and t.peak_rss_mib > 0 and t.startup_s > 0
     sc = load_scenario(tmp_path / "fleet-40.toml")
