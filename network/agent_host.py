@@ -8,7 +8,8 @@ which the predictor (7)-(8) fills in; "lost" ones are left out of (9)); `act(del
 u_i(k) by (9); `advance()`. The state records of step k are published right after the
 packets of step k+1 (or before waiting for the clock): off the sequential path of a step.
 The leader has no in-edges and gets no inbox. An agent subscribes to nothing of other
-agents: only to its own inbox, the tick, and the proxy's liveliness token.
+agents: only to its own inbox, the tick, and the run's liveliness tokens (the proxy's and the
+hub's tell it when to resend).
 
 Faults: when the proxy's token comes back after going away (a restarted proxy), and when any
 token comes back after the hub's death (network/reconnect.py), the packets and state records
