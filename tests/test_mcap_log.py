@@ -7,8 +7,9 @@ an independent count of the file's messages (analysis/mcap_scan, which reads no 
 
 from __future__ import annotations
 
-import gc
-import tracemalloc
+import json
+import subprocess
+import sys
 import zlib
 from collections import Counter
 from pathlib import Path
@@ -169,28 +170,39 @@ def test_rolled_segments_are_whole_files_and_read_as_one_run(tmp_path):
         McapLog(tmp_path / "x.mcap", scenario_text="", run_info={}, segment_bytes=-1)
 
 
+# Run in a fresh interpreter: in the whole suite, state left by earlier tests in the same
+# process was counted twice in CI (3.9 MB "held by the writer", which holds 58 KB), even with
+# only the traces of this loop kept.
+_MEASURE = """
+import gc, json, sys, tracemalloc
+from mcap.reader import make_reader
+from testudo.network.mcap_log import McapLog
+src, out, segment_bytes = sys.argv[1], sys.argv[2], int(sys.argv[3])
+with open(src, "rb") as f:
+    msgs = [(c.topic, m.data, m.log_time) for _, c, m in make_reader(f).iter_messages()]
+gc.collect()
+tracemalloc.start()
+log = McapLog(out, scenario_text="", run_info={}, segment_bytes=segment_bytes)
+for topic, data, t in msgs:
+    log.write(topic, data, t)
+gc.collect()
+held = tracemalloc.get_traced_memory()[0]
+tracemalloc.stop()
+log.close()
+chunks = 0
+for p in log.paths:
+    with open(p, "rb") as f:
+        chunks += len(make_reader(f).get_summary().chunk_indexes)
+print(json.dumps([held, chunks]))
+"""
+
+
 def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]:
     """(bytes the writer holds just before close, chunks written): tracemalloc of McapLog."""
-    with open(src, "rb") as f:
-        msgs = [(c.topic, m.data, m.log_time) for _, c, m in make_reader(f).iter_messages()]
-    gc.collect()
-    tracemalloc.start(64)
-    try:
-        log = McapLog(out, scenario_text="", run_info={}, segment_bytes=segment_bytes)
-        for topic, data, t in msgs:
-            log.write(topic, data, t)
-        gc.collect()
-        snapshot = tracemalloc.take_snapshot()
-    finally:
-        tracemalloc.stop()
-    # Only what this loop allocated (a frame of this file on the stack): threads left by
-    # earlier tests in the same process allocate meanwhile, and CI once counted 3.9 MB.
-    held = sum(t.size for t in snapshot.traces if any(f.filename == __file__ for f in t.traceback))
-    log.close()
-    chunks = 0
-    for p in log.paths:
-        with open(p, "rb") as f:
-            chunks += len(make_reader(f).get_summary().chunk_indexes)
+    argv = [sys.executable, "-P", "-c", _MEASURE, str(src), str(out), str(segment_bytes)]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    held, chunks = json.loads(done.stdout.splitlines()[-1])
     return held, chunks
 
 
@@ -207,7 +219,9 @@ def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
     assert chunks_rolled >= chunks
     print(f"held {held} B ({held / chunks:.0f} B/chunk, {chunks} chunks); segments {rolled} B")
     per_segment = 128 * 1024 // 4000 + 2  # chunks of >= 4 KB compressed in a 128 KiB segment
-    assert rolled < 2000 * per_segment + 64 * 1024, f"{rolled} bytes held with segments"
+    # + the open segment's fixed cost, counted in full in a fresh interpreter (the chunk being
+    # built, up to 32 KiB raw, its compressed copy, the file's buffer): 144 KB measured
+    assert rolled < 2000 * per_segment + 128 * 1024, f"{rolled} bytes held with segments"
     assert rolled < held / 3
 
 
