@@ -8,9 +8,8 @@ file holds that many bytes (network/mcap_log: bounded index memory for very long
 the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
 the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
 A copy put again (network/reconnect.py: after the hub's death, or by the agents for a restarted
-proxy) is written only if this key's
-last RECENT messages do not hold it already: nothing lost in the outage is missing from the
-file, and nothing is in it twice.
+proxy) is written only if this key's last RECENT messages do not hold it already: nothing lost
+in the outage is missing from the file, and nothing is in it twice.
 When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps writing until it has seen
 the last step's messages (every agent's state of step T-1 and the proxy's summary) and the
 stream has settled for SETTLE_S, or until it has been quiet for QUIET_S (a run stopped
