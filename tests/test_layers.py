@@ -164,6 +164,13 @@ def test_tests_and_docs_use_the_namespace():
     assert bare == []
 
 
+def _fresh_python(code: str) -> subprocess.CompletedProcess[str]:
+    """`code` run in a fresh interpreter (-P: the checkout is not on sys.path), as a role is."""
+    return subprocess.run(
+        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
+    )
+
+
 @pytest.mark.parametrize(
     "module",
     [
@@ -181,9 +188,7 @@ def test_relay_roles_load_neither_scipy_nor_filterpy(module):
         f"import sys, {module}; "
         "print(','.join(m for m in ('scipy', 'filterpy') if m in sys.modules))"
     )
-    out = subprocess.run(
-        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
-    )
+    out = _fresh_python(code)
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
 
 
@@ -196,9 +201,7 @@ def test_the_launcher_loads_no_scipy_for_a_stable_a():
         "h = precision_horizon(load_scenario('formation-wedge')); "
         "print(h.step, 'scipy' in sys.modules)"
     )
-    out = subprocess.run(
-        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
-    )
+    out = _fresh_python(code)
     assert out.stdout.split() == ["None", "False"]
 
 
@@ -215,9 +218,7 @@ def test_launched_roles_load_neither_pydantic_nor_tyro(role):
         f"import sys, testudo.cli, {module}; "
         "print(','.join(m for m in ('pydantic', 'tyro') if m in sys.modules))"
     )
-    out = subprocess.run(
-        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
-    )
+    out = _fresh_python(code)
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
 
 
@@ -229,9 +230,7 @@ def test_agent_role_loads_the_kalman_module_alone():
         "print(KalmanFilter.__module__, sorted(m for m in sys.modules if m.split('.')[0] in "
         "('scipy', 'filterpy')))"
     )
-    out = subprocess.run(
-        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
-    )
+    out = _fresh_python(code)
     assert out.stdout.split() == [
         "filterpy.kalman.kalman_filter",
         "['filterpy.common.helpers',",
@@ -245,8 +244,6 @@ def test_the_real_filterpy_still_imports_after_the_kalman_module_alone():
         "import filterpy; print(k.KalmanFilter is KalmanFilter, filterpy.__version__, "
         "k.UnscentedKalmanFilter.__name__, filterpy.stats.logpdf([0.0], [0.0], [[1.0]]))"
     )
-    out = subprocess.run(
-        [sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True
-    )
+    out = _fresh_python(code)
     assert out.stdout.split()[:3] == ["True", "2.0.0", "UnscentedKalmanFilter"]
     assert float(out.stdout.split()[3]) == pytest.approx(-0.5 * np.log(2 * np.pi), rel=1e-12)
