@@ -24,7 +24,7 @@ from testudo.analysis.reader import read_run
 from testudo.commands.router import router
 from testudo.errors import UsageError
 from testudo.network import names
-from testudo.network.session import free_port
+from testudo.network.session import CLIENT_RETRY, Endpoints, free_port, zenoh_config
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
 
@@ -370,6 +370,26 @@ def test_router_proxy_flags_are_checked_in_one_line(tmp_path):
     wedge = ROOT / "scenarios" / "formation-wedge.toml"
     with pytest.raises(UsageError, match=r"--step-timeout: must be positive, got -1"):
         router(proxy=True, run_id="x", scenario=wedge, step_timeout=-1.0)
+    with pytest.raises(UsageError, match=r"--start-step: must be at least 0, got -1"):
+        router(proxy=True, run_id="x", scenario=wedge, start_step=-1)
     done = subprocess.run(cli("router", "--proxy"), capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr
     assert "--proxy: needs --run-id" in done.stderr
+
+
+def test_a_client_retries_its_hub_quickly_unless_its_cfg_says_otherwise():
+    """network/session.py: a client retries a lost hub every 0.1-0.5 s (issue 12); --cfg wins;
+    a router is left with Zenoh's own setting."""
+    client = zenoh_config(Endpoints(connect=("tcp/127.0.0.1:1",)))
+    assert json.loads(client.get_json("connect/retry")) == json5_retry(CLIENT_RETRY)
+    cfg = (("connect/retry", "{period_init_ms: 1000}"),)
+    mine = zenoh_config(Endpoints(connect=("tcp/127.0.0.1:1",), config=cfg))
+    assert json.loads(mine.get_json("connect/retry"))["period_init_ms"] == 1000
+    hub = zenoh_config(Endpoints(listen=("tcp/127.0.0.1:1",), mode="router"))
+    assert json.loads(hub.get_json("connect/retry")) is None
+
+
+def json5_retry(text: str) -> dict[str, float]:
+    """CLIENT_RETRY's JSON5 object read by hand (unquoted keys), independent of Zenoh."""
+    pairs = (item.split(":") for item in text.strip("{} ").split(","))
+    return {k.strip(): float(v) for k, v in pairs}
