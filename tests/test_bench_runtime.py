@@ -5,6 +5,7 @@ thresholds: those are the bench's, not the tests'."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +15,12 @@ from mcap.reader import make_reader
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
-from testudo.bench import Context, fleet, runs, runtime, wire
+from testudo.bench import Context, fleet, floor, runs, runtime, wire
+from testudo.bench.fleet import write_fleet
 from testudo.cli import main
 from testudo.network import names
-from testudo.scenario import load_scenario, parse_scenario
+from testudo.network.clock import LEAD
+from testudo.scenario import load_scenario, parse_scenario, shipped_dir
 
 pytestmark = pytest.mark.zenoh
 
@@ -97,6 +100,8 @@ def test_figures_from_canned_measurements(tmp_path):
         "packed": dict(timing, processes=1, steps_per_s=400.0),
         "cyclic": dict(timing, steps_per_s=1000.0),
         "cyclic_hub": dict(timing, steps_per_s=1200.0),
+        "floor": {"steps": 300, "processes": 12, "steps_per_s": 2000.0},
+        "floor_hub": {"steps": 300, "processes": 11, "steps_per_s": 2500.0},
         "bare_chain": {"steps": 10, "hops_per_step": 4, "steps_per_s": 5000.0, "hop_us_p50": 50},
     }
     ctx.cache["scale"] = {25: dict(timing, agents=26, steps_per_s=100.0)}
@@ -116,6 +121,10 @@ def test_figures_from_canned_measurements(tmp_path):
     cr = runtime.lockstep_cyclic_ratio_to_bare_chain(ctx)
     assert cr.value == pytest.approx(0.2) and cr.ratio == pytest.approx(0.6)
     assert "1 in 5.0" in cr.note and "the tree: 1 in 20.0" in cr.note
+    assert "the messaging floor alone: 0.40" in cr.note
+    fl = runtime.lockstep_cyclic_floor_steps_per_s(ctx)
+    assert (fl.value, fl.baseline, fl.ratio) == (2000.0, 5000.0, 0.4)
+    assert "proxy in the hub: 2500 steps/s" in fl.note and "reaches 0.50 of it" in fl.note
     ctx.cache["startup"] = {"s": 3.0, "baseline_s": 1.5, "processes": 12, "all_s": [3.0, 4.0],
                             "all_baseline_s": [1.5, 2.0]}  # fmt: skip
     st = runtime.startup_s(ctx)
@@ -123,6 +132,11 @@ def test_figures_from_canned_measurements(tmp_path):
     assert runtime.startup_baseline_s(ctx).value == 1.5
     n = runtime.n1000_steps_per_s(ctx)
     assert n.value == 100.0 and n.ratio == pytest.approx(0.4) and "N = 25 stands in" in n.note
+    ctx.cache["maths"] = 100.0  # steps/s on one core of 26 agents
+    mf = runtime.n1000_maths_floor_steps_per_s(ctx)
+    cores = os.cpu_count()
+    assert (mf.value, mf.baseline, mf.ratio) == (100.0 * cores, 100.0, cores)
+    assert f"x {cores} cores, 385 us per agent and step" in mf.note
     assert runtime.recorder_lost(ctx).value == 1.0
     assert runtime.recorder_msgs_per_s(ctx).ratio == pytest.approx(0.1)
     p = runtime.proxy_added_latency_us_p99(ctx)
@@ -130,6 +144,25 @@ def test_figures_from_canned_measurements(tmp_path):
 
 
 # --- measurements on real processes ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("followers, proxy_in_hub", [(None, False), (3, True)])
+def test_the_floor_sends_exactly_a_runs_messages_on_the_scenarios_graph(
+    tmp_path, followers, proxy_in_hub
+):
+    path = (
+        shipped_dir() / "formation-wedge.toml"
+        if followers is None
+        else write_fleet(followers, tmp_path / "fleet.toml")
+    )
+    sc, steps = load_scenario(path), 120
+    res = floor.cyclic_floor(path, steps, proxy_in_hub=proxy_in_hub)
+    agents, inboxes = len(sc.agents), sum(1 for r in sc.agent_ids if sc.in_neighbours(r))
+    got = res["messages"]
+    assert (got["packet"], got["state"]) == (steps * agents, steps * agents)
+    assert (got["inbox"], got["step"]) == (steps * inboxes, steps)
+    assert got["tick"] >= steps // (LEAD // 2)  # unpaced: a tick every LEAD/2 steps
+    assert res["processes"] == agents + 5 - proxy_in_hub and res["steps_per_s"] > 0
 
 
 def test_startup_measures_real_runs_and_their_baseline(tmp_path):

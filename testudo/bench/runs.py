@@ -20,6 +20,7 @@ from pathlib import Path
 
 import psutil
 
+from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
 from testudo.bench.fleet import write_fleet
 from testudo.scenario import load_scenario, shipped_dir
@@ -125,6 +126,17 @@ def fleet_run(followers: int, workdir: Path, *, steps: int, per_proc: int | None
     k = per_proc or per_process(agents)
     out = workdir / f"run-{followers}-k{k}"
     return timed_run(path, out, steps=steps, per_proc=k, agents=agents)
+
+
+def maths_rate(followers: int, workdir: Path, *, steps: int = 6) -> float:
+    """Steps/s of the fleet's own maths on one core: `agents.simulate.run_once` (every
+    AgentCore's sense, act and advance, the attack and the delivery, in one process, no
+    messaging), timed from its first step's end to its last's."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    sc = load_scenario(write_fleet(followers, workdir / f"maths-{followers}.toml", steps=steps))
+    stamps: list[float] = []
+    run_once(sc, on_step=lambda _rec: stamps.append(time.perf_counter()))
+    return (len(stamps) - 1) / (stamps[-1] - stamps[0])
 
 
 def cyclic_run(workdir: Path, *, steps: int, proxy_in_hub: bool = False) -> RunTiming:

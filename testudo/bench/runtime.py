@@ -17,13 +17,15 @@ says which N was measured).
 from __future__ import annotations
 
 import dataclasses
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from testudo.bench import runs, wire
+from testudo.bench import floor, runs, wire
 from testudo.bench.figure import Context, Figure
 from testudo.bench.fleet import write_fleet
+from testudo.scenario import shipped_dir
 
 QUICK = {"lockstep_steps": 300, "chain_steps": 1000, "n100": (25, 40), "n1000": (25, 40),
          "recorder_count": 50_000, "proxy_samples": 500}  # fmt: skip
@@ -51,6 +53,9 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         one = runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=1)
         cyclic = runs.cyclic_run(_workdir(ctx), steps=n)
         hub = None if ctx.quick else runs.cyclic_run(_workdir(ctx), steps=n, proxy_in_hub=True)
+        wedge = shipped_dir() / "formation-wedge.toml"
+        floor_run = floor.cyclic_floor(wedge, n)
+        floor_hub = None if ctx.quick else floor.cyclic_floor(wedge, n, proxy_in_hub=True)
         # quick: no packed run (each run costs seconds of start-up)
         packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
         after = wire.bare_chain(_sizes(ctx)["chain_steps"])
@@ -60,6 +65,8 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
             "per_agent": dataclasses.asdict(one),
             "cyclic": dataclasses.asdict(cyclic),
             "cyclic_hub": None if hub is None else dataclasses.asdict(hub),
+            "floor": floor_run,
+            "floor_hub": floor_hub,
             "packed": None if packed is None else dataclasses.asdict(packed),
             "bare_chain": chain,
         }
@@ -107,6 +114,7 @@ def lockstep_cyclic_ratio_to_bare_chain(ctx: Context) -> Figure | None:
     """lockstep_cyclic_steps_per_s / bare_chain_steps_per_s (floor 1/5, target 1/3)."""
     m = _lockstep(ctx)
     r = m["cyclic"]["steps_per_s"] / m["bare_chain"]["steps_per_s"]
+    fl = m["floor"]["steps_per_s"] / m["bare_chain"]["steps_per_s"]
     return Figure(
         value=r,
         unit="",
@@ -114,7 +122,26 @@ def lockstep_cyclic_ratio_to_bare_chain(ctx: Context) -> Figure | None:
         baseline_name="target 1/3",
         ratio=r * 3,
         note=f"1 in {1 / r:.1f}; the floor is 1/5; the tree: 1 in "
-        f"{m['bare_chain']['steps_per_s'] / m['per_agent']['steps_per_s']:.1f}",
+        f"{m['bare_chain']['steps_per_s'] / m['per_agent']['steps_per_s']:.1f}; "
+        f"the messaging floor alone: {fl:.2f}",
+    )
+
+
+def lockstep_cyclic_floor_steps_per_s(ctx: Context) -> Figure | None:
+    """Steps/s of formation-wedge's processes and messages doing none of the work
+    (testudo/bench/floor.py): what lockstep on the cycles can reach on this machine at best;
+    baseline: the bare chain."""
+    m = _lockstep(ctx)
+    fl, chain, hub, cyc = m["floor"], m["bare_chain"], m.get("floor_hub"), m["cyclic"]
+    also = "" if hub is None else f"; proxy in the hub: {hub['steps_per_s']:.0f} steps/s"
+    return Figure(
+        value=fl["steps_per_s"],
+        unit="steps/s",
+        baseline=chain["steps_per_s"],
+        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
+        ratio=fl["steps_per_s"] / chain["steps_per_s"],
+        note=f"{fl['processes']} processes, {fl['steps']} steps{also}; the run reaches "
+        f"{cyc['steps_per_s'] / fl['steps_per_s']:.2f} of it",
     )
 
 
@@ -212,6 +239,25 @@ def n100_steps_per_s(ctx: Context) -> Figure | None:
 def n1000_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s with N = 1000 followers end to end (target >= 1), peak memory in the note."""
     return _scale(ctx, "n1000")
+
+
+def n1000_maths_floor_steps_per_s(ctx: Context) -> Figure | None:
+    """The most N = 1000 can do here on the maths alone: the fleet's per-agent loop in one
+    process (no messaging), times the cores; baseline: the end-to-end rate."""
+    followers, _ = _sizes(ctx)["n1000"]
+    if "maths" not in ctx.cache:
+        ctx.cache["maths"] = runs.maths_rate(followers, _workdir(ctx))
+    one_core, cores = ctx.cache["maths"], os.cpu_count() or 1
+    end_to_end = _scale(ctx, "n1000").value
+    return Figure(
+        value=one_core * cores,
+        unit="steps/s",
+        baseline=end_to_end,
+        baseline_name=f"N = {followers} end to end",
+        ratio=one_core * cores / end_to_end,
+        note=f"{one_core:.2f} steps/s on one core x {cores} cores, "
+        f"{1e6 / (one_core * (followers + 1)):.0f} us per agent and step",
+    )
 
 
 def _recorder(ctx: Context) -> dict[str, Any]:

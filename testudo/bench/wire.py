@@ -60,7 +60,7 @@ def helper(argv: list[str], *, ready: str | None = None) -> Iterator[subprocess.
     )
     try:
         if ready is not None:
-            _wait_line(proc, ready)
+            wait_line(proc, ready)
         yield proc
     finally:
         with contextlib.suppress(OSError):
@@ -75,7 +75,7 @@ def helper(argv: list[str], *, ready: str | None = None) -> Iterator[subprocess.
         proc.stdout.close()
 
 
-def _wait_line(proc: subprocess.Popen, want: str, timeout: float = READY_S) -> str:
+def wait_line(proc: subprocess.Popen, want: str, timeout: float = READY_S) -> str:
     deadline = time.monotonic() + timeout
     seen = []
     while time.monotonic() < deadline:
@@ -207,7 +207,7 @@ def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
             with helper(_echo(spec), ready="ready") as counter:
                 _warm_sub(s, key)
                 pub_s = _blast(s, key, count, payload)
-                res = json.loads(_wait_line(counter, "{", timeout=120))
+                res = json.loads(wait_line(counter, "{", timeout=120))
             out["bare_received"] = res["received"]
             out["bare_msgs_per_s"] = res["received"] / max(res["span_s"], 1e-9)
             out["bare_publish_s"] = pub_s
