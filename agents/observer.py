@@ -4,8 +4,16 @@
     update:   K = P(k|k-1) C_bar^T (C_bar P(k|k-1) C_bar^T + R)^-1
               x^(k|k) = x^(k|k-1) + K (y~(k) - C_bar x^(k|k-1)),  P(k|k) = P(k|k-1) - K C_bar P
 
-filterpy's KalmanFilter does the arithmetic. As the paper does, the filter uses R as given,
-although the transformed measurement noise is coloured (see docs/paper-reading in README).
+filterpy's KalmanFilter does the covariance arithmetic (P, S, K of (6)); the estimate's two
+lines, the same numpy calls as filterpy's, are done here. P, S and K do not depend on the data:
+they are the same for every agent of a scenario, and after some steps P stops changing in its
+last bit (formation-wedge: from step 134 on). :class:`Covariances` therefore computes each step
+of P once per process, keyed by the bytes of P: packed agents share it, and a converged filter
+costs two matrix products a step, not filterpy's fourteen calls. Bit for bit what a
+KalmanFilter of its own gives each agent (tests/test_observer.py).
+
+As the paper does, the filter uses R as given, although the transformed measurement noise is
+coloured (see docs/paper-reading in README).
 """
 
 from __future__ import annotations
@@ -71,42 +79,113 @@ def _load(name: str, path: Path) -> types.ModuleType:
 KalmanFilter = _kalman_filter_class()
 
 
+class Covariances:
+    """The covariance steps of one model (F, H, Q, R), each computed once by filterpy.
+
+    `update(P)` -> (K, P(k|k)) from the prior P(k|k-1); `predict(P)` -> P(k+1|k). The results
+    are read-only and shared; at most LIMIT are kept (a filter that never settles in its last
+    bit recomputes, it does not grow the cache without bound).
+    """
+
+    LIMIT = 4096
+
+    def __init__(self, F, H, Q, R) -> None:
+        n, l = F.shape[0], H.shape[0]
+        kf = KalmanFilter(dim_x=n, dim_z=l)
+        kf.F, kf.H, kf.Q, kf.R = F, H, Q, R
+        kf.B = None
+        self._kf, self._zero = kf, np.zeros((l, 1))
+        self._update: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self._predict: dict[bytes, np.ndarray] = {}
+
+    def update(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = P.tobytes()
+        got = self._update.get(key)
+        if got is None:
+            kf = self._kf
+            kf.P, kf.x = P.copy(), np.zeros((P.shape[0], 1))  # P, S, K need no data
+            kf.update(self._zero)
+            got = (_frozen(kf.K), _frozen(kf.P))
+            _keep(self._update, key, got)
+        return got
+
+    def predict(self, P: np.ndarray) -> np.ndarray:
+        key = P.tobytes()
+        got = self._predict.get(key)
+        if got is None:
+            kf = self._kf
+            kf.P, kf.x = P.copy(), np.zeros((P.shape[0], 1))
+            kf.predict()
+            got = _frozen(kf.P)
+            _keep(self._predict, key, got)
+        return got
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a.setflags(write=False)
+    return a
+
+
+def _keep(cache: dict, key: bytes, value) -> None:
+    if len(cache) >= Covariances.LIMIT:
+        cache.clear()
+    cache[key] = value
+
+
+_MODELS: dict[bytes, Covariances] = {}  # one per model in this process
+
+
+def covariances(F, H, Q, R) -> Covariances:
+    """The process's shared :class:`Covariances` of this model."""
+    key = b"|".join(np.ascontiguousarray(a, dtype=float).tobytes() + str(a.shape).encode()
+                    for a in (F, H, Q, R))  # fmt: skip
+    if key not in _MODELS:
+        _MODELS[key] = Covariances(F, H, Q, R)
+    return _MODELS[key]
+
+
 class Observer:
     """One agent's estimate x^_i(k|k) of its delay-free state z_i(k)."""
 
     def __init__(
         self, dynamics: Dynamics, B_bar: np.ndarray, C_bar: np.ndarray, x0: np.ndarray
     ) -> None:
-        n, m, l = dynamics.n, dynamics.m, dynamics.l
-        kf = KalmanFilter(dim_x=n, dim_z=l, dim_u=m)
-        kf.F = np.array(dynamics.A)
-        kf.B = np.array(B_bar)
-        kf.H = np.array(C_bar)
-        kf.Q = np.array(dynamics.Q)
-        kf.R = np.array(dynamics.R)
-        kf.P = np.array(dynamics.P0)  # P(0|-1): the paper's P_i(0|0) used as the first prior
-        kf.x = np.array(x0, dtype=float).reshape(n, 1)  # z(0) = x(0) (5)
-        self._kf = kf
+        n, l = dynamics.n, dynamics.l
+        self._F = np.array(dynamics.A, dtype=float)
+        self._B = np.array(B_bar, dtype=float)
+        self._H = np.array(C_bar, dtype=float)
+        Q, R = np.array(dynamics.Q, dtype=float), np.array(dynamics.R, dtype=float)
+        self._cov = covariances(self._F, self._H, Q, R)
+        self._P = _frozen(np.array(dynamics.P0, dtype=float))  # P(0|-1): the paper's P_i(0|0)
+        self._K = np.zeros((n, l))  # as filterpy's before its first update
+        self._x = np.array(x0, dtype=float).reshape(n, 1)  # z(0) = x(0) (5)
 
     @property
     def x_hat(self) -> np.ndarray:
-        return self._kf.x[:, 0].copy()
+        return self._x[:, 0].copy()
 
     @property
     def P(self) -> np.ndarray:
-        return self._kf.P.copy()
+        return self._P.copy()
 
     @property
     def K(self) -> np.ndarray:
         """The gain of the last update."""
-        return self._kf.K.copy()
+        return self._K.copy()
 
     def update(self, y_tilde: np.ndarray) -> None:
-        self._kf.update(np.asarray(y_tilde, dtype=float).reshape(-1, 1))
+        """x^(k|k) = x^(k|k-1) + K (y~ - C_bar x^(k|k-1)), as filterpy's update computes it."""
+        z = np.asarray(y_tilde, dtype=float).reshape(-1, 1)
+        self._K, self._P = self._cov.update(self._P)
+        self._x = self._x + np.dot(self._K, z - np.dot(self._H, self._x))
 
     def predict(self, u: np.ndarray) -> None:
-        self._kf.predict(u=np.asarray(u, dtype=float).reshape(-1, 1))
+        """x^(k+1|k) = A x^(k|k) + B_bar u(k), as filterpy's predict computes it."""
+        u = np.asarray(u, dtype=float).reshape(-1, 1)
+        self._x = np.dot(self._F, self._x) + np.dot(self._B, u)
+        self._P = self._cov.predict(self._P)
 
     def shift(self, d: np.ndarray) -> None:
         """Move the estimate by -d (the leader frame's common disturbance)."""
-        self._kf.x = self._kf.x - np.asarray(d, dtype=float).reshape(-1, 1)
+        self._x = self._x - np.asarray(d, dtype=float).reshape(-1, 1)
