@@ -129,7 +129,9 @@ class Decision(Protocol):
 
 
 def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decision) -> Delivery[P]:
-    """What `receiver` gets at one step without delays, by :func:`fates`.
+    """What `receiver` gets at one step without delays: :func:`fates` per edge, edge by edge
+    in plain Python (a receiver has a few edges; numpy's per-call cost was most of the
+    proxy's time per inbox).
 
     Args:
         links: the edges.
@@ -138,24 +140,25 @@ def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decis
         decision: the attack's decision for the step.
     """
     packets, deceived = _deceive(receiver, packets, decision)
-    sl, senders, sub = links._into[receiver]
-    present = np.zeros(links.agents, dtype=bool)
-    present[[s for s in senders if s in packets]] = True
-    fate = fates(sub, present, decision.drop[sl]).tolist()
+    sl, senders, _ = links._into[receiver]
     k, lo = decision.step, sl.start
-    pairs = list(zip(senders, fate, strict=True))
+    delivered, dropped, missing, drops = [], [], [], []
+    for e, (s, drop) in enumerate(zip(senders, decision.drop[sl].tolist(), strict=True)):
+        if s not in packets:  # MISSING whatever the attack
+            missing.append(s)
+        elif drop:
+            dropped.append(s)
+            drops.append((s, k, tuple(decision.droppers(lo + e))))
+        else:
+            delivered.append(packets[s])
     return Delivery(
         receiver,
-        tuple(packets[s] for s, f in pairs if f == DELIVERED),
-        tuple(s for s, f in pairs if f == DROPPED),
-        tuple(s for s, f in pairs if f == MISSING),
-        tuple(
-            (s, k, tuple(decision.droppers(lo + e)))
-            for e, (s, f) in enumerate(pairs)
-            if f == DROPPED
-        ),
+        tuple(delivered),
+        tuple(dropped),
+        tuple(missing),
+        tuple(drops),
         (),
-        sum(f != MISSING for f in fate),
+        len(senders) - len(missing),
         deceived,
     )
 
