@@ -130,8 +130,8 @@ class Decision(Protocol):
 
 def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decision) -> Delivery[P]:
     """What `receiver` gets at one step without delays: :func:`fates` per edge, edge by edge
-    in plain Python (a receiver has a few edges; numpy's per-call cost was most of the
-    proxy's time per inbox).
+    in plain Python (a receiver has a few edges; numpy's per-call cost was most of an
+    inbox's time under cProfile).
 
     Args:
         links: the edges.

@@ -9,7 +9,7 @@ lines, the same numpy calls as filterpy's, are done here. P, S and K do not depe
 they are the same for every agent of a scenario, and after some steps P stops changing in its
 last bit (formation-wedge: from step 134 on). :class:`Covariances` therefore computes each step
 of P once per process, keyed by the bytes of P: packed agents share it, and a converged filter
-costs two matrix products a step, not filterpy's fourteen calls. Bit for bit what a
+costs two matrix products a step, not filterpy's whole update. Bit for bit what a
 KalmanFilter of its own gives each agent (tests/test_observer.py).
 
 As the paper does, the filter uses R as given, although the transformed measurement noise is
@@ -134,6 +134,7 @@ def _keep(cache: dict, key: bytes, value) -> None:
 
 
 _MODELS: dict[bytes, Covariances] = {}  # one per model in this process
+MAX_MODELS = 16  # a sweep over noise makes a model per value: keep the newest few
 
 
 def covariances(F, H, Q, R) -> Covariances:
@@ -141,6 +142,8 @@ def covariances(F, H, Q, R) -> Covariances:
     key = b"|".join(np.ascontiguousarray(a, dtype=float).tobytes() + str(a.shape).encode()
                     for a in (F, H, Q, R))  # fmt: skip
     if key not in _MODELS:
+        if len(_MODELS) >= MAX_MODELS:
+            _MODELS.pop(next(iter(_MODELS)))  # the oldest; its observers keep their own
         _MODELS[key] = Covariances(F, H, Q, R)
     return _MODELS[key]
 

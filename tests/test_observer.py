@@ -66,4 +66,14 @@ def test_a_filter_that_never_settles_recomputes_instead_of_growing(monkeypatch):
         assert np.array_equal(P, kf.P) and len(cov._predict) <= 5
     with pytest.raises(ValueError, match="read-only"):
         P[0, 0] = 0.0  # shared between observers: nobody may write into it
-    assert obs_mod._MODELS  # the process's models are kept
+
+
+def test_models_beyond_the_bound_drop_the_oldest_not_their_observers(monkeypatch):
+    monkeypatch.setattr(obs_mod, "_MODELS", {})
+    monkeypatch.setattr(obs_mod, "MAX_MODELS", 3)
+    H, R = np.array([[1.0]]), np.array([[1.0]])
+    made = [covariances(np.array([[0.5]]), H, np.array([[q]]), R) for q in (1.0, 2.0, 3.0, 4.0)]
+    assert len(obs_mod._MODELS) == 3 and made[0] not in obs_mod._MODELS.values()
+    assert covariances(np.array([[0.5]]), H, np.array([[4.0]]), R) is made[3]  # shared
+    P = made[0].predict(np.array([[1.0]]))  # a dropped model still works for its observers
+    assert P[0, 0] == 0.5 * 1.0 * 0.5 + 1.0
