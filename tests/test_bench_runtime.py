@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
-from testudo.bench import Context, fleet, floor, runs, runtime, wire
+from testudo.bench import Context, fleet, runs, runtime, wire
 from testudo.bench.fleet import write_fleet
 from testudo.cli import main
 from testudo.network import names
@@ -156,7 +156,7 @@ def test_the_floor_sends_exactly_a_runs_messages_on_the_scenarios_graph(
         else write_fleet(followers, tmp_path / "fleet.toml")
     )
     sc, steps = load_scenario(path), 120
-    res = floor.cyclic_floor(path, steps, proxy_in_hub=proxy_in_hub)
+    res = wire.cyclic_floor(path, steps, proxy_in_hub=proxy_in_hub)
     agents, inboxes = len(sc.agents), sum(1 for r in sc.agent_ids if sc.in_neighbours(r))
     got = res["messages"]
     assert (got["packet"], got["state"]) == (steps * agents, steps * agents)

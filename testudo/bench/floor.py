@@ -9,7 +9,8 @@ record, every agent's state; a tick every LEAD/2 steps) at their sizes, but doin
 else: no filter, no attack, no guard, no MCAP. The recorder only stamps the step records;
 the launcher only receives the states and step records. The graph is the scenario's.
 
-Run as `python -m testudo.bench.floor ROLE SPEC` by :func:`cyclic_floor`; SPEC is a JSON object
+Run as `python -m testudo.bench.floor ROLE SPEC` by testudo.bench.wire.cyclic_floor (the
+roles load only what a run's roles load); SPEC is a JSON object
 {"connect", "listen", "run", "steps", "senders": {receiver: [senders]}, "agents", "id"}.
 Each role prints "ready" once its subscribers and liveliness token are declared; the clock
 allows step 0 once every role's token is up (as in a run), so no message is lost.
@@ -17,22 +18,17 @@ allows step 0 once every role's token is up (as in a run), so no message is lost
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import queue
 import sys
 import threading
 import time
-from pathlib import Path
 
-from testudo.bench import wire
-from testudo.bench.runs import steady_rate
 from testudo.network import names
 from testudo.network.clock import LEAD
 from testudo.network.role import AliveWatch, declare_alive, open_client
-from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
-from testudo.scenario import load_scenario
+from testudo.network.session import Endpoints, open_session, reliable_publisher
 
 PACKET_B, STATE_B, STEP_B = 160, 260, 200  # sizes of the JSON records of formation-wedge
 ROLES = ("proxy", "recorder", "launcher")
@@ -181,36 +177,11 @@ def main(role: str, spec: dict) -> int:
         sys.stdin.read()  # the parent closes stdin to stop us
         return 0
     session = open_client(Endpoints(connect=(spec["connect"],)), timeout=READY_S)
-    {"proxy": _relay, "clock": _clock, "agent": _agent}.get(role, lambda s, sp: _sink(s, sp, role))(
-        session, spec
-    )
+    if role in ("recorder", "launcher"):
+        _sink(session, spec, role)
+    else:
+        {"proxy": _relay, "clock": _clock, "agent": _agent}[role](session, spec)
     return 0
-
-
-def cyclic_floor(scenario: Path, steps: int, *, proxy_in_hub: bool = False) -> dict:
-    """Steps/s of the floor run of `scenario`'s graph (see the module doc)."""
-    sc = load_scenario(scenario)
-    port = free_port()
-    spec = {"run": f"floor{port}", "steps": steps, "agents": len(sc.agents),
-            "listen": f"tcp/127.0.0.1:{port}", "connect": f"tcp/127.0.0.1:{port}",
-            "senders": {str(r): [j for j, _ in sc.in_neighbours(r)] for r in sc.agent_ids[1:]},
-            "proxy_in_hub": proxy_in_hub}  # fmt: skip
-
-    def argv(role: str, **more) -> list[str]:
-        return ["-m", "testudo.bench.floor", role, json.dumps({**spec, **more})]
-
-    roles = [r for r in ROLES if r != "proxy" or not proxy_in_hub]
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(wire.helper(argv("hub"), ready="ready"))
-        procs = {r: stack.enter_context(wire.helper(argv(r))) for r in roles}
-        for i in sc.agent_ids:
-            procs[f"agent/{i}"] = stack.enter_context(wire.helper(argv("agent", id=i)))
-        stack.enter_context(wire.helper(argv("clock"), ready="ready"))
-        line = wire.wait_line(procs["recorder"], "{", timeout=READY_S + steps)
-    got = json.loads(line)
-    rate = steady_rate({int(k): t for k, t in got["stamps"].items()})
-    return {"steps": steps, "processes": len(procs) + 2, "steps_per_s": rate,
-            "proxy_in_hub": proxy_in_hub, "messages": got["counts"]}  # fmt: skip
 
 
 if __name__ == "__main__":

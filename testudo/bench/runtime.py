@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from testudo.bench import floor, runs, wire
+from testudo.bench import runs, wire
 from testudo.bench.figure import Context, Figure
 from testudo.bench.fleet import write_fleet
 from testudo.scenario import shipped_dir
@@ -54,8 +54,8 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         cyclic = runs.cyclic_run(_workdir(ctx), steps=n)
         hub = None if ctx.quick else runs.cyclic_run(_workdir(ctx), steps=n, proxy_in_hub=True)
         wedge = shipped_dir() / "formation-wedge.toml"
-        floor_run = floor.cyclic_floor(wedge, n)
-        floor_hub = None if ctx.quick else floor.cyclic_floor(wedge, n, proxy_in_hub=True)
+        floor_run = wire.cyclic_floor(wedge, n)
+        floor_hub = None if ctx.quick else wire.cyclic_floor(wedge, n, proxy_in_hub=True)
         # quick: no packed run (each run costs seconds of start-up)
         packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
         after = wire.bare_chain(_sizes(ctx)["chain_steps"])

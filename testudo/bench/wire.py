@@ -6,6 +6,7 @@ Each starts its helper processes (testudo/bench/echo.py, `testudo router`, `test
 
 - bare chain: this process and one echo, direct peer-to-peer (the echo listens, we connect,
   no router). One "step" is HOPS sequential one-way hops: ping, pong, ping, pong.
+- floor: testudo/bench/floor.py's roles on a hub of their own (cyclic_floor).
 - recorder: COUNT state-sized messages put at full speed (reliable, BLOCK) through a router to
   `testudo record`; the rate is the count over the spread of the recorder's own receipt stamps
   (log_time in the file), and lost = COUNT - messages in the file. Baseline: the same stream to
@@ -33,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from testudo.analysis.mcap_scan import log_times
+from testudo.bench import floor
+from testudo.bench.runs import steady_rate
 from testudo.messages import Packet, encode
 from testudo.network import names
 from testudo.network.recorder import QUIET_S
@@ -301,3 +304,30 @@ def proxy_latency(samples: int, scenario: Path) -> dict:
         "added_us_p99": (p99 - d99) / 2,
         "direct_hop_us_p50": d50 / 2,
     }
+
+
+def cyclic_floor(scenario: Path, steps: int, *, proxy_in_hub: bool = False) -> dict:
+    """Steps/s of the messaging floor of `scenario`'s graph (testudo/bench/floor.py): its
+    processes and every message of a run's step, none of the work; and the messages counted."""
+    sc = load_scenario(scenario)
+    port = free_port()
+    spec = {"run": f"floor{port}", "steps": steps, "agents": len(sc.agents),
+            "listen": f"tcp/127.0.0.1:{port}", "connect": f"tcp/127.0.0.1:{port}",
+            "senders": {str(r): [j for j, _ in sc.in_neighbours(r)] for r in sc.agent_ids[1:]},
+            "proxy_in_hub": proxy_in_hub}  # fmt: skip
+
+    def argv(role: str, **more) -> list[str]:
+        return ["-m", "testudo.bench.floor", role, json.dumps({**spec, **more})]
+
+    roles = [r for r in floor.ROLES if r != "proxy" or not proxy_in_hub]
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(helper(argv("hub"), ready="ready"))
+        procs = {r: stack.enter_context(helper(argv(r))) for r in roles}
+        for i in sc.agent_ids:
+            procs[f"agent/{i}"] = stack.enter_context(helper(argv("agent", id=i)))
+        stack.enter_context(helper(argv("clock"), ready="ready"))
+        line = wait_line(procs["recorder"], "{", timeout=floor.READY_S + steps)
+    got = json.loads(line)
+    rate = steady_rate({int(k): t for k, t in got["stamps"].items()})
+    return {"steps": steps, "processes": len(procs) + 2, "steps_per_s": rate,
+            "proxy_in_hub": proxy_in_hub, "messages": got["counts"]}  # fmt: skip
