@@ -21,7 +21,8 @@ def _plain(dyn, B_bar, C_bar, x0) -> KalmanFilter:
 
 
 @pytest.mark.parametrize("name", ["formation-wedge.toml", "paper-example-2.toml"])
-def test_observers_sharing_covariances_equal_a_filterpy_filter_each(name):
+def test_observers_sharing_covariances_equal_a_filterpy_filter_each(name, monkeypatch):
+    monkeypatch.setattr(obs_mod, "_MODELS", {})  # this test's steps only (earlier tests share)
     dyn = load_scenario(shipped_dir() / name).dynamics
     tr = DelayFreeTransform(dyn)
     rng = np.random.default_rng(7)
