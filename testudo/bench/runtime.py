@@ -73,6 +73,23 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
     return ctx.cache["lockstep"]
 
 
+def _vs_chain(rate: float, chain: dict[str, Any], note: str) -> Figure:
+    """A steps/s figure against the bare chain of the same bench run."""
+    return Figure(
+        value=rate,
+        unit="steps/s",
+        baseline=chain["steps_per_s"],
+        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
+        ratio=rate / chain["steps_per_s"],
+        note=note,
+    )
+
+
+def _in_hub(hub: dict[str, Any] | None) -> str:
+    """The note's clause for the same run with the proxy in the hub (absent with --quick)."""
+    return "" if hub is None else f"; proxy in the hub: {hub['steps_per_s']:.0f} steps/s"
+
+
 def lockstep_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s of `testudo run` (7 agents, proxy and recorder, no dashboard); baseline: the bare
     Zenoh chain with the same number of sequential hops per step."""
@@ -83,13 +100,10 @@ def lockstep_steps_per_s(ctx: Context) -> Figure | None:
         if packed is None
         else f"; all 7 agents in 1 process: {packed['steps_per_s']:.0f} steps/s"
     )
-    return Figure(
-        value=one["steps_per_s"],
-        unit="steps/s",
-        baseline=chain["steps_per_s"],
-        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
-        ratio=one["steps_per_s"] / chain["steps_per_s"],
-        note=f"7 agent processes, {one['steps']} steps, start-up {one['startup_s']:.1f} s{also}",
+    return _vs_chain(
+        one["steps_per_s"],
+        chain,
+        f"7 agent processes, {one['steps']} steps, start-up {one['startup_s']:.1f} s{also}",
     )
 
 
@@ -98,15 +112,11 @@ def lockstep_cyclic_steps_per_s(ctx: Context) -> Figure | None:
     processes); baseline: the bare chain of the lockstep figure."""
     m = _lockstep(ctx)
     cyc, chain, hub = m["cyclic"], m["bare_chain"], m.get("cyclic_hub")
-    also = "" if hub is None else f"; proxy in the hub: {hub['steps_per_s']:.0f} steps/s"
-    return Figure(
-        value=cyc["steps_per_s"],
-        unit="steps/s",
-        baseline=chain["steps_per_s"],
-        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
-        ratio=cyc["steps_per_s"] / chain["steps_per_s"],
-        note=f"formation-wedge (cycles 1<->2, 4<->5), 7 agent processes, {cyc['steps']} steps, "
-        f"start-up {cyc['startup_s']:.1f} s{also}",
+    return _vs_chain(
+        cyc["steps_per_s"],
+        chain,
+        f"formation-wedge (cycles 1<->2, 4<->5), 7 agent processes, {cyc['steps']} steps, "
+        f"start-up {cyc['startup_s']:.1f} s{_in_hub(hub)}",
     )
 
 
@@ -133,14 +143,10 @@ def lockstep_cyclic_floor_steps_per_s(ctx: Context) -> Figure | None:
     baseline: the bare chain."""
     m = _lockstep(ctx)
     fl, chain, hub, cyc = m["floor"], m["bare_chain"], m.get("floor_hub"), m["cyclic"]
-    also = "" if hub is None else f"; proxy in the hub: {hub['steps_per_s']:.0f} steps/s"
-    return Figure(
-        value=fl["steps_per_s"],
-        unit="steps/s",
-        baseline=chain["steps_per_s"],
-        baseline_name=f"bare peer-to-peer chain, {chain['hops_per_step']} hops/step",
-        ratio=fl["steps_per_s"] / chain["steps_per_s"],
-        note=f"{fl['processes']} processes, {fl['steps']} steps{also}; the run reaches "
+    return _vs_chain(
+        fl["steps_per_s"],
+        chain,
+        f"{fl['processes']} processes, {fl['steps']} steps{_in_hub(hub)}; the run reaches "
         f"{cyc['steps_per_s'] / fl['steps_per_s']:.2f} of it",
     )
 
