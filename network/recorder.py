@@ -66,7 +66,7 @@ class Recorder:
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
                            segment_bytes=segment_bytes)  # fmt: skip
         self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
-        self._last = sc.run.steps - 1
+        self._last_prefix = b'{"step":%d,' % (sc.run.steps - 1)  # testudo.messages: step first
         # The last step is complete when every state, the proxy's step record and its summary
         # are in: waiting for the summary alone once ended an N = 1000 run one record short.
         self._finals = {names.state(run_id, a.id) for a in sc.agents} | {
@@ -111,9 +111,7 @@ class Recorder:
                 self._seen_final.add(key)
 
     def _is_final(self, key: str, payload: bytes) -> bool:
-        if key.endswith("/summary"):
-            return True
-        return b'"step":%d,' % self._last in payload  # testudo.messages: step first, no spaces
+        return key.endswith("/summary") or payload.startswith(self._last_prefix)
 
     @property
     def complete(self) -> bool:

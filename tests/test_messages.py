@@ -18,6 +18,7 @@ from testudo.messages import (
     Inbox,
     Pace,
     Packet,
+    ProxyStep,
     SetAttack,
     SetMode,
     State,
@@ -28,6 +29,7 @@ from testudo.messages import (
     json_text,
     vector,
 )
+from testudo.network import names
 from testudo.network.mcap_log import schema_for
 from testudo.network.names import message_type
 
@@ -74,6 +76,14 @@ def test_the_step_comes_first_and_defaults_are_left_out() -> None:
         b'"u_prev":[0.0]}],"dropped":[3]}'
     )
     assert decode(encode(box), Inbox).missing == []
+
+
+def test_the_per_step_streams_put_the_step_first() -> None:
+    # the recorder (its last step) and the Foxglove derivation read K off b'{"step":K,'
+    keys = [names.state("r", 1), names.proxy_step("r"), names.packet("r", 1), names.inbox("r", 2)]
+    kinds = [message_type(k) for k in keys]
+    assert kinds == [State, ProxyStep, Packet, Inbox]
+    assert [k.__struct_fields__[0] for k in kinds] == ["step"] * 4
 
 
 @pytest.mark.parametrize(

@@ -7,10 +7,11 @@ Each starts its helper processes (testudo/bench/echo.py, `testudo router`, `test
 - bare chain: this process and one echo, direct peer-to-peer (the echo listens, we connect,
   no router). One "step" is HOPS sequential one-way hops: ping, pong, ping, pong.
 - floor: testudo/bench/floor.py's roles on a hub of their own (cyclic_floor).
-- recorder: COUNT state-sized messages put at full speed (reliable, BLOCK) through a router to
-  `testudo record`; the rate is the count over the spread of the recorder's own receipt stamps
-  (log_time in the file), and lost = COUNT - messages in the file. Baseline: the same stream to
-  a bare counting subscriber (echo.py count mode) through the same router.
+- recorder: COUNT state records (one agent's, steps 0 .. COUNT-1) put at full speed (reliable,
+  BLOCK) through a router to `testudo record`; the rate is the count over the spread of the
+  recorder's own receipt stamps (log_time in the file), and lost = COUNT - messages in the file.
+  Baseline: the same stream to a bare counting subscriber (echo.py count mode) through the same
+  router.
 - proxy: round trips packet -> router -> `testudo proxy` -> router -> inbox (a one-follower
   scenario: the leader's and the follower's packets go out, the follower's inbox comes back),
   against packet -> router -> echo -> router over the same router; the proxy's added latency
@@ -36,7 +37,7 @@ import numpy as np
 from testudo.analysis.mcap_scan import log_times
 from testudo.bench import floor
 from testudo.bench.runs import steady_rate
-from testudo.messages import Packet, encode
+from testudo.messages import Packet, State, encode
 from testudo.network import names
 from testudo.network.recorder import QUIET_S
 from testudo.network.role import AliveWatch, open_client
@@ -180,15 +181,19 @@ def _router(port: int):
 
 
 def _client(port: int):
-
     return open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=READY_S)
 
 
-def _blast(session, key: str, count: int, payload: bytes) -> float:
+def _states(count: int) -> list[bytes]:
+    """Agent 1's state records of steps 0 .. count-1, as a run of the fleet (n = 4) puts them."""
+    x = [1.2345678901234567, -2.345678901234567, 0.12345678901234567, -0.2345678901234567]
+    return [encode(State(step=k, agent=1, x=x, z=x, x_hat=x, u=[0.5])) for k in range(count)]
 
+
+def _blast(session, key: str, payloads: list[bytes]) -> float:
     pub = reliable_publisher(session, key)
     t = time.perf_counter()
-    for _ in range(count):
+    for payload in payloads:
         pub.put(payload)
     dt = time.perf_counter() - t
     pub.undeclare()
@@ -199,7 +204,9 @@ def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
     """Messages/s into run.mcap and the number lost, with a bare subscriber as baseline."""
     rid = "benchrec"
     key = names.state(rid, 1)
-    payload = _payload(260)  # a state record's size
+    # a run's states: each step's record once (the Foxglove derivation decodes only the steps
+    # it chooses; a stream of one step repeated would be decoded, and refused, every time)
+    payloads = _states(count)
     port = free_port()
     out = {"count": count}
     with _router(port):
@@ -209,7 +216,7 @@ def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
                     "sub": key, "count": count, "timeout": 120}  # fmt: skip
             with helper(_echo(spec), ready="ready") as counter:
                 _warm_sub(s, key)
-                pub_s = _blast(s, key, count, payload)
+                pub_s = _blast(s, key, payloads)
                 res = json.loads(wait_line(counter, "{", timeout=120))
             out["bare_received"] = res["received"]
             out["bare_msgs_per_s"] = res["received"] / max(res["span_s"], 1e-9)
@@ -221,7 +228,7 @@ def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
             with helper(argv) as rec:
                 _wait_alive(s, rid, "recorder")
                 t0 = time.perf_counter()
-                out["recorder_publish_s"] = _blast(s, key, count, payload)
+                out["recorder_publish_s"] = _blast(s, key, payloads)
                 rec.terminate()  # it drains what it has, then finalises the file
                 rec.wait(timeout=60)
                 out["recorder_drained_s"] = time.perf_counter() - t0
@@ -252,7 +259,6 @@ def _warm_sub(session, key: str) -> None:
 
 
 def _wait_alive(session, rid: str, role: str) -> None:
-
     watch = AliveWatch(session, rid)
     try:
         if watch.wait({role}, READY_S):
