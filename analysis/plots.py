@@ -113,7 +113,6 @@ def figure_states(run: RunData, path: Path) -> Path:
 
 
 def figure_consensus(run: RunData, metrics: dict, path: Path) -> Path:
-
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     e = formation_errors(run)
     for f in range(e.shape[1]):
@@ -147,7 +146,6 @@ def figure_attacks(run: RunData, path: Path) -> Path:
 
 
 def figure_blackout(run: RunData, path: Path, blackout: dict | None = None) -> Path:
-
     blackout = blackout_errors(run) if blackout is None else blackout
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     for r, b in blackout.items():

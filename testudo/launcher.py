@@ -280,7 +280,6 @@ def _users(sc: Scenario, cfg: Launch) -> list[str]:
 
 
 def _drive(run: _Run, life) -> int:
-
     cfg, sc, rid = run.cfg, run.sc, run.run_id
     router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()]
     for endpoint in cfg.listen:

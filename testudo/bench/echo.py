@@ -23,7 +23,6 @@ from testudo.network.session import Endpoints, open_session, reliable_publisher
 
 
 def main(spec: dict) -> int:
-
     s = spec["session"]
     ep = Endpoints(connect=tuple(s.get("connect", ())), listen=tuple(s.get("listen", ())),
                    mode=s.get("mode", "client"))  # fmt: skip

@@ -63,7 +63,6 @@ def measure(ctx: Context) -> dict[str, Any]:
 
 
 def agent_steps_per_s(ctx: Context) -> Figure:
-
     m = measure(ctx)
     b = m["batched"]
     return Figure(
@@ -77,7 +76,6 @@ def agent_steps_per_s(ctx: Context) -> Figure:
 
 
 def speedup_vs_loop(ctx: Context) -> Figure:
-
     m = measure(ctx)
     speedup = m["batched_rate"] / m["loop_rate"]
     cpu_speedup = m["batched_rate_cpu"] / m["loop_rate_cpu"]

@@ -217,7 +217,6 @@ def lockstep_ratio_to_bare_chain(ctx: Context) -> Figure | None:
 
 
 def _scale(ctx: Context, key: str) -> Figure:
-
     followers, steps = _sizes(ctx)[key]
     cache = ctx.cache.setdefault("scale", {})
     if followers not in cache:
@@ -307,7 +306,6 @@ def _proxy(ctx: Context) -> dict[str, Any]:
 
 
 def _latency(ctx: Context, q: str) -> Figure:
-
     p = _proxy(ctx)
     return Figure(
         value=p[f"added_us_{q}"],

@@ -24,7 +24,6 @@ SIZES = {7: 1500, 25: 600, 100: 300, 250: 120, 1000: 50}  # followers -> steps (
 
 
 def measure(sizes: dict[int, int] = SIZES) -> list[dict]:
-
     out = []
     with tempfile.TemporaryDirectory(prefix="testudo-scale-") as tmp:
         for n, steps in sizes.items():
@@ -36,7 +35,6 @@ def measure(sizes: dict[int, int] = SIZES) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path) -> None:
-
     matplotlib.use("Agg")
 
     n = [r["followers"] for r in rows]

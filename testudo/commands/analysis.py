@@ -85,7 +85,6 @@ def analyze(
 
 
 def _print_run(m: dict) -> None:
-
     console = Console(width=max(120, _columns()))
     for title, headers, rows in (
         (f"run {m['run_id']}", ("", ""), summary_rows(m)),
@@ -105,5 +104,4 @@ def _print_run(m: dict) -> None:
 
 
 def _columns() -> int:
-
     return shutil.get_terminal_size((120, 40)).columns

@@ -50,7 +50,6 @@ def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = No
 
 
 def _print(figures: dict, info: dict, elapsed: float, quick: bool) -> None:
-
     table = Table(title=f"testudo bench{' --quick' if quick else ''}")
     table.add_column("figure", no_wrap=True)
     table.add_column("value", justify="right", no_wrap=True)

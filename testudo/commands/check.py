@@ -232,7 +232,6 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
 
 
 def _design_attacks(sc, *, json: bool, write: Path | None, frame: Frame = "absolute") -> int:
-
     if sc.attack.probability <= 0 and not sc.attack.markov:
         raise UsageError(
             f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0) and no "
