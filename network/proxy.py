@@ -293,14 +293,18 @@ class Proxy:
             self._pub_applied.put(encode(msg))
         self._commands.clear()
 
-    def _awaited(self, k: int) -> set[int]:
-        """Senders whose packet of step k is still awaited."""
+    def _awaited(self, k: int) -> bool:
+        """Whether some sender's packet of step k is still awaited."""
         have = self._pending.get(k, {})
-        return {
-            j
+        # fewer packets than senders up: one of those is awaited (down is a subset of
+        # everyone). Checked per packet, so no pass over all senders before the last ones
+        # (N = 1000: that pass was a third of the proxy's time).
+        if len(have) < len(self._everyone) - len(self.down):
+            return True
+        return any(
+            j not in have and (j not in self.down or self._rejoin.get(j, k + 1) <= k)
             for j in self._everyone
-            if j not in have and (j not in self.down or self._rejoin.get(j, k + 1) <= k)
-        }
+        )
 
     def _decision(self, k: int) -> AttackDecision:
         """The attack at step k, drawn in step order (whatever is missing: streams stay aligned),

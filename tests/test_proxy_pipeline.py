@@ -6,9 +6,12 @@ from __future__ import annotations
 import queue
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from testudo.agents.dos import AttackModel
 from testudo.messages import Inbox, Packet, ProxyStep, decode, encode
@@ -99,3 +102,18 @@ def test_inboxes_go_out_before_the_slowest_sender(net, scenario_dir) -> None:
         proxy.close()
         for sub in subs:
             sub.undeclare()
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(agents=st.integers(1, 12), data=st.data())
+def test_a_step_awaits_exactly_the_senders_up_or_rejoined_by_then(agents, data):
+    # against the definition: a sender not in, and not down unless it rejoins by step k
+    everyone = frozenset(range(agents))
+    k = data.draw(st.integers(0, 5))
+    have = {j: None for j in data.draw(st.sets(st.sampled_from(sorted(everyone))))}
+    down = data.draw(st.sets(st.sampled_from(sorted(everyone))))
+    rejoining = data.draw(st.sets(st.sampled_from(sorted(down)))) if down else set()
+    rejoin = {j: data.draw(st.integers(0, 7)) for j in rejoining}
+    proxy = types.SimpleNamespace(_pending={k: have}, _everyone=everyone, down=down, _rejoin=rejoin)
+    want = any(j not in have and (j not in down or rejoin.get(j, k + 1) <= k) for j in everyone)
+    assert Proxy._awaited(proxy, k) is want
