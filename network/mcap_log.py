@@ -20,11 +20,12 @@ opens alone in Foxglove; testudo.analysis reads a run's folder as one run.
 
 from __future__ import annotations
 
+import functools
 import glob
 import json
 import re
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -80,7 +81,14 @@ def schema_for(key: str) -> tuple[str, dict]:
     if derived is not None:
         return derived
     kind = message_type(key)
-    schema = GENERIC_SCHEMA if kind is None else json_schema(kind)
+    return ("testudo.Message", GENERIC_SCHEMA) if kind is None else _typed_schema(kind)
+
+
+@functools.cache
+def _typed_schema(kind: Any) -> tuple[str, dict]:
+    # once per type, shared: N = 1000 opens ~3,000 channels of a few types (msgspec's schema
+    # generation was 8 % of a recorder's time)
+    schema = json_schema(kind)
     return schema.get("title", "testudo.Message"), schema
 
 
