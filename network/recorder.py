@@ -9,7 +9,10 @@ the states and the proxy's records it derives the Foxglove-native channels (netw
 the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
 A copy put again (network/reconnect.py: after the hub's death, or by the agents for a restarted
 proxy) is written only if this key's last RECENT messages do not hold it already: nothing lost
-in the outage is missing from the file, and nothing is in it twice.
+in the outage is missing from the file, and nothing is in it twice. On the per-step streams
+(packets, inboxes, states, the proxy's step records: each message names its step) the same
+holds for any message, marked or not: a restarted proxy starts at the step after the last one
+the launcher saw, and may make again, byte for byte, a step the file has already.
 When told to stop (SIGTERM / SIGINT / the launcher's death) it keeps writing until it has seen
 the last step's messages (every agent's state of step T-1 and the proxy's summary) and the
 stream has settled for SETTLE_S, or until it has been quiet for QUIET_S (a run stopped
@@ -18,16 +21,17 @@ mid-way), at most DRAIN_S, then finalises the file.
 
 from __future__ import annotations
 
-import collections
 import threading
 import time
 from pathlib import Path
 
 import zenoh
 
+from testudo.messages import Inbox, Packet, ProxyStep, State
 from testudo.network import names
 from testudo.network.foxglove import DerivedChannels
 from testudo.network.mcap_log import McapLog
+from testudo.network.names import message_type
 from testudo.network.reconnect import is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.scenario import Scenario
@@ -39,6 +43,7 @@ DRAIN_S = 10.0
 # recorder growing (1 << 16 held ~70 MB of backlog when the cores were loaded, a soak found).
 CHANNEL_CAPACITY = 1 << 13
 RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
+ONCE = (Packet, Inbox, State, ProxyStep)  # streams on which the same bytes twice are a copy
 
 
 class Recorder:
@@ -74,7 +79,8 @@ class Recorder:
             names.proxy_summary(run_id),
         }
         self._seen_final: set[str] = set()
-        self._recent: dict[str, collections.deque[int]] = {}  # key -> hashes of its last ones
+        self._recent: dict[str, dict[int, None]] = {}  # key -> hashes of its last ones, in order
+        self._once: dict[str, bool] = {}  # key -> its stream is one of ONCE
         self.copies = 0  # copies not written: they were in the file already
         self.last_receipt = time.monotonic()
         # Bounded: a writer that falls this far behind slows the router's link to us (BLOCK)
@@ -98,12 +104,15 @@ class Recorder:
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
             recent = self._recent.get(key)
             if recent is None:
-                recent = self._recent[key] = collections.deque(maxlen=RECENT)
+                recent = self._recent[key] = {}
+                self._once[key] = message_type(key) in ONCE
             h = hash(payload)
-            if is_copy(sample) and h in recent:
+            if h in recent and (self._once[key] or is_copy(sample)):
                 self.copies += 1
                 continue
-            recent.append(h)
+            recent[h] = None
+            if len(recent) > RECENT:
+                del recent[next(iter(recent))]  # the oldest
             self.log.write(key, payload, t)
             for topic, data in self.derived.feed(key, payload, t):
                 self.log.write(topic, data, t)
