@@ -18,21 +18,11 @@ from testudo.messages import Inbox, Packet, ProxyStep, decode, encode
 from testudo.network import names
 from testudo.network.proxy import Proxy
 from testudo.network.role import Lifetime
-from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.network.session import reliable_publisher
 from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 RUN = "pipe1"
-
-
-@pytest.fixture
-def net():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_session(Endpoints(listen=(ep,), mode="router"))
-    clients = [open_session(Endpoints(connect=(ep,))) for _ in range(2)]
-    yield clients
-    for s in [*clients, hub]:
-        s.close()
 
 
 def _packet(sc, k: int, j: int) -> bytes:
@@ -41,11 +31,11 @@ def _packet(sc, k: int, j: int) -> bytes:
     return encode(Packet(k, j, rng.standard_normal(n).tolist(), rng.standard_normal(m).tolist()))
 
 
-def test_inboxes_go_out_before_the_slowest_sender(net, scenario_dir) -> None:
+def test_inboxes_go_out_before_the_slowest_sender(hub_clients, scenario_dir) -> None:
     sc = load_scenario(scenario_dir / "paper-example-1.toml").with_overrides(steps=1)
     quiet = 6  # agent 6 sends to nobody: every inbox of a step can go out without it
     assert all(j != quiet for r in sc.agent_ids for j, _ in sc.in_neighbours(r))
-    proxy_session, me = net
+    proxy_session, me = hub_clients
     got: queue.SimpleQueue = queue.SimpleQueue()
     subs = [
         me.declare_subscriber(names.name(RUN, "agent", "*", "inbox"), lambda s: got.put(s)),

@@ -11,21 +11,11 @@ from testudo.messages import Rejected, State, encode
 from testudo.network import names
 from testudo.network.reconnect import RESEND
 from testudo.network.recorder import Recorder
-from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.network.session import reliable_publisher
 from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 RUN = "rec1"
-
-
-@pytest.fixture
-def net():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    hub = open_session(Endpoints(listen=(ep,), mode="router"))
-    clients = [open_session(Endpoints(connect=(ep,))) for _ in range(2)]
-    yield clients
-    for s in [*clients, hub]:
-        s.close()
 
 
 def _until(cond, timeout: float, what: str) -> None:
@@ -37,10 +27,10 @@ def _until(cond, timeout: float, what: str) -> None:
 
 
 def test_the_same_step_twice_is_written_once_other_streams_as_often_as_they_come(
-    net, scenario_dir, tmp_path
+    hub_clients, scenario_dir, tmp_path
 ) -> None:
     sc = load_scenario(scenario_dir / "paper-example-1.toml")
-    rec_session, me = net
+    rec_session, me = hub_clients
     rec = Recorder(rec_session, RUN, sc, tmp_path / "run.mcap")
     state_key, rejected_key = names.state(RUN, 1), names.rejected(RUN)
     pubs = {k: reliable_publisher(me, k) for k in (state_key, rejected_key)}
