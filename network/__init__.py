@@ -8,7 +8,8 @@ role from its module (a role imports only what it uses: start-up time):
 - session: Zenoh configs (loopback, no scouting) and reliable blocking publishers;
 - proxy: the only path between agents; guard: what the proxy accepts; clock: lockstep and
   pace; recorder, mcap_log, simulated: run.mcap; agent_host: agents over Zenoh; role: what
-  every process shares; security: per-run credentials, access control, TLS.
+  every process shares; security: per-run credentials, access control, TLS; handoff: the
+  queue from Zenoh's callbacks to a role's loop (not SimpleQueue: see there).
 """
 
 from testudo.network import names as names

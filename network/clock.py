@@ -40,6 +40,7 @@ from testudo.messages import (
     encode,
 )
 from testudo.network import names
+from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import AliveWatch, Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
@@ -119,7 +120,7 @@ def run_clock(
     state = ClockState(steps, hz=hz)
     state.progress(done)
     state.allowed = max(state.allowed, done)  # paced: continue from there, not from step 0
-    events: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()  # C hand-off
+    events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
     pub_tick = reliable_publisher(session, names.clock_tick(run_id))
     pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
     subs = [

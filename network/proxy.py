@@ -67,6 +67,7 @@ from testudo.messages import (
 from testudo.network import names
 from testudo.network.clock import LEAD
 from testudo.network.guard import PacketGuard
+from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend, is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
@@ -195,7 +196,7 @@ class Proxy:
         self._next_decision = start_step
         self._early: dict[int, dict[int, Delivery]] = {}  # step -> receiver -> inbox sent
         self._everyone = frozenset(sc.agent_ids)
-        self._events: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()  # C hand-off
+        self._events: Handoff[tuple[str, str, bytes]] = Handoff()  # C hand-off
         self._pending: dict[int, dict[int, Packet]] = {}  # step -> sender -> packet
         self._commands: list[bytes] = []
         self.down: set[int] = set()  # senders not waited for

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from testudo.agents.dos import AttackModel
 from testudo.messages import Inbox, Packet, ProxyStep, decode, encode
 from testudo.network import names
+from testudo.network.handoff import Handoff
 from testudo.network.proxy import Proxy
 from testudo.network.role import Lifetime
 from testudo.network.session import reliable_publisher
@@ -36,7 +37,7 @@ def test_inboxes_go_out_before_the_slowest_sender(hub_clients, scenario_dir) -> 
     quiet = 6  # agent 6 sends to nobody: every inbox of a step can go out without it
     assert all(j != quiet for r in sc.agent_ids for j, _ in sc.in_neighbours(r))
     proxy_session, me = hub_clients
-    got: queue.SimpleQueue = queue.SimpleQueue()
+    got: Handoff = Handoff()
     subs = [
         me.declare_subscriber(names.name(RUN, "agent", "*", "inbox"), lambda s: got.put(s)),
         me.declare_subscriber(names.proxy_step(RUN), lambda s: got.put(s)),

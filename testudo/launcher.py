@@ -40,6 +40,7 @@ from testudo.analysis.reader import read_run
 from testudo.errors import EndpointError, RunFileError, UsageError
 from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
 from testudo.network import names, security
+from testudo.network.handoff import Handoff
 from testudo.network.mcap_log import next_segment
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import AliveWatch, Lifetime, declare_alive
@@ -301,7 +302,7 @@ def _drive(run: _Run, life) -> int:
     _start_roles(run)
     session = _connect_hub(run, life)
     run.session = session
-    inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    inbox: Handoff[tuple[str, bytes]] = Handoff()
     subs = [
         session.declare_subscriber(
             names.proxy_step(rid), lambda s: inbox.put(("step", s.payload.to_bytes()))

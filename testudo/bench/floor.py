@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import sys
 import threading
 import time
 
 from testudo.network import names
 from testudo.network.clock import LEAD
+from testudo.network.handoff import Handoff
 from testudo.network.role import AliveWatch, declare_alive, open_client
 from testudo.network.session import Endpoints, open_session, reliable_publisher
 
@@ -48,7 +48,7 @@ def _relay(session, spec: dict) -> None:
     rid, steps = spec["run"], spec["steps"]
     senders = {int(r): ss for r, ss in spec["senders"].items()}
     hears = {j: [r for r, ss in senders.items() if j in ss] for j in range(spec["agents"])}
-    got: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
+    got: Handoff[tuple[int, bytes]] = Handoff()
     session.declare_subscriber(
         names.name(rid, "agent", "*", "packet"),
         lambda s: got.put((int(str(s.key_expr).split("/")[-2]), s.payload.to_bytes())),
@@ -75,7 +75,7 @@ def _relay(session, spec: dict) -> None:
 
 def _clock(session, spec: dict) -> None:
     rid, steps = spec["run"], spec["steps"]
-    done: queue.SimpleQueue[int] = queue.SimpleQueue()
+    done: Handoff[int] = Handoff()
     session.declare_subscriber(
         names.proxy_step(rid), lambda s: done.put(_step(s.payload.to_bytes()))
     )
@@ -131,7 +131,7 @@ def _sink(session, spec: dict, role: str) -> None:
 
 def _agent(session, spec: dict) -> None:
     rid, steps, i = spec["run"], spec["steps"], spec["id"]
-    events: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()
+    events: Handoff[tuple[str, int]] = Handoff()
     session.declare_subscriber(
         names.clock_tick(rid), lambda s: events.put(("tick", _step(s.payload.to_bytes())))
     )

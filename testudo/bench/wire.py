@@ -39,6 +39,7 @@ from testudo.bench import floor
 from testudo.bench.runs import steady_rate
 from testudo.messages import Packet, State, encode
 from testudo.network import names
+from testudo.network.handoff import Handoff
 from testudo.network.recorder import QUIET_S
 from testudo.network.role import AliveWatch, open_client
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
@@ -110,7 +111,7 @@ def _roundtrips(session, puts: list[tuple[str, bytes]], in_key: str, n: int) -> 
 
     '"step":0' in a payload becomes the round trip's number (the proxy wants step order).
     """
-    got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    got: Handoff[bytes] = Handoff()
     sub = session.declare_subscriber(in_key, lambda s: got.put(b""))
     pubs = {key: reliable_publisher(session, key) for key, _ in puts}
     times = np.empty(n)
@@ -134,7 +135,7 @@ def _roundtrips(session, puts: list[tuple[str, bytes]], in_key: str, n: int) -> 
 
 def _warm(session, out_key: str, in_key: str) -> None:
     """Until the other end answers (its subscriber may not be matched yet), at most READY_S."""
-    got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    got: Handoff[bytes] = Handoff()
     sub = session.declare_subscriber(in_key, lambda s: got.put(b""))
     pub = reliable_publisher(session, out_key)
     deadline = time.monotonic() + READY_S
