@@ -15,8 +15,10 @@ Faults: when the proxy's token comes back after going away (a restarted proxy), 
 token comes back after the hub's death (network/reconnect.py), the packets and state records
 of the last RESEND steps are put again (marked as copies: the proxy ignores those it does not
 need, the recorder those it has). An inbox of a step already done (sent twice around a proxy
-restart) is ignored. A restarted agent (`resume`: its last state records) joins at the first
-step the clock allows, from those records (AgentCore.restore).
+restart) is ignored. A restarted agent (`resume`: its last state records) joins, from those
+records (AgentCore.restore), at the first step the clock allows whose inboxes it will get; if
+the proxy finished that step meanwhile, the agent runs the inboxes it got while down and the
+proxy waits for it again from the step it is collecting (network/proxy.py).
 """
 
 from __future__ import annotations
@@ -125,13 +127,21 @@ class AgentHost:
         return [p for p in box.packets if len(p.x_hat) == n and len(p.u_prev) == m]
 
     def _first_step(self) -> int | None:
-        """0, or for a restarted agent the first step the clock allows (None: stopped)."""
+        """0, or for a restarted agent the first step it can run (None: stopped): one the clock
+        allows, after an inbox came for each hosted follower. The proxy sends a down agent its
+        inboxes too, but the hub may learn of the inbox subscription after the tick's: an inbox
+        before the first that came never comes (seen here, under load: a restarted agent
+        waited for one until the run ended)."""
         if not self._resume:
             return 0
-        while self._allowed < 0:
+        need = {c.id for c in self.cores if c.neighbours}
+        while self._allowed < 0 or not need <= {r for b in self._inbox.values() for r in b}:
             if not self._pump():
                 return None
-        k = self._allowed
+        # after the newest inbox in hand: that step is done or nearly, a packet of it late
+        k = max(self._allowed, max(self._inbox, default=-1) + 1)
+        for old in [s for s in self._inbox if s < k]:
+            del self._inbox[old]
         for c in self.cores:
             c.restore(self._resume[c.id], k)
         return k

@@ -24,9 +24,12 @@ frozen process), is *down*: step k and the following ones are processed without 
 receivers predict it by (7)-(8) (inbox "missing"), and after `lost_after` consecutive missing
 steps they leave it out of (9) altogether (inbox "lost"). proxy/step lists the missing senders
 and counts sent = dropped + delivered over the packets that came. A down sender is waited for
-again from the first step it sends a valid packet for. At the end the proxy publishes a
-summary: per receiver the nominal and effective attack rate (the burst bound lowers alpha), the
-measured rate and the longest burst; the rejections per code; the missing steps per sender.
+again from the first step it sends a valid packet for, or from the step being collected when
+it sends one of a step done that is newer than the first it missed (a restarted agent catching
+up: the packet is refused as "past", the wait for the next is bounded by `step_timeout`). At
+the end the proxy publishes a summary: per receiver the nominal and effective attack rate (the
+burst bound lowers alpha), the measured rate and the longest burst; the rejections per code;
+the missing steps per sender.
 
 A restarted proxy (`start_step` K) re-creates the attack model and fast-forwards it by deciding
 steps 0..K-1 (one uniform per chain and step): exact unless live commands were applied before
@@ -249,6 +252,8 @@ class Proxy:
             assert v.rejection is not None
             rej = Rejected(k, v.rejection.code, key, v.rejection.text)
             self._pub_rejected.put(encode(rej))
+            if v.rejection.code == "past":
+                self._late(key, payload, k)
             return
         assert v.packet is not None
         p = v.packet
@@ -264,6 +269,14 @@ class Proxy:
         for r in self._hears[p.sender]:
             if r not in early and all(j in packets for j in self._senders[r]):
                 early[r] = self._send_inbox(p.step, r, packets, self._decision(p.step), False)
+
+    def _late(self, key: str, payload: bytes, k: int) -> None:
+        """A down sender's packet of a step done, newer than the first step it missed: it is
+        alive and catching up (a restarted agent runs the inboxes it got while down), so it is
+        awaited again from step k. A dead sender's last packets, come late, are no newer."""
+        j = int(names.parse(key)[1][1])  # the guard checked the key and the sender
+        if j in self.down and decode(payload, Packet).step > k - self._missing_run[j]:
+            self._rejoin.setdefault(j, k)
 
     def _gone(self, key: str) -> None:
         role = key.rsplit("/", 1)[-1]
@@ -343,6 +356,8 @@ class Proxy:
                 self._missing_run[j] += 1
                 self.missing_steps[j] += 1
                 self.down.add(j)
+                if self._rejoin.get(j, k + 1) <= k:
+                    del self._rejoin[j]  # awaited and not come: it must send again
         boxes = [
             early[r] if r in early else self._send_inbox(k, r, packets, decision, bool(missing))
             for r in self._senders
