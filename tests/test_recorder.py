@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 from mcap.reader import make_reader
+from test_faults import wait_for
 
 from testudo.messages import Rejected, State, encode
 from testudo.network import names
@@ -18,14 +17,6 @@ pytestmark = pytest.mark.zenoh
 RUN = "rec1"
 
 
-def _until(cond, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"no {what} within {timeout:g} s")
-        time.sleep(0.02)  # polling with a deadline
-
-
 def test_the_same_step_twice_is_written_once_other_streams_as_often_as_they_come(
     hub_clients, scenario_dir, tmp_path
 ) -> None:
@@ -34,7 +25,7 @@ def test_the_same_step_twice_is_written_once_other_streams_as_often_as_they_come
     rec = Recorder(rec_session, RUN, sc, tmp_path / "run.mcap")
     state_key, rejected_key = names.state(RUN, 1), names.rejected(RUN)
     pubs = {k: reliable_publisher(me, k) for k in (state_key, rejected_key)}
-    _until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "recorder")
+    wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "recorder")
     x = [0.5] * sc.dynamics.n
     step0 = encode(State(step=0, agent=1, x=x, z=x, x_hat=x, u=[0.0] * sc.dynamics.m))
     step1 = encode(State(step=1, agent=1, x=x, z=x, x_hat=x, u=[0.0] * sc.dynamics.m))
@@ -46,7 +37,7 @@ def test_the_same_step_twice_is_written_once_other_streams_as_often_as_they_come
     pubs[rejected_key].put(bad)
     pubs[rejected_key].put(bad)  # the same refusal twice is two refusals
     pubs[rejected_key].put(bad, attachment=RESEND)  # put again after a hub's return: a copy
-    _until(lambda: rec.log.count + rec.copies >= 7, 10, "7 messages")
+    wait_for(lambda: rec.log.count + rec.copies >= 7, 10, "7 messages")
     assert rec.finish(drain=5.0) == 4
     assert rec.copies == 3
     with open(tmp_path / "run.mcap", "rb") as f:
