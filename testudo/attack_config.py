@@ -496,3 +496,130 @@ def retune_deception(model: Deception, values: dict[str, float | str]) -> Decept
             keys = "probability, value[c]" if isinstance(model, Inject) else "none"
             raise ValueError(f"{k}: not a live parameter of {model.name} ({keys})")
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Real-time faults (docs/realtime.md): a wall-clock delay on packets, a frozen agent process.
+
+LATENCY_KINDS = ("fixed", "uniform", "exponential", "lognormal")
+
+
+class RawLatency(_Reach, kw_only=True):
+    senders: list[int] | None = None
+    ms: NonNeg | None = None
+    distribution: Literal["uniform", "exponential", "lognormal"] | None = None
+    max_ms: Positive | None = None
+    mean_ms: Positive | None = None
+    sigma: Positive = 0.5  # lognormal: the standard deviation of ln(latency)
+
+
+class RawStall(Table, kw_only=True):
+    agent: int
+    step: NonNegInt
+    ms: Positive
+
+
+@dataclasses.dataclass(frozen=True)
+class LatencyModel:
+    """A wall-clock delay on the packets of `edges` (sender, receiver) sent in steps
+    [start, stop): `ms` fixed, uniform on [0, max_ms], exponential with `mean_ms`, or
+    lognormal with `mean_ms` and log-standard-deviation `sigma` (so ln L ~ N(mu, sigma^2)
+    with mu = ln(mean_ms) - sigma^2 / 2)."""
+
+    name: str
+    edges: tuple[tuple[int, int], ...]
+    start: int
+    stop: int | None
+    distribution: Literal["fixed", "uniform", "exponential", "lognormal"]
+    ms: float = 0.0
+    max_ms: float = 0.0
+    mean_ms: float = 0.0
+    sigma: float = 0.5
+
+    def active(self, step: int) -> bool:
+        return self.start <= step and (self.stop is None or step < self.stop)
+
+    @property
+    def mean(self) -> float:
+        """E[latency] in ms."""
+        return {"fixed": self.ms, "uniform": self.max_ms / 2}.get(self.distribution, self.mean_ms)
+
+
+@dataclasses.dataclass(frozen=True)
+class Stall:
+    """Agent `agent`'s process frozen for `ms` milliseconds from the tick of step `step`."""
+
+    agent: int
+    step: int
+    ms: float
+
+
+def _latency(path: str, key: str, raw: RawLatency) -> dict:
+    dist = raw.distribution
+    if dist is None:
+        if raw.ms is None or raw.max_ms is not None or raw.mean_ms is not None:
+            raise ScenarioError(
+                f'{path}: {key}: give ms, or a distribution ("uniform" with max_ms, '
+                '"exponential" or "lognormal" with mean_ms)'
+            )
+        return {"distribution": "fixed", "ms": float(raw.ms)}
+    if raw.ms is not None:
+        raise ScenarioError(f"{path}: {key}.ms: not with a distribution")
+    if dist == "uniform":
+        if raw.max_ms is None or raw.mean_ms is not None:
+            raise ScenarioError(f"{path}: {key}.max_ms: a uniform latency needs max_ms only")
+        return {"distribution": dist, "max_ms": float(raw.max_ms)}
+    if raw.mean_ms is None or raw.max_ms is not None:
+        raise ScenarioError(f"{path}: {key}.mean_ms: an {dist} latency needs mean_ms only")
+    return {"distribution": dist, "mean_ms": float(raw.mean_ms), "sigma": float(raw.sigma)}
+
+
+def build_timing(
+    path: str,
+    latency: tuple[RawLatency, ...],
+    stall: tuple[RawStall, ...],
+    agents: int,
+    edges: set[tuple[int, int]],
+    taken: set[str],
+) -> tuple[tuple[LatencyModel, ...], tuple[Stall, ...]]:
+    """The validated real-time faults; ScenarioError names the file and the key. `taken`: the
+    names of the other models (a name is one model's)."""
+    followers = tuple(range(1, agents))
+    seen = set(taken) | {"bernoulli", "schedule", "forced"}
+    models = []
+    for i, raw in enumerate(latency):
+        key = f"attack.latency[{i}]"
+        name = raw.name or f"latency[{i}]"
+        if name in seen:
+            raise ScenarioError(f"{path}: {key}.name: {name!r} is taken by another model")
+        seen.add(name)
+        reach = _reach(path, key, raw, followers, edges)
+        if reach.scope == "link":
+            chosen = set(reach.links)
+        else:
+            pool = reach.targets if raw.targets is not None or raw.senders is None else followers
+            chosen = {e for e in edges if e[1] in pool}
+        if raw.senders is not None:
+            if reach.scope == "link":
+                raise ScenarioError(f'{path}: {key}.senders: not with scope = "link"')
+            for a in raw.senders:
+                if not 0 <= a < agents:
+                    raise ScenarioError(
+                        f"{path}: {key}.senders: {a} is not an agent id (0..{agents - 1})"
+                    )
+            chosen = {e for e in chosen if e[0] in raw.senders}
+        if not chosen:
+            raise ScenarioError(f"{path}: {key}: reaches no edge of topology.edges")
+        ordered = tuple(sorted(chosen, key=lambda e: (e[1], e[0])))
+        models.append(
+            LatencyModel(name, ordered, reach.start, reach.stop, **_latency(path, key, raw))
+        )
+    stalls = []
+    for i, raw_s in enumerate(stall):
+        key = f"attack.stall[{i}]"
+        if not 0 <= raw_s.agent < agents:
+            raise ScenarioError(
+                f"{path}: {key}.agent: {raw_s.agent} is not an agent id (0..{agents - 1})"
+            )
+        stalls.append(Stall(raw_s.agent, raw_s.step, float(raw_s.ms)))
+    return tuple(models), tuple(stalls)

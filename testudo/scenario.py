@@ -23,15 +23,20 @@ from testudo.attack_config import (
     BudgetDoS,
     DelayModel,
     Inject,
+    LatencyModel,
     MarkovLoss,
     RawBudget,
     RawDelay,
     RawInject,
+    RawLatency,
     RawMarkov,
     RawReplay,
+    RawStall,
     Replay,
+    Stall,
     build_deceptions,
     build_models,
+    build_timing,
 )
 from testudo.controller import ControllerSpec, load_controller
 from testudo.errors import ScenarioError
@@ -50,10 +55,17 @@ Count = Annotated[int, Meta(ge=1)]
 Step = Annotated[int, Meta(ge=0)]
 
 
+RunMode = Literal["lockstep", "realtime"]
+LateRule = Literal["drop", "use"]
+
+
 class _Run(Table, kw_only=True):
     steps: Count = 200
     dt: Annotated[float, Meta(gt=0)] = 0.1
     seed: Step = 1
+    mode: RunMode = "lockstep"
+    deadline: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.5  # share of the period (docs/realtime.md)
+    late: LateRule = "drop"
 
 
 class _Dynamics(Table, kw_only=True):
@@ -108,6 +120,8 @@ class _Attack(Table, kw_only=True):
     delay: tuple[RawDelay, ...] = ()
     inject: tuple[RawInject, ...] = ()
     replay: tuple[RawReplay, ...] = ()
+    latency: tuple[RawLatency, ...] = ()
+    stall: tuple[RawStall, ...] = ()
 
 
 class _View(Table, kw_only=True):
@@ -150,9 +164,19 @@ def _ro(a: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
+    """[run]: steps, the period dt (s), the seed; the timing mode, and in real time the
+    deadline (a share of the period after each tick) and the rule for a late packet."""
+
     steps: int
     dt: float
     seed: int
+    mode: RunMode = "lockstep"
+    deadline: float = 0.5
+    late: LateRule = "drop"
+
+    @property
+    def realtime(self) -> bool:
+        return self.mode == "realtime"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -230,6 +254,8 @@ class AttackConfig:
     delay: tuple[DelayModel, ...] = ()
     inject: tuple[Inject, ...] = ()
     replay: tuple[Replay, ...] = ()
+    latency: tuple[LatencyModel, ...] = ()  # real time only
+    stall: tuple[Stall, ...] = ()  # real time only
 
     @property
     def deceptions(self) -> tuple[Inject | Replay, ...]:
@@ -328,6 +354,11 @@ class Scenario:
         if run.steps < 1:
             raise ScenarioError(f"{self.path}: run.steps: must be at least 1, got {run.steps}")
         return dataclasses.replace(self, run=run)
+
+    def as_realtime(self) -> Scenario:
+        """The scenario in real-time mode (`simulate --realtime`), its deadline and late rule
+        as the file gives them."""
+        return dataclasses.replace(self, run=dataclasses.replace(self.run, mode="realtime"))
 
     def dos_only(self) -> Scenario:
         """The scenario less its injections, replays and detector: the DoS-only network."""
@@ -486,6 +517,12 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
     ids = range(len(agents))
     edges = _edges(path, raw.topology.edges, len(agents))
     attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges}, n)
+    if raw.run.mode != "realtime" and (attack.latency or attack.stall):
+        kind = "latency" if attack.latency else "stall"
+        raise ScenarioError(
+            f'{path}: attack.{kind}: a real-time fault; it needs run.mode = "realtime" '
+            "(lockstep waits for every packet, so no packet is ever late)"
+        )
     view = _view(path, raw.view, n)
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
@@ -496,7 +533,9 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
         description=raw.description or "",
         path=path,
         text=text,
-        run=RunConfig(raw.run.steps, raw.run.dt, raw.run.seed),
+        run=RunConfig(
+            raw.run.steps, raw.run.dt, raw.run.seed, raw.run.mode, raw.run.deadline, raw.run.late
+        ),
         dynamics=dyn,
         leader_input=_ro(u0),
         agents=tuple(agents),
@@ -591,9 +630,11 @@ def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> A
     models = build_models(path, raw.markov, raw.budget, raw.delay, followers, edges)
     taken = {m.name for kind in models for m in kind}
     deceive = build_deceptions(path, raw.inject, raw.replay, followers, edges, n, taken)
+    taken |= {m.name for kind in deceive for m in kind}
+    timing = build_timing(path, raw.latency, raw.stall, len(ids), edges, taken)
     return AttackConfig(
         raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic),
-        *models, *deceive,
+        *models, *deceive, *timing,
     )  # fmt: skip
 
 

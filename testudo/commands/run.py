@@ -8,6 +8,7 @@ from testudo.commands.arg_types import EndpointList, ScenarioArg
 from testudo.commands.flags import run_id_flag
 from testudo.errors import UsageError
 from testudo.launcher import Launch, launch
+from testudo.scenario import load_scenario
 
 
 def run(
@@ -67,6 +68,11 @@ def run(
         raise UsageError("--tls-cert and --tls-key go together")
 
     run_id_flag(run_id or "x")
+    if load_scenario(scenario).run.realtime:
+        raise UsageError(
+            f'{scenario}: run.mode = "realtime": real time over processes is not built yet; '
+            "`testudo simulate --realtime` runs the timing model in process (docs/realtime.md)"
+        )
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
     if step_timeout <= 0:
