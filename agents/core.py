@@ -12,6 +12,9 @@ agents) calls the same three methods per step k, in the order the paper's timing
    scenario names another); returns the state record {x, z, x^, u} (testudo.messages.State);
 3. :meth:`AgentCore.advance` filter predict with B_bar u(k); the plant applies u(k-h1).
 
+In real time a step the agent's process missed (a stall) is :meth:`AgentCore.miss` in place
+of 1-2, then :meth:`AgentCore.advance` (testudo.agents.timing).
+
 With a :class:`testudo.agents.frame.LeaderFrame` the core keeps its numbers relative to the
 leader's true state (exact; an in-process driver's choice, never a process's).
 """
@@ -200,6 +203,19 @@ class AgentCore:
         return State(
             k, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(), u.tolist(), verdicts
         )
+
+    def miss(self) -> State:
+        """Steps 1-4 of a step the agent's process missed (frozen; real time, docs/realtime.md):
+        v(k) is drawn (the streams stay aligned) but no measurement is taken, so the filter
+        only predicts; nothing is sent; u(k) = u(k-1), the last input held. The plant still
+        advances with :meth:`advance`."""
+        self._rng.standard_normal(self._dyn.l)  # the measurement that was not taken
+        self._u = self._u_hist[0]
+        x_hat = self.observer.x_hat
+        return State(
+            self.step, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(),
+            self._u.tolist(),
+        )  # fmt: skip
 
     def advance(self) -> None:
         """Step 5: filter predict with B_bar u(k); x(k+1) = A x(k) + B u(k-h1) + w(k)."""

@@ -31,6 +31,7 @@ class Stream(enum.IntEnum):
     INJECT = 10  # (run, model, sender, receiver): an injection's draws on one edge
     CONTROLLER = 11  # (run, agent): the seed a follower's controller gets (ControllerContext)
     THEORY = 12  # (issue,): a closed form's own Monte Carlo (14: agents/detector_theory.age1_rates)
+    LATENCY = 13  # (run, model, sender, receiver): a latency model's draws on one edge
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:

@@ -51,6 +51,16 @@ def state(run_id: str, agent: int) -> str:
     return name(run_id, "agent", agent, "state")
 
 
+def packet_fate(run_id: str, receiver: int) -> str:
+    """Real time: the fate of every packet to `receiver` (testudo.messages.PacketFate)."""
+    return name(run_id, "agent", receiver, "fate")
+
+
+def agent_step(run_id: str, agent: int) -> str:
+    """Real time: each step of `agent` in time (testudo.messages.AgentStep)."""
+    return name(run_id, "agent", agent, "timing")
+
+
 def proxy_step(run_id: str) -> str:
     return name(run_id, "proxy", "step")
 
@@ -121,6 +131,8 @@ _TYPES: dict[str, Any] = {
     "packet": messages.Packet,
     "inbox": messages.Inbox,
     "state": messages.State,
+    "fate": messages.PacketFate,
+    "timing": messages.AgentStep,
     "step": messages.ProxyStep,
     "tick": messages.Tick,
     "applied": messages.Applied,

@@ -4,6 +4,11 @@ The simulator (testudo.agents.simulate) reports every step; this writes what the
 of a `testudo run` would have published for it, on the same keys with the same messages:
 packets, inboxes, the proxy's step record and the agents' states, and the recorder's derived
 Foxglove channels (network/foxglove). The file reads back with testudo.analysis like any run.
+
+`simulate --realtime --record` (:func:`record_realtime`) writes the same channels and the fates
+of real time (testudo.agents.timing): every packet's PacketFate on agent/<receiver>/fate,
+every agent step's AgentStep on agent/<agent>/timing, and in the "run" metadata the key
+"timing" (mode, period_ms, deadline, late, clock).
 """
 
 from __future__ import annotations
@@ -11,13 +16,21 @@ from __future__ import annotations
 from pathlib import Path
 
 from testudo.agents.precision import precision_horizon
+from testudo.agents.realtime import RealtimeStep, TimingSource, run_realtime
 from testudo.agents.simulate import StepRecord, Trajectory, run_once
-from testudo.messages import Message, encode
+from testudo.messages import Message, PacketFate, encode
 from testudo.network import names
 from testudo.network.foxglove import DerivedChannels
 from testudo.network.mcap_log import McapLog
 from testudo.network.proxy import inbox_record, step_record
 from testudo.scenario import Scenario
+
+
+def timing_metadata(scenario: Scenario, clock: str) -> dict[str, object]:
+    """The run's timing (run metadata key "timing"): mode, period, deadline, late rule, clock."""
+    run = scenario.run
+    return {"mode": run.mode, "period_ms": run.dt * 1e3, "deadline": run.deadline,
+            "late": run.late, "clock": clock}  # fmt: skip
 
 
 def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> Trajectory:
@@ -58,3 +71,62 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
                 write(names.state(run_id, r.agent), r)
 
         return run_once(scenario, on_step=on_step)
+
+
+def record_realtime(
+    scenario: Scenario,
+    path: str | Path,
+    timing: TimingSource | None = None,
+    *,
+    run_id: str = "sim",
+    source: str = "simulate --realtime",
+) -> Trajectory:
+    """One in-process real-time run (testudo.agents.realtime) written as a run's channels and
+    its fates. `timing`: the fates to replay (None: the virtual-time model)."""
+    dt_ns = round(scenario.run.dt * 1e9)
+    info = {
+        "run_id": run_id,
+        "source": source,
+        "seed": scenario.run.seed,
+        "steps": scenario.run.steps,
+        "scenario_path": scenario.path,
+        "precision_horizon": precision_horizon(scenario).step,
+        "timing": timing_metadata(scenario, "virtual"),
+    }
+    link = scenario.attack.scope == "link"
+    derived = DerivedChannels(scenario, run_id)
+    with McapLog(
+        path, scenario_text=scenario.text, run_info=info, controller=scenario.controller
+    ) as log:
+        at = [0, 0]  # (step, messages written in it): log times within a step keep the order
+
+        def write(key: str, msg: Message, step: int) -> None:
+            at[:] = [step, at[1] + 1] if at[0] == step else [step, 0]
+            t, data = step * dt_ns + at[1], encode(msg)
+            log.write(key, data, t)
+            for topic, more in derived.feed(key, data, t):
+                log.write(topic, more, t)
+
+        def fates(items: tuple[PacketFate, ...], step: int) -> None:
+            for f in items:
+                write(names.packet_fate(run_id, f.receiver), f, step)
+
+        def on_step(rec: RealtimeStep) -> None:
+            k = rec.step
+            for i, p in rec.packets.items():
+                write(names.packet(run_id, i), p, k)
+            missing = sorted(set(range(len(scenario.agents))) - rec.packets.keys())
+            for b in rec.inboxes:
+                write(names.inbox(run_id, b.receiver), inbox_record(k, b, [], []), k)
+            step = step_record(rec.decision, rec.offered, link=link, missing=missing)
+            write(names.proxy_step(run_id), step, k)
+            for r in rec.states:
+                write(names.state(run_id, r.agent), r, k)
+            fates(rec.timing.fates, k)
+            for a in rec.timing.agents:
+                write(names.agent_step(run_id, a.agent), a, k)
+
+        return run_realtime(
+            scenario, timing, on_step=on_step,
+            on_finish=lambda left: fates(left, scenario.run.steps - 1),
+        )  # fmt: skip

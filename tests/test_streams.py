@@ -25,6 +25,7 @@ EXPECTED = {
     "INJECT": 10,
     "CONTROLLER": 11,
     "THEORY": 12,
+    "LATENCY": 13,
 }
 
 

@@ -162,6 +162,50 @@ class Tick(Message):
     hz: float = 0.0
 
 
+# --- real time: the fates of packets and the timing of steps (docs/realtime.md) ---------------
+
+Fate = Literal["on_time", "late", "dropped", "held"]
+ClockName = Literal["virtual", "monotonic"]
+
+
+class PacketFate(Message):
+    """The fate of the packet of step k on the edge sender -> receiver, as its receiver saw it.
+
+    Times are nanoseconds on `clock` ("virtual": the in-process model's time, tick k at
+    k * period; "monotonic": the host's time.monotonic_ns()): `sent_ns` when the sender
+    published it, `arrival_ns` when it reached the receiver (None: dropped, or held to the
+    end of the run), `deadline_ns` the receiver's deadline of step k. `fate`: on_time (by the
+    deadline), late (after it), dropped (by an attack), held (by a latency attack, never
+    arrived). `used`: the receiver's step whose inbox it joined (k when on time; with
+    late = "use" a later step; None: never used).
+    """
+
+    step: int
+    sender: int
+    receiver: int
+    fate: Fate
+    sent_ns: int
+    deadline_ns: int
+    clock: ClockName
+    arrival_ns: int | None = None
+    used: int | None = None
+
+
+class AgentStep(Message):
+    """Agent i's step k in time: its tick, when its computation began and ended (None: the
+    step was missed, the process frozen), and whether it overran (ended after the next tick,
+    or missed). Nanoseconds on `clock`, as :class:`PacketFate`."""
+
+    step: int
+    agent: int
+    tick_ns: int
+    clock: ClockName
+    begin_ns: int | None = None
+    end_ns: int | None = None
+    missed: bool = False
+    overrun: bool = False
+
+
 # --- live commands -------------------------------------------------------------------------------
 
 Mode = Literal["auto", "force", "off"]

@@ -26,12 +26,15 @@ from testudo.agents.batched import Frame, batchable, simulate_batch
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of, windows
 from testudo.agents.precision import precision_horizon
+from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import spectral_radius
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import is_realtime, recorded_timing
 from testudo.commands.arg_types import ScenarioArg
 from testudo.errors import UsageError
 from testudo.messages import json_text
-from testudo.network.simulated import record_run
+from testudo.network.simulated import record_realtime, record_run
 from testudo.scenario import Scenario, load_scenario
 
 
@@ -85,6 +88,8 @@ def simulate(
     engine: Literal["auto", "batched", "reference"] = "auto",
     fast_draws: bool = False,
     frame: Literal["auto", "absolute", "leader"] = "auto",
+    realtime: bool = False,
+    fates: Path | None = None,
 ) -> int:
     """In-process Monte Carlo of the whole closed loop with attacks.
 
@@ -102,6 +107,12 @@ def simulate(
         frame: "absolute" (the agents' own coordinates, as `testudo run`), "leader" (relative
             to the leader's true state: exact, no float64 horizon) or "auto" (leader when
             rho(A) > 1, absolute otherwise; absolute with --record).
+        realtime: real-time mode in virtual time (also when the file says run.mode =
+            "realtime"): the latency and stall attacks drawn with the seed, deadlines and the
+            late rule applied; --record writes the fates too (docs/realtime.md).
+        fates: replay the fates of this real-time record (RUN.mcap): what each follower had
+            at its deadline and the steps each agent missed; gives that run's states bit for
+            bit.
     """
     if runs < 1:
         raise UsageError(f"--runs: must be at least 1, got {runs}")
@@ -119,6 +130,9 @@ def simulate(
             record.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise UsageError(f"--record: cannot make {record.parent}: {e.strerror}") from None
+    if realtime or fates is not None or sc.run.realtime:
+        return _realtime(sc, runs=runs, fates=fates, record=record, json=json,
+                         engine=engine, frame=frame)  # fmt: skip
     if engine == "batched" and not batchable(sc):
         raise UsageError(
             "--engine batched: has no deception attacks nor detector; use --engine reference"
@@ -154,6 +168,47 @@ def simulate(
         elapsed_s=elapsed,
         agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
     )
+    if json:
+        print(json_text(result))
+    else:
+        _print_table(sc, result)
+    return 0
+
+
+def _realtime(sc: Scenario, *, runs: int, fates: Path | None, record: Path | None, json: bool,
+              engine: str, frame: str) -> int:  # fmt: skip
+    """simulate --realtime / --fates: the per-agent real-time loop (testudo.agents.realtime)."""
+    if engine == "batched" or frame == "leader":
+        raise UsageError("--realtime: runs the per-agent loop in absolute coordinates; drop "
+                         "--engine batched and --frame leader")  # fmt: skip
+    timing = None
+    if fates is not None:
+        if runs != 1:
+            raise UsageError("--fates: replays one recorded run; drop --runs")
+        rec = read_run(fates)
+        if not is_realtime(rec):
+            raise UsageError(f"--fates: {fates} is a lockstep record: it has no fates to replay")
+        timing = recorded_timing(rec)
+        sc = sc.with_overrides(steps=rec.steps)
+    sc = sc.as_realtime()
+    offsets = offsets_of(sc)
+    t0 = time.perf_counter()
+    ms_runs, share = np.empty((runs, sc.run.steps)), np.empty(runs)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for r in range(runs):
+            if record is not None:
+                src = "simulate --fates" if fates is not None else "simulate --realtime"
+                tr = record_realtime(sc, record, timing, source=src)
+            else:
+                tr = run_realtime(sc, timing, run=r)
+            ms_runs[r] = consensus_error(tr.z, offsets)
+            share[r] = float(tr.attacked[:, 1:].mean())
+    elapsed = time.perf_counter() - t0
+    result = _summary(sc, ms_runs, float(share.mean()), frame="absolute")
+    result.update(engine="realtime", draws="fates" if fates is not None else "reference",
+                  elapsed_s=elapsed,
+                  agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
+                  mode="realtime", deadline=sc.run.deadline, late=sc.run.late)  # fmt: skip
     if json:
         print(json_text(result))
     else:

@@ -1,0 +1,265 @@
+"""The timing model of real-time mode: when each packet reaches its receiver, and its fate.
+
+Transport-free, as testudo.agents.delivery is for the attacks: the in-process virtual-time
+run (:class:`VirtualTiming`), the replay of a record (:class:`RecordedTiming`) and, later,
+the agent processes decide here. All times are integer nanoseconds on one named clock.
+
+Tick k of every agent is at t_k = k P (P = run.dt). Receiver i's deadline of step k is
+D_k = t_k + deadline P, and i computes u(k) (9) at c_k = min(D_k, the arrival of the last of
+its in-neighbours' packets of step k). The packet of step k on the edge j -> i arrives at
+a = t_k + latency (the [[attack.latency]] draws plus tau P of an [[attack.delay]] model) and
+its fate is
+
+- dropped: an attack (testudo.agents.dos) dropped it; it never arrives;
+- on_time: a <= D_k; it is in i's inbox of step k;
+- late:    a > D_k. With late = "drop" it is never used: the predictor (7)-(8) fills in, as
+  for a drop. With late = "use" it joins the inbox of the first step k' > k at which i runs
+  and a <= c_k', as an older packet of age k' - k, which (7) predicts forward over that age;
+- held:    a latency attack held it past the end of the run.
+
+A stall freezes agent i from the tick of step s for `ms`: i misses every step whose tick falls
+in [t_s, t_s + ms). At a missed step it sends nothing, its plant advances with its last input
+held and its filter predicts without a measurement (AgentCore.miss); packets that reach it
+meanwhile are used at its next step only with late = "use". It runs again from the first tick
+after the stall. Computation takes no time in the virtual model (begin = end = c_k).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+
+from testudo.agents.delivery import Delivery, Links
+from testudo.agents.noise import Stream, model_rng
+from testudo.errors import RunFileError
+from testudo.messages import AgentStep, ClockName, Fate, PacketFate
+from testudo.scenario import Scenario
+
+ON_TIME, LATE, DROPPED, HELD = "on_time", "late", "dropped", "held"
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    """The schedule of a real-time run: period and deadline offset (ns), the late rule."""
+
+    period_ns: int
+    deadline_ns: int  # after the tick
+    late: str
+    steps: int
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> Timing:
+        period = round(scenario.run.dt * 1e9)
+        return cls(period, round(scenario.run.deadline * period), scenario.run.late,
+                   scenario.run.steps)  # fmt: skip
+
+    def tick(self, k: int) -> int:
+        return k * self.period_ns
+
+    def deadline(self, k: int) -> int:
+        return k * self.period_ns + self.deadline_ns
+
+    @property
+    def end_ns(self) -> int:
+        """The end of the run: the tick after its last step."""
+        return self.steps * self.period_ns
+
+
+def judge(arrival_ns: int | None, deadline_ns: int, *, dropped: bool = False) -> Fate:
+    """The fate of one packet against its receiver's deadline (None: never arrived)."""
+    if dropped:
+        return DROPPED
+    if arrival_ns is None:
+        return HELD
+    return ON_TIME if arrival_ns <= deadline_ns else LATE
+
+
+def missed_steps(scenario: Scenario) -> dict[int, frozenset[int]]:
+    """step -> the agents a stall keeps from running at it ([[attack.stall]])."""
+    timing = Timing.of(scenario)
+    out: dict[int, set[int]] = {}
+    for s in scenario.attack.stall:
+        until = timing.tick(s.step) + round(s.ms * 1e6)
+        k = s.step
+        while k < timing.steps and timing.tick(k) < until:
+            out.setdefault(k, set()).add(s.agent)
+            k += 1
+    return {k: frozenset(v) for k, v in out.items()}
+
+
+class LatencyDraw:
+    """The latency of every edge's packet at each step (ns, [edge] in Links order): the sum of
+    the active [[attack.latency]] models. One draw per model, edge and step whatever happens
+    (stream LATENCY), so a drop or a stall never shifts the draws."""
+
+    def __init__(self, scenario: Scenario, *, run: int = 0) -> None:
+        self._links = Links.of(scenario)
+        index = {p: e for e, p in enumerate(self._links.pairs)}
+        self._models = []
+        for m, cfg in enumerate(scenario.attack.latency):
+            edges = [index[p] for p in cfg.edges]
+            rngs = [model_rng(Stream.LATENCY, scenario.run.seed, run, m, p) for p in cfg.edges]
+            self._models.append((cfg, edges, rngs))
+
+    def ms(self, k: int) -> np.ndarray:
+        out = np.zeros(len(self._links))
+        for cfg, edges, rngs in self._models:
+            for e, rng in zip(edges, rngs, strict=True):
+                v = _draw(cfg, rng)
+                if cfg.active(k):
+                    out[e] += v
+        return out
+
+
+def _draw(cfg, rng: np.random.Generator) -> float:
+    """One latency in ms of a model (testudo.attack_config.LatencyModel)."""
+    if cfg.distribution == "fixed":
+        rng.random()  # drawn anyway: the stream stays aligned if the model is retuned
+        return cfg.ms
+    if cfg.distribution == "uniform":
+        return cfg.max_ms * rng.random()
+    if cfg.distribution == "exponential":
+        return cfg.mean_ms * rng.standard_exponential()
+    mu = math.log(cfg.mean_ms) - cfg.sigma**2 / 2  # E[L] = exp(mu + sigma^2 / 2) = mean_ms
+    return math.exp(mu + cfg.sigma * rng.standard_normal())
+
+
+@dataclasses.dataclass(frozen=True)
+class StepTiming:
+    """What timing made of step k: per receiver the (sender, packet step) pairs of its inbox,
+    the packet fates settled at this step and every agent's step record."""
+
+    step: int
+    use: Mapping[int, tuple[tuple[int, int], ...]]
+    fates: tuple[PacketFate, ...]
+    agents: tuple[AgentStep, ...]
+
+
+@dataclasses.dataclass
+class _Pending:
+    sender: int
+    step: int
+    sent: int
+    arrival: int
+    deadline: int
+
+
+class VirtualTiming:
+    """Real time in virtual time: latencies and stalls drawn with the seeded streams.
+
+    Its record (PacketFate, AgentStep on the "virtual" clock) has the format of a process
+    run's; there is no transport in it: without a latency attack every packet is on time.
+    """
+
+    clock: ClockName = "virtual"
+
+    def __init__(self, scenario: Scenario, *, run: int = 0) -> None:
+        self.timing = Timing.of(scenario)
+        self._links = Links.of(scenario)
+        self._draw = LatencyDraw(scenario, run=run)
+        self._missed = missed_steps(scenario)
+        self._agents = scenario.agent_ids
+        self._pending: dict[int, list[_Pending]] = {i: [] for i in self._agents[1:]}
+
+    def missed(self, k: int) -> frozenset[int]:
+        return self._missed.get(k, frozenset())
+
+    def step(self, k: int, offered: Mapping[int, Delivery], tau: np.ndarray | None) -> StepTiming:
+        """Step k: `offered[i]` is what the attack let through to receiver i (its packets of
+        step k, testudo.agents.delivery.inbox); `tau` the delay models' steps per edge."""
+        tm = self.timing
+        t, D, missed = tm.tick(k), tm.deadline(k), self.missed(k)
+        lat_ns = np.round(self._draw.ms(k) * 1e6).astype(np.int64)
+        if tau is not None:
+            lat_ns = lat_ns + np.asarray(tau, dtype=np.int64) * tm.period_ns
+        fates: list[PacketFate] = []
+        use: dict[int, tuple[tuple[int, int], ...]] = {}
+        steps = [AgentStep(k, 0, t, self.clock, None if 0 in missed else t,
+                           None if 0 in missed else t, 0 in missed, 0 in missed)]  # fmt: skip
+        for i in self._agents[1:]:
+            b = offered[i]
+            sl, senders, _ = self._links._into[i]
+            edge = {s: e for e, s in enumerate(senders, start=sl.start)}
+            fates.extend(PacketFate(k, s, i, DROPPED, t, D, self.clock) for s in b.dropped)
+            arrivals = [(p.sender, t + int(lat_ns[edge[p.sender]])) for p in b.delivered]
+            whole = not b.dropped and not b.missing and all(a <= D for _, a in arrivals)
+            c = max(a for _, a in arrivals) if whole and arrivals else D
+            pending = self._pending[i]
+            pending.extend(_Pending(s, k, t, a, D) for s, a in arrivals)
+            keep, got = [], []
+            for p in pending:
+                own = p.step == k and p.arrival <= D
+                older = tm.late == "use" and p.step < k and p.arrival <= c
+                if i not in missed and (own or older):
+                    got.append((p.sender, p.step))
+                    fates.append(self._fate(i, p, used=k))
+                elif tm.late == "drop" or p.arrival > tm.end_ns:
+                    fates.append(self._fate(i, p, used=None))  # never used
+                else:
+                    keep.append(p)
+            self._pending[i] = keep
+            use[i] = tuple(got)
+            if i in missed:
+                steps.append(AgentStep(k, i, t, self.clock, missed=True, overrun=True))
+            else:
+                steps.append(AgentStep(k, i, t, self.clock, c, c, overrun=c > tm.tick(k + 1)))
+        return StepTiming(k, use, tuple(fates), tuple(steps))
+
+    def finish(self) -> tuple[PacketFate, ...]:
+        """The fates of the packets still pending when the run ended (never used)."""
+        out = [self._fate(i, p, used=None) for i, ps in self._pending.items() for p in ps]
+        for ps in self._pending.values():
+            ps.clear()
+        return tuple(out)
+
+    def _fate(self, receiver: int, p: _Pending, *, used: int | None) -> PacketFate:
+        arrived = p.arrival <= self.timing.end_ns
+        return PacketFate(
+            p.step, p.sender, receiver, judge(p.arrival if arrived else None, p.deadline),
+            p.sent, p.deadline, self.clock, p.arrival if arrived else None, used,
+        )  # fmt: skip
+
+
+class RecordedTiming:
+    """The fates of a record, replayed: who missed which step, and which packets each
+    receiver's inbox held at each step (PacketFate.used). What was recorded, nothing drawn."""
+
+    def __init__(
+        self, fates: Iterable[PacketFate], agent_steps: Iterable[AgentStep], steps: int
+    ) -> None:
+        self._missed: dict[int, set[int]] = {}
+        self._agents: dict[int, list[AgentStep]] = {}
+        for a in agent_steps:
+            self._agents.setdefault(a.step, []).append(a)
+            if a.missed:
+                self._missed.setdefault(a.step, set()).add(a.agent)
+        self._use: dict[int, dict[int, list[tuple[int, int]]]] = {}
+        self._fates: dict[int, list[PacketFate]] = {}
+        self._left: list[PacketFate] = []
+        for f in fates:
+            if f.used is not None:
+                if f.used < f.step:
+                    raise RunFileError(
+                        f"fates: the packet of step {f.step} from {f.sender} to {f.receiver} "
+                        f"is used at the earlier step {f.used}"
+                    )
+                by = self._use.setdefault(f.used, {}).setdefault(f.receiver, [])
+                by.append((f.sender, f.step))
+            at = f.used if f.used is not None else f.step
+            (self._fates.setdefault(at, []) if at < steps else self._left).append(f)
+        self.steps = steps
+
+    def missed(self, k: int) -> frozenset[int]:
+        return frozenset(self._missed.get(k, ()))
+
+    def step(self, k: int, offered: Mapping[int, Delivery], tau: np.ndarray | None) -> StepTiming:
+        del tau  # the record holds the outcome
+        use = {i: tuple(sorted(self._use.get(k, {}).get(i, ()))) for i in offered}
+        agents = tuple(sorted(self._agents.get(k, ()), key=lambda a: a.agent))
+        return StepTiming(k, use, tuple(self._fates.get(k, ())), agents)
+
+    def finish(self) -> tuple[PacketFate, ...]:
+        return tuple(self._left)
