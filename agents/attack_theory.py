@@ -23,8 +23,9 @@ import dataclasses
 
 import numpy as np
 
+from testudo.agents import theory
 from testudo.agents.delivery import DelayLine, Links
-from testudo.agents.dos import AttackProcess, model_units, model_widths
+from testudo.agents.dos import AttackProcess, effective_attack_rate, model_units, model_widths
 from testudo.agents.measures import finite_or_none
 from testudo.agents.noise import Stream, stream
 from testudo.agents.robust_design import (
@@ -35,7 +36,7 @@ from testudo.agents.robust_design import (
 )
 from testudo.agents.transform import DelayFreeTransform
 from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss
-from testudo.scenario import Scenario
+from testudo.scenario import AttackConfig, Scenario
 
 
 def model_rates(scenario: Scenario) -> list[dict]:
@@ -166,3 +167,29 @@ def attacked_growth(
         if k == steps // 2 - 1:
             half = log_scale
     return float(np.exp((log_scale - half) / (steps - steps // 2) / 2))
+
+
+def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> dict:
+    """Theorem 1 and the attack figures with the loss the network really gave (check --run).
+
+    The measured loss rate and longest burst (analysis/timing.py: attack plus late, the worst
+    receiver) stand in for the file's Bernoulli alpha and d, as a receiver-scope Bernoulli
+    DoS on every follower with runs capped at that burst: an i.i.d. model of a loss that may
+    have been correlated, so the growth is an estimate, not a bound.
+    """
+    followers = tuple(a.id for a in scenario.agents[1:])
+    alpha = min(max(loss_rate, 0.0), 1.0)
+    att = AttackConfig(alpha, int(longest_burst), "receiver", followers, (), ())
+    sc = dataclasses.replace(scenario, attack=att)
+    res = theory.check_theorem1(sc)
+    d = scenario.attack.max_burst
+    return {
+        "loss_rate": loss_rate,
+        "longest_burst": int(longest_burst),
+        "burst_bound": d,
+        "bound_exceeded": int(longest_burst) > d,
+        "schur": res.schur,
+        "attack_rate_effective": effective_attack_rate(alpha, int(longest_burst)),
+        "attack_rate_effective_file": effective_attack_rate(scenario.attack.probability, d),
+        "attack_ms_growth": theory.attacked_growth(sc) if alpha > 0 else None,
+    }

@@ -31,6 +31,7 @@ from testudo.agents.transform import DelayFreeTransform
 from testudo.analysis.attack_report import model_report
 from testudo.analysis.detector_report import deception_report, detector_report
 from testudo.analysis.reader import RunData
+from testudo.analysis.timing import timing_report
 from testudo.controller import describe
 
 OUT_FACTOR = 10.0
@@ -246,6 +247,7 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         "deception": deception_report(run),
         "detector": detector_report(run),
         "theorem1": theorem1(sc),
+        "timing": timing_report(run),
     }
 
 

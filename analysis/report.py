@@ -172,6 +172,8 @@ def write_html(m: dict, figures: dict[str, Path], scenario_text: str, path: Path
     parts += [f"<p class='warn'>warning: {html.escape(w)}</p>" for w in m["warnings"]]
     parts.append("<h2>Summary</h2>" + _table(SUMMARY_HEADERS, summary_rows(m)))
     parts.append("<h2>Per agent</h2>" + _table(AGENT_HEADERS, agent_rows(m)))
+    if timing_rows(m):
+        parts.append("<h2>Timing</h2>" + _table(SUMMARY_HEADERS, timing_rows(m)))
     parts.append(
         "<h2>Mean-square formation error by window</h2>" + _table(window_headers(m), window_rows(m))
     )
@@ -186,3 +188,16 @@ def write_html(m: dict, figures: dict[str, Path], scenario_text: str, path: Path
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(parts), encoding="utf-8")
     return path
+
+
+def timing_rows(m: dict) -> list[list[str]]:
+    """The run's timing (analysis/timing.py): mode, late rate, then its sentences."""
+    t = m.get("timing")
+    if not t:
+        return []
+    rows = [["mode", t["mode"] + ("" if t["mode"] == "lockstep" else
+             f" (period {t['period_ms']:g} ms, deadline {t['deadline']:g}, late = "
+             f"{t['late']!r}, {t['clock']} clock)")],
+            ["late rate", _g(t["late_rate"], ".3f")]]  # fmt: skip
+    rows += [["", s] for s in t["sentences"]]
+    return rows

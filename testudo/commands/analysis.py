@@ -23,6 +23,7 @@ from testudo.analysis.report import (
     AGENT_HEADERS,
     agent_rows,
     summary_rows,
+    timing_rows,
     window_headers,
     window_rows,
     write_html,
@@ -92,6 +93,7 @@ def _print_run(m: dict) -> None:
         ("per agent", AGENT_HEADERS, agent_rows(m)),
         ("fault models", ("", ""), report_rows(m["attack_models"])),
         ("deception and detection (against the record's ground truth)", ("", ""), detector_rows(m)),
+        ("timing", ("", ""), timing_rows(m)),
     ):
         if not rows:
             continue

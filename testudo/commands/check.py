@@ -19,6 +19,8 @@ from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import measured_network
 from testudo.commands.arg_types import ScenarioArg
 from testudo.commands.simulate import resolve_frame
 from testudo.errors import UsageError
@@ -40,7 +42,7 @@ def _cplx(zs: np.ndarray) -> str:
 COVERS = "built-in protocol (9) with the file's gains"  # what every figure of `check` is about
 
 
-def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
+def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None) -> int:
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
     Args:
@@ -54,8 +56,11 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             attack_ms_growth_exact (Markov jump linear system, or null) and
             budget_greedy_growth; detector: null, or the [protocol] detector's threshold at
             age 1, nominal, closed-form true and measured false-alarm rates).
+        run: a recorded run (RUN.mcap) of this scenario: also Theorem 1 and the attack rates
+            with the loss rate and the bursts its network really gave (JSON key network).
     """
     sc = load_scenario(scenario)
+    network = None if run is None else measured_network(read_run(run))
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the attack?
     models = sc.attack.models
@@ -81,6 +86,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         out["precision"] = horizon.to_json()
         out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
         out["detector"] = detector
+        out["network"] = network
         print(json_text(out))
         return 0
 
@@ -150,7 +156,22 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             f"packets ({d['measured_runs']} seeded runs of {d['measured_steps']} steps, this "
             f"DoS; age 1 only: {d['measured_false_alarm_age1']:.4g})"
         )
+    if network is not None:
+        for line in _network_lines(network):
+            con.print(line)
     return 0
+
+
+def _network_lines(n: dict) -> list[str]:
+    g = n["attack_ms_growth"]
+    grow = "" if g is None else f"; RMS error x{g:.4f} per step ({'grows' if g >= 1 else 'decays'})"
+    return [
+        f"the network of {n['run'][0]} ({n['mode']}): loss rate {n['loss_rate']:.4g} (receiver "
+        f"{n['worst_receiver']}, attack plus late), longest burst {n['longest_burst']} against "
+        f"d = {n['burst_bound']}: effective rate {n['attack_rate_effective']:.4g} (the file's "
+        f"{n['attack_rate_effective_file']:.4g}){grow}",
+        *n["sentences"],
+    ]
 
 
 def design(

@@ -1,0 +1,175 @@
+"""What the network's timing did to a run: the `timing` object of `analyze --json`.
+
+A real-time record (docs/realtime.md) has every packet's fate (testudo.messages.PacketFate)
+and every agent step's timing (AgentStep). Per directed link sender -> receiver:
+
+- latency_ms_p50 / p99 / max: arrival - sent over the packets that arrived (the sender's and
+  the receiver's clock are one clock on one host or in the virtual model);
+- late_rate: the share of the link's packets that the attack did not drop and that came after
+  the receiver's deadline (or never: held).
+
+Per receiver, a packet of step k is *lost* at step k unless it was on time: dropped, late,
+held, or never sent (a stalled sender). loss_rate is the lost share of its in-packets and
+longest_burst the longest run of consecutive lost steps on one of its links: the age the
+predictor (7) must bridge, which Theorem 1 assumes is at most d (attack.max_burst).
+Per agent: the steps that overran and those missed (a frozen process).
+
+A lockstep run has no clock: timing is computed from its inbox records (mode "lockstep"), where
+a packet is late only if a delay model delivered it at a later step, and nothing is missed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from testudo.agents.attack_theory import network_check
+from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming
+from testudo.analysis.reader import RunData
+from testudo.messages import AgentStep, PacketFate
+
+
+def fates_of(run: RunData) -> tuple[list[PacketFate], list[AgentStep]]:
+    """The run's fates and agent steps (empty for a lockstep record)."""
+    fates, steps = [], []
+    for key, msgs in run.other.items():
+        parts = key.split("/")
+        if len(parts) == 3 and parts[0] == "agent":
+            if parts[2] == "fate":
+                fates.extend(m for m in msgs if isinstance(m, PacketFate))
+            elif parts[2] == "timing":
+                steps.extend(m for m in msgs if isinstance(m, AgentStep))
+    return fates, steps
+
+
+def recorded_timing(run: RunData) -> RecordedTiming:
+    """The record's fates as a timing source for the in-process loop (simulate --fates)."""
+    fates, steps = fates_of(run)
+    return RecordedTiming([f for f in fates if f.step < run.steps],
+                          [a for a in steps if a.step < run.steps], run.steps)  # fmt: skip
+
+
+def is_realtime(run: RunData) -> bool:
+    info = run.run_info.get("timing")
+    return isinstance(info, dict) and info.get("mode") == "realtime"
+
+
+def _longest(flags: np.ndarray) -> int:
+    best = cur = 0
+    for f in flags.tolist():
+        cur = cur + 1 if f else 0
+        best = max(best, cur)
+    return best
+
+
+def _ms(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def timing_report(run: RunData) -> dict:
+    """The `timing` object: mode, period_ms, deadline, late, per_link, per_receiver, per_agent."""
+    sc, T = run.scenario, run.steps
+    E = len(sc.edges)
+    edge = {(e.sender, e.receiver): j for j, e in enumerate(sc.edges)}
+    fate = np.full((T, E), "", dtype=object)  # "" no packet (a missed sender)
+    latency: list[list[float]] = [[] for _ in range(E)]
+    realtime = is_realtime(run)
+    overruns = np.zeros(len(sc.agents), dtype=int)
+    missed = np.zeros(len(sc.agents), dtype=int)
+    recorded = np.zeros(len(sc.agents), dtype=int)
+    if realtime:
+        fates, steps = fates_of(run)
+        for f in fates:
+            if f.step < T:
+                j = edge[(f.sender, f.receiver)]
+                fate[f.step, j] = f.fate
+                if f.arrival_ns is not None:
+                    latency[j].append((f.arrival_ns - f.sent_ns) / 1e6)
+        for a in steps:
+            if a.step < T:
+                recorded[a.agent] += 1
+                overruns[a.agent] += a.overrun
+                missed[a.agent] += a.missed
+        info = run.run_info["timing"]
+        head = {"mode": "realtime", "period_ms": info["period_ms"], "deadline": info["deadline"],
+                "late": info["late"], "clock": info.get("clock")}  # fmt: skip
+    else:
+        f1 = run.fate
+        fate[(f1 == 1) & (run.delay == 0)] = ON_TIME
+        fate[((f1 == 1) & (run.delay > 0)) | (f1 == 2)] = LATE
+        fate[f1 == 0] = DROPPED
+        recorded[:] = T
+        head = {"mode": "lockstep", "period_ms": sc.run.dt * 1e3, "deadline": None,
+                "late": None, "clock": None}  # fmt: skip
+    lost = fate != ON_TIME
+    per_link = []
+    for j, e in enumerate(sc.edges):
+        col = fate[:, j]
+        passed = int(np.sum((col != DROPPED) & (col != "")))
+        late = int(np.sum((col == LATE) | (col == HELD)))
+        lat = latency[j]
+        per_link.append({
+            "sender": e.sender, "receiver": e.receiver, "packets": int(np.sum(col != "")),
+            "dropped": int(np.sum(col == DROPPED)), "late": late,
+            "missing": int(np.sum(col == "")),
+            "late_rate": late / passed if passed else 0.0,
+            "latency_ms_p50": _ms(lat, 50), "latency_ms_p99": _ms(lat, 99),
+            "latency_ms_max": max(lat) if lat else None,
+        })  # fmt: skip
+    d = sc.attack.max_burst
+    per_receiver = []
+    for a in sc.agents[1:]:
+        cols = [j for j, e in enumerate(sc.edges) if e.receiver == a.id]
+        burst = max(_longest(lost[:, j]) for j in cols)
+        per_receiver.append({
+            "receiver": a.id, "loss_rate": float(lost[:, cols].mean()),
+            "late_rate": float(np.mean([per_link[j]["late_rate"] for j in cols])),
+            "longest_burst": burst, "burst_bound": d, "bound_exceeded": burst > d,
+        })  # fmt: skip
+    per_agent = [{"agent": a.id, "overruns": int(overruns[a.id]),
+                  "missed_steps": int(missed[a.id]), "steps_recorded": int(recorded[a.id])}
+                 for a in sc.agents]  # fmt: skip
+    passed_all = sum(p["packets"] - p["dropped"] for p in per_link)
+    out = {
+        **head,
+        "late_rate": sum(p["late"] for p in per_link) / passed_all if passed_all else 0.0,
+        "per_link": per_link,
+        "per_receiver": per_receiver,
+        "per_agent": per_agent,
+    }
+    out["sentences"] = timing_sentences(out)
+    return out
+
+
+def timing_sentences(t: dict) -> list[str]:
+    """The timing in words, for the report."""
+    out = []
+    over = [r for r in t["per_receiver"] if r["bound_exceeded"]]
+    if over:
+        d = over[0]["burst_bound"]
+        saw = "; ".join(f"receiver {r['receiver']} saw {r['longest_burst']}" for r in over)
+        out.append(f"Theorem 1 assumes bursts of at most d = {d}; {saw}")
+    elif t["per_receiver"]:
+        d = t["per_receiver"][0]["burst_bound"]
+        worst = max(r["longest_burst"] for r in t["per_receiver"])
+        out.append(f"every receiver's bursts stayed within d = {d} (longest {worst})")
+    for p in t["per_link"]:
+        if p["late_rate"] > 0.05:
+            out.append(f"link {p['sender']} -> {p['receiver']}: {100 * p['late_rate']:.0f} % of "
+                       f"its packets late (late = {t['late']!r})")  # fmt: skip
+    for a in t["per_agent"]:
+        if a["missed_steps"] or a["overruns"]:
+            out.append(f"agent {a['agent']}: {a['missed_steps']} steps missed, "
+                       f"{a['overruns']} overruns")  # fmt: skip
+    return out
+
+
+def measured_network(run: RunData) -> dict:
+    """`check --run`: Theorem 1 and the attack rates with the network's measured loss rate and
+    longest burst (the worst receiver's), testudo.agents.attack_theory.network_check."""
+    t = timing_report(run)
+    worst = max(t["per_receiver"], key=lambda r: (r["loss_rate"], r["longest_burst"]))
+    out = network_check(run.scenario, worst["loss_rate"],
+                        max(r["longest_burst"] for r in t["per_receiver"]))  # fmt: skip
+    out.update(run=list(run.paths), mode=t["mode"], worst_receiver=worst["receiver"],
+               sentences=t["sentences"])  # fmt: skip
+    return out
