@@ -1,0 +1,319 @@
+"""Real-time mode, transport-free: the config keys, the timing model, the fates record, its
+replay (simulate --fates) and the timing analysis (docs/realtime.md)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import numpy as np
+import pytest
+
+from testudo.agents.delivery import Links
+from testudo.agents.realtime import run_realtime
+from testudo.agents.simulate import run_once
+from testudo.agents.timing import LatencyDraw, Timing, judge, missed_steps
+from testudo.analysis.metrics import analyse
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import measured_network, recorded_timing, timing_report
+from testudo.cli import main
+from testudo.network.simulated import record_realtime, record_run
+from testudo.scenario import ScenarioError, load_scenario, parse_scenario
+
+# Two scalar agents: the leader drifts (A = 1.05, u_0 = 0.2), the follower hears only it. An
+# output delay of one step (h1 = h2 = 0 trips precision_horizon on a scalar system, a bug of
+# its own); B_bar = B since h1 = 0.
+PAIR = """
+[run]
+steps = 30
+dt = 0.1
+seed = 3
+mode = "realtime"
+late = "{late}"
+[dynamics]
+A = [[1.05]]
+B = [[1.0]]
+C = [[1.0]]
+output_delay = 1
+Q = [[1e-4]]
+R = [[1e-2]]
+[leader]
+x0 = [1.0]
+input = 0.2
+[[followers]]
+x0 = [0.0]
+gain = [[0.5]]
+offset = [0.0]
+[topology]
+edges = [[0, 1]]
+[[attack.latency]]
+ms = {ms}
+"""
+
+
+def _wedge(text_after_run: str = "", *, run: dict | None = None, steps: int = 120):
+    """formation-wedge in real time, with extra [run] keys and attack tables."""
+    text = load_scenario("formation-wedge").text
+    keys = {"mode": '"realtime"', **(run or {})}
+    for key, value in keys.items():
+        line = re.compile(rf"^{key} = .*$", re.M)
+        if line.search(text):
+            text = line.sub(f"{key} = {value}", text, count=1)
+        else:
+            text = text.replace("[run]\n", f"[run]\n{key} = {value}\n", 1)
+    text += "\n" + text_after_run
+    return parse_scenario(text, "wedge-rt.toml").with_overrides(steps=steps)
+
+
+def _bad(extra: str, *, run: str = 'mode = "realtime"') -> str:
+    return PAIR.format(late="drop", ms=30).replace('mode = "realtime"', run) + extra
+
+
+# --- config at the edge ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        (_bad("", run="deadline = 0"), r"^x\.toml: run\.deadline: Input should be greater than 0"),
+        (_bad("", run="deadline = 1.5"), r"^x\.toml: run\.deadline: .*less than or equal to 1"),
+        (PAIR.format(late="keep", ms=30), r"^x\.toml: run\.late: .*'drop', 'use'"),
+        (_bad('distribution = "gamma"\n'), r"^x\.toml: attack\.latency\.0\.distribution: "),
+        (
+            _bad("").replace("ms = 30", 'distribution = "uniform"'),
+            r"^x\.toml: attack\.latency\[0\]\.max_ms: a uniform latency needs max_ms",
+        ),
+        (
+            _bad("").replace("ms = 30", 'distribution = "lognormal"\nmax_ms = 3'),
+            r"^x\.toml: attack\.latency\[0\]\.mean_ms: an lognormal latency needs mean_ms",
+        ),
+        (
+            _bad("[[attack.stall]]\nagent = 9\nstep = 1\nms = 10\n"),
+            r"^x\.toml: attack\.stall\[0\]\.agent: 9 is not an agent id \(0\.\.1\)",
+        ),
+        (
+            _bad("", run='mode = "lockstep"'),
+            r'^x\.toml: attack\.latency: a real-time fault; it needs run\.mode = "realtime"',
+        ),
+        (
+            _bad("", run="").replace(
+                "[[attack.latency]]\nms = 30", "[[attack.stall]]\nagent = 1\nstep = 1\nms = 10"
+            ),
+            r'^x\.toml: attack\.stall: a real-time fault; it needs run\.mode = "realtime"',
+        ),
+    ],
+)
+def test_bad_timing_keys_are_one_line_naming_file_and_key(text: str, match: str) -> None:
+    with pytest.raises(ScenarioError, match=match) as info:
+        parse_scenario(text, "x.toml")
+    assert "\n" not in str(info.value)
+
+
+def test_the_cli_refuses_a_bad_deadline_with_exit_2(tmp_path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(_bad("", run="deadline = 2"))
+    assert main(["simulate", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"testudo: error: {bad}: run.deadline: ")
+
+
+def test_run_defaults_and_frozen_configs() -> None:
+    sc = load_scenario("formation-wedge")
+    assert (sc.run.mode, sc.run.deadline, sc.run.late) == ("lockstep", 0.5, "drop")
+    rt = parse_scenario(PAIR.format(late="use", ms=70), "p.toml")
+    (lat,) = rt.attack.latency
+    assert (lat.distribution, lat.ms, lat.edges) == ("fixed", 70.0, ((0, 1),))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        rt.run.deadline = 0.9  # type: ignore[misc]
+
+
+# --- the timing model --------------------------------------------------------------------------
+
+
+def test_judge_and_the_stall_window() -> None:
+    assert judge(10, 10) == "on_time" and judge(11, 10) == "late"
+    assert judge(None, 10) == "held" and judge(5, 10, dropped=True) == "dropped"
+    sc = _wedge("[[attack.stall]]\nagent = 2\nstep = 40\nms = 500\n", run={"dt": 0.02})
+    missed = missed_steps(sc)
+    assert sorted(missed) == list(range(40, 65))  # 500 ms / 20 ms = 25 ticks
+    assert all(v == {2} for v in missed.values())
+    t = Timing.of(sc)
+    assert (t.period_ns, t.deadline_ns, t.tick(3), t.deadline(3)) == (
+        20_000_000, 10_000_000, 60_000_000, 70_000_000)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("table", "mean", "top"),
+    [
+        ('distribution = "uniform"\nmax_ms = 8', 4.0, 8.0),
+        ('distribution = "exponential"\nmean_ms = 3', 3.0, math.inf),
+        ('distribution = "lognormal"\nmean_ms = 5\nsigma = 0.4', 5.0, math.inf),
+    ],
+)
+def test_latency_draws_have_their_closed_form_mean(table: str, mean: float, top: float) -> None:
+    sc = _wedge(f"[[attack.latency]]\ntargets = [1]\n{table}\n")
+    draw = LatencyDraw(sc)
+    edge, *_ = ins = [j for j, (_, r) in enumerate(Links.of(sc).pairs) if r == 1]
+    got = np.array([draw.ms(k)[edge] for k in range(4000)])
+    se = got.std() / np.sqrt(got.size)
+    assert abs(got.mean() - mean) < 4 * se
+    assert got.min() >= 0 and got.max() <= top
+    others = ~np.isin(np.arange(len(sc.edges)), ins)
+    assert np.all(np.array([draw.ms(k) for k in range(5)])[:, others] == 0)
+
+
+def test_zero_latency_real_time_is_lockstep_bit_for_bit() -> None:
+    """Without a latency or a stall every packet is on time: the lockstep loop's states."""
+    sc = load_scenario("formation-wedge").with_overrides(steps=80)  # Bernoulli DoS on
+    a, b = run_once(sc), run_realtime(sc.as_realtime())
+    for name in ("x", "z", "x_hat", "u", "attacked", "sent", "dropped"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+# --- the fates record and its replay -----------------------------------------------------------
+
+
+def _replayed(sc, path):
+    rec = read_run(path)
+    tr = run_realtime(sc.with_overrides(steps=rec.steps), recorded_timing(rec))
+    return rec, tr
+
+
+@pytest.mark.parametrize("late", ["drop", "use"])
+def test_a_real_time_record_replays_bit_for_bit(tmp_path, late: str) -> None:
+    sc = _wedge(
+        '[[attack.latency]]\ntargets = [2, 4]\ndistribution = "lognormal"\nmean_ms = 6\n'
+        '[[attack.latency]]\nsenders = [1]\ndistribution = "uniform"\nmax_ms = 25\n'
+        "[[attack.stall]]\nagent = 3\nstep = 30\nms = 120\n",
+        run={"dt": 0.02, "late": f'"{late}"'},
+    )
+    path = tmp_path / "rt.mcap"
+    live = record_realtime(sc, path)
+    rec, again = _replayed(sc, path)
+    for name in ("x", "z", "x_hat", "u"):
+        np.testing.assert_array_equal(getattr(rec, name), getattr(live, name))
+        np.testing.assert_array_equal(getattr(again, name), getattr(live, name))
+    t = timing_report(rec)
+    assert t["late_rate"] > 0.05  # the latencies made packets late: a real replay
+    stalled = {a["agent"]: a for a in t["per_agent"]}
+    assert stalled[3]["missed_steps"] == 6  # 120 ms / 20 ms
+    assert all(a["steps_recorded"] == sc.run.steps for a in t["per_agent"])
+    # the replay takes the record's fates, not its own draws: under another seed the same
+    # fates, with other noise (had it drawn its own attack, the drops would differ too)
+    other = run_realtime(dataclasses.replace(sc, run=dataclasses.replace(sc.run, seed=99)),
+                         recorded_timing(rec))  # fmt: skip
+    assert not np.array_equal(other.x, live.x)
+
+
+def test_simulate_fates_cli_reproduces_the_record(tmp_path, capsys) -> None:
+    src = tmp_path / "s.toml"
+    src.write_text(PAIR.format(late="use", ms=70) + "[[attack.stall]]\nagent = 0\nstep = 5\n"
+                   "ms = 250\n")  # fmt: skip
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    assert main(["simulate", str(src), "--record", str(first)]) == 0
+    assert main(["simulate", str(src), "--fates", str(first), "--record", str(second)]) == 0
+    a, b = read_run(first), read_run(second)
+    for name in ("x", "z", "x_hat", "u", "packet_x_hat"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    lock = tmp_path / "lock.mcap"
+    record_run(load_scenario("formation-wedge").with_overrides(steps=5), lock)
+    capsys.readouterr()
+    assert main(["simulate", "formation-wedge", "--fates", str(lock)]) == 2
+    assert "is a lockstep record: it has no fates" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("ms", "age"), [(70, 1), (170, 2)])
+def test_late_use_is_an_older_packet_predicted_by_its_age(tmp_path, ms: int, age: int) -> None:
+    """Hand-computed: with a latency of `ms` at a 100 ms period and deadline 0.5 the leader's
+    packet of step k - age is the newest in the follower's inbox at step k, so (7) gives
+    x*_0(k) = A^age x^_0(k-age|k-age) + sum_{t<age} A^t B u_0 and (9)
+    u_1(k) = G b (x*_0(k) - x^_1(k|k)) + u_0."""
+    sc = parse_scenario(PAIR.format(late="use", ms=ms), "p.toml")
+    path = tmp_path / "p.mcap"
+    record_realtime(sc, path)
+    rec = read_run(path)
+    A, Bu0, G, u0 = 1.05, 0.2, 0.5, 0.2
+    k = np.arange(age + 1, sc.run.steps)
+    x_star = A**age * rec.packet_x_hat[k - age, 0, 0] + sum(A**t for t in range(age)) * Bu0
+    expected = G * (x_star - rec.x_hat[k, 1, 0]) + u0
+    np.testing.assert_allclose(rec.u[k, 1, 0], expected, rtol=1e-12, atol=1e-15)
+    fates = [f for f in read_run(path).other["agent/1/fate"] if f.step < sc.run.steps - age]
+    assert {f.fate for f in fates} == {"late"}
+    assert all(f.used == f.step + age for f in fates)
+    assert all(f.arrival_ns - f.sent_ns == ms * 1_000_000 for f in fates)
+
+
+def test_late_drop_never_uses_a_late_packet(tmp_path) -> None:
+    sc = parse_scenario(PAIR.format(late="drop", ms=70), "p.toml")
+    record_realtime(sc, tmp_path / "p.mcap")
+    rec = read_run(tmp_path / "p.mcap")
+    assert {f.used for f in rec.other["agent/1/fate"]} == {None}
+    # never heard: the follower's input is u_0 minus its own feedback, (9) without neighbours
+    assert not np.any(np.isnan(rec.u))
+
+
+# --- the issue's cases and the analysis --------------------------------------------------------
+
+
+def test_latency_on_one_followers_in_links_makes_them_all_late(tmp_path) -> None:
+    sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 30\n",
+                run={"dt": 0.02, "late": '"drop"'}, steps=100)  # fmt: skip
+    path = tmp_path / "lat.mcap"
+    record_realtime(sc, path)
+    m = analyse(read_run(path))
+    t = m["timing"]
+    assert (t["mode"], t["period_ms"], t["deadline"], t["late"]) == ("realtime", 20.0, 0.5,
+                                                                      "drop")  # fmt: skip
+    for link in t["per_link"]:
+        if link["receiver"] == 3:
+            assert link["late_rate"] == 1.0 and link["latency_ms_p99"] == pytest.approx(30.0)
+        else:
+            assert link["late_rate"] < 0.05
+    r3 = next(r for r in t["per_receiver"] if r["receiver"] == 3)
+    assert r3["longest_burst"] == 100 and r3["bound_exceeded"] and r3["burst_bound"] == 3
+    assert "Theorem 1 assumes bursts of at most d = 3; receiver 3 saw 100" in t["sentences"][0]
+    net = measured_network(read_run(path))
+    assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (100, 3, True)
+
+
+def test_a_stall_of_500_ms_at_20_ms(tmp_path) -> None:
+    sc = _wedge("[[attack.stall]]\nagent = 2\nstep = 40\nms = 500\n",
+                run={"dt": 0.02}, steps=120)  # fmt: skip
+    path = tmp_path / "stall.mcap"
+    live = record_realtime(sc, path)
+    rec = read_run(path)
+    t = timing_report(rec)
+    per = {a["agent"]: a for a in t["per_agent"]}
+    assert per[2]["missed_steps"] == 25 and per[2]["overruns"] == 25
+    for a, row in per.items():
+        assert row["steps_recorded"] == 120  # every step of every agent is on the record
+        if a != 2:
+            assert row["overruns"] / 120 < 0.05
+    # its receivers miss its packets over the 25 steps, then hear it again
+    for link in t["per_link"]:
+        if link["sender"] == 2:
+            assert link["missing"] == 25
+    fates = rec.other["agent/3/fate"] if any(e.sender == 2 and e.receiver == 3
+                                             for e in sc.edges) else []  # fmt: skip
+    got = sorted({f.step for f in fates if f.sender == 2})
+    assert not fates or got == [k for k in range(120) if not 40 <= k < 65]
+    # the held input: u(k) = u(39) over the stall, and the agent catches up after it
+    np.testing.assert_array_equal(rec.u[40:65, 2], np.repeat(rec.u[39:40, 2], 25, axis=0))
+    assert not np.array_equal(rec.u[65, 2], rec.u[39, 2])
+    _, again = _replayed(sc, path)
+    np.testing.assert_array_equal(again.x, live.x)
+    np.testing.assert_array_equal(again.u, live.u)
+
+
+def test_a_lockstep_run_has_timing_of_mode_lockstep(tmp_path) -> None:
+    sc = load_scenario("formation-wedge").with_overrides(steps=60)
+    record_run(sc, tmp_path / "l.mcap")
+    t = timing_report(read_run(tmp_path / "l.mcap"))
+    assert (t["mode"], t["late_rate"], t["deadline"]) == ("lockstep", 0.0, None)
+    assert all(p["latency_ms_p50"] is None for p in t["per_link"])
+    rec = read_run(tmp_path / "l.mcap")
+    for r in t["per_receiver"]:
+        i = r["receiver"]
+        assert r["loss_rate"] == pytest.approx(rec.attacked[:, i].mean())  # receiver scope
+    assert re.match(r"(Theorem 1 assumes|every receiver's bursts)", t["sentences"][0])
