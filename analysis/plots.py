@@ -9,7 +9,11 @@
 - consensus.png: ms consensus error and every follower's e_i(k) on a log axis;
 - attacks.png: the raster alpha_i(k), agent x step;
 - blackout.png: the error of each receiver's belief x*_j (7) on dropped steps, against the
-  age of the last packet it has from j.
+  age of the last packet it has from j;
+- latency.png (real-time records only): a histogram of arrival - sent per directed link, one
+  panel per receiver, the deadline marked (analysis/timing.py);
+- losses.png: the loss timeline, receiver x step: the share of the receiver's in-packets of
+  step k that were not on time (dropped, late, held or never sent).
 """
 
 from __future__ import annotations
@@ -19,8 +23,10 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
+from testudo.agents.timing import ON_TIME
 from testudo.analysis.metrics import blackout_errors, formation_errors
 from testudo.analysis.reader import RunData
+from testudo.analysis.timing import fates_of, is_realtime
 
 matplotlib.use("Agg")  # before pyplot: files only, no display
 import matplotlib.pyplot as plt
@@ -199,7 +205,75 @@ def all_figures(run: RunData, metrics: dict, out_dir: Path, blackout: dict | Non
         "consensus": figure_consensus(run, metrics, out / "consensus.png"),
         "attacks": figure_attacks(run, out / "attacks.png"),
         "blackout": figure_blackout(run, out / "blackout.png", blackout),
+        **timing_figures(run, metrics["timing"], out),
     }
+
+
+def figure_latency(run: RunData, path: Path) -> Path | None:
+    """Latency histograms per link; None for a record without latencies (lockstep)."""
+    if not is_realtime(run):
+        return None
+    lat: dict[tuple[int, int], list[float]] = {}
+    for f in fates_of(run)[0]:
+        if f.arrival_ns is not None and f.step < run.steps:
+            lat.setdefault((f.sender, f.receiver), []).append((f.arrival_ns - f.sent_ns) / 1e6)
+    if not lat:
+        return None
+    receivers = sorted({r for _, r in lat})
+    fig, axes = plt.subplots(len(receivers), 1, figsize=(FIGSIZE[0], 1.6 * len(receivers) + 1),
+                             sharex=True, squeeze=False)  # fmt: skip
+    info = run.run_info["timing"]
+    deadline_ms = info["deadline"] * info["period_ms"]
+    top = max(max(v) for v in lat.values())
+    bins = np.linspace(0.0, max(top, deadline_ms) * 1.05 + 1e-9, 41)
+    for ax, r in zip(axes[:, 0], receivers, strict=True):
+        for (s, rr), v in sorted(lat.items()):
+            if rr == r:
+                ax.hist(v, bins=bins, histtype="step", label=f"{s} -> {r}")
+        ax.axvline(deadline_ms, color="k", linestyle="--", linewidth=1)
+        ax.set_ylabel("packets")
+        ax.legend(fontsize="small", loc="upper right")
+    axes[-1, 0].set_xlabel(f"latency (ms); dashed: the deadline, {deadline_ms:g} ms after the tick")
+    fig.suptitle("latency per link (arrival - sent)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def figure_losses(run: RunData, timing: dict, path: Path) -> Path:
+    """Loss timeline: per receiver and step the share of its in-packets not on time."""
+    sc, T = run.scenario, run.steps
+    edge = {(e.sender, e.receiver): j for j, e in enumerate(sc.edges)}
+    on_time = np.zeros((T, len(sc.edges)), dtype=bool)
+    if is_realtime(run):
+        for f in fates_of(run)[0]:
+            if f.step < T and f.fate == ON_TIME:
+                on_time[f.step, edge[(f.sender, f.receiver)]] = True
+    else:
+        on_time = (run.fate == 1) & (run.delay == 0)
+    rows = []
+    for a in sc.agents[1:]:
+        cols = [j for j, e in enumerate(sc.edges) if e.receiver == a.id]
+        rows.append(1.0 - on_time[:, cols].mean(axis=1))
+    fig, ax = plt.subplots(figsize=FIGSIZE)
+    im = ax.imshow(np.array(rows), aspect="auto", interpolation="nearest", cmap="Reds",
+                   vmin=0, vmax=1, extent=(-0.5, T - 0.5, len(rows) + 0.5, 0.5))  # fmt: skip
+    ax.set_xlabel("step k")
+    ax.set_ylabel("receiver")
+    ax.set_yticks(range(1, len(rows) + 1))
+    fig.colorbar(im, ax=ax, label="share of in-packets lost (not on time)")
+    ax.set_title(f"loss timeline ({timing['mode']})")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def timing_figures(run: RunData, timing: dict, out_dir: Path) -> dict[str, Path]:
+    """The timing figures of one run into `out_dir`."""
+    out = Path(out_dir)
+    figs = {"losses": figure_losses(run, timing, out / "losses.png")}
+    lat = figure_latency(run, out / "latency.png")
+    if lat is not None:
+        figs["latency"] = lat
+    return figs
 
 
 _AXIS_LABELS = {

@@ -4,6 +4,7 @@ replay (simulate --fates) and the timing analysis (docs/realtime.md)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 
@@ -185,7 +186,8 @@ def test_a_real_time_record_replays_bit_for_bit(tmp_path, late: str) -> None:
     sc = _wedge(
         '[[attack.latency]]\ntargets = [2, 4]\ndistribution = "lognormal"\nmean_ms = 6\n'
         '[[attack.latency]]\nsenders = [1]\ndistribution = "uniform"\nmax_ms = 25\n'
-        "[[attack.stall]]\nagent = 3\nstep = 30\nms = 120\n",
+        "[[attack.stall]]\nagent = 3\nstep = 30\nms = 120\n"
+        "[[attack.inject]]\ntargets = [5]\nvalue = [0.2, 0.0, 0.0, 0.0]\nstart = 10\n",
         run={"dt": 0.02, "late": f'"{late}"'},
     )
     path = tmp_path / "rt.mcap"
@@ -317,3 +319,36 @@ def test_a_lockstep_run_has_timing_of_mode_lockstep(tmp_path) -> None:
         i = r["receiver"]
         assert r["loss_rate"] == pytest.approx(rec.attacked[:, i].mean())  # receiver scope
     assert re.match(r"(Theorem 1 assumes|every receiver's bursts)", t["sentences"][0])
+
+
+def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> None:
+    sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 30\n", run={"dt": 0.02}, steps=40)
+    record_realtime(sc, tmp_path / "r.mcap")
+    record_run(load_scenario("formation-wedge").with_overrides(steps=40), tmp_path / "l.mcap")
+    assert main(["analyze", str(tmp_path / "r.mcap"), "--plots", str(tmp_path / "rt")]) == 0
+    assert "Theorem 1 assumes bursts of at most d = 3; receiver 3 saw 40" in capsys.readouterr().out
+    assert main(["analyze", str(tmp_path / "l.mcap"), "--plots", str(tmp_path / "lock")]) == 0
+    for name in ("latency.png", "losses.png"):
+        assert (tmp_path / "rt" / name).read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "lock" / "losses.png").exists()
+    assert not (tmp_path / "lock" / "latency.png").exists()  # lockstep has no clock
+
+
+def test_check_run_uses_the_networks_own_loss_and_bursts(tmp_path, capsys) -> None:
+    src = tmp_path / "s.toml"
+    src.write_text(PAIR.format(late="drop", ms=70))
+    rec = tmp_path / "r.mcap"
+    assert main(["simulate", str(src), "--record", str(rec)]) == 0
+    capsys.readouterr()
+    assert main(["check", str(src), "--run", str(rec), "--json"]) == 0
+    net = json.loads(capsys.readouterr().out)["network"]
+    # every packet late and dropped by the rule: a loss rate of 1 over the whole run
+    assert (net["loss_rate"], net["longest_burst"], net["mode"]) == (1.0, 30, "realtime")
+    assert net["attack_rate_effective"] == pytest.approx(sum(1.0 for _ in range(30)) / 31)
+    lock = tmp_path / "l.mcap"
+    record_run(load_scenario("formation-wedge").with_overrides(steps=60), lock)
+    assert main(["check", "formation-wedge", "--run", str(lock), "--json"]) == 0
+    net = json.loads(capsys.readouterr().out)["network"]
+    runs = read_run(lock)
+    assert net["mode"] == "lockstep"
+    assert net["loss_rate"] == pytest.approx(runs.attacked[:, 1:].mean(axis=0).max())
