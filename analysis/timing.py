@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from testudo.agents.attack_theory import network_check
+from testudo.agents.simulate import Trajectory
 from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming
 from testudo.analysis.reader import RunData
 from testudo.messages import AgentStep, PacketFate
@@ -46,6 +47,22 @@ def recorded_timing(run: RunData) -> RecordedTiming:
     fates, steps = fates_of(run)
     return RecordedTiming([f for f in fates if f.step < run.steps],
                           [a for a in steps if a.step < run.steps], run.steps)  # fmt: skip
+
+
+def first_difference(run: RunData, replayed: Trajectory) -> str | None:
+    """None when `replayed` has the record's states bit for bit (x, z, x^, u), else where they
+    first differ: the conformance check of a fates replay, shared by every driver's tests."""
+    first = None
+    for name in ("x", "z", "x_hat", "u"):
+        got, want = getattr(replayed, name)[: run.steps], getattr(run, name)
+        same = ((got == want) | (np.isnan(got) & np.isnan(want))).all(axis=-1)
+        if not same.all():
+            k, i = (int(v) for v in np.argwhere(~same)[0])
+            if first is None or k < first[0]:
+                first = (k, i, name)
+    return (
+        None if first is None else f"{first[2]} of agent {first[1]} differs from step {first[0]} on"
+    )
 
 
 def is_realtime(run: RunData) -> bool:

@@ -17,7 +17,12 @@ from testudo.agents.simulate import run_once
 from testudo.agents.timing import LatencyDraw, Timing, judge, missed_steps
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
-from testudo.analysis.timing import measured_network, recorded_timing, timing_report
+from testudo.analysis.timing import (
+    first_difference,
+    measured_network,
+    recorded_timing,
+    timing_report,
+)
 from testudo.cli import main
 from testudo.network.simulated import record_realtime, record_run
 from testudo.scenario import ScenarioError, load_scenario, parse_scenario
@@ -206,6 +211,8 @@ def test_a_real_time_record_replays_bit_for_bit(tmp_path, late: str) -> None:
     other = run_realtime(dataclasses.replace(sc, run=dataclasses.replace(sc.run, seed=99)),
                          recorded_timing(rec))  # fmt: skip
     assert not np.array_equal(other.x, live.x)
+    assert first_difference(rec, again) is None
+    assert first_difference(rec, other) == "x of agent 0 differs from step 1 on"  # w(0)
 
 
 def test_simulate_fates_cli_reproduces_the_record(tmp_path, capsys) -> None:
@@ -214,7 +221,9 @@ def test_simulate_fates_cli_reproduces_the_record(tmp_path, capsys) -> None:
                    "ms = 250\n")  # fmt: skip
     first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
     assert main(["simulate", str(src), "--record", str(first)]) == 0
+    capsys.readouterr()
     assert main(["simulate", str(src), "--fates", str(first), "--record", str(second)]) == 0
+    assert f"replay of {first}: the record's states, bit for bit" in capsys.readouterr().out
     a, b = read_run(first), read_run(second)
     for name in ("x", "z", "x_hat", "u", "packet_x_hat"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))

@@ -30,7 +30,7 @@ from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import spectral_radius
 from testudo.analysis.reader import read_run
-from testudo.analysis.timing import is_realtime, recorded_timing
+from testudo.analysis.timing import first_difference, is_realtime, recorded_timing
 from testudo.commands.arg_types import ScenarioArg
 from testudo.errors import UsageError
 from testudo.messages import json_text
@@ -181,7 +181,7 @@ def _realtime(sc: Scenario, *, runs: int, fates: Path | None, record: Path | Non
     if engine == "batched" or frame == "leader":
         raise UsageError("--realtime: runs the per-agent loop in absolute coordinates; drop "
                          "--engine batched and --frame leader")  # fmt: skip
-    timing = None
+    timing = rec = None
     if fates is not None:
         if runs != 1:
             raise UsageError("--fates: replays one recorded run; drop --runs")
@@ -209,10 +209,14 @@ def _realtime(sc: Scenario, *, runs: int, fates: Path | None, record: Path | Non
                   elapsed_s=elapsed,
                   agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
                   mode="realtime", deadline=sc.run.deadline, late=sc.run.late)  # fmt: skip
+    if rec is not None:
+        result["fates_replay"] = first_difference(rec, tr) or "the record's states, bit for bit"
     if json:
         print(json_text(result))
     else:
         _print_table(sc, result)
+        if rec is not None:
+            print(f"replay of {fates}: {result['fates_replay']}")
     return 0
 
 
