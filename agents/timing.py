@@ -117,7 +117,7 @@ class LatencyDraw:
 def _draw(cfg, rng: np.random.Generator) -> float:
     """One latency in ms of a model (testudo.attack_config.LatencyModel)."""
     if cfg.distribution == "fixed":
-        rng.random()  # drawn anyway: the stream stays aligned if the model is retuned
+        rng.random()  # one draw per step for every kind, so the stream's use never varies
         return cfg.ms
     if cfg.distribution == "uniform":
         return cfg.max_ms * rng.random()
@@ -181,8 +181,8 @@ class VirtualTiming:
                            None if 0 in missed else t, 0 in missed, 0 in missed)]  # fmt: skip
         for i in self._agents[1:]:
             b = offered[i]
-            sl, senders, _ = self._links._into[i]
-            edge = {s: e for e, s in enumerate(senders, start=sl.start)}
+            sl = self._links.into(i)
+            edge = {int(s): e for e, s in enumerate(self._links.sender[sl], start=sl.start)}
             fates.extend(PacketFate(k, s, i, DROPPED, t, D, self.clock) for s in b.dropped)
             arrivals = [(p.sender, t + int(lat_ns[edge[p.sender]])) for p in b.delivered]
             whole = not b.dropped and not b.missing and all(a <= D for _, a in arrivals)
@@ -263,3 +263,73 @@ class RecordedTiming:
 
     def finish(self) -> tuple[PacketFate, ...]:
         return tuple(self._left)
+
+
+def fate_problems(
+    scenario: Scenario, fates: Iterable[PacketFate], agent_steps: Iterable[AgentStep], steps: int
+) -> list[str]:
+    """What is wrong with a fates record of `steps` steps (empty: nothing), whatever made it:
+    the conformance check every driver's record must pass (tests/test_realtime.py).
+
+    Every agent has one AgentStep per step, a missed one without a computation; every edge
+    has one PacketFate per step its sender ran, none when it missed; a fate agrees with its
+    times (on_time: arrival <= deadline, late: after, dropped and held: no arrival); the
+    deadline is the receiver's tick plus the deadline share of the period; a packet is used at
+    its own step or (late = "use") later, at a step its receiver ran, and not before it came.
+    """
+    timing = Timing.of(scenario)
+    out: list[str] = []
+    at: dict[tuple[int, int], AgentStep] = {}
+    for a in agent_steps:
+        if a.step >= steps:
+            continue
+        if (a.step, a.agent) in at:
+            out.append(f"agent {a.agent}, step {a.step}: two AgentStep records")
+        at[(a.step, a.agent)] = a
+        if a.missed and (a.begin_ns is not None or not a.overrun):
+            out.append(f"agent {a.agent}, step {a.step}: missed, yet computed or no overrun")
+        if not a.missed and (a.begin_ns is None or a.end_ns is None or a.begin_ns > a.end_ns
+                             or a.begin_ns < a.tick_ns):  # fmt: skip
+            out.append(f"agent {a.agent}, step {a.step}: its computation is not within its step")
+    for k in range(steps):
+        for i in scenario.agent_ids:
+            if (k, i) not in at:
+                out.append(f"agent {i}, step {k}: no AgentStep record")
+    seen: set[tuple[int, int, int]] = set()
+    for f in fates:
+        if f.step >= steps:
+            continue
+        where = f"packet of step {f.step}, {f.sender} -> {f.receiver}"
+        key = (f.step, f.sender, f.receiver)
+        if key in seen:
+            out.append(f"{where}: two fates")
+        seen.add(key)
+        sender, receiver = at.get((f.step, f.sender)), at.get((f.step, f.receiver))
+        if sender is not None and sender.missed:
+            out.append(f"{where}: its sender missed that step")
+        if receiver is not None and f.deadline_ns != receiver.tick_ns + timing.deadline_ns:
+            out.append(f"{where}: deadline {f.deadline_ns} is not the receiver's tick + "
+                       f"{timing.deadline_ns} ns")  # fmt: skip
+        arrived = f.arrival_ns is not None
+        if f.fate in (DROPPED, HELD) and (arrived or f.used is not None):
+            out.append(f"{where}: {f.fate}, yet it arrived or was used")
+        if f.fate in (ON_TIME, LATE) and (
+            not arrived or judge(f.arrival_ns, f.deadline_ns) != f.fate
+        ):
+            out.append(f"{where}: {f.fate} does not match its arrival and deadline")
+        if f.used is not None:
+            user = at.get((f.used, f.receiver))
+            if f.used != f.step and (timing.late != "use" or f.used < f.step):
+                out.append(f"{where}: used at step {f.used} under late = {timing.late!r}")
+            elif user is None or user.missed:
+                out.append(f"{where}: used at step {f.used}, when its receiver did not run")
+            elif arrived and user.begin_ns is not None and f.arrival_ns > user.begin_ns:
+                out.append(f"{where}: used at step {f.used} before it arrived")
+        elif f.fate == ON_TIME and receiver is not None and not receiver.missed:
+            out.append(f"{where}: on time to a running receiver, yet not used")
+    for e in scenario.edges:
+        for k in range(steps):
+            sender = at.get((k, e.sender))
+            if sender is not None and not sender.missed and (k, e.sender, e.receiver) not in seen:
+                out.append(f"packet of step {k}, {e.sender} -> {e.receiver}: no fate")
+    return out

@@ -12,7 +12,8 @@ Per receiver, a packet of step k is *lost* at step k unless it was on time: drop
 held, or never sent (a stalled sender). loss_rate is the lost share of its in-packets and
 longest_burst the longest run of consecutive lost steps on one of its links: the age the
 predictor (7) must bridge, which Theorem 1 assumes is at most d (attack.max_burst).
-Per agent: the steps that overran and those missed (a frozen process).
+Per agent: the steps that overran and those missed (a frozen process). `record_problems`
+counts what in a real-time record breaks the timing model (testudo.agents.timing.fate_problems).
 
 A lockstep run has no clock: timing is computed from its inbox records (mode "lockstep"), where
 a packet is late only if a delay model delivered it at a later step, and nothing is missed.
@@ -24,7 +25,7 @@ import numpy as np
 
 from testudo.agents.attack_theory import network_check
 from testudo.agents.simulate import Trajectory
-from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming
+from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
 from testudo.analysis.reader import RunData
 from testudo.messages import AgentStep, PacketFate
 
@@ -107,8 +108,10 @@ def timing_report(run: RunData) -> dict:
                 overruns[a.agent] += a.overrun
                 missed[a.agent] += a.missed
         info = run.run_info["timing"]
+        problems = fate_problems(sc, fates, steps, T)
         head = {"mode": "realtime", "period_ms": info["period_ms"], "deadline": info["deadline"],
-                "late": info["late"], "clock": info.get("clock")}  # fmt: skip
+                "late": info["late"], "clock": info.get("clock"), "record_problems": len(problems),
+                "record_problem_examples": problems[:5]}  # fmt: skip
     else:
         f1 = run.fate
         fate[(f1 == 1) & (run.delay == 0)] = ON_TIME
@@ -116,7 +119,8 @@ def timing_report(run: RunData) -> dict:
         fate[f1 == 0] = DROPPED
         recorded[:] = T
         head = {"mode": "lockstep", "period_ms": sc.run.dt * 1e3, "deadline": None,
-                "late": None, "clock": None}  # fmt: skip
+                "late": None, "clock": None, "record_problems": 0,
+                "record_problem_examples": []}  # fmt: skip
     lost = fate != ON_TIME
     per_link = []
     for j, e in enumerate(sc.edges):
@@ -160,6 +164,9 @@ def timing_report(run: RunData) -> dict:
 def timing_sentences(t: dict) -> list[str]:
     """The timing in words, for the report."""
     out = []
+    if t["record_problems"]:
+        out.append(f"the fates record breaks the timing model {t['record_problems']} times, "
+                   f"first: {t['record_problem_examples'][0]}")  # fmt: skip
     over = [r for r in t["per_receiver"] if r["bound_exceeded"]]
     if over:
         d = over[0]["burst_bound"]

@@ -8,13 +8,23 @@ import json
 import math
 import re
 
+import msgspec
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from testudo.agents.delivery import Links
 from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
-from testudo.agents.timing import LatencyDraw, Timing, judge, missed_steps
+from testudo.agents.timing import (
+    LatencyDraw,
+    RecordedTiming,
+    Timing,
+    fate_problems,
+    judge,
+    missed_steps,
+)
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import (
@@ -202,6 +212,7 @@ def test_a_real_time_record_replays_bit_for_bit(tmp_path, late: str) -> None:
         np.testing.assert_array_equal(getattr(rec, name), getattr(live, name))
         np.testing.assert_array_equal(getattr(again, name), getattr(live, name))
     t = timing_report(rec)
+    assert t["record_problems"] == 0  # the record as read back passes the conformance check
     assert t["late_rate"] > 0.05  # the latencies made packets late: a real replay
     stalled = {a["agent"]: a for a in t["per_agent"]}
     assert stalled[3]["missed_steps"] == 6  # 120 ms / 20 ms
@@ -361,3 +372,54 @@ def test_check_run_uses_the_networks_own_loss_and_bursts(tmp_path, capsys) -> No
     runs = read_run(lock)
     assert net["mode"] == "lockstep"
     assert net["loss_rate"] == pytest.approx(runs.attacked[:, 1:].mean(axis=0).max())
+
+
+# --- the record's conformance ------------------------------------------------------------------
+
+WEDGE_RT = _wedge("", run={"dt": 0.02}, steps=30)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    max_ms=st.floats(0.5, 60.0),
+    deadline=st.sampled_from([0.1, 0.5, 1.0]),
+    late=st.sampled_from(["drop", "use"]),
+    stall=st.tuples(st.integers(0, 6), st.integers(0, 29), st.floats(1.0, 200.0)),
+)
+def test_every_virtual_record_is_conformant_and_replays(max_ms, deadline, late, stall) -> None:
+    """Any latencies, deadline, late rule and stall: the record passes fate_problems and its
+    replay gives its states bit for bit (the body a process driver's record must pass too)."""
+    text = WEDGE_RT.text.replace("[run]\n", f'[run]\ndeadline = {deadline}\nlate = "{late}"\n')
+    agent, step, ms = stall
+    text += f'\n[[attack.latency]]\ndistribution = "uniform"\nmax_ms = {max_ms}\n'
+    text += f"[[attack.stall]]\nagent = {agent}\nstep = {step}\nms = {ms}\n"
+    sc = parse_scenario(text, "h.toml").with_overrides(steps=30)
+    rows: list = []
+    live = run_realtime(sc, on_step=rows.append, on_finish=lambda left: rows.append(left))
+    fates = [f for r in rows[:-1] for f in r.timing.fates] + list(rows[-1])
+    steps = [a for r in rows[:-1] for a in r.timing.agents]
+    assert fate_problems(sc, fates, steps, 30) == []
+    again = run_realtime(sc, RecordedTiming(fates, steps, 30))
+    np.testing.assert_array_equal(again.x, live.x)
+    np.testing.assert_array_equal(again.u, live.u)
+
+
+def test_fate_problems_finds_a_tampered_record() -> None:
+    sc = parse_scenario(PAIR.format(late="use", ms=70), "p.toml")
+    rows: list = []
+    left: list = []
+    run_realtime(sc, on_step=rows.append, on_finish=left.extend)
+    fates = [f for r in rows for f in r.timing.fates] + left
+    steps = [a for r in rows for a in r.timing.agents]
+    assert fate_problems(sc, fates, steps, 30) == []
+    late = next(f for f in fates if f.step == 3)
+    early = msgspec.structs.replace(late, arrival_ns=late.deadline_ns + 500_000_000)
+    gone = next(f for f in fates if f.step == 7)
+    bad = [early if f is late else f for f in fates if f is not gone]
+    lead10 = next(a for a in steps if (a.step, a.agent) == (10, 0))
+    got = fate_problems(sc, bad, [a for a in steps if a is not lead10], 30)
+    assert got == [
+        "agent 0, step 10: no AgentStep record",
+        "packet of step 3, 0 -> 1: used at step 4 before it arrived",
+        "packet of step 7, 0 -> 1: no fate",
+    ]
