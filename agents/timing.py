@@ -147,8 +147,77 @@ class _Pending:
     deadline: int
 
 
+class ReceiverTiming:
+    """One receiver's side of the timing model, on its own clock: the packets that reached it
+    and are not used yet, what joins its inbox when it computes, and each packet's fate.
+
+    A driver calls :meth:`arrive` for each packet that reaches the receiver (a process: when
+    it comes; the virtual model: with its drawn arrival time, in advance) and :meth:`dropped`
+    for each the attack dropped; :meth:`compute_ns` says when step k's computation is due,
+    :meth:`close` takes the inbox at that moment, and :meth:`finish` settles the rest.
+    """
+
+    def __init__(self, receiver: int, senders: Iterable[int], timing: Timing,
+                 clock: ClockName) -> None:  # fmt: skip
+        self.receiver, self.timing, self.clock = receiver, timing, clock
+        self._senders = frozenset(senders)
+        self._pending: list[_Pending] = []
+
+    def arrive(self, sender: int, step: int, sent_ns: int, arrival_ns: int) -> None:
+        self._pending.append(_Pending(sender, step, sent_ns, arrival_ns,
+                                      self.timing.deadline(step)))  # fmt: skip
+
+    def dropped(self, sender: int, step: int, sent_ns: int) -> PacketFate:
+        return PacketFate(step, sender, self.receiver, DROPPED, sent_ns,
+                          self.timing.deadline(step), self.clock)  # fmt: skip
+
+    def compute_ns(self, k: int) -> int:
+        """c_k: the arrival of the last in-neighbour's packet of step k if all came by the
+        deadline D_k, else D_k."""
+        D = self.timing.deadline(k)
+        mine = {p.sender: p.arrival for p in self._pending if p.step == k and p.arrival <= D}
+        return max(mine.values()) if mine.keys() >= self._senders else D
+
+    def close(
+        self, k: int, at_ns: int, *, running: bool = True
+    ) -> tuple[tuple[tuple[int, int], ...], tuple[PacketFate, ...]]:
+        """Step k computed at `at_ns` (running False: the receiver missed it): the (sender,
+        step) pairs of its inbox, and the fates this settles. Its own packets of step k that
+        came by the deadline are in; with late = "use" so is every older one that came by
+        `at_ns`; with late = "drop" the rest of step k and before is never used."""
+        tm = self.timing
+        D = tm.deadline(k)
+        keep, got, fates = [], [], []
+        for p in self._pending:
+            own = p.step == k and p.arrival <= min(D, at_ns)
+            older = tm.late == "use" and p.step < k and p.arrival <= at_ns
+            if running and (own or older):
+                got.append((p.sender, p.step))
+                fates.append(self._fate(p, used=k))
+            elif (tm.late == "drop" and p.step <= k) or p.arrival > tm.end_ns:
+                fates.append(self._fate(p, used=None))  # never used
+            else:
+                keep.append(p)
+        self._pending = keep
+        return tuple(got), tuple(fates)
+
+    def finish(self) -> tuple[PacketFate, ...]:
+        """The fates of the packets still pending when the run ended (never used)."""
+        out = tuple(self._fate(p, used=None) for p in self._pending)
+        self._pending = []
+        return out
+
+    def _fate(self, p: _Pending, *, used: int | None) -> PacketFate:
+        arrived = p.arrival <= self.timing.end_ns
+        return PacketFate(
+            p.step, p.sender, self.receiver, judge(p.arrival if arrived else None, p.deadline),
+            p.sent, p.deadline, self.clock, p.arrival if arrived else None, used,
+        )  # fmt: skip
+
+
 class VirtualTiming:
-    """Real time in virtual time: latencies and stalls drawn with the seeded streams.
+    """Real time in virtual time: latencies and stalls drawn with the seeded streams, each
+    receiver's side decided by :class:`ReceiverTiming` (as a process's will be).
 
     Its record (PacketFate, AgentStep on the "virtual" clock) has the format of a process
     run's; there is no transport in it: without a latency attack every packet is on time.
@@ -162,7 +231,11 @@ class VirtualTiming:
         self._draw = LatencyDraw(scenario, run=run)
         self._missed = missed_steps(scenario)
         self._agents = scenario.agent_ids
-        self._pending: dict[int, list[_Pending]] = {i: [] for i in self._agents[1:]}
+        self._receivers = {
+            i: ReceiverTiming(i, [s for s, _ in scenario.in_neighbours(i)], self.timing,
+                              self.clock)
+            for i in self._agents[1:]
+        }  # fmt: skip
 
     def missed(self, k: int) -> frozenset[int]:
         return self._missed.get(k, frozenset())
@@ -171,37 +244,25 @@ class VirtualTiming:
         """Step k: `offered[i]` is what the attack let through to receiver i (its packets of
         step k, testudo.agents.delivery.inbox); `tau` the delay models' steps per edge."""
         tm = self.timing
-        t, D, missed = tm.tick(k), tm.deadline(k), self.missed(k)
+        t, missed = tm.tick(k), self.missed(k)
         lat_ns = np.round(self._draw.ms(k) * 1e6).astype(np.int64)
         if tau is not None:
             lat_ns = lat_ns + np.asarray(tau, dtype=np.int64) * tm.period_ns
         fates: list[PacketFate] = []
         use: dict[int, tuple[tuple[int, int], ...]] = {}
-        steps = [AgentStep(k, 0, t, self.clock, None if 0 in missed else t,
-                           None if 0 in missed else t, 0 in missed, 0 in missed)]  # fmt: skip
-        for i in self._agents[1:]:
+        lead = 0 not in missed
+        steps = [AgentStep(k, 0, t, self.clock, t if lead else None, t if lead else None,
+                           not lead, not lead)]  # fmt: skip
+        for i, rt in self._receivers.items():
             b = offered[i]
             sl = self._links.into(i)
             edge = {int(s): e for e, s in enumerate(self._links.sender[sl], start=sl.start)}
-            fates.extend(PacketFate(k, s, i, DROPPED, t, D, self.clock) for s in b.dropped)
-            arrivals = [(p.sender, t + int(lat_ns[edge[p.sender]])) for p in b.delivered]
-            whole = not b.dropped and not b.missing and all(a <= D for _, a in arrivals)
-            c = max(a for _, a in arrivals) if whole and arrivals else D
-            pending = self._pending[i]
-            pending.extend(_Pending(s, k, t, a, D) for s, a in arrivals)
-            keep, got = [], []
-            for p in pending:
-                own = p.step == k and p.arrival <= D
-                older = tm.late == "use" and p.step < k and p.arrival <= c
-                if i not in missed and (own or older):
-                    got.append((p.sender, p.step))
-                    fates.append(self._fate(i, p, used=k))
-                elif tm.late == "drop" or p.arrival > tm.end_ns:
-                    fates.append(self._fate(i, p, used=None))  # never used
-                else:
-                    keep.append(p)
-            self._pending[i] = keep
-            use[i] = tuple(got)
+            fates.extend(rt.dropped(s, k, t) for s in b.dropped)
+            for p in b.delivered:
+                rt.arrive(p.sender, k, t, t + int(lat_ns[edge[p.sender]]))
+            c = rt.compute_ns(k)
+            use[i], settled = rt.close(k, c, running=i not in missed)
+            fates.extend(settled)
             if i in missed:
                 steps.append(AgentStep(k, i, t, self.clock, missed=True, overrun=True))
             else:
@@ -210,17 +271,7 @@ class VirtualTiming:
 
     def finish(self) -> tuple[PacketFate, ...]:
         """The fates of the packets still pending when the run ended (never used)."""
-        out = [self._fate(i, p, used=None) for i, ps in self._pending.items() for p in ps]
-        for ps in self._pending.values():
-            ps.clear()
-        return tuple(out)
-
-    def _fate(self, receiver: int, p: _Pending, *, used: int | None) -> PacketFate:
-        arrived = p.arrival <= self.timing.end_ns
-        return PacketFate(
-            p.step, p.sender, receiver, judge(p.arrival if arrived else None, p.deadline),
-            p.sent, p.deadline, self.clock, p.arrival if arrived else None, used,
-        )  # fmt: skip
+        return tuple(f for rt in self._receivers.values() for f in rt.finish())
 
 
 class RecordedTiming:

@@ -19,6 +19,7 @@ from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.agents.timing import (
     LatencyDraw,
+    ReceiverTiming,
     RecordedTiming,
     Timing,
     fate_problems,
@@ -423,3 +424,34 @@ def test_fate_problems_finds_a_tampered_record() -> None:
         "packet of step 3, 0 -> 1: used at step 4 before it arrived",
         "packet of step 7, 0 -> 1: no fate",
     ]
+
+
+@pytest.mark.parametrize("late", ["drop", "use"])
+def test_receiver_timing_as_a_process_would_drive_it(late: str) -> None:
+    """Receiver 1 hears 0 and 2; period 20 ms, deadline 10 ms after the tick; times in ms."""
+    ms = 1_000_000
+    rt = ReceiverTiming(1, [0, 2], Timing(20 * ms, 10 * ms, late, steps=10), "monotonic")
+    rt.arrive(2, 0, 0, 4 * ms)
+    rt.arrive(0, 0, 0, 3 * ms)
+    assert rt.compute_ns(0) == 4 * ms  # both in: compute at the last arrival
+    use, fates = rt.close(0, 4 * ms)
+    assert sorted(use) == [(0, 0), (2, 0)] and {f.fate for f in fates} == {"on_time"}
+    assert rt.dropped(2, 1, 20 * ms).fate == "dropped"
+    rt.arrive(0, 1, 20 * ms, 25 * ms)
+    assert rt.compute_ns(1) == 30 * ms  # one dropped: wait for the deadline
+    assert rt.close(1, 30 * ms)[0] == ((0, 1),)
+    rt.arrive(0, 2, 40 * ms, 55 * ms)  # after its deadline, 50 ms
+    rt.arrive(2, 2, 40 * ms, 41 * ms)
+    assert rt.compute_ns(2) == 50 * ms
+    use, fates = rt.close(2, 50 * ms)
+    assert use == ((2, 2),)
+    rt.arrive(0, 3, 60 * ms, 61 * ms)
+    rt.arrive(2, 3, 60 * ms, 62 * ms)
+    use, more = rt.close(3, rt.compute_ns(3))
+    fate = next(f for f in (*fates, *more) if (f.sender, f.step) == (0, 2))
+    assert (fate.fate, fate.arrival_ns, fate.deadline_ns) == ("late", 55 * ms, 50 * ms)
+    if late == "use":  # the late packet joins the next inbox, beside the fresh one
+        assert sorted(use) == [(0, 2), (0, 3), (2, 3)] and fate.used == 3
+    else:
+        assert sorted(use) == [(0, 3), (2, 3)] and fate.used is None
+    assert rt.finish() == ()
