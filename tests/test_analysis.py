@@ -217,8 +217,10 @@ def test_figures_are_pngs_of_the_expected_size(recorded, tmp_path):
     _, path, _ = recorded
     run = read_run(path)
     figs = all_figures(run, analyse(run), tmp_path / "figs")
-    assert set(figs) == {"formation", "states", "consensus", "attacks", "blackout"}
+    # a lockstep record: the loss timeline, no latency histogram (docs/realtime.md)
+    assert set(figs) == {"formation", "states", "consensus", "attacks", "blackout", "losses"}
     assert _png_size(figs["formation"]) == (600, 600)
+    assert _png_size(figs["losses"]) == (800, 450)
     assert _png_size(figs["consensus"]) == (800, 450)
     assert _png_size(figs["blackout"]) == (800, 450)
     assert _png_size(figs["states"]) == (800, round(100 * (2 * 2.2 + 0.6)))
@@ -232,7 +234,8 @@ def test_report_is_one_self_contained_file(recorded, tmp_path):
     assert [p.name for p in out.iterdir()] == ["r.html"]
     text = (out / "r.html").read_text()
     srcs = re.findall(r"src='([^']*)'", text) + re.findall(r'src="([^"]*)"', text)
-    assert len(srcs) == 5 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    # six figures: the five of old and the loss timeline (a lockstep run: no latency histogram)
+    assert len(srcs) == 6 and all(s.startswith("data:image/png;base64,") for s in srcs)
     assert not re.search(r"href=|<link|<script|url\(|https?://", text)
     assert "compensation = &quot;predict&quot;" in text  # the scenario, escaped
     assert "Theorem 1" in text

@@ -99,11 +99,11 @@ def _bad(extra: str, *, run: str = 'mode = "realtime"') -> str:
         (_bad('distribution = "gamma"\n'), r"^x\.toml: attack\.latency\.0\.distribution: "),
         (
             _bad("").replace("ms = 30", 'distribution = "uniform"'),
-            r"^x\.toml: attack\.latency\[0\]\.max_ms: a uniform latency needs max_ms",
+            r"^x\.toml: attack\.latency\[0\]\.max_ms: uniform latency needs max_ms, not mean_ms$",
         ),
         (
             _bad("").replace("ms = 30", 'distribution = "lognormal"\nmax_ms = 3'),
-            r"^x\.toml: attack\.latency\[0\]\.mean_ms: an lognormal latency needs mean_ms",
+            r"^x\.toml: attack\.latency\[0\]\.mean_ms: lognormal latency needs mean_ms, not max",
         ),
         (
             _bad("[[attack.stall]]\nagent = 9\nstep = 1\nms = 10\n"),
@@ -455,3 +455,14 @@ def test_receiver_timing_as_a_process_would_drive_it(late: str) -> None:
     else:
         assert sorted(use) == [(0, 3), (2, 3)] and fate.used is None
     assert rt.finish() == ()
+
+
+def test_run_refuses_a_real_time_file_until_the_process_driver_exists(tmp_path, capsys) -> None:
+    src = tmp_path / "s.toml"
+    src.write_text(PAIR.format(late="drop", ms=5))
+    assert main(["run", str(src), "--no-dashboard", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f'testudo: error: {src}: run.mode = "realtime": real time over processes is '
+                   "not built yet; `testudo simulate --realtime` runs the timing model in "
+                   "process (docs/realtime.md)"]  # fmt: skip
+    assert not (tmp_path / "o").exists()

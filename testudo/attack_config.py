@@ -567,10 +567,10 @@ def _latency(path: str, key: str, raw: RawLatency) -> dict:
         raise ScenarioError(f"{path}: {key}.ms: not with a distribution")
     if dist == "uniform":
         if raw.max_ms is None or raw.mean_ms is not None:
-            raise ScenarioError(f"{path}: {key}.max_ms: a uniform latency needs max_ms only")
+            raise ScenarioError(f"{path}: {key}.max_ms: uniform latency needs max_ms, not mean_ms")
         return {"distribution": dist, "max_ms": float(raw.max_ms)}
     if raw.mean_ms is None or raw.max_ms is not None:
-        raise ScenarioError(f"{path}: {key}.mean_ms: an {dist} latency needs mean_ms only")
+        raise ScenarioError(f"{path}: {key}.mean_ms: {dist} latency needs mean_ms, not max_ms")
     return {"distribution": dist, "mean_ms": float(raw.mean_ms), "sigma": float(raw.sigma)}
 
 

@@ -118,6 +118,9 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
                   f"controller {sc.controller.name} is not covered (simulate it)")  # fmt: skip
     for line in attack_theory.rate_lines(sc):
         con.print(line)
+    if sc.run.realtime:
+        con.print("note: real-time mode: these figures leave the latency and stall attacks out; "
+                  "`check --run RUN.mcap` takes the losses a run really had")  # fmt: skip
     if growth is not None:
         verdict = "grows (not mean-square stable)" if growth >= 1 else "decays"
         what = "every attack of the file" if models else "the Bernoulli attack"
