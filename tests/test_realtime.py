@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from testudo.agents.delivery import Links
+from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.agents.timing import (
@@ -466,3 +467,31 @@ def test_run_refuses_a_real_time_file_until_the_process_driver_exists(tmp_path, 
                    "not built yet; `testudo simulate --realtime` runs the timing model in "
                    "process (docs/realtime.md)"]  # fmt: skip
     assert not (tmp_path / "o").exists()
+
+
+def test_latency_reach_by_links_and_by_senders() -> None:
+    base = PAIR.format(late="drop", ms=5).split("[[attack.latency]]")[0]
+    third = "[[followers]]\nx0 = [0.5]\ngain = [[0.5]]\n"
+    three = base.replace("[topology]\nedges = [[0, 1]]",
+                         third + "[topology]\nedges = [[0, 1], [0, 2], [1, 2]]")  # fmt: skip
+    links = parse_scenario(three + '[[attack.latency]]\nscope = "link"\nlinks = [[1, 2]]\nms = 4\n')
+    assert links.attack.latency[0].edges == ((1, 2),)
+    senders = parse_scenario(three + "[[attack.latency]]\nsenders = [0]\nms = 4\n")
+    assert senders.attack.latency[0].edges == ((0, 1), (0, 2))
+    with pytest.raises(
+        ScenarioError, match=r"attack\.latency\[0\]\.links: \[2, 1\] is not an edge"
+    ):
+        parse_scenario(three + '[[attack.latency]]\nscope = "link"\nlinks = [[2, 1]]\nms = 4\n')
+
+
+def test_simulate_realtime_runs_are_the_loops_runs(tmp_path, capsys) -> None:
+    sc = _wedge("[[attack.latency]]\ntargets = [2]\nms = 15\n", run={"dt": 0.02}, steps=40)
+    src = tmp_path / "w.toml"
+    src.write_text(sc.text)
+    assert main(["simulate", str(src), "--steps", "40", "--runs", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["engine"], out["mode"], out["late"], out["runs"]) == ("realtime", "realtime",
+                                                                      "drop", 2)  # fmt: skip
+    ms = [consensus_error(run_realtime(sc, run=r).z, offsets_of(sc)) for r in range(2)]
+    assert not np.array_equal(ms[0], ms[1])  # independent noise and attacks per run
+    np.testing.assert_array_equal(out["ms_consensus_error"], np.mean(ms, axis=0))
