@@ -1,8 +1,10 @@
 """The timing model of real-time mode: when each packet reaches its receiver, and its fate.
 
-Transport-free, as testudo.agents.delivery is for the attacks: the in-process virtual-time
-run (:class:`VirtualTiming`), the replay of a record (:class:`RecordedTiming`) and, later,
-the agent processes decide here. All times are integer nanoseconds on one named clock.
+Transport-free, as testudo.agents.delivery is for the attacks. The in-process virtual-time
+run (:class:`VirtualTiming`) and, later, the agent processes decide a receiver's side with the
+same :class:`ReceiverTiming`; the replay of a record (:class:`RecordedTiming`) takes its
+outcome; :func:`fate_problems` checks any driver's record against the model. All times are
+integer nanoseconds on one named clock, the receiver's own.
 
 Tick k of every agent is at t_k = k P (P = run.dt). Receiver i's deadline of step k is
 D_k = t_k + deadline P, and i computes u(k) (9) at c_k = min(D_k, the arrival of the last of
