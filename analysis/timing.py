@@ -197,3 +197,30 @@ def measured_network(run: RunData) -> dict:
     out.update(run=list(run.paths), mode=t["mode"], worst_receiver=worst["receiver"],
                sentences=t["sentences"])  # fmt: skip
     return out
+
+
+def step_lines(run: RunData) -> list[str]:
+    """Per step of a real-time record, its timing in one line (the replay's status panel):
+    the links whose packet of the step was late or held, the agents that missed the step;
+    "" at a step where nothing was late or missed, and everywhere in a lockstep record."""
+    if not is_realtime(run):
+        return [""] * run.steps
+    late: list[list[str]] = [[] for _ in range(run.steps)]
+    missed: list[list[str]] = [[] for _ in range(run.steps)]
+    fates, steps = fates_of(run)
+    for f in fates:
+        if f.step < run.steps and f.fate in (LATE, HELD):
+            used = "" if f.used is None else f" (used at {f.used})"
+            late[f.step].append(f"{f.sender}→{f.receiver}{used}")
+    for a in steps:
+        if a.step < run.steps and a.missed:
+            missed[a.step].append(str(a.agent))
+    out = []
+    for k in range(run.steps):
+        parts = []
+        if late[k]:
+            parts.append("late " + ", ".join(sorted(late[k])))
+        if missed[k]:
+            parts.append("missed by agent " + ", ".join(missed[k]))
+        out.append(f"**timing at step {k}**: " + "; ".join(parts) if parts else "")
+    return out

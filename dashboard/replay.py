@@ -21,6 +21,7 @@ import numpy as np
 import viser
 
 from testudo.analysis.reader import RunData
+from testudo.analysis.timing import step_lines
 from testudo.controller import describe
 from testudo.dashboard.app import add_frame_control, frame_note
 from testudo.dashboard.plots import LivePlots
@@ -109,6 +110,7 @@ class ReplayApp:
         gui = self.server.gui
         gui.configure_theme(control_width="large")
         self.pace, self.pace_source = recorded_pace(runs[0])
+        self.timing_lines = step_lines(runs[0])
         self.status = gui.add_markdown("loading")
         with gui.add_folder("Replay"):
             self.step = gui.add_slider("Step", min=0, max=self.T - 1, step=1, initial_value=0)
@@ -254,6 +256,8 @@ class ReplayApp:
             f" {int(run.delivered[k])} delivered"
             + (f" · dropped {', '.join(dropped)}" if dropped else ""),
         ]
+        if self.timing_lines[k]:  # a real-time record: late packets, missed steps
+            lines.append(self.timing_lines[k])
         now = [msg for _role, msg in t0.applied if msg.step == k]
         if now:
             lines.append(f"**commands at step {k}**: " + "; ".join(map(command_sentence, now)))

@@ -33,9 +33,11 @@ from testudo.analysis.timing import (
     first_difference,
     measured_network,
     recorded_timing,
+    step_lines,
     timing_report,
 )
 from testudo.cli import main
+from testudo.dashboard.replay import ReplayApp
 from testudo.network.simulated import record_realtime, record_run
 from testudo.scenario import ScenarioError, load_scenario, parse_scenario
 
@@ -495,3 +497,21 @@ def test_simulate_realtime_runs_are_the_loops_runs(tmp_path, capsys) -> None:
     ms = [consensus_error(run_realtime(sc, run=r).z, offsets_of(sc)) for r in range(2)]
     assert not np.array_equal(ms[0], ms[1])  # independent noise and attacks per run
     np.testing.assert_array_equal(out["ms_consensus_error"], np.mean(ms, axis=0))
+
+
+def test_the_replay_says_which_packets_were_late_and_who_missed(tmp_path) -> None:
+    sc = parse_scenario(PAIR.format(late="use", ms=70) + "[[attack.stall]]\nagent = 1\n"
+                        "step = 10\nms = 250\n", "p.toml")  # fmt: skip
+    record_realtime(sc, tmp_path / "p.mcap")
+    run = read_run(tmp_path / "p.mcap")
+    lines = step_lines(run)
+    assert lines[3] == "**timing at step 3**: late 0→1 (used at 4)"
+    # agent 1 is frozen at steps 10-12: the leader's packets of 9-12 wait for step 13
+    assert lines[10] == "**timing at step 10**: late 0→1 (used at 13); missed by agent 1"
+    assert lines[13] == "**timing at step 13**: late 0→1 (used at 14)"
+    record_run(load_scenario("formation-wedge").with_overrides(steps=5), tmp_path / "l.mcap")
+    assert step_lines(read_run(tmp_path / "l.mcap")) == [""] * 5
+    with ReplayApp([run], port=0) as app:
+        app.step.value = 10
+        assert app.wait_drawn(app.version, 10.0)
+        assert lines[10] in app.status.content
