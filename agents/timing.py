@@ -36,6 +36,7 @@ import numpy as np
 
 from testudo.agents.delivery import Delivery, Links
 from testudo.agents.noise import Stream, model_rng
+from testudo.attack_config import MAX_MS
 from testudo.errors import RunFileError
 from testudo.messages import AgentStep, ClockName, Fate, PacketFate
 from testudo.scenario import Scenario
@@ -113,7 +114,7 @@ class LatencyDraw:
                 v = _draw(cfg, rng)
                 if cfg.active(k):
                     out[e] += v
-        return out
+        return np.minimum(out, MAX_MS)  # a lognormal's tail: held past any run, in int64 ns
 
 
 def _draw(cfg, rng: np.random.Generator) -> float:

@@ -3,7 +3,9 @@ replay (simulate --fates) and the timing analysis (docs/realtime.md)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import math
 import re
@@ -98,6 +100,10 @@ def _bad(extra: str, *, run: str = 'mode = "realtime"') -> str:
     [
         (_bad("", run="deadline = 0"), r"^x\.toml: run\.deadline: Input should be greater than 0"),
         (_bad("", run="deadline = 1.5"), r"^x\.toml: run\.deadline: .*less than or equal to 1"),
+        (
+            PAIR.format(late="drop", ms=30).replace("dt = 0.1", "dt = 1e308"),
+            r"^x\.toml: run\.dt: a real-time run spans steps x dt = inf s, more than 1e\+09 s",
+        ),
         (PAIR.format(late="keep", ms=30), r"^x\.toml: run\.late: .*'drop', 'use'"),
         (_bad('distribution = "gamma"\n'), r"^x\.toml: attack\.latency\.0\.distribution: "),
         (
@@ -515,3 +521,36 @@ def test_the_replay_says_which_packets_were_late_and_who_missed(tmp_path) -> Non
         app.step.value = 10
         assert app.wait_drawn(app.version, 10.0)
         assert lines[10] in app.status.content
+
+
+FUZZ_BASE = _wedge(
+    '[[attack.latency]]\ntargets = [2]\ndistribution = "lognormal"\nmean_ms = 6\n'
+    "sigma = 0.5\n[[attack.latency]]\nsenders = [1]\nms = 12\nstart = 3\n"
+    "[[attack.stall]]\nagent = 3\nstep = 1\nms = 40\n",
+    run={"dt": 0.02, "deadline": 0.5, "late": '"use"'},
+).text
+TIMING_NUMBER = re.compile(r"(?m)^(dt|deadline|mean_ms|sigma|ms|start|step|agent) = (\S+)$")
+ODD = ["0", "-1", "1e308", "1e-320", "nan", "inf", "-inf", '"x"', "[1]", "true", "2", "0.5",
+       "99999999999999999999", "1e9", "3.0e5"]  # fmt: skip
+
+
+@settings(max_examples=40, derandomize=True, database=None, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
+@given(st.data())
+def test_odd_timing_values_load_and_run_or_fail_in_one_line(tmp_path_factory, data) -> None:
+    text = FUZZ_BASE
+    spots = list(TIMING_NUMBER.finditer(text))
+    for _ in range(data.draw(st.integers(1, 2))):
+        m = spots[data.draw(st.integers(0, len(spots) - 1))]
+        text = text[: m.start(2)] + data.draw(st.sampled_from(ODD)) + text[m.end(2) :]
+        spots = list(TIMING_NUMBER.finditer(text))
+    path = tmp_path_factory.mktemp("fuzz") / "fuzz.toml"
+    path.write_text(text)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["simulate", str(path), "--steps", "3", "--json"])
+    if rc == 0:
+        assert json.loads(out.getvalue())["mode"] == "realtime"
+    else:
+        lines = err.getvalue().strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and lines[0].startswith(f"testudo: error: {path}: ")

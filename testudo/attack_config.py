@@ -504,19 +504,24 @@ def retune_deception(model: Deception, values: dict[str, float | str]) -> Decept
 LATENCY_KINDS = ("fixed", "uniform", "exponential", "lognormal")
 
 
+MAX_MS = 1e9  # ~11.6 days: any longer is "never" for a run, and keeps the ns in int64
+Millis = Annotated[float, Meta(ge=0.0, le=MAX_MS)]
+PositiveMillis = Annotated[float, Meta(gt=0.0, le=MAX_MS)]
+
+
 class RawLatency(_Reach, kw_only=True):
     senders: list[int] | None = None
-    ms: NonNeg | None = None
+    ms: Millis | None = None
     distribution: Literal["uniform", "exponential", "lognormal"] | None = None
-    max_ms: Positive | None = None
-    mean_ms: Positive | None = None
-    sigma: Positive = 0.5  # lognormal: the standard deviation of ln(latency)
+    max_ms: PositiveMillis | None = None
+    mean_ms: PositiveMillis | None = None
+    sigma: Annotated[float, Meta(gt=0.0, le=10.0)] = 0.5  # lognormal: the sd of ln(latency)
 
 
 class RawStall(Table, kw_only=True):
     agent: int
     step: NonNegInt
-    ms: Positive
+    ms: PositiveMillis
 
 
 @dataclasses.dataclass(frozen=True)

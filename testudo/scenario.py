@@ -353,12 +353,15 @@ class Scenario:
         )
         if run.steps < 1:
             raise ScenarioError(f"{self.path}: run.steps: must be at least 1, got {run.steps}")
+        _check_span(self.path, run)
         return dataclasses.replace(self, run=run)
 
     def as_realtime(self) -> Scenario:
         """The scenario in real-time mode (`simulate --realtime`), its deadline and late rule
         as the file gives them."""
-        return dataclasses.replace(self, run=dataclasses.replace(self.run, mode="realtime"))
+        run = dataclasses.replace(self.run, mode="realtime")
+        _check_span(self.path, run)
+        return dataclasses.replace(self, run=run)
 
     def dos_only(self) -> Scenario:
         """The scenario less its injections, replays and detector: the DoS-only network."""
@@ -367,6 +370,15 @@ class Scenario:
 
 
 NO_ATTACK = AttackConfig(0.0, 0, "receiver", (), (), ())
+MAX_REALTIME_S = 1e9  # a real-time run's span, steps x dt: its times are int64 nanoseconds
+
+
+def _check_span(path: str, run: RunConfig) -> None:
+    if run.realtime and not run.steps * run.dt <= MAX_REALTIME_S:
+        raise ScenarioError(
+            f"{path}: run.dt: a real-time run spans steps x dt = {run.steps * run.dt:.3g} s, "
+            f"more than {MAX_REALTIME_S:g} s (its times are int64 nanoseconds)"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -523,6 +535,9 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
             f'{path}: attack.{kind}: a real-time fault; it needs run.mode = "realtime" '
             "(lockstep waits for every packet, so no packet is ever late)"
         )
+    run = RunConfig(raw.run.steps, raw.run.dt, raw.run.seed, raw.run.mode, raw.run.deadline,
+                    raw.run.late)  # fmt: skip
+    _check_span(path, run)
     view = _view(path, raw.view, n)
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
@@ -533,9 +548,7 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
         description=raw.description or "",
         path=path,
         text=text,
-        run=RunConfig(
-            raw.run.steps, raw.run.dt, raw.run.seed, raw.run.mode, raw.run.deadline, raw.run.late
-        ),
+        run=run,
         dynamics=dyn,
         leader_input=_ro(u0),
         agents=tuple(agents),
