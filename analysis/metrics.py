@@ -266,6 +266,13 @@ COMPARE_ROWS = (
         "times out of formation",
         lambda r: sum(len(a["formation"]["lost"]) for a in _followers(r)),
     ),
+    ("timing", lambda r: _timing(r, "mode")),
+    ("late rate", lambda r: _timing(r, "late_rate")),
+    ("late rule", lambda r: _timing(r, "late")),
+    (
+        "longest loss burst (attack plus late)",
+        lambda r: max((x["longest_burst"] for x in _timing(r, "per_receiver") or []), default=None),
+    ),
     ("detector", lambda r: (r.get("detector") or {}).get("kind", "none")),
     ("packets deceived", lambda r: sum(d["changed"] for d in r.get("deception", {}).values())),
     ("false-alarm rate", lambda r: (r.get("detector") or {}).get("false_alarm_rate")),
@@ -276,6 +283,10 @@ COMPARE_ROWS = (
         lambda r: _mean([a["blackout"]["prediction_rmse"] for a in _followers(r)]),
     ),
 )
+
+
+def _timing(r: dict, key: str):
+    return (r.get("timing") or {}).get(key)
 
 
 def _followers(r: dict) -> list[dict]:

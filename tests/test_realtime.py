@@ -29,7 +29,7 @@ from testudo.agents.timing import (
     judge,
     missed_steps,
 )
-from testudo.analysis.metrics import analyse
+from testudo.analysis.metrics import analyse, compare_table
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import (
     first_difference,
@@ -554,3 +554,16 @@ def test_odd_timing_values_load_and_run_or_fail_in_one_line(tmp_path_factory, da
     else:
         lines = err.getvalue().strip().splitlines()
         assert rc == 2 and len(lines) == 1 and lines[0].startswith(f"testudo: error: {path}: ")
+
+
+def test_compare_puts_the_late_rules_side_by_side(tmp_path) -> None:
+    rows = {}
+    for late in ("drop", "use"):
+        sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 12\n",
+                    run={"dt": 0.02, "late": f'"{late}"'}, steps=50)  # fmt: skip
+        record_realtime(sc, tmp_path / f"{late}.mcap")
+        rows[late] = analyse(read_run(tmp_path / f"{late}.mcap"))
+    table = dict(compare_table([rows["drop"], rows["use"]]))
+    assert table["timing"] == ["realtime", "realtime"] and table["late rule"] == ["drop", "use"]
+    assert table["late rate"][0] == table["late rate"][1] > 0  # the same packets were late
+    assert table["longest loss burst (attack plus late)"] == [50, 50]
