@@ -7,7 +7,8 @@ Layers, bottom to top (the README's layout table):
 2. the control maths (testudo.agents);
 3. the wire (testudo.network);
 4. analysis and the dashboard (testudo.analysis, testudo.dashboard);
-5. the CLI: commands, launcher, bench (testudo.commands, .launcher, .bench, .cli).
+5. the library's functions and result objects (testudo.api: testudo.check, .simulate, ...);
+6. the CLI: commands, launcher, bench (testudo.commands, .launcher, .bench, .cli).
 
 No module imports from a layer above its own, no import of a testudo module sits inside a
 function (that is how cycles used to be dodged), and the modules form no import cycle.
@@ -53,8 +54,10 @@ def layer(module: str) -> int:
         return 3
     if top in ("analysis", "dashboard"):
         return 4
-    if top in ("commands", "launcher", "bench", "cli"):
+    if top == "api":
         return 5
+    if top in ("commands", "launcher", "bench", "cli"):
+        return 6
     raise AssertionError(f"{module}: no layer assigned; add it to tests/test_layers.py")
 
 
@@ -150,7 +153,7 @@ def test_library_layers_raise_their_own_errors_not_the_clis():
     offenders = [
         str(path.relative_to(ROOT))
         for name, path in ALL.items()
-        if layer(name) < 5 and "UsageError" in path.read_text() and name != "testudo.errors"
+        if layer(name) < 6 and "UsageError" in path.read_text() and name != "testudo.errors"
     ]
     assert offenders == []
 

@@ -16,10 +16,20 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from testudo import __version__
 from testudo.commands.argv import parse_plain
 from testudo.errors import TestudoError
 
-# name -> (module, function) under testudo.commands, in the order `testudo --help` lists them
+DESCRIPTION = (
+    "testudo: multi-agent formation control under network attacks, as a testbed. Check a "
+    "scenario against the paper's Theorem 1, design gains, simulate or sweep it in-process, "
+    "run it as separate processes over Zenoh behind an attack proxy (live dashboard, "
+    "everything recorded to MCAP), then analyse or replay the record. The last five commands "
+    "are the roles that `testudo run` starts. `testudo --version` prints the version."
+)
+
+# name -> (module, function) under testudo.commands, in the order `testudo --help` lists them:
+# what people type first, then the roles that the launcher starts
 COMMANDS: dict[str, tuple[str, str]] = {
     "scenarios": ("scenarios", "scenarios"),
     "check": ("check", "check"),
@@ -27,17 +37,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("simulate", "simulate"),
     "sweep": ("sweep", "sweep"),
     "run": ("run", "run"),
-    "router": ("router", "router"),
-    "agent": ("agent", "agent"),
-    "proxy": ("proxy", "proxy"),
-    "clock": ("clock", "clock"),
-    "record": ("record", "record"),
     "attack": ("attack", "attack"),
     "dashboard": ("dashboard", "dashboard"),
     "replay": ("replay", "replay"),
     "analyze": ("analysis", "analyze"),
     "compare": ("compare", "compare"),
     "bench": ("bench", "bench"),
+    "router": ("router", "router"),
+    "agent": ("agent", "agent"),
+    "proxy": ("proxy", "proxy"),
+    "clock": ("clock", "clock"),
+    "record": ("record", "record"),
 }
 # the roles the launcher starts: every tuple flag of theirs is repeatable (--connect A
 # --connect B), so their signatures need no tyro annotation (testudo/commands/flags.py)
@@ -57,13 +67,19 @@ def _tyro() -> Any:
     return tyro
 
 
+def _shown(fn: Callable[..., Any]) -> Callable[..., Any]:
+    # testudo.commands.help imports tyro: loaded only when tyro parses
+    return importlib.import_module("testudo.commands.help").shown(fn)
+
+
 def tyro_cli(name: str, args: list[str], fn: Callable[..., Any] | None = None) -> Any:
     """tyro's parse of subcommand `name` (calls `fn`, by default the subcommand)."""
     tyro = _tyro()
     config: tuple[Any, ...] = (tyro.conf.FlagCreatePairsOff,)  # `--json`, not `--json/--no-json`
     if name in ROLES:
         config += (tyro.conf.UseAppendAction,)
-    return tyro.cli(fn or command(name), prog=f"testudo {name}", args=args, config=config)
+    shown = _shown(fn or command(name))
+    return tyro.cli(shown, prog=f"testudo {name}", args=args, config=config)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,15 +88,18 @@ def main(argv: list[str] | None = None) -> int:
         plain = parse_plain(command(args[0]), args[1:]) if args and args[0] in ROLES else None
         if plain is not None:  # a role as the launcher starts it
             result = command(args[0])(**plain)
+        elif args[:1] in (["--version"], ["-V"]):
+            print(f"testudo {__version__}")
+            result = 0
         elif args and args[0] in COMMANDS:
             result = tyro_cli(args[0], args[1:])
         else:  # no command, --help or a typo: the whole list
             tyro = _tyro()
             result = tyro.extras.subcommand_cli_from_dict(
-                {name: command(name) for name in COMMANDS},
+                {name: _shown(command(name)) for name in COMMANDS},
                 prog="testudo",
                 args=args,
-                description=__doc__.splitlines()[0],
+                description=DESCRIPTION,
                 config=(tyro.conf.FlagCreatePairsOff,),
             )
     except TestudoError as exc:

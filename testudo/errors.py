@@ -49,3 +49,8 @@ class ControllerError(TestudoError):
 
 class UsageError(TestudoError):
     """A command-line flag or combination of flags that makes no sense (the CLI's own)."""
+
+
+class ArgumentError(TestudoError, ValueError):
+    """An argument of a library function (testudo.simulate, ...) that makes no sense:
+    `name: problem`, in Python's spelling (`runs=1`); the CLI respells it as its flags."""

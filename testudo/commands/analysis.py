@@ -1,10 +1,9 @@
-"""`testudo analyze`: read a finished run (run.mcap) and explain it (compare: commands/compare)."""
+"""`testudo analyze`: prints testudo.analyze (testudo/api/analyze.py) for a finished run."""
 
 from __future__ import annotations
 
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 from typing import Annotated
 
@@ -15,18 +14,15 @@ from rich.table import Table
 
 from testudo.analysis.attack_report import report_rows
 from testudo.analysis.detector_report import detector_rows
-from testudo.analysis.export import export_csv
-from testudo.analysis.metrics import analyse, blackout_errors
-from testudo.analysis.plots import all_figures
-from testudo.analysis.reader import read_run
 from testudo.analysis.report import (
     AGENT_HEADERS,
     agent_rows,
     summary_rows,
     window_headers,
     window_rows,
-    write_html,
 )
+from testudo.api.analyze import analyze as analyze_run
+from testudo.api.analyze import read_run
 from testudo.messages import json_text
 
 RunPaths = Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN.mcap")]
@@ -55,25 +51,9 @@ def analyze(
         report: write one self-contained HTML report (tables, figures, scenario) to this file.
         export: write tidy CSV tables (states.csv, messages.csv) into this directory.
     """
-    # Submodules, not the package: the venv's editable install maps top-level packages as
-    # namespaces outside the repo's cwd, and then analysis/__init__.py is never run.
-
     data = read_run(list(run))
     _warn(data)
-    blackout = blackout_errors(data)
-    metrics = analyse(data, blackout=blackout)
-    figures = {}
-    if plots is not None:
-        figures = all_figures(data, metrics, plots, blackout)
-    if report is not None:
-        if figures:
-            write_html(metrics, figures, data.scenario.text, report)
-        else:
-            with tempfile.TemporaryDirectory() as tmp:
-                figs = all_figures(data, metrics, Path(tmp), blackout)
-                write_html(metrics, figs, data.scenario.text, report)
-    if export is not None:
-        export_csv(data, export)
+    metrics = analyze_run(data, plots=plots, report=report, export=export).to_dict()
     if json:
         print(json_text(metrics))
     else:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Literal
 
@@ -11,21 +10,11 @@ from rich.console import Console
 from rich.table import Table
 
 from testudo.agents import attack_theory
-from testudo.agents.batched import Frame, simulate_batch
-from testudo.agents.design import design_common_gain, write_designed
-from testudo.agents.detector_theory import detector_summary
-from testudo.agents.estimation import estimation_gap
-from testudo.agents.measures import judge, noise_floor
-from testudo.agents.precision import precision_horizon
-from testudo.agents.robust_design import design_attack_aware, write_robust
-from testudo.agents.theory import attacked_growth, check_theorem1
-from testudo.commands.arg_types import ScenarioArg
-from testudo.commands.simulate import resolve_frame
-from testudo.errors import UsageError
+from testudo.api.check import COVERS
+from testudo.api.check import check as check_scenario
+from testudo.api.check import design as design_gains
+from testudo.commands.arg_types import ScenarioArg, as_flags
 from testudo.messages import json_text
-from testudo.scenario import Scenario, load_scenario
-
-CHECK_RUNS = 100  # runs of the Monte Carlo that checks an attack-aware design
 
 
 def _mat(M: np.ndarray) -> str:
@@ -35,9 +24,6 @@ def _mat(M: np.ndarray) -> str:
 def _cplx(zs: np.ndarray) -> str:
     parts = [f"{z.real:.4g}" if abs(z.imag) < 1e-9 else f"{z.real:.4g}{z.imag:+.4g}j" for z in zs]
     return "[" + ", ".join(parts) + "]"
-
-
-COVERS = "built-in protocol (9) with the file's gains"  # what every figure of `check` is about
 
 
 def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
@@ -55,35 +41,13 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             budget_greedy_growth; detector: null, or the [protocol] detector's threshold at
             age 1, nominal, closed-form true and measured false-alarm rates).
     """
-    sc = load_scenario(scenario)
-    res = check_theorem1(sc)
-    # Beyond Theorem 1: does the loop stay mean-square stable under the attack?
-    models = sc.attack.models
-    if models:
-        growth = attack_theory.attacked_growth(sc)
-        exact = attack_theory.exact_growth(sc)
-        greedy = attack_theory.attacked_growth(sc, greedy=True) if sc.attack.budget else None
-    else:
-        growth = attacked_growth(sc) if sc.attack.probability > 0 else None
-        exact = greedy = None
-    gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
-    horizon = precision_horizon(sc)
-    detector = detector_summary(sc)
+    report = check_scenario(scenario)
     if json:
-        out = res.to_json()
-        out["attack_ms_growth"] = growth
-        if models:
-            out["attack_models"] = attack_theory.model_rates(sc)
-            out["attack_ms_growth_exact"] = exact
-            out["budget_greedy_growth"] = greedy
-        out["estimation"] = None if gap is None else gap.to_json()
-        out["precision_horizon"] = horizon.step
-        out["precision"] = horizon.to_json()
-        out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
-        out["detector"] = detector
-        print(json_text(out))
+        print(json_text(report.to_dict()))
         return 0
-
+    sc, res, models = report.scenario, report.theorem, report.scenario.attack.models
+    growth, exact, greedy = report.growth, report.exact_growth, report.greedy_growth
+    gap, horizon, detector = report.estimation, report.horizon, report.detector
     con = Console(highlight=False, soft_wrap=True)
     t = Table(title=f"Theorem 1: {sc.name}", show_header=False)
     t.add_column("quantity")
@@ -178,15 +142,11 @@ def design(
             key simulated: the floor the gains leave and the verdict by growth rate over
             max(steps, 1000) steps): "absolute", "leader" or "auto" (leader when rho(A) > 1).
     """
-    sc = load_scenario(scenario)
+    with as_flags():
+        result = design_gains(scenario, attacks=attacks, frame=frame, write=write)
+    out, sc, res = result.to_dict(), result.scenario, result.result
     if attacks:
-        return _design_attacks(sc, json=json, write=write, frame=resolve_frame(sc, frame))
-    res = design_common_gain(sc)
-    out = res.to_json()
-    if res.consensusable and write is not None:
-        written = write_designed(sc, list(res.gains), write)
-        out["written"] = str(write)
-        out["written_name"] = written.name
+        return _print_attacks(out, sc, res, json=json, write=write)
     if json:
         print(json_text(out))
     else:
@@ -209,43 +169,7 @@ def design(
     return 0 if res.consensusable else 1
 
 
-def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -> dict:
-    """The designed gains in a Monte Carlo of CHECK_RUNS runs (fast draws): floor and verdict."""
-    agents = (
-        sc.agents[0],
-        *(dataclasses.replace(a, gain=G) for a, G in zip(sc.agents[1:], gains, strict=True)),
-    )
-    cell = dataclasses.replace(sc.dos_only(), agents=agents)  # the DoS-only network
-    cell = cell.with_overrides(steps=max(sc.run.steps, 1000))
-    with np.errstate(over="ignore", invalid="ignore"):
-        ms = simulate_batch(cell, CHECK_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
-    horizon = precision_horizon(cell).step if frame == "absolute" else None
-    verdict = judge(ms, horizon, frame)
-    floor = noise_floor(ms[: verdict["valid_steps"]])
-    return {
-        "frame": frame,
-        "runs": CHECK_RUNS,
-        "steps": cell.run.steps,
-        "noise_floor": floor,
-        **verdict,
-    }
-
-
-def _design_attacks(sc, *, json: bool, write: Path | None, frame: Frame = "absolute") -> int:
-    if sc.attack.probability <= 0 and not sc.attack.markov:
-        raise UsageError(
-            f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0) and no "
-            "[[attack.markov]] model"
-        )
-    try:
-        res = design_attack_aware(sc)
-    except ValueError as exc:
-        raise UsageError(f"--attacks: {exc}") from exc
-    out = res.to_json()
-    out["simulated"] = simulated_check(sc, res.gains, frame) if res.stable else None
-    if res.stable and write is not None:
-        out["written"] = str(write)
-        out["written_name"] = write_robust(sc, res, write).name
+def _print_attacks(out: dict, sc, res, *, json: bool, write: Path | None) -> int:
     if json:
         print(json_text(out))
     else:

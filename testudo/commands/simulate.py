@@ -1,19 +1,8 @@
-"""`testudo simulate`: in-process Monte Carlo of the closed loop with attacks.
-
-It runs the batched engine (testudo.agents.batched), which equals the per-agent reference
-(testudo.agents.simulate) run by run; `--record` and `--engine reference` take the reference
-path. A scenario with its own [protocol] controller (testudo.controller) runs on the reference
-path in absolute coordinates: the batched engine and the leader frame are exact only for the
-built-in protocol (9); simulate says so once, on stderr. With an unstable A it runs in the
-leader frame by default (exact, no float64 horizon);
-in the absolute frame the steps past the precision horizon K (testudo.agents.precision) are
-reported as "precision lost from step K", and the verdict looks only at the steps before K.
-"""
+"""`testudo simulate`: prints testudo.simulate (testudo/api/simulate.py), which does the work."""
 
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 from typing import Literal
 
@@ -22,55 +11,14 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from testudo.agents.batched import Frame, batchable, simulate_batch
-from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of, windows
-from testudo.agents.precision import precision_horizon
-from testudo.agents.simulate import run_once
-from testudo.agents.theory import spectral_radius
-from testudo.commands.arg_types import ScenarioArg
-from testudo.errors import UsageError
+from testudo.agents.measures import windows
+from testudo.api.simulate import controller_note, resolve_frame
+from testudo.api.simulate import simulate as simulate_scenario
+from testudo.commands.arg_types import ScenarioArg, as_flags
 from testudo.messages import json_text
-from testudo.network.simulated import record_run
 from testudo.scenario import Scenario, load_scenario
 
-
-def monte_carlo(
-    sc: Scenario,
-    runs: int,
-    *,
-    engine: Literal["batched", "reference"] = "batched",
-    fast_draws: bool = False,
-    progress: bool = False,
-    record: Path | None = None,
-    frame: Frame = "absolute",
-) -> tuple[np.ndarray, np.ndarray]:
-    """[run, step] mean-square consensus errors and [run] attacked shares of `runs` runs."""
-    total = runs * sc.run.steps * len(sc.agents)
-    with Progress(transient=True, disable=not progress, console=Console(stderr=True)) as bar:
-        task = bar.add_task("simulating", total=total)
-        with np.errstate(over="ignore", invalid="ignore"):
-            if engine == "batched":
-                res = simulate_batch(
-                    sc,
-                    runs,
-                    draws="fast" if fast_draws else "reference",
-                    on_progress=lambda done, _t: bar.update(task, completed=done),
-                    frame=frame,
-                )
-                return res.ms, res.attack_share
-
-            offsets = offsets_of(sc)
-            ms, share = np.empty((runs, sc.run.steps)), np.empty(runs)
-            for r in range(runs):
-                if record is not None:
-                    tr = record_run(sc, record)
-                else:
-                    tr = run_once(sc, run=r, frame=frame)
-                ms[r] = consensus_error(tr.z, offsets)
-                share[r] = float(tr.attacked[:, 1:].mean())
-                bar.advance(task, sc.run.steps * len(sc.agents))
-            return ms, share
+__all__ = ["resolve_frame", "simulate"]
 
 
 def simulate(
@@ -103,116 +51,29 @@ def simulate(
             to the leader's true state: exact, no float64 horizon) or "auto" (leader when
             rho(A) > 1, absolute otherwise; absolute with --record).
     """
-    if runs < 1:
-        raise UsageError(f"--runs: must be at least 1, got {runs}")
-    if record is not None and runs != 1:
-        raise UsageError("--record: needs --runs 1 (one recorded run)")
-    if record is not None and engine == "batched":
-        raise UsageError("--record: records the reference path; drop --engine batched")
-    if fast_draws and engine == "reference":
-        raise UsageError("--fast-draws: only the batched engine has fast draws")
-    if record is not None and frame == "leader":
-        raise UsageError("--record: records the runtime's absolute coordinates; drop --frame")
-    sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
-    if record is not None:
-        try:  # as `run --out` does: the record's folder is made
-            record.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise UsageError(f"--record: cannot make {record.parent}: {e.strerror}") from None
-    if engine == "batched" and not batchable(sc):
-        raise UsageError(
-            "--engine batched: has no deception attacks nor detector; use --engine reference"
-        )
-    own = sc.controller is not None  # a user's controller: the per-agent loop (it says so)
-    if fast_draws and own:
-        raise UsageError(f"--fast-draws: the batched engine cannot run {sc.controller.name}")
-    per_agent = record is not None or engine == "reference" or not batchable(sc) or own
-    chosen = "reference" if per_agent else "batched"
-    if frame == "leader" and not batchable(sc):
-        # a replayed or scaled estimate is not the same shift of the leader's state
-        raise UsageError("--frame leader: not with deception attacks or the detector (absolute)")
-    absolute = record is not None or not batchable(sc) or own
-    chosen_frame = resolve_frame(sc, frame, absolute=absolute)
-    if own:
-        print(controller_note(sc, engine, frame), file=sys.stderr, flush=True)
-    big = runs * sc.run.steps * len(sc.agents) > 200_000
-    t0 = time.perf_counter()
-    ms_runs, share = monte_carlo(
-        sc,
-        runs,
-        engine=chosen,
-        fast_draws=fast_draws,
-        progress=big and not json,
-        record=record,
-        frame=chosen_frame,
-    )
-    elapsed = time.perf_counter() - t0
-    result = _summary(sc, ms_runs, float(share.mean()), frame=chosen_frame)
-    result.update(
-        engine=chosen,
-        draws="fast" if fast_draws else "reference",
-        elapsed_s=elapsed,
-        agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
-    )
+    with as_flags():
+        sc = load_scenario(scenario) if runs >= 1 else None
+        if sc is not None and sc.controller is not None:
+            print(controller_note(sc, engine, frame), file=sys.stderr, flush=True)
+        big = sc is not None and runs * (steps or sc.run.steps) * len(sc.agents) > 200_000
+        with Progress(transient=True, disable=not big or json, console=Console(stderr=True)) as bar:
+            task = bar.add_task("simulating", total=None)
+            result = simulate_scenario(
+                scenario if sc is None else sc,
+                runs=runs,
+                steps=steps,
+                seed=seed,
+                engine=engine,
+                frame=frame,
+                fast_draws=fast_draws,
+                record=record,
+                on_progress=lambda done, total: bar.update(task, completed=done, total=total),
+            )
     if json:
-        print(json_text(result))
+        print(json_text(result.to_dict()))
     else:
-        _print_table(sc, result)
+        _print_table(result.scenario, result.to_dict())
     return 0
-
-
-def controller_note(sc: Scenario, engine: str, frame: str) -> str:
-    """The one line a driver prints when the scenario's own controller makes it fall back."""
-    spec = sc.controller
-    assert spec is not None
-    asked = [f"--engine {engine}" if engine == "batched" else "",
-             f"--frame {frame}" if frame == "leader" else ""]  # fmt: skip
-    over = " (instead of " + " and ".join(a for a in asked if a) + ")" if any(asked) else ""
-    return (
-        f"testudo: controller {spec.name} ({spec.ref}): per-agent reference loop, absolute "
-        f"frame{over}; the batched engine and the leader frame run only the built-in (9)"
-    )
-
-
-def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
-    """--frame auto: the leader frame when rho(A) > 1 (unless `absolute` is forced)."""
-    if frame != "auto":
-        return frame  # type: ignore[return-value]
-    if absolute:
-        return "absolute"
-    return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
-
-
-def _summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Frame) -> dict:
-    runs = ms_runs.shape[0]
-    verdict = judge(ms_runs.mean(axis=0), precision_horizon(sc).step, frame)
-    valid = ms_runs[:, : verdict["valid_steps"]]
-    with np.errstate(over="ignore", invalid="ignore"):
-        ms = ms_runs.mean(axis=0)
-        tail = max(1, valid.shape[1] // 4)
-        floors = valid[:, -tail:].mean(axis=1)
-        if runs > 1:
-            se = ms_runs.std(axis=0, ddof=1) / np.sqrt(runs)
-            floor_se = float(floors.std(ddof=1) / np.sqrt(runs))
-    return {
-        "scenario": sc.name,
-        "runs": runs,
-        "steps": sc.run.steps,
-        "seed": sc.run.seed,
-        "compensation": sc.compensation,
-        "controller": None if sc.controller is None else sc.controller.ref,
-        "controller_params": None if sc.controller is None else sc.controller.plain_params,
-        "frame": frame,
-        "ms_consensus_error": [float(v) for v in ms],
-        "ms_std_error": [float(v) for v in se] if runs > 1 else None,
-        "noise_floor": noise_floor(ms[: verdict["valid_steps"]]),
-        "noise_floor_std_error": floor_se if runs > 1 else None,
-        "final": float(ms[-1]),
-        **verdict,
-        "attack_rate_nominal": sc.attack.probability,
-        "attack_rate_effective": effective_attack_rate(sc.attack.probability, sc.attack.max_burst),
-        "attack_rate_measured": attack_rate,
-    }
 
 
 def _print_table(sc: Scenario, res: dict) -> None:

@@ -1,4 +1,4 @@
-"""`testudo sweep`: the noise floor over a grid of attack settings (testudo.agents.sweep)."""
+"""`testudo sweep`: prints testudo.sweep (testudo/api/sweep.py): the noise floor over a grid."""
 
 from __future__ import annotations
 
@@ -11,10 +11,9 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from testudo.agents.sweep import sweep_grid, sweep_markov
-from testudo.analysis.plots import figure_sweep
-from testudo.commands.arg_types import ScenarioArg
-from testudo.commands.simulate import controller_note, resolve_frame
+from testudo.api.simulate import controller_note
+from testudo.api.sweep import sweep as sweep_grid
+from testudo.commands.arg_types import ScenarioArg, as_flags
 from testudo.errors import UsageError
 from testudo.messages import json_text
 from testudo.scenario import COMPENSATION_MODES, load_scenario
@@ -106,38 +105,29 @@ def sweep(
             raise UsageError(f"--mean-loss: rates must be below 1, got {mean_loss!r}")
     else:
         alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
-    mode_list = [m.strip() for m in modes.split(",")]
-    bad = [m for m in mode_list if m not in COMPENSATION_MODES]
-    if bad:
-        raise UsageError(f"--modes: {bad[0]!r} is not one of {', '.join(COMPENSATION_MODES)}")
-    if runs < 1:
-        raise UsageError(f"--runs: must be at least 1, got {runs}")
-    sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
-    own = sc.controller is not None
-    if own:
-        print(controller_note(sc, "auto", frame), file=sys.stderr, flush=True)
-    cells = len(alphas) * len(bursts) * len(mode_list)
-    with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:
-        task = bar.add_task("sweeping", total=cells)
-        grid = sweep_markov if markov else sweep_grid
-        try:
-            result = grid(
+    with as_flags():
+        sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
+        if sc.controller is not None:
+            print(controller_note(sc, "auto", frame), file=sys.stderr, flush=True)
+        cells = len(alphas) * len(bursts) * len(modes.split(","))
+        with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:
+            task = bar.add_task("sweeping", total=cells)
+            result = sweep_grid(
                 sc,
-                alphas,
-                bursts,
-                mode_list,
-                runs,
+                alpha=alphas,
+                max_burst=bursts,
+                runs=runs,
+                modes=modes.split(","),
+                frame=frame,
+                mean_loss=alphas if markov else None,
+                mean_burst=bursts,
+                plots=plots,
                 on_cell=lambda: bar.advance(task),
-                frame=resolve_frame(sc, "absolute" if own else frame),
             )
-        except ValueError as exc:  # an argument the engine refuses (e.g. --frame)
-            raise UsageError(f"sweep: {exc}") from None
-    if plots is not None:
-        result["plots"] = [str(p) for p in figure_sweep(result, plots)]
     if json:
-        print(json_text(result))
+        print(json_text(result.to_dict()))
     else:
-        _print_sweep(result)
+        _print_sweep(result.to_dict())
     return 0
 
 

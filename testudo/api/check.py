@@ -1,0 +1,165 @@
+"""testudo.check (Theorem 1 for a scenario) and testudo.design (gains that satisfy it).
+
+Theorem 1 of the paper: the closed loop (10) is stable when A_x (built from B_bar = A^-h1 B
+of (3)-(5)) and the observer A - K C_bar A of (6) are both Schur; beyond it, the mean-square
+growth of the consensus error under the file's attacks, the observer's steady-state error,
+the float64 precision horizon and the chi2 detector's false-alarm rates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from testudo.agents import attack_theory
+from testudo.agents.batched import Frame, simulate_batch
+from testudo.agents.design import design_common_gain, write_designed
+from testudo.agents.detector_theory import detector_summary
+from testudo.agents.estimation import estimation_gap
+from testudo.agents.measures import judge, noise_floor
+from testudo.agents.precision import precision_horizon
+from testudo.agents.robust_design import design_attack_aware, write_robust
+from testudo.agents.theory import attacked_growth, check_theorem1
+from testudo.api.results import CheckReport, Design
+from testudo.api.simulate import as_scenario, resolve_frame
+from testudo.errors import ArgumentError
+from testudo.scenario import Scenario
+
+CHECK_RUNS = 100  # runs of the Monte Carlo that checks an attack-aware design
+COVERS = "built-in protocol (9) with the file's gains"  # what every figure of `check` is about
+
+
+def check(scenario: Scenario | str | Path) -> CheckReport:
+    """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
+
+    The figures (`to_dict()`, as `testudo check --json`): B_bar, C_bar, rho_closed_loop,
+    rho_observer, schur, attack_rate_nominal, attack_rate_effective, failures,
+    attack_ms_growth, estimation (the observer's steady-state error as believed, actual and
+    optimal), precision_horizon (the float64 horizon K of absolute coordinates, null when A is
+    stable), precision (K with the floor it refers to and how that was obtained); with fault
+    models also attack_models (each model's closed forms), attack_ms_growth_exact (Markov
+    jump linear system, or null) and budget_greedy_growth; detector: null, or the [protocol]
+    detector's threshold at age 1, nominal, closed-form true and measured false-alarm rates.
+    """
+    sc = as_scenario(scenario)
+    res = check_theorem1(sc)
+    # Beyond Theorem 1: does the loop stay mean-square stable under the attack?
+    models = sc.attack.models
+    if models:
+        growth = attack_theory.attacked_growth(sc)
+        exact = attack_theory.exact_growth(sc)
+        greedy = attack_theory.attacked_growth(sc, greedy=True) if sc.attack.budget else None
+    else:
+        growth = attacked_growth(sc) if sc.attack.probability > 0 else None
+        exact = greedy = None
+    gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
+    horizon = precision_horizon(sc)
+    detector = detector_summary(sc)
+    out = res.to_json()
+    out["attack_ms_growth"] = growth
+    if models:
+        out["attack_models"] = attack_theory.model_rates(sc)
+        out["attack_ms_growth_exact"] = exact
+        out["budget_greedy_growth"] = greedy
+    out["estimation"] = None if gap is None else gap.to_json()
+    out["precision_horizon"] = horizon.step
+    out["precision"] = horizon.to_json()
+    out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
+    out["detector"] = detector
+    return CheckReport(
+        figures=out,
+        scenario=sc,
+        theorem=res,
+        growth=growth,
+        exact_growth=exact,
+        greedy_growth=greedy,
+        estimation=gap,
+        horizon=horizon,
+        detector=detector,
+    )
+
+
+def design(
+    scenario: Scenario | str | Path,
+    *,
+    attacks: bool = False,
+    frame: Literal["auto", "absolute", "leader"] = "auto",
+    write: Path | None = None,
+) -> Design:
+    """Gains that make A_x of Theorem 1 Schur: one common gain for all followers, or with
+    `attacks` per-follower gains minimising the exact mean-square growth under the file's
+    Bernoulli DoS or [[attack.markov]] models (docs/robust-design.md).
+
+    Args:
+        scenario: a Scenario, a scenario file or a shipped scenario's name.
+        attacks: the attack-aware design instead of the common gain.
+        frame: with `attacks`, the frame of the Monte Carlo that checks a stable result
+            (figure `simulated`: the floor the gains leave and the verdict by growth rate over
+            max(steps, 1000) steps): "absolute", "leader" or "auto" (leader when rho(A) > 1).
+        write: save a copy of the scenario with the designed gains to this TOML file (only
+            when `ok`; figures `written` and `written_name`).
+
+    Returns:
+        A Design: `gains` (followers, m, n), `ok`, and the figures of `testudo design --json`.
+    """
+    sc = as_scenario(scenario)
+    if attacks:
+        return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame))
+    res = design_common_gain(sc)
+    out = res.to_json()
+    if res.consensusable and write is not None:
+        written = write_designed(sc, list(res.gains), write)
+        out["written"] = str(write)
+        out["written_name"] = written.name
+    return Design(figures=out, scenario=sc, gains=_stack(sc, res.gains), ok=res.consensusable,
+                  result=res)  # fmt: skip
+
+
+def _stack(sc: Scenario, gains: tuple[np.ndarray, ...] | list[np.ndarray]) -> np.ndarray:
+    if not len(gains):  # no common gain found: no gains at all
+        return np.empty((0, sc.dynamics.m, sc.dynamics.n))
+    return np.stack([np.asarray(G, dtype=float) for G in gains])
+
+
+def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -> dict:
+    """The designed gains in a Monte Carlo of CHECK_RUNS runs (fast draws): floor and verdict."""
+    agents = (
+        sc.agents[0],
+        *(dataclasses.replace(a, gain=G) for a, G in zip(sc.agents[1:], gains, strict=True)),
+    )
+    cell = dataclasses.replace(sc.dos_only(), agents=agents)  # the DoS-only network
+    cell = cell.with_overrides(steps=max(sc.run.steps, 1000))
+    with np.errstate(over="ignore", invalid="ignore"):
+        ms = simulate_batch(cell, CHECK_RUNS, draws="fast", frame=frame).ms.mean(axis=0)
+    horizon = precision_horizon(cell).step if frame == "absolute" else None
+    verdict = judge(ms, horizon, frame)
+    floor = noise_floor(ms[: verdict["valid_steps"]])
+    return {
+        "frame": frame,
+        "runs": CHECK_RUNS,
+        "steps": cell.run.steps,
+        "noise_floor": floor,
+        **verdict,
+    }
+
+
+def _design_attacks(sc: Scenario, *, write: Path | None, frame: Frame) -> Design:
+    if sc.attack.probability <= 0 and not sc.attack.markov:
+        raise ArgumentError(
+            f"attacks: {sc.path} has no Bernoulli attack (attack.probability = 0) and no "
+            "[[attack.markov]] model"
+        )
+    try:
+        res = design_attack_aware(sc)
+    except ValueError as exc:
+        raise ArgumentError(f"attacks: {exc}") from exc
+    out = res.to_json()
+    out["simulated"] = simulated_check(sc, res.gains, frame) if res.stable else None
+    if res.stable and write is not None:
+        out["written"] = str(write)
+        out["written_name"] = write_robust(sc, res, write).name
+    return Design(figures=out, scenario=sc, gains=_stack(sc, res.gains), ok=bool(res.stable),
+                  result=res)  # fmt: skip

@@ -1,0 +1,214 @@
+"""testudo.simulate: in-process Monte Carlo of the closed loop with attacks.
+
+It runs the batched engine (testudo.agents.batched), which equals the per-agent reference
+(testudo.agents.simulate) run by run; `record=` and `engine="reference"` take the reference
+path. A scenario with its own [protocol] controller (testudo.controller) runs on the reference
+path in absolute coordinates: the batched engine and the leader frame are exact only for the
+built-in protocol (9). With an unstable A it runs in the leader frame by default (exact, no
+float64 horizon); in the absolute frame the steps past the precision horizon K
+(testudo.agents.precision) are reported as "precision lost from step K", and the verdict looks
+only at the steps before K.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from testudo.agents.batched import Frame, batchable, simulate_batch
+from testudo.agents.dos import effective_attack_rate
+from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of
+from testudo.agents.precision import precision_horizon
+from testudo.agents.simulate import run_once
+from testudo.agents.theory import spectral_radius
+from testudo.api.results import Simulation
+from testudo.errors import ArgumentError
+from testudo.network.simulated import record_run
+from testudo.scenario import Scenario, load_scenario
+
+Progress = Callable[[int, int], None]  # (agent-steps done, total)
+
+
+def as_scenario(scenario: Scenario | str | Path) -> Scenario:
+    """A Scenario as given, or the file (or shipped scenario's name) loaded."""
+    return scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+
+
+def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
+    """frame="auto": the leader frame when rho(A) > 1 (unless `absolute` is forced)."""
+    if frame != "auto":
+        return frame  # type: ignore[return-value]
+    if absolute:
+        return "absolute"
+    return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
+
+
+def controller_note(sc: Scenario, engine: str, frame: str) -> str:
+    """The one line a driver prints when the scenario's own controller makes it fall back."""
+    spec = sc.controller
+    assert spec is not None
+    asked = [f"--engine {engine}" if engine == "batched" else "",
+             f"--frame {frame}" if frame == "leader" else ""]  # fmt: skip
+    over = " (instead of " + " and ".join(a for a in asked if a) + ")" if any(asked) else ""
+    return (
+        f"testudo: controller {spec.name} ({spec.ref}): per-agent reference loop, absolute "
+        f"frame{over}; the batched engine and the leader frame run only the built-in (9)"
+    )
+
+
+def monte_carlo(
+    sc: Scenario,
+    runs: int,
+    *,
+    engine: Literal["batched", "reference"] = "batched",
+    fast_draws: bool = False,
+    on_progress: Progress | None = None,
+    record: Path | None = None,
+    frame: Frame = "absolute",
+) -> tuple[np.ndarray, np.ndarray]:
+    """[run, step] mean-square consensus errors and [run] attacked shares of `runs` runs."""
+    tick = on_progress or (lambda _done, _total: None)
+    total = runs * sc.run.steps * len(sc.agents)
+    with np.errstate(over="ignore", invalid="ignore"):
+        if engine == "batched":
+            draws = "fast" if fast_draws else "reference"
+            res = simulate_batch(sc, runs, draws=draws, on_progress=tick, frame=frame)
+            return res.ms, res.attack_share
+        offsets = offsets_of(sc)
+        ms, share = np.empty((runs, sc.run.steps)), np.empty(runs)
+        for r in range(runs):
+            tr = record_run(sc, record) if record is not None else run_once(sc, run=r, frame=frame)
+            ms[r] = consensus_error(tr.z, offsets)
+            share[r] = float(tr.attacked[:, 1:].mean())
+            tick((r + 1) * sc.run.steps * len(sc.agents), total)
+        return ms, share
+
+
+def _choose(
+    sc: Scenario, *, runs: int, record: Path | None, engine: str, fast_draws: bool, frame: str
+) -> tuple[Literal["batched", "reference"], Frame]:
+    """The engine and frame that "auto" means for this scenario, or an ArgumentError."""
+    if runs < 1:
+        raise ArgumentError(f"runs: must be at least 1, got {runs}")
+    if record is not None and runs != 1:
+        raise ArgumentError("record: needs runs=1 (one recorded run)")
+    if record is not None and engine == "batched":
+        raise ArgumentError("record: records the reference path; drop engine='batched'")
+    if fast_draws and engine == "reference":
+        raise ArgumentError("fast_draws: only the batched engine has fast draws")
+    if record is not None and frame == "leader":
+        raise ArgumentError("record: records the runtime's absolute coordinates; drop frame")
+    if engine == "batched" and not batchable(sc):
+        raise ArgumentError(
+            "engine='batched': has no deception attacks nor detector; use engine='reference'"
+        )
+    own = sc.controller is not None  # a user's controller: the per-agent loop
+    if fast_draws and own:
+        raise ArgumentError(f"fast_draws: the batched engine cannot run {sc.controller.name}")
+    if frame == "leader" and not batchable(sc):
+        # a replayed or scaled estimate is not the same shift of the leader's state
+        raise ArgumentError("frame='leader': not with deception attacks or the detector")
+    per_agent = record is not None or engine == "reference" or not batchable(sc) or own
+    absolute = record is not None or not batchable(sc) or own
+    return ("reference" if per_agent else "batched"), resolve_frame(sc, frame, absolute=absolute)
+
+
+def simulate(
+    scenario: Scenario | str | Path,
+    *,
+    runs: int = 1,
+    steps: int | None = None,
+    seed: int | None = None,
+    engine: Literal["auto", "batched", "reference"] = "auto",
+    frame: Literal["auto", "absolute", "leader"] = "auto",
+    fast_draws: bool = False,
+    record: Path | None = None,
+    on_progress: Progress | None = None,
+) -> Simulation:
+    """In-process Monte Carlo of the whole closed loop with attacks.
+
+    Args:
+        scenario: a Scenario, a scenario file or a shipped scenario's name.
+        runs: Monte Carlo runs (independent noise and attack draws, one seed).
+        steps: override the scenario's run.steps.
+        seed: override the scenario's run.seed.
+        engine: "batched" (vectorised over runs), "reference" (the per-agent cores, filterpy)
+            or "auto" (batched unless `record` or the scenario needs the per-agent loop). Both
+            give the same numbers.
+        frame: "absolute" (the agents' own coordinates, as `testudo run`), "leader" (relative
+            to the leader's true state: exact, no float64 horizon) or "auto" (leader when
+            rho(A) > 1, absolute otherwise; absolute with `record`).
+        fast_draws: batched engine only: draw all noise from one generator (faster; not the
+            agents' own streams, so not comparable run by run with `testudo run`).
+        record: with runs=1, write the runtime's MCAP channels to this file.
+        on_progress: called with (agent-steps done, total) as the runs go.
+
+    Returns:
+        A Simulation: `ms` (runs, steps), `attack_share` (runs,), and the figures of
+        `testudo simulate --json` (`to_dict()`).
+    """
+    sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    chosen, chosen_frame = _choose(
+        sc, runs=runs, record=record, engine=engine, fast_draws=fast_draws, frame=frame
+    )
+    if record is not None:
+        try:  # as `run --out` does: the record's folder is made
+            record.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ArgumentError(f"record: cannot make {record.parent}: {e.strerror}") from None
+    t0 = time.perf_counter()
+    ms_runs, share = monte_carlo(
+        sc,
+        runs,
+        engine=chosen,
+        fast_draws=fast_draws,
+        on_progress=on_progress,
+        record=record,
+        frame=chosen_frame,
+    )
+    elapsed = time.perf_counter() - t0
+    figures = summary(sc, ms_runs, float(share.mean()), frame=chosen_frame)
+    figures.update(
+        engine=chosen,
+        draws="fast" if fast_draws else "reference",
+        elapsed_s=elapsed,
+        agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
+    )
+    return Simulation(figures=figures, scenario=sc, ms=ms_runs, attack_share=share)
+
+
+def summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Frame) -> dict:
+    """The figures of `simulate --json` from [run, step] errors (the floor: last quarter)."""
+    runs = ms_runs.shape[0]
+    verdict = judge(ms_runs.mean(axis=0), precision_horizon(sc).step, frame)
+    valid = ms_runs[:, : verdict["valid_steps"]]
+    with np.errstate(over="ignore", invalid="ignore"):
+        ms = ms_runs.mean(axis=0)
+        tail = max(1, valid.shape[1] // 4)
+        floors = valid[:, -tail:].mean(axis=1)
+        if runs > 1:
+            se = ms_runs.std(axis=0, ddof=1) / np.sqrt(runs)
+            floor_se = float(floors.std(ddof=1) / np.sqrt(runs))
+    return {
+        "scenario": sc.name,
+        "runs": runs,
+        "steps": sc.run.steps,
+        "seed": sc.run.seed,
+        "compensation": sc.compensation,
+        "controller": None if sc.controller is None else sc.controller.ref,
+        "controller_params": None if sc.controller is None else sc.controller.plain_params,
+        "frame": frame,
+        "ms_consensus_error": [float(v) for v in ms],
+        "ms_std_error": [float(v) for v in se] if runs > 1 else None,
+        "noise_floor": noise_floor(ms[: verdict["valid_steps"]]),
+        "noise_floor_std_error": floor_se if runs > 1 else None,
+        "final": float(ms[-1]),
+        **verdict,
+        "attack_rate_nominal": sc.attack.probability,
+        "attack_rate_effective": effective_attack_rate(sc.attack.probability, sc.attack.max_burst),
+        "attack_rate_measured": attack_rate,
+    }

@@ -1,0 +1,112 @@
+"""testudo.sweep: the noise floor over a grid of attack settings (testudo.agents.sweep).
+
+Every cell runs on the same draws (common random numbers), so differences between cells come
+from the attack settings, not from sampling noise. The floor is the mean of the last quarter
+of the valid steps: a floor, not zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from testudo.agents.sweep import sweep_grid, sweep_markov
+from testudo.analysis.plots import figure_sweep
+from testudo.api.results import Sweep
+from testudo.api.simulate import as_scenario, resolve_frame
+from testudo.errors import ArgumentError
+from testudo.scenario import COMPENSATION_MODES, Scenario
+
+
+def sweep(
+    scenario: Scenario | str | Path,
+    *,
+    alpha: Sequence[float] = tuple(np.linspace(0.0, 0.9, 10)),
+    max_burst: Sequence[int] = (1, 2, 4, 8),
+    runs: int = 100,
+    steps: int | None = None,
+    seed: int | None = None,
+    modes: Sequence[str] = COMPENSATION_MODES,
+    frame: Literal["auto", "absolute", "leader"] = "auto",
+    mean_loss: Sequence[float] | None = None,
+    mean_burst: Sequence[float] = (1.0, 2.0, 4.0, 8.0),
+    plots: Path | None = None,
+    on_cell: Callable[[], None] | None = None,
+) -> Sweep:
+    """The noise floor over a grid of attack settings, per compensation mode.
+
+    Args:
+        scenario: a Scenario, a scenario file or a shipped scenario's name (its scope,
+            targets and schedules are kept).
+        alpha: the Bernoulli attack probabilities (rows), each in [0, 1].
+        max_burst: the burst bounds d (columns), each >= 0.
+        runs: Monte Carlo runs per cell (the same draws in every cell).
+        steps: override the scenario's run.steps.
+        seed: override the scenario's run.seed.
+        modes: the compensation modes to sweep.
+        frame: "absolute", "leader" (relative to the leader's true state: exact, no float64
+            horizon) or "auto" (leader when rho(A) > 1).
+        mean_loss: sweep Gilbert-Elliott loss instead of Bernoulli: the stationary loss rates
+            (rows), each in [0, 1), with `mean_burst` (the mean bursts 1/r, columns, >= 1).
+        mean_burst: see `mean_loss`.
+        plots: write one heat map per mode to this directory (sweep-MODE.png).
+        on_cell: called once per finished cell.
+
+    Returns:
+        A Sweep: `noise_floor[mode]` (rows, cols) and the figures of `testudo sweep --json`
+        (noise_floor[row][col], null where not finite; precision_lost_from[row][col]).
+    """
+    markov = mean_loss is not None
+    rows = [float(v) for v in (mean_loss if markov else alpha)]
+    if markov:
+        cols: list = [float(v) for v in mean_burst]
+        if not all(0.0 <= v < 1.0 for v in rows):
+            raise ArgumentError(f"mean_loss: rates must lie in [0, 1), got {rows}")
+        if not all(v >= 1.0 for v in cols):
+            raise ArgumentError(f"mean_burst: mean bursts must be >= 1, got {cols}")
+    else:
+        cols = [int(v) for v in max_burst]
+        if not all(0.0 <= v <= 1.0 for v in rows):
+            raise ArgumentError(f"alpha: probabilities must lie in [0, 1], got {rows}")
+        if any(v < 0 for v in cols):
+            raise ArgumentError(f"max_burst: must be >= 0, got {cols}")
+    mode_list = [m.strip() for m in modes]
+    bad = [m for m in mode_list if m not in COMPENSATION_MODES]
+    if bad:
+        raise ArgumentError(f"modes: {bad[0]!r} is not one of {', '.join(COMPENSATION_MODES)}")
+    if runs < 1:
+        raise ArgumentError(f"runs: must be at least 1, got {runs}")
+    sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    own = sc.controller is not None  # its own controller: the per-agent loop, absolute
+    grid = sweep_markov if markov else sweep_grid
+    try:
+        out = grid(
+            sc,
+            rows,
+            cols,
+            mode_list,
+            runs,
+            on_cell=on_cell,
+            frame=resolve_frame(sc, "absolute" if own else frame),
+        )
+    except ValueError as exc:  # an argument the engine refuses (e.g. frame)
+        raise ArgumentError(f"sweep: {exc}") from None
+    if plots is not None:
+        out["plots"] = [str(p) for p in figure_sweep(out, plots)]
+    rk, ck = out["rows"], out["cols"]
+    with np.errstate(invalid="ignore"):
+        floors = {
+            m: np.array(g["noise_floor"], dtype=float)  # null (not finite) -> NaN
+            for m, g in out["modes"].items()
+        }
+    return Sweep(
+        figures=out,
+        scenario=sc,
+        rows=(rk, np.array(out[rk])),
+        cols=(ck, np.array(out[ck])),
+        noise_floor=floors,
+        diverged={m: np.array(g["diverged"], dtype=bool) for m, g in out["modes"].items()},
+    )
