@@ -35,6 +35,7 @@ from testudo.attack_config import (
 )
 from testudo.controller import ControllerSpec, load_controller
 from testudo.errors import ScenarioError
+from testudo.scenario_toml import data_of, dumps, merge, same
 from testudo.schema import Table, validate
 
 Compensation = Literal["predict", "hold", "none"]
@@ -333,6 +334,95 @@ class Scenario:
         """The scenario less its injections, replays and detector: the DoS-only network."""
         attack = dataclasses.replace(self.attack, inject=(), replay=())
         return dataclasses.replace(self, attack=attack, detector=DetectorConfig())
+
+    # -- built and changed from Python: through TOML text, so validated like a file --------
+
+    @classmethod
+    def from_arrays(
+        cls,
+        *,
+        A: Any,
+        B: Any,
+        C: Any,
+        Q: Any,
+        R: Any,
+        leader_x0: Any,
+        follower_x0: Any,
+        gains: Any,
+        edges: Any,
+        input_delay: int = 0,
+        output_delay: int = 0,
+        P0: Any = None,
+        leader_input: Any = 0.0,
+        offsets: Any = None,
+        steps: int = 200,
+        dt: float = 0.1,
+        seed: int = 1,
+        name: str = "from-arrays",
+        description: str | None = None,
+        attack: dict[str, Any] | None = None,
+        protocol: dict[str, Any] | None = None,
+        view: dict[str, Any] | None = None,
+    ) -> Scenario:
+        """A scenario from numpy arrays, validated like a file (one-line ScenarioError).
+
+        The model (1): x(k+1) = A x(k) + B u(k - input_delay) + w, w ~ N(0, Q), and
+        y(k) = C x(k - output_delay) + v, v ~ N(0, R). Agent 0 is the leader (`leader_x0`,
+        `leader_input`); follower i (1..N) starts at follower_x0[i-1] with gain gains[i-1]
+        (m x n) and formation offset offsets[i-1]. `edges`: (sender, receiver) or (sender,
+        receiver, weight) pairs. `attack`, `protocol` and `view` are their TOML tables as
+        dictionaries (docs/scenarios.md), e.g. attack={"probability": 0.3, "max_burst": 2}.
+        """
+        x0s = np.asarray(follower_x0, dtype=float)
+        followers = [{"x0": x0, "gain": G} for x0, G in zip(x0s, gains, strict=False)]
+        if len(followers) != max(len(x0s), len(gains)):
+            raise ScenarioError(
+                f"<from_arrays>: gains: {len(gains)} gains for {len(x0s)} followers' x0"
+            )
+        for f, off in zip(followers, [] if offsets is None else offsets, strict=False):
+            f["offset"] = off
+        data = {
+            "name": name,
+            "description": description,
+            "run": {"steps": steps, "dt": dt, "seed": seed},
+            "dynamics": {"A": A, "B": B, "C": C, "input_delay": input_delay,
+                         "output_delay": output_delay, "Q": Q, "R": R, "P0": P0},
+            "leader": {"x0": leader_x0, "input": leader_input},
+            "followers": followers,
+            "topology": {"edges": edges},
+            "attack": attack,
+            "protocol": protocol,
+            "view": view,
+        }  # fmt: skip
+        return parse_scenario(dumps(data), "<from_arrays>")
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with TOML keys changed, validated like a file (one-line ScenarioError).
+
+        Each keyword is a top-level key of the file: a dictionary updates that table key by
+        key (`attack={"max_burst": 4}` keeps the attack's other keys), None removes it, any
+        other value replaces it (`followers=[...]`, `name="x"`).
+        """
+        data = merge(data_of(self), changes)
+        try:  # self.path still anchors a relative controller file
+            return parse_scenario(dumps(data), self.path)
+        except ScenarioError as exc:
+            said = str(exc).removeprefix(f"{self.path}: ")
+            raise ScenarioError(f"{self.path} (replaced): {said}") from None
+
+    def to_toml(self) -> str:
+        """The scenario as TOML text (comments dropped) that loads back equal to it."""
+        text = dumps(data_of(self))
+        if not parse_scenario(text, self.path).equals(self):
+            raise ScenarioError(
+                f"{self.path}: to_toml: this scenario was changed in a way TOML cannot say "
+                "(use scenario.replace to change it)"
+            )
+        return text
+
+    def equals(self, other: object) -> bool:
+        """Every field equal (arrays element by element), where it came from aside."""
+        return isinstance(other, Scenario) and same(self, other)
 
 
 NO_ATTACK = AttackConfig(0.0, 0, "receiver", (), (), ())
