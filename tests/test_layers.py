@@ -37,8 +37,8 @@ FOLDERS = {
 BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 
 
-LAYER_1 = ("", "errors", "messages", "scenario", "scenarios", "schema", "attack_config",
-           "controller")  # fmt: skip
+LAYER_1 = ("", "errors", "messages", "scenario", "scenario_toml", "scenarios", "schema",
+           "attack_config", "controller")  # fmt: skip
 
 
 def layer(module: str) -> int:
