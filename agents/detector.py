@@ -73,7 +73,7 @@ class ResidualModel:
 
     @classmethod
     def of(cls, scenario: Scenario) -> ResidualModel:
-        # SciPy only with a detector on: an agent process without one never loads it (issue 12)
+        # SciPy only with a detector on: an agent process without one never loads it
         # all of it at construction, before the run: a first import mid-run stalled an agent
         # past the proxy's step timeout
         import scipy.linalg as sl

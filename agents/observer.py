@@ -38,7 +38,7 @@ def _logpdf(*args, **kwargs):
 def _kalman_filter_class() -> type:
     """filterpy.kalman.kalman_filter.KalmanFilter, loaded without filterpy's package __init__.
 
-    Those import all of filterpy and scipy.stats (0.8-1.5 s per process, issue 12), while
+    Those import all of filterpy and scipy.stats (0.8-1.5 s per process), while
     kalman_filter.py needs numpy, filterpy.common.helpers and, lazily, logpdf. The stand-in
     parents are removed again, so a later `import filterpy` runs the real package (which then
     reuses this module object).

@@ -142,7 +142,7 @@ def attack_free_floor(scenario: Scenario) -> float | None:
     G = step(np.zeros((size, V)), np.eye(V))
     if spectral_radius(F) >= 1:
         return None
-    # SciPy only for an unstable A: the launcher computes K before every run (issue 12)
+    # SciPy only for an unstable A: the launcher computes K before every run
     import scipy.linalg
 
     sigma = scipy.linalg.block_diag(*([R] * (N + 1) + [Q] * (N + 1)))

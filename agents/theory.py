@@ -66,7 +66,7 @@ def steady_state_kalman(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, P) of the steady-state filter on (A, C_bar, Q, R); P is the predicted covariance."""
     # SciPy only when a gain is computed: importing scipy.linalg costs ~0.45 s, and the
-    # launcher (agents/precision.py) needs none for a stable A (issue 12, start-up)
+    # launcher (agents/precision.py) needs none for a stable A (start-up)
     import scipy.linalg
 
     P = scipy.linalg.solve_discrete_are(A.T, C_bar.T, Q, R)

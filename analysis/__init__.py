@@ -3,7 +3,7 @@
 The package re-exports only the reader and the CSV export, which need numpy and mcap alone:
 the launcher imports the reader for its summary, and importing this package must not cost
 every run SciPy (testudo.analysis.metrics) and matplotlib (testudo.analysis.plots, .report),
-about 1.6 s (issue 12). Import those from their modules.
+about 1.6 s. Import those from their modules.
 """
 
 from testudo.analysis.export import export_csv as export_csv

@@ -4,7 +4,7 @@ One sequential pass over the file (testudo.analysis.mcap_scan) collects the meta
 message at once. It needs no summary section, so a file cut short by a crash (kill -9 of the
 recorder) is read up to its last complete chunk; the run is then trimmed to the steps for
 which every agent's state and the proxy's record are present, and a warning says how much was
-salvaged. Channels follow the MCAP contract of issue 3: topics are parsed with
+salvaged. Channels follow the MCAP contract of topics are parsed with
 :func:`testudo.network.names.parse`, never built here, and every message is decoded and
 validated as its type (testudo.network.names.message_type); null numbers read back as NaN.
 

@@ -1,4 +1,4 @@
-"""What every role does when the run's hub dies and comes back (issue 12).
+"""What every role does when the run's hub dies and comes back.
 
 When the hub (the router-mode session every process connects to) dies, each client loses its
 link: it sees every liveliness token of the run go, the hub's own ("router") included. Zenoh

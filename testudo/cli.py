@@ -121,7 +121,7 @@ FAST_EXIT = ("record", "router", "run")
 def exit_now(status: int) -> None:
     """End the process at once: the files and the Zenoh session are closed by now, and the
     interpreter's own teardown (numpy, zenoh) cost each process of a run ~0.1 s at the end,
-    which the run waits for (issue 12)."""
+    which the run waits for."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(status)

@@ -223,7 +223,7 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 
 def _start_dashboard(run: _Run) -> None:
-    """Start `testudo dashboard` (issue 5) and print its URL line once it serves."""
+    """Start `testudo dashboard` and print its URL line once it serves."""
     run.start("dashboard", run.role_args("dashboard"), finite=False, user="dashboard")
     log = run.logs / "dashboard.log"
 

@@ -7,7 +7,7 @@ is a valid float, an integral float a valid integer), bounds sit in the type
 "key.path: what is wrong".
 
 msgspec, not pydantic, because every process of a run loads the scenario: pydantic cost
-~280 ms of start-up per process (its import and building the models; issue 12), msgspec's
+~280 ms of start-up per process (its import and building the models), msgspec's
 Structs build in well under a millisecond, and msgspec is loaded anyway for the messages.
 """
 

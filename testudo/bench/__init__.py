@@ -1,4 +1,4 @@
-"""`testudo bench`: the speed figures of issue 6, each against a baseline from the same run."""
+"""`testudo bench`: the speed figures, each against a baseline from the same run."""
 
 from testudo.bench.figure import Context as Context
 from testudo.bench.figure import Figure as Figure

@@ -18,7 +18,7 @@ from testudo.agents.simulate import run_once
 from testudo.bench.figure import Context, Figure
 from testudo.scenario import load_scenario
 
-TARGET_SECONDS = 10.0  # issue 6: 1000 runs x 7 agents x 1000 steps in under 10 s
+TARGET_SECONDS = 10.0  # 1000 runs x 7 agents x 1000 steps in under 10 s
 
 
 def _timed(fn) -> tuple[float, float]:

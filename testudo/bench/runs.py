@@ -27,7 +27,7 @@ from testudo.scenario import load_scenario, shipped_dir
 
 WARM = 0.1  # leading fraction of the steps left out of the steady-state rate
 # Bigger fleets spread over processes, at least 2 (both cores do agent work). N = 1000 in 13
-# processes of 77, against 26 of 39: 1.60 steps/s, not 1.22, and 1.3 GiB, not 2.1 (issue 12).
+# processes of 77, against 26 of 39: 1.60 steps/s, not 1.22, and 1.3 GiB, not 2.1.
 MAX_PER_PROCESS = 80
 RUN_TIMEOUT_S = 600.0
 

@@ -1,4 +1,4 @@
-"""Figures of the Zenoh runtime (issue 6), each with its baseline measured in the same bench run.
+"""Figures of the Zenoh runtime, each with its baseline measured in the same bench run.
 
 - lockstep: `testudo run` of the 7-agent fleet (testudo/bench/fleet.py: 6 followers; its runs
   stay bounded under attack, so any number of steps is safe), one process per agent, proxy,

@@ -24,7 +24,8 @@ def agent(
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
 ) -> int:
-    """One agent process hosting agent --id I, or several (--ids 1,2,3).
+    """One agent process hosting agent --id I, or several (--ids 1,2,3): the agent core over
+    Zenoh (filter (6), predictor (7), protocol (9) or the scenario's own controller).
 
     Args:
         connect: the hub's endpoint(s), e.g. tcp/127.0.0.1:7447 (repeatable).

@@ -2,7 +2,7 @@
 
 Kept apart from testudo/commands/flags.py so that a role process (proxy, clock, recorder,
 router, agent) does not import tyro: the launcher's argv is parsed by testudo/commands/argv.py
-(issue 12: tyro cost ~160 ms of each role's start-up, import and parser).
+(tyro cost ~160 ms of each role's start-up, import and parser).
 """
 
 from __future__ import annotations

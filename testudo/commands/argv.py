@@ -1,4 +1,4 @@
-"""The argv of a role started by the launcher, parsed without tyro (issue 12).
+"""The argv of a role started by the launcher, parsed without tyro.
 
 The launcher (testudo/launcher.py) writes each role's command line itself, in one plain form:
 ``--flag value`` pairs, ``--flag`` alone for a bool, a repeatable flag once per value. This

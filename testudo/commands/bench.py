@@ -15,7 +15,7 @@ from testudo.scenario import find_scenario
 
 
 def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = None) -> int:
-    """Measure testudo's speed (issue 6): every figure with its baseline and the ratio.
+    """Measure testudo's speed: every figure with its baseline and the ratio.
 
     Figures whose part is not built yet print as "not measured" (null in JSON). No
     thresholds are enforced: the targets are in the notes.

@@ -23,7 +23,8 @@ def clock(
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
 ) -> int:
-    """The step clock: allows step 0 once every role is alive, then caps the step rate.
+    """The step clock: allows step 0 once every role is alive, then paces the steps; pause,
+    resume and single steps live.
 
     Args:
         connect: the hub's endpoint(s) (repeatable).

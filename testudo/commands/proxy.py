@@ -23,7 +23,12 @@ def proxy(
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
 ) -> int:
-    """The attack proxy: the only path between agents (Bernoulli DoS with bounded bursts).
+    """The attack proxy, the only path between agents: every fault model and live command.
+
+    It applies the scenario's Bernoulli DoS with bounded bursts, windows and periodic attacks,
+    Gilbert-Elliott loss, budgeted jammers, delay and jitter, false-data injection and replay;
+    checks every packet (malformed, late, foreign ones are refused and recorded); obeys live
+    attack commands; and publishes each step's record of fates.
 
     Args:
         connect: the hub's endpoint(s) (repeatable).

@@ -23,7 +23,8 @@ def record(
     segment_mib: int = 0,
     precision_horizon: int | None = None,
 ) -> int:
-    """Record every message of a run into an MCAP file until SIGTERM / Ctrl-C.
+    """Record every message of a run into an MCAP file (and its Foxglove channels) until
+    the run ends, SIGTERM or Ctrl-C; segment files with --segment-mib.
 
     Args:
         connect: the hub's endpoint(s) (repeatable).
