@@ -51,10 +51,9 @@ def _arrays_of(sc: testudo.Scenario) -> dict:
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
 def test_from_arrays_equals_the_loaded_file(path):
     sc = testudo.load_scenario(path)
-    kwargs = _arrays_of(sc)
-    if sc.controller is not None:  # its file is found next to the scenario
-        pytest.skip("a relative controller file needs the scenario's folder")
-    assert testudo.Scenario.from_arrays(**kwargs).equals(sc)
+    built = testudo.Scenario.from_arrays(**_arrays_of(sc), path=path)  # path: its controller
+    assert built.equals(sc)
+    assert not built.equals(sc.replace(run={"seed": sc.run.seed + 1}))
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)

@@ -46,13 +46,15 @@ def _run_python(code: str, where: str) -> dict:
     return namespace
 
 
-@pytest.mark.parametrize(("where", "code"), blocks("python"), ids=lambda v: str(v)[:40])
+@pytest.mark.parametrize(("where", "code"), blocks("python"), ids=[w for w, _c in blocks("python")])
 def test_python_block_runs(where, code, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     _run_python(code, where)
 
 
-@pytest.mark.parametrize(("where", "code"), blocks("sh example"), ids=lambda v: str(v)[:40])
+@pytest.mark.parametrize(
+    ("where", "code"), blocks("sh example"), ids=[w for w, _c in blocks("sh example")]
+)
 def test_shell_example_runs(where, code, tmp_path):
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     out = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", code], cwd=tmp_path, env=env,

@@ -363,6 +363,7 @@ class Scenario:
         attack: dict[str, Any] | None = None,
         protocol: dict[str, Any] | None = None,
         view: dict[str, Any] | None = None,
+        path: str | Path | None = None,
     ) -> Scenario:
         """A scenario from numpy arrays, validated like a file (one-line ScenarioError).
 
@@ -372,6 +373,8 @@ class Scenario:
         (m x n) and formation offset offsets[i-1]. `edges`: (sender, receiver) or (sender,
         receiver, weight) pairs. `attack`, `protocol` and `view` are their TOML tables as
         dictionaries (docs/scenarios.md), e.g. attack={"probability": 0.3, "max_burst": 2}.
+        `path` names the scenario in errors (default "<from_arrays>") and anchors a relative
+        [protocol] controller file, as a file's own path does.
         """
         x0s = np.asarray(follower_x0, dtype=float)
         followers = [{"x0": x0, "gain": G} for x0, G in zip(x0s, gains, strict=False)]
@@ -394,7 +397,7 @@ class Scenario:
             "protocol": protocol,
             "view": view,
         }  # fmt: skip
-        return parse_scenario(dumps(data), "<from_arrays>")
+        return parse_scenario(dumps(data), "<from_arrays>" if path is None else str(path))
 
     def replace(self, **changes: Any) -> Scenario:
         """A copy with TOML keys changed, validated like a file (one-line ScenarioError).
