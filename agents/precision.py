@@ -133,7 +133,9 @@ def attack_free_floor(scenario: Scenario) -> float | None:
         bu = mm(Bb, u)
         z_next = mm(A, zf) + bu + w - w[:1]  # (5); the leader's own w_0 is common to all
         xp_next = mm(A, post) + bu - w[:1]
-        hist_next = np.concatenate([w[:, None], hist[:, :-1]], axis=1)
+        # shift w(k) in, w(k-h2) out; with h2 = 0 nothing is remembered (hist[:, :-1] would
+        # keep a slot and leave F non-square)
+        hist_next = np.concatenate([w[:, None], hist], axis=1)[:, :h2]
         parts = (z_next[1:], xp_next, hist_next)
         return np.concatenate([p.reshape(-1, b) for p in parts])
 

@@ -69,7 +69,7 @@ class _Dynamics(Table, kw_only=True):
 
 class _Leader(Table, kw_only=True):
     x0: Vector
-    input: Vector | float = 0.0
+    input: Vector | float | None = None  # None: u_0 = 0 (any m); a number: m = 1 only
 
 
 class _Follower(Table, kw_only=True):
@@ -468,7 +468,11 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
     )
     dyn = Dynamics(_ro(A), _ro(B), _ro(C), d.input_delay, d.output_delay, _ro(Q), _ro(R), _ro(P0))
 
-    u0 = _vector(path, "leader.input", raw.leader.input, m)
+    u0 = (
+        np.zeros(m)
+        if raw.leader.input is None
+        else _vector(path, "leader.input", raw.leader.input, m)
+    )
     agents = [Agent(0, _ro(_vector(path, "leader.x0", raw.leader.x0, n)), None, _ro(np.zeros(n)))]
     for i, f in enumerate(raw.followers, start=1):
         key = f"followers[{i - 1}]"

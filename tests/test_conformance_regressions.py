@@ -1,0 +1,127 @@
+"""Named regressions: each scenario here is a failure the conformance suite (or issue 24's
+report) found, written out in full, with the test that failed on the code before the fix.
+
+docs/conformance.md lists them; tests/test_conformance.py is the property suite that finds
+them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from testudo import cli
+from testudo.agents.batched import simulate_batch
+from testudo.agents.precision import attack_free_floor, precision_horizon
+from testudo.scenario import parse_scenario
+
+EIGHT_FOLLOWERS = "".join("\n[[followers]]\nx0 = [0.5, 0.1]\ngain = {gain}\n" for _ in range(8))
+# The issue's report: a 2-state plant with an unstable A (|eig| = 1.028), C = I, h1 = 4,
+# h2 = 0, eight followers in a chain, no attack. `check` and `simulate` ended in numpy's
+# "LinAlgError: Last 2 dimensions of the array must be square": the precision horizon's
+# Lyapunov model kept one slot of remembered noise w(k-1) when there is none (h2 = 0).
+H2_ZERO = (
+    """name = "h2-zero"
+[run]
+steps = 100
+[dynamics]
+A = [[0.95, 0.2], [-0.3, 1.05]]
+B = [[0.0], [1.0]]
+C = [[1.0, 0.0], [0.0, 1.0]]
+input_delay = 4
+output_delay = 0
+Q = [[1e-3, 0.0], [0.0, 1e-3]]
+R = [[2e-3, 0.0], [0.0, 2e-3]]
+[leader]
+x0 = [1.0, 0.0]
+"""
+    + EIGHT_FOLLOWERS
+    + """
+[topology]
+edges = [[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 7], [7, 8]]
+"""
+)
+PRINTED = [[-0.1, -0.3]]  # the report's gains: A_x is not Schur (rho 1.147)
+DESIGNED = [[-0.28294117, 4.8698375]]  # `testudo design` of the report's file: rho 0.115
+
+
+def _cli(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def _write(tmp_path, text: str, name: str = "s.toml") -> str:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return str(path)
+
+
+def test_h2_zero_check_and_simulate_answer(tmp_path):
+    path = _write(tmp_path, H2_ZERO.replace("{gain}", str(PRINTED)))
+    rc, out, err = _cli(["check", path, "--json"])
+    assert (rc, err) == (0, "")  # an answer: not Schur, by how much
+    res = json.loads(out)
+    assert res["schur"] is False and res["rho_closed_loop"] == pytest.approx(1.147, abs=1e-3)
+    assert res["precision_horizon"] > 0
+    rc, out, err = _cli(["simulate", path, "--json", "--steps", "40"])
+    assert (rc, err) == (0, "")
+    assert len(json.loads(out)["ms_consensus_error"]) == 40
+
+
+def test_h2_zero_floor_model_against_monte_carlo():
+    """The Lyapunov floor with no remembered noise (h2 = 0) is the loop's measured floor."""
+    sc = parse_scenario(H2_ZERO.replace("{gain}", str(DESIGNED)), "h2-zero-designed.toml")
+    model = attack_free_floor(sc)
+    assert model is not None
+    ms = simulate_batch(sc.with_overrides(steps=400), 200, frame="leader").ms.mean(axis=0)
+    assert model == pytest.approx(ms[100:].mean(), rel=0.05)
+    hz = precision_horizon(sc)
+    assert hz.floor_model == "lyapunov" and hz.floor == model
+
+
+@pytest.mark.parametrize("h2", [0, 1, 3])
+def test_floor_model_is_square_for_every_output_delay(h2):
+    """The model's state: N n (z_i - z_0), (N + 1) n (x^_i - z_0), (N + 1) n h2 (w history)."""
+    text = H2_ZERO.replace("{gain}", str(DESIGNED)).replace(
+        "output_delay = 0", f"output_delay = {h2}"
+    )
+    sc = parse_scenario(text, "h2.toml")
+    assert np.isfinite(attack_free_floor(sc))
+
+
+# Found by the generator: a leader without `input` in a plant with m = 2 inputs was refused
+# ("leader.input: expected 2 numbers, got 1"): the default was the scalar 0.0.
+NO_LEADER_INPUT = """
+[dynamics]
+A = [[0.3, -0.4], [0.4, 0.3]]
+B = [[0.0, 0.0], [0.0, 0.0]]
+C = [[0.0, 0.0]]
+Q = [[0.0, 0.0], [0.0, 0.0]]
+R = [[0.0001]]
+[leader]
+x0 = [0.0, 0.0]
+[[followers]]
+x0 = [0.0, 0.0]
+gain = [[0.0, 0.0], [0.0, 0.0]]
+[topology]
+edges = [[0, 1]]
+[protocol]
+detector = "chi2"
+"""
+
+
+def test_omitted_leader_input_is_zero_for_any_m():
+    sc = parse_scenario(NO_LEADER_INPUT, "no-input.toml")
+    assert sc.leader_input.tolist() == [0.0, 0.0]
+
+
+def test_a_scalar_leader_input_still_needs_one_input():
+    text = NO_LEADER_INPUT.replace("x0 = [0.0, 0.0]\n[[", "x0 = [0.0, 0.0]\ninput = 0.5\n[[", 1)
+    with pytest.raises(ValueError, match=r"leader\.input: expected 2 numbers, got 1"):
+        parse_scenario(text, "scalar.toml")
