@@ -38,6 +38,7 @@ import functools
 import numpy as np
 
 from testudo.agents.transform import DelayFreeTransform
+from testudo.errors import ScenarioError
 from testudo.messages import Packet, Verdict, vector
 from testudo.scenario import Scenario
 
@@ -82,7 +83,15 @@ class ResidualModel:
         dyn = scenario.dynamics
         tr = DelayFreeTransform(dyn)
         A, C, Q, R = np.asarray(dyn.A), tr.C_bar, np.asarray(dyn.Q), np.asarray(dyn.R)
-        P = sl.solve_discrete_are(A.T, C.T, Q, R)  # P(k|k-1) in steady state
+        try:
+            P = sl.solve_discrete_are(A.T, C.T, Q, R)  # P(k|k-1) in steady state
+        except (np.linalg.LinAlgError, ValueError):
+            raise ScenarioError(
+                f"{scenario.path}: protocol.detector: the chi-square test needs the "
+                "steady-state Kalman filter (6), and its Riccati equation has no stabilising "
+                "solution here: (A, C_bar) is not detectable, or Q leaves a mode on the unit "
+                "circle unexcited"
+            ) from None
         S = C @ P @ C.T + R
         K = np.linalg.solve(S, C @ P).T
         fa = scenario.detector.false_alarm

@@ -125,3 +125,82 @@ def test_a_scalar_leader_input_still_needs_one_input():
     text = NO_LEADER_INPUT.replace("x0 = [0.0, 0.0]\n[[", "x0 = [0.0, 0.0]\ninput = 0.5\n[[", 1)
     with pytest.raises(ValueError, match=r"leader\.input: expected 2 numbers, got 1"):
         parse_scenario(text, "scalar.toml")
+
+
+# Found by test_every_command_answers: with the detector on, a plant whose steady-state
+# Kalman filter does not exist (A = 1, C = 0: not detectable) ended `check` and `simulate`
+# in scipy's "LinAlgError: Failed to find a finite solution" (agents/detector.py).
+UNDETECTABLE_WITH_DETECTOR = """
+[run]
+steps = 5
+[dynamics]
+A = [[1.0]]
+B = [[0.0]]
+C = [[0.0]]
+Q = [[0.0]]
+R = [[0.0001]]
+[leader]
+x0 = [0.0]
+[[followers]]
+x0 = [0.0]
+gain = [[0.0]]
+[[followers]]
+x0 = [0.0]
+gain = [[0.0]]
+[topology]
+edges = [[0, 1], [0, 2]]
+[protocol]
+detector = "chi2"
+"""
+
+
+@pytest.mark.parametrize("command", ["check", "simulate"])
+def test_detector_without_a_steady_state_filter_is_one_line(tmp_path, command):
+    path = _write(tmp_path, UNDETECTABLE_WITH_DETECTOR)
+    rc, out, err = _cli([command, path, "--json"])
+    assert (rc, out) == (2, "")
+    assert err.count("\n") == 1 and err.startswith(f"testudo: error: {path}: protocol.detector:")
+    assert "no stabilising solution" in err
+
+
+def test_without_the_detector_the_same_plant_gets_an_answer(tmp_path):
+    """The refusal is the detector's: Theorem 1 and the simulation still answer without it."""
+    path = _write(tmp_path, UNDETECTABLE_WITH_DETECTOR.replace('detector = "chi2"', ""))
+    rc, out, _ = _cli(["check", path, "--json"])
+    assert rc == 0 and json.loads(out)["observer_schur"] is False
+    rc, out, _ = _cli(["simulate", path, "--json"])
+    assert rc == 0 and json.loads(out)["ms_consensus_error"] == [0.0] * 5
+
+
+# Found by test_every_command_answers: `sweep` with the default --frame auto on an unstable
+# plant with an injection (the per-agent loop) picked the leader frame, then refused it:
+# "sweep: --frame leader: this scenario runs on the per-agent loop, absolute only".
+INJECTED_UNSTABLE = """
+[run]
+steps = 10
+[dynamics]
+A = [[1.1]]
+B = [[1.0]]
+C = [[1.0]]
+Q = [[1e-3]]
+R = [[1e-3]]
+[leader]
+x0 = [1.0]
+[[followers]]
+x0 = [0.0]
+gain = [[0.5]]
+[topology]
+edges = [[0, 1]]
+[[attack.inject]]
+value = [0.1]
+"""
+
+
+def test_sweep_auto_frame_is_absolute_on_the_per_agent_loop(tmp_path):
+    path = _write(tmp_path, INJECTED_UNSTABLE)
+    argv = ["sweep", path, "--json", "--alpha", "0,0.5", "--max-burst", "1", "--runs", "2"]
+    rc, out, err = _cli(argv)
+    assert (rc, err) == (0, "")
+    assert json.loads(out)["frame"] == "absolute"
+    rc, _, err = _cli([*argv, "--frame", "leader"])  # asked for: still refused, in one line
+    assert rc == 2 and "--frame leader: this scenario runs on the per-agent loop" in err

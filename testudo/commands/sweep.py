@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from testudo.agents.batched import batchable
 from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.commands.arg_types import ScenarioArg
@@ -128,7 +129,9 @@ def sweep(
                 mode_list,
                 runs,
                 on_cell=lambda: bar.advance(task),
-                frame=resolve_frame(sc, "absolute" if own else frame),
+                # auto: absolute where the per-agent loop runs (deception, detector), as
+                # `simulate` resolves it
+                frame=resolve_frame(sc, "absolute" if own else frame, absolute=not batchable(sc)),
             )
         except ValueError as exc:  # an argument the engine refuses (e.g. --frame)
             raise UsageError(f"sweep: {exc}") from None
