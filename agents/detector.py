@@ -37,6 +37,7 @@ import functools
 
 import numpy as np
 
+from testudo.agents.theory import SCHUR_MARGIN, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
 from testudo.errors import ScenarioError
 from testudo.messages import Packet, Verdict, vector
@@ -85,15 +86,19 @@ class ResidualModel:
         A, C, Q, R = np.asarray(dyn.A), tr.C_bar, np.asarray(dyn.Q), np.asarray(dyn.R)
         try:
             P = sl.solve_discrete_are(A.T, C.T, Q, R)  # P(k|k-1) in steady state
+            S = C @ P @ C.T + R
+            K = np.linalg.solve(S, C @ P).T
+            # scipy may return a solution that does not stabilise (A = 1, C = 1, Q = 0: P = 0)
+            stable = spectral_radius(A @ (np.eye(A.shape[0]) - K @ C)) < 1 - SCHUR_MARGIN
         except (np.linalg.LinAlgError, ValueError):
+            stable = False
+        if not stable:
             raise ScenarioError(
                 f"{scenario.path}: protocol.detector: the chi-square test needs the "
                 "steady-state Kalman filter (6), and its Riccati equation has no stabilising "
                 "solution here: (A, C_bar) is not detectable, or Q leaves a mode on the unit "
                 "circle unexcited"
-            ) from None
-        S = C @ P @ C.T + R
-        K = np.linalg.solve(S, C @ P).T
+            )
         fa = scenario.detector.false_alarm
         thresholds = tuple(float(chi2.ppf(1.0 - fa, d)) for d in range(dyn.n + 1))
         return cls(A, tr.B_bar, K, S, fa, thresholds)

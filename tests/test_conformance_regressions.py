@@ -204,3 +204,13 @@ def test_sweep_auto_frame_is_absolute_on_the_per_agent_loop(tmp_path):
     assert json.loads(out)["frame"] == "absolute"
     rc, _, err = _cli([*argv, "--frame", "leader"])  # asked for: still refused, in one line
     assert rc == 2 and "--frame leader: this scenario runs on the per-agent loop" in err
+
+
+def test_detector_refuses_a_riccati_solution_that_does_not_stabilise(tmp_path):
+    """Found by test_every_command_answers: A = 1, C = 1, Q = 0. scipy returns P = 0, whose
+    gain K = 0 leaves the filter's error at rho 1: `check` then died in the detector's
+    closed form (a singular Lyapunov equation, agents/estimation.py)."""
+    text = UNDETECTABLE_WITH_DETECTOR.replace("C = [[0.0]]", "C = [[1.0]]")
+    path = _write(tmp_path, text)
+    rc, out, err = _cli(["check", path, "--json"])
+    assert (rc, out) == (2, "") and "protocol.detector:" in err and err.count("\n") == 1
