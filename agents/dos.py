@@ -231,7 +231,8 @@ class AttackProcess:
         lead = hit.shape[:-1]  # the runs
         tau = None
         if self.models:
-            rec_hit = np.array(rec_hit, copy=True)
+            # per run: with scope "link" rec_hit is the schedule alone, one row for every run
+            rec_hit = np.array(np.broadcast_to(rec_hit, (*lead, len(self.followers))))
             exempt = off | (not self.enabled)
             for i, (m, proc) in enumerate(zip(self.models, self._procs, strict=True)):
                 on_edges, idx = self._units[i]

@@ -17,6 +17,7 @@ import pytest
 from testudo import cli
 from testudo.agents.batched import simulate_batch
 from testudo.agents.precision import attack_free_floor, precision_horizon
+from testudo.agents.simulate import run_once
 from testudo.scenario import parse_scenario
 
 EIGHT_FOLLOWERS = "".join("\n[[followers]]\nx0 = [0.5, 0.1]\ngain = {gain}\n" for _ in range(8))
@@ -214,3 +215,54 @@ def test_detector_refuses_a_riccati_solution_that_does_not_stabilise(tmp_path):
     path = _write(tmp_path, text)
     rc, out, err = _cli(["check", path, "--json"])
     assert (rc, out) == (2, "") and "protocol.detector:" in err and err.count("\n") == 1
+
+
+# Found by the suite (TESTUDO_CONFORMANCE=4): the Bernoulli DoS with scope "link" and any
+# receiver-scoped fault model (here a Gilbert-Elliott chain; a budget did it too) ended
+# `check` (its Monte Carlo of R runs) and `simulate` in "ValueError: non-broadcastable output
+# operand": with link scope the receivers' hits were one row for all runs (agents/dos.py).
+LINK_SCOPE_AND_A_RECEIVER_MODEL = """
+[run]
+steps = 5
+[dynamics]
+A = [[0.5, 0.0], [0.0, 0.5]]
+B = [[0.0], [1.0]]
+C = [[1.0, 0.0]]
+Q = [[1e-3, 0.0], [0.0, 1e-3]]
+R = [[1e-4]]
+[leader]
+x0 = [1.0, 0.0]
+[[followers]]
+x0 = [0.0, 0.0]
+gain = [[0.1, 0.2]]
+[[followers]]
+x0 = [0.0, 0.0]
+gain = [[0.1, 0.2]]
+[topology]
+edges = [[0, 1], [1, 2], [2, 1]]
+[attack]
+probability = 0.3
+max_burst = 2
+scope = "link"
+[[attack.windows]]
+agents = [1]
+start = 0
+stop = 2
+[[attack.markov]]
+mean_burst = 2.0
+mean_loss = 0.4
+"""
+
+
+def test_link_scope_with_a_receiver_model_in_every_engine(tmp_path):
+    sc = parse_scenario(LINK_SCOPE_AND_A_RECEIVER_MODEL, "link.toml").with_overrides(steps=40)
+    batch = simulate_batch(sc, 3, trajectories=True)
+    for r in range(3):
+        ref = run_once(sc, run=r)
+        np.testing.assert_array_equal(batch.attacked[r], ref.attacked)
+        np.testing.assert_allclose(batch.x[r], ref.x, rtol=1e-12, atol=1e-12)
+    assert ref.attacked[:2, 1].all()  # the window on agent 1, steps 0 and 1
+    assert batch.attacked[:, 2:].any() and batch.dropped.sum() > 0
+    path = _write(tmp_path, LINK_SCOPE_AND_A_RECEIVER_MODEL)
+    rc, out, err = _cli(["check", path, "--json"])
+    assert (rc, err) == (0, "") and json.loads(out)["attack_ms_growth"] is not None
