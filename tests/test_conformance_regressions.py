@@ -266,3 +266,14 @@ def test_link_scope_with_a_receiver_model_in_every_engine(tmp_path):
     path = _write(tmp_path, LINK_SCOPE_AND_A_RECEIVER_MODEL)
     rc, out, err = _cli(["check", path, "--json"])
     assert (rc, err) == (0, "") and json.loads(out)["attack_ms_growth"] is not None
+
+
+def test_run_refuses_an_unsupported_detector_before_starting_a_process(tmp_path):
+    """Found by test_run_equals_simulate_on_generated_scenarios: the launcher started the
+    run, the agent process refused the detector, and `run` ended with exit 1 ("agent/3
+    exited with status 2 while the run started")."""
+    path = _write(tmp_path, UNDETECTABLE_WITH_DETECTOR)
+    rc, out, err = _cli(["run", path, "--no-dashboard", "--out", str(tmp_path / "run")])
+    assert (rc, out) == (2, "") and err.count("\n") == 1
+    assert err.startswith(f"testudo: error: {path}: protocol.detector:")
+    assert not (tmp_path / "run").exists()  # refused before anything was made

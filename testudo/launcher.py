@@ -34,6 +34,7 @@ from pathlib import Path
 
 from rich.progress import Progress
 
+from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.analysis.reader import read_run
@@ -243,6 +244,8 @@ def launch(cfg: Launch) -> int:
     """Run `cfg` to the end (or to Ctrl-C); returns the exit status."""
     sc = load_scenario(cfg.scenario).with_overrides(steps=cfg.steps, seed=cfg.seed)
     _check(cfg, sc)
+    if sc.detector.kind != "none":  # a detector testudo cannot build: one line, no process
+        ResidualModel.of(sc)
     run_id = cfg.run_id or names.new_run_id()
     out = cfg.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{run_id}"
     out.mkdir(parents=True, exist_ok=True)
