@@ -28,6 +28,7 @@ from hypothesis import strategies as st
 from strategies import GENERATED, Space, scenario_dicts, scenario_texts, scenarios, to_toml
 from test_attack_runtime import by_step
 from test_runtime import assert_same_states, finish, launch, read_mcap, states
+from test_scenario_fuzz import NUMBER, WEIRD
 
 from testudo import cli
 from testudo.agents.batched import batchable, simulate_batch
@@ -63,6 +64,9 @@ def answer(argv: list[str]) -> tuple[int, str, str]:
 UNSUPPORTED = (
     r"protocol\.detector: the chi-square test needs the steady-state Kalman filter",
     r"--frame leader: not with deception attacks or the detector",
+    # design --attacks: the exact second moments cover chains per receiver only
+    r"--attacks: .* has no Bernoulli attack \(attack\.probability = 0\) and no",
+    r"--attacks: the exact attacked growth covers 'predict' compensation and receiver-scope",
 )
 
 
@@ -92,13 +96,15 @@ SMALL = Space(max_followers=5, steps=(5, 25))
 
 
 def commands_answer(path: str, *, steps: int | None = None) -> None:
-    """check, design, simulate, sweep (one small grid) and analyze of a simulate --record
+    """check, design (and --attacks), simulate, sweep (one small grid) and analyze of a
+    simulate --record
     each answer (assert_answer); `steps` overrides run.steps where a command takes --steps."""
     more = [] if steps is None else ["--steps", str(steps)]
     sc = load_scenario(path).with_overrides(steps=steps)
     got = assert_answer(["check", path, "--json"])
     assert got is None or got["scenario"] == sc.name
     assert_answer(["design", path, "--json"])
+    assert_answer(["design", path, "--json", "--attacks"])
     got = assert_answer(["simulate", path, "--json", "--runs", "2", *more])
     assert got is None or len(got["ms_consensus_error"]) == sc.run.steps
     grid = ["--alpha", "0,0.5", "--max-burst", "1", "--runs", "2", *more]
@@ -293,3 +299,37 @@ def test_run_equals_simulate_on_generated_scenarios(text: str, packed: bool) -> 
         want = read_mcap(Path(d) / "sim.mcap")
     assert_same_states(states(got), states(want))
     assert by_step(got, ("proxy", "step")) == by_step(want, ("proxy", "step"))
+
+
+@st.composite
+def edited(draw) -> str:
+    """A generated file with one to three random edits (numbers, lines, characters, a cut),
+    as tests/test_scenario_fuzz.py makes of the shipped ones."""
+    text = to_toml(draw(scenario_dicts(Space(steps=(5, 10)))))
+    for _ in range(draw(st.integers(1, 3))):
+        lines = text.splitlines()
+        kind = draw(st.sampled_from(["number", "number", "drop", "dup", "char", "cut"]))
+        if kind == "number" and (spots := list(NUMBER.finditer(text))):
+            m = spots[draw(st.integers(0, len(spots) - 1))]
+            text = text[: m.start()] + draw(st.sampled_from(WEIRD)) + text[m.end() :]
+        elif kind in ("drop", "dup") and lines:
+            i = draw(st.integers(0, len(lines) - 1))
+            lines[i : i + 1] = [] if kind == "drop" else [lines[i], lines[i]]
+            text = "\n".join(lines)
+        elif kind == "char" and text:
+            i = draw(st.integers(0, len(text) - 1))
+            text = text[:i] + draw(st.sampled_from("[]{}=,\"'#\n0-.x")) + text[i + 1 :]
+        elif text:
+            text = text[: draw(st.integers(0, len(text)))]
+    return text
+
+
+@bounded(150)
+@given(text=edited())
+def test_edited_generated_files_load_or_fail_in_one_line(text: str) -> None:
+    """The loader on randomly edited generated files: a Scenario, or one ScenarioError line
+    naming the file (the CLI's side of it is test_scenario_fuzz's, on the shipped files)."""
+    try:
+        parse_scenario(text, GENERATED)
+    except ScenarioError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith(f"{GENERATED}: "), str(exc)
