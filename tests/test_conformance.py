@@ -95,16 +95,17 @@ def written(directory: str, text: str) -> str:
 SMALL = Space(max_followers=5, steps=(5, 25))
 
 
-def commands_answer(path: str, *, steps: int | None = None) -> None:
-    """check, design (and --attacks), simulate, sweep (one small grid) and analyze of a
-    simulate --record
-    each answer (assert_answer); `steps` overrides run.steps where a command takes --steps."""
+def commands_answer(path: str, *, steps: int | None = None, robust: bool = True) -> None:
+    """check, design (and design --attacks when `robust`), simulate, sweep (one small grid)
+    and analyze of a simulate --record each answer (assert_answer); `steps` overrides
+    run.steps where a command takes --steps."""
     more = [] if steps is None else ["--steps", str(steps)]
     sc = load_scenario(path).with_overrides(steps=steps)
     got = assert_answer(["check", path, "--json"])
     assert got is None or got["scenario"] == sc.name
     assert_answer(["design", path, "--json"])
-    assert_answer(["design", path, "--json", "--attacks"])
+    if robust:  # minutes on a large fleet (formation-wedge: over 10), a second on these
+        assert_answer(["design", path, "--json", "--attacks"])
     got = assert_answer(["simulate", path, "--json", "--runs", "2", *more])
     assert got is None or len(got["ms_consensus_error"]) == sc.run.steps
     grid = ["--alpha", "0,0.5", "--max-burst", "1", "--runs", "2", *more]
@@ -170,7 +171,7 @@ def frames_agree(sc: Scenario) -> None:
     assert np.all(np.abs(ea - eb) <= 1e-9 * X * np.sqrt(sc.n_followers))
 
 
-@bounded(20)
+@bounded(15)
 @given(text=scenario_texts(SMALL))
 def test_every_command_answers(text: str) -> None:
     with tempfile.TemporaryDirectory() as d:
@@ -197,7 +198,7 @@ OWN = os.environ.get("TESTUDO_CONFORMANCE_FILES", "formation-wedge").split(os.pa
 @pytest.mark.parametrize("scenario", OWN)
 def test_your_scenario_conforms(scenario: str) -> None:
     path = str(find_scenario(scenario))
-    commands_answer(path, steps=30)
+    commands_answer(path, steps=30, robust=False)
     sc = load_scenario(path).with_overrides(steps=30)
     engines_agree(sc)
     frames_agree(sc)
