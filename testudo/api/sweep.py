@@ -13,6 +13,7 @@ from typing import Literal
 
 import numpy as np
 
+from testudo.agents.batched import batchable
 from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
@@ -90,7 +91,9 @@ def sweep(
             mode_list,
             runs,
             on_cell=on_cell,
-            frame=resolve_frame(sc, "absolute" if own else frame),
+            # auto: absolute where the per-agent loop runs (deception, detector), as
+            # `simulate` resolves it
+            frame=resolve_frame(sc, "absolute" if own else frame, absolute=not batchable(sc)),
         )
     except ValueError as exc:  # an argument the engine refuses (e.g. frame)
         raise ArgumentError(f"sweep: {exc}") from None
