@@ -1,0 +1,659 @@
+"""The exact noise floor under attack: stationary second moments of the whole attacked loop.
+
+The loop of agents/batched.py in the leader frame (offsets taken off: (A - I) f_i = 0), with
+the steady-state Kalman gain K of (6), is a Markov jump linear system (MJLS)
+
+    x(k+1) = M_theta(k) x(k) + c_theta(k) + G_theta(k) n(k),    n(k) = (v_a(k), w_a(k)),
+
+theta(k) the attack pattern of step k. Its state x(k), at the start of step k:
+
+- e_i = z_i - z_0 - f_i per follower (3), (5);
+- eps_a = z_a - x^_a(k|k-1) per agent, leader included: the filter's error (6), which no
+  attack touches (it keeps the jump matrices block triangular);
+- the history w_a(k-1), ..., w_a(k-h2) per agent: the coloured noise of y~ (4), which the
+  filter ignores (it uses R as is), as the code does;
+- w_0(k-1): the leader's step z_0(k) - A z_0(k-1) - B_bar u_0, which the copies lose;
+- per edge j -> i, the receiver's copy of x^_j (7)-(8); with "hold" also the sender's input
+  of its last delivered packet and each follower's u_i(k-1); with "none" d_0 = z_0(k) -
+  z_0(k-1) (and z_0 itself unless A = I): a stale copy loses the leader's absolute motion.
+
+Per step (the order of agents/batched.py): Kalman update x^(k|k) = xp + K (C_bar (e - omega)
++ v - C_bar xp), omega = sum_p A^p w(k-1-p); a delivered copy becomes x^_j(k|k), a dropped one
+is propagated ("predict": A x - w_0(k-1), "hold": + B_bar u_j, "none": - d_0); u_i by (9);
+e and xp advance by (5) and the filter's predict, both less w_0(k).
+
+The modes are the attack chains that are Markov (agents/chains.py): per receiver (scope
+"receiver") or per link (scope "link"), the Bernoulli run length 0..d and the Gilbert-Elliott
+chains. With S_theta = E[x x^T 1{theta}] and q_theta = E[x 1{theta}] (Costa, Fragoso & Marques,
+"Discrete-time Markov jump linear systems", ch. 3, Prop. 3.35, and ch. 4 for the noise):
+
+    q'_theta = M_theta t_theta + pi_theta c_theta,
+    S'_theta = M_theta T_theta M_theta^T + M_theta t_theta c_theta^T + c_theta t_theta^T
+               M_theta^T + pi_theta (c_theta c_theta^T + G_theta Sigma G_theta^T),
+
+T_theta = sum_s P(s -> theta) S_s (and t likewise), pi the modes' distribution. The loop is
+mean-square stable iff the spectral radius of the homogeneous part is below 1 (ch. 3, Th.
+3.9); then the map has one fixed point, the stationary second moment, found here by
+iteration (one mode: the Lyapunov equation, by doubling). The floor is the trace of its e
+blocks, averaged over the followers.
+
+The jump matrices are block triangular over the strongly connected groups of the follower
+graph, so follower i's second moment needs only i's upstream closure (its group and every
+group that reaches it) and the chains of the receivers in it: the sinks' closures are solved,
+one by one. Limits: MAX_MODES joint modes and MAX_STATE states per closure.
+
+The simulator's filter starts from P0 with a time-varying gain K(k); K(k) tends to the
+steady-state K of the Riccati equation, so the floor is the same; the transient from x0 and
+P0 (`settle_step`) uses K(k) itself. It assumes every sender heard from step 0 (the engine
+leaves a sender out of (9) until its first packet, at most d steps), and Gilbert-Elliott
+chains that start from the chain's step, not from "good": both touch the first steps only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from testudo.agents.chains import Chain, follower_groups
+from testudo.agents.theory import spectral_radius, steady_state_kalman
+from testudo.agents.transform import DelayFreeTransform
+from testudo.scenario import Scenario
+
+MAX_MODES = 1024  # joint attack modes of one closure
+MAX_STATE = 96  # states of one closure's MJLS
+MAX_ITER = 200_000  # fixed-point iterations of the stationary second moment
+SETTLE_FRACTION = 0.01  # settle_step: |E||e||^2 - floor| <= this share of the floor
+MAX_SETTLE = 100_000
+MONTE_CARLO = "monte carlo (leader frame, 16 runs x 300 steps, second half)"  # precision.py
+
+
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    """One attack chain of the loop and the edges (receiver, sender) it drops when it hits."""
+
+    chain: Chain
+    edges: tuple[tuple[int, int], ...]
+
+
+def not_exact(scenario: Scenario) -> str | None:
+    """Why the exact floor does not apply to `scenario` (None: it applies)."""
+    att = scenario.attack
+    why = []
+    if scenario.compensation not in ("predict", "hold", "none"):
+        why.append(f"compensation {scenario.compensation!r}")
+    if scenario.controller is not None:
+        why.append(f"the [protocol] controller {scenario.controller.name}")
+    if scenario.detector.kind != "none":
+        why.append("the detector")
+    for name, on in (("windows", att.windows), ("periodic attacks", att.periodic),
+                     ("the budget model", att.budget), ("delays", att.delay),
+                     ("injection", att.inject), ("replay", att.replay)):  # fmt: skip
+        if on:
+            why.append(name)
+    if any(m.reach.start or m.reach.stop is not None for m in att.markov):
+        why.append("a Gilbert-Elliott chain with start/stop")
+    if why:
+        return ", ".join(why) + ": not a stationary Markov chain of the built-in loop"
+    return None
+
+
+def attack_units(scenario: Scenario) -> list[Unit]:
+    """Every attack chain: the Bernoulli run length per receiver or per link (targets only)
+    and each Gilbert-Elliott chain per unit; a link's and a receiver's chains are combined."""
+    att = scenario.attack
+    by_unit: dict[Any, Chain] = {}
+
+    def add(unit: Any, chain: Chain) -> None:
+        by_unit[unit] = chain if unit not in by_unit else by_unit[unit].combined(chain)
+
+    pairs = [(r.id, s) for r in scenario.agents[1:] for s, _ in scenario.in_neighbours(r.id)]
+    if att.probability > 0 and att.max_burst > 0:
+        for i in att.targets:
+            units = [i] if att.scope == "receiver" else [(i, s) for r, s in pairs if r == i]
+            for u in units:
+                add(u, Chain.bernoulli(att.probability, att.max_burst))
+    for m in att.markov:
+        ge = Chain.gilbert_elliott(m.p, m.r, m.loss_good, m.loss_bad)
+        for u in m.reach.units:
+            add(u if isinstance(u, int) else (u[1], u[0]), ge)
+    out = []
+    for u, chain in by_unit.items():
+        if isinstance(u, int):
+            out.append(Unit(chain, tuple((r, s) for r, s in pairs if r == u)))
+        else:
+            out.append(Unit(chain, (u,)))
+    return [x for x in out if x.edges and x.chain.hit.any()]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class NoisyJumpSystem:
+    """One closure's MJLS: jump matrices M, affine terms c, noise covariances W = G Sigma G^T.
+
+    Attributes:
+        M: [mode, s, s]; c: [mode, s] (zero but for "none"); W: [mode, s, s].
+        P: per unit, its chain's transition matrix (rows: from); modes in itertools.product
+            order of the units' states.
+        e_index: per follower of the closure (1-based id), the slice of its e_i.
+    """
+
+    M: np.ndarray
+    c: np.ndarray
+    W: np.ndarray
+    P: tuple[np.ndarray, ...]
+    e_index: dict[int, slice]
+
+    @property
+    def size(self) -> int:
+        return self.M.shape[1]
+
+    @functools.cached_property
+    def dense(self) -> np.ndarray | None:
+        """The joint chain's P^T as one matrix, when small enough to beat axis-wise sums."""
+        if len(self.M) > 256:
+            return None
+        P = np.ones((1, 1))
+        for Pk in self.P:  # itertools.product order: the first unit varies slowest
+            P = np.kron(P, Pk)
+        return P.T.copy()
+
+    def carry(self, S: np.ndarray) -> np.ndarray:
+        """sum_s P(s -> theta) S_s for [mode, ...] arrays (the units' chains are independent)."""
+        if self.dense is not None:
+            return (self.dense @ S.reshape(len(S), -1)).reshape(S.shape)
+        sizes = tuple(len(P) for P in self.P)
+        T = S.reshape((*sizes, *S.shape[1:]))
+        for axis, P in enumerate(self.P):
+            T = np.moveaxis(np.tensordot(P, T, axes=([0], [axis])), 0, axis)
+        return T.reshape(S.shape)
+
+    def stationary_modes(self) -> np.ndarray:
+        """pi over the joint modes: the product of each chain's stationary distribution."""
+        pi = np.ones(1)
+        for P in self.P:
+            vals, vecs = np.linalg.eig(P.T)
+            v = np.real(vecs[:, np.argmin(np.abs(vals - 1))])
+            pi = np.kron(pi, v / v.sum())
+        return pi
+
+    def step(self, S, q, pi):
+        """One step of the first and second moments: (S, q) of x(k) by mode of step k-1."""
+        T, t = self.carry(S), self.carry(q)
+        Mt = np.einsum("aij,aj->ai", self.M, t)
+        S2 = self.M @ T @ np.transpose(self.M, (0, 2, 1))
+        cross = Mt[:, :, None] * self.c[:, None, :]
+        S2 += cross + np.transpose(cross, (0, 2, 1))
+        S2 += pi[:, None, None] * (self.c[:, :, None] * self.c[:, None, :] + self.W)
+        return S2, Mt + pi[:, None] * self.c
+
+    def growth(self) -> float:
+        """Spectral radius of the homogeneous second-moment map: the per-step growth of
+        E||x||^2 (ch. 3, Th. 3.9). The jump matrices are block triangular over the strongly
+        connected parts of their joint pattern (the filter's errors, each follower group with
+        its copies, ...), and so is the map: its radius is the largest of the blocks' maps,
+        each with only the chains its block depends on."""
+        pattern = (np.abs(self.M) > 0).any(axis=0)
+        sizes = tuple(len(P) for P in self.P)
+        worst = 0.0
+        for idx in follower_groups(pattern):
+            sub = self.M[:, idx][:, :, idx].reshape(*sizes, len(idx), len(idx))
+            keep = [ax for ax in range(len(sizes))
+                    if not np.allclose(sub, sub.take([0], axis=ax), rtol=0, atol=0)]  # fmt: skip
+            for ax in reversed(range(len(sizes))):
+                if ax not in keep:
+                    sub = sub.take(0, axis=ax)
+            block = NoisyJumpSystem(
+                sub.reshape(-1, len(idx), len(idx)), np.zeros(0), np.zeros(0),
+                tuple(self.P[ax] for ax in keep), {},
+            )  # fmt: skip
+            worst = max(worst, block.block_growth())
+        return worst
+
+    def block_growth(self) -> float:
+        """The radius of this system's map: a dense eigenproblem when small (ARPACK beyond;
+        X -> M X M^T has eigenvalues lambda_i lambda_j, so a complex pair of M puts three of
+        one modulus on top, where plain power iteration oscillates)."""
+        modes, s = self.M.shape[:2]
+        if modes == 1:
+            return spectral_radius(self.M[0]) ** 2
+        dim = modes * s * s
+        if dim <= 300:
+            P = np.ones((1, 1))
+            for Pk in self.P:
+                P = np.kron(P, Pk)
+            KM = np.einsum("tai,tbj->tabij", self.M, self.M).reshape(modes, s * s, s * s)
+            L = (P.T[:, :, None, None] * KM[:, None]).transpose(0, 2, 1, 3).reshape(dim, dim)
+            return spectral_radius(L)
+        # SciPy only here: the launcher's precision horizon loads none for a stable A
+        import scipy.sparse.linalg
+
+        op = scipy.sparse.linalg.LinearOperator(
+            (dim, dim), matvec=lambda v: self._map(v.reshape(modes, s, s)).ravel(), dtype=float
+        )
+        # The map keeps the PSD cone: start inside it, where its Perron vector lives.
+        v0 = np.broadcast_to(np.eye(s), (modes, s, s)).ravel() / modes
+        vals = scipy.sparse.linalg.eigs(op, k=1, which="LM", v0=v0, tol=1e-12, ncv=24,
+                                        return_eigenvectors=False)  # fmt: skip
+        return float(np.abs(vals).max())
+
+    def key(self) -> bytes:
+        """Equal keys: the same problem (a closure repeated elsewhere in the graph)."""
+        parts = [self.M, self.c, self.W, *self.P]
+        order = np.array([sl.start for sl in self.e_index.values()])
+        return b"|".join(np.ascontiguousarray(x).tobytes() for x in (*parts, order))
+
+    def _map(self, S: np.ndarray) -> np.ndarray:
+        return self.M @ self.carry(S) @ np.transpose(self.M, (0, 2, 1))
+
+
+def _closure_layout(scenario: Scenario, closure: Sequence[int]):
+    """Edges into the closure (receiver, sender) and the state's slices."""
+    dyn, mode = scenario.dynamics, scenario.compensation
+    n, m, h2 = dyn.n, dyn.m, dyn.h2
+    agents = [0, *closure]
+    edges = [(i, j) for i in closure for j, _ in scenario.in_neighbours(i)]
+    layout: dict[tuple, slice] = {}
+    pos = 0
+
+    def put(key: tuple, width: int) -> None:
+        nonlocal pos
+        layout[key] = slice(pos, pos + width)
+        pos += width
+
+    for i in closure:
+        put(("e", i), n)
+    for a in agents:
+        put(("eps", a), n)
+        for p in range(h2):
+            put(("hist", a, p), n)
+    put(("w0prev",), n)
+    for q in edges:
+        put(("est", q), n)
+    if mode == "hold":
+        for q in edges:
+            put(("lu", q), m)
+        for i in closure:
+            put(("uprev", i), m)
+    if mode == "none" and edges:  # a stale copy loses the leader's absolute motion
+        put(("d0",), n)
+        if not np.array_equal(np.array(dyn.A), np.eye(n)):
+            put(("z0",), n)
+    return agents, edges, layout, pos
+
+
+def closure_system(scenario: Scenario, closure: Sequence[int], K: np.ndarray) -> NoisyJumpSystem:
+    """The MJLS of one upstream-closed set of followers (1-based ids), Kalman gain K (zero:
+    no update, the steps k < h2 of (1))."""
+    return ClosureFamily.of(scenario, closure).at(K)
+
+
+def _closure_parts(scenario: Scenario, closure: Sequence[int], K: np.ndarray) -> tuple:
+    """(M, c, G, Sigma, P, e_index) of one closure at gain K (agents/batched.py's loop)."""
+    dyn, mode = scenario.dynamics, scenario.compensation
+    n, l, h2 = dyn.n, dyn.l, dyn.h2
+    A = np.array(dyn.A)
+    tf = DelayFreeTransform(dyn)
+    Bb, Cb = tf.B_bar, tf.C_bar
+    u0 = np.array(scenario.leader_input, dtype=float)
+    agents, edges, L, s = _closure_layout(scenario, closure)
+    weight = {(i, j): w for i in closure for j, w in scenario.in_neighbours(i)}
+    gains = {a.id: np.array(a.gain) for a in scenario.agents[1:]}
+    Ap = [np.linalg.matrix_power(A, p) for p in range(h2)]
+    nv = len(agents) * (l + n)
+    units = [u for u in attack_units(scenario) if any(e in edges for e in u.edges)]
+
+    def blk(x: np.ndarray, key: tuple) -> np.ndarray:
+        return x[L[key]]
+
+    def step(x: np.ndarray, noise: np.ndarray, one: np.ndarray, dropped: set) -> np.ndarray:
+        """x(k+1) for state columns x [s, b], noise columns [nv, b], the constant `one` [b]."""
+        b = x.shape[1]
+        v = {a: noise[k * l : (k + 1) * l] for k, a in enumerate(agents)}
+        w = {a: noise[len(agents) * l + k * n : len(agents) * l + (k + 1) * n]
+             for k, a in enumerate(agents)}  # fmt: skip
+        zero = np.zeros((n, b))
+        e = {0: zero, **{i: blk(x, ("e", i)) for i in closure}}
+        post = {}
+        err = {}  # z_a - x^_a(k|k)
+        for a in agents:
+            eps = blk(x, ("eps", a))
+            omega = sum((Ap[p] @ blk(x, ("hist", a, p)) for p in range(h2)), zero)
+            err[a] = eps - K @ (Cb @ (eps - omega) + v[a])  # (4), (6)
+            post[a] = e[a] - err[a]
+        w0prev = blk(x, ("w0prev",))
+        out = np.zeros((s, b))
+        est = {}
+        for q in edges:
+            i, j = q
+            old = blk(x, ("est", q))
+            if q not in dropped:
+                est[q] = post[j]
+            elif mode == "predict":
+                est[q] = A @ old - w0prev  # (7)-(8), u^ = u_0
+            elif mode == "hold":
+                est[q] = A @ old + Bb @ blk(x, ("lu", q)) - w0prev
+            else:
+                est[q] = old - blk(x, ("d0",))
+            out[L[("est", q)]] = est[q]
+            if mode == "hold":
+                sent = blk(x, ("uprev", j)) if j else np.zeros((dyn.m, b))
+                out[L[("lu", q)]] = blk(x, ("lu", q)) if q in dropped else sent
+        u = {0: np.zeros((dyn.m, b))}
+        for i in closure:  # (9) in the leader frame: u_0 cancels
+            drive = sum((weight[q] * (est[q] - post[i]) for q in edges if q[0] == i), zero)
+            u[i] = gains[i] @ drive
+            out[L[("e", i)]] = A @ e[i] + Bb @ u[i] + w[i] - w[0]  # (5)
+            if mode == "hold":
+                out[L[("uprev", i)]] = u[i]
+        for a in agents:
+            out[L[("eps", a)]] = A @ err[a] + w[a]  # (5) less the filter's predict
+            if h2:
+                out[L[("hist", a, 0)]] = w[a]
+                for p in range(1, h2):
+                    out[L[("hist", a, p)]] = blk(x, ("hist", a, p - 1))
+        out[L[("w0prev",)]] = w[0]
+        if ("d0",) in L:  # z_0(k+1) - z_0(k) = (A - I) z_0(k) + B_bar u_0 + w_0(k)
+            drift = (Bb @ u0)[:, None] * one + w[0]
+            z0 = blk(x, ("z0",)) if ("z0",) in L else None
+            out[L[("d0",)]] = drift if z0 is None else (A - np.eye(n)) @ z0 + drift
+            if z0 is not None:
+                out[L[("z0",)]] = A @ z0 + drift
+        return out
+
+    Ms, cs, Gs = [], [], []
+    sigma = np.zeros((nv, nv))
+    R, Q = np.array(dyn.R), np.array(dyn.Q)
+    for k in range(len(agents)):
+        sigma[k * l : (k + 1) * l, k * l : (k + 1) * l] = R
+        o = len(agents) * l + k * n
+        sigma[o : o + n, o : o + n] = Q
+    one = np.eye(1, s + 1 + nv, s)[0]
+    for theta in itertools.product(*(range(len(u.chain.hit)) for u in units)):
+        dropped = {e for u, t in zip(units, theta, strict=True) if u.chain.hit[t] for e in u.edges}
+        # one call: the columns of M, then c (the constant 1), then G (a unit noise each)
+        cols = step(np.eye(s, s + 1 + nv), np.eye(nv, s + 1 + nv, s + 1), one, dropped)
+        Ms.append(cols[:, :s])
+        cs.append(cols[:, s])
+        Gs.append(cols[:, s + 1 :])
+    e_index = {i: L[("e", i)] for i in closure}
+    P = tuple(u.chain.P for u in units)
+    return np.array(Ms), np.array(cs), np.array(Gs), sigma, P, e_index
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ClosureFamily:
+    """One closure's MJLS as a function of the Kalman gain: M, c and G are affine in K (K
+    enters once, in the update (6)), so the filter's K(k) from P0 costs one sum per step."""
+
+    base: tuple  # (M, c, G) at K = 0
+    slopes: tuple  # per entry (a, b) of K: (M, c, G) at K = E_ab less the base
+    sigma: np.ndarray
+    P: tuple[np.ndarray, ...]
+    e_index: dict[int, slice]
+
+    @classmethod
+    def of(cls, scenario: Scenario, closure: Sequence[int]) -> ClosureFamily:
+        dyn = scenario.dynamics
+        zero = np.zeros((dyn.n, dyn.l))
+        M0, c0, G0, sigma, P, e_index = _closure_parts(scenario, closure, zero)
+        slopes = []
+        for a, b in itertools.product(range(dyn.n), range(dyn.l)):
+            E = zero.copy()
+            E[a, b] = 1.0
+            M1, c1, G1 = _closure_parts(scenario, closure, E)[:3]
+            slopes.append((M1 - M0, c1 - c0, G1 - G0))
+        return cls((M0, c0, G0), tuple(slopes), sigma, P, e_index)
+
+    def at(self, K: np.ndarray) -> NoisyJumpSystem:
+        M, c, G = (x.copy() for x in self.base)
+        for k, (dM, dc, dG) in zip(K.ravel(), self.slopes, strict=True):
+            if k:
+                M += k * dM
+                c += k * dc
+                G += k * dG
+        W = G @ self.sigma @ np.transpose(G, (0, 2, 1))
+        return NoisyJumpSystem(M, c, W, self.P, self.e_index)
+
+
+def initial_state(scenario: Scenario, sys_layout: dict, size: int) -> np.ndarray:
+    """x(0) in the leader frame: e_i = x0_i - x0_0 - f_i, eps = 0 (x^(0) = x(0), as the engine
+    starts), the copies as the senders' x^(0) (the engine leaves them out until heard)."""
+    x0 = {a.id: np.array(a.x0, dtype=float) - np.array(a.offset) for a in scenario.agents}
+    rel = {a: x0[a] - x0[0] for a in x0}
+    s0 = np.zeros(size)
+    for key, sl in sys_layout.items():
+        if key[0] == "e":
+            s0[sl] = rel[key[1]]
+        elif key[0] == "est":
+            s0[sl] = rel[key[1][1]]
+        elif key[0] == "z0":
+            s0[sl] = x0[0]
+    return s0
+
+
+def stationary(sys: NoisyJumpSystem) -> np.ndarray:
+    """sum_theta S_theta at the fixed point of the moments' map (mean-square stable loop)."""
+    pi = sys.stationary_modes()
+    modes, s = sys.M.shape[:2]
+    if modes == 1:  # the Lyapunov equation S = M S M^T + N, by doubling (Smith)
+        M, c = sys.M[0], sys.c[0]
+        Mq = M @ np.linalg.solve(np.eye(s) - M, c)
+        S = np.outer(Mq, c) + np.outer(c, Mq) + np.outer(c, c) + sys.W[0]
+        for _ in range(200):
+            dS = M @ S @ M.T
+            S, M = S + dS, M @ M
+            if np.abs(dS).max() <= 1e-18 * np.abs(S).max():
+                break
+        return S
+    source = pi[:, None, None] * (sys.c[:, :, None] * sys.c[:, None, :] + sys.W)
+    if np.any(sys.c):  # first moments: q = M carry(q) + pi c, then their cross terms
+        q = _iterate(lambda q: np.einsum("aij,aj->ai", sys.M, sys.carry(q)), pi[:, None] * sys.c)
+        Mt = np.einsum("aij,aj->ai", sys.M, sys.carry(q))
+        cross = Mt[:, :, None] * sys.c[:, None, :]
+        source = source + cross + np.transpose(cross, (0, 2, 1))
+    return _iterate(sys._map, source).sum(axis=0)
+
+
+def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
+    """x = fixed(x) + rhs for a contraction `fixed`, iterated from rhs until what is left,
+    the last change times 1 / (1 - its rate), is below 1e-12 of x. (GMRES took ten times as
+    many map evaluations here: the map's spectrum crowds its radius.)"""
+    x, last = rhs, None
+    for k in range(MAX_ITER):
+        new = fixed(x) + rhs
+        delta = float(np.abs(new - x).max())
+        x = new
+        if last:
+            rate = min(delta / last, 1 - 1e-6)
+            if k > 5 and delta / (1 - rate) <= 1e-12 * float(np.abs(x).max()):
+                break
+        last = delta
+    return x
+
+
+@dataclasses.dataclass(frozen=True)
+class ExactFloor:
+    """The exact stationary floor of one scenario under its attack (or why there is none).
+
+    Attributes:
+        floor: stationary E||z_i - z_0 - f_i||^2 averaged over followers (the units of the
+            tail of simulate's ms_consensus_error); None: does not apply or does not exist.
+        per_follower: the same per follower, ids 1..N in order (empty when floor is None).
+        ms_growth: per-step growth of E||x||^2 of the noise-free loop with its observer,
+            the worst closure's (>= 1: not mean-square stable, no floor).
+        settle_step: first step from which E||e||^2 (from x0 and P0, the filter's K(k)) stays
+            within SETTLE_FRACTION of the floor.
+        method: "exact", or the Monte Carlo that measures the floor instead.
+        modes, states: the largest closure's joint modes and state size.
+        reason: one sentence on what was done, or why not.
+    """
+
+    floor: float | None
+    per_follower: tuple[float, ...]
+    ms_growth: float | None
+    settle_step: int | None
+    method: str
+    modes: int
+    states: int
+    reason: str
+
+    @property
+    def exists(self) -> bool:
+        return self.floor is not None
+
+    def to_json(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["per_follower"] = list(self.per_follower)
+        return out
+
+
+def closures(scenario: Scenario) -> list[tuple[int, ...]]:
+    """Per sink group of the follower graph, its upstream closure (1-based ids, sorted)."""
+    adj = scenario.adjacency
+    N = adj.shape[0]
+    reach = (adj.T != 0) | np.eye(N, dtype=bool)
+    for k in range(N):
+        reach |= reach[:, [k]] & reach[[k], :]
+    out = []
+    for g in follower_groups(adj):
+        downstream = [j for j in range(N) if reach[g[0], j] and j not in g]
+        if not downstream:
+            out.append(tuple(sorted(j + 1 for j in range(N) if reach[j, g[0]])))
+    return out
+
+
+def _none(method: str, reason: str, growth=None, modes=0, states=0) -> ExactFloor:
+    return ExactFloor(None, (), growth, None, method, modes, states, reason)
+
+
+def exact_floor(scenario: Scenario, *, settle: bool = True) -> ExactFloor:
+    """The stationary floor of the attacked loop, exact (see the module docstring)."""
+    why = not_exact(scenario)
+    if why is not None:
+        return _none(MONTE_CARLO, why)
+    dyn = scenario.dynamics
+    N = scenario.n_followers
+    tf = DelayFreeTransform(dyn)
+    try:
+        K, _ = steady_state_kalman(np.array(dyn.A), tf.C_bar, np.array(dyn.Q), np.array(dyn.R))
+    except (np.linalg.LinAlgError, ValueError):
+        return _none(MONTE_CARLO, "no steady-state Kalman gain (the Riccati equation failed)")
+    units = attack_units(scenario)
+    cls = closures(scenario)
+    sizes = []
+    for c in cls:
+        edges = {(i, j) for i in c for j, _ in scenario.in_neighbours(i)}
+        modes = int(np.prod([len(u.chain.hit) for u in units if set(u.edges) & edges]))
+        sizes.append((modes, _closure_layout(scenario, c)[3]))
+    big_m, big_s = max(m for m, _ in sizes), max(s for _, s in sizes)
+    if big_m > MAX_MODES or big_s > MAX_STATE:
+        return _none(
+            MONTE_CARLO,
+            f"too large for the exact method: {big_m} modes (limit {MAX_MODES}) and "
+            f"{big_s} states (limit {MAX_STATE}) in the largest closure",
+            modes=big_m,
+            states=big_s,
+        )
+    per = np.full(N, np.nan)
+    worst = 0.0
+    systems = []
+    families = {c: ClosureFamily.of(scenario, c) for c in cls}
+    rates: dict[bytes, float] = {}
+    for c in cls:
+        sys = families[c].at(K)
+        key = sys.key()  # the paper's two branches are one problem
+        rates[key] = rates[key] if key in rates else sys.growth()
+        worst = max(worst, rates[key])
+        systems.append((c, sys))
+    if not worst < 1:
+        return _none(
+            "exact",
+            f"not mean-square stable under the attack (E||x||^2 x{worst:.6g} per step): no floor",
+            worst,
+            big_m,
+            big_s,
+        )
+    done: dict[bytes, np.ndarray] = {}
+    for _c, sys in systems:
+        key = sys.key()
+        S = done[key] = done[key] if key in done else stationary(sys)
+        for i, sl in sys.e_index.items():
+            if np.isnan(per[i - 1]):
+                per[i - 1] = float(np.trace(S[sl, sl]))
+    floor = float(per.mean())
+    step = _transient(scenario, MAX_SETTLE, floor, families) if settle else None
+    return ExactFloor(
+        floor,
+        tuple(float(v) for v in per),
+        worst,
+        step,
+        "exact",
+        big_m,
+        big_s,
+        f"stationary second moment of the attacked loop's MJLS ({len(cls)} closure(s), "
+        f"at most {big_m} modes and {big_s} states)",
+    )
+
+
+def transient(scenario: Scenario, steps: int) -> np.ndarray:
+    """[k] E||z_i - z_0 - f_i||^2 averaged over followers, k = 0..steps-1, from x0 and P0 with
+    the filter's time-varying K(k) (the engine's), every sender heard from step 0."""
+    return _transient(scenario, steps, None)
+
+
+def settle_step(scenario: Scenario, floor: float) -> int | None:
+    """First step from which the transient stays within SETTLE_FRACTION of `floor`."""
+    return _transient(scenario, MAX_SETTLE, floor)
+
+
+def _transient(scenario: Scenario, steps: int, floor: float | None, families=None):
+    dyn = scenario.dynamics
+    A, Q, R = np.array(dyn.A), np.array(dyn.Q), np.array(dyn.R)
+    Cb = DelayFreeTransform(dyn).C_bar
+    N = scenario.n_followers
+    state = []
+    for c in closures(scenario):
+        _, _, L, s = _closure_layout(scenario, c)
+        x0 = initial_state(scenario, L, s)
+        fam = families[c] if families else ClosureFamily.of(scenario, c)
+        first = np.zeros(int(np.prod([len(P) for P in fam.P])))
+        first[0] = 1.0  # every chain in its first state before step 0
+        S0, q0 = np.outer(x0, x0)[None] * first[:, None, None], x0[None] * first[:, None]
+        state.append([fam, None, S0, q0, first])
+    P = np.array(dyn.P0, dtype=float)
+    K_last, out, last_out = None, [], 0
+    for k in range(steps):
+        measure = k >= dyn.h2
+        K = P @ Cb.T @ np.linalg.inv(Cb @ P @ Cb.T + R) if measure else np.zeros((dyn.n, dyn.l))
+        same = K_last is not None and np.abs(K - K_last).max() <= 1e-13 * np.abs(K).max()
+        ms = np.zeros(N)
+        for st in state:
+            c, sys, S, q, pi = st
+            if sys is None or not same:
+                sys = st[1] = c.at(K)
+            tot = S.sum(axis=0)
+            for i, sl in sys.e_index.items():
+                ms[i - 1] = float(np.trace(tot[sl, sl]))
+            pi_next = sys.carry(pi)
+            st[2], st[3] = sys.step(S, q, pi_next)
+            st[4] = pi_next
+        value = float(ms.mean())
+        if floor is None:
+            out.append(value)
+        else:
+            if not np.isfinite(value):
+                return None
+            if abs(value - floor) > SETTLE_FRACTION * floor:
+                last_out = k + 1
+            elif abs(value - floor) <= SETTLE_FRACTION * floor / 10 and k > last_out + 10:
+                return last_out
+        if measure:
+            I_KH = np.eye(dyn.n) - K @ Cb
+            P = I_KH @ P @ I_KH.T + K @ R @ K.T
+        P = A @ P @ A.T + Q
+        K_last = K
+    return np.array(out) if floor is None else None
