@@ -78,6 +78,7 @@ class Unit:
 
     chain: Chain
     edges: tuple[tuple[int, int], ...]
+    run: np.ndarray  # per chain state, its Bernoulli run length (-1: not a Bernoulli state)
 
 
 def not_exact(scenario: Scenario) -> str | None:
@@ -107,26 +108,32 @@ def attack_units(scenario: Scenario) -> list[Unit]:
     and each Gilbert-Elliott chain per unit; a link's and a receiver's chains are combined."""
     att = scenario.attack
     by_unit: dict[Any, Chain] = {}
+    runs: dict[Any, np.ndarray] = {}
 
-    def add(unit: Any, chain: Chain) -> None:
-        by_unit[unit] = chain if unit not in by_unit else by_unit[unit].combined(chain)
+    def add(unit: Any, chain: Chain, run: np.ndarray) -> None:
+        if unit in by_unit:  # the Bernoulli chain comes first: its run is the slow index
+            run = np.repeat(runs[unit], len(chain.hit))
+            chain = by_unit[unit].combined(chain)
+        by_unit[unit], runs[unit] = chain, run
 
     pairs = [(r.id, s) for r in scenario.agents[1:] for s, _ in scenario.in_neighbours(r.id)]
     if att.probability > 0 and att.max_burst > 0:
         for i in att.targets:
             units = [i] if att.scope == "receiver" else [(i, s) for r, s in pairs if r == i]
             for u in units:
-                add(u, Chain.bernoulli(att.probability, att.max_burst))
+                add(
+                    u, Chain.bernoulli(att.probability, att.max_burst), np.arange(att.max_burst + 1)
+                )
     for m in att.markov:
         ge = Chain.gilbert_elliott(m.p, m.r, m.loss_good, m.loss_bad)
         for u in m.reach.units:
-            add(u if isinstance(u, int) else (u[1], u[0]), ge)
+            add(u if isinstance(u, int) else (u[1], u[0]), ge, np.full(len(ge.hit), -1))
     out = []
     for u, chain in by_unit.items():
         if isinstance(u, int):
-            out.append(Unit(chain, tuple((r, s) for r, s in pairs if r == u)))
+            out.append(Unit(chain, tuple((r, s) for r, s in pairs if r == u), runs[u]))
         else:
-            out.append(Unit(chain, (u,)))
+            out.append(Unit(chain, (u,), runs[u]))
     return [x for x in out if x.edges and x.chain.hit.any()]
 
 
@@ -276,8 +283,8 @@ def _closure_layout(scenario: Scenario, closure: Sequence[int]):
     if mode == "hold":
         for q in edges:
             put(("lu", q), m)
-        for i in closure:
-            put(("uprev", i), m)
+        for a in agents:  # u_a(k-1) less u_0: -u_0 before step 0 (u(-1) = 0, (1))
+            put(("uprev", a), m)
     if mode == "none" and edges:  # a stale copy loses the leader's absolute motion
         put(("d0",), n)
         if not np.array_equal(np.array(dyn.A), np.eye(n)):
@@ -291,8 +298,14 @@ def closure_system(scenario: Scenario, closure: Sequence[int], K: np.ndarray) ->
     return ClosureFamily.of(scenario, closure).at(K)
 
 
-def _closure_parts(scenario: Scenario, closure: Sequence[int], K: np.ndarray) -> tuple:
-    """(M, c, G, Sigma, P, e_index) of one closure at gain K (agents/batched.py's loop)."""
+def _closure_parts(
+    scenario: Scenario, closure: Sequence[int], K: np.ndarray, step_k: int | None = None
+) -> tuple:
+    """(M, c, G, Sigma, P, e_index) of one closure at gain K (agents/batched.py's loop).
+
+    step_k: at that early step, leave out of (9) each sender not heard yet, as the engine
+    does: an edge whose Bernoulli chain has hit every step so far (run length step_k + 1).
+    """
     dyn, mode = scenario.dynamics, scenario.compensation
     n, l, h2 = dyn.n, dyn.l, dyn.h2
     A = np.array(dyn.A)
@@ -309,7 +322,9 @@ def _closure_parts(scenario: Scenario, closure: Sequence[int], K: np.ndarray) ->
     def blk(x: np.ndarray, key: tuple) -> np.ndarray:
         return x[L[key]]
 
-    def step(x: np.ndarray, noise: np.ndarray, one: np.ndarray, dropped: set) -> np.ndarray:
+    def step(
+        x: np.ndarray, noise: np.ndarray, one: np.ndarray, dropped: set, unheard: set
+    ) -> np.ndarray:
         """x(k+1) for state columns x [s, b], noise columns [nv, b], the constant `one` [b]."""
         b = x.shape[1]
         v = {a: noise[k * l : (k + 1) * l] for k, a in enumerate(agents)}
@@ -340,15 +355,20 @@ def _closure_parts(scenario: Scenario, closure: Sequence[int], K: np.ndarray) ->
                 est[q] = old - blk(x, ("d0",))
             out[L[("est", q)]] = est[q]
             if mode == "hold":
-                sent = blk(x, ("uprev", j)) if j else np.zeros((dyn.m, b))
+                sent = blk(x, ("uprev", j))
                 out[L[("lu", q)]] = blk(x, ("lu", q)) if q in dropped else sent
         u = {0: np.zeros((dyn.m, b))}
         for i in closure:  # (9) in the leader frame: u_0 cancels
-            drive = sum((weight[q] * (est[q] - post[i]) for q in edges if q[0] == i), zero)
+            drive = sum(
+                (weight[q] * (est[q] - post[i]) for q in edges if q[0] == i and q not in unheard),
+                zero,
+            )
             u[i] = gains[i] @ drive
             out[L[("e", i)]] = A @ e[i] + Bb @ u[i] + w[i] - w[0]  # (5)
             if mode == "hold":
                 out[L[("uprev", i)]] = u[i]
+        if mode == "hold":
+            out[L[("uprev", 0)]] = u[0]
         for a in agents:
             out[L[("eps", a)]] = A @ err[a] + w[a]  # (5) less the filter's predict
             if h2:
@@ -374,8 +394,12 @@ def _closure_parts(scenario: Scenario, closure: Sequence[int], K: np.ndarray) ->
     one = np.eye(1, s + 1 + nv, s)[0]
     for theta in itertools.product(*(range(len(u.chain.hit)) for u in units)):
         dropped = {e for u, t in zip(units, theta, strict=True) if u.chain.hit[t] for e in u.edges}
+        unheard = set()
+        if step_k is not None:
+            unheard = {e for u, t in zip(units, theta, strict=True) if u.run[t] == step_k + 1
+                       for e in u.edges}  # fmt: skip
         # one call: the columns of M, then c (the constant 1), then G (a unit noise each)
-        cols = step(np.eye(s, s + 1 + nv), np.eye(nv, s + 1 + nv, s + 1), one, dropped)
+        cols = step(np.eye(s, s + 1 + nv), np.eye(nv, s + 1 + nv, s + 1), one, dropped, unheard)
         Ms.append(cols[:, :s])
         cs.append(cols[:, s])
         Gs.append(cols[:, s + 1 :])
@@ -421,15 +445,15 @@ class ClosureFamily:
 
 def initial_state(scenario: Scenario, sys_layout: dict, size: int) -> np.ndarray:
     """x(0) in the leader frame: e_i = x0_i - x0_0 - f_i, eps = 0 (x^(0) = x(0), as the engine
-    starts), the copies as the senders' x^(0) (the engine leaves them out until heard)."""
+    starts), u(-1) = 0 (relative: -u_0); the copies are unused until their sender is heard."""
     x0 = {a.id: np.array(a.x0, dtype=float) - np.array(a.offset) for a in scenario.agents}
     rel = {a: x0[a] - x0[0] for a in x0}
     s0 = np.zeros(size)
     for key, sl in sys_layout.items():
         if key[0] == "e":
             s0[sl] = rel[key[1]]
-        elif key[0] == "est":
-            s0[sl] = rel[key[1][1]]
+        elif key[0] == "uprev":
+            s0[sl] = -np.array(scenario.leader_input, dtype=float)
         elif key[0] == "z0":
             s0[sl] = x0[0]
     return s0
@@ -623,7 +647,8 @@ def _transient(scenario: Scenario, steps: int, floor: float | None, families=Non
         first = np.zeros(int(np.prod([len(P) for P in fam.P])))
         first[0] = 1.0  # every chain in its first state before step 0
         S0, q0 = np.outer(x0, x0)[None] * first[:, None, None], x0[None] * first[:, None]
-        state.append([fam, None, S0, q0, first])
+        state.append([fam, None, S0, q0, first, c])
+    early = max((int(u.run.max()) for u in attack_units(scenario)), default=0)
     P = np.array(dyn.P0, dtype=float)
     K_last, out, last_out = None, [], 0
     for k in range(steps):
@@ -632,9 +657,13 @@ def _transient(scenario: Scenario, steps: int, floor: float | None, families=Non
         same = K_last is not None and np.abs(K - K_last).max() <= 1e-13 * np.abs(K).max()
         ms = np.zeros(N)
         for st in state:
-            c, sys, S, q, pi = st
-            if sys is None or not same:
-                sys = st[1] = c.at(K)
+            fam, sys, S, q, pi, c = st
+            if k < early:  # senders not heard yet: their own jump matrices
+                M, cc, G, sigma, Ps, e_index = _closure_parts(scenario, c, K, k)
+                W = G @ sigma @ np.transpose(G, (0, 2, 1))
+                sys = st[1] = NoisyJumpSystem(M, cc, W, Ps, e_index)
+            elif sys is None or not same or k == early:
+                sys = st[1] = fam.at(K)
             tot = S.sum(axis=0)
             for i, sl in sys.e_index.items():
                 ms[i - 1] = float(np.trace(tot[sl, sl]))
