@@ -69,7 +69,7 @@ MAX_STATE = 96  # states of one closure's MJLS
 MAX_ITER = 200_000  # fixed-point iterations of the stationary second moment
 SETTLE_FRACTION = 0.01  # settle_step: |E||e||^2 - floor| <= this share of the floor
 MAX_SETTLE = 100_000
-MONTE_CARLO = "monte carlo (leader frame, 16 runs x 300 steps, second half)"  # precision.py
+MEASURED = "measured"  # the floor is measured (agents/precision.py says by which Monte Carlo)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -558,14 +558,14 @@ def exact_floor(scenario: Scenario, *, settle: bool = True) -> ExactFloor:
     """The stationary floor of the attacked loop, exact (see the module docstring)."""
     why = not_exact(scenario)
     if why is not None:
-        return _none(MONTE_CARLO, why)
+        return _none(MEASURED, why)
     dyn = scenario.dynamics
     N = scenario.n_followers
     tf = DelayFreeTransform(dyn)
     try:
         K, _ = steady_state_kalman(np.array(dyn.A), tf.C_bar, np.array(dyn.Q), np.array(dyn.R))
     except (np.linalg.LinAlgError, ValueError):
-        return _none(MONTE_CARLO, "no steady-state Kalman gain (the Riccati equation failed)")
+        return _none(MEASURED, "no steady-state Kalman gain (the Riccati equation failed)")
     units = attack_units(scenario)
     cls = closures(scenario)
     sizes = []
@@ -576,7 +576,7 @@ def exact_floor(scenario: Scenario, *, settle: bool = True) -> ExactFloor:
     big_m, big_s = max(m for m, _ in sizes), max(s for _, s in sizes)
     if big_m > MAX_MODES or big_s > MAX_STATE:
         return _none(
-            MONTE_CARLO,
+            MEASURED,
             f"too large for the exact method: {big_m} modes (limit {MAX_MODES}) and "
             f"{big_s} states (limit {MAX_STATE}) in the largest closure",
             modes=big_m,

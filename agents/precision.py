@@ -20,11 +20,12 @@ The floor: without attacks, the stationary floor of the closed loop in leader-fr
 coordinates with the steady-state Kalman gain, a linear system s(k+1) = F s(k) + G n(k) in
 (z_i - z_0, x^_i(k|k-1) - z_0, the w_i(k-1..k-h2) of the coloured measurement noise (4))
 driven by n = (v_i, w_i); its covariance solves the Lyapunov equation P = F P F^T + G Sigma G^T
-(exact). Under attack the loop is a Markov jump system too large for an exact second moment
-((d+1)^N modes), and the attack may lower the floor as well as raise it (the attack-aware gains
-of paper-example-1-robust: 12.9 without attack, 7.5 with it), so the attacked floor is measured:
-a short seeded Monte Carlo in the leader frame. When the loop does not settle, or the fleet is
-too large (MAX_MODEL states, MEASURE_AGENTS agents), the floor falls back to the lower bound
+(exact). Under attack the loop is a Markov jump linear system, and the attack may lower the
+floor as well as raise it (the attack-aware gains of paper-example-1-robust: 12.9 without
+attack, 7.5 with it). Its stationary second moment is exact where the attack is a stationary
+Markov chain (agents/exact_floor.py); elsewhere the attacked floor is measured: a short seeded
+Monte Carlo in the leader frame. When the loop does not settle, or the fleet is too large
+(MAX_MODEL states, MEASURE_AGENTS agents), the floor falls back to the lower bound
 2 tr(Q) (w_i(k) - w_0(k) enters e_i(k+1) after every decision of step k is made), which makes
 K early, never late. A factor 10 on the floor moves K by log(sqrt(10)) / log(rho(A)) steps
 (10 for the paper's A).
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from testudo.agents.batched import simulate_batch
+from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import growing
 from testudo.agents.theory import spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
@@ -59,8 +61,9 @@ class PrecisionHorizon:
             rho(A) <= 1 (or beyond MAX_STEPS, see `note`).
         floor: the floor the threshold refers to (E||e||^2); None when A is stable (not
             needed, not computed).
-        floor_model: "lyapunov" (the attack-free loop, exact without attacks), "lyapunov,
-            attack-free: a lower bound" or "2 tr(Q): a lower bound".
+        floor_model: "lyapunov" (the attack-free loop, exact without attacks), "exact" (the
+            attacked loop's stationary second moment), "monte carlo" or "2 tr(Q): a lower
+            bound".
         rho_A: spectral radius of A.
         note: one sentence on how the floor was obtained.
     """
@@ -183,6 +186,9 @@ def precision_horizon(
     attacked = att.probability > 0 or bool(att.windows or att.periodic or att.models)
     if floor is not None:
         model, note = "given", "the floor given by the caller"
+    elif attacked and (exact := exact_floor(scenario, settle=False)).method == "exact":
+        floor, model = exact.floor, "exact"
+        note = "stationary floor of the attacked loop (Markov jump linear system)"
     elif attacked:
         floor, model = measured_floor(scenario), "monte carlo"
         note = f"attacked floor measured in the leader frame ({MEASURE_RUNS} x {MEASURE_STEPS})"
@@ -207,3 +213,30 @@ def precision_horizon(
                 return PrecisionHorizon(k + int(over[0]), floor, model, rho, note)
             k, chunk = k + chunk, chunk * 2
     return PrecisionHorizon(None, floor, model, rho, note + f"; beyond {MAX_STEPS} steps")
+
+
+def floor_summary(scenario: Scenario) -> dict[str, Any]:
+    """The noise floor under the scenario's attack, exact beside measured, for `check`.
+
+    Keys: floor_exact (None where the exact method does not apply or the floor does not
+    exist), floor_exact_per_follower, floor_exact_settle_step, floor_exact_ms_growth,
+    floor_exact_reason, floor_method ("exact" or the Monte Carlo that measures it instead) and
+    floor_measured (that short Monte Carlo; None for large fleets or loops that do not settle).
+    """
+    exact = exact_floor(scenario)
+    measured = measured_floor(scenario)
+    method = (
+        "exact"
+        if exact.method == "exact"
+        else f"monte carlo (leader frame, {MEASURE_RUNS} runs x {MEASURE_STEPS} steps, "
+        "second half)"
+    )
+    return {
+        "floor_exact": exact.floor,
+        "floor_exact_per_follower": list(exact.per_follower) if exact.exists else None,
+        "floor_exact_settle_step": exact.settle_step,
+        "floor_exact_ms_growth": exact.ms_growth,
+        "floor_exact_reason": exact.reason,
+        "floor_method": method,
+        "floor_measured": measured,
+    }

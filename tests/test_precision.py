@@ -120,7 +120,7 @@ def test_check_json_horizon_against_an_independent_computation(robust, capsys):
     assert main(["check", "--json", robust.path]) == 0
     out = json.loads(capsys.readouterr().out)
     hz = precision_horizon(robust)
-    assert out["precision_horizon"] == hz.step and out["precision"]["floor_model"] == "monte carlo"
+    assert out["precision_horizon"] == hz.step and out["precision"]["floor_model"] == "exact"
     # The leader's real states from 64 absolute runs, the floor from the leader frame.
     sc = robust.with_overrides(steps=hz.step + 40)
     with np.errstate(over="ignore", invalid="ignore"):

@@ -16,7 +16,7 @@ from testudo.agents.design import design_common_gain, write_designed
 from testudo.agents.detector_theory import detector_summary
 from testudo.agents.estimation import estimation_gap
 from testudo.agents.measures import judge, noise_floor
-from testudo.agents.precision import precision_horizon
+from testudo.agents.precision import floor_summary, precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
 from testudo.commands.arg_types import ScenarioArg
@@ -49,8 +49,11 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth,
             estimation: the observer's steady-state error as believed, actual and optimal,
             precision_horizon: the float64 horizon K of absolute coordinates, null when A is
-            stable, precision: K with the floor it refers to and how that was obtained; with
-            fault models also attack_models (each model's closed forms),
+            stable, precision: K with the floor it refers to and how that was obtained;
+            floor_exact: the stationary E||z_i - z_0 - f_i||^2 under the attack (null where
+            the exact method does not apply or the floor does not exist), with
+            floor_exact_per_follower, floor_method ("exact" or the Monte Carlo used) and
+            floor_measured; with fault models also attack_models (each model's closed forms),
             attack_ms_growth_exact (Markov jump linear system, or null) and
             budget_greedy_growth; detector: null, or the [protocol] detector's threshold at
             age 1, nominal, closed-form true and measured false-alarm rates).
@@ -69,6 +72,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
     horizon = precision_horizon(sc)
     detector = detector_summary(sc)
+    floors = floor_summary(sc)
     if json:
         out = res.to_json()
         out["attack_ms_growth"] = growth
@@ -81,6 +85,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
         out["precision"] = horizon.to_json()
         out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
         out["detector"] = detector
+        out.update(floors)
         print(json_text(out))
         return 0
 
@@ -131,6 +136,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             f"{gap.actual:.4g} (coloured noise of the output delay), optimal {gap.optimal:.4g} "
             f"(+{100 * gap.excess:.2f} % for the paper's filter)"
         )
+    con.print(floor_line(floors))
     if horizon.step is None:
         con.print(f"float64 precision horizon: none (rho(A) = {horizon.rho_A:.4g})")
     else:
@@ -151,6 +157,22 @@ def check(scenario: ScenarioArg, /, *, json: bool = False) -> int:
             f"DoS; age 1 only: {d['measured_false_alarm_age1']:.4g})"
         )
     return 0
+
+
+def floor_line(f: dict) -> str:
+    """The noise floor under the attack, exact beside measured, in one line."""
+    measured = "-" if f["floor_measured"] is None else f"{f['floor_measured']:.4g}"
+    if f["floor_method"] != "exact":
+        return (f"noise floor E||z_i - z_0 - f_i||^2: measured {measured} ({f['floor_method']}), "
+                f"not exact: {f['floor_exact_reason']}")  # fmt: skip
+    if f["floor_exact"] is None:
+        return f"noise floor: none, exact: {f['floor_exact_reason']}"
+    per = ", ".join(f"{v:.4g}" for v in f["floor_exact_per_follower"])
+    return (
+        f"noise floor E||z_i - z_0 - f_i||^2: exact {f['floor_exact']:.6g} (per follower "
+        f"{per}; within 1 % from step {f['floor_exact_settle_step']}), measured {measured} "
+        "(leader-frame Monte Carlo)"
+    )
 
 
 def design(
