@@ -285,7 +285,8 @@ def _closure_layout(scenario: Scenario, closure: Sequence[int]):
             put(("lu", q), m)
         for a in agents:  # u_a(k-1) less u_0: -u_0 before step 0 (u(-1) = 0, (1))
             put(("uprev", a), m)
-    if mode == "none" and edges:  # a stale copy loses the leader's absolute motion
+    attacked = any(set(u.edges) & set(edges) for u in attack_units(scenario))
+    if mode == "none" and attacked:  # a stale copy loses the leader's absolute motion
         put(("d0",), n)
         if not np.array_equal(np.array(dyn.A), np.eye(n)):
             put(("z0",), n)

@@ -4,7 +4,8 @@ Every cell runs the batched engine (testudo.agents.batched) on the same referenc
 (common random numbers), so differences between cells come from the attack settings, not
 from sampling noise. A scenario with its own [protocol] controller (testudo.controller) runs
 each cell on the per-agent reference loop instead (absolute frame), whose run r draws the
-agents' own streams: the same draws in every cell again.
+agents' own streams: the same draws in every cell again. With engine "exact" every cell is
+the stationary floor of agents/exact_floor.py instead: no runs, no sampling noise.
 """
 
 from __future__ import annotations
@@ -12,16 +13,21 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 
 from testudo.agents.batched import Frame, batchable, reference_draws, simulate_batch
 from testudo.agents.dos import effective_attack_rate
+from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import consensus_error, finite_or_none, judge, noise_floor, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
 from testudo.attack_config import MarkovLoss, Reach
 from testudo.scenario import NO_ATTACK, Scenario
+
+Engine = Literal["batched", "exact"]
+ENGINES: tuple[str, ...] = ("batched", "exact")
 
 
 def sweep_grid(
@@ -33,6 +39,7 @@ def sweep_grid(
     *,
     on_cell: Callable[[], None] | None = None,
     frame: Frame = "absolute",
+    engine: Engine = "batched",
 ) -> dict:
     """Noise floor and divergence over (mode, alpha, d), every cell on the same draws.
 
@@ -52,7 +59,7 @@ def sweep_grid(
         )
         for (i, a), (j, d) in itertools.product(enumerate(alphas), enumerate(bursts))
     }
-    return _sweep(sc, out, modes, runs, cells, on_cell, frame)
+    return _sweep(sc, out, modes, runs, cells, on_cell, frame, engine)
 
 
 def sweep_markov(
@@ -64,6 +71,7 @@ def sweep_markov(
     *,
     on_cell: Callable[[], None] | None = None,
     frame: Frame = "absolute",
+    engine: Engine = "batched",
 ) -> dict:
     """The floor over Gilbert-Elliott (mean_loss, mean_burst): r = 1/mean_burst,
     p = mean_loss r / (1 - mean_loss), loss_good 0, loss_bad 1 (agents/attack_models.py).
@@ -89,7 +97,7 @@ def sweep_markov(
     out = _header(sc, runs, frame, ("mean_loss", mean_losses), ("mean_burst", mean_bursts))
     cells = {(i, j): cell(ml, mb) for (i, ml), (j, mb) in
              itertools.product(enumerate(mean_losses), enumerate(mean_bursts))}  # fmt: skip
-    return _sweep(sc, out, modes, runs, cells, on_cell, frame)
+    return _sweep(sc, out, modes, runs, cells, on_cell, frame, engine)
 
 
 def _header(sc: Scenario, runs: int, frame: Frame, rows: tuple, cols: tuple) -> dict:
@@ -116,11 +124,17 @@ def _sweep(
     cells: dict[tuple[int, int], Scenario | None],
     on_cell: Callable[[], None] | None,
     frame: Frame,
+    engine: Engine = "batched",
 ) -> dict:
     """Every (row, col) cell scenario (None: infeasible), per mode, on one set of draws."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
     shape = (len(out[out["rows"]]), len(out[out["cols"]]))
     live = {ij: c for ij, c in cells.items() if c is not None}
     out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
+    out["engine"] = engine
+    if engine == "exact":
+        return _sweep_exact(out, modes, live, shape, on_cell)
     per_agent = not (sc.controller is None and batchable(sc))
     if per_agent and frame != "absolute":
         raise ValueError(
@@ -167,3 +181,32 @@ def horizon_of(sc: Scenario) -> int | None:
     if bound is None or bound >= sc.run.steps:
         return None
     return precision_horizon(sc).step
+
+
+def _sweep_exact(
+    out: dict,
+    modes: list[str],
+    live: dict[tuple[int, int], Scenario],
+    shape: tuple[int, int],
+    on_cell: Callable[[], None] | None,
+) -> dict:
+    """Every cell's exact stationary floor (agents/exact_floor.py): null and diverged where the
+    loop is not mean-square stable; a cell the exact method does not cover is refused."""
+    out["runs"] = None
+    for mode in modes:
+        floor = np.full(shape, np.nan)
+        grew = np.zeros(shape, dtype=bool)
+        for (i, j), base_cell in live.items():
+            res = exact_floor(dataclasses.replace(base_cell, compensation=mode), settle=False)
+            if res.method != "exact":
+                raise ValueError(f"--engine exact: {res.reason}")
+            floor[i, j] = np.nan if res.floor is None else res.floor
+            grew[i, j] = res.floor is None
+            if on_cell is not None:
+                on_cell()
+        out["modes"][mode] = {
+            "noise_floor": [[finite_or_none(v) for v in row] for row in floor],
+            "diverged": grew.tolist(),
+            "precision_lost_from": [[None] * shape[1] for _ in range(shape[0])],
+        }
+    return out

@@ -77,6 +77,7 @@ def sweep(
     frame: Literal["auto", "absolute", "leader"] = "auto",
     mean_loss: str | None = None,
     mean_burst: str = "1,2,4,8",
+    engine: Literal["batched", "exact"] = "batched",
 ) -> int:
     """The noise floor over a grid of attack settings, per compensation mode: where the
     formation breaks.
@@ -98,6 +99,9 @@ def sweep(
             rates, START:STOP:COUNT or a comma list in [0, 1) (with --mean-burst; the
             scenario's first [[attack.markov]] keeps its reach, else every follower).
         mean_burst: the Gilbert-Elliott mean bursts 1/r for --mean-loss, a comma list (>= 1).
+        engine: "batched" (a Monte Carlo per cell) or "exact" (each cell's stationary floor
+            of the attacked loop, no runs; stationary Markov attacks only, see
+            docs/robust-design.md).
     """
     markov = mean_loss is not None
     if markov:
@@ -129,6 +133,7 @@ def sweep(
                 runs,
                 on_cell=lambda: bar.advance(task),
                 frame=resolve_frame(sc, "absolute" if own else frame),
+                engine=engine,
             )
         except ValueError as exc:  # an argument the engine refuses (e.g. --frame)
             raise UsageError(f"sweep: {exc}") from None
@@ -144,10 +149,12 @@ def sweep(
 def _print_sweep(res: dict) -> None:
     console = Console()
     for mode, grid in res["modes"].items():
-        table = Table(
-            title=f"{res['scenario']}: noise floor, compensation {mode!r}, {res['runs']} runs, "
-            f"{res['frame']} frame"
+        how = (
+            "exact (stationary second moment)"
+            if res.get("engine") == "exact"
+            else f"{res['runs']} runs, {res['frame']} frame"
         )
+        table = Table(title=f"{res['scenario']}: noise floor, compensation {mode!r}, {how}")
         row_key, col_key = res["rows"], res["cols"]
         table.add_column(f"{row_key} \\ {col_key}")
         for d in res[col_key]:
