@@ -68,7 +68,7 @@ MAX_MODES = 1024  # joint attack modes of one closure
 MAX_STATE = 96  # states of one closure's MJLS
 MAX_ITER = 200_000  # fixed-point iterations of the stationary second moment
 SETTLE_FRACTION = 0.01  # settle_step: |E||e||^2 - floor| <= this share of the floor
-MAX_SETTLE = 100_000
+MAX_SETTLE = 20_000
 MEASURED = "measured"  # the floor is measured (agents/precision.py says by which Monte Carlo)
 
 
@@ -246,12 +246,6 @@ class NoisyJumpSystem:
         vals = scipy.sparse.linalg.eigs(op, k=1, which="LM", v0=v0, tol=1e-12, ncv=24,
                                         return_eigenvectors=False)  # fmt: skip
         return float(np.abs(vals).max())
-
-    def key(self) -> bytes:
-        """Equal keys: the same problem (a closure repeated elsewhere in the graph)."""
-        parts = [self.M, self.c, self.W, *self.P]
-        order = np.array([sl.start for sl in self.e_index.values()])
-        return b"|".join(np.ascontiguousarray(x).tobytes() for x in (*parts, order))
 
     def _map(self, S: np.ndarray) -> np.ndarray:
         return self.M @ self.carry(S) @ np.transpose(self.M, (0, 2, 1))
@@ -485,7 +479,7 @@ def stationary(sys: NoisyJumpSystem) -> np.ndarray:
 
 def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
     """x = fixed(x) + rhs for a contraction `fixed`, iterated from rhs until what is left,
-    the last change times 1 / (1 - its rate), is below 1e-12 of x. (GMRES took ten times as
+    the last change times 1 / (1 - its rate), is below 1e-10 of x. (GMRES took ten times as
     many map evaluations here: the map's spectrum crowds its radius.)"""
     x, last = rhs, None
     for k in range(MAX_ITER):
@@ -494,7 +488,7 @@ def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
         x = new
         if last:
             rate = min(delta / last, 1 - 1e-6)
-            if k > 5 and delta / (1 - rate) <= 1e-12 * float(np.abs(x).max()):
+            if k > 5 and delta / (1 - rate) <= 1e-10 * float(np.abs(x).max()):
                 break
         last = delta
     return x
@@ -534,6 +528,27 @@ class ExactFloor:
         out = dataclasses.asdict(self)
         out["per_follower"] = list(self.per_follower)
         return out
+
+
+def _structure_key(scenario: Scenario, closure: Sequence[int], units: Sequence[Unit]) -> tuple:
+    """What a closure's MJLS depends on, its followers by position (equal keys: one system)."""
+    pos = {0: 0, **{f: k + 1 for k, f in enumerate(closure)}}
+    edges = {(i, j) for i in closure for j, _ in scenario.in_neighbours(i)}
+    agent = {a.id: a for a in scenario.agents}
+    own = tuple(
+        (
+            np.asarray(agent[i].gain).tobytes(),
+            tuple((pos[j], w) for j, w in scenario.in_neighbours(i)),
+        )
+        for i in closure
+    )
+    chains = tuple(
+        (u.chain.P.tobytes(), u.chain.hit.tobytes(), u.run.tobytes(),
+         tuple(sorted((pos[i], pos[j]) for i, j in u.edges)))
+        for u in units
+        if set(u.edges) & edges
+    )  # fmt: skip
+    return own, chains
 
 
 def closures(scenario: Scenario) -> list[tuple[int, ...]]:
@@ -583,17 +598,16 @@ def exact_floor(scenario: Scenario, *, settle: bool = True) -> ExactFloor:
             modes=big_m,
             states=big_s,
         )
-    per = np.full(N, np.nan)
-    worst = 0.0
-    systems = []
-    families = {c: ClosureFamily.of(scenario, c) for c in cls}
-    rates: dict[bytes, float] = {}
+    # One system per distinct closure: the paper's two branches are one problem.
+    keys = {c: _structure_key(scenario, c, units) for c in cls}
+    systems: dict[tuple, NoisyJumpSystem] = {}
     for c in cls:
-        sys = families[c].at(K)
-        key = sys.key()  # the paper's two branches are one problem
-        rates[key] = rates[key] if key in rates else sys.growth()
-        worst = max(worst, rates[key])
-        systems.append((c, sys))
+        if keys[c] not in systems:
+            M, cc, G, sigma, P, e_index = _closure_parts(scenario, c, K)
+            W = G @ sigma @ np.transpose(G, (0, 2, 1))
+            systems[keys[c]] = NoisyJumpSystem(M, cc, W, P, e_index)
+    rates = {key: sys.growth() for key, sys in systems.items()}
+    worst = max(rates.values())
     if not worst < 1:
         return _none(
             "exact",
@@ -602,15 +616,15 @@ def exact_floor(scenario: Scenario, *, settle: bool = True) -> ExactFloor:
             big_m,
             big_s,
         )
-    done: dict[bytes, np.ndarray] = {}
-    for _c, sys in systems:
-        key = sys.key()
-        S = done[key] = done[key] if key in done else stationary(sys)
-        for i, sl in sys.e_index.items():
-            if np.isnan(per[i - 1]):
-                per[i - 1] = float(np.trace(S[sl, sl]))
+    per = np.full(N, np.nan)
+    for key, sys in systems.items():
+        S = stationary(sys)
+        by_position = [float(np.trace(S[sl, sl])) for sl in sys.e_index.values()]
+        for c in (c for c in cls if keys[c] == key):
+            for i, v in zip(c, by_position, strict=True):
+                per[i - 1] = v  # a follower in two closures: the same value in both
     floor = float(per.mean())
-    step = _transient(scenario, MAX_SETTLE, floor, families) if settle else None
+    step = _transient(scenario, MAX_SETTLE, floor) if settle else None
     return ExactFloor(
         floor,
         tuple(float(v) for v in per),
@@ -635,16 +649,19 @@ def settle_step(scenario: Scenario, floor: float) -> int | None:
     return _transient(scenario, MAX_SETTLE, floor)
 
 
-def _transient(scenario: Scenario, steps: int, floor: float | None, families=None):
+def _transient(scenario: Scenario, steps: int, floor: float | None):
     dyn = scenario.dynamics
     A, Q, R = np.array(dyn.A), np.array(dyn.Q), np.array(dyn.R)
     Cb = DelayFreeTransform(dyn).C_bar
     N = scenario.n_followers
     state = []
+    units = attack_units(scenario)
+    families: dict[tuple, ClosureFamily] = {}
     for c in closures(scenario):
         _, _, L, s = _closure_layout(scenario, c)
         x0 = initial_state(scenario, L, s)
-        fam = families[c] if families else ClosureFamily.of(scenario, c)
+        key = _structure_key(scenario, c, units)
+        fam = families[key] = families.get(key) or ClosureFamily.of(scenario, c)
         first = np.zeros(int(np.prod([len(P) for P in fam.P])))
         first[0] = 1.0  # every chain in its first state before step 0
         S0, q0 = np.outer(x0, x0)[None] * first[:, None, None], x0[None] * first[:, None]
@@ -666,7 +683,7 @@ def _transient(scenario: Scenario, steps: int, floor: float | None, families=Non
             elif sys is None or not same or k == early:
                 sys = st[1] = fam.at(K)
             tot = S.sum(axis=0)
-            for i, sl in sys.e_index.items():
+            for i, sl in zip(c, sys.e_index.values(), strict=True):  # by position
                 ms[i - 1] = float(np.trace(tot[sl, sl]))
             pi_next = sys.carry(pi)
             st[2], st[3] = sys.step(S, q, pi_next)

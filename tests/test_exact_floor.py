@@ -1,0 +1,212 @@
+"""The exact floor under attack (agents/exact_floor.py) against independent computations: the
+leader-frame Monte Carlo of the batched engine (99 % intervals over at least 400 runs), the
+attack-free Lyapunov floor of agents/precision.py, and the noise-free growth of
+agents/robust_design.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from testudo.agents.batched import reference_draws, simulate_batch
+from testudo.agents.exact_floor import MAX_MODES, exact_floor, not_exact, transient
+from testudo.agents.measures import noise_floor
+from testudo.agents.precision import attack_free_floor, precision_horizon
+from testudo.agents.robust_design import AttackedLoop
+from testudo.agents.sweep import sweep_grid
+from testudo.cli import main
+from testudo.scenario import load_scenario, parse_scenario
+
+Z99 = 2.576  # two-sided 99 % normal quantile
+RUNS = 400
+
+
+def monte_carlo(sc, *, burn: int, keep: int = 200, runs: int = RUNS) -> tuple[float, float]:
+    """Mean over runs of each run's mean square after `burn` steps, and its 99 % half-width."""
+    sc = sc.with_overrides(steps=burn + keep)
+    per_run = simulate_batch(sc, runs, draws="fast", frame="leader").ms[:, burn:].mean(axis=1)
+    return float(per_run.mean()), Z99 * float(per_run.std(ddof=1)) / np.sqrt(runs)
+
+
+def attack_off(sc):
+    return dataclasses.replace(sc, attack=dataclasses.replace(sc.attack, probability=0.0))
+
+
+@pytest.mark.parametrize("name", ["paper-example-1-robust", "formation-wedge"])
+def test_attack_off_equals_the_lyapunov_floor(scenario_dir, name):
+    sc = attack_off(load_scenario(scenario_dir / f"{name}.toml"))
+    res = exact_floor(sc, settle=False)
+    assert res.method == "exact" and res.modes == 1
+    assert res.floor == pytest.approx(attack_free_floor(sc), rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["paper-example-1-robust", "formation-wedge"])
+def test_shipped_floor_inside_the_monte_carlo_interval(scenario_dir, name):
+    sc = load_scenario(scenario_dir / f"{name}.toml")
+    res = exact_floor(sc)
+    assert res.method == "exact" and res.floor is not None
+    mean, half = monte_carlo(sc, burn=max(150, res.settle_step))
+    assert abs(res.floor - mean) <= half, (res.floor, mean, half)
+    assert res.floor == pytest.approx(np.mean(res.per_follower), rel=1e-12)
+    # the noise-free growth of the design (perfect estimates) is one block of the whole map
+    assert res.ms_growth == pytest.approx(AttackedLoop.of(sc).ms_growth(
+        [np.array(a.gain) for a in sc.agents[1:]]), rel=1e-8)  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold"])
+@pytest.mark.parametrize("scope", ["receiver", "link"])
+def test_modes_and_scopes_inside_the_monte_carlo_interval(scenario_dir, mode, scope):
+    sc = load_scenario(scenario_dir / "paper-example-1-robust.toml")
+    sc = dataclasses.replace(
+        sc, compensation=mode, attack=dataclasses.replace(sc.attack, scope=scope)
+    )
+    res = exact_floor(sc)
+    mean, half = monte_carlo(sc, burn=max(150, res.settle_step))
+    assert abs(res.floor - mean) <= half, (res.floor, mean, half)
+
+
+def test_transient_follows_the_monte_carlo_step_by_step(scenario_dir):
+    sc = load_scenario(scenario_dir / "paper-example-1-robust.toml").with_overrides(steps=100)
+    exact = transient(sc, 100)
+    ms = simulate_batch(sc, 2000, draws="fast", frame="leader").ms
+    half = Z99 * ms.std(axis=0, ddof=1) / np.sqrt(len(ms))
+    outside = np.abs(ms.mean(axis=0) - exact) > np.maximum(half, 1e-9 * exact)
+    assert outside.sum() <= 4, np.flatnonzero(outside)  # ~1 expected at 99 %
+    assert exact[0] == pytest.approx(ms[0, 0], rel=1e-12)  # deterministic x0
+
+
+def test_no_floor_without_mean_square_stability(scenario_dir):
+    sc = load_scenario(scenario_dir / "paper-example-1-designed.toml")
+    res = exact_floor(sc)
+    assert res.floor is None and res.per_follower == () and res.method == "exact"
+    assert res.ms_growth == pytest.approx(1.0516, abs=1e-4)  # docs/robust-design.md
+    assert "not mean-square stable" in res.reason
+
+
+@pytest.mark.parametrize(
+    ("name", "why"),
+    [
+        ("paper-example-2-robust", "windows"),
+        ("wedge-hostile-network", "the budget model, delays"),
+        ("wedge-controller-paper", "the \\[protocol\\] controller PaperProtocol"),
+    ],
+)
+def test_where_it_does_not_apply_the_floor_is_measured(scenario_dir, name, why, capsys):
+    sc = load_scenario(scenario_dir / f"{name}.toml")
+    res = exact_floor(sc)
+    assert res.floor is None and res.method == "measured"
+    with pytest.raises(ValueError, match=why):
+        raise ValueError(not_exact(sc))
+    assert main(["check", "--json", sc.path]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["floor_exact"] is None and out["floor_exact_per_follower"] is None
+    assert out["floor_method"].startswith("monte carlo (leader frame, 16 runs x 300 steps")
+
+
+def test_too_many_modes_falls_back(scenario_dir):
+    sc = load_scenario(scenario_dir / "paper-example-1-robust.toml")
+    sc = dataclasses.replace(sc, attack=dataclasses.replace(sc.attack, max_burst=10))
+    res = exact_floor(sc)  # closure {1, 2, 3}: 11^3 = 1331 modes
+    assert res.floor is None and res.method == "measured" and res.modes == 11**3 > MAX_MODES
+    assert f"limit {MAX_MODES}" in res.reason
+
+
+def test_check_json_and_precision_horizon_use_the_exact_floor(scenario_dir, capsys):
+    sc = load_scenario(scenario_dir / "paper-example-1-robust.toml")
+    res = exact_floor(sc)
+    assert main(["check", "--json", sc.path]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["floor_method"] == "exact"
+    assert out["floor_exact"] == pytest.approx(res.floor, rel=1e-12)
+    assert out["floor_exact_per_follower"] == pytest.approx(list(res.per_follower), rel=1e-12)
+    assert out["floor_exact_settle_step"] == res.settle_step
+    assert out["precision"]["floor"] == pytest.approx(res.floor, rel=1e-12)
+    assert precision_horizon(sc).floor_model == "exact"
+    assert main(["check", sc.path]) == 0
+    assert f"exact {res.floor:.6g}" in capsys.readouterr().out
+
+
+def test_sweep_exact_agrees_with_batched_on_a_5x5_grid(scenario_dir):
+    """Every cell of `sweep --engine exact` inside the 99 % interval of the batched sweep's
+    own runs (the same reference draws, recomputed per cell for their spread)."""
+    sc = load_scenario(scenario_dir / "paper-example-1-robust.toml").with_overrides(steps=400)
+    alphas, bursts, runs = [0.0, 0.15, 0.3, 0.45, 0.6], [0, 1, 2, 3, 4], RUNS
+    exact = sweep_grid(sc, alphas, bursts, ["predict"], 1, engine="exact")["modes"]["predict"]
+    mc = sweep_grid(sc, alphas, bursts, ["predict"], runs, frame="leader")["modes"]["predict"]
+    for i, a in enumerate(alphas):
+        for j, d in enumerate(bursts):
+            cell = dataclasses.replace(sc, attack=dataclasses.replace(sc.attack, probability=a,
+                                                                      max_burst=d))  # fmt: skip
+            if exact["noise_floor"][i][j] is None:
+                assert mc["diverged"][i][j], (a, d)
+                continue
+            ms = simulate_batch(cell, runs, draws=reference_draws(cell, range(runs)),
+                                frame="leader").ms  # fmt: skip
+            assert noise_floor(ms.mean(axis=0)) == pytest.approx(mc["noise_floor"][i][j])
+            tail = ms[:, -len(ms[0]) // 4 :].mean(axis=1)
+            half = Z99 * tail.std(ddof=1) / np.sqrt(runs)
+            assert abs(exact["noise_floor"][i][j] - mc["noise_floor"][i][j]) <= half, (a, d)
+
+
+@st.composite
+def applicable_scenarios(draw):
+    """Small scalar loops under stationary Markov attacks: 2 or 3 followers, delays, every
+    covered compensation mode and scope, sometimes a Gilbert-Elliott chain on top."""
+    a = draw(st.sampled_from([0.9, 0.97, 1.0, 1.05, 1.1]))
+    h1, h2 = draw(st.integers(0, 2)), draw(st.integers(0, 2))
+    q, r = draw(st.sampled_from([1e-3, 1e-2])), draw(st.sampled_from([1e-3, 1e-2, 5e-2]))
+    n_f = draw(st.integers(2, 3))
+    edges = [[0, 1], [1, 2]] + ([[2, 1]] if draw(st.booleans()) else [])
+    edges += [[0, 2]] if draw(st.booleans()) else []
+    edges += [[draw(st.integers(1, 2)), 3]] if n_f == 3 else []
+    gains = [draw(st.sampled_from([0.2, 0.35, 0.5, 0.65])) for _ in range(n_f)]
+    followers = "".join(
+        f"[[followers]]\nx0 = [{0.5 * (i + 1)}]\ngain = [[{g}]]\n\n" for i, g in enumerate(gains)
+    )
+    markov = ""
+    if draw(st.booleans()):
+        markov = "[[attack.markov]]\nname = 'ge'\nmean_loss = 0.1\nmean_burst = 2.0\n"
+    text = f"""
+name = "generated"
+[run]
+steps = 100
+seed = {draw(st.integers(0, 1000))}
+[dynamics]
+A = [[{a}]]
+B = [[1.0]]
+C = [[1.0]]
+input_delay = {h1}
+output_delay = {h2}
+Q = [[{q}]]
+R = [[{r}]]
+P0 = [[{q}]]
+[leader]
+x0 = [1.0]
+input = [0.1]
+{followers}
+[topology]
+edges = {edges}
+[protocol]
+compensation = "{draw(st.sampled_from(["predict", "hold", "none"]))}"
+[attack]
+probability = {draw(st.sampled_from([0.2, 0.4, 0.6]))}
+max_burst = {draw(st.integers(1, 3))}
+scope = "{draw(st.sampled_from(["receiver", "link"]))}"
+{markov}"""
+    return parse_scenario(text, "generated.toml")
+
+
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])  # fmt: skip
+@given(applicable_scenarios())
+def test_generated_floor_inside_the_monte_carlo_interval(sc):
+    res = exact_floor(sc)
+    assert res.method == "exact"
+    assume(res.floor is not None and res.ms_growth < 0.95)  # a Monte Carlo that settles
+    mean, half = monte_carlo(sc, burn=max(100, res.settle_step), keep=300)
+    assert abs(res.floor - mean) <= half, (res.floor, mean, half, sc.text)
