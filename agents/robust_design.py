@@ -28,8 +28,10 @@ the chain small: (d + 1)^2 modes for the loop 1 <-> 2 of the paper's topology.
 
 The design minimises that growth over per-follower gains G_i (m n numbers per follower, the
 graph's weights fixed), group by group, by Nelder-Mead from the common Theorem 1 gain, keeping
-rho(A_x) < 1 (Theorem 1) as a constraint. Noise and estimation error are not in the objective:
-the floor they leave is measured by simulation (docs/robust-design.md).
+rho(A_x) < 1 (Theorem 1) as a constraint. Noise and estimation error are not in that
+objective. The other objective, "floor", minimises the exact stationary floor of the whole
+noisy loop (agents/exact_floor.py) instead, group by group from upstream, with the same
+constraint and mean-square stability as a penalty (docs/robust-design.md).
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ import scipy.sparse.linalg
 
 from testudo.agents.chains import Chain, follower_groups
 from testudo.agents.design import design_common_gain, designed_text
+from testudo.agents.exact_floor import exact_floor
 from testudo.agents.theory import SCHUR_MARGIN, closed_loop_matrix, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
 from testudo.scenario import Scenario, parse_scenario
@@ -272,6 +275,9 @@ class RobustDesign:
     groups: tuple[tuple[int, ...], ...]  # 1-based follower ids per strongly connected group
     group_ms_growth: tuple[float, ...]
     evaluations: int
+    objective: str = "growth"
+    floor: float | None = None  # the exact floor at the result (None: none or not exact)
+    start_floor: float | None = None
 
     @property
     def stable(self) -> bool:
@@ -300,6 +306,9 @@ class RobustDesign:
             "group_ms_growth": list(self.group_ms_growth),
             "stable": self.stable,
             "evaluations": self.evaluations,
+            "objective": self.objective,
+            "floor_exact": self.floor,
+            "start_floor_exact": self.start_floor,
             "reason": self.reason,
         }
 
@@ -325,15 +334,20 @@ def design_attack_aware(
     start: Sequence[np.ndarray] | None = None,
     restarts: int = 2,
     maxiter: int = 400,
+    objective: str = "growth",
 ) -> RobustDesign:
-    """Minimise the exact attacked growth over per-follower gains, group by group.
+    """Minimise the exact attacked growth (or floor) over per-follower gains, group by group.
 
     Args:
         scenario: a scenario with "predict" compensation and a receiver-scope attack.
         start: gains to start from; by default the common Theorem 1 gain of agents/design.py.
         restarts: Nelder-Mead runs per group after the first, each from the previous best.
         maxiter: iterations per Nelder-Mead run and gain entry.
+        objective: "growth" (the noise-free loop's mean-square growth) or "floor" (the exact
+            stationary floor of the noisy loop, agents/exact_floor.py; groups from upstream).
     """
+    if objective not in ("growth", "floor"):
+        raise ValueError(f"objective: {objective!r} is not 'growth' or 'floor'")
     loop = AttackedLoop.of(scenario)
     if start is None:
         start = design_common_gain(scenario).gains
@@ -345,10 +359,15 @@ def design_attack_aware(
     start_growth = {g: group_growth(loop.system(start, g)) for g in loop.groups}
     worst = 0.0  # the slowest group optimised so far sets the loop's rate
     # Worst groups first; a group already faster than that keeps its start gains (pushing it
-    # further only buys aggressive, noise-amplifying gains, e.g. deadbeat for a leaf).
-    for group in sorted(loop.groups, key=lambda g: -start_growth[g]):
+    # further only buys aggressive, noise-amplifying gains, e.g. deadbeat for a leaf). The
+    # floor objective sees the noise: every group, upstream first.
+    order = (
+        sorted(loop.groups, key=lambda g: -start_growth[g]) if objective == "growth"
+        else list(loop.groups)
+    )  # fmt: skip
+    for group in order:
         key = _group_key(loop, group)
-        if start_growth[group] <= worst:
+        if objective == "growth" and start_growth[group] <= worst:
             continue
         if key in solved:
             for k, i in enumerate(group):
@@ -368,6 +387,8 @@ def design_attack_aware(
             if not rho < 1 - 1e-6:  # Theorem 1 as a constraint (and NaN-safe)
                 return 10.0 + min(rho, 1e6)
             try:
+                if objective == "floor":
+                    return floor_cost(scenario, trial)
                 return group_growth(loop.system(trial, group))
             except (np.linalg.LinAlgError, scipy.sparse.linalg.ArpackError):
                 return 20.0
@@ -395,6 +416,11 @@ def design_attack_aware(
         worst = max(worst, best)
     gains = [np.array([[float(format(v, ".8g")) for v in r] for r in G]) for G in gains]
     per_group = tuple(group_growth(loop.system(gains, g)) for g in loop.groups)
+    floors = (
+        (exact_floor(with_gains(scenario, gains), settle=False).floor,
+         exact_floor(with_gains(scenario, start), settle=False).floor)
+        if objective == "floor" else (None, None)
+    )  # fmt: skip
     return RobustDesign(
         gains=tuple(gains),
         ms_growth=max(per_group),
@@ -404,7 +430,26 @@ def design_attack_aware(
         groups=tuple(tuple(i + 1 for i in g) for g in loop.groups),
         group_ms_growth=per_group,
         evaluations=count[0],
+        objective=objective,
+        floor=floors[0],
+        start_floor=floors[1],
     )
+
+
+def with_gains(scenario: Scenario, gains: Sequence[np.ndarray]) -> Scenario:
+    """`scenario` with these follower gains."""
+    agents = (scenario.agents[0],
+              *(dataclasses.replace(a, gain=np.array(G)) for a, G in
+                zip(scenario.agents[1:], gains, strict=True)))  # fmt: skip
+    return dataclasses.replace(scenario, agents=agents)
+
+
+def floor_cost(scenario: Scenario, gains: Sequence[np.ndarray]) -> float:
+    """The exact floor at these gains; 1e6 times the growth where there is none."""
+    res = exact_floor(with_gains(scenario, gains), settle=False)
+    if res.floor is None:
+        return 1e6 * (res.ms_growth or 2.0)
+    return res.floor
 
 
 def attack_words(scenario: Scenario) -> str:
@@ -415,12 +460,16 @@ def attack_words(scenario: Scenario) -> str:
     return "; ".join(words) or "none"
 
 
+_WHAT = {"growth": "mean-square growth", "floor": "noise floor"}
+
+
 def write_robust(scenario: Scenario, design: RobustDesign, out_path: str | Path) -> Scenario:
     """Write `scenario` with the design's gains to `out_path`; return the reloaded copy."""
     out = Path(out_path)
     note = (
         f"Generated by `testudo design --attacks` from {scenario.path} ({scenario.name}):\n"
-        f"per-follower gains minimising the exact mean-square growth under the file's attack\n"
+        f"per-follower gains minimising the exact {_WHAT[design.objective]} under the file's "
+        "attack\n"
         f"({attack_words(scenario)}): E||e||^2 "
         f"x{design.ms_growth:.6g} per step (< 1: mean-square stable),\n"
         f"rho(A_x) = {design.rho_closed_loop:.6g} (Theorem 1 needs < 1); docs/robust-design.md.\n"

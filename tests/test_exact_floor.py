@@ -17,7 +17,7 @@ from testudo.agents.batched import reference_draws, simulate_batch
 from testudo.agents.exact_floor import MAX_MODES, exact_floor, not_exact, transient
 from testudo.agents.measures import noise_floor
 from testudo.agents.precision import attack_free_floor, precision_horizon
-from testudo.agents.robust_design import AttackedLoop
+from testudo.agents.robust_design import AttackedLoop, design_attack_aware, with_gains
 from testudo.agents.sweep import sweep_grid
 from testudo.cli import main
 from testudo.scenario import load_scenario, parse_scenario
@@ -210,3 +210,47 @@ def test_generated_floor_inside_the_monte_carlo_interval(sc):
     assume(res.floor is not None and res.ms_growth < 0.95)  # a Monte Carlo that settles
     mean, half = monte_carlo(sc, burn=max(100, res.settle_step), keep=300)
     assert abs(res.floor - mean) <= half, (res.floor, mean, half, sc.text)
+
+
+SMALL = """
+name = "small"
+[run]
+steps = 200
+seed = 3
+[dynamics]
+A = [[1.05]]
+B = [[1.0]]
+C = [[1.0]]
+input_delay = 1
+output_delay = 1
+Q = [[0.01]]
+R = [[0.01]]
+P0 = [[0.01]]
+[leader]
+x0 = [1.0]
+input = [0.1]
+[[followers]]
+x0 = [0.5]
+gain = [[0.5]]
+[[followers]]
+x0 = [1.5]
+gain = [[0.5]]
+[topology]
+edges = [[0, 1], [1, 2], [2, 1]]
+[attack]
+probability = 0.4
+max_burst = 2
+"""
+
+
+def test_design_minimises_the_exact_floor(tmp_path, capsys):
+    sc = parse_scenario(SMALL, str(tmp_path / "small.toml"))
+    floor = design_attack_aware(sc, objective="floor", restarts=0, maxiter=40)
+    growth = design_attack_aware(sc, restarts=0, maxiter=40)
+    assert floor.objective == "floor" and growth.floor is None
+    assert floor.floor == pytest.approx(exact_floor(with_gains(sc, floor.gains)).floor, rel=1e-9)
+    assert floor.floor < floor.start_floor
+    assert floor.floor < exact_floor(with_gains(sc, growth.gains)).floor  # each wins its own
+    assert floor.ms_growth >= growth.ms_growth
+    with pytest.raises(ValueError, match="objective: 'noise' is not 'growth' or 'floor'"):
+        design_attack_aware(sc, objective="noise")

@@ -183,6 +183,7 @@ def design(
     write: Path | None = None,
     attacks: bool = False,
     frame: Literal["auto", "absolute", "leader"] = "auto",
+    objective: Literal["growth", "floor"] = "growth",
 ) -> int:
     """One common controller gain for all followers that makes A_x of Theorem 1 Schur.
 
@@ -199,10 +200,15 @@ def design(
         frame: with --attacks, the frame of the Monte Carlo that checks a stable result (JSON
             key simulated: the floor the gains leave and the verdict by growth rate over
             max(steps, 1000) steps): "absolute", "leader" or "auto" (leader when rho(A) > 1).
+        objective: with --attacks, what the gains minimise: "growth" (the noise-free loop's
+            exact mean-square growth) or "floor" (the exact stationary noise floor under the
+            attack; JSON keys floor_exact, start_floor_exact).
     """
     sc = load_scenario(scenario)
     if attacks:
-        return _design_attacks(sc, json=json, write=write, frame=resolve_frame(sc, frame))
+        return _design_attacks(
+            sc, json=json, write=write, frame=resolve_frame(sc, frame), objective=objective
+        )
     res = design_common_gain(sc)
     out = res.to_json()
     if res.consensusable and write is not None:
@@ -253,14 +259,16 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
     }
 
 
-def _design_attacks(sc, *, json: bool, write: Path | None, frame: Frame = "absolute") -> int:
+def _design_attacks(
+    sc, *, json: bool, write: Path | None, frame: Frame = "absolute", objective: str = "growth"
+) -> int:
     if sc.attack.probability <= 0 and not sc.attack.markov:
         raise UsageError(
             f"--attacks: {sc.path} has no Bernoulli attack (attack.probability = 0) and no "
             "[[attack.markov]] model"
         )
     try:
-        res = design_attack_aware(sc)
+        res = design_attack_aware(sc, objective=objective)
     except ValueError as exc:
         raise UsageError(f"--attacks: {exc}") from exc
     out = res.to_json()
@@ -279,6 +287,10 @@ def _design_attacks(sc, *, json: bool, write: Path | None, frame: Frame = "absol
             f"{list(g)}: x{v:.4g}" for g, v in zip(res.groups, res.group_ms_growth, strict=True)
         )
         con.print(f"  per follower group, E||e||^2 per step: {groups}")
+        if res.objective == "floor":
+            start = "none" if res.start_floor is None else f"{res.start_floor:.4g}"
+            end = "none" if res.floor is None else f"{res.floor:.4g}"
+            con.print(f"  exact noise floor: {end} (from {start} at the start gains)")
         sim = out["simulated"]
         if sim is not None:
             said = (
