@@ -6,6 +6,7 @@ agents/robust_design.py."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 
 import numpy as np
@@ -13,12 +14,15 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from testudo.agents.batched import reference_draws, simulate_batch
+from testudo.agents import sweep as sweep_module
+from testudo.agents.batched import simulate_batch
 from testudo.agents.exact_floor import MAX_MODES, exact_floor, not_exact, transient
 from testudo.agents.measures import noise_floor
 from testudo.agents.precision import attack_free_floor, precision_horizon
 from testudo.agents.robust_design import AttackedLoop, design_attack_aware, with_gains
 from testudo.agents.sweep import sweep_grid
+from testudo.bench import FIGURES, Context
+from testudo.bench import noise_floor as noise_floor_bench
 from testudo.cli import main
 from testudo.scenario import load_scenario, parse_scenario
 
@@ -131,26 +135,30 @@ def test_check_json_and_precision_horizon_use_the_exact_floor(scenario_dir, caps
     assert f"exact {res.floor:.6g}" in capsys.readouterr().out
 
 
-def test_sweep_exact_agrees_with_batched_on_a_5x5_grid(scenario_dir):
+def test_sweep_exact_agrees_with_batched_on_a_5x5_grid(scenario_dir, monkeypatch):
     """Every cell of `sweep --engine exact` inside the 99 % interval of the batched sweep's
-    own runs (the same reference draws, recomputed per cell for their spread)."""
+    own runs (their spread taken from the very runs the sweep made)."""
     sc = load_scenario(scenario_dir / "paper-example-1-robust.toml").with_overrides(steps=400)
-    alphas, bursts, runs = [0.0, 0.15, 0.3, 0.45, 0.6], [0, 1, 2, 3, 4], RUNS
+    alphas, bursts = [0.0, 0.15, 0.3, 0.45, 0.6], [0, 1, 2, 3, 4]
+    seen = []
+
+    def recording(*args, **kwargs):
+        res = simulate_batch(*args, **kwargs)
+        seen.append(res.ms)
+        return res
+
+    monkeypatch.setattr(sweep_module, "simulate_batch", recording)
     exact = sweep_grid(sc, alphas, bursts, ["predict"], 1, engine="exact")["modes"]["predict"]
-    mc = sweep_grid(sc, alphas, bursts, ["predict"], runs, frame="leader")["modes"]["predict"]
-    for i, a in enumerate(alphas):
-        for j, d in enumerate(bursts):
-            cell = dataclasses.replace(sc, attack=dataclasses.replace(sc.attack, probability=a,
-                                                                      max_burst=d))  # fmt: skip
-            if exact["noise_floor"][i][j] is None:
-                assert mc["diverged"][i][j], (a, d)
-                continue
-            ms = simulate_batch(cell, runs, draws=reference_draws(cell, range(runs)),
-                                frame="leader").ms  # fmt: skip
-            assert noise_floor(ms.mean(axis=0)) == pytest.approx(mc["noise_floor"][i][j])
-            tail = ms[:, -len(ms[0]) // 4 :].mean(axis=1)
-            half = Z99 * tail.std(ddof=1) / np.sqrt(runs)
-            assert abs(exact["noise_floor"][i][j] - mc["noise_floor"][i][j]) <= half, (a, d)
+    mc = sweep_grid(sc, alphas, bursts, ["predict"], RUNS, frame="leader")["modes"]["predict"]
+    assert len(seen) == 25 and all(ms.shape == (RUNS, 400) for ms in seen)
+    for (i, j), ms in zip(itertools.product(range(5), range(5)), seen, strict=True):
+        if exact["noise_floor"][i][j] is None:
+            assert mc["diverged"][i][j], (alphas[i], bursts[j])
+            continue
+        assert noise_floor(ms.mean(axis=0)) == pytest.approx(mc["noise_floor"][i][j])
+        tail = ms[:, -100:].mean(axis=1)  # noise_floor's last quarter, run by run
+        half = Z99 * tail.std(ddof=1) / np.sqrt(RUNS)
+        assert abs(exact["noise_floor"][i][j] - mc["noise_floor"][i][j]) <= half, (i, j)
 
 
 @st.composite
@@ -254,3 +262,14 @@ def test_design_minimises_the_exact_floor(tmp_path, capsys):
     assert floor.ms_growth >= growth.ms_growth
     with pytest.raises(ValueError, match="objective: 'noise' is not 'growth' or 'floor'"):
         design_attack_aware(sc, objective="noise")
+
+
+def test_bench_pair_floor_exact_s_beside_floor_mc_s(tmp_path):
+    ctx = Context(quick=True, scenario=tmp_path / "unused.toml")
+    exact, mc = noise_floor_bench.floor_exact_s(ctx), noise_floor_bench.floor_mc_s(ctx)
+    m = ctx.cache["noise_floor"]
+    assert exact.value == m["exact_s"] > 0 and mc.value == m["mc_s"] > 0
+    assert exact.baseline == mc.value and exact.ratio == pytest.approx(exact.value / mc.value)
+    assert m["exact"] == pytest.approx(7.530985544, rel=1e-8) and m["modes"] == 27
+    assert m["mc"] == pytest.approx(m["exact"], rel=0.1)  # 16 x 300: a few % of noise
+    assert "floor_exact_s" in FIGURES and "floor_mc_s" in FIGURES
