@@ -231,7 +231,8 @@ class AttackProcess:
         lead = hit.shape[:-1]  # the runs
         tau = None
         if self.models:
-            rec_hit = np.array(rec_hit, copy=True)
+            # [run, follower] even when only link chains drew (rec_hit is then [follower])
+            rec_hit = np.array(np.broadcast_to(rec_hit, (*lead, len(self.followers))))
             exempt = off | (not self.enabled)
             for i, (m, proc) in enumerate(zip(self.models, self._procs, strict=True)):
                 on_edges, idx = self._units[i]

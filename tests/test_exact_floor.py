@@ -176,6 +176,9 @@ def applicable_scenarios(draw):
     followers = "".join(
         f"[[followers]]\nx0 = [{0.5 * (i + 1)}]\ngain = [[{g}]]\n\n" for i, g in enumerate(gains)
     )
+    seed, mode = draw(st.integers(0, 1000)), draw(st.sampled_from(["predict", "hold", "none"]))
+    alpha, d = draw(st.sampled_from([0.2, 0.4, 0.6])), draw(st.integers(1, 3))
+    scope = draw(st.sampled_from(["receiver", "link"]))
     markov = ""
     if draw(st.booleans()):
         markov = "[[attack.markov]]\nname = 'ge'\nmean_loss = 0.1\nmean_burst = 2.0\n"
@@ -183,7 +186,7 @@ def applicable_scenarios(draw):
 name = "generated"
 [run]
 steps = 100
-seed = {draw(st.integers(0, 1000))}
+seed = {seed}
 [dynamics]
 A = [[{a}]]
 B = [[1.0]]
@@ -200,11 +203,11 @@ input = [0.1]
 [topology]
 edges = {edges}
 [protocol]
-compensation = "{draw(st.sampled_from(["predict", "hold", "none"]))}"
+compensation = "{mode}"
 [attack]
-probability = {draw(st.sampled_from([0.2, 0.4, 0.6]))}
-max_burst = {draw(st.integers(1, 3))}
-scope = "{draw(st.sampled_from(["receiver", "link"]))}"
+probability = {alpha}
+max_burst = {d}
+scope = "{scope}"
 {markov}"""
     return parse_scenario(text, "generated.toml")
 
@@ -214,7 +217,9 @@ scope = "{draw(st.sampled_from(["receiver", "link"]))}"
 @given(applicable_scenarios())
 def test_generated_floor_inside_the_monte_carlo_interval(sc):
     res = exact_floor(sc)
-    assert res.method == "exact"
+    if res.method != "exact":  # every generated attack is a stationary chain: only size
+        assert "too large for the exact method" in res.reason and res.modes > MAX_MODES
+    assume(res.method == "exact")
     assume(res.floor is not None and res.ms_growth < 0.95)  # a Monte Carlo that settles
     mean, half = monte_carlo(sc, burn=max(100, res.settle_step), keep=300)
     assert abs(res.floor - mean) <= half, (res.floor, mean, half, sc.text)
@@ -273,3 +278,15 @@ def test_bench_pair_floor_exact_s_beside_floor_mc_s(tmp_path):
     assert m["exact"] == pytest.approx(7.530985544, rel=1e-8) and m["modes"] == 27
     assert m["mc"] == pytest.approx(m["exact"], rel=0.1)  # 16 x 300: a few % of noise
     assert "floor_exact_s" in FIGURES and "floor_mc_s" in FIGURES
+
+
+def test_link_bernoulli_with_a_receiver_chain_runs_batched():
+    """Shrunk from the generator: link-scope Bernoulli chains and a receiver-scope
+    Gilbert-Elliott chain broke AttackProcess.step over several runs (the receivers' hits
+    were one [follower] row, not [run, follower])."""
+    text = SMALL.replace("max_burst = 2", 'max_burst = 2\nscope = "link"\n[[attack.markov]]\n'
+                         "name = 'ge'\nmean_loss = 0.1\nmean_burst = 2.0")  # fmt: skip
+    sc = parse_scenario(text, "link-and-markov.toml")
+    res = simulate_batch(sc, 3, draws="fast", frame="leader")
+    assert res.ms.shape == (3, 200) and (res.attack_share > 0).all()
+    assert exact_floor(sc, settle=False).modes == 3**3 * 2**2  # three links, two receivers
