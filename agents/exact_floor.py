@@ -171,7 +171,9 @@ class NoisyJumpSystem:
     def carry(self, S: np.ndarray) -> np.ndarray:
         """sum_s P(s -> theta) S_s for [mode, ...] arrays (the units' chains are independent)."""
         if self.dense is not None:
-            return (self.dense @ S.reshape(len(S), -1)).reshape(S.shape)
+            # einsum, not a BLAS product: threaded OpenBLAS took 2.7 ms for this 27 x 27 by
+            # 27 x 1024 product on the shared 2 cores, einsum 0.4 ms (one thread: 0.1 / 0.3)
+            return np.einsum("ts,s...->t...", self.dense, S)
         sizes = tuple(len(P) for P in self.P)
         T = S.reshape((*sizes, *S.shape[1:]))
         for axis, P in enumerate(self.P):
@@ -318,9 +320,10 @@ def _closure_parts(
         return x[L[key]]
 
     def step(
-        x: np.ndarray, noise: np.ndarray, one: np.ndarray, dropped: set, unheard: set
+        x: np.ndarray, noise: np.ndarray, one: np.ndarray, dropped: dict, heard: dict
     ) -> np.ndarray:
-        """x(k+1) for state columns x [s, b], noise columns [nv, b], the constant `one` [b]."""
+        """x(k+1) for state columns x [s, b], noise columns [nv, b], the constant `one` [b];
+        per edge, [b] masks: its packet dropped, its sender heard (every mode at once)."""
         b = x.shape[1]
         v = {a: noise[k * l : (k + 1) * l] for k, a in enumerate(agents)}
         w = {a: noise[len(agents) * l + k * n : len(agents) * l + (k + 1) * n]
@@ -340,23 +343,21 @@ def _closure_parts(
         for q in edges:
             i, j = q
             old = blk(x, ("est", q))
-            if q not in dropped:
-                est[q] = post[j]
-            elif mode == "predict":
-                est[q] = A @ old - w0prev  # (7)-(8), u^ = u_0
+            if mode == "predict":
+                prop = A @ old - w0prev  # (7)-(8), u^ = u_0
             elif mode == "hold":
-                est[q] = A @ old + Bb @ blk(x, ("lu", q)) - w0prev
+                prop = A @ old + Bb @ blk(x, ("lu", q)) - w0prev
             else:
-                est[q] = old - blk(x, ("d0",))
+                prop = old - blk(x, ("d0",))
+            est[q] = np.where(dropped[q], prop, post[j])
             out[L[("est", q)]] = est[q]
             if mode == "hold":
                 sent = blk(x, ("uprev", j))
-                out[L[("lu", q)]] = blk(x, ("lu", q)) if q in dropped else sent
+                out[L[("lu", q)]] = np.where(dropped[q], blk(x, ("lu", q)), sent)
         u = {0: np.zeros((dyn.m, b))}
         for i in closure:  # (9) in the leader frame: u_0 cancels
             drive = sum(
-                (weight[q] * (est[q] - post[i]) for q in edges if q[0] == i and q not in unheard),
-                zero,
+                (weight[q] * heard[q] * (est[q] - post[i]) for q in edges if q[0] == i), zero
             )
             u[i] = gains[i] @ drive
             out[L[("e", i)]] = A @ e[i] + Bb @ u[i] + w[i] - w[0]  # (5)
@@ -379,28 +380,35 @@ def _closure_parts(
                 out[L[("z0",)]] = A @ z0 + drift
         return out
 
-    Ms, cs, Gs = [], [], []
     sigma = np.zeros((nv, nv))
     R, Q = np.array(dyn.R), np.array(dyn.Q)
     for k in range(len(agents)):
         sigma[k * l : (k + 1) * l, k * l : (k + 1) * l] = R
         o = len(agents) * l + k * n
         sigma[o : o + n, o : o + n] = Q
-    one = np.eye(1, s + 1 + nv, s)[0]
-    for theta in itertools.product(*(range(len(u.chain.hit)) for u in units)):
-        dropped = {e for u, t in zip(units, theta, strict=True) if u.chain.hit[t] for e in u.edges}
-        unheard = set()
-        if step_k is not None:
-            unheard = {e for u, t in zip(units, theta, strict=True) if u.run[t] == step_k + 1
-                       for e in u.edges}  # fmt: skip
-        # one call: the columns of M, then c (the constant 1), then G (a unit noise each)
-        cols = step(np.eye(s, s + 1 + nv), np.eye(nv, s + 1 + nv, s + 1), one, dropped, unheard)
-        Ms.append(cols[:, :s])
-        cs.append(cols[:, s])
-        Gs.append(cols[:, s + 1 :])
+    # One call for every mode: per mode the columns of M, then c (the constant 1), then G (a
+    # unit noise each); the modes' drops and heard senders as masks over the columns.
+    thetas = list(itertools.product(*(range(len(u.chain.hit)) for u in units)))
+    width = s + 1 + nv
+    cols = len(thetas) * width
+    dropped = {q: np.zeros(cols, dtype=bool) for q in edges}
+    heard = {q: np.ones(cols) for q in edges}
+    for k, theta in enumerate(thetas):
+        span = slice(k * width, (k + 1) * width)
+        for u, st in zip(units, theta, strict=True):
+            for q in u.edges:
+                if q in dropped:
+                    dropped[q][span] |= bool(u.chain.hit[st])
+                    if step_k is not None and u.run[st] == step_k + 1:
+                        heard[q][span] = 0.0
+    x = np.tile(np.eye(s, width), len(thetas))
+    noise = np.tile(np.eye(nv, width, s + 1), len(thetas))
+    one = np.tile(np.eye(1, width, s)[0], len(thetas))
+    out = step(x, noise, one, dropped, heard).reshape(s, len(thetas), width).transpose(1, 0, 2)
     e_index = {i: L[("e", i)] for i in closure}
     P = tuple(u.chain.P for u in units)
-    return np.array(Ms), np.array(cs), np.array(Gs), sigma, P, e_index
+    M, c, G = out[:, :, :s].copy(), out[:, :, s].copy(), out[:, :, s + 1 :].copy()
+    return M, c, G, sigma, P, e_index
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -479,7 +487,7 @@ def stationary(sys: NoisyJumpSystem) -> np.ndarray:
 
 def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
     """x = fixed(x) + rhs for a contraction `fixed`, iterated from rhs until what is left,
-    the last change times 1 / (1 - its rate), is below 1e-10 of x. (GMRES took ten times as
+    the last change times 1 / (1 - its rate), is below 1e-9 of x. (GMRES took ten times as
     many map evaluations here: the map's spectrum crowds its radius.)"""
     x, last = rhs, None
     for k in range(MAX_ITER):
@@ -488,7 +496,7 @@ def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
         x = new
         if last:
             rate = min(delta / last, 1 - 1e-6)
-            if k > 5 and delta / (1 - rate) <= 1e-10 * float(np.abs(x).max()):
+            if k > 5 and delta / (1 - rate) <= 1e-9 * float(np.abs(x).max()):
                 break
         last = delta
     return x
