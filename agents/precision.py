@@ -228,8 +228,7 @@ def floor_summary(scenario: Scenario) -> dict[str, Any]:
     method = (
         "exact"
         if exact.method == "exact"
-        else f"monte carlo (leader frame, {MEASURE_RUNS} runs x {MEASURE_STEPS} steps, "
-        "second half)"
+        else f"monte carlo (leader frame, {MEASURE_RUNS} runs x {MEASURE_STEPS} steps, second half)"
     )
     return {
         "floor_exact": exact.floor,
