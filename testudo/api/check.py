@@ -20,7 +20,7 @@ from testudo.agents.design import design_common_gain, write_designed
 from testudo.agents.detector_theory import detector_summary
 from testudo.agents.estimation import estimation_gap
 from testudo.agents.measures import judge, noise_floor
-from testudo.agents.precision import precision_horizon
+from testudo.agents.precision import floor_summary, precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
 from testudo.analysis.reader import read_run
@@ -41,10 +41,13 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
     rho_observer, schur, attack_rate_nominal, attack_rate_effective, failures,
     attack_ms_growth, estimation (the observer's steady-state error as believed, actual and
     optimal), precision_horizon (the float64 horizon K of absolute coordinates, null when A is
-    stable), precision (K with the floor it refers to and how that was obtained); with fault
-    models also attack_models (each model's closed forms), attack_ms_growth_exact (Markov
-    jump linear system, or null) and budget_greedy_growth; detector: null, or the [protocol]
-    detector's threshold at age 1, nominal, closed-form true and measured false-alarm rates.
+    stable), precision (K with the floor it refers to and how that was obtained); floor_exact
+    (the stationary E||z_i - z_0 - f_i||^2 under the attack, null where the exact method does
+    not apply or the floor does not exist), with floor_exact_per_follower, floor_method
+    ("exact" or the Monte Carlo used) and floor_measured; with fault models also attack_models
+    (each model's closed forms), attack_ms_growth_exact (Markov jump linear system, or null)
+    and budget_greedy_growth; detector: null, or the [protocol] detector's threshold at age 1,
+    nominal, closed-form true and measured false-alarm rates.
     With `run` (a recorded RUN.mcap of this scenario), also `network`: Theorem 1 and the attack
     rates with the loss rate and the bursts that run's network really gave.
     """
@@ -63,6 +66,7 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
     horizon = precision_horizon(sc)
     detector = detector_summary(sc)
+    floors = floor_summary(sc)
     out = res.to_json()
     out["attack_ms_growth"] = growth
     if models:
@@ -75,6 +79,7 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
     out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
     out["detector"] = detector
     out["network"] = network
+    out.update(floors)
     return CheckReport(
         figures=out,
         scenario=sc,
@@ -95,6 +100,7 @@ def design(
     attacks: bool = False,
     frame: Literal["auto", "absolute", "leader"] = "auto",
     write: Path | None = None,
+    objective: Literal["growth", "floor"] = "growth",
 ) -> Design:
     """Gains that make A_x of Theorem 1 Schur: one common gain for all followers, or with
     `attacks` per-follower gains minimising the exact mean-square growth under the file's
@@ -108,13 +114,16 @@ def design(
             max(steps, 1000) steps): "absolute", "leader" or "auto" (leader when rho(A) > 1).
         write: save a copy of the scenario with the designed gains to this TOML file (only
             when `ok`; figures `written` and `written_name`).
+        objective: with `attacks`, what the gains minimise: "growth" (the noise-free loop's
+            exact mean-square growth) or "floor" (the exact stationary noise floor under the
+            attack; figures floor_exact, start_floor_exact).
 
     Returns:
         A Design: `gains` (followers, m, n), `ok`, and the figures of `testudo design --json`.
     """
     sc = as_scenario(scenario)
     if attacks:
-        return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame))
+        return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame), objective=objective)
     res = design_common_gain(sc)
     out = res.to_json()
     if res.consensusable and write is not None:
@@ -153,14 +162,16 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
     }
 
 
-def _design_attacks(sc: Scenario, *, write: Path | None, frame: Frame) -> Design:
+def _design_attacks(
+    sc: Scenario, *, write: Path | None, frame: Frame, objective: str = "growth"
+) -> Design:
     if sc.attack.probability <= 0 and not sc.attack.markov:
         raise ArgumentError(
             f"attacks: {sc.path} has no Bernoulli attack (attack.probability = 0) and no "
             "[[attack.markov]] model"
         )
     try:
-        res = design_attack_aware(sc)
+        res = design_attack_aware(sc, objective=objective)
     except ValueError as exc:
         raise ArgumentError(f"attacks: {exc}") from exc
     out = res.to_json()

@@ -36,6 +36,7 @@ def sweep(
     mean_burst: Sequence[float] = (1.0, 2.0, 4.0, 8.0),
     plots: Path | None = None,
     on_cell: Callable[[], None] | None = None,
+    engine: Literal["batched", "exact"] = "batched",
 ) -> Sweep:
     """The noise floor over a grid of attack settings, per compensation mode.
 
@@ -55,6 +56,9 @@ def sweep(
         mean_burst: see `mean_loss`.
         plots: write one heat map per mode to this directory (sweep-MODE.png).
         on_cell: called once per finished cell.
+        engine: "batched" (a Monte Carlo per cell) or "exact" (each cell's stationary floor
+            of the attacked loop, no runs; stationary Markov attacks only, see
+            docs/robust-design.md).
 
     Returns:
         A Sweep: `noise_floor[mode]` (rows, cols) and the figures of `testudo sweep --json`
@@ -94,6 +98,7 @@ def sweep(
             # auto: absolute where the per-agent loop runs (deception, detector), as
             # `simulate` resolves it
             frame=resolve_frame(sc, "absolute" if own else frame, absolute=not batchable(sc)),
+            engine=engine,
         )
     except ValueError as exc:  # an argument the engine refuses (e.g. frame)
         raise ArgumentError(f"sweep: {exc}") from None

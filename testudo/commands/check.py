@@ -35,8 +35,11 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
             schur, attack_rate_nominal, attack_rate_effective, failures, attack_ms_growth,
             estimation: the observer's steady-state error as believed, actual and optimal,
             precision_horizon: the float64 horizon K of absolute coordinates, null when A is
-            stable, precision: K with the floor it refers to and how that was obtained; with
-            fault models also attack_models (each model's closed forms),
+            stable, precision: K with the floor it refers to and how that was obtained;
+            floor_exact: the stationary E||z_i - z_0 - f_i||^2 under the attack (null where
+            the exact method does not apply or the floor does not exist), with
+            floor_exact_per_follower, floor_method ("exact" or the Monte Carlo used) and
+            floor_measured; with fault models also attack_models (each model's closed forms),
             attack_ms_growth_exact (Markov jump linear system, or null) and
             budget_greedy_growth; detector: null, or the [protocol] detector's threshold at
             age 1, nominal, closed-form true and measured false-alarm rates).
@@ -51,7 +54,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
     sc, res, models = report.scenario, report.theorem, report.scenario.attack.models
     growth, exact, greedy = report.growth, report.exact_growth, report.greedy_growth
     gap, horizon, detector = report.estimation, report.horizon, report.detector
-    network = report.network
+    network, floors = report.network, report.figures
     con = Console(highlight=False, soft_wrap=True)
     t = Table(title=f"Theorem 1: {sc.name}", show_header=False)
     t.add_column("quantity")
@@ -102,6 +105,7 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
             f"{gap.actual:.4g} (coloured noise of the output delay), optimal {gap.optimal:.4g} "
             f"(+{100 * gap.excess:.2f} % for the paper's filter)"
         )
+    con.print(floor_line(floors))
     if horizon.step is None:
         con.print(f"float64 precision horizon: none (rho(A) = {horizon.rho_A:.4g})")
     else:
@@ -139,6 +143,22 @@ def _network_lines(n: dict) -> list[str]:
     ]
 
 
+def floor_line(f: dict) -> str:
+    """The noise floor under the attack, exact beside measured, in one line."""
+    measured = "-" if f["floor_measured"] is None else f"{f['floor_measured']:.4g}"
+    if f["floor_method"] != "exact":
+        return (f"noise floor E||z_i - z_0 - f_i||^2: measured {measured} ({f['floor_method']}), "
+                f"not exact: {f['floor_exact_reason']}")  # fmt: skip
+    if f["floor_exact"] is None:
+        return f"noise floor: none, exact: {f['floor_exact_reason']}"
+    per = ", ".join(f"{v:.4g}" for v in f["floor_exact_per_follower"])
+    return (
+        f"noise floor E||z_i - z_0 - f_i||^2: exact {f['floor_exact']:.6g} (per follower "
+        f"{per}; within 1 % from step {f['floor_exact_settle_step']}), measured {measured} "
+        "(leader-frame Monte Carlo)"
+    )
+
+
 def design(
     scenario: ScenarioArg,
     /,
@@ -147,6 +167,7 @@ def design(
     write: Path | None = None,
     attacks: bool = False,
     frame: Literal["auto", "absolute", "leader"] = "auto",
+    objective: Literal["growth", "floor"] = "growth",
 ) -> int:
     """One common controller gain for all followers that makes A_x of Theorem 1 Schur.
 
@@ -163,9 +184,14 @@ def design(
         frame: with --attacks, the frame of the Monte Carlo that checks a stable result (JSON
             key simulated: the floor the gains leave and the verdict by growth rate over
             max(steps, 1000) steps): "absolute", "leader" or "auto" (leader when rho(A) > 1).
+        objective: with --attacks, what the gains minimise: "growth" (the noise-free loop's
+            exact mean-square growth) or "floor" (the exact stationary noise floor under the
+            attack; JSON keys floor_exact, start_floor_exact).
     """
     with as_flags():
-        result = design_gains(scenario, attacks=attacks, frame=frame, write=write)
+        result = design_gains(
+            scenario, attacks=attacks, frame=frame, write=write, objective=objective
+        )
     out, sc, res = result.to_dict(), result.scenario, result.result
     if attacks:
         return _print_attacks(out, sc, res, json=json, write=write)
@@ -203,6 +229,10 @@ def _print_attacks(out: dict, sc, res, *, json: bool, write: Path | None) -> int
             f"{list(g)}: x{v:.4g}" for g, v in zip(res.groups, res.group_ms_growth, strict=True)
         )
         con.print(f"  per follower group, E||e||^2 per step: {groups}")
+        if res.objective == "floor":
+            start = "none" if res.start_floor is None else f"{res.start_floor:.4g}"
+            end = "none" if res.floor is None else f"{res.floor:.4g}"
+            con.print(f"  exact noise floor: {end} (from {start} at the start gains)")
         sim = out["simulated"]
         if sim is not None:
             said = (
