@@ -34,7 +34,7 @@ from testudo.messages import (
     Resume,
     SetAttack,
     SetMode,
-    State,
+    StateBatch,
     StopAll,
     Tick,
     decode,
@@ -120,8 +120,8 @@ class DashboardApp:
         self.faults: collections.deque[str] = collections.deque(maxlen=6)  # names.events
         self._stop = threading.Event()
         self._subs = [
-            session.declare_subscriber(
-                names.state(run_id, "*"), self._cb(State, self.store.on_state)
+            session.declare_subscriber(  # one batch per agent process and step
+                names.states(run_id, "*"), self._cb(StateBatch, self._on_states)
             ),
             session.declare_subscriber(
                 names.proxy_step(run_id), self._cb(ProxyStep, self.store.on_proxy_step)
@@ -158,6 +158,10 @@ class DashboardApp:
                 handler(decode(sample.payload.to_bytes(), kind))
 
         return on_sample
+
+    def _on_states(self, batch: StateBatch) -> None:
+        for r in batch.states:
+            self.store.on_state(r)
 
     def _on_event(self, msg: Event) -> None:
         """Process deaths, restarts and missing agents from the launcher (names.events)."""

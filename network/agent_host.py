@@ -1,15 +1,18 @@
 """The agent host process: one or more :class:`testudo.agents.core.AgentCore` over Zenoh.
 
 Per step k, exactly in testudo.agents.simulate.run_once's order (so states match bit for bit):
-wait until the clock allows k (clock/tick), `sense()` every hosted agent and publish its
-packet {k, x^_i(k|k), u_i(k-1)} on names.packet; for each hosted follower wait for its
-inbox of step k from the proxy (the delivered packets, and the dropped or missing senders,
-which the predictor (7)-(8) fills in; "lost" ones are left out of (9)); `act(delivered)` ->
-u_i(k) by (9); `advance()`. The state records of step k are published right after the
-packets of step k+1 (or before waiting for the clock): off the sequential path of a step.
-The leader has no in-edges and gets no inbox. An agent subscribes to nothing of other
-agents: only to its own inbox, the tick, and the run's liveliness tokens (the proxy's and the
-hub's tell it when to resend).
+wait until the clock allows k (clock/tick), `sense()` every hosted agent and publish their
+packets {k, x^_i(k|k), u_i(k-1)} as ONE batch on names.packets (testudo.messages.PacketBatch;
+a process of one agent puts a batch of one); wait for the process's inbox batch of step k
+from the proxy (per hosted follower the delivered packets, and the dropped or missing
+senders, which the predictor (7)-(8) fills in; "lost" ones are left out of (9));
+`act(delivered)` -> u_i(k) by (9); `advance()`. The state records of step k go out as one
+batch right after the packets of step k+1 (or before waiting for the clock): off the
+sequential path of a step. One message per process and stream is what lets N = 1000 run at
+10 steps/s (docs/performance.md): a step was 3,000 messages. The leader has no in-edges and
+gets no inbox. A process subscribes to nothing of other agents: only to its own inbox
+batches, the tick, and the run's liveliness tokens (the proxy's and the hub's tell it when to
+resend).
 
 Faults: when the proxy's token comes back after going away (a restarted proxy), and when any
 token comes back after the hub's death (network/reconnect.py), the packets and state records
@@ -30,7 +33,17 @@ import zenoh
 
 from testudo.agents.core import AgentCore
 from testudo.errors import MessageError
-from testudo.messages import Inbox, Packet, State, Tick, decode, encode
+from testudo.messages import (
+    Inbox,
+    InboxBatch,
+    Packet,
+    PacketBatch,
+    State,
+    StateBatch,
+    Tick,
+    decode,
+    encode,
+)
 from testudo.network import names
 from testudo.network.clock import LEAD
 from testudo.network.reconnect import HubWatch, Resend
@@ -64,19 +77,16 @@ class AgentHost:
         self._inbox: dict[int, dict[int, Inbox]] = {}  # step -> receiver -> its inbox
         self._allowed = -1
         self._step = 0  # the step being run: older inboxes are stale
-        self._out = Resend(2 * RESEND * len(self.cores))  # packets and state records
-        self._pub_packet = {
-            c.id: reliable_publisher(session, names.packet(run_id, c.id)) for c in self.cores
-        }
-        self._pub_state = {
-            c.id: reliable_publisher(session, names.state(run_id, c.id)) for c in self.cores
-        }
+        self.process = names.process_name(ids)
+        self._followers = {c.id for c in self.cores if c.neighbours}
+        self._out = Resend(2 * RESEND)  # batches of packets and of state records
+        self._pub_packets = reliable_publisher(session, names.packets(run_id, self.process))
+        self._pub_states = reliable_publisher(session, names.states(run_id, self.process))
         self._subs = [session.declare_subscriber(names.clock_tick(run_id), self._on_tick)]
-        for c in self.cores:
-            if c.neighbours:
-                self._subs.append(
-                    session.declare_subscriber(names.inbox(run_id, c.id), self._on_inbox)
-                )
+        if self._followers:
+            self._subs.append(
+                session.declare_subscriber(names.inboxes(run_id, self.process), self._on_inbox)
+            )
         self.hub = HubWatch(session, run_id, lambda: self._events.put(("hub", b"")))
         self._proxy_seen = self._proxy_gone = False
         self._subs.append(
@@ -115,9 +125,12 @@ class AgentHost:
             if kind == "tick":
                 self._allowed = max(self._allowed, decode(payload, Tick).step)
             else:
-                box = decode(payload, Inbox)
-                if box.step >= self._step:
-                    self._inbox.setdefault(box.step, {})[box.receiver] = box
+                batch = decode(payload, InboxBatch)
+                if batch.step >= self._step:
+                    got = self._inbox.setdefault(batch.step, {})
+                    for box in batch.inboxes:
+                        if box.receiver in self._followers:
+                            got[box.receiver] = box
         except MessageError:
             return True  # only the proxy and the clock may publish here (the ACL); never happens
         return not self.life.done()
@@ -134,7 +147,7 @@ class AgentHost:
         waited for one until the run ended)."""
         if not self._resume:
             return 0
-        need = {c.id for c in self.cores if c.neighbours}
+        need = self._followers
         while self._allowed < 0 or not need <= {r for b in self._inbox.values() for r in b}:
             if not self._pump():
                 return None
@@ -152,7 +165,7 @@ class AgentHost:
         if start is None:
             return False
         records: list[State] = []  # of the step before, not yet published
-        need = {c.id for c in self.cores if c.neighbours}
+        need = self._followers
         try:
             for k in range(start, self.sc.run.steps):
                 self._step = k
@@ -161,8 +174,8 @@ class AgentHost:
                 while self._allowed < k:
                     if not self._pump():
                         return False
-                for c in self.cores:
-                    self._out.put(self._pub_packet[c.id], encode(c.sense()))
+                batch = PacketBatch(k, [c.sense() for c in self.cores])
+                self._out.put(self._pub_packets, encode(batch))
                 # the records of step k-1 after the packets of step k: off the step's path
                 self._publish(records)
                 while not need <= self._inbox.get(k, {}).keys():
@@ -180,8 +193,8 @@ class AgentHost:
             self._publish(records)  # stopped early too: a finished step stays on the record
 
     def _publish(self, records: list[State]) -> None:
-        for r in records:
-            self._out.put(self._pub_state[r.agent], encode(r))
+        if records:
+            self._out.put(self._pub_states, encode(StateBatch(records[0].step, list(records))))
         records.clear()
 
     def close(self) -> None:

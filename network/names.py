@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 import secrets
+from collections.abc import Iterable
 from typing import Any
 
 from testudo import messages
@@ -38,7 +39,64 @@ def node(*parts: object) -> str:
     return "/" + "/".join(str(p) for p in parts)
 
 
-# The streams of a run. Agents publish only packet and state; only the proxy publishes inbox.
+# A process of agents is named by its agent ids as runs: [3] -> "3", [1, 2, 3, 7] -> "1..3-7".
+_PROCESS = re.compile(r"^\d+(?:\.\.\d+)?(?:-\d+(?:\.\.\d+)?)*$")
+
+
+def process_name(ids: Iterable[int]) -> str:
+    """The name of the agent process hosting `ids` (short for any N: "1..40-45")."""
+    out: list[str] = []
+    ordered = sorted(set(ids))
+    start = prev = None
+    for i in [*ordered, None]:
+        if start is not None and (i is None or i != prev + 1):
+            out.append(str(start) if start == prev else f"{start}..{prev}")
+            start = None
+        if i is not None and start is None:
+            start = i
+        prev = i
+    return "-".join(out)
+
+
+def process_ids(process: str) -> list[int]:
+    """The agent ids of a process name (inverse of process_name); ValueError for a bad one."""
+    if not _PROCESS.match(process):
+        raise ValueError(f"{process!r} is not a process name (agent ids such as 1..3-7)")
+    ids: list[int] = []
+    for part in process.split("-"):
+        lo, _, hi = part.partition("..")
+        ids.extend(range(int(lo), int(hi or lo) + 1))
+    return ids
+
+
+def processes_arg(groups: Iterable[Iterable[int]]) -> str:
+    """The `--processes` value of an assignment: the process names, comma-separated."""
+    return ",".join(process_name(g) for g in groups)
+
+
+def parse_processes(arg: str) -> list[list[int]]:
+    """An assignment from its `--processes` value; ValueError naming a bad process name."""
+    return [process_ids(p) for p in arg.split(",")]
+
+
+# The wire: one message per process, stream and step (testudo.messages' batches). An agent
+# process puts only its packets and states; only the proxy puts inboxes.
+def packets(run_id: str, process: str) -> str:
+    """The packet batches of one agent process (testudo.messages.PacketBatch)."""
+    return name(run_id, "process", process, "packets")
+
+
+def states(run_id: str, process: str) -> str:
+    """The state batches of one agent process (testudo.messages.StateBatch)."""
+    return name(run_id, "process", process, "states")
+
+
+def inboxes(run_id: str, process: str) -> str:
+    """The proxy's inbox batches to one agent process (testudo.messages.InboxBatch)."""
+    return name(run_id, "process", process, "inboxes")
+
+
+# The record: one MCAP channel per agent and stream, split from the batches by the recorder.
 def packet(run_id: str, agent: int) -> str:
     return name(run_id, "agent", agent, "packet")
 
@@ -121,6 +179,9 @@ _TYPES: dict[str, Any] = {
     "packet": messages.Packet,
     "inbox": messages.Inbox,
     "state": messages.State,
+    "packets": messages.PacketBatch,
+    "states": messages.StateBatch,
+    "inboxes": messages.InboxBatch,
     "step": messages.ProxyStep,
     "tick": messages.Tick,
     "applied": messages.Applied,
@@ -130,6 +191,10 @@ _TYPES: dict[str, Any] = {
     "attack": messages.AttackCommand,
     "clock": messages.ClockCommand,
 }
+
+
+# A batch stream (last part of its key) -> the per-agent stream its messages are recorded on.
+SPLIT = {"packets": "packet", "states": "state", "inboxes": "inbox"}
 
 
 def message_type(key: str) -> Any:

@@ -1,22 +1,28 @@
 """The attack proxy: the only path between agents, and the only place a packet is lost.
 
-It subscribes to every agent's packet key and checks each payload with
-:class:`testudo.network.guard.PacketGuard` (garbage, wrong schema, unknown or mismatched
-sender, past or future step, duplicate): a refused payload is counted and recorded on
-names.rejected(run) with its code, key and step, and never reaches an agent.
+The wire carries one message per process and stream (testudo.messages' batches): the proxy
+subscribes to every agent process's packet batches and checks each with
+:class:`testudo.network.guard.PacketGuard` (garbage, wrong schema, an unknown process or
+sender, a packet for an agent the process does not host, past or future step, duplicate):
+a refused payload, or a refused packet in a batch, is counted and recorded on
+names.rejected(run) with its code, key and step, and never reaches an agent; the batch's
+other packets are taken. The process is the principal: the access control lets only the
+process P put on names.packets(run, P), and `processes` (fixed by the launcher) says which
+agents P hosts.
 
 The attack of step k is drawn in step order, the live commands that arrived before it applied
 first (names.attack_control, recorded on names.applied(run, "proxy") with the step):
 :class:`testudo.network.dos.AttackModel` gives the paper's alpha_i(k) (and the windows, periodic
-attacks, link scope). A follower's inbox of step k goes out as soon as the packets of step k
-of all its in-neighbours are in: the ORIGINAL packets it received (their bytes spliced in
-re-encoded; floats round-trip exactly through JSON), less the dropped ones: delivery is
-decided by :func:`testudo.agents.delivery.inbox`, as in the simulator. Its content cannot
-change after that, so a follower need not wait for the slowest agent of the step: the steps
-of a run pipeline, which is what makes a lockstep run CPU-bound instead of latency-bound (see
-docs/performance.md). Step k is over when every packet of it is in (or its senders are down,
-below): the inboxes still owed go out, then one proxy/step record. Without faults a run is
-deterministic whatever the machine load.
+attacks, link scope). A follower's inbox of step k is fixed as soon as the packets of step k
+of all its in-neighbours are in: the ORIGINAL packets it received (re-encoded; floats
+round-trip exactly through JSON), less the dropped ones: delivery is decided by
+:func:`testudo.agents.delivery.inbox`, as in the simulator. Its content cannot change after
+that, and an agent process's inbox batch of step k (one message: the inboxes of every
+follower it hosts) goes out as soon as all of them are fixed, so a process need not wait for
+the slowest agent of the step: the steps of a run pipeline, which is what makes a lockstep
+run CPU-bound instead of latency-bound (see docs/performance.md). Step k is over when every
+packet of it is in (or its senders are down, below): the inbox batches still owed go out,
+then one proxy/step record. Without faults a run is deterministic whatever the machine load.
 
 Faults: a sender whose liveliness token goes away (kill -9: GONE_GRACE_S later), or whose
 packet of step k has not come `step_timeout` seconds after the proxy began collecting k (a
@@ -46,7 +52,7 @@ from __future__ import annotations
 
 import queue
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import zenoh
 
@@ -59,6 +65,7 @@ from testudo.messages import (
     Delay,
     Drop,
     Inbox,
+    InboxBatch,
     Packet,
     ProxyStep,
     ProxySummary,
@@ -179,7 +186,9 @@ class Proxy:
         step_timeout: float = STEP_TIMEOUT_S,
         lost_after: int = LOST_AFTER,
         start_step: int = 0,
+        processes: Sequence[Sequence[int]] | None = None,
     ) -> None:
+        """`processes`: the agents of each agent process (default: one process per agent)."""
         self.sc, self.run_id, self.life = sc, run_id, life
         self.step_timeout, self.lost_after = step_timeout, lost_after
         self.model = AttackModel(sc)
@@ -187,7 +196,12 @@ class Proxy:
         for k in range(start_step):  # fast-forward the random streams (see the module doc)
             self.stats.add(self.model.decide(k).attacked)
         self.start_step = start_step
-        self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m)
+        groups = [[i] for i in sc.agent_ids] if processes is None else processes
+        self.processes = {names.process_name(g): tuple(sorted(g)) for g in groups}
+        hosted = sorted(i for g in self.processes.values() for i in g)
+        if hosted != list(sc.agent_ids):
+            raise ValueError(f"processes {list(self.processes)}: host every agent once")
+        self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m, processes=self.processes)
         self.links = Links.of(sc)
         self.transit: Transit[Packet] = Transit(self.links)
         # Early inboxes need every packet that can arrive at a step to be in; with delay
@@ -197,7 +211,13 @@ class Proxy:
         self._hears = {j: [r for r, ss in self._senders.items() if j in ss] for j in sc.agent_ids}
         self._decisions: dict[int, AttackDecision] = {}  # decided, step not finished yet
         self._next_decision = start_step
-        self._early: dict[int, dict[int, Delivery]] = {}  # step -> receiver -> inbox sent
+        # a process's followers (those with an inbox), and each follower's process
+        self._boxes = {P: tuple(r for r in g if r in self._senders)
+                       for P, g in self.processes.items()}  # fmt: skip
+        self._boxes = {P: rs for P, rs in self._boxes.items() if rs}
+        self._home = {r: P for P, rs in self._boxes.items() for r in rs}
+        self._early: dict[int, dict[int, tuple[Delivery, Inbox]]] = {}  # step -> receiver ->
+        self._left: dict[int, dict[str, int]] = {}  # step -> process -> its inboxes not fixed
         self._everyone = frozenset(sc.agent_ids)
         self._events: Handoff[tuple[str, str, bytes]] = Handoff()  # C hand-off
         self._pending: dict[int, dict[int, Packet]] = {}  # step -> sender -> packet
@@ -208,18 +228,18 @@ class Proxy:
         self._missing_run = dict.fromkeys(sc.agent_ids, 0)
         self.missing_steps = dict.fromkeys(sc.agent_ids, 0)
         self._pub_inbox = {
-            r: reliable_publisher(session, names.inbox(run_id, r)) for r in self._senders
+            P: reliable_publisher(session, names.inboxes(run_id, P)) for P in self._boxes
         }
         self._pub_step = reliable_publisher(session, names.proxy_step(run_id))
         self._pub_applied = reliable_publisher(session, names.applied(run_id, "proxy"))
         self._pub_summary = reliable_publisher(session, names.proxy_summary(run_id))
         self._pub_rejected = reliable_publisher(session, names.rejected(run_id))
         # the inboxes and step records of the steps that can be in flight (agents lead <= LEAD)
-        self._out = Resend((len(self._senders) + 1) * (FUTURE_STEPS + 2))
+        self._out = Resend((len(self._boxes) + 1) * (FUTURE_STEPS + 2))
         self.hub = HubWatch(session, run_id, lambda: self._events.put(("hub", "", b"")))
         self._settled: float | None = None  # the hub return after which all agents were back
         self._subs = [
-            session.declare_subscriber(names.name(run_id, "agent", "*", "packet"), self._on_packet),
+            session.declare_subscriber(names.packets(run_id, "*"), self._on_packet),
             session.declare_subscriber(names.attack_control(run_id), self._on_command),
             session.liveliness().declare_subscriber(
                 names.alive(run_id, "agent/*"), self._on_alive, history=True
@@ -238,44 +258,53 @@ class Proxy:
         if sample.kind == zenoh.SampleKind.DELETE:
             self._events.put(("gone", str(sample.key_expr), b""))
 
-    def _needless(self, payload: bytes, k: int) -> bool:
-        """A resent packet of a step done, or one the proxy holds already (not a rejection)."""
-        try:
-            p = decode(payload, Packet)
-        except MessageError:
-            return False  # the guard refuses it, on the record
-        return p.step < k or self._pending.get(p.step, {}).get(p.sender) == p
+    def _take(self, key: str, payload: bytes, k: int, *, copy: bool = False) -> None:
+        """One packet batch: each packet the guard accepts is taken, each refused one recorded.
+        A copy (put again) is passed over for the packets the proxy holds or no longer needs:
+        not a rejection."""
 
-    def _take(self, key: str, payload: bytes, k: int) -> None:
-        v = self.guard.check(payload, key, k, k + FUTURE_STEPS)
-        if not v.ok:
+        def needless(p: Packet) -> bool:
+            return p.step < k or self._pending.get(p.step, {}).get(p.sender) == p
+
+        for v in self.guard.check_batch(
+            payload, key, k, k + FUTURE_STEPS, needless=needless if copy else None
+        ):
+            if v.ok:
+                assert v.packet is not None
+                self._accept(v.packet)
+                continue
             assert v.rejection is not None
             rej = Rejected(k, v.rejection.code, key, v.rejection.text)
             self._pub_rejected.put(encode(rej))
-            if v.rejection.code == "past":
-                self._late(key, payload, k)
-            return
-        assert v.packet is not None
-        p = v.packet
+            if v.packet is not None:  # "past": the guard gives the packet with it
+                self._late(v.packet, k)
+
+    def _accept(self, p: Packet) -> None:
         packets = self._pending.setdefault(p.step, {})
         packets[p.sender] = p
         if p.sender in self.down:
             self._rejoin[p.sender] = min(self._rejoin.get(p.sender, p.step), p.step)
-        # A receiver all of whose senders are in gets its inbox now, before the step is over
-        # (its content cannot change: the step's decision is fixed, packets only come).
+        # A receiver all of whose senders are in has its inbox fixed now, before the step is
+        # over (its content cannot change: the step's decision is fixed, packets only come);
+        # its process's batch goes out once every follower in it is fixed.
         if not self._pipelined:
             return
         early = self._early.setdefault(p.step, {})
         for r in self._hears[p.sender]:
             if r not in early and all(j in packets for j in self._senders[r]):
-                early[r] = self._send_inbox(p.step, r, packets, self._decision(p.step), False)
+                early[r] = self._inbox(p.step, r, packets, self._decision(p.step), False)
+                P = self._home[r]
+                left = self._left.setdefault(p.step, {})
+                left[P] = left.get(P, len(self._boxes[P])) - 1
+                if left[P] == 0:
+                    self._send(p.step, P, [early[q][1] for q in self._boxes[P]])
 
-    def _late(self, key: str, payload: bytes, k: int) -> None:
+    def _late(self, p: Packet, k: int) -> None:
         """A down sender's packet of a step done, newer than the first step it missed: it is
         alive and catching up (a restarted agent runs the inboxes it got while down), so it is
         awaited again from step k. A dead sender's last packets, come late, are no newer."""
-        j = int(names.parse(key)[1][1])  # the guard checked the key and the sender
-        if j in self.down and decode(payload, Packet).step > k - self._missing_run[j]:
+        j = p.sender
+        if j in self.down and p.step > k - self._missing_run[j]:
             self._rejoin.setdefault(j, k)
 
     def _gone(self, key: str) -> None:
@@ -329,23 +358,27 @@ class Proxy:
             self._next_decision += 1
         return self._decisions[k]
 
-    def _send_inbox(
+    def _inbox(
         self, k: int, r: int, packets: dict[int, Packet], decision: AttackDecision, missing: bool
-    ) -> Delivery:
-        """Publish receiver r's inbox of step k (and return it).
+    ) -> tuple[Delivery, Inbox]:
+        """Receiver r's delivery of step k and its inbox message.
 
         `missing`: some sender of the step is missing (the inbox then says which of r's are)."""
         d = self.transit.inbox(r, packets, decision, _step_of)
         gone = list(d.missing) if missing else []
         lost = [j for j in gone if self._missing_run[j] > self.lost_after]
-        self._out.put(self._pub_inbox[r], encode(inbox_record(k, d, gone, lost)))
-        return d
+        return d, inbox_record(k, d, gone, lost)
+
+    def _send(self, k: int, process: str, inboxes: list[Inbox]) -> None:
+        """Publish one process's inbox batch of step k."""
+        self._out.put(self._pub_inbox[process], encode(InboxBatch(k, inboxes)))
 
     def _deliver(self, k: int, packets: dict[int, Packet]) -> None:
-        """Finish step k: the inboxes not sent yet, then the proxy/step record."""
+        """Finish step k: the inbox batches not sent yet, then the proxy/step record."""
         decision = self._decision(k)
         del self._decisions[k]
         early = self._early.pop(k, {})
+        left = self._left.pop(k, {})
         missing = sorted(self._everyone - packets.keys())
         for j in self._everyone:
             if j in packets:
@@ -358,10 +391,15 @@ class Proxy:
                 self.down.add(j)
                 if self._rejoin.get(j, k + 1) <= k:
                     del self._rejoin[j]  # awaited and not come: it must send again
-        boxes = [
-            early[r] if r in early else self._send_inbox(k, r, packets, decision, bool(missing))
-            for r in self._senders
-        ]
+        boxes: list[Delivery] = []
+        for P, rs in self._boxes.items():
+            got = [
+                early[r] if r in early else self._inbox(k, r, packets, decision, bool(missing))
+                for r in rs
+            ]
+            if left.get(P) != 0:  # not sent early
+                self._send(k, P, [b for _, b in got])
+            boxes += [d for d, _ in got]
         step = step_record(
             decision,
             boxes,
@@ -393,8 +431,8 @@ class Proxy:
                 elif kind == "hub":
                     if self.hub.resend_due():
                         self._out.again()
-                elif kind == "packet" or not self._needless(payload, k):
-                    self._take(key, payload, k)
+                else:
+                    self._take(key, payload, k, copy=kind == "copy")
             self._settle_gone()
             if self._holding():
                 began = None  # the step timeout starts once the agents have reconnected

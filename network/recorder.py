@@ -1,5 +1,12 @@
 """The recorder: every sample on testudo/<run_id>/** into run.mcap (network/mcap_log).
 
+The wire carries one batch per agent process, stream and step (names.packets, states,
+inboxes); the record stays per agent: each batch is split (testudo.messages.split: the
+messages' own bytes, not decoded and encoded again) onto the channels agent/<i>/packet,
+agent/<i>/state and agent/<i>/inbox, so Foxglove, `analyze`, `replay` and the salvage read
+what they always read. A batch that does not split, or holds a message for an agent its
+process does not host (a forgery the proxy refuses), is also written whole on its own key.
+
 The writer thread takes the samples straight from the subscriber's FIFO channel (no Python
 callback on Zenoh's thread, no second hand-off: the recorder sees ~20 samples per step),
 stamps each (log_time = time.time_ns() when taken) and puts it into the file, one channel per
@@ -27,11 +34,12 @@ from pathlib import Path
 
 import zenoh
 
-from testudo.messages import Inbox, Packet, ProxyStep, State
+from testudo.errors import MessageError
+from testudo.messages import Inbox, Packet, ProxyStep, State, split
 from testudo.network import names
 from testudo.network.foxglove import DerivedChannels
 from testudo.network.mcap_log import McapLog
-from testudo.network.names import message_type
+from testudo.network.names import SPLIT, message_type
 from testudo.network.reconnect import is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.scenario import Scenario
@@ -58,7 +66,11 @@ class Recorder:
         *,
         segment_bytes: int = 0,
         precision_horizon: int | None = None,
+        processes: list[list[int]] | None = None,
     ) -> None:
+        """`processes`: the agents of each agent process, as the launcher fixed them (into
+        the "run" metadata)."""
+        self.run_id = run_id
         info = {
             "run_id": run_id,
             "source": "run",
@@ -67,6 +79,7 @@ class Recorder:
             "scenario_path": sc.path,
             # The float64 horizon K of these absolute coordinates (agents/precision.py).
             "precision_horizon": precision_horizon,
+            "processes": processes,
         }
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
                            segment_bytes=segment_bytes)  # fmt: skip
@@ -82,6 +95,8 @@ class Recorder:
         self._recent: dict[str, dict[int, None]] = {}  # key -> hashes of its last ones, in order
         self._once: dict[str, bool] = {}  # key -> its stream is one of ONCE
         self.copies = 0  # copies not written: they were in the file already
+        self._split: dict[tuple[str, int], str] = {}  # (stream, agent) -> its channel's key
+        self._hosts: dict[str, frozenset[int]] = {}  # process name -> its agents
         self.last_receipt = time.monotonic()
         # Bounded: a writer that falls this far behind slows the router's link to us (BLOCK)
         # instead of growing without limit; nothing is dropped either way.
@@ -102,22 +117,56 @@ class Recorder:
             t = time.time_ns()
             self.last_receipt = time.monotonic()
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            recent = self._recent.get(key)
-            if recent is None:
-                recent = self._recent[key] = {}
-                self._once[key] = message_type(key) in ONCE
-            h = hash(payload)
-            if h in recent and (self._once[key] or is_copy(sample)):
-                self.copies += 1
+            copy = is_copy(sample)
+            stream = key.rsplit("/", 1)[-1]
+            if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
+                self._keep(key, payload, t, copy)
+
+    def _split_batch(self, key: str, stream: str, payload: bytes, t: int, copy: bool) -> bool:
+        """Write a batch's messages on their agents' channels; False if it must also be
+        written whole (it does not split, or names an agent its process does not host)."""
+        process = key.rsplit("/", 2)[-2]
+        hosts = self._hosts.get(process)
+        if hosts is None:
+            try:
+                hosts = frozenset(names.process_ids(process))
+            except ValueError:
+                hosts = frozenset()
+            self._hosts[process] = hosts
+        try:
+            _step, items = split(payload, message_type(key))
+        except MessageError:
+            return False
+        whole = True
+        per = SPLIT[stream]
+        for agent, data in items:
+            if agent not in hosts:
+                whole = False
                 continue
-            recent[h] = None
-            if len(recent) > RECENT:
-                del recent[next(iter(recent))]  # the oldest
-            self.log.write(key, payload, t)
-            for topic, data in self.derived.feed(key, payload, t):
-                self.log.write(topic, data, t)
-            if key in self._finals and self._is_final(key, payload):
-                self._seen_final.add(key)
+            channel = self._split.get((per, agent))
+            if channel is None:
+                channel = self._split[(per, agent)] = names.name(self.run_id, "agent", agent, per)
+            self._keep(channel, data, t, copy)
+        return whole
+
+    def _keep(self, key: str, payload: bytes, t: int, copy: bool) -> None:
+        """Write one message unless it is a copy of one of this key's last RECENT."""
+        recent = self._recent.get(key)
+        if recent is None:
+            recent = self._recent[key] = {}
+            self._once[key] = message_type(key) in ONCE
+        h = hash(payload)
+        if h in recent and (self._once[key] or copy):
+            self.copies += 1
+            return
+        recent[h] = None
+        if len(recent) > RECENT:
+            del recent[next(iter(recent))]  # the oldest
+        self.log.write(key, payload, t)
+        for topic, data in self.derived.feed(key, payload, t):
+            self.log.write(topic, data, t)
+        if key in self._finals and self._is_final(key, payload):
+            self._seen_final.add(key)
 
     def _is_final(self, key: str, payload: bytes) -> bool:
         return key.endswith("/summary") or payload.startswith(self._last_prefix)

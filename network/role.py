@@ -62,11 +62,12 @@ def open_client(ep: Endpoints, *, timeout: float = 20.0, life: Lifetime | None =
 # --- the scenario ----------------------------------------------------------------------------
 
 
-def scenario_reply(sc: Scenario) -> bytes:
-    """What the scenario queryable answers: the TOML text and the run's overrides."""
+def scenario_reply(sc: Scenario, processes: list[list[int]] | None = None) -> bytes:
+    """What the scenario queryable answers: the TOML text and the run's overrides, and the
+    agents of each agent process (the launcher's assignment)."""
     spec = sc.controller
     source = spec.source if spec is not None and spec.is_file else None
-    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source))
+    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source, processes))
 
 
 def scenario_from_reply(payload: bytes) -> Scenario:
@@ -77,8 +78,10 @@ def scenario_from_reply(payload: bytes) -> Scenario:
     return sc.with_overrides(steps=reply.steps, seed=reply.seed)
 
 
-def serve_scenario(session: zenoh.Session, run_id: str, sc: Scenario) -> zenoh.Queryable:
-    reply = scenario_reply(sc)
+def serve_scenario(
+    session: zenoh.Session, run_id: str, sc: Scenario, *, processes: list[list[int]] | None = None
+) -> zenoh.Queryable:
+    reply = scenario_reply(sc, processes)
     key = names.scenario_key(run_id)
 
     def on_query(query: zenoh.Query) -> None:

@@ -6,12 +6,14 @@ fail). On the router, `access_control` with ``default_permission: "deny"`` then 
 username exactly its own keys (names.py), matched on the messages the router receives from
 that session (``ingress``) and sends to it (``egress``):
 
-- ``agent-<i>`` (``agent-<i>-<j>-...`` for a process hosting several agents) puts only
-  names.packet(run, i) and names.state(run, i) of its agents, holds their liveliness tokens
-  names.alive(run, "agent/<i>"), subscribes only to their inboxes, the clock tick and the
-  scenario (which it may also query), and watches the run's tokens (the proxy's and the
-  hub's: network/reconnect.py);
-- ``proxy`` alone puts on inbox keys and proxy/* (it watches the run's tokens);
+- the principal is the agent process: ``agent-<P>``, P its process name (names.process_name:
+  ``agent-3``, or ``agent-1..40-45`` for a process hosting several agents), puts only its
+  own batches names.packets(run, P) and names.states(run, P), holds its agents' liveliness
+  tokens names.alive(run, "agent/<i>"), subscribes only to its own inbox batches
+  names.inboxes(run, P), the clock tick and the scenario (which it may also query), and
+  watches the run's tokens (the proxy's and the hub's: network/reconnect.py). That a batch
+  holds only packets of P's own agents is the proxy's check (network/guard.py, not_hosted);
+- ``proxy`` alone puts inbox batches and on proxy/* (it watches the run's tokens);
   ``clock`` alone on clock/*; ``dashboard`` and ``cli`` alone on control/*; ``launcher`` on
   events and serves the scenario; ``recorder`` reads everything and publishes nothing but
   its liveliness token.
@@ -85,30 +87,14 @@ class Credentials:
 
 
 def compact_ids(ids: Iterable[int]) -> str:
-    """Agent ids as runs: [1, 2, 3, 7] -> "1..3-7" (names of packed processes stay short)."""
-    out: list[str] = []
-    ordered = sorted(set(ids))
-    start = prev = None
-    for i in [*ordered, None]:
-        if start is not None and (i is None or i != prev + 1):
-            out.append(str(start) if start == prev else f"{start}..{prev}")
-            start = None
-        if i is not None and start is None:
-            start = i
-        prev = i
-    return "-".join(out)
+    """Agent ids as runs: [1, 2, 3, 7] -> "1..3-7": the process's name (names.process_name)."""
+    return names.process_name(ids)
 
 
 def role_ids(role: str) -> list[int]:
     """The agent ids of an agent username (inverse of agent_role); [] for a service."""
     m = _AGENT.match(role)
-    if not m:
-        return []
-    ids: list[int] = []
-    for part in m.group(1).split("-"):
-        lo, _, hi = part.partition("..")
-        ids.extend(range(int(lo), int(hi or lo) + 1))
-    return ids
+    return names.process_ids(m.group(1)) if m else []
 
 
 def agent_role(ids: Iterable[int]) -> str:
@@ -233,14 +219,15 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
         g.append(("watch-tokens", ["liveliness_token", "reply"], ["egress"], keys))
 
     if m:
-        publish([k for i in ids for k in (names.packet(run_id, i), names.state(run_id, i))])
-        subscribe([*(names.inbox(run_id, i) for i in ids), names.clock_tick(run_id), *scenario])
+        process = names.process_name(ids)  # canonical: as the agent host names itself
+        publish([names.packets(run_id, process), names.states(run_id, process)])
+        subscribe([names.inboxes(run_id, process), names.clock_tick(run_id), *scenario])
         watch()  # a restarted proxy or hub: resend (network/reconnect.py)
     elif role == "proxy":
-        publish([names.name(run_id, "agent", "*", "inbox"), names.name(run_id, "proxy", "**")])
+        publish([names.inboxes(run_id, "*"), names.name(run_id, "proxy", "**")])
         subscribe(
             [
-                names.name(run_id, "agent", "*", "packet"),
+                names.packets(run_id, "*"),
                 names.attack_control(run_id),
                 names.clock_tick(run_id),
                 *scenario,

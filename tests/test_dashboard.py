@@ -34,6 +34,7 @@ from testudo.messages import (
     Resume,
     SetAttack,
     SetMode,
+    StateBatch,
     StepOnce,
     StopAll,
     Tick,
@@ -122,8 +123,8 @@ class Feeder:
 
     def run(self, scenario):
         def on_step(rec):
-            for r in rec.states:
-                self.put(names.state(self.run_id, r.agent), r)
+            everyone = names.process_name(r.agent for r in rec.states)  # one packed process
+            self.put(names.states(self.run_id, everyone), StateBatch(rec.step, list(rec.states)))
             step = step_record(rec.decision, rec.inboxes, link=False, missing=[])
             self.put(names.proxy_step(self.run_id), step)
 

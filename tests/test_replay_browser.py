@@ -27,7 +27,7 @@ from testudo.analysis.reader import read_run
 from testudo.dashboard.app import DashboardApp
 from testudo.dashboard.replay import ReplayApp
 from testudo.dashboard.scene import FOLLOWER, camera_pose, camera_sees
-from testudo.messages import encode
+from testudo.messages import StateBatch, encode
 from testudo.network import names
 from testudo.network.proxy import step_record
 from testudo.network.session import Endpoints, free_port, open_session
@@ -212,8 +212,8 @@ class Feeder:
 
     def run(self, scenario) -> None:
         def on_step(rec):
-            for r in rec.states:
-                self.put(names.state(self.run_id, r.agent), r)
+            everyone = names.process_name(r.agent for r in rec.states)  # one packed process
+            self.put(names.states(self.run_id, everyone), StateBatch(rec.step, list(rec.states)))
             self.put(
                 names.proxy_step(self.run_id),
                 step_record(rec.decision, rec.inboxes, link=False, missing=[]),

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import queue
 import signal
@@ -37,8 +38,18 @@ from rich.progress import Progress
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.analysis.reader import read_run
-from testudo.errors import EndpointError, RunFileError, UsageError
-from testudo.messages import Event, ProxyStep, ProxySummary, State, decode, encode, json_text
+from testudo.errors import EndpointError, MessageError, RunFileError, UsageError
+from testudo.messages import (
+    Event,
+    ProxyStep,
+    ProxySummary,
+    State,
+    StateBatch,
+    decode,
+    encode,
+    json_text,
+    split,
+)
 from testudo.network import names, security
 from testudo.network.handoff import Handoff
 from testudo.network.mcap_log import next_segment
@@ -52,6 +63,8 @@ RECORDER_S = 15.0  # the recorder may need to drain
 STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 HUB_RESTARTS = 5  # a hub that dies more often ends the run
+SMALL_FLEET = 16  # up to this many agents, one process each by default (the most isolation)
+PROCESSES_PER_CORE = 2  # a larger fleet's agent processes by default, per core
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +75,7 @@ class Launch:
     seed: int | None = None
     pace: float = 0.0
     dashboard: bool = True
-    agents_per_process: int = 1
+    agents_per_process: int | None = None  # None: chosen from the fleet and the cores
     run_id: str | None = None
     port: int | None = None
     external: tuple[int, ...] = ()
@@ -96,8 +109,26 @@ def agent_groups(sc: Scenario, per_process: int, external: tuple[int, ...]) -> l
     return [ids[a : a + per_process] for a in range(0, len(ids), per_process)]
 
 
+def default_per_process(agents: int, cores: int) -> int:
+    """Agents per process when --agents-per-process is not given: one each for a small fleet
+    (up to SMALL_FLEET), else PROCESSES_PER_CORE processes per core, as even as can be.
+
+    A process puts one batch per stream and step whatever it hosts, so fewer processes mean
+    fewer messages; a few per core keep every core busy (docs/performance.md)."""
+    if agents <= SMALL_FLEET:
+        return 1
+    return math.ceil(agents / (PROCESSES_PER_CORE * max(1, cores)))
+
+
+def assignment(sc: Scenario, cfg: Launch) -> list[list[int]]:
+    """The agents of each agent process of the run, fixed here: the local processes, then
+    each external agent in a process of its own."""
+    per = cfg.agents_per_process or default_per_process(len(sc.agents), os.cpu_count() or 1)
+    return [*agent_groups(sc, per, cfg.external), *([i] for i in cfg.external)]
+
+
 def _check(cfg: Launch, sc: Scenario) -> None:
-    if cfg.agents_per_process < 1:
+    if cfg.agents_per_process is not None and cfg.agents_per_process < 1:
         raise UsageError(f"--agents-per-process: must be at least 1, got {cfg.agents_per_process}")
     if cfg.pace < 0:
         raise UsageError(f"--pace: {cfg.pace} is negative")
@@ -130,6 +161,8 @@ class _Run:
         self.last_step: float | None = None
         self.ended: float | None = None
         self.horizon: int | None = None  # the float64 precision horizon (agents/precision.py)
+        self.processes = assignment(sc, cfg)  # every agent process's agents, external too
+        self.local = [g for g in self.processes if not set(g) & set(cfg.external)]
 
     def scenario_args(self) -> list[str]:
         sc = self.sc
@@ -162,6 +195,10 @@ class _Run:
 
     def role_args(self, role: str) -> list[str]:
         return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
+
+    def processes_args(self) -> list[str]:
+        """The agent-to-process assignment for the roles that need it."""
+        return ["--processes", names.processes_arg(self.processes)]
 
     def event(
         self, what: str, child: Child, *, code: int | None = None, step: int | None = None
@@ -250,6 +287,11 @@ def launch(cfg: Launch) -> int:
         raise UsageError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
     hub = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     run = _Run(cfg, sc, run_id, out, hub)
+    if cfg.agents_per_process is None and not cfg.quiet and len(run.local) < len(sc.agents):
+        most = max(map(len, run.local), default=0)
+        print(f"testudo run: {len(sc.agents)} agents in {len(run.local)} agent processes of at "
+              f"most {most} (chosen for {os.cpu_count()} cores; --agents-per-process sets it)",
+              flush=True)  # fmt: skip
     life = Lifetime(watch_parent=False)  # SIGINT / SIGTERM set life.stop
     status = 0
     try:
@@ -273,23 +315,23 @@ def horizon_warning(steps: int, horizon: int) -> str:
     )
 
 
-def _users(sc: Scenario, cfg: Launch) -> list[str]:
+def _users(run: _Run) -> list[str]:
     """The run's usernames: one per agent process (external agents one each) and service."""
-    groups = agent_groups(sc, cfg.agents_per_process, cfg.external)
-    agents = [security.agent_role(g) for g in groups] + [f"agent-{i}" for i in cfg.external]
+    agents = [security.agent_role(g) for g in run.processes]
     return [*agents, "proxy", "clock", "recorder", "dashboard", "cli", "launcher"]
 
 
 def _drive(run: _Run, life) -> int:
     cfg, sc, rid = run.cfg, run.sc, run.run_id
-    router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args()]
+    router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args(),
+              *run.processes_args()]  # fmt: skip
     for endpoint in cfg.listen:
         router += ["--listen", endpoint]
     if cfg.tls_cert is not None and cfg.tls_key is not None:
         router += ["--tls-cert", str(cfg.tls_cert), "--tls-key", str(cfg.tls_key)]
     router_env = None
     if cfg.auth:
-        run.creds = security.make_credentials(run.out, _users(sc, cfg))
+        run.creds = security.make_credentials(run.out, _users(run))
         router += ["--auth", str(run.creds.dictionary_file)]
         # refused logins always in router.log; every ACL decision only on request (TRACE)
         log = security.ACL_LOG if cfg.acl_log else security.ACL_LOG.split(",")[1]
@@ -314,10 +356,10 @@ def _drive(run: _Run, life) -> int:
     if cfg.restart:
 
         def keep_state(sample) -> None:  # the newest state of each agent, for a restart
-            key = str(sample.key_expr)
-            run.last_state[int(key.split("/")[-2])] = sample.payload.to_bytes()
+            with contextlib.suppress(MessageError):  # only agent processes put states (ACL)
+                run.last_state.update(split(sample.payload.to_bytes(), StateBatch)[1])
 
-        subs.append(session.declare_subscriber(names.state(rid, "*"), keep_state))
+        subs.append(session.declare_subscriber(names.states(rid, "*"), keep_state))
     run.subs = subs
     run.events_pub = reliable_publisher(session, names.events(rid))
     watch = AliveWatch(session, rid)
@@ -334,9 +376,7 @@ def _drive(run: _Run, life) -> int:
         print(f"run {rid}: waiting for external agents {list(cfg.external)}: {cred}"
               f"testudo agent --connect {run.hub} --run-id {rid} --id I", flush=True)  # fmt: skip
 
-    local = {"proxy", "clock", "recorder"} | {
-        f"agent/{i}" for g in agent_groups(sc, cfg.agents_per_process, cfg.external) for i in g
-    }
+    local = {"proxy", "clock", "recorder"} | {f"agent/{i}" for g in run.local for i in g}
     t0 = time.monotonic()
     started = False
     finished_at: float | None = None  # when the proxy finished the last step
@@ -422,12 +462,12 @@ def _start_roles(run: _Run) -> None:
     """
     cfg, sc = run.cfg, run.sc
     if not cfg.proxy_in_hub:
-        run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout)],
-                  finite=True, user="proxy")  # fmt: skip
+        run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout),
+                            *run.processes_args()], finite=True, user="proxy")  # fmt: skip
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "--wait-for", "launcher",
              "--pace", str(cfg.pace)]  # fmt: skip
     run.start("clock", clock, finite=True, user="clock")
-    for group in agent_groups(sc, cfg.agents_per_process, cfg.external):
+    for group in run.local:
         role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
         run.start(role, [*run.role_args("agent"), "--ids", ",".join(map(str, group))],
                   finite=True, user=security.agent_role(group))  # fmt: skip
@@ -435,7 +475,7 @@ def _start_roles(run: _Run) -> None:
     if run.horizon is not None and sc.run.steps > run.horizon:
         print(horizon_warning(sc.run.steps, run.horizon), file=sys.stderr, flush=True)
     record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
-              "--segment-mib", str(cfg.segment_mib)]  # fmt: skip
+              "--segment-mib", str(cfg.segment_mib), *run.processes_args()]  # fmt: skip
     if run.horizon is not None:
         record += ["--precision-horizon", str(run.horizon)]
     run.start("recorder", record, finite=False, user="recorder")

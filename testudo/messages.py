@@ -124,6 +124,83 @@ class State(Message):
     verdicts: list[Verdict] = []  # [protocol] detector: its test of each packet it used
 
 
+# --- the wire: one message per process, stream and step ----------------------------------------
+
+
+class PacketBatch(Message):
+    """One agent process's packets of step k, one per agent it hosts, by id: the only thing
+    it puts per step towards the proxy (a process of one agent puts a batch of one)."""
+
+    step: int
+    packets: list[Packet]
+
+
+class StateBatch(Message):
+    """One agent process's state records of step k, one per agent it hosts, by id."""
+
+    step: int
+    states: list[State]
+
+
+class InboxBatch(Message):
+    """The proxy's inboxes of step k to one agent process, one per follower it hosts, by id."""
+
+    step: int
+    inboxes: list[Inbox]
+
+
+class _PacketsView(msgspec.Struct, forbid_unknown_fields=True):
+    step: int
+    packets: list[msgspec.Raw]
+
+
+class _StatesView(msgspec.Struct, forbid_unknown_fields=True):
+    step: int
+    states: list[msgspec.Raw]
+
+
+class _InboxesView(msgspec.Struct, forbid_unknown_fields=True):
+    step: int
+    inboxes: list[msgspec.Raw]
+
+
+class _Sender(msgspec.Struct):
+    sender: int
+
+
+class _Agent(msgspec.Struct):
+    agent: int
+
+
+class _Receiver(msgspec.Struct):
+    receiver: int
+
+
+# batch -> (its view with each message's bytes untouched, the list's field, the id's reader)
+_VIEWS: dict[Any, tuple[Any, str, Any, str]] = {
+    PacketBatch: (_PacketsView, "packets", _Sender, "sender"),
+    StateBatch: (_StatesView, "states", _Agent, "agent"),
+    InboxBatch: (_InboxesView, "inboxes", _Receiver, "receiver"),
+}
+
+
+def split(payload: bytes, kind: Any) -> tuple[int, list[tuple[int, bytes]]]:
+    """A batch's step and its messages as (agent, the message's own bytes), in batch order.
+
+    The bytes are the batch's slice of each message, not decoded and encoded again: exactly
+    what `encode` of that message gives, so a recorder keeps one channel per agent with the
+    bytes it always had. Of each message only its agent (sender, agent or receiver) is read.
+    Raises MessageError for a payload that is not such a batch, or a message without its id.
+    """
+    view, field, head, name = _VIEWS[kind]
+    batch = decode(payload, view)
+    out = []
+    for raw in getattr(batch, field):
+        data = bytes(raw)
+        out.append((getattr(decode(data, head), name), data))
+    return batch.step, out
+
+
 class ProxyStep(Message):
     """The proxy's record of step k: receivers attacked, packets sent, dropped and delivered.
 
@@ -265,6 +342,7 @@ RejectionCode = Literal[
     "past",
     "future",
     "duplicate",
+    "not_hosted",
 ]
 
 
@@ -335,6 +413,7 @@ class ScenarioReply(Message):
     steps: int
     seed: int
     controller_source: str | None = None
+    processes: list[list[int]] | None = None  # the agents of each agent process, fixed at launch
 
 
 # --- encoding, decoding, schemas -----------------------------------------------------------------

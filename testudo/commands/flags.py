@@ -65,6 +65,16 @@ def run_id_flag(run_id: str) -> str:
         raise UsageError(f"--run-id: {exc}") from None
 
 
+def processes_flag(processes: str | None) -> list[list[int]] | None:
+    """--processes (process names, comma-separated: 0,1..3,4..6), checked; None: not given."""
+    if processes is None:
+        return None
+    try:
+        return names.parse_processes(processes)
+    except ValueError as exc:
+        raise UsageError(f"--processes: {exc}") from None
+
+
 RoleBody = Callable[[zenoh.Session, Scenario, Lifetime], bool]
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import Repeatable, run_role
+from testudo.commands.flags import Repeatable, processes_flag, run_role
 from testudo.errors import UsageError
 from testudo.network.proxy import Proxy
 
@@ -22,6 +22,7 @@ def proxy(
     start_step: int = 0,
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
+    processes: str | None = None,
 ) -> int:
     """The attack proxy: the only path between agents (Bernoulli DoS with bounded bursts).
 
@@ -37,13 +38,19 @@ def proxy(
         start_step: the first step to process (a restarted proxy; the attack is fast-forwarded).
         tls_ca: trust only this CA certificate on tls/ endpoints.
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
+        processes: the agents of each agent process, as process names, e.g. 0..3,4..6
+            (default: one process per agent).
     """
+    groups = processes_flag(processes)
     if step_timeout <= 0 or lost_after < 0 or start_step < 0:
         raise UsageError("proxy: --step-timeout > 0, --lost-after >= 0, --start-step >= 0")
 
     def body(session, sc, life):
-        p = Proxy(session, run_id, sc, life, step_timeout=step_timeout, lost_after=lost_after,
-                  start_step=start_step)  # fmt: skip
+        try:
+            p = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
+                      lost_after=lost_after, start_step=start_step, processes=groups)  # fmt: skip
+        except ValueError as exc:
+            raise UsageError(f"--processes: {exc}") from None
         try:
             return p.run()
         finally:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.commands.flags import Repeatable, run_role
+from testudo.commands.flags import Repeatable, processes_flag, run_role
 from testudo.errors import UsageError
 from testudo.network.recorder import Recorder, record_until_stopped
 
@@ -22,6 +22,7 @@ def record(
     cfg: Repeatable = (),
     segment_mib: int = 0,
     precision_horizon: int | None = None,
+    processes: str | None = None,
 ) -> int:
     """Record every message of a run into an MCAP file until SIGTERM / Ctrl-C.
 
@@ -40,7 +41,10 @@ def record(
         precision_horizon: the scenario's float64 horizon K for the file's metadata, as the
             launcher computed it (agents/precision.py; default: none, as for a stable A). A
             relay role loads no SciPy: computing K here would slow every (re)start.
+        processes: the agents of each agent process (process names, e.g. 0..3,4..6), for
+            the file's metadata.
     """
+    groups = processes_flag(processes)
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
 
@@ -52,6 +56,7 @@ def record(
             out,
             segment_bytes=segment_mib << 20,
             precision_horizon=precision_horizon,
+            processes=groups,
         )
         n = record_until_stopped(rec, life)
         files = rec.log.paths

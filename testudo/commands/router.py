@@ -8,7 +8,7 @@ from pathlib import Path
 
 import zenoh
 
-from testudo.commands.flags import Repeatable, endpoints, run_id_flag
+from testudo.commands.flags import Repeatable, endpoints, processes_flag, run_id_flag
 from testudo.errors import UsageError
 from testudo.network import security
 from testudo.network.proxy import Proxy
@@ -32,6 +32,7 @@ def router(
     step_timeout: float = 2.0,
     start_step: int = 0,
     cfg: Repeatable = (),
+    processes: str | None = None,
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.
@@ -54,7 +55,10 @@ def router(
         start_step: the hosted proxy's first step (a restarted hub; the attack is
             fast-forwarded).
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
+        processes: the agents of each agent process (process names, e.g. 0..3,4..6): served
+            with the scenario, and the hosted proxy's (default: one process per agent).
     """
+    groups = processes_flag(processes)
     if scenario is not None and run_id is None:
         raise UsageError("--scenario: needs --run-id (the run it belongs to)")
     if auth is not None and run_id is None:
@@ -83,12 +87,15 @@ def router(
         if run_id is not None:
             run_id = run_id_flag(run_id)
             if sc is not None:
-                held.append(serve_scenario(session, run_id, sc))
+                held.append(serve_scenario(session, run_id, sc, processes=groups))
             held.append(declare_alive(session, run_id, "router"))
         hosted = None
         if proxy and sc is not None and run_id is not None:
-            hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
-                           start_step=start_step)  # fmt: skip
+            try:
+                hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
+                               start_step=start_step, processes=groups)  # fmt: skip
+            except ValueError as exc:
+                raise UsageError(f"--processes: {exc}") from None
             threading.Thread(target=hosted.run, name="proxy", daemon=True).start()
         while not life.stop.wait(0.2):
             if life.done():
