@@ -11,7 +11,9 @@ Alongside the run's own channels, the recorder (and `simulate --record`) writes
 - names.FORMATION_TOPIC, a testudo.messages.Formation: each follower's formation error
   e_i(k) = ||z_i - z_0 - f_i||^2, their mean (Definition 1) and alpha_i(k), for plots.
 
-Both for at most SCENE_HZ steps per second of log time (the panel draws no faster), and always
+Both for at most SCENE_HZ steps per second of log time (the panel draws no faster), and at
+most AGENT_STEPS_HZ agent-steps per second (a fleet of 1,000 agents: 6 scenes a second; each
+one built for every step was 30 % of the recorder's time at N = 1000, py-spy), and always
 the last step. A step is chosen at its first message, from the {"step":K, prefix alone: the
 other steps cost the recorder no decoding (a 100,000-step soak's recorder fell behind its
 FIFO and grew when every step was derived). A chosen step needs every agent's state and the
@@ -33,6 +35,7 @@ from testudo.network import names
 from testudo.scenario import Scenario
 
 SCENE_HZ = 60.0
+AGENT_STEPS_HZ = 6000.0
 PENDING = 256
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 FRAME_ID = "leader"
@@ -122,18 +125,20 @@ class DerivedChannels:
         self._dec_state = msgspec.json.Decoder(State)
         self._dec_step = msgspec.json.Decoder(ProxyStep)
         self._next_ns = -1  # log time from which the next step may be chosen
+        self._gap_ns = round(1e9 / min(SCENE_HZ, AGENT_STEPS_HZ / self.n_agents))
         self._newest = -1  # the newest step chosen
         self.scenes = self.formations = 0
 
     def _chosen(self, step: int, log_ns: int) -> bool:
-        """Whether `step` is derived: at most SCENE_HZ steps per second of log time, chosen at
+        """Whether `step` is derived: at most SCENE_HZ steps per second of log time (fewer for
+        a large fleet), chosen at
         the first message of a step (no decoding for the others), and always the last."""
         if step in self._states:
             return True
         if step == self.last or (step > self._newest and log_ns >= self._next_ns):
             self._states[step] = {}
             self._newest = step
-            self._next_ns = log_ns + round(1e9 / SCENE_HZ)
+            self._next_ns = log_ns + self._gap_ns
             if len(self._states) > PENDING:  # steps that never completed (a dead agent)
                 for k in sorted(self._states)[: len(self._states) - PENDING]:
                     del self._states[k]
