@@ -9,7 +9,7 @@ import pytest
 
 from testudo.messages import Packet, encode, vector
 from testudo.network import names
-from testudo.network.guard import CODES, PacketGuard
+from testudo.network.guard import CODES, PacketGuard, Rejection
 from testudo.scenario import load_scenario
 
 RUN = "g1"
@@ -61,7 +61,7 @@ CASES = [
 @pytest.mark.parametrize(("code", "payload", "key_agent", "text"), CASES)
 def test_each_rejection_kind(guard, code, payload, key_agent, text) -> None:
     v = guard.check(payload, names.packet(RUN, key_agent), 5)
-    assert not v.ok and v.packet is None
+    assert not v.ok and (v.packet is None) == (code != "past")  # a past one: for the proxy
     assert v.rejection.code == code
     assert v.rejection.code in CODES
     assert re.search(text, v.rejection.text), v.rejection.text
@@ -116,3 +116,46 @@ def test_random_bytes_never_raise(guard: PacketGuard) -> None:
         assert v.ok or v.rejection.code in CODES
     assert guard.accepted + guard.rejected == 2000
     assert guard.accepted <= 1  # at most the one intact packet of (5, 3): the rest duplicate
+
+
+def _batch(*packets: bytes, step: int = 5) -> bytes:
+    return b'{"step":%d,"packets":[' % step + b",".join(packets) + b"]}"
+
+
+def test_a_batch_is_judged_packet_by_packet_and_a_forgery_refused(scenario_dir) -> None:
+    sc = load_scenario(scenario_dir / "paper-example-1.toml")
+    g = PacketGuard(sc, 2, 1, processes={"1..3": [1, 2, 3], "0": [0], "4..6": [4, 5, 6]})
+    key = names.packets(RUN, "1..3")
+    forged = _payload(sender=5)  # agent 5 lives in process 4..6
+    got = g.check_batch(_batch(_payload(sender=1), forged, _payload(sender=3)), key, 5)
+    assert [v.ok for v in got] == [True, False, True]
+    assert [v.packet.sender for v in got if v.ok] == [1, 3]  # the rest of the batch goes on
+    assert got[1].rejection == Rejection("not_hosted", "sender 5: process 1..3 does not host it")
+    assert g.check_batch(_batch(forged), names.packets(RUN, "4..6"), 5)[0].ok  # its own
+    assert dict(g.counts) == {"not_hosted": 1} and g.accepted == 3
+
+
+@pytest.mark.parametrize(
+    ("key", "payload", "code", "text"),
+    [
+        (names.packet(RUN, 1), _batch(_payload()), "bad_key", "is not a process's packets key"),
+        (names.packets(RUN, "9"), _batch(_payload()), "unknown", "process '9' is not a process"),
+        (names.packets(RUN, "3"), b"\x00 garbage", "not_json", "malformed"),
+        (names.packets(RUN, "3"), _payload(), "schema", "unknown field `sender`"),
+        (names.packets(RUN, "3"), b"{" + b" " * 70000 + b"}", "too_large", "1 x 65536"),
+        (names.packets(RUN, "3"), _batch(_payload(sender=7)), "unknown", "sender 7 is not an"),
+        (names.packets(RUN, "3"), _batch(b'{"step":5}'), "schema", "missing required field"),
+    ],
+)
+def test_a_batch_that_is_not_one_is_one_rejection(guard, key, payload, code, text) -> None:
+    (v,) = guard.check_batch(payload, key, 5)
+    assert v.rejection.code == code and re.search(text, v.rejection.text), v.rejection.text
+    assert guard.counts == {code: 1}
+
+
+def test_needless_copies_in_a_batch_are_passed_over_not_refused(guard: PacketGuard) -> None:
+    key = names.packets(RUN, "3")
+    assert guard.check_batch(_batch(_payload()), key, 5)[0].ok
+    again = guard.check_batch(_batch(_payload()), key, 5, needless=lambda p: p.step == 5)
+    assert again == [] and guard.rejected == 0
+    assert guard.check_batch(_batch(_payload()), key, 5)[0].rejection.code == "duplicate"
