@@ -12,7 +12,19 @@ import threading
 
 import pytest
 
-from testudo.messages import Inbox, Packet, ProxyStep, Rejected, State, Tick, decode, encode
+from testudo.messages import (
+    Inbox,
+    InboxBatch,
+    Packet,
+    PacketBatch,
+    ProxyStep,
+    Rejected,
+    State,
+    StateBatch,
+    Tick,
+    decode,
+    encode,
+)
 from testudo.network import names
 from testudo.network.agent_host import AgentHost
 from testudo.network.handoff import Handoff
@@ -45,8 +57,8 @@ def test_a_restarted_agent_starts_at_its_first_inbox_not_at_an_earlier_tick(
     i = next(r for r in sc.agent_ids if sc.in_neighbours(r))
     n, m = sc.dynamics.n, sc.dynamics.m
     agent_session, me = hub_clients
-    packets = collect(me, names.packet(RUN, i), Packet)
-    states = collect(me, names.state(RUN, i), State)
+    packets = collect(me, names.packets(RUN, str(i)), PacketBatch)
+    states = collect(me, names.states(RUN, str(i)), StateBatch)
     life = Lifetime(watch_parent=False)
     resume = {i: State(3, i, [0.5] * n, [0.5] * n, [0.5] * n, [0.0] * m)}
     host = AgentHost(agent_session, RUN, sc, (i,), life, resume=resume)
@@ -55,7 +67,7 @@ def test_a_restarted_agent_starts_at_its_first_inbox_not_at_an_earlier_tick(
     try:
         await_roles(me, {f"agent/{i}"})
         tick = reliable_publisher(me, names.clock_tick(RUN))
-        inbox = reliable_publisher(me, names.inbox(RUN, i))
+        inbox = reliable_publisher(me, names.inboxes(RUN, str(i)))
         # The clock allows step 5, but the inboxes of steps 5 and 6 went out before the hub
         # knew the agent's subscription (the agent's token does not prove it knows: under
         # load the first inboxes after it were lost too), so they go on, one a step, like
@@ -65,7 +77,7 @@ def test_a_restarted_agent_starts_at_its_first_inbox_not_at_an_earlier_tick(
         first = None
         for k in range(7, 200):
             heard = [Packet(k, j, [0.1] * n, [0.0] * m) for j, _ in sc.in_neighbours(i)]
-            inbox.put(encode(Inbox(k, i, heard, [])))
+            inbox.put(encode(InboxBatch(k, [Inbox(k, i, heard, [])])))
             tick.put(encode(Tick(k)))
             with contextlib.suppress(queue.Empty):
                 first = packets.get(0.5)  # a step's pace, bounded by the loop
@@ -88,7 +100,9 @@ class ProxyDriver:
         self.sc, self.j = sc, j
         self.steps = collect(self.me, names.proxy_step(RUN), ProxyStep)
         self.rejected = collect(self.me, names.rejected(RUN), Rejected)
-        self.pubs = {a: reliable_publisher(self.me, names.packet(RUN, a)) for a in sc.agent_ids}
+        self.pubs = {
+            a: reliable_publisher(self.me, names.packets(RUN, str(a))) for a in sc.agent_ids
+        }
         token = declare_alive(self.me, RUN, f"agent/{j}")
         self.life = Lifetime(watch_parent=False)
         self.proxy = Proxy(proxy_session, RUN, sc, self.life, step_timeout=step_timeout)
@@ -100,7 +114,7 @@ class ProxyDriver:
     def send(self, k: int, senders) -> None:
         n, m = self.sc.dynamics.n, self.sc.dynamics.m
         for a in senders:
-            self.pubs[a].put(encode(Packet(k, a, [0.01 * k] * n, [0.0] * m)))
+            self.pubs[a].put(encode(PacketBatch(k, [Packet(k, a, [0.01 * k] * n, [0.0] * m)])))
 
     def others(self) -> list[int]:
         return [a for a in self.sc.agent_ids if a != self.j]
@@ -138,7 +152,7 @@ def test_a_down_sender_catching_up_is_awaited_again_from_the_step_in_progress(dr
     rec = d.step()
     assert (rec.step, rec.missing) == (2, [])
     late = d.rejected.get(30.0)
-    assert (late.code, late.key, late.step) == ("past", names.packet(RUN, j), 2)
+    assert (late.code, late.key, late.step) == ("past", names.packets(RUN, str(j)), 2)
 
 
 @pytest.mark.parametrize("driven", [60.0], indirect=True)

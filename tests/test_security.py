@@ -21,10 +21,16 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from test_faults import LiveRun, runs  # noqa: F401  (the fixture)
+from test_runtime import EX1, assert_same_states, read_mcap, reference, states
 
 from testudo.errors import EndpointError
+from testudo.messages import Packet, PacketBatch, decode, encode
 from testudo.network import names, security
+from testudo.network.agent_host import AgentHost
+from testudo.network.role import Lifetime, fetch_scenario, open_client
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 
@@ -213,15 +219,23 @@ def test_acl_gives_an_agent_only_its_own_put_keys() -> None:
         ]
         for p in acl["policies"]
     }
-    assert puts == {"agent-3": [names.packet(RUN, 3), names.state(RUN, 3)], "recorder": []}
+    assert puts == {"agent-3": [names.packets(RUN, "3"), names.states(RUN, "3")], "recorder": []}
+    packed = security.access_control(RUN, ["agent-1..3"])
+    packed_puts = [
+        k
+        for r in packed["rules"]
+        if "put" in r["messages"] and r["flows"] == ["ingress"]
+        for k in r["key_exprs"]
+    ]
+    assert packed_puts == [names.packets(RUN, "1..3"), names.states(RUN, "1..3")]
 
 
 # --- the run's router -------------------------------------------------------------------------
 
 
 def test_proxy_delivers_to_an_agent_inbox(sessions: Sessions) -> None:
-    agent4 = Listener(sessions("agent-4"), names.inbox(RUN, 4))
-    pub = reliable_publisher(sessions("proxy"), names.inbox(RUN, 4))
+    agent4 = Listener(sessions("agent-4"), names.inboxes(RUN, "4"))
+    pub = reliable_publisher(sessions("proxy"), names.inboxes(RUN, "4"))
     _wait_matched(pub)
     pub.put(b'{"step": 0}')
     assert agent4.next() == b'{"step": 0}'
@@ -245,19 +259,20 @@ def test_rogue_agent_cannot_inject_impersonate_or_switch_attacks(
 ) -> None:
     r = router[0]
     proxy = sessions("proxy")
-    inbox4 = Listener(sessions("agent-4"), names.inbox(RUN, 4))
-    packet5 = Listener(proxy, names.packet(RUN, 5))
-    packet2 = Listener(proxy, names.packet(RUN, 2))
+    inbox4 = Listener(sessions("agent-4"), names.inboxes(RUN, "4"))
+    packet5 = Listener(proxy, names.packets(RUN, "5"))
+    packet2 = Listener(proxy, names.packets(RUN, "2"))
     attack = Listener(proxy, names.attack_control(RUN))
     rogue = sessions("agent-2")
+    spy = Listener(sessions("agent-2"), names.inboxes(RUN, "4"))  # not its own: refused
     # Positive control: agent 2's own packet key works, so its session is live.
-    own = reliable_publisher(rogue, names.packet(RUN, 2))
+    own = reliable_publisher(rogue, names.packets(RUN, "2"))
     _wait_matched(own)
     own.put(b"own packet")
     assert packet2.next() == b"own packet"
 
     fake = b'{"step":1,"receiver":4,"packets":[{"step":1,"sender":1,"x_hat":[9e9],"u_prev":[0]}]}'
-    targets = [names.inbox(RUN, 4), names.packet(RUN, 5), names.attack_control(RUN)]
+    targets = [names.inboxes(RUN, "4"), names.packets(RUN, "5"), names.attack_control(RUN)]
     rogue.put(targets[0], fake)
     rogue.put(targets[1], b'{"step":1,"sender":5,"x_hat":[9e9, 0],"u_prev":[0]}')
     rogue.put(targets[2], b'{"op":"stop_all"}')
@@ -280,8 +295,8 @@ def test_rogue_agent_cannot_inject_impersonate_or_switch_attacks(
         _wait_matched(pub)
         pub.put(b"sentinel")
         assert listener.next() == b"sentinel", key
-    for listener in (inbox4, packet5, attack, packet2):
-        assert listener.rest() == []
+    for listener in (inbox4, packet5, attack, packet2, spy):
+        assert listener.rest() == []  # the spy got not even the sentinel
 
 
 def test_recorder_reads_everything_and_publishes_nothing(
@@ -290,12 +305,12 @@ def test_recorder_reads_everything_and_publishes_nothing(
     r = router[0]
     everything = Listener(sessions("recorder"), names.name(RUN, "**"))
     # A second recorder session: a session's own subscribers get its puts locally, unrouted.
-    sessions("recorder").put(names.state(RUN, 1), b"forged state")
+    sessions("recorder").put(names.states(RUN, "1"), b"forged state")
     r.wait_log(
         lambda t: any(d.username == "recorder" for d in security.acl_denials(t)),
         "the recorder's put denied",
     )
-    tick = reliable_publisher(sessions("agent-1"), names.state(RUN, 1))
+    tick = reliable_publisher(sessions("agent-1"), names.states(RUN, "1"))
     _wait_matched(tick)
     tick.put(b'{"step": 0}')
     assert everything.next() == b'{"step": 0}'
@@ -357,8 +372,8 @@ def test_tls_router_admits_only_clients_that_trust_its_ca(tmp_path: Path) -> Non
             opened.append(open_session(ep))
             return opened[-1]
 
-        inbox = Listener(client("agent-1", ca.ca_certificate), names.inbox(RUN, 1))
-        pub = reliable_publisher(client("proxy", ca.ca_certificate), names.inbox(RUN, 1))
+        inbox = Listener(client("agent-1", ca.ca_certificate), names.inboxes(RUN, "1"))
+        pub = reliable_publisher(client("proxy", ca.ca_certificate), names.inboxes(RUN, "1"))
         _wait_matched(pub)
         pub.put(b"over tls")
         assert inbox.next() == b"over tls"
@@ -399,3 +414,64 @@ def test_packed_agent_usernames_stay_short_and_round_trip() -> None:
         assert security.check_role(role) == role
     assert security.agent_role(range(1, 1001)) == "agent-1..1000"
     assert security.agent_role([1, 2, 3, 7]) == "agent-1..3-7"
+
+
+# --- the process is the principal: a packet for an agent it does not host -----------------------
+
+
+class _Forger:
+    """A publisher that adds to every packet batch a forged packet of agent `victim`'s, for a
+    step ahead of the batch's (so that it reaches the proxy before the victim's own)."""
+
+    def __init__(self, pub: zenoh.Publisher, victim: int, n: int, m: int) -> None:
+        self.pub, self.victim, self.n, self.m = pub, victim, n, m
+        self.forged = 0
+
+    def put(self, data: bytes, **kw) -> None:
+        batch = decode(data, PacketBatch)
+        fake = Packet(batch.step + 2, self.victim, [1e6] * self.n, [1e6] * self.m)
+        self.pub.put(encode(PacketBatch(batch.step, [*batch.packets, fake])), **kw)
+        self.forged += 1
+
+
+def test_a_process_forging_a_packet_for_an_agent_it_does_not_host_has_no_effect(
+    tmp_path,
+    runs,  # noqa: F811
+):
+    T, rid = 40, "forge"
+    sc = load_scenario(EX1).with_overrides(steps=T)
+    rogue = 3  # an external process of its own; the victim is heard by someone
+    victim = next(s for r in sc.agent_ids for s, _ in sc.in_neighbours(r) if s != rogue)
+    r = LiveRun(tmp_path, rid, "--steps", str(T), "--pace", "40", "--external", str(rogue),
+                "--agents-per-process", "3", scenario=EX1)  # fmt: skip
+    runs.append(r)
+    cred = r.out / "credentials" / f"agent-{rogue}.cred"  # the external process's own
+    ep = Endpoints(connect=(f"tcp/127.0.0.1:{r.port}",),
+                   config=security.client_config_from_file(cred))  # fmt: skip
+    session = open_client(ep, timeout=30)
+    try:
+        served = fetch_scenario(session, rid)
+        life = Lifetime(watch_parent=False)
+        host = AgentHost(session, rid, served, (rogue,), life)
+        forger = _Forger(host._pub_packets, victim, sc.dynamics.n, sc.dynamics.m)
+        host._pub_packets = forger  # every batch it puts holds one forgery
+        try:
+            assert host.run()
+        finally:
+            host.close()
+    finally:
+        session.close()
+    out = r.finish()
+    assert r.proc.returncode == 0, out
+    msgs = read_mcap(r.out / "run.mcap")
+    # no effect: every state is the simulator's, bit for bit, and the victim's packets are its own
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    assert all(p["x_hat"][0] != 1e6 for p in msgs[("agent", str(victim), "packet")])
+    refused = [m for m in msgs[("proxy", "rejected")] if m["code"] == "not_hosted"]
+    assert len(refused) == forger.forged == T
+    assert {m["key"] for m in refused} == {names.packets(rid, str(rogue))}
+    summary = msgs[("proxy", "summary")][-1]
+    assert summary["rejected"] == {"not_hosted": T}
+    # the forger's batches are on the record whole (its own packet split out as well)
+    assert len(msgs[("process", str(rogue), "packets")]) == T
+    assert len(msgs[("agent", str(rogue), "packet")]) == T
