@@ -96,7 +96,9 @@ class Recorder:
         self._once: dict[str, bool] = {}  # key -> its stream is one of ONCE
         self.copies = 0  # copies not written: they were in the file already
         self._split: dict[tuple[str, int], str] = {}  # (stream, agent) -> its channel's key
-        self._hosts: dict[str, frozenset[int]] = {}  # process name -> its agents
+        # process name -> its agents (a batch of any other process is written whole)
+        self._hosts = {names.process_name(g): frozenset(g) for g in processes or ()}
+        self._assigned = processes is not None
         self.last_receipt = time.monotonic()
         # Bounded: a writer that falls this far behind slows the router's link to us (BLOCK)
         # instead of growing without limit; nothing is dropped either way.
@@ -127,12 +129,12 @@ class Recorder:
         written whole (it does not split, or names an agent its process does not host)."""
         process = key.rsplit("/", 2)[-2]
         hosts = self._hosts.get(process)
-        if hosts is None:
+        if hosts is None:  # not of the assignment; without one, as its name says
             try:
-                hosts = frozenset(names.process_ids(process))
+                ids = () if self._assigned else names.process_ids(process)
             except ValueError:
-                hosts = frozenset()
-            self._hosts[process] = hosts
+                ids = ()
+            hosts = self._hosts[process] = frozenset(ids)
         try:
             _step, items = split(payload, message_type(key))
         except MessageError:

@@ -49,21 +49,25 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     sc = load_scenario(EX1).with_overrides(steps=T)
     r = LiveRun(tmp_path, rid, "--steps", str(T), "--no-auth", scenario=EX1)
     runs.append(r)
-    leader = r.watch(names.packet(rid, 0))
+    leader = r.watch(names.packets(rid, "0"))  # a small fleet: one process per agent
     step_key = names.proxy_step(rid)
     r.watch(step_key)
     first = leader.get(timeout=60)
-    pub2 = reliable_publisher(r.session, names.packet(rid, 2))
-    pub0 = reliable_publisher(r.session, names.packet(rid, 0))
-    pub99 = reliable_publisher(r.session, names.name(rid, "agent", 99, "packet"))
+    pub2 = reliable_publisher(r.session, names.packets(rid, "2"))
+    pub0 = reliable_publisher(r.session, names.packets(rid, "0"))
+    pub99 = reliable_publisher(r.session, names.packets(rid, "99"))
     good = {"step": 0, "sender": 2, "x_hat": [0.0] * sc.dynamics.n, "u_prev": [0.0]}
+
+    def batch(**packet) -> bytes:
+        return _json({"step": 0, "packets": [{**good, **packet}]})
+
     sent = {
         "not_json": (pub2, b"\xff\x00garbage"),
         "schema": (pub2, b'{"step": 1}'),
-        "non_finite": (pub2, _json({**good, "step": 10**6, "x_hat": [None] * 2})),
-        "mismatch": (pub2, _json({**good, "sender": 3, "step": 10**6})),
-        "unknown": (pub99, _json({**good, "sender": 99, "step": 10**6})),
-        "future": (pub2, _json({**good, "step": 10**6})),
+        "non_finite": (pub2, batch(step=10**6, x_hat=[None] * 2)),
+        "not_hosted": (pub2, batch(sender=3, step=10**6)),
+        "unknown": (pub99, batch(sender=99, step=10**6)),
+        "future": (pub2, batch(step=10**6)),
     }
     for pub, payload in sent.values():
         pub.put(payload)
@@ -78,7 +82,12 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     out = r.finish()
     assert r.proc.returncode == 0, out
     msgs = read_tolerant(r.out / "run.mcap")
-    assert msgs.pop("undecodable") == [names.packet(rid, 2)]  # the garbage is on the record too
+    assert msgs.pop("undecodable") == [names.packets(rid, "2")]  # the garbage is on the record
+    # so are the batches that do not split or forge (whole, on their keys), and nothing else
+    assert (
+        len(msgs[("process", "2", "packets")]) == 2 and len(msgs[("process", "99", "packets")]) == 1
+    )
+    assert not [p for p in msgs if p[0] == "agent" and not 0 <= int(p[1]) < len(sc.agents)]
     assert_same_states(states(msgs), reference(sc, tmp_path))
     rejected = msgs[("proxy", "rejected")]
     codes = [m["code"] for m in rejected]
@@ -86,7 +95,7 @@ def test_malformed_packets_are_refused_recorded_and_change_nothing(tmp_path, run
     for code in sent:
         rest.remove(code)  # each malformed payload refused exactly once, with its code
     assert len(rest) == 6 and "past" in rest and set(rest) <= {"past", "duplicate"}, codes
-    assert all(m["key"].startswith(f"testudo/{rid}/agent/") for m in rejected)
+    assert all(m["key"].startswith(f"testudo/{rid}/process/") for m in rejected)
     summary = msgs[("proxy", "summary")][0]
     assert sum(summary["rejected"].values()) == len(codes)
 
@@ -114,9 +123,9 @@ def test_rogue_session_cannot_inject_impersonate_or_stop_attacks(tmp_path, runs)
     rogue = open_session(Endpoints(connect=(hub,), config=cred))
     try:
         fake = {"step": 0, "receiver": 4, "packets": [], "dropped": []}
-        rogue.put(names.inbox(rid, 4), _json(fake))
-        rogue.put(names.packet(rid, 2), _json({"step": 30, "sender": 2,
-                  "x_hat": [1e6, 1e6], "u_prev": [0.0]}))  # fmt: skip
+        rogue.put(names.inboxes(rid, "4"), _json({"step": 0, "inboxes": [fake]}))
+        rogue.put(names.packets(rid, "2"), _json({"step": 30, "packets": [{"step": 30,
+                  "sender": 2, "x_hat": [1e6, 1e6], "u_prev": [0.0]}]}))  # fmt: skip
         rogue.put(names.attack_control(rid), _json({"op": "stop_all"}))
     finally:
         rogue.close()
@@ -127,7 +136,7 @@ def test_rogue_session_cannot_inject_impersonate_or_stop_attacks(tmp_path, runs)
     assert ("proxy", "applied") not in msgs and ("proxy", "rejected") not in msgs
     log = (r.out / "logs" / "router.log").read_text(errors="replace")
     denied = {(d.username, d.key) for d in security.acl_denials(log) if d.message == "Put"}
-    for key in (names.inbox(rid, 4), names.packet(rid, 2), names.attack_control(rid)):
+    for key in (names.inboxes(rid, "4"), names.packets(rid, "2"), names.attack_control(rid)):
         assert ("agent-5", key) in denied, key
     refused = security.refused_logins(log)
     assert "Expected extension" in refused and "Invalid password" in refused
