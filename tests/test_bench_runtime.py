@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from testudo import launcher
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
@@ -82,12 +83,14 @@ def test_steady_rate_leaves_the_warm_up_out():
         runs.steady_rate({0: 0, 1: 10})
 
 
-def test_per_process_respects_the_file_name_bound():
-    assert runs.per_process(7) == 7
-    assert runs.per_process(80) == 80  # one process
-    assert runs.per_process(101) == 51  # 2 processes, never 1 beyond the bound
-    k = runs.per_process(1001)
-    assert k == 77 and k <= runs.MAX_PER_PROCESS and -(-1001 // k) == 13
+def test_the_default_packing_keeps_small_fleets_apart_and_spreads_big_ones_over_the_cores():
+    assert launcher.default_per_process(7, 2) == 1  # one process per agent: most isolation
+    assert launcher.default_per_process(launcher.SMALL_FLEET, 2) == 1
+    per = launcher.PROCESSES_PER_CORE
+    for agents, cores in [(17, 2), (101, 2), (1001, 2), (1001, 8), (201, 1)]:
+        k = launcher.default_per_process(agents, cores)
+        assert -(-agents // k) == min(agents, per * cores), (agents, cores)  # processes
+    assert runs.per_process(1001) == launcher.default_per_process(1001, os.cpu_count())
 
 
 def test_figures_from_canned_measurements(tmp_path):
@@ -159,8 +162,8 @@ def test_the_floor_sends_exactly_a_runs_messages_on_the_scenarios_graph(
     res = wire.cyclic_floor(path, steps, proxy_in_hub=proxy_in_hub)
     agents, inboxes = len(sc.agents), sum(1 for r in sc.agent_ids if sc.in_neighbours(r))
     got = res["messages"]
-    assert (got["packet"], got["state"]) == (steps * agents, steps * agents)
-    assert (got["inbox"], got["step"]) == (steps * inboxes, steps)
+    assert (got["packets"], got["states"]) == (steps * agents, steps * agents)
+    assert (got["inboxes"], got["step"]) == (steps * inboxes, steps)
     assert got["tick"] >= steps // (LEAD // 2)  # unpaced: a tick every LEAD/2 steps
     assert res["processes"] == agents + 5 - proxy_in_hub and res["steps_per_s"] > 0
 

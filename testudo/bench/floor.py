@@ -4,8 +4,9 @@
 This answers what the run's own topology allows on this machine before any of testudo's
 work: a hub, a proxy, a clock, a recorder, a launcher and one process per agent, each a
 Zenoh client of the hub, sending per step exactly the messages of `testudo run` (every
-agent's packet, every follower's inbox once all its in-neighbours' packets are in, one step
-record, every agent's state; a tick every LEAD/2 steps) at their sizes, but doing nothing
+agent process's packet batch, every follower's inbox batch once all its in-neighbours'
+packets are in, one step record, every agent process's state batch; a tick every LEAD/2
+steps; one agent per process, as a small fleet runs) at their sizes, but doing nothing
 else: no filter, no attack, no guard, no MCAP. The recorder only stamps the step records;
 the launcher only receives the states and step records. The graph is the scenario's.
 
@@ -30,7 +31,7 @@ from testudo.network.handoff import Handoff
 from testudo.network.role import AliveWatch, declare_alive, open_client
 from testudo.network.session import Endpoints, open_session, reliable_publisher
 
-PACKET_B, STATE_B, STEP_B = 160, 260, 200  # sizes of the JSON records of formation-wedge
+PACKET_B, STATE_B, STEP_B = 185, 285, 200  # sizes of the JSON batches of formation-wedge
 ROLES = ("proxy", "recorder", "launcher")
 READY_S = 60.0
 
@@ -50,10 +51,10 @@ def _relay(session, spec: dict) -> None:
     hears = {j: [r for r, ss in senders.items() if j in ss] for j in range(spec["agents"])}
     got: Handoff[tuple[int, bytes]] = Handoff()
     session.declare_subscriber(
-        names.name(rid, "agent", "*", "packet"),
+        names.packets(rid, "*"),
         lambda s: got.put((int(str(s.key_expr).split("/")[-2]), s.payload.to_bytes())),
     )
-    pub_inbox = {r: reliable_publisher(session, names.inbox(rid, r)) for r in senders}
+    pub_inbox = {r: reliable_publisher(session, names.inboxes(rid, str(r))) for r in senders}
     pub_step = reliable_publisher(session, names.proxy_step(rid))
     token = declare_alive(session, rid, "proxy")
     print("ready", flush=True)
@@ -100,7 +101,7 @@ def _sink(session, spec: dict, role: str) -> None:
     rid, steps = spec["run"], spec["steps"]
     step_key = names.proxy_step(rid)
     stamps: dict[int, int] = {}
-    counts: dict[str, int] = {}  # messages by the key's last part (packet, state, tick, ...)
+    counts: dict[str, int] = {}  # messages by the key's last part (packets, states, tick, ...)
     cond = threading.Condition()  # Zenoh may call back from more than one thread
 
     def on_sample(s) -> None:
@@ -112,13 +113,13 @@ def _sink(session, spec: dict, role: str) -> None:
                 stamps[_step(payload)] = time.time_ns()
             cond.notify()
 
-    keys = [names.name(rid, "**")] if role == "recorder" else [names.state(rid, "*"), step_key]
+    keys = [names.name(rid, "**")] if role == "recorder" else [names.states(rid, "*"), step_key]
     subs = [session.declare_subscriber(key, on_sample) for key in keys]
     token = declare_alive(session, rid, role)
     print("ready", flush=True)
     want = steps * spec["agents"]
     with cond:
-        if not cond.wait_for(lambda: len(stamps) == steps and counts.get("state") == want,
+        if not cond.wait_for(lambda: len(stamps) == steps and counts.get("states") == want,
                              timeout=READY_S + steps):  # fmt: skip
             raise RuntimeError(f"{role}: {len(stamps)} of {steps} steps, {counts} messages")
         got = {"stamps": stamps, "counts": counts}
@@ -138,10 +139,11 @@ def _agent(session, spec: dict) -> None:
     follower = str(i) in spec["senders"]
     if follower:
         session.declare_subscriber(
-            names.inbox(rid, i), lambda s: events.put(("inbox", _step(s.payload.to_bytes())))
+            names.inboxes(rid, str(i)),
+            lambda s: events.put(("inbox", _step(s.payload.to_bytes()))),
         )
-    pub_packet = reliable_publisher(session, names.packet(rid, i))
-    pub_state = reliable_publisher(session, names.state(rid, i))
+    pub_packet = reliable_publisher(session, names.packets(rid, str(i)))
+    pub_state = reliable_publisher(session, names.states(rid, str(i)))
     token = declare_alive(session, rid, f"agent/{i}")
     print("ready", flush=True)
     allowed, boxes = -1, set()

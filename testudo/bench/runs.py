@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import subprocess
 import sys
 import time
@@ -23,12 +24,10 @@ import psutil
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
 from testudo.bench.fleet import write_fleet
+from testudo.launcher import default_per_process
 from testudo.scenario import load_scenario, shipped_dir
 
 WARM = 0.1  # leading fraction of the steps left out of the steady-state rate
-# Bigger fleets spread over processes, at least 2 (both cores do agent work). N = 1000 in 13
-# processes of 77, against 26 of 39: 1.60 steps/s, not 1.22, and 1.3 GiB, not 2.1 (issue 12).
-MAX_PER_PROCESS = 80
 RUN_TIMEOUT_S = 600.0
 
 
@@ -45,11 +44,9 @@ class RunTiming:
 
 
 def per_process(agents: int) -> int:
-    """Agents per agent process: all in one up to MAX_PER_PROCESS, else spread (2 cores)."""
-    if agents <= MAX_PER_PROCESS:
-        return agents
-    procs = max(2, math.ceil(agents / MAX_PER_PROCESS))
-    return math.ceil(agents / procs)
+    """Agents per agent process: what `testudo run` chooses when not told (the launcher's
+    default packing, from the fleet's size and this machine's cores)."""
+    return default_per_process(agents, os.cpu_count() or 1)
 
 
 def steady_rate(stamps_ns: dict[int, int], warm: float = WARM) -> float:

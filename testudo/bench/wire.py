@@ -37,7 +37,7 @@ import numpy as np
 from testudo.analysis.mcap_scan import log_times
 from testudo.bench import floor
 from testudo.bench.runs import steady_rate
-from testudo.messages import Packet, State, encode
+from testudo.messages import Packet, PacketBatch, State, StateBatch, encode
 from testudo.network import names
 from testudo.network.handoff import Handoff
 from testudo.network.recorder import QUIET_S
@@ -186,9 +186,13 @@ def _client(port: int):
 
 
 def _states(count: int) -> list[bytes]:
-    """Agent 1's state records of steps 0 .. count-1, as a run of the fleet (n = 4) puts them."""
+    """Agent 1's state records of steps 0 .. count-1, as a run of the fleet (n = 4) puts them:
+    each the state batch of its process of one agent."""
     x = [1.2345678901234567, -2.345678901234567, 0.12345678901234567, -0.2345678901234567]
-    return [encode(State(step=k, agent=1, x=x, z=x, x_hat=x, u=[0.5])) for k in range(count)]
+    return [
+        encode(StateBatch(k, [State(step=k, agent=1, x=x, z=x, x_hat=x, u=[0.5])]))
+        for k in range(count)
+    ]
 
 
 def _blast(session, key: str, payloads: list[bytes]) -> float:
@@ -204,7 +208,7 @@ def _blast(session, key: str, payloads: list[bytes]) -> float:
 def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
     """Messages/s into run.mcap and the number lost, with a bare subscriber as baseline."""
     rid = "benchrec"
-    key = names.state(rid, 1)
+    key = names.states(rid, "1")  # the wire's key; the file's channel is agent 1's state
     # a run's states: each step's record once (the Foxglove derivation decodes only the steps
     # it chooses; a stream of one step repeated would be decoded, and refused, every time)
     payloads = _states(count)
@@ -235,7 +239,7 @@ def recorder_throughput(count: int, scenario: Path, workdir: Path) -> dict:
                 out["recorder_drained_s"] = time.perf_counter() - t0
         finally:
             s.close()
-    stamps = log_times(mcap, key)
+    stamps = log_times(mcap, names.state(rid, 1))
     recorded = len(stamps)
     span = (max(stamps) - min(stamps)) / 1e9 if recorded > 1 else float("nan")
     out["recorded"] = recorded
@@ -279,23 +283,23 @@ def proxy_latency(samples: int, scenario: Path) -> dict:
     def packet(i: int) -> bytes:  # the proxy's guard wants the scenario's dimensions
         p = Packet(step=0, sender=i, x_hat=np.linspace(-1.25, 1.5, dyn.n).tolist(),
                    u_prev=np.linspace(0.5, 0.75, dyn.m).tolist())  # fmt: skip
-        return encode(p)
+        return encode(PacketBatch(0, [p]))
 
     with _router(port):
         s = _client(port)
         try:
             # the same two puts each way; the echo answers the second, as the proxy does
-            puts = [(names.packet(rid, i), packet(i)) for i in (0, 1)]
+            puts = [(names.packets(rid, str(i)), packet(i)) for i in (0, 1)]
             spec = {"mode": "echo", "session": {"connect": [hub]},
-                    "sub": names.packet(rid, 1), "pub": names.inbox(rid, 1)}  # fmt: skip
+                    "sub": names.packets(rid, "1"), "pub": names.inboxes(rid, "1")}  # fmt: skip
             with helper(_echo(spec), ready="ready"):
-                _warm(s, names.packet(rid, 1), names.inbox(rid, 1))
-                direct = _roundtrips(s, puts, names.inbox(rid, 1), samples)
+                _warm(s, names.packets(rid, "1"), names.inboxes(rid, "1"))
+                direct = _roundtrips(s, puts, names.inboxes(rid, "1"), samples)
             argv = ["-m", "testudo.cli", "proxy", "--connect", hub, "--run-id", rid,
                     "--scenario", str(scenario), "--steps", str(samples)]  # fmt: skip
             with helper(argv):
                 _wait_alive(s, rid, "proxy")
-                via = _roundtrips(s, puts, names.inbox(rid, 1), samples)
+                via = _roundtrips(s, puts, names.inboxes(rid, "1"), samples)
         finally:
             s.close()
     d50, d99 = (float(v) for v in np.percentile(direct, [50, 99]) * 1e6)
