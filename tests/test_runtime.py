@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import itertools
 import json
@@ -24,6 +25,7 @@ from testudo.analysis.reader import read_run
 from testudo.commands.router import router
 from testudo.errors import UsageError
 from testudo.network import names
+from testudo.network.role import open_client
 from testudo.network.session import CLIENT_RETRY, Endpoints, free_port, zenoh_config
 from testudo.network.simulated import record_run
 from testudo.scenario import load_scenario
@@ -143,6 +145,57 @@ def test_run_matches_simulator_with_attacks_and_leaves_nothing(tmp_path):
     assert [m["attacked"] for m in msgs[("proxy", "step")]] == want
     assert any(want), "the seed attacks nobody: the comparison would be weak"
     assert "messages recorded" in out and leftovers("eqattack") == []
+
+
+def test_run_with_attacks_packed_equals_the_simulator(tmp_path):
+    sc = load_scenario(EX1).with_overrides(steps=60, seed=4)
+    proc = launch(EX1, tmp_path / "run", "eqpacked", "--steps", "60", "--seed", "4",
+                  "--agents-per-process", "3")  # fmt: skip
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    assert sum(m["dropped"] for m in msgs[("proxy", "step")]) > 0, "no attack: a weak test"
+    # the record stays per agent: no batch is written as such, every inbox is on its channel
+    assert not [p for p in msgs if p[0] == "process"]
+    for r in range(1, len(sc.agents)):
+        assert sorted(m["step"] for m in msgs[("agent", str(r), "inbox")]) == list(range(60))
+
+
+def test_a_step_is_one_batch_per_process_and_stream_on_the_wire(tmp_path):
+    T, rid, port = 120, "perstep", free_port()
+    proc = launch(EX1, tmp_path / "run", rid, "--steps", str(T), "--port", str(port),
+                  "--pace", "40", "--agents-per-process", "3")  # fmt: skip
+    seen: collections.Counter = collections.Counter()
+    lock = threading.Lock()
+
+    def on_sample(s) -> None:
+        parts = names.parse(str(s.key_expr))[1]
+        if parts[0] in ("process", "agent"):
+            step = json.loads(s.payload.to_bytes())["step"]
+            with lock:
+                seen[(parts, step)] += 1
+
+    session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=30)
+    try:
+        sub = session.declare_subscriber(names.name(rid, "**"), on_sample)
+        out = finish(proc)
+        sub.undeclare()
+    finally:
+        session.close()
+    assert proc.returncode == 0, out
+    groups = [[0, 1, 2], [3, 4, 5], [6]]
+    want = {("process", names.process_name(g), s): 1 for g in groups for s in ("packets", "states")}
+    # every process hosts a follower (0..2 hosts agents 1 and 2): one inbox batch each
+    want |= {("process", names.process_name(g), "inboxes"): 1 for g in groups}
+    with lock:
+        assert not [p for p, _ in seen if p[0] == "agent"], "a per-agent message on the wire"
+        steps = sorted({k for _, k in seen})
+        first = next(k for k in steps if all(seen[(p, k)] for p in want))
+        assert first <= T // 2, f"the test's session heard complete steps only from {first}"
+        for k in range(first, T):  # 3 + 3 + 3 messages a step, where 7 + 7 + 6 were
+            assert {p: seen[(p, k)] for p in want} == want, k
+        assert sum(n for (_, k), n in seen.items() if k == T - 1) == len(want) == 9
 
 
 def test_run_without_attacks_packed_agents_matches_simulator(tmp_path):
