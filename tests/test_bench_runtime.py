@@ -216,14 +216,25 @@ def _states(mcap: Path, agents: int, steps: int) -> np.ndarray:
     return x
 
 
-def test_packed_fleet_run_with_attacks_equals_the_simulator(tmp_path):
-    """The bench's packed runs (2 agent processes of 21 and 20) give run_once's states."""
+@pytest.mark.parametrize(
+    ("followers", "per_proc", "processes"), [(40, 21, 2), (200, None, None), (200, 10, 21)]
+)
+def test_packed_fleet_run_with_attacks_equals_the_simulator(
+    tmp_path, followers, per_proc, processes
+):
+    """The bench's packed runs give run_once's states, bit for bit: 41 agents in 2 processes
+    of 21 and 20; 201 as `testudo run` packs them by default here, and in 21 processes of 10."""
     steps = 30
-    t = runs.fleet_run(40, tmp_path, steps=steps, per_proc=21)
-    assert (t.agents, t.processes, t.steps, t.steps_recorded) == (41, 2, steps, steps)
+    t = runs.fleet_run(followers, tmp_path, steps=steps, per_proc=per_proc)
+    k = per_proc or runs.per_process(followers + 1)
+    processes = processes or -(-(followers + 1) // k)
+    assert (t.agents, t.processes, t.steps, t.steps_recorded) == (
+        followers + 1, processes, steps, steps
+    )  # fmt: skip
     assert t.steps_per_s > 0 and t.peak_rss_mib > 0 and t.startup_s > 0
-    sc = load_scenario(tmp_path / "fleet-40.toml")
-    want = run_once(sc).x
-    got = _states(tmp_path / "run-40-k21" / "run.mcap", 41, steps)
-    np.testing.assert_array_equal(got, want)  # bit for bit
-    assert any(runs.proxy_step_stamps(tmp_path / "run-40-k21" / "run.mcap"))
+    sc = load_scenario(tmp_path / f"fleet-{followers}.toml")
+    ref = run_once(sc)
+    assert ref.dropped.sum() > 0, "no packet dropped: a weak test"
+    mcap = tmp_path / f"run-{followers}-k{k}" / "run.mcap"
+    np.testing.assert_array_equal(_states(mcap, followers + 1, steps), ref.x)  # bit for bit
+    assert any(runs.proxy_step_stamps(mcap))
