@@ -201,6 +201,47 @@ def test_agent_killed_is_predicted_then_lost_and_rejoins_with_restart(tmp_path, 
     assert leftovers(rid) == []
 
 
+def test_a_packed_process_killed_takes_its_agents_down_together_and_back_with_restart(
+    tmp_path, runs
+):
+    T, rid = 700, "fpack"
+    sc = load_scenario(WEDGE).with_overrides(steps=T)
+    r = LiveRun(tmp_path, rid, "--steps", str(T), "--pace", "100", "--restart",
+                "--agents-per-process", "3")  # fmt: skip
+    runs.append(r)  # processes 0..2, 3..5 and 6
+    step_key = names.proxy_step(rid)
+    r.watch(step_key)
+    r.until(step_key, lambda m: m["step"] >= 150, timeout=60)
+    r.child("agent/3,4,5").send_signal(signal.SIGKILL)
+    first = r.until(step_key, lambda m: bool(m.get("missing")))
+    assert first["missing"] == [3, 4, 5], "the process's agents go down together"
+    r.until(step_key, lambda m: m["step"] > first["step"] and not m.get("missing"))
+    out = r.finish()
+    assert r.proc.returncode == 0, out
+    msgs = read_mcap(r.out / "run.mcap")
+    steps = msgs[("proxy", "step")]
+    assert [m["step"] for m in steps] == list(range(T)), "the run went on to the end"
+    down = [m["step"] for m in steps if m.get("missing")]
+    assert all(m["missing"] == [3, 4, 5] for m in steps if m.get("missing"))
+    assert down == list(range(down[0], down[-1] + 1)), "one outage, all three"
+    # agent 6 (another process) hears agent 5: it predicts it, then leaves it out of (9)
+    inbox = {m["step"]: m for m in msgs[("agent", "6", "inbox")]}
+    k0 = down[0]
+    assert inbox[k0]["missing"] == [5] and 5 not in inbox[k0].get("lost", [])
+    assert 5 in inbox[k0 + 11]["lost"]
+    ev = events_of(msgs)
+    died = [e for e in ev if e["event"] == "died" and e["role"] == "agent/3..5"]
+    assert len(died) == 1 and died[0]["code"] == -signal.SIGKILL
+    assert [e["role"] for e in ev if e["event"] == "restarted"] == ["agent/3..5"]
+    assert sorted(e["agent"] for e in ev if e["event"] == "rejoined") == [3, 4, 5]
+    for i in (3, 4, 5):  # all of them came back with the process and ran to the end
+        rejoined = sorted(m["step"] for m in msgs[("agent", str(i), "state")] if m["step"] > k0)
+        assert rejoined and rejoined[-1] == T - 1, i
+    err = consensus_error(z_at(msgs, sc, T - 1)[None], offsets_of(sc))[0]
+    assert err < 0.1, f"consensus error {err:.3g} after the restart (floor ~0.02)"
+    assert leftovers(rid) == []
+
+
 def test_frozen_agent_does_not_stall_the_lockstep(tmp_path, runs):
     T, rid = 400, "fstop"
     r = LiveRun(tmp_path, rid, "--steps", str(T), "--pace", "100", "--step-timeout", "1")
@@ -298,11 +339,14 @@ def test_kill_9_of_the_launcher_takes_every_child_down_dashboard_included(tmp_pa
     assert len(msgs[("proxy", "step")]) >= 3
 
 
-@pytest.mark.parametrize("in_hub", [False, True], ids=["proxy-process", "proxy-in-hub"])
-def test_kill_9_of_the_hub_is_survived_and_the_run_equals_the_simulator(tmp_path, runs, in_hub):
-    T, rid = 600, f"fhub{int(in_hub)}"
+@pytest.mark.parametrize(
+    "extra",
+    [(), ("--proxy-in-hub",), ("--agents-per-process", "3")],
+    ids=["proxy-process", "proxy-in-hub", "packed"],
+)
+def test_kill_9_of_the_hub_is_survived_and_the_run_equals_the_simulator(tmp_path, runs, extra):
+    T, rid = 600, f"fhub{len(extra)}"
     sc = load_scenario(WEDGE).with_overrides(steps=T)
-    extra = ("--proxy-in-hub",) if in_hub else ()
     r = LiveRun(tmp_path, rid, "--steps", str(T), "--pace", "60", *extra)
     runs.append(r)
     step_key = names.proxy_step(rid)
