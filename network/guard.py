@@ -89,6 +89,7 @@ class PacketGuard:
         self.counts: Counter[str] = Counter()
         self.accepted = 0
         self._seen: dict[int, set[int]] = {}  # step -> senders accepted for it
+        self._swept = -1  # the step up to which _seen was cleared
 
     @property
     def rejected(self) -> int:
@@ -215,8 +216,10 @@ class PacketGuard:
             return self._no("past", f"step {p.step} < {step}", p)  # the proxy looks at it
         if p.step > newest:
             return self._no("future", f"step {p.step} > {newest}")
-        for old in [k for k in self._seen if k < step]:
-            del self._seen[old]  # past steps are refused anyway: keep memory flat
+        if step > self._swept:  # past steps are refused anyway: keep memory flat (once a step)
+            for old in [k for k in self._seen if k < step]:
+                del self._seen[old]
+            self._swept = step
         seen = self._seen.setdefault(p.step, set())
         if j in seen:
             return self._no("duplicate", f"second packet of agent {j} for step {p.step}")

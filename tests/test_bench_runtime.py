@@ -128,6 +128,8 @@ def test_figures_from_canned_measurements(tmp_path):
     fl = runtime.lockstep_cyclic_floor_steps_per_s(ctx)
     assert (fl.value, fl.baseline, fl.ratio) == (2000.0, 5000.0, 0.4)
     assert "proxy in the hub: 2500 steps/s" in fl.note and "reaches 0.50 of it" in fl.note
+    rf = runtime.lockstep_cyclic_ratio_to_floor(ctx)
+    assert (rf.value, rf.baseline, rf.ratio) == (0.5, 0.6, pytest.approx(0.5 / 0.6))
     ctx.cache["startup"] = {"s": 3.0, "baseline_s": 1.5, "processes": 12, "all_s": [3.0, 4.0],
                             "all_baseline_s": [1.5, 2.0]}  # fmt: skip
     st = runtime.startup_s(ctx)
@@ -135,6 +137,12 @@ def test_figures_from_canned_measurements(tmp_path):
     assert runtime.startup_baseline_s(ctx).value == 1.5
     n = runtime.n1000_steps_per_s(ctx)
     assert n.value == 100.0 and n.ratio == pytest.approx(0.4) and "N = 25 stands in" in n.note
+    ctx.cache["scale"][25] |= {"peak_rss_mib": 1024.0, "recorded": {"state": 9, "inbox": 5},
+                               "expected": {"state": 10, "inbox": 5}}  # fmt: skip
+    pm = runtime.n1000_peak_mib(ctx)
+    assert (pm.value, pm.baseline, pm.ratio) == (1024.0, 2048.0, 0.5)
+    lost = runtime.n1000_recorder_lost(ctx)
+    assert lost.value == 1.0 and lost.note == "state 9 of 10, inbox 5 of 5"
     ctx.cache["maths"] = 100.0  # steps/s on one core of 26 agents
     mf = runtime.n1000_maths_floor_steps_per_s(ctx)
     cores = os.cpu_count()

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import psutil
+from mcap.reader import make_reader
 
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
@@ -41,6 +42,10 @@ class RunTiming:
     startup_s: float
     wall_s: float
     peak_rss_mib: float
+    # messages per per-agent stream in run.mcap ("state", "packet", "inbox"), and how many a
+    # run of these steps makes (the recorder kept up when they are equal)
+    recorded: dict[str, int] = dataclasses.field(default_factory=dict)
+    expected: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 def per_process(agents: int) -> int:
@@ -101,6 +106,8 @@ def timed_run(
     if proc.returncode != 0:
         raise RuntimeError(f"testudo run {scenario} exited {proc.returncode}: {text[-800:]}")
     stamps = proxy_step_stamps(out / "run.mcap")
+    sc = load_scenario(scenario).with_overrides(steps=steps)
+    followers = sum(1 for i in sc.agent_ids if sc.in_neighbours(i))
     if len(stamps) < 0.9 * steps:  # the recorder may miss the very last records at N = 1000
         raise RuntimeError(f"{len(stamps)} of {steps} proxy steps recorded")
     return RunTiming(
@@ -112,7 +119,24 @@ def timed_run(
         startup_s=(min(stamps.values()) - t0_ns) / 1e9,
         wall_s=wall,
         peak_rss_mib=peak / 2**20,
+        recorded=stream_counts(out / "run.mcap"),
+        expected={"state": agents * steps, "packet": agents * steps, "inbox": followers * steps},
     )
+
+
+def stream_counts(mcap: Path) -> dict[str, int]:
+    """Messages per per-agent stream in a run's file, from its summary's statistics."""
+    with open(mcap, "rb") as f:
+        summary = make_reader(f).get_summary()
+    out = {"state": 0, "packet": 0, "inbox": 0}
+    if summary is None or summary.statistics is None:
+        return out
+    counts = summary.statistics.channel_message_counts
+    for cid, ch in summary.channels.items():
+        stream = ch.topic.rsplit("/", 1)[-1]
+        if stream in out and "/agent/" in ch.topic:
+            out[stream] += counts.get(cid, 0)
+    return out
 
 
 def fleet_run(followers: int, workdir: Path, *, steps: int, per_proc: int | None = None):

@@ -151,6 +151,22 @@ def lockstep_cyclic_floor_steps_per_s(ctx: Context) -> Figure | None:
     )
 
 
+def lockstep_cyclic_ratio_to_floor(ctx: Context) -> Figure | None:
+    """lockstep_cyclic_steps_per_s / lockstep_cyclic_floor_steps_per_s (target >= 0.6): how
+    much of what its own messages allow the cyclic run reaches."""
+    m = _lockstep(ctx)
+    r = m["cyclic"]["steps_per_s"] / m["floor"]["steps_per_s"]
+    return Figure(
+        value=r,
+        unit="",
+        baseline=0.6,
+        baseline_name="target 0.6",
+        ratio=r / 0.6,
+        note=f"formation-wedge {m['cyclic']['steps_per_s']:.0f} steps/s against its messaging "
+        f"floor {m['floor']['steps_per_s']:.0f} steps/s",
+    )
+
+
 def _startup(ctx: Context) -> dict[str, Any]:
     if "startup" not in ctx.cache:
         # the run and its baseline alternate, best of each (load on the 2 cores drifts)
@@ -244,6 +260,36 @@ def n100_steps_per_s(ctx: Context) -> Figure | None:
 def n1000_steps_per_s(ctx: Context) -> Figure | None:
     """Steps/s with N = 1000 followers end to end (target >= 1), peak memory in the note."""
     return _scale(ctx, "n1000")
+
+
+def n1000_peak_mib(ctx: Context) -> Figure | None:
+    """Peak memory of the N = 1000 run, summed RSS of every process (target <= 2 GiB)."""
+    f = _scale(ctx, "n1000")
+    followers, _ = _sizes(ctx)["n1000"]
+    t = ctx.cache["scale"][followers]
+    return Figure(
+        value=t["peak_rss_mib"],
+        unit="MiB",
+        baseline=2048.0,
+        baseline_name="target 2 GiB",
+        ratio=t["peak_rss_mib"] / 2048.0,
+        note=f"{f.note.split(',')[0]}; sampled every 0.1 s",
+    )
+
+
+def n1000_recorder_lost(ctx: Context) -> Figure | None:
+    """Per-agent messages of the N = 1000 run missing from its run.mcap (target 0): the
+    recorder keeps up with the batches it splits."""
+    _scale(ctx, "n1000")
+    followers, _ = _sizes(ctx)["n1000"]
+    t = ctx.cache["scale"][followers]
+    got, want = t.get("recorded", {}), t.get("expected", {})
+    lost = sum(max(0, want[k] - got.get(k, 0)) for k in want)
+    return Figure(
+        value=float(lost),
+        unit="msgs",
+        note=", ".join(f"{k} {got.get(k, 0)} of {want[k]}" for k in want) or "not counted",
+    )
 
 
 def n1000_maths_floor_steps_per_s(ctx: Context) -> Figure | None:

@@ -19,7 +19,7 @@ def run(
     seed: int | None = None,
     pace: float = 0.0,
     no_dashboard: bool = False,
-    agents_per_process: int = 1,
+    agents_per_process: int | None = None,
     run_id: str | None = None,
     port: int | None = None,
     external: tuple[int, ...] = (),
@@ -43,7 +43,9 @@ def run(
         seed: override the scenario's run.seed.
         pace: cap the step rate at this many steps per second (0 = as fast as lockstep goes).
         no_dashboard: do not start the dashboard.
-        agents_per_process: host this many agents in each agent process.
+        agents_per_process: host this many agents in each agent process (default: one each
+            for a fleet of up to 16 agents, else two processes per core, as even as can be;
+            the run says what it chose).
         run_id: the run id (default: a fresh one).
         port: the hub's loopback TCP port (default: a free one).
         external: agent ids NOT started here: they join with `testudo agent --connect`.
