@@ -1,22 +1,25 @@
 """`testudo run`: one run as separate OS processes on one machine, then a summary.
 
-Order: the hub (a router-mode session on a free loopback port, also serving the scenario),
-then at once, without waiting for the hub to listen, the recorder, the proxy (unless the hub
-hosts it: --proxy-in-hub), the clock and the agent processes, all as
-`python -P -m testudo.cli <role> --connect tcp/127.0.0.1:PORT --run-id R ...`, each in its own
-session (process group) with its output in DIR/logs/. `-P` keeps the working directory off
-sys.path: a user's own `agents/` or `network/` folder cannot shadow testudo's modules. A role
-that dies while the run starts ends the run with one line: the role, its exit status and the
-last line of its log; so does an agent that stops with a testudo error later (a failing
-[protocol] controller: exit status 2), and the record keeps every step done. The clock allows
-step 0 once every role is alive. The run ends by itself when the proxy, the clock and the
-agents have exited; then the recorder finalises DIR/run.mcap and the hub goes. A hub that
-dies (kill -9) is started again on the same endpoint, with the same credentials, at most
-HUB_RESTARTS times: the clients reconnect by themselves and put again what the outage may have
-lost (network/reconnect.py), so the run goes on as if nothing happened. Ctrl-C /
-SIGTERM take the same way down (terminate, kill after a deadline) and keep what was recorded.
-Every child also exits when the launcher dies (it watches its parent pid), so kill -9 leaves
-nothing behind.
+Order: the hub (a router-mode session on a free loopback port, also serving the scenario), then
+at once, without waiting for the hub to listen, the recorder, the proxy (unless the hub hosts
+it: --proxy-in-hub), the clock and the agent processes, all as `python -P -m testudo.cli <role>
+--connect tcp/127.0.0.1:PORT --run-id R ...`, each in its own session (process group) with its
+output in DIR/logs/. The launcher fixes which agents each agent process hosts (`assignment`:
+--agents-per-process, or by default one process per agent for a fleet of up to SMALL_FLEET,
+else PROCESSES_PER_CORE per core, and it says so), gives each process its own credentials, and
+passes the assignment to the hub (it serves it with the scenario), the proxy and the recorder
+(into run.mcap's metadata). `-P` keeps the working directory off sys.path: a user's own
+`agents/` or `network/` folder cannot shadow testudo's modules. A role that dies while the run
+starts ends the run with one line: the role, its exit status and the last line of its log; so
+does an agent that stops with a testudo error later (a failing [protocol] controller: exit
+status 2), and the record keeps every step done. The clock allows step 0 once every role is
+alive. The run ends by itself when the proxy, the clock and the agents have exited; then the
+recorder finalises DIR/run.mcap and the hub goes. A hub that dies (kill -9) is started again on
+the same endpoint, with the same credentials, at most HUB_RESTARTS times: the clients reconnect
+by themselves and put again what the outage may have lost (network/reconnect.py), so the run
+goes on as if nothing happened. Ctrl-C / SIGTERM take the same way down (terminate, kill after
+a deadline) and keep what was recorded. Every child also exits when the launcher dies (it
+watches its parent pid), so kill -9 leaves nothing behind.
 """
 
 from __future__ import annotations
