@@ -49,7 +49,10 @@ SETTLE_S = 0.2
 DRAIN_S = 10.0
 # Samples the writer may lag behind: beyond, BLOCK back-pressure slows the run instead of the
 # recorder growing (1 << 16 held ~70 MB of backlog when the cores were loaded, a soak found).
-CHANNEL_CAPACITY = 1 << 13
+# A queued sample can hold on to a whole Zenoh receive buffer: with batches (fewer, larger
+# samples, a faster run) 1 << 13 of them held 300 MB in a 30,000-step soak of 4 agents, about
+# 37 KB a sample; 1 << 10 is still 85 steps of N = 1000 (12 batches a step).
+CHANNEL_CAPACITY = 1 << 10
 RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
 ONCE = (Packet, Inbox, State, ProxyStep)  # streams on which the same bytes twice are a copy
 
