@@ -24,6 +24,7 @@ from testudo.agents.dos import AttackModel
 from testudo.analysis.reader import read_run
 from testudo.commands.router import router
 from testudo.errors import UsageError
+from testudo.messages import ScenarioReply, decode
 from testudo.network import names
 from testudo.network.role import open_client
 from testudo.network.session import CLIENT_RETRY, Endpoints, free_port, zenoh_config
@@ -179,12 +180,22 @@ def test_a_step_is_one_batch_per_process_and_stream_on_the_wire(tmp_path):
     session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=30)
     try:
         sub = session.declare_subscriber(names.name(rid, "**"), on_sample)
+        served = []
+        deadline = time.monotonic() + 30.0
+        while not served and time.monotonic() < deadline:  # the hub serves once it is up
+            replies = session.get(names.scenario_key(rid), timeout=1.0)
+            served = [decode(r.ok.payload.to_bytes(), ScenarioReply) for r in replies if r.ok]
         out = finish(proc)
         sub.undeclare()
     finally:
         session.close()
     assert proc.returncode == 0, out
     groups = [[0, 1, 2], [3, 4, 5], [6]]
+    # the launcher's assignment: served with the scenario, and in the record's metadata
+    assert [r.processes for r in served] == [groups]
+    with open(tmp_path / "run" / "run.mcap", "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert json.loads(meta["run"]["processes"]) == groups
     want = {("process", names.process_name(g), s): 1 for g in groups for s in ("packets", "states")}
     # every process hosts a follower (0..2 hosts agents 1 and 2): one inbox batch each
     want |= {("process", names.process_name(g), "inboxes"): 1 for g in groups}
