@@ -44,7 +44,7 @@ def run(
         pace: cap the step rate at this many steps per second (0 = as fast as lockstep goes).
         no_dashboard: do not start the dashboard.
         agents_per_process: host this many agents in each agent process (default: one each
-            for a fleet of up to 16 agents, else two processes per core, as even as can be;
+            for a fleet of up to 16 agents, else one process per core, as even as can be;
             the run says what it chose).
         run_id: the run id (default: a fresh one).
         port: the hub's loopback TCP port (default: a free one).
