@@ -67,7 +67,7 @@ STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 HUB_RESTARTS = 5  # a hub that dies more often ends the run
 SMALL_FLEET = 16  # up to this many agents, one process each by default (the most isolation)
-PROCESSES_PER_CORE = 1  # a larger fleet's agent processes by default, per core (docs/performance.md)
+PROCESSES_PER_CORE = 1  # a larger fleet's agent processes by default, per core
 
 
 @dataclasses.dataclass(frozen=True)
