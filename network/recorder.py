@@ -51,8 +51,9 @@ DRAIN_S = 10.0
 # recorder growing (1 << 16 held ~70 MB of backlog when the cores were loaded, a soak found).
 # A queued sample can hold on to a whole Zenoh receive buffer: with batches (fewer, larger
 # samples, a faster run) 1 << 13 of them held 300 MB in a 30,000-step soak of 4 agents, about
-# 37 KB a sample; 1 << 10 is still 85 steps of N = 1000 (12 batches a step).
-CHANNEL_CAPACITY = 1 << 10
+# 37 KB a sample, and 1 << 10 up to 30 MB; 1 << 8 bounds it near 10 MB and is still 30 steps
+# of N = 1000 (8 samples a step) and 12 of a 7-agent run.
+CHANNEL_CAPACITY = 1 << 8
 RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
 ONCE = (Packet, Inbox, State, ProxyStep)  # streams on which the same bytes twice are a copy
 
