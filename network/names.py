@@ -1,8 +1,10 @@
 """One naming scheme for everything: Zenoh keys, MCAP topics and dashboard nodes.
 
-`name(run_id, "agent", 3, "state")` -> "testudo/<run_id>/agent/3/state" is the Zenoh key and
-the MCAP topic; `node("agent", 3)` -> "/agent/3" is the dashboard's scene node. Nothing else
-in testudo builds these strings.
+`name(run_id, "agent", 3, "state")` -> "testudo/<run_id>/agent/3/state" is agent 3's MCAP
+topic; on the wire an agent process puts one batch per stream, `states(run_id, "1..3")` ->
+"testudo/<run_id>/process/1..3/states", which the recorder splits back onto the agents'
+topics; `node("agent", 3)` -> "/agent/3" is the dashboard's scene node. Nothing else in
+testudo builds these strings.
 """
 
 from __future__ import annotations
