@@ -24,9 +24,11 @@ import functools
 import glob
 import json
 import re
+import struct
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from testudo.controller import ControllerSpec
@@ -35,6 +37,9 @@ from testudo.network.foxglove import derived_schema
 from testudo.network.names import message_type
 
 CHUNK_SIZE = 32 * 1024
+# A Message record: opcode 0x05, its length, then channel id, sequence, log and publish time.
+_MESSAGE = struct.Struct("<BQHIQQ")
+_MESSAGE_FIELDS = 22  # the bytes of the record after its length, before the data
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
 _SEGMENT = re.compile(r"\.(\d+)\.mcap$")
 CONTROLLER_MEDIA_TYPE = "text/x-python"
@@ -168,6 +173,19 @@ class McapLog:
                 )
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        # mcap's Writer.add_message builds a record object and packs it field by field: 12-17
+        # us a message here, most of the recorder's time at N = 1000 (3,000 messages a step).
+        # write() packs the record in one go into the same chunk, with the same statistics
+        # and message index entries (tests/test_mcap_log.py: the file is byte for byte the
+        # one add_message writes); with a writer whose internals differ it falls back.
+        w = self._writer
+        try:
+            self._stats = w._Writer__statistics
+            self._chunk = w._Writer__chunk_builder
+            self._finalize = w._Writer__finalize_chunk
+            self._chunk.record_writer._buffer.tell()
+        except AttributeError:
+            self._chunk = None
 
     def _roll(self) -> None:
         """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
@@ -192,13 +210,36 @@ class McapLog:
         return cid
 
     def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None):
-        self._writer.add_message(
-            channel_id=self.channel(key),
-            log_time=log_time_ns,
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-            data=payload,
-            sequence=self._seq,
-        )
+        cid = self.channel(key)
+        t = log_time_ns
+        pt = t if publish_time_ns is None else publish_time_ns
+        cb = self._chunk
+        if cb is None:
+            self._writer.add_message(
+                channel_id=cid, log_time=t, publish_time=pt, data=payload, sequence=self._seq
+            )
+        else:  # what Writer.add_message and ChunkBuilder.add_message do, in fewer steps
+            st = self._stats
+            if st.message_count == 0 or t < st.message_start_time:
+                st.message_start_time = t
+            if t > st.message_end_time:
+                st.message_end_time = t
+            st.channel_message_counts[cid] += 1
+            st.message_count += 1
+            if cb.num_messages == 0 or t < cb.message_start_time:
+                cb.message_start_time = t
+            if t > cb.message_end_time:
+                cb.message_end_time = t
+            index = cb.message_indices.get(cid)
+            if index is None:
+                index = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+            buf = cb.record_writer._buffer
+            index.records.append((t, buf.tell()))
+            cb.num_messages += 1
+            buf.write(_MESSAGE.pack(0x05, _MESSAGE_FIELDS + len(payload), cid, self._seq, t, pt))
+            buf.write(payload)
+            if buf.tell() > self._chunk_size:
+                self._finalize()
         self._seq += 1
         self.count += 1
         if self._segment_bytes and self._file.tell() >= self._segment_bytes:

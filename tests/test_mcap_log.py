@@ -234,3 +234,36 @@ def test_negative_segment_size_is_a_one_line_usage_error(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err == "testudo: error: --segment-mib: must be 0 (off) or positive, got -1\n"
     assert not (tmp_path / "run").exists() and not (tmp_path / "x.mcap").exists()
+
+
+def test_the_packed_write_path_writes_the_file_that_add_message_writes(tmp_path):
+    """McapLog.write packs each Message record itself (mcap's add_message was most of a
+    recorder's time at N = 1000): the file must be byte for byte add_message's, chunks,
+    message indexes, statistics and CRCs included, on many channels and out-of-order times."""
+    rng = np.random.default_rng(27)
+    keys = [names.state("fast", i) for i in range(300)] + [names.proxy_step("fast")]
+    msgs = [
+        (keys[int(rng.integers(len(keys)))], rng.bytes(int(rng.integers(0, 400))),
+         int(rng.integers(10**9, 2 * 10**9)))
+        for _ in range(20_000)
+    ]  # fmt: skip
+    paths = []
+    for packed in (True, False):
+        path = tmp_path / f"{'packed' if packed else 'add_message'}.mcap"
+        log = McapLog(path, scenario_text="x = 1", run_info={"run_id": "fast"})
+        assert (log._chunk is not None) is True  # this mcap: the packed path is the one used
+        if not packed:
+            log._chunk = None  # mcap's own Writer.add_message
+        for key, data, t in msgs:
+            log.write(key, data, t)
+        log.close()
+        paths.append(path)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    with open(paths[0], "rb") as f:
+        reader = make_reader(f)
+        got = [
+            (ch.topic, m.data, m.log_time)
+            for _, ch, m in reader.iter_messages(log_time_order=False)
+        ]
+        assert reader.get_summary().statistics.message_count == len(msgs)
+    assert got == msgs
