@@ -7,9 +7,9 @@ agent/<i>/state and agent/<i>/inbox, so Foxglove, `analyze`, `replay` and the sa
 what they always read. A batch that does not split, or holds a message for an agent its
 process does not host (a forgery the proxy refuses), is also written whole on its own key.
 
-The writer thread takes the samples straight from the subscriber's FIFO channel (no Python
-callback on Zenoh's thread, no second hand-off: the recorder sees ~20 samples per step),
-stamps each (log_time = time.time_ns() when taken) and puts it into the file, one channel per
+Zenoh's callback copies each sample's key and bytes into a bounded queue (:class:`Backlog`)
+and stamps it (log_time = time.time_ns() on receipt); the writer thread takes them from there
+and puts them into the file, one channel per
 key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.mcap, ... once a
 file holds that many bytes (network/mcap_log: bounded index memory for very long runs). From
 the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
@@ -28,6 +28,7 @@ mid-way), at most DRAIN_S, then finalises the file.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from pathlib import Path
@@ -47,13 +48,15 @@ from testudo.scenario import Scenario
 QUIET_S = 0.5
 SETTLE_S = 0.2
 DRAIN_S = 10.0
-# Samples the writer may lag behind: beyond, BLOCK back-pressure slows the run instead of the
-# recorder growing (1 << 16 held ~70 MB of backlog when the cores were loaded, a soak found).
-# A queued sample can hold on to a whole Zenoh receive buffer: with batches (fewer, larger
-# samples, a faster run) 1 << 13 of them held 300 MB in a 30,000-step soak of 4 agents, about
-# 37 KB a sample, and 1 << 10 up to 30 MB; 1 << 8 bounds it near 10 MB and is still 30 steps
-# of N = 1000 (8 samples a step) and 12 of a 7-agent run.
-CHANNEL_CAPACITY = 1 << 8
+# What the writer may lag behind: beyond, the callback waits and BLOCK back-pressure slows the
+# run instead of the recorder growing (a 65,536-sample channel held ~70 MB of backlog when the
+# cores were loaded, a soak found). Samples are copied out at once: a sample kept in Zenoh's
+# own FIFO channel can hold a whole receive buffer (with batches, 8,192 of them held 300 MB in
+# a 30,000-step soak of 4 agents, ~37 KB a sample), and a channel small enough for that (256)
+# pushed back so early that agents closing their sessions lost their last state batches (an
+# N = 200 run in 21 processes: 100 of 6,030 states missing, 1 run in 2).
+BACKLOG_SAMPLES = 1 << 13
+BACKLOG_BYTES = 64 << 20
 RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
 ONCE = (Packet, Inbox, State, ProxyStep)  # streams on which the same bytes twice are a copy
 
@@ -106,24 +109,24 @@ class Recorder:
         self.last_receipt = time.monotonic()
         # Bounded: a writer that falls this far behind slows the router's link to us (BLOCK)
         # instead of growing without limit; nothing is dropped either way.
-        self._sub = session.declare_subscriber(
-            names.name(run_id, "**"), zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
-        )
+        self._backlog = Backlog(BACKLOG_SAMPLES, BACKLOG_BYTES)
+        self._sub = session.declare_subscriber(names.name(run_id, "**"), self._on_sample)
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
         self._token = declare_alive(session, run_id, "recorder")
 
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        self._backlog.put((str(sample.key_expr), payload, is_copy(sample), time.time_ns()))
+
     def _write_loop(self) -> None:
-        recv = self._sub.handler.recv
+        take = self._backlog.get
         while True:
-            try:
-                sample = recv()
-            except zenoh.ZError:  # undeclared, and every sample taken
+            item = take()
+            if item is None:  # closed, and every sample taken
                 return
-            t = time.time_ns()
+            key, payload, copy, t = item
             self.last_receipt = time.monotonic()
-            key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            copy = is_copy(sample)
             stream = key.rsplit("/", 1)[-1]
             if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
                 self._keep(key, payload, t, copy)
@@ -195,10 +198,49 @@ class Recorder:
             if quiet > (SETTLE_S if self.complete else QUIET_S):
                 break
             time.sleep(0.02)  # polling the writer's progress, bounded by the deadline
-        self._sub.undeclare()  # closes the channel: the writer takes what is left, then ends
+        self._sub.undeclare()
+        self._backlog.close()  # the writer takes what is left, then ends
         self._thread.join()
         self.log.close()
         return self.log.count
+
+
+class Backlog:
+    """The samples between Zenoh's callback and the writer, bounded in count and bytes: a put
+    beyond waits (the subscriber's back-pressure), a get waits for a sample or the close."""
+
+    def __init__(self, samples: int, nbytes: int) -> None:
+        self._items: collections.deque[tuple[str, bytes, bool, int]] = collections.deque()
+        self._samples, self._limit, self._bytes = samples, nbytes, 0
+        self._cond = threading.Condition()
+        self._closed = False
+
+    def put(self, item: tuple[str, bytes, bool, int]) -> None:
+        with self._cond:
+            while not self._closed and (
+                len(self._items) >= self._samples or self._bytes >= self._limit
+            ):
+                self._cond.wait(0.1)  # bounded: the close is checked again
+            self._items.append(item)
+            self._bytes += len(item[1])
+            self._cond.notify_all()
+
+    def get(self) -> tuple[str, bytes, bool, int] | None:
+        """The oldest sample, or None once closed and empty."""
+        with self._cond:
+            while not self._items:
+                if self._closed:
+                    return None
+                self._cond.wait(0.1)
+            item = self._items.popleft()
+            self._bytes -= len(item[1])
+            self._cond.notify_all()
+            return item
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
 
 
 def record_until_stopped(recorder: Recorder, life: Lifetime) -> int:
