@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from testudo import launcher
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
@@ -82,12 +83,14 @@ def test_steady_rate_leaves_the_warm_up_out():
         runs.steady_rate({0: 0, 1: 10})
 
 
-def test_per_process_respects_the_file_name_bound():
-    assert runs.per_process(7) == 7
-    assert runs.per_process(80) == 80  # one process
-    assert runs.per_process(101) == 51  # 2 processes, never 1 beyond the bound
-    k = runs.per_process(1001)
-    assert k == 77 and k <= runs.MAX_PER_PROCESS and -(-1001 // k) == 13
+def test_the_default_packing_keeps_small_fleets_apart_and_spreads_big_ones_over_the_cores():
+    assert launcher.default_per_process(7, 2) == 1  # one process per agent: most isolation
+    assert launcher.default_per_process(launcher.SMALL_FLEET, 2) == 1
+    per = launcher.PROCESSES_PER_CORE
+    for agents, cores in [(17, 2), (101, 2), (1001, 2), (1001, 8), (201, 1)]:
+        k = launcher.default_per_process(agents, cores)
+        assert -(-agents // k) == min(agents, per * cores), (agents, cores)  # processes
+    assert runs.per_process(1001) == launcher.default_per_process(1001, os.cpu_count())
 
 
 def test_figures_from_canned_measurements(tmp_path):
@@ -125,6 +128,8 @@ def test_figures_from_canned_measurements(tmp_path):
     fl = runtime.lockstep_cyclic_floor_steps_per_s(ctx)
     assert (fl.value, fl.baseline, fl.ratio) == (2000.0, 5000.0, 0.4)
     assert "proxy in the hub: 2500 steps/s" in fl.note and "reaches 0.50 of it" in fl.note
+    rf = runtime.lockstep_cyclic_ratio_to_floor(ctx)
+    assert (rf.value, rf.baseline, rf.ratio) == (0.5, 0.6, pytest.approx(0.5 / 0.6))
     ctx.cache["startup"] = {"s": 3.0, "baseline_s": 1.5, "processes": 12, "all_s": [3.0, 4.0],
                             "all_baseline_s": [1.5, 2.0]}  # fmt: skip
     st = runtime.startup_s(ctx)
@@ -132,6 +137,12 @@ def test_figures_from_canned_measurements(tmp_path):
     assert runtime.startup_baseline_s(ctx).value == 1.5
     n = runtime.n1000_steps_per_s(ctx)
     assert n.value == 100.0 and n.ratio == pytest.approx(0.4) and "N = 25 stands in" in n.note
+    ctx.cache["scale"][25] |= {"peak_rss_mib": 1024.0, "recorded": {"state": 9, "inbox": 5},
+                               "expected": {"state": 10, "inbox": 5}}  # fmt: skip
+    pm = runtime.n1000_peak_mib(ctx)
+    assert (pm.value, pm.baseline, pm.ratio) == (1024.0, 2048.0, 0.5)
+    lost = runtime.n1000_recorder_lost(ctx)
+    assert lost.value == 1.0 and lost.note == "state 9 of 10, inbox 5 of 5"
     ctx.cache["maths"] = 100.0  # steps/s on one core of 26 agents
     mf = runtime.n1000_maths_floor_steps_per_s(ctx)
     cores = os.cpu_count()
@@ -159,8 +170,8 @@ def test_the_floor_sends_exactly_a_runs_messages_on_the_scenarios_graph(
     res = wire.cyclic_floor(path, steps, proxy_in_hub=proxy_in_hub)
     agents, inboxes = len(sc.agents), sum(1 for r in sc.agent_ids if sc.in_neighbours(r))
     got = res["messages"]
-    assert (got["packet"], got["state"]) == (steps * agents, steps * agents)
-    assert (got["inbox"], got["step"]) == (steps * inboxes, steps)
+    assert (got["packets"], got["states"]) == (steps * agents, steps * agents)
+    assert (got["inboxes"], got["step"]) == (steps * inboxes, steps)
     assert got["tick"] >= steps // (LEAD // 2)  # unpaced: a tick every LEAD/2 steps
     assert res["processes"] == agents + 5 - proxy_in_hub and res["steps_per_s"] > 0
 
@@ -213,14 +224,25 @@ def _states(mcap: Path, agents: int, steps: int) -> np.ndarray:
     return x
 
 
-def test_packed_fleet_run_with_attacks_equals_the_simulator(tmp_path):
-    """The bench's packed runs (2 agent processes of 21 and 20) give run_once's states."""
+@pytest.mark.parametrize(
+    ("followers", "per_proc", "processes"), [(40, 21, 2), (200, None, None), (200, 10, 21)]
+)
+def test_packed_fleet_run_with_attacks_equals_the_simulator(
+    tmp_path, followers, per_proc, processes
+):
+    """The bench's packed runs give run_once's states, bit for bit: 41 agents in 2 processes
+    of 21 and 20; 201 as `testudo run` packs them by default here, and in 21 processes of 10."""
     steps = 30
-    t = runs.fleet_run(40, tmp_path, steps=steps, per_proc=21)
-    assert (t.agents, t.processes, t.steps, t.steps_recorded) == (41, 2, steps, steps)
+    t = runs.fleet_run(followers, tmp_path, steps=steps, per_proc=per_proc)
+    k = per_proc or runs.per_process(followers + 1)
+    processes = processes or -(-(followers + 1) // k)
+    assert (t.agents, t.processes, t.steps, t.steps_recorded) == (
+        followers + 1, processes, steps, steps
+    )  # fmt: skip
     assert t.steps_per_s > 0 and t.peak_rss_mib > 0 and t.startup_s > 0
-    sc = load_scenario(tmp_path / "fleet-40.toml")
-    want = run_once(sc).x
-    got = _states(tmp_path / "run-40-k21" / "run.mcap", 41, steps)
-    np.testing.assert_array_equal(got, want)  # bit for bit
-    assert any(runs.proxy_step_stamps(tmp_path / "run-40-k21" / "run.mcap"))
+    sc = load_scenario(tmp_path / f"fleet-{followers}.toml")
+    ref = run_once(sc)
+    assert ref.dropped.sum() > 0, "no packet dropped: a weak test"
+    mcap = tmp_path / f"run-{followers}-k{k}" / "run.mcap"
+    np.testing.assert_array_equal(_states(mcap, followers + 1, steps), ref.x)  # bit for bit
+    assert any(runs.proxy_step_stamps(mcap))
