@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from testudo.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss
+from testudo.model.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss
 
 _EPS = 1e-9  # budgets are sums of 1/T: let rounding not cost an allowed step
 

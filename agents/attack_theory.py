@@ -35,8 +35,8 @@ from testudo.agents.robust_design import (
     receiver_chains,
 )
 from testudo.agents.transform import DelayFreeTransform
-from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss
-from testudo.scenario import AttackConfig, Scenario
+from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss
+from testudo.model.scenario import AttackConfig, Scenario
 
 
 def model_rates(scenario: Scenario) -> list[dict]:

@@ -54,8 +54,8 @@ from testudo.agents.dos import (
 from testudo.agents.measures import consensus_error
 from testudo.agents.noise import Stream, noise_rng, sqrt_factor, stream
 from testudo.agents.transform import DelayFreeTransform
-from testudo.errors import ScenarioError
-from testudo.scenario import Scenario
+from testudo.model.errors import ScenarioError
+from testudo.model.scenario import Scenario
 
 
 def batchable(scenario: Scenario) -> bool:

@@ -5,11 +5,11 @@ Every driver (the in-process simulator, a Zenoh agent process, a packed process 
 agents) calls the same three methods per step k, in the order the paper's timing fixes:
 
 1. :meth:`AgentCore.sense`   measure y(k) (k >= h2), form y~(k), update -> x^(k|k); returns the
-   packet {k, x^(k|k), u(k-1)} to send (testudo.messages.Packet);
+   packet {k, x^(k|k), u(k-1)} to send (testudo.model.messages.Packet);
 2. :meth:`AgentCore.act`     take the packets the network delivered for step k, predict the
-   missing neighbours, ask the follower's controller for u(k) (testudo.controller: an
+   missing neighbours, ask the follower's controller for u(k) (testudo.model.controller: an
    Observation in, u out; the paper's (9), testudo.agents.protocol.PaperProtocol, unless the
-   scenario names another); returns the state record {x, z, x^, u} (testudo.messages.State);
+   scenario names another); returns the state record {x, z, x^, u} (testudo.model.messages.State);
 3. :meth:`AgentCore.advance` filter predict with B_bar u(k); the plant applies u(k-h1).
 
 In real time a step the agent's process missed (a stall) is :meth:`AgentCore.miss` in place
@@ -33,15 +33,15 @@ from testudo.agents.observer import Observer
 from testudo.agents.predictor import NeighbourPredictor
 from testudo.agents.protocol import PaperProtocol
 from testudo.agents.transform import DelayFreeTransform
-from testudo.controller import (
+from testudo.model.controller import (
     ControllerContext,
     NeighbourView,
     Observation,
     build_controller,
     checked_control,
 )
-from testudo.messages import Packet, State, vector
-from testudo.scenario import Scenario
+from testudo.model.messages import Packet, State, vector
+from testudo.model.scenario import Scenario
 
 
 class AgentCore:

@@ -4,18 +4,19 @@ DoS takes packets away; these change them. Both act in the one delivery rule
 (testudo.agents.delivery), on the packets of a step before the DoS and delay decide their
 fate, so the simulator and the proxy change the same packets the same way.
 
-- :class:`testudo.attack_config.Inject` on edge j -> i at step k, with probability p per packet
+- :class:`testudo.model.attack_config.Inject` on edge j -> i at step k, with probability p per
+packet
   (beta_k ~ Bernoulli(p)): the delivered x^_j is x^_j + a with a = value (offset),
   value (k - start) (ramp), x^_j * value elementwise (scale), or N(0, diag value) (noise).
   u_prev is left alone.
-- :class:`testudo.attack_config.Replay`: the packets j sent in steps [c0, c1) are recorded;
+- :class:`testudo.model.attack_config.Replay`: the packets j sent in steps [c0, c1) are recorded;
   from `start` on, edge j -> i gets captured packet number (k - start) mod (their count)
   instead of the live one, stamped with the current step k.
 
 Per step and inject model each edge draws one uniform and n normals from its own stream
 (testudo.agents.noise.Stream.INJECT) whatever happens, so live switches never shift a stream.
 Replays come first, then the injections, in file order. Every changed packet gives a
-:class:`testudo.messages.Deceived` record with the packet as sent and as delivered.
+:class:`testudo.model.messages.Deceived` record with the packet as sent and as delivered.
 """
 
 from __future__ import annotations
@@ -26,10 +27,10 @@ from collections.abc import Mapping
 import numpy as np
 
 from testudo.agents.noise import Stream, model_rng
-from testudo.attack_config import Deception, Inject, Replay, retune_deception
-from testudo.errors import CommandError
-from testudo.messages import Deceived, Packet, SwitchModel, TuneModel, vector
-from testudo.scenario import Scenario
+from testudo.model.attack_config import Deception, Inject, Replay, retune_deception
+from testudo.model.errors import CommandError
+from testudo.model.messages import Deceived, Packet, SwitchModel, TuneModel, vector
+from testudo.model.scenario import Scenario
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

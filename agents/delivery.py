@@ -23,7 +23,7 @@ from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 DELIVERED, DROPPED, MISSING = 1, 0, -1
 P = TypeVar("P")
@@ -104,7 +104,7 @@ class Delivery(Generic[P]):
         delayed: (sender, tau) per packet of this step still in flight.
         sent: the packets of this step that came for this receiver.
         deceived: the ground truth of this step's packets a deception attack changed
-            (testudo.messages.Deceived), whatever their fate.
+            (testudo.model.messages.Deceived), whatever their fate.
     """
 
     receiver: int

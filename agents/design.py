@@ -38,7 +38,7 @@ from testudo.agents.theory import (
     spectral_radius,
 )
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Scenario, parse_scenario
+from testudo.model.scenario import Scenario, parse_scenario
 
 STATE_WEIGHTS = (1e-6, 1e-4, 1e-2, 1.0, 1e2)
 

@@ -39,9 +39,9 @@ import numpy as np
 
 from testudo.agents.theory import SCHUR_MARGIN, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
-from testudo.errors import ScenarioError
-from testudo.messages import Packet, Verdict, vector
-from testudo.scenario import Scenario
+from testudo.model.errors import ScenarioError
+from testudo.model.messages import Packet, Verdict, vector
+from testudo.model.scenario import Scenario
 
 _RANK_TOL = 1e-9
 

@@ -19,7 +19,7 @@ from testudo.agents.detector import ResidualModel
 from testudo.agents.estimation import innovation_covariances
 from testudo.agents.noise import Stream, stream
 from testudo.agents.simulate import StepRecord, run_once
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 MEASURE_RUNS = 4
 MEASURE_STEPS = 200

@@ -28,9 +28,9 @@ from testudo.agents.attack_models import DelayDraw, process_of
 from testudo.agents.deception import Deceiver, DeceptionStep
 from testudo.agents.delivery import Links
 from testudo.agents.noise import Stream, attack_rng, link_rng, model_rng
-from testudo.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
-from testudo.errors import CommandError
-from testudo.messages import (
+from testudo.model.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
+from testudo.model.errors import CommandError
+from testudo.model.messages import (
     AttackCommand,
     Enable,
     Mode,
@@ -40,7 +40,7 @@ from testudo.messages import (
     SwitchModel,
     TuneModel,
 )
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 _TAGS = {MarkovLoss: Stream.MARKOV, BudgetDoS: Stream.BUDGET, DelayModel: Stream.DELAY}
 

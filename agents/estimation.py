@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg as sl
 
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Dynamics
+from testudo.model.scenario import Dynamics
 
 
 @dataclasses.dataclass(frozen=True)

@@ -62,7 +62,7 @@ from testudo.agents.chains import Chain, follower_groups
 from testudo.agents.mjls import NoisyJumpSystem, stationary
 from testudo.agents.theory import steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 MAX_MODES = 1024  # joint attack modes of one closure
 MAX_STATE = 96  # states of one closure's MJLS

@@ -24,7 +24,7 @@ import numpy as np
 
 from testudo.agents.noise import noise_rng, sqrt_factor
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 
 class LeaderFrame:

@@ -11,7 +11,7 @@ import itertools
 
 import numpy as np
 
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 DIVERGENCE_FACTOR = 1e6  # the end this many times above the start: diverged
 GROWTH_TOLERANCE = 1e-3  # a fitted per-step factor above 1 + this, sustained: growth

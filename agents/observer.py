@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from testudo.scenario import Dynamics
+from testudo.model.scenario import Dynamics
 
 
 def _logpdf(*args, **kwargs):

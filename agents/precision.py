@@ -43,7 +43,7 @@ from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import growing
 from testudo.agents.theory import spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 EPS = float(np.finfo(float).eps)
 FRACTION = 0.01  # rounding above this share of the RMS floor: precision lost

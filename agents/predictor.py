@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from testudo.scenario import COMPENSATION_MODES
+from testudo.model.scenario import COMPENSATION_MODES
 
 
 @dataclasses.dataclass

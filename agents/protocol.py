@@ -6,7 +6,7 @@ over the in-neighbours j of i (the leader included, with weight b_i and f_0 = 0)
 delivered x^_j(k|k), or the prediction (7) when agent i is attacked. The leader input enters
 as a feed-forward for every follower, as (18) shows; the bracket in the printed (9) is a typo.
 
-:class:`PaperProtocol` is (9) as a controller of the public interface (testudo.controller):
+:class:`PaperProtocol` is (9) as a controller of the public interface (testudo.model.controller):
 the default of every scenario without a [protocol] controller.
 """
 
@@ -16,7 +16,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from testudo.controller import Controller, ControllerContext, Observation
+from testudo.model.controller import Controller, ControllerContext, Observation
 
 
 def consensus_input(

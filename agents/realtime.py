@@ -27,9 +27,9 @@ from testudo.agents.delivery import Delivery, Links, inbox
 from testudo.agents.dos import AttackDecision, AttackModel
 from testudo.agents.simulate import Trajectory
 from testudo.agents.timing import StepTiming, VirtualTiming
-from testudo.errors import RunFileError
-from testudo.messages import Packet, PacketFate, State
-from testudo.scenario import Scenario
+from testudo.model.errors import RunFileError
+from testudo.model.messages import Packet, PacketFate, State
+from testudo.model.scenario import Scenario
 
 
 class TimingSource(Protocol):

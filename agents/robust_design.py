@@ -51,7 +51,7 @@ from testudo.agents.design import design_common_gain, designed_text
 from testudo.agents.exact_floor import exact_floor
 from testudo.agents.theory import SCHUR_MARGIN, closed_loop_matrix, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Scenario, parse_scenario
+from testudo.model.scenario import Scenario, parse_scenario
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -18,8 +18,8 @@ from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel
 from testudo.agents.frame import LeaderFrame
-from testudo.messages import Packet, State
-from testudo.scenario import Scenario
+from testudo.model.messages import Packet, State
+from testudo.model.scenario import Scenario
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -2,7 +2,7 @@
 
 Every cell runs the batched engine (testudo.agents.batched) on the same reference draws
 (common random numbers), so differences between cells come from the attack settings, not
-from sampling noise. A scenario with its own [protocol] controller (testudo.controller) runs
+from sampling noise. A scenario with its own [protocol] controller (testudo.model.controller) runs
 each cell on the per-agent reference loop instead (absolute frame), whose run r draws the
 agents' own streams: the same draws in every cell again. With engine "exact" every cell is
 the stationary floor of agents/exact_floor.py instead: no runs, no sampling noise.
@@ -23,8 +23,8 @@ from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import consensus_error, finite_or_none, judge, noise_floor, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
-from testudo.attack_config import MarkovLoss, Reach
-from testudo.scenario import NO_ATTACK, Scenario
+from testudo.model.attack_config import MarkovLoss, Reach
+from testudo.model.scenario import NO_ATTACK, Scenario
 
 Engine = Literal["batched", "exact"]
 ENGINES: tuple[str, ...] = ("batched", "exact")

@@ -28,7 +28,7 @@ import numpy as np
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.noise import Stream, stream
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 # A spectral radius this close to 1 is not called Schur: it is below 1 only by rounding.
 SCHUR_MARGIN = 1e-9

@@ -36,10 +36,10 @@ import numpy as np
 
 from testudo.agents.delivery import Delivery, Links
 from testudo.agents.noise import Stream, model_rng
-from testudo.attack_config import MAX_MS
-from testudo.errors import RunFileError
-from testudo.messages import AgentStep, ClockName, Fate, PacketFate
-from testudo.scenario import Scenario
+from testudo.model.attack_config import MAX_MS
+from testudo.model.errors import RunFileError
+from testudo.model.messages import AgentStep, ClockName, Fate, PacketFate
+from testudo.model.scenario import Scenario
 
 ON_TIME, LATE, DROPPED, HELD = "on_time", "late", "dropped", "held"
 
@@ -118,7 +118,7 @@ class LatencyDraw:
 
 
 def _draw(cfg, rng: np.random.Generator) -> float:
-    """One latency in ms of a model (testudo.attack_config.LatencyModel)."""
+    """One latency in ms of a model (testudo.model.attack_config.LatencyModel)."""
     if cfg.distribution == "fixed":
         rng.random()  # one draw per step for every kind, so the stream's use never varies
         return cfg.ms

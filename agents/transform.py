@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from testudo.scenario import Dynamics
+from testudo.model.scenario import Dynamics
 
 
 class DelayFreeTransform:

@@ -20,7 +20,7 @@ import numpy as np
 
 from testudo.agents.attack_theory import delay_mean
 from testudo.analysis.reader import RunData
-from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss
+from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss
 
 _EPS = 1e-9
 

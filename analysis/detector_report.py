@@ -1,8 +1,8 @@
 """The detector against the ground truth of a recorded run, and what the deceptions did.
 
 The record holds both sides: each inbox lists the packets a deception attack changed (as
-sent and as delivered, testudo.messages.Deceived) and each follower's state its detector's
-verdicts (testudo.messages.Verdict). A verdict on a changed packet is a detection when it
+sent and as delivered, testudo.model.messages.Deceived) and each follower's state its detector's
+verdicts (testudo.model.messages.Verdict). A verdict on a changed packet is a detection when it
 rejects; on an unchanged one, a false alarm.
 
 - false_alarm_rate: rejected / tested, over unchanged packets the test had degrees of freedom

@@ -17,8 +17,8 @@ from pathlib import Path
 import lz4.frame
 import zstandard
 
-from testudo.errors import RunFileError
-from testudo.network.mcap_log import segment_files
+from testudo.logformat.mcap_log import segment_files
+from testudo.model.errors import RunFileError
 
 MAGIC = b"\x89MCAP0\r\n"
 _CHANNEL, _MESSAGE, _CHUNK, _METADATA, _DATA_END, _FOOTER = 0x04, 0x05, 0x06, 0x0C, 0x0F, 0x02

@@ -32,7 +32,7 @@ from testudo.analysis.attack_report import model_report
 from testudo.analysis.detector_report import deception_report, detector_report
 from testudo.analysis.reader import RunData
 from testudo.analysis.timing import timing_report
-from testudo.controller import describe
+from testudo.model.controller import describe
 
 OUT_FACTOR = 10.0
 

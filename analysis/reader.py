@@ -5,8 +5,8 @@ message at once. It needs no summary section, so a file cut short by a crash (ki
 recorder) is read up to its last complete chunk; the run is then trimmed to the steps for
 which every agent's state and the proxy's record are present, and a warning says how much was
 salvaged. Channels follow the MCAP contract of topics are parsed with
-:func:`testudo.network.names.parse`, never built here, and every message is decoded and
-validated as its type (testudo.network.names.message_type); null numbers read back as NaN.
+:func:`testudo.logformat.names.parse`, never built here, and every message is decoded and
+validated as its type (testudo.logformat.names.message_type); null numbers read back as NaN.
 
 This is testudo's one reader of run files: analysis, the launcher's summary and the bench
 all read through :func:`read_run`. Several files of one run (segments run.mcap, run.001.mcap,
@@ -27,11 +27,11 @@ import msgspec
 import numpy as np
 
 from testudo.analysis.mcap_scan import McapScan
-from testudo.errors import RunFileError, ScenarioError
-from testudo.messages import vector
-from testudo.network import names
-from testudo.network.mcap_log import segment_files
-from testudo.scenario import Scenario, parse_scenario
+from testudo.logformat import names
+from testudo.logformat.mcap_log import segment_files
+from testudo.model.errors import RunFileError, ScenarioError
+from testudo.model.messages import vector
+from testudo.model.scenario import Scenario, parse_scenario
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -1,6 +1,6 @@
 """What the network's timing did to a run: the `timing` object of `analyze --json`.
 
-A real-time record (docs/realtime.md) has every packet's fate (testudo.messages.PacketFate)
+A real-time record (docs/realtime.md) has every packet's fate (testudo.model.messages.PacketFate)
 and every agent step's timing (AgentStep). Per directed link sender -> receiver:
 
 - latency_ms_p50 / p99 / max: arrival - sent over the packets that arrived (the sender's and
@@ -27,7 +27,7 @@ from testudo.agents.attack_theory import network_check
 from testudo.agents.simulate import Trajectory
 from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
 from testudo.analysis.reader import RunData
-from testudo.messages import AgentStep, PacketFate
+from testudo.model.messages import AgentStep, PacketFate
 
 
 def fates_of(run: RunData) -> tuple[list[PacketFate], list[AgentStep]]:

@@ -23,8 +23,9 @@ from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FRAMES, FormationScene, default_frame, follow, leader_grows
 from testudo.dashboard.status import horizon_step, render_status, theorem1_verdict
 from testudo.dashboard.store import LiveStore, Snapshot
-from testudo.errors import MessageError
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.model.errors import MessageError
+from testudo.model.messages import (
     Applied,
     Event,
     Message,
@@ -40,7 +41,6 @@ from testudo.messages import (
     decode,
     encode,
 )
-from testudo.network import names
 from testudo.network.session import reliable_publisher
 
 

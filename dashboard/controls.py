@@ -1,6 +1,6 @@
 """The dashboard's controls: attack commands to the proxy, clock commands to the clock.
 
-The commands are testudo.messages' attack and clock commands, published on
+The commands are testudo.model.messages' attack and clock commands, published on
 names.attack_control / names.clock_control; the receiver applies them at a step boundary and
 records them (with that step) on names.applied. The GUI handles live at server level, so every
 browser shows and drives the same controls, and a late joiner sees their current values.
@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 
 import viser
 
-from testudo.messages import (
+from testudo.model.messages import (
     AttackCommand,
     ClockCommand,
     Enable,
@@ -26,7 +26,7 @@ from testudo.messages import (
     StepOnce,
     StopAll,
 )
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 Publish = Callable[[AttackCommand | ClockCommand], None]
 

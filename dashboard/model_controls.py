@@ -16,7 +16,8 @@ import math
 
 import viser
 
-from testudo.attack_config import (
+from testudo.dashboard.controls import Controls, Publish
+from testudo.model.attack_config import (
     Deception,
     FaultModel,
     Inject,
@@ -26,9 +27,8 @@ from testudo.attack_config import (
     retune_deception,
     tunable,
 )
-from testudo.dashboard.controls import Controls, Publish
-from testudo.messages import Applied, SwitchModel, TuneModel
-from testudo.scenario import Scenario
+from testudo.model.messages import Applied, SwitchModel, TuneModel
+from testudo.model.scenario import Scenario
 
 
 def model_label(name: str) -> str:

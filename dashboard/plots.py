@@ -15,7 +15,7 @@ import viser
 
 from testudo.agents.measures import consensus_error, formation_errors, offsets_of
 from testudo.dashboard.store import Snapshot
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 PALETTE = ("#e6a014", "#2a6edc", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 ATTACK_SERIES = {

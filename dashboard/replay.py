@@ -22,14 +22,14 @@ import viser
 
 from testudo.analysis.reader import RunData
 from testudo.analysis.timing import step_lines
-from testudo.controller import describe
 from testudo.dashboard.app import add_frame_control, frame_note
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FormationScene, follow, scene_transform
 from testudo.dashboard.sentences import command_sentence
 from testudo.dashboard.status import render_status, theorem1_verdict
 from testudo.dashboard.store import Snapshot
-from testudo.messages import Applied, SetAttack, SetMode, StopAll, Tick
+from testudo.model.controller import describe
+from testudo.model.messages import Applied, SetAttack, SetMode, StopAll, Tick
 
 # One colour per overlaid run (the first as the live dashboard when it is alone).
 RUN_COLOURS = ((40, 110, 220), (230, 120, 20), (40, 170, 70), (150, 60, 200), (200, 40, 120))

@@ -26,8 +26,8 @@ import numpy as np
 import viser
 
 from testudo.dashboard.store import Snapshot
-from testudo.network import names
-from testudo.scenario import Scenario
+from testudo.logformat import names
+from testudo.model.scenario import Scenario
 
 LEADER = (230, 160, 20)
 FOLLOWER = (40, 110, 220)

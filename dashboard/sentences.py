@@ -1,12 +1,12 @@
 """Commands as sentences: "step 393: DoS forced on agent 3" (the status panel, replay).
 
-One function turns an Applied record (testudo.messages) into the sentence a user reads; the
+One function turns an Applied record (testudo.model.messages) into the sentence a user reads; the
 live dashboard and the replay both call it, so a command reads the same everywhere.
 """
 
 from __future__ import annotations
 
-from testudo.messages import (
+from testudo.model.messages import (
     Applied,
     Enable,
     Pace,

@@ -12,10 +12,10 @@ import numpy as np
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.precision import precision_horizon
 from testudo.agents.theory import check_theorem1
-from testudo.controller import describe
 from testudo.dashboard.sentences import command_sentence
 from testudo.dashboard.store import Snapshot
-from testudo.scenario import Scenario
+from testudo.model.controller import describe
+from testudo.model.scenario import Scenario
 
 
 def theorem1_verdict(scenario: Scenario) -> str:

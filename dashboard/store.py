@@ -20,8 +20,8 @@ from collections import deque
 
 import numpy as np
 
-from testudo.messages import Applied, ProxyStep, State, vector
-from testudo.scenario import Scenario
+from testudo.model.messages import Applied, ProxyStep, State, vector
+from testudo.model.scenario import Scenario
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

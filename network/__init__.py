@@ -12,7 +12,7 @@ role from its module (a role imports only what it uses: start-up time):
   queue from Zenoh's callbacks to a role's loop (not SimpleQueue: see there).
 """
 
-from testudo.network import names as names
+from testudo.logformat import names as names
 from testudo.network.session import Endpoints as Endpoints
 from testudo.network.session import open_session as open_session
 from testudo.network.session import reliable_publisher as reliable_publisher

@@ -2,7 +2,7 @@
 
 Per step k, exactly in testudo.agents.simulate.run_once's order (so states match bit for bit):
 wait until the clock allows k (clock/tick), `sense()` every hosted agent and publish their
-packets {k, x^_i(k|k), u_i(k-1)} as ONE batch on names.packets (testudo.messages.PacketBatch;
+packets {k, x^_i(k|k), u_i(k-1)} as ONE batch on names.packets (testudo.model.messages.PacketBatch;
 a process of one agent puts a batch of one); wait for the process's inbox batch of step k
 from the proxy (per hosted follower the delivered packets, and the dropped or missing
 senders, which the predictor (7)-(8) fills in; "lost" ones are left out of (9));
@@ -32,8 +32,9 @@ from collections.abc import Mapping
 import zenoh
 
 from testudo.agents.core import AgentCore
-from testudo.errors import MessageError
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.model.errors import MessageError
+from testudo.model.messages import (
     Inbox,
     InboxBatch,
     Packet,
@@ -44,12 +45,11 @@ from testudo.messages import (
     decode,
     encode,
 )
-from testudo.network import names
+from testudo.model.scenario import Scenario
 from testudo.network.clock import LEAD
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
-from testudo.scenario import Scenario
 
 RESEND = 2 * LEAD  # steps of packets kept for a restarted proxy (agents run <= LEAD ahead)
 

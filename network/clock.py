@@ -10,7 +10,7 @@ the clock only caps how far ahead of the slowest agent anyone may run:
   steps/s, 16 -> ~500, 32 -> ~640, 64 -> ~730; 32 keeps a pause within 32 steps (~50 ms);
 - `pace` HZ: K grows by one every 1/HZ seconds, never beyond done + 1.
 
-Commands on names.clock_control (testudo.messages.ClockCommand): Pause, Resume, StepOnce (one
+Commands on names.clock_control (testudo.model.messages.ClockCommand): Pause, Resume, StepOnce (one
 more step while paused), Pace (0 Hz = unpaced). Each is published on names.applied(run,
 "clock") as an Applied record with the permission K at that moment (or an error). Unpaced,
 a tick goes out every LEAD/2 steps (fewer messages); it is re-sent every second, so a late
@@ -26,8 +26,9 @@ import time
 
 import zenoh
 
-from testudo.errors import CommandError, MessageError
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.model.errors import CommandError, MessageError
+from testudo.model.messages import (
     Applied,
     ClockCommand,
     Pace,
@@ -39,7 +40,6 @@ from testudo.messages import (
     decode,
     encode,
 )
-from testudo.network import names
 from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import AliveWatch, Lifetime, declare_alive

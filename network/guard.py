@@ -12,9 +12,9 @@ code          what arrived
 ============  ==================================================================
 too_large     more than `max_bytes` bytes (checked before parsing)
 not_json      bytes that are not JSON (garbage, bad UTF-8, a NaN literal)
-schema        JSON that is not a packet (testudo.messages names the field), a number out of
+schema        JSON that is not a packet (testudo.model.messages names the field), a number out of
               float64 range, or vectors of the wrong length
-non_finite    null (a non-finite number, see testudo.messages) in x_hat or u_prev
+non_finite    null (a non-finite number, see testudo.model.messages) in x_hat or u_prev
 bad_key       a key that is not .../process/<P>/packets (:meth:`check`: .../agent/<j>/packet)
 unknown       a process P not of the run, or a sender j that is not an agent of the scenario
 mismatch      (:meth:`check`) a `sender` field other than the j of the key it came on
@@ -32,10 +32,10 @@ from collections import Counter
 from collections.abc import Callable, Collection, Mapping
 from typing import get_args
 
-from testudo.errors import InvalidMessageError, MalformedMessageError
-from testudo.messages import Packet, PacketBatch, RejectionCode, decode, split
-from testudo.network import names
-from testudo.scenario import Scenario
+from testudo.logformat import names
+from testudo.model.errors import InvalidMessageError, MalformedMessageError
+from testudo.model.messages import Packet, PacketBatch, RejectionCode, decode, split
+from testudo.model.scenario import Scenario
 
 CODES: tuple[str, ...] = get_args(RejectionCode)
 

@@ -1,6 +1,6 @@
 """The attack proxy: the only path between agents, and the only place a packet is lost.
 
-The wire carries one message per process and stream (testudo.messages' batches): the proxy
+The wire carries one message per process and stream (testudo.model.messages' batches): the proxy
 subscribes to every agent process's packet batches and checks each with
 :class:`testudo.network.guard.PacketGuard` (garbage, wrong schema, an unknown process or
 sender, a packet for an agent the process does not host, past or future step, duplicate):
@@ -58,8 +58,9 @@ import zenoh
 
 from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel, effective_attack_rate
-from testudo.errors import CommandError, MessageError
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.model.errors import CommandError, MessageError
+from testudo.model.messages import (
     Applied,
     AttackCommand,
     Delay,
@@ -74,14 +75,13 @@ from testudo.messages import (
     decode,
     encode,
 )
-from testudo.network import names
+from testudo.model.scenario import Scenario
 from testudo.network.clock import LEAD
 from testudo.network.guard import PacketGuard
 from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend, is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
-from testudo.scenario import Scenario
 
 STEP_TIMEOUT_S = 2.0
 LOST_AFTER = 10  # consecutive missing steps before receivers drop a sender from (9)

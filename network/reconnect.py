@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from testudo.network import names
+from testudo.logformat import names
 
 RESEND = b"resend"  # the attachment of a message put again
 HUB = "router"  # the hub's liveliness role (testudo router --run-id)

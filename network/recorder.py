@@ -1,7 +1,7 @@
 """The recorder: every sample on testudo/<run_id>/** into run.mcap (network/mcap_log).
 
 The wire carries one batch per agent process, stream and step (names.packets, states,
-inboxes); the record stays per agent: each batch is split (testudo.messages.split: the
+inboxes); the record stays per agent: each batch is split (testudo.model.messages.split: the
 messages' own bytes, not decoded and encoded again) onto the channels agent/<i>/packet,
 agent/<i>/state and agent/<i>/inbox, so Foxglove, `analyze`, `replay` and the salvage read
 what they always read. A batch that does not split, or holds a message for an agent its
@@ -35,15 +35,15 @@ from pathlib import Path
 
 import zenoh
 
-from testudo.errors import MessageError
-from testudo.messages import Inbox, Packet, ProxyStep, State, split
-from testudo.network import names
-from testudo.network.foxglove import DerivedChannels
-from testudo.network.mcap_log import McapLog
-from testudo.network.names import SPLIT, message_type
+from testudo.logformat import names
+from testudo.logformat.foxglove import DerivedChannels
+from testudo.logformat.mcap_log import McapLog
+from testudo.logformat.names import SPLIT, message_type
+from testudo.model.errors import MessageError
+from testudo.model.messages import Inbox, Packet, ProxyStep, State, split
+from testudo.model.scenario import Scenario
 from testudo.network.reconnect import is_copy
 from testudo.network.role import Lifetime, declare_alive
-from testudo.scenario import Scenario
 
 QUIET_S = 0.5
 SETTLE_S = 0.2
@@ -91,7 +91,9 @@ class Recorder:
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
                            segment_bytes=segment_bytes)  # fmt: skip
         self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
-        self._last_prefix = b'{"step":%d,' % (sc.run.steps - 1)  # testudo.messages: step first
+        self._last_prefix = b'{"step":%d,' % (
+            sc.run.steps - 1
+        )  # testudo.model.messages: step first
         # The last step is complete when every state, the proxy's step record and its summary
         # are in: waiting for the summary alone once ended an N = 1000 run one record short.
         self._finals = {names.state(run_id, a.id) for a in sc.agents} | {

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import zenoh
 
-from testudo.errors import EndpointError
-from testudo.messages import ScenarioReply, decode, encode
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.errors import EndpointError
+from testudo.model.messages import ScenarioReply, decode, encode
+from testudo.model.scenario import Scenario, load_scenario, parse_scenario
 from testudo.network.session import Endpoints, open_session
-from testudo.scenario import Scenario, load_scenario, parse_scenario
 
 
 class Lifetime:

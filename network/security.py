@@ -43,8 +43,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from testudo.errors import EndpointError
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.errors import EndpointError
 
 CREDENTIALS_ENV = "TESTUDO_CREDENTIALS"
 SERVICE_ROLES = ("proxy", "clock", "recorder", "dashboard", "cli", "launcher")

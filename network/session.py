@@ -21,7 +21,7 @@ import socket
 
 import zenoh
 
-from testudo.errors import EndpointError
+from testudo.model.errors import EndpointError
 
 CLIENT_RETRY = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 1.5}"
 

@@ -18,12 +18,12 @@ from pathlib import Path
 from testudo.agents.precision import precision_horizon
 from testudo.agents.realtime import RealtimeStep, TimingSource, run_realtime
 from testudo.agents.simulate import StepRecord, Trajectory, run_once
-from testudo.messages import Message, PacketFate, encode
-from testudo.network import names
-from testudo.network.foxglove import DerivedChannels
-from testudo.network.mcap_log import McapLog
+from testudo.logformat import names
+from testudo.logformat.foxglove import DerivedChannels
+from testudo.logformat.mcap_log import McapLog
+from testudo.model.messages import Message, PacketFate, encode
+from testudo.model.scenario import Scenario
 from testudo.network.proxy import inbox_record, step_record
-from testudo.scenario import Scenario
 
 
 def timing_metadata(scenario: Scenario, clock: str) -> dict[str, object]:

@@ -1,1 +1,1 @@
-"""The shipped scenario files, installed with testudo (see testudo.scenario.find_scenario)."""
+"""The shipped scenario files, installed with testudo (see testudo.model.scenario.find_scenario)."""

@@ -39,7 +39,7 @@ import numpy as np
 import tomlkit
 from hypothesis import strategies as st
 
-from testudo.scenario import COMPENSATION_MODES, Scenario, parse_scenario
+from testudo.model.scenario import COMPENSATION_MODES, Scenario, parse_scenario
 
 GENERATED = "generated.toml"  # the path generated scenarios are parsed under
 TRIPLES = ((0.6, 0.8), (0.8, 0.6), (0.28, 0.96), (0.96, 0.28), (0.0, 1.0))  # c^2 + s^2 = 1

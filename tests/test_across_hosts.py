@@ -23,9 +23,9 @@ from test_runtime import (
     states,
 )
 
+from testudo.model.scenario import load_scenario
 from testudo.network import security
 from testudo.network.session import free_port
-from testudo.scenario import load_scenario
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 
@@ -72,7 +72,7 @@ def test_external_agent_joins_through_an_extra_listen_endpoint_with_its_credenti
 
 def test_analyze_takes_the_run_folder(tmp_path, capsys):
     """`testudo analyze runs/<run>/` (the README's form) reads the folder's segments."""
-    from testudo.cli import main
+    from testudo.frontend.cli import main
     from testudo.network.simulated import record_run
 
     sc = load_scenario(WEDGE).with_overrides(steps=30)

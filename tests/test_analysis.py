@@ -25,12 +25,12 @@ from testudo.analysis.export import export_csv
 from testudo.analysis.metrics import analyse
 from testudo.analysis.plots import all_figures, figure_states, plane_positions
 from testudo.analysis.reader import read_run
-from testudo.cli import main
-from testudo.errors import RunFileError
-from testudo.network import names
-from testudo.network.mcap_log import McapLog
+from testudo.frontend.cli import main
+from testudo.logformat import names
+from testudo.logformat.mcap_log import McapLog
+from testudo.model.errors import RunFileError
+from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -448,7 +448,7 @@ def test_a_run_recorded_by_the_runtime(tmp_path):
 
     scenario = tmp_path / "plane.toml"
     scenario.write_text(PLANE.replace("COMP", "predict"))
-    cmd = [sys.executable, "-m", "testudo.cli", "run", str(scenario), "--steps", "80"]
+    cmd = [sys.executable, "-m", "testudo", "run", str(scenario), "--steps", "80"]
     cmd += ["--out", str(tmp_path / "out"), "--no-dashboard", "--quiet"]
     cmd += ["--port", str(free_port())]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT)

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import testudo
-from testudo import cli
-from testudo.commands.help import reflow
-from testudo.messages import json_text
-from testudo.scenario import parse_scenario
+from testudo.frontend import cli
+from testudo.frontend.commands.help import reflow
+from testudo.model.messages import json_text
+from testudo.model.scenario import parse_scenario
 
 SHIPPED = testudo.shipped_scenarios()
 TIMING = ("elapsed_s", "agent_steps_per_s")  # wall-clock figures: differ between two runs

@@ -26,11 +26,11 @@ from testudo.agents.simulate import run_once
 from testudo.agents.sweep import sweep_markov
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
-from testudo.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
-from testudo.errors import CommandError, ScenarioError
-from testudo.messages import Packet, SwitchModel, TuneModel
+from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss, Reach
+from testudo.model.errors import CommandError, ScenarioError
+from testudo.model.messages import Packet, SwitchModel, TuneModel
+from testudo.model.scenario import parse_scenario
 from testudo.network.simulated import record_run
-from testudo.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 EX1 = (ROOT / "scenarios" / "paper-example-1.toml").read_text()
@@ -277,7 +277,7 @@ def test_bad_model_input_is_one_line_and_exit_status_2(tmp_path):
     path.write_text(with_models("[[attack.budget]]\nkappa = 1\nT = -2\n"))
     for cmd in ("check", "simulate"):
         proc = subprocess.run(
-            [sys.executable, "-P", "-m", "testudo.cli", cmd, str(path)],
+            [sys.executable, "-P", "-m", "testudo", cmd, str(path)],
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert proc.returncode == 2, proc.stderr
@@ -319,7 +319,7 @@ def test_check_reports_every_model_in_closed_form(tmp_path):
     path = tmp_path / "m.toml"
     path.write_text(with_models(LEAKY + "[[attack.budget]]\nkappa = 2\nT = 4.0\ntargets = [3]\n"))
     proc = subprocess.run(
-        [sys.executable, "-P", "-m", "testudo.cli", "check", str(path), "--json"],
+        [sys.executable, "-P", "-m", "testudo", "check", str(path), "--json"],
         capture_output=True, text=True, timeout=300, check=True,
     )  # fmt: skip
     out = json.loads(proc.stdout)
@@ -430,7 +430,7 @@ def test_design_against_markov_loss_gives_gains_the_exact_growth_calls_stable(tm
 )  # fmt: skip
 def test_model_flags_refuse_bad_use_in_one_line(argv, match):
     proc = subprocess.run(
-        [sys.executable, "-P", "-m", "testudo.cli", *argv, *(["--connect", "tcp/127.0.0.1:1"]
+        [sys.executable, "-P", "-m", "testudo", *argv, *(["--connect", "tcp/127.0.0.1:1"]
                                                             if argv[0] == "attack" else [])],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip

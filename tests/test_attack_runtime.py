@@ -9,10 +9,10 @@ import pytest
 from test_runtime import ROOT, assert_same_states, cli, finish, launch, read_mcap, states
 from test_runtime_control import Watch
 
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.scenario import load_scenario
 from testudo.network.session import free_port, reliable_publisher
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 EX1 = ROOT / "scenarios" / "paper-example-1.toml"

@@ -16,7 +16,7 @@ from testudo.agents.dos import attack_chains
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.noise import attack_rng, link_rng, noise_rng
 from testudo.agents.simulate import run_once
-from testudo.scenario import parse_scenario
+from testudo.model.scenario import parse_scenario
 
 # The paper's A and B with gains for which A_x is Schur on this topology (rho ~ 0.97).
 PAPER_DYNAMICS = """

@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from testudo.bench import FIGURES, Context, Figure, run_all
-from testudo.cli import main
-from testudo.errors import ScenarioError
+from testudo.frontend.bench import FIGURES, Context, Figure, run_all
+from testudo.frontend.cli import main
+from testudo.model.errors import ScenarioError
 
 KEYS = (
     "mc_speedup_vs_loop",
@@ -76,7 +76,7 @@ def test_registry_functions_return_figures_or_none(scenario_dir):
 
 def test_bench_text_and_errors(tmp_path, capsys):
     with pytest.raises(ScenarioError, match="no such scenario file, and no shipped scenario"):
-        from testudo.commands.bench import bench
+        from testudo.frontend.commands.bench import bench
 
         bench(scenario=tmp_path / "missing.toml")
     assert main(["bench", "--scenario", str(tmp_path / "missing.toml")]) == 2

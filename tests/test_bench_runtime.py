@@ -1,4 +1,5 @@
-"""The runtime bench (testudo/bench/runtime, runs, wire, fleet): fleets that pass Theorem 1 for
+"""The runtime bench (testudo/frontend/bench/runtime, runs, wire, fleet): fleets that pass Theorem
+1 for
 any N, packed runs equal to the simulator, and measurements that count what they claim. No speed
 thresholds: those are the bench's, not the tests'."""
 
@@ -12,16 +13,16 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from testudo import launcher
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
-from testudo.bench import Context, fleet, runs, runtime, wire
-from testudo.bench.fleet import write_fleet
-from testudo.cli import main
-from testudo.network import names
+from testudo.frontend import launcher
+from testudo.frontend.bench import Context, fleet, runs, runtime, wire
+from testudo.frontend.bench.fleet import write_fleet
+from testudo.frontend.cli import main
+from testudo.logformat import names
+from testudo.model.scenario import load_scenario, parse_scenario, shipped_dir
 from testudo.network.clock import LEAD
-from testudo.scenario import load_scenario, parse_scenario, shipped_dir
 
 pytestmark = pytest.mark.zenoh
 

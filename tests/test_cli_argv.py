@@ -1,4 +1,5 @@
-"""The roles' plain argv parser (testudo/commands/argv.py) against tyro, on the launcher's argv.
+"""The roles' plain argv parser (testudo/frontend/commands/argv.py) against tyro, on the launcher's
+argv.
 
 The launcher starts each role with an argv it builds itself; the role parses it without tyro
 (issue 12: ~160 ms of start-up per process). Both parsers must give the same keyword
@@ -14,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from testudo import cli, launcher
 from testudo.agents.precision import precision_horizon
-from testudo.commands.argv import parse_plain
-from testudo.messages import State, encode
-from testudo.scenario import load_scenario
+from testudo.frontend import cli, launcher
+from testudo.frontend.commands.argv import parse_plain
+from testudo.model.messages import State, encode
+from testudo.model.scenario import load_scenario
 
 HUB = "tcp/127.0.0.1:7447"
 
@@ -124,7 +125,7 @@ def test_a_bad_value_gets_tyros_error(capsys):
 
 def test_a_launched_role_runs_without_tyro():
     """The whole process: the plain argv reaches the role, which exits 2 on its own check."""
-    argv = [sys.executable, "-X", "importtime", "-P", "-m", "testudo.cli", "clock",
+    argv = [sys.executable, "-X", "importtime", "-P", "-m", "testudo", "clock",
             "--connect", "tcp/127.0.0.1:9", "--run-id", "r", "--pace", "-1"]  # fmt: skip
     done = subprocess.run(argv, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2

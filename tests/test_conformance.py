@@ -30,13 +30,19 @@ from test_attack_runtime import by_step
 from test_runtime import assert_same_states, finish, launch, read_mcap, states
 from test_scenario_fuzz import NUMBER, WEIRD
 
-from testudo import cli
 from testudo.agents.batched import batchable, simulate_batch
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
+from testudo.frontend import cli
+from testudo.model.scenario import (
+    Scenario,
+    ScenarioError,
+    find_scenario,
+    load_scenario,
+    parse_scenario,
+)
 from testudo.network.simulated import record_run
-from testudo.scenario import Scenario, ScenarioError, find_scenario, load_scenario, parse_scenario
 
 SCALE = int(os.environ.get("TESTUDO_CONFORMANCE", "1"))
 

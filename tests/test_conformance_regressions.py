@@ -14,11 +14,11 @@ import json
 import numpy as np
 import pytest
 
-from testudo import cli
 from testudo.agents.batched import simulate_batch
 from testudo.agents.precision import attack_free_floor, precision_horizon
 from testudo.agents.simulate import run_once
-from testudo.scenario import parse_scenario
+from testudo.frontend import cli
+from testudo.model.scenario import parse_scenario
 
 EIGHT_FOLLOWERS = "".join("\n[[followers]]\nx0 = [0.5, 0.1]\ngain = {gain}\n" for _ in range(8))
 # The report: a 2-state plant with an unstable A (|eig| = 1.028), C = I, h1 = 4,

@@ -1,4 +1,4 @@
-"""Bring your own controller (testudo.controller): the public API, the validation at load, the
+"""Bring your own controller (testudo.model.controller): the public API, the validation at load, the
 paper's (9) as a user controller equal bit for bit to the built-in, and the run-time errors."""
 
 from __future__ import annotations
@@ -14,19 +14,19 @@ import tomlkit
 from mcap.reader import make_reader
 
 import testudo
-from testudo import cli
 from testudo.agents.core import AgentCore
 from testudo.agents.noise import controller_seed
 from testudo.agents.simulate import run_once
 from testudo.agents.sweep import sweep_grid
 from testudo.analysis.reader import read_run
-from testudo.commands import compare as compare_cmd
-from testudo.controller import ControllerSpec, describe
 from testudo.dashboard.status import theorem1_verdict
-from testudo.errors import ControllerError, ScenarioError
+from testudo.frontend import cli
+from testudo.frontend.commands import compare as compare_cmd
+from testudo.model.controller import ControllerSpec, describe
+from testudo.model.errors import ControllerError, ScenarioError
+from testudo.model.scenario import NO_ATTACK, load_scenario, parse_scenario
 from testudo.network.role import scenario_from_reply, scenario_reply
 from testudo.network.simulated import record_run
-from testudo.scenario import NO_ATTACK, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -105,7 +105,7 @@ def assert_same_run(a, b) -> None:
 
 def test_the_public_api_is_re_exported_and_frozen():
     for name in ("Controller", "ControllerContext", "Observation", "NeighbourView"):
-        assert getattr(testudo, name).__module__ == "testudo.controller"
+        assert getattr(testudo, name).__module__ == "testudo.model.controller"
     sc = load_scenario(SCENARIOS / "wedge-controller-paper.toml")
     core = AgentCore(sc, 3)
     ctx = core.controller.ctx

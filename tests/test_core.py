@@ -9,7 +9,7 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.predictor import NeighbourPredictor
 from testudo.agents.protocol import consensus_input
 from testudo.agents.simulate import run_once
-from testudo.scenario import load_scenario
+from testudo.model.scenario import load_scenario
 
 
 def _setup(rng: np.random.Generator):

@@ -24,8 +24,9 @@ from testudo.agents.theory import check_theorem1
 from testudo.dashboard.app import DashboardApp
 from testudo.dashboard.scene import DELIVERED, DROPPED, camera_sees
 from testudo.dashboard.sentences import command_sentence
-from testudo.errors import EndpointError
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.model.errors import EndpointError
+from testudo.model.messages import (
     Applied,
     Enable,
     Message,
@@ -40,11 +41,10 @@ from testudo.messages import (
     Tick,
     encode,
 )
-from testudo.network import names
+from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.proxy import step_record
 from testudo.network.role import fetch_scenario, scenario_reply
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
-from testudo.scenario import load_scenario, parse_scenario
 
 pytestmark = pytest.mark.zenoh
 ROOT = Path(__file__).resolve().parent.parent
@@ -376,7 +376,7 @@ def test_command_serves_prints_url_declares_token_and_stops(net):
             sys.executable,
             "-P",
             "-m",
-            "testudo.cli",
+            "testudo.frontend.cli",
             "dashboard",
             "--connect",
             ep,
@@ -408,7 +408,7 @@ def test_command_serves_prints_url_declares_token_and_stops(net):
 
 def test_command_refuses_a_bad_run_id():
     out = subprocess.run(
-        [sys.executable, "-m", "testudo.cli", "dashboard", "--run-id", "no/slash"],
+        [sys.executable, "-m", "testudo", "dashboard", "--run-id", "no/slash"],
         cwd=ROOT,
         capture_output=True,
         text=True,

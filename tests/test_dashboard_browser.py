@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testudo.network import names, security
+from testudo.logformat import names
+from testudo.model.scenario import parse_scenario
+from testudo.network import security
 from testudo.network.session import Endpoints, free_port, open_session
-from testudo.scenario import parse_scenario
 
 pytestmark = [pytest.mark.browser, pytest.mark.zenoh]
 ROOT = Path(__file__).resolve().parent.parent
@@ -99,7 +100,7 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
     _sc, path = wedge
     run_id, out, hub_port = "browser", tmp_path / "run", free_port()
     launcher = subprocess.Popen(
-        [sys.executable, "-P", "-m", "testudo.cli", "run", str(path), "--pace", str(PACE_HZ),
+        [sys.executable, "-P", "-m", "testudo", "run", str(path), "--pace", str(PACE_HZ),
          "--out", str(out), "--run-id", run_id, "--port", str(hub_port), "--quiet"],
         # as a user runs it: per-run credentials and access control on (the dashboard's
         # commands must pass the router's ACL)

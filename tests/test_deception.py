@@ -11,10 +11,10 @@ from test_runtime import ROOT, cli, read_mcap
 
 from testudo.agents.dos import AttackModel
 from testudo.agents.simulate import run_once
-from testudo.errors import CommandError, ScenarioError
-from testudo.messages import Packet, SwitchModel, TuneModel
+from testudo.model.errors import CommandError, ScenarioError
+from testudo.model.messages import Packet, SwitchModel, TuneModel
+from testudo.model.scenario import load_scenario
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario
 
 BASE = ROOT / "scenarios" / "paper-example-1-designed.toml"
 

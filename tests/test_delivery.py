@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from testudo.agents.delivery import DELIVERED, DROPPED, MISSING, Links, fates, inbox
-from testudo.scenario import load_scenario, shipped_dir
+from testudo.model.scenario import load_scenario, shipped_dir
 
 
 @dataclasses.dataclass

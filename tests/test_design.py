@@ -11,8 +11,8 @@ import pytest
 
 from testudo.agents.design import design_common_gain, mahler_measure, radius_bound, spread_bound
 from testudo.agents.theory import check_theorem1
-from testudo.cli import main
-from testudo.scenario import load_scenario, parse_scenario
+from testudo.frontend.cli import main
+from testudo.model.scenario import load_scenario, parse_scenario
 
 
 def _fmt(M) -> str:

@@ -17,8 +17,8 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.observer import Observer
 from testudo.agents.simulate import StepRecord, run_once
 from testudo.agents.transform import DelayFreeTransform
-from testudo.errors import ScenarioError
-from testudo.scenario import Scenario, parse_scenario
+from testudo.model.errors import ScenarioError
+from testudo.model.scenario import Scenario, parse_scenario
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testudo import cli
+from testudo.frontend import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

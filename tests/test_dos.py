@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from testudo.agents.dos import AttackModel, effective_attack_rate
-from testudo.errors import CommandError, MessageError
-from testudo.messages import AttackCommand, SetMode, StopAll, decode
-from testudo.scenario import load_scenario, parse_scenario
+from testudo.model.errors import CommandError, MessageError
+from testudo.model.messages import AttackCommand, SetMode, StopAll, decode
+from testudo.model.scenario import load_scenario, parse_scenario
 
 BASE = (
     "[dynamics]\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\nQ = [[0.01]]\nR = [[0.01]]\n"

@@ -7,8 +7,8 @@ import pytest
 
 from testudo.agents.core import AgentCore
 from testudo.agents.estimation import estimation_gap
-from testudo.messages import vector
-from testudo.scenario import load_scenario
+from testudo.model.messages import vector
+from testudo.model.scenario import load_scenario
 
 
 def _monte_carlo_mse(sc, runs: int, steps: int, tail: int) -> tuple[float, float]:
@@ -56,7 +56,7 @@ def test_without_output_delay_the_filter_is_the_optimal_one(scenario_dir) -> Non
 def test_check_reports_the_gap(scenario_dir, capsys) -> None:
     import json
 
-    from testudo.cli import main
+    from testudo.frontend.cli import main
 
     path = scenario_dir / "paper-example-2.toml"
     assert main(["check", str(path), "--json"]) == 0

@@ -21,10 +21,10 @@ from testudo.agents.measures import noise_floor
 from testudo.agents.precision import attack_free_floor, precision_horizon
 from testudo.agents.robust_design import AttackedLoop, design_attack_aware, with_gains
 from testudo.agents.sweep import sweep_grid
-from testudo.bench import FIGURES, Context
-from testudo.bench import noise_floor as noise_floor_bench
-from testudo.cli import main
-from testudo.scenario import load_scenario, parse_scenario
+from testudo.frontend.bench import FIGURES, Context
+from testudo.frontend.bench import noise_floor as noise_floor_bench
+from testudo.frontend.cli import main
+from testudo.model.scenario import load_scenario, parse_scenario
 
 Z99 = 2.576  # two-sided 99 % normal quantile
 RUNS = 400

@@ -18,10 +18,11 @@ from test_runtime import ROOT, cli, leftovers, read_mcap, reference
 
 from testudo.agents.dos import AttackModel
 from testudo.agents.measures import consensus_error, offsets_of
-from testudo.network import names, security
+from testudo.logformat import names
+from testudo.model.scenario import load_scenario
+from testudo.network import security
 from testudo.network.role import open_client
 from testudo.network.session import Endpoints, free_port
-from testudo.scenario import load_scenario
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 pytestmark = pytest.mark.zenoh
@@ -39,9 +40,9 @@ def wait_for(cond, timeout: float, what: str):
 
 
 def role_argv(p: psutil.Process) -> list[str]:
-    """A child's arguments after `python -P -m testudo.cli`: [ROLE, ...] ([] if none)."""
+    """A child's arguments after `python -P -m testudo`: [ROLE, ...] ([] if none)."""
     full = p.cmdline()
-    return full[full.index("testudo.cli") + 1 :] if "testudo.cli" in full else []
+    return full[full.index("testudo.frontend.cli") + 1 :] if "testudo.frontend.cli" in full else []
 
 
 class LiveRun:

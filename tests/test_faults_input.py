@@ -14,10 +14,11 @@ from mcap.reader import make_reader
 from test_faults import LiveRun, runs  # noqa: F401  (the fixture)
 from test_runtime import ROOT, assert_same_states, cli, read_mcap, reference, states
 
-from testudo.errors import EndpointError
-from testudo.network import names, security
+from testudo.logformat import names
+from testudo.model.errors import EndpointError
+from testudo.model.scenario import load_scenario
+from testudo.network import security
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
-from testudo.scenario import load_scenario
 
 EX1 = ROOT / "scenarios" / "paper-example-1.toml"
 pytestmark = pytest.mark.zenoh

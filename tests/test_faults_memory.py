@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from test_faults import WEDGE, LiveRun, role_argv, runs  # noqa: F401  (the fixture)
 
-from testudo.network import names
+from testudo.logformat import names
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 T = 100_000

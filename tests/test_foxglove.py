@@ -21,12 +21,12 @@ import pytest
 from mcap.reader import make_reader
 
 from testudo.analysis.reader import read_run
-from testudo.messages import Formation, ProxyStep, State, encode, json_schema
-from testudo.network import names
-from testudo.network.foxglove import FRAME_ID, SCENE_HZ, DerivedChannels, scene_schema
+from testudo.logformat import names
+from testudo.logformat.foxglove import FRAME_ID, SCENE_HZ, DerivedChannels, scene_schema
+from testudo.model.messages import Formation, ProxyStep, State, encode, json_schema
+from testudo.model.scenario import load_scenario
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -166,7 +166,7 @@ def test_the_shipped_layout_shows_the_derived_channels():
 @pytest.mark.zenoh
 def test_the_recorder_of_a_real_run_writes_valid_derived_channels(published, tmp_path):
     """`testudo run` (processes over Zenoh, the recorder's own clock): every message valid."""
-    cmd = [sys.executable, "-P", "-m", "testudo.cli", "run", "paper-example-1-robust"]
+    cmd = [sys.executable, "-P", "-m", "testudo", "run", "paper-example-1-robust"]
     cmd += ["--steps", "60", "--out", str(tmp_path / "out"), "--no-dashboard", "--quiet"]
     cmd += ["--port", str(free_port())]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)

@@ -7,10 +7,10 @@ import re
 import numpy as np
 import pytest
 
-from testudo.messages import Packet, encode, vector
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.messages import Packet, encode, vector
+from testudo.model.scenario import load_scenario
 from testudo.network.guard import CODES, PacketGuard, Rejection
-from testudo.scenario import load_scenario
 
 RUN = "g1"
 

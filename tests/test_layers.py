@@ -1,14 +1,16 @@
 """The package's shape: one namespace, imports in one direction, light relay roles.
 
-Layers, bottom to top (the README's layout table):
+Layers, bottom to top (the README's layout table); a path says its layer:
 
-1. the scenario model, the messages and the errors (testudo, .errors, .messages, .scenario,
-   .schema, .attack_config, .controller: the public controller API);
-2. the control maths (testudo.agents);
-3. the wire (testudo.network);
-4. analysis and the dashboard (testudo.analysis, testudo.dashboard);
-5. the library's functions and result objects (testudo.api: testudo.check, .simulate, ...);
-6. the CLI: commands, launcher, bench (testudo.commands, .launcher, .bench, .cli).
+1. the model (testudo.model: errors, schema, messages, attack_config, controller,
+   scenario_toml, scenario, in that order: each imports only those before it), the package
+   root testudo and the shipped scenarios (testudo.scenarios);
+2. the record's format (testudo.logformat: names, the MCAP writer, the Foxglove channels);
+3. the control maths (testudo.agents);
+4. the wire (testudo.network);
+5. analysis and the dashboard (testudo.analysis, testudo.dashboard);
+6. the library (testudo.api: testudo.check, .simulate, ...);
+7. the front end (testudo.frontend: the CLI, its commands, the launcher, the bench).
 
 No module imports from a layer above its own, no import of a testudo module sits inside a
 function (that is how cycles used to be dodged), and the modules form no import cycle.
@@ -37,28 +39,21 @@ FOLDERS = {
 BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 
 
-LAYER_1 = ("", "errors", "messages", "scenario", "scenario_toml", "scenarios", "schema",
-           "attack_config", "controller")  # fmt: skip
+MODEL_ORDER = ("errors", "schema", "messages", "attack_config", "controller", "scenario_toml",
+               "scenario")  # fmt: skip
+LAYERS = {"model": 1, "scenarios": 1, "logformat": 2, "agents": 3, "network": 4, "analysis": 5,
+          "dashboard": 5, "api": 6, "frontend": 7, "__main__": 7}  # fmt: skip
 
 
 def layer(module: str) -> int:
     parts = module.split(".")
     if parts[0] != "testudo":
         raise ValueError(module)
-    top = parts[1] if len(parts) > 1 else ""
-    if top in LAYER_1:
-        return 1
-    if top == "agents":
-        return 2
-    if top == "network":
-        return 3
-    if top in ("analysis", "dashboard"):
-        return 4
-    if top == "api":
-        return 5
-    if top in ("commands", "launcher", "bench", "cli"):
-        return 6
-    raise AssertionError(f"{module}: no layer assigned; add it to tests/test_layers.py")
+    if len(parts) == 1:
+        return 1  # the package root: re-exports of the model (the library loads lazily)
+    if parts[1] not in LAYERS:
+        raise AssertionError(f"{module}: no layer assigned; add it to tests/test_layers.py")
+    return LAYERS[parts[1]]
 
 
 def modules() -> dict[str, Path]:
@@ -153,7 +148,7 @@ def test_library_layers_raise_their_own_errors_not_the_clis():
     offenders = [
         str(path.relative_to(ROOT))
         for name, path in ALL.items()
-        if layer(name) < 6 and "UsageError" in path.read_text() and name != "testudo.errors"
+        if layer(name) < 7 and "UsageError" in path.read_text() and name != "testudo.model.errors"
     ]
     assert offenders == []
 
@@ -180,10 +175,10 @@ def _fresh_python(code: str) -> subprocess.CompletedProcess[str]:
         "testudo.network.proxy",
         "testudo.network.recorder",
         "testudo.network.clock",
-        "testudo.commands.record",
-        "testudo.commands.proxy",
-        "testudo.commands.clock",
-        "testudo.commands.router",
+        "testudo.frontend.commands.record",
+        "testudo.frontend.commands.proxy",
+        "testudo.frontend.commands.clock",
+        "testudo.frontend.commands.router",
     ],
 )
 def test_relay_roles_load_neither_scipy_nor_filterpy(module):
@@ -199,8 +194,9 @@ def test_the_launcher_loads_no_scipy_for_a_stable_a():
     """scipy.linalg cost the launcher ~0.45 s before it started the hub (issue 12); the
     precision horizon needs it only for an unstable A (agents/precision.py)."""
     code = (
-        "import sys, testudo.commands.run; from testudo.launcher import precision_horizon; "
-        "from testudo.scenario import load_scenario; "
+        "import sys, testudo.frontend.commands.run; "
+        "from testudo.frontend.launcher import precision_horizon; "
+        "from testudo.model.scenario import load_scenario; "
         "h = precision_horizon(load_scenario('formation-wedge')); "
         "print(h.step, 'scipy' in sys.modules)"
     )
@@ -214,11 +210,12 @@ LAUNCHED_ROLES = ["proxy", "clock", "record", "router", "agent"]
 @pytest.mark.parametrize("role", LAUNCHED_ROLES)
 def test_launched_roles_load_neither_pydantic_nor_tyro(role):
     """Issue 12: pydantic cost ~280 ms of each role's start-up (the scenario schema is now
-    msgspec's, testudo/schema.py), tyro ~160 ms (the launcher's argv is parsed by
-    testudo/commands/argv.py). The role is loaded as the launcher starts it, through the CLI."""
-    module = f"testudo.commands.{role}"
+    msgspec's, testudo/model/schema.py), tyro ~160 ms (the launcher's argv is parsed by
+    testudo/frontend/commands/argv.py). The role is loaded as the launcher starts it, through the
+    CLI."""
+    module = f"testudo.frontend.commands.{role}"
     code = (
-        f"import sys, testudo.cli, {module}; "
+        f"import sys, testudo.frontend.cli, {module}; "
         "print(','.join(m for m in ('pydantic', 'tyro') if m in sys.modules))"
     )
     out = _fresh_python(code)
@@ -228,7 +225,7 @@ def test_launched_roles_load_neither_pydantic_nor_tyro(role):
 def test_agent_role_loads_the_kalman_module_alone():
     """filterpy's package __init__ pulls in scipy.stats (issue 12: ~1 s per agent process)."""
     code = (
-        "import sys, testudo.commands.agent, testudo.network.agent_host as h; "
+        "import sys, testudo.frontend.commands.agent, testudo.network.agent_host as h; "
         "from testudo.agents.observer import KalmanFilter; "
         "print(KalmanFilter.__module__, sorted(m for m in sys.modules if m.split('.')[0] in "
         "('scipy', 'filterpy')))"
@@ -250,3 +247,28 @@ def test_the_real_filterpy_still_imports_after_the_kalman_module_alone():
     out = _fresh_python(code)
     assert out.stdout.split()[:3] == ["True", "2.0.0", "UnscentedKalmanFilter"]
     assert float(out.stdout.split()[3]) == pytest.approx(-0.5 * np.log(2 * np.pi), rel=1e-12)
+
+
+def test_the_models_modules_import_in_order():
+    """Within the model, a module imports only the model's modules before it in MODEL_ORDER."""
+    found = {f"testudo.model.{m}" for m in MODEL_ORDER} | {"testudo.model"}
+    assert {n for n in ALL if n.startswith("testudo.model")} == found
+    problems = []
+    for m in MODEL_ORDER:
+        name = f"testudo.model.{m}"
+        for target, line, _f in _imports(name, ALL[name]):
+            if target.startswith("testudo.model."):
+                other = target.split(".")[2]
+                if MODEL_ORDER.index(other) >= MODEL_ORDER.index(m):
+                    problems.append(f"{name}:{line} imports {target}")
+    assert problems == []
+
+
+@pytest.mark.parametrize("module", ["testudo", "testudo.analysis", "testudo.logformat.mcap_log"])
+def test_the_library_and_the_record_format_load_no_zenoh_scipy_or_viser(module):
+    code = (
+        f"import sys, {module}; "
+        "print(','.join(m for m in ('zenoh', 'scipy', 'viser') if m in sys.modules))"
+    )
+    out = _fresh_python(code)
+    assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"

@@ -23,9 +23,9 @@ from test_analysis import plane
 
 from testudo.analysis.mcap_scan import McapScan, log_times
 from testudo.analysis.reader import read_run
-from testudo.cli import main
-from testudo.network import names
-from testudo.network.mcap_log import McapLog, next_segment, segment_files, segment_key
+from testudo.frontend.cli import main
+from testudo.logformat import names
+from testudo.logformat.mcap_log import McapLog, next_segment, segment_files, segment_key
 from testudo.network.simulated import record_run
 
 
@@ -176,7 +176,7 @@ def test_rolled_segments_are_whole_files_and_read_as_one_run(tmp_path):
 _MEASURE = """
 import gc, json, sys, tracemalloc
 from mcap.reader import make_reader
-from testudo.network.mcap_log import McapLog
+from testudo.logformat.mcap_log import McapLog
 src, out, segment_bytes = sys.argv[1], sys.argv[2], int(sys.argv[3])
 with open(src, "rb") as f:
     msgs = [(c.topic, m.data, m.log_time) for _, c, m in make_reader(f).iter_messages()]

@@ -23,9 +23,9 @@ from test_faults import WEDGE, LiveRun, runs  # noqa: F401  (the fixture)
 from test_runtime import ROOT, cli
 
 from testudo.analysis.mcap_scan import McapScan
-from testudo.cli import main
-from testudo.network import names
-from testudo.network.mcap_log import segment_files
+from testudo.frontend.cli import main
+from testudo.logformat import names
+from testudo.logformat.mcap_log import segment_files
 
 TS = ROOT / "tests" / "mcap_ts"
 

@@ -10,8 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from testudo.errors import InvalidMessageError, MalformedMessageError
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.logformat.mcap_log import schema_for
+from testudo.logformat.names import message_type
+from testudo.model.errors import InvalidMessageError, MalformedMessageError
+from testudo.model.messages import (
     Applied,
     AttackCommand,
     ClockCommand,
@@ -29,9 +32,6 @@ from testudo.messages import (
     json_text,
     vector,
 )
-from testudo.network import names
-from testudo.network.mcap_log import schema_for
-from testudo.network.names import message_type
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False, width=64)
 ANY = st.floats(allow_nan=True, allow_infinity=True, width=64)

@@ -9,7 +9,7 @@ import pytest
 from testudo.agents import observer as obs_mod
 from testudo.agents.observer import Covariances, KalmanFilter, Observer, covariances
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import load_scenario, shipped_dir
+from testudo.model.scenario import load_scenario, shipped_dir
 
 
 def _plain(dyn, B_bar, C_bar, x0) -> KalmanFilter:

@@ -17,7 +17,7 @@ import pytest
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1
-from testudo.scenario import NO_ATTACK, load_scenario
+from testudo.model.scenario import NO_ATTACK, load_scenario
 
 RUNS = 6
 

@@ -23,13 +23,13 @@ from testudo.agents.simulate import run_once
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.report import _did
-from testudo.cli import main
-from testudo.commands.simulate import resolve_frame, simulate
 from testudo.dashboard.status import horizon_step, render_status
 from testudo.dashboard.store import Snapshot
-from testudo.errors import UsageError
+from testudo.frontend.cli import main
+from testudo.frontend.commands.simulate import resolve_frame, simulate
+from testudo.model.errors import UsageError
+from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario, parse_scenario
 
 
 @pytest.fixture
@@ -261,7 +261,7 @@ def test_dashboard_status_marks_precision_lost(robust):
 @pytest.mark.zenoh
 def test_run_past_the_horizon_warns_once_and_records_it(robust, tmp_path):
     K = precision_horizon(robust).step
-    argv = [sys.executable, "-P", "-m", "testudo.cli", "run", "paper-example-1-robust"]
+    argv = [sys.executable, "-P", "-m", "testudo", "run", "paper-example-1-robust"]
     argv += ["--steps", str(K + 5), "--no-dashboard", "--no-auth", "--quiet"]
     argv += ["--out", str(tmp_path / "run")]
     proc = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=180)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import load_scenario
+from testudo.model.scenario import load_scenario
 
 
 @pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2"])

@@ -15,13 +15,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from testudo.agents.dos import AttackModel
-from testudo.messages import InboxBatch, Packet, PacketBatch, ProxyStep, decode, encode
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.messages import InboxBatch, Packet, PacketBatch, ProxyStep, decode, encode
+from testudo.model.scenario import load_scenario
 from testudo.network.handoff import Handoff
 from testudo.network.proxy import Proxy
 from testudo.network.role import Lifetime
 from testudo.network.session import reliable_publisher
-from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 RUN = "pipe1"

@@ -38,10 +38,10 @@ from testudo.analysis.timing import (
     step_lines,
     timing_report,
 )
-from testudo.cli import main
 from testudo.dashboard.replay import ReplayApp
+from testudo.frontend.cli import main
+from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 from testudo.network.simulated import record_realtime, record_run
-from testudo.scenario import ScenarioError, load_scenario, parse_scenario
 
 # Two scalar agents: the leader drifts (A = 1.05, u_0 = 0.2), the follower hears only it. An
 # output delay of one step (h1 = h2 = 0 trips precision_horizon on a scalar system, a bug of

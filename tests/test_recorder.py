@@ -6,12 +6,12 @@ import pytest
 from mcap.reader import make_reader
 from test_faults import wait_for
 
-from testudo.messages import Rejected, State, encode
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.messages import Rejected, State, encode
+from testudo.model.scenario import load_scenario
 from testudo.network.reconnect import RESEND
 from testudo.network.recorder import Recorder
 from testudo.network.session import reliable_publisher
-from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 RUN = "rec1"

@@ -12,7 +12,8 @@ import threading
 
 import pytest
 
-from testudo.messages import (
+from testudo.logformat import names
+from testudo.model.messages import (
     Inbox,
     InboxBatch,
     Packet,
@@ -25,13 +26,12 @@ from testudo.messages import (
     decode,
     encode,
 )
-from testudo.network import names
+from testudo.model.scenario import load_scenario
 from testudo.network.agent_host import AgentHost
 from testudo.network.handoff import Handoff
 from testudo.network.proxy import Proxy
 from testudo.network.role import AliveWatch, Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
-from testudo.scenario import load_scenario
 
 RUN = "rejoin"
 

@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 
 from testudo.analysis.reader import read_run
-from testudo.cli import main
-from testudo.commands.replay import group_runs
 from testudo.dashboard.replay import ReplayApp, planar_track, recorded_pace
 from testudo.dashboard.scene import camera_sees
-from testudo.messages import Applied, SetMode, Tick, encode
-from testudo.network import names
-from testudo.network.mcap_log import McapLog
+from testudo.frontend.cli import main
+from testudo.frontend.commands.replay import group_runs
+from testudo.logformat import names
+from testudo.logformat.mcap_log import McapLog
+from testudo.model.messages import Applied, SetMode, Tick, encode
+from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -250,7 +250,7 @@ def test_after_run_takes_over_the_dashboards_port_until_ctrl_c(recorded, tmp_pat
     env = {k: v for k, v in os.environ.items() if k != "CI"}
     primary, secondary = pty.openpty()  # a terminal on stdin: someone could press Ctrl-C
     proc = subprocess.Popen(
-        [sys.executable, "-P", "-m", "testudo.cli", "replay", str(run), "--after-run"],
+        [sys.executable, "-P", "-m", "testudo", "replay", str(run), "--after-run"],
         stdin=secondary, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
     )  # fmt: skip
     try:

@@ -27,12 +27,12 @@ from testudo.analysis.reader import read_run
 from testudo.dashboard.app import DashboardApp
 from testudo.dashboard.replay import ReplayApp
 from testudo.dashboard.scene import FOLLOWER, camera_pose, camera_sees
-from testudo.messages import StateBatch, encode
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.messages import StateBatch, encode
+from testudo.model.scenario import load_scenario
 from testudo.network.proxy import step_record
 from testudo.network.session import Endpoints, free_port, open_session
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario
 
 pytestmark = [pytest.mark.browser, pytest.mark.zenoh]
 ROOT = Path(__file__).resolve().parent.parent

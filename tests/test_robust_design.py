@@ -23,8 +23,8 @@ from testudo.agents.robust_design import (
 )
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import attacked_growth, check_theorem1, spectral_radius
-from testudo.cli import main
-from testudo.scenario import NO_ATTACK, load_scenario, parse_scenario
+from testudo.frontend.cli import main
+from testudo.model.scenario import NO_ATTACK, load_scenario, parse_scenario
 
 PAPER_A = [[1.2, 0.25], [-0.2, 1.0]]
 

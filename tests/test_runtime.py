@@ -22,14 +22,14 @@ from mcap.reader import make_reader
 
 from testudo.agents.dos import AttackModel
 from testudo.analysis.reader import read_run
-from testudo.commands.router import router
-from testudo.errors import UsageError
-from testudo.messages import ScenarioReply, decode
-from testudo.network import names
+from testudo.frontend.commands.router import router
+from testudo.logformat import names
+from testudo.model.errors import UsageError
+from testudo.model.messages import ScenarioReply, decode
+from testudo.model.scenario import load_scenario
 from testudo.network.role import open_client
 from testudo.network.session import CLIENT_RETRY, Endpoints, free_port, zenoh_config
 from testudo.network.simulated import record_run
-from testudo.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 EX1 = ROOT / "scenarios" / "paper-example-1.toml"
@@ -38,7 +38,7 @@ pytestmark = pytest.mark.zenoh
 
 
 def cli(*args: str) -> list[str]:
-    return [sys.executable, "-P", "-m", "testudo.cli", *args]
+    return [sys.executable, "-P", "-m", "testudo", *args]
 
 
 _LAUNCHED: list[subprocess.Popen] = []
@@ -410,7 +410,8 @@ def test_a_proxy_hosted_in_the_hub_matches_the_simulator_on_a_cyclic_graph(tmp_p
     _LAUNCHED.append(proc)
     roles: set[str] = set()
     deadline = time.monotonic() + 60
-    # until the recorder starts: the launcher starts it last (testudo.launcher._start_roles)
+    # until the recorder starts: the launcher starts it last
+    # (testudo.frontend.launcher._start_roles)
     while "record" not in roles and time.monotonic() < deadline:
         with contextlib.suppress(psutil.Error):
             roles = {c.cmdline()[4] for c in psutil.Process(proc.pid).children() if c.cmdline()}

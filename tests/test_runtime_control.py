@@ -12,9 +12,9 @@ import psutil
 import pytest
 from test_runtime import EX1, ROOT, cli, finish, launch, leftovers, read_mcap
 
-from testudo.errors import CommandError, MessageError
-from testudo.messages import ClockCommand, Pace, Pause, Resume, StepOnce, decode
-from testudo.network import names
+from testudo.logformat import names
+from testudo.model.errors import CommandError, MessageError
+from testudo.model.messages import ClockCommand, Pace, Pause, Resume, StepOnce, decode
 from testudo.network.clock import LEAD, ClockState
 from testudo.network.role import open_client
 from testudo.network.session import Endpoints, free_port, reliable_publisher

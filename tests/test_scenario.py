@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from testudo.cli import main
-from testudo.scenario import ScenarioError, load_scenario, parse_scenario
+from testudo.frontend.cli import main
+from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 
 GOOD = """
 [run]

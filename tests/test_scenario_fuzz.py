@@ -1,7 +1,7 @@
 """Random and mutated scenario files: every failure is one ScenarioError line, exit status 2.
 
 It found that NaN or infinity as an edge's agent id escaped the loader as ValueError /
-OverflowError (fixed in testudo/scenario.py `_edges`).
+OverflowError (fixed in testudo/model/scenario.py `_edges`).
 
 Hypothesis runs derandomized with no example database, so each run tries the same files.
 """
@@ -18,8 +18,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from testudo import cli
-from testudo.scenario import Scenario, ScenarioError, parse_scenario
+from testudo.frontend import cli
+from testudo.model.scenario import Scenario, ScenarioError, parse_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 SHIPPED = sorted(p.read_text() for p in SCENARIOS.glob("*.toml"))

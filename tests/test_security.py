@@ -24,13 +24,14 @@ import zenoh
 from test_faults import LiveRun, runs  # noqa: F401  (the fixture)
 from test_runtime import EX1, assert_same_states, read_mcap, reference, states
 
-from testudo.errors import EndpointError
-from testudo.messages import Packet, PacketBatch, decode, encode
-from testudo.network import names, security
+from testudo.logformat import names
+from testudo.model.errors import EndpointError
+from testudo.model.messages import Packet, PacketBatch, decode, encode
+from testudo.model.scenario import load_scenario
+from testudo.network import security
 from testudo.network.agent_host import AgentHost
 from testudo.network.role import Lifetime, fetch_scenario, open_client
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
-from testudo.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 

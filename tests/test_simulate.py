@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from testudo.analysis.reader import read_run
-from testudo.cli import main
-from testudo.commands.simulate import simulate
-from testudo.commands.sweep import parse_alpha, parse_bursts, sweep
-from testudo.errors import UsageError
-from testudo.scenario import load_scenario
+from testudo.frontend.cli import main
+from testudo.frontend.commands.simulate import simulate
+from testudo.frontend.commands.sweep import parse_alpha, parse_bursts, sweep
+from testudo.model.errors import UsageError
+from testudo.model.scenario import load_scenario
 
 # Planar-ish double integrators (position, velocity) holding offsets along the position, with
 # an input delay of 1 and an output delay of 2; no attack. rho(A_x) < 1 for this gain.

@@ -11,8 +11,8 @@ import pytest
 from testudo.agents.dos import AttackModel, effective_attack_rate
 from testudo.agents.observer import Observer
 from testudo.agents.theory import check_theorem1, interaction_matrix
-from testudo.cli import main
-from testudo.scenario import parse_scenario
+from testudo.frontend.cli import main
+from testudo.model.scenario import parse_scenario
 
 
 def _fmt(M) -> str:
@@ -150,7 +150,7 @@ def test_kalman_gain_matches_riccati_iteration(seed):
 
 @pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2"])
 def test_observer_gain_converges_to_dare_gain(scenario_dir, name):
-    from testudo.scenario import load_scenario
+    from testudo.model.scenario import load_scenario
 
     sc = load_scenario(scenario_dir / f"{name}.toml")
     res = check_theorem1(sc)
@@ -185,7 +185,7 @@ edges = [[0, 1]]
 
 
 def test_printed_example_failure_names_the_excess(scenario_dir):
-    from testudo.scenario import load_scenario
+    from testudo.model.scenario import load_scenario
 
     res = check_theorem1(load_scenario(scenario_dir / "paper-example-1.toml"))
     assert not res.schur
@@ -313,7 +313,7 @@ def test_attacked_growth_without_attack_is_the_closed_loop_radius(scenario_dir):
     import dataclasses
 
     from testudo.agents.theory import attacked_growth
-    from testudo.scenario import NO_ATTACK, load_scenario
+    from testudo.model.scenario import NO_ATTACK, load_scenario
 
     for name in ("paper-example-1", "paper-example-1-designed"):
         sc = load_scenario(scenario_dir / f"{name}.toml")

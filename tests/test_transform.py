@@ -7,7 +7,7 @@ import pytest
 
 from testudo.agents.core import AgentCore
 from testudo.agents.transform import DelayFreeTransform
-from testudo.scenario import Dynamics, load_scenario
+from testudo.model.scenario import Dynamics, load_scenario
 
 
 def _random_dynamics(rng: np.random.Generator, n: int, m: int, l: int, h1: int, h2: int):

@@ -63,10 +63,21 @@ def test_the_wheel_installs_one_top_level_package_with_its_scenarios(installed):
     names = zipfile.ZipFile(installed["wheel"]).namelist()
     tops = {n.split("/")[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"testudo"}
-    for sub in ("agents", "network", "analysis", "dashboard", "commands", "bench"):
+    for sub in (
+        "model",
+        "logformat",
+        "agents",
+        "network",
+        "analysis",
+        "dashboard",
+        "api",
+        "frontend",
+        "frontend/commands",
+        "frontend/bench",
+    ):
         assert f"testudo/{sub}/__init__.py" in names
     assert "testudo/scenarios/paper-example-1.toml" in names
-    assert "testudo/network/schemas/foxglove.SceneUpdate.json" in names  # the recorder reads it
+    assert "testudo/logformat/schemas/foxglove.SceneUpdate.json" in names  # the recorder reads it
     assert not any(n.startswith("tests/") for n in names)
 
 
@@ -92,7 +103,7 @@ def test_a_users_folder_cannot_shadow_testudo(installed):
 
 def test_bench_runs_from_the_wheel(installed):
     code = (
-        "from testudo.scenario import find_scenario, shipped_dir; "
+        "from testudo.model.scenario import find_scenario, shipped_dir; "
         "p = find_scenario('paper-example-1-designed'); "
         "print(p.is_relative_to(shipped_dir()), 'site-packages' in str(p))"
     )

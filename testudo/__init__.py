@@ -13,19 +13,19 @@ from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _version
 from typing import Any
 
-from testudo.controller import Controller as Controller
-from testudo.controller import ControllerContext as ControllerContext
-from testudo.controller import NeighbourView as NeighbourView
-from testudo.controller import Observation as Observation
-from testudo.errors import ArgumentError as ArgumentError
-from testudo.errors import ControllerError as ControllerError
-from testudo.errors import ScenarioError as ScenarioError
-from testudo.errors import TestudoError as TestudoError
-from testudo.scenario import Scenario as Scenario
-from testudo.scenario import find_scenario as find_scenario
-from testudo.scenario import load_scenario as load_scenario
-from testudo.scenario import parse_scenario as parse_scenario
-from testudo.scenario import shipped_scenarios as shipped_scenarios
+from testudo.model.controller import Controller as Controller
+from testudo.model.controller import ControllerContext as ControllerContext
+from testudo.model.controller import NeighbourView as NeighbourView
+from testudo.model.controller import Observation as Observation
+from testudo.model.errors import ArgumentError as ArgumentError
+from testudo.model.errors import ControllerError as ControllerError
+from testudo.model.errors import ScenarioError as ScenarioError
+from testudo.model.errors import TestudoError as TestudoError
+from testudo.model.scenario import Scenario as Scenario
+from testudo.model.scenario import find_scenario as find_scenario
+from testudo.model.scenario import load_scenario as load_scenario
+from testudo.model.scenario import parse_scenario as parse_scenario
+from testudo.model.scenario import shipped_scenarios as shipped_scenarios
 
 try:
     __version__ = _version("testudo")

@@ -1,7 +1,7 @@
 """The library: what the commands compute, as functions returning result objects.
 
 `testudo.check`, `testudo.simulate`, ... are these (loaded on first use: `import testudo`
-stays light). The commands (testudo/commands/) are thin printers of the results.
+stays light). The commands (testudo/frontend/commands/) are thin printers of the results.
 """
 
 from testudo.api.analyze import analyze as analyze

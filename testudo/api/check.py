@@ -27,8 +27,8 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
 from testudo.api.simulate import as_scenario, resolve_frame
-from testudo.errors import ArgumentError
-from testudo.scenario import Scenario
+from testudo.model.errors import ArgumentError
+from testudo.model.scenario import Scenario
 
 CHECK_RUNS = 100  # runs of the Monte Carlo that checks an attack-aware design
 COVERS = "built-in protocol (9) with the file's gains"  # what every figure of `check` is about

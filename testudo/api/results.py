@@ -17,7 +17,7 @@ import numpy as np
 from testudo.agents.precision import PrecisionHorizon
 from testudo.agents.theory import TheoremCheck
 from testudo.analysis.reader import RunData
-from testudo.scenario import Scenario
+from testudo.model.scenario import Scenario
 
 Run = RunData
 """A recorded run read back (testudo.read_run): arrays [step, agent, component]."""

@@ -2,7 +2,7 @@
 
 It runs the batched engine (testudo.agents.batched), which equals the per-agent reference
 (testudo.agents.simulate) run by run; `record=` and `engine="reference"` take the reference
-path. A scenario with its own [protocol] controller (testudo.controller) runs on the reference
+path. A scenario with its own [protocol] controller (testudo.model.controller) runs on the reference
 path in absolute coordinates: the batched engine and the leader frame are exact only for the
 built-in protocol (9). With an unstable A it runs in the leader frame by default (exact, no
 float64 horizon); in the absolute frame the steps past the precision horizon K
@@ -29,9 +29,9 @@ from testudo.agents.theory import spectral_radius
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import first_difference, is_realtime, recorded_timing
 from testudo.api.results import Simulation
-from testudo.errors import ArgumentError
+from testudo.model.errors import ArgumentError
+from testudo.model.scenario import Scenario, load_scenario
 from testudo.network.simulated import record_realtime, record_run
-from testudo.scenario import Scenario, load_scenario
 
 Progress = Callable[[int, int], None]  # (agent-steps done, total)
 

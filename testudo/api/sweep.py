@@ -18,8 +18,8 @@ from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
 from testudo.api.simulate import as_scenario, resolve_frame
-from testudo.errors import ArgumentError
-from testudo.scenario import COMPENSATION_MODES, Scenario
+from testudo.model.errors import ArgumentError
+from testudo.model.scenario import COMPENSATION_MODES, Scenario
 
 
 def sweep(

@@ -1,0 +1,124 @@
+"""`testudo attack`: one live attack command to a running proxy."""
+
+from __future__ import annotations
+
+from testudo.frontend.commands.arg_types import EndpointList
+from testudo.frontend.commands.flags import endpoints, run_id_flag
+from testudo.logformat import names
+from testudo.model.errors import EndpointError, UsageError
+from testudo.model.messages import (
+    AttackCommand,
+    Enable,
+    SetAttack,
+    SetMode,
+    StopAll,
+    SwitchModel,
+    TuneModel,
+    encode,
+)
+from testudo.network.role import AliveWatch, open_client
+from testudo.network.session import reliable_publisher
+
+
+def attack(
+    *,
+    connect: EndpointList,
+    run_id: str,
+    force: int | None = None,
+    release: int | None = None,
+    exempt: int | None = None,
+    probability: float | None = None,
+    max_burst: int | None = None,
+    stop_all: bool = False,
+    enable: bool = False,
+    model: str | None = None,
+    on: bool = False,
+    off: bool = False,
+    target: int | None = None,
+    set: EndpointList = (),
+    wait: float = 10.0,
+) -> int:
+    """Send one live attack command to a run's proxy and exit.
+
+    Args:
+        connect: the hub's endpoint(s) (repeatable).
+        run_id: the run to command.
+        force: attack this receiver at every step.
+        release: return this receiver to the scenario's attack (auto).
+        exempt: never attack this receiver.
+        probability: set alpha (with or without --max-burst).
+        max_burst: set d, the longest attack burst.
+        stop_all: switch every attack off.
+        enable: switch attacks back on after --stop-all.
+        model: a fault model of the scenario ([[attack.markov]], [[attack.budget]],
+            [[attack.delay]]) or a deception attack ([[attack.inject]], [[attack.replay]]) by
+            its name (its `name` key, or e.g. "markov[0]", "inject[0]"): with --on or --off
+            (for --target only, or all its receivers), or --set KEY=VALUE.
+        on: switch --model on.
+        off: switch --model off.
+        target: the receiver --on / --off applies to.
+        set: KEY=VALUE parameters of --model (repeatable), checked by the file's rules, e.g.
+            --set p=0.2 --set r=0.5, or for an injection --set value[0]=0.5 --set
+            probability=0.3.
+        wait: seconds to wait for the run's proxy to be up (a command sent to no proxy
+            would be recorded but never applied).
+    """
+    cmds: list[AttackCommand] = []
+    for agent_id, mode in ((force, "force"), (release, "auto"), (exempt, "off")):
+        if agent_id is not None:
+            cmds.append(SetMode(agent_id, mode))
+    if probability is not None or max_burst is not None:
+        cmds.append(SetAttack(probability=probability, max_burst=max_burst))
+    if stop_all:
+        cmds.append(StopAll())
+    if enable:
+        cmds.append(Enable())
+    if model is not None:
+        cmds.append(_model_command(model, on, off, target, set))
+    elif on or off or target is not None or set:
+        raise UsageError("attack: --on, --off, --target and --set need --model NAME")
+    if len(cmds) != 1:
+        raise UsageError(
+            "attack: give exactly one of --force, --release, --exempt, "
+            "--probability/--max-burst, --stop-all, --enable, --model"
+        )
+    run_id = run_id_flag(run_id)
+    session = open_client(endpoints(connect, ()), timeout=5.0)  # TESTUDO_CREDENTIALS: cli
+    try:
+        watch = AliveWatch(session, run_id)
+        missing = watch.wait({"proxy"}, timeout=wait)
+        watch.undeclare()
+        if missing:
+            raise EndpointError(
+                f"attack: no proxy of run {run_id} is up at {', '.join(connect)} after "
+                f"{wait:g} s (is the run started, and are --run-id and --connect right?)"
+            )
+        pub = reliable_publisher(session, names.attack_control(run_id))
+        pub.put(encode(cmds[0]))
+        pub.undeclare()
+    finally:
+        session.close()
+    print(encode(cmds[0]).decode())
+    return 0
+
+
+def _model_command(
+    model: str, on: bool, off: bool, target: int | None, values: tuple[str, ...]
+) -> AttackCommand:
+    """SwitchModel or TuneModel from the --model flags."""
+    if (on or off) == bool(values) or (on and off):
+        raise UsageError("attack: --model takes one of --on, --off or --set KEY=VALUE")
+    if on or off:
+        return SwitchModel(model, on, target)
+    if target is not None:
+        raise UsageError("attack: --target goes with --on or --off, not --set")
+    parsed: dict[str, float | str] = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep or not key or not raw:
+            raise UsageError(f"attack: --set {item!r}: expected KEY=VALUE, e.g. p=0.2")
+        try:
+            parsed[key] = float(raw)
+        except ValueError:
+            parsed[key] = raw  # a word, e.g. strategy=greedy
+    return TuneModel(model, parsed)

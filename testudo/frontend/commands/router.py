@@ -1,0 +1,109 @@
+"""`testudo router`: the run's Zenoh hub."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from pathlib import Path
+
+import zenoh
+
+from testudo.frontend.commands.flags import Repeatable, endpoints, processes_flag, run_id_flag
+from testudo.model.errors import UsageError
+from testudo.model.scenario import load_scenario
+from testudo.network import security
+from testudo.network.proxy import Proxy
+from testudo.network.role import Lifetime, declare_alive, serve_scenario
+from testudo.network.session import open_session
+
+
+def router(
+    *,
+    listen: Repeatable = (),
+    connect: Repeatable = (),
+    run_id: str | None = None,
+    scenario: Path | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    auth: Path | None = None,
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+    proxy: bool = False,
+    step_timeout: float = 2.0,
+    start_step: int = 0,
+    cfg: Repeatable = (),
+    processes: str | None = None,
+) -> int:
+    """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
+    scenario to processes that join without one.
+
+    Args:
+        listen: endpoints to listen on (repeatable; default tcp/127.0.0.1:7447).
+        connect: other routers to connect to (repeatable).
+        run_id: the run whose scenario to serve.
+        scenario: the scenario TOML file to serve.
+        steps: override the scenario's run.steps.
+        seed: override the scenario's run.seed.
+        auth: the run's user:password dictionary: admit only those users, each on its own keys
+            (network/security access control; needs --run-id).
+        tls_cert: server certificate for tls/HOST:PORT endpoints (with --tls-key).
+        tls_key: the certificate's private key.
+        proxy: host the run's attack proxy in the hub's own session (needs --run-id and
+            --scenario): a packet then takes 2 hops, agent -> hub -> agent, instead of 4. The
+            hub's session is trusted; the access control sits on its links.
+        step_timeout: the hosted proxy's --step-timeout.
+        start_step: the hosted proxy's first step (a restarted hub; the attack is
+            fast-forwarded).
+        cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
+        processes: the agents of each agent process (process names, e.g. 0..3,4..6): served
+            with the scenario, and the hosted proxy's (default: one process per agent).
+    """
+    groups = processes_flag(processes)
+    if scenario is not None and run_id is None:
+        raise UsageError("--scenario: needs --run-id (the run it belongs to)")
+    if auth is not None and run_id is None:
+        raise UsageError("--auth: needs --run-id (the run whose keys it guards)")
+    if proxy and (run_id is None or scenario is None):
+        raise UsageError("--proxy: needs --run-id and --scenario (the run it serves)")
+    if step_timeout <= 0:
+        raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
+    if start_step < 0:
+        raise UsageError(f"--start-step: must be at least 0, got {start_step}")
+    if (tls_cert is None) != (tls_key is None):
+        raise UsageError("--tls-cert and --tls-key: give both or neither")
+    zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
+    sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed) if scenario else None
+    life = Lifetime()
+    listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
+    ep = endpoints(connect, listen, mode="router", cfg=cfg)
+    extra: tuple[tuple[str, str], ...] = ()
+    if auth is not None:
+        extra += security.router_config(security.load_dictionary(auth), run_id_flag(run_id))
+    if tls_cert is not None and tls_key is not None:
+        extra += security.tls_listen_config(security.TestCA(Path(), tls_key, tls_cert))
+    session = open_session(dataclasses.replace(ep, config=extra + ep.config))
+    try:
+        held = []
+        if run_id is not None:
+            run_id = run_id_flag(run_id)
+            if sc is not None:
+                held.append(serve_scenario(session, run_id, sc, processes=groups))
+            held.append(declare_alive(session, run_id, "router"))
+        hosted = None
+        if proxy and sc is not None and run_id is not None:
+            try:
+                hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
+                               start_step=start_step, processes=groups)  # fmt: skip
+            except ValueError as exc:
+                raise UsageError(f"--processes: {exc}") from None
+            threading.Thread(target=hosted.run, name="proxy", daemon=True).start()
+        while not life.stop.wait(0.2):
+            if life.done():
+                break
+        if hosted is not None:
+            hosted.close()
+        for h in held:
+            h.undeclare()
+        return 0
+    finally:
+        session.close()

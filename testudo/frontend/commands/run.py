@@ -1,0 +1,105 @@
+"""`testudo run`: a whole run as separate processes over Zenoh (testudo.frontend.launcher)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from testudo.frontend.commands.arg_types import EndpointList, ScenarioArg
+from testudo.frontend.commands.flags import run_id_flag
+from testudo.frontend.launcher import Launch, launch
+from testudo.model.errors import UsageError
+from testudo.model.scenario import load_scenario
+
+
+def run(
+    scenario: ScenarioArg,
+    /,
+    *,
+    out: Path | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    pace: float = 0.0,
+    no_dashboard: bool = False,
+    agents_per_process: int | None = None,
+    run_id: str | None = None,
+    port: int | None = None,
+    external: tuple[int, ...] = (),
+    quiet: bool = False,
+    restart: bool = False,
+    step_timeout: float = 2.0,
+    no_auth: bool = False,
+    acl_log: bool = False,
+    listen: EndpointList = (),
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+    segment_mib: int = 0,
+    proxy_in_hub: bool = False,
+) -> int:
+    """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
+
+    Args:
+        scenario: the scenario TOML file.
+        out: the run's folder (default: a fresh runs/<timestamp>-<run_id>/).
+        steps: override the scenario's run.steps.
+        seed: override the scenario's run.seed.
+        pace: cap the step rate at this many steps per second (0 = as fast as lockstep goes).
+        no_dashboard: do not start the dashboard.
+        agents_per_process: host this many agents in each agent process (default: one each
+            for a fleet of up to 16 agents, else one process per core, as even as can be;
+            the run says what it chose).
+        run_id: the run id (default: a fresh one).
+        port: the hub's loopback TCP port (default: a free one).
+        external: agent ids NOT started here: they join with `testudo agent --connect`.
+        quiet: no progress bar.
+        restart: start a dead agent process again; it rejoins from its last state.
+        step_timeout: seconds the proxy waits for a silent agent before stepping without it.
+        no_auth: an open router (no per-run credentials, no access control): debugging only.
+        acl_log: the router logs every access decision to DIR/logs/router.log (large).
+        listen: extra endpoints the hub listens on, for agents on other hosts, e.g.
+            tls/0.0.0.0:7448 (repeatable; the run's own processes stay on loopback).
+        tls_cert: the hub's certificate for tls/ endpoints (with --tls-key).
+        tls_key: the certificate's private key.
+        segment_mib: the recorder rolls to DIR/run.001.mcap, ... once a file holds this many
+            MiB (bounded recorder memory for very long runs; 0 = one run.mcap). Each segment
+            opens alone; `testudo analyze DIR` reads them all.
+        proxy_in_hub: the hub's process hosts the attack proxy: a packet takes 2 hops instead
+            of 4 (faster lockstep on graphs with cycles); a dead hub then ends the run, where a
+            proxy process of its own is restarted.
+    """
+    if (tls_cert is None) != (tls_key is None):
+        raise UsageError("--tls-cert and --tls-key go together")
+
+    run_id_flag(run_id or "x")
+    if load_scenario(scenario).run.realtime:
+        raise UsageError(
+            f'{scenario}: run.mode = "realtime": real time over processes is not built yet; '
+            "`testudo simulate --realtime` runs the timing model in process (docs/realtime.md)"
+        )
+    if segment_mib < 0:
+        raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
+    if step_timeout <= 0:
+        raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
+    return launch(
+        Launch(
+            scenario=scenario,
+            out=out,
+            steps=steps,
+            seed=seed,
+            pace=pace,
+            dashboard=not no_dashboard,
+            agents_per_process=agents_per_process,
+            run_id=run_id,
+            port=port,
+            external=tuple(external),
+            quiet=quiet,
+            restart=restart,
+            step_timeout=step_timeout,
+            auth=not no_auth,
+            acl_log=acl_log,
+            listen=tuple(listen),
+            tls_cert=tls_cert,
+            tls_key=tls_key,
+            segment_mib=segment_mib,
+            proxy_in_hub=proxy_in_hub,
+        )
+    )

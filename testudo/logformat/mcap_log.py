@@ -1,0 +1,261 @@
+"""Writing run.mcap: one channel per key, json messages with jsonschema schemas.
+
+Each channel's schema comes from its message type (testudo.logformat.names.message_type and
+testudo.model.messages.json_schema).
+
+The scenario's TOML text goes in as metadata ("scenario"), with the run's facts ("run"); a
+scenario's own [protocol] controller is named with its params in metadata "controller", and
+its source file is stored as an attachment ("controller/<file name>", text/x-python), so that
+the record can be analysed and the run reproduced without the original folder.
+Chunks are small and every chunk is flushed, so a writer killed with -9 loses little: the
+non-seeking reader salvages everything up to the last complete chunk (see analysis/).
+
+The writer keeps one chunk index (with its per-channel message index offsets) per chunk in
+memory until the file is finished: ~1.4 KB per 32 KiB chunk, 11.6 MiB for 100,000 steps of a
+4-agent run (docs/faults-and-security.md). For longer runs `segment_bytes` rolls to a new
+file, run.mcap -> run.001.mcap -> run.002.mcap ..., each finished and whole (summary,
+scenario and run metadata of its own), so that the memory stays bounded and each segment
+opens alone in Foxglove; testudo.analysis reads a run's folder as one run.
+"""
+
+from __future__ import annotations
+
+import functools
+import glob
+import json
+import re
+import struct
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.records import MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
+
+from testudo.logformat.foxglove import derived_schema
+from testudo.logformat.names import message_type
+from testudo.model.controller import ControllerSpec
+from testudo.model.messages import json_schema
+
+CHUNK_SIZE = 32 * 1024
+# A Message record: opcode 0x05, its length, then channel id, sequence, log and publish time.
+_MESSAGE = struct.Struct("<BQHIQQ")
+_MESSAGE_FIELDS = 22  # the bytes of the record after its length, before the data
+GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
+_SEGMENT = re.compile(r"\.(\d+)\.mcap$")
+CONTROLLER_MEDIA_TYPE = "text/x-python"
+
+
+def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
+    """The "controller" metadata record: reference, class, params (JSON), attachment name."""
+    return {
+        "ref": spec.ref,
+        "class": spec.name,
+        "params": json.dumps(spec.plain_params),
+        "source": controller_attachment(spec) if spec.source else "",
+    }
+
+
+def controller_attachment(spec: ControllerSpec) -> str:
+    return f"controller/{spec.source_name}"
+
+
+def segment_key(path: Path) -> tuple[str, int]:
+    """(stem, index) of a segment file: run.mcap -> ("run", 0), run.012.mcap -> ("run", 12)."""
+    m = _SEGMENT.search(path.name)
+    return (path.name[: m.start()] if m else path.name.removesuffix(".mcap"),
+            int(m.group(1)) if m else 0)  # fmt: skip
+
+
+def segment_files(folder: Path) -> list[Path]:
+    """The *.mcap files of a run's folder in segment order (run.mcap, run.001.mcap, ...)."""
+    return sorted(Path(folder).glob("*.mcap"), key=segment_key)
+
+
+def next_segment(path: Path) -> Path:
+    """The segment after `path` and after every segment of its stem already on disk."""
+    path = Path(path)
+    stem, index = segment_key(path)
+    taken = [segment_key(p)[1] for p in path.parent.glob(f"{glob.escape(stem)}*.mcap")
+             if segment_key(p)[0] == stem]  # fmt: skip
+    return path.with_name(f"{stem}.{max([index, *taken]) + 1:03d}.mcap")
+
+
+def schema_for(key: str) -> tuple[str, dict]:
+    """(schema name, JSON schema) of the messages on `key` (derived topics: network/foxglove)."""
+    derived = derived_schema(key)
+    if derived is not None:
+        return derived
+    kind = message_type(key)
+    return ("testudo.Message", GENERIC_SCHEMA) if kind is None else _typed_schema(kind)
+
+
+@functools.cache
+def _typed_schema(kind: Any) -> tuple[str, dict]:
+    # once per type, shared: N = 1000 opens ~3,000 channels of a few types (msgspec's schema
+    # generation was 8 % of a recorder's time)
+    schema = json_schema(kind)
+    return schema.get("title", "testudo.Message"), schema
+
+
+class _FlushingFile:
+    """A file wrapper that flushes to the OS after every write: a kill -9 keeps the bytes."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+
+    def write(self, data: bytes) -> int:
+        n = self._f.write(data)
+        self._f.flush()
+        return n
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class McapLog:
+    """An MCAP file being written; `write` takes the raw payload of one message."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        scenario_text: str,
+        run_info: dict[str, object],
+        controller: ControllerSpec | None = None,
+        chunk_size: int = CHUNK_SIZE,
+        segment_bytes: int = 0,
+    ) -> None:
+        if segment_bytes < 0:
+            raise ValueError(f"segment_bytes must be 0 (off) or positive, got {segment_bytes}")
+        self.path = Path(path)
+        self.paths = [self.path]  # every segment written, in order
+        self._scenario_text = scenario_text
+        self._run_info = {k: json.dumps(v) for k, v in run_info.items()}
+        self._controller = controller
+        self._chunk_size = chunk_size
+        self._segment_bytes = segment_bytes
+        self._seq = 0
+        self.count = 0
+        self._closed = False
+        self._open(self.path)
+
+    def _open(self, path: Path) -> None:
+        self._file = _FlushingFile(open(path, "wb"))  # noqa: SIM115 - closed in close()
+        # The full summary: chunk and message indexes, statistics. The reference TypeScript
+        # reader (@mcap/core, used by Foxglove and Lichtblick) refuses chunk indexes that come
+        # without message indexes, and Lichtblick then loads the whole file into memory.
+        # CRCs of each chunk and of the data section: CRC-checking readers verify both.
+        self._writer = Writer(
+            self._file,
+            chunk_size=self._chunk_size,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.ALL,
+            use_statistics=True,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._writer.start(profile="testudo", library="testudo")
+        self._writer.add_metadata("scenario", {"toml": self._scenario_text})
+        self._writer.add_metadata("run", self._run_info)
+        spec = self._controller
+        if spec is not None:
+            self._writer.add_metadata("controller", controller_metadata(spec))
+            if spec.source:
+                self._writer.add_attachment(
+                    create_time=0,
+                    log_time=0,
+                    name=controller_attachment(spec),
+                    media_type=CONTROLLER_MEDIA_TYPE,
+                    data=spec.source.encode(),
+                )
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        # mcap's Writer.add_message builds a record object and packs it field by field: 12-17
+        # us a message here, most of the recorder's time at N = 1000 (3,000 messages a step).
+        # write() packs the record in one go into the same chunk, with the same statistics
+        # and message index entries (tests/test_mcap_log.py: the file is byte for byte the
+        # one add_message writes); with a writer whose internals differ it falls back.
+        w = self._writer
+        try:
+            self._stats = w._Writer__statistics
+            self._chunk = w._Writer__chunk_builder
+            self._finalize = w._Writer__finalize_chunk
+            self._chunk.record_writer._buffer.tell()
+        except AttributeError:
+            self._chunk = None
+
+    def _roll(self) -> None:
+        """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
+        self._writer.finish()
+        self._file.close()
+        self.path = next_segment(self.path)
+        self.paths.append(self.path)
+        self._open(self.path)
+
+    def channel(self, key: str) -> int:
+        cid = self._channels.get(key)
+        if cid is None:
+            title, schema = schema_for(key)
+            sid = self._schemas.get(title)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=title, encoding="jsonschema", data=json.dumps(schema).encode()
+                )
+                self._schemas[title] = sid
+            cid = self._writer.register_channel(topic=key, message_encoding="json", schema_id=sid)
+            self._channels[key] = cid
+        return cid
+
+    def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None):
+        cid = self.channel(key)
+        t = log_time_ns
+        pt = t if publish_time_ns is None else publish_time_ns
+        cb = self._chunk
+        if cb is None:
+            self._writer.add_message(
+                channel_id=cid, log_time=t, publish_time=pt, data=payload, sequence=self._seq
+            )
+        else:  # what Writer.add_message and ChunkBuilder.add_message do, in fewer steps
+            st = self._stats
+            if st.message_count == 0 or t < st.message_start_time:
+                st.message_start_time = t
+            if t > st.message_end_time:
+                st.message_end_time = t
+            st.channel_message_counts[cid] += 1
+            st.message_count += 1
+            if cb.num_messages == 0 or t < cb.message_start_time:
+                cb.message_start_time = t
+            if t > cb.message_end_time:
+                cb.message_end_time = t
+            index = cb.message_indices.get(cid)
+            if index is None:
+                index = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+            buf = cb.record_writer._buffer
+            index.records.append((t, buf.tell()))
+            cb.num_messages += 1
+            buf.write(_MESSAGE.pack(0x05, _MESSAGE_FIELDS + len(payload), cid, self._seq, t, pt))
+            buf.write(payload)
+            if buf.tell() > self._chunk_size:
+                self._finalize()
+        self._seq += 1
+        self.count += 1
+        if self._segment_bytes and self._file.tell() >= self._segment_bytes:
+            self._roll()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, data)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> McapLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,56 @@
+"""testudo's one error hierarchy: every error testudo raises on purpose is a TestudoError.
+
+Each layer raises its own domain error; the CLI (testudo/frontend/cli.py) maps any TestudoError to
+one line on stderr and exit status 2. The messages are one line that names the file, the key
+or the flag, and what is wrong.
+"""
+
+from __future__ import annotations
+
+
+class TestudoError(Exception):
+    """The root: something the user (a file, a flag, a peer) got wrong; the message is one line."""
+
+    __test__ = False  # not a pytest test class, despite the name
+
+
+class ScenarioError(TestudoError, ValueError):
+    """A scenario file that cannot be used: `file: key: problem`."""
+
+
+class MessageError(TestudoError, ValueError):
+    """A payload that is not a valid testudo message (testudo.model.messages names the field)."""
+
+
+class MalformedMessageError(MessageError):
+    """Bytes that are not JSON at all."""
+
+
+class InvalidMessageError(MessageError):
+    """JSON of the wrong shape: a missing, unknown or mistyped field."""
+
+
+class CommandError(TestudoError, ValueError):
+    """A live command (attack or clock) that cannot be applied."""
+
+
+class EndpointError(TestudoError):
+    """A Zenoh endpoint, config or credential that cannot be used, or a peer that never came."""
+
+
+class RunFileError(TestudoError):
+    """A recorded run (MCAP) that cannot be read or holds no testudo run."""
+
+
+class ControllerError(TestudoError):
+    """A controller (testudo.model.controller) that failed while running: it raised, or returned a
+    wrong shape or a non-finite value. `Class: agent i, step k: problem`."""
+
+
+class UsageError(TestudoError):
+    """A command-line flag or combination of flags that makes no sense (the CLI's own)."""
+
+
+class ArgumentError(TestudoError, ValueError):
+    """An argument of a library function (testudo.simulate, ...) that makes no sense:
+    `name: problem`, in Python's spelling (`runs=1`); the CLI respells it as its flags."""
