@@ -18,6 +18,7 @@ every message carries its step, so a step split across two segments is whole aga
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -83,6 +84,31 @@ class RunData:
     def t(self) -> np.ndarray:
         """Time of each step in seconds (k * dt)."""
         return np.arange(self.steps) * self.scenario.run.dt
+
+    def to_pandas(self) -> Any:
+        """One row per step and agent: step, t, agent, attacked, x0.., z0.., x_hat0.., u0..
+        (the columns of `analyze --export`'s states.csv, numbered by component)."""
+        steps, agents = self.x.shape[:2]
+        cols: dict[str, np.ndarray] = {
+            "step": np.repeat(np.arange(steps), agents),
+            "t": np.repeat(self.t, agents),
+            "agent": np.tile(np.arange(agents), steps),
+            "attacked": self.attacked[:steps].reshape(-1).astype(int),
+        }
+        for prefix, arr in (("x", self.x), ("z", self.z), ("x_hat", self.x_hat), ("u", self.u)):
+            flat = arr.reshape(steps * agents, -1)
+            cols.update({f"{prefix}{c}": flat[:, c] for c in range(flat.shape[1])})
+        return pandas_module().DataFrame(cols)
+
+
+def pandas_module() -> Any:
+    """pandas, an optional extra: imported only when a frame is asked for."""
+    try:
+        return importlib.import_module("pandas")
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(
+            "to_pandas() needs pandas, an optional extra: pip install 'testudo[pandas]'"
+        ) from None
 
 
 def run_files(paths: list[Path] | tuple[Path, ...]) -> list[Path]:

@@ -137,6 +137,12 @@ def test_read_run_and_analyze_are_what_the_command_prints(tmp_path, capsys):
     analysis = testudo.analyze(path)
     assert _as_json(analysis) == _cli_json(capsys, "analyze", str(path), "--json")
     assert analysis.ms.shape == (30,) and len(analysis.to_pandas()) == 30
+    frame = run.to_pandas()  # tidy: one row per step and agent, as states.csv
+    agents, n = len(run.scenario.agents), run.scenario.dynamics.n
+    assert len(frame) == 30 * agents
+    row = frame[(frame.step == 17) & (frame.agent == 2)].iloc[0]
+    assert [row[f"z{c}"] for c in range(n)] == list(run.z[17, 2])
+    assert row["attacked"] == int(run.attacked[17, 2]) and row["t"] == run.t[17]
 
 
 def test_to_pandas_says_what_is_missing(monkeypatch):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib
 from typing import Any
 
 import numpy as np
@@ -17,20 +16,11 @@ import numpy as np
 from testudo.agents.precision import PrecisionHorizon
 from testudo.agents.theory import TheoremCheck
 from testudo.analysis.reader import RunData
+from testudo.analysis.reader import pandas_module as _pandas
 from testudo.model.scenario import Scenario
 
 Run = RunData
 """A recorded run read back (testudo.read_run): arrays [step, agent, component]."""
-
-
-def _pandas() -> Any:
-    # pandas is an optional extra: imported only when a frame is asked for
-    try:
-        return importlib.import_module("pandas")
-    except ModuleNotFoundError:
-        raise ModuleNotFoundError(
-            "to_pandas() needs pandas, an optional extra: pip install 'testudo[pandas]'"
-        ) from None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
