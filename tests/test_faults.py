@@ -42,7 +42,8 @@ def wait_for(cond, timeout: float, what: str):
 def role_argv(p: psutil.Process) -> list[str]:
     """A child's arguments after `python -P -m testudo`: [ROLE, ...] ([] if none)."""
     full = p.cmdline()
-    return full[full.index("testudo.frontend.cli") + 1 :] if "testudo.frontend.cli" in full else []
+    at = full.index("-m") + 1 if "-m" in full else len(full)
+    return full[at + 1 :] if full[at : at + 1] == ["testudo"] else []
 
 
 class LiveRun:
