@@ -78,6 +78,8 @@ class Recorder:
         """`processes`: the agents of each agent process, as the launcher fixed them (into
         the "run" metadata)."""
         self.run_id = run_id
+        self._session = session
+        self._complete_token: zenoh.LivelinessToken | None = None
         info = {
             "run_id": run_id,
             "source": "run",
@@ -178,6 +180,12 @@ class Recorder:
             self.log.write(topic, data, t)
         if key in self._finals and self._is_final(key, payload):
             self._seen_final.add(key)
+            if self._complete_token is None and self.complete:
+                # the proxy and the agents close their sessions only after this (or a
+                # deadline): a closing session drops what it still queues for the hub
+                self._complete_token = declare_alive(
+                    self._session, self.run_id, names.RECORD_COMPLETE
+                )
 
     def _is_final(self, key: str, payload: bytes) -> bool:
         return key.endswith("/summary") or payload.startswith(self._last_prefix)
@@ -203,6 +211,8 @@ class Recorder:
         self._sub.undeclare()
         self._backlog.close()  # the writer takes what is left, then ends
         self._thread.join()
+        if self._complete_token is not None:
+            self._complete_token.undeclare()
         self.log.close()
         return self.log.count
 

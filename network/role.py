@@ -123,6 +123,22 @@ def resolve_scenario(
 # --- liveliness ------------------------------------------------------------------------------
 
 
+LINGER_S = 5.0  # a finished role waits at most this long for it before closing its session
+
+
+def linger_for_the_record(session: zenoh.Session, run_id: str, life: Lifetime | None) -> None:
+    """Before a finished role closes its session: wait until the run's recorder has the last
+    step (names.RECORD_COMPLETE), at most LINGER_S; at once when no recorder is up. A session
+    closed while the hub pushes back drops what it still queues (seen under load: an N = 200
+    run's last two proxy/step records), and the record must hold every message."""
+    watch = AliveWatch(session, run_id)
+    try:
+        if not watch.wait({"recorder"}, 0.5, life):
+            watch.wait({names.RECORD_COMPLETE}, LINGER_S, life)
+    finally:
+        watch.undeclare()
+
+
 def declare_alive(session: zenoh.Session, run_id: str, role: str) -> zenoh.LivelinessToken:
     """Declare AFTER the role's subscribers: a peer that sees the token may publish to it."""
     return session.liveliness().declare_token(names.alive(run_id, role))

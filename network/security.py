@@ -196,6 +196,8 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
     m = _AGENT.match(role)
     ids = role_ids(role)
     mine = [names.alive(run_id, f"agent/{i}") for i in ids] if m else [names.alive(run_id, role)]
+    if role == "recorder":  # and its word that the record holds the last step
+        mine.append(names.alive(run_id, names.RECORD_COMPLETE))
     g = [
         ("token", ["liveliness_token"], ["ingress"], mine),
         # Fetching the scenario: a query out, replies back; also a subscription to it.

@@ -20,6 +20,11 @@ PREFIX = "testudo"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
+# The recorder's liveliness role once the last step's messages are all in its file: the
+# proxy and the agents close their sessions after it (testudo.network.role).
+RECORD_COMPLETE = "record-complete"
+
+
 def new_run_id() -> str:
     """A fresh run id: every run gets its own key prefix, so runs never see each other."""
     return secrets.token_hex(4)

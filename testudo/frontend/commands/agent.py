@@ -68,4 +68,6 @@ def agent(
         finally:
             host.close()
 
-    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
+    return run_role(
+        connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca, linger=True
+    )

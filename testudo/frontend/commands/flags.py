@@ -21,7 +21,7 @@ from testudo.logformat import names
 from testudo.model.errors import UsageError
 from testudo.model.scenario import Scenario
 from testudo.network import security
-from testudo.network.role import Lifetime, open_client, resolve_scenario
+from testudo.network.role import Lifetime, linger_for_the_record, open_client, resolve_scenario
 from testudo.network.session import Endpoints
 
 # A repeatable flag of a role (--connect A --connect B): testudo.frontend.cli parses the roles'
@@ -94,8 +94,13 @@ def run_role(
     *,
     cfg: tuple[str, ...] = (),
     tls_ca: Path | None = None,
+    linger: bool = False,
 ) -> int:
-    """Open the client session, resolve the scenario, run `body(session, sc, life)`, close."""
+    """Open the client session, resolve the scenario, run `body(session, sc, life)`, close.
+
+    With `linger` (the proxy and the agents, whose last messages complete the record), a role
+    that finished waits for the recorder to have them before it closes
+    (testudo.network.role.linger_for_the_record)."""
     run_id = run_id_flag(run_id)
     life = Lifetime()
     # the launcher starts the roles with the hub: under load the hub may take a while to listen
@@ -104,6 +109,9 @@ def run_role(
     )
     try:
         sc = resolve_scenario(session, run_id, scenario, steps=steps, seed=seed, life=life)
-        return 0 if body(session, sc, life) else 1
+        done = body(session, sc, life)
+        if done and linger:
+            linger_for_the_record(session, run_id, life)
+        return 0 if done else 1
     finally:
         session.close()

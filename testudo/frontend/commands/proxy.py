@@ -61,4 +61,6 @@ def proxy(
         finally:
             p.close()
 
-    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
+    return run_role(
+        connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca, linger=True
+    )
