@@ -430,20 +430,10 @@ def build_deceptions(
             )
         if raw.mode == "noise" and any(v < 0 for v in raw.value):
             raise ScenarioError(f"{path}: {key}.value: noise variances must be >= 0")
-        if reach.scope == "link":
-            chosen = set(reach.links)
-        else:
-            pool = reach.targets if raw.targets is not None or raw.senders is None else followers
-            chosen = {e for e in edges if e[1] in pool}
-        if raw.senders is not None:
-            if reach.scope == "link":
-                raise ScenarioError(f'{path}: {key}.senders: not with scope = "link"')
-            chosen = {e for e in chosen if e[0] in senders_of(key, raw.senders)}
-        if not chosen:
-            raise ScenarioError(f"{path}: {key}: reaches no edge of topology.edges")
+        chosen = _reached_edges(path, key, raw, reach, followers, edges)
         injects.append(
-            Inject(name, tuple(sorted(chosen, key=lambda e: (e[1], e[0]))), reach.start,
-                   reach.stop, raw.probability, raw.mode, tuple(float(v) for v in raw.value))
+            Inject(name, chosen, reach.start, reach.stop, raw.probability, raw.mode,
+                   tuple(float(v) for v in raw.value))
         )  # fmt: skip
     replays = []
     for i, raw in enumerate(replay):
@@ -579,6 +569,35 @@ def _latency(path: str, key: str, raw: RawLatency) -> dict:
     return {"distribution": dist, "mean_ms": float(raw.mean_ms), "sigma": float(raw.sigma)}
 
 
+def _reached_edges(
+    path: str,
+    key: str,
+    raw: RawInject | RawLatency,
+    reach: Reach,
+    followers: tuple[int, ...],
+    edges: set,
+) -> tuple[tuple[int, int], ...]:
+    """The edges a per-packet model (inject, latency) acts on: its links, or the in-edges of
+    its targets, narrowed to its senders; by receiver, then sender."""
+    if reach.scope == "link":
+        chosen = set(reach.links)
+    else:
+        pool = reach.targets if raw.targets is not None or raw.senders is None else followers
+        chosen = {e for e in edges if e[1] in pool}
+    if raw.senders is not None:
+        if reach.scope == "link":
+            raise ScenarioError(f'{path}: {key}.senders: not with scope = "link"')
+        for a in raw.senders:
+            if not 0 <= a <= len(followers):
+                raise ScenarioError(
+                    f"{path}: {key}.senders: {a} is not an agent id (0..{len(followers)})"
+                )
+        chosen = {e for e in chosen if e[0] in raw.senders}
+    if not chosen:
+        raise ScenarioError(f"{path}: {key}: reaches no edge of topology.edges")
+    return tuple(sorted(chosen, key=lambda e: (e[1], e[0])))
+
+
 def build_timing(
     path: str,
     latency: tuple[RawLatency, ...],
@@ -599,23 +618,7 @@ def build_timing(
             raise ScenarioError(f"{path}: {key}.name: {name!r} is taken by another model")
         seen.add(name)
         reach = _reach(path, key, raw, followers, edges)
-        if reach.scope == "link":
-            chosen = set(reach.links)
-        else:
-            pool = reach.targets if raw.targets is not None or raw.senders is None else followers
-            chosen = {e for e in edges if e[1] in pool}
-        if raw.senders is not None:
-            if reach.scope == "link":
-                raise ScenarioError(f'{path}: {key}.senders: not with scope = "link"')
-            for a in raw.senders:
-                if not 0 <= a < agents:
-                    raise ScenarioError(
-                        f"{path}: {key}.senders: {a} is not an agent id (0..{agents - 1})"
-                    )
-            chosen = {e for e in chosen if e[0] in raw.senders}
-        if not chosen:
-            raise ScenarioError(f"{path}: {key}: reaches no edge of topology.edges")
-        ordered = tuple(sorted(chosen, key=lambda e: (e[1], e[0])))
+        ordered = _reached_edges(path, key, raw, reach, followers, edges)
         models.append(
             LatencyModel(name, ordered, reach.start, reach.stop, **_latency(path, key, raw))
         )
