@@ -325,7 +325,14 @@ class TuneModel(Message, tag_field="op", tag="tune"):
     values: dict[str, float | str]
 
 
-AttackCommand = SetMode | SetAttack | StopAll | Enable | SwitchModel | TuneModel
+class Stall(Message, tag_field="op", tag="stall"):
+    """Real time: freeze agent `agent`'s process for `ms` milliseconds, from now."""
+
+    agent: int
+    ms: float
+
+
+AttackCommand = SetMode | SetAttack | StopAll | Enable | SwitchModel | TuneModel | Stall
 
 
 class Pause(Message, tag_field="op", tag="pause"):
@@ -363,6 +370,7 @@ class Applied(Message):
         | Enable
         | SwitchModel
         | TuneModel
+        | Stall
         | Pause
         | Resume
         | StepOnce
