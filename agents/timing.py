@@ -37,8 +37,15 @@ import numpy as np
 from testudo.agents.delivery import Delivery, Links
 from testudo.agents.noise import Stream, model_rng
 from testudo.model.attack_config import MAX_MS
-from testudo.model.errors import RunFileError
-from testudo.model.messages import AgentStep, ClockName, Fate, PacketFate
+from testudo.model.errors import CommandError, RunFileError
+from testudo.model.messages import (
+    AgentStep,
+    ClockName,
+    Fate,
+    PacketFate,
+    SwitchModel,
+    TuneModel,
+)
 from testudo.model.scenario import Scenario
 
 ON_TIME, LATE, DROPPED, HELD = "on_time", "late", "dropped", "held"
@@ -54,9 +61,13 @@ class Timing:
     steps: int
 
     @classmethod
-    def of(cls, scenario: Scenario) -> Timing:
-        period = round(scenario.run.dt * 1e9)
-        return cls(period, round(scenario.run.deadline * period), scenario.run.late,
+    def of(cls, scenario: Scenario, *, speed: float = 1.0) -> Timing:
+        """The schedule of `scenario`; `speed` X runs X times faster (period dt / X)."""
+        return cls.with_period(scenario, round(scenario.run.dt * 1e9 / speed))
+
+    @classmethod
+    def with_period(cls, scenario: Scenario, period_ns: int) -> Timing:
+        return cls(period_ns, round(scenario.run.deadline * period_ns), scenario.run.late,
                    scenario.run.steps)  # fmt: skip
 
     def tick(self, k: int) -> int:
@@ -69,6 +80,16 @@ class Timing:
     def end_ns(self) -> int:
         """The end of the run: the tick after its last step."""
         return self.steps * self.period_ns
+
+
+def start_on_my_clock(start_ns: int, sent_ns: int, received_ns: int, *, same_host: bool) -> int:
+    """Tick 0 on this process's monotonic clock, from the clock role's word (testudo.model.
+    messages.Tick: tick 0 at `start_ns` on its clock, which read `sent_ns` as it sent it) and
+    when it came here. One host shares time.monotonic_ns(): tick 0 is `start_ns` itself.
+    Across hosts the clocks differ by an unknown offset: tick 0 is then `start_ns - sent_ns`
+    after the receipt, late by the tick's one-way latency, which no clock sync is needed to
+    bound (each receiver judges fates relative to its own tick)."""
+    return start_ns if same_host else received_ns + (start_ns - sent_ns)
 
 
 def judge(arrival_ns: int | None, deadline_ns: int, *, dropped: bool = False) -> Fate:
@@ -96,7 +117,11 @@ def missed_steps(scenario: Scenario) -> dict[int, frozenset[int]]:
 class LatencyDraw:
     """The latency of every edge's packet at each step (ns, [edge] in Links order): the sum of
     the active [[attack.latency]] models. One draw per model, edge and step whatever happens
-    (stream LATENCY), so a drop or a stall never shifts the draws."""
+    (stream LATENCY), so a drop, a stall or a model switched off never shifts the draws.
+
+    Live (a process run's proxy): :meth:`command` switches a model on or off by its name
+    (SwitchModel, for one receiver or all) or retunes it (TuneModel: ms, max_ms, mean_ms,
+    sigma, checked as the file's keys are), from the next step drawn."""
 
     def __init__(self, scenario: Scenario, *, run: int = 0) -> None:
         self._links = Links.of(scenario)
@@ -105,16 +130,46 @@ class LatencyDraw:
         for m, cfg in enumerate(scenario.attack.latency):
             edges = [index[p] for p in cfg.edges]
             rngs = [model_rng(Stream.LATENCY, scenario.run.seed, run, m, p) for p in cfg.edges]
-            self._models.append((cfg, edges, rngs))
+            self._models.append([cfg, edges, rngs, [True] * len(edges)])
+        self.names = frozenset(cfg.name for cfg in scenario.attack.latency)
 
     def ms(self, k: int) -> np.ndarray:
         out = np.zeros(len(self._links))
-        for cfg, edges, rngs in self._models:
-            for e, rng in zip(edges, rngs, strict=True):
+        for cfg, edges, rngs, on in self._models:
+            for e, rng, live in zip(edges, rngs, on, strict=True):
                 v = _draw(cfg, rng)
-                if cfg.active(k):
+                if live and cfg.active(k):
                     out[e] += v
         return np.minimum(out, MAX_MS)  # a lognormal's tail: held past any run, in int64 ns
+
+    def command(self, cmd: SwitchModel | TuneModel) -> SwitchModel | TuneModel:
+        """Apply a live command to the latency model it names; CommandError for a bad one."""
+        model = next(m for m in self._models if m[0].name == cmd.model)
+        cfg = model[0]
+        if isinstance(cmd, SwitchModel):
+            hit = [cmd.target is None or r == cmd.target for _, r in cfg.edges]
+            if not any(hit):
+                raise CommandError(f"target: model {cmd.model} does not reach agent {cmd.target}")
+            model[3] = [cmd.on if h else o for h, o in zip(hit, model[3], strict=True)]
+            return cmd
+        keys = {"ms": "fixed", "max_ms": "uniform", "mean_ms": None, "sigma": "lognormal"}
+        values = {}
+        for key, v in cmd.values.items():
+            if key not in keys:
+                raise CommandError(f"{key}: not a parameter of {cfg.name} (one of "
+                                   f"{', '.join(keys)})")  # fmt: skip
+            if keys[key] not in (None, cfg.distribution) or (
+                key == "mean_ms" and cfg.distribution not in ("exponential", "lognormal")
+            ):
+                raise CommandError(f"{key}: not a parameter of a {cfg.distribution} latency")
+            top = 10 if key == "sigma" else MAX_MS
+            low_ok = isinstance(v, int | float) and (v > 0 if key == "mean_ms" else v >= 0)
+            if not (low_ok and v <= top):
+                raise CommandError(f"{key}: {v!r} is not a number in [0, "
+                                   f"{10 if key == 'sigma' else MAX_MS:g}]")  # fmt: skip
+            values[key] = float(v)
+        model[0] = dataclasses.replace(cfg, **values)
+        return cmd
 
 
 def _draw(cfg, rng: np.random.Generator) -> float:
@@ -320,7 +375,12 @@ class RecordedTiming:
 
 
 def fate_problems(
-    scenario: Scenario, fates: Iterable[PacketFate], agent_steps: Iterable[AgentStep], steps: int
+    scenario: Scenario,
+    fates: Iterable[PacketFate],
+    agent_steps: Iterable[AgentStep],
+    steps: int,
+    *,
+    period_ns: int | None = None,
 ) -> list[str]:
     """What is wrong with a fates record of `steps` steps (empty: nothing), whatever made it:
     the conformance check every driver's record must pass (tests/test_realtime.py).
@@ -330,8 +390,9 @@ def fate_problems(
     times (on_time: arrival <= deadline, late: after, dropped and held: no arrival); the
     deadline is the receiver's tick plus the deadline share of the period; a packet is used at
     its own step or (late = "use") later, at a step its receiver ran, and not before it came.
+    `period_ns`: the run's period when it is not the file's dt (`run --speed`).
     """
-    timing = Timing.of(scenario)
+    timing = Timing.of(scenario) if period_ns is None else Timing.with_period(scenario, period_ns)
     out: list[str] = []
     at: dict[tuple[int, int], AgentStep] = {}
     for a in agent_steps:

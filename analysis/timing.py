@@ -108,7 +108,8 @@ def timing_report(run: RunData) -> dict:
                 overruns[a.agent] += a.overrun
                 missed[a.agent] += a.missed
         info = run.run_info["timing"]
-        problems = fate_problems(sc, fates, steps, T)
+        period = info.get("period_ns")  # a process run's; else the file's dt
+        problems = fate_problems(sc, fates, steps, T, period_ns=period)
         head = {"mode": "realtime", "period_ms": info["period_ms"], "deadline": info["deadline"],
                 "late": info["late"], "clock": info.get("clock"), "record_problems": len(problems),
                 "record_problem_examples": problems[:5]}  # fmt: skip

@@ -22,12 +22,17 @@ restart) is ignored. A restarted agent (`resume`: its last state records) joins,
 records (AgentCore.restore), at the first step the clock allows whose inboxes it will get; if
 the proxy finished that step meanwhile, the agent runs the inboxes it got while down and the
 proxy waits for it again from the step it is collecting (network/proxy.py).
+
+Real time: when the clock's tick names a start (a real-time run), :meth:`AgentHost.run` hands
+the steps to testudo.network.agent_realtime, which keeps the ticks on this process's own
+clock; each inbox and tick is stamped with time.monotonic_ns() as it comes (the callback).
 """
 
 from __future__ import annotations
 
 import queue
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 
 import zenoh
 
@@ -46,6 +51,7 @@ from testudo.model.messages import (
     encode,
 )
 from testudo.model.scenario import Scenario
+from testudo.network.agent_realtime import run_realtime
 from testudo.network.clock import LEAD
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import Lifetime, declare_alive
@@ -73,9 +79,16 @@ class AgentHost:
         self.sc, self.life = sc, life
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
         self._resume = dict(resume or {})
-        self._events: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()  # C hand-off
+        self.session, self.run_id = session, run_id
+        # (kind, payload, monotonic ns at receipt): the C hand-off
+        self._events: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
         self._inbox: dict[int, dict[int, Inbox]] = {}  # step -> receiver -> its inbox
         self._allowed = -1
+        self.tick: Tick | None = None  # the newest tick, and when it came (ns)
+        self.tick_at = 0
+        # real time: inbox batches and live commands go to these (agent_realtime)
+        self.on_inbox: Callable[[InboxBatch, int], None] | None = None
+        self.on_command: Callable[[bytes], None] | None = None
         self._step = 0  # the step being run: older inboxes are stale
         self.process = names.process_name(ids)
         self._followers = {c.id for c in self.cores if c.neighbours}
@@ -87,7 +100,10 @@ class AgentHost:
             self._subs.append(
                 session.declare_subscriber(names.inboxes(run_id, self.process), self._on_inbox)
             )
-        self.hub = HubWatch(session, run_id, lambda: self._events.put(("hub", b"")))
+        self._subs.append(  # a live Stall (real time) is the agent process's to apply
+            session.declare_subscriber(names.attack_control(run_id), self._on_command)
+        )
+        self.hub = HubWatch(session, run_id, lambda: self._events.put(("hub", b"", 0)))
         self._proxy_seen = self._proxy_gone = False
         self._subs.append(
             session.liveliness().declare_subscriber(
@@ -98,23 +114,31 @@ class AgentHost:
         self._tokens = [declare_alive(session, run_id, f"agent/{c.id}") for c in self.cores]
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        self._events.put(("tick", sample.payload.to_bytes()))
+        self._events.put(("tick", sample.payload.to_bytes(), time.monotonic_ns()))
 
     def _on_inbox(self, sample: zenoh.Sample) -> None:
-        self._events.put(("inbox", sample.payload.to_bytes()))
+        self._events.put(("inbox", sample.payload.to_bytes(), time.monotonic_ns()))
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        self._events.put(("command", sample.payload.to_bytes(), 0))
 
     def _on_proxy(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
             self._proxy_gone = True
         elif self._proxy_seen and self._proxy_gone:
-            self._events.put(("proxy", b"{}"))  # a new proxy: it missed what we sent
+            self._events.put(("proxy", b"{}", 0))  # a new proxy: it missed what we sent
         self._proxy_seen = True
 
-    def _pump(self) -> bool:
-        """Handle one event (waiting at most 0.2 s); False when the process must stop."""
+    def pump(self, timeout: float = 0.2) -> bool:
+        """Handle one event (waiting at most `timeout` s); False when the process must stop."""
         try:
-            kind, payload = self._events.get(timeout=0.2)
+            kind, payload, at = self._events.get(timeout=timeout) if timeout > 0 else \
+                self._events.get_nowait()  # fmt: skip
         except queue.Empty:
+            return not self.life.done()
+        if kind == "command":
+            if self.on_command is not None:
+                self.on_command(payload)
             return not self.life.done()
         if kind == "proxy" or (kind == "hub" and self.hub.resend_due()):
             self._out.again()
@@ -123,10 +147,13 @@ class AgentHost:
             return not self.life.done()
         try:
             if kind == "tick":
-                self._allowed = max(self._allowed, decode(payload, Tick).step)
+                self.tick, self.tick_at = decode(payload, Tick), at
+                self._allowed = max(self._allowed, self.tick.step)
             else:
                 batch = decode(payload, InboxBatch)
-                if batch.step >= self._step:
+                if self.on_inbox is not None:
+                    self.on_inbox(batch, at)
+                elif batch.step >= self._step:
                     got = self._inbox.setdefault(batch.step, {})
                     for box in batch.inboxes:
                         if box.receiver in self._followers:
@@ -149,7 +176,7 @@ class AgentHost:
             return 0
         need = self._followers
         while self._allowed < 0 or not need <= {r for b in self._inbox.values() for r in b}:
-            if not self._pump():
+            if not self.pump():
                 return None
         # after the newest inbox in hand: that step is done or nearly, a packet of it late
         k = max(self._allowed, max(self._inbox, default=-1) + 1)
@@ -159,8 +186,18 @@ class AgentHost:
             c.restore(self._resume[c.id], k)
         return k
 
+    def pending(self) -> bool:
+        """Whether an event is waiting to be handled."""
+        return not self._events.empty()
+
     def run(self) -> bool:
         """Run every step; True when done, False when stopped early."""
+        if not self._resume:
+            while self._allowed < 0:
+                if not self.pump():
+                    return False
+            if self.tick is not None and self.tick.start_ns is not None:
+                return run_realtime(self)
         start = self._first_step()
         if start is None:
             return False
@@ -172,14 +209,14 @@ class AgentHost:
                 if self._allowed < k:
                     self._publish(records)  # we wait for the clock anyway
                 while self._allowed < k:
-                    if not self._pump():
+                    if not self.pump():
                         return False
                 batch = PacketBatch(k, [c.sense() for c in self.cores])
                 self._out.put(self._pub_packets, encode(batch))
                 # the records of step k-1 after the packets of step k: off the step's path
                 self._publish(records)
                 while not need <= self._inbox.get(k, {}).keys():
-                    if not self._pump():
+                    if not self.pump():
                         return False
                 got = self._inbox.pop(k, {})
                 records = [

@@ -16,6 +16,12 @@ more step while paused), Pace (0 Hz = unpaced). Each is published on names.appli
 a tick goes out every LEAD/2 steps (fewer messages); it is re-sent every second, so a late
 joiner catches up, and at once when a token comes back after the hub's death
 (network/reconnect.py).
+
+Real time (:func:`run_realtime_clock`, docs/realtime.md): once every role is alive the clock
+fixes tick 0 at START_S from now on its time.monotonic_ns() and allows every step at once;
+its ticks carry that start, the period and the host's boot id, so each agent process keeps
+its own ticks on its own clock (testudo.agents.timing.start_on_my_clock). It re-sends that
+word every RESEND_S for late joiners and refuses the pace commands (the period is fixed).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import queue
 import time
+from pathlib import Path
 
 import zenoh
 
@@ -47,6 +54,16 @@ from testudo.network.session import reliable_publisher
 
 LEAD = 32  # see above
 RESEND_S = 1.0
+START_S = 0.5  # real time: tick 0 this long after every role is alive (the word must reach all)
+_BOOT_ID = Path("/proc/sys/kernel/random/boot_id")
+
+
+def boot_id() -> str:
+    """This host's boot id: processes that share it share time.monotonic_ns()."""
+    try:
+        return _BOOT_ID.read_text().strip()
+    except OSError:
+        return ""  # unknown: every agent then counts from its own receipt of the tick
 
 
 class ClockState:
@@ -174,6 +191,63 @@ def run_clock(
         return True
     finally:
         hub.undeclare()
+        watch.undeclare()
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+
+
+def run_realtime_clock(
+    session: zenoh.Session,
+    run_id: str,
+    steps: int,
+    period_ns: int,
+    expected: set[str],
+    life: Lifetime,
+) -> bool:
+    """Real time: tick 0 fixed once every expected role is alive, every step allowed; True
+    when the proxy reported the last step, False when stopped."""
+    events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
+    pub_tick = reliable_publisher(session, names.clock_tick(run_id))
+    pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
+    subs = [
+        session.declare_subscriber(
+            names.proxy_step(run_id), lambda s: events.put(("step", s.payload.to_bytes()))
+        ),
+        session.declare_subscriber(
+            names.clock_control(run_id), lambda s: events.put(("cmd", s.payload.to_bytes()))
+        ),
+    ]
+    token = declare_alive(session, run_id, "clock")
+    watch = AliveWatch(session, run_id)
+    boot = boot_id()
+    try:
+        while watch.wait(expected, 1.0, life):
+            if life.done():
+                return False
+        start = time.monotonic_ns() + round(START_S * 1e9)
+        done, sent_at = -1, -1.0
+        while done < steps - 1:
+            now = time.monotonic()
+            if now - sent_at >= RESEND_S:
+                tick = Tick(steps - 1, 0.0, start, period_ns, time.monotonic_ns(), boot)
+                pub_tick.put(encode(tick))
+                sent_at = now
+            try:
+                kind, payload = events.get(timeout=RESEND_S)
+            except queue.Empty:
+                if life.done():
+                    return False
+                continue
+            if kind == "step":
+                with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
+                    done = max(done, decode(payload, ProxyStep).step)
+            else:
+                msg = Applied(steps - 1, error="real time: the period is fixed (--speed)",
+                              raw=payload.decode(errors="replace"))  # fmt: skip
+                pub_applied.put(encode(msg))
+        return True
+    finally:
         watch.undeclare()
         token.undeclare()
         for s in subs:

@@ -74,9 +74,11 @@ class Recorder:
         segment_bytes: int = 0,
         precision_horizon: int | None = None,
         processes: list[list[int]] | None = None,
+        speed: float | None = None,
     ) -> None:
         """`processes`: the agents of each agent process, as the launcher fixed them (into
-        the "run" metadata)."""
+        the "run" metadata); `speed`: a real-time run at that speed (its timing into the
+        metadata, and every agent's AgentStep of the last step among the last messages)."""
         self.run_id = run_id
         self._session = session
         self._complete_token: zenoh.LivelinessToken | None = None
@@ -90,6 +92,11 @@ class Recorder:
             "precision_horizon": precision_horizon,
             "processes": processes,
         }
+        if speed is not None:
+            period = round(sc.run.dt * 1e9 / speed)  # as testudo.agents.timing.Timing.of
+            info["timing"] = {"mode": "realtime", "period_ms": period / 1e6, "period_ns": period,
+                              "deadline": sc.run.deadline, "late": sc.run.late,
+                              "clock": "monotonic", "speed": speed}  # fmt: skip
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
                            segment_bytes=segment_bytes)  # fmt: skip
         self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
@@ -102,6 +109,8 @@ class Recorder:
             names.proxy_step(run_id),
             names.proxy_summary(run_id),
         }
+        if speed is not None:
+            self._finals |= {names.agent_step(run_id, a.id) for a in sc.agents}
         self._seen_final: set[str] = set()
         self._recent: dict[str, dict[int, None]] = {}  # key -> hashes of its last ones, in order
         self._once: dict[str, bool] = {}  # key -> its stream is one of ONCE

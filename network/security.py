@@ -10,9 +10,12 @@ that session (``ingress``) and sends to it (``egress``):
   ``agent-3``, or ``agent-1..40-45`` for a process hosting several agents), puts only its
   own batches names.packets(run, P) and names.states(run, P), holds its agents' liveliness
   tokens names.alive(run, "agent/<i>"), subscribes only to its own inbox batches
-  names.inboxes(run, P), the clock tick and the scenario (which it may also query), and
-  watches the run's tokens (the proxy's and the hub's: network/reconnect.py). That a batch
-  holds only packets of P's own agents is the proxy's check (network/guard.py, not_hosted);
+  names.inboxes(run, P), the clock tick, the live attack commands (a Stall is the agent
+  process's to apply) and the scenario (which it may also query), puts in real time its
+  agents' fates, step timings and applied Stalls (names.packet_fate, agent_step, applied
+  of "agent/<i>"), and watches the run's tokens (the proxy's and the hub's:
+  network/reconnect.py). That a batch holds only packets of P's own agents is the proxy's
+  check (network/guard.py, not_hosted);
 - ``proxy`` alone puts inbox batches and on proxy/* (it watches the run's tokens);
   ``clock`` alone on clock/*; ``dashboard`` and ``cli`` alone on control/*; ``launcher`` on
   events and serves the scenario; ``recorder`` reads everything and publishes nothing but
@@ -222,8 +225,12 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
 
     if m:
         process = names.process_name(ids)  # canonical: as the agent host names itself
-        publish([names.packets(run_id, process), names.states(run_id, process)])
-        subscribe([names.inboxes(run_id, process), names.clock_tick(run_id), *scenario])
+        # real time: each hosted agent's fates, step timings and applied Stall commands
+        timing = [k for i in ids for k in (names.packet_fate(run_id, i),
+                  names.agent_step(run_id, i), names.applied(run_id, f"agent/{i}"))]  # fmt: skip
+        publish([names.packets(run_id, process), names.states(run_id, process), *timing])
+        subscribe([names.inboxes(run_id, process), names.clock_tick(run_id),
+                   names.attack_control(run_id), *scenario])  # fmt: skip
         watch()  # a restarted proxy or hub: resend (network/reconnect.py)
     elif role == "proxy":
         publish([names.inboxes(run_id, "*"), names.name(run_id, "proxy", "**")])

@@ -42,6 +42,7 @@ from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.analysis.reader import read_run
+from testudo.analysis.timing import is_realtime, timing_report
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
 from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
@@ -68,6 +69,7 @@ RECORDER_S = 15.0  # the recorder may need to drain
 STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 HUB_RESTARTS = 5  # a hub that dies more often ends the run
+LATE_WARN = 0.10  # real time: run warns once when the late rate passes this
 SMALL_FLEET = 16  # up to this many agents, one process each by default (the most isolation)
 PROCESSES_PER_CORE = 1  # a larger fleet's agent processes by default, per core
 
@@ -94,6 +96,8 @@ class Launch:
     tls_key: Path | None = None
     segment_mib: int = 0  # the recorder rolls to run.001.mcap, ... at this size (0: off)
     proxy_in_hub: bool = False  # the hub's process hosts the proxy (2 hops a packet, not 4)
+    realtime: bool = False  # wall-clock real time (also when the file says run.mode)
+    speed: float = 1.0  # real time: period dt / speed
 
 
 @dataclasses.dataclass
@@ -140,6 +144,17 @@ def _check(cfg: Launch, sc: Scenario) -> None:
     bad = [i for i in cfg.external if i not in sc.agent_ids]
     if bad:
         raise UsageError(f"--external: {bad} are not agent ids of {sc.name}")
+    if not cfg.speed > 0:
+        raise UsageError(f"--speed: must be positive, got {cfg.speed:g}")
+    if not (cfg.realtime or sc.run.realtime):
+        if cfg.speed != 1.0:
+            raise UsageError('--speed: only in real time (--realtime or run.mode = "realtime")')
+        return
+    for flag, on in (("--pace", cfg.pace > 0), ("--proxy-in-hub", cfg.proxy_in_hub),
+                     ("--restart", cfg.restart)):  # fmt: skip
+        if on:
+            raise UsageError(f"{flag}: not in a real-time run (the period is the pace, and a "
+                             "real-time agent does not rejoin)")  # fmt: skip
 
 
 class _Run:
@@ -200,6 +215,13 @@ class _Run:
 
     def role_args(self, role: str) -> list[str]:
         return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
+
+    def realtime_args(self) -> list[str]:
+        """The real-time flags of the proxy, the clock and the recorder (agents learn it
+        from the clock's tick)."""
+        if not self.sc.run.realtime:
+            return []
+        return ["--realtime", "--speed", repr(self.cfg.speed)]
 
     def processes_args(self) -> list[str]:
         """The agent-to-process assignment for the roles that need it."""
@@ -285,6 +307,8 @@ def launch(cfg: Launch) -> int:
     """Run `cfg` to the end (or to Ctrl-C); returns the exit status."""
     sc = load_scenario(cfg.scenario).with_overrides(steps=cfg.steps, seed=cfg.seed)
     _check(cfg, sc)
+    if cfg.realtime:
+        sc = sc.as_realtime()  # its bounds checked; the roles get --realtime
     if sc.detector.kind != "none":  # a detector testudo cannot build: one line, no process
         ResidualModel.of(sc)
     run_id = cfg.run_id or names.new_run_id()
@@ -310,6 +334,15 @@ def launch(cfg: Launch) -> int:
         status = 130
     _print_summary(run)
     return status
+
+
+def late_warning(rate: float, period_ms: float) -> str:
+    """The one warning of a real-time run whose late rate passed LATE_WARN."""
+    return (
+        f"testudo run: warning: {100 * rate:.0f} % of the packets were late at a period of "
+        f"{period_ms:g} ms (over {100 * LATE_WARN:.0f} %): the period is short for this "
+        "machine, or a latency attack is on; `testudo analyze` says which links"
+    )
 
 
 def horizon_warning(steps: int, horizon: int) -> str:
@@ -470,9 +503,10 @@ def _start_roles(run: _Run) -> None:
     cfg, sc = run.cfg, run.sc
     if not cfg.proxy_in_hub:
         run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout),
-                            *run.processes_args()], finite=True, user="proxy")  # fmt: skip
+                            *run.processes_args(), *run.realtime_args()], finite=True,
+                  user="proxy")  # fmt: skip
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "--wait-for", "launcher",
-             "--pace", str(cfg.pace)]  # fmt: skip
+             "--pace", str(cfg.pace), *run.realtime_args()]  # fmt: skip
     run.start("clock", clock, finite=True, user="clock")
     for group in run.local:
         role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
@@ -482,7 +516,8 @@ def _start_roles(run: _Run) -> None:
     if run.horizon is not None and sc.run.steps > run.horizon:
         print(horizon_warning(sc.run.steps, run.horizon), file=sys.stderr, flush=True)
     record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
-              "--segment-mib", str(cfg.segment_mib), *run.processes_args()]  # fmt: skip
+              "--segment-mib", str(cfg.segment_mib), *run.processes_args(),
+              *run.realtime_args()]  # fmt: skip
     if run.horizon is not None:
         record += ["--precision-horizon", str(run.horizon)]
     run.start("recorder", record, finite=False, user="recorder")
@@ -583,6 +618,13 @@ def _print_summary(run: _Run) -> None:
         rate = f", {(data.steps - 1) / (last - first):.0f} steps/s after start-up"
     print(f"  steps completed: {data.steps} of {run.sc.run.steps}{rate}")
     print(f"  messages recorded: {data.messages}")
+    if is_realtime(data):
+        t = timing_report(data)
+        missed = sum(a["missed_steps"] for a in t["per_agent"])
+        print(f"  real time at {t['period_ms']:g} ms: late rate {t['late_rate']:.3f}, "
+              f"{missed} agent steps missed")  # fmt: skip
+        if t["late_rate"] > LATE_WARN:
+            print(late_warning(t["late_rate"], t["period_ms"]), file=sys.stderr, flush=True)
     if run.summary:
         models = run.sc.attack.models
         for r, a in run.summary.receivers.items():

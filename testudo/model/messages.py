@@ -133,6 +133,7 @@ class PacketBatch(Message):
 
     step: int
     packets: list[Packet]
+    sent_ns: int | None = None  # real time: when it was put, on the sender's clock
 
 
 class StateBatch(Message):
@@ -147,11 +148,13 @@ class InboxBatch(Message):
 
     step: int
     inboxes: list[Inbox]
+    sent_ns: int | None = None  # real time: when its packets' sender put them (its clock)
 
 
 class _PacketsView(msgspec.Struct, forbid_unknown_fields=True):
     step: int
     packets: list[msgspec.Raw]
+    sent_ns: int | None = None
 
 
 class _StatesView(msgspec.Struct, forbid_unknown_fields=True):
@@ -162,6 +165,7 @@ class _StatesView(msgspec.Struct, forbid_unknown_fields=True):
 class _InboxesView(msgspec.Struct, forbid_unknown_fields=True):
     step: int
     inboxes: list[msgspec.Raw]
+    sent_ns: int | None = None
 
 
 class _Sender(msgspec.Struct):
@@ -237,6 +241,12 @@ class Tick(Message):
 
     step: int
     hz: float = 0.0
+    # Real time (docs/realtime.md): tick 0 at `start_ns` and one tick each `period_ns`, on
+    # the clock's time.monotonic_ns(), which it read at `sent_ns` on the host `boot`.
+    start_ns: int | None = None
+    period_ns: int | None = None
+    sent_ns: int | None = None
+    boot: str | None = None
 
 
 # --- real time: the fates of packets and the timing of steps (docs/realtime.md) ---------------

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, run_role
 from testudo.model.errors import UsageError
-from testudo.network.clock import run_clock
+from testudo.network.clock import run_clock, run_realtime_clock
 
 
 def clock(
@@ -22,6 +23,8 @@ def clock(
     done: int = -1,
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
+    realtime: bool = False,
+    speed: float = 1.0,
 ) -> int:
     """The step clock: allows step 0 once every role is alive, then paces the steps; pause,
     resume and single steps live.
@@ -38,14 +41,22 @@ def clock(
         done: the last step the proxy finished (a restarted clock continues from it).
         tls_ca: trust only this CA certificate on tls/ endpoints.
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
+        realtime: a real-time run: tick 0 fixed once every role is alive, then one tick per
+            period on each process's own clock (docs/realtime.md).
+        speed: real time: the run's speed (period dt / speed).
     """
     if pace < 0:
         raise UsageError(f"--pace: {pace} is negative")
+    if not speed > 0:
+        raise UsageError(f"--speed: must be positive, got {speed:g}")
 
     def body(session, sc, life):
         expected = {"proxy", *(f"agent/{a.id}" for a in sc.agents), *wait_for}
         if done >= 0:
             expected = {"proxy"}  # a restart: agents may be down, the run goes on anyway
+        if realtime or sc.run.realtime:
+            period = Timing.of(sc, speed=speed).period_ns
+            return run_realtime_clock(session, run_id, sc.run.steps, period, expected, life)
         return run_clock(session, run_id, sc.run.steps, expected, life, hz=pace, done=done)
 
     return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)

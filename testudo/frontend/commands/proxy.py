@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, processes_flag, run_role
 from testudo.model.errors import UsageError
 from testudo.network.proxy import Proxy
+from testudo.network.proxy_realtime import RealtimeProxy
 
 
 def proxy(
@@ -23,6 +25,8 @@ def proxy(
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
     processes: str | None = None,
+    realtime: bool = False,
+    speed: float = 1.0,
 ) -> int:
     """The attack proxy, the only path between agents: every fault model and live command.
 
@@ -45,15 +49,27 @@ def proxy(
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
         processes: the agents of each agent process, as process names, e.g. 0..3,4..6
             (default: one process per agent).
+        realtime: a real-time run: each packet forwarded as soon as its fate is decided,
+            latency attacks held on the wall clock (docs/realtime.md).
+        speed: real time: the run's speed (period dt / speed), as `testudo run --speed`.
     """
     groups = processes_flag(processes)
     if step_timeout <= 0 or lost_after < 0 or start_step < 0:
         raise UsageError("proxy: --step-timeout > 0, --lost-after >= 0, --start-step >= 0")
 
+    if not speed > 0:
+        raise UsageError(f"--speed: must be positive, got {speed:g}")
+
     def body(session, sc, life):
         try:
-            p = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
-                      lost_after=lost_after, start_step=start_step, processes=groups)  # fmt: skip
+            if realtime or sc.run.realtime:
+                period = Timing.of(sc, speed=speed).period_ns
+                p = RealtimeProxy(session, run_id, sc, life, period_ns=period,
+                                  processes=groups)  # fmt: skip
+            else:
+                p = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
+                          lost_after=lost_after, start_step=start_step,
+                          processes=groups)  # fmt: skip
         except ValueError as exc:
             raise UsageError(f"--processes: {exc}") from None
         try:

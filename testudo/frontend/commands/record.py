@@ -23,6 +23,8 @@ def record(
     segment_mib: int = 0,
     precision_horizon: int | None = None,
     processes: str | None = None,
+    realtime: bool = False,
+    speed: float = 1.0,
 ) -> int:
     """Record every message of a run into an MCAP file (and its Foxglove channels) until
     the run ends, SIGTERM or Ctrl-C; segment files with --segment-mib.
@@ -44,6 +46,9 @@ def record(
             relay role loads no SciPy: computing K here would slow every (re)start.
         processes: the agents of each agent process (process names, e.g. 0..3,4..6), for
             the file's metadata.
+        realtime: a real-time run: its timing (mode, period, deadline, late rule, clock)
+            goes into the metadata, and every agent's last AgentStep completes the record.
+        speed: real time: the run's speed (period dt / speed).
     """
     groups = processes_flag(processes)
     if segment_mib < 0:
@@ -58,6 +63,7 @@ def record(
             segment_bytes=segment_mib << 20,
             precision_horizon=precision_horizon,
             processes=groups,
+            speed=speed if realtime or sc.run.realtime else None,
         )
         n = record_until_stopped(rec, life)
         files = rec.log.paths

@@ -8,7 +8,6 @@ from testudo.frontend.commands.arg_types import EndpointList, ScenarioArg
 from testudo.frontend.commands.flags import run_id_flag
 from testudo.frontend.launcher import Launch, launch
 from testudo.model.errors import UsageError
-from testudo.model.scenario import load_scenario
 
 
 def run(
@@ -34,6 +33,8 @@ def run(
     tls_key: Path | None = None,
     segment_mib: int = 0,
     proxy_in_hub: bool = False,
+    realtime: bool = False,
+    speed: float = 1.0,
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -65,16 +66,15 @@ def run(
         proxy_in_hub: the hub's process hosts the attack proxy: a packet takes 2 hops instead
             of 4 (faster lockstep on graphs with cycles); a dead hub then ends the run, where a
             proxy process of its own is restarted.
+        realtime: wall-clock real time (also when the file says run.mode = "realtime"): a
+            tick every period, each packet judged against its receiver's deadline, a frozen
+            agent catching up (docs/realtime.md); warns once if over 10 % come late.
+        speed: real time: run this many times faster than dt (the period is dt / speed).
     """
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key go together")
 
     run_id_flag(run_id or "x")
-    if load_scenario(scenario).run.realtime:
-        raise UsageError(
-            f'{scenario}: run.mode = "realtime": real time over processes is not built yet; '
-            "`testudo simulate --realtime` runs the timing model in process (docs/realtime.md)"
-        )
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
     if step_timeout <= 0:
@@ -101,5 +101,7 @@ def run(
             tls_key=tls_key,
             segment_mib=segment_mib,
             proxy_in_hub=proxy_in_hub,
+            realtime=realtime,
+            speed=speed,
         )
     )

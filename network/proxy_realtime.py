@@ -1,0 +1,209 @@
+"""The attack proxy in real time: each packet forwarded as soon as its fate is decided.
+
+The same proxy as network/proxy.py (the guard, the seeded AttackModel decided in step order
+with the live commands applied first, delivery by testudo.agents.delivery.inbox), with one
+change of schedule (docs/realtime.md): it does not wait for a step's other packets. A packet
+batch that comes is decided packet by packet and receiver by receiver at once, and each
+receiver process gets what is for it as one InboxBatch (an inbox per follower it hosts, with
+the sender's `sent_ns`): the packet as the attack delivers it, or the word that the attack
+dropped it. A latency attack ([[attack.latency]], drawn with testudo.agents.timing.LatencyDraw
+in step order, one draw per model, edge and step, so a record replays) holds the packet that
+long on the proxy's clock, and an [[attack.delay]] of tau steps tau periods more; nothing
+else is held, and nothing is lost but what the attack drops.
+
+Step k's proxy/step record goes out once every agent's packet of step k came, or CLOSE_PERIODS
+periods (at least CLOSE_MIN_S) after its first packet came: a frozen agent misses steps and
+sends nothing, and the proxy does not wait for it. After the last step it forwards what it
+still holds (past the run's end: "held"), puts its end word (an InboxBatch of step T, no
+inbox) to every process with followers, then the summary. Live SwitchModel / TuneModel with a
+latency model's name switch or retune that model from the next step decided; a live Stall
+is the agent process's to apply (network/agent_realtime.py): the proxy only checks its agent.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import queue
+import time
+
+from testudo.agents.delivery import Delivery, inbox
+from testudo.agents.timing import LatencyDraw, Timing
+from testudo.model.errors import CommandError, MessageError
+from testudo.model.messages import (
+    Applied,
+    AttackCommand,
+    Inbox,
+    InboxBatch,
+    Packet,
+    PacketBatch,
+    ProxySummary,
+    Stall,
+    SwitchModel,
+    TuneModel,
+    decode,
+    encode,
+)
+from testudo.network.proxy import Proxy, inbox_record, step_record
+
+CLOSE_PERIODS = 3
+CLOSE_MIN_S = 0.1
+
+
+class RealtimeProxy(Proxy):
+    """The proxy of a real-time run of period `period_ns` (Proxy's other arguments)."""
+
+    def __init__(self, *args, period_ns: int, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.timing = Timing.with_period(self.sc, period_ns)
+        self.latency = LatencyDraw(self.sc)
+        self._lat: dict[int, list[int]] = {}  # step -> hold per edge (ns), in Links order
+        self._edge = {p: e for e, p in enumerate(self.links.pairs)}
+        self._first: dict[int, int] = {}  # step -> when its first packet came (ns)
+        self._given: dict[int, list[Delivery]] = {}  # step -> its deliveries so far
+        self._held: list[tuple[int, int, str, bytes]] = []  # (due ns, seq, process, batch)
+        self._seq = itertools.count()
+        self._close_ns = max(CLOSE_PERIODS * period_ns, round(CLOSE_MIN_S * 1e9))
+        self._batch_sent: int | None = None
+        self._now: dict[str, list[Inbox]] = {}
+
+    # --- deciding ---------------------------------------------------------------------------
+
+    def _decision(self, k: int):
+        while self._next_decision <= k:
+            j = self._next_decision
+            self._apply_commands(j)
+            self._decisions[j] = d = self.model.decide(j)
+            ms = self.latency.ms(j)
+            tau = [0] * len(ms) if d.tau is None else [int(t) for t in d.tau]
+            P = self.timing.period_ns
+            self._lat[j] = [round(v * 1e6) + t * P for v, t in zip(ms.tolist(), tau, strict=True)]
+            self._next_decision += 1
+        return self._decisions[k]
+
+    def _apply_commands(self, k: int) -> None:
+        """The live commands before step k: a latency model's by its name, a Stall checked
+        (its agent applies it), the rest as in lockstep."""
+        rest = []
+        for raw in self._commands:
+            try:
+                cmd = decode(raw, AttackCommand)
+            except MessageError:
+                rest.append(raw)
+                continue
+            named = isinstance(cmd, SwitchModel | TuneModel) and cmd.model in self.latency.names
+            if not (named or isinstance(cmd, Stall)):
+                rest.append(raw)
+                continue
+            try:
+                if isinstance(cmd, Stall):
+                    if cmd.agent not in self._everyone:
+                        raise CommandError(f"agent: {cmd.agent!r} is not an agent id")
+                    continue  # applied (and recorded) by the agent's own process
+                msg = Applied(k, self.latency.command(cmd))
+            except CommandError as exc:
+                msg = Applied(k, error=str(exc), raw=raw.decode(errors="replace"))
+            self._pub_applied.put(encode(msg))
+        self._commands = rest
+        super()._apply_commands(k)
+
+    def _take(self, key: str, payload: bytes, k: int, *, copy: bool = False) -> None:
+        try:
+            self._batch_sent = decode(payload, PacketBatch).sent_ns
+        except MessageError:
+            self._batch_sent = None  # the guard refuses it
+        super()._take(key, payload, k, copy=copy)
+        sent = self._batch_sent
+        for process, boxes in self._now.items():
+            batch = InboxBatch(boxes[0].step, boxes, sent)
+            self._out.put(self._pub_inbox[process], encode(batch))
+        self._now = {}
+
+    def _accept(self, p: Packet) -> None:
+        """Packet p decided for each of its receivers at once: forwarded now, or held."""
+        now = time.monotonic_ns()
+        self._pending.setdefault(p.step, {})[p.sender] = p
+        self._first.setdefault(p.step, now)
+        decision = self._decision(p.step)
+        hold = self._lat[p.step]
+        for r in self._hears[p.sender]:
+            d = inbox(self.links, r, {p.sender: p}, decision)
+            self._given.setdefault(p.step, []).append(d)
+            box = inbox_record(p.step, d, [], [])
+            process, wait = self._home[r], hold[self._edge[(p.sender, r)]]
+            if wait <= 0 or d.dropped:
+                self._now.setdefault(process, []).append(box)
+            else:
+                data = encode(InboxBatch(p.step, [box], self._batch_sent))
+                heapq.heappush(self._held, (now + wait, next(self._seq), process, data))
+
+    # --- the run ----------------------------------------------------------------------------
+
+    def _release(self, until: int | None) -> None:
+        """Forward the held packets due by `until` (None: all of them)."""
+        while self._held and (until is None or self._held[0][0] <= until):
+            _, _, process, data = heapq.heappop(self._held)
+            self._out.put(self._pub_inbox[process], data)
+
+    def _close(self, k: int) -> None:
+        decision = self._decision(k)
+        del self._decisions[k]
+        self._lat.pop(k, None)
+        self._first.pop(k, None)
+        packets = self._pending.pop(k, {})
+        missing = sorted(self._everyone - packets.keys())
+        for j in missing:
+            self.missing_steps[j] += 1
+        step = step_record(decision, self._given.pop(k, []), link=self.model.scope == "link",
+                           missing=missing)  # fmt: skip
+        self._out.put(self._pub_step, encode(step))
+        self.stats.add(decision.attacked)
+
+    def _due(self, k: int, now: int) -> bool:
+        """Whether step k's record is due: every packet in, or its time is up."""
+        have = self._pending.get(k)
+        if have is None:  # none came (every agent frozen): once a later step has come
+            later = [s for s in self._first if s > k]
+            return bool(later) and now >= self._first[min(later)] + self._close_ns
+        return len(have) == len(self._everyone) or now >= self._first[k] + self._close_ns
+
+    def run(self) -> bool:
+        k, T = self.start_step, self.sc.run.steps
+        while k < T:
+            now = time.monotonic_ns()
+            wake = [now + 200_000_000]
+            if self._held:
+                wake.append(self._held[0][0])
+            if k in self._first:
+                wake.append(self._first[k] + self._close_ns)
+            try:
+                kind, key, payload = self._events.get(timeout=max(0, min(wake) - now) / 1e9)
+            except queue.Empty:
+                if self.life.done():
+                    return False
+            else:
+                if kind == "command":
+                    self._commands.append(payload)
+                elif kind == "hub":
+                    if self.hub.resend_due():
+                        self._out.again()
+                elif kind in ("packet", "copy"):
+                    self._take(key, payload, k, copy=kind == "copy")
+            now = time.monotonic_ns()
+            self._release(now)
+            while k < T and self._due(k, now):
+                self._close(k)
+                k += 1
+        self._release(None)  # past the run's end: their receivers record them as held
+        for process in self._boxes:
+            self._out.put(self._pub_inbox[process], encode(InboxBatch(T, [])))
+        summary = ProxySummary(
+            steps=self.stats.steps,
+            max_burst=self.sc.attack.max_burst,
+            receivers=self.stats.receivers(self.sc),
+            rejected=dict(self.guard.counts),
+            missing_steps={str(j): n for j, n in self.missing_steps.items() if n},
+            start_step=self.start_step,
+        )
+        self._pub_summary.put(encode(summary))
+        return True
