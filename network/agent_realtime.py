@@ -45,7 +45,7 @@ from testudo.model.messages import (
     encode,
 )
 from testudo.network.clock import boot_id
-from testudo.network.session import reliable_publisher
+from testudo.network.session import express_publisher, reliable_publisher
 
 END_WAIT_S = 5.0  # after the last step, the longest wait for the proxy's end word
 CLOCK = "monotonic"
@@ -76,7 +76,7 @@ class RealtimeAgents:
         self.pub_step = {i: reliable_publisher(s, names.agent_step(rid, i)) for i in mine}
         self.pub_applied = {i: reliable_publisher(s, names.applied(rid, f"agent/{i}"))
                             for i in mine}  # fmt: skip
-        self.pub_packets = reliable_publisher(s, names.packets(rid, host.process))
+        self.pub_packets = express_publisher(s, names.packets(rid, host.process))
         self.pub_states = reliable_publisher(s, names.states(rid, host.process))
         self.last: list[AgentStep] = []  # the last step's records: put at the very end
         host.on_inbox, host.on_command = self.on_inbox, self.on_command

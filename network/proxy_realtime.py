@@ -26,9 +26,13 @@ import heapq
 import itertools
 import queue
 import time
+from collections.abc import Sequence
+
+import zenoh
 
 from testudo.agents.delivery import Delivery, inbox
 from testudo.agents.timing import LatencyDraw, Timing
+from testudo.logformat import names
 from testudo.model.errors import CommandError, MessageError
 from testudo.model.messages import (
     Applied,
@@ -44,17 +48,33 @@ from testudo.model.messages import (
     decode,
     encode,
 )
+from testudo.model.scenario import Scenario
 from testudo.network.proxy import Proxy, inbox_record, step_record
+from testudo.network.role import Lifetime
+from testudo.network.session import express_publisher
 
 CLOSE_PERIODS = 3
 CLOSE_MIN_S = 0.1
 
 
 class RealtimeProxy(Proxy):
-    """The proxy of a real-time run of period `period_ns` (Proxy's other arguments)."""
+    """The proxy of a real-time run of period `period_ns` on an open session."""
 
-    def __init__(self, *args, period_ns: int, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        sc: Scenario,
+        life: Lifetime,
+        *,
+        period_ns: int,
+        processes: Sequence[Sequence[int]] | None = None,
+    ) -> None:
+        super().__init__(session, run_id, sc, life, processes=processes)
+        for pub in self._pub_inbox.values():  # sent at once, not batched (session.py)
+            pub.undeclare()
+        self._pub_inbox = {P: express_publisher(session, names.inboxes(run_id, P))
+                           for P in self._boxes}  # fmt: skip
         self.timing = Timing.with_period(self.sc, period_ns)
         self.latency = LatencyDraw(self.sc)
         self._lat: dict[int, list[int]] = {}  # step -> hold per edge (ns), in Links order

@@ -26,6 +26,23 @@ from testudo.model.messages import ScenarioReply, decode, encode
 from testudo.model.scenario import Scenario, load_scenario, parse_scenario
 from testudo.network.session import Endpoints, open_session
 
+PRIORITY_ENV = "TESTUDO_NICE"  # real time: the launcher asks its roles for this nice value
+
+
+def take_priority(environ=os.environ) -> str | None:
+    """Real time: raise this process's priority to the nice value in PRIORITY_ENV (the
+    launcher sets it for a real-time run's roles). Call it before opening a session: Zenoh's
+    threads inherit it. A loaded machine then delays the run's steps less (a tick's wake-up,
+    a packet's hops). Returns the one line to log when the system refuses (not root)."""
+    want = environ.get(PRIORITY_ENV)
+    if not want:
+        return None
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, int(want))
+    except (OSError, ValueError) as exc:
+        return f"real time: kept the normal priority (nice {want} refused: {exc})"
+    return None
+
 
 class Lifetime:
     """Stop flag (SIGTERM, SIGINT, or the parent's death) for a role's main loop."""

@@ -84,3 +84,14 @@ def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
     )
+
+
+def express_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A reliable, blocking publisher that Zenoh sends at once, never batched with the next
+    message: real time's packets and inboxes, where a message waiting for company is late."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        express=True,
+    )

@@ -466,15 +466,31 @@ def test_receiver_timing_as_a_process_would_drive_it(late: str) -> None:
     assert rt.finish() == ()
 
 
-def test_run_refuses_a_real_time_file_until_the_process_driver_exists(tmp_path, capsys) -> None:
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["--pace", "20"], "--pace: not in a real-time run"),
+        (["--restart"], "--restart: not in a real-time run"),
+        (["--speed", "0"], "--speed: must be positive, got 0"),
+    ],
+)
+def test_run_refuses_what_a_real_time_run_cannot_do_in_one_line(tmp_path, capsys, args,
+                                                                 match) -> None:  # fmt: skip
     src = tmp_path / "s.toml"
     src.write_text(PAIR.format(late="drop", ms=5))
-    assert main(["run", str(src), "--no-dashboard", "--out", str(tmp_path / "o")]) == 2
+    out = tmp_path / "o"
+    assert main(["run", str(src), "--no-dashboard", "--out", str(out), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f'testudo: error: {src}: run.mode = "realtime": real time over processes is '
-                   "not built yet; `testudo simulate --realtime` runs the timing model in "
-                   "process (docs/realtime.md)"]  # fmt: skip
-    assert not (tmp_path / "o").exists()
+    assert err == [f"testudo: error: {match}" + err[0].split(match, 1)[1]]
+    assert not (out / "run.mcap").exists()
+
+
+def test_run_refuses_speed_in_lockstep(tmp_path, capsys) -> None:
+    out = tmp_path / "o"
+    assert main(["run", "formation-wedge", "--speed", "5", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        'testudo: error: --speed: only in real time (--realtime or run.mode = "realtime")'
+    )
 
 
 def test_latency_reach_by_links_and_by_senders() -> None:

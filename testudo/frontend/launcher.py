@@ -61,7 +61,7 @@ from testudo.model.scenario import Scenario, load_scenario
 from testudo.network import security
 from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
-from testudo.network.role import AliveWatch, Lifetime, declare_alive
+from testudo.network.role import PRIORITY_ENV, AliveWatch, Lifetime, declare_alive
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
@@ -69,6 +69,7 @@ RECORDER_S = 15.0  # the recorder may need to drain
 STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 HUB_RESTARTS = 5  # a hub that dies more often ends the run
+REALTIME_NICE = -10  # real time: the nice value of the roles on a step's path (root only)
 LATE_WARN = 0.10  # real time: run warns once when the late rate passes this
 SMALL_FLEET = 16  # up to this many agents, one process each by default (the most isolation)
 PROCESSES_PER_CORE = 1  # a larger fleet's agent processes by default, per core
@@ -150,8 +151,7 @@ def _check(cfg: Launch, sc: Scenario) -> None:
         if cfg.speed != 1.0:
             raise UsageError('--speed: only in real time (--realtime or run.mode = "realtime")')
         return
-    for flag, on in (("--pace", cfg.pace > 0), ("--proxy-in-hub", cfg.proxy_in_hub),
-                     ("--restart", cfg.restart)):  # fmt: skip
+    for flag, on in (("--pace", cfg.pace > 0), ("--restart", cfg.restart)):
         if on:
             raise UsageError(f"{flag}: not in a real-time run (the period is the pace, and a "
                              "real-time agent does not rejoin)")  # fmt: skip
@@ -197,6 +197,8 @@ class _Run:
         suffix = f".{restarts}" if restarts else ""
         log = open(self.logs / f"{role.replace('/', '-')}{suffix}.log", "wb")  # noqa: SIM115
         child_env = dict(self.env, **(env or {}))
+        if self.sc.run.realtime and role not in ("dashboard", "recorder"):
+            child_env[PRIORITY_ENV] = str(REALTIME_NICE)  # on the step's path: first served
         if self.creds is not None and user is not None:
             child_env.update(self.creds.env(user))  # the path of its own file, no secret
         proc = subprocess.Popen(
@@ -377,7 +379,7 @@ def _drive(run: _Run, life) -> int:
         log = security.ACL_LOG if cfg.acl_log else security.ACL_LOG.split(",")[1]
         router_env = {"RUST_LOG": log, "NO_COLOR": "1"}
     if cfg.proxy_in_hub:
-        router += ["--proxy", "--step-timeout", str(cfg.step_timeout)]
+        router += ["--proxy", "--step-timeout", str(cfg.step_timeout), *run.realtime_args()]
     run.start("router", router, finite=False, env=router_env)
     # The roles start while the hub starts (each retries until it listens): their imports
     # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.

@@ -12,6 +12,7 @@ testudo/frontend/commands/arg_types.py).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,7 +22,13 @@ from testudo.logformat import names
 from testudo.model.errors import UsageError
 from testudo.model.scenario import Scenario
 from testudo.network import security
-from testudo.network.role import Lifetime, linger_for_the_record, open_client, resolve_scenario
+from testudo.network.role import (
+    Lifetime,
+    linger_for_the_record,
+    open_client,
+    resolve_scenario,
+    take_priority,
+)
 from testudo.network.session import Endpoints
 
 # A repeatable flag of a role (--connect A --connect B): testudo.frontend.cli parses the roles'
@@ -103,6 +110,9 @@ def run_role(
     (testudo.network.role.linger_for_the_record)."""
     run_id = run_id_flag(run_id)
     life = Lifetime()
+    refused = take_priority()
+    if refused:
+        print(refused, file=sys.stderr, flush=True)
     # the launcher starts the roles with the hub: under load the hub may take a while to listen
     session = open_client(
         endpoints(connect, listen, cfg=cfg, tls_ca=tls_ca), timeout=CONNECT_S, life=life

@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 import threading
 from pathlib import Path
 
 import zenoh
 
+from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, endpoints, processes_flag, run_id_flag
 from testudo.model.errors import UsageError
 from testudo.model.scenario import load_scenario
 from testudo.network import security
 from testudo.network.proxy import Proxy
-from testudo.network.role import Lifetime, declare_alive, serve_scenario
+from testudo.network.proxy_realtime import RealtimeProxy
+from testudo.network.role import Lifetime, declare_alive, serve_scenario, take_priority
 from testudo.network.session import open_session
 
 
@@ -33,6 +36,8 @@ def router(
     start_step: int = 0,
     cfg: Repeatable = (),
     processes: str | None = None,
+    realtime: bool = False,
+    speed: float = 1.0,
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.
@@ -57,6 +62,8 @@ def router(
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
         processes: the agents of each agent process (process names, e.g. 0..3,4..6): served
             with the scenario, and the hosted proxy's (default: one process per agent).
+        realtime: the hosted proxy runs in real time (docs/realtime.md).
+        speed: real time: the run's speed (period dt / speed).
     """
     groups = processes_flag(processes)
     if scenario is not None and run_id is None:
@@ -71,6 +78,9 @@ def router(
         raise UsageError(f"--start-step: must be at least 0, got {start_step}")
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key: give both or neither")
+    refused = take_priority()  # a real-time run's hub (before its session's threads start)
+    if refused:
+        print(refused, file=sys.stderr, flush=True)
     zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed) if scenario else None
     life = Lifetime()
@@ -92,8 +102,18 @@ def router(
         hosted = None
         if proxy and sc is not None and run_id is not None:
             try:
-                hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
-                               start_step=start_step, processes=groups)  # fmt: skip
+                if realtime or sc.run.realtime:
+                    hosted = RealtimeProxy(
+                        session,
+                        run_id,
+                        sc,
+                        life,
+                        processes=groups,
+                        period_ns=Timing.of(sc, speed=speed).period_ns,
+                    )
+                else:
+                    hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
+                                   start_step=start_step, processes=groups)  # fmt: skip
             except ValueError as exc:
                 raise UsageError(f"--processes: {exc}") from None
             threading.Thread(target=hosted.run, name="proxy", daemon=True).start()

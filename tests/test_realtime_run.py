@@ -1,0 +1,216 @@
+"""`testudo run --realtime`: wall-clock runs over Zenoh processes (docs/realtime.md).
+
+Each test runs formation-wedge for a few dozen steps at a 20 ms period (50 Hz) as real
+processes, then checks the record against the timing model (fate_problems: every step of every
+agent, every packet's fate) and replays its fates in process (testudo.agents.realtime with
+the record's RecordedTiming): the states must be the run's bit for bit. The late-rate bounds
+are loose on purpose (the mechanism, not the machine: `testudo bench` has the figures).
+Waits are on events with deadlines; the one timed wait is the length of a SIGSTOP itself.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import threading
+
+import numpy as np
+import psutil
+import pytest
+from test_runtime import ROOT, cli, leftovers
+
+from testudo.agents.realtime import run_realtime
+from testudo.agents.timing import fate_problems
+from testudo.analysis.metrics import analyse
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import fates_of, recorded_timing, timing_report
+from testudo.logformat import names
+from testudo.model.messages import AgentStep, Applied, Stall, decode, encode
+from testudo.model.scenario import load_scenario
+from testudo.network.role import open_client
+from testudo.network.session import Endpoints, free_port
+
+pytestmark = pytest.mark.zenoh
+
+WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
+STEPS = 60
+
+
+def wedge_file(tmp_path, extra: str = "", *, late: str = "drop"):
+    """formation-wedge in real time at 20 ms, with extra attack tables."""
+    text = WEDGE.read_text()
+    keys = f'dt = 0.02\nmode = "realtime"\nlate = "{late}"'
+    text = re.sub(r"^dt = .*$", keys, text, count=1, flags=re.M)
+    path = tmp_path / "wedge-rt.toml"
+    path.write_text(text + "\n" + extra)
+    return path
+
+
+def start(tmp_path, scenario, *args: str, steps: int = STEPS, port: int | None = None):
+    run_id = f"rt{os.getpid()}{free_port()}"
+    extra = ["--no-auth", "--port", str(port)] if port else []
+    proc = subprocess.Popen(
+        cli("run", str(scenario), "--steps", str(steps), "--out", str(tmp_path / "run"),
+            "--run-id", run_id, "--no-dashboard", "--quiet", *extra, *args),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    return proc, run_id
+
+
+def done(proc, run_id) -> str:
+    try:
+        out, err = (b.decode() for b in proc.communicate(timeout=180))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == 0, out + err
+    assert leftovers(run_id) == []
+    return err
+
+
+def checked(tmp_path, scenario):
+    """The record, its timing report; asserts the timing model holds and --fates is exact."""
+    rec = read_run(tmp_path / "run" / "run.mcap")
+    assert rec.steps == rec.run_info["steps"]
+    fates, steps = fates_of(rec)
+    period = rec.run_info["timing"]["period_ns"]
+    assert fate_problems(rec.scenario, fates, steps, rec.steps, period_ns=period) == []
+    sc = load_scenario(scenario).as_realtime().with_overrides(steps=rec.steps)
+    again = run_realtime(sc, recorded_timing(rec))
+    for name in ("x", "z", "x_hat", "u"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(rec, name), err_msg=name)
+    return rec, timing_report(rec)
+
+
+@pytest.mark.parametrize("attack", [False, True])
+def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool) -> None:
+    text = WEDGE.read_text()
+    if not attack:
+        text = text.replace("probability = 0.3", "probability = 0.0")
+    path = tmp_path / "wedge.toml"
+    path.write_text(text)  # a lockstep file: --realtime --speed 5 makes it 50 Hz
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5")
+    err = done(proc, run_id)
+    _, t = checked(tmp_path, path)
+    assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
+    assert t["late_rate"] < 0.05, t["per_link"]
+    assert "late" not in err  # no warning under 10 %
+    dropped = sum(link["dropped"] for link in t["per_link"])
+    assert (dropped > 0) == attack
+    assert all(a["steps_recorded"] == STEPS for a in t["per_agent"])
+
+
+@pytest.mark.parametrize("late", ["drop", "use"])
+def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
+    path = wedge_file(tmp_path, "[[attack.latency]]\ntargets = [3]\nms = 30\n", late=late)
+    proc, run_id = start(tmp_path, path)
+    err = done(proc, run_id)
+    rec, t = checked(tmp_path, path)
+    others = [0, 0]  # late, passed the attack: over the other links
+    for link in t["per_link"]:
+        if link["receiver"] == 3:
+            assert link["late_rate"] == 1.0
+            assert link["latency_ms_p50"] >= 30.0
+        else:
+            others[0] += link["late"]
+            others[1] += link["packets"] - link["dropped"]
+    assert others[0] / others[1] < 0.05, t["per_link"]
+    r3 = next(r for r in t["per_receiver"] if r["receiver"] == 3)
+    assert r3["bound_exceeded"] and r3["burst_bound"] == 3
+    words = analyse(rec)["timing"]["sentences"]
+    assert f"Theorem 1 assumes bursts of at most d = 3; receiver 3 saw {STEPS}" in words[0]
+    assert "link 2 -> 3: 100 % of its packets late" in " ".join(words)
+    assert err.count("warning") <= 1  # 1 of 8 links late: 12 %, one line
+    if late == "use":  # an older packet used, with its true age, at a later step it came by
+        fates = [f for f in fates_of(rec)[0] if f.receiver == 3]
+        assert any(f.used is not None and f.used > f.step for f in fates)
+
+
+def _stall_checks(t, stalled: int, *, near: int = 25) -> None:
+    per = {a["agent"]: a for a in t["per_agent"]}
+    assert abs(per[stalled]["missed_steps"] - near) <= 3, per[stalled]
+    for a, row in per.items():
+        assert row["steps_recorded"] == STEPS + 20  # every step of every agent
+        if a != stalled:
+            assert row["overruns"] / row["steps_recorded"] < 0.05, row
+    for link in t["per_link"]:
+        if link["sender"] == stalled:  # missing over about 25 steps (and late on a busy host)
+            assert abs(link["missing"] - near) <= 3, link
+
+
+def test_a_file_stall_of_500_ms_at_20_ms(tmp_path) -> None:
+    path = wedge_file(tmp_path, "[[attack.stall]]\nagent = 2\nstep = 15\nms = 500\n")
+    proc, run_id = start(tmp_path, path, steps=STEPS + 20)
+    done(proc, run_id)
+    rec, t = checked(tmp_path, path)
+    _stall_checks(t, 2)
+    missed = [a.step for a in fates_of(rec)[1] if a.agent == 2 and a.missed]
+    assert missed == list(range(15, 40))  # the ticks in [t_15, t_15 + 500 ms)
+    assert not any(a.missed for a in fates_of(rec)[1] if a.agent == 2 and a.step >= 40)
+
+
+class Watch:
+    """The run's AgentStep and Applied records as they come (an open run: no credentials)."""
+
+    def __init__(self, port: int, run_id: str) -> None:
+        self.session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=60)
+        self.run_id, self.step, self.applied = run_id, -1, []
+        self.reached, self.got_applied = threading.Event(), threading.Event()
+        self.at = 15
+        self.subs = [
+            self.session.declare_subscriber(names.name(run_id, "agent", "*", "timing"),
+                                            self._on_step),
+            self.session.declare_subscriber(names.applied(run_id, "agent/*"), self._on_applied),
+        ]  # fmt: skip
+
+    def _on_step(self, sample) -> None:
+        a = decode(sample.payload.to_bytes(), AgentStep)
+        if a.agent == 1 and a.step >= self.at:
+            self.reached.set()
+
+    def _on_applied(self, sample) -> None:
+        self.applied.append(decode(sample.payload.to_bytes(), Applied))
+        self.got_applied.set()
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _agent_pid(run_id: str, agent: int) -> int:
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        if "agent" in cmd and run_id in cmd and cmd[cmd.index("--ids") + 1] == str(agent):
+            return p.pid
+    raise AssertionError(f"no process of agent {agent}")
+
+
+@pytest.mark.parametrize("how", ["sigstop", "live"])
+def test_a_stall_by_sigstop_or_a_live_command(tmp_path, how: str) -> None:
+    """500 ms frozen at 20 ms: a real SIGSTOP / SIGCONT, or the live Stall command."""
+    path = wedge_file(tmp_path)
+    port = free_port()
+    proc, run_id = start(tmp_path, path, steps=STEPS + 20, port=port)
+    watch = Watch(port, run_id)
+    try:
+        assert watch.reached.wait(120), "the run did not reach step 15"
+        if how == "sigstop":
+            pid = _agent_pid(run_id, 2)
+            os.kill(pid, signal.SIGSTOP)
+            threading.Event().wait(0.5)  # the stall itself, not a synchronisation
+            os.kill(pid, signal.SIGCONT)
+        else:
+            watch.session.put(names.attack_control(run_id), encode(Stall(2, 500.0)))
+            assert watch.got_applied.wait(60)
+            assert watch.applied[0].command == Stall(2, 500.0)
+        done(proc, run_id)
+    finally:
+        watch.close()
+    rec, t = checked(tmp_path, path)
+    _stall_checks(t, 2)
+    if how == "live":
+        assert any(isinstance(m, Applied) for m in rec.other["agent/2/applied"])
