@@ -101,6 +101,17 @@ def judge(arrival_ns: int | None, deadline_ns: int, *, dropped: bool = False) ->
     return ON_TIME if arrival_ns <= deadline_ns else LATE
 
 
+def late_rate(fates: Iterable[PacketFate]) -> float:
+    """The share of the packets the attack let through that came late (or never: held), as
+    testudo.analysis.timing counts it over every link."""
+    passed = late = 0
+    for f in fates:
+        if f.fate != DROPPED:
+            passed += 1
+            late += f.fate in (LATE, HELD)
+    return late / passed if passed else 0.0
+
+
 def missed_steps(scenario: Scenario) -> dict[int, frozenset[int]]:
     """step -> the agents a stall keeps from running at it ([[attack.stall]])."""
     timing = Timing.of(scenario)

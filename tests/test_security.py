@@ -220,7 +220,9 @@ def test_acl_gives_an_agent_only_its_own_put_keys() -> None:
         ]
         for p in acl["policies"]
     }
-    assert puts == {"agent-3": [names.packets(RUN, "3"), names.states(RUN, "3")], "recorder": []}
+    timing = [names.packet_fate(RUN, 3), names.agent_step(RUN, 3), names.applied(RUN, "agent/3")]
+    assert puts == {"agent-3": [names.packets(RUN, "3"), names.states(RUN, "3"), *timing],
+                    "recorder": []}  # fmt: skip
     packed = security.access_control(RUN, ["agent-1..3"])
     packed_puts = [
         k
@@ -228,7 +230,9 @@ def test_acl_gives_an_agent_only_its_own_put_keys() -> None:
         if "put" in r["messages"] and r["flows"] == ["ingress"]
         for k in r["key_exprs"]
     ]
-    assert packed_puts == [names.packets(RUN, "1..3"), names.states(RUN, "1..3")]
+    per = [k for i in (1, 2, 3) for k in (names.packet_fate(RUN, i), names.agent_step(RUN, i),
+                                          names.applied(RUN, f"agent/{i}"))]  # fmt: skip
+    assert packed_puts == [names.packets(RUN, "1..3"), names.states(RUN, "1..3"), *per]
 
 
 # --- the run's router -------------------------------------------------------------------------

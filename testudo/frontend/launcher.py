@@ -41,13 +41,15 @@ from rich.progress import Progress
 from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
+from testudo.agents.timing import late_rate
 from testudo.analysis.reader import read_run
-from testudo.analysis.timing import is_realtime, timing_report
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
 from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
 from testudo.model.messages import (
+    AgentStep,
     Event,
+    PacketFate,
     ProxyStep,
     ProxySummary,
     State,
@@ -620,13 +622,17 @@ def _print_summary(run: _Run) -> None:
         rate = f", {(data.steps - 1) / (last - first):.0f} steps/s after start-up"
     print(f"  steps completed: {data.steps} of {run.sc.run.steps}{rate}")
     print(f"  messages recorded: {data.messages}")
-    if is_realtime(data):
-        t = timing_report(data)
-        missed = sum(a["missed_steps"] for a in t["per_agent"])
-        print(f"  real time at {t['period_ms']:g} ms: late rate {t['late_rate']:.3f}, "
+    timing = data.run_info.get("timing")
+    if isinstance(timing, dict) and timing.get("mode") == "realtime":
+        # the record's fates and steps (analysis.timing has the rest; it loads SciPy)
+        got = {part: [m for key, ms in data.other.items() if key.endswith(part) for m in ms]
+               for part in ("/fate", "/timing")}  # fmt: skip
+        rate = late_rate(m for m in got["/fate"] if isinstance(m, PacketFate))
+        missed = sum(1 for m in got["/timing"] if isinstance(m, AgentStep) and m.missed)
+        print(f"  real time at {timing['period_ms']:g} ms: late rate {rate:.3f}, "
               f"{missed} agent steps missed")  # fmt: skip
-        if t["late_rate"] > LATE_WARN:
-            print(late_warning(t["late_rate"], t["period_ms"]), file=sys.stderr, flush=True)
+        if rate > LATE_WARN:
+            print(late_warning(rate, timing["period_ms"]), file=sys.stderr, flush=True)
     if run.summary:
         models = run.sc.attack.models
         for r, a in run.summary.receivers.items():
