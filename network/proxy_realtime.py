@@ -12,10 +12,12 @@ long on the proxy's clock, and an [[attack.delay]] of tau steps tau periods more
 else is held, and nothing is lost but what the attack drops.
 
 Step k's proxy/step record goes out once every agent's packet of step k came, or CLOSE_PERIODS
-periods (at least CLOSE_MIN_S) after its first packet came: a frozen agent misses steps and
-sends nothing, and the proxy does not wait for it. After the last step it forwards what it
-still holds (past the run's end: "held"), puts its end word (an InboxBatch of step T, no
-inbox) to every process with followers, then the summary. Live SwitchModel / TuneModel with a
+periods after its first packet came, or once a packet of step k + CLOSE_PERIODS came: a frozen
+agent misses steps and sends nothing, and the proxy does not wait for it (nor fall behind the
+agents when many steps miss packets: a packet beyond the guard's window would be refused).
+After the last step it forwards what it still holds (past the run's end: "held"), puts its
+end word (an InboxBatch of step T, no inbox) to every process with followers, then the
+summary. Live SwitchModel / TuneModel with a
 latency model's name switch or retune that model from the next step decided; a live Stall
 is the agent process's to apply (network/agent_realtime.py): the proxy only checks its agent.
 """
@@ -54,7 +56,6 @@ from testudo.network.role import Lifetime
 from testudo.network.session import express_publisher
 
 CLOSE_PERIODS = 3
-CLOSE_MIN_S = 0.1
 
 
 class RealtimeProxy(Proxy):
@@ -83,7 +84,8 @@ class RealtimeProxy(Proxy):
         self._given: dict[int, list[Delivery]] = {}  # step -> its deliveries so far
         self._held: list[tuple[int, int, str, bytes]] = []  # (due ns, seq, process, batch)
         self._seq = itertools.count()
-        self._close_ns = max(CLOSE_PERIODS * period_ns, round(CLOSE_MIN_S * 1e9))
+        self._close_ns = CLOSE_PERIODS * period_ns
+        self._newest = -1  # the newest step a packet came for
         self._batch_sent: int | None = None
         self._now: dict[str, list[Inbox]] = {}
 
@@ -144,6 +146,7 @@ class RealtimeProxy(Proxy):
         now = time.monotonic_ns()
         self._pending.setdefault(p.step, {})[p.sender] = p
         self._first.setdefault(p.step, now)
+        self._newest = max(self._newest, p.step)
         decision = self._decision(p.step)
         hold = self._lat[p.step]
         for r in self._hears[p.sender]:
@@ -180,9 +183,12 @@ class RealtimeProxy(Proxy):
         self.stats.add(decision.attacked)
 
     def _due(self, k: int, now: int) -> bool:
-        """Whether step k's record is due: every packet in, or its time is up."""
+        """Whether step k's record is due: every packet in, its time is up, or the agents
+        are CLOSE_PERIODS steps further on."""
+        if self._newest >= k + CLOSE_PERIODS:
+            return True
         have = self._pending.get(k)
-        if have is None:  # none came (every agent frozen): once a later step has come
+        if have is None:  # none came (every agent frozen): once a later step's time is up
             later = [s for s in self._first if s > k]
             return bool(later) and now >= self._first[min(later)] + self._close_ns
         return len(have) == len(self._everyone) or now >= self._first[k] + self._close_ns

@@ -29,6 +29,12 @@ KEYS = (
     "recorder_lost",
     "proxy_added_latency_us_p50",
     "proxy_added_latency_us_p99",
+    "realtime_late_rate",
+    "realtime_late_rate_10ms",
+    "realtime_late_rate_5ms",
+    "realtime_late_rate_2ms",
+    "realtime_latency_p99_ms",
+    "realtime_min_period_ms",
 )
 
 

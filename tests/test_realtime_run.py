@@ -21,14 +21,24 @@ import psutil
 import pytest
 from test_runtime import ROOT, cli, leftovers
 
+from testudo.agents.delivery import Links
 from testudo.agents.realtime import run_realtime
-from testudo.agents.timing import fate_problems
+from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import fates_of, recorded_timing, timing_report
 from testudo.logformat import names
-from testudo.model.messages import AgentStep, Applied, Stall, decode, encode
-from testudo.model.scenario import load_scenario
+from testudo.model.errors import CommandError
+from testudo.model.messages import (
+    AgentStep,
+    Applied,
+    Stall,
+    SwitchModel,
+    TuneModel,
+    decode,
+    encode,
+)
+from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.role import open_client
 from testudo.network.session import Endpoints, free_port
 
@@ -38,13 +48,15 @@ WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS = 60
 
 
-def wedge_file(tmp_path, extra: str = "", *, late: str = "drop"):
+def wedge_text(extra: str = "", *, late: str = "drop") -> str:
     """formation-wedge in real time at 20 ms, with extra attack tables."""
-    text = WEDGE.read_text()
     keys = f'dt = 0.02\nmode = "realtime"\nlate = "{late}"'
-    text = re.sub(r"^dt = .*$", keys, text, count=1, flags=re.M)
+    return re.sub(r"^dt = .*$", keys, WEDGE.read_text(), count=1, flags=re.M) + "\n" + extra
+
+
+def wedge_file(tmp_path, extra: str = "", *, late: str = "drop"):
     path = tmp_path / "wedge-rt.toml"
-    path.write_text(text + "\n" + extra)
+    path.write_text(wedge_text(extra, late=late))
     return path
 
 
@@ -214,3 +226,57 @@ def test_a_stall_by_sigstop_or_a_live_command(tmp_path, how: str) -> None:
     _stall_checks(t, 2)
     if how == "live":
         assert any(isinstance(m, Applied) for m in rec.other["agent/2/applied"])
+
+
+def test_an_external_agent_runs_in_real_time(tmp_path) -> None:
+    """`testudo agent --connect` on "another host" (127.0.0.2, its own credentials): it learns
+    the run's schedule from the clock's tick, with no flag of its own."""
+    path = tmp_path / "wedge.toml"
+    path.write_text(WEDGE.read_text())
+    port = free_port()
+    endpoint = f"tcp/127.0.0.2:{port}"
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5", "--external", "3",
+                         "--listen", endpoint)  # fmt: skip
+    try:
+        line = proc.stdout.readline().decode()  # printed once the run waits for agent 3
+        assert "waiting for external agents [3]" in line, line
+        cred = tmp_path / "run" / "credentials" / "agent-3.cred"
+        env = {**os.environ, "TESTUDO_CREDENTIALS": str(cred)}
+        agent = subprocess.run(cli("agent", "--connect", endpoint, "--run-id", run_id, "--id", "3"),
+                               cwd=ROOT, capture_output=True, timeout=120, env=env)  # fmt: skip
+        assert agent.returncode == 0, agent.stderr.decode()
+    finally:
+        done(proc, run_id)
+    _, t = checked(tmp_path, path)
+    per = {a["agent"]: a for a in t["per_agent"]}
+    assert per[3]["steps_recorded"] == STEPS and per[3]["missed_steps"] <= 1
+    assert t["late_rate"] < 0.05
+
+
+def test_tick_zero_on_the_receivers_own_clock() -> None:
+    """One host: the clock's tick 0 itself; another: the same lead after the tick came."""
+    assert start_on_my_clock(5_000, 4_000, 90_000, same_host=True) == 5_000
+    assert start_on_my_clock(5_000, 4_000, 90_000, same_host=False) == 91_000
+
+
+def test_live_latency_switch_and_tune() -> None:
+    sc = parse_scenario(
+        wedge_text('[[attack.latency]]\nname = "slow"\ntargets = [3]\nms = 30\n'), "w.toml"
+    )
+    draw, same = LatencyDraw(sc), LatencyDraw(sc)
+    e = Links.of(sc).pairs.index((2, 3))
+    assert draw.ms(0)[e] == 30.0
+    draw.command(SwitchModel("slow", False, 3))
+    assert draw.ms(1)[e] == 0.0
+    draw.command(SwitchModel("slow", True))
+    draw.command(TuneModel("slow", {"ms": 12.5}))
+    assert draw.ms(2)[e] == 12.5
+    for k in range(3):
+        same.ms(k)  # the draws stay aligned whatever the switches
+    assert draw._models[0][2][0].random() == same._models[0][2][0].random()
+    with pytest.raises(CommandError, match="max_ms: not a parameter of a fixed latency"):
+        draw.command(TuneModel("slow", {"max_ms": 3}))
+    with pytest.raises(CommandError, match="ms: -1 is not a number in"):
+        draw.command(TuneModel("slow", {"ms": -1}))
+    with pytest.raises(CommandError, match="does not reach agent 5"):
+        draw.command(SwitchModel("slow", False, 5))

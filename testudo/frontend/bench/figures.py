@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from testudo.frontend.bench import monte_carlo, noise_floor, runtime
+from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime
 from testudo.frontend.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
@@ -50,6 +50,12 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "recorder_lost": ("recorder and proxy", runtime.recorder_lost),
     "proxy_added_latency_us_p50": ("recorder and proxy", runtime.proxy_added_latency_us_p50),
     "proxy_added_latency_us_p99": ("recorder and proxy", runtime.proxy_added_latency_us_p99),
+    "realtime_late_rate": ("real time", realtime.realtime_late_rate),
+    "realtime_late_rate_10ms": ("real time", realtime.realtime_late_rate_10ms),
+    "realtime_late_rate_5ms": ("real time", realtime.realtime_late_rate_5ms),
+    "realtime_late_rate_2ms": ("real time", realtime.realtime_late_rate_2ms),
+    "realtime_latency_p99_ms": ("real time", realtime.realtime_latency_p99_ms),
+    "realtime_min_period_ms": ("real time", realtime.realtime_min_period_ms),
 }
 
 
