@@ -80,6 +80,7 @@ class RealtimeAgents:
         self.pub_states = reliable_publisher(s, names.states(rid, host.process))
         self.last: list[AgentStep] = []  # the last step's records: put at the very end
         host.on_inbox, host.on_command = self.on_inbox, self.on_command
+        _warm_up()
 
     def now(self) -> int:
         return time.monotonic_ns() - self.t0
@@ -238,3 +239,13 @@ class RealtimeAgents:
 def run_realtime(host) -> bool:
     """Run every step of `host` in real time; True when done, False when stopped early."""
     return RealtimeAgents(host).run()
+
+
+def _warm_up() -> None:
+    """Encode and decode each real-time message once before tick 0: msgspec builds a type's
+    codec on first use, which made step 0 late by several ms in every record."""
+    p = Packet(0, 0, [0.0], [0.0])
+    for msg in (PacketBatch(0, [p], 0), StateBatch(0, []), AgentStep(0, 0, 0, CLOCK),
+                PacketFate(0, 0, 1, "on_time", 0, 0, CLOCK)):  # fmt: skip
+        decode(encode(msg), type(msg))
+    decode(encode(InboxBatch(0, [], 0)), InboxBatch)
