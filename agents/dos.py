@@ -36,6 +36,7 @@ from testudo.model.messages import (
     Mode,
     SetAttack,
     SetMode,
+    Stall,
     StopAll,
     SwitchModel,
     TuneModel,
@@ -307,6 +308,8 @@ class AttackProcess:
             except ValueError as exc:
                 raise CommandError(str(exc)) from None
             self._procs[i].cfg = self.models[i]
+        elif isinstance(command, Stall):  # real time: the agent's own process applies it
+            raise CommandError("stall: only in a real-time run (testudo run --realtime)")
         else:
             raise CommandError(f"{command!r} is not an attack command")
         self._masks = self._mode_masks()

@@ -56,6 +56,7 @@ from testudo.network.role import Lifetime
 from testudo.network.session import express_publisher
 
 CLOSE_PERIODS = 3
+KEEP_STEPS = 32  # a packet of a closed step this recent is still forwarded (judged late there)
 
 
 class RealtimeProxy(Proxy):
@@ -86,6 +87,7 @@ class RealtimeProxy(Proxy):
         self._seq = itertools.count()
         self._close_ns = CLOSE_PERIODS * period_ns
         self._newest = -1  # the newest step a packet came for
+        self._open = 0  # the oldest step whose record is not out yet
         self._batch_sent: int | None = None
         self._now: dict[str, list[Inbox]] = {}
 
@@ -130,11 +132,13 @@ class RealtimeProxy(Proxy):
         super()._apply_commands(k)
 
     def _take(self, key: str, payload: bytes, k: int, *, copy: bool = False) -> None:
+        """A batch: its packets decided at once, those of the last KEEP_STEPS closed steps
+        too (a sender held up by a loaded machine: the receiver judges them late)."""
         try:
             self._batch_sent = decode(payload, PacketBatch).sent_ns
         except MessageError:
             self._batch_sent = None  # the guard refuses it
-        super()._take(key, payload, k, copy=copy)
+        super()._take(key, payload, max(self.start_step, k - KEEP_STEPS), copy=copy)
         sent = self._batch_sent
         for process, boxes in self._now.items():
             batch = InboxBatch(boxes[0].step, boxes, sent)
@@ -144,14 +148,17 @@ class RealtimeProxy(Proxy):
     def _accept(self, p: Packet) -> None:
         """Packet p decided for each of its receivers at once: forwarded now, or held."""
         now = time.monotonic_ns()
-        self._pending.setdefault(p.step, {})[p.sender] = p
-        self._first.setdefault(p.step, now)
-        self._newest = max(self._newest, p.step)
+        closed = p.step < self._open  # its record is out: forwarded, not counted
+        if not closed:
+            self._pending.setdefault(p.step, {})[p.sender] = p
+            self._first.setdefault(p.step, now)
+            self._newest = max(self._newest, p.step)
         decision = self._decision(p.step)
         hold = self._lat[p.step]
         for r in self._hears[p.sender]:
             d = inbox(self.links, r, {p.sender: p}, decision)
-            self._given.setdefault(p.step, []).append(d)
+            if not closed:
+                self._given.setdefault(p.step, []).append(d)
             box = inbox_record(p.step, d, [], [])
             process, wait = self._home[r], hold[self._edge[(p.sender, r)]]
             if wait <= 0 or d.dropped:
@@ -170,9 +177,10 @@ class RealtimeProxy(Proxy):
 
     def _close(self, k: int) -> None:
         decision = self._decision(k)
-        del self._decisions[k]
-        self._lat.pop(k, None)
+        self._decisions.pop(k - KEEP_STEPS, None)  # kept for a packet that comes late
+        self._lat.pop(k - KEEP_STEPS, None)
         self._first.pop(k, None)
+        self._open = k + 1
         packets = self._pending.pop(k, {})
         missing = sorted(self._everyone - packets.keys())
         for j in missing:

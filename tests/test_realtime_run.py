@@ -27,6 +27,7 @@ from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import fates_of, recorded_timing, timing_report
+from testudo.api.simulate import simulate
 from testudo.logformat import names
 from testudo.model.errors import CommandError
 from testudo.model.messages import (
@@ -110,6 +111,8 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool) -> N
     assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
     assert t["late_rate"] < 0.05, t["per_link"]
     assert "late" not in err  # no warning under 10 %
+    replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
+    assert replay.figures["fates_replay"] == "the record's states, bit for bit"
     dropped = sum(link["dropped"] for link in t["per_link"])
     assert (dropped > 0) == attack
     assert all(a["steps_recorded"] == STEPS for a in t["per_agent"])
@@ -135,7 +138,8 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     words = analyse(rec)["timing"]["sentences"]
     assert f"Theorem 1 assumes bursts of at most d = 3; receiver 3 saw {STEPS}" in words[0]
     assert "link 2 -> 3: 100 % of its packets late" in " ".join(words)
-    assert err.count("warning") <= 1  # 1 of 8 links late: 12 %, one line
+    warned = [line for line in err.splitlines() if "warning" in line]
+    assert len(warned) == 1 and "% of the packets were late at a period of 20 ms" in warned[0]
     if late == "use":  # an older packet used, with its true age, at a later step it came by
         fates = [f for f in fates_of(rec)[0] if f.receiver == 3]
         assert any(f.used is not None and f.used > f.step for f in fates)
@@ -280,3 +284,31 @@ def test_live_latency_switch_and_tune() -> None:
         draw.command(TuneModel("slow", {"ms": -1}))
     with pytest.raises(CommandError, match="does not reach agent 5"):
         draw.command(SwitchModel("slow", False, 5))
+
+
+def test_a_live_switch_turns_a_latency_model_off(tmp_path) -> None:
+    """SwitchModel by the latency model's name, through the proxy: link 2 -> 3 late until the
+    switch, on time after it; the replay still bit for bit (the inboxes hold the outcome)."""
+    path = wedge_file(tmp_path, '[[attack.latency]]\nname = "slow"\ntargets = [3]\nms = 30\n')
+    port = free_port()
+    proc, run_id = start(tmp_path, path, port=port)
+    watch = Watch(port, run_id)
+    got = threading.Event()
+    applied = watch.session.declare_subscriber(names.applied(run_id, "proxy"),
+                                               lambda s: got.set())  # fmt: skip
+    try:
+        assert watch.reached.wait(120), "the run did not reach step 15"
+        watch.session.put(names.attack_control(run_id), encode(SwitchModel("slow", False)))
+        assert got.wait(60)
+        done(proc, run_id)
+    finally:
+        applied.undeclare()
+        watch.close()
+    rec, _ = checked(tmp_path, path)
+    (when,) = [m.step for m in rec.other["proxy/applied"] if m.error is None]
+    assert 15 <= when < STEPS - 10
+    held = {f.step: (f.arrival_ns - f.sent_ns) / 1e6 for f in fates_of(rec)[0]
+            if (f.sender, f.receiver) == (2, 3) and f.arrival_ns is not None}  # fmt: skip
+    assert all(ms >= 30.0 for k, ms in held.items() if k < when)  # held by the proxy
+    after = sorted(ms for k, ms in held.items() if k >= when)
+    assert after and after[len(after) // 2] < 30.0  # no longer held
