@@ -53,6 +53,7 @@ from testudo.model.messages import (
 from testudo.model.scenario import Scenario
 from testudo.network.agent_realtime import run_realtime
 from testudo.network.clock import LEAD
+from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
@@ -80,8 +81,10 @@ class AgentHost:
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
         self._resume = dict(resume or {})
         self.session, self.run_id = session, run_id
-        # (kind, payload, monotonic ns at receipt): the C hand-off
-        self._events: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+        # (kind, payload, monotonic ns at receipt): the C hand-off. Not queue.SimpleQueue,
+        # whose timed get can wait for ever when preempted (network/handoff.py): real time's
+        # waits are sub-millisecond, on a loaded machine
+        self._events: Handoff[tuple[str, bytes, int]] = Handoff()
         self._inbox: dict[int, dict[int, Inbox]] = {}  # step -> receiver -> its inbox
         self._allowed = -1
         self.tick: Tick | None = None  # the newest tick, and when it came (ns)

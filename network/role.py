@@ -38,7 +38,10 @@ def take_priority(environ=os.environ) -> str | None:
     if not want:
         return None
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, int(want))
+        nice = int(want)
+        # every thread there is already (imports start some), and this one: new ones inherit
+        for tid in [int(t) for t in os.listdir("/proc/self/task")] or [0]:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
     except (OSError, ValueError) as exc:
         return f"real time: kept the normal priority (nice {want} refused: {exc})"
     return None

@@ -98,14 +98,16 @@ def checked(tmp_path, scenario):
     return rec, timing_report(rec)
 
 
-@pytest.mark.parametrize("attack", [False, True])
-def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool) -> None:
+@pytest.mark.parametrize(("attack", "per_process"), [(False, 1), (True, 1), (True, 4)])
+def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
+                                                    per_process: int) -> None:  # fmt: skip
     text = WEDGE.read_text()
     if not attack:
         text = text.replace("probability = 0.3", "probability = 0.0")
     path = tmp_path / "wedge.toml"
     path.write_text(text)  # a lockstep file: --realtime --speed 5 makes it 50 Hz
-    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5")
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5",
+                         "--agents-per-process", str(per_process))  # fmt: skip
     err = done(proc, run_id)
     _, t = checked(tmp_path, path)
     assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
