@@ -26,7 +26,7 @@ from testudo.agents.realtime import run_realtime
 from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
-from testudo.analysis.timing import fates_of, recorded_timing, timing_report
+from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
 from testudo.api.simulate import simulate
 from testudo.logformat import names
 from testudo.model.errors import CommandError
@@ -137,6 +137,9 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     assert others[0] / others[1] < 0.05, t["per_link"]
     r3 = next(r for r in t["per_receiver"] if r["receiver"] == 3)
     assert r3["bound_exceeded"] and r3["burst_bound"] == 3
+    net = measured_network(rec)  # `check --run`: Theorem 1 with the network's own bursts
+    assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (STEPS, 3,
+                                                                                  True)  # fmt: skip
     words = analyse(rec)["timing"]["sentences"]
     assert f"Theorem 1 assumes bursts of at most d = 3; receiver 3 saw {STEPS}" in words[0]
     assert "link 2 -> 3: 100 % of its packets late" in " ".join(words)
