@@ -23,28 +23,30 @@ from testudo.frontend.bench.runtime import _lockstep, _workdir
 from testudo.model.scenario import shipped_dir
 
 PERIODS_MS = (20.0, 10.0, 5.0, 2.0)
+LONGER_MS = (50.0, 100.0)  # realtime_min_period_ms looks here too when none of the above is
 RUN_S = {False: 3.0, True: 1.0}  # seconds of steps per period (quick: 1 s)
 ON_TIME = 0.01  # realtime_min_period_ms: a late rate under this
 
 
 def _runs(ctx: Context) -> dict[float, dict[str, Any]]:
     if "realtime" not in ctx.cache:
-        wedge = shipped_dir() / "formation-wedge.toml"
-        dt_ms = 100.0
-        got: dict[float, dict[str, Any]] = {}
-        for period in PERIODS_MS:
-            steps = round(RUN_S[ctx.quick] * 1e3 / period)
-            out = _workdir(ctx) / f"realtime-{period:g}ms"
-            clean = _no_attack(wedge, _workdir(ctx))
-            runs.timed_run(clean, out, steps=steps, per_proc=1, agents=7,
-                           extra=("--realtime", "--speed", repr(dt_ms / period)))  # fmt: skip
-            t = timing_report(read_run(out / "run.mcap"))
-            p99 = [p["latency_ms_p99"] for p in t["per_link"] if p["latency_ms_p99"] is not None]
-            got[period] = {"late_rate": t["late_rate"], "steps": steps,
-                           "latency_ms_p99": max(p99) if p99 else math.nan,
-                           "missed": sum(a["missed_steps"] for a in t["per_agent"])}  # fmt: skip
-        ctx.cache["realtime"] = got
+        ctx.cache["realtime"] = {p: _measure(ctx, p) for p in PERIODS_MS}
     return ctx.cache["realtime"]
+
+
+def _measure(ctx: Context, period: float) -> dict[str, Any]:
+    """One run of formation-wedge (no attack) at `period` ms: its late rate and latencies."""
+    dt_ms = 100.0  # formation-wedge's dt
+    steps = round(RUN_S[ctx.quick] * 1e3 / period)
+    out = _workdir(ctx) / f"realtime-{period:g}ms"
+    clean = _no_attack(shipped_dir() / "formation-wedge.toml", _workdir(ctx))
+    runs.timed_run(clean, out, steps=steps, per_proc=1, agents=7,
+                   extra=("--realtime", "--speed", repr(dt_ms / period)))  # fmt: skip
+    t = timing_report(read_run(out / "run.mcap"))
+    p99 = [p["latency_ms_p99"] for p in t["per_link"] if p["latency_ms_p99"] is not None]
+    return {"late_rate": t["late_rate"], "steps": steps,
+            "latency_ms_p99": max(p99) if p99 else math.nan,
+            "missed": sum(a["missed_steps"] for a in t["per_agent"])}  # fmt: skip
 
 
 def _no_attack(wedge: Path, workdir: Path) -> Path:
@@ -93,12 +95,19 @@ def realtime_latency_p99_ms(ctx: Context) -> Figure | None:
 
 
 def realtime_min_period_ms(ctx: Context) -> Figure | None:
-    """The shortest measured period with a late rate under 1 %, against the lockstep step time
-    of formation-wedge in the same bench run."""
-    r = _runs(ctx)
+    """The shortest measured period with a late rate under 1 % (20, 10, 5, 2 ms, and 50 and
+    100 ms when none of those is), against the lockstep step time of formation-wedge in the
+    same bench run."""
+    r = dict(_runs(ctx))
     ok = [p for p in PERIODS_MS if r[p]["late_rate"] < ON_TIME]
+    for p in LONGER_MS if not ok else ():
+        r[p] = _measure(ctx, p)
+        if r[p]["late_rate"] < ON_TIME:
+            ok = [p]
+            break
     step_ms = 1e3 / _lockstep(ctx)["cyclic"]["steps_per_s"]
-    value = min(ok) if ok else math.nan
+    # none under 1 % even at 100 ms (formation-wedge's own dt): the least late, and says so
+    value = min(ok) if ok else min(r, key=lambda p: (r[p]["late_rate"], p))
     return Figure(
         value=value,
         unit="ms",
@@ -106,6 +115,6 @@ def realtime_min_period_ms(ctx: Context) -> Figure | None:
         baseline_name="lockstep step time of formation-wedge, same bench run",
         ratio=value / step_ms,
         note="late rates "
-        + ", ".join(f"{p:g} ms: {r[p]['late_rate']:.3f}" for p in PERIODS_MS)
-        + ("" if ok else "; no measured period under 1 %"),
+        + ", ".join(f"{p:g} ms: {v['late_rate']:.3f}" for p, v in r.items())
+        + ("" if ok else f"; none under 1 %: the least late period, {value:g} ms"),
     )
