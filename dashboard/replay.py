@@ -21,13 +21,14 @@ import numpy as np
 import viser
 
 from testudo.analysis.reader import RunData
-from testudo.analysis.timing import step_lines
+from testudo.analysis.timing import fates_of, is_realtime, step_lines
 from testudo.dashboard.app import add_frame_control, frame_note
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FormationScene, follow, scene_transform
 from testudo.dashboard.sentences import command_sentence
 from testudo.dashboard.status import render_status, theorem1_verdict
 from testudo.dashboard.store import Snapshot
+from testudo.dashboard.timing import TimingTally, render_timing
 from testudo.model.controller import describe
 from testudo.model.messages import Applied, SetAttack, SetMode, StopAll, Tick
 
@@ -67,14 +68,32 @@ def recorded_pace(run: RunData) -> tuple[float, str]:
 
 
 def applied_records(run: RunData) -> list[tuple[str, Applied]]:
-    """(role, record) of every command the proxy and the clock applied, by step."""
+    """(role, record) of every command a role applied (the proxy, the clock, an agent's
+    process: a stall), by step."""
     out = [
-        (role, msg)
-        for role in ("proxy", "clock")
-        for msg in run.other.get(f"{role}/applied", [])
+        (key.removesuffix("/applied"), msg)
+        for key, msgs in run.other.items()
+        if key.endswith("/applied")
+        for msg in msgs
         if isinstance(msg, Applied)
     ]
     return sorted(out, key=lambda r: r[1].step)
+
+
+def timing_tally(run: RunData) -> tuple[TimingTally, float | None]:
+    """The timing panel's counts of a record's fate and timing channels, and the period the
+    run was set to (its metadata; None for a lockstep record)."""
+    sc = _as_run(run)
+    if is_realtime(run) and not sc.run.realtime:  # a lockstep file run with --realtime
+        sc = sc.as_realtime()
+    tally = TimingTally(sc, history=max(1, run.steps))
+    fates, steps = fates_of(run)
+    for f in fates:
+        tally.on_fate(f)
+    for a in steps:
+        tally.on_step(a)
+    period = run.run_info["timing"].get("period_ms") if is_realtime(run) else None
+    return tally, period if isinstance(period, int | float) else None
 
 
 @dataclasses.dataclass
@@ -112,6 +131,9 @@ class ReplayApp:
         self.pace, self.pace_source = recorded_pace(runs[0])
         self.timing_lines = step_lines(runs[0])
         self.status = gui.add_markdown("loading")
+        self.timing, self.timing_period = timing_tally(runs[0])
+        with gui.add_folder("Timing"):
+            self.timing_panel = gui.add_markdown("loading")
         with gui.add_folder("Replay"):
             self.step = gui.add_slider("Step", min=0, max=self.T - 1, step=1, initial_value=0)
             self.play_button = gui.add_button("Play")
@@ -221,6 +243,7 @@ class ReplayApp:
                 t.scene.draw(snap, frame, upto=k, transform=transform)
             self.plots.draw(snaps[0], upto=k)
             self.status.content = self.render(k, snaps)
+            self.timing_panel.content = self.render_timing(k)
         if self.follow.value and boxes:
             scenes = [t.scene for t in self.tracks]
             lo = np.min([s.centre - s.extent / 2 for s in scenes], axis=0)
@@ -277,6 +300,10 @@ class ReplayApp:
         lines.append("")
         lines.append(frame_note(sc, str(self.frame.value), t0.scene))
         return text + "\n".join(lines)
+
+    def render_timing(self, k: int) -> str:
+        """The timing panel of the first run at step K, as the live dashboard had it."""
+        return render_timing(self.timing.view(k, period_ms=self.timing_period))
 
     def _render_loop(self) -> None:
         period = 1.0 / self.fps
