@@ -20,16 +20,20 @@ import zenoh
 from testudo.dashboard.controls import Controls
 from testudo.dashboard.model_controls import ModelControls
 from testudo.dashboard.plots import LivePlots
+from testudo.dashboard.realtime_controls import RealtimeControls
 from testudo.dashboard.scene import FRAMES, FormationScene, default_frame, follow, leader_grows
 from testudo.dashboard.status import horizon_step, render_status, theorem1_verdict
 from testudo.dashboard.store import LiveStore, Snapshot
+from testudo.dashboard.timing import TimingTally, render_timing
 from testudo.logformat import names
 from testudo.model.errors import MessageError
 from testudo.model.messages import (
+    AgentStep,
     Applied,
     Event,
     Message,
     Pace,
+    PacketFate,
     Pause,
     ProxyStep,
     Resume,
@@ -84,6 +88,7 @@ class DashboardApp:
     ) -> None:
         self.scenario, self.run_id, self.fps = scenario, run_id, fps
         self.store = LiveStore(scenario, history=history)
+        self.timing = TimingTally(scenario, history=history)  # real time: fates, agent steps
         # viser prints a banner on stdout whatever `verbose` says; stdout is for our URL line.
         with contextlib.redirect_stdout(sys.stderr):
             self.server = viser.ViserServer(host=host, port=port, label="testudo", verbose=False)
@@ -91,6 +96,8 @@ class DashboardApp:
         self._attack_pub = reliable_publisher(session, names.attack_control(run_id))
         self._clock_pub = reliable_publisher(session, names.clock_control(run_id))
         self.status = self.server.gui.add_markdown("starting")
+        with self.server.gui.add_folder("Timing"):
+            self.timing_panel = self.server.gui.add_markdown(render_timing(self.timing.view()))
         self.controls = Controls(
             self.server.gui,
             scenario,
@@ -100,6 +107,9 @@ class DashboardApp:
         )
         self.model_controls = ModelControls(
             self.server.gui, scenario, self.controls, self._publish(self._attack_pub)
+        )
+        self.realtime_controls = RealtimeControls(
+            self.server.gui, scenario, self._publish(self._attack_pub)
         )
         self.follow = self.server.gui.add_checkbox("Follow formation", initial_value=True)
         self.frame = add_frame_control(self.server.gui, scenario)
@@ -126,7 +136,13 @@ class DashboardApp:
             session.declare_subscriber(
                 names.proxy_step(run_id), self._cb(ProxyStep, self.store.on_proxy_step)
             ),
-            session.declare_subscriber(names.applied(run_id, "*"), self._on_applied),
+            session.declare_subscriber(names.applied(run_id, "**"), self._on_applied),
+            session.declare_subscriber(  # real time: one fate per packet, one record per step
+                names.packet_fate(run_id, "*"), self._cb(PacketFate, self._on_fate)
+            ),
+            session.declare_subscriber(
+                names.agent_step(run_id, "*"), self._cb(AgentStep, self._on_agent_step)
+            ),
             session.declare_subscriber(names.events(run_id), self._cb(Event, self._on_event)),
             session.declare_subscriber(names.clock_tick(run_id), self._cb(Tick, self._on_tick)),
         ]
@@ -177,13 +193,22 @@ class DashboardApp:
             self.pace_hz = msg.hz
             self.store.bump()
 
+    def _on_fate(self, msg: PacketFate) -> None:
+        self.timing.on_fate(msg)
+        self.store.bump()
+
+    def _on_agent_step(self, msg: AgentStep) -> None:
+        self.timing.on_step(msg)
+        self.store.bump()
+
     def _redraw(self) -> None:
         self.store.bump()
 
     def _on_applied(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(MessageError, ValueError, IndexError):
-            _run, parts = names.parse(str(sample.key_expr))
-            self.store.on_applied(parts[0], decode(sample.payload.to_bytes(), Applied))
+            _run, parts = names.parse(str(sample.key_expr))  # proxy, clock, agent/3, ...
+            role = "/".join(parts[:-1])
+            self.store.on_applied(role, decode(sample.payload.to_bytes(), Applied))
 
     # ----------------------------------------------------------------------------- drawing
     def _mirror(self, snap: Snapshot) -> None:
@@ -222,6 +247,10 @@ class DashboardApp:
         with self.server.atomic():
             self.scene.draw(snap, str(self.frame.value))
             self.plots.draw(snap)
+            timing = self.timing.view()
+            if timing.mode == "realtime":
+                self.realtime_controls.enable()
+            self.timing_panel.content = render_timing(timing)
             self.status.content = render_status(
                 self.scenario,
                 self.run_id,

@@ -1,7 +1,8 @@
 """The dashboard's controls of the fault models ([[attack.markov]], [[attack.budget]],
-[[attack.delay]]) and of the deception attacks ([[attack.inject]], [[attack.replay]]): per
-model a switch for all its receivers, and its numeric parameters (an injection's probability
-and value[c], so "inject +0.5 on x[0] now" is one number).
+[[attack.delay]]), of the deception attacks ([[attack.inject]], [[attack.replay]]) and of the
+real-time latency models ([[attack.latency]]): per model a switch for all its receivers, and
+its numeric parameters (an injection's probability and value[c], so "inject +0.5 on x[0] now"
+is one number; a latency's ms, max_ms or mean_ms, by its distribution).
 
 A switch publishes SwitchModel, a changed number TuneModel: the proxy checks it by the
 scenario file's rules and records it (names.applied); an error comes back on the record and in
@@ -12,6 +13,7 @@ elsewhere (`testudo attack --model`) are mirrored here without being sent back.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 
 import viser
@@ -21,6 +23,7 @@ from testudo.model.attack_config import (
     Deception,
     FaultModel,
     Inject,
+    LatencyModel,
     MarkovLoss,
     Replay,
     retune,
@@ -35,8 +38,17 @@ def model_label(name: str) -> str:
     return f"{name} on"
 
 
-def _numbers(model: FaultModel | Deception) -> dict[str, float]:
+# The one number of each latency distribution (testudo.model.attack_config.LatencyModel).
+LATENCY_KEY = {"fixed": "ms", "uniform": "max_ms", "exponential": "mean_ms", "lognormal": "mean_ms"}
+
+Model = FaultModel | Deception | LatencyModel
+
+
+def _numbers(model: Model) -> dict[str, float]:
     """The model's numeric parameters as the controls show them (finite ones only)."""
+    if isinstance(model, LatencyModel):
+        key = LATENCY_KEY[model.distribution]
+        return {key: float(getattr(model, key))}
     if isinstance(model, Inject):
         return {"probability": model.probability} | {
             f"value[{c}]": float(v) for c, v in enumerate(model.value)
@@ -60,13 +72,24 @@ class ModelControls:
     def __init__(self, gui: viser.GuiApi, scenario: Scenario, controls: Controls,
                  attack: Publish) -> None:  # fmt: skip
         self._controls, self._attack = controls, attack
-        self.models: dict[str, FaultModel | Deception] = {
-            m.name: m for m in (*scenario.attack.models, *scenario.attack.deceptions)
+        self.models: dict[str, Model] = {
+            m.name: m
+            for m in (
+                *scenario.attack.models,
+                *scenario.attack.deceptions,
+                *scenario.attack.latency,
+            )
         }
         self.switch: dict[str, viser.GuiInputHandle] = {}
         self.params: dict[str, dict[str, viser.GuiInputHandle]] = {}
         for name, m in self.models.items():
-            kind = "Attack" if isinstance(m, Inject | Replay) else "Fault model"
+            kind = (
+                "Attack"
+                if isinstance(m, Inject | Replay)
+                else "Latency"
+                if isinstance(m, LatencyModel)
+                else "Fault model"
+            )
             with gui.add_folder(f"{kind} {name}"):
                 self.switch[name] = gui.add_checkbox(model_label(name), initial_value=True)
                 self.params[name] = {
@@ -96,7 +119,9 @@ class ModelControls:
                     m = self.models[cmd.model]
                     values = dict(cmd.values)
                     self.models[cmd.model] = (
-                        retune_deception(m, values)
+                        _retuned_latency(m, values)
+                        if isinstance(m, LatencyModel)
+                        else retune_deception(m, values)
                         if isinstance(m, Inject | Replay)
                         else retune(m, values)
                     )
@@ -108,3 +133,13 @@ class ModelControls:
     def _show(self, name: str) -> None:
         for k, v in _numbers(self.models[name]).items():
             self.params[name][k].value = v
+
+
+def _retuned_latency(model: LatencyModel, values: dict[str, float | str]) -> LatencyModel:
+    """A latency model with the values the wire applied (it checked them): only its
+    distribution's number is shown, so only that one is taken."""
+    key = LATENCY_KEY[model.distribution]
+    value = values.get(key)
+    if not isinstance(value, int | float):
+        raise ValueError(f"{key}: no number for {model.name}")
+    return dataclasses.replace(model, **{key: float(value)})

@@ -14,6 +14,7 @@ from testudo.model.messages import (
     Resume,
     SetAttack,
     SetMode,
+    Stall,
     StepOnce,
     StopAll,
     SwitchModel,
@@ -58,6 +59,8 @@ def command_sentence(msg: Applied) -> str:
         values = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
                            for k, v in cmd.values.items())  # fmt: skip
         what = f"model {cmd.model} set to {values}"
+    elif isinstance(cmd, Stall):
+        what = f"agent {cmd.agent}'s process frozen for {cmd.ms:g} ms"
     elif isinstance(cmd, Pace):
         what = "pace set to as fast as lockstep" if cmd.hz == 0 else f"pace set to {cmd.hz:g} Hz"
     else:  # a new command type: say so rather than hide it

@@ -598,6 +598,16 @@ def _reached_edges(
     return tuple(sorted(chosen, key=lambda e: (e[1], e[0])))
 
 
+def stall_problem(agents: int, agent: int, ms: float) -> str | None:
+    """Why a live Stall(agent, ms) cannot go to a run of `agents` agents (None: it can), by
+    the rules of [[attack.stall]] below: an agent id, and 0 < ms <= MAX_MS."""
+    if not 0 <= agent < agents:
+        return f"{agent} is not an agent id (0..{agents - 1})"
+    if not (math.isfinite(ms) and 0 < ms <= MAX_MS):
+        return f"ms must be > 0 and at most {MAX_MS:g}, got {ms:g}"
+    return None
+
+
 def build_timing(
     path: str,
     latency: tuple[RawLatency, ...],
