@@ -1,22 +1,25 @@
-"""`testudo attack`: one live attack command to a running proxy."""
+"""`testudo attack`: one live attack command to a running run (its proxy, or for a stall the
+agent's process)."""
 
 from __future__ import annotations
 
 from testudo.frontend.commands.arg_types import EndpointList
 from testudo.frontend.commands.flags import endpoints, run_id_flag
 from testudo.logformat import names
+from testudo.model.attack_config import stall_problem
 from testudo.model.errors import EndpointError, UsageError
 from testudo.model.messages import (
     AttackCommand,
     Enable,
     SetAttack,
     SetMode,
+    Stall,
     StopAll,
     SwitchModel,
     TuneModel,
     encode,
 )
-from testudo.network.role import AliveWatch, open_client
+from testudo.network.role import AliveWatch, fetch_scenario, open_client
 from testudo.network.session import reliable_publisher
 
 
@@ -36,6 +39,8 @@ def attack(
     off: bool = False,
     target: int | None = None,
     set: EndpointList = (),
+    stall: int | None = None,
+    ms: float | None = None,
     wait: float = 10.0,
 ) -> int:
     """Send one live attack command to a run's proxy and exit.
@@ -51,17 +56,23 @@ def attack(
         stop_all: switch every attack off.
         enable: switch attacks back on after --stop-all.
         model: a fault model of the scenario ([[attack.markov]], [[attack.budget]],
-            [[attack.delay]]) or a deception attack ([[attack.inject]], [[attack.replay]]) by
-            its name (its `name` key, or e.g. "markov[0]", "inject[0]"): with --on or --off
-            (for --target only, or all its receivers), or --set KEY=VALUE.
+            [[attack.delay]]), a deception attack ([[attack.inject]], [[attack.replay]]) or
+            in real time a latency model ([[attack.latency]]) by its name (its `name` key, or
+            e.g. "markov[0]", "inject[0]", "latency[0]"): with --on or --off (for --target
+            only, or all its receivers), or --set KEY=VALUE.
         on: switch --model on.
         off: switch --model off.
         target: the receiver --on / --off applies to.
         set: KEY=VALUE parameters of --model (repeatable), checked by the file's rules, e.g.
-            --set p=0.2 --set r=0.5, or for an injection --set value[0]=0.5 --set
-            probability=0.3.
-        wait: seconds to wait for the run's proxy to be up (a command sent to no proxy
-            would be recorded but never applied).
+            --set p=0.2 --set r=0.5, for an injection --set value[0]=0.5 --set
+            probability=0.3, for a latency --set ms=40 (or max_ms, mean_ms by its
+            distribution).
+        stall: real time: freeze this agent's process for --ms milliseconds, from now (as
+            [[attack.stall]] does at a step); refused for a lockstep run.
+        ms: how long --stall freezes the agent, in milliseconds (> 0).
+        wait: seconds to wait for the run's proxy (and for --stall the agent) to be up, and
+            for --stall its scenario (a command sent to no proxy would be recorded but never
+            applied).
     """
     cmds: list[AttackCommand] = []
     for agent_id, mode in ((force, "force"), (release, "auto"), (exempt, "off")):
@@ -77,22 +88,37 @@ def attack(
         cmds.append(_model_command(model, on, off, target, set))
     elif on or off or target is not None or set:
         raise UsageError("attack: --on, --off, --target and --set need --model NAME")
+    if stall is not None:
+        if ms is None:
+            raise UsageError("attack: --stall I needs --ms T, the milliseconds to freeze it")
+        cmds.append(Stall(stall, ms))
+    elif ms is not None:
+        raise UsageError("attack: --ms goes with --stall I")
     if len(cmds) != 1:
         raise UsageError(
             "attack: give exactly one of --force, --release, --exempt, "
-            "--probability/--max-burst, --stop-all, --enable, --model"
+            "--probability/--max-burst, --stop-all, --enable, --model, --stall"
         )
+    if stall is not None and ms is not None:
+        if stall < 0:
+            raise UsageError(f"attack: --stall: {stall} is not an agent id (they start at 0)")
+        problem = stall_problem(stall + 1, stall, ms)  # here the ms; the id against the run's
+        if problem is not None:
+            raise UsageError(f"attack: --ms: {problem}")
     run_id = run_id_flag(run_id)
     session = open_client(endpoints(connect, ()), timeout=5.0)  # TESTUDO_CREDENTIALS: cli
     try:
         watch = AliveWatch(session, run_id)
         missing = watch.wait({"proxy"}, timeout=wait)
-        watch.undeclare()
         if missing:
+            watch.undeclare()
             raise EndpointError(
                 f"attack: no proxy of run {run_id} is up at {', '.join(connect)} after "
                 f"{wait:g} s (is the run started, and are --run-id and --connect right?)"
             )
+        if isinstance(cmds[0], Stall):
+            _check_stall(session, watch, run_id, cmds[0], wait)
+        watch.undeclare()
         pub = reliable_publisher(session, names.attack_control(run_id))
         pub.put(encode(cmds[0]))
         pub.undeclare()
@@ -100,6 +126,23 @@ def attack(
         session.close()
     print(encode(cmds[0]).decode())
     return 0
+
+
+def _check_stall(session, watch: AliveWatch, run_id: str, cmd: Stall, wait: float) -> None:
+    """A stall needs a real-time run, an agent of it, and that agent's process up."""
+    sc = fetch_scenario(session, run_id, timeout=wait)
+    if not sc.run.realtime:
+        raise UsageError(
+            f"attack: --stall: run {run_id} is a lockstep run ({sc.path}: run.mode = "
+            '"lockstep"); a stall needs a real-time run (testudo run --realtime)'
+        )
+    problem = stall_problem(len(sc.agents), cmd.agent, cmd.ms)
+    if problem is not None:
+        raise UsageError(f"attack: --stall: {problem} in run {run_id}")
+    if watch.wait({f"agent/{cmd.agent}"}, timeout=wait):
+        raise EndpointError(
+            f"attack: --stall: agent {cmd.agent} of run {run_id} is not up after {wait:g} s"
+        )
 
 
 def _model_command(
