@@ -43,7 +43,7 @@ def attack(
     ms: float | None = None,
     wait: float = 10.0,
 ) -> int:
-    """Send one live attack command to a run's proxy and exit.
+    """Send one live attack command to a run (its proxy; a stall to the agent's process), exit.
 
     Args:
         connect: the hub's endpoint(s) (repeatable).
