@@ -102,15 +102,17 @@ class TimingTally:
         """The fate of one packet to `msg.receiver` (names.packet_fate)."""
         if msg.step < 0 or not 0 <= msg.receiver < len(self.scenario.agents):
             return
-        row = np.zeros(3, dtype=np.int64)
-        row[_PACKETS] = 1
-        row[_LATE] = msg.fate in ("late", "held")
-        row[_DROPPED] = msg.fate == "dropped"
-        with self._lock:
-            self._fate_total[msg.receiver] += row
+        r = msg.receiver
+        kind = _DROPPED if msg.fate == "dropped" else _LATE if msg.fate in ("late", "held") else -1
+        with self._lock:  # plain item increments: a callback allocates nothing
+            self._fate_total[r, _PACKETS] += 1
+            if kind >= 0:
+                self._fate_total[r, kind] += 1
             s = self._slot(msg.step)
             if s >= 0:
-                self._fates[s, msg.receiver] += row
+                self._fates[s, r, _PACKETS] += 1
+                if kind >= 0:
+                    self._fates[s, r, kind] += 1
             self._latest = max(self._latest, msg.step)
             self.clock = msg.clock
             self.records += 1
@@ -119,15 +121,21 @@ class TimingTally:
         """Agent `msg.agent`'s step in time (names.agent_step)."""
         if msg.step < 0 or not 0 <= msg.agent < len(self.scenario.agents):
             return
-        row = np.array([1, msg.missed, msg.overrun or msg.missed], dtype=np.int64)
+        a, missed, over = msg.agent, int(msg.missed), int(msg.overrun or msg.missed)
         with self._lock:
-            self._step_total[msg.agent] += row
+            total = self._step_total[a]
+            total[_SEEN] += 1
+            total[_MISSED] += missed
+            total[_OVERRUN] += over
             s = self._slot(msg.step)
             if s >= 0:
-                self._steps[s, msg.agent] += row
-                self._tick[s, msg.agent] = msg.tick_ns / 1e6
+                row = self._steps[s, a]
+                row[_SEEN] += 1
+                row[_MISSED] += missed
+                row[_OVERRUN] += over
+                self._tick[s, a] = msg.tick_ns / 1e6
                 if msg.begin_ns is not None:
-                    self._wait[s, msg.agent] = (msg.begin_ns - msg.tick_ns) / 1e6
+                    self._wait[s, a] = (msg.begin_ns - msg.tick_ns) / 1e6
             self._latest = max(self._latest, msg.step)
             self.clock = msg.clock
             self.records += 1
