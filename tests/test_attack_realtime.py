@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import queue
+import threading
 
 import pytest
 from test_dashboard_timing import LATENCY_AND_STALL, wedge_text
@@ -18,17 +19,19 @@ from testudo.frontend.cli import main
 from testudo.frontend.commands.attack import attack
 from testudo.logformat import names
 from testudo.model.errors import EndpointError, UsageError
+from testudo.model.messages import AgentStep, encode
 from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.role import serve_scenario
-from testudo.network.session import Endpoints, free_port, open_session
+from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 pytestmark = pytest.mark.zenoh
 REALTIME = parse_scenario(wedge_text(LATENCY_AND_STALL, dt=0.02), "wedge-rt.toml")
 
 
 @contextlib.contextmanager
-def stand_in(sc, rid: str, *, agents=range(7)):
-    """A router and a run's stand-in on it: yields (endpoint, the commands received)."""
+def stand_in(sc, rid: str, *, agents=range(7), timings: bool = False):
+    """A router and a run's stand-in on it: yields (endpoint, the commands received). With
+    `timings`, agent 1 puts an AgentStep every 20 ms, as in a real-time run."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     hub = open_session(Endpoints(listen=(ep,), mode="router"))
     run = open_session(Endpoints(connect=(ep,)))
@@ -39,15 +42,31 @@ def stand_in(sc, rid: str, *, agents=range(7)):
     served = serve_scenario(run, rid, sc)
     roles = ["proxy", *(f"agent/{i}" for i in agents)]
     tokens = [run.liveliness().declare_token(names.alive(rid, r)) for r in roles]
+    stop = threading.Event()
+    ticker = threading.Thread(target=_tick, args=(run, rid, stop))
+    if timings:
+        ticker.start()
     try:
         yield ep, got
     finally:
+        stop.set()
+        if timings:
+            ticker.join()
         for t in tokens:
             t.undeclare()
         served.undeclare()
         sub.undeclare()
         run.close()
         hub.close()
+
+
+def _tick(session, rid: str, stop: threading.Event) -> None:
+    pub = reliable_publisher(session, names.agent_step(rid, 1))
+    k = 0
+    while not stop.wait(0.02):  # the stand-in's period, not a synchronisation
+        pub.put(encode(AgentStep(k, 1, k * 20_000_000, "monotonic", begin_ns=k * 20_000_000)))
+        k += 1
+    pub.undeclare()
 
 
 def test_stall_lands_on_the_attack_key(capsys) -> None:
@@ -103,12 +122,18 @@ def test_a_stall_needs_an_agent_of_a_real_time_run(capsys) -> None:
             attack(connect=(ep,), run_id="who", stall=6, ms=100.0, wait=0.5)
         assert got.empty()  # the refusals come before the put
     with stand_in(load_scenario("formation-wedge"), "lock") as (ep, got):
-        with pytest.raises(UsageError, match=r"^attack: --stall: run lock is a lockstep run "
-                           r"\(.*formation-wedge.toml: run.mode = \"lockstep\"\)"):  # fmt: skip
+        lockstep = (r"^attack: --stall: run lock is a lockstep run \(.*formation-wedge.toml: "
+                    r"run.mode = \"lockstep\", and no agent step timing came in 2 s\); a stall "
+                    "needs a real-time run")  # fmt: skip
+        with pytest.raises(UsageError, match=lockstep):
             attack(connect=(ep,), run_id="lock", stall=2, ms=100.0)
         assert main(["attack", "--connect", ep, "--run-id", "lock", "--stall", "2", "--ms",
                      "100"]) == 2  # fmt: skip
         assert got.empty()
+    with stand_in(load_scenario("formation-wedge"), "rtl", timings=True) as (ep, got):
+        # `run --realtime` of the lockstep file: its step timings come, the stall goes out
+        assert attack(connect=(ep,), run_id="rtl", stall=3, ms=100.0) == 0
+        assert got.get(timeout=10.0) == {"op": "stall", "agent": 3, "ms": 100.0}
     err = capsys.readouterr().err.strip()
     assert err.startswith("testudo: error: attack: --stall: run lock is a lockstep run") and (
         "\n" not in err

@@ -3,6 +3,8 @@ agent's process)."""
 
 from __future__ import annotations
 
+import threading
+
 from testudo.frontend.commands.arg_types import EndpointList
 from testudo.frontend.commands.flags import endpoints, run_id_flag
 from testudo.logformat import names
@@ -21,6 +23,8 @@ from testudo.model.messages import (
 )
 from testudo.network.role import AliveWatch, fetch_scenario, open_client
 from testudo.network.session import reliable_publisher
+
+TIMING_WAIT_S = 2.0  # a run of a lockstep file: how long to listen for real-time step timings
 
 
 def attack(
@@ -131,14 +135,25 @@ def attack(
 def _check_stall(session, watch: AliveWatch, run_id: str, cmd: Stall, wait: float) -> None:
     """A stall needs a real-time run, an agent of it, and that agent's process up."""
     sc = fetch_scenario(session, run_id, timeout=wait)
-    if not sc.run.realtime:
-        raise UsageError(
-            f"attack: --stall: run {run_id} is a lockstep run ({sc.path}: run.mode = "
-            '"lockstep"); a stall needs a real-time run (testudo run --realtime)'
-        )
     problem = stall_problem(len(sc.agents), cmd.agent, cmd.ms)
     if problem is not None:
         raise UsageError(f"attack: --stall: {problem} in run {run_id}")
+    if not sc.run.realtime:
+        # `run --realtime` of a lockstep file serves the file's text: its agents' step
+        # timings, one per step, say that it runs in real time all the same.
+        listen = min(wait, max(TIMING_WAIT_S, 3 * sc.run.dt))
+        came = threading.Event()
+        sub = session.declare_subscriber(names.agent_step(run_id, "*"), lambda _s: came.set())
+        try:
+            realtime = came.wait(listen)
+        finally:
+            sub.undeclare()
+        if not realtime:
+            raise UsageError(
+                f"attack: --stall: run {run_id} is a lockstep run ({sc.path}: run.mode = "
+                f'"lockstep", and no agent step timing came in {listen:g} s); a stall needs a '
+                "real-time run (testudo run --realtime)"
+            )
     if watch.wait({f"agent/{cmd.agent}"}, timeout=wait):
         raise EndpointError(
             f"attack: --stall: agent {cmd.agent} of run {run_id} is not up after {wait:g} s"
