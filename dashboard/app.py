@@ -3,7 +3,8 @@
 Zenoh callbacks only decode and store (dashboard/store.py); a render thread draws the newest
 snapshot every 1/fps seconds when something changed and skips the frames in between, so a fast
 run is never slowed by drawing. Scene and GUI live at server level: every browser sees the same
-state, a late joiner gets the current scene, a closed tab changes nothing.
+state, a late joiner gets the current scene, a closed tab changes nothing. A real-time run's
+fates and agent steps feed the Timing panel (dashboard/timing.py) the same way.
 """
 
 from __future__ import annotations

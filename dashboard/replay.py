@@ -6,7 +6,8 @@ messages' fates and the commands applied up to K. `Play` advances K at the speed
 steps per second, which starts at the run's recorded pace: the pace its clock's ticks carry
 (`testudo run --pace`), else the rate its proxy's records arrived at (unpaced), else 1/dt (a
 `testudo simulate --record` file has no clock). Several runs are overlaid, one colour each, so
-predict, hold and none can be compared on one attack sequence.
+predict, hold and none can be compared on one attack sequence. The Timing panel counts the
+first run's fates and agent steps up to K (dashboard/timing.py), as the live one did.
 """
 
 from __future__ import annotations
