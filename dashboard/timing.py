@@ -1,12 +1,15 @@
-"""The timing panel of a real-time run: the measured period, each agent's late rate and overruns.
+"""The timing panel of a real-time run: the period, each agent's late rate and overruns.
 
 Transport-free, as testudo.dashboard.store is: the live dashboard feeds it the PacketFate and
 AgentStep records (testudo.model.messages, docs/realtime.md) from Zenoh callbacks, the replay
 feeds it a record's fate and timing channels, and both read a :class:`TimingView` up to a step.
 
-- The measured period is the slope of an agent's tick times over its steps,
-  (t_b - t_a) / (b - a), over the last `window` steps it reported; the panel shows the median
-  over agents, beside dt (the model's period; `--speed` makes the real one shorter).
+- The period is the slope of an agent's tick times over its steps, (t_b - t_a) / (b - a),
+  over the last `window` steps it reported; the panel shows the median over agents, beside dt
+  (the model's period; `--speed` makes the real one shorter). A tick time is the schedule the
+  agent keeps (tick k at t0 + k P on its own clock), not when it woke, so this is the period
+  the run keeps; what the timing really did shows in the late rates and in `wait_ms`, when
+  u(k) was computed after the tick (the leader's: how late its process woke).
 - Agent i's late rate is the share of its in-packets that the attack did not drop and that came
   after i's deadline, or never (fates late and held), over every packet seen and over the
   packets of the last `window` steps. Dropped packets are the attack's, not the network's.
@@ -58,7 +61,7 @@ class TimingView:
 
     mode: str  # "lockstep" | "realtime"
     dt_ms: float  # the scenario's period, dt
-    period_ms: float | None  # measured from the tick times (None: too few steps)
+    period_ms: float | None  # from the tick times (None: too few steps)
     deadline: float
     late: str
     clock: str | None
@@ -183,11 +186,11 @@ class TimingTally:
             )
         seen = int(fates[:, _PACKETS].sum()), int(steps[:, _SEEN].sum())
         realtime = sc.run.realtime or any(seen)
-        measured = float(np.median(periods)) if periods else period_ms
+        kept = float(np.median(periods)) if periods else period_ms
         return TimingView(
             mode="realtime" if realtime else "lockstep",
             dt_ms=sc.run.dt * 1e3,
-            period_ms=measured,
+            period_ms=kept,
             deadline=sc.run.deadline,
             late=sc.run.late,
             clock=clock,
@@ -215,7 +218,7 @@ def render_timing(view: TimingView) -> str:
                 "and no step overruns (the real-time controls are off)")  # fmt: skip
     period = "-" if view.period_ms is None else f"{view.period_ms:.3g} ms"
     head = (
-        f"**timing** real time · **period** measured {period} (dt = {view.dt_ms:g} ms)"
+        f"**timing** real time · **period** {period} by the ticks (dt = {view.dt_ms:g} ms)"
         f" · **deadline** {view.deadline:g} of the period · **late packets** {view.late}"
         f" · clock {view.clock or '-'}"
     )

@@ -97,7 +97,7 @@ def test_the_tally_counts_as_a_hand_count_at_every_step() -> None:
     assert full.agents[1].wait_ms == pytest.approx(0.5) and full.agents[4].wait_ms == 2.0
     assert full.agents[2].wait_ms == pytest.approx(1.0)  # its missed steps have no begin
     text = render_timing(full)
-    assert "**period** measured 2 ms (dt = 100 ms)" in text and "clock monotonic" in text
+    assert "**period** 2 ms by the ticks (dt = 100 ms)" in text and "clock monotonic" in text
     assert "| 1 | 31.6 % | 50.0 % | 6 / 19 | 0 | 0 | 0.5 |" in text
     assert "| 2 | 0.0 % | 0.0 % | 0 / 0 |" not in text and "| 2 | - | - | - | 2 | 2 | 1 |" in text
     assert "| last 3 steps |" in text
