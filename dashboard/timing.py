@@ -8,8 +8,11 @@ feeds it a record's fate and timing channels, and both read a :class:`TimingView
   over the last `window` steps it reported; the panel shows the median over agents, beside dt
   (the model's period; `--speed` makes the real one shorter). A tick time is the schedule the
   agent keeps (tick k at t0 + k P on its own clock), not when it woke, so this is the period
-  the run keeps; what the timing really did shows in the late rates and in `wait_ms`, when
-  u(k) was computed after the tick (the leader's: how late its process woke).
+  the run keeps. The measured period is the same slope over the times the computations began
+  (a process's real wake-ups), median over agents: a host that falls behind its schedule
+  shows a measured period above the kept one. What the timing really did also shows in the
+  late rates and in `wait_ms`, when u(k) was computed after the tick (the leader's: how late
+  its process woke).
 - Agent i's late rate is the share of its in-packets that the attack did not drop and that came
   after i's deadline, or never (fates late and held), over every packet seen and over the
   packets of the last `window` steps. Dropped packets are the attack's, not the network's.
@@ -62,6 +65,7 @@ class TimingView:
     mode: str  # "lockstep" | "realtime"
     dt_ms: float  # the scenario's period, dt
     period_ms: float | None  # from the tick times (None: too few steps)
+    measured_ms: float | None  # from the times the computations began (None: too few)
     deadline: float
     late: str
     clock: str | None
@@ -84,6 +88,7 @@ class TimingTally:
         self._steps = np.zeros((history, n, 3), dtype=np.int64)
         self._tick = np.full((history, n), np.nan)  # ms on the record's clock
         self._wait = np.full((history, n), np.nan)  # begin - tick, ms
+        self._begin = np.full((history, n), np.nan)  # ms on the record's clock
         self._fate_total = np.zeros((n, 3), dtype=np.int64)
         self._step_total = np.zeros((n, 3), dtype=np.int64)
         self._latest = -1
@@ -98,7 +103,7 @@ class TimingTally:
                 return -1  # older than the ring: counted in the totals only
             self._slot_step[s] = step
             self._fates[s] = self._steps[s] = 0
-            self._tick[s] = self._wait[s] = np.nan
+            self._tick[s] = self._wait[s] = self._begin[s] = np.nan
         return s
 
     def on_fate(self, msg: PacketFate) -> None:
@@ -139,6 +144,7 @@ class TimingTally:
                 self._tick[s, a] = msg.tick_ns / 1e6
                 if msg.begin_ns is not None:
                     self._wait[s, a] = (msg.begin_ns - msg.tick_ns) / 1e6
+                    self._begin[s, a] = msg.begin_ns / 1e6
             self._latest = max(self._latest, msg.step)
             self.clock = msg.clock
             self.records += 1
@@ -157,18 +163,16 @@ class TimingTally:
             recent = (self._slot_step >= 0) & ~later & (self._slot_step > k - self.window)
             recent_fates = self._fates[recent].sum(axis=0)
             ticks, waits = self._tick[recent], self._wait[recent]
+            begins = self._begin[recent]
             order = np.argsort(self._slot_step[recent])
             step_of = self._slot_step[recent][order]
-            ticks, waits = ticks[order], waits[order]
+            ticks, waits, begins = ticks[order], waits[order], begins[order]
             clock = self.clock
         rows = []
-        periods = []
+        periods = [p for a in sc.agents if (p := _slope(step_of, ticks[:, a.id])) is not None]
+        measured = [p for a in sc.agents if (p := _slope(step_of, begins[:, a.id])) is not None]
         for a in sc.agents:
             i = a.id
-            have = ~np.isnan(ticks[:, i])
-            if have.sum() >= 2:
-                ks, ts = step_of[have], ticks[have, i]
-                periods.append((ts[-1] - ts[0]) / (ks[-1] - ks[0]))
             w = waits[:, i][~np.isnan(waits[:, i])]
             rows.append(
                 AgentTiming(
@@ -191,6 +195,7 @@ class TimingTally:
             mode="realtime" if realtime else "lockstep",
             dt_ms=sc.run.dt * 1e3,
             period_ms=kept,
+            measured_ms=float(np.median(measured)) if measured else None,
             deadline=sc.run.deadline,
             late=sc.run.late,
             clock=clock,
@@ -200,6 +205,15 @@ class TimingTally:
             agent_steps=seen[1],
             agents=tuple(rows),
         )
+
+
+def _slope(steps: np.ndarray, times: np.ndarray) -> float | None:
+    """(t_b - t_a) / (b - a) over the first and last step with a time (None: fewer than 2)."""
+    have = ~np.isnan(times)
+    if have.sum() < 2:
+        return None
+    ks, ts = steps[have], times[have]
+    return float((ts[-1] - ts[0]) / (ks[-1] - ks[0]))
 
 
 def _rate(row: np.ndarray) -> float:
@@ -217,8 +231,10 @@ def render_timing(view: TimingView) -> str:
         return ("**timing** lockstep: every step waits for its packets, so none is late "
                 "and no step overruns (the real-time controls are off)")  # fmt: skip
     period = "-" if view.period_ms is None else f"{view.period_ms:.3g} ms"
+    measured = "-" if view.measured_ms is None else f"{view.measured_ms:.3g} ms"
     head = (
-        f"**timing** real time · **period** {period} by the ticks (dt = {view.dt_ms:g} ms)"
+        f"**timing** real time · **period** {period} by the ticks, {measured} measured"
+        f" (dt = {view.dt_ms:g} ms)"
         f" · **deadline** {view.deadline:g} of the period · **late packets** {view.late}"
         f" · clock {view.clock or '-'}"
     )

@@ -47,7 +47,10 @@ def test_the_live_timing_panel_counts_the_fates_as_they_come(hub_clients, tmp_pa
         assert app.wait_drawn(app.store.version, 10.0)
         text = app.timing_panel.content
         assert f"up to step 79: {len(fates)} packet fates, {len(steps)} agent steps" in text
-        assert "**period** 20 ms by the ticks (dt = 20 ms)" in text and "clock virtual" in text
+        assert (
+            "**period** 20 ms by the ticks, 20 ms measured (dt = 20 ms)" in text
+            and "clock virtual" in text
+        )
         for agent in range(1, 7):
             late, passed, missed, overruns = by_hand(fates, steps, agent, 0, 79)
             rate = f"{100 * late / passed:.1f} %"

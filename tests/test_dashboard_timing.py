@@ -97,10 +97,30 @@ def test_the_tally_counts_as_a_hand_count_at_every_step() -> None:
     assert full.agents[1].wait_ms == pytest.approx(0.5) and full.agents[4].wait_ms == 2.0
     assert full.agents[2].wait_ms == pytest.approx(1.0)  # its missed steps have no begin
     text = render_timing(full)
-    assert "**period** 2 ms by the ticks (dt = 100 ms)" in text and "clock monotonic" in text
+    assert full.measured_ms == pytest.approx(2.0)  # every process woke on its schedule
+    assert (
+        "**period** 2 ms by the ticks, 2 ms measured (dt = 100 ms)" in text
+        and "clock monotonic" in text
+    )
     assert "| 1 | 31.6 % | 50.0 % | 6 / 19 | 0 | 0 | 0.5 |" in text
     assert "| 2 | 0.0 % | 0.0 % | 0 / 0 |" not in text and "| 2 | - | - | - | 2 | 2 | 1 |" in text
     assert "| last 3 steps |" in text
+
+
+def test_the_measured_period_is_the_slope_of_the_wake_ups() -> None:
+    """Processes that wake 0.3 ms later at every step than their schedule keep a period of
+    2 ms by the ticks and 2.3 ms measured; the view's window is the last 5 steps."""
+    sc = parse_scenario(wedge_text(), "w.toml")
+    tally = TimingTally(sc, window=5)
+    for k in range(20):
+        for a in range(7):
+            tick = 7 * MS + k * 2 * MS
+            begin = tick + k * 3 * MS // 10 + a * MS
+            tally.on_step(AgentStep(k, a, tick, "monotonic", begin_ns=begin, end_ns=begin))
+    view = tally.view()
+    assert view.period_ms == pytest.approx(2.0) and view.measured_ms == pytest.approx(2.3)
+    assert "**period** 2 ms by the ticks, 2.3 ms measured" in render_timing(view)
+    assert tally.view(0).measured_ms is None  # one step: no slope yet
 
 
 def test_a_lockstep_run_says_lockstep_until_timing_records_come() -> None:

@@ -41,7 +41,10 @@ def test_the_replay_of_a_real_time_record_shows_its_timing_panel(browser, tmp_pa
             head = f"up to step {k}: {view.fates} packet fates, {view.agent_steps} agent steps"
             assert wait_for(lambda head=head: head in page.inner_text("body")), head
             body = page.inner_text("body")
-            assert "timing real time" in body and "period 20 ms by the ticks (dt = 20 ms)" in body
+            assert (
+                "timing real time" in body
+                and "period 20 ms by the ticks, 20 ms measured (dt = 20 ms)" in body
+            )
             three, two = view.agents[3], view.agents[2]
             assert three.late_rate == 1.0 and f"{three.late} / {three.late}" in body
             assert f"{two.overruns}\t{two.missed}" in body  # agent 2's row: frozen from step 40
