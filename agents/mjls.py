@@ -13,6 +13,13 @@ T_theta = sum_s P(s -> theta) S_s (and t likewise), pi the modes' distribution, 
 Mean-square stable iff the homogeneous map's spectral radius is below 1 (ch. 3, Th. 3.9); the
 stationary moments are then its one fixed point. agents/exact_floor.py builds the attacked
 loop as such a system.
+
+The fixed point by blocks: the states no attack touches (the filters' errors, the noise
+history) form one Lyapunov equation, and only the rest iterates over the modes, on its cross
+moments with them and its own (`stationary`). On paper-example-1-robust that is 14 of 32
+states, and the solve went from 58 to 20 ms (load 2-3); the iteration itself needs about 160
+steps at the growth 0.868 (GMRES: 66 map evaluations, but 3x the time in its
+orthogonalisation; Aitken extrapolation: 120; Anderson: slower still).
 """
 
 from __future__ import annotations
@@ -26,6 +33,10 @@ from testudo.agents.chains import follower_groups
 from testudo.agents.theory import spectral_radius
 
 MAX_ITER = 200_000  # fixed-point iterations of the stationary second moment
+# OpenBLAS runs a product of at most 65536 x 4 multiply-adds (m n k) on one thread. Above it
+# threads it, and on the shared 2 cores 27 x 27 by 27 x 1024 took 5.8 ms threaded, einsum 0.25
+# ms, column blocks below the bound 0.17 ms (27 x 196: 12 us, einsum 60-80 us).
+ONE_THREAD_MNK = 65536 * 4
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -62,13 +73,13 @@ class NoisyJumpSystem:
     def carry(self, S: np.ndarray) -> np.ndarray:
         """sum_s P(s -> theta) S_s for [mode, ...] arrays (the units' chains are independent)."""
         if self.dense is not None:
-            # einsum, not a BLAS product: threaded OpenBLAS took 2.7 ms for this 27 x 27 by
-            # 27 x 1024 product on the shared 2 cores, einsum 0.4 ms (one thread: 0.1 / 0.3)
-            return np.einsum("ts,s...->t...", self.dense, S)
+            return _product(self.dense, S.reshape(len(S), -1)).reshape(S.shape)
         sizes = tuple(len(P) for P in self.P)
-        T = S.reshape((*sizes, *S.shape[1:]))
+        T = S.reshape((*sizes, -1))
         for axis, P in enumerate(self.P):
-            T = np.moveaxis(np.tensordot(P, T, axes=([0], [axis])), 0, axis)
+            front = np.moveaxis(T, axis, 0)
+            flat = _product(P.T, front.reshape(len(P), -1)).reshape(front.shape)
+            T = np.moveaxis(flat, 0, axis)
         return T.reshape(S.shape)
 
     def stationary_modes(self) -> np.ndarray:
@@ -101,8 +112,7 @@ class NoisyJumpSystem:
         worst = 0.0
         for idx in follower_groups(pattern):
             sub = self.M[:, idx][:, :, idx].reshape(*sizes, len(idx), len(idx))
-            keep = [ax for ax in range(len(sizes))
-                    if not np.allclose(sub, sub.take([0], axis=ax), rtol=0, atol=0)]  # fmt: skip
+            keep = [ax for ax in range(len(sizes)) if (sub != sub.take([0], axis=ax)).any()]
             for ax in reversed(range(len(sizes))):
                 if ax not in keep:
                     sub = sub.take(0, axis=ax)
@@ -144,33 +154,96 @@ class NoisyJumpSystem:
         return self.M @ self.carry(S) @ np.transpose(self.M, (0, 2, 1))
 
 
+def _product(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A @ B in column blocks that OpenBLAS keeps on one thread (see ONE_THREAD_MNK)."""
+    width = max(1, ONE_THREAD_MNK // max(1, A.shape[0] * A.shape[1]))
+    if B.shape[1] <= width:
+        return A @ B
+    out = np.empty((A.shape[0], B.shape[1]))
+    for j in range(0, B.shape[1], width):
+        np.matmul(A, B[:, j : j + width], out=out[:, j : j + width])
+    return out
+
+
 def stationary(sys: NoisyJumpSystem) -> np.ndarray:
-    """sum_theta S_theta at the fixed point of the moments' map (mean-square stable loop)."""
+    """sum_theta S_theta at the fixed point of the moments' map (mean-square stable loop).
+
+    The mode-free part a (rows alike in every mode that read only a: the filters' errors, the
+    noise history) is one Lyapunov equation; only the rest b iterates, over the modes, on the
+    smaller blocks S_ba and S_bb (see `_split`)."""
     pi = sys.stationary_modes()
     modes, s = sys.M.shape[:2]
-    if modes == 1:  # the Lyapunov equation S = M S M^T + N, by doubling (Smith)
+    if modes == 1:  # the Lyapunov equation S = M S M^T + N
         M, c = sys.M[0], sys.c[0]
         Mq = M @ np.linalg.solve(np.eye(s) - M, c)
-        S = np.outer(Mq, c) + np.outer(c, Mq) + np.outer(c, c) + sys.W[0]
-        for _ in range(200):
-            dS = M @ S @ M.T
-            S, M = S + dS, M @ M
-            if np.abs(dS).max() <= 1e-18 * np.abs(S).max():
-                break
-        return S
+        return lyapunov(M, np.outer(Mq, c) + np.outer(c, Mq) + np.outer(c, c) + sys.W[0])
     source = pi[:, None, None] * (sys.c[:, :, None] * sys.c[:, None, :] + sys.W)
     if np.any(sys.c):  # first moments: q = M carry(q) + pi c, then their cross terms
         q = _iterate(lambda q: np.einsum("aij,aj->ai", sys.M, sys.carry(q)), pi[:, None] * sys.c)
         Mt = np.einsum("aij,aj->ai", sys.M, sys.carry(q))
         cross = Mt[:, :, None] * sys.c[:, None, :]
         source = source + cross + np.transpose(cross, (0, 2, 1))
-    return _iterate(sys._map, source).sum(axis=0)
+    a, b = mode_free(sys)
+    if not a.size:
+        return _iterate(sys._map, source).sum(axis=0)
+    return _split(sys, pi, source, a, b)
+
+
+def mode_free(sys: NoisyJumpSystem) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b): the states whose rows of M and c are the same in every mode and that read only
+    states of a, and the rest (index arrays, in order)."""
+    M, c = sys.M, sys.c
+    a = (M[:1] == M).all(axis=(0, 2)) & (c == c[:1]).all(axis=0)
+    reads = (M != 0).any(axis=0)
+    while (bad := a & reads[:, ~a].any(axis=1)).any():
+        a &= ~bad
+    W = sys.W[:, a][:, :, a]
+    if not (W[:1] == W).all():  # its noise differs by mode: iterate it all
+        a[:] = False
+    return np.flatnonzero(a), np.flatnonzero(~a)
+
+
+def _split(sys: NoisyJumpSystem, pi, source, a, b) -> np.ndarray:
+    """The fixed point by blocks, M_theta = [[F, 0], [M_ba, M_bb]] (rows a, then b).
+
+    x_a does not see the modes, so S_aa,theta = pi_theta S_aa and T_aa,theta = pi_theta S_aa
+    (pi stationary); with N the source (noise, and c's cross terms) and T_xy = carry(S)_xy:
+
+        S_aa = F S_aa F^T + sum_theta N_aa,theta                        (one Lyapunov equation)
+        S_ba = M_bb T_ba F^T + pi M_ba S_aa F^T + N_ba                  (rate rho(M_bb) rho(F))
+        S_bb = M_bb T_bb M_bb^T + pi M_ba S_aa M_ba^T + M_ba T_ab M_bb^T + M_bb T_ba M_ba^T
+               + N_bb                                                   (the attacked block)
+    """
+    F = sys.M[0][np.ix_(a, a)]
+    Mbb, Mba = sys.M[:, b][:, :, b], sys.M[:, b][:, :, a]
+    MbbT = np.transpose(Mbb, (0, 2, 1))
+    Saa = lyapunov(F, source[:, a][:, :, a].sum(axis=0))
+    p = pi[:, None, None]
+    X = _iterate(lambda X: Mbb @ sys.carry(X) @ F.T, p * (Mba @ Saa @ F.T) + source[:, b][:, :, a])
+    E = Mba @ np.transpose(sys.carry(X), (0, 2, 1)) @ MbbT
+    D = p * (Mba @ Saa @ np.transpose(Mba, (0, 2, 1))) + E + np.transpose(E, (0, 2, 1))
+    Y = _iterate(lambda Y: Mbb @ sys.carry(Y) @ MbbT, D + source[:, b][:, :, b])
+    S = np.empty(sys.M.shape[1:])
+    Xs = X.sum(axis=0)
+    S[np.ix_(a, a)], S[np.ix_(b, a)], S[np.ix_(a, b)] = Saa, Xs, Xs.T
+    S[np.ix_(b, b)] = Y.sum(axis=0)
+    return S
+
+
+def lyapunov(M: np.ndarray, N: np.ndarray) -> np.ndarray:
+    """S = M S M^T + N for a Schur M, by doubling (Smith): S = sum_k M^k N M^kT."""
+    S = N
+    for _ in range(200):
+        dS = M @ S @ M.T
+        S, M = S + dS, M @ M
+        if np.abs(dS).max() <= 1e-18 * np.abs(S).max():
+            break
+    return S
 
 
 def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
     """x = fixed(x) + rhs for a contraction `fixed`, iterated from rhs until what is left,
-    the last change times 1 / (1 - its rate), is below 1e-9 of x. (GMRES took ten times as
-    many map evaluations here: the map's spectrum crowds its radius.)"""
+    the last change times 1 / (1 - its rate), is below 1e-9 of x."""
     x, last = rhs, None
     for k in range(MAX_ITER):
         new = fixed(x) + rhs

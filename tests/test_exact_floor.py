@@ -16,11 +16,21 @@ from hypothesis import strategies as st
 
 from testudo.agents import sweep as sweep_module
 from testudo.agents.batched import simulate_batch
-from testudo.agents.exact_floor import MAX_MODES, exact_floor, not_exact, transient
+from testudo.agents.exact_floor import (
+    MAX_MODES,
+    closure_system,
+    closures,
+    exact_floor,
+    not_exact,
+    transient,
+)
 from testudo.agents.measures import noise_floor
+from testudo.agents.mjls import ONE_THREAD_MNK, _product, mode_free, stationary
 from testudo.agents.precision import attack_free_floor, precision_horizon
 from testudo.agents.robust_design import AttackedLoop, design_attack_aware, with_gains
 from testudo.agents.sweep import sweep_grid
+from testudo.agents.theory import steady_state_kalman
+from testudo.agents.transform import DelayFreeTransform
 from testudo.frontend.bench import FIGURES, Context
 from testudo.frontend.bench import noise_floor as noise_floor_bench
 from testudo.frontend.cli import main
@@ -290,3 +300,47 @@ def test_link_bernoulli_with_a_receiver_chain_runs_batched():
     res = simulate_batch(sc, 3, draws="fast", frame="leader")
     assert res.ms.shape == (3, 200) and (res.attack_share > 0).all()
     assert exact_floor(sc, settle=False).modes == 3**3 * 2**2  # three links, two receivers
+
+
+def dense_stationary(sys) -> np.ndarray:
+    """sum_theta S_theta by one dense linear solve of Prop. 3.35 (Costa et al.): the first
+    moments (I - L1) q = pi c, then (I - L2) vec S = vec N, L1 and L2 written out in full."""
+    modes, s = sys.M.shape[:2]
+    P = np.ones((1, 1))
+    for Pk in sys.P:
+        P = np.kron(P, Pk)
+    pi = sys.stationary_modes()
+    L1 = np.einsum("st,tij->tisj", P, sys.M).reshape(modes * s, modes * s)
+    q = np.linalg.solve(np.eye(modes * s) - L1, (pi[:, None] * sys.c).ravel()).reshape(modes, s)
+    Mt = np.einsum("tij,st,sj->ti", sys.M, P, q)
+    N = pi[:, None, None] * (sys.c[:, :, None] * sys.c[:, None, :] + sys.W)
+    N += Mt[:, :, None] * sys.c[:, None, :] + sys.c[:, :, None] * Mt[:, None, :]
+    L2 = np.einsum("st,tia,tjb->tijsab", P, sys.M, sys.M).reshape(modes * s * s, -1)
+    S = np.linalg.solve(np.eye(len(L2)) - L2, N.ravel()).reshape(modes, s, s)
+    return S.sum(axis=0)
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold", "none"])
+def test_stationary_by_blocks_equals_one_dense_solve(mode):
+    """The mode-free split (filters' errors by one Lyapunov equation, the rest iterated) against
+    the whole coupled system solved at once; "none" with a stable A has first moments."""
+    text = SMALL.replace("A = [[1.05]]", "A = [[0.95]]") + f'[protocol]\ncompensation = "{mode}"\n'
+    sc = parse_scenario(text, "small.toml")
+    dyn = sc.dynamics
+    K, _ = steady_state_kalman(np.array(dyn.A), DelayFreeTransform(dyn).C_bar,
+                               np.array(dyn.Q), np.array(dyn.R))  # fmt: skip
+    sys = closure_system(sc, closures(sc)[0], K)
+    a, b = mode_free(sys)
+    assert a.size >= 2 * len(sc.agents) and b.size and len(sys.M) == 9
+    assert np.any(sys.c) == (mode == "none")
+    assert sys.growth() < 1
+    S, ref = stationary(sys), dense_stationary(sys)
+    assert np.abs(S - ref).max() <= 1e-9 * np.abs(ref).max()
+
+
+def test_product_in_column_blocks_equals_the_matmul():
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((27, 27))
+    B = rng.standard_normal((27, 3 * ONE_THREAD_MNK // 27**2 + 7))  # three blocks and a rest
+    assert np.array_equal(_product(A, B[:, :50]), A @ B[:, :50])
+    assert np.allclose(_product(A, B), A @ B, rtol=1e-13, atol=1e-13)
