@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from testudo.agents.batched import simulate_batch
-from testudo.agents.exact_floor import exact_floor
+from testudo.agents.exact_floor import ExactFloor, exact_floor
 from testudo.agents.measures import growing
 from testudo.agents.theory import spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
@@ -174,21 +174,27 @@ def measured_floor(scenario: Scenario) -> float | None:
 
 
 def precision_horizon(
-    scenario: Scenario, *, fraction: float = FRACTION, floor: float | None = None
+    scenario: Scenario,
+    *,
+    fraction: float = FRACTION,
+    floor: float | None = None,
+    exact: ExactFloor | None = None,
 ) -> PrecisionHorizon:
     """K for `scenario`: the first step with EPS |x_0(k)| > fraction sqrt(floor).
 
     `floor`: use this floor instead of the model's (e.g. the 2 tr(Q) bound, for a cheap early
-    estimate of K).
+    estimate of K). `exact`: this scenario's exact_floor, already solved (`check` shares it).
     """
     dyn, att = scenario.dynamics, scenario.attack
     rho = spectral_radius(np.array(dyn.A))
     if rho <= 1:
         return PrecisionHorizon(None, None, "none", rho, "A is stable: no horizon")
     attacked = att.probability > 0 or bool(att.windows or att.periodic or att.models)
+    if floor is None and attacked and exact is None:
+        exact = exact_floor(scenario, settle=False)
     if floor is not None:
         model, note = "given", "the floor given by the caller"
-    elif attacked and (exact := exact_floor(scenario, settle=False)).method == "exact":
+    elif attacked and exact.method == "exact":
         floor, model = exact.floor, "exact"
         note = "stationary floor of the attacked loop (Markov jump linear system)"
     elif attacked:
@@ -217,15 +223,17 @@ def precision_horizon(
     return PrecisionHorizon(None, floor, model, rho, note + f"; beyond {MAX_STEPS} steps")
 
 
-def floor_summary(scenario: Scenario) -> dict[str, Any]:
+def floor_summary(scenario: Scenario, *, exact: ExactFloor | None = None) -> dict[str, Any]:
     """The noise floor under the scenario's attack, exact beside measured, for `check`.
+
+    `exact`: this scenario's exact_floor with its settle step, already solved.
 
     Keys: floor_exact (None where the exact method does not apply or the floor does not
     exist), floor_exact_per_follower, floor_exact_settle_step, floor_exact_ms_growth,
     floor_exact_reason, floor_method ("exact" or the Monte Carlo that measures it instead) and
     floor_measured (that short Monte Carlo; None for large fleets or loops that do not settle).
     """
-    exact = exact_floor(scenario)
+    exact = exact or exact_floor(scenario)
     measured = measured_floor(scenario)
     method = (
         "exact"

@@ -19,6 +19,7 @@ from testudo.agents.batched import Frame, simulate_batch
 from testudo.agents.design import design_common_gain, write_designed
 from testudo.agents.detector_theory import detector_summary
 from testudo.agents.estimation import estimation_gap
+from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import floor_summary, precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
@@ -64,9 +65,10 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
         growth = attacked_growth(sc) if sc.attack.probability > 0 else None
         exact = greedy = None
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
-    horizon = precision_horizon(sc)
+    floor = exact_floor(sc)  # one solve for the horizon and the report
+    horizon = precision_horizon(sc, exact=floor)
     detector = detector_summary(sc)
-    floors = floor_summary(sc)
+    floors = floor_summary(sc, exact=floor)
     out = res.to_json()
     out["attack_ms_growth"] = growth
     if models:
