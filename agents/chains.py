@@ -18,12 +18,14 @@ def follower_groups(adjacency: np.ndarray) -> list[list[int]]:
     """Strongly connected components of the follower graph (0-based), senders before receivers."""
     N = adjacency.shape[0]
     reach = (adjacency.T != 0) | np.eye(N, dtype=bool)  # reach[j, i]: j's packets reach i
-    for k in range(N):  # Warshall's transitive closure
-        reach |= reach[:, [k]] & reach[[k], :]
-    groups: list[list[int]] = []
-    for i in range(N):
-        if not any(i in g for g in groups):
-            groups.append([j for j in range(N) if reach[i, j] and reach[j, i]])
+    while True:  # transitive closure by squaring: log2(N) products, not N Python steps
+        wider = (reach.astype(np.int64) @ reach) > 0
+        if np.array_equal(wider, reach):
+            break
+        reach = wider
+    mutual = reach & reach.T
+    first = mutual.argmax(axis=1)  # each node's group, named by its lowest member
+    groups = [np.flatnonzero(mutual[i]).tolist() for i in range(N) if first[i] == i]
     # An upstream group reaches a downstream one: sort by how many followers reach each group.
     return sorted(groups, key=lambda g: int(reach[:, g[0]].sum()))
 
