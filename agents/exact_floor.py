@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from testudo.agents.chains import Chain, follower_groups
-from testudo.agents.mjls import NoisyJumpSystem, stationary
+from testudo.agents.mjls import Moments, NoisyJumpSystem, Split, mode_free, stationary
 from testudo.agents.theory import steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.scenario import Scenario
@@ -513,10 +513,7 @@ def _transient(scenario: Scenario, steps: int, floor: float | None):
         x0 = initial_state(scenario, L, s)
         key = _structure_key(scenario, c, units)
         fam = families[key] = families.get(key) or ClosureFamily.of(scenario, c)
-        first = np.zeros(int(np.prod([len(P) for P in fam.P])))
-        first[0] = 1.0  # every chain in its first state before step 0
-        S0, q0 = np.outer(x0, x0)[None] * first[:, None, None], x0[None] * first[:, None]
-        state.append([fam, None, S0, q0, first, c])
+        state.append([fam, None, None, c, x0, None])
     early = max((int(u.run.max()) for u in attack_units(scenario)), default=0)
     P = np.array(dyn.P0, dtype=float)
     K_last, out, last_out = None, [], 0
@@ -526,19 +523,34 @@ def _transient(scenario: Scenario, steps: int, floor: float | None):
         same = K_last is not None and np.abs(K - K_last).max() <= 1e-13 * np.abs(K).max()
         ms = np.zeros(N)
         for st in state:
-            fam, sys, S, q, pi, c = st
+            fam, sys, mom, c, x0, split = st
             if k < early:  # senders not heard yet: their own jump matrices
                 M, cc, G, sigma, Ps, e_index = _closure_parts(scenario, c, K, k)
                 W = G @ sigma @ np.transpose(G, (0, 2, 1))
-                sys = st[1] = NoisyJumpSystem(M, cc, W, Ps, e_index)
+                sys = NoisyJumpSystem(M, cc, W, Ps, e_index)
             elif sys is None or not same or k == early:
-                sys = st[1] = fam.at(K)
-            tot = S.sum(axis=0)
+                sys = fam.at(K)
+            if mom is None:  # every chain in its first state before step 0
+                first = np.eye(1, len(sys.M))[0]
+                a, b = mode_free(sys)
+                if a.size and b.size:  # the filters' errors by one moment (mjls._split)
+                    mom = Moments.start(x0, first, a, b)
+                else:
+                    mom = (np.outer(x0, x0)[None] * first[:, None, None], x0 * first[:, None],
+                           first)  # fmt: skip
+            if sys is not st[1]:
+                st[1] = sys
+                split = st[5] = Split.of(sys, mom.a, mom.b) if isinstance(mom, Moments) else None
+                if isinstance(mom, Moments) and split is None:  # a state met a mode: in full
+                    mom = (*mom.per_mode(), mom.pi)
+            tot = mom.second() if split else mom[0].sum(axis=0)
             for i, sl in zip(c, sys.e_index.values(), strict=True):  # by position
                 ms[i - 1] = float(np.trace(tot[sl, sl]))
-            pi_next = sys.carry(pi)
-            st[2], st[3] = sys.step(S, q, pi_next)
-            st[4] = pi_next
+            if split:
+                st[2] = mom.step(split)
+            else:
+                pi_next = sys.carry(mom[2])
+                st[2] = (*sys.step(mom[0], mom[1], pi_next), pi_next)
         value = float(ms.mean())
         if floor is None:
             out.append(value)

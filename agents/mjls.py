@@ -65,10 +65,7 @@ class NoisyJumpSystem:
         """The joint chain's P^T as one matrix, when small enough to beat axis-wise sums."""
         if len(self.M) > 256:
             return None
-        P = np.ones((1, 1))
-        for Pk in self.P:  # itertools.product order: the first unit varies slowest
-            P = np.kron(P, Pk)
-        return P.T.copy()
+        return _joint_transposed(tuple((P.shape, P.tobytes()) for P in self.P))
 
     def carry(self, S: np.ndarray) -> np.ndarray:
         """sum_s P(s -> theta) S_s for [mode, ...] arrays (the units' chains are independent)."""
@@ -154,6 +151,18 @@ class NoisyJumpSystem:
         return self.M @ self.carry(S) @ np.transpose(self.M, (0, 2, 1))
 
 
+@functools.lru_cache(maxsize=64)
+def _joint_transposed(chains: tuple) -> np.ndarray:
+    """kron of the chains' P (itertools.product order: the first varies slowest), transposed;
+    cached: the transient builds a system per step while the filter's K(k) settles."""
+    P = np.ones((1, 1))
+    for shape, data in chains:
+        P = np.kron(P, np.frombuffer(data).reshape(shape))
+    P = P.T.copy()
+    P.flags.writeable = False
+    return P
+
+
 def _product(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """A @ B in column blocks that OpenBLAS keeps on one thread (see ONE_THREAD_MNK)."""
     width = max(1, ONE_THREAD_MNK // max(1, A.shape[0] * A.shape[1]))
@@ -214,8 +223,8 @@ def _split(sys: NoisyJumpSystem, pi, source, a, b) -> np.ndarray:
         S_bb = M_bb T_bb M_bb^T + pi M_ba S_aa M_ba^T + M_ba T_ab M_bb^T + M_bb T_ba M_ba^T
                + N_bb                                                   (the attacked block)
     """
-    F = sys.M[0][np.ix_(a, a)]
-    Mbb, Mba = sys.M[:, b][:, :, b], sys.M[:, b][:, :, a]
+    sp = Split.of(sys, a, b)
+    F, Mba, Mbb = sp.F, sp.Mba, sp.Mbb
     MbbT = np.transpose(Mbb, (0, 2, 1))
     Saa = lyapunov(F, source[:, a][:, :, a].sum(axis=0))
     p = pi[:, None, None]
@@ -255,3 +264,97 @@ def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
                 break
         last = delta
     return x
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Split:
+    """One system by blocks, M_theta = [[F, 0], [M_ba, M_bb]]: the mode-free states a (one F,
+    c_a, W_aa in every mode), then the rest b per mode."""
+
+    sys: NoisyJumpSystem
+    a: np.ndarray
+    b: np.ndarray
+    F: np.ndarray
+    ca: np.ndarray
+    Waa: np.ndarray
+    Mba: np.ndarray
+    Mbb: np.ndarray
+    cb: np.ndarray
+    Wba: np.ndarray
+    Wbb: np.ndarray
+
+    @classmethod
+    def of(cls, sys: NoisyJumpSystem, a: np.ndarray, b: np.ndarray) -> Split | None:
+        """The blocks, or None where a is not mode-free in `sys`."""
+        Ma, c, W = sys.M[:, a], sys.c[:, a], sys.W[:, a]
+        Waa = W[:, :, a]
+        if not ((Ma[:1] == Ma).all() and not Ma[:, :, b].any() and (c[:1] == c).all()
+                and (Waa[:1] == Waa).all()):  # fmt: skip
+            return None
+        Mb, Wb = sys.M[:, b], sys.W[:, b]
+        return cls(sys, a, b, Ma[0][:, a], c[0], Waa[0], Mb[:, :, a], Mb[:, :, b],
+                   sys.c[:, b], Wb[:, :, a], Wb[:, :, b])  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Moments:
+    """E[x 1{theta}] and E[x x^T 1{theta}] of x(k), theta the mode of step k-1, by blocks: the
+    mode-free states a as one q_a and S_aa (times pi_theta), the rest b per mode (`_split`'s
+    blocks, step by step: the transient from x0)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    pi: np.ndarray
+    qa: np.ndarray
+    Saa: np.ndarray
+    qb: np.ndarray
+    Sba: np.ndarray
+    Sbb: np.ndarray
+
+    @classmethod
+    def start(cls, x0: np.ndarray, pi: np.ndarray, a: np.ndarray, b: np.ndarray) -> Moments:
+        xa, xb = x0[a], x0[b]
+        p = pi[:, None, None]
+        return cls(a, b, pi, xa, np.outer(xa, xa), pi[:, None] * xb,
+                   p * np.outer(xb, xa), p * np.outer(xb, xb))  # fmt: skip
+
+    def step(self, sp: Split) -> Moments:
+        """The moments of x(k+1): Prop. 3.35 by blocks (as `_split`, with first moments)."""
+        F, ca, Mba, Mbb, cb = sp.F, sp.ca, sp.Mba, sp.Mbb, sp.cb
+        pi = sp.sys.carry(self.pi)
+        p = pi[:, None, None]
+        Fq = F @ self.qa
+        Tba, Tbb, tb = sp.sys.carry(self.Sba), sp.sys.carry(self.Sbb), sp.sys.carry(self.qb)
+        Mtb = pi[:, None] * (Mba @ self.qa) + np.einsum("tij,tj->ti", Mbb, tb)
+        Saa = F @ self.Saa @ F.T + np.outer(Fq, ca) + np.outer(ca, Fq) + np.outer(ca, ca) + sp.Waa
+        MbbT = np.transpose(Mbb, (0, 2, 1))
+        MbaS = Mba @ self.Saa
+        Sba = (p * MbaS + Mbb @ Tba) @ F.T + Mtb[:, :, None] * ca
+        Sba += p * (cb[:, :, None] * (Fq + ca) + sp.Wba)
+        E = Mba @ np.transpose(Tba, (0, 2, 1)) @ MbbT
+        Sbb = p * (MbaS @ np.transpose(Mba, (0, 2, 1)) + sp.Wbb) + E + np.transpose(E, (0, 2, 1))
+        Sbb += Mbb @ Tbb @ MbbT
+        cross = Mtb[:, :, None] * cb[:, None, :]
+        Sbb += cross + np.transpose(cross, (0, 2, 1)) + p * (cb[:, :, None] * cb[:, None, :])
+        return Moments(self.a, self.b, pi, Fq + ca, Saa, Mtb + pi[:, None] * cb, Sba, Sbb)
+
+    def second(self) -> np.ndarray:
+        """sum_theta E[x x^T 1{theta}]."""
+        a, b = self.a, self.b
+        S = np.empty((len(a) + len(b),) * 2)
+        Sba = self.Sba.sum(axis=0)
+        S[np.ix_(a, a)], S[np.ix_(b, a)], S[np.ix_(a, b)] = self.Saa, Sba, Sba.T
+        S[np.ix_(b, b)] = self.Sbb.sum(axis=0)
+        return S
+
+    def per_mode(self) -> tuple[np.ndarray, np.ndarray]:
+        """(S, q) per mode in full, for NoisyJumpSystem.step."""
+        a, b = self.a, self.b
+        modes, n = len(self.pi), len(a) + len(b)
+        S, q = np.empty((modes, n, n)), np.empty((modes, n))
+        S[:, a[:, None], a] = self.pi[:, None, None] * self.Saa
+        S[:, b[:, None], a] = self.Sba
+        S[:, a[:, None], b] = np.transpose(self.Sba, (0, 2, 1))
+        S[:, b[:, None], b] = self.Sbb
+        q[:, a], q[:, b] = self.pi[:, None] * self.qa, self.qb
+        return S, q

@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from testudo.agents import exact_floor as exact_floor_module
 from testudo.agents import sweep as sweep_module
 from testudo.agents.batched import simulate_batch
 from testudo.agents.exact_floor import (
@@ -25,7 +26,15 @@ from testudo.agents.exact_floor import (
     transient,
 )
 from testudo.agents.measures import noise_floor
-from testudo.agents.mjls import ONE_THREAD_MNK, _product, mode_free, stationary
+from testudo.agents.mjls import (
+    ONE_THREAD_MNK,
+    Moments,
+    NoisyJumpSystem,
+    Split,
+    _product,
+    mode_free,
+    stationary,
+)
 from testudo.agents.precision import attack_free_floor, precision_horizon
 from testudo.agents.robust_design import AttackedLoop, design_attack_aware, with_gains
 from testudo.agents.sweep import sweep_grid
@@ -336,6 +345,65 @@ def test_stationary_by_blocks_equals_one_dense_solve(mode):
     assert sys.growth() < 1
     S, ref = stationary(sys), dense_stationary(sys)
     assert np.abs(S - ref).max() <= 1e-9 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold", "none"])
+def test_transient_by_blocks_equals_the_full_moments(scenario_dir, mode, monkeypatch):
+    """The transient with the filters' errors as one moment (mjls.Moments) against the per-mode
+    moments of every state (NoisyJumpSystem.step), from x0 and P0 through the early steps."""
+    robust = load_scenario(scenario_dir / "paper-example-1-robust.toml")
+    small = parse_scenario(SMALL.replace("A = [[1.05]]", "A = [[0.95]]"), "small.toml")
+    for sc in (dataclasses.replace(robust, compensation=mode),
+               dataclasses.replace(small, compensation=mode)):  # fmt: skip
+        by_blocks = transient(sc, 40)
+        with monkeypatch.context() as m:
+            m.setattr(
+                exact_floor_module, "mode_free", lambda sys: (np.arange(0), np.arange(sys.size))
+            )
+            full = transient(sc, 40)
+        assert np.all(np.isfinite(full)) and full[-1] > 0
+        assert np.abs(by_blocks - full).max() <= 1e-12 * np.abs(full).max(), mode
+
+
+def random_system(seed: int, na: int = 4, nb: int = 3) -> NoisyJumpSystem:
+    """A random mean-square stable MJLS whose first na states see no mode, every term set
+    (c and the noise differ by mode on the rest), two chains of 3 and 2 states."""
+    rng = np.random.default_rng(seed)
+    P = tuple(rng.dirichlet(np.ones(k), size=k) for k in (3, 2))
+    modes, s = 6, na + nb
+    M = np.zeros((modes, s, s))
+    F = rng.standard_normal((na, na))
+    M[:, :na, :na] = 0.6 * F / np.abs(np.linalg.eigvals(F)).max()
+    M[:, na:, :na] = rng.standard_normal((modes, nb, na))
+    M[:, na:, na:] = 0.25 * rng.standard_normal((modes, nb, nb))
+    c = np.concatenate([np.broadcast_to(rng.standard_normal(na), (modes, na)),
+                        rng.standard_normal((modes, nb))], axis=1)  # fmt: skip
+    G = rng.standard_normal((modes, s, 3))
+    G[:, :na] = G[0, :na]
+    return NoisyJumpSystem(M, c, G @ np.transpose(G, (0, 2, 1)), P, {})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_blocks_on_a_random_system_with_every_term(seed):
+    """Stationary and step by step, the split against the whole system: the dense solve of
+    Prop. 3.35 and NoisyJumpSystem.step (here c and W differ by mode on the rest, unlike the
+    attacked loop, where c_b = 0)."""
+    sys = random_system(seed)
+    a, b = mode_free(sys)
+    assert a.tolist() == [0, 1, 2, 3] and sys.growth() < 1
+    S, ref = stationary(sys), dense_stationary(sys)
+    assert np.abs(S - ref).max() <= 1e-9 * np.abs(ref).max()
+    x0, first = np.random.default_rng(seed).standard_normal(sys.size), np.eye(1, 6)[0]
+    mom, split = Moments.start(x0, first, a, b), Split.of(sys, a, b)
+    Sf, qf, pi = np.outer(x0, x0)[None] * first[:, None, None], x0 * first[:, None], first
+    for _ in range(100):
+        mom, pi = mom.step(split), sys.carry(pi)
+        Sf, qf = sys.step(Sf, qf, pi)
+        S_mode, q_mode = mom.per_mode()
+        assert np.abs(S_mode - Sf).max() <= 1e-12 * np.abs(Sf).max()
+        assert np.abs(q_mode - qf).max() <= 1e-12 * np.abs(qf).max()
+    assert np.abs(mom.second() - ref).max() <= 1e-9 * np.abs(ref).max()  # settled by now
+    assert Split.of(dataclasses.replace(sys, c=sys.c + np.eye(6, 7)), a, b) is None
 
 
 def test_product_in_column_blocks_equals_the_matmul():
