@@ -500,6 +500,16 @@ def settle_step(scenario: Scenario, floor: float) -> int | None:
     return _transient(scenario, MAX_SETTLE, floor)
 
 
+def _first_moments(sys: NoisyJumpSystem, x0: np.ndarray):
+    """The moments of x(0), every chain in its first state: by blocks where the filters'
+    errors are mode-free (mjls.Moments), else per mode (S, q, pi)."""
+    first = np.eye(1, len(sys.M))[0]
+    a, b = mode_free(sys)
+    if a.size and b.size:
+        return Moments.start(x0, first, a, b)
+    return np.outer(x0, x0)[None] * first[:, None, None], x0 * first[:, None], first
+
+
 def _transient(scenario: Scenario, steps: int, floor: float | None):
     dyn = scenario.dynamics
     A, Q, R = np.array(dyn.A), np.array(dyn.Q), np.array(dyn.R)
@@ -513,7 +523,7 @@ def _transient(scenario: Scenario, steps: int, floor: float | None):
         x0 = initial_state(scenario, L, s)
         key = _structure_key(scenario, c, units)
         fam = families[key] = families.get(key) or ClosureFamily.of(scenario, c)
-        state.append([fam, None, None, c, x0, None])
+        state.append([fam, None, None, c, x0, None, key])
     early = max((int(u.run.max()) for u in attack_units(scenario)), default=0)
     P = np.array(dyn.P0, dtype=float)
     K_last, out, last_out = None, [], 0
@@ -522,35 +532,33 @@ def _transient(scenario: Scenario, steps: int, floor: float | None):
         K = P @ Cb.T @ np.linalg.inv(Cb @ P @ Cb.T + R) if measure else np.zeros((dyn.n, dyn.l))
         same = K_last is not None and np.abs(K - K_last).max() <= 1e-13 * np.abs(K).max()
         ms = np.zeros(N)
+        built: dict[tuple, tuple] = {}  # equal closures: one system (by position) a step
         for st in state:
-            fam, sys, mom, c, x0, split = st
-            if k < early:  # senders not heard yet: their own jump matrices
+            fam, sys, mom, c, x0, split, key = st
+            if key in built:
+                sys, split = built[key]
+            elif k < early:  # senders not heard yet: their own jump matrices
                 M, cc, G, sigma, Ps, e_index = _closure_parts(scenario, c, K, k)
                 W = G @ sigma @ np.transpose(G, (0, 2, 1))
-                sys = NoisyJumpSystem(M, cc, W, Ps, e_index)
+                sys, split = NoisyJumpSystem(M, cc, W, Ps, e_index), None
             elif sys is None or not same or k == early:
-                sys = fam.at(K)
-            if mom is None:  # every chain in its first state before step 0
-                first = np.eye(1, len(sys.M))[0]
-                a, b = mode_free(sys)
-                if a.size and b.size:  # the filters' errors by one moment (mjls._split)
-                    mom = Moments.start(x0, first, a, b)
-                else:
-                    mom = (np.outer(x0, x0)[None] * first[:, None, None], x0 * first[:, None],
-                           first)  # fmt: skip
-            if sys is not st[1]:
-                st[1] = sys
-                split = st[5] = Split.of(sys, mom.a, mom.b) if isinstance(mom, Moments) else None
-                if isinstance(mom, Moments) and split is None:  # a state met a mode: in full
+                sys, split = fam.at(K), None
+            if mom is None:
+                mom = _first_moments(sys, x0)
+            if split is None and isinstance(mom, Moments):
+                split = Split.of(sys, mom.a, mom.b)
+                if split is None:  # a state met a mode: every state per mode from here
                     mom = (*mom.per_mode(), mom.pi)
+            built[key] = (sys, split)
             tot = mom.second() if split else mom[0].sum(axis=0)
             for i, sl in zip(c, sys.e_index.values(), strict=True):  # by position
                 ms[i - 1] = float(np.trace(tot[sl, sl]))
             if split:
-                st[2] = mom.step(split)
+                mom = mom.step(split)
             else:
                 pi_next = sys.carry(mom[2])
-                st[2] = (*sys.step(mom[0], mom[1], pi_next), pi_next)
+                mom = (*sys.step(mom[0], mom[1], pi_next), pi_next)
+            st[1], st[2], st[5] = sys, mom, split
         value = float(ms.mean())
         if floor is None:
             out.append(value)
