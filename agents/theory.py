@@ -65,13 +65,43 @@ def steady_state_kalman(
     A: np.ndarray, C_bar: np.ndarray, Q: np.ndarray, R: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, P) of the steady-state filter on (A, C_bar, Q, R); P is the predicted covariance."""
-    # SciPy only when a gain is computed: importing scipy.linalg costs ~0.45 s, and the
-    # launcher (agents/precision.py) needs none for a stable A (start-up)
-    import scipy.linalg
+    P = _riccati_doubling(A, C_bar, Q, R)
+    if P is None:
+        # SciPy only here: importing scipy.linalg costs ~0.45 s (the launcher's start-up), and
+        # its solver's triangular solves are threaded: on the shared 2 cores 2x2 took 1.4 ms
+        # in the median on one thread and 15 ms threaded (load 8); the doubling 0.3 ms
+        import scipy.linalg
 
-    P = scipy.linalg.solve_discrete_are(A.T, C_bar.T, Q, R)
+        P = scipy.linalg.solve_discrete_are(A.T, C_bar.T, Q, R)
     K = P @ C_bar.T @ np.linalg.inv(C_bar @ P @ C_bar.T + R)
     return K, P
+
+
+def _riccati_doubling(A, C, Q, R, *, iterations: int = 64) -> np.ndarray | None:
+    """P of the filter's Riccati equation above by the structure-preserving doubling algorithm
+    (Chu, Fan & Lin 2005, on the dual (A^T, C^T)): A_k, G_k, H_k with H_k -> P quadratically.
+    None where it does not settle or P fails the equation (then the QZ solver decides)."""
+    n = A.shape[0]
+    with np.errstate(over="ignore", invalid="ignore"):  # an undetectable mode: H diverges
+        try:
+            Ak, G, H = A.T.astype(float), C.T @ np.linalg.solve(R, C), np.array(Q, dtype=float)
+            for _ in range(iterations):
+                W = np.linalg.solve(np.eye(n) + G @ H, np.hstack([Ak, G @ Ak.T]))
+                H_next = H + Ak.T @ H @ W[:, :n]
+                Ak, G = Ak @ W[:, :n], G + Ak @ W[:, n:]
+                done = np.abs(H_next - H).max() <= 1e-15 * np.abs(H_next).max()
+                H = H_next
+                if done or not np.all(np.isfinite(H)):
+                    break
+            if not np.all(np.isfinite(H)):
+                return None
+            P = (H + H.T) / 2
+            APC = A @ P @ C.T
+            res = A @ P @ A.T - APC @ np.linalg.solve(C @ P @ C.T + R, APC.T) + Q - P
+        except np.linalg.LinAlgError:
+            return None
+    ok = np.abs(res).max() <= 1e-12 * max(np.abs(P).max(), 1e-300)
+    return P if ok and np.all(np.linalg.eigvalsh(P) >= 0) else None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -7,12 +7,19 @@ import math
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from testudo.agents.dos import AttackModel, effective_attack_rate
 from testudo.agents.observer import Observer
-from testudo.agents.theory import check_theorem1, interaction_matrix
+from testudo.agents.theory import (
+    _riccati_doubling,
+    check_theorem1,
+    interaction_matrix,
+    steady_state_kalman,
+)
+from testudo.agents.transform import DelayFreeTransform
 from testudo.frontend.cli import main
-from testudo.model.scenario import parse_scenario
+from testudo.model.scenario import load_scenario, parse_scenario
 
 
 def _fmt(M) -> str:
@@ -146,6 +153,33 @@ def test_kalman_gain_matches_riccati_iteration(seed):
     np.testing.assert_allclose(res.K, K, rtol=1e-8, atol=1e-10)
     rho_obs = max(abs(np.linalg.eigvals(A - K @ C_bar @ A)))
     assert res.rho_observer == pytest.approx(rho_obs, rel=1e-8)
+
+
+def test_riccati_doubling_equals_the_qz_solver(scenario_dir):
+    """steady_state_kalman's doubling against scipy.linalg.solve_discrete_are (QZ): every
+    shipped scenario and seeded random systems; where it fails its own residual, the QZ
+    solver answers (an undetectable pair: neither)."""
+    rng = np.random.default_rng(7)
+    cases = []
+    for path in sorted(scenario_dir.glob("*.toml")):
+        dyn = load_scenario(path).dynamics
+        cases.append((np.array(dyn.A), DelayFreeTransform(dyn).C_bar, np.array(dyn.Q),
+                      np.array(dyn.R)))  # fmt: skip
+    for _ in range(50):
+        n, l = int(rng.integers(1, 5)), int(rng.integers(1, 3))
+        G, H = rng.standard_normal((n, n)), rng.standard_normal((l, l))
+        cases.append((rng.standard_normal((n, n)), rng.standard_normal((l, n)),
+                      G @ G.T + 1e-3 * np.eye(n), H @ H.T + 1e-3 * np.eye(l)))  # fmt: skip
+    for A, C, Q, R in cases:
+        P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R)
+        assert _riccati_doubling(A, C, Q, R) is not None
+        K, P2 = steady_state_kalman(A, C, Q, R)
+        np.testing.assert_allclose(P2, P, rtol=1e-9, atol=1e-12 * np.abs(P).max())
+        np.testing.assert_allclose(K, P @ C.T @ np.linalg.inv(C @ P @ C.T + R), rtol=1e-9)
+    undetectable = (np.diag([1.5, 2.0]), np.array([[1.0, 0.0]]), 1e-3 * np.eye(2), np.eye(1))
+    assert _riccati_doubling(*undetectable) is None
+    with pytest.raises((np.linalg.LinAlgError, ValueError)):
+        steady_state_kalman(*undetectable)
 
 
 @pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2"])
