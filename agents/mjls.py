@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 
 import numpy as np
 
@@ -123,18 +124,26 @@ class NoisyJumpSystem:
     def block_growth(self) -> float:
         """The radius of this system's map: a dense eigenproblem when small (ARPACK beyond;
         X -> M X M^T has eigenvalues lambda_i lambda_j, so a complex pair of M puts three of
-        one modulus on top, where plain power iteration oscillates)."""
+        one modulus on top, where plain power iteration oscillates). The dense one on
+        symmetric S only: the map keeps the PSD cone, so its radius has a PSD eigenvector
+        (Krein-Rutman), and the problem is half the size (4 modes x 8 states: 144 instead of
+        256 unknowns, 3.8 against 56 ms at load 14)."""
         modes, s = self.M.shape[:2]
         if modes == 1:
             return spectral_radius(self.M[0]) ** 2
         dim = modes * s * s
-        if dim <= 300:
+        iu, ju = np.triu_indices(s)
+        if modes * len(iu) <= 150:
             P = np.ones((1, 1))
             for Pk in self.P:
                 P = np.kron(P, Pk)
             KM = np.einsum("tai,tbj->tabij", self.M, self.M).reshape(modes, s * s, s * s)
             L = (P.T[:, :, None, None] * KM[:, None]).transpose(0, 2, 1, 3).reshape(dim, dim)
-            return spectral_radius(L)
+            base = np.arange(modes)[:, None] * s * s
+            upper, lower = (base + iu * s + ju).ravel(), (base + ju * s + iu).ravel()
+            off = np.tile(iu != ju, modes)  # an off-diagonal entry stands for both of its places
+            L = L[upper]
+            return spectral_radius(L[:, upper] + L[:, lower] * off)
         # SciPy only here: the launcher's precision horizon loads none for a stable A
         import scipy.sparse.linalg
 
@@ -252,17 +261,19 @@ def lyapunov(M: np.ndarray, N: np.ndarray) -> np.ndarray:
 
 def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
     """x = fixed(x) + rhs for a contraction `fixed`, iterated from rhs until what is left,
-    the last change times 1 / (1 - its rate), is below 1e-9 of x."""
-    x, last = rhs, None
+    the last change times 1 / (1 - its rate), is below 1e-10 of x. The rate is the largest of
+    the last four ratios of changes: with the last one alone, slow cells of the sweep grid
+    (growth 0.93-0.96) stopped 1-3e-8 short of a 1e-17 iteration; so within 4e-10, 10 % more
+    steps on paper-example-1-robust (177)."""
+    x, changes = rhs, []
     for k in range(MAX_ITER):
         new = fixed(x) + rhs
-        delta = float(np.abs(new - x).max())
+        changes.append(float(np.abs(new - x).max()))
         x = new
-        if last:
-            rate = min(delta / last, 1 - 1e-6)
-            if k > 5 and delta / (1 - rate) <= 1e-9 * float(np.abs(x).max()):
+        if k > 5 and changes[-5] > 0:
+            rate = min(max(b / a for a, b in itertools.pairwise(changes[-5:])), 1 - 1e-6)
+            if changes[-1] / (1 - rate) <= 1e-10 * float(np.abs(x).max()):
                 break
-        last = delta
     return x
 
 
