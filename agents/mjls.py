@@ -17,9 +17,9 @@ loop as such a system.
 The fixed point by blocks: the states no attack touches (the filters' errors, the noise
 history) form one Lyapunov equation, and only the rest iterates over the modes, on its cross
 moments with them and its own (`stationary`). On paper-example-1-robust that is 14 of 32
-states, and the solve went from 58 to 20 ms (load 2-3); the iteration itself needs about 160
+states, and the solve went from 58 to 20 ms (load 2-3); the iteration itself needs about 180
 steps at the growth 0.868 (GMRES: 66 map evaluations, but 3x the time in its
-orthogonalisation; Aitken extrapolation: 120; Anderson: slower still).
+orthogonalisation; Aitken extrapolation: a quarter fewer; Anderson: slower still).
 """
 
 from __future__ import annotations
@@ -202,7 +202,7 @@ def stationary(sys: NoisyJumpSystem) -> np.ndarray:
         cross = Mt[:, :, None] * sys.c[:, None, :]
         source = source + cross + np.transpose(cross, (0, 2, 1))
     a, b = mode_free(sys)
-    if not a.size:
+    if not (a.size and b.size):
         return _iterate(sys._map, source).sum(axis=0)
     return _split(sys, pi, source, a, b)
 
@@ -270,6 +270,8 @@ def _iterate(fixed, rhs: np.ndarray) -> np.ndarray:
         new = fixed(x) + rhs
         changes.append(float(np.abs(new - x).max()))
         x = new
+        if not changes[-1]:  # an exact fixed point (no noise: zero)
+            break
         if k > 5 and changes[-5] > 0:
             rate = min(max(b / a for a, b in itertools.pairwise(changes[-5:])), 1 - 1e-6)
             if changes[-1] / (1 - rate) <= 1e-10 * float(np.abs(x).max()):
