@@ -230,8 +230,10 @@ def _closure_parts(
                 prop = A @ old - w0prev  # (7)-(8), u^ = u_0
             elif mode == "hold":
                 prop = A @ old + Bb @ blk(x, ("lu", q)) - w0prev
-            else:
+            elif ("d0",) in L:
                 prop = old - blk(x, ("d0",))
+            else:  # no attack reaches the closure: a copy is never stale
+                prop = old
             est[q] = np.where(dropped[q], prop, post[j])
             out[L[("est", q)]] = est[q]
             if mode == "hold":

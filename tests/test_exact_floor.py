@@ -406,6 +406,21 @@ def test_blocks_on_a_random_system_with_every_term(seed):
     assert Split.of(dataclasses.replace(sys, c=sys.c + np.eye(6, 7)), a, b) is None
 
 
+def test_none_that_no_attack_reaches_has_no_stale_copy():
+    """Shrunk from tests/test_conformance.py: compensation "none" without an attack has no d_0
+    state (a copy is never stale), and check raised KeyError ('d0',) there."""
+    text = (
+        SMALL.replace("probability = 0.4", "probability = 0.0").replace(
+            "A = [[1.05]]", "A = [[0.95]]"
+        )
+        + '[protocol]\ncompensation = "none"\n'
+    )
+    sc = parse_scenario(text, "none.toml")
+    res = exact_floor(sc)
+    assert res.method == "exact" and res.modes == 1
+    assert res.floor == pytest.approx(attack_free_floor(sc), rel=1e-9)
+
+
 def test_product_in_column_blocks_equals_the_matmul():
     rng = np.random.default_rng(5)
     A = rng.standard_normal((27, 27))
