@@ -12,7 +12,9 @@ long on the proxy's clock, and an [[attack.delay]] of tau steps tau periods more
 else is held, and nothing is lost but what the attack drops.
 
 Step k's proxy/step record goes out once every agent's packet of step k came, or CLOSE_PERIODS
-periods after its first packet came, or once a packet of step k + CLOSE_PERIODS came: a frozen
+periods after its first packet came, or once a packet of step k + CLOSE_PERIODS came, or
+CLOSE_PERIODS periods after tick k + 1 (the clock's tick names tick 0; a step that every agent
+missed, the last ones of a run on a machine that froze, gets its record too): a frozen
 agent misses steps and sends nothing, and the proxy does not wait for it (nor fall behind the
 agents when many steps miss packets: a packet beyond the guard's window would be refused).
 After the last step it forwards what it still holds (past the run's end: "held"), puts its
@@ -33,7 +35,7 @@ from collections.abc import Sequence
 import zenoh
 
 from testudo.agents.delivery import Delivery, inbox
-from testudo.agents.timing import LatencyDraw, Timing
+from testudo.agents.timing import LatencyDraw, Timing, start_on_my_clock
 from testudo.logformat import names
 from testudo.model.errors import CommandError, MessageError
 from testudo.model.messages import (
@@ -46,11 +48,13 @@ from testudo.model.messages import (
     ProxySummary,
     Stall,
     SwitchModel,
+    Tick,
     TuneModel,
     decode,
     encode,
 )
 from testudo.model.scenario import Scenario
+from testudo.network.clock import boot_id
 from testudo.network.proxy import Proxy, inbox_record, step_record
 from testudo.network.role import Lifetime
 from testudo.network.session import express_publisher
@@ -87,9 +91,24 @@ class RealtimeProxy(Proxy):
         self._seq = itertools.count()
         self._close_ns = CLOSE_PERIODS * period_ns
         self._newest = -1  # the newest step a packet came for
+        self._t0: int | None = None  # tick 0 on this process's clock (the clock's word)
+        self._subs.append(session.declare_subscriber(names.clock_tick(run_id), self._on_tick))
         self._open = 0  # the oldest step whose record is not out yet
         self._batch_sent: int | None = None
         self._now: dict[str, list[Inbox]] = {}
+
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        try:
+            tick = decode(sample.payload.to_bytes(), Tick)
+        except MessageError:
+            return  # only the clock publishes here (the ACL)
+        if self._t0 is None and tick.start_ns is not None:
+            self._t0 = start_on_my_clock(
+                tick.start_ns,
+                tick.sent_ns or tick.start_ns,
+                time.monotonic_ns(),
+                same_host=tick.boot == boot_id(),
+            )
 
     # --- deciding ---------------------------------------------------------------------------
 
@@ -195,6 +214,8 @@ class RealtimeProxy(Proxy):
         are CLOSE_PERIODS steps further on."""
         if self._newest >= k + CLOSE_PERIODS:
             return True
+        if self._t0 is not None and now >= self._t0 + self.timing.tick(k + 1) + self._close_ns:
+            return True
         have = self._pending.get(k)
         if have is None:  # none came (every agent frozen): once a later step's time is up
             later = [s for s in self._first if s > k]
@@ -210,6 +231,8 @@ class RealtimeProxy(Proxy):
                 wake.append(self._held[0][0])
             if k in self._first:
                 wake.append(self._first[k] + self._close_ns)
+            if self._t0 is not None:
+                wake.append(self._t0 + self.timing.tick(k + 1) + self._close_ns)
             try:
                 kind, key, payload = self._events.get(timeout=max(0, min(wake) - now) / 1e9)
             except queue.Empty:

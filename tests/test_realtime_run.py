@@ -106,8 +106,8 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
         text = text.replace("probability = 0.3", "probability = 0.0")
     path = tmp_path / "wedge.toml"
     path.write_text(text)  # a lockstep file: --realtime --speed 5 makes it 50 Hz
-    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5",
-                         "--agents-per-process", str(per_process))  # fmt: skip
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5", "--agents-per-process",
+                         str(per_process), steps=100)  # fmt: skip
     err = done(proc, run_id)
     _, t = checked(tmp_path, path)
     assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
@@ -117,7 +117,7 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
     assert replay.figures["fates_replay"] == "the record's states, bit for bit"
     dropped = sum(link["dropped"] for link in t["per_link"])
     assert (dropped > 0) == attack
-    assert all(a["steps_recorded"] == STEPS for a in t["per_agent"])
+    assert all(a["steps_recorded"] == 100 for a in t["per_agent"])
 
 
 @pytest.mark.parametrize("late", ["drop", "use"])
