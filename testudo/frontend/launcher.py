@@ -41,12 +41,15 @@ from rich.progress import Progress
 from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
+from testudo.agents.timing import late_rate
 from testudo.analysis.reader import read_run
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
 from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
 from testudo.model.messages import (
+    AgentStep,
     Event,
+    PacketFate,
     ProxyStep,
     ProxySummary,
     State,
@@ -60,7 +63,7 @@ from testudo.model.scenario import Scenario, load_scenario
 from testudo.network import security
 from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
-from testudo.network.role import AliveWatch, Lifetime, declare_alive
+from testudo.network.role import PRIORITY_ENV, AliveWatch, Lifetime, declare_alive
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
@@ -68,6 +71,8 @@ RECORDER_S = 15.0  # the recorder may need to drain
 STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 HUB_RESTARTS = 5  # a hub that dies more often ends the run
+REALTIME_NICE = -10  # real time: the nice value of the roles on a step's path (root only)
+LATE_WARN = 0.10  # real time: run warns once when the late rate passes this
 SMALL_FLEET = 16  # up to this many agents, one process each by default (the most isolation)
 PROCESSES_PER_CORE = 1  # a larger fleet's agent processes by default, per core
 
@@ -94,6 +99,8 @@ class Launch:
     tls_key: Path | None = None
     segment_mib: int = 0  # the recorder rolls to run.001.mcap, ... at this size (0: off)
     proxy_in_hub: bool = False  # the hub's process hosts the proxy (2 hops a packet, not 4)
+    realtime: bool = False  # wall-clock real time (also when the file says run.mode)
+    speed: float = 1.0  # real time: period dt / speed
 
 
 @dataclasses.dataclass
@@ -140,6 +147,16 @@ def _check(cfg: Launch, sc: Scenario) -> None:
     bad = [i for i in cfg.external if i not in sc.agent_ids]
     if bad:
         raise UsageError(f"--external: {bad} are not agent ids of {sc.name}")
+    if not cfg.speed > 0:
+        raise UsageError(f"--speed: must be positive, got {cfg.speed:g}")
+    if not (cfg.realtime or sc.run.realtime):
+        if cfg.speed != 1.0:
+            raise UsageError('--speed: only in real time (--realtime or run.mode = "realtime")')
+        return
+    for flag, on in (("--pace", cfg.pace > 0), ("--restart", cfg.restart)):
+        if on:
+            raise UsageError(f"{flag}: not in a real-time run (the period is the pace, and a "
+                             "real-time agent does not rejoin)")  # fmt: skip
 
 
 class _Run:
@@ -182,6 +199,8 @@ class _Run:
         suffix = f".{restarts}" if restarts else ""
         log = open(self.logs / f"{role.replace('/', '-')}{suffix}.log", "wb")  # noqa: SIM115
         child_env = dict(self.env, **(env or {}))
+        if self.sc.run.realtime and role not in ("dashboard", "recorder"):
+            child_env[PRIORITY_ENV] = str(REALTIME_NICE)  # on the step's path: first served
         if self.creds is not None and user is not None:
             child_env.update(self.creds.env(user))  # the path of its own file, no secret
         proc = subprocess.Popen(
@@ -200,6 +219,13 @@ class _Run:
 
     def role_args(self, role: str) -> list[str]:
         return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
+
+    def realtime_args(self) -> list[str]:
+        """The real-time flags of the proxy, the clock and the recorder (agents learn it
+        from the clock's tick)."""
+        if not self.sc.run.realtime:
+            return []
+        return ["--realtime", "--speed", repr(self.cfg.speed)]
 
     def processes_args(self) -> list[str]:
         """The agent-to-process assignment for the roles that need it."""
@@ -285,6 +311,8 @@ def launch(cfg: Launch) -> int:
     """Run `cfg` to the end (or to Ctrl-C); returns the exit status."""
     sc = load_scenario(cfg.scenario).with_overrides(steps=cfg.steps, seed=cfg.seed)
     _check(cfg, sc)
+    if cfg.realtime:
+        sc = sc.as_realtime()  # its bounds checked; the roles get --realtime
     if sc.detector.kind != "none":  # a detector testudo cannot build: one line, no process
         ResidualModel.of(sc)
     run_id = cfg.run_id or names.new_run_id()
@@ -310,6 +338,15 @@ def launch(cfg: Launch) -> int:
         status = 130
     _print_summary(run)
     return status
+
+
+def late_warning(rate: float, period_ms: float) -> str:
+    """The one warning of a real-time run whose late rate passed LATE_WARN."""
+    return (
+        f"testudo run: warning: {100 * rate:.0f} % of the packets were late at a period of "
+        f"{period_ms:g} ms (over {100 * LATE_WARN:.0f} %): the period is short for this "
+        "machine, or a latency attack is on; `testudo analyze` says which links"
+    )
 
 
 def horizon_warning(steps: int, horizon: int) -> str:
@@ -344,7 +381,7 @@ def _drive(run: _Run, life) -> int:
         log = security.ACL_LOG if cfg.acl_log else security.ACL_LOG.split(",")[1]
         router_env = {"RUST_LOG": log, "NO_COLOR": "1"}
     if cfg.proxy_in_hub:
-        router += ["--proxy", "--step-timeout", str(cfg.step_timeout)]
+        router += ["--proxy", "--step-timeout", str(cfg.step_timeout), *run.realtime_args()]
     run.start("router", router, finite=False, env=router_env)
     # The roles start while the hub starts (each retries until it listens): their imports
     # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.
@@ -470,9 +507,10 @@ def _start_roles(run: _Run) -> None:
     cfg, sc = run.cfg, run.sc
     if not cfg.proxy_in_hub:
         run.start("proxy", [*run.role_args("proxy"), "--step-timeout", str(cfg.step_timeout),
-                            *run.processes_args()], finite=True, user="proxy")  # fmt: skip
+                            *run.processes_args(), *run.realtime_args()], finite=True,
+                  user="proxy")  # fmt: skip
     clock = [*run.role_args("clock"), "--wait-for", "recorder", "--wait-for", "launcher",
-             "--pace", str(cfg.pace)]  # fmt: skip
+             "--pace", str(cfg.pace), *run.realtime_args()]  # fmt: skip
     run.start("clock", clock, finite=True, user="clock")
     for group in run.local:
         role = "agent/" + security.compact_ids(group)  # its log: logs/agent-1..39.log
@@ -482,7 +520,8 @@ def _start_roles(run: _Run) -> None:
     if run.horizon is not None and sc.run.steps > run.horizon:
         print(horizon_warning(sc.run.steps, run.horizon), file=sys.stderr, flush=True)
     record = [*run.role_args("record"), "--out", str(run.out / "run.mcap"),
-              "--segment-mib", str(cfg.segment_mib), *run.processes_args()]  # fmt: skip
+              "--segment-mib", str(cfg.segment_mib), *run.processes_args(),
+              *run.realtime_args()]  # fmt: skip
     if run.horizon is not None:
         record += ["--precision-horizon", str(run.horizon)]
     run.start("recorder", record, finite=False, user="recorder")
@@ -583,6 +622,17 @@ def _print_summary(run: _Run) -> None:
         rate = f", {(data.steps - 1) / (last - first):.0f} steps/s after start-up"
     print(f"  steps completed: {data.steps} of {run.sc.run.steps}{rate}")
     print(f"  messages recorded: {data.messages}")
+    timing = data.run_info.get("timing")
+    if isinstance(timing, dict) and timing.get("mode") == "realtime":
+        # the record's fates and steps (analysis.timing has the rest; it loads SciPy)
+        got = {part: [m for key, ms in data.other.items() if key.endswith(part) for m in ms]
+               for part in ("/fate", "/timing")}  # fmt: skip
+        rate = late_rate(m for m in got["/fate"] if isinstance(m, PacketFate))
+        missed = sum(1 for m in got["/timing"] if isinstance(m, AgentStep) and m.missed)
+        print(f"  real time at {timing['period_ms']:g} ms: late rate {rate:.3f}, "
+              f"{missed} agent steps missed")  # fmt: skip
+        if rate > LATE_WARN:
+            print(late_warning(rate, timing["period_ms"]), file=sys.stderr, flush=True)
     if run.summary:
         models = run.sc.attack.models
         for r, a in run.summary.receivers.items():

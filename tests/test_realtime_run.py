@@ -1,0 +1,319 @@
+"""`testudo run --realtime`: wall-clock runs over Zenoh processes (docs/realtime.md).
+
+Each test runs formation-wedge for a few dozen steps at a 20 ms period (50 Hz) as real
+processes, then checks the record against the timing model (fate_problems: every step of every
+agent, every packet's fate) and replays its fates in process (testudo.agents.realtime with
+the record's RecordedTiming): the states must be the run's bit for bit. The late-rate bounds
+are loose on purpose (the mechanism, not the machine: `testudo bench` has the figures).
+Waits are on events with deadlines; the one timed wait is the length of a SIGSTOP itself.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import threading
+
+import numpy as np
+import psutil
+import pytest
+from test_runtime import ROOT, cli, leftovers
+
+from testudo.agents.delivery import Links
+from testudo.agents.realtime import run_realtime
+from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
+from testudo.analysis.metrics import analyse
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
+from testudo.api.simulate import simulate
+from testudo.logformat import names
+from testudo.model.errors import CommandError
+from testudo.model.messages import (
+    AgentStep,
+    Applied,
+    Stall,
+    SwitchModel,
+    TuneModel,
+    decode,
+    encode,
+)
+from testudo.model.scenario import load_scenario, parse_scenario
+from testudo.network.role import open_client
+from testudo.network.session import Endpoints, free_port
+
+pytestmark = pytest.mark.zenoh
+
+WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
+STEPS = 60
+
+
+def wedge_text(extra: str = "", *, late: str = "drop") -> str:
+    """formation-wedge in real time at 20 ms, with extra attack tables."""
+    keys = f'dt = 0.02\nmode = "realtime"\nlate = "{late}"'
+    return re.sub(r"^dt = .*$", keys, WEDGE.read_text(), count=1, flags=re.M) + "\n" + extra
+
+
+def wedge_file(tmp_path, extra: str = "", *, late: str = "drop"):
+    path = tmp_path / "wedge-rt.toml"
+    path.write_text(wedge_text(extra, late=late))
+    return path
+
+
+def start(tmp_path, scenario, *args: str, steps: int = STEPS, port: int | None = None):
+    run_id = f"rt{os.getpid()}{free_port()}"
+    extra = ["--no-auth", "--port", str(port)] if port else []
+    proc = subprocess.Popen(
+        cli("run", str(scenario), "--steps", str(steps), "--out", str(tmp_path / "run"),
+            "--run-id", run_id, "--no-dashboard", "--quiet", *extra, *args),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    return proc, run_id
+
+
+def done(proc, run_id) -> str:
+    try:
+        out, err = (b.decode() for b in proc.communicate(timeout=180))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == 0, out + err
+    assert leftovers(run_id) == []
+    return err
+
+
+def checked(tmp_path, scenario):
+    """The record, its timing report; asserts the timing model holds and --fates is exact."""
+    rec = read_run(tmp_path / "run" / "run.mcap")
+    assert rec.steps == rec.run_info["steps"]
+    fates, steps = fates_of(rec)
+    period = rec.run_info["timing"]["period_ns"]
+    assert fate_problems(rec.scenario, fates, steps, rec.steps, period_ns=period) == []
+    sc = load_scenario(scenario).as_realtime().with_overrides(steps=rec.steps)
+    again = run_realtime(sc, recorded_timing(rec))
+    for name in ("x", "z", "x_hat", "u"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(rec, name), err_msg=name)
+    return rec, timing_report(rec)
+
+
+@pytest.mark.parametrize(("attack", "per_process"), [(False, 1), (True, 1), (True, 4)])
+def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
+                                                    per_process: int) -> None:  # fmt: skip
+    text = WEDGE.read_text()
+    if not attack:
+        text = text.replace("probability = 0.3", "probability = 0.0")
+    path = tmp_path / "wedge.toml"
+    path.write_text(text)  # a lockstep file: --realtime --speed 5 makes it 50 Hz
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5", "--agents-per-process",
+                         str(per_process), steps=100)  # fmt: skip
+    err = done(proc, run_id)
+    _, t = checked(tmp_path, path)
+    assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
+    assert t["late_rate"] < 0.05, t["per_link"]
+    assert "late" not in err  # no warning under 10 %
+    replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
+    assert replay.figures["fates_replay"] == "the record's states, bit for bit"
+    dropped = sum(link["dropped"] for link in t["per_link"])
+    assert (dropped > 0) == attack
+    assert all(a["steps_recorded"] == 100 for a in t["per_agent"])
+
+
+@pytest.mark.parametrize("late", ["drop", "use"])
+def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
+    path = wedge_file(tmp_path, "[[attack.latency]]\ntargets = [3]\nms = 30\n", late=late)
+    proc, run_id = start(tmp_path, path)
+    err = done(proc, run_id)
+    rec, t = checked(tmp_path, path)
+    others = [0, 0]  # late, passed the attack: over the other links
+    for link in t["per_link"]:
+        if link["receiver"] == 3:
+            assert link["late_rate"] == 1.0
+            assert link["latency_ms_p50"] >= 30.0
+        else:
+            others[0] += link["late"]
+            others[1] += link["packets"] - link["dropped"]
+    assert others[0] / others[1] < 0.05, t["per_link"]
+    r3 = next(r for r in t["per_receiver"] if r["receiver"] == 3)
+    assert r3["bound_exceeded"] and r3["burst_bound"] == 3
+    net = measured_network(rec)  # `check --run`: Theorem 1 with the network's own bursts
+    assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (STEPS, 3,
+                                                                                  True)  # fmt: skip
+    words = analyse(rec)["timing"]["sentences"]
+    assert f"Theorem 1 assumes bursts of at most d = 3; receiver 3 saw {STEPS}" in words[0]
+    assert "link 2 -> 3: 100 % of its packets late" in " ".join(words)
+    warned = [line for line in err.splitlines() if "warning" in line]
+    assert len(warned) == 1 and "% of the packets were late at a period of 20 ms" in warned[0]
+    if late == "use":  # an older packet used, with its true age, at a later step it came by
+        fates = [f for f in fates_of(rec)[0] if f.receiver == 3]
+        assert any(f.used is not None and f.used > f.step for f in fates)
+
+
+def _stall_checks(t, stalled: int, *, near: int = 25) -> None:
+    per = {a["agent"]: a for a in t["per_agent"]}
+    assert abs(per[stalled]["missed_steps"] - near) <= 3, per[stalled]
+    for a, row in per.items():
+        assert row["steps_recorded"] == STEPS + 20  # every step of every agent
+        if a != stalled:
+            assert row["overruns"] / row["steps_recorded"] < 0.05, row
+    for link in t["per_link"]:
+        if link["sender"] == stalled:  # missing over about 25 steps (and late on a busy host)
+            assert abs(link["missing"] - near) <= 3, link
+
+
+def test_a_file_stall_of_500_ms_at_20_ms(tmp_path) -> None:
+    path = wedge_file(tmp_path, "[[attack.stall]]\nagent = 2\nstep = 15\nms = 500\n")
+    proc, run_id = start(tmp_path, path, steps=STEPS + 20)
+    done(proc, run_id)
+    rec, t = checked(tmp_path, path)
+    _stall_checks(t, 2)
+    missed = [a.step for a in fates_of(rec)[1] if a.agent == 2 and a.missed]
+    assert missed == list(range(15, 40))  # the ticks in [t_15, t_15 + 500 ms)
+    assert not any(a.missed for a in fates_of(rec)[1] if a.agent == 2 and a.step >= 40)
+
+
+class Watch:
+    """The run's AgentStep and Applied records as they come (an open run: no credentials)."""
+
+    def __init__(self, port: int, run_id: str) -> None:
+        self.session = open_client(Endpoints(connect=(f"tcp/127.0.0.1:{port}",)), timeout=60)
+        self.run_id, self.step, self.applied = run_id, -1, []
+        self.reached, self.got_applied = threading.Event(), threading.Event()
+        self.at = 15
+        self.subs = [
+            self.session.declare_subscriber(names.name(run_id, "agent", "*", "timing"),
+                                            self._on_step),
+            self.session.declare_subscriber(names.applied(run_id, "agent/*"), self._on_applied),
+        ]  # fmt: skip
+
+    def _on_step(self, sample) -> None:
+        a = decode(sample.payload.to_bytes(), AgentStep)
+        if a.agent == 1 and a.step >= self.at:
+            self.reached.set()
+
+    def _on_applied(self, sample) -> None:
+        self.applied.append(decode(sample.payload.to_bytes(), Applied))
+        self.got_applied.set()
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _agent_pid(run_id: str, agent: int) -> int:
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info["cmdline"] or []
+        if "agent" in cmd and run_id in cmd and cmd[cmd.index("--ids") + 1] == str(agent):
+            return p.pid
+    raise AssertionError(f"no process of agent {agent}")
+
+
+@pytest.mark.parametrize("how", ["sigstop", "live"])
+def test_a_stall_by_sigstop_or_a_live_command(tmp_path, how: str) -> None:
+    """500 ms frozen at 20 ms: a real SIGSTOP / SIGCONT, or the live Stall command."""
+    path = wedge_file(tmp_path)
+    port = free_port()
+    proc, run_id = start(tmp_path, path, steps=STEPS + 20, port=port)
+    watch = Watch(port, run_id)
+    try:
+        assert watch.reached.wait(120), "the run did not reach step 15"
+        if how == "sigstop":
+            pid = _agent_pid(run_id, 2)
+            os.kill(pid, signal.SIGSTOP)
+            threading.Event().wait(0.5)  # the stall itself, not a synchronisation
+            os.kill(pid, signal.SIGCONT)
+        else:
+            watch.session.put(names.attack_control(run_id), encode(Stall(2, 500.0)))
+            assert watch.got_applied.wait(60)
+            assert watch.applied[0].command == Stall(2, 500.0)
+        done(proc, run_id)
+    finally:
+        watch.close()
+    rec, t = checked(tmp_path, path)
+    _stall_checks(t, 2)
+    if how == "live":
+        assert any(isinstance(m, Applied) for m in rec.other["agent/2/applied"])
+
+
+def test_an_external_agent_runs_in_real_time(tmp_path) -> None:
+    """`testudo agent --connect` on "another host" (127.0.0.2, its own credentials): it learns
+    the run's schedule from the clock's tick, with no flag of its own."""
+    path = tmp_path / "wedge.toml"
+    path.write_text(WEDGE.read_text())
+    port = free_port()
+    endpoint = f"tcp/127.0.0.2:{port}"
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5", "--external", "3",
+                         "--listen", endpoint)  # fmt: skip
+    try:
+        line = proc.stdout.readline().decode()  # printed once the run waits for agent 3
+        assert "waiting for external agents [3]" in line, line
+        cred = tmp_path / "run" / "credentials" / "agent-3.cred"
+        env = {**os.environ, "TESTUDO_CREDENTIALS": str(cred)}
+        agent = subprocess.run(cli("agent", "--connect", endpoint, "--run-id", run_id, "--id", "3"),
+                               cwd=ROOT, capture_output=True, timeout=120, env=env)  # fmt: skip
+        assert agent.returncode == 0, agent.stderr.decode()
+    finally:
+        done(proc, run_id)
+    _, t = checked(tmp_path, path)
+    per = {a["agent"]: a for a in t["per_agent"]}
+    assert per[3]["steps_recorded"] == STEPS and per[3]["missed_steps"] <= 1
+    assert t["late_rate"] < 0.2  # the mechanism; the 50 Hz test holds the 5 % bound
+
+
+def test_tick_zero_on_the_receivers_own_clock() -> None:
+    """One host: the clock's tick 0 itself; another: the same lead after the tick came."""
+    assert start_on_my_clock(5_000, 4_000, 90_000, same_host=True) == 5_000
+    assert start_on_my_clock(5_000, 4_000, 90_000, same_host=False) == 91_000
+
+
+def test_live_latency_switch_and_tune() -> None:
+    sc = parse_scenario(
+        wedge_text('[[attack.latency]]\nname = "slow"\ntargets = [3]\nms = 30\n'), "w.toml"
+    )
+    draw, same = LatencyDraw(sc), LatencyDraw(sc)
+    e = Links.of(sc).pairs.index((2, 3))
+    assert draw.ms(0)[e] == 30.0
+    draw.command(SwitchModel("slow", False, 3))
+    assert draw.ms(1)[e] == 0.0
+    draw.command(SwitchModel("slow", True))
+    draw.command(TuneModel("slow", {"ms": 12.5}))
+    assert draw.ms(2)[e] == 12.5
+    for k in range(3):
+        same.ms(k)  # the draws stay aligned whatever the switches
+    assert draw._models[0][2][0].random() == same._models[0][2][0].random()
+    with pytest.raises(CommandError, match="max_ms: not a parameter of a fixed latency"):
+        draw.command(TuneModel("slow", {"max_ms": 3}))
+    with pytest.raises(CommandError, match="ms: -1 is not a number in"):
+        draw.command(TuneModel("slow", {"ms": -1}))
+    with pytest.raises(CommandError, match="does not reach agent 5"):
+        draw.command(SwitchModel("slow", False, 5))
+
+
+def test_a_live_switch_turns_a_latency_model_off(tmp_path) -> None:
+    """SwitchModel by the latency model's name, through the proxy: link 2 -> 3 late until the
+    switch, on time after it; the replay still bit for bit (the inboxes hold the outcome)."""
+    path = wedge_file(tmp_path, '[[attack.latency]]\nname = "slow"\ntargets = [3]\nms = 30\n')
+    port = free_port()
+    proc, run_id = start(tmp_path, path, port=port)
+    watch = Watch(port, run_id)
+    got = threading.Event()
+    applied = watch.session.declare_subscriber(names.applied(run_id, "proxy"),
+                                               lambda s: got.set())  # fmt: skip
+    try:
+        assert watch.reached.wait(120), "the run did not reach step 15"
+        watch.session.put(names.attack_control(run_id), encode(SwitchModel("slow", False)))
+        assert got.wait(60)
+        done(proc, run_id)
+    finally:
+        applied.undeclare()
+        watch.close()
+    rec, _ = checked(tmp_path, path)
+    (when,) = [m.step for m in rec.other["proxy/applied"] if m.error is None]
+    assert 15 <= when < STEPS - 10
+    held = {f.step: (f.arrival_ns - f.sent_ns) / 1e6 for f in fates_of(rec)[0]
+            if (f.sender, f.receiver) == (2, 3) and f.arrival_ns is not None}  # fmt: skip
+    assert all(ms >= 30.0 for k, ms in held.items() if k < when)  # held by the proxy
+    after = sorted(ms for k, ms in held.items() if k >= when)
+    assert after and after[len(after) // 2] < 30.0  # no longer held
