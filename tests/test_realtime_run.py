@@ -141,7 +141,9 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (STEPS, 3,
                                                                                   True)  # fmt: skip
     words = analyse(rec)["timing"]["sentences"]
-    assert f"Theorem 1 assumes bursts of at most d = 3; receiver 3 saw {STEPS}" in words[0]
+    # other receivers may be named too: a loaded host makes their bursts (attack + late) > d
+    assert words[0].startswith("Theorem 1 assumes bursts of at most d = 3;")
+    assert f"receiver 3 saw {STEPS}" in words[0]
     assert "link 2 -> 3: 100 % of its packets late" in " ".join(words)
     warned = [line for line in err.splitlines() if "warning" in line]
     assert len(warned) == 1 and "% of the packets were late at a period of 20 ms" in warned[0]
