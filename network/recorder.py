@@ -29,6 +29,7 @@ mid-way), at most DRAIN_S, then finalises the file.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 from pathlib import Path
@@ -103,10 +104,9 @@ class Recorder:
             names.proxy_summary(run_id),
         }
         self._seen_final: set[str] = set()
-        self._recent: dict[str, dict[int, None]] = {}  # key -> hashes of its last ones, in order
-        self._once: dict[str, bool] = {}  # key -> its stream is one of ONCE
+        self._channels: dict[str, _Channel] = {}  # key -> what the writer keeps of it
         self.copies = 0  # copies not written: they were in the file already
-        self._split: dict[tuple[str, int], str] = {}  # (stream, agent) -> its channel's key
+        self._split: dict[tuple[str, int], _Channel] = {}  # (stream, agent) -> its channel
         # process name -> its agents (a batch of any other process is written whole)
         self._hosts = {names.process_name(g): frozenset(g) for g in processes or ()}
         self._assigned = processes is not None
@@ -156,29 +156,41 @@ class Recorder:
             if agent not in hosts:
                 whole = False
                 continue
-            channel = self._split.get((per, agent))
-            if channel is None:
-                channel = self._split[(per, agent)] = names.name(self.run_id, "agent", agent, per)
-            self._keep(channel, data, t, copy)
+            ch = self._split.get((per, agent))
+            if ch is None:
+                ch = self._split[(per, agent)] = self._channel(
+                    names.name(self.run_id, "agent", agent, per)
+                )
+            self._keep_on(ch, data, t, copy)
         return whole
 
+    def _channel(self, key: str) -> _Channel:
+        ch = self._channels.get(key)
+        if ch is None:
+            ch = self._channels[key] = _Channel(
+                key, message_type(key) in ONCE, self.derived.wants(key), key in self._finals
+            )
+        return ch
+
     def _keep(self, key: str, payload: bytes, t: int, copy: bool) -> None:
-        """Write one message unless it is a copy of one of this key's last RECENT."""
-        recent = self._recent.get(key)
-        if recent is None:
-            recent = self._recent[key] = {}
-            self._once[key] = message_type(key) in ONCE
+        self._keep_on(self._channel(key), payload, t, copy)
+
+    def _keep_on(self, ch: _Channel, payload: bytes, t: int, copy: bool) -> None:
+        """Write one message unless it is a copy of one of this channel's last RECENT."""
+        recent = ch.recent
         h = hash(payload)
-        if h in recent and (self._once[key] or copy):
+        if h in recent and (ch.once or copy):
             self.copies += 1
             return
         recent[h] = None
         if len(recent) > RECENT:
             del recent[next(iter(recent))]  # the oldest
+        key = ch.key
         self.log.write(key, payload, t)
-        for topic, data in self.derived.feed(key, payload, t):
-            self.log.write(topic, data, t)
-        if key in self._finals and self._is_final(key, payload):
+        if ch.derived:
+            for topic, data in self.derived.feed(key, payload, t):
+                self.log.write(topic, data, t)
+        if ch.final and self._is_final(key, payload):
             self._seen_final.add(key)
             if self._complete_token is None and self.complete:
                 # the proxy and the agents close their sessions only after this (or a
@@ -215,6 +227,19 @@ class Recorder:
             self._complete_token.undeclare()
         self.log.close()
         return self.log.count
+
+
+@dataclasses.dataclass(eq=False)
+class _Channel:
+    """One key of the file, as the writer keeps it: the hashes of its last RECENT messages (in
+    order), whether the same bytes twice are a copy (ONCE), whether the Foxglove derivation
+    reads it, whether it holds one of the last step's messages."""
+
+    key: str
+    once: bool
+    derived: bool
+    final: bool
+    recent: dict[int, None] = dataclasses.field(default_factory=dict)
 
 
 class Backlog:

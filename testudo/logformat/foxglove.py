@@ -12,9 +12,10 @@ Alongside the run's own channels, the recorder (and `simulate --record`) writes
   e_i(k) = ||z_i - z_0 - f_i||^2, their mean (Definition 1) and alpha_i(k), for plots.
 
 Both for at most SCENE_HZ steps per second of log time (the panel draws no faster), and at
-most AGENT_STEPS_HZ agent-steps per second (a fleet of 1,000 agents: 6 scenes a second; each
-one built for every step was 30 % of the recorder's time at N = 1000, py-spy), and always
-the last step. A step is chosen at its first message, from the {"step":K, prefix alone: the
+most AGENT_STEPS_HZ agent-steps per second (up to 33 agents 60 scenes a second, 100 agents
+20, 1,000 agents 2; each one built for every step was 30 % of the recorder's time at
+N = 1000, and at 6,000 agent-steps a second still a fifth of it at N = 100, py-spy), and
+always the last step. A step is chosen at its first message, from the {"step":K, prefix alone: the
 other steps cost the recorder no decoding (a 100,000-step soak's recorder fell behind its
 FIFO and grew when every step was derived). A chosen step needs every agent's state and the
 proxy's record of it; chosen steps that never complete (a dead agent) are forgotten after
@@ -35,7 +36,7 @@ from testudo.model.messages import Formation, ProxyStep, State, encode, json_sch
 from testudo.model.scenario import Scenario
 
 SCENE_HZ = 60.0
-AGENT_STEPS_HZ = 6000.0
+AGENT_STEPS_HZ = 2000.0
 PENDING = 256
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 FRAME_ID = "leader"
@@ -145,6 +146,10 @@ class DerivedChannels:
                     self._proxy.pop(k, None)
             return True
         return False
+
+    def wants(self, key: str) -> bool:
+        """Whether :meth:`feed` reads the messages on `key` (the others need not be fed)."""
+        return key in self._state_key or key == self._step_key
 
     def feed(self, key: str, payload: bytes, log_ns: int) -> list[tuple[str, bytes]]:
         """The derived (topic, payload) pairs this message completes (mostly none)."""

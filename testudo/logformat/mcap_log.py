@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import functools
 import glob
+import itertools
 import json
 import re
 import struct
+import zlib
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.records import MessageIndex
+import zstandard
+from mcap.records import ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from testudo.logformat.foxglove import derived_schema
@@ -40,6 +43,12 @@ CHUNK_SIZE = 32 * 1024
 # A Message record: opcode 0x05, its length, then channel id, sequence, log and publish time.
 _MESSAGE = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS = 22  # the bytes of the record after its length, before the data
+# A zstd Chunk record up to its data: opcode 0x06, length, start and end time, uncompressed
+# size and CRC, the compression's name ("zstd", length first), the data's length.
+_CHUNK = struct.Struct("<BQQQQII4sQ")
+_CHUNK_FIELDS = _CHUNK.size - 9
+# A MessageIndex record up to its entries: opcode 0x07, length, channel id, entries' bytes.
+_INDEX = struct.Struct("<BQHI")
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
 _SEGMENT = re.compile(r"\.(\d+)\.mcap$")
 CONTROLLER_MEDIA_TYPE = "text/x-python"
@@ -178,18 +187,65 @@ class McapLog:
         # write() packs the record in one go into the same chunk, with the same statistics
         # and message index entries (tests/test_mcap_log.py: the file is byte for byte the
         # one add_message writes); with a writer whose internals differ it falls back.
+        # Its chunks are finalised here too (_finalize_chunk: the same bytes, the message
+        # indexes packed in one go rather than record by record).
         w = self._writer
         try:
             self._stats = w._Writer__statistics
             self._chunk = w._Writer__chunk_builder
-            self._finalize = w._Writer__finalize_chunk
+            self._flush = w._Writer__flush
+            self._stream = w._Writer__stream
+            self._records = w._Writer__record_builder
+            self._chunk_indices = w._Writer__chunk_indices
             self._chunk.record_writer._buffer.tell()
         except AttributeError:
             self._chunk = None
 
+    def _finalize_chunk(self) -> None:
+        """What mcap's Writer.__finalize_chunk writes for this writer (zstd, message indexes,
+        CRCs), byte for byte, in one write: the chunk, then one MessageIndex per channel in it.
+        Packing each index record by record was a fifth of the recorder's time at N = 100."""
+        cb = self._chunk
+        if cb.num_messages == 0:
+            return
+        self._stats.chunk_count += 1
+        data = cb.end()
+        packed = zstandard.compress(data)
+        self._flush()  # whatever the writer had buffered goes first, as in mcap
+        start = self._stream.tell()
+        t0, t1 = cb.message_start_time, cb.message_end_time
+        head = _CHUNK.pack(0x06, _CHUNK_FIELDS + len(packed), t0, t1, len(data),
+                           zlib.crc32(data), 4, b"zstd", len(packed))  # fmt: skip
+        parts = [head, packed]
+        index_start = start + len(head) + len(packed)
+        offsets: dict[int, int] = {}
+        pos = 0
+        for cid, index in cb.message_indices.items():
+            n = len(index.records)
+            offsets[cid] = index_start + pos
+            parts.append(_INDEX.pack(0x07, 6 + 16 * n, cid, 16 * n))
+            parts.append(struct.pack(f"<{2 * n}Q", *itertools.chain.from_iterable(index.records)))
+            pos += _INDEX.size + 16 * n
+        self._records.write(b"".join(parts))
+        self._flush()
+        self._chunk_indices.append(
+            ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=start,
+                chunk_length=len(head) + len(packed),
+                message_index_offsets=offsets,
+                message_index_length=pos,
+                compression="zstd",
+                compressed_size=len(packed),
+                uncompressed_size=len(data),
+            )
+        )
+        cb.reset()
+
     def _roll(self) -> None:
         """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
-        self._writer.finish()
+        self._finish()
         self._file.close()
         self.path = next_segment(self.path)
         self.paths.append(self.path)
@@ -239,11 +295,16 @@ class McapLog:
             buf.write(_MESSAGE.pack(0x05, _MESSAGE_FIELDS + len(payload), cid, self._seq, t, pt))
             buf.write(payload)
             if buf.tell() > self._chunk_size:
-                self._finalize()
+                self._finalize_chunk()
         self._seq += 1
         self.count += 1
         if self._segment_bytes and self._file.tell() >= self._segment_bytes:
             self._roll()
+
+    def _finish(self) -> None:
+        if self._chunk is not None:
+            self._finalize_chunk()  # the last chunk too: mcap's finish then finds it empty
+        self._writer.finish()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, data)
@@ -251,7 +312,7 @@ class McapLog:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self._writer.finish()
+            self._finish()
             self._file.close()
 
     def __enter__(self) -> McapLog:
