@@ -32,6 +32,7 @@ from collections.abc import Mapping
 import zenoh
 
 from testudo.agents.core import AgentCore
+from testudo.agents.packed import PackedCores
 from testudo.logformat import names
 from testudo.model.errors import MessageError
 from testudo.model.messages import (
@@ -72,6 +73,7 @@ class AgentHost:
             raise ValueError(f"agent ids {list(ids)}: use distinct ids in 0..{len(sc.agents) - 1}")
         self.sc, self.life = sc, life
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
+        self.pack = PackedCores(self.cores)  # sense and advance of all at once (agents/packed)
         self._resume = dict(resume or {})
         self._events: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()  # C hand-off
         self._inbox: dict[int, dict[int, Inbox]] = {}  # step -> receiver -> its inbox
@@ -174,7 +176,7 @@ class AgentHost:
                 while self._allowed < k:
                     if not self._pump():
                         return False
-                batch = PacketBatch(k, [c.sense() for c in self.cores])
+                batch = PacketBatch(k, self.pack.sense())
                 self._out.put(self._pub_packets, encode(batch))
                 # the records of step k-1 after the packets of step k: off the step's path
                 self._publish(records)
@@ -186,8 +188,7 @@ class AgentHost:
                     c.act(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else c.act()
                     for c in self.cores
                 ]
-                for c in self.cores:
-                    c.advance()
+                self.pack.advance()
             return True
         finally:
             self._publish(records)  # stopped early too: a finished step stays on the record

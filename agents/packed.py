@@ -1,0 +1,115 @@
+"""The agents of one packed process, stepped together: AgentCore's sense and advance for all
+of them in one numpy call per product instead of one per agent, bit for bit.
+
+A packed process (network/agent_host.py) hosts up to hundreds of agents. Each
+:class:`testudo.agents.core.AgentCore` does per step a few dozen numpy calls on vectors of 2-4
+numbers, so at N = 100 the Python and numpy overhead per call, not the arithmetic, was most of
+an agent process's time (py-spy). :class:`PackedCores` does the same arithmetic on the stacked
+agents, in the same order, through the same kernels:
+
+- sense, eqs. (1), (4), (6):  y = C x(k-h2) + F_r e_v, y~ = y + C_bar sum_p A^p B_bar u(k-1-p),
+  x^(k|k) = x^(k|k-1) + K (y~ - C_bar x^(k|k-1));
+- advance, eqs. (6), (1):  x^(k+1|k) = A x^(k|k) + B_bar u(k),
+  x(k+1) = A x(k) + B u(k-h1) + F_q e_w.
+
+A matrix times each agent's vector is one `np.matmul` of the matrix with the agents' stacked
+column vectors: numpy's matmul runs the very BLAS matrix-vector product (gemv) for each agent
+that `A @ x` runs for one, so each result is that of the agent's own call; sums and differences
+are elementwise, in the same order. Each agent keeps its own noise stream (its draws are taken
+one agent at a time, as AgentCore takes them) and its own state in its AgentCore, which
+`act` (per agent: the predictor (7)-(8), the controller, (9)) and a restart read and write as
+before. Where the equality is not shown (a leader frame, an output or input of dimension 1,
+agents whose filters differ in P or in their step) the agents step one by one through
+AgentCore itself. tests/test_packed.py checks both paths against AgentCore bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from testudo.agents.core import AgentCore
+from testudo.model.messages import Packet
+
+
+class PackedCores:
+    """The cores `cores` (all of one scenario, at one step) stepped together."""
+
+    def __init__(self, cores: Sequence[AgentCore]) -> None:
+        self.cores = list(cores)
+        c0 = self.cores[0]
+        dyn = c0.scenario.dynamics
+        self._dyn = dyn
+        tr = c0.transform
+        self._C, self._A, self._B = dyn.C, dyn.A, dyn.B
+        self._C_bar, self._AB, self._h = tr.C_bar, tr._AB, tr.h
+        self._Fr, self._Fq = c0._Fr, c0._Fq
+        self._obs_F, self._obs_B, self._obs_H = c0.observer._F, c0.observer._B, c0.observer._H
+        # numpy's dot treats a (1, 1) operand as a scalar, not a matrix-vector product: the
+        # packed products are those of the per-agent calls only from dimension 2 on
+        self.packed = (
+            len(self.cores) > 1
+            and min(dyn.n, dyn.m, dyn.l) >= 2
+            and all(c._frame is None and c.scenario is c0.scenario for c in self.cores)
+        )
+
+    def _together(self) -> bool:
+        """The agents are at one step and their filters share P (after a restart they differ
+        until the next covariance step makes them the same shared array again)."""
+        c0 = self.cores[0]
+        P, k = c0.observer._P, c0.step
+        return self.packed and all(c.observer._P is P and c.step == k for c in self.cores)
+
+    def sense(self) -> list[Packet]:
+        """AgentCore.sense of every core, in order: their packets."""
+        if not self._together():
+            return [c.sense() for c in self.cores]
+        cores, dyn = self.cores, self._dyn
+        k = cores[0].step
+        noise = np.stack([c._rng.standard_normal(dyn.l) for c in cores])
+        V = np.matmul(self._Fr, noise[:, :, None])[:, :, 0]
+        X = np.stack([c.observer._x for c in cores])  # (N, n, 1): x^(k|k-1)
+        if k >= dyn.h2:
+            Xd = np.stack([c._x_hist[-1] for c in cores])
+            Y = np.matmul(self._C, Xd[:, :, None])[:, :, 0] + V
+            total = np.zeros((len(cores), self._AB[0].shape[0]))
+            for p in range(min(self._h, len(cores[0]._u_hist))):
+                Up = np.stack([c._u_hist[p] for c in cores])
+                total = total + np.matmul(self._AB[p], Up[:, :, None])[:, :, 0]
+            Yt = Y + np.matmul(self._C_bar, total[:, :, None])[:, :, 0]
+            ob = cores[0].observer
+            K, P = ob._cov.update(ob._P)
+            H = self._obs_H
+            X = X + np.matmul(K, Yt[:, :, None] - np.matmul(H, X))
+            for i, c in enumerate(cores):
+                c.observer._K, c.observer._P, c.observer._x = K, P, X[i]
+        xs = X[:, :, 0].tolist()
+        return [Packet(k, c.id, xs[i], c._u_hist[0].tolist()) for i, c in enumerate(cores)]
+
+    def advance(self) -> None:
+        """AgentCore.advance of every core, in order."""
+        if not self._together():
+            for c in self.cores:
+                c.advance()
+            return
+        cores, dyn = self.cores, self._dyn
+        noise = np.stack([c._rng.standard_normal(dyn.n) for c in cores])
+        W = np.matmul(self._Fq, noise[:, :, None])[:, :, 0]
+        U = np.stack([c._u for c in cores])
+        ob = cores[0].observer
+        X = np.stack([c.observer._x for c in cores])
+        Xp = np.matmul(self._obs_F, X) + np.matmul(self._obs_B, U[:, :, None])
+        P = ob._cov.predict(ob._P)
+        applied = U if dyn.h1 == 0 else np.stack([c._u_hist[dyn.h1 - 1] for c in cores])
+        Xs = np.stack([c.x for c in cores])
+        Xn = (
+            np.matmul(self._A, Xs[:, :, None])[:, :, 0]
+            + np.matmul(self._B, applied[:, :, None])[:, :, 0]
+        )
+        Xn = Xn + W
+        for i, c in enumerate(cores):
+            c.observer._x, c.observer._P = Xp[i], P
+            c._u_hist.appendleft(c._u)
+            c._x_hist.appendleft(Xn[i])
+            c.step += 1
