@@ -151,14 +151,21 @@ class PacketGuard:
                 self._no("too_large", f"{len(payload)} bytes > {len(hosted)} x {self.max_bytes}")
             ]
         try:
-            _step, items = split(payload, PacketBatch)
-        except MalformedMessageError as exc:
-            return [self._no("not_json", str(exc).splitlines()[0][:120])]
-        except InvalidMessageError as exc:
-            return [self._no("schema", str(exc).splitlines()[0][:120])]
+            # a valid batch in one decode; any other is judged packet by packet (a bad one
+            # refused, the rest delivered): three decodes a packet were most of this check
+            packets = decode(payload, PacketBatch).packets
+        except (MalformedMessageError, InvalidMessageError):
+            try:
+                _step, items = split(payload, PacketBatch)
+            except MalformedMessageError as exc:
+                return [self._no("not_json", str(exc).splitlines()[0][:120])]
+            except InvalidMessageError as exc:
+                return [self._no("schema", str(exc).splitlines()[0][:120])]
+            packets = [self._packet(data) for _j, data in items]
         out = []
-        for _j, data in items:
-            v = self._packet(data)
+        for v in packets:
+            if isinstance(v, Packet):
+                v = self._valid(v)
             if isinstance(v, Verdict):
                 out.append(v)
             elif v.sender not in self.senders:
@@ -183,6 +190,10 @@ class PacketGuard:
             return self._no("not_json", str(exc).splitlines()[0][:120])
         except InvalidMessageError as exc:
             return self._no("schema", str(exc).splitlines()[0][:120])
+        return self._valid(p)
+
+    def _valid(self, p: Packet) -> Packet | Verdict:
+        """p, or the rejection of its vectors' sizes or non-finite numbers."""
         for field, v, size in (("x_hat", p.x_hat, self.n), ("u_prev", p.u_prev, self.m)):
             if len(v) != size:
                 return self._no("schema", f"{field}: expected a list of {size} numbers")
