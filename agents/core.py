@@ -157,6 +157,11 @@ class AgentCore:
         already used is ignored (so jitter reorders nothing). `lost`: neighbours the network
         reports gone for good (a dead process): left out of (9) instead of predicted by (7).
         """
+        return self.record(self.decide(delivered, lost))
+
+    def decide(self, delivered: Iterable[Packet] = (), lost: Collection[int] = ()) -> list:
+        """The first half of :meth:`act`: u(k), kept for :meth:`advance`; returns the
+        detector's verdicts (agents/packed.py makes the state records of many at once)."""
         k = self.step
         x_hat = self.observer.x_hat
         verdicts = []
@@ -200,9 +205,14 @@ class AgentCore:
             obs = Observation(k, _ro_view(x_hat), self._u0, tuple(views))
             u = checked_control(self.controller, obs, self.id, self._dyn.m)
         self._u = u
+        return verdicts
+
+    def record(self, verdicts: list) -> State:
+        """The second half of :meth:`act`: the state record {x, z, x^, u} of this step."""
         return State(
-            k, self.id, self.x.tolist(), self.z().tolist(), x_hat.tolist(), u.tolist(), verdicts
-        )
+            self.step, self.id, self.x.tolist(), self.z().tolist(),
+            self.observer._x[:, 0].tolist(), self._u.tolist(), verdicts,
+        )  # fmt: skip
 
     def miss(self) -> State:
         """Steps 1-4 of a step the agent's process missed (frozen; real time, docs/realtime.md):

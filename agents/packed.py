@@ -9,6 +9,8 @@ agents, in the same order, through the same kernels:
 
 - sense, eqs. (1), (4), (6):  y = C x(k-h2) + F_r e_v, y~ = y + C_bar sum_p A^p B_bar u(k-1-p),
   x^(k|k) = x^(k|k-1) + K (y~ - C_bar x^(k|k-1));
+- the state records of act, eq. (3):  z(k) = x(k) + sum_{p < h1} A^p B_bar u(k-1-p) (u(k) by
+  (9) stays per agent: the predictor and the controller);
 - advance, eqs. (6), (1):  x^(k+1|k) = A x^(k|k) + B_bar u(k),
   x(k+1) = A x(k) + B u(k-h1) + F_q e_w.
 
@@ -25,12 +27,12 @@ AgentCore itself. tests/test_packed.py checks both paths against AgentCore bit f
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
 from testudo.agents.core import AgentCore
-from testudo.model.messages import Packet
+from testudo.model.messages import Packet, State
 
 
 class PackedCores:
@@ -86,6 +88,29 @@ class PackedCores:
                 c.observer._K, c.observer._P, c.observer._x = K, P, X[i]
         xs = X[:, :, 0].tolist()
         return [Packet(k, c.id, xs[i], c._u_hist[0].tolist()) for i, c in enumerate(cores)]
+
+    def act(self, inputs: Sequence[tuple[Sequence[Packet], Collection[int]] | None]) -> list[State]:
+        """AgentCore.act of every core, in order (`inputs`: each core's delivered packets and
+        lost senders, None for a core without an inbox): u(k) by (9) agent by agent
+        (AgentCore.decide: the predictor, the controller), then the state records together,
+        z(k) by (3): x(k) + sum_{p < h1} A^p B_bar u(k-1-p)."""
+        cores = self.cores
+        verdicts = [c.decide() if got is None else c.decide(*got)
+                    for c, got in zip(cores, inputs, strict=True)]  # fmt: skip
+        if not self._together():
+            return [c.record(v) for c, v in zip(cores, verdicts, strict=True)]
+        k = cores[0].step
+        X = np.stack([c.x for c in cores])
+        total = np.zeros(X.shape)
+        for p in range(min(self._dyn.h1, len(cores[0]._u_hist))):
+            Up = np.stack([c._u_hist[p] for c in cores])
+            total = total + np.matmul(self._AB[p], Up[:, :, None])[:, :, 0]
+        Z = X + total
+        xs, zs = X.tolist(), Z.tolist()
+        xh = np.stack([c.observer._x for c in cores])[:, :, 0].tolist()
+        us = np.stack([c._u for c in cores]).tolist()
+        return [State(k, c.id, xs[i], zs[i], xh[i], us[i], verdicts[i])
+                for i, c in enumerate(cores)]  # fmt: skip
 
     def advance(self) -> None:
         """AgentCore.advance of every core, in order."""

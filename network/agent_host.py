@@ -184,10 +184,10 @@ class AgentHost:
                     if not self._pump():
                         return False
                 got = self._inbox.pop(k, {})
-                records = [
-                    c.act(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else c.act()
-                    for c in self.cores
-                ]
+                records = self.pack.act(
+                    [(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else None
+                     for c in self.cores]
+                )  # fmt: skip
                 self.pack.advance()
             return True
         finally:

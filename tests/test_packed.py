@@ -1,5 +1,6 @@
-"""agents/packed.py: a packed process's agents stepped together give AgentCore's numbers bit
-for bit (compared as the encoded messages, so that even the sign of a zero counts)."""
+"""agents/packed.py: a packed process's agents stepped together (sense, act's state records,
+advance) give AgentCore's numbers bit for bit (compared as the encoded messages, so that even
+the sign of a zero counts)."""
 
 from __future__ import annotations
 
@@ -25,8 +26,8 @@ def _step_of(p) -> int:
 
 def closed_loop(sc: Scenario, groups: list[list[int]] | None, *, restart: int | None = None):
     """agents.simulate.run_once's loop, every packet and state record encoded; with `groups`
-    each group's sense and advance go through one PackedCores. `restart`: that follower
-    rejoins from its record of 3 steps before the middle step (AgentCore.restore)."""
+    (in id order) each group's sense, act and advance go through one PackedCores. `restart`:
+    that follower rejoins from its record of 3 steps before the middle step (restore)."""
     cores = [AgentCore(sc, i) for i in sc.agent_ids]
     packs = [PackedCores([cores[i] for i in g]) for g in groups] if groups else None
     attack, transit = AttackModel(sc), Transit(Links.of(sc))
@@ -40,8 +41,12 @@ def closed_loop(sc: Scenario, groups: list[list[int]] | None, *, restart: int | 
             packets = {p.sender: p for pack in packs for p in pack.sense()}
         decision = attack.decide(k)
         boxes = tuple(transit.inbox(c.id, packets, decision, _step_of) for c in cores[1:])
-        records = [cores[0].act()]
-        records += [c.act(b.delivered) for c, b in zip(cores[1:], boxes, strict=True)]
+        if packs is None:
+            records = [cores[0].act()]
+            records += [c.act(b.delivered) for c, b in zip(cores[1:], boxes, strict=True)]
+        else:
+            got = [None] + [(b.delivered, ()) for b in boxes]
+            records = [r for pack in packs for r in pack.act([got[c.id] for c in pack.cores])]
         if packs is None:
             for c in cores:
                 c.advance()
