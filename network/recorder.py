@@ -58,6 +58,8 @@ DRAIN_S = 10.0
 # N = 200 run in 21 processes: 100 of 6,030 states missing, 1 run in 2).
 BACKLOG_SAMPLES = 1 << 13
 BACKLOG_BYTES = 64 << 20
+WAKE_SAMPLES = 64  # queued samples that wake the writer at once (else it looks every WAKE_S)
+WAKE_S = 0.005
 RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
 ONCE = (Packet, Inbox, State, ProxyStep)  # streams on which the same bytes twice are a copy
 
@@ -124,16 +126,16 @@ class Recorder:
         self._backlog.put((str(sample.key_expr), payload, is_copy(sample), time.time_ns()))
 
     def _write_loop(self) -> None:
-        take = self._backlog.get
+        take = self._backlog.take
         while True:
-            item = take()
-            if item is None:  # closed, and every sample taken
+            items = take()
+            if items is None:  # closed, and every sample taken
                 return
-            key, payload, copy, t = item
-            self.last_receipt = time.monotonic()
-            stream = key.rsplit("/", 1)[-1]
-            if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
-                self._keep(key, payload, t, copy)
+            for key, payload, copy, t in items:
+                self.last_receipt = time.monotonic()
+                stream = key.rsplit("/", 1)[-1]
+                if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
+                    self._keep(key, payload, t, copy)
 
     def _split_batch(self, key: str, stream: str, payload: bytes, t: int, copy: bool) -> bool:
         """Write a batch's messages on their agents' channels; False if it must also be
@@ -244,7 +246,11 @@ class _Channel:
 
 class Backlog:
     """The samples between Zenoh's callback and the writer, bounded in count and bytes: a put
-    beyond waits (the subscriber's back-pressure), a get waits for a sample or the close."""
+    beyond waits (the subscriber's back-pressure); the writer takes all that are queued at
+    once. It is woken at once only from WAKE_SAMPLES samples on, and otherwise looks every
+    WAKE_S: a wake per sample was a thread switch per sample (formation-wedge: 21 a step, a
+    batch of one each), and the file need not be written within microseconds. The writer's
+    batch in hand is at most one backlog more."""
 
     def __init__(self, samples: int, nbytes: int) -> None:
         self._items: collections.deque[tuple[str, bytes, bool, int]] = collections.deque()
@@ -257,22 +263,25 @@ class Backlog:
             while not self._closed and (
                 len(self._items) >= self._samples or self._bytes >= self._limit
             ):
+                self._cond.notify_all()  # the writer, to make room
                 self._cond.wait(0.1)  # bounded: the close is checked again
             self._items.append(item)
             self._bytes += len(item[1])
-            self._cond.notify_all()
+            if len(self._items) >= WAKE_SAMPLES:
+                self._cond.notify_all()
 
-    def get(self) -> tuple[str, bytes, bool, int] | None:
-        """The oldest sample, or None once closed and empty."""
+    def take(self) -> list[tuple[str, bytes, bool, int]] | None:
+        """Every sample queued, oldest first (waiting for one); None once closed and empty."""
         with self._cond:
             while not self._items:
                 if self._closed:
                     return None
-                self._cond.wait(0.1)
-            item = self._items.popleft()
-            self._bytes -= len(item[1])
-            self._cond.notify_all()
-            return item
+                self._cond.wait(WAKE_S)
+            items = list(self._items)
+            self._items.clear()
+            self._bytes = 0
+            self._cond.notify_all()  # a put waiting for room
+            return items
 
     def close(self) -> None:
         with self._cond:
