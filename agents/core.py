@@ -162,50 +162,59 @@ class AgentCore:
     def decide(self, delivered: Iterable[Packet] = (), lost: Collection[int] = ()) -> list:
         """The first half of :meth:`act`: u(k), kept for :meth:`advance`; returns the
         detector's verdicts (agents/packed.py makes the state records of many at once)."""
+        if self.is_leader:
+            self._u = np.array(self._u0)
+            return []
+        verdicts: list = []
+        self.control(self.take(delivered, verdicts), lost)
+        return verdicts
+
+    def take(self, delivered: Iterable[Packet], verdicts: list) -> set[int]:
+        """The packets delivered at this step into the predictor (7)-(8), the newest of each
+        sender, newer than the one used before; the detector's verdicts go to `verdicts`.
+        Returns the senders whose packet was taken."""
+        k = self.step
+        newest: dict[int, Packet] = {}
+        for pkt in delivered:
+            if pkt.step <= k and (pkt.sender not in newest or pkt.step > newest[pkt.sender].step):
+                newest[pkt.sender] = pkt
+        fresh = set()
+        for sender, pkt in sorted(newest.items()):
+            if self.predictor.newer(sender, pkt.step):
+                if self.detector is not None:  # a rejected packet counts as not delivered
+                    verdicts.append(self.detector.test(pkt))
+                    if not verdicts[-1].accepted:
+                        continue
+                u_prev = vector(pkt.u_prev)
+                if self._frame is not None and pkt.step >= 1:  # "hold": u(s-1) = u' + u_0
+                    u_prev = u_prev + self.scenario.leader_input
+                self.predictor.receive(sender, pkt.step, vector(pkt.x_hat), u_prev)
+                fresh.add(sender)
+        return fresh
+
+    def control(self, fresh: Collection[int], lost: Collection[int] = ()) -> None:
+        """u(k) from the follower's controller, on what the predictor holds now (`fresh`:
+        the senders heard at this step, `lost`: those gone for good)."""
         k = self.step
         x_hat = self.observer.x_hat
-        verdicts = []
-        if self.is_leader:
-            u = np.array(self._u0)
-        else:
-            newest: dict[int, Packet] = {}
-            for pkt in delivered:
-                if pkt.step <= k and (
-                    pkt.sender not in newest or pkt.step > newest[pkt.sender].step
-                ):
-                    newest[pkt.sender] = pkt
-            fresh = set()
-            for sender, pkt in sorted(newest.items()):
-                if self.predictor.newer(sender, pkt.step):
-                    if self.detector is not None:  # a rejected packet counts as not delivered
-                        verdicts.append(self.detector.test(pkt))
-                        if not verdicts[-1].accepted:
-                            continue
-                    u_prev = vector(pkt.u_prev)
-                    if self._frame is not None and pkt.step >= 1:  # "hold": u(s-1) = u' + u_0
-                        u_prev = u_prev + self.scenario.leader_input
-                    self.predictor.receive(sender, pkt.step, vector(pkt.x_hat), u_prev)
-                    fresh.add(sender)
-            views = []
-            for sender, weight in self._neighbours:
-                gone = sender in lost
-                # a lost neighbour is not predicted (it is left out of (9) for good)
-                est = None if gone else self.predictor.estimate(sender, k)
-                views.append(
-                    NeighbourView(
-                        sender,
-                        weight,
-                        self._offsets[sender],
-                        None if est is None else _ro_view(est),
-                        self.predictor.staleness(sender, k),
-                        sender in fresh and not gone,
-                        gone,
-                    )
+        views = []
+        for sender, weight in self._neighbours:
+            gone = sender in lost
+            # a lost neighbour is not predicted (it is left out of (9) for good)
+            est = None if gone else self.predictor.estimate(sender, k)
+            views.append(
+                NeighbourView(
+                    sender,
+                    weight,
+                    self._offsets[sender],
+                    None if est is None else _ro_view(est),
+                    self.predictor.staleness(sender, k),
+                    sender in fresh and not gone,
+                    gone,
                 )
-            obs = Observation(k, _ro_view(x_hat), self._u0, tuple(views))
-            u = checked_control(self.controller, obs, self.id, self._dyn.m)
-        self._u = u
-        return verdicts
+            )
+        obs = Observation(k, _ro_view(x_hat), self._u0, tuple(views))
+        self._u = checked_control(self.controller, obs, self.id, self._dyn.m)
 
     def record(self, verdicts: list) -> State:
         """The second half of :meth:`act`: the state record {x, z, x^, u} of this step."""
