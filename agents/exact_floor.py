@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from testudo.agents.chains import Chain, follower_groups
-from testudo.agents.mjls import NoisyJumpSystem, stationary
+from testudo.agents.mjls import Moments, NoisyJumpSystem, Split, mode_free, stationary
 from testudo.agents.theory import steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.scenario import Scenario
@@ -230,8 +230,10 @@ def _closure_parts(
                 prop = A @ old - w0prev  # (7)-(8), u^ = u_0
             elif mode == "hold":
                 prop = A @ old + Bb @ blk(x, ("lu", q)) - w0prev
-            else:
+            elif ("d0",) in L:
                 prop = old - blk(x, ("d0",))
+            else:  # no attack reaches the closure: a copy is never stale
+                prop = old
             est[q] = np.where(dropped[q], prop, post[j])
             out[L[("est", q)]] = est[q]
             if mode == "hold":
@@ -500,6 +502,16 @@ def settle_step(scenario: Scenario, floor: float) -> int | None:
     return _transient(scenario, MAX_SETTLE, floor)
 
 
+def _first_moments(sys: NoisyJumpSystem, x0: np.ndarray):
+    """The moments of x(0), every chain in its first state: by blocks where the filters'
+    errors are mode-free (mjls.Moments), else per mode (S, q, pi)."""
+    first = np.eye(1, len(sys.M))[0]
+    a, b = mode_free(sys)
+    if a.size and b.size:
+        return Moments.start(x0, first, a, b)
+    return np.outer(x0, x0)[None] * first[:, None, None], x0 * first[:, None], first
+
+
 def _transient(scenario: Scenario, steps: int, floor: float | None):
     dyn = scenario.dynamics
     A, Q, R = np.array(dyn.A), np.array(dyn.Q), np.array(dyn.R)
@@ -513,10 +525,7 @@ def _transient(scenario: Scenario, steps: int, floor: float | None):
         x0 = initial_state(scenario, L, s)
         key = _structure_key(scenario, c, units)
         fam = families[key] = families.get(key) or ClosureFamily.of(scenario, c)
-        first = np.zeros(int(np.prod([len(P) for P in fam.P])))
-        first[0] = 1.0  # every chain in its first state before step 0
-        S0, q0 = np.outer(x0, x0)[None] * first[:, None, None], x0[None] * first[:, None]
-        state.append([fam, None, S0, q0, first, c])
+        state.append([fam, None, None, c, x0, None, key])
     early = max((int(u.run.max()) for u in attack_units(scenario)), default=0)
     P = np.array(dyn.P0, dtype=float)
     K_last, out, last_out = None, [], 0
@@ -525,20 +534,33 @@ def _transient(scenario: Scenario, steps: int, floor: float | None):
         K = P @ Cb.T @ np.linalg.inv(Cb @ P @ Cb.T + R) if measure else np.zeros((dyn.n, dyn.l))
         same = K_last is not None and np.abs(K - K_last).max() <= 1e-13 * np.abs(K).max()
         ms = np.zeros(N)
+        built: dict[tuple, tuple] = {}  # equal closures: one system (by position) a step
         for st in state:
-            fam, sys, S, q, pi, c = st
-            if k < early:  # senders not heard yet: their own jump matrices
+            fam, sys, mom, c, x0, split, key = st
+            if key in built:
+                sys, split = built[key]
+            elif k < early:  # senders not heard yet: their own jump matrices
                 M, cc, G, sigma, Ps, e_index = _closure_parts(scenario, c, K, k)
                 W = G @ sigma @ np.transpose(G, (0, 2, 1))
-                sys = st[1] = NoisyJumpSystem(M, cc, W, Ps, e_index)
+                sys, split = NoisyJumpSystem(M, cc, W, Ps, e_index), None
             elif sys is None or not same or k == early:
-                sys = st[1] = fam.at(K)
-            tot = S.sum(axis=0)
+                sys, split = fam.at(K), None
+            if mom is None:
+                mom = _first_moments(sys, x0)
+            if split is None and isinstance(mom, Moments):
+                split = Split.of(sys, mom.a, mom.b)
+                if split is None:  # a state met a mode: every state per mode from here
+                    mom = (*mom.per_mode(), mom.pi)
+            built[key] = (sys, split)
+            tot = mom.second() if split else mom[0].sum(axis=0)
             for i, sl in zip(c, sys.e_index.values(), strict=True):  # by position
                 ms[i - 1] = float(np.trace(tot[sl, sl]))
-            pi_next = sys.carry(pi)
-            st[2], st[3] = sys.step(S, q, pi_next)
-            st[4] = pi_next
+            if split:
+                mom = mom.step(split)
+            else:
+                pi_next = sys.carry(mom[2])
+                mom = (*sys.step(mom[0], mom[1], pi_next), pi_next)
+            st[1], st[2], st[5] = sys, mom, split
         value = float(ms.mean())
         if floor is None:
             out.append(value)

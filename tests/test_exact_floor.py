@@ -14,13 +14,32 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from testudo.agents import exact_floor as exact_floor_module
 from testudo.agents import sweep as sweep_module
 from testudo.agents.batched import simulate_batch
-from testudo.agents.exact_floor import MAX_MODES, exact_floor, not_exact, transient
+from testudo.agents.exact_floor import (
+    MAX_MODES,
+    closure_system,
+    closures,
+    exact_floor,
+    not_exact,
+    transient,
+)
 from testudo.agents.measures import noise_floor
+from testudo.agents.mjls import (
+    ONE_THREAD_MNK,
+    Moments,
+    NoisyJumpSystem,
+    Split,
+    _product,
+    mode_free,
+    stationary,
+)
 from testudo.agents.precision import attack_free_floor, precision_horizon
 from testudo.agents.robust_design import AttackedLoop, design_attack_aware, with_gains
 from testudo.agents.sweep import sweep_grid
+from testudo.agents.theory import steady_state_kalman
+from testudo.agents.transform import DelayFreeTransform
 from testudo.frontend.bench import FIGURES, Context
 from testudo.frontend.bench import noise_floor as noise_floor_bench
 from testudo.frontend.cli import main
@@ -290,3 +309,121 @@ def test_link_bernoulli_with_a_receiver_chain_runs_batched():
     res = simulate_batch(sc, 3, draws="fast", frame="leader")
     assert res.ms.shape == (3, 200) and (res.attack_share > 0).all()
     assert exact_floor(sc, settle=False).modes == 3**3 * 2**2  # three links, two receivers
+
+
+def dense_stationary(sys) -> np.ndarray:
+    """sum_theta S_theta by one dense linear solve of Prop. 3.35 (Costa et al.): the first
+    moments (I - L1) q = pi c, then (I - L2) vec S = vec N, L1 and L2 written out in full."""
+    modes, s = sys.M.shape[:2]
+    P = np.ones((1, 1))
+    for Pk in sys.P:
+        P = np.kron(P, Pk)
+    pi = sys.stationary_modes()
+    L1 = np.einsum("st,tij->tisj", P, sys.M).reshape(modes * s, modes * s)
+    q = np.linalg.solve(np.eye(modes * s) - L1, (pi[:, None] * sys.c).ravel()).reshape(modes, s)
+    Mt = np.einsum("tij,st,sj->ti", sys.M, P, q)
+    N = pi[:, None, None] * (sys.c[:, :, None] * sys.c[:, None, :] + sys.W)
+    N += Mt[:, :, None] * sys.c[:, None, :] + sys.c[:, :, None] * Mt[:, None, :]
+    L2 = np.einsum("st,tia,tjb->tijsab", P, sys.M, sys.M).reshape(modes * s * s, -1)
+    S = np.linalg.solve(np.eye(len(L2)) - L2, N.ravel()).reshape(modes, s, s)
+    return S.sum(axis=0)
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold", "none"])
+def test_stationary_by_blocks_equals_one_dense_solve(mode):
+    """The mode-free split (filters' errors by one Lyapunov equation, the rest iterated) against
+    the whole coupled system solved at once; "none" with a stable A has first moments."""
+    text = SMALL.replace("A = [[1.05]]", "A = [[0.95]]") + f'[protocol]\ncompensation = "{mode}"\n'
+    sc = parse_scenario(text, "small.toml")
+    dyn = sc.dynamics
+    K, _ = steady_state_kalman(np.array(dyn.A), DelayFreeTransform(dyn).C_bar,
+                               np.array(dyn.Q), np.array(dyn.R))  # fmt: skip
+    sys = closure_system(sc, closures(sc)[0], K)
+    a, b = mode_free(sys)
+    assert a.size >= 2 * len(sc.agents) and b.size and len(sys.M) == 9
+    assert np.any(sys.c) == (mode == "none")
+    assert sys.growth() < 1
+    S, ref = stationary(sys), dense_stationary(sys)
+    assert np.abs(S - ref).max() <= 1e-9 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold", "none"])
+def test_transient_by_blocks_equals_the_full_moments(scenario_dir, mode, monkeypatch):
+    """The transient with the filters' errors as one moment (mjls.Moments) against the per-mode
+    moments of every state (NoisyJumpSystem.step), from x0 and P0 through the early steps."""
+    robust = load_scenario(scenario_dir / "paper-example-1-robust.toml")
+    small = parse_scenario(SMALL.replace("A = [[1.05]]", "A = [[0.95]]"), "small.toml")
+    for sc in (dataclasses.replace(robust, compensation=mode),
+               dataclasses.replace(small, compensation=mode)):  # fmt: skip
+        by_blocks = transient(sc, 40)
+        with monkeypatch.context() as m:
+            m.setattr(
+                exact_floor_module, "mode_free", lambda sys: (np.arange(0), np.arange(sys.size))
+            )
+            full = transient(sc, 40)
+        assert np.all(np.isfinite(full)) and full[-1] > 0
+        assert np.abs(by_blocks - full).max() <= 1e-12 * np.abs(full).max(), mode
+
+
+def random_system(seed: int, na: int = 4, nb: int = 3) -> NoisyJumpSystem:
+    """A random mean-square stable MJLS whose first na states see no mode, every term set
+    (c and the noise differ by mode on the rest), two chains of 3 and 2 states."""
+    rng = np.random.default_rng(seed)
+    P = tuple(rng.dirichlet(np.ones(k), size=k) for k in (3, 2))
+    modes, s = 6, na + nb
+    M = np.zeros((modes, s, s))
+    F = rng.standard_normal((na, na))
+    M[:, :na, :na] = 0.6 * F / np.abs(np.linalg.eigvals(F)).max()
+    M[:, na:, :na] = rng.standard_normal((modes, nb, na))
+    M[:, na:, na:] = 0.25 * rng.standard_normal((modes, nb, nb))
+    c = np.concatenate([np.broadcast_to(rng.standard_normal(na), (modes, na)),
+                        rng.standard_normal((modes, nb))], axis=1)  # fmt: skip
+    G = rng.standard_normal((modes, s, 3))
+    G[:, :na] = G[0, :na]
+    return NoisyJumpSystem(M, c, G @ np.transpose(G, (0, 2, 1)), P, {})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_blocks_on_a_random_system_with_every_term(seed):
+    """Stationary and step by step, the split against the whole system: the dense solve of
+    Prop. 3.35 and NoisyJumpSystem.step (here c and W differ by mode on the rest, unlike the
+    attacked loop, where c_b = 0)."""
+    sys = random_system(seed)
+    a, b = mode_free(sys)
+    assert a.tolist() == [0, 1, 2, 3] and sys.growth() < 1
+    S, ref = stationary(sys), dense_stationary(sys)
+    assert np.abs(S - ref).max() <= 1e-9 * np.abs(ref).max()
+    x0, first = np.random.default_rng(seed).standard_normal(sys.size), np.eye(1, 6)[0]
+    mom, split = Moments.start(x0, first, a, b), Split.of(sys, a, b)
+    Sf, qf, pi = np.outer(x0, x0)[None] * first[:, None, None], x0 * first[:, None], first
+    for _ in range(100):
+        mom, pi = mom.step(split), sys.carry(pi)
+        Sf, qf = sys.step(Sf, qf, pi)
+        S_mode, q_mode = mom.per_mode()
+        assert np.abs(S_mode - Sf).max() <= 1e-12 * np.abs(Sf).max()
+        assert np.abs(q_mode - qf).max() <= 1e-12 * np.abs(qf).max()
+    assert np.abs(mom.second() - ref).max() <= 1e-9 * np.abs(ref).max()  # settled by now
+    assert Split.of(dataclasses.replace(sys, c=sys.c + np.eye(6, 7)), a, b) is None
+
+
+def test_none_that_no_attack_reaches_has_no_stale_copy():
+    """Shrunk from tests/test_conformance.py: compensation "none" without an attack has no d_0
+    state (a copy is never stale), and check raised KeyError ('d0',) there."""
+    text = (
+        SMALL.replace("probability = 0.4", "probability = 0.0").replace(
+            "A = [[1.05]]", "A = [[0.95]]"
+        )
+        + '[protocol]\ncompensation = "none"\n'
+    )
+    sc = parse_scenario(text, "none.toml")
+    res = exact_floor(sc)
+    assert res.method == "exact" and res.modes == 1
+    assert res.floor == pytest.approx(attack_free_floor(sc), rel=1e-9)
+
+
+def test_product_in_column_blocks_equals_the_matmul():
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((27, 27))
+    B = rng.standard_normal((27, 3 * ONE_THREAD_MNK // 27**2 + 7))  # three blocks and a rest
+    assert np.array_equal(_product(A, B[:, :50]), A @ B[:, :50])
+    assert np.allclose(_product(A, B), A @ B, rtol=1e-13, atol=1e-13)
