@@ -37,6 +37,7 @@ from collections.abc import Callable, Mapping
 import zenoh
 
 from testudo.agents.core import AgentCore
+from testudo.agents.packed import PackedCores
 from testudo.logformat import names
 from testudo.model.errors import MessageError
 from testudo.model.messages import (
@@ -79,6 +80,7 @@ class AgentHost:
             raise ValueError(f"agent ids {list(ids)}: use distinct ids in 0..{len(sc.agents) - 1}")
         self.sc, self.life = sc, life
         self.cores = [AgentCore(sc, i) for i in sorted(ids)]
+        self.pack = PackedCores(self.cores)  # sense and advance of all at once (agents/packed)
         self._resume = dict(resume or {})
         self.session, self.run_id = session, run_id
         # (kind, payload, monotonic ns at receipt): the C hand-off. Not queue.SimpleQueue,
@@ -214,7 +216,7 @@ class AgentHost:
                 while self._allowed < k:
                     if not self.pump():
                         return False
-                batch = PacketBatch(k, [c.sense() for c in self.cores])
+                batch = PacketBatch(k, self.pack.sense())
                 self._out.put(self._pub_packets, encode(batch))
                 # the records of step k-1 after the packets of step k: off the step's path
                 self._publish(records)
@@ -222,12 +224,11 @@ class AgentHost:
                     if not self.pump():
                         return False
                 got = self._inbox.pop(k, {})
-                records = [
-                    c.act(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else c.act()
-                    for c in self.cores
-                ]
-                for c in self.cores:
-                    c.advance()
+                records = self.pack.act(
+                    [(self._delivered(got[c.id]), got[c.id].lost) if c.id in need else None
+                     for c in self.cores]
+                )  # fmt: skip
+                self.pack.advance()
             return True
         finally:
             self._publish(records)  # stopped early too: a finished step stays on the record

@@ -29,6 +29,7 @@ mid-way), at most DRAIN_S, then finalises the file.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 from pathlib import Path
@@ -57,6 +58,8 @@ DRAIN_S = 10.0
 # N = 200 run in 21 processes: 100 of 6,030 states missing, 1 run in 2).
 BACKLOG_SAMPLES = 1 << 13
 BACKLOG_BYTES = 64 << 20
+WAKE_SAMPLES = 64  # queued samples that wake the writer at once (else it looks every WAKE_S)
+WAKE_S = 0.005
 RECENT = 160  # per key: the messages a copy is looked for in (> what a role puts again)
 ONCE = (Packet, Inbox, State, ProxyStep)  # streams on which the same bytes twice are a copy
 
@@ -112,10 +115,9 @@ class Recorder:
         if speed is not None:
             self._finals |= {names.agent_step(run_id, a.id) for a in sc.agents}
         self._seen_final: set[str] = set()
-        self._recent: dict[str, dict[int, None]] = {}  # key -> hashes of its last ones, in order
-        self._once: dict[str, bool] = {}  # key -> its stream is one of ONCE
+        self._channels: dict[str, _Channel] = {}  # key -> what the writer keeps of it
         self.copies = 0  # copies not written: they were in the file already
-        self._split: dict[tuple[str, int], str] = {}  # (stream, agent) -> its channel's key
+        self._split: dict[tuple[str, int], _Channel] = {}  # (stream, agent) -> its channel
         # process name -> its agents (a batch of any other process is written whole)
         self._hosts = {names.process_name(g): frozenset(g) for g in processes or ()}
         self._assigned = processes is not None
@@ -133,16 +135,16 @@ class Recorder:
         self._backlog.put((str(sample.key_expr), payload, is_copy(sample), time.time_ns()))
 
     def _write_loop(self) -> None:
-        take = self._backlog.get
+        take = self._backlog.take
         while True:
-            item = take()
-            if item is None:  # closed, and every sample taken
+            items = take()
+            if items is None:  # closed, and every sample taken
                 return
-            key, payload, copy, t = item
-            self.last_receipt = time.monotonic()
-            stream = key.rsplit("/", 1)[-1]
-            if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
-                self._keep(key, payload, t, copy)
+            for key, payload, copy, t in items:
+                self.last_receipt = time.monotonic()
+                stream = key.rsplit("/", 1)[-1]
+                if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
+                    self._keep(key, payload, t, copy)
 
     def _split_batch(self, key: str, stream: str, payload: bytes, t: int, copy: bool) -> bool:
         """Write a batch's messages on their agents' channels; False if it must also be
@@ -165,29 +167,41 @@ class Recorder:
             if agent not in hosts:
                 whole = False
                 continue
-            channel = self._split.get((per, agent))
-            if channel is None:
-                channel = self._split[(per, agent)] = names.name(self.run_id, "agent", agent, per)
-            self._keep(channel, data, t, copy)
+            ch = self._split.get((per, agent))
+            if ch is None:
+                ch = self._split[(per, agent)] = self._channel(
+                    names.name(self.run_id, "agent", agent, per)
+                )
+            self._keep_on(ch, data, t, copy)
         return whole
 
+    def _channel(self, key: str) -> _Channel:
+        ch = self._channels.get(key)
+        if ch is None:
+            ch = self._channels[key] = _Channel(
+                key, message_type(key) in ONCE, self.derived.wants(key), key in self._finals
+            )
+        return ch
+
     def _keep(self, key: str, payload: bytes, t: int, copy: bool) -> None:
-        """Write one message unless it is a copy of one of this key's last RECENT."""
-        recent = self._recent.get(key)
-        if recent is None:
-            recent = self._recent[key] = {}
-            self._once[key] = message_type(key) in ONCE
+        self._keep_on(self._channel(key), payload, t, copy)
+
+    def _keep_on(self, ch: _Channel, payload: bytes, t: int, copy: bool) -> None:
+        """Write one message unless it is a copy of one of this channel's last RECENT."""
+        recent = ch.recent
         h = hash(payload)
-        if h in recent and (self._once[key] or copy):
+        if h in recent and (ch.once or copy):
             self.copies += 1
             return
         recent[h] = None
         if len(recent) > RECENT:
             del recent[next(iter(recent))]  # the oldest
+        key = ch.key
         self.log.write(key, payload, t)
-        for topic, data in self.derived.feed(key, payload, t):
-            self.log.write(topic, data, t)
-        if key in self._finals and self._is_final(key, payload):
+        if ch.derived:
+            for topic, data in self.derived.feed(key, payload, t):
+                self.log.write(topic, data, t)
+        if ch.final and self._is_final(key, payload):
             self._seen_final.add(key)
             if self._complete_token is None and self.complete:
                 # the proxy and the agents close their sessions only after this (or a
@@ -226,9 +240,26 @@ class Recorder:
         return self.log.count
 
 
+@dataclasses.dataclass(eq=False)
+class _Channel:
+    """One key of the file, as the writer keeps it: the hashes of its last RECENT messages (in
+    order), whether the same bytes twice are a copy (ONCE), whether the Foxglove derivation
+    reads it, whether it holds one of the last step's messages."""
+
+    key: str
+    once: bool
+    derived: bool
+    final: bool
+    recent: dict[int, None] = dataclasses.field(default_factory=dict)
+
+
 class Backlog:
     """The samples between Zenoh's callback and the writer, bounded in count and bytes: a put
-    beyond waits (the subscriber's back-pressure), a get waits for a sample or the close."""
+    beyond waits (the subscriber's back-pressure); the writer takes all that are queued at
+    once. It is woken at once only from WAKE_SAMPLES samples on, and otherwise looks every
+    WAKE_S: a wake per sample was a thread switch per sample (formation-wedge: 21 a step, a
+    batch of one each), and the file need not be written within microseconds. The writer's
+    batch in hand is at most one backlog more."""
 
     def __init__(self, samples: int, nbytes: int) -> None:
         self._items: collections.deque[tuple[str, bytes, bool, int]] = collections.deque()
@@ -241,22 +272,25 @@ class Backlog:
             while not self._closed and (
                 len(self._items) >= self._samples or self._bytes >= self._limit
             ):
+                self._cond.notify_all()  # the writer, to make room
                 self._cond.wait(0.1)  # bounded: the close is checked again
             self._items.append(item)
             self._bytes += len(item[1])
-            self._cond.notify_all()
+            if len(self._items) >= WAKE_SAMPLES:
+                self._cond.notify_all()
 
-    def get(self) -> tuple[str, bytes, bool, int] | None:
-        """The oldest sample, or None once closed and empty."""
+    def take(self) -> list[tuple[str, bytes, bool, int]] | None:
+        """Every sample queued, oldest first (waiting for one); None once closed and empty."""
         with self._cond:
             while not self._items:
                 if self._closed:
                     return None
-                self._cond.wait(0.1)
-            item = self._items.popleft()
-            self._bytes -= len(item[1])
-            self._cond.notify_all()
-            return item
+                self._cond.wait(WAKE_S)
+            items = list(self._items)
+            self._items.clear()
+            self._bytes = 0
+            self._cond.notify_all()  # a put waiting for room
+            return items
 
     def close(self) -> None:
         with self._cond:
