@@ -151,7 +151,7 @@ def _warm(session, out_key: str, in_key: str) -> None:
                     raise RuntimeError("the echo never answered") from None
         time.sleep(0.1)  # let stray answers of the warm-up land before measuring
         while not got.empty():
-            got.get()
+            got.get_nowait()
     finally:
         sub.undeclare()
         pub.undeclare()
