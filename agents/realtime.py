@@ -20,12 +20,10 @@ import dataclasses
 from collections.abc import Callable
 from typing import Protocol
 
-import numpy as np
-
 from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Delivery, Links, inbox
 from testudo.agents.dos import AttackDecision, AttackModel
-from testudo.agents.simulate import Trajectory
+from testudo.agents.simulate import Trajectory, TrajectoryBuffer
 from testudo.agents.timing import StepTiming, VirtualTiming
 from testudo.model.errors import RunFileError
 from testudo.model.messages import Packet, PacketFate, State
@@ -81,11 +79,7 @@ def run_realtime(
     cores = [AgentCore(scenario, i, run=run) for i in scenario.agent_ids]
     attack = AttackModel(scenario, run=run)
     links = Links.of(scenario)
-    x = np.empty((T, n_agents, dyn.n))
-    z, x_hat = np.empty_like(x), np.empty_like(x)
-    u = np.empty((T, n_agents, dyn.m))
-    attacked = np.zeros((T, n_agents), dtype=bool)
-    sent, dropped = np.zeros(T, dtype=int), np.zeros(T, dtype=int)
+    buf = TrajectoryBuffer(T, n_agents, dyn.n, dyn.m)
     # (receiver, sender, step) -> the packet as delivered to that receiver (after deception)
     content: dict[tuple[int, int, int], Packet] = {}
     for k in range(T):
@@ -117,17 +111,13 @@ def run_realtime(
                                  b.deceived))  # fmt: skip
         for c in cores:
             c.advance()
-        for r in records:
-            x[k, r.agent], z[k, r.agent], x_hat[k, r.agent], u[k, r.agent] = r.x, r.z, r.x_hat, r.u
-        attacked[k, list(decision.attacked)] = True
-        sent[k] = sum(b.sent for b in offered)
-        dropped[k] = sum(len(b.dropped) for b in offered)
+        buf.store(k, records, decision.attacked, offered)
         if on_step is not None:
             on_step(RealtimeStep(k, packets, decision, offered, tuple(used), tuple(records), st))
     left = timing.finish()
     if on_finish is not None:
         on_finish(left)
-    return Trajectory(x, z, x_hat, u, attacked, sent, dropped)
+    return buf.trajectory()
 
 
 def _take(content: dict, receiver: int, sender: int, step: int) -> Packet:

@@ -35,6 +35,30 @@ class Trajectory:
     dropped: np.ndarray
 
 
+class TrajectoryBuffer:
+    """A run's arrays filled step by step, for every driver of the agent cores in process."""
+
+    def __init__(self, steps: int, n_agents: int, n: int, m: int) -> None:
+        self.x = np.empty((steps, n_agents, n))
+        self.z, self.x_hat = np.empty_like(self.x), np.empty_like(self.x)
+        self.u = np.empty((steps, n_agents, m))
+        self.attacked = np.zeros((steps, n_agents), dtype=bool)
+        self.sent, self.dropped = np.zeros(steps, dtype=int), np.zeros(steps, dtype=int)
+
+    def store(self, k: int, records, attacked, boxes) -> None:
+        """Step k: the agents' state records, the attacked receivers, the followers' inboxes."""
+        for r in records:
+            i = r.agent
+            self.x[k, i], self.z[k, i], self.x_hat[k, i], self.u[k, i] = r.x, r.z, r.x_hat, r.u
+        self.attacked[k, list(attacked)] = True
+        self.sent[k] = sum(b.sent for b in boxes)
+        self.dropped[k] = sum(len(b.dropped) for b in boxes)
+
+    def trajectory(self) -> Trajectory:
+        return Trajectory(self.x, self.z, self.x_hat, self.u, self.attacked, self.sent,
+                          self.dropped)  # fmt: skip
+
+
 @dataclasses.dataclass(frozen=True)
 class StepRecord:
     """Everything that happened at one step, for a recorder (testudo.network.simulated)."""
@@ -70,11 +94,7 @@ def run_once(
     cores = [AgentCore(scenario, i, run=run, frame=shared) for i in scenario.agent_ids]
     attack = AttackModel(scenario, run=run)
     links = Links.of(scenario)
-    x = np.empty((T, n_agents, dyn.n))
-    z, x_hat = np.empty_like(x), np.empty_like(x)
-    u = np.empty((T, n_agents, dyn.m))
-    attacked = np.zeros((T, n_agents), dtype=bool)
-    sent, dropped = np.zeros(T, dtype=int), np.zeros(T, dtype=int)
+    buf = TrajectoryBuffer(T, n_agents, dyn.n, dyn.m)
     transit: Transit[Packet] = Transit(links)
     for k in range(T):
         packets = {c.id: c.sense() for c in cores}
@@ -85,14 +105,10 @@ def run_once(
             records.append(c.act(b.delivered))
         for c in cores:
             c.advance()
-        for r in records:
-            x[k, r.agent], z[k, r.agent], x_hat[k, r.agent], u[k, r.agent] = r.x, r.z, r.x_hat, r.u
-        attacked[k, list(decision.attacked)] = True
-        sent[k] = sum(b.sent for b in boxes)
-        dropped[k] = sum(len(b.dropped) for b in boxes)
+        buf.store(k, records, decision.attacked, boxes)
         if on_step is not None:
             on_step(StepRecord(k, packets, decision, boxes, tuple(records), transit.in_flight))
-    return Trajectory(x, z, x_hat, u, attacked, sent, dropped)
+    return buf.trajectory()
 
 
 def _step_of(p: Packet) -> int:
