@@ -120,6 +120,22 @@ class ClockState:
         return self.done >= self.steps - 1
 
 
+def _wire(session: zenoh.Session, run_id: str, events: Handoff[tuple[str, bytes]]):
+    """The clock's keys: its tick and applied publishers, and the proxy's steps and the clock
+    commands handed to `events` as ("step" | "cmd", payload)."""
+    pub_tick = reliable_publisher(session, names.clock_tick(run_id))
+    pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
+    subs = [
+        session.declare_subscriber(
+            names.proxy_step(run_id), lambda s: events.put(("step", s.payload.to_bytes()))
+        ),
+        session.declare_subscriber(
+            names.clock_control(run_id), lambda s: events.put(("cmd", s.payload.to_bytes()))
+        ),
+    ]
+    return pub_tick, pub_applied, subs
+
+
 def run_clock(
     session: zenoh.Session,
     run_id: str,
@@ -138,16 +154,7 @@ def run_clock(
     state.progress(done)
     state.allowed = max(state.allowed, done)  # paced: continue from there, not from step 0
     events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
-    pub_tick = reliable_publisher(session, names.clock_tick(run_id))
-    pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
-    subs = [
-        session.declare_subscriber(
-            names.proxy_step(run_id), lambda s: events.put(("step", s.payload.to_bytes()))
-        ),
-        session.declare_subscriber(
-            names.clock_control(run_id), lambda s: events.put(("cmd", s.payload.to_bytes()))
-        ),
-    ]
+    pub_tick, pub_applied, subs = _wire(session, run_id, events)
     token = declare_alive(session, run_id, "clock")
     watch = AliveWatch(session, run_id)
     hub = HubWatch(session, run_id, lambda: events.put(("hub", b"")))
@@ -208,16 +215,7 @@ def run_realtime_clock(
     """Real time: tick 0 fixed once every expected role is alive, every step allowed; True
     when the proxy reported the last step, False when stopped."""
     events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
-    pub_tick = reliable_publisher(session, names.clock_tick(run_id))
-    pub_applied = reliable_publisher(session, names.applied(run_id, "clock"))
-    subs = [
-        session.declare_subscriber(
-            names.proxy_step(run_id), lambda s: events.put(("step", s.payload.to_bytes()))
-        ),
-        session.declare_subscriber(
-            names.clock_control(run_id), lambda s: events.put(("cmd", s.payload.to_bytes()))
-        ),
-    ]
+    pub_tick, pub_applied, subs = _wire(session, run_id, events)
     token = declare_alive(session, run_id, "clock")
     watch = AliveWatch(session, run_id)
     boot = boot_id()

@@ -450,6 +450,11 @@ class Proxy:
                 # all in, or the step timed out: the awaited ones are down from now on
                 self._deliver(k, self._pending.pop(k, {}))
                 k, began = k + 1, None
+        self._publish_summary()
+        return True
+
+    def _publish_summary(self) -> None:
+        """The run's totals (names.proxy_summary), once its last step is out."""
         summary = ProxySummary(
             steps=self.stats.steps,
             max_burst=self.sc.attack.max_burst,
@@ -459,7 +464,6 @@ class Proxy:
             start_step=self.start_step,
         )
         self._pub_summary.put(encode(summary))
-        return True
 
     def _holding(self) -> bool:
         """True while the hub is gone, and after its return until every agent not down is

@@ -45,7 +45,6 @@ from testudo.model.messages import (
     InboxBatch,
     Packet,
     PacketBatch,
-    ProxySummary,
     Stall,
     SwitchModel,
     Tick,
@@ -254,13 +253,5 @@ class RealtimeProxy(Proxy):
         self._release(None)  # past the run's end: their receivers record them as held
         for process in self._boxes:
             self._out.put(self._pub_inbox[process], encode(InboxBatch(T, [])))
-        summary = ProxySummary(
-            steps=self.stats.steps,
-            max_burst=self.sc.attack.max_burst,
-            receivers=self.stats.receivers(self.sc),
-            rejected=dict(self.guard.counts),
-            missing_steps={str(j): n for j, n in self.missing_steps.items() if n},
-            start_step=self.start_step,
-        )
-        self._pub_summary.put(encode(summary))
+        self._publish_summary()
         return True
