@@ -21,6 +21,7 @@ leader's true state (exact; an in-process driver's choice, never a process's).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Collection, Iterable
 
@@ -92,6 +93,8 @@ class AgentCore:
         self.step = 0
         self._u = zero_u
         self.controller = None if self.is_leader else self._make_controller(run)
+        # (9) itself: u(k) without building the controller's Observation (_protocol_input)
+        self._builtin = type(self.controller) is PaperProtocol
 
     def _make_controller(self, run: int):
         """The follower's controller, built once (the leader keeps its own input u_0)."""
@@ -147,7 +150,7 @@ class AgentCore:
             if self._frame is not None and dyn.h2 > 0:
                 y_tilde = y_tilde - self._frame.measurement_shift(k)
             self.observer.update(y_tilde)
-        return Packet(k, self.id, self.observer.x_hat.tolist(), self._u_hist[0].tolist())
+        return Packet(k, self.id, self.observer._x[:, 0].tolist(), self._u_hist[0].tolist())
 
     def act(self, delivered: Iterable[Packet] = (), lost: Collection[int] = ()) -> State:
         """Steps 3-4: the packets delivered at this step in, u(k) by (9) out.
@@ -196,6 +199,8 @@ class AgentCore:
         """u(k) from the follower's controller, on what the predictor holds now (`fresh`:
         the senders heard at this step, `lost`: those gone for good)."""
         k = self.step
+        if self._builtin and self._protocol_input(k, lost):
+            return
         x_hat = self.observer.x_hat
         views = []
         for sender, weight in self._neighbours:
@@ -215,6 +220,23 @@ class AgentCore:
             )
         obs = Observation(k, _ro_view(x_hat), self._u0, tuple(views))
         self._u = checked_control(self.controller, obs, self.id, self._dyn.m)
+
+    def _protocol_input(self, k: int, lost: Collection[int]) -> bool:
+        """u(k) of the built-in protocol (9) without its Observation: PaperProtocol.control
+        and checked_control's copy, the same operations in the same order (so the same
+        bits); False (nothing kept) when some u is not finite: checked_control then judges
+        it, with its message."""
+        me = self.observer._x[:, 0] - self._offset
+        drive = np.zeros_like(me)
+        for sender, weight in self._neighbours:
+            est = None if sender in lost else self.predictor.estimate(sender, k)
+            if est is not None:
+                drive = drive + weight * ((est - self._offsets[sender]) - me)
+        u = np.array(self._gain @ drive + self._u0, dtype=float)
+        if not all(map(math.isfinite, u.tolist())):
+            return False
+        self._u = u
+        return True
 
     def record(self, verdicts: list) -> State:
         """The second half of :meth:`act`: the state record {x, z, x^, u} of this step."""

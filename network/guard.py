@@ -38,6 +38,7 @@ from testudo.model.messages import Packet, PacketBatch, RejectionCode, decode, s
 from testudo.model.scenario import Scenario
 
 CODES: tuple[str, ...] = get_args(RejectionCode)
+MAX_KEYS = 4096  # keys whose parse is kept (a flood of made-up keys is parsed each time)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +91,7 @@ class PacketGuard:
         self.accepted = 0
         self._seen: dict[int, set[int]] = {}  # step -> senders accepted for it
         self._swept = -1  # the step up to which _seen was cleared
+        self._keys: dict[str, tuple[str, ...]] = {}  # key -> names.parse's parts
 
     @property
     def rejected(self) -> int:
@@ -137,10 +139,14 @@ class PacketGuard:
     def _check_batch(
         self, payload: bytes, key: str, step: int, newest: int, needless
     ) -> list[Verdict]:
-        try:
-            _run, parts = names.parse(key)
-        except ValueError:
-            parts = ()
+        parts = self._keys.get(key)
+        if parts is None:
+            try:
+                _run, parts = names.parse(key)
+            except ValueError:
+                parts = ()
+            if len(self._keys) < MAX_KEYS:  # a process's key, seen each step: parse it once
+                self._keys[key] = parts
         if len(parts) != 3 or parts[0] != "process" or parts[2] != "packets":
             return [self._no("bad_key", f"{key!r} is not a process's packets key")]
         hosted = self.processes.get(parts[1])

@@ -314,6 +314,8 @@ class Proxy:
 
     def _settle_gone(self) -> float:
         """Senders gone GONE_GRACE_S ago are down; returns the seconds to the next such."""
+        if not self._gone_at and self.hub.lost_at is None:
+            return 0.2  # nobody going, the hub never lost (per event: keep it cheap)
         now, wait = time.monotonic(), 0.2
         if self._holding():
             self._gone_at.clear()  # the tokens went with the hub's: nobody died
