@@ -91,6 +91,7 @@ class AgentCore:
                 raise ValueError("the chi-square detector runs in absolute coordinates only")
             self.detector = Chi2Detector(ResidualModel.of(scenario), scenario.leader_input)
         self.step = 0
+        self._z_sum: tuple[int, np.ndarray] | None = None  # (step, (3)'s input sum), by sense
         self._u = zero_u
         self.controller = None if self.is_leader else self._make_controller(run)
         # (9) itself: u(k) without building the controller's Observation (_protocol_input)
@@ -138,6 +139,9 @@ class AgentCore:
 
     def z(self) -> np.ndarray:
         """The delay-free state (3) at the current step."""
+        cached = self._z_sum
+        if cached is not None and cached[0] == self.step:  # sense summed it (same inputs)
+            return self.x + cached[1]
         return self.transform.z(self.x, self._u_hist)
 
     def sense(self) -> Packet:
@@ -146,7 +150,10 @@ class AgentCore:
         v = self._Fr @ self._rng.standard_normal(dyn.l)  # drawn every step: streams stay aligned
         if k >= dyn.h2:
             y = dyn.C @ self._x_hist[-1] + v  # x(k-h2): the deque is full from k = h2 on
-            y_tilde = self.transform.y_tilde(y, self._u_hist)
+            # (4)'s sum, and on the way (3)'s for this step's state record
+            first, total = self.transform.input_sums(self._u_hist)
+            self._z_sum = (k, first)
+            y_tilde = y + self.transform.C_bar @ total
             if self._frame is not None and dyn.h2 > 0:
                 y_tilde = y_tilde - self._frame.measurement_shift(k)
             self.observer.update(y_tilde)
@@ -290,6 +297,7 @@ class AgentCore:
         )
         self._rng = restart_rng(self.scenario.run.seed, self.id, step)
         self._u = u
+        self._z_sum = None
         self.step = step
 
 

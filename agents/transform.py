@@ -38,6 +38,17 @@ class DelayFreeTransform:
             total = total + self._AB[p] @ past_inputs[p]
         return total
 
+    def input_sums(self, past_inputs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(input_sum(past, h1), input_sum(past, h)) in one pass: the first is the second's
+        partial sum after h1 terms, the very same additions (the sums of (3) and (4))."""
+        total = np.zeros(self.B_bar.shape[0])
+        first = total
+        for p in range(min(self.h, len(past_inputs))):
+            if p == self.h1:
+                first = total
+            total = total + self._AB[p] @ past_inputs[p]
+        return (total if self.h1 >= min(self.h, len(past_inputs)) else first), total
+
     def z(self, x: np.ndarray, past_inputs: Sequence[np.ndarray]) -> np.ndarray:
         """Eq. (3): the delay-free state from the true state and the inputs u(k-1), u(k-2), ..."""
         return x + self.input_sum(past_inputs, self.h1)

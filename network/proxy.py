@@ -445,10 +445,10 @@ class Proxy:
                     break
                 if began is None and not self._holding():
                     began = time.monotonic()
-                awaited = self._awaited(k)
-                timed_out = began is not None and time.monotonic() - began >= self.step_timeout
-                if awaited and not timed_out:
-                    break
+                if self._awaited(k) and (
+                    began is None or time.monotonic() - began < self.step_timeout
+                ):
+                    break  # a packet is awaited and the step has not timed out
                 # all in, or the step timed out: the awaited ones are down from now on
                 self._deliver(k, self._pending.pop(k, {}))
                 k, began = k + 1, None

@@ -140,11 +140,12 @@ class Recorder:
             items = take()
             if items is None:  # closed, and every sample taken
                 return
+            self.last_receipt = time.monotonic()  # once a batch, not once a sample
             for key, payload, copy, t in items:
-                self.last_receipt = time.monotonic()
                 stream = key.rsplit("/", 1)[-1]
                 if stream not in SPLIT or not self._split_batch(key, stream, payload, t, copy):
                     self._keep(key, payload, t, copy)
+            self.last_receipt = time.monotonic()
 
     def _split_batch(self, key: str, stream: str, payload: bytes, t: int, copy: bool) -> bool:
         """Write a batch's messages on their agents' channels; False if it must also be
