@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
 from testudo.frontend import launcher
-from testudo.frontend.bench import Context, fleet, runs, runtime, wire
+from testudo.frontend.bench import Context, fleet, floor, runs, runtime, wire
 from testudo.frontend.bench.fleet import write_fleet
 from testudo.frontend.cli import main
 from testudo.logformat import names
@@ -175,6 +176,25 @@ def test_the_floor_sends_exactly_a_runs_messages_on_the_scenarios_graph(
     assert (got["inboxes"], got["step"]) == (steps * inboxes, steps)
     assert got["tick"] >= steps // (LEAD // 2)  # unpaced: a tick every LEAD/2 steps
     assert res["processes"] == agents + 5 - proxy_in_hub and res["steps_per_s"] > 0
+
+
+def test_spin_burns_at_least_the_cpu_it_is_given():
+    for seconds in (0.0, 2e-4, 3e-3):
+        t0 = time.thread_time()
+        floor.spin(seconds)
+        assert time.thread_time() - t0 >= seconds
+
+
+def test_the_floor_with_a_stand_in_for_the_work_sends_the_same_messages():
+    path, steps = shipped_dir() / "formation-wedge.toml", 60
+    work = {"agent": 50, "proxy": 20, "recorder": 5}
+    res = wire.cyclic_floor(path, steps, work_us=work)
+    sc = load_scenario(path)
+    inboxes = sum(1 for r in sc.agent_ids if sc.in_neighbours(r))
+    got = res["messages"]
+    assert (got["packets"], got["states"]) == (steps * len(sc.agents),) * 2
+    assert (got["inboxes"], got["step"]) == (steps * inboxes, steps)
+    assert res["work_us"] == work and res["steps_per_s"] > 0
 
 
 def test_startup_measures_real_runs_and_their_baseline(tmp_path):

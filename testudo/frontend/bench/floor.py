@@ -10,6 +10,12 @@ steps; one agent per process, as a small fleet runs) at their sizes, but doing n
 else: no filter, no attack, no guard, no MCAP. The recorder only stamps the step records;
 the launcher only receives the states and step records. The graph is the scenario's.
 
+With "work_us" in SPEC ({"agent": a, "proxy": p, "recorder": r}, microseconds) the roles
+also burn that much CPU: an agent per step before its packet, the proxy per packet, the
+recorder per message. That is the floor with a stand-in for testudo's work: how much a given
+cost per step takes from the rate on this machine (docs/performance.md, "Where the cyclic
+run's time goes").
+
 Run as `python -m testudo.frontend.bench.floor ROLE SPEC` by
 testudo.frontend.bench.wire.cyclic_floor (the
 roles load only what a run's roles load); SPEC is a JSON object
@@ -37,6 +43,18 @@ ROLES = ("proxy", "recorder", "launcher")
 READY_S = 60.0
 
 
+def spin(seconds: float) -> None:
+    """Burn `seconds` of this thread's CPU (a stand-in for work; 0: nothing)."""
+    if seconds > 0:
+        end = time.thread_time() + seconds
+        while time.thread_time() < end:
+            pass
+
+
+def _work(spec: dict, role: str) -> float:
+    return spec.get("work_us", {}).get(role, 0) / 1e6
+
+
 def _step(payload: bytes) -> int:
     return int.from_bytes(payload[:4], "little")
 
@@ -60,9 +78,10 @@ def _relay(session, spec: dict) -> None:
     token = declare_alive(session, rid, "proxy")
     print("ready", flush=True)
     pending: dict[int, dict[int, bytes]] = {}
-    k = 0
+    k, work = 0, _work(spec, "proxy")
     while k < steps:
         j, p = got.get(timeout=READY_S)
+        spin(work)
         have = pending.setdefault(_step(p), {})
         have[j] = p
         for r in hears[j]:
@@ -104,10 +123,12 @@ def _sink(session, spec: dict, role: str) -> None:
     stamps: dict[int, int] = {}
     counts: dict[str, int] = {}  # messages by the key's last part (packets, states, tick, ...)
     cond = threading.Condition()  # Zenoh may call back from more than one thread
+    work = _work(spec, role)
 
     def on_sample(s) -> None:
         payload, key = s.payload.to_bytes(), str(s.key_expr)
         kind = key.rsplit("/", 1)[-1]
+        spin(work)
         with cond:
             counts[kind] = counts.get(kind, 0) + 1
             if key == step_key:
@@ -147,7 +168,7 @@ def _agent(session, spec: dict) -> None:
     pub_state = reliable_publisher(session, names.states(rid, str(i)))
     token = declare_alive(session, rid, f"agent/{i}")
     print("ready", flush=True)
-    allowed, boxes = -1, set()
+    allowed, boxes, work = -1, set(), _work(spec, "agent")
 
     def pump() -> None:
         nonlocal allowed
@@ -160,6 +181,7 @@ def _agent(session, spec: dict) -> None:
     for k in range(steps):
         while allowed < k:
             pump()
+        spin(work)
         pub_packet.put(_msg(k, PACKET_B))
         if k:
             pub_state.put(_msg(k - 1, STATE_B))  # after the packet, as an agent host does

@@ -318,15 +318,19 @@ def proxy_latency(samples: int, scenario: Path) -> dict:
     }
 
 
-def cyclic_floor(scenario: Path, steps: int, *, proxy_in_hub: bool = False) -> dict:
+def cyclic_floor(
+    scenario: Path, steps: int, *, proxy_in_hub: bool = False, work_us: dict | None = None
+) -> dict:
     """Steps/s of the messaging floor of `scenario`'s graph (testudo/frontend/bench/floor.py): its
-    processes and every message of a run's step, none of the work; and the messages counted."""
+    processes and every message of a run's step, none of the work; and the messages counted.
+    `work_us`: CPU to burn in place of the work, in microseconds ({"agent": per step,
+    "proxy": per packet, "recorder": per message}; floor.py)."""
     sc = load_scenario(scenario)
     port = free_port()
     spec = {"run": f"floor{port}", "steps": steps, "agents": len(sc.agents),
             "listen": f"tcp/127.0.0.1:{port}", "connect": f"tcp/127.0.0.1:{port}",
             "senders": {str(r): [j for j, _ in sc.in_neighbours(r)] for r in sc.agent_ids[1:]},
-            "proxy_in_hub": proxy_in_hub}  # fmt: skip
+            "proxy_in_hub": proxy_in_hub, "work_us": dict(work_us or {})}  # fmt: skip
 
     def argv(role: str, **more) -> list[str]:
         return ["-m", "testudo.frontend.bench.floor", role, json.dumps({**spec, **more})]
@@ -342,4 +346,5 @@ def cyclic_floor(scenario: Path, steps: int, *, proxy_in_hub: bool = False) -> d
     got = json.loads(line)
     rate = steady_rate({int(k): t for k, t in got["stamps"].items()})
     return {"steps": steps, "processes": len(procs) + 2, "steps_per_s": rate,
-            "proxy_in_hub": proxy_in_hub, "messages": got["counts"]}  # fmt: skip
+            "proxy_in_hub": proxy_in_hub, "work_us": spec["work_us"],
+            "messages": got["counts"]}  # fmt: skip
