@@ -20,6 +20,7 @@ KEYS = (
     "lockstep_cyclic_steps_per_s",
     "lockstep_cyclic_ratio_to_bare_chain",
     "lockstep_cyclic_floor_steps_per_s",
+    "lockstep_cyclic_floor_agent_work_steps_per_s",
     "startup_s",
     "startup_baseline_s",
     "n100_steps_per_s",

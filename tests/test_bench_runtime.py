@@ -107,6 +107,7 @@ def test_figures_from_canned_measurements(tmp_path):
         "cyclic_hub": dict(timing, steps_per_s=1200.0),
         "floor": {"steps": 300, "processes": 12, "steps_per_s": 2000.0},
         "floor_hub": {"steps": 300, "processes": 11, "steps_per_s": 2500.0},
+        "floor_agent_work": {"steps": 300, "processes": 12, "steps_per_s": 1200.0},
         "bare_chain": {"steps": 10, "hops_per_step": 4, "steps_per_s": 5000.0, "hop_us_p50": 50},
     }
     ctx.cache["scale"] = {25: dict(timing, agents=26, steps_per_s=100.0)}
@@ -132,6 +133,9 @@ def test_figures_from_canned_measurements(tmp_path):
     assert "proxy in the hub: 2500 steps/s" in fl.note and "reaches 0.50 of it" in fl.note
     rf = runtime.lockstep_cyclic_ratio_to_floor(ctx)
     assert (rf.value, rf.baseline, rf.ratio) == (0.5, 0.6, pytest.approx(0.5 / 0.6))
+    fw = runtime.lockstep_cyclic_floor_agent_work_steps_per_s(ctx)
+    assert (fw.value, fw.baseline, fw.ratio) == (1200.0, 2000.0, 0.6)
+    assert "100 us of CPU per agent step" in fw.note and "reaches 0.50 of" in fw.note
     ctx.cache["startup"] = {"s": 3.0, "baseline_s": 1.5, "processes": 12, "all_s": [3.0, 4.0],
                             "all_baseline_s": [1.5, 2.0]}  # fmt: skip
     st = runtime.startup_s(ctx)

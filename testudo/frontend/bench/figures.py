@@ -39,6 +39,10 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     ),
     "lockstep_cyclic_floor_steps_per_s": ("lockstep", runtime.lockstep_cyclic_floor_steps_per_s),
     "lockstep_cyclic_ratio_to_floor": ("lockstep", runtime.lockstep_cyclic_ratio_to_floor),
+    "lockstep_cyclic_floor_agent_work_steps_per_s": (
+        "lockstep",
+        runtime.lockstep_cyclic_floor_agent_work_steps_per_s,
+    ),
     "startup_s": ("start-up", runtime.startup_s),
     "startup_baseline_s": ("start-up", runtime.startup_baseline_s),
     "n100_steps_per_s": ("scale", runtime.n100_steps_per_s),

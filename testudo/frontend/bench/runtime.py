@@ -32,6 +32,9 @@ QUICK = {"lockstep_steps": 300, "chain_steps": 1000, "n100": (25, 40), "n1000": 
          "recorder_count": 50_000, "proxy_samples": 500}  # fmt: skip
 FULL = {"lockstep_steps": 3000, "chain_steps": 5000, "n100": (100, 300), "n1000": (1000, 60),
         "recorder_count": 200_000, "proxy_samples": 3000}  # fmt: skip
+# A stand-in for an agent's work in the floor (us of CPU a step): about an agent step's own
+# cost, measured alone (docs/performance.md, "Where the cyclic run's time goes")
+AGENT_WORK_US = 100
 
 
 def _sizes(ctx: Context) -> dict[str, Any]:
@@ -56,6 +59,7 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         hub = None if ctx.quick else runs.cyclic_run(_workdir(ctx), steps=n, proxy_in_hub=True)
         wedge = shipped_dir() / "formation-wedge.toml"
         floor_run = wire.cyclic_floor(wedge, n)
+        floor_work = wire.cyclic_floor(wedge, n, work_us={"agent": AGENT_WORK_US})
         floor_hub = None if ctx.quick else wire.cyclic_floor(wedge, n, proxy_in_hub=True)
         # quick: no packed run (each run costs seconds of start-up)
         packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
@@ -68,6 +72,7 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
             "cyclic_hub": None if hub is None else dataclasses.asdict(hub),
             "floor": floor_run,
             "floor_hub": floor_hub,
+            "floor_agent_work": floor_work,
             "packed": None if packed is None else dataclasses.asdict(packed),
             "bare_chain": chain,
         }
@@ -166,6 +171,23 @@ def lockstep_cyclic_ratio_to_floor(ctx: Context) -> Figure | None:
         ratio=r / 0.6,
         note=f"formation-wedge {m['cyclic']['steps_per_s']:.0f} steps/s against its messaging "
         f"floor {m['floor']['steps_per_s']:.0f} steps/s",
+    )
+
+
+def lockstep_cyclic_floor_agent_work_steps_per_s(ctx: Context) -> Figure | None:
+    """Steps/s of formation-wedge's messaging floor with every agent burning AGENT_WORK_US of
+    CPU a step (floor.py's stand-in for work); baseline: the bare floor. What a controller or
+    maths of that cost takes from a cyclic lockstep run on this machine."""
+    m = _lockstep(ctx)
+    w, fl = m["floor_agent_work"], m["floor"]
+    return Figure(
+        value=w["steps_per_s"],
+        unit="steps/s",
+        baseline=fl["steps_per_s"],
+        baseline_name="the bare messaging floor",
+        ratio=w["steps_per_s"] / fl["steps_per_s"],
+        note=f"{AGENT_WORK_US} us of CPU per agent step; the run itself reaches "
+        f"{m['cyclic']['steps_per_s'] / fl['steps_per_s']:.2f} of the bare floor",
     )
 
 
