@@ -338,6 +338,17 @@ class AttackModel(AttackProcess):
         self._model_rngs = model_streams(scenario, run)
         self._widths = model_widths(scenario)
         self.deceiver = Deceiver(scenario, run=run) if scenario.attack.deceptions else None
+        # the Bernoulli DoS alone: decide() on Python values (_decide_plain)
+        self.plain = (
+            self.scope == "receiver"
+            and not self.models
+            and self.deceiver is None
+            and not (self._windows or self._periodic)
+        )
+        self._targets = self._targeted.tolist()
+        self._rcv_list = self._rcv.tolist()
+        self._masks_of: tuple | None = None  # the _masks whose lists _lists holds
+        self._lists: tuple[list[bool], list[bool], list[bool]] = ([], [], [])
 
     def apply(self, command: AttackCommand) -> AttackCommand:
         """Apply one live command (a deception attack's switch or retune included)."""
@@ -354,6 +365,8 @@ class AttackModel(AttackProcess):
 
     def decide(self, step: int) -> AttackDecision:
         """The attack at `step` (steps must be decided in order: the streams advance)."""
+        if self.plain:
+            return self._decide_plain(step)
         u = np.array([[g.random() for g in self._rngs]])
         extra = [np.array([[g.random(w) for g in gs]]).reshape(1, len(gs), w)
                  for gs, w in zip(self._model_rngs, self._widths, strict=True)]  # fmt: skip
@@ -375,3 +388,34 @@ class AttackModel(AttackProcess):
                                if o or not self.enabled)  # fmt: skip
             deception = self.deceiver.draw(step, exempt=exempt)
         return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts, hits, deception)
+
+    def _decide_plain(self, step: int) -> AttackDecision:
+        """decide() of the Bernoulli DoS alone (scope "receiver"; no fault model, window,
+        periodic attack or deception): the same draws, comparisons and decision as step()
+        makes over its [run, chain] arrays, on Python values (those arrays over one run were
+        a third of the proxy's step)."""
+        if self._masks_of is not self._masks:
+            self._masks_of, self._lists = self._masks, tuple(m.tolist() for m in self._masks)
+        auto, force, off = self._lists
+        on, alpha, d = self.enabled, self.probability, self.max_burst
+        burst = self.burst[0].tolist()
+        hit, rec_hit, forced_part = [], [], []
+        for c, g in enumerate(self._rngs):
+            u = g.random()  # one per chain and step, in chain order, as step() draws them
+            h = on and auto[c] and self._targets[c] and burst[c] < d and u < alpha
+            burst[c] = burst[c] + 1 if h else 0
+            hit.append(h)
+            rec_hit.append(h or (on and not off[c] and force[c]))
+            forced_part.append(on and force[c])
+        self.burst = np.array([burst], dtype=np.int64)
+        rcv = self._rcv_list
+        drop = np.array([rec_hit[r] for r in rcv], dtype=bool)
+        parts = (
+            ("bernoulli", np.array([hit[r] for r in rcv], dtype=bool)),
+            ("schedule", np.zeros(len(rcv), dtype=bool)),  # no window, no periodic attack
+            ("forced", np.array([forced_part[r] for r in rcv], dtype=bool)),
+        )
+        pairs = self.links.pairs
+        attacked = tuple(r for r, a in zip(self.followers, rec_hit, strict=True) if a)
+        edges = tuple(pairs[e] for e, x in enumerate(drop.tolist()) if x)
+        return AttackDecision(step, attacked, edges, drop, None, parts, {}, None)

@@ -131,3 +131,44 @@ def test_paper_example_2_straggler_window(scenario_dir) -> None:
     sc = load_scenario(scenario_dir / "paper-example-2.toml")
     raster = _raster(AttackModel(sc), 100)
     assert raster[20:60, 3].all()
+
+
+@pytest.mark.parametrize("name", ["formation-wedge", "paper-example-1", "paper-example-1-designed"])
+def test_the_plain_bernoulli_decision_is_the_general_one_under_live_commands(name):
+    """AttackModel.decide's Python path for the Bernoulli DoS alone against step()'s arrays:
+    the same decisions, parts and burst counters, step by step, with commands in between."""
+    from testudo.model.messages import Enable, SetAttack
+    from testudo.model.scenario import shipped_dir
+
+    sc = load_scenario(shipped_dir() / f"{name}.toml").with_overrides(steps=400)
+    fast, slow = AttackModel(sc), AttackModel(sc)
+    slow.plain = False
+    assert fast.plain
+    rng = np.random.default_rng(11)
+    followers, attacked = list(fast.followers), 0
+    for k in range(400):
+        if rng.random() < 0.05:
+            pick = rng.integers(4)
+            cmd = (SetMode(int(rng.choice(followers)), str(rng.choice(["auto", "force", "off"]))),
+                   SetAttack(probability=float(rng.random()), max_burst=int(rng.integers(0, 4))),
+                   StopAll(), Enable())[pick]  # fmt: skip
+            fast.apply(cmd)
+            slow.apply(cmd)
+        a, b = fast.decide(k), slow.decide(k)
+        assert (a.step, a.attacked, a.dropped_edges, a.tau, a.hits, a.deception) == (
+            b.step, b.attacked, b.dropped_edges, b.tau, b.hits, b.deception)  # fmt: skip
+        assert a.drop.dtype == b.drop.dtype and a.drop.tobytes() == b.drop.tobytes()
+        assert [n for n, _ in a.parts] == [n for n, _ in b.parts]
+        assert all(
+            x.tobytes() == y.tobytes() for (_, x), (_, y) in zip(a.parts, b.parts, strict=True)
+        )
+        assert fast.burst.tobytes() == slow.burst.tobytes()
+        attacked += bool(a.attacked)
+    assert attacked >= 40  # the comparison saw attacks, not only quiet steps
+
+
+def test_a_model_with_windows_or_fault_models_takes_the_general_path():
+    from testudo.model.scenario import shipped_dir
+
+    for name in ("wedge-hostile-network", "paper-example-2"):  # fault models; a window
+        assert not AttackModel(load_scenario(shipped_dir() / f"{name}.toml")).plain
