@@ -32,7 +32,7 @@ from testudo.agents.frame import LeaderFrame
 from testudo.agents.noise import controller_seed, noise_rng, restart_rng, sqrt_factor
 from testudo.agents.observer import Observer
 from testudo.agents.predictor import NeighbourPredictor
-from testudo.agents.protocol import PaperProtocol
+from testudo.agents.protocol import PaperProtocol, consensus_input
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.controller import (
     ControllerContext,
@@ -229,17 +229,17 @@ class AgentCore:
         self._u = checked_control(self.controller, obs, self.id, self._dyn.m)
 
     def _protocol_input(self, k: int, lost: Collection[int]) -> bool:
-        """u(k) of the built-in protocol (9) without its Observation: PaperProtocol.control
-        and checked_control's copy, the same operations in the same order (so the same
+        """u(k) of the built-in protocol (9) without its Observation: consensus_input on the
+        terms PaperProtocol.control would pass, and checked_control's copy (so the same
         bits); False (nothing kept) when some u is not finite: checked_control then judges
         it, with its message."""
-        me = self.observer._x[:, 0] - self._offset
-        drive = np.zeros_like(me)
+        terms = []
         for sender, weight in self._neighbours:
             est = None if sender in lost else self.predictor.estimate(sender, k)
             if est is not None:
-                drive = drive + weight * ((est - self._offsets[sender]) - me)
-        u = np.array(self._gain @ drive + self._u0, dtype=float)
+                terms.append((weight, est, self._offsets[sender]))
+        x_hat = self.observer._x[:, 0]
+        u = np.array(consensus_input(self._gain, x_hat, self._offset, terms, self._u0), float)
         if not all(map(math.isfinite, u.tolist())):
             return False
         self._u = u

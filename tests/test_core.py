@@ -83,3 +83,40 @@ def test_consensus_error_is_the_mean_over_followers_of_the_squared_formation_err
     k = 3
     want = np.mean([np.sum((tr.z[k, i] - tr.z[k, 0] - f[i]) ** 2) for i in range(1, 7)])
     assert consensus_error(tr.z, f)[k] == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.parametrize("gain_scale", [1.0, 40.0])
+def test_the_built_in_protocols_short_path_is_its_controller_path_bit_for_bit(
+    scenario_dir, monkeypatch, gain_scale: float
+) -> None:
+    """AgentCore's (9) without the Observation against PaperProtocol through checked_control:
+    on formation-wedge under attack the same numbers; on a copy whose gains overflow u from
+    finite estimates, the same error (the short path hands a non-finite u back)."""
+    from testudo.agents.core import AgentCore
+    from testudo.model.errors import ControllerError
+    from testudo.model.scenario import parse_scenario
+
+    g = "gain = [[3.9, 0.0, 5.0, 0.0], [0.0, 3.9, 0.0, 5.0]]"
+    a, b = 3.9 * gain_scale, 5.0 * gain_scale
+    text = (scenario_dir / "formation-wedge.toml").read_text()
+    text = text.replace(g, f"gain = [[{a}, 0.0, {b}, 0.0], [0.0, {a}, 0.0, {b}]]")
+    sc = parse_scenario(text, "wedge.toml").with_overrides(steps=400)
+
+    def both():
+        out = []
+        for short in (True, False):
+            if not short:
+                monkeypatch.setattr(AgentCore, "_protocol_input", lambda self, k, lost: False)
+            try:
+                out.append(run_once(sc))
+            except ControllerError as exc:
+                out.append(str(exc))
+        return out
+
+    short, long = both()
+    if gain_scale == 1.0:
+        for name in ("x", "z", "x_hat", "u"):
+            np.testing.assert_array_equal(getattr(short, name), getattr(long, name), name)
+    else:
+        assert short == long
+        assert "control() returned a non-finite value [inf, inf] from finite" in short

@@ -74,3 +74,16 @@ def test_agent_core_records_a_z_that_follows_the_delay_free_model(scenario_dir) 
         u_del = recs[k - dyn.h1].u if k >= dyn.h1 else np.zeros(dyn.m)
         w = recs[k + 1].x - dyn.A @ recs[k].x - dyn.B @ u_del  # the noise the plant drew
         assert np.allclose(recs[k + 1].z, dyn.A @ recs[k].z + tr.B_bar @ recs[k].u + w, atol=1e-12)
+
+
+@pytest.mark.parametrize("h1", [0, 1, 3])
+@pytest.mark.parametrize("h2", [0, 1, 3])
+def test_input_sums_are_input_sum_of_h1_and_of_h_bit_for_bit(h1: int, h2: int) -> None:
+    """The one-pass sums of (3) and (4) against input_sum, signed zeros included."""
+    rng = np.random.default_rng(10 * h1 + h2)
+    tr = DelayFreeTransform(_random_dynamics(rng, 3, 2, 2, h1, h2))
+    for _ in range(20):
+        past = [rng.normal(size=2) * rng.choice([1.0, 0.0, -0.0]) for _ in range(max(h1 + h2, 1))]
+        first, total = tr.input_sums(past)
+        assert first.tobytes() == tr.input_sum(past, h1).tobytes()
+        assert total.tobytes() == tr.input_sum(past, h1 + h2).tobytes()
