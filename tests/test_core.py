@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from testudo.agents.core import AgentCore
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.predictor import NeighbourPredictor
 from testudo.agents.protocol import consensus_input
 from testudo.agents.simulate import run_once
-from testudo.model.scenario import load_scenario
+from testudo.model.errors import ControllerError
+from testudo.model.scenario import load_scenario, parse_scenario
 
 
 def _setup(rng: np.random.Generator):
@@ -92,9 +94,6 @@ def test_the_built_in_protocols_short_path_is_its_controller_path_bit_for_bit(
     """AgentCore's (9) without the Observation against PaperProtocol through checked_control:
     on formation-wedge under attack the same numbers; on a copy whose gains overflow u from
     finite estimates, the same error (the short path hands a non-finite u back)."""
-    from testudo.agents.core import AgentCore
-    from testudo.model.errors import ControllerError
-    from testudo.model.scenario import parse_scenario
 
     g = "gain = [[3.9, 0.0, 5.0, 0.0], [0.0, 3.9, 0.0, 5.0]]"
     a, b = 3.9 * gain_scale, 5.0 * gain_scale

@@ -7,8 +7,8 @@ import pytest
 
 from testudo.agents.dos import AttackModel, effective_attack_rate
 from testudo.model.errors import CommandError, MessageError
-from testudo.model.messages import AttackCommand, SetMode, StopAll, decode
-from testudo.model.scenario import load_scenario, parse_scenario
+from testudo.model.messages import AttackCommand, Enable, SetAttack, SetMode, StopAll, decode
+from testudo.model.scenario import load_scenario, parse_scenario, shipped_dir
 
 BASE = (
     "[dynamics]\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\nQ = [[0.01]]\nR = [[0.01]]\n"
@@ -137,9 +137,6 @@ def test_paper_example_2_straggler_window(scenario_dir) -> None:
 def test_the_plain_bernoulli_decision_is_the_general_one_under_live_commands(name):
     """AttackModel.decide's Python path for the Bernoulli DoS alone against step()'s arrays:
     the same decisions, parts and burst counters, step by step, with commands in between."""
-    from testudo.model.messages import Enable, SetAttack
-    from testudo.model.scenario import shipped_dir
-
     sc = load_scenario(shipped_dir() / f"{name}.toml").with_overrides(steps=400)
     fast, slow = AttackModel(sc), AttackModel(sc)
     slow.plain = False
@@ -168,7 +165,5 @@ def test_the_plain_bernoulli_decision_is_the_general_one_under_live_commands(nam
 
 
 def test_a_model_with_windows_or_fault_models_takes_the_general_path():
-    from testudo.model.scenario import shipped_dir
-
     for name in ("wedge-hostile-network", "paper-example-2"):  # fault models; a window
         assert not AttackModel(load_scenario(shipped_dir() / f"{name}.toml")).plain
