@@ -63,8 +63,9 @@ def test_inbox_batches_go_out_before_the_slowest_sender(hub_clients, scenario_di
         followers = [r for r in sc.agent_ids if sc.in_neighbours(r)]
         homes = {names.process_name(g): [r for r in g if r in followers] for g in groups}
         homes = {p: rs for p, rs in homes.items() if rs}
-        # The subscription may not reach the proxy at once: the first batches are re-sent
-        # until an inbox batch comes (the guard refuses the copies as duplicates).
+        # The subscription may not reach the proxy at once: the batches are re-sent until
+        # every inbox batch came (the guard refuses the copies as duplicates). Re-sent only
+        # until the first came, a batch put before the subscription arrived stayed lost.
         batches: dict[str, InboxBatch] = {}
 
         def take(s) -> None:
@@ -75,7 +76,7 @@ def test_inbox_batches_go_out_before_the_slowest_sender(hub_clients, scenario_di
             batches[process] = decode(s.payload.to_bytes(), InboxBatch)
 
         deadline = time.monotonic() + 30.0
-        while not batches:
+        while len(batches) < len(homes):
             assert time.monotonic() < deadline, "no inbox without the slowest sender's packet"
             for p in raw:
                 if p != str(quiet):
@@ -84,8 +85,6 @@ def test_inbox_batches_go_out_before_the_slowest_sender(hub_clients, scenario_di
                 take(got.get(timeout=1.0))
             except queue.Empty:
                 continue
-        while len(batches) < len(homes):
-            take(got.get(timeout=30.0))
         # one batch per destination process, with exactly its followers' inboxes, in id order
         assert {p: [b.receiver for b in batch.inboxes] for p, batch in batches.items()} == homes
         inboxes = {b.receiver: b for batch in batches.values() for b in batch.inboxes}
