@@ -207,6 +207,19 @@ class StepTiming:
     agents: tuple[AgentStep, ...]
 
 
+@dataclasses.dataclass(frozen=True)
+class Hops:
+    """A packet's stamps between its put and its receipt (PacketFate's proxy_in_ns,
+    proxy_out_ns, hold_ns), as the proxy's InboxBatch carries them."""
+
+    proxy_in_ns: int | None = None
+    proxy_out_ns: int | None = None
+    hold_ns: int | None = None
+
+
+NO_HOPS = Hops()
+
+
 @dataclasses.dataclass
 class _Pending:
     sender: int
@@ -214,6 +227,7 @@ class _Pending:
     sent: int
     arrival: int
     deadline: int
+    hops: Hops = NO_HOPS
 
 
 class ReceiverTiming:
@@ -232,9 +246,13 @@ class ReceiverTiming:
         self._senders = frozenset(senders)
         self._pending: list[_Pending] = []
 
-    def arrive(self, sender: int, step: int, sent_ns: int, arrival_ns: int) -> None:
+    def arrive(
+        self, sender: int, step: int, sent_ns: int, arrival_ns: int, hops: Hops = NO_HOPS
+    ) -> None:
+        """Sender's packet of `step`, put at `sent_ns`, reached the receiver at `arrival_ns`;
+        `hops`: its stamps on the way, kept on its fate."""
         self._pending.append(_Pending(sender, step, sent_ns, arrival_ns,
-                                      self.timing.deadline(step)))  # fmt: skip
+                                      self.timing.deadline(step), hops))  # fmt: skip
 
     def dropped(self, sender: int, step: int, sent_ns: int) -> PacketFate:
         return PacketFate(step, sender, self.receiver, DROPPED, sent_ns,
@@ -278,9 +296,11 @@ class ReceiverTiming:
 
     def _fate(self, p: _Pending, *, used: int | None) -> PacketFate:
         arrived = p.arrival <= self.timing.end_ns
+        h = p.hops
         return PacketFate(
             p.step, p.sender, self.receiver, judge(p.arrival if arrived else None, p.deadline),
             p.sent, p.deadline, self.clock, p.arrival if arrived else None, used,
+            h.proxy_in_ns, h.proxy_out_ns, h.hold_ns,
         )  # fmt: skip
 
 

@@ -227,10 +227,16 @@ def read_run(paths: list[Path] | tuple[Path, ...] | Path | str) -> RunData:
             raw.metadata["scenario"]["toml"],
             f"{label} [scenario]",
             controller_source=_controller_source(raw),
+            realtime=_timing_mode(info) == "realtime",  # a lockstep file run with --realtime
         )
     except ScenarioError as exc:
         raise RunFileError(f"recorded scenario is unusable: {exc}") from None
     return _assemble(files, run_id, scenario, info, raw)
+
+
+def _timing_mode(info: dict) -> str | None:
+    timing = info.get("timing")
+    return timing.get("mode") if isinstance(timing, dict) else None
 
 
 def _controller_source(raw: _Raw) -> str | None:

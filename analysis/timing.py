@@ -14,6 +14,8 @@ longest_burst the longest run of consecutive lost steps on one of its links: the
 predictor (7) must bridge, which Theorem 1 assumes is at most d (attack.max_burst).
 Per agent: the steps that overran and those missed (a frozen process). `record_problems`
 counts what in a real-time record breaks the timing model (testudo.agents.timing.fate_problems).
+A process run's stamps split each trip into hops (testudo.analysis.hops: per_hop, the testbed's
+own latency, the CPU time per step of each agent process; None without stamps).
 
 A lockstep run has no clock: timing is computed from its inbox records (mode "lockstep"), where
 a packet is late only if a delay model delivered it at a later step, and nothing is missed.
@@ -26,6 +28,7 @@ import numpy as np
 from testudo.agents.attack_theory import network_check
 from testudo.agents.simulate import Trajectory
 from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
+from testudo.analysis.hops import hops_report
 from testudo.analysis.reader import RunData
 from testudo.model.messages import AgentStep, PacketFate
 
@@ -113,6 +116,8 @@ def timing_report(run: RunData) -> dict:
         head = {"mode": "realtime", "period_ms": info["period_ms"], "deadline": info["deadline"],
                 "late": info["late"], "clock": info.get("clock"), "record_problems": len(problems),
                 "record_problem_examples": problems[:5]}  # fmt: skip
+        processes = run.run_info.get("processes")
+        hops = hops_report(fates, steps, processes if isinstance(processes, list) else None)
     else:
         f1 = run.fate
         fate[(f1 == 1) & (run.delay == 0)] = ON_TIME
@@ -122,6 +127,8 @@ def timing_report(run: RunData) -> dict:
         head = {"mode": "lockstep", "period_ms": sc.run.dt * 1e3, "deadline": None,
                 "late": None, "clock": None, "record_problems": 0,
                 "record_problem_examples": []}  # fmt: skip
+        hops = {"per_hop": None, "testbed_latency_ms_p50": None, "testbed_latency_ms_p99": None,
+                "cpu_ms_per_step": None}  # fmt: skip
     lost = fate != ON_TIME
     per_link = []
     for j, e in enumerate(sc.edges):
@@ -157,6 +164,7 @@ def timing_report(run: RunData) -> dict:
         "per_link": per_link,
         "per_receiver": per_receiver,
         "per_agent": per_agent,
+        **hops,
     }
     out["sentences"] = timing_sentences(out)
     return out

@@ -16,6 +16,10 @@ The steps of testudo.agents.realtime's in-process loop, on the wall clock (docs/
   process (SIGSTOP, an [[attack.stall]], a live Stall) catches up to the current tick, each
   missed step by AgentCore.miss (plant on with the input held, filter predicts).
 
+Each fate keeps the packet's stamps on the way (the proxy's receipt and put, the attack's
+hold: testudo.agents.timing.Hops), and each AgentStep the CPU time the whole process used
+since its previous step ended (time.process_time_ns: every thread, Zenoh's included).
+
 Every packet's fate goes out as one PacketFate per put on names.packet_fate(run, receiver),
 every step of every agent as one AgentStep per put on names.agent_step(run, agent) (clock
 "monotonic"). The AgentSteps of the last step go out last, after the fates that the proxy's end
@@ -27,7 +31,9 @@ from __future__ import annotations
 
 import time
 
-from testudo.agents.timing import ReceiverTiming, Timing, start_on_my_clock
+import msgspec
+
+from testudo.agents.timing import Hops, ReceiverTiming, Timing, start_on_my_clock
 from testudo.logformat import names
 from testudo.model.errors import MessageError
 from testudo.model.messages import (
@@ -79,6 +85,7 @@ class RealtimeAgents:
         self.pub_packets = express_publisher(s, names.packets(rid, host.process))
         self.pub_states = reliable_publisher(s, names.states(rid, host.process))
         self.last: list[AgentStep] = []  # the last step's records: put at the very end
+        self._cpu = time.process_time_ns()  # the process's CPU time when its last step ended
         host.on_inbox, host.on_command = self.on_inbox, self.on_command
         _warm_up()
 
@@ -93,6 +100,7 @@ class RealtimeAgents:
             return
         at = at_ns - self.t0
         sent = batch.sent_ns if batch.sent_ns is not None else self.timing.tick(batch.step)
+        hops = Hops(batch.proxy_in_ns, batch.proxy_out_ns, batch.hold_ns)
         for box in batch.inboxes:
             rt = self.rt.get(box.receiver)
             if rt is None:
@@ -101,7 +109,7 @@ class RealtimeAgents:
             arrival = max(at, self.closed_at[box.receiver] + 1)
             for p in box.packets:
                 if self._fits(p):
-                    rt.arrive(p.sender, p.step, sent, arrival)
+                    rt.arrive(p.sender, p.step, sent, arrival, hops)
                     self.content[(box.receiver, p.sender, p.step)] = p
             for s in box.dropped:
                 self._fates([rt.dropped(s, box.step, sent)])
@@ -205,6 +213,8 @@ class RealtimeAgents:
         for c in self.cores:
             c.advance()
         self.pub_states.put(encode(StateBatch(k, [records[c.id] for c in self.cores])))
+        cpu, self._cpu = time.process_time_ns() - self._cpu, time.process_time_ns()
+        steps = [msgspec.structs.replace(a, cpu_ns=cpu) for a in steps]
         if k == self.timing.steps - 1:
             self.last = steps
         else:

@@ -9,7 +9,9 @@ the sender's `sent_ns`): the packet as the attack delivers it, or the word that 
 dropped it. A latency attack ([[attack.latency]], drawn with testudo.agents.timing.LatencyDraw
 in step order, one draw per model, edge and step, so a record replays) holds the packet that
 long on the proxy's clock, and an [[attack.delay]] of tau steps tau periods more; nothing
-else is held, and nothing is lost but what the attack drops.
+else is held, and nothing is lost but what the attack drops. Each InboxBatch carries its
+stamps (ns since tick 0 on this process's clock): when the packet batch came in (the
+subscriber's callback), when the inbox batch was put, and the attack's hold in between.
 
 Step k's proxy/step record goes out once every agent's packet of step k came, or CLOSE_PERIODS
 periods after its first packet came, or once a packet of step k + CLOSE_PERIODS came, or
@@ -32,6 +34,7 @@ import queue
 import time
 from collections.abc import Sequence
 
+import msgspec
 import zenoh
 
 from testudo.agents.delivery import Delivery, inbox
@@ -55,6 +58,7 @@ from testudo.model.messages import (
 from testudo.model.scenario import Scenario
 from testudo.network.clock import boot_id
 from testudo.network.proxy import Proxy, inbox_record, step_record
+from testudo.network.reconnect import is_copy
 from testudo.network.role import Lifetime
 from testudo.network.session import express_publisher
 
@@ -86,7 +90,7 @@ class RealtimeProxy(Proxy):
         self._edge = {p: e for e, p in enumerate(self.links.pairs)}
         self._first: dict[int, int] = {}  # step -> when its first packet came (ns)
         self._given: dict[int, list[Delivery]] = {}  # step -> its deliveries so far
-        self._held: list[tuple[int, int, str, bytes]] = []  # (due ns, seq, process, batch)
+        self._held: list[tuple[int, int, str, InboxBatch]] = []  # (due ns, seq, process, _)
         self._seq = itertools.count()
         self._close_ns = CLOSE_PERIODS * period_ns
         self._newest = -1  # the newest step a packet came for
@@ -94,7 +98,23 @@ class RealtimeProxy(Proxy):
         self._subs.append(session.declare_subscriber(names.clock_tick(run_id), self._on_tick))
         self._open = 0  # the oldest step whose record is not out yet
         self._batch_sent: int | None = None
+        self._batch_in: int | None = None  # the batch's receipt, since tick 0 (None: no tick)
         self._now: dict[str, list[Inbox]] = {}
+
+    def _on_packet(self, sample: zenoh.Sample) -> None:
+        """The packet batch and the time it came in: the first hop's end."""
+        kind = "copy" if is_copy(sample) else "packet"
+        at = time.monotonic_ns()
+        self._events.put((kind, str(sample.key_expr), sample.payload.to_bytes(), at))
+
+    def _since_t0(self, ns: int) -> int | None:
+        return None if self._t0 is None else ns - self._t0
+
+    def _put_inboxes(self, process: str, batch: InboxBatch) -> None:
+        """Put one InboxBatch, stamped with the time it goes out."""
+        out = self._since_t0(time.monotonic_ns())
+        stamped = msgspec.structs.replace(batch, proxy_out_ns=out)
+        self._out.put(self._pub_inbox[process], encode(stamped))
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         try:
@@ -149,18 +169,21 @@ class RealtimeProxy(Proxy):
         self._commands = rest
         super()._apply_commands(k)
 
-    def _take(self, key: str, payload: bytes, k: int, *, copy: bool = False) -> None:
-        """A batch: its packets decided at once, those of the last KEEP_STEPS closed steps
-        too (a sender held up by a loaded machine: the receiver judges them late)."""
+    def _take(self, key: str, payload: bytes, k: int, *, copy: bool = False,
+              at_ns: int | None = None) -> None:  # fmt: skip
+        """A batch (come in at `at_ns`): its packets decided at once, those of the last
+        KEEP_STEPS closed steps too (a sender held up by a loaded machine: the receiver
+        judges them late)."""
         try:
             self._batch_sent = decode(payload, PacketBatch).sent_ns
         except MessageError:
             self._batch_sent = None  # the guard refuses it
+        self._batch_in = None if at_ns is None else self._since_t0(at_ns)
         super()._take(key, payload, max(self.start_step, k - KEEP_STEPS), copy=copy)
         sent = self._batch_sent
         for process, boxes in self._now.items():
-            batch = InboxBatch(boxes[0].step, boxes, sent)
-            self._out.put(self._pub_inbox[process], encode(batch))
+            self._put_inboxes(process, InboxBatch(boxes[0].step, boxes, sent,
+                                                  self._batch_in, hold_ns=0))  # fmt: skip
         self._now = {}
 
     def _accept(self, p: Packet) -> None:
@@ -182,16 +205,16 @@ class RealtimeProxy(Proxy):
             if wait <= 0 or d.dropped:
                 self._now.setdefault(process, []).append(box)
             else:
-                data = encode(InboxBatch(p.step, [box], self._batch_sent))
-                heapq.heappush(self._held, (now + wait, next(self._seq), process, data))
+                batch = InboxBatch(p.step, [box], self._batch_sent, self._batch_in, hold_ns=wait)
+                heapq.heappush(self._held, (now + wait, next(self._seq), process, batch))
 
     # --- the run ----------------------------------------------------------------------------
 
     def _release(self, until: int | None) -> None:
         """Forward the held packets due by `until` (None: all of them)."""
         while self._held and (until is None or self._held[0][0] <= until):
-            _, _, process, data = heapq.heappop(self._held)
-            self._out.put(self._pub_inbox[process], data)
+            _, _, process, batch = heapq.heappop(self._held)
+            self._put_inboxes(process, batch)
 
     def _close(self, k: int) -> None:
         decision = self._decision(k)
@@ -221,6 +244,18 @@ class RealtimeProxy(Proxy):
             return bool(later) and now >= self._first[min(later)] + self._close_ns
         return len(have) == len(self._everyone) or now >= self._first[k] + self._close_ns
 
+    def _hold_to_the_end(self) -> None:
+        """Every step closed: the held packets due before the run's end still go at their
+        time (released early, a packet would arrive sooner than its hold says)."""
+        if self._t0 is None:
+            return
+        end = self._t0 + self.timing.end_ns
+        while self._held and self._held[0][0] <= end and not self.life.done():
+            left = self._held[0][0] - time.monotonic_ns()
+            if left > 0:
+                self.life.stop.wait(left / 1e9)
+            self._release(time.monotonic_ns())
+
     def run(self) -> bool:
         k, T = self.start_step, self.sc.run.steps
         while k < T:
@@ -233,7 +268,7 @@ class RealtimeProxy(Proxy):
             if self._t0 is not None:
                 wake.append(self._t0 + self.timing.tick(k + 1) + self._close_ns)
             try:
-                kind, key, payload = self._events.get(timeout=max(0, min(wake) - now) / 1e9)
+                kind, key, payload, *at = self._events.get(timeout=max(0, min(wake) - now) / 1e9)
             except queue.Empty:
                 if self.life.done():
                     return False
@@ -244,12 +279,13 @@ class RealtimeProxy(Proxy):
                     if self.hub.resend_due():
                         self._out.again()
                 elif kind in ("packet", "copy"):
-                    self._take(key, payload, k, copy=kind == "copy")
+                    self._take(key, payload, k, copy=kind == "copy", at_ns=at[0] if at else None)
             now = time.monotonic_ns()
             self._release(now)
             while k < T and self._due(k, now):
                 self._close(k)
                 k += 1
+        self._hold_to_the_end()
         self._release(None)  # past the run's end: their receivers record them as held
         for process in self._boxes:
             self._out.put(self._pub_inbox[process], encode(InboxBatch(T, [])))

@@ -87,14 +87,16 @@ def scenario_reply(sc: Scenario, processes: list[list[int]] | None = None) -> by
     agents of each agent process (the launcher's assignment)."""
     spec = sc.controller
     source = spec.source if spec is not None and spec.is_file else None
-    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source, processes))
+    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source, processes,
+                                sc.run.realtime))  # fmt: skip
 
 
 def scenario_from_reply(payload: bytes) -> Scenario:
     """The served scenario; its controller file's code comes with it (the file need not
     exist on this host). A module controller ("pkg.mod:Class") must be importable here."""
     reply = decode(payload, ScenarioReply)
-    sc = parse_scenario(reply.toml, reply.path, controller_source=reply.controller_source)
+    sc = parse_scenario(reply.toml, reply.path, controller_source=reply.controller_source,
+                        realtime=reply.realtime)  # fmt: skip
     return sc.with_overrides(steps=reply.steps, seed=reply.seed)
 
 
@@ -134,9 +136,12 @@ def resolve_scenario(
     steps: int | None,
     seed: int | None,
     life: Lifetime | None = None,
+    realtime: bool = False,
 ) -> Scenario:
+    """The role's scenario: its file (`realtime`: in real-time mode, as `run --realtime`
+    gave it), or the one the run serves (its mode with it)."""
     if path is not None:
-        return load_scenario(path).with_overrides(steps=steps, seed=seed)
+        return load_scenario(path, realtime=realtime).with_overrides(steps=steps, seed=seed)
     return fetch_scenario(session, run_id, life=life).with_overrides(steps=steps, seed=seed)
 
 

@@ -29,6 +29,7 @@ from testudo.agents.timing import (
     judge,
     missed_steps,
 )
+from testudo.analysis.hops import HOPS, hops_report, packet_hops
 from testudo.analysis.metrics import analyse, compare_table
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import (
@@ -40,6 +41,7 @@ from testudo.analysis.timing import (
 )
 from testudo.dashboard.replay import ReplayApp
 from testudo.frontend.cli import main
+from testudo.model.messages import AgentStep, PacketFate
 from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 from testudo.network.simulated import record_realtime, record_run
 
@@ -134,6 +136,27 @@ def test_bad_timing_keys_are_one_line_naming_file_and_key(text: str, match: str)
     with pytest.raises(ScenarioError, match=match) as info:
         parse_scenario(text, "x.toml")
     assert "\n" not in str(info.value)
+
+
+def test_realtime_on_the_command_line_is_the_files_mode(tmp_path, capsys) -> None:
+    """`--realtime` is applied before the file is validated: a lockstep file's latency is
+    taken, its text kept; `simulate FILE --realtime --record` then `--fates` replays it."""
+    text = _bad("", run='mode = "lockstep"')
+    with pytest.raises(ScenarioError, match=r"attack\.latency: a real-time fault"):
+        parse_scenario(text, "x.toml")
+    sc = parse_scenario(text, "x.toml", realtime=True)
+    assert sc.run.realtime and sc.text == text and sc.attack.latency[0].ms == 30
+    path, rec = tmp_path / "lock.toml", tmp_path / "lock.mcap"
+    path.write_text(text)
+    assert main(["simulate", str(path), "--json"]) == 2  # lockstep: refused, one line
+    assert "attack.latency: a real-time fault" in capsys.readouterr().err
+    assert main(["simulate", str(path), "--realtime", "--record", str(rec), "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert read_run(rec).scenario.run.realtime  # the record's lockstep text, read in real time
+    assert main(["simulate", str(path), "--fates", str(rec), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["fates_replay"] == "the record's states, bit for bit"
+    assert again["ms_consensus_error"] == first["ms_consensus_error"]
 
 
 def test_the_cli_refuses_a_bad_deadline_with_exit_2(tmp_path, capsys) -> None:
@@ -349,6 +372,28 @@ def test_a_lockstep_run_has_timing_of_mode_lockstep(tmp_path) -> None:
         i = r["receiver"]
         assert r["loss_rate"] == pytest.approx(rec.attacked[:, i].mean())  # receiver scope
     assert re.match(r"(Theorem 1 assumes|every receiver's bursts)", t["sentences"][0])
+    assert (t["per_hop"], t["testbed_latency_ms_p50"], t["cpu_ms_per_step"]) == (None,) * 3
+
+
+def test_a_record_without_stamps_has_null_hops(tmp_path, capsys) -> None:
+    """A virtual record (no transport: no stamps, as an older process record): `per_hop`
+    names the hops with null figures, never a traceback; a stamped fate splits exactly."""
+    record_realtime(_wedge(steps=20), tmp_path / "v.mcap")
+    assert main(["analyze", str(tmp_path / "v.mcap"), "--json"]) == 0
+    t = json.loads(capsys.readouterr().out)["timing"]
+    assert [h["hop"] for h in t["per_hop"]] == list(HOPS)
+    assert {v for h in t["per_hop"] for k, v in h.items() if k != "hop"} == {None}
+    assert (t["testbed_latency_ms_p50"], t["testbed_latency_ms_p99"]) == (None, None)
+    assert t["cpu_ms_per_step"] is None
+    f = PacketFate(4, 2, 3, "late", 100, 150, "monotonic", 190, 5, 110, 160, 30)
+    h = packet_hops(f, {(3, 5): 200})
+    assert (h.sender_to_proxy, h.proxy, h.hold, h.proxy_to_receiver, h.receiver_wait) == (
+        10, 20, 30, 30, 10)  # fmt: skip
+    assert (h.trip, h.testbed) == (90, 60)
+    steps = [AgentStep(k, a, 0, "monotonic", cpu_ns=(a + 1) * 1_000_000) for k in range(3)
+             for a in (1, 2)]  # fmt: skip
+    cpu = hops_report([], steps, [[1, 2]])["cpu_ms_per_step"]
+    assert cpu == [{"agents": [1, 2], "ms_p50": 2.0, "ms_mean": 2.0, "ms_max": 2.0}]
 
 
 def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> None:

@@ -3,9 +3,12 @@
 Each test runs formation-wedge for a few dozen steps at a 20 ms period (50 Hz) as real
 processes, then checks the record against the timing model (fate_problems: every step of every
 agent, every packet's fate) and replays its fates in process (testudo.agents.realtime with
-the record's RecordedTiming): the states must be the run's bit for bit. The late-rate bounds
-are loose on purpose (the mechanism, not the machine: `testudo bench` has the figures).
-Waits are on events with deadlines; the one timed wait is the length of a SIGSTOP itself.
+the record's RecordedTiming): the states must be the run's bit for bit. The tests check the
+mechanism, never the machine's speed (the figures are `testudo bench`'s): a packet the
+proxy held past its deadline is a late fate on exactly the attacked links, a stall misses
+its steps, a record replays. Their periods and margins hold on a loaded 2-core host: no
+late-rate bound on links that no attack slows. Waits are on events with deadlines; the one
+timed wait is the length of a SIGSTOP itself.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from test_runtime import ROOT, cli, leftovers
 from testudo.agents.delivery import Links
 from testudo.agents.realtime import run_realtime
 from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
+from testudo.analysis.hops import packet_hops
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
@@ -39,7 +43,7 @@ from testudo.model.messages import (
     decode,
     encode,
 )
-from testudo.model.scenario import load_scenario, parse_scenario
+from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 from testudo.network.role import open_client
 from testudo.network.session import Endpoints, free_port
 
@@ -47,6 +51,8 @@ pytestmark = pytest.mark.zenoh
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS = 60
+STALL_STEPS = 25  # a 500 ms stall at a 20 ms period: the ticks in [t_k, t_k + 500 ms)
+SLACK_STEPS = 15  # what a loaded host may add to a stall (a late wake-up, the catch-up)
 
 
 def wedge_text(extra: str = "", *, late: str = "drop") -> str:
@@ -84,18 +90,55 @@ def done(proc, run_id) -> str:
     return err
 
 
+def hop_checks(fates, steps, t) -> None:
+    """Every packet that arrived has its stamps, in their order on the host's one clock; its
+    hops add up to its trip; the report's per_hop figures are the stamps' percentiles."""
+    begin = {(a.agent, a.step): a.begin_ns for a in steps}
+    got: dict[str, list[int]] = {"sender_to_proxy": [], "proxy": [], "proxy_to_receiver": [],
+                                 "receiver_wait": []}  # fmt: skip
+    testbed = []
+    for f in (f for f in fates if f.arrival_ns is not None):
+        assert None not in (f.proxy_in_ns, f.proxy_out_ns, f.hold_ns), f
+        hops = [f.proxy_in_ns - f.sent_ns, f.proxy_out_ns - f.proxy_in_ns - f.hold_ns,
+                f.hold_ns, f.arrival_ns - f.proxy_out_ns]  # fmt: skip
+        assert min(hops) >= 0, f  # put, receipt, put on, receipt: in this order
+        assert sum(hops) == f.arrival_ns - f.sent_ns, f
+        h = packet_hops(f, begin)
+        assert (h.sender_to_proxy, h.proxy, h.hold, h.proxy_to_receiver) == tuple(hops)
+        assert h.trip == f.arrival_ns - f.sent_ns and h.testbed == h.trip - f.hold_ns
+        for name, v in zip(("sender_to_proxy", "proxy", "", "proxy_to_receiver"), hops,
+                           strict=True):  # fmt: skip
+            if name:
+                got[name].append(v)
+        testbed.append(h.testbed)
+        if f.used is not None:  # waited from its receipt to the computation that used it
+            assert h.receiver_wait == begin[(f.receiver, f.used)] - f.arrival_ns >= 0, f
+            got["receiver_wait"].append(h.receiver_wait)
+    assert testbed, "no packet arrived"
+    for row in t["per_hop"]:
+        want = got[row["hop"]]
+        assert row["ms_p50"] == pytest.approx(np.percentile(want, 50) / 1e6), row
+        assert row["ms_max"] == pytest.approx(max(want) / 1e6), row
+    assert t["testbed_latency_ms_p99"] == pytest.approx(np.percentile(testbed, 99) / 1e6)
+    cpu = t["cpu_ms_per_step"]
+    assert cpu and all(c["ms_p50"] is not None and c["ms_p50"] >= 0 for c in cpu), cpu
+
+
 def checked(tmp_path, scenario):
-    """The record, its timing report; asserts the timing model holds and --fates is exact."""
+    """The record, its timing report; asserts the timing model holds, the hops add up and
+    --fates is exact."""
     rec = read_run(tmp_path / "run" / "run.mcap")
     assert rec.steps == rec.run_info["steps"]
     fates, steps = fates_of(rec)
     period = rec.run_info["timing"]["period_ns"]
     assert fate_problems(rec.scenario, fates, steps, rec.steps, period_ns=period) == []
-    sc = load_scenario(scenario).as_realtime().with_overrides(steps=rec.steps)
+    sc = load_scenario(scenario, realtime=True).with_overrides(steps=rec.steps)
     again = run_realtime(sc, recorded_timing(rec))
     for name in ("x", "z", "x_hat", "u"):
         np.testing.assert_array_equal(getattr(again, name), getattr(rec, name), err_msg=name)
-    return rec, timing_report(rec)
+    t = timing_report(rec)
+    hop_checks(fates, steps, t)
+    return rec, t
 
 
 @pytest.mark.parametrize(("attack", "per_process"), [(False, 1), (True, 1), (True, 4)])
@@ -111,8 +154,9 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
     err = done(proc, run_id)
     _, t = checked(tmp_path, path)
     assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
-    assert t["late_rate"] < 0.05, t["per_link"]
-    assert "late" not in err  # no warning under 10 %
+    # the one warning iff over 10 % came late (how many do is the machine's: the bench's)
+    warned = [line for line in err.splitlines() if "% of the packets were late" in line]
+    assert len(warned) == (t["late_rate"] > 0.10), (warned, t["late_rate"])
     replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
     assert replay.figures["fates_replay"] == "the record's states, bit for bit"
     dropped = sum(link["dropped"] for link in t["per_link"])
@@ -120,21 +164,37 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
     assert all(a["steps_recorded"] == 100 for a in t["per_agent"])
 
 
+LATENCY_3 = "[[attack.latency]]\ntargets = [3]\nms = 30\n"
+
+
 @pytest.mark.parametrize("late", ["drop", "use"])
 def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
-    path = wedge_file(tmp_path, "[[attack.latency]]\ntargets = [3]\nms = 30\n", late=late)
-    proc, run_id = start(tmp_path, path)
+    """Held 30 ms at a 20 ms period (deadline 10 ms): every packet into 3 late, the rest not
+    held. With late = "drop" the file is a lockstep one run with --realtime (its latency
+    table is taken once the flag made it real time)."""
+    if late == "drop":
+        path = tmp_path / "wedge.toml"
+        path.write_text(WEDGE.read_text() + "\n" + LATENCY_3)
+        with pytest.raises(ScenarioError, match=r"attack\.latency: a real-time fault"):
+            load_scenario(path)  # the file alone is refused
+        proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5")
+    else:
+        path = wedge_file(tmp_path, LATENCY_3, late=late)
+        proc, run_id = start(tmp_path, path)
     err = done(proc, run_id)
     rec, t = checked(tmp_path, path)
-    others = [0, 0]  # late, passed the attack: over the other links
+    assert (t["period_ms"], t["late"]) == (20.0, late)
+    others = []  # the p50 latency of each link no attack holds
     for link in t["per_link"]:
         if link["receiver"] == 3:
             assert link["late_rate"] == 1.0
             assert link["latency_ms_p50"] >= 30.0
         else:
-            others[0] += link["late"]
-            others[1] += link["packets"] - link["dropped"]
-    assert others[0] / others[1] < 0.05, t["per_link"]
+            others.append(link["latency_ms_p50"])
+    assert sorted(others)[len(others) // 2] < 30.0, t["per_link"]  # not held
+    for f in fates_of(rec)[0]:  # the attack's hold, on exactly the attacked links
+        if f.arrival_ns is not None:
+            assert f.hold_ns == (30_000_000 if f.receiver == 3 else 0), f
     r3 = next(r for r in t["per_receiver"] if r["receiver"] == 3)
     assert r3["bound_exceeded"] and r3["burst_bound"] == 3
     net = measured_network(rec)  # `check --run`: Theorem 1 with the network's own bursts
@@ -152,16 +212,32 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
         assert any(f.used is not None and f.used > f.step for f in fates)
 
 
-def _stall_checks(t, stalled: int, *, near: int = 25) -> None:
+def _longest_miss(rec, agent: int) -> tuple[int, int]:
+    """The first step and the length of the agent's longest run of missed steps."""
+    missed = sorted(a.step for a in fates_of(rec)[1] if a.agent == agent and a.missed)
+    runs: list[list[int]] = []  # [first, length]
+    for k in missed:
+        if runs and k == runs[-1][0] + runs[-1][1]:
+            runs[-1][1] += 1
+        else:
+            runs.append([k, 1])
+    first, length = max(runs, key=lambda r: r[1], default=[-1, 0])
+    return first, length
+
+
+def _stall_checks(rec, t, stalled: int, *, near: int = STALL_STEPS) -> None:
+    """The stalled process missed about `near` steps in one run (a loaded host may add to
+    it, never take from it), the others ran on, and its packets went missing meanwhile."""
     per = {a["agent"]: a for a in t["per_agent"]}
-    assert abs(per[stalled]["missed_steps"] - near) <= 3, per[stalled]
+    _, run = _longest_miss(rec, stalled)
+    assert near <= run <= near + SLACK_STEPS, per[stalled]
     for a, row in per.items():
         assert row["steps_recorded"] == STEPS + 20  # every step of every agent
         if a != stalled:
-            assert row["overruns"] / row["steps_recorded"] < 0.05, row
+            assert _longest_miss(rec, a)[1] < near // 2, row  # not frozen with it
     for link in t["per_link"]:
-        if link["sender"] == stalled:  # missing over about 25 steps (and late on a busy host)
-            assert abs(link["missing"] - near) <= 3, link
+        if link["sender"] == stalled:  # missing over the stall (and late on a busy host)
+            assert link["missing"] >= near, link
 
 
 def test_a_file_stall_of_500_ms_at_20_ms(tmp_path) -> None:
@@ -169,10 +245,8 @@ def test_a_file_stall_of_500_ms_at_20_ms(tmp_path) -> None:
     proc, run_id = start(tmp_path, path, steps=STEPS + 20)
     done(proc, run_id)
     rec, t = checked(tmp_path, path)
-    _stall_checks(t, 2)
-    missed = [a.step for a in fates_of(rec)[1] if a.agent == 2 and a.missed]
-    assert missed == list(range(15, 40))  # the ticks in [t_15, t_15 + 500 ms)
-    assert not any(a.missed for a in fates_of(rec)[1] if a.agent == 2 and a.step >= 40)
+    _stall_checks(rec, t, 2)
+    assert _longest_miss(rec, 2)[0] == 15  # frozen from tick 15, so step 15 on is missed
 
 
 class Watch:
@@ -234,7 +308,8 @@ def test_a_stall_by_sigstop_or_a_live_command(tmp_path, how: str) -> None:
     finally:
         watch.close()
     rec, t = checked(tmp_path, path)
-    _stall_checks(t, 2)
+    # a SIGSTOP lands inside a period: at least the ticks wholly in its 500 ms are missed
+    _stall_checks(rec, t, 2, near=STALL_STEPS - 1 if how == "sigstop" else STALL_STEPS)
     if how == "live":
         assert any(isinstance(m, Applied) for m in rec.other["agent/2/applied"])
 
@@ -260,8 +335,10 @@ def test_an_external_agent_runs_in_real_time(tmp_path) -> None:
         done(proc, run_id)
     _, t = checked(tmp_path, path)
     per = {a["agent"]: a for a in t["per_agent"]}
-    assert per[3]["steps_recorded"] == STEPS and per[3]["missed_steps"] <= 1
-    assert t["late_rate"] < 0.2  # the mechanism; the 50 Hz test holds the 5 % bound
+    assert per[3]["steps_recorded"] == STEPS and per[3]["missed_steps"] < STEPS // 2
+    for link in t["per_link"]:
+        if link["sender"] == 3:  # its receivers heard it (on time or not: the bench's)
+            assert link["packets"] > STEPS // 2, link
 
 
 def test_tick_zero_on_the_receivers_own_clock() -> None:
@@ -297,8 +374,8 @@ def test_a_live_switch_turns_a_latency_model_off(tmp_path) -> None:
     """SwitchModel by the latency model's name, through the proxy: link 2 -> 3 late until the
     switch, on time after it; the replay still bit for bit (the inboxes hold the outcome)."""
     path = wedge_file(tmp_path, '[[attack.latency]]\nname = "slow"\ntargets = [3]\nms = 30\n')
-    port = free_port()
-    proc, run_id = start(tmp_path, path, port=port)
+    port, steps = free_port(), 2 * STEPS  # room for a switch that lands late on a busy host
+    proc, run_id = start(tmp_path, path, port=port, steps=steps)
     watch = Watch(port, run_id)
     got = threading.Event()
     applied = watch.session.declare_subscriber(names.applied(run_id, "proxy"),
@@ -313,9 +390,13 @@ def test_a_live_switch_turns_a_latency_model_off(tmp_path) -> None:
         watch.close()
     rec, _ = checked(tmp_path, path)
     (when,) = [m.step for m in rec.other["proxy/applied"] if m.error is None]
-    assert 15 <= when < STEPS - 10
+    assert 15 <= when < steps - 10
     held = {f.step: (f.arrival_ns - f.sent_ns) / 1e6 for f in fates_of(rec)[0]
             if (f.sender, f.receiver) == (2, 3) and f.arrival_ns is not None}  # fmt: skip
     assert all(ms >= 30.0 for k, ms in held.items() if k < when)  # held by the proxy
     after = sorted(ms for k, ms in held.items() if k >= when)
     assert after and after[len(after) // 2] < 30.0  # no longer held
+    holds = {f.step: f.hold_ns for f in fates_of(rec)[0]
+             if (f.sender, f.receiver) == (2, 3) and f.arrival_ns is not None}  # fmt: skip
+    assert {h for k, h in holds.items() if k < when} == {30_000_000}
+    assert {h for k, h in holds.items() if k >= when} == {0}

@@ -36,9 +36,12 @@ from testudo.network.simulated import record_realtime, record_run
 Progress = Callable[[int, int], None]  # (agent-steps done, total)
 
 
-def as_scenario(scenario: Scenario | str | Path) -> Scenario:
-    """A Scenario as given, or the file (or shipped scenario's name) loaded."""
-    return scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+def as_scenario(scenario: Scenario | str | Path, *, realtime: bool = False) -> Scenario:
+    """A Scenario as given, or the file (or shipped scenario's name) loaded (`realtime`: in
+    real-time mode, see load_scenario)."""
+    if isinstance(scenario, Scenario):
+        return scenario
+    return load_scenario(scenario, realtime=realtime)
 
 
 def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
@@ -162,7 +165,8 @@ def simulate(
         A Simulation: `ms` (runs, steps), `attack_share` (runs,), and the figures of
         `testudo simulate --json` (`to_dict()`).
     """
-    sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    sc = as_scenario(scenario, realtime=realtime or fates is not None)
+    sc = sc.with_overrides(steps=steps, seed=seed)
     if realtime or fates is not None or sc.run.realtime:
         return _realtime(sc, runs=runs, fates=fates, record=record, engine=engine, frame=frame)
     chosen, chosen_frame = _choose(

@@ -188,9 +188,9 @@ class _Run:
 
     def scenario_args(self) -> list[str]:
         sc = self.sc
-        # the resolved file (a shipped scenario's name resolves here, once)
-        return ["--scenario", sc.path, "--steps", str(sc.run.steps),
-                "--seed", str(sc.run.seed)]  # fmt: skip
+        # the resolved file (a shipped scenario's name resolves here, once), in the run's mode
+        return ["--scenario", sc.path, "--steps", str(sc.run.steps), "--seed", str(sc.run.seed),
+                *(["--realtime"] if sc.run.realtime else [])]  # fmt: skip
 
     def start(
         self, role: str, argv: list[str], *, finite: bool, user: str | None = None,
@@ -221,11 +221,11 @@ class _Run:
         return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
 
     def realtime_args(self) -> list[str]:
-        """The real-time flags of the proxy, the clock and the recorder (agents learn it
-        from the clock's tick)."""
+        """The real-time speed of the proxy, the clock and the recorder (--realtime comes
+        with scenario_args to every role; agents learn the period from the clock's tick)."""
         if not self.sc.run.realtime:
             return []
-        return ["--realtime", "--speed", repr(self.cfg.speed)]
+        return ["--speed", repr(self.cfg.speed)]
 
     def processes_args(self) -> list[str]:
         """The agent-to-process assignment for the roles that need it."""
@@ -309,10 +309,10 @@ def _start_dashboard(run: _Run) -> None:
 
 def launch(cfg: Launch) -> int:
     """Run `cfg` to the end (or to Ctrl-C); returns the exit status."""
-    sc = load_scenario(cfg.scenario).with_overrides(steps=cfg.steps, seed=cfg.seed)
+    # --realtime is the file's mode, applied before the file is validated
+    sc = load_scenario(cfg.scenario, realtime=cfg.realtime)
+    sc = sc.with_overrides(steps=cfg.steps, seed=cfg.seed)
     _check(cfg, sc)
-    if cfg.realtime:
-        sc = sc.as_realtime()  # its bounds checked; the roles get --realtime
     if sc.detector.kind != "none":  # a detector testudo cannot build: one line, no process
         ResidualModel.of(sc)
     run_id = cfg.run_id or names.new_run_id()

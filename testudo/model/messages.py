@@ -149,6 +149,11 @@ class InboxBatch(Message):
     step: int
     inboxes: list[Inbox]
     sent_ns: int | None = None  # real time: when its packets' sender put them (its clock)
+    # real time, ns since tick 0 on the proxy's clock: when the proxy took the packet batch
+    # in (its subscriber's callback), when it put this batch, and how long the attack held it
+    proxy_in_ns: int | None = None
+    proxy_out_ns: int | None = None
+    hold_ns: int | None = None
 
 
 class _PacketsView(msgspec.Struct, forbid_unknown_fields=True):
@@ -265,6 +270,13 @@ class PacketFate(Message):
     deadline), late (after it), dropped (by an attack), held (by a latency attack, never
     arrived). `used`: the receiver's step whose inbox it joined (k when on time; with
     late = "use" a later step; None: never used).
+
+    The hops of a process run (None in older and virtual records): `proxy_in_ns` when the
+    proxy took it in, `proxy_out_ns` when the proxy put it on, `hold_ns` how long the attack
+    held it in between (a latency draw, an [[attack.delay]]'s periods), so that
+    arrival - sent = (proxy_in - sent) + (proxy_out - proxy_in - hold) + hold
+    + (arrival - proxy_out). One host's processes read one CLOCK_MONOTONIC; across hosts
+    only proxy_out - proxy_in is an interval of one clock.
     """
 
     step: int
@@ -276,6 +288,9 @@ class PacketFate(Message):
     clock: ClockName
     arrival_ns: int | None = None
     used: int | None = None
+    proxy_in_ns: int | None = None
+    proxy_out_ns: int | None = None
+    hold_ns: int | None = None
 
 
 class AgentStep(Message):
@@ -291,6 +306,7 @@ class AgentStep(Message):
     end_ns: int | None = None
     missed: bool = False
     overrun: bool = False
+    cpu_ns: int | None = None  # the CPU time its process used over the step (a process run)
 
 
 # --- live commands -------------------------------------------------------------------------------
@@ -476,6 +492,7 @@ class ScenarioReply(Message):
     seed: int
     controller_source: str | None = None
     processes: list[list[int]] | None = None  # the agents of each agent process, fixed at launch
+    realtime: bool = False  # the run's mode is real time, whatever the file says (--realtime)
 
 
 # --- encoding, decoding, schemas -----------------------------------------------------------------

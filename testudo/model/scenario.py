@@ -508,9 +508,9 @@ def find_scenario(name_or_path: str | Path) -> Path:
     )
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | Path, *, realtime: bool = False) -> Scenario:
     """Read and validate a scenario file (or a shipped scenario's name, see find_scenario);
-    raises ScenarioError with one line on any problem."""
+    raises ScenarioError with one line on any problem. `realtime`: as parse_scenario."""
     p = find_scenario(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -518,19 +518,28 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(f"{p}: no such scenario file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{p}: cannot read: {exc}") from None
-    return parse_scenario(text, str(p))
+    return parse_scenario(text, str(p), realtime=realtime)
 
 
 def parse_scenario(
-    text: str, path: str = "<scenario>", *, controller_source: str | None = None
+    text: str,
+    path: str = "<scenario>",
+    *,
+    controller_source: str | None = None,
+    realtime: bool = False,
 ) -> Scenario:
     """Validate scenario TOML text; `path` names it in error messages (and anchors a relative
     [protocol] controller file). `controller_source`: that file's text, when the scenario
-    came over the network (testudo.network.role) and the file may not exist here."""
+    came over the network (testudo.network.role) and the file may not exist here.
+    `realtime`: run.mode = "realtime" whatever the file says (`--realtime` on the command
+    line), applied before the file is validated, so that a lockstep file's real-time
+    faults ([[attack.latency]], [[attack.stall]]) are accepted; the text stays the file's."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    if realtime and isinstance(data.get("run", {}), dict):
+        data.setdefault("run", {})["mode"] = "realtime"
     try:
         raw = validate(data, _File)
     except ValueError as exc:

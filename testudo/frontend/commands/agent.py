@@ -23,6 +23,7 @@ def agent(
     resume: Path | None = None,
     tls_ca: Path | None = None,
     cfg: Repeatable = (),
+    realtime: bool = False,
 ) -> int:
     """One agent process hosting agent --id I, or several (--ids 1,2,3): the agent core over
     Zenoh (filter (6), predictor (7), protocol (9) or the scenario's own controller).
@@ -40,6 +41,8 @@ def agent(
             a running run from it.
         tls_ca: trust only this CA certificate on tls/ endpoints.
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
+        realtime: read --scenario FILE in real-time mode, as `testudo run FILE --realtime`
+            gives it (the agents learn the run's timing from the clock's tick).
     """
     if (id is None) == (ids is None):
         raise UsageError("agent: give exactly one of --id I or --ids I,J,...")
@@ -68,6 +71,5 @@ def agent(
         finally:
             host.close()
 
-    return run_role(
-        connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca, linger=True
-    )
+    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca,
+                    linger=True, realtime=realtime)  # fmt: skip

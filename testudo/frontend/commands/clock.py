@@ -59,4 +59,5 @@ def clock(
             return run_realtime_clock(session, run_id, sc.run.steps, period, expected, life)
         return run_clock(session, run_id, sc.run.steps, expected, life, hz=pace, done=done)
 
-    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
+    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca,
+                    realtime=realtime)  # fmt: skip

@@ -24,6 +24,7 @@ def dashboard(
     host: str = "127.0.0.1",
     fps: float = 20.0,
     scenario_timeout: float = 20.0,
+    realtime: bool = False,
 ) -> int:
     """The live viser dashboard of a run: formation, plots, status, attack and clock controls.
 
@@ -40,13 +41,14 @@ def dashboard(
         host: Address to serve on (loopback by default).
         fps: Frames drawn per second at most; intermediate states are skipped, never lost.
         scenario_timeout: Seconds to wait for the run's scenario when no file is given.
+        realtime: Read the scenario file in real-time mode, as `testudo run --realtime` gives it.
     """
     run_id_flag(run_id)
     if not 0 <= port <= 65535:
         raise UsageError(f"--port: {port} is not a TCP port (0-65535)")
     if fps <= 0:
         raise UsageError(f"--fps: must be positive, got {fps:g}")
-    spec = load_scenario(scenario) if scenario is not None else None
+    spec = load_scenario(scenario, realtime=realtime) if scenario is not None else None
     life = Lifetime()  # SIGINT / SIGTERM, and the launcher's death (the parent watch)
     session = open_session(Endpoints(connect=connect, config=security.client_config_from_env()))
     try:

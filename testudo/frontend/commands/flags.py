@@ -102,12 +102,14 @@ def run_role(
     cfg: tuple[str, ...] = (),
     tls_ca: Path | None = None,
     linger: bool = False,
+    realtime: bool = False,
 ) -> int:
     """Open the client session, resolve the scenario, run `body(session, sc, life)`, close.
 
     With `linger` (the proxy and the agents, whose last messages complete the record), a role
     that finished waits for the recorder to have them before it closes
-    (testudo.network.role.linger_for_the_record)."""
+    (testudo.network.role.linger_for_the_record). With `realtime` the scenario file is read
+    in real-time mode (`testudo run FILE --realtime` of a lockstep file)."""
     run_id = run_id_flag(run_id)
     life = Lifetime()
     refused = take_priority()
@@ -118,7 +120,8 @@ def run_role(
         endpoints(connect, listen, cfg=cfg, tls_ca=tls_ca), timeout=CONNECT_S, life=life
     )
     try:
-        sc = resolve_scenario(session, run_id, scenario, steps=steps, seed=seed, life=life)
+        sc = resolve_scenario(session, run_id, scenario, steps=steps, seed=seed, life=life,
+                              realtime=realtime)  # fmt: skip
         done = body(session, sc, life)
         if done and linger:
             linger_for_the_record(session, run_id, life)

@@ -77,6 +77,5 @@ def proxy(
         finally:
             p.close()
 
-    return run_role(
-        connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca, linger=True
-    )
+    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca,
+                    linger=True, realtime=realtime)  # fmt: skip

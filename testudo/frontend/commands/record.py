@@ -72,4 +72,5 @@ def record(
         print(f"recorded {n} messages to {where}{copies if rec.copies else ''}", flush=True)
         return True
 
-    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca)
+    return run_role(connect, listen, run_id, scenario, steps, seed, body, cfg=cfg, tls_ca=tls_ca,
+                    realtime=realtime)  # fmt: skip

@@ -62,7 +62,8 @@ def router(
         cfg: extra Zenoh config KEY:VALUE (JSON5 value; repeatable).
         processes: the agents of each agent process (process names, e.g. 0..3,4..6): served
             with the scenario, and the hosted proxy's (default: one process per agent).
-        realtime: the hosted proxy runs in real time (docs/realtime.md).
+        realtime: a real-time run: --scenario FILE read in real-time mode (as `testudo run
+            --realtime` gives it), and the hosted proxy runs in real time (docs/realtime.md).
         speed: real time: the run's speed (period dt / speed).
     """
     groups = processes_flag(processes)
@@ -82,7 +83,8 @@ def router(
     if refused:
         print(refused, file=sys.stderr, flush=True)
     zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
-    sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed) if scenario else None
+    sc = (load_scenario(scenario, realtime=realtime).with_overrides(steps=steps, seed=seed)
+          if scenario else None)  # fmt: skip
     life = Lifetime()
     listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
     ep = endpoints(connect, listen, mode="router", cfg=cfg)

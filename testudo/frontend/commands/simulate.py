@@ -60,7 +60,8 @@ def simulate(
             bit.
     """
     with as_flags():
-        sc = load_scenario(scenario) if runs >= 1 else None
+        sc = (load_scenario(scenario, realtime=realtime or fates is not None)
+              if runs >= 1 else None)  # fmt: skip
         if sc is not None and sc.controller is not None:
             print(controller_note(sc, engine, frame), file=sys.stderr, flush=True)
         big = sc is not None and runs * (steps or sc.run.steps) * len(sc.agents) > 200_000
