@@ -27,24 +27,42 @@ from testudo.model.scenario import Scenario, load_scenario, parse_scenario
 from testudo.network.session import Endpoints, open_session
 
 PRIORITY_ENV = "TESTUDO_NICE"  # real time: the launcher asks its roles for this nice value
+POLICY_ENV = "TESTUDO_RT_PRIORITY"  # real time: ... and for this SCHED_FIFO priority (1-99)
+
+
+def _threads() -> list[int]:
+    """This process's threads (imports start some); new ones inherit from their creator."""
+    return [int(t) for t in os.listdir("/proc/self/task")] or [0]
 
 
 def take_priority(environ=os.environ) -> str | None:
-    """Real time: raise this process's priority to the nice value in PRIORITY_ENV (the
-    launcher sets it for a real-time run's roles). Call it before opening a session: Zenoh's
-    threads inherit it. A loaded machine then delays the run's steps less (a tick's wake-up,
-    a packet's hops). Returns the one line to log when the system refuses (not root)."""
+    """Real time: this process's scheduling as the launcher asks for a real-time run's roles
+    on a step's path: SCHED_FIFO at the priority in POLICY_ENV (the hub above the proxy above
+    the clock and the agents), else the nice value in PRIORITY_ENV. Call it before opening a
+    session: Zenoh's threads inherit it. A loaded machine then delays the run's steps less
+    (a tick's wake-up, a packet's hops). Returns the one line to log when the system refuses
+    (not root, a container's limits): the run goes on at the next best or the normal policy."""
+    lines = []
+    fifo = environ.get(POLICY_ENV)
+    if fifo and fifo != "0":  # 0: not asked for
+        try:
+            param = os.sched_param(int(fifo))
+            for tid in _threads():
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            return None
+        except (OSError, ValueError) as exc:
+            lines.append(f"SCHED_FIFO {fifo} refused: {exc}")
     want = environ.get(PRIORITY_ENV)
-    if not want:
+    if want:
+        try:
+            nice = int(want)
+            for tid in _threads():
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except (OSError, ValueError) as exc:
+            lines.append(f"nice {want} refused: {exc}")
+    if not lines:
         return None
-    try:
-        nice = int(want)
-        # every thread there is already (imports start some), and this one: new ones inherit
-        for tid in [int(t) for t in os.listdir("/proc/self/task")] or [0]:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-    except (OSError, ValueError) as exc:
-        return f"real time: kept the normal priority (nice {want} refused: {exc})"
-    return None
+    return f"real time: kept the normal priority ({'; '.join(lines)})"
 
 
 class Lifetime:

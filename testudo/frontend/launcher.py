@@ -63,7 +63,13 @@ from testudo.model.scenario import Scenario, load_scenario
 from testudo.network import security
 from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
-from testudo.network.role import PRIORITY_ENV, AliveWatch, Lifetime, declare_alive
+from testudo.network.role import (
+    POLICY_ENV,
+    PRIORITY_ENV,
+    AliveWatch,
+    Lifetime,
+    declare_alive,
+)
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
@@ -72,6 +78,9 @@ STARTUP_S = 60.0  # every local role alive by then
 HOUSEKEEP_S = 0.05  # children polled, events flushed at most this often
 HUB_RESTARTS = 5  # a hub that dies more often ends the run
 REALTIME_NICE = -10  # real time: the nice value of the roles on a step's path (root only)
+# real time: their SCHED_FIFO priorities, in the order a packet needs them (root only; the
+# nice value where refused). No role on the path busy-waits: each blocks with a timeout.
+REALTIME_FIFO = {"router": 30, "proxy": 28, "clock": 26, "agent": 24}
 LATE_WARN = 0.10  # real time: run warns once when the late rate passes this
 SMALL_FLEET = 16  # up to this many agents, one process each by default (the most isolation)
 PROCESSES_PER_CORE = 1  # a larger fleet's agent processes by default, per core
@@ -201,6 +210,9 @@ class _Run:
         child_env = dict(self.env, **(env or {}))
         if self.sc.run.realtime and role not in ("dashboard", "recorder"):
             child_env[PRIORITY_ENV] = str(REALTIME_NICE)  # on the step's path: first served
+            # the launcher's own TESTUDO_RT_PRIORITY=0 keeps them off SCHED_FIFO (the bench)
+            fifo = REALTIME_FIFO.get(role.split("/")[0], REALTIME_FIFO["agent"])
+            child_env.setdefault(POLICY_ENV, str(fifo))
         if self.creds is not None and user is not None:
             child_env.update(self.creds.env(user))  # the path of its own file, no secret
         proc = subprocess.Popen(
