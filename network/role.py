@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ from testudo.network.session import Endpoints, open_session
 
 PRIORITY_ENV = "TESTUDO_NICE"  # real time: the launcher asks its roles for this nice value
 POLICY_ENV = "TESTUDO_RT_PRIORITY"  # real time: ... and for this SCHED_FIFO priority (1-99)
+REALTIME_SWITCH_S = 200e-6  # real time: the GIL's hand-over interval (CPython's is 5 ms)
 
 
 def _threads() -> list[int]:
@@ -38,11 +40,15 @@ def _threads() -> list[int]:
 def take_priority(environ=os.environ) -> str | None:
     """Real time: this process's scheduling as the launcher asks for a real-time run's roles
     on a step's path: SCHED_FIFO at the priority in POLICY_ENV (the hub above the proxy above
-    the clock and the agents), else the nice value in PRIORITY_ENV. Call it before opening a
+    the clock and the agents), else the nice value in PRIORITY_ENV; and the GIL handed over
+    every REALTIME_SWITCH_S. Call it before opening a
     session: Zenoh's threads inherit it. A loaded machine then delays the run's steps less
     (a tick's wake-up, a packet's hops). Returns the one line to log when the system refuses
     (not root, a container's limits): the run goes on at the next best or the normal policy."""
     lines = []
+    if environ.get(PRIORITY_ENV) or environ.get(POLICY_ENV):
+        # a Zenoh callback waits for the GIL at most this long, not CPython's 5 ms
+        sys.setswitchinterval(REALTIME_SWITCH_S)
     fifo = environ.get(POLICY_ENV)
     if fifo and fifo != "0":  # 0: not asked for
         try:

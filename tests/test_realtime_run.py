@@ -17,6 +17,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -44,7 +45,13 @@ from testudo.model.messages import (
     encode,
 )
 from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
-from testudo.network.role import open_client
+from testudo.network.role import (
+    POLICY_ENV,
+    PRIORITY_ENV,
+    REALTIME_SWITCH_S,
+    open_client,
+    take_priority,
+)
 from testudo.network.session import Endpoints, free_port
 
 pytestmark = pytest.mark.zenoh
@@ -339,6 +346,21 @@ def test_an_external_agent_runs_in_real_time(tmp_path) -> None:
     for link in t["per_link"]:
         if link["sender"] == 3:  # its receivers heard it (on time or not: the bench's)
             assert link["packets"] > STEPS // 2, link
+
+
+def test_a_refused_policy_is_one_line_and_the_normal_policy() -> None:
+    """SCHED_FIFO at a priority the kernel refuses, and a nice value that is no number: one
+    line naming both, this process's policy unchanged; the GIL's hand-over shortened."""
+    before = sys.getswitchinterval()
+    try:
+        line = take_priority({POLICY_ENV: "500", PRIORITY_ENV: "fast"})
+        assert sys.getswitchinterval() == pytest.approx(REALTIME_SWITCH_S)
+    finally:
+        sys.setswitchinterval(before)
+    assert re.fullmatch(r"real time: kept the normal priority \(SCHED_FIFO 500 refused: .+; "
+                        r"nice fast refused: .+\)", line), line  # fmt: skip
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    assert take_priority({}) is None and sys.getswitchinterval() == before  # not asked
 
 
 def test_tick_zero_on_the_receivers_own_clock() -> None:
