@@ -29,6 +29,7 @@ messages. A stall freezes the whole process (all the agents it hosts).
 
 from __future__ import annotations
 
+import gc
 import time
 
 import msgspec
@@ -88,6 +89,8 @@ class RealtimeAgents:
         self._cpu = time.process_time_ns()  # the process's CPU time when its last step ended
         host.on_inbox, host.on_command = self.on_inbox, self.on_command
         _warm_up()
+        gc.collect()
+        gc.freeze()  # what set-up made is never collected: a step's collections stay short
 
     def now(self) -> int:
         return time.monotonic_ns() - self.t0

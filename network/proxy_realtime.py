@@ -28,6 +28,7 @@ is the agent process's to apply (network/agent_realtime.py): the proxy only chec
 
 from __future__ import annotations
 
+import gc
 import heapq
 import itertools
 import queue
@@ -257,6 +258,8 @@ class RealtimeProxy(Proxy):
             self._release(time.monotonic_ns())
 
     def run(self) -> bool:
+        gc.collect()
+        gc.freeze()  # what set-up made is never collected: a step's collections stay short
         k, T = self.start_step, self.sc.run.steps
         while k < T:
             now = time.monotonic_ns()

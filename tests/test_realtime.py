@@ -41,6 +41,7 @@ from testudo.analysis.timing import (
 )
 from testudo.dashboard.replay import ReplayApp
 from testudo.frontend.cli import main
+from testudo.frontend.realtime_summary import resolution_warning, summary_line
 from testudo.model.messages import AgentStep, PacketFate
 from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 from testudo.network.simulated import record_realtime, record_run
@@ -394,6 +395,29 @@ def test_a_record_without_stamps_has_null_hops(tmp_path, capsys) -> None:
              for a in (1, 2)]  # fmt: skip
     cpu = hops_report([], steps, [[1, 2]])["cpu_ms_per_step"]
     assert cpu == [{"agents": [1, 2], "ms_p50": 2.0, "ms_mean": 2.0, "ms_max": 2.0}]
+
+
+def test_the_runs_last_line_and_its_resolution_warning() -> None:
+    """The line: the testbed's p50 / p99 (trip less hold), the late rate, the overruns (not
+    the missed steps among them); the warning once an attack or the window is under 2 x p99."""
+    fates = [PacketFate(k, 2, 3, "on_time", 0, 10, "monotonic", 1_000_000 * k,
+                        k, 0, 0, 0) for k in range(1, 5)]  # fmt: skip
+    fates.append(PacketFate(5, 2, 3, "late", 0, 10, "monotonic", 35_000_000, 5, 0, 0,
+                            30_000_000))  # fmt: skip
+    steps = [AgentStep(0, 1, 0, "monotonic", overrun=True),
+             AgentStep(1, 1, 0, "monotonic", missed=True, overrun=True)]  # fmt: skip
+    line = summary_line(20.0, fates, steps)
+    want = float(np.percentile([1, 2, 3, 4, 5], 99))  # ms, the hold left out
+    assert line == (f"  real time at 20 ms: testbed latency p50 3 ms, p99 {want:.3g} ms, "
+                    "late rate 0.200, 1 overruns, 1 agent steps missed")  # fmt: skip
+    assert summary_line(20.0, [], []).startswith("  real time at 20 ms: testbed latency p50 n/a")
+    sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 5\n", run={"dt": 0.02})
+    assert resolution_warning(sc, 20.0, 2.4) is None  # 5 ms and 10 ms against 4.8
+    warned = resolution_warning(sc, 20.0, 2.6)
+    assert warned == ("testudo run: warning: latency[0]'s 5 ms under 2 x this run's testbed p99 "
+                      "latency (2.6 ms): the testbed's own noise is of the same size")  # fmt: skip
+    assert "the deadline window 10 ms and latency[0]'s 5 ms" in resolution_warning(sc, 20.0, 6)
+    assert resolution_warning(sc, 20.0, None) is None  # no stamps: nothing to compare
 
 
 def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> None:

@@ -33,6 +33,7 @@ from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
 from testudo.api.simulate import simulate
+from testudo.frontend.realtime_summary import resolution_warning
 from testudo.logformat import names
 from testudo.model.errors import CommandError
 from testudo.model.messages import (
@@ -85,7 +86,8 @@ def start(tmp_path, scenario, *args: str, steps: int = STEPS, port: int | None =
     return proc, run_id
 
 
-def done(proc, run_id) -> str:
+def done(proc, run_id, *, both: bool = False):
+    """The run's stderr once it ended well (`both`: its stdout and stderr)."""
     try:
         out, err = (b.decode() for b in proc.communicate(timeout=180))
     finally:
@@ -94,7 +96,7 @@ def done(proc, run_id) -> str:
             proc.wait(timeout=30)
     assert proc.returncode == 0, out + err
     assert leftovers(run_id) == []
-    return err
+    return (out, err) if both else err
 
 
 def hop_checks(fates, steps, t) -> None:
@@ -158,12 +160,15 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
     path.write_text(text)  # a lockstep file: --realtime --speed 5 makes it 50 Hz
     proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5", "--agents-per-process",
                          str(per_process), steps=100)  # fmt: skip
-    err = done(proc, run_id)
+    out, err = done(proc, run_id, both=True)
     _, t = checked(tmp_path, path)
     assert (t["mode"], t["period_ms"], t["clock"]) == ("realtime", 20.0, "monotonic")
     # the one warning iff over 10 % came late (how many do is the machine's: the bench's)
     warned = [line for line in err.splitlines() if "% of the packets were late" in line]
     assert len(warned) == (t["late_rate"] > 0.10), (warned, t["late_rate"])
+    (line,) = [line for line in out.splitlines() if line.startswith("  real time at 20 ms")]
+    p50, p99 = t["testbed_latency_ms_p50"], t["testbed_latency_ms_p99"]
+    assert f"testbed latency p50 {p50:.3g} ms, p99 {p99:.3g} ms, late rate " in line, line
     replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
     assert replay.figures["fates_replay"] == "the record's states, bit for bit"
     dropped = sum(link["dropped"] for link in t["per_link"])
@@ -213,7 +218,9 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     assert f"receiver 3 saw {STEPS}" in words[0]
     assert "link 2 -> 3: 100 % of its packets late" in " ".join(words)
     warned = [line for line in err.splitlines() if "warning" in line]
-    assert len(warned) == 1 and "% of the packets were late at a period of 20 ms" in warned[0]
+    late = [line for line in warned if "% of the packets were late at a period of 20 ms" in line]
+    finer = resolution_warning(rec.scenario, 20.0, t["testbed_latency_ms_p99"])
+    assert len(late) == 1 and warned == late + ([finer] if finer else []), warned
     if late == "use":  # an older packet used, with its true age, at a later step it came by
         fates = [f for f in fates_of(rec)[0] if f.receiver == 3]
         assert any(f.used is not None and f.used > f.step for f in fates)

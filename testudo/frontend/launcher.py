@@ -42,7 +42,9 @@ from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.timing import late_rate
+from testudo.analysis.hops import hops_report
 from testudo.analysis.reader import read_run
+from testudo.frontend.realtime_summary import resolution_warning, summary_line
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
 from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
@@ -639,12 +641,16 @@ def _print_summary(run: _Run) -> None:
         # the record's fates and steps (analysis.timing has the rest; it loads SciPy)
         got = {part: [m for key, ms in data.other.items() if key.endswith(part) for m in ms]
                for part in ("/fate", "/timing")}  # fmt: skip
-        rate = late_rate(m for m in got["/fate"] if isinstance(m, PacketFate))
-        missed = sum(1 for m in got["/timing"] if isinstance(m, AgentStep) and m.missed)
-        print(f"  real time at {timing['period_ms']:g} ms: late rate {rate:.3f}, "
-              f"{missed} agent steps missed")  # fmt: skip
+        fates = [m for m in got["/fate"] if isinstance(m, PacketFate)]
+        steps = [m for m in got["/timing"] if isinstance(m, AgentStep)]
+        rate, period = late_rate(fates), timing["period_ms"]
+        print(summary_line(period, fates, steps))
         if rate > LATE_WARN:
-            print(late_warning(rate, timing["period_ms"]), file=sys.stderr, flush=True)
+            print(late_warning(rate, period), file=sys.stderr, flush=True)
+        p99 = hops_report(fates, steps, None)["testbed_latency_ms_p99"]
+        finer = resolution_warning(run.sc, period, p99)
+        if finer is not None:
+            print(finer, file=sys.stderr, flush=True)
     if run.summary:
         models = run.sc.attack.models
         for r, a in run.summary.receivers.items():
