@@ -4,10 +4,11 @@ consistent with each other (no speed thresholds: those belong to the bench, not 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
-from testudo.frontend.bench import FIGURES, Context, Figure, run_all
+from testudo.frontend.bench import FIGURES, Context, Figure, realtime_path, run_all
 from testudo.frontend.cli import main
 from testudo.model.errors import ScenarioError
 
@@ -36,6 +37,11 @@ KEYS = (
     "realtime_late_rate_2ms",
     "realtime_latency_p99_ms",
     "realtime_min_period_ms",
+    "realtime_testbed_latency_ms_p50",
+    "realtime_testbed_latency_ms_p99",
+    "realtime_min_period_packed_ms",
+    "realtime_latency_attack_error_ms",
+    "realtime_n100_min_period_ms",
 )
 
 
@@ -88,3 +94,33 @@ def test_bench_text_and_errors(tmp_path, capsys):
         bench(scenario=tmp_path / "missing.toml")
     assert main(["bench", "--scenario", str(tmp_path / "missing.toml")]) == 2
     assert "no such scenario file" in capsys.readouterr().err
+
+
+def test_a_period_is_held_when_every_link_is_on_time_and_no_step_missed():
+    def timing(late: list[float], missed: int = 0) -> dict:
+        return {"per_link": [{"late_rate": r} for r in late],
+                "per_agent": [{"missed_steps": missed}], "late_rate": max(late)}  # fmt: skip
+
+    assert realtime_path.held(timing([0.0, 0.009]))
+    assert not realtime_path.held(timing([0.0, 0.01]))  # one link at 1 % is not held
+    assert not realtime_path.held(timing([0.0, 0.0], missed=1))
+    ctx = Context(quick=True, scenario=Path("s.toml"), cache={"bare_one_way": 0.05})
+    fig = realtime_path._period_figure(ctx, None, {10.0: timing([0.2]), 5.0: timing([0.5])}, "x")
+    assert (fig.value, fig.ratio) == (10.0, pytest.approx(200.0))
+    assert fig.note.endswith("late rates 10 ms: 0.200, 5 ms: 0.500; none held: the longest "
+                             "tried, 10 ms")  # fmt: skip
+
+
+def test_bench_realtime_prints_the_shortest_period_held(monkeypatch, capsys):
+    got = {"shortest_period_ms": 10.0, "late_rates": {"20": 0.0, "10": 0.004, "5": 0.3},
+           "testbed_latency_ms_p50": 0.81, "testbed_latency_ms_p99": 2.5}  # fmt: skip
+    monkeypatch.setattr(realtime_path, "calibrate", lambda _workdir: dict(got))
+    assert main(["bench", "--realtime"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("testudo bench --realtime: this machine holds 10 ms (testbed latency "
+                           "p50 0.81 ms, p99 2.5 ms there); formation-wedge, under 1 % late on "
+                           "every link and no step missed; late rates 20 ms: 0.000, 10 ms: "
+                           "0.004, 5 ms: 0.300; load ")  # fmt: skip
+    assert main(["bench", "--realtime", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["shortest_period_ms"] == 10.0 and res["elapsed_s"] >= 0

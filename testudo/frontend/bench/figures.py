@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime
+from testudo.frontend.bench import monte_carlo, noise_floor, realtime, realtime_path, runtime
 from testudo.frontend.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
@@ -60,6 +60,14 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "realtime_late_rate_2ms": ("real time", realtime.realtime_late_rate_2ms),
     "realtime_latency_p99_ms": ("real time", realtime.realtime_latency_p99_ms),
     "realtime_min_period_ms": ("real time", realtime.realtime_min_period_ms),
+    "realtime_testbed_latency_ms_p50": ("real time", realtime_path.realtime_testbed_latency_ms_p50),
+    "realtime_testbed_latency_ms_p99": ("real time", realtime_path.realtime_testbed_latency_ms_p99),
+    "realtime_min_period_packed_ms": ("real time", realtime_path.realtime_min_period_packed_ms),
+    "realtime_latency_attack_error_ms": (
+        "real time",
+        realtime_path.realtime_latency_attack_error_ms,
+    ),
+    "realtime_n100_min_period_ms": ("real time", realtime_path.realtime_n100_min_period_ms),
 }
 
 

@@ -106,7 +106,7 @@ def timed_run(
     if proc.returncode != 0:
         raise RuntimeError(f"testudo run {scenario} exited {proc.returncode}: {text[-800:]}")
     stamps = proxy_step_stamps(out / "run.mcap")
-    sc = load_scenario(scenario).with_overrides(steps=steps)
+    sc = load_scenario(scenario, realtime="--realtime" in extra).with_overrides(steps=steps)
     followers = sum(1 for i in sc.agent_ids if sc.in_neighbours(i))
     if len(stamps) < 0.9 * steps:  # the recorder may miss the very last records at N = 1000
         raise RuntimeError(f"{len(stamps)} of {steps} proxy steps recorded")

@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 import time
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
-from testudo.frontend.bench import FIGURES, Context, machine, run_all
+from testudo.frontend.bench import FIGURES, Context, machine, realtime_path, run_all
 from testudo.model.messages import json_text
 from testudo.model.scenario import find_scenario
 
 
-def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = None) -> int:
+def bench(
+    *, json: bool = False, quick: bool = False, scenario: Path | None = None, realtime: bool = False
+) -> int:
     """Measure testudo's speed: every figure with its baseline and the ratio.
 
     Figures whose part is not built yet print as "not measured" (null in JSON). No
@@ -26,7 +29,12 @@ def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = No
         quick: a smoke test that finishes within a minute (smaller runs).
         scenario: the scenario for the Monte Carlo figures (default: the 7-agent
             scenarios/paper-example-1-designed.toml).
+        realtime: only a quick real-time calibration (about 30 s): the shortest period
+            formation-wedge holds on this machine (50, 20, 10, 5, 2, 1 ms tried, one second
+            each, until one fails).
     """
+    if realtime:
+        return _calibrate(json)
     path = find_scenario(scenario or "paper-example-1-designed")
     ctx = Context(quick=quick, scenario=path)
     t0 = time.perf_counter()
@@ -46,6 +54,30 @@ def bench(*, json: bool = False, quick: bool = False, scenario: Path | None = No
         print(json_text(result))
     else:
         _print(figures, info, result["elapsed_s"], quick)
+    return 0
+
+
+def _calibrate(as_json: bool) -> int:
+    t0 = time.perf_counter()
+    status = Console(stderr=True).status("calibrating real time", spinner="dots")
+    with tempfile.TemporaryDirectory(prefix="testudo-calibrate-") as tmp, status:
+        got = realtime_path.calibrate(Path(tmp))
+    got["load_average_1min"] = machine()["load_average_1min"]
+    got["elapsed_s"] = time.perf_counter() - t0
+    if as_json:
+        print(json_text(got))
+        return 0
+    rates = ", ".join(f"{p} ms: {r:.3f}" for p, r in got["late_rates"].items())
+    best = got["shortest_period_ms"]
+    if best is None:
+        head = "this machine holds none of the periods tried"
+    else:
+        p50, p99 = got["testbed_latency_ms_p50"], got["testbed_latency_ms_p99"]
+        head = (f"this machine holds {best:g} ms (testbed latency p50 {p50:.3g} ms, "
+                f"p99 {p99:.3g} ms there)")  # fmt: skip
+    print(f"testudo bench --realtime: {head}; formation-wedge, under 1 % late on every link "
+          f"and no step missed; late rates {rates}; load {got['load_average_1min']}, "
+          f"took {got['elapsed_s']:.0f} s")  # fmt: skip
     return 0
 
 
