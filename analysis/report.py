@@ -199,5 +199,30 @@ def timing_rows(m: dict) -> list[list[str]]:
              f" (period {t['period_ms']:g} ms, deadline {t['deadline']:g}, late = "
              f"{t['late']!r}, {t['clock']} clock)")],
             ["late rate", _g(t["late_rate"], ".3f")]]  # fmt: skip
+    rows += _hop_rows(t)
     rows += [["", s] for s in t["sentences"]]
+    return rows
+
+
+def _hop_rows(t: dict) -> list[list[str]]:
+    """The testbed's own latency, each hop's and each agent process's CPU per step
+    (analysis/hops.py); none for a record without stamps."""
+    if t.get("testbed_latency_ms_p50") is None:
+        return []
+    rows = [
+        [
+            "testbed latency",
+            f"p50 {t['testbed_latency_ms_p50']:.3g} ms, p99 "
+            f"{t['testbed_latency_ms_p99']:.3g} ms (the trip less the attack's hold)",
+        ]
+    ]
+    for h in t["per_hop"]:
+        if h["ms_p50"] is not None:
+            rows.append([f"hop {h['hop']}", f"p50 {h['ms_p50']:.3g} ms, p99 {h['ms_p99']:.3g} "
+                         f"ms, max {h['ms_max']:.3g} ms"])  # fmt: skip
+    for c in t["cpu_ms_per_step"] or []:
+        if c["ms_p50"] is not None:
+            who = ",".join(map(str, c["agents"]))
+            rows.append([f"CPU per step, agents {who}",
+                         f"p50 {c['ms_p50']:.3g} ms, mean {c['ms_mean']:.3g} ms"])  # fmt: skip
     return rows

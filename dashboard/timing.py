@@ -74,6 +74,12 @@ class TimingView:
     fates: int  # PacketFate records counted
     agent_steps: int  # AgentStep records counted
     agents: tuple[AgentTiming, ...]
+    # the testbed's own latency (trip less the attack's hold, ms), p50 and p99 over the last
+    # TRIPS stamped packets up to `upto`; None without stamps (a virtual or an older record)
+    testbed_ms: tuple[float, float] | None = None
+
+
+TRIPS = 4096  # the stamped packets the panel's testbed latency is taken over
 
 
 class TimingTally:
@@ -91,6 +97,9 @@ class TimingTally:
         self._begin = np.full((history, n), np.nan)  # ms on the record's clock
         self._fate_total = np.zeros((n, 3), dtype=np.int64)
         self._step_total = np.zeros((n, 3), dtype=np.int64)
+        self._trip = np.full(TRIPS, np.nan)  # testbed latency (ms) of the newest stamped packets
+        self._trip_step = np.full(TRIPS, -1, dtype=np.int64)
+        self._trips = 0
         self._latest = -1
         self.clock: str | None = None
         self.records = 0  # fates and agent steps counted (the dashboard's redraw trigger)
@@ -121,6 +130,11 @@ class TimingTally:
                 self._fates[s, r, _PACKETS] += 1
                 if kind >= 0:
                     self._fates[s, r, kind] += 1
+            if msg.arrival_ns is not None and msg.hold_ns is not None:
+                t = self._trips % TRIPS
+                self._trip[t] = (msg.arrival_ns - msg.sent_ns - msg.hold_ns) / 1e6
+                self._trip_step[t] = msg.step
+                self._trips += 1
             self._latest = max(self._latest, msg.step)
             self.clock = msg.clock
             self.records += 1
@@ -164,6 +178,7 @@ class TimingTally:
             recent_fates = self._fates[recent].sum(axis=0)
             ticks, waits = self._tick[recent], self._wait[recent]
             begins = self._begin[recent]
+            trips = self._trip[(self._trip_step >= 0) & (self._trip_step <= k)]
             order = np.argsort(self._slot_step[recent])
             step_of = self._slot_step[recent][order]
             ticks, waits, begins = ticks[order], waits[order], begins[order]
@@ -204,6 +219,9 @@ class TimingTally:
             fates=seen[0],
             agent_steps=seen[1],
             agents=tuple(rows),
+            testbed_ms=(float(np.percentile(trips, 50)), float(np.percentile(trips, 99)))
+            if len(trips)
+            else None,
         )
 
 
@@ -238,6 +256,9 @@ def render_timing(view: TimingView) -> str:
         f" · **deadline** {view.deadline:g} of the period · **late packets** {view.late}"
         f" · clock {view.clock or '-'}"
     )
+    if view.testbed_ms is not None:
+        head += (f" · **testbed latency** p50 {view.testbed_ms[0]:.3g} ms, "
+                 f"p99 {view.testbed_ms[1]:.3g} ms")  # fmt: skip
     if view.upto < 0:
         return head + "  \nno fates or agent steps yet"
     lines = [

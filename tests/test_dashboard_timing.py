@@ -9,6 +9,7 @@ import math
 import re
 from collections import Counter
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -121,6 +122,28 @@ def test_the_measured_period_is_the_slope_of_the_wake_ups() -> None:
     assert view.period_ms == pytest.approx(2.0) and view.measured_ms == pytest.approx(2.3)
     assert "**period** 2 ms by the ticks, 2.3 ms measured" in render_timing(view)
     assert tally.view(0).measured_ms is None  # one step: no slope yet
+
+
+def test_the_panel_shows_the_testbeds_own_latency_from_the_stamps() -> None:
+    """Trip less hold, p50 and p99 over the stamped packets up to the view's step; none
+    without stamps (a virtual record's fates)."""
+    sc = parse_scenario(wedge_text(), "w.toml")
+    tally = TimingTally(sc)
+    trips = []
+    for k in range(30):
+        hold = 30 * MS if k % 3 == 0 else 0
+        trip = (k % 7 + 1) * MS // 4  # 0.25 .. 1.75 ms of the testbed's own
+        tally.on_fate(PacketFate(k, 2, 3, "on_time", 0, 10 * MS, "monotonic", trip + hold,
+                                 k, 0, 0, hold))  # fmt: skip
+        trips.append(trip / MS)
+    p50, p99 = tally.view().testbed_ms
+    assert (p50, p99) == (pytest.approx(np.percentile(trips, 50)),
+                          pytest.approx(np.percentile(trips, 99)))  # fmt: skip
+    assert tally.view(9).testbed_ms[1] == pytest.approx(np.percentile(trips[:10], 99))
+    assert f"**testbed latency** p50 {p50:.3g} ms, p99 {p99:.3g} ms" in render_timing(tally.view())
+    bare = TimingTally(sc)
+    bare.on_fate(PacketFate(0, 2, 3, "on_time", 0, 10 * MS, "virtual", MS, 0))
+    assert bare.view().testbed_ms is None and "testbed" not in render_timing(bare.view())
 
 
 def test_a_lockstep_run_says_lockstep_until_timing_records_come() -> None:

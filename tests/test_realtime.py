@@ -32,6 +32,7 @@ from testudo.agents.timing import (
 from testudo.analysis.hops import HOPS, hops_report, packet_hops
 from testudo.analysis.metrics import analyse, compare_table
 from testudo.analysis.reader import read_run
+from testudo.analysis.report import timing_rows
 from testudo.analysis.timing import (
     first_difference,
     measured_network,
@@ -386,6 +387,7 @@ def test_a_record_without_stamps_has_null_hops(tmp_path, capsys) -> None:
     assert {v for h in t["per_hop"] for k, v in h.items() if k != "hop"} == {None}
     assert (t["testbed_latency_ms_p50"], t["testbed_latency_ms_p99"]) == (None, None)
     assert t["cpu_ms_per_step"] is None
+    assert [r[0] for r in timing_rows({"timing": t})][:3] == ["mode", "late rate", ""]  # no hops
     f = PacketFate(4, 2, 3, "late", 100, 150, "monotonic", 190, 5, 110, 160, 30)
     h = packet_hops(f, {(3, 5): 200})
     assert (h.sender_to_proxy, h.proxy, h.hold, h.proxy_to_receiver, h.receiver_wait) == (

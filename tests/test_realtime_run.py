@@ -28,9 +28,10 @@ from test_runtime import ROOT, cli, leftovers
 from testudo.agents.delivery import Links
 from testudo.agents.realtime import run_realtime
 from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
-from testudo.analysis.hops import packet_hops
+from testudo.analysis.hops import HOPS, packet_hops
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run
+from testudo.analysis.report import timing_rows
 from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
 from testudo.api.simulate import simulate
 from testudo.frontend.realtime_summary import resolution_warning
@@ -212,7 +213,12 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     net = measured_network(rec)  # `check --run`: Theorem 1 with the network's own bursts
     assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (STEPS, 3,
                                                                                   True)  # fmt: skip
-    words = analyse(rec)["timing"]["sentences"]
+    m = analyse(rec)
+    words = m["timing"]["sentences"]
+    rows = dict(r for r in timing_rows(m) if r[0])  # the report's timing table
+    p50 = t["testbed_latency_ms_p50"]
+    assert rows["testbed latency"].startswith(f"p50 {p50:.3g} ms, p99 ")
+    assert {f"hop {h}" for h in HOPS} <= rows.keys()
     # other receivers may be named too: a loaded host makes their bursts (attack + late) > d
     assert words[0].startswith("Theorem 1 assumes bursts of at most d = 3;")
     assert f"receiver 3 saw {STEPS}" in words[0]

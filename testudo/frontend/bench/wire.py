@@ -47,7 +47,7 @@ from testudo.network.role import AliveWatch, open_client
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 HOPS = 4  # agent -> router -> proxy -> router -> agent: see docs/performance.md
-READY_S = 30.0
+READY_S = 120.0  # a helper's start-up deadline, not a pace: generous for a loaded machine
 
 
 def _payload(size: int = 160) -> bytes:
