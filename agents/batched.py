@@ -135,6 +135,21 @@ def fast_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
     return Draws(normals, uniforms, models)
 
 
+def chunk_runs(scenario: Scenario) -> int:
+    """How many runs :func:`simulate_batch` simulates at once: their draws fit in about
+    _CHUNK_BYTES. Fast draws come from one generator per such chunk.
+
+    A chunk of one run can differ from the same run in a wider chunk in the last bit in the
+    leader frame (numpy multiplies a one-row matrix by another BLAS routine), so a split of the
+    runs (testudo.api.simulate) cuts inside these chunks and leaves no piece of one run.
+    """
+    dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
+    per_model = sum(len(model_units(scenario, m)) * w for m, w in
+                    zip(scenario.attack.models, model_widths(scenario), strict=True))  # fmt: skip
+    per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario)) + per_model) * 8
+    return max(1, _CHUNK_BYTES // per_run)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class BatchResult:
     """R runs of one scenario.
@@ -203,10 +218,7 @@ def simulate_batch(
             )
     elif draws not in ("reference", "fast"):
         raise ValueError(f"draws: {draws!r} is not 'reference', 'fast' or a Draws")
-    per_model = sum(len(model_units(scenario, m)) * w for m, w in
-                    zip(scenario.attack.models, model_widths(scenario), strict=True))  # fmt: skip
-    per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario)) + per_model) * 8
-    chunk = max(1, min(runs, _CHUNK_BYTES // per_run))
+    chunk = min(runs, chunk_runs(scenario))
     engine = _Engine(scenario, leader_frame=frame == "leader")
     total, done = runs * T * n_agents, [0]
 

@@ -6,18 +6,22 @@ from sampling noise. A scenario with its own [protocol] controller (testudo.mode
 each cell on the per-agent reference loop instead (absolute frame), whose run r draws the
 agents' own streams: the same draws in every cell again. With engine "exact" every cell is
 the stationary floor of agents/exact_floor.py instead: no runs, no sampling noise.
+
+With a `mapper` (testudo.api.sweep's executor) every cell is a task, all modes at once
+(:func:`cell_floors`): a task draws the same reference streams itself (keyed by seed, run and
+agent), so the split gives the serial numbers bit for bit.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import numpy as np
 
-from testudo.agents.batched import Frame, batchable, reference_draws, simulate_batch
+from testudo.agents.batched import Draws, Frame, batchable, reference_draws, simulate_batch
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import consensus_error, finite_or_none, judge, noise_floor, offsets_of
@@ -28,6 +32,9 @@ from testudo.model.scenario import NO_ATTACK, Scenario
 
 Engine = Literal["batched", "exact"]
 ENGINES: tuple[str, ...] = ("batched", "exact")
+CellFloor = tuple[float, bool, "int | None"]  # (floor, diverged, precision lost from)
+# mapper(fn, [(task name, args), ...]) -> [fn(*args), ...] in order, called back per task
+Mapper = Callable[[Callable, list[tuple[str, tuple]]], list]
 
 
 def sweep_grid(
@@ -40,6 +47,7 @@ def sweep_grid(
     on_cell: Callable[[], None] | None = None,
     frame: Frame = "absolute",
     engine: Engine = "batched",
+    mapper: Mapper | None = None,
 ) -> dict:
     """Noise floor and divergence over (mode, alpha, d), every cell on the same draws.
 
@@ -59,7 +67,7 @@ def sweep_grid(
         )
         for (i, a), (j, d) in itertools.product(enumerate(alphas), enumerate(bursts))
     }
-    return _sweep(sc, out, modes, runs, cells, on_cell, frame, engine)
+    return _sweep(sc, out, modes, runs, cells, on_cell, frame, engine, mapper)
 
 
 def sweep_markov(
@@ -72,6 +80,7 @@ def sweep_markov(
     on_cell: Callable[[], None] | None = None,
     frame: Frame = "absolute",
     engine: Engine = "batched",
+    mapper: Mapper | None = None,
 ) -> dict:
     """The floor over Gilbert-Elliott (mean_loss, mean_burst): r = 1/mean_burst,
     p = mean_loss r / (1 - mean_loss), loss_good 0, loss_bad 1 (agents/attack_models.py).
@@ -97,7 +106,7 @@ def sweep_markov(
     out = _header(sc, runs, frame, ("mean_loss", mean_losses), ("mean_burst", mean_bursts))
     cells = {(i, j): cell(ml, mb) for (i, ml), (j, mb) in
              itertools.product(enumerate(mean_losses), enumerate(mean_bursts))}  # fmt: skip
-    return _sweep(sc, out, modes, runs, cells, on_cell, frame, engine)
+    return _sweep(sc, out, modes, runs, cells, on_cell, frame, engine, mapper)
 
 
 def _header(sc: Scenario, runs: int, frame: Frame, rows: tuple, cols: tuple) -> dict:
@@ -125,6 +134,7 @@ def _sweep(
     on_cell: Callable[[], None] | None,
     frame: Frame,
     engine: Engine = "batched",
+    mapper: Mapper | None = None,
 ) -> dict:
     """Every (row, col) cell scenario (None: infeasible), per mode, on one set of draws."""
     if engine not in ENGINES:
@@ -133,13 +143,15 @@ def _sweep(
     live = {ij: c for ij, c in cells.items() if c is not None}
     out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
     out["engine"] = engine
-    if engine == "exact":
-        return _sweep_exact(out, modes, live, shape, on_cell)
     per_agent = not (sc.controller is None and batchable(sc))
-    if per_agent and frame != "absolute":
+    if engine != "exact" and per_agent and frame != "absolute":
         raise ValueError(
             f"--frame {frame}: this scenario runs on the per-agent loop, absolute only"
         )
+    if mapper is not None:
+        return _sweep_split(out, modes, runs, live, shape, frame, engine, per_agent, mapper)
+    if engine == "exact":
+        return _sweep_exact(out, modes, live, shape, on_cell)
     draws = (
         reference_draws(next(iter(live.values())), range(runs)) if live and not per_agent else None
     )
@@ -149,17 +161,85 @@ def _sweep(
         lost = np.full(floor.shape, None, dtype=object)
         for (i, j), base_cell in live.items():
             cell = dataclasses.replace(base_cell, compensation=mode)
-            with np.errstate(over="ignore", invalid="ignore"):
-                if per_agent:
-                    ms = _reference_ms(cell, runs)
-                else:
-                    ms = simulate_batch(cell, runs, draws=draws, frame=frame).ms.mean(axis=0)
-            horizon = horizon_of(cell) if frame == "absolute" else None
-            v = judge(ms, horizon, frame)
-            floor[i, j] = noise_floor(ms[: v["valid_steps"]])
-            grew[i, j], lost[i, j] = v["diverged"], v["precision_lost_from"]
+            floor[i, j], grew[i, j], lost[i, j] = _cell_floor(cell, runs, frame, per_agent, draws)
             if on_cell is not None:
                 on_cell()
+        out["modes"][mode] = {
+            "noise_floor": [[finite_or_none(v) for v in row] for row in floor],
+            "diverged": grew.tolist(),
+            "precision_lost_from": lost.tolist(),
+        }
+    return out
+
+
+def _cell_floor(
+    cell: Scenario, runs: int, frame: Frame, per_agent: bool, draws: Draws | None
+) -> CellFloor:
+    """One cell in one mode: its floor, whether it diverged, and its precision horizon."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if per_agent:
+            ms = _reference_ms(cell, runs)
+        else:
+            ms = simulate_batch(cell, runs, draws=draws, frame=frame).ms.mean(axis=0)
+    horizon = horizon_of(cell) if frame == "absolute" else None
+    v = judge(ms, horizon, frame)
+    return noise_floor(ms[: v["valid_steps"]]), v["diverged"], v["precision_lost_from"]
+
+
+def cell_floors(
+    cell: Scenario,
+    modes: Sequence[str],
+    runs: int,
+    frame: Frame,
+    engine: Engine,
+    per_agent: bool,
+    draws_of: Scenario,
+) -> list[CellFloor]:
+    """One sweep cell as a task, every mode: the serial sweep's numbers, bit for bit.
+
+    Args:
+        cell: the cell's scenario (its attack setting).
+        modes: the compensation modes.
+        runs: Monte Carlo runs.
+        frame: "absolute" or "leader".
+        engine: "batched" or "exact".
+        per_agent: the per-agent loop (a controller of its own, deception, the detector).
+        draws_of: the scenario whose reference draws the serial sweep shares (the first live
+            cell's): drawn here again from the same streams.
+    """
+    if engine == "exact":
+        return [_exact_cell(dataclasses.replace(cell, compensation=m)) for m in modes]
+    draws = None if per_agent else reference_draws(draws_of, range(runs))
+    return [_cell_floor(dataclasses.replace(cell, compensation=m), runs, frame, per_agent, draws)
+            for m in modes]  # fmt: skip
+
+
+def _sweep_split(
+    out: dict,
+    modes: list[str],
+    runs: int,
+    live: dict[tuple[int, int], Scenario],
+    shape: tuple[int, int],
+    frame: Frame,
+    engine: Engine,
+    per_agent: bool,
+    mapper: Mapper,
+) -> dict:
+    """The sweep with one task per cell (cell_floors), run by `mapper`."""
+    if engine == "exact":
+        out["runs"] = None
+    first = next(iter(live.values()), None)
+    rk, ck = out["rows"], out["cols"]
+    jobs = [(f"{rk}={out[rk][i]:g}, {ck}={out[ck][j]:g}",
+             (cell, modes, runs, frame, engine, per_agent, first))
+            for (i, j), cell in live.items()]  # fmt: skip
+    results = dict(zip(live, mapper(cell_floors, jobs), strict=True))
+    for k, mode in enumerate(modes):
+        floor = np.full(shape, np.nan)
+        grew = np.zeros(shape, dtype=bool)
+        lost = np.full(shape, None, dtype=object)
+        for (i, j), per_mode in results.items():
+            floor[i, j], grew[i, j], lost[i, j] = per_mode[k]
         out["modes"][mode] = {
             "noise_floor": [[finite_or_none(v) for v in row] for row in floor],
             "diverged": grew.tolist(),
@@ -197,11 +277,9 @@ def _sweep_exact(
         floor = np.full(shape, np.nan)
         grew = np.zeros(shape, dtype=bool)
         for (i, j), base_cell in live.items():
-            res = exact_floor(dataclasses.replace(base_cell, compensation=mode), settle=False)
-            if res.method != "exact":
-                raise ValueError(f"--engine exact: {res.reason}")
-            floor[i, j] = np.nan if res.floor is None else res.floor
-            grew[i, j] = res.floor is None
+            floor[i, j], grew[i, j], _ = _exact_cell(
+                dataclasses.replace(base_cell, compensation=mode)
+            )
             if on_cell is not None:
                 on_cell()
         out["modes"][mode] = {
@@ -210,3 +288,11 @@ def _sweep_exact(
             "precision_lost_from": [[None] * shape[1] for _ in range(shape[0])],
         }
     return out
+
+
+def _exact_cell(cell: Scenario) -> CellFloor:
+    """One cell's exact stationary floor (NaN and diverged where there is none)."""
+    res = exact_floor(cell, settle=False)
+    if res.method != "exact":
+        raise ValueError(f"--engine exact: {res.reason}")
+    return (np.nan if res.floor is None else res.floor), res.floor is None, None

@@ -8,10 +8,17 @@ built-in protocol (9). With an unstable A it runs in the leader frame by default
 float64 horizon); in the absolute frame the steps past the precision horizon K
 (testudo.agents.precision) are reported as "precision lost from step K", and the verdict looks
 only at the steps before K.
+
+With `executor=` the runs are split into tasks (testudo.api.tasks): pieces of the runs, each
+run drawing its own streams (agents/noise.py: keyed by seed, run and agent), so the split gives
+the serial numbers bit for bit; fast draws come one generator per engine chunk, and a task is
+then one such chunk.
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from testudo.agents.batched import Frame, batchable, simulate_batch
+from testudo.agents.batched import Frame, batchable, chunk_runs, simulate_batch
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of
 from testudo.agents.precision import precision_horizon
@@ -29,6 +36,7 @@ from testudo.agents.theory import spectral_radius
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import first_difference, is_realtime, recorded_timing
 from testudo.api.results import Simulation
+from testudo.api.tasks import Task, check_executor, chunks, run_tasks
 from testudo.model.errors import ArgumentError
 from testudo.model.scenario import Scenario, load_scenario
 from testudo.network.simulated import record_realtime, record_run
@@ -91,6 +99,63 @@ def monte_carlo(
         return ms, share
 
 
+# A task holds between 2 and 256 runs, about an eighth of them (the numbers do not depend on it).
+TASK_RUNS = (2, 256, 8)
+
+
+def run_pieces(sc: Scenario, runs: int, *, fast_draws: bool = False) -> list[tuple[int, int]]:
+    """The [lo, hi) runs of each Monte Carlo task: pieces of the engine's own chunks
+    (agents/batched.chunk_runs), none of one run unless the chunk is; with fast draws the
+    chunks themselves (their generator is keyed by the chunk)."""
+    big = chunk_runs(sc)
+    lo_n, hi_n, parts = TASK_RUNS
+    size = big if fast_draws else max(lo_n, min(hi_n, math.ceil(runs / parts)))
+    out = []
+    for lo in range(0, runs, big):
+        out += [(lo + a, lo + b) for a, b in chunks(min(big, runs - lo), size)]
+    return out
+
+
+def mc_chunk(
+    sc: Scenario, lo: int, hi: int, engine: str, draws: str, frame: Frame
+) -> tuple[np.ndarray, np.ndarray]:
+    """One Monte Carlo task: [run, step] errors and [run] attacked shares of runs lo..hi-1."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if engine == "batched":
+            res = simulate_batch(sc, hi - lo, first_run=lo, draws=draws, frame=frame)  # type: ignore[arg-type]
+            return res.ms, res.attack_share
+        offsets = offsets_of(sc)
+        trs = [run_once(sc, run=r, frame=frame) for r in range(lo, hi)]
+        ms = np.array([consensus_error(tr.z, offsets) for tr in trs])
+        return ms, np.array([float(tr.attacked[:, 1:].mean()) for tr in trs])
+
+
+def split_monte_carlo(
+    sc: Scenario,
+    runs: int,
+    executor: cf.Executor,
+    *,
+    engine: Literal["batched", "reference"],
+    fast_draws: bool,
+    on_progress: Progress | None,
+    frame: Frame,
+) -> tuple[np.ndarray, np.ndarray]:
+    """monte_carlo's numbers, its runs split into tasks on `executor` (run_pieces)."""
+    pieces = run_pieces(sc, runs, fast_draws=fast_draws and engine == "batched")
+    draws = "fast" if fast_draws else "reference"
+    tasks = [Task(f"runs {lo}..{hi - 1}", mc_chunk, (sc, lo, hi, engine, draws, frame))
+             for lo, hi in pieces]  # fmt: skip
+    per_run, done = sc.run.steps * len(sc.agents), [0]
+
+    def finished(i: int) -> None:
+        done[0] += pieces[i][1] - pieces[i][0]
+        if on_progress is not None:
+            on_progress(done[0] * per_run, runs * per_run)
+
+    parts = run_tasks(tasks, executor, on_done=finished, what="simulate")
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
 def _choose(
     sc: Scenario, *, runs: int, record: Path | None, engine: str, fast_draws: bool, frame: str
 ) -> tuple[Literal["batched", "reference"], Frame]:
@@ -133,6 +198,7 @@ def simulate(
     on_progress: Progress | None = None,
     realtime: bool = False,
     fates: Path | None = None,
+    executor: cf.Executor | None = None,
 ) -> Simulation:
     """In-process Monte Carlo of the whole closed loop with attacks.
 
@@ -157,11 +223,16 @@ def simulate(
         fates: replay the fates of this real-time record (RUN.mcap): what each follower had
             at its deadline and the steps each agent missed; gives that run's states bit for
             bit (figure `fates_replay` says so, or where they differ).
+        executor: run the Monte Carlo's runs as tasks on this concurrent.futures.Executor
+            (a ProcessPoolExecutor, a Dask client's get_executor(), an MPIPoolExecutor; None:
+            serial). The numbers are the serial ones, bit for bit (docs/studies.md). A
+            recorded or real-time run is serial.
 
     Returns:
         A Simulation: `ms` (runs, steps), `attack_share` (runs,), and the figures of
         `testudo simulate --json` (`to_dict()`).
     """
+    check_executor(executor)
     sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
     if realtime or fates is not None or sc.run.realtime:
         return _realtime(sc, runs=runs, fates=fates, record=record, engine=engine, frame=frame)
@@ -174,15 +245,14 @@ def simulate(
         except OSError as e:
             raise ArgumentError(f"record: cannot make {record.parent}: {e.strerror}") from None
     t0 = time.perf_counter()
-    ms_runs, share = monte_carlo(
-        sc,
-        runs,
-        engine=chosen,
-        fast_draws=fast_draws,
-        on_progress=on_progress,
-        record=record,
-        frame=chosen_frame,
-    )
+    if executor is not None and record is None:
+        ms_runs, share = split_monte_carlo(sc, runs, executor, engine=chosen,
+                                           fast_draws=fast_draws, on_progress=on_progress,
+                                           frame=chosen_frame)  # fmt: skip
+    else:
+        ms_runs, share = monte_carlo(sc, runs, engine=chosen, fast_draws=fast_draws,
+                                     on_progress=on_progress, record=record,
+                                     frame=chosen_frame)  # fmt: skip
     elapsed = time.perf_counter() - t0
     figures = summary(sc, ms_runs, float(share.mean()), frame=chosen_frame)
     figures.update(

@@ -2,11 +2,13 @@
 
 Every cell runs on the same draws (common random numbers), so differences between cells come
 from the attack settings, not from sampling noise. The floor is the mean of the last quarter
-of the valid steps: a floor, not zero.
+of the valid steps: a floor, not zero. With `executor=` each cell is a task (all its modes),
+and the numbers are the serial ones, bit for bit (docs/studies.md).
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Literal
@@ -18,6 +20,7 @@ from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
 from testudo.api.simulate import as_scenario, resolve_frame
+from testudo.api.tasks import Task, check_executor, run_tasks
 from testudo.model.errors import ArgumentError
 from testudo.model.scenario import COMPENSATION_MODES, Scenario
 
@@ -37,6 +40,7 @@ def sweep(
     plots: Path | None = None,
     on_cell: Callable[[], None] | None = None,
     engine: Literal["batched", "exact"] = "batched",
+    executor: cf.Executor | None = None,
 ) -> Sweep:
     """The noise floor over a grid of attack settings, per compensation mode.
 
@@ -59,6 +63,10 @@ def sweep(
         engine: "batched" (a Monte Carlo per cell) or "exact" (each cell's stationary floor
             of the attacked loop, no runs; stationary Markov attacks only, see
             docs/robust-design.md).
+        executor: run each cell (all its modes) as a task on this concurrent.futures.Executor
+            (a ProcessPoolExecutor, a Dask client's get_executor(), an MPIPoolExecutor; None:
+            serial); `on_cell` is then called once per mode as each cell's task finishes. The
+            numbers are the serial ones, bit for bit.
 
     Returns:
         A Sweep: `noise_floor[mode]` (rows, cols) and the figures of `testudo sweep --json`
@@ -84,6 +92,7 @@ def sweep(
         raise ArgumentError(f"modes: {bad[0]!r} is not one of {', '.join(COMPENSATION_MODES)}")
     if runs < 1:
         raise ArgumentError(f"runs: must be at least 1, got {runs}")
+    check_executor(executor)
     sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
     own = sc.controller is not None  # its own controller: the per-agent loop, absolute
     grid = sweep_markov if markov else sweep_grid
@@ -99,6 +108,7 @@ def sweep(
             # `simulate` resolves it
             frame=resolve_frame(sc, "absolute" if own else frame, absolute=not batchable(sc)),
             engine=engine,
+            mapper=None if executor is None else _mapper(executor, len(mode_list), on_cell),
         )
     except ValueError as exc:  # an argument the engine refuses (e.g. frame)
         raise ArgumentError(f"sweep: {exc}") from None
@@ -118,3 +128,17 @@ def sweep(
         noise_floor=floors,
         diverged={m: np.array(g["diverged"], dtype=bool) for m, g in out["modes"].items()},
     )
+
+
+def _mapper(executor: cf.Executor, modes: int, on_cell: Callable[[], None] | None):
+    """agents/sweep.py's mapper: the cells as tasks on `executor`, progress per mode."""
+
+    def done(_i: int) -> None:
+        for _ in range(modes if on_cell is not None else 0):
+            on_cell()
+
+    def run(fn: Callable, jobs: list[tuple[str, tuple]]) -> list:
+        tasks = [Task(f"cell {name}", fn, args) for name, args in jobs]
+        return run_tasks(tasks, executor, on_done=done, what="sweep")
+
+    return run

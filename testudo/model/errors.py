@@ -54,3 +54,8 @@ class UsageError(TestudoError):
 class ArgumentError(TestudoError, ValueError):
     """An argument of a library function (testudo.simulate, ...) that makes no sense:
     `name: problem`, in Python's spelling (`runs=1`); the CLI respells it as its flags."""
+
+
+class StudyError(TestudoError):
+    """A task of a study (a sweep cell, a chunk of Monte Carlo runs, a design candidate) that
+    failed on its worker twice: `study: task NAME failed twice: error`."""
