@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +52,9 @@ from testudo.agents.exact_floor import exact_floor
 from testudo.agents.theory import SCHUR_MARGIN, closed_loop_matrix, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.scenario import Scenario, parse_scenario
+
+# mapper(fn, [(task name, args), ...]) -> [fn(*args), ...] in order (testudo.api.tasks)
+Mapper = Callable[[Callable, list[tuple[str, tuple]]], list]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -335,6 +338,7 @@ def design_attack_aware(
     restarts: int = 2,
     maxiter: int = 400,
     objective: str = "growth",
+    mapper: Mapper | None = None,
 ) -> RobustDesign:
     """Minimise the exact attacked growth (or floor) over per-follower gains, group by group.
 
@@ -345,6 +349,11 @@ def design_attack_aware(
         maxiter: iterations per Nelder-Mead run and gain entry.
         objective: "growth" (the noise-free loop's mean-square growth) or "floor" (the exact
             stationary floor of the noisy loop, agents/exact_floor.py; groups from upstream).
+        mapper: with the growth objective, run each group's search as a task: mapper(fn,
+            [(name, args), ...]) -> [fn(*args), ...] in order. A group's growth depends on its
+            own gains only, so every candidate group is searched at once and the serial walk
+            below then takes the same results: the same gains, bit for bit. The floor objective
+            sees the upstream gains, so its groups stay one after the other.
     """
     if objective not in ("growth", "floor"):
         raise ValueError(f"objective: {objective!r} is not 'growth' or 'floor'")
@@ -353,9 +362,8 @@ def design_attack_aware(
         start = design_common_gain(scenario).gains
     start = [np.array(G, dtype=float) for G in start]
     gains = list(start)
-    m, n = loop.m, loop.n
     solved: dict[tuple, np.ndarray] = {}
-    count = [0]
+    count = 0
     start_growth = {g: group_growth(loop.system(start, g)) for g in loop.groups}
     worst = 0.0  # the slowest group optimised so far sets the loop's rate
     # Worst groups first; a group already faster than that keeps its start gains (pushing it
@@ -365,6 +373,12 @@ def design_attack_aware(
         sorted(loop.groups, key=lambda g: -start_growth[g]) if objective == "growth"
         else list(loop.groups)
     )  # fmt: skip
+    ahead: dict[tuple, tuple] = {}  # (key, start gains) -> a search done as a task
+    if mapper is not None and objective == "growth":
+        todo = {(_group_key(loop, g), _start_key(start, g)): g for g in reversed(order)}
+        jobs = [(f"group {[i + 1 for i in g]}", (scenario, loop, start, g, restarts, maxiter,
+                 objective)) for g in todo.values()]  # fmt: skip
+        ahead = dict(zip(todo, mapper(search_group, jobs), strict=True))
     for group in order:
         key = _group_key(loop, group)
         if objective == "growth" and start_growth[group] <= worst:
@@ -373,46 +387,14 @@ def design_attack_aware(
             for k, i in enumerate(group):
                 gains[i] = solved[key][k]
             continue
-
-        def unpack(x: np.ndarray, group=group) -> list[np.ndarray]:
-            out = list(gains)
-            for k, i in enumerate(group):
-                out[i] = x[k * m * n : (k + 1) * m * n].reshape(m, n)
-            return out
-
-        def cost(x: np.ndarray, group=group) -> float:
-            count[0] += 1
-            trial = unpack(x)
-            rho = loop.group_rho(trial, group)
-            if not rho < 1 - 1e-6:  # Theorem 1 as a constraint (and NaN-safe)
-                return 10.0 + min(rho, 1e6)
-            try:
-                if objective == "floor":
-                    return floor_cost(scenario, trial)
-                return group_growth(loop.system(trial, group))
-            except (np.linalg.LinAlgError, scipy.sparse.linalg.ArpackError):
-                return 20.0
-
-        x = np.concatenate([gains[i].ravel() for i in group])
-        best = cost(x)
-        for _ in range(restarts + 1):
-            res = scipy.optimize.minimize(
-                cost,
-                x,
-                method="Nelder-Mead",
-                options={
-                    "maxiter": maxiter * len(x),
-                    "xatol": 1e-7,
-                    "fatol": 1e-10,
-                    "adaptive": True,
-                },
-            )
-            if res.fun < best:
-                x, best = res.x, float(res.fun)
-        new = unpack(x)
-        for i in group:
-            gains[i] = new[i]
-        solved[key] = [new[i] for i in group]
+        found = ahead.get((key, _start_key(gains, group)))
+        if found is None:
+            found = search_group(scenario, loop, gains, group, restarts, maxiter, objective)
+        new, best, evaluations = found
+        count += evaluations
+        for k, i in enumerate(group):
+            gains[i] = new[k]
+        solved[key] = list(new)
         worst = max(worst, best)
     gains = [np.array([[float(format(v, ".8g")) for v in r] for r in G]) for G in gains]
     per_group = tuple(group_growth(loop.system(gains, g)) for g in loop.groups)
@@ -429,11 +411,63 @@ def design_attack_aware(
         rho_closed_loop=loop.rho_closed_loop(gains),
         groups=tuple(tuple(i + 1 for i in g) for g in loop.groups),
         group_ms_growth=per_group,
-        evaluations=count[0],
+        evaluations=count,
         objective=objective,
         floor=floors[0],
         start_floor=floors[1],
     )
+
+
+def _start_key(gains: Sequence[np.ndarray], group: Sequence[int]) -> tuple:
+    return tuple(np.asarray(gains[i]).tobytes() for i in group)
+
+
+def search_group(
+    scenario: Scenario,
+    loop: AttackedLoop,
+    gains: Sequence[np.ndarray],
+    group: Sequence[int],
+    restarts: int,
+    maxiter: int,
+    objective: str,
+) -> tuple[list[np.ndarray], float, int]:
+    """Nelder-Mead over one group's gains from `gains` (the others fixed): the group's new
+    gains, the best cost and the number of cost evaluations (a task of the design)."""
+    m, n = loop.m, loop.n
+    count = [0]
+
+    def unpack(x: np.ndarray) -> list[np.ndarray]:
+        out = list(gains)
+        for k, i in enumerate(group):
+            out[i] = x[k * m * n : (k + 1) * m * n].reshape(m, n)
+        return out
+
+    def cost(x: np.ndarray) -> float:
+        count[0] += 1
+        trial = unpack(x)
+        rho = loop.group_rho(trial, group)
+        if not rho < 1 - 1e-6:  # Theorem 1 as a constraint (and NaN-safe)
+            return 10.0 + min(rho, 1e6)
+        try:
+            if objective == "floor":
+                return floor_cost(scenario, trial)
+            return group_growth(loop.system(trial, group))
+        except (np.linalg.LinAlgError, scipy.sparse.linalg.ArpackError):
+            return 20.0
+
+    x = np.concatenate([np.asarray(gains[i]).ravel() for i in group])
+    best = cost(x)
+    for _ in range(restarts + 1):
+        res = scipy.optimize.minimize(
+            cost,
+            x,
+            method="Nelder-Mead",
+            options={"maxiter": maxiter * len(x), "xatol": 1e-7, "fatol": 1e-10, "adaptive": True},
+        )
+        if res.fun < best:
+            x, best = res.x, float(res.fun)
+    new = unpack(x)
+    return [new[i] for i in group], best, count[0]
 
 
 def with_gains(scenario: Scenario, gains: Sequence[np.ndarray]) -> Scenario:

@@ -230,7 +230,7 @@ def _sweep_split(
         out["runs"] = None
     first = next(iter(live.values()), None)
     rk, ck = out["rows"], out["cols"]
-    jobs = [(f"{rk}={out[rk][i]:g}, {ck}={out[ck][j]:g}",
+    jobs = [(f"cell {rk}={out[rk][i]:g}, {ck}={out[ck][j]:g}",
              (cell, modes, runs, frame, engine, per_agent, first))
             for (i, j), cell in live.items()]  # fmt: skip
     results = dict(zip(live, mapper(cell_floors, jobs), strict=True))

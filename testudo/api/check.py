@@ -8,6 +8,7 @@ the float64 precision horizon and the chi2 detector's false-alarm rates.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import dataclasses
 from pathlib import Path
 from typing import Literal
@@ -28,6 +29,7 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
 from testudo.api.simulate import as_scenario, resolve_frame
+from testudo.api.tasks import check_executor, task_mapper
 from testudo.model.errors import ArgumentError
 from testudo.model.scenario import Scenario
 
@@ -103,6 +105,7 @@ def design(
     frame: Literal["auto", "absolute", "leader"] = "auto",
     write: Path | None = None,
     objective: Literal["growth", "floor"] = "growth",
+    executor: cf.Executor | None = None,
 ) -> Design:
     """Gains that make A_x of Theorem 1 Schur: one common gain for all followers, or with
     `attacks` per-follower gains minimising the exact mean-square growth under the file's
@@ -119,13 +122,20 @@ def design(
         objective: with `attacks`, what the gains minimise: "growth" (the noise-free loop's
             exact mean-square growth) or "floor" (the exact stationary noise floor under the
             attack; figures floor_exact, start_floor_exact).
+        executor: with `attacks` and the growth objective, search each follower group's
+            gains as a task on this concurrent.futures.Executor (a ProcessPoolExecutor, a Dask
+            client's get_executor(), an MPIPoolExecutor; None: serial); the same gains, bit
+            for bit. The common gain and the floor objective are one search: serial.
 
     Returns:
         A Design: `gains` (followers, m, n), `ok`, and the figures of `testudo design --json`.
     """
+    check_executor(executor)
     sc = as_scenario(scenario)
     if attacks:
-        return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame), objective=objective)
+        mapper = None if executor is None else task_mapper(executor, "design")
+        return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame),
+                               objective=objective, mapper=mapper)  # fmt: skip
     res = design_common_gain(sc)
     out = res.to_json()
     if res.consensusable and write is not None:
@@ -165,7 +175,7 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
 
 
 def _design_attacks(
-    sc: Scenario, *, write: Path | None, frame: Frame, objective: str = "growth"
+    sc: Scenario, *, write: Path | None, frame: Frame, objective: str = "growth", mapper=None
 ) -> Design:
     if sc.attack.probability <= 0 and not sc.attack.markov:
         raise ArgumentError(
@@ -173,7 +183,7 @@ def _design_attacks(
             "[[attack.markov]] model"
         )
     try:
-        res = design_attack_aware(sc, objective=objective)
+        res = design_attack_aware(sc, objective=objective, mapper=mapper)
     except ValueError as exc:
         raise ArgumentError(f"attacks: {exc}") from exc
     out = res.to_json()

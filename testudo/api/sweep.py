@@ -20,7 +20,7 @@ from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
 from testudo.api.simulate import as_scenario, resolve_frame
-from testudo.api.tasks import Task, check_executor, run_tasks
+from testudo.api.tasks import check_executor, task_mapper
 from testudo.model.errors import ArgumentError
 from testudo.model.scenario import COMPENSATION_MODES, Scenario
 
@@ -131,14 +131,10 @@ def sweep(
 
 
 def _mapper(executor: cf.Executor, modes: int, on_cell: Callable[[], None] | None):
-    """agents/sweep.py's mapper: the cells as tasks on `executor`, progress per mode."""
+    """agents/sweep.py's mapper: the cells as tasks on `executor`, progress once per mode."""
 
     def done(_i: int) -> None:
         for _ in range(modes if on_cell is not None else 0):
             on_cell()
 
-    def run(fn: Callable, jobs: list[tuple[str, tuple]]) -> list:
-        tasks = [Task(f"cell {name}", fn, args) for name, args in jobs]
-        return run_tasks(tasks, executor, on_done=done, what="sweep")
-
-    return run
+    return task_mapper(executor, "sweep", done)

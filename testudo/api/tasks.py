@@ -112,6 +112,19 @@ def run_tasks(
     return results
 
 
+def task_mapper(
+    executor: cf.Executor, what: str, on_done: Callable[[int], None] | None = None
+) -> Callable[[Callable, list[tuple[str, tuple]]], list]:
+    """The `mapper` the agents layer takes (agents/sweep.py, agents/robust_design.py):
+    mapper(fn, [(name, args), ...]) runs each as a Task on `executor`, results in order."""
+
+    def run(fn: Callable, jobs: list[tuple[str, tuple]]) -> list:
+        tasks = [Task(name, fn, args) for name, args in jobs]
+        return run_tasks(tasks, executor, on_done=on_done, what=what)
+
+    return run
+
+
 def _submit(executor: cf.Executor, task: Task) -> cf.Future:
     """executor.submit, or a failed future when the executor refuses (a broken pool)."""
     try:

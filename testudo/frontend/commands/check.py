@@ -13,6 +13,7 @@ from testudo.agents import attack_theory
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
+from testudo.api.tasks import open_executor
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
 from testudo.model.messages import json_text
 
@@ -168,6 +169,8 @@ def design(
     attacks: bool = False,
     frame: Literal["auto", "absolute", "leader"] = "auto",
     objective: Literal["growth", "floor"] = "growth",
+    workers: int | None = None,
+    dask: str | None = None,
 ) -> int:
     """One common controller gain for all followers that makes A_x of Theorem 1 Schur.
 
@@ -187,11 +190,14 @@ def design(
         objective: with --attacks, what the gains minimise: "growth" (the noise-free loop's
             exact mean-square growth) or "floor" (the exact stationary noise floor under the
             attack; JSON keys floor_exact, start_floor_exact).
+        workers: with --attacks, search each follower group's gains on N local processes (0:
+            every core); the same gains, bit for bit (docs/studies.md).
+        dask: with --attacks, search them on the Dask scheduler at this address
+            (tcp://HOST:PORT; needs `pip install testudo[dask]`).
     """
-    with as_flags():
-        result = design_gains(
-            scenario, attacks=attacks, frame=frame, write=write, objective=objective
-        )
+    with as_flags(), open_executor(workers, dask) as executor:
+        result = design_gains(scenario, attacks=attacks, frame=frame, write=write,
+                              objective=objective, executor=executor)  # fmt: skip
     out, sc, res = result.to_dict(), result.scenario, result.result
     if attacks:
         return _print_attacks(out, sc, res, json=json, write=write)

@@ -14,6 +14,7 @@ from rich.table import Table
 from testudo.agents.measures import windows
 from testudo.api.simulate import controller_note, resolve_frame
 from testudo.api.simulate import simulate as simulate_scenario
+from testudo.api.tasks import open_executor
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
 from testudo.model.messages import json_text
 from testudo.model.scenario import Scenario, load_scenario
@@ -35,6 +36,8 @@ def simulate(
     frame: Literal["auto", "absolute", "leader"] = "auto",
     realtime: bool = False,
     fates: Path | None = None,
+    workers: int | None = None,
+    dask: str | None = None,
 ) -> int:
     """In-process Monte Carlo of the whole closed loop with attacks.
 
@@ -58,8 +61,12 @@ def simulate(
         fates: replay the fates of this real-time record (RUN.mcap): what each follower had
             at its deadline and the steps each agent missed; gives that run's states bit for
             bit.
+        workers: run the study's tasks on N local processes (0: every core); the numbers are
+            the serial ones, bit for bit (docs/studies.md).
+        dask: run the study's tasks on the Dask scheduler at this address (tcp://HOST:PORT;
+            needs `pip install testudo[dask]`).
     """
-    with as_flags():
+    with as_flags(), open_executor(workers, dask) as executor:
         sc = load_scenario(scenario) if runs >= 1 else None
         if sc is not None and sc.controller is not None:
             print(controller_note(sc, engine, frame), file=sys.stderr, flush=True)
@@ -78,6 +85,7 @@ def simulate(
                 on_progress=lambda done, total: bar.update(task, completed=done, total=total),
                 realtime=realtime,
                 fates=fates,
+                executor=executor,
             )
     if json:
         print(json_text(result.to_dict()))

@@ -13,6 +13,7 @@ from rich.table import Table
 
 from testudo.api.simulate import controller_note
 from testudo.api.sweep import sweep as sweep_grid
+from testudo.api.tasks import open_executor
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
 from testudo.model.errors import UsageError
 from testudo.model.messages import json_text
@@ -77,6 +78,8 @@ def sweep(
     mean_loss: str | None = None,
     mean_burst: str = "1,2,4,8",
     engine: Literal["batched", "exact"] = "batched",
+    workers: int | None = None,
+    dask: str | None = None,
 ) -> int:
     """The noise floor over a grid of attack settings, per compensation mode: where the
     formation breaks.
@@ -101,6 +104,10 @@ def sweep(
         engine: "batched" (a Monte Carlo per cell) or "exact" (each cell's stationary floor
             of the attacked loop, no runs; stationary Markov attacks only, see
             docs/robust-design.md).
+        workers: run the cells on N local processes (0: every core); the numbers are
+            the serial ones, bit for bit (docs/studies.md).
+        dask: run the cells on the Dask scheduler at this address (tcp://HOST:PORT;
+            needs `pip install testudo[dask]`).
     """
     markov = mean_loss is not None
     if markov:
@@ -109,7 +116,7 @@ def sweep(
             raise UsageError(f"--mean-loss: rates must be below 1, got {mean_loss!r}")
     else:
         alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
-    with as_flags():
+    with as_flags(), open_executor(workers, dask) as executor:
         sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
         if sc.controller is not None:
             print(controller_note(sc, "auto", frame), file=sys.stderr, flush=True)
@@ -128,6 +135,7 @@ def sweep(
                 plots=plots,
                 on_cell=lambda: bar.advance(task),
                 engine=engine,
+                executor=executor,
             )
     if json:
         print(json_text(result.to_dict()))
