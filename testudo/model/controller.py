@@ -26,6 +26,8 @@ import hashlib
 import importlib
 import inspect
 import math
+import os
+import socket
 import sys
 import types
 from collections.abc import Mapping
@@ -178,6 +180,37 @@ class ControllerSpec:
     @property
     def is_file(self) -> bool:
         return _split(self.ref)[0].endswith(".py")
+
+    def __reduce__(self) -> tuple:
+        """A file's controller travels by its source, as to an agent on another host: the
+        process that unpickles it (a worker of a study, testudo.api.tasks) runs that text
+        again (:func:`spec_from_source`); a module's travels by reference."""
+        if not (self.is_file and self.source):
+            return (ControllerSpec, (self.ref, self.cls, self.params, self.source,
+                                     self.source_name))  # fmt: skip
+        file = getattr(sys.modules.get(self.cls.__module__), "__file__", None) or self.source_name
+        params = tuple((k, _thawed(v)) for k, v in self.params)
+        where = (file, self.ref, self.cls.__qualname__, params, self.source, self.source_name)
+        return (spec_from_source, where)
+
+
+def spec_from_source(
+    file: str, ref: str, qualname: str, params: tuple, source: str, source_name: str
+) -> ControllerSpec:
+    """A ControllerSpec sent to another process, its file's module run again from `source`;
+    a failure is one ScenarioError line naming this worker (host and pid) and the file."""
+    try:
+        module = _module_from_source(Path(file), source)
+        cls = module
+        for part in qualname.split("."):
+            cls = getattr(cls, part)
+    except Exception as exc:
+        raise ScenarioError(
+            f"worker {socket.gethostname()} (pid {os.getpid()}): {file}: the controller fails "
+            f"to load there: {_one_line(exc)}"
+        ) from None
+    frozen = tuple((k, _frozen(v)) for k, v in params)
+    return ControllerSpec(ref, cls, frozen, source, source_name)  # type: ignore[arg-type]
 
 
 def describe(spec: ControllerSpec | None) -> str:

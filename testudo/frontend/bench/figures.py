@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime
+from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime, studies
 from testudo.frontend.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
@@ -27,6 +27,8 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "mc_agent_steps_per_s": ("Monte Carlo", monte_carlo.agent_steps_per_s),
     "mc_speedup_vs_loop": ("Monte Carlo", monte_carlo.speedup_vs_loop),
     "mc_1000x7x1000_s": ("Monte Carlo", monte_carlo.target_case_seconds),
+    "sweep_workers_speedup": ("studies on 2 workers", studies.sweep_workers_speedup),
+    "mc_workers_speedup": ("studies on 2 workers", studies.mc_workers_speedup),
     "floor_exact_s": ("noise floor", noise_floor.floor_exact_s),
     "floor_mc_s": ("noise floor", noise_floor.floor_mc_s),
     "lockstep_steps_per_s": ("lockstep", runtime.lockstep_steps_per_s),
