@@ -1,0 +1,201 @@
+"""The worst attacker within the burst bound (agents/worst_case.py, agents/path_complete.py)
+against independent computations: every admissible periodic schedule enumerated by brute
+force on small loops, the attack-free spectral radii of Theorem 1 at d = 0, the certificate's
+own promise on every product, and the random attacker's exact mean-square growth."""
+
+from __future__ import annotations
+
+import itertools
+import sys
+
+import numpy as np
+import pytest
+
+import testudo
+from testudo.agents import path_complete
+from testudo.agents.exact_floor import attack_units, closure_system, exact_floor
+from testudo.agents.theory import check_theorem1, steady_state_kalman
+from testudo.agents.transform import DelayFreeTransform
+from testudo.agents.worst_case import (
+    WorstCaseError,
+    support_scenario,
+    worst_case,
+)
+
+SEED = 3  # the random switched systems of the certificate's test
+
+
+def small(followers: int, d: int, *, comp: str = "predict", targets=None, scope="receiver",
+          a: float = 1.05, gains=(0.5, 1.0, 0.7)) -> testudo.Scenario:  # fmt: skip
+    """A chain 0 -> 1 -> ... with 2 -> 1 reporting back: scalar agents, no delays."""
+    edges = [[k, k + 1] for k in range(followers)] + [[2, 1]]
+    attack = {"probability": 0.5, "max_burst": d, "scope": scope}
+    if targets is not None:
+        attack["targets"] = targets
+    return testudo.Scenario.from_arrays(
+        A=[[a]], B=[[1.0]], C=[[1.0]], Q=[[1e-3]], R=[[1e-3]], leader_x0=[0.0],
+        follower_x0=[[1.0 + k] for k in range(followers)],
+        gains=[[[g]] for g in gains[:followers]], edges=edges, attack=attack,
+        protocol={"compensation": comp},
+    )  # fmt: skip
+
+
+def admissible(p: int, d: int) -> np.ndarray:
+    """[sequence, step] run lengths of every binary sequence of period p whose bursts,
+    repeated, are at most d (the run length r_t: attacked steps in a row ending at t)."""
+    out = []
+    for bits in itertools.product((0, 1), repeat=p):
+        if all(bits):
+            continue
+        twice = bits + bits
+        r, runs = 0, []
+        for b in twice:
+            r = r + 1 if b else 0
+            runs.append(r)
+        if max(runs) <= d:
+            out.append(runs[p:])
+    return np.array(out, dtype=np.int64).reshape(-1, p)
+
+
+def brute_force(sc: testudo.Scenario, L: int) -> float:
+    """The best rho(product)^(1/p) over every admissible periodic schedule of period p <= L,
+    on the whole loop's jump matrices (no search, no blocks, no graph); one schedule per
+    rotation class (rho is the same for every rotation)."""
+    sup = support_scenario(sc)
+    dyn = sup.dynamics
+    K, _ = steady_state_kalman(np.array(dyn.A), DelayFreeTransform(dyn).C_bar,
+                               np.array(dyn.Q), np.array(dyn.R))  # fmt: skip
+    M = closure_system(sup, tuple(range(1, sup.n_followers + 1)), K).M
+    units = attack_units(sup)
+    sizes = [len(u.chain.hit) for u in units]
+    best = 0.0
+    for p in range(1, L + 1):
+        per = admissible(p, sc.attack.max_burst)
+        grids = np.meshgrid(*[np.arange(len(per))] * len(units), indexing="ij")
+        runs = [per[g.ravel()] for g in grids]  # per unit [schedule, step]
+        symbol = sum((r > 0).astype(np.int64) << k for k, r in enumerate(runs))
+        base = 2 ** len(units)
+        code = [sum(np.roll(symbol, -s, axis=1)[:, t] * base ** (p - 1 - t) for t in range(p))
+                for s in range(p)]  # fmt: skip
+        first = code[0] == np.min(code, axis=0)  # the least rotation of its class
+        modes = np.ravel_multi_index([r[first] for r in runs], sizes)  # [schedule, step]
+        prod = np.broadcast_to(np.eye(M.shape[1]), (len(modes), *M.shape[1:])).copy()
+        for t in range(p):
+            prod = M[modes[:, t]] @ prod
+        best = max(best, float(np.abs(np.linalg.eigvals(prod)).max() ** (1 / p)))
+    return best
+
+
+def replay_rate(sc: testudo.Scenario, witness: dict) -> float:
+    """rho(product)^(1/period) of the witness schedule on the whole loop's jump matrices."""
+    sup = support_scenario(sc)
+    dyn = sup.dynamics
+    K, _ = steady_state_kalman(np.array(dyn.A), DelayFreeTransform(dyn).C_bar,
+                               np.array(dyn.Q), np.array(dyn.R))  # fmt: skip
+    M = closure_system(sup, tuple(range(1, sup.n_followers + 1)), K).M
+    units = attack_units(sup)
+    p = witness["period"]
+    hit = {(row["receiver"],): set(row["steps"]) for row in witness["attacked"]}
+    runs = []
+    for u in units:
+        steps = hit.get((u.edges[0][0],), set())
+        r, seq = 0, []
+        for t in range(2 * p):
+            r = r + 1 if t % p in steps else 0
+            seq.append(r)
+        runs.append(seq[p:])
+    prod = np.eye(M.shape[1])
+    for t in range(p):
+        prod = (
+            M[np.ravel_multi_index([r[t] for r in runs], [len(u.chain.hit) for u in units])] @ prod
+        )
+    return float(np.abs(np.linalg.eigvals(prod)).max() ** (1 / p))
+
+
+BROKEN = (0.6, 1.0, 0.5)  # with a = 1.2: Theorem 1 holds, the random attacker decays
+CASES = [  # followers, d, compensation, targets, L, a, gains
+    (2, 1, "predict", None, 12, 1.05, (0.5, 1.0)),
+    (2, 1, "hold", None, 12, 1.2, BROKEN),
+    (2, 1, "none", None, 12, 0.9, (0.5, 1.0)),
+    (2, 2, "predict", None, 10, 1.2, BROKEN),
+    (2, 3, "predict", None, 10, 1.05, (0.5, 1.0)),
+    (3, 1, "predict", [1, 3], 12, 1.2, BROKEN),
+    (3, 2, "hold", [2, 3], 10, 1.05, (0.5, 1.0, 0.7)),
+    (3, 3, "predict", [2], 12, 1.2, BROKEN),
+]
+
+
+@pytest.mark.parametrize(("followers", "d", "comp", "targets", "L", "a", "gains"), CASES)
+def test_bounds_against_every_admissible_schedule(followers, d, comp, targets, L, a, gains):
+    sc = small(followers, d, comp=comp, targets=targets, a=a, gains=gains)
+    wc = worst_case(sc, cycle_length=L)
+    best = brute_force(sc, L)
+    assert wc.cycle_length_max == L
+    assert wc.rho_low == pytest.approx(best, rel=1e-9)
+    assert wc.rho_up >= wc.rho_low
+    assert replay_rate(sc, wc.witness.to_dict()) == pytest.approx(wc.rho_low, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["paper-example-1-robust", "formation-wedge"])
+def test_no_attack_gives_the_attack_free_spectral_radius(name):
+    sc = testudo.load_scenario(name).replace(attack={"max_burst": 0})
+    th = check_theorem1(sc)
+    wc = worst_case(sc)
+    expected = max(th.rho_closed_loop, th.rho_observer)
+    assert wc.rho_low == pytest.approx(expected, abs=1e-9)
+    assert wc.rho_up == pytest.approx(expected, abs=1e-9)
+    assert wc.method_up == "exact" and wc.modes == 1
+
+
+def test_the_certificate_bounds_every_product():
+    """||R_v P R_u^-1|| <= gamma per step, so ||product|| <= ||R_end^-1|| gamma^L ||R_start||
+    along every walk of the graph (here all walks of length 8 of a 3-node cycle graph)."""
+    rng = np.random.default_rng(SEED)
+    M = rng.standard_normal((3, 3, 3)) * 0.5
+    G = np.array([[1, 1, 0], [0, 0, 1], [1, 0, 1]], dtype=bool)
+    cert, note = path_complete.certify(M, G, 0.0, float(np.linalg.norm(M, 2, axis=(1, 2)).max()))
+    assert cert is not None, note
+    assert path_complete.certified_gamma(M, G, cert.R) == pytest.approx(cert.gamma)
+    L = 8
+    for walk in itertools.product(range(3), repeat=L + 1):
+        if not all(G[a, b] for a, b in itertools.pairwise(walk)):
+            continue
+        prod = np.eye(3)
+        for v in walk[:-1]:
+            prod = M[v] @ prod
+        R0, R1 = cert.R[walk[0]], cert.R[walk[-1]]
+        bound = np.linalg.norm(np.linalg.inv(R1), 2) * cert.gamma**L * np.linalg.norm(R0, 2)
+        assert np.linalg.norm(prod, 2) <= bound * (1 + 1e-9)
+
+
+def test_a_missing_solver_names_the_extra_and_the_lower_bound_still_runs(monkeypatch):
+    sc = small(2, 1)
+    with_sdp = worst_case(sc)
+    monkeypatch.setitem(sys.modules, "cvxpy", None)  # import cvxpy raises ImportError
+    without = worst_case(sc)
+    assert "testudo[worst-case]" in without.note and without.method_up == "norms"
+    assert without.rho_low == pytest.approx(with_sdp.rho_low, rel=1e-12)
+    assert without.rho_up >= without.rho_low
+
+
+def test_unbounded_and_oversized_attacks_are_refused_in_one_line(monkeypatch):
+    sc = small(2, 1)
+    windowed = sc.replace(attack={"windows": [{"agents": [1], "start": 3, "stop": 9}]})
+    with pytest.raises(WorstCaseError, match=r"^the worst case is unbounded: attack.windows"):
+        worst_case(windowed)
+    monkeypatch.setattr("testudo.agents.worst_case.MAX_MODES", 2)
+    with pytest.raises(WorstCaseError, match=r"4 modes \(limit 2\) and \d+ states \(limit"):
+        worst_case(sc)
+
+
+def test_mean_square_instability_has_an_admissible_path():
+    """Where the random attacker is mean-square unstable, some admissible schedule grows: the
+    MJLS's E||x||^2 averages ||product x||^2 over admissible walks, so rho_up >= sqrt(growth)
+    always, and here the search finds the growing cycle (rho_low >= 1)."""
+    sc = small(2, 2, a=1.2, gains=(0.4, 1.0))
+    growth = exact_floor(sc, settle=False).ms_growth
+    assert check_theorem1(sc).schur and growth >= 1
+    wc = worst_case(sc)
+    assert wc.rho_low >= 1 and wc.kind == "broken"
+    assert wc.rho_up >= np.sqrt(growth) * (1 - 1e-9)
+    assert wc.bernoulli_growth == pytest.approx(np.sqrt(growth))
