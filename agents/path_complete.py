@@ -52,6 +52,22 @@ def certified_gamma(M: np.ndarray, G: np.ndarray, R: np.ndarray) -> float:
     return float(np.linalg.norm(E, 2, axis=(1, 2)).max())
 
 
+def lift(M: np.ndarray, G: np.ndarray, memory: int) -> tuple[np.ndarray, np.ndarray]:
+    """The graph of memory m: its nodes the walks (u_1 .. u_m) of G, with M_u1, and
+    (u_1 .. u_m) -> (u_2 .. u_m, v) where G[u_m, v]. A Lyapunov function per walk is
+    path-complete for the same constraint and at least as tight as one per node (it may
+    ignore all but u_1): the bound tends to the CJSR as m grows (Philippe et al. 2016)."""
+    walks = [(u,) for u in range(len(M))]
+    for _ in range(memory - 1):
+        walks = [(*w, int(v)) for w in walks for v in np.flatnonzero(G[w[-1]])]
+    index = {w: i for i, w in enumerate(walks)}
+    Gm = np.zeros((len(walks), len(walks)), dtype=bool)
+    for i, w in enumerate(walks):
+        for v in np.flatnonzero(G[w[-1]]):
+            Gm[i, index[(*w[1:], int(v))]] = True
+    return M[[w[0] for w in walks]], Gm
+
+
 def size_problem(M: np.ndarray) -> str | None:
     """Why the SDP is too large for `M` [node, k, k] (None: it is not)."""
     N, k = M.shape[:2]
@@ -62,7 +78,15 @@ def size_problem(M: np.ndarray) -> str | None:
     return None
 
 
-def certify(M: np.ndarray, G: np.ndarray, lo: float, hi: float) -> tuple[Certificate | None, str]:
+def certify(
+    M: np.ndarray,
+    G: np.ndarray,
+    lo: float,
+    hi: float,
+    *,
+    first: float | None = None,
+    max_steps: int = MAX_STEPS,
+) -> tuple[Certificate | None, str]:
     """The smallest gamma in [lo, hi] the LMIs certify, by bisection: (certificate or None,
     a note saying why none: no solver, too large, or no gamma below hi found).
 
@@ -71,6 +95,8 @@ def certify(M: np.ndarray, G: np.ndarray, lo: float, hi: float) -> tuple[Certifi
         G: [node, node] bool, G[u, v]: v may follow u.
         lo: a lower bound on the CJSR (the bisection's start).
         hi: an upper bound already known (the norms').
+        first: the gamma tried first (default: just above lo).
+        max_steps: the most SDPs solved.
     """
     too_big = size_problem(M)
     if too_big is not None:
@@ -95,8 +121,10 @@ def certify(M: np.ndarray, G: np.ndarray, lo: float, hi: float) -> tuple[Certifi
     best: Certificate | None = None
     lo, hi0 = max(lo, 0.0), hi
     steps = 0
-    while steps < MAX_STEPS and hi - lo > TOLERANCE * hi:
-        g = (lo + hi) / 2 if steps or lo <= 0 else min(hi, lo * (1 + 10 * TOLERANCE))
+    if first is None and lo > 0:
+        first = min(hi, lo * (1 + 10 * TOLERANCE))
+    while steps < max_steps and hi - lo > TOLERANCE * hi:
+        g = first if not steps and first is not None and lo < first < hi else (lo + hi) / 2
         g2.value = (g / scale) ** 2
         steps += 1
         R = _solve(prob, P, cp)

@@ -63,6 +63,7 @@ from testudo.model.scenario import Scenario
 CYCLE_LENGTH = 12  # L: the longest closed walk the lower bound searches
 MAX_ENTRIES = 10_000_000  # matrix entries of the open prefixes one level may hold (80 MB)
 NORM_PRODUCTS = 200_000  # walks the norm bound may enumerate (it picks its L from this)
+LIFTED_STEPS = 4  # SDPs of the memory-2 graph, first at gamma just below 1 (the verdict)
 FIRST_SEARCH = 6  # the short search whose best cycle starts the SDP's bisection
 PRUNE_SLACK = 1e-12  # a prefix is kept when its bound is within this of the best cycle
 
@@ -356,6 +357,12 @@ def block_bounds(b: Block, L: int = CYCLE_LENGTH, *, sdp: bool = True) -> BlockB
         cert, note = path_complete.certify(b.M, b.G, low, up)
     if cert is not None and cert.gamma <= up:
         up, method, R, gamma = cert.gamma, "sdp", cert.R, cert.gamma
+        if low < 1 <= up:  # undecided: the graph of memory 2 is tighter (and larger)
+            Ml, Gl = path_complete.lift(b.M, b.G, 2)
+            lifted, _ = path_complete.certify(Ml, Gl, low, up, first=1 - 1e-6,
+                                              max_steps=LIFTED_STEPS)  # fmt: skip
+            if lifted is not None and lifted.gamma < up:
+                up = lifted.gamma  # its node norms are per walk: the search keeps R
     if L > FIRST_SEARCH:
         low, cycle, searched = lower_bound(b, R, gamma, L)
     return BlockBounds(low, max(up, low), method, cycle, searched, note)

@@ -6,6 +6,7 @@ own promise on every product, and the random attacker's exact mean-square growth
 from __future__ import annotations
 
 import itertools
+import json
 import sys
 
 import numpy as np
@@ -21,6 +22,7 @@ from testudo.agents.worst_case import (
     support_scenario,
     worst_case,
 )
+from testudo.frontend.cli import main
 
 SEED = 3  # the random switched systems of the certificate's test
 
@@ -199,3 +201,33 @@ def test_mean_square_instability_has_an_admissible_path():
     assert wc.rho_low >= 1 and wc.kind == "broken"
     assert wc.rho_up >= np.sqrt(growth) * (1 - 1e-9)
     assert wc.bernoulli_growth == pytest.approx(np.sqrt(growth))
+
+
+def test_check_json_holds_the_library_result(tmp_path, capsys):
+    sc = small(2, 2, a=1.2, gains=BROKEN)
+    path = tmp_path / "broken.toml"
+    path.write_text(sc.to_toml())
+    assert main(["check", "--json", "--worst-case", str(path)]) == 0
+    out = json.loads(capsys.readouterr().out)["worst_case"]
+    lib = testudo.worst_case(path).to_dict()
+    assert out.pop("seconds") > 0 and lib.pop("seconds") > 0
+    assert out == lib
+    assert lib["kind"] == "broken" and lib["verdict"].startswith("broken: this schedule, with ")
+    assert set(lib) >= {"rho_low", "rho_up", "method_up", "cycle_length_max", "modes", "states",
+                        "witness", "bernoulli_growth", "theorem1"}  # fmt: skip
+    assert main(["check", "--json", str(path)]) == 0  # without the flag: no key, as before
+    assert "worst_case" not in json.loads(capsys.readouterr().out)
+    assert main(["check", "--worst-case", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "verdict: broken: this schedule" in text and "the random attacker: RMS" in text
+
+
+def test_check_refuses_an_unbounded_attack_in_one_line(tmp_path, capsys):
+    sc = small(2, 1).replace(attack={"windows": [{"agents": [2], "start": 0, "stop": 50}]})
+    path = tmp_path / "windows.toml"
+    path.write_text(sc.to_toml())
+    assert main(["check", "--worst-case", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "the worst case is unbounded: attack.windows ignore the burst bound" in err
+    assert str(path) in err

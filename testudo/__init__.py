@@ -37,14 +37,15 @@ _LAZY = {
     "check": "check", "design": "check", "simulate": "simulate", "sweep": "sweep",
     "read_run": "analyze", "analyze": "analyze", "CheckReport": "results", "Design": "results",
     "Simulation": "results", "Sweep": "results", "Run": "results", "Analysis": "results",
+    "worst_case": "check", "WorstCase": "results",
 }  # fmt: skip
 
 __all__ = [
     "Analysis", "ArgumentError", "CheckReport", "Controller", "ControllerContext",
     "ControllerError", "Design", "NeighbourView", "Observation", "Run", "Scenario",
-    "ScenarioError", "Simulation", "Sweep", "TestudoError", "__version__", "analyze", "check",
-    "design", "find_scenario", "load_scenario", "parse_scenario", "read_run", "shipped_scenarios",
-    "simulate", "sweep",
+    "ScenarioError", "Simulation", "Sweep", "TestudoError", "WorstCase", "__version__",
+    "analyze", "check", "design", "find_scenario", "load_scenario", "parse_scenario",
+    "read_run", "shipped_scenarios", "simulate", "sweep", "worst_case",
 ]  # fmt: skip
 
 

@@ -24,6 +24,8 @@ from testudo.agents.measures import judge, noise_floor
 from testudo.agents.precision import floor_summary, precision_horizon
 from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
+from testudo.agents.worst_case import CYCLE_LENGTH, WorstCase, WorstCaseError
+from testudo.agents.worst_case import worst_case as worst_case_bounds
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
@@ -35,7 +37,12 @@ CHECK_RUNS = 100  # runs of the Monte Carlo that checks an attack-aware design
 COVERS = "built-in protocol (9) with the file's gains"  # what every figure of `check` is about
 
 
-def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> CheckReport:
+def check(
+    scenario: Scenario | str | Path,
+    *,
+    run: str | Path | None = None,
+    worst_case: bool = False,
+) -> CheckReport:
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
     The figures (`to_dict()`, as `testudo check --json`): B_bar, C_bar, rho_closed_loop,
@@ -50,9 +57,11 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
     and budget_greedy_growth; detector: null, or the [protocol] detector's threshold at age 1,
     nominal, closed-form true and measured false-alarm rates.
     With `run` (a recorded RUN.mcap of this scenario), also `network`: Theorem 1 and the attack
-    rates with the loss rate and the bursts that run's network really gave.
+    rates with the loss rate and the bursts that run's network really gave. With
+    `worst_case`, also `worst_case`: testudo.worst_case(scenario).to_dict().
     """
     sc = as_scenario(scenario)
+    worst = _worst_case(sc) if worst_case else None
     network = None if run is None else measured_network(read_run(run))
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the attack?
@@ -82,6 +91,8 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
     out["detector"] = detector
     out["network"] = network
     out.update(floors)
+    if worst is not None:
+        out["worst_case"] = worst.to_dict()
     return CheckReport(
         figures=out,
         scenario=sc,
@@ -93,7 +104,37 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
         horizon=horizon,
         detector=detector,
         network=network,
+        worst_case=worst,
     )
+
+
+def worst_case(scenario: Scenario | str | Path, *, cycle_length: int = CYCLE_LENGTH) -> WorstCase:
+    """The worst attack with bursts of at most d: bounds on the growth of the noise-free
+    attacked loop over every admissible schedule, the schedule that attains the lower one,
+    and the verdict beside Theorem 1's and the random attacker's (docs/worst-case.md).
+
+    Args:
+        scenario: a Scenario, a scenario file or a shipped scenario's name.
+        cycle_length: L, the longest periodic schedule the lower bound searches.
+
+    Returns:
+        A WorstCase: rho_low, rho_up, method_up, witness, verdict, ...; its `to_dict()` is
+        `testudo check --worst-case --json`'s `worst_case` object.
+
+    Raises:
+        ArgumentError: one line, where the worst case is unbounded (no burst bound) or the
+            loop is beyond the method (its modes, states and limits named).
+    """
+    if cycle_length < 1:
+        raise ArgumentError(f"cycle_length: must be at least 1, got {cycle_length}")
+    return _worst_case(as_scenario(scenario), cycle_length)
+
+
+def _worst_case(sc: Scenario, cycle_length: int = CYCLE_LENGTH) -> WorstCase:
+    try:
+        return worst_case_bounds(sc, cycle_length=cycle_length)
+    except WorstCaseError as exc:
+        raise ArgumentError(f"worst_case: {sc.path}: {exc}") from None
 
 
 def design(

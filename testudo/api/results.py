@@ -15,6 +15,7 @@ import numpy as np
 
 from testudo.agents.precision import PrecisionHorizon
 from testudo.agents.theory import TheoremCheck
+from testudo.agents.worst_case import WorstCase as WorstCase
 from testudo.analysis.reader import RunData
 from testudo.analysis.reader import pandas_module as _pandas
 from testudo.model.scenario import Scenario
@@ -50,6 +51,7 @@ class CheckReport(_Result):
         horizon: the float64 precision horizon of absolute coordinates.
         network: with `run`, Theorem 1 and the attack rates with the losses that run's
             network really gave (analysis.timing.measured_network), else None.
+        worst_case: with `worst_case=True`, the worst admissible attack (testudo.worst_case).
     """
 
     scenario: Scenario
@@ -61,6 +63,7 @@ class CheckReport(_Result):
     horizon: PrecisionHorizon
     detector: dict[str, Any] | None
     network: dict[str, Any] | None = None
+    worst_case: WorstCase | None = None
 
     @property
     def schur(self) -> bool:

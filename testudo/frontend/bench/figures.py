@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime
+from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime, worst_case
 from testudo.frontend.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
@@ -29,6 +29,7 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "mc_1000x7x1000_s": ("Monte Carlo", monte_carlo.target_case_seconds),
     "floor_exact_s": ("noise floor", noise_floor.floor_exact_s),
     "floor_mc_s": ("noise floor", noise_floor.floor_mc_s),
+    "worst_case_s": ("worst case", worst_case.worst_case_s),
     "lockstep_steps_per_s": ("lockstep", runtime.lockstep_steps_per_s),
     "bare_chain_steps_per_s": ("lockstep", runtime.bare_chain_steps_per_s),
     "lockstep_ratio_to_bare_chain": ("lockstep", runtime.lockstep_ratio_to_bare_chain),

@@ -26,7 +26,10 @@ def _cplx(zs: np.ndarray) -> str:
     return "[" + ", ".join(parts) + "]"
 
 
-def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None) -> int:
+def check(
+    scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None,
+    worst_case: bool = False,
+) -> int:  # fmt: skip
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
     Args:
@@ -45,9 +48,12 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
             age 1, nominal, closed-form true and measured false-alarm rates).
         run: a recorded run (RUN.mcap) of this scenario: also Theorem 1 and the attack rates
             with the loss rate and the bursts its network really gave (JSON key network).
+        worst_case: also the worst attack with bursts of at most d: bounds rho_low and rho_up
+            on the noise-free loop's growth over every admissible schedule, the schedule
+            that attains rho_low, and the verdict (JSON key worst_case; docs/worst-case.md).
     """
     with as_flags():
-        report = check_scenario(scenario, run=run)
+        report = check_scenario(scenario, run=run, worst_case=worst_case)
     if json:
         print(json_text(report.to_dict()))
         return 0
@@ -128,7 +134,34 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
     if network is not None:
         for line in _network_lines(network):
             con.print(line)
+    if report.worst_case is not None:
+        for line in worst_case_lines(report.worst_case.to_dict()):
+            con.print(line)
     return 0
+
+
+def worst_case_lines(w: dict) -> list[str]:
+    """The worst case beside Theorem 1 and the random attacker, a few lines."""
+    wit = w["witness"]
+    key = "receiver" if wit["scope"] == "receiver" else "link"
+    hits = "; ".join(f"{key} {r[key]} at steps {r['steps']}" for r in wit["attacked"])
+    th = w["theorem1"]
+    bern = w["bernoulli_growth"]
+    random = "not exact here" if bern is None else f"RMS error x{bern:.6g} per step (exact MJLS)"
+    lines = [
+        f"worst case, every schedule with bursts of at most {w['max_burst']}: rho in "
+        f"[{w['rho_low']:.6g}, {w['rho_up']:.6g}] (upper bound by {w['method_up']}; cycles up "
+        f"to {w['cycle_length_max']} searched in full; largest block {w['modes']} modes x "
+        f"{w['states']} states; {w['seconds']:.3g} s)",
+        f"  verdict: {w['verdict']}",
+        f"  witness, period {wit['period']}: " + (hits or "no attack"),
+        f"  beside it: Theorem 1 {'holds' if th['schur'] else 'fails'} (rho(A_x) = "
+        f"{th['rho_closed_loop']:.6g}, rho(A - K C_bar A) = {th['rho_observer']:.6g}); the "
+        f"random attacker: {random}",
+    ]
+    if w["note"]:
+        lines.append(f"  note: {w['note']}")
+    return lines
 
 
 def _network_lines(n: dict) -> list[str]:
