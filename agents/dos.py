@@ -155,6 +155,7 @@ class AttackProcess:
         self._masks = self._mode_masks()
         self._targeted = np.isin(self.followers, cfg.targets)
         self._windows, self._periodic = cfg.windows, cfg.periodic
+        self._schedules = cfg.schedule
         self._rcv = self.links.receiver - 1  # each edge's receiver among the followers
         # In-edges per follower as a padded table; the pad points at an always-False slot.
         per = [list(range(self.links.into(r).start, self.links.into(r).stop)) for r in
@@ -188,9 +189,9 @@ class AttackProcess:
         return tuple(m.name for m in self.models)
 
     def scheduled(self, step: int) -> np.ndarray:
-        """[follower] bool: attacked at `step` by a window or a periodic attack."""
+        """[follower] bool: attacked at `step` by a window, a periodic attack or a schedule."""
         on = np.zeros(len(self.followers), dtype=bool)
-        if not (self._windows or self._periodic):
+        if not (self._windows or self._periodic or self._schedules):
             return on
         for w in self._windows:
             if w.start <= step < w.stop:
@@ -198,6 +199,9 @@ class AttackProcess:
         for p in self._periodic:
             if step >= p.phase and (step - p.phase) % p.period < p.length:
                 on[[a - 1 for a in p.agents]] = True
+        for s in self._schedules:
+            if s.active(step):
+                on[[a - 1 for a in s.agents]] = True
         return on
 
     def step(
@@ -343,7 +347,7 @@ class AttackModel(AttackProcess):
             self.scope == "receiver"
             and not self.models
             and self.deceiver is None
-            and not (self._windows or self._periodic)
+            and not (self._windows or self._periodic or self._schedules)
         )
         self._targets = self._targeted.tolist()
         self._rcv_list = self._rcv.tolist()

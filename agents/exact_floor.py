@@ -91,6 +91,7 @@ def not_exact(scenario: Scenario) -> str | None:
     if scenario.detector.kind != "none":
         why.append("the detector")
     for name, on in (("windows", att.windows), ("periodic attacks", att.periodic),
+                     ("schedules", att.schedule),
                      ("the budget model", att.budget), ("delays", att.delay),
                      ("injection", att.inject), ("replay", att.replay)):  # fmt: skip
         if on:

@@ -189,7 +189,9 @@ def precision_horizon(
     rho = spectral_radius(np.array(dyn.A))
     if rho <= 1:
         return PrecisionHorizon(None, None, "none", rho, "A is stable: no horizon")
-    attacked = att.probability > 0 or bool(att.windows or att.periodic or att.models)
+    attacked = att.probability > 0 or bool(
+        att.windows or att.periodic or att.schedule or att.models
+    )
     if floor is None and attacked and exact is None:
         exact = exact_floor(scenario, settle=False)
     if floor is not None:

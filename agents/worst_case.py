@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -58,7 +59,7 @@ from testudo.agents.exact_floor import (
 from testudo.agents.mjls import lyapunov
 from testudo.agents.theory import check_theorem1, spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
-from testudo.model.scenario import Scenario
+from testudo.model.scenario import Scenario, parse_scenario
 
 CYCLE_LENGTH = 12  # L: the longest closed walk the lower bound searches
 MAX_ENTRIES = 10_000_000  # matrix entries of the open prefixes one level may hold (80 MB)
@@ -181,7 +182,8 @@ def refusal(scenario: Scenario) -> str | None:
         why.append(f"the [protocol] controller {scenario.controller.name}")
     if scenario.detector.kind != "none":
         why.append("the detector")
-    for name, on in (("periodic attacks", att.periodic), ("[[attack.budget]]", att.budget),
+    for name, on in (("periodic attacks", att.periodic), ("[[attack.schedule]]", att.schedule),
+                     ("[[attack.budget]]", att.budget),
                      ("delays", att.delay), ("injection", att.inject),
                      ("replay", att.replay)):  # fmt: skip
         if on:
@@ -437,3 +439,40 @@ def worst_case(
         },
         note="; ".join(notes),
     )
+
+
+def witness_scenario(scenario: Scenario, witness: Witness, *, name: str | None = None) -> Scenario:
+    """`scenario` with its random attack replaced by the witness: one [[attack.schedule]]
+    per attacked receiver, from step 0, for ever (its bursts are within d: the load checks).
+
+    Raises:
+        WorstCaseError: for a link-scope witness ([[attack.schedule]] names receivers).
+    """
+    if witness.scope != "receiver":
+        raise WorstCaseError(
+            "write_attack: a link-scope witness cannot be written: [[attack.schedule]] names "
+            "receivers (agents)"
+        )
+    rows = [{"agents": [u[0]], "period": witness.period, "steps": list(steps)}
+            for u, steps in witness.attacked]  # fmt: skip
+    return scenario.replace(
+        name=name or f"{scenario.name}-worst-case",
+        attack={"probability": 0.0, "schedule": rows},
+    )
+
+
+def write_witness(scenario: Scenario, result: WorstCase, out_path: str | Path) -> Scenario:
+    """Write the witness of `result` as a scenario file (a header says what it is) and
+    return it reloaded."""
+    out = Path(out_path)
+    sc = witness_scenario(scenario, result.witness, name=out.stem)
+    header = (
+        f"# Written by `testudo check --worst-case --write-attack` from {scenario.path} "
+        f"({scenario.name}):\n# the admissible schedule (bursts of at most {result.max_burst}) "
+        f"whose growth is rho_low = {result.rho_low:.6g} per step,\n# period "
+        f"{result.witness.period}, in place of the random attack (probability = 0).\n"
+    )
+    text = header + sc.to_toml()
+    reloaded = parse_scenario(text, str(out))
+    out.write_text(text, encoding="utf-8")
+    return reloaded

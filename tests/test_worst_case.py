@@ -231,3 +231,35 @@ def test_check_refuses_an_unbounded_attack_in_one_line(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert "the worst case is unbounded: attack.windows ignore the burst bound" in err
     assert str(path) in err
+
+
+def test_the_written_witness_grows_at_rho_low_in_simulate(tmp_path, capsys):
+    sc = small(2, 2, a=1.2, gains=BROKEN)
+    path, out = tmp_path / "broken.toml", tmp_path / "witness.toml"
+    path.write_text(sc.to_toml())
+    assert main(["check", "--worst-case", "--json", "--write-attack", str(out), str(path)]) == 0
+    wc = json.loads(capsys.readouterr().out)["worst_case"]
+    assert wc["written"] == str(out) and wc["kind"] == "broken"
+    written = testudo.load_scenario(out)
+    assert written.attack.probability == 0 and len(written.attack.schedule) >= 1
+    period = wc["witness"]["period"]
+    steps = 40 * period
+    ms = testudo.simulate(written.with_overrides(steps=steps), runs=1, frame="leader").ms[0]
+    late = np.log(ms[steps // 2 :: period])  # once a period, over the second half
+    rate = np.exp(np.polyfit(np.arange(len(late)) * period, late, 1)[0] / 2)  # ||e|| per step
+    assert rate == pytest.approx(wc["rho_low"], rel=0.01)
+
+
+def test_a_schedule_beyond_the_bound_is_refused_at_load():
+    sc = small(2, 2)
+    row = {"agents": [1], "period": 5, "steps": [0, 1, 2]}
+    with pytest.raises(testudo.ScenarioError, match=r"attack.schedule\[0\].steps: a burst of 3 "
+                       r"attacked steps exceeds max_burst = 2 \(ignore_bound = true"):  # fmt: skip
+        sc.replace(attack={"schedule": [row]})
+    wrap = {"agents": [2], "period": 4, "steps": [0, 2, 3]}  # 2, 3 then 0 of the next period
+    with pytest.raises(testudo.ScenarioError, match="a burst of 3 attacked steps"):
+        sc.replace(attack={"schedule": [wrap]})
+    ok = sc.replace(attack={"schedule": [{**row, "ignore_bound": True}, {**wrap, "repeat": 1}]})
+    s0, s1 = ok.attack.schedule
+    assert [s0.active(k) for k in range(7)] == [True, True, True, False, False, True, True]
+    assert [s1.active(k) for k in range(6)] == [True, False, True, True, False, False]

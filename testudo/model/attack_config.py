@@ -641,3 +641,75 @@ def build_timing(
             )
         stalls.append(Stall(raw_s.agent, raw_s.step, float(raw_s.ms)))
     return tuple(models), tuple(stalls)
+
+
+# ---------------------------------------------------------------------------------------------
+# An explicit schedule (docs/worst-case.md): a periodic pattern of attacked steps per receiver,
+# the form in which `testudo check --worst-case --write-attack` writes its witness.
+
+
+class RawSchedule(Table, kw_only=True):
+    agents: Annotated[list[int], Meta(min_length=1)]
+    period: Annotated[int, Meta(ge=1)]
+    steps: list[int]
+    start: NonNegInt = 0
+    repeat: Annotated[int, Meta(ge=1)] | None = None
+    ignore_bound: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """Receivers `agents` attacked at the steps start + q period + s, s in `steps`, for
+    q = 0 .. repeat - 1 (repeat None: for ever)."""
+
+    agents: tuple[int, ...]
+    period: int
+    steps: frozenset[int]
+    start: int
+    repeat: int | None
+    ignore_bound: bool
+
+    def active(self, step: int) -> bool:
+        """The receivers are attacked at `step`."""
+        q, s = divmod(step - self.start, self.period)
+        return q >= 0 and (self.repeat is None or q < self.repeat) and s in self.steps
+
+
+def longest_burst(period: int, steps: frozenset[int], repeat: int | None) -> int:
+    """The longest run of attacked steps of the pattern played `repeat` times (None: for
+    ever; every step attacked then has no end, shown as the length of two periods)."""
+    times = 2 if repeat is None or repeat > 1 else 1
+    run = best = 0
+    for t in range(times * period):
+        run = run + 1 if t % period in steps else 0
+        best = max(best, run)
+    return best
+
+
+def build_schedules(
+    path: str, raw: tuple[RawSchedule, ...], followers: tuple[int, ...], max_burst: int
+) -> tuple[Schedule, ...]:
+    """The validated [[attack.schedule]] tables; ScenarioError names the file and the key. A
+    burst longer than max_burst is refused unless the table says ignore_bound = true."""
+    out = []
+    for i, r in enumerate(raw):
+        key = f"attack.schedule[{i}]"
+        for a in r.agents:
+            if a not in followers:
+                raise ScenarioError(
+                    f"{path}: {key}.agents: {a} is not a follower id "
+                    f"(receivers are 1..{len(followers)})"
+                )
+        bad = [s for s in r.steps if not 0 <= s < r.period]
+        if bad:
+            raise ScenarioError(f"{path}: {key}.steps: {bad[0]} is not in 0..{r.period - 1}")
+        steps = frozenset(r.steps)
+        burst = longest_burst(r.period, steps, r.repeat)
+        if burst > max_burst and not r.ignore_bound:
+            raise ScenarioError(
+                f"{path}: {key}.steps: a burst of {burst} attacked steps exceeds max_burst = "
+                f"{max_burst} (ignore_bound = true allows it)"
+            )
+        out.append(Schedule(tuple(sorted(set(r.agents))), r.period, steps, r.start, r.repeat,
+                            r.ignore_bound))  # fmt: skip
+    return tuple(out)

@@ -31,11 +31,14 @@ from testudo.model.attack_config import (
     RawLatency,
     RawMarkov,
     RawReplay,
+    RawSchedule,
     RawStall,
     Replay,
+    Schedule,
     Stall,
     build_deceptions,
     build_models,
+    build_schedules,
     build_timing,
 )
 from testudo.model.controller import ControllerSpec, load_controller
@@ -123,6 +126,7 @@ class _Attack(Table, kw_only=True):
     replay: tuple[RawReplay, ...] = ()
     latency: tuple[RawLatency, ...] = ()
     stall: tuple[RawStall, ...] = ()
+    schedule: tuple[RawSchedule, ...] = ()
 
 
 class _View(Table, kw_only=True):
@@ -257,6 +261,7 @@ class AttackConfig:
     replay: tuple[Replay, ...] = ()
     latency: tuple[LatencyModel, ...] = ()  # real time only
     stall: tuple[Stall, ...] = ()  # real time only
+    schedule: tuple[Schedule, ...] = ()  # [[attack.schedule]]: explicit periodic patterns
 
     @property
     def deceptions(self) -> tuple[Inject | Replay, ...]:
@@ -743,9 +748,10 @@ def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> A
     deceive = build_deceptions(path, raw.inject, raw.replay, followers, edges, n, taken)
     taken |= {m.name for kind in deceive for m in kind}
     timing = build_timing(path, raw.latency, raw.stall, len(ids), edges, taken)
+    schedule = build_schedules(path, raw.schedule, followers, raw.max_burst)
     return AttackConfig(
         raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic),
-        *models, *deceive, *timing,
+        *models, *deceive, *timing, schedule,
     )  # fmt: skip
 
 

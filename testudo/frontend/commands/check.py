@@ -10,10 +10,12 @@ from rich.console import Console
 from rich.table import Table
 
 from testudo.agents import attack_theory
+from testudo.agents.worst_case import WorstCaseError, write_witness
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
+from testudo.model.errors import ArgumentError
 from testudo.model.messages import json_text
 
 
@@ -28,7 +30,7 @@ def _cplx(zs: np.ndarray) -> str:
 
 def check(
     scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None,
-    worst_case: bool = False,
+    worst_case: bool = False, write_attack: Path | None = None,
 ) -> int:  # fmt: skip
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
@@ -51,11 +53,22 @@ def check(
         worst_case: also the worst attack with bursts of at most d: bounds rho_low and rho_up
             on the noise-free loop's growth over every admissible schedule, the schedule
             that attains rho_low, and the verdict (JSON key worst_case; docs/worst-case.md).
+        write_attack: with the worst case, write its witness to this TOML file: the scenario
+            with an [[attack.schedule]] in place of its random attack (JSON key
+            worst_case.written).
     """
     with as_flags():
-        report = check_scenario(scenario, run=run, worst_case=worst_case)
+        report = check_scenario(scenario, run=run, worst_case=worst_case or bool(write_attack))
+        if write_attack is not None and report.worst_case is not None:
+            try:
+                write_witness(report.scenario, report.worst_case, write_attack)
+            except WorstCaseError as exc:
+                raise ArgumentError(str(exc)) from None
     if json:
-        print(json_text(report.to_dict()))
+        out = report.to_dict()
+        if write_attack is not None:
+            out["worst_case"]["written"] = str(write_attack)
+        print(json_text(out))
         return 0
     sc, res, models = report.scenario, report.theorem, report.scenario.attack.models
     growth, exact, greedy = report.growth, report.exact_growth, report.greedy_growth
@@ -137,6 +150,8 @@ def check(
     if report.worst_case is not None:
         for line in worst_case_lines(report.worst_case.to_dict()):
             con.print(line)
+        if write_attack is not None:
+            con.print(f"  wrote the witness to {write_attack}")
     return 0
 
 
