@@ -21,6 +21,7 @@ import pytest
 from mcap.reader import make_reader
 
 from testudo.agents.dos import AttackModel
+from testudo.agents.worst_case import Witness, witness_scenario
 from testudo.analysis.reader import read_run
 from testudo.frontend.commands.router import router
 from testudo.logformat import names
@@ -458,3 +459,21 @@ def json5_retry(text: str) -> dict[str, float]:
     """CLIENT_RETRY's JSON5 object read by hand (unquoted keys), independent of Zenoh."""
     pairs = (item.split(":") for item in text.strip("{} ").split(","))
     return {k.strip(): float(v) for k, v in pairs}
+
+
+def test_a_worst_case_witness_in_processes_equals_the_simulator(tmp_path):
+    """The schedule `check --write-attack` writes ([[attack.schedule]]) runs through the
+    proxy's one delivery rule as through the simulator's: the same states, bit for bit."""
+    from_file = load_scenario(ROOT / "scenarios" / "paper-example-1-robust.toml")
+    witness = Witness(8, "receiver", (((1,), (6, 7)), ((2,), (2, 3))))
+    path = tmp_path / "witness.toml"
+    path.write_text(witness_scenario(from_file, witness).to_toml())
+    sc = load_scenario(path).with_overrides(steps=40)
+    proc = launch(path, tmp_path / "run", "eqwitness", "--steps", "40")
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    attacked = [m["attacked"] for m in msgs[("proxy", "step")]]
+    assert attacked[6] == [1] and attacked[2] == [2] and attacked[0] == []
+    assert leftovers("eqwitness") == []
