@@ -24,6 +24,7 @@ from testudo.frontend.bench import (
     realtime_path,
     runtime,
     studies,
+    worst_case,
 )
 from testudo.frontend.bench.figure import Context, Figure
 
@@ -38,6 +39,7 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "mc_workers_speedup": ("studies on 2 workers", studies.mc_workers_speedup),
     "floor_exact_s": ("noise floor", noise_floor.floor_exact_s),
     "floor_mc_s": ("noise floor", noise_floor.floor_mc_s),
+    "worst_case_s": ("worst case", worst_case.worst_case_s),
     "lockstep_steps_per_s": ("lockstep", runtime.lockstep_steps_per_s),
     "bare_chain_steps_per_s": ("lockstep", runtime.bare_chain_steps_per_s),
     "lockstep_ratio_to_bare_chain": ("lockstep", runtime.lockstep_ratio_to_bare_chain),

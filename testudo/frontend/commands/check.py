@@ -10,11 +10,13 @@ from rich.console import Console
 from rich.table import Table
 
 from testudo.agents import attack_theory
+from testudo.agents.worst_case import WorstCaseError, write_witness
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
 from testudo.api.tasks import open_executor
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
+from testudo.model.errors import ArgumentError
 from testudo.model.messages import json_text
 
 
@@ -27,7 +29,10 @@ def _cplx(zs: np.ndarray) -> str:
     return "[" + ", ".join(parts) + "]"
 
 
-def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None) -> int:
+def check(
+    scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None,
+    worst_case: bool = False, write_attack: Path | None = None,
+) -> int:  # fmt: skip
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
     Args:
@@ -46,11 +51,25 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
             age 1, nominal, closed-form true and measured false-alarm rates).
         run: a recorded run (RUN.mcap) of this scenario: also Theorem 1 and the attack rates
             with the loss rate and the bursts its network really gave (JSON key network).
+        worst_case: also the worst attack with bursts of at most d: bounds rho_low and rho_up
+            on the noise-free loop's growth over every admissible schedule, the schedule
+            that attains rho_low, and the verdict (JSON key worst_case; docs/worst-case.md).
+        write_attack: with the worst case, write its witness to this TOML file: the scenario
+            with an [[attack.schedule]] in place of its random attack (JSON key
+            worst_case.written).
     """
     with as_flags():
-        report = check_scenario(scenario, run=run)
+        report = check_scenario(scenario, run=run, worst_case=worst_case or bool(write_attack))
+        if write_attack is not None and report.worst_case is not None:
+            try:
+                write_witness(report.scenario, report.worst_case, write_attack)
+            except WorstCaseError as exc:
+                raise ArgumentError(str(exc)) from None
     if json:
-        print(json_text(report.to_dict()))
+        out = report.to_dict()
+        if write_attack is not None:
+            out["worst_case"]["written"] = str(write_attack)
+        print(json_text(out))
         return 0
     sc, res, models = report.scenario, report.theorem, report.scenario.attack.models
     growth, exact, greedy = report.growth, report.exact_growth, report.greedy_growth
@@ -129,7 +148,36 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
     if network is not None:
         for line in _network_lines(network):
             con.print(line)
+    if report.worst_case is not None:
+        for line in worst_case_lines(report.worst_case.to_dict()):
+            con.print(line)
+        if write_attack is not None:
+            con.print(f"  wrote the witness to {write_attack}")
     return 0
+
+
+def worst_case_lines(w: dict) -> list[str]:
+    """The worst case beside Theorem 1 and the random attacker, a few lines."""
+    wit = w["witness"]
+    key = "receiver" if wit["scope"] == "receiver" else "link"
+    hits = "; ".join(f"{key} {r[key]} at steps {r['steps']}" for r in wit["attacked"])
+    th = w["theorem1"]
+    bern = w["bernoulli_growth"]
+    random = "not exact here" if bern is None else f"RMS error x{bern:.6g} per step (exact MJLS)"
+    lines = [
+        f"worst case, every schedule with bursts of at most {w['max_burst']}: rho in "
+        f"[{w['rho_low']:.6g}, {w['rho_up']:.6g}] (upper bound by {w['method_up']}; cycles up "
+        f"to {w['cycle_length_max']} searched in full; largest block {w['modes']} modes x "
+        f"{w['states']} states; {w['seconds']:.3g} s)",
+        f"  verdict: {w['verdict']}",
+        f"  witness, period {wit['period']}: " + (hits or "no attack"),
+        f"  beside it: Theorem 1 {'holds' if th['schur'] else 'fails'} (rho(A_x) = "
+        f"{th['rho_closed_loop']:.6g}, rho(A - K C_bar A) = {th['rho_observer']:.6g}); the "
+        f"random attacker: {random}",
+    ]
+    if w["note"]:
+        lines.append(f"  note: {w['note']}")
+    return lines
 
 
 def _network_lines(n: dict) -> list[str]:
