@@ -25,6 +25,15 @@ from testudo.model.attack_config import BudgetDoS, DelayModel, FaultModel, Marko
 _EPS = 1e-9  # budgets are sums of 1/T: let rounding not cost an allowed step
 
 
+def burst_bounded(want: np.ndarray, burst: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's burst bound: an attack wanted at a unit is done only while fewer than d
+    steps in a row were attacked there; returns (done, the runs advanced). The Bernoulli DoS
+    (testudo.agents.dos) and the plug-in attackers (testudo.agents.plugin_attack) both go
+    through it."""
+    hit = want & (burst < d)
+    return hit, np.where(hit, burst + 1, 0)
+
+
 class GilbertElliott:
     width = 2
 

@@ -21,19 +21,22 @@ random streams: the same seed gives the same draws with and without a dashboard.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 
 import numpy as np
 
-from testudo.agents.attack_models import DelayDraw, process_of
+from testudo.agents.attack_models import DelayDraw, burst_bounded, process_of
 from testudo.agents.deception import Deceiver, DeceptionStep
 from testudo.agents.delivery import Links
 from testudo.agents.noise import Stream, attack_rng, link_rng, model_rng
+from testudo.agents.plugin_attack import PluginHost, inject_step
 from testudo.model.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
 from testudo.model.errors import CommandError
 from testudo.model.messages import (
     AttackCommand,
     Enable,
     Mode,
+    Packet,
     SetAttack,
     SetMode,
     Stall,
@@ -128,6 +131,7 @@ class AttackDecision:
     parts: tuple[tuple[str, np.ndarray], ...] = ()  # (source, [edge] bool)
     hits: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)  # model -> units
     deception: DeceptionStep | None = None  # injections and replays (testudo.agents.deception)
+    clipped: dict[str, list[list[int]]] = dataclasses.field(default_factory=dict)  # plug-ins
 
     def droppers(self, edge: int) -> list[str]:
         """The sources that attack `edge` at this step."""
@@ -178,6 +182,7 @@ class AttackProcess:
             self._switch.append(np.ones(len(units), dtype=bool))
         self.has_delay = any(isinstance(m, DelayModel) for m in self.models)
         self._deception_names = tuple(d.name for d in cfg.deceptions)
+        self._plugin_names = tuple(p.name for p in cfg.plugin)
         # each unit as the record names it: [receiver] or [sender, receiver]
         self._unit_names = [
             [[u] if isinstance(u, int) else list(u) for u in model_units(scenario, m)]
@@ -214,12 +219,12 @@ class AttackProcess:
         parts: list[tuple[str, np.ndarray]] = []
         hits: list[tuple[str, np.ndarray]] = []  # per loss model, [run, unit]
         if self.scope == "receiver":
-            hit = active & (self.burst < d) & (uniforms < alpha)
+            hit, burst = burst_bounded(active & (uniforms < alpha), self.burst, d)
             rec_hit, edge_hit = hit | forced, None
             if self.detail:
                 parts.append(("bernoulli", np.take(hit, self._rcv, axis=-1)))
         else:
-            hit = active[self._rcv] & (self.burst < d) & (uniforms < alpha)
+            hit, burst = burst_bounded(active[self._rcv] & (uniforms < alpha), self.burst, d)
             rec_hit, edge_hit = forced, hit
             if self.detail:
                 parts.append(("bernoulli", hit))
@@ -228,7 +233,7 @@ class AttackProcess:
             sched = (self.enabled & ~off & scheduled)[self._rcv]
             parts.append(("schedule", np.broadcast_to(sched, shape)))
             parts.append(("forced", np.broadcast_to((self.enabled & force)[self._rcv], shape)))
-        self.burst = np.where(hit, self.burst + 1, 0)
+        self.burst = burst
         lead = hit.shape[:-1]  # the runs
         tau = None
         if self.models:
@@ -319,7 +324,8 @@ class AttackProcess:
         for i, m in enumerate(self.models):
             if m.name == name:
                 return i
-        known = ", ".join([m.name for m in self.models] + list(self._deception_names))
+        known = ", ".join([m.name for m in self.models] + list(self._deception_names)
+                          + list(self._plugin_names))  # fmt: skip
         known = known or "none in this scenario"
         raise CommandError(f"model: {name!r} is not a fault model of the scenario ({known})")
 
@@ -338,11 +344,13 @@ class AttackModel(AttackProcess):
         self._model_rngs = model_streams(scenario, run)
         self._widths = model_widths(scenario)
         self.deceiver = Deceiver(scenario, run=run) if scenario.attack.deceptions else None
+        self.plugins = PluginHost(scenario, self.links, run=run) if scenario.attack.plugin else None
         # the Bernoulli DoS alone: decide() on Python values (_decide_plain)
         self.plain = (
             self.scope == "receiver"
             and not self.models
             and self.deceiver is None
+            and self.plugins is None
             and not (self._windows or self._periodic)
         )
         self._targets = self._targeted.tolist()
@@ -351,7 +359,14 @@ class AttackModel(AttackProcess):
         self._lists: tuple[list[bool], list[bool], list[bool]] = ([], [], [])
 
     def apply(self, command: AttackCommand) -> AttackCommand:
-        """Apply one live command (a deception attack's switch or retune included)."""
+        """Apply one live command (a deception attack's or a plug-in's switch or retune
+        included)."""
+        if (
+            isinstance(command, SwitchModel | TuneModel)
+            and self.plugins is not None
+            and command.model in self.plugins.names
+        ):
+            return self._plugin_command(command)
         if (
             isinstance(command, SwitchModel | TuneModel)
             and self.deceiver is not None
@@ -363,8 +378,38 @@ class AttackModel(AttackProcess):
             return self.deceiver.command(command)
         return super().apply(command)
 
-    def decide(self, step: int) -> AttackDecision:
-        """The attack at `step` (steps must be decided in order: the streams advance)."""
+    def _plugin_command(self, command: SwitchModel | TuneModel) -> AttackCommand:
+        """A plug-in on or off (all its units, or one receiver's), or its params set live:
+        each becomes the attribute of that name, which the instance must already have."""
+        assert self.plugins is not None
+        if isinstance(command, SwitchModel):
+            if command.target is not None and command.target not in self.followers:
+                raise CommandError(f"target: {command.target!r} is not a follower id")
+            if not self.plugins.switch(command.model, command.target, command.on):
+                raise CommandError(
+                    f"target: model {command.model} does not reach agent {command.target}"
+                )
+            return command
+        hosted = self.plugins.hosted[self.plugins.names.index(command.model)]
+        params = dict(hosted.cfg.spec.params)
+        for k in command.values:
+            if k not in params or not hasattr(hosted.attacker, k):
+                known = ", ".join(p for p in params if hasattr(hosted.attacker, p)) or "none"
+                raise CommandError(f"{k}: not a live parameter of {command.model} ({known})")
+        for k, v in command.values.items():
+            setattr(hosted.attacker, k, type(params[k])(v) if isinstance(v, int | float) else v)
+        return command
+
+    def decide(
+        self,
+        step: int,
+        packets: Mapping[int, Packet] | None = None,
+        truth: np.ndarray | None = None,
+    ) -> AttackDecision:
+        """The attack at `step` (steps must be decided in order: the streams advance).
+
+        `packets` (sender -> its packet of the step) and `truth` ([agent, n] true states) are
+        what a plug-in attacker may see (testudo.agents.plugin_attack); others ignore them."""
         if self.plain:
             return self._decide_plain(step)
         u = np.array([[g.random() for g in self._rngs]])
@@ -387,7 +432,23 @@ class AttackModel(AttackProcess):
             exempt = frozenset(r for r, o in zip(self.followers, off.tolist(), strict=True)
                                if o or not self.enabled)  # fmt: skip
             deception = self.deceiver.draw(step, exempt=exempt)
-        return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts, hits, deception)
+        if self.plugins is None:
+            return AttackDecision(step, tuple(hit), edges, att.drop[0], tau, parts, hits,
+                                  deception)  # fmt: skip
+        _, _, off = self._masks
+        own = self.plugins.step(step, packets, truth, off | (not self.enabled))
+        drop, attacked = att.drop[0].copy(), att.attacked[0].copy()
+        for p in own:
+            drop |= p.drop
+            attacked |= p.hit
+            hits[p.name] = p.done
+        parts += tuple((p.name, p.drop) for p in own)
+        hit = [r for r, a in zip(self.followers, attacked.tolist(), strict=True) if a]
+        edges = tuple(pairs[e] for e in np.flatnonzero(drop).tolist())
+        clipped = {p.name: p.clipped for p in own if p.clipped}
+        deception = inject_step(step, own, deception)  # type: ignore[assignment]
+        return AttackDecision(step, tuple(hit), edges, drop, tau, parts, hits, deception,
+                              clipped)  # fmt: skip
 
     def _decide_plain(self, step: int) -> AttackDecision:
         """decide() of the Bernoulli DoS alone (scope "receiver"; no fault model, window,

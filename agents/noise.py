@@ -32,6 +32,7 @@ class Stream(enum.IntEnum):
     CONTROLLER = 11  # (run, agent): the seed a follower's controller gets (ControllerContext)
     THEORY = 12  # (issue,): a closed form's own Monte Carlo (14: agents/detector_theory.age1_rates)
     LATENCY = 13  # (run, model, sender, receiver): a latency model's draws on one edge
+    PLUGIN = 15  # (run, plug-in): a plug-in attacker's own generator (AttackerContext.rng)
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:

@@ -119,6 +119,7 @@ def step_record(
         in_flight=in_flight,
         dropped_by=dict(sorted(by.items())),
         hits={name: units for name, units in decision.hits.items() if units},
+        clipped={name: units for name, units in decision.clipped.items() if units},
     )
 
 

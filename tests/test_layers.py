@@ -2,7 +2,7 @@
 
 Layers, bottom to top (the README's layout table); a path says its layer:
 
-1. the model (testudo.model: errors, schema, messages, attack_config, controller,
+1. the model (testudo.model: errors, schema, messages, attack_config, controller, attacker,
    scenario_toml, scenario, in that order: each imports only those before it), the package
    root testudo and the shipped scenarios (testudo.scenarios);
 2. the record's format (testudo.logformat: names, the MCAP writer, the Foxglove channels);
@@ -39,8 +39,8 @@ FOLDERS = {
 BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 
 
-MODEL_ORDER = ("errors", "schema", "messages", "attack_config", "controller", "scenario_toml",
-               "scenario")  # fmt: skip
+MODEL_ORDER = ("errors", "schema", "messages", "attack_config", "controller", "attacker",
+               "scenario_toml", "scenario")  # fmt: skip
 LAYERS = {"model": 1, "scenarios": 1, "logformat": 2, "agents": 3, "network": 4, "analysis": 5,
           "dashboard": 5, "api": 6, "frontend": 7, "__main__": 7}  # fmt: skip
 

@@ -26,6 +26,7 @@ EXPECTED = {
     "CONTROLLER": 11,
     "THEORY": 12,
     "LATENCY": 13,
+    "PLUGIN": 15,
 }
 
 

@@ -3,7 +3,8 @@
 The public API: build a Scenario (a file, `Scenario.from_arrays`, `scenario.replace`), then
 `check`, `design`, `simulate` or `sweep` it, or `read_run` and `analyze` a recorded run; each
 returns a frozen result object (`to_dict()` is the command's --json, `to_pandas()` tidy
-frames). A controller of one's own implements testudo.Controller (docs/controllers.md).
+frames). A controller of one's own implements testudo.Controller (docs/controllers.md), an attacker
+testudo.Attacker (docs/attackers.md).
 Importing testudo stays light (no scipy, filterpy or zenoh): every process of a run imports
 it first, so the functions load on first use (PEP 562).
 """
@@ -13,11 +14,17 @@ from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _version
 from typing import Any
 
+from testudo.model.attacker import AttackAction as AttackAction
+from testudo.model.attacker import Attacker as Attacker
+from testudo.model.attacker import AttackerContext as AttackerContext
+from testudo.model.attacker import AttackView as AttackView
+from testudo.model.attacker import PacketView as PacketView
 from testudo.model.controller import Controller as Controller
 from testudo.model.controller import ControllerContext as ControllerContext
 from testudo.model.controller import NeighbourView as NeighbourView
 from testudo.model.controller import Observation as Observation
 from testudo.model.errors import ArgumentError as ArgumentError
+from testudo.model.errors import AttackerError as AttackerError
 from testudo.model.errors import ControllerError as ControllerError
 from testudo.model.errors import ScenarioError as ScenarioError
 from testudo.model.errors import TestudoError as TestudoError
@@ -40,11 +47,11 @@ _LAZY = {
 }  # fmt: skip
 
 __all__ = [
-    "Analysis", "ArgumentError", "CheckReport", "Controller", "ControllerContext",
-    "ControllerError", "Design", "NeighbourView", "Observation", "Run", "Scenario",
-    "ScenarioError", "Simulation", "Sweep", "TestudoError", "__version__", "analyze", "check",
-    "design", "find_scenario", "load_scenario", "parse_scenario", "read_run", "shipped_scenarios",
-    "simulate", "sweep",
+    "Analysis", "ArgumentError", "AttackAction", "AttackView", "Attacker", "AttackerContext",
+    "AttackerError", "CheckReport", "Controller", "ControllerContext", "ControllerError", "Design",
+    "NeighbourView", "Observation", "PacketView", "Run", "Scenario", "ScenarioError", "Simulation",
+    "Sweep", "TestudoError", "__version__", "analyze", "check", "design", "find_scenario",
+    "load_scenario", "parse_scenario", "read_run", "shipped_scenarios", "simulate", "sweep",
 ]  # fmt: skip
 
 

@@ -173,7 +173,7 @@ class ControllerSpec:
     @property
     def plain_params(self) -> dict[str, Any]:
         """The params as plain JSON values (tables as dicts, arrays as lists)."""
-        return {k: _thawed(v) for k, v in self.params}
+        return {k: thawed_value(v) for k, v in self.params}
 
     @property
     def is_file(self) -> bool:
@@ -192,19 +192,21 @@ def _split(ref: str) -> tuple[str, str]:
     return where, name if sep else ""
 
 
-def _frozen(value: Any) -> Any:
+def frozen_value(value: Any) -> Any:
+    """A TOML value made immutable (lists as tuples, tables as read-only mappings)."""
     if isinstance(value, list):
-        return tuple(_frozen(v) for v in value)
+        return tuple(frozen_value(v) for v in value)
     if isinstance(value, dict):
-        return types.MappingProxyType({k: _frozen(v) for k, v in value.items()})
+        return types.MappingProxyType({k: frozen_value(v) for k, v in value.items()})
     return value
 
 
-def _thawed(value: Any) -> Any:
+def thawed_value(value: Any) -> Any:
+    """A frozen value back as plain JSON data (tuples as lists, mappings as dicts)."""
     if isinstance(value, tuple):
-        return [_thawed(v) for v in value]
+        return [thawed_value(v) for v in value]
     if isinstance(value, Mapping):
-        return {k: _thawed(v) for k, v in value.items()}
+        return {k: thawed_value(v) for k, v in value.items()}
     return value
 
 
@@ -243,10 +245,34 @@ def load_controller(
     A "file.py:Class" reference is resolved against the scenario file's folder; `source`, when
     given (a scenario fetched from the run), is used instead of reading that file.
     """
+    cls, source, source_name = load_class(path, KEY, ref, source=source)
+    cls_name = cls.__name__
+    if not callable(getattr(cls, "control", None)):
+        raise ScenarioError(f"{path}: {KEY}: {cls_name} has no control(obs) method")
+    if inspect.isabstract(cls):
+        missing = ", ".join(sorted(cls.__abstractmethods__))
+        raise ScenarioError(f"{path}: {KEY}: {cls_name} leaves abstract: {missing}")
+    kwargs = dict(params or {})
+    check_signature(path, cls, kwargs)
+    frozen = tuple((k, frozen_value(v)) for k, v in kwargs.items())
+    return ControllerSpec(ref, cls, frozen, source, source_name)
+
+
+def load_class(
+    path: str, key: str, ref: str, *, source: str | None = None
+) -> tuple[type, str, str]:
+    """The class a plug-in reference names, with its file's source text and file name.
+
+    Args:
+        path: the scenario file (a relative "file.py:Class" is resolved against its folder).
+        key: the scenario key, for the one-line ScenarioError.
+        ref: "file.py:Class" or "pkg.mod:Class".
+        source: the file's text when it came with the run (the file need not exist here).
+    """
     where, cls_name = _split(ref)
     if not where or not cls_name or not cls_name.isidentifier():
         raise ScenarioError(
-            f"{path}: {KEY}: expected 'file.py:Class' or 'package.module:Class', got {ref!r}"
+            f"{path}: {key}: expected 'file.py:Class' or 'package.module:Class', got {ref!r}"
         )
     if where.endswith(".py"):
         file = Path(where)
@@ -256,34 +282,26 @@ def load_controller(
             try:
                 source = file.read_text(encoding="utf-8")
             except FileNotFoundError:
-                raise ScenarioError(f"{path}: {KEY}: no such file {file}") from None
+                raise ScenarioError(f"{path}: {key}: no such file {file}") from None
             except (OSError, UnicodeDecodeError) as exc:
-                raise ScenarioError(f"{path}: {KEY}: cannot read {file}: {exc}") from None
+                raise ScenarioError(f"{path}: {key}: cannot read {file}: {exc}") from None
         try:
             module = _module_from_source(file, source)
         except Exception as exc:
-            raise ScenarioError(f"{path}: {KEY}: {file} fails to load: {_one_line(exc)}") from None
+            raise ScenarioError(f"{path}: {key}: {file} fails to load: {one_line(exc)}") from None
         source_name = file.name
     else:
         try:
             module = importlib.import_module(where)
         except Exception as exc:
             raise ScenarioError(
-                f"{path}: {KEY}: cannot import module {where!r}: {_one_line(exc)}"
+                f"{path}: {key}: cannot import module {where!r}: {one_line(exc)}"
             ) from None
         source, source_name = _module_source(module)
     cls = getattr(module, cls_name, None)
     if not isinstance(cls, type):
-        raise ScenarioError(f"{path}: {KEY}: {where} has no class {cls_name}")
-    if not callable(getattr(cls, "control", None)):
-        raise ScenarioError(f"{path}: {KEY}: {cls_name} has no control(obs) method")
-    if inspect.isabstract(cls):
-        missing = ", ".join(sorted(cls.__abstractmethods__))
-        raise ScenarioError(f"{path}: {KEY}: {cls_name} leaves abstract: {missing}")
-    kwargs = dict(params or {})
-    _check_signature(path, cls, kwargs)
-    frozen = tuple((k, _frozen(v)) for k, v in kwargs.items())
-    return ControllerSpec(ref, cls, frozen, source, source_name)
+        raise ScenarioError(f"{path}: {key}: {where} has no class {cls_name}")
+    return cls, source, source_name
 
 
 def _module_source(module: types.ModuleType) -> tuple[str, str]:
@@ -296,8 +314,17 @@ def _module_source(module: types.ModuleType) -> tuple[str, str]:
         return "", ""
 
 
-def _check_signature(path: str, cls: type, kwargs: dict[str, Any]) -> None:
-    """cls(ctx, **kwargs) must bind: ctx positional first, the params by keyword."""
+def check_signature(
+    path: str,
+    cls: type,
+    kwargs: dict[str, Any],
+    *,
+    key: str = KEY,
+    params_key: str = PARAMS_KEY,
+    context: str = "ControllerContext",
+) -> None:
+    """cls(ctx, **kwargs) must bind: ctx positional first, the params by keyword; a problem
+    is one ScenarioError line naming `path` and the key (`key`, or `params_key`.name)."""
     try:
         sig = inspect.signature(cls)
     except (TypeError, ValueError):
@@ -306,7 +333,7 @@ def _check_signature(path: str, cls: type, kwargs: dict[str, Any]) -> None:
     positional = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
     if not ps or ps[0].kind not in (*positional, inspect.Parameter.VAR_POSITIONAL):
         raise ScenarioError(
-            f"{path}: {KEY}: {cls.__qualname__}(ctx, ...) must take the ControllerContext as "
+            f"{path}: {key}: {cls.__qualname__}(ctx, ...) must take the {context} as "
             "its first positional argument"
         )
     rest = ps[1:] if ps[0].kind != inspect.Parameter.VAR_POSITIONAL else ps
@@ -318,7 +345,7 @@ def _check_signature(path: str, cls: type, kwargs: dict[str, Any]) -> None:
                                           (inspect.Parameter.POSITIONAL_ONLY,
                                            inspect.Parameter.VAR_KEYWORD)):  # fmt: skip
             raise ScenarioError(
-                f"{path}: {PARAMS_KEY}.{key}: {cls.__qualname__}() has no parameter {key!r}"
+                f"{path}: {params_key}.{key}: {cls.__qualname__}() has no parameter {key!r}"
             )
     for p in rest:
         if (
@@ -327,7 +354,7 @@ def _check_signature(path: str, cls: type, kwargs: dict[str, Any]) -> None:
             and p.name not in kwargs
         ):
             raise ScenarioError(
-                f"{path}: {PARAMS_KEY}: {cls.__qualname__}() needs {p.name!r} (no default)"
+                f"{path}: {params_key}: {cls.__qualname__}() needs {p.name!r} (no default)"
             )
     for key, value in kwargs.items():
         p = named.get(key)
@@ -336,7 +363,7 @@ def _check_signature(path: str, cls: type, kwargs: dict[str, Any]) -> None:
             want = {"float": float, "int": int, "bool": bool, "str": str}.get(want)
         if want in (float, int, bool, str) and not _fits(value, want):
             raise ScenarioError(
-                f"{path}: {PARAMS_KEY}.{key}: {cls.__qualname__}() wants {want.__name__}, "
+                f"{path}: {params_key}.{key}: {cls.__qualname__}() wants {want.__name__}, "
                 f"got {value!r}"
             )
 
@@ -349,7 +376,8 @@ def _fits(value: Any, want: type) -> bool:
     return isinstance(value, want)
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
+    """An exception as one line: its type and its message, whitespace collapsed."""
     text = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
@@ -364,7 +392,7 @@ def build_controller(spec_cls: type, kwargs: Mapping[str, Any], ctx: ControllerC
         return spec_cls(ctx, **kwargs)
     except Exception as exc:
         raise ControllerError(
-            f"{spec_cls.__qualname__}: agent {ctx.agent}: __init__ raised {_one_line(exc)}"
+            f"{spec_cls.__qualname__}: agent {ctx.agent}: __init__ raised {one_line(exc)}"
         ) from None
 
 
@@ -380,7 +408,7 @@ def checked_control(controller: Any, obs: Observation, agent: int, m: int) -> np
         u = np.array(controller.control(obs), dtype=float)  # a copy: the history keeps it
     except Exception as exc:
         raise ControllerError(
-            f"{name}: agent {agent}, step {obs.step}: control() raised {_one_line(exc)}"
+            f"{name}: agent {agent}, step {obs.step}: control() raised {one_line(exc)}"
         ) from None
     if u.shape != (m,):
         raise ControllerError(

@@ -47,6 +47,11 @@ class ControllerError(TestudoError):
     wrong shape or a non-finite value. `Class: agent i, step k: problem`."""
 
 
+class AttackerError(TestudoError):
+    """A plug-in attacker (testudo.model.attacker) that failed while running: it raised, or
+    returned an action of the wrong shape. `Class (model): step k: problem`."""
+
+
 class UsageError(TestudoError):
     """A command-line flag or combination of flags that makes no sense (the CLI's own)."""
 

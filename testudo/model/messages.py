@@ -214,8 +214,10 @@ class ProxyStep(Message):
     over steps 0..k: sent = dropped + delivered + in_flight. `dropped_by` counts the drops per
     attacking model ("bernoulli", "schedule", "forced", or a model's name; a packet two models
     attacked counts for both). `hits`: per loss model the units it attacked at step k,
-    [receiver] or [sender, receiver], whether or not a packet was there to drop.
-    `dropped_edges` ([sender, receiver]) only for link-scope
+    [receiver] or [sender, receiver], whether or not a packet was there to drop (a plug-in
+    attacker's: the units it dropped, after the budget's clip). `clipped`: per plug-in
+    attacker the units it asked to drop and the budget spared (asked = hits + clipped,
+    done = hits). `dropped_edges` ([sender, receiver]) only for link-scope
     attacks; `missing` senders whose packet never came.
     """
 
@@ -230,6 +232,7 @@ class ProxyStep(Message):
     in_flight: int = 0
     dropped_by: dict[str, int] = {}
     hits: dict[str, list[list[int]]] = {}
+    clipped: dict[str, list[list[int]]] = {}
 
 
 class Tick(Message):

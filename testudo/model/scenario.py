@@ -13,6 +13,7 @@ import importlib.resources
 import math
 import tomllib
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
@@ -38,6 +39,7 @@ from testudo.model.attack_config import (
     build_models,
     build_timing,
 )
+from testudo.model.attacker import PluginAttack, RawPlugin, build_plugins
 from testudo.model.controller import ControllerSpec, load_controller
 from testudo.model.errors import ScenarioError
 from testudo.model.scenario_toml import data_of, dumps, merge, same
@@ -123,6 +125,7 @@ class _Attack(Table, kw_only=True):
     replay: tuple[RawReplay, ...] = ()
     latency: tuple[RawLatency, ...] = ()
     stall: tuple[RawStall, ...] = ()
+    plugin: tuple[RawPlugin, ...] = ()
 
 
 class _View(Table, kw_only=True):
@@ -257,6 +260,7 @@ class AttackConfig:
     replay: tuple[Replay, ...] = ()
     latency: tuple[LatencyModel, ...] = ()  # real time only
     stall: tuple[Stall, ...] = ()  # real time only
+    plugin: tuple[PluginAttack, ...] = ()  # [[attack.plugin]]: users' attackers
 
     @property
     def deceptions(self) -> tuple[Inject | Replay, ...]:
@@ -522,11 +526,16 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def parse_scenario(
-    text: str, path: str = "<scenario>", *, controller_source: str | None = None
+    text: str,
+    path: str = "<scenario>",
+    *,
+    controller_source: str | None = None,
+    attacker_sources: Mapping[str, str] | None = None,
 ) -> Scenario:
     """Validate scenario TOML text; `path` names it in error messages (and anchors a relative
     [protocol] controller file). `controller_source`: that file's text, when the scenario
-    came over the network (testudo.network.role) and the file may not exist here."""
+    came over the network (testudo.network.role) and the file may not exist here;
+    `attacker_sources` the same for its [[attack.plugin]] files (ref -> text)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -535,7 +544,7 @@ def parse_scenario(
         raw = validate(data, _File)
     except ValueError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
-    return _build(raw, text, path, controller_source)
+    return _build(raw, text, path, controller_source, attacker_sources)
 
 
 def _matrix(path: str, key: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -580,7 +589,13 @@ def _covariance(path: str, key: str, value, size: int, *, definite: bool) -> np.
     return a
 
 
-def _build(raw: _File, text: str, path: str, controller_source: str | None = None) -> Scenario:
+def _build(
+    raw: _File,
+    text: str,
+    path: str,
+    controller_source: str | None = None,
+    attacker_sources: Mapping[str, str] | None = None,
+) -> Scenario:
     d = raw.dynamics
     A = _matrix(path, "dynamics.A", d.A, (None, None))
     n = A.shape[0]
@@ -626,7 +641,8 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
         agents.append(Agent(i, _ro(x0), _ro(gain), _ro(offset)))
     ids = range(len(agents))
     edges = _edges(path, raw.topology.edges, len(agents))
-    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges}, n)
+    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges}, n,
+                     attacker_sources)  # fmt: skip
     if raw.run.mode != "realtime" and (attack.latency or attack.stall):
         kind = "latency" if attack.latency else "stall"
         raise ScenarioError(
@@ -711,7 +727,14 @@ def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, .
     return tuple(edges)
 
 
-def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> AttackConfig:
+def _attack(
+    path: str,
+    raw: _Attack | None,
+    ids: range,
+    edges: set,
+    n: int,
+    sources: Mapping[str, str] | None = None,
+) -> AttackConfig:
     if raw is None:
         return NO_ATTACK
     followers = tuple(i for i in ids if i > 0)
@@ -743,9 +766,12 @@ def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> A
     deceive = build_deceptions(path, raw.inject, raw.replay, followers, edges, n, taken)
     taken |= {m.name for kind in deceive for m in kind}
     timing = build_timing(path, raw.latency, raw.stall, len(ids), edges, taken)
+    taken |= {m.name for kind in timing[:1] for m in kind}
+    plugins = build_plugins(path, raw.plugin, followers, edges, raw.max_burst, taken,
+                            sources=sources)  # fmt: skip
     return AttackConfig(
         raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic),
-        *models, *deceive, *timing,
+        *models, *deceive, *timing, plugins,
     )  # fmt: skip
 
 
