@@ -58,6 +58,12 @@ from testudo.model.errors import ScenarioError
 from testudo.model.scenario import Scenario
 
 
+def users_code(scenario: Scenario) -> bool:
+    """The scenario runs a user's code: its own [protocol] controller or a plug-in attacker
+    (those run on the per-agent loop, in absolute coordinates, which drivers then pick)."""
+    return scenario.controller is not None or bool(scenario.attack.plugin)
+
+
 def batchable(scenario: Scenario) -> bool:
     """The batched engine covers `scenario`: no deception attacks and no detector (those run
     per agent, by testudo.agents.simulate, which `simulate` then picks)."""

@@ -117,9 +117,12 @@ class _Hosted:
         asked, inject = checked_decide(self.attacker, view, self.ctx)
         on = self.switch & ~exempt[self.rcv] & self.cfg.reach.active(k)
         want = asked & on
-        done, self.burst = burst_bounded(want, self.burst, self.cfg.max_burst)
-        if self.budget is not None:
-            done = self.budget.step(np.zeros((1, len(done), 1)), done[None, :])[0]
+        d = self.cfg.max_burst
+        allowed = want
+        if self.budget is not None:  # charged only for what the burst bound lets through
+            u = np.zeros((1, len(want), 1))  # greedy: the budget draws nothing
+            allowed = self.budget.step(u, (want & (self.burst < d))[None, :])[0]
+        done, self.burst = burst_bounded(allowed, self.burst, d)
         self.asked[k], self.done[k] = asked, done
         clipped = want & ~done
         drop = self.mask[done].any(axis=0)
@@ -217,3 +220,22 @@ def inject_step(k: int, parts: list[PluginStep], first: object | None) -> object
     if not inject:
         return first
     return InjectStep(k, inject, first)
+
+
+def proxy_problem(sc: Scenario, *, realtime: bool = False) -> str | None:
+    """Why the proxy cannot host `sc` (None: it can): a plug-in attacker that sees "truth"
+    needs the true states, which never cross the network; in real time (`realtime`, or the
+    file's run.mode) each packet's fate is decided as it comes, before the step's other
+    packets, so a plug-in that sees packets runs in lockstep only."""
+    for i, p in enumerate(sc.attack.plugin):
+        if p.sees == "truth":
+            return (
+                f'{sc.path}: attack.plugin[{i}].sees: "truth" (an omniscient bound) runs in '
+                "`testudo simulate` only: the proxy sees the packets, not the true states"
+            )
+        if p.sees == "packets" and (realtime or sc.run.realtime):
+            return (
+                f'{sc.path}: attack.plugin[{i}].sees: "packets" runs in lockstep only: in real '
+                "time each packet's fate is decided as it comes, before the step's other packets"
+            )
+    return None

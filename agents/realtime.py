@@ -23,9 +23,10 @@ from typing import Protocol
 from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Delivery, Links, inbox
 from testudo.agents.dos import AttackDecision, AttackModel
+from testudo.agents.plugin_attack import proxy_problem
 from testudo.agents.simulate import Trajectory, TrajectoryBuffer
 from testudo.agents.timing import StepTiming, VirtualTiming
-from testudo.model.errors import RunFileError
+from testudo.model.errors import RunFileError, ScenarioError
 from testudo.model.messages import Packet, PacketFate, State
 from testudo.model.scenario import Scenario
 
@@ -73,6 +74,9 @@ def run_realtime(
     `timing`: the source of the fates; None: the virtual-time model of the scenario's
     latency and stall attacks (testudo.agents.timing.VirtualTiming).
     """
+    why = proxy_problem(scenario, realtime=True)  # what the real-time proxy cannot host
+    if why is not None:
+        raise ScenarioError(why)
     timing = VirtualTiming(scenario, run=run) if timing is None else timing
     T, n_agents = scenario.run.steps, len(scenario.agents)
     dyn = scenario.dynamics

@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from testudo.agents.batched import Frame, batchable, reference_draws, simulate_batch
+from testudo.agents.batched import Frame, batchable, reference_draws, simulate_batch, users_code
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import consensus_error, finite_or_none, judge, noise_floor, offsets_of
@@ -135,7 +135,7 @@ def _sweep(
     out["engine"] = engine
     if engine == "exact":
         return _sweep_exact(out, modes, live, shape, on_cell)
-    per_agent = not (sc.controller is None and batchable(sc))
+    per_agent = users_code(sc) or not batchable(sc)
     if per_agent and frame != "absolute":
         raise ValueError(
             f"--frame {frame}: this scenario runs on the per-agent loop, absolute only"

@@ -79,6 +79,10 @@ class RunData:
     deceived: tuple[tuple[int, int, int, tuple[str, ...], int | None], ...] = ()
     # (receiver, sender, packet step, age, statistic or None, accepted) per detector verdict
     verdicts: tuple[tuple[int, int, int, int, float | None, bool], ...] = ()
+    # plug-in attacker -> (step, unit) it asked to drop and the budget spared (proxy/step)
+    model_clipped: dict[str, list[tuple[int, tuple[int, ...]]]] = dataclasses.field(
+        default_factory=dict
+    )
 
     @property
     def t(self) -> np.ndarray:
@@ -227,6 +231,7 @@ def read_run(paths: list[Path] | tuple[Path, ...] | Path | str) -> RunData:
             raw.metadata["scenario"]["toml"],
             f"{label} [scenario]",
             controller_source=_controller_source(raw),
+            attacker_sources=_attacker_sources(raw),
         )
     except ScenarioError as exc:
         raise RunFileError(f"recorded scenario is unusable: {exc}") from None
@@ -239,6 +244,16 @@ def _controller_source(raw: _Raw) -> str | None:
     name = raw.metadata.get("controller", {}).get("source", "")
     data = raw.attachments.get(name) if name else None
     return None if data is None else data.decode()
+
+
+def _attacker_sources(raw: _Raw) -> dict[str, str]:
+    """The recorded sources of the run's plug-in attackers, by reference."""
+    out = {}
+    for key, meta in raw.metadata.items():
+        data = raw.attachments.get(meta.get("source", "")) if key.startswith("attacker/") else None
+        if data is not None:
+            out[meta["ref"]] = data.decode()
+    return out
 
 
 def _json_or_text(v: str) -> object:
@@ -274,6 +289,7 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
     attacked = np.zeros((top, A), dtype=bool)
     counts = np.zeros((top, 4), dtype=int)
     hits: dict[str, list[tuple[int, tuple[int, ...]]]] = {}
+    clipped: dict[str, list[tuple[int, tuple[int, ...]]]] = {}
     for o in steps_msgs:
         k = o.step
         have[k, A] = True
@@ -281,6 +297,8 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
         counts[k] = (o.sent, o.dropped, o.delivered, o.in_flight)
         for name, units in o.hits.items():
             hits.setdefault(name, []).extend((k, tuple(u)) for u in units)
+        for name, units in o.clipped.items():
+            clipped.setdefault(name, []).extend((k, tuple(u)) for u in units)
     missing = np.flatnonzero(~have.all(axis=1))
     T = int(missing[0]) if missing.size else top
     warnings = list(raw.cut)
@@ -363,4 +381,5 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunDat
         other=other,
         deceived=tuple(sorted(deceived)),
         verdicts=tuple(sorted(v for v in verdicts if v[2] < T)),
+        model_clipped={n: sorted(h for h in v if h[0] < T) for n, v in clipped.items()},
     )

@@ -58,8 +58,9 @@ import zenoh
 
 from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel, effective_attack_rate
+from testudo.agents.plugin_attack import proxy_problem
 from testudo.logformat import names
-from testudo.model.errors import CommandError, MessageError
+from testudo.model.errors import CommandError, MessageError, ScenarioError
 from testudo.model.messages import (
     Applied,
     AttackCommand,
@@ -192,6 +193,9 @@ class Proxy:
         """`processes`: the agents of each agent process (default: one process per agent)."""
         self.sc, self.run_id, self.life = sc, run_id, life
         self.step_timeout, self.lost_after = step_timeout, lost_after
+        why = proxy_problem(sc)
+        if why is not None:
+            raise ScenarioError(why)
         self.model = AttackModel(sc)
         self.stats = AttackStats(self.model.followers)
         for k in range(start_step):  # fast-forward the random streams (see the module doc)
@@ -207,7 +211,9 @@ class Proxy:
         self.transit: Transit[Packet] = Transit(self.links)
         # Early inboxes need every packet that can arrive at a step to be in; with delay
         # models inboxes go out in step order instead (Transit's contract).
-        self._pipelined = not self.model.has_delay
+        # A plug-in that sees the packets decides step k once they are all in: no early inbox.
+        plugins = self.model.plugins
+        self._pipelined = not self.model.has_delay and not (plugins and plugins.sees_packets)
         self._senders = {r: [j for j, _ in sc.in_neighbours(r)] for r in self.model.followers}
         self._hears = {j: [r for r, ss in self._senders.items() if j in ss] for j in sc.agent_ids}
         self._decisions: dict[int, AttackDecision] = {}  # decided, step not finished yet
@@ -352,12 +358,14 @@ class Proxy:
             for j in self._everyone
         )
 
-    def _decision(self, k: int) -> AttackDecision:
+    def _decision(self, k: int, packets: dict[int, Packet] | None = None) -> AttackDecision:
         """The attack at step k, drawn in step order (whatever is missing: streams stay aligned),
-        the live commands that came before applied first."""
+        the live commands that came before applied first; `packets`: step k's, all that came
+        (what a plug-in attacker that sees packets is shown)."""
         while self._next_decision <= k:
-            self._apply_commands(self._next_decision)
-            self._decisions[self._next_decision] = self.model.decide(self._next_decision)
+            j = self._next_decision
+            self._apply_commands(j)
+            self._decisions[j] = self.model.decide(j, packets if j == k else None)
             self._next_decision += 1
         return self._decisions[k]
 
@@ -378,7 +386,7 @@ class Proxy:
 
     def _deliver(self, k: int, packets: dict[int, Packet]) -> None:
         """Finish step k: the inbox batches not sent yet, then the proxy/step record."""
-        decision = self._decision(k)
+        decision = self._decision(k, packets)
         del self._decisions[k]
         early = self._early.pop(k, {})
         left = self._left.pop(k, {})

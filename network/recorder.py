@@ -101,7 +101,7 @@ class Recorder:
                               "deadline": sc.run.deadline, "late": sc.run.late,
                               "clock": "monotonic", "speed": speed}  # fmt: skip
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
-                           segment_bytes=segment_bytes)  # fmt: skip
+                           attackers=sc.attack.plugin, segment_bytes=segment_bytes)  # fmt: skip
         self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
         self._last_prefix = b'{"step":%d,' % (
             sc.run.steps - 1

@@ -87,14 +87,17 @@ def scenario_reply(sc: Scenario, processes: list[list[int]] | None = None) -> by
     agents of each agent process (the launcher's assignment)."""
     spec = sc.controller
     source = spec.source if spec is not None and spec.is_file else None
-    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source, processes))
+    attackers = {p.spec.ref: p.spec.source for p in sc.attack.plugin if p.spec.is_file} or None
+    return encode(ScenarioReply(sc.text, sc.path, sc.run.steps, sc.run.seed, source, processes,
+                                attackers))  # fmt: skip
 
 
 def scenario_from_reply(payload: bytes) -> Scenario:
     """The served scenario; its controller file's code comes with it (the file need not
     exist on this host). A module controller ("pkg.mod:Class") must be importable here."""
     reply = decode(payload, ScenarioReply)
-    sc = parse_scenario(reply.toml, reply.path, controller_source=reply.controller_source)
+    sc = parse_scenario(reply.toml, reply.path, controller_source=reply.controller_source,
+                        attacker_sources=reply.attacker_sources)  # fmt: skip
     return sc.with_overrides(steps=reply.steps, seed=reply.seed)
 
 

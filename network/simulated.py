@@ -47,7 +47,11 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
     link = scenario.attack.scope == "link"
     derived = DerivedChannels(scenario, run_id)  # the Foxglove channels, as the recorder's
     with McapLog(
-        path, scenario_text=scenario.text, run_info=info, controller=scenario.controller
+        path,
+        scenario_text=scenario.text,
+        run_info=info,
+        controller=scenario.controller,
+        attackers=scenario.attack.plugin,
     ) as log:
 
         def on_step(rec: StepRecord) -> None:
@@ -96,7 +100,11 @@ def record_realtime(
     link = scenario.attack.scope == "link"
     derived = DerivedChannels(scenario, run_id)
     with McapLog(
-        path, scenario_text=scenario.text, run_info=info, controller=scenario.controller
+        path,
+        scenario_text=scenario.text,
+        run_info=info,
+        controller=scenario.controller,
+        attackers=scenario.attack.plugin,
     ) as log:
         at = [0, 0]  # (step, messages written in it): log times within a step keep the order
 

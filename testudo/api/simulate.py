@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from testudo.agents.batched import Frame, batchable, simulate_batch
+from testudo.agents.batched import Frame, batchable, simulate_batch, users_code
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of
 from testudo.agents.precision import precision_horizon
@@ -50,13 +50,25 @@ def resolve_frame(sc: Scenario, frame: str, *, absolute: bool = False) -> Frame:
     return "leader" if spectral_radius(np.array(sc.dynamics.A)) > 1 else "absolute"
 
 
+def _users_name(sc: Scenario) -> str:
+    spec = sc.controller if sc.controller is not None else sc.attack.plugin[0].spec
+    return spec.name
+
+
 def controller_note(sc: Scenario, engine: str, frame: str) -> str:
-    """The one line a driver prints when the scenario's own controller makes it fall back."""
-    spec = sc.controller
-    assert spec is not None
+    """The one line a driver prints when the scenario's own controller (or a plug-in
+    attacker: testudo.agents.batched.users_code) makes it fall back."""
     asked = [f"--engine {engine}" if engine == "batched" else "",
              f"--frame {frame}" if frame == "leader" else ""]  # fmt: skip
     over = " (instead of " + " and ".join(a for a in asked if a) + ")" if any(asked) else ""
+    spec = sc.controller
+    if spec is None:
+        plugin = sc.attack.plugin[0]
+        return (
+            f"testudo: attacker {plugin.spec.name} ({plugin.spec.ref}): per-agent reference "
+            f"loop, absolute frame{over}; the batched engine and the leader frame run only the "
+            "built-in attack models"
+        )
     return (
         f"testudo: controller {spec.name} ({spec.ref}): per-agent reference loop, absolute "
         f"frame{over}; the batched engine and the leader frame run only the built-in (9)"
@@ -109,9 +121,9 @@ def _choose(
         raise ArgumentError(
             "engine='batched': has no deception attacks nor detector; use engine='reference'"
         )
-    own = sc.controller is not None  # a user's controller: the per-agent loop
+    own = users_code(sc)  # a user's controller or attacker: the per-agent loop
     if fast_draws and own:
-        raise ArgumentError(f"fast_draws: the batched engine cannot run {sc.controller.name}")
+        raise ArgumentError(f"fast_draws: the batched engine cannot run {_users_name(sc)}")
     if frame == "leader" and not batchable(sc):
         # a replayed or scaled estimate is not the same shift of the leader's state
         raise ArgumentError("frame='leader': not with deception attacks or the detector")

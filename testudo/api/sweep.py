@@ -13,7 +13,7 @@ from typing import Literal
 
 import numpy as np
 
-from testudo.agents.batched import batchable
+from testudo.agents.batched import batchable, users_code
 from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
@@ -85,7 +85,7 @@ def sweep(
     if runs < 1:
         raise ArgumentError(f"runs: must be at least 1, got {runs}")
     sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
-    own = sc.controller is not None  # its own controller: the per-agent loop, absolute
+    own = users_code(sc)  # its own controller or attacker: the per-agent loop, absolute
     grid = sweep_markov if markov else sweep_grid
     try:
         out = grid(

@@ -40,6 +40,7 @@ from rich.progress import Progress
 
 from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
+from testudo.agents.plugin_attack import proxy_problem
 from testudo.agents.precision import precision_horizon
 from testudo.agents.timing import late_rate
 from testudo.analysis.reader import read_run
@@ -149,6 +150,9 @@ def _check(cfg: Launch, sc: Scenario) -> None:
         raise UsageError(f"--external: {bad} are not agent ids of {sc.name}")
     if not cfg.speed > 0:
         raise UsageError(f"--speed: must be positive, got {cfg.speed:g}")
+    why = proxy_problem(sc, realtime=cfg.realtime)
+    if why is not None:
+        raise UsageError(why)
     if not (cfg.realtime or sc.run.realtime):
         if cfg.speed != 1.0:
             raise UsageError('--speed: only in real time (--realtime or run.mode = "realtime")')

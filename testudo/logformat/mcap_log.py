@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import glob
+import hashlib
 import itertools
 import json
 import re
@@ -36,6 +37,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from testudo.logformat.foxglove import derived_schema
 from testudo.logformat.names import message_type
+from testudo.model.attacker import PluginAttack
 from testudo.model.controller import ControllerSpec
 from testudo.model.messages import json_schema
 
@@ -66,6 +68,27 @@ def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
 
 def controller_attachment(spec: ControllerSpec) -> str:
     return f"controller/{spec.source_name}"
+
+
+def attacker_metadata(p: PluginAttack) -> dict[str, str]:
+    """The "attacker/<model>" metadata record of a plug-in attacker: reference, class, params
+    (JSON), what it sees, its enforced bounds, its source's attachment name and SHA-256."""
+    spec = p.spec
+    return {
+        "ref": spec.ref,
+        "class": spec.name,
+        "params": json.dumps(spec.plain_params),
+        "sees": p.sees,
+        "omniscient": json.dumps(p.omniscient),
+        "max_burst": json.dumps(p.max_burst),
+        "budget": json.dumps(None if p.kappa is None else {"kappa": p.kappa, "T": p.T}),
+        "source": attacker_attachment(p) if spec.source else "",
+        "sha256": hashlib.sha256(spec.source.encode()).hexdigest() if spec.source else "",
+    }
+
+
+def attacker_attachment(p: PluginAttack) -> str:
+    return f"attacker/{p.name}/{p.spec.source_name}"
 
 
 def segment_key(path: Path) -> tuple[str, int]:
@@ -134,6 +157,7 @@ class McapLog:
         scenario_text: str,
         run_info: dict[str, object],
         controller: ControllerSpec | None = None,
+        attackers: tuple[PluginAttack, ...] = (),
         chunk_size: int = CHUNK_SIZE,
         segment_bytes: int = 0,
     ) -> None:
@@ -144,6 +168,7 @@ class McapLog:
         self._scenario_text = scenario_text
         self._run_info = {k: json.dumps(v) for k, v in run_info.items()}
         self._controller = controller
+        self._attackers = attackers
         self._chunk_size = chunk_size
         self._segment_bytes = segment_bytes
         self._seq = 0
@@ -179,6 +204,16 @@ class McapLog:
                     name=controller_attachment(spec),
                     media_type=CONTROLLER_MEDIA_TYPE,
                     data=spec.source.encode(),
+                )
+        for p in self._attackers:
+            self._writer.add_metadata(f"attacker/{p.name}", attacker_metadata(p))
+            if p.spec.source:
+                self._writer.add_attachment(
+                    create_time=0,
+                    log_time=0,
+                    name=attacker_attachment(p),
+                    media_type=CONTROLLER_MEDIA_TYPE,
+                    data=p.spec.source.encode(),
                 )
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}

@@ -471,7 +471,8 @@ class Event(Message):
 
 class ScenarioReply(Message):
     """What the run's scenario queryable answers: the TOML text and the run's overrides, and
-    the source of its [protocol] controller file (so an agent on another host runs it too)."""
+    the source of its [protocol] controller file (so an agent on another host runs it too),
+    and of its [[attack.plugin]] files, by reference (so does a proxy)."""
 
     toml: str
     path: str
@@ -479,6 +480,7 @@ class ScenarioReply(Message):
     seed: int
     controller_source: str | None = None
     processes: list[list[int]] | None = None  # the agents of each agent process, fixed at launch
+    attacker_sources: dict[str, str] | None = None  # plug-in attacker ref -> its file's source
 
 
 # --- encoding, decoding, schemas -----------------------------------------------------------------

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from testudo.agents.batched import users_code
 from testudo.agents.measures import windows
 from testudo.api.simulate import controller_note, resolve_frame
 from testudo.api.simulate import simulate as simulate_scenario
@@ -61,7 +62,7 @@ def simulate(
     """
     with as_flags():
         sc = load_scenario(scenario) if runs >= 1 else None
-        if sc is not None and sc.controller is not None:
+        if sc is not None and users_code(sc):
             print(controller_note(sc, engine, frame), file=sys.stderr, flush=True)
         big = sc is not None and runs * (steps or sc.run.steps) * len(sc.agents) > 200_000
         with Progress(transient=True, disable=not big or json, console=Console(stderr=True)) as bar:

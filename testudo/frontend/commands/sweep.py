@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from testudo.agents.batched import users_code
 from testudo.api.simulate import controller_note
 from testudo.api.sweep import sweep as sweep_grid
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
@@ -111,7 +112,7 @@ def sweep(
         alphas, bursts = parse_alpha(alpha), parse_bursts(max_burst)
     with as_flags():
         sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed)
-        if sc.controller is not None:
+        if users_code(sc):
             print(controller_note(sc, "auto", frame), file=sys.stderr, flush=True)
         cells = len(alphas) * len(bursts) * len(modes.split(","))
         with Progress(transient=True, disable=json, console=Console(stderr=True)) as bar:

@@ -1,0 +1,332 @@
+"""Bring your own attacker (testudo.model.attacker, testudo.agents.plugin_attack): the scenario
+key checked at load, the budget enforced outside the plug-in, the shipped examples, and the
+drivers that host it bit for bit."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+import testudo
+from testudo.agents.dos import AttackModel
+from testudo.agents.simulate import run_once
+from testudo.analysis.reader import read_run
+from testudo.frontend import cli
+from testudo.model.errors import AttackerError, ScenarioError
+from testudo.model.scenario import load_scenario
+from testudo.network.role import scenario_from_reply, scenario_reply
+from testudo.network.simulated import record_run
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+WEDGE = SCENARIOS / "formation-wedge.toml"
+STEPS = 80  # enough for bursts to reach the bound several times
+
+
+def wedge_with(tmp_path: Path, plugin: str, code: str | None = None, *, name: str = "s") -> Path:
+    """formation-wedge with its [attack] replaced by `plugin` (TOML), and `code` as a.py."""
+    text = WEDGE.read_text()
+    head, _, tail = text.partition("[attack]")
+    tail = tail[tail.index("[view]") :]
+    if code is not None:
+        (tmp_path / "a.py").write_text(code)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f"{head}[attack]\nmax_burst = 3\n\n{plugin}\n{tail}")
+    return path
+
+
+ALWAYS = """
+import numpy as np
+from testudo import AttackAction, Attacker
+
+
+class Always(Attacker):
+    def __init__(self, ctx, *, every: int = 1):
+        super().__init__(ctx)
+        self.every = every
+
+    def decide(self, view):
+        return AttackAction(np.full(len(self.ctx.units), view.step % self.every == 0))
+"""
+
+
+# --- validation at load ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("plugin", "code", "match"),
+    [
+        (
+            'attacker = "nowhere.py:X"',
+            None,
+            r"s\.toml: attack\.plugin\[0\]\.attacker: no such file",
+        ),
+        (
+            'attacker = "a.py:Missing"',
+            ALWAYS,
+            r"attack\.plugin\[0\]\.attacker: a\.py has no class Missing",
+        ),
+        (
+            'attacker = "a.py:C"',
+            "class C:\n    def __init__(self, ctx):\n        pass\n",
+            r"attack\.plugin\[0\]\.attacker: C has no decide\(view\) method",
+        ),
+        (
+            'attacker = "a.py:Always"\nsees = "everything"',
+            ALWAYS,
+            r"attack\.plugin\[0\]\.sees: 'everything' is not one of nothing, packets, truth",
+        ),
+        (
+            'attacker = "a.py:Always"\n[attack.plugin.params]\nq = 1',
+            ALWAYS,
+            r"attack\.plugin\[0\]\.params\.q: Always\(\) has no parameter 'q'",
+        ),
+        (
+            'attacker = "a.py:Always"\n[attack.plugin.params]\nevery = "big"',
+            ALWAYS,
+            r"attack\.plugin\[0\]\.params\.every: Always\(\) wants int, got 'big'",
+        ),
+        (
+            'attacker = "a.py:Always"\ntargets = [9]',
+            ALWAYS,
+            r"attack\.plugin\[0\]\.targets: 9 is not a follower id",
+        ),
+        (
+            'attacker = "a.py:Always"\nname = "bernoulli"',
+            ALWAYS,
+            r"attack\.plugin\[0\]\.name: 'bernoulli' is taken",
+        ),
+    ],
+)
+def test_a_bad_plugin_is_one_line_naming_the_file_and_the_key(
+    tmp_path, capsys, plugin, code, match
+):
+    path = wedge_with(tmp_path, f"[[attack.plugin]]\n{plugin}", code)
+    with pytest.raises(ScenarioError, match=match):
+        load_scenario(path)
+    assert cli.main(["simulate", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and "attack.plugin[0]" in err[0], err
+    assert "Traceback" not in err[0]
+
+
+def test_max_burst_defaults_to_the_attack_tables_and_the_budget_is_kept(tmp_path):
+    sc = load_scenario(wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Always"', ALWAYS))
+    (p,) = sc.attack.plugin
+    assert (p.max_burst, p.kappa, p.T, p.sees, p.reach.units) == (3, None, None, "nothing",
+                                                                  (1, 2, 3, 4, 5, 6))  # fmt: skip
+    table = ('[[attack.plugin]]\nattacker = "a.py:Always"\nmax_burst = 2\n'
+             'budget = {kappa = 1, T = 4.0}\nscope = "link"\nlinks = [[2, 1]]')  # fmt: skip
+    sc2 = load_scenario(wedge_with(tmp_path, table, ALWAYS, name="t"))
+    (q,) = sc2.attack.plugin
+    assert (q.max_burst, q.kappa, q.T, q.reach.units) == (2, 1, 4.0, ((2, 1),))
+
+
+# --- the budget, outside the plug-in ------------------------------------------------------------
+
+
+def bursts(attacked: np.ndarray) -> list[int]:
+    """Every run of consecutive True in a [step] array."""
+    out, run = [], 0
+    for a in [*attacked.tolist(), False]:
+        if a:
+            run += 1
+        elif run:
+            out, run = [*out, run], 0
+    return out
+
+
+def test_a_plugin_that_drops_every_step_is_clipped_to_max_burst(tmp_path):
+    path = wedge_with(tmp_path, '[[attack.plugin]]\nname = "always"\nattacker = "a.py:Always"\n'
+                      "max_burst = 2", ALWAYS)  # fmt: skip
+    sc = load_scenario(path).with_overrides(steps=STEPS)
+    record_run(sc, tmp_path / "r.mcap")
+    data = read_run(tmp_path / "r.mcap")
+    # asked every step, done two of every three: the third is clipped, by the record
+    for r in range(1, 7):
+        hit = np.zeros(STEPS, dtype=bool)
+        clip = np.zeros(STEPS, dtype=bool)
+        hit[[k for k, u in data.model_hits["always"] if u == (r,)]] = True
+        clip[[k for k, u in data.model_clipped["always"] if u == (r,)]] = True
+        assert (hit | clip).all() and not (hit & clip).any()
+        assert hit.tolist() == [k % 3 != 2 for k in range(STEPS)]
+        assert max(bursts(hit)) == 2 and clip.sum() == STEPS // 3
+        assert max(bursts(data.attacked[:, r])) <= 2
+
+
+def test_the_duration_budget_holds_in_every_window(tmp_path):
+    kappa, T = 2.0, 3.0
+    path = wedge_with(tmp_path, '[[attack.plugin]]\nname = "always"\nattacker = "a.py:Always"\n'
+                      f"max_burst = 10\nbudget = {{kappa = {kappa}, T = {T}}}", ALWAYS)  # fmt: skip
+    sc = load_scenario(path).with_overrides(steps=STEPS)
+    tr = run_once(sc)
+    a = tr.attacked[:, 1].astype(int)
+    c = np.concatenate([[0], np.cumsum(a)])
+    worst = max(
+        c[t] - c[s] - (kappa + (t - s) / T) for s in range(STEPS) for t in range(s + 1, STEPS + 1)
+    )
+    assert worst <= 1e-9
+    assert a.sum() >= STEPS / T, "the greedy ask should spend the long-run budget"
+
+
+# --- the shipped examples -------------------------------------------------------------------
+
+
+def test_bernoulli_again_equals_the_built_in_bernoulli_dos_bit_for_bit():
+    builtin, plugin = load_scenario("formation-wedge"), load_scenario("wedge-attacker-bernoulli")
+    a, b = run_once(builtin), run_once(plugin)
+    for field in ("x", "z", "x_hat", "u", "attacked", "sent", "dropped"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+    assert 0.2 < a.attacked[:, 1:].mean() < 0.3  # the bound d = 3 lowers alpha = 0.3
+    # and the framework did clip: an ask after three attacked steps in a row
+    model = AttackModel(plugin)
+    clipped = sum(len(model.decide(k).clipped.get("bernoulli-again", [])) for k in range(300))
+    assert clipped > 0
+
+
+def test_bernoulli_again_under_the_simulate_api_and_its_notice(capsys):
+    got = testudo.simulate("wedge-attacker-bernoulli", engine="batched", runs=1)
+    want = testudo.simulate("formation-wedge", engine="reference", runs=1)
+    np.testing.assert_array_equal(got.ms, want.ms)
+    np.testing.assert_array_equal(got.attack_share, want.attack_share)
+    assert cli.main(["simulate", "wedge-attacker-bernoulli", "--runs", "2"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "testudo: attacker BernoulliAgain (attackers.py:BernoulliAgain): per-agent reference "
+        "loop, absolute frame; the batched engine and the leader frame run only the built-in "
+        "attack models"
+    ]
+
+
+def test_innovation_jammer_drops_when_the_estimate_moved_most():
+    sc = load_scenario("wedge-attacker-jammer").with_overrides(steps=STEPS)
+    rec = []
+    run_once(sc, on_step=rec.append)
+    given: dict[tuple[int, int], np.ndarray] = {}
+    threshold = dict(sc.attack.plugin[0].spec.params)["threshold"]
+    asked_any = 0
+    for r in rec:
+        k, packets = r.step, r.packets
+        for i in range(1, 7):
+            senders = [s for s, _ in sc.in_neighbours(i)]
+            moved = [np.linalg.norm(np.array(packets[s].x_hat) - given[(s, i)])
+                     for s in senders if (s, i) in given]  # fmt: skip
+            asks = bool(moved) and max(moved) > threshold
+            asked_any += asks
+            hit = [i] in r.decision.hits.get("jammer", [])
+            clip = [i] in r.decision.clipped.get("jammer", [])
+            assert asks == (hit or clip), (k, i)
+            if not hit:
+                for s in senders:
+                    given[(s, i)] = np.array(packets[s].x_hat)
+    assert asked_any > 10
+
+
+def test_leader_cut_spends_its_budget_on_the_leaders_links():
+    sc = load_scenario("wedge-attacker-leadercut").with_overrides(steps=STEPS)
+    (p,) = sc.attack.plugin
+    model = AttackModel(sc)
+    hits = [model.decide(k).hits.get("leader-cut", []) for k in range(STEPS)]
+    done = np.array([[list(u) in h for u in p.reach.units] for h in hits])
+    # greedy within d = 4 and kappa + t / T: 4 steps, then every other one
+    assert done[:, 0].tolist() == [True] * 4 + [k % 2 == 1 for k in range(4, STEPS)]
+    for u in range(2):
+        a = done[:, u].astype(int)
+        c = np.concatenate([[0], np.cumsum(a)])
+        assert all(c[t] - c[s] <= p.kappa + (t - s) / p.T + 1e-9
+                   for s in range(STEPS) for t in range(s + 1, STEPS + 1))  # fmt: skip
+        assert max(bursts(done[:, u])) <= p.max_burst
+        assert a.sum() >= STEPS / p.T  # it spends the long-run budget
+    tr = run_once(sc)
+    assert not tr.attacked[:, [2, 3, 5, 6]].any()  # only 1 and 4 hear the leader
+
+
+def test_schedule_attacker_replays_its_schedule_and_the_fourth_step_is_clipped():
+    sc = load_scenario("wedge-attacker-schedule").with_overrides(steps=120)
+    tr = run_once(sc)
+    want = np.zeros((120, 7), dtype=bool)
+    for k in (20, 21, 22, 60, 61, 62):
+        want[k, [1, 4]] = True
+    want[[100, 101, 102], 1] = True
+    np.testing.assert_array_equal(tr.attacked, want)
+    model = AttackModel(sc)
+    clipped = {k: model.decide(k).clipped for k in range(120)}
+    assert {k: c for k, c in clipped.items() if c} == {103: {"witness": [[1]]}}
+
+
+# --- on the record, over the network, and when it fails -------------------------------------------
+
+
+def test_the_plugins_source_is_on_the_record_hashed_and_read_back(tmp_path):
+    sc = load_scenario("wedge-attacker-jammer").with_overrides(steps=20)
+    record_run(sc, tmp_path / "r.mcap")
+    with open(tmp_path / "r.mcap", "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        att = {a.name: a.data for a in reader.iter_attachments()}
+    m = meta["attacker/jammer"]
+    source = (SCENARIOS / "attackers.py").read_bytes()
+    assert att == {"attacker/jammer/attackers.py": source}
+    assert m["sha256"] == hashlib.sha256(source).hexdigest() and m["sees"] == "packets"
+    assert json.loads(m["params"]) == {"threshold": 0.15} and m["class"] == "InnovationJammer"
+    # the record alone is enough: the folder it came from is not needed
+    moved = tmp_path / "elsewhere"
+    moved.mkdir()
+    (tmp_path / "r.mcap").rename(moved / "r.mcap")
+    data = read_run(moved / "r.mcap")
+    assert data.scenario.attack.plugin[0].spec.source == source.decode()
+
+
+def test_an_external_proxy_gets_the_plugins_source_from_the_hub(tmp_path):
+    code = ALWAYS.replace("view.step % self.every == 0", "view.step % self.every == 1")
+    path = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Always"', code)
+    sc = load_scenario(path)
+    reply = scenario_reply(sc)
+    (tmp_path / "a.py").unlink()  # as on another host
+    got = scenario_from_reply(reply)
+    assert got.attack.plugin[0].spec.source == code
+    assert got.attack.plugin[0].spec.cls.__name__ == "Always"
+
+
+def test_a_plugin_that_fails_mid_run_stops_the_run_in_one_line(tmp_path, capsys):
+    code = ALWAYS + (
+        "\n\nclass Bad(Always):\n    def decide(self, view):\n"
+        "        if view.step == 12:\n            raise RuntimeError('boom')\n"
+        "        return super().decide(view)\n\n\n"
+        "class Wrong(Always):\n    def decide(self, view):\n"
+        "        return AttackAction(np.zeros(2, dtype=bool))\n"
+    )
+    bad = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Bad"', code)
+    with pytest.raises(AttackerError, match=r"^Bad \(plugin\[0\]\): step 12: decide\(\) raised "
+                       r"RuntimeError: boom$"):  # fmt: skip
+        run_once(load_scenario(bad))
+    wrong = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Wrong"', None, name="w")
+    with pytest.raises(AttackerError, match=r"step 0: decide\(\) returned drop of shape \(2,\)"):
+        run_once(load_scenario(wrong))
+    out = tmp_path / "rec.mcap"
+    assert cli.main(["simulate", str(bad), "--record", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    said = "testudo: error: Bad (plugin[0]): step 12: decide() raised RuntimeError: boom"
+    assert err[1:] == [said]
+    assert err[0].startswith("testudo: attacker Bad (a.py:Bad): per-agent reference loop")
+    data = read_run(out)
+    assert data.steps == 12  # steps 0..11, every one recorded
+
+
+def test_truth_is_an_omniscient_bound_refused_by_the_proxy(tmp_path):
+    code = ALWAYS.replace("super().__init__(ctx)", "super().__init__(ctx)\n        self.seen = []")
+    code = code.replace("        return AttackAction(", "        self.seen.append(view.truth)\n"
+                        "        return AttackAction(")  # fmt: skip
+    path = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Always"\nsees = "truth"', code)
+    sc = load_scenario(path).with_overrides(steps=5)
+    assert sc.attack.plugin[0].omniscient
+    run_once(sc)
+    model = AttackModel(sc)
+    assert model.plugins is not None
+    assert cli.main(["run", str(path), "--steps", "5", "--no-dashboard", "--out",
+                     str(tmp_path / "run")]) == 2  # fmt: skip
