@@ -60,7 +60,7 @@ from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel, effective_attack_rate
 from testudo.agents.plugin_attack import proxy_problem
 from testudo.logformat import names
-from testudo.model.errors import CommandError, MessageError, ScenarioError
+from testudo.model.errors import AttackerError, CommandError, MessageError, ScenarioError
 from testudo.model.messages import (
     Applied,
     AttackCommand,
@@ -218,6 +218,7 @@ class Proxy:
         self._hears = {j: [r for r, ss in self._senders.items() if j in ss] for j in sc.agent_ids}
         self._decisions: dict[int, AttackDecision] = {}  # decided, step not finished yet
         self._next_decision = start_step
+        self._failed: tuple[int, AttackerError] | None = None  # a plug-in's step and error
         # a process's followers (those with an inbox), and each follower's process
         self._boxes = {P: tuple(r for r in g if r in self._senders)
                        for P, g in self.processes.items()}  # fmt: skip
@@ -299,7 +300,13 @@ class Proxy:
         early = self._early.setdefault(p.step, {})
         for r in self._hears[p.sender]:
             if r not in early and all(j in packets for j in self._senders[r]):
-                early[r] = self._inbox(p.step, r, packets, self._decision(p.step), False)
+                if self._failed is not None and self._failed[0] <= p.step:
+                    return  # the step cannot be decided: it is never finished
+                try:
+                    decision = self._decision(p.step)
+                except AttackerError:
+                    return  # raised again when the step is to be finished
+                early[r] = self._inbox(p.step, r, packets, decision, False)
                 P = self._home[r]
                 left = self._left.setdefault(p.step, {})
                 left[P] = left.get(P, len(self._boxes[P])) - 1
@@ -361,12 +368,20 @@ class Proxy:
     def _decision(self, k: int, packets: dict[int, Packet] | None = None) -> AttackDecision:
         """The attack at step k, drawn in step order (whatever is missing: streams stay aligned),
         the live commands that came before applied first; `packets`: step k's, all that came
-        (what a plug-in attacker that sees packets is shown)."""
-        while self._next_decision <= k:
+        (what a plug-in attacker that sees packets is shown). A plug-in attacker that fails at
+        step j raises its AttackerError once step j is to be finished, so that every step
+        before it goes out whole."""
+        while self._next_decision <= k and self._failed is None:
             j = self._next_decision
             self._apply_commands(j)
-            self._decisions[j] = self.model.decide(j, packets if j == k else None)
+            try:
+                self._decisions[j] = self.model.decide(j, packets if j == k else None)
+            except AttackerError as exc:
+                self._failed = (j, exc)
+                break
             self._next_decision += 1
+        if self._failed is not None and self._failed[0] <= k:
+            raise self._failed[1]
         return self._decisions[k]
 
     def _inbox(

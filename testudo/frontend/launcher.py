@@ -10,15 +10,15 @@ else PROCESSES_PER_CORE per core, and it says so), gives each process its own cr
 passes the assignment to the hub (it serves it with the scenario), the proxy and the recorder
 (into run.mcap's metadata). `-P` keeps the working directory off sys.path: a user's own
 `agents/` or `network/` folder cannot shadow testudo's modules. A role that dies while the run
-starts ends the run with one line: the role, its exit status and the last line of its log; so
-does an agent that stops with a testudo error later (a failing [protocol] controller: exit
-status 2), and the record keeps every step done. The clock allows step 0 once every role is
-alive. The run ends by itself when the proxy, the clock and the agents have exited; then the
-recorder finalises DIR/run.mcap and the hub goes. A hub that dies (kill -9) is started again on
-the same endpoint, with the same credentials, at most HUB_RESTARTS times: the clients reconnect
-by themselves and put again what the outage may have lost (network/reconnect.py), so the run
-goes on as if nothing happened. Ctrl-C / SIGTERM take the same way down (terminate, kill after
-a deadline) and keep what was recorded. Every child also exits when the launcher dies (it
+starts ends the run with one line: the role, its exit status and the last line of its log; so does
+an agent or the proxy that stops with a testudo error later (a failing [protocol] controller or
+[[attack.plugin]] attacker: exit status 2), and the record keeps every step done. The clock allows
+step 0 once every role is alive. The run ends by itself when the proxy, the clock and the agents
+have exited; then the recorder finalises DIR/run.mcap and the hub goes. A hub that dies (kill -9)
+is started again on the same endpoint, with the same credentials, at most HUB_RESTARTS times: the
+clients reconnect by themselves and put again what the outage may have lost (network/reconnect.py),
+so the run goes on as if nothing happened. Ctrl-C / SIGTERM take the same way down (terminate, kill
+after a deadline) and keep what was recorded. Every child also exits when the launcher dies (it
 watches its parent pid), so kill -9 leaves nothing behind.
 """
 
@@ -484,8 +484,8 @@ def _drive(run: _Run, life) -> int:
                 if c.role == "router":
                     _restart(run, c)  # before the run finished too: the recorder is draining
                     continue
-                if c.role.startswith("agent/") and c.proc.returncode == 2:
-                    # a testudo error (a failing controller): no restart can mend it
+                if (c.role.startswith("agent/") or c.role == "proxy") and c.proc.returncode == 2:
+                    # a testudo error (a failing controller or attacker): no restart mends it
                     why = run.last_log_line(c)
                     print(f"testudo run: {c.role} stopped: {why}; ending the run (the record "
                           "keeps every step done)", file=sys.stderr)  # fmt: skip

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, processes_flag, run_role
-from testudo.model.errors import UsageError
+from testudo.model.errors import ScenarioError, UsageError
 from testudo.network.proxy import Proxy
 from testudo.network.proxy_realtime import RealtimeProxy
 
@@ -70,6 +70,8 @@ def proxy(
                 p = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
                           lost_after=lost_after, start_step=start_step,
                           processes=groups)  # fmt: skip
+        except ScenarioError:
+            raise  # what the proxy cannot host (testudo.agents.plugin_attack.proxy_problem)
         except ValueError as exc:
             raise UsageError(f"--processes: {exc}") from None
         try:

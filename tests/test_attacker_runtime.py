@@ -1,0 +1,81 @@
+"""Plug-in attackers hosted in the proxy of `testudo run` (lockstep; one process per agent and
+packed) against the in-process simulator, bit for bit."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_runtime import (
+    assert_same_states,
+    finish,
+    launch,
+    leftovers,
+    read_mcap,
+    reference,
+    states,
+)
+
+from testudo.agents.simulate import run_once
+from testudo.analysis.reader import read_run
+from testudo.model.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+STEPS = 60
+pytestmark = pytest.mark.zenoh
+
+
+@pytest.mark.parametrize("packed", [False, True], ids=["per-agent", "packed"])
+def test_bernoulli_again_in_processes_equals_the_built_in_bernoulli(tmp_path, packed):
+    extra = ["--agents-per-process", "3"] if packed else []
+    rid = f"byoa{'p' if packed else ''}"
+    proc = launch(SCENARIOS / "wedge-attacker-bernoulli.toml", tmp_path / "run", rid,
+                  "--steps", str(STEPS), *extra)  # fmt: skip
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    builtin = load_scenario(SCENARIOS / "formation-wedge.toml").with_overrides(steps=STEPS)
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states(msgs), reference(builtin, tmp_path))
+    steps = msgs[("proxy", "step")]
+    want = run_once(builtin).attacked
+    assert [m["attacked"] for m in steps] == [np.flatnonzero(a).tolist() for a in want]
+    assert sum(m["dropped"] for m in steps) > 0 and leftovers(rid) == []
+
+
+@pytest.mark.parametrize("name", ["wedge-attacker-jammer", "wedge-attacker-leadercut"])
+def test_run_equals_simulate_with_a_plugin_attacker(tmp_path, name):
+    rid = name.rsplit("-", 1)[-1]
+    proc = launch(SCENARIOS / f"{name}.toml", tmp_path / "run", rid, "--steps", str(STEPS))
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    sc = load_scenario(SCENARIOS / f"{name}.toml").with_overrides(steps=STEPS)
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states(msgs), reference(sc, tmp_path))
+    sim = read_mcap(tmp_path / "sim.mcap")[("proxy", "step")]
+    assert msgs[("proxy", "step")] == sim  # hits and clipped units too
+    assert sum(m["dropped"] for m in sim) > 0 and leftovers(rid) == []
+
+
+def test_a_plugin_that_fails_in_the_proxy_ends_the_run_and_keeps_the_record(tmp_path):
+    (tmp_path / "bad.py").write_text(
+        "import numpy as np\nfrom testudo import AttackAction\n\n\nclass Bad:\n"
+        "    def __init__(self, ctx):\n        self.ctx = ctx\n\n"
+        "    def decide(self, view):\n        if view.step == 12:\n"
+        "            raise RuntimeError('boom')\n"
+        "        return AttackAction(np.zeros(len(self.ctx.units), dtype=bool))\n"
+    )
+    text = (SCENARIOS / "formation-wedge.toml").read_text()
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(
+        text.replace("[view]", '[[attack.plugin]]\nattacker = "bad.py:Bad"\n\n[view]')
+    )
+    proc = launch(scenario, tmp_path / "run", "byoabad", "--steps", "200")
+    out = finish(proc)
+    assert proc.returncode == 1, out
+    line = "testudo run: proxy stopped: testudo: error: Bad (plugin[0]): step 12: decide() raised"
+    assert line + " RuntimeError: boom; ending the run" in out, out
+    data = read_run(tmp_path / "run" / "run.mcap")
+    assert data.steps == 12  # every step before it is on the record
+    assert leftovers("byoabad") == []
