@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_realtime_run import checked, done, start
 from test_runtime import (
     assert_same_states,
     finish,
@@ -17,8 +18,11 @@ from test_runtime import (
     states,
 )
 
+from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
+from testudo.analysis.timing import recorded_timing
+from testudo.api.simulate import simulate
 from testudo.model.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,3 +83,20 @@ def test_a_plugin_that_fails_in_the_proxy_ends_the_run_and_keeps_the_record(tmp_
     data = read_run(tmp_path / "run" / "run.mcap")
     assert data.steps == 12  # every step before it is on the record
     assert leftovers("byoabad") == []
+
+
+def test_bernoulli_again_in_real_time_replays_as_the_built_in_bit_for_bit(tmp_path):
+    """A real-time run (50 Hz) of BernoulliAgain, hosted in the real-time proxy: `simulate
+    --fates` gives its states bit for bit, and so does the built-in Bernoulli DoS on the same
+    fates (what each follower had at its deadline)."""
+    path = SCENARIOS / "wedge-attacker-bernoulli.toml"
+    proc, run_id = start(tmp_path, path, "--realtime", "--speed", "5", steps=100)
+    done(proc, run_id)
+    rec, _ = checked(tmp_path, path)
+    replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
+    assert replay.figures["fates_replay"] == "the record's states, bit for bit"
+    builtin = load_scenario(SCENARIOS / "formation-wedge.toml").as_realtime()
+    again = run_realtime(builtin.with_overrides(steps=rec.steps), recorded_timing(rec))
+    for name in ("x", "z", "x_hat", "u", "attacked"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(rec, name), err_msg=name)
+    assert rec.attacked[:, 1:].any()
