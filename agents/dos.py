@@ -396,8 +396,21 @@ class AttackModel(AttackProcess):
             if k not in params or not hasattr(hosted.attacker, k):
                 known = ", ".join(p for p in params if hasattr(hosted.attacker, p)) or "none"
                 raise CommandError(f"{k}: not a live parameter of {command.model} ({known})")
-        for k, v in command.values.items():
-            setattr(hosted.attacker, k, type(params[k])(v) if isinstance(v, int | float) else v)
+        new = {}
+        for k, v in command.values.items():  # all checked before any is set
+            was = params[k]
+            if isinstance(was, int) and not isinstance(was, bool):
+                if not (isinstance(v, int | float) and float(v).is_integer()):
+                    raise CommandError(f"{k}: {v!r} is not a whole number")
+                new[k] = int(v)
+            elif isinstance(was, float):
+                if not isinstance(v, int | float):
+                    raise CommandError(f"{k}: {v!r} is not a number")
+                new[k] = float(v)
+            else:
+                new[k] = v
+        for k, v in new.items():
+            setattr(hosted.attacker, k, v)
         return command
 
     def decide(

@@ -1,8 +1,9 @@
 """The dashboard's controls of the fault models ([[attack.markov]], [[attack.budget]],
 [[attack.delay]]), of the deception attacks ([[attack.inject]], [[attack.replay]]) and of the
-real-time latency models ([[attack.latency]]): per model a switch for all its receivers, and
-its numeric parameters (an injection's probability and value[c], so "inject +0.5 on x[0] now"
-is one number; a latency's ms, max_ms or mean_ms, by its distribution).
+real-time latency models ([[attack.latency]]) and of the plug-in attackers ([[attack.plugin]]):
+per model a switch for all its receivers, and its numeric parameters (an injection's probability
+and value[c], so "inject +0.5 on x[0] now" is one number; a latency's ms, max_ms or mean_ms, by
+its distribution; a plug-in's numeric [attack.plugin.params]).
 
 A switch publishes SwitchModel, a changed number TuneModel: the proxy checks it by the
 scenario file's rules and records it (names.applied); an error comes back on the record and in
@@ -30,6 +31,7 @@ from testudo.model.attack_config import (
     retune_deception,
     tunable,
 )
+from testudo.model.attacker import PluginAttack
 from testudo.model.messages import Applied, SwitchModel, TuneModel
 from testudo.model.scenario import Scenario
 
@@ -41,7 +43,7 @@ def model_label(name: str) -> str:
 # The one number of each latency distribution (testudo.model.attack_config.LatencyModel).
 LATENCY_KEY = {"fixed": "ms", "uniform": "max_ms", "exponential": "mean_ms", "lognormal": "mean_ms"}
 
-Model = FaultModel | Deception | LatencyModel
+Model = FaultModel | Deception | LatencyModel | PluginAttack
 
 
 def _numbers(model: Model) -> dict[str, float]:
@@ -55,6 +57,9 @@ def _numbers(model: Model) -> dict[str, float]:
         }
     if isinstance(model, Replay):
         return {}
+    if isinstance(model, PluginAttack):
+        return {k: float(v) for k, v in model.spec.params
+                if isinstance(v, int | float) and not isinstance(v, bool)}  # fmt: skip
     keys = [k for k in tunable(model) if k not in ("mean_loss", "mean_burst", "strategy")]
     if isinstance(model, MarkovLoss):
         keys = ["p", "r", "loss_good", "loss_bad"]
@@ -78,6 +83,7 @@ class ModelControls:
                 *scenario.attack.models,
                 *scenario.attack.deceptions,
                 *scenario.attack.latency,
+                *scenario.attack.plugin,
             )
         }
         self.switch: dict[str, viser.GuiInputHandle] = {}
@@ -88,6 +94,8 @@ class ModelControls:
                 if isinstance(m, Inject | Replay)
                 else "Latency"
                 if isinstance(m, LatencyModel)
+                else "Attacker"
+                if isinstance(m, PluginAttack)
                 else "Fault model"
             )
             with gui.add_folder(f"{kind} {name}"):
@@ -119,7 +127,9 @@ class ModelControls:
                     m = self.models[cmd.model]
                     values = dict(cmd.values)
                     self.models[cmd.model] = (
-                        _retuned_latency(m, values)
+                        _retuned_plugin(m, values)
+                        if isinstance(m, PluginAttack)
+                        else _retuned_latency(m, values)
                         if isinstance(m, LatencyModel)
                         else retune_deception(m, values)
                         if isinstance(m, Inject | Replay)
@@ -133,6 +143,12 @@ class ModelControls:
     def _show(self, name: str) -> None:
         for k, v in _numbers(self.models[name]).items():
             self.params[name][k].value = v
+
+
+def _retuned_plugin(model: PluginAttack, values: dict[str, float | str]) -> PluginAttack:
+    """A plug-in attacker with the params the proxy set live (it checked them)."""
+    params = tuple((k, values.get(k, v)) for k, v in model.spec.params)
+    return dataclasses.replace(model, spec=dataclasses.replace(model.spec, params=params))
 
 
 def _retuned_latency(model: LatencyModel, values: dict[str, float | str]) -> LatencyModel:

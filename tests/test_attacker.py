@@ -17,7 +17,8 @@ from testudo.agents.dos import AttackModel
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
 from testudo.frontend import cli
-from testudo.model.errors import AttackerError, ScenarioError
+from testudo.model.errors import AttackerError, CommandError, ScenarioError
+from testudo.model.messages import SwitchModel, TuneModel
 from testudo.model.scenario import load_scenario
 from testudo.network.role import scenario_from_reply, scenario_reply
 from testudo.network.simulated import record_run
@@ -330,3 +331,30 @@ def test_truth_is_an_omniscient_bound_refused_by_the_proxy(tmp_path):
     assert model.plugins is not None
     assert cli.main(["run", str(path), "--steps", "5", "--no-dashboard", "--out",
                      str(tmp_path / "run")]) == 2  # fmt: skip
+
+
+# --- live commands --------------------------------------------------------------------------
+
+
+def test_a_live_switch_and_tune_reach_the_plugin_without_shifting_its_draws():
+    sc = load_scenario("wedge-attacker-bernoulli").with_overrides(steps=60)
+    ref, live = AttackModel(sc), AttackModel(sc)
+    off = range(20, 30)
+    for k in range(60):
+        if k == 20:
+            live.apply(SwitchModel("bernoulli-again", False))
+        if k == 30:
+            live.apply(SwitchModel("bernoulli-again", True))
+        a, b = ref.decide(k), live.decide(k)
+        if k in off:
+            assert b.attacked == () and b.hits["bernoulli-again"] == []
+        elif k >= 34:  # the burst counters agree again after d + 1 steps
+            assert a.attacked == b.attacked, k
+    live.apply(TuneModel("bernoulli-again", {"probability": 1.0}))
+    assert live.plugins.hosted[0].attacker.probability == 1.0
+    with pytest.raises(CommandError, match=r"^q: not a live parameter of bernoulli-again"):
+        live.apply(TuneModel("bernoulli-again", {"q": 1.0}))
+    with pytest.raises(CommandError, match=r"^target: model witness does not reach agent 2$"):
+        AttackModel(load_scenario("wedge-attacker-schedule")).apply(
+            SwitchModel("witness", False, 2)
+        )

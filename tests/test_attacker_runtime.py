@@ -17,13 +17,17 @@ from test_runtime import (
     reference,
     states,
 )
+from test_runtime_control import Watch
 
 from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import recorded_timing
 from testudo.api.simulate import simulate
+from testudo.dashboard.app import DashboardApp
+from testudo.logformat import names
 from testudo.model.scenario import load_scenario
+from testudo.network.session import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -100,3 +104,43 @@ def test_bernoulli_again_in_real_time_replays_as_the_built_in_bit_for_bit(tmp_pa
     for name in ("x", "z", "x_hat", "u", "attacked"):
         np.testing.assert_array_equal(getattr(again, name), getattr(rec, name), err_msg=name)
     assert rec.attacked[:, 1:].any()
+
+
+def test_the_dashboards_toggle_switches_a_plugin_off_and_on_and_the_record_shows_when(tmp_path):
+    """A dashboard on the run's hub: its `leader-cut on` switch off, then on again; the proxy
+    applies and records each at a step, and the plug-in drops nothing in between."""
+    path = SCENARIOS / "wedge-attacker-leadercut.toml"
+    port, rid = free_port(), "byoalive"
+    proc = launch(path, tmp_path / "run", rid, "--steps", "200", "--pace", "20",
+                  "--port", str(port))  # fmt: skip
+    step_key, applied = names.proxy_step(rid), names.applied(rid, "proxy")
+    w = Watch(port, rid, [step_key, applied])
+    sc = load_scenario(path).with_overrides(steps=200)
+    try:
+        with DashboardApp(sc, rid, w.session, port=0) as app:
+            switch = app.model_controls.switch["leader-cut"]
+            w.until(step_key, lambda m: m["step"] >= 10)
+            switch.value = False
+            off = w.until(applied, lambda m: True)
+            w.until(step_key, lambda m: m["step"] >= off["step"] + 20)
+            switch.value = True
+            on = w.until(applied, lambda m: True)
+        w.until(step_key, lambda m: m["step"] == 199, timeout=120)
+    except BaseException:
+        proc.terminate()
+        raise
+    finally:
+        w.close()
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    assert off["command"] == {"op": "model", "model": "leader-cut", "on": False}
+    assert on["command"] == {"op": "model", "model": "leader-cut", "on": True}
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert [(m["step"], m["command"]["on"]) for m in msgs[("proxy", "applied")]] == [
+        (off["step"], False), (on["step"], True)
+    ]  # fmt: skip
+    steps = {m["step"]: m for m in msgs[("proxy", "step")]}
+    cut = [k for k in range(200) if "leader-cut" in steps[k].get("hits", {})]
+    assert not [k for k in cut if off["step"] <= k < on["step"]]
+    assert min(cut) < off["step"] and max(cut) >= on["step"]
+    assert leftovers(rid) == []
