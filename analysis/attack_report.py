@@ -8,6 +8,9 @@ From the record alone (every drop names its models, every delivered packet its d
 - budget: the measured share of attacked steps against the bound min(1, 1/T), and whether both
   budgets held over every window (by the exact recursion of testudo.agents.attack_models);
 - delay: the histogram of the delivered packets' delays against the model's law;
+- plugin ([[attack.plugin]]): per unit the longest burst against the declared bound d, the
+  duration budget over every window when one is declared, the units the framework clipped,
+  and whether the attacker saw the true states (an omniscient bound);
 - every model: the mean formation error on the steps it attacked (or, for delay, was active)
   and on the others.
 """
@@ -21,11 +24,12 @@ import numpy as np
 from testudo.agents.attack_theory import delay_mean
 from testudo.analysis.reader import RunData
 from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss
+from testudo.model.attacker import PluginAttack
 
 _EPS = 1e-9
 
 
-def model_hits(run: RunData, m: MarkovLoss | BudgetDoS) -> np.ndarray:
+def model_hits(run: RunData, m: MarkovLoss | BudgetDoS | PluginAttack) -> np.ndarray:
     """[unit, step] bool: the model attacked the unit (receiver or link) at the step, from
     the proxy's record (proxy/step `hits`)."""
     units = m.reach.units
@@ -150,7 +154,36 @@ def model_report(run: RunData, ms: np.ndarray) -> list[dict]:
             )
         row.update(_error_split(ms, on_any))
         out.append(row)
+    out += [plugin_row(run, p, ms) for p in run.scenario.attack.plugin]
     return out
+
+
+def plugin_row(run: RunData, p: PluginAttack, ms: np.ndarray) -> dict:
+    """What a plug-in attacker did, from the record: the budget it was held to, proven."""
+    active = _window(run, p)
+    hits = model_hits(run, p)
+    names = [str(u) if isinstance(u, int) else f"{u[0]}->{u[1]}" for u in p.reach.units]
+    longest = {n: int(bursts(h).max(initial=0)) for n, h in zip(names, hits, strict=True)}
+    budget = None
+    if p.kappa is not None:
+        assert p.T is not None
+        budget = all(budget_held(h, BudgetDoS(p.name, p.reach, p.kappa, p.T)) for h in hits)
+    return {
+        "name": p.name,
+        "kind": "plugin",
+        "attacker": p.spec.name,
+        "sees": p.sees,
+        "omniscient": p.omniscient,
+        "active_steps": int(active.sum()),
+        "measured_rate": float(hits[:, active].mean()) if active.any() and hits.size else 0.0,
+        "max_burst": p.max_burst,
+        "longest_burst": longest,
+        "burst_bound_held": all(v <= p.max_burst for v in longest.values()),
+        "budget": None if p.kappa is None else {"kappa": p.kappa, "T": p.T},
+        "budget_held": budget,
+        "clipped": len(run.model_clipped.get(p.name, [])),
+        **_error_split(ms, hits.any(axis=0)),
+    }
 
 
 def delay_law(m: DelayModel) -> list[float]:
@@ -178,6 +211,16 @@ def report_rows(models: list[dict]) -> list[tuple[str, str]]:
             rows.append((r["name"], f"loss {rate:.4f} (law {law_rate:.4f}), "
                          f"mean burst {'-' if burst is None else f'{burst:.3g}'}"
                          f" (law {'-' if law is None else f'{law:.3g}'}){tail}"))  # fmt: skip
+        elif r["kind"] == "plugin":
+            held = "held" if r["burst_bound_held"] else "BROKEN"
+            if r["budget_held"] is not None:
+                held += ", budget " + ("held" if r["budget_held"] else "BROKEN")
+            omni = " [sees the true states: an omniscient bound]" if r["omniscient"] else ""
+            top = max(r["longest_burst"].values(), default=0)
+            rows.append((r["name"], f"{r['attacker']} (sees {r['sees']}){omni}: attacked "
+                         f"{r['measured_rate']:.4f} of unit-steps, longest burst {top} "
+                         f"(d = {r['max_burst']}: {held}), {r['clipped']} asks clipped"
+                         f"{tail}"))  # fmt: skip
         elif r["kind"] == "budget":
             held = "both bounds held" if r["bounds_held"] else "A BOUND WAS BROKEN"
             rows.append((r["name"], f"attacked {r['measured_rate']:.4f} of unit-steps (bound "

@@ -32,6 +32,7 @@ from testudo.analysis.attack_report import model_report
 from testudo.analysis.detector_report import deception_report, detector_report
 from testudo.analysis.reader import RunData
 from testudo.analysis.timing import timing_report
+from testudo.model.attacker import plugin_line
 from testudo.model.controller import describe
 
 OUT_FACTOR = 10.0
@@ -207,6 +208,7 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         "compensation": sc.compensation,
         "controller": describe(sc.controller),
         "controller_params": {} if sc.controller is None else sc.controller.plain_params,
+        **({"attackers": [plugin_line(p) for p in sc.attack.plugin]} if sc.attack.plugin else {}),
         "seed": sc.run.seed,
         "dt": sc.run.dt,
         "steps": T,

@@ -94,6 +94,7 @@ def summary_rows(m: dict) -> list[list[str]]:
         ["run", f"{m['run_id']} ({m['source'] or 'unknown source'})"],
         ["scenario", f"{m['scenario']} (compensation {m['compensation']}, seed {m['seed']})"],
         ["controller", m["controller"]],
+        *(["attacker", line] for line in m.get("attackers", [])),
         ["steps analysed", f"{m['steps']}" + ("" if m["complete"] else " (salvaged)")],
         ["noise floor (mean of last quarter)", _g(m["noise_floor"])],
         ["final ms error", _g(m["final"])],

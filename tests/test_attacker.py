@@ -319,18 +319,42 @@ def test_a_plugin_that_fails_mid_run_stops_the_run_in_one_line(tmp_path, capsys)
     assert data.steps == 12  # steps 0..11, every one recorded
 
 
+BEHIND = """
+import numpy as np
+from testudo import AttackAction
+
+
+class Behind:
+    def __init__(self, ctx, *, gap: float = 2.0):
+        self.ctx, self.gap = ctx, gap
+
+    def decide(self, view):
+        x = view.truth
+        return AttackAction(np.array([x[0, 0] - x[u, 0] > self.gap for u in self.ctx.units]))
+"""
+
+
 def test_truth_is_an_omniscient_bound_refused_by_the_proxy(tmp_path):
-    code = ALWAYS.replace("super().__init__(ctx)", "super().__init__(ctx)\n        self.seen = []")
-    code = code.replace("        return AttackAction(", "        self.seen.append(view.truth)\n"
-                        "        return AttackAction(")  # fmt: skip
-    path = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Always"\nsees = "truth"', code)
-    sc = load_scenario(path).with_overrides(steps=5)
+    table = '[[attack.plugin]]\nattacker = "a.py:Behind"\nsees = "truth"\nmax_burst = 1000'
+    path = wedge_with(tmp_path, table, BEHIND)
+    sc = load_scenario(path).with_overrides(steps=STEPS)
     assert sc.attack.plugin[0].omniscient
-    run_once(sc)
-    model = AttackModel(sc)
-    assert model.plugins is not None
+    tr = run_once(sc)  # it drops a follower exactly while it truly lags the leader by > 2
+    want = tr.x[:, :1, 0] - tr.x[:, 1:, 0] > 2.0
+    np.testing.assert_array_equal(tr.attacked[:, 1:], want)
+    assert want.any() and not want.all()
     assert cli.main(["run", str(path), "--steps", "5", "--no-dashboard", "--out",
                      str(tmp_path / "run")]) == 2  # fmt: skip
+    # marked in check, analyze and the report
+    (fig,) = testudo.check(sc).figures["attackers"]
+    assert fig["omniscient"] is True and fig["sees"] == "truth"
+    record_run(sc, tmp_path / "t.mcap")
+    res = testudo.analyze(tmp_path / "t.mcap", report=tmp_path / "report.html")
+    (line,) = res.figures["attackers"]
+    assert "OMNISCIENT BOUND: it sees the true states" in line
+    (row,) = [r for r in res.figures["attack_models"] if r["kind"] == "plugin"]
+    assert row["omniscient"] is True and row["burst_bound_held"] is True
+    assert "OMNISCIENT BOUND" in (tmp_path / "report.html").read_text()
 
 
 # --- live commands --------------------------------------------------------------------------

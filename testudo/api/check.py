@@ -28,6 +28,7 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
 from testudo.api.simulate import as_scenario, resolve_frame
+from testudo.model.attacker import plugin_figures
 from testudo.model.errors import ArgumentError
 from testudo.model.scenario import Scenario
 
@@ -81,6 +82,8 @@ def check(scenario: Scenario | str | Path, *, run: str | Path | None = None) -> 
     out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
     out["detector"] = detector
     out["network"] = network
+    if sc.attack.plugin:  # users' attackers: not in the closed forms (simulate them)
+        out["attackers"] = [plugin_figures(p) for p in sc.attack.plugin]
     out.update(floors)
     return CheckReport(
         figures=out,

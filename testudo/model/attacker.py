@@ -148,6 +148,31 @@ def load_attacker(
     return AttackerSpec(ref, cls, frozen, source, source_name)
 
 
+def plugin_figures(p: PluginAttack) -> dict[str, Any]:
+    """A plug-in attacker as `check` and `analyze` report it (plain JSON values)."""
+    return {
+        "name": p.name,
+        "attacker": p.spec.ref,
+        "class": p.spec.name,
+        "params": p.spec.plain_params,
+        "sees": p.sees,
+        "omniscient": p.omniscient,
+        "max_burst": p.max_burst,
+        "budget": None if p.kappa is None else {"kappa": p.kappa, "T": p.T},
+    }
+
+
+def plugin_line(p: PluginAttack) -> str:
+    """One line naming a plug-in attacker, its sight and the bounds the framework holds it to;
+    sees = "truth" is said to be an omniscient bound."""
+    budget = "" if p.kappa is None else f" and at most {p.kappa:g} + t/{p.T:g} attacked steps"
+    omni = " (OMNISCIENT BOUND: it sees the true states)" if p.omniscient else ""
+    return (
+        f"attacker {p.name}: {p.spec.name} ({p.spec.ref}), sees {p.sees}{omni}; held to bursts "
+        f"of at most {p.max_burst}{budget}"
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # The interface.
 

@@ -14,6 +14,7 @@ from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
+from testudo.model.attacker import plugin_line
 from testudo.model.messages import json_text
 
 
@@ -83,6 +84,9 @@ def check(scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = No
                   f"controller {sc.controller.name} is not covered (simulate it)")  # fmt: skip
     for line in attack_theory.rate_lines(sc):
         con.print(line)
+    for p in sc.attack.plugin:
+        con.print(f"note: {plugin_line(p)}; Theorem 1's rates and the growth figures leave it "
+                  "out (simulate it)", markup=False)  # fmt: skip
     if sc.run.realtime:
         con.print("note: real-time mode: these figures leave the latency and stall attacks out; "
                   "`check --run RUN.mcap` takes the losses a run really had")  # fmt: skip
