@@ -198,6 +198,11 @@ def simulate_batch(
             f"{scenario.path}: attack.inject/replay, protocol.detector: the batched engine has "
             "neither deception attacks nor the detector; the reference engine has"
         )
+    if scenario.attack.plugin:
+        raise ScenarioError(
+            f"{scenario.path}: attack.plugin: the batched engine runs only the built-in attack "
+            "models; the reference engine hosts plug-in attackers"
+        )
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
     if isinstance(draws, Draws):
         want_n = (runs, n_agents, T, dyn.l + dyn.n)

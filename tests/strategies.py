@@ -11,8 +11,9 @@ The space (docs/conformance.md):
   that close cycles, weights 1 or drawn; gains from zero to large; formation offsets where A
   has the eigenvalue 1 (the only place (A - I) f = 0 has a non-zero solution);
 - the network: no attack, or any mix of the Bernoulli DoS (receiver or link scope, targets),
-  windows, periodic attacks, Gilbert-Elliott chains, budget DoS, delays, injections and
-  replays;
+  windows, periodic attacks, Gilbert-Elliott chains, budget DoS, delays, injections,
+  replays and the shipped plug-in attackers (BernoulliAgain, InnovationJammer that sees the
+  packets, LeaderCut; their own max_burst and duration budget or not);
 - the protocol: each compensation mode, the chi-square detector on or off.
 
 A is built exactly: blocks (a real eigenvalue, or r [[c, -s], [s, c]] with (c, s) from a
@@ -44,9 +45,12 @@ from testudo.model.scenario import COMPENSATION_MODES, Scenario, parse_scenario
 GENERATED = "generated.toml"  # the path generated scenarios are parsed under
 TRIPLES = ((0.6, 0.8), (0.8, 0.6), (0.28, 0.96), (0.96, 0.28), (0.0, 1.0))  # c^2 + s^2 = 1
 ATTACK_KINDS = (
-    "bernoulli", "windows", "periodic", "markov", "budget", "delay", "inject", "replay",
+    "bernoulli", "windows", "periodic", "markov", "budget", "delay", "inject", "replay", "plugin",
 )  # fmt: skip
-DECEPTION_KINDS = ("inject", "replay")
+DECEPTION_KINDS = ("inject", "replay", "plugin")  # outside the batched engine and leader frame
+# The shipped plug-in attackers (scenarios/attackers.py), by module: a generated file has no
+# folder of its own.
+PLUGINS = ("BernoulliAgain", "InnovationJammer", "LeaderCut")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +64,8 @@ class Space:
         steps: (min, max) of run.steps.
         attacks: True: at least one attack model; False: none; None: either.
         cycles: True: the graph has a cycle; False: a tree; None: either.
-        deception: allow injections, replays and the detector (outside the batched engine).
+        deception: allow injections, replays, plug-in attackers and the detector (outside
+            the batched engine).
         kinds: the attack models that may be drawn (a subset of ATTACK_KINDS).
     """
 
@@ -258,6 +263,20 @@ def _attack(draw, space: Space, n: int, followers: list[int], edges: list) -> di
         if draw(st.booleans()):
             rep["stop"] = draw(st.integers(start + 1, start + 20))
         att["replay"] = [rep]
+    if "plugin" in chosen:
+        cls = draw(st.sampled_from(PLUGINS))
+        p = _timed(draw, _reach(draw, followers, links), steps)
+        p["attacker"] = f"testudo.scenarios.attackers:{cls}"
+        if cls == "InnovationJammer":
+            p["sees"] = "packets"
+            p["params"] = {"threshold": _num(draw, 0.0, 1.0, 2)}
+        elif cls == "BernoulliAgain":
+            p["params"] = {"probability": _num(draw, 0.0, 1.0, 2)}
+        if draw(st.booleans()):
+            p["max_burst"] = draw(st.integers(0, 4))
+        if draw(st.booleans()):
+            p["budget"] = {"kappa": _num(draw, 0.0, 5.0, 1), "T": _num(draw, 0.5, 8.0, 1)}
+        att["plugin"] = [p]
     return att
 
 

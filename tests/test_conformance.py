@@ -30,7 +30,7 @@ from test_attack_runtime import by_step
 from test_runtime import assert_same_states, finish, launch, read_mcap, states
 from test_scenario_fuzz import NUMBER, WEIRD
 
-from testudo.agents.batched import batchable, simulate_batch
+from testudo.agents.batched import batchable, simulate_batch, users_code
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
@@ -132,8 +132,8 @@ def engines_agree(sc: Scenario, *, runs: int = 2) -> None:
     """The batched engine equals the per-agent loop to 1e-12 of the states' size, step by
     step, wherever it runs; where it does not, `simulate --engine batched` says why in one
     line."""
-    if sc.controller is not None:
-        return  # the batched engine runs only the built-in (9); simulate says so itself
+    if users_code(sc):
+        return  # the batched engine runs only the built-in (9) and attacks; simulate says so
     if not batchable(sc):
         with tempfile.TemporaryDirectory() as d:
             rc, out, err = answer(["simulate", written(d, sc.text), "--engine", "batched"])
@@ -158,7 +158,7 @@ def frames_agree(sc: Scenario) -> None:
     errors agree, at every step before the precision horizon K (agents/precision.py), to
     1e-9 of the largest number so far (the leader frame runs without deception and detector,
     and only the built-in protocol (9): those scenarios are left out)."""
-    if not batchable(sc) or sc.controller is not None:
+    if not batchable(sc) or users_code(sc):
         return
     K = precision_horizon(sc).step
     T = sc.run.steps if K is None else min(K, sc.run.steps)

@@ -370,8 +370,10 @@ class Scenario:
         return dataclasses.replace(self, run=run)
 
     def dos_only(self) -> Scenario:
-        """The scenario less its injections, replays and detector: the DoS-only network."""
-        attack = dataclasses.replace(self.attack, inject=(), replay=())
+        """The scenario less its injections, replays, plug-in attackers and detector: the
+        network of the built-in DoS models alone (what the closed forms and the batched
+        engine's estimates cover)."""
+        attack = dataclasses.replace(self.attack, inject=(), replay=(), plugin=())
         return dataclasses.replace(self, attack=attack, detector=DetectorConfig())
 
     # -- built and changed from Python: through TOML text, so validated like a file --------

@@ -85,7 +85,7 @@ def data_of(sc: Any) -> dict[str, Any]:
     if attack or sc.attack.probability > 0:
         attack["probability"] = sc.attack.probability
         attack["max_burst"] = sc.attack.max_burst
-        for kind in ("inject", "replay"):  # dos_only() drops them
+        for kind in ("inject", "replay", "plugin"):  # dos_only() drops them
             if not getattr(sc.attack, kind):
                 attack.pop(kind, None)
         data["attack"] = attack
