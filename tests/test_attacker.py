@@ -16,6 +16,7 @@ import testudo
 from testudo.agents.dos import AttackModel
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
+from testudo.dashboard.replay import ReplayApp
 from testudo.frontend import cli
 from testudo.model.errors import AttackerError, CommandError, ScenarioError
 from testudo.model.messages import SwitchModel, TuneModel
@@ -382,3 +383,63 @@ def test_a_live_switch_and_tune_reach_the_plugin_without_shifting_its_draws():
         AttackModel(load_scenario("wedge-attacker-schedule")).apply(
             SwitchModel("witness", False, 2)
         )
+
+
+INJECT = """
+import numpy as np
+from testudo import AttackAction
+
+
+class Push:
+    deception = True
+
+    def __init__(self, ctx, *, by: float = 0.5):
+        self.ctx, self.by = ctx, by
+
+    def decide(self, view):
+        inject = np.zeros((len(self.ctx.units), self.ctx.n))
+        inject[:, 0] = self.by if view.step % 3 == 0 else 0.0
+        return AttackAction(np.zeros(len(self.ctx.units), dtype=bool), inject)
+
+
+class Sneaky(Push):
+    deception = False
+"""
+
+
+def test_a_deception_plugin_adds_its_injection_and_the_record_has_the_truth(tmp_path):
+    path = wedge_with(tmp_path, '[[attack.plugin]]\nname = "push"\nattacker = "a.py:Push"\n'
+                      "targets = [3]", INJECT)  # fmt: skip
+    sc = load_scenario(path).with_overrides(steps=12)
+    rec = []
+    run_once(sc, on_step=rec.append)
+    for r in rec:
+        (box,) = [b for b in r.inboxes if b.receiver == 3]
+        (got,) = box.delivered  # 3 hears 2 only
+        sent = np.array(r.packets[2].x_hat)
+        want = sent + (np.array([0.5, 0, 0, 0]) if r.step % 3 == 0 else 0.0)
+        np.testing.assert_array_equal(np.array(got.x_hat), want)
+        assert [(d.sender, d.attacks) for d in box.deceived] == (
+            [(2, ["push"])] if r.step % 3 == 0 else []
+        )
+    sneaky = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Sneaky"', None, name="n")
+    with pytest.raises(AttackerError, match=r"step 0: decide\(\) injected, but the class has no "
+                       r"deception = True"):  # fmt: skip
+        run_once(load_scenario(sneaky))
+
+
+def test_replay_and_compare_take_a_plugins_record_without_its_folder(tmp_path, capsys):
+    sc = load_scenario("wedge-attacker-leadercut").with_overrides(steps=30)
+    (tmp_path / "a").mkdir()
+    record_run(sc, tmp_path / "a" / "run.mcap")
+    run = read_run(tmp_path / "a" / "run.mcap")
+    with ReplayApp([run], port=0) as app:
+        app.step.value = 2  # LeaderCut's third step: 0 -> 1 and 0 -> 4 dropped
+        assert app.wait_drawn(app.version, 10.0)
+        assert "dropped 0→1" in app.status.content and "0→4" in app.status.content
+    capsys.readouterr()  # what the replay printed
+    assert cli.main(["compare", str(tmp_path / "a" / "run.mcap"), "formation-wedge", "--steps",
+                     "30", "--json"]) == 0  # fmt: skip
+    got = json.loads(capsys.readouterr().out)
+    assert [r["scenario"] for r in got["runs"]] == ["wedge-attacker-leadercut", "formation-wedge"]
+    assert got["runs"][0]["attackers"][0].startswith("attacker leader-cut: LeaderCut")
