@@ -24,6 +24,7 @@ from testudo.agents.measures import consensus_error, finite_or_none, judge, nois
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
 from testudo.model.attack_config import MarkovLoss, Reach
+from testudo.model.attacker import with_max_burst
 from testudo.model.scenario import NO_ATTACK, Scenario
 
 Engine = Literal["batched", "exact"]
@@ -55,7 +56,10 @@ def sweep_grid(
     out["attack_rate_effective"] = [[effective_attack_rate(a, d) for d in bursts] for a in alphas]
     cells = {
         (i, j): dataclasses.replace(
-            sc, attack=dataclasses.replace(base, probability=a, max_burst=d)
+            sc,
+            attack=dataclasses.replace(
+                base, probability=a, max_burst=d, plugin=with_max_burst(base.plugin, d)
+            ),
         )
         for (i, a), (j, d) in itertools.product(enumerate(alphas), enumerate(bursts))
     }

@@ -443,3 +443,16 @@ def test_replay_and_compare_take_a_plugins_record_without_its_folder(tmp_path, c
     got = json.loads(capsys.readouterr().out)
     assert [r["scenario"] for r in got["runs"]] == ["wedge-attacker-leadercut", "formation-wedge"]
     assert got["runs"][0]["attackers"][0].startswith("attacker leader-cut: LeaderCut")
+
+
+def test_a_sweep_over_d_moves_the_bound_of_a_plugin_that_leaves_it_to_the_attack(tmp_path):
+    table = '[[attack.plugin]]\nname = "always"\nattacker = "a.py:Always"'
+    sc = load_scenario(wedge_with(tmp_path, table, ALWAYS)).with_overrides(steps=60)
+    got = testudo.sweep(sc, alpha=[0.0], max_burst=[1, 2], runs=1, modes=["predict"])
+    floors = got.figures["modes"]["predict"]["noise_floor"][0]
+    for j, d in enumerate((1, 2)):  # the cell's d is the plug-in's: its floor is that run's
+        cell = sc.replace(attack={"max_burst": d})
+        assert cell.attack.plugin[0].max_burst == d
+        want = testudo.simulate(cell, runs=1).noise_floor
+        assert floors[j] == pytest.approx(want, rel=1e-12)
+    assert floors[0] != floors[1]

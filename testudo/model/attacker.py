@@ -70,6 +70,8 @@ class PluginAttack:
         max_burst: d, the longest run of consecutive dropped steps per unit the framework allows.
         kappa, T: the duration budget (attacked steps <= kappa + length / T in every window),
             or None.
+        own_burst: max_burst was the table's own (False: [attack].max_burst's, which a sweep
+            over d then moves too).
     """
 
     name: str
@@ -79,6 +81,7 @@ class PluginAttack:
     max_burst: int
     kappa: float | None = None
     T: float | None = None
+    own_burst: bool = False
 
     @property
     def deception(self) -> bool:
@@ -126,7 +129,8 @@ def build_plugins(
         spec = load_attacker(path, key, raw.attacker, raw.params, source=source)
         d = default_burst if raw.max_burst is None else raw.max_burst
         kappa, T = (None, None) if raw.budget is None else (raw.budget.kappa, raw.budget.T)
-        out.append(PluginAttack(name, reach, spec, raw.sees, d, kappa, T))  # type: ignore[arg-type]
+        own = raw.max_burst is not None
+        out.append(PluginAttack(name, reach, spec, raw.sees, d, kappa, T, own))  # type: ignore[arg-type]
     return tuple(out)
 
 
@@ -146,6 +150,11 @@ def load_attacker(
                     context="AttackerContext")  # fmt: skip
     frozen = tuple((k, frozen_value(v)) for k, v in kwargs.items())
     return AttackerSpec(ref, cls, frozen, source, source_name)
+
+
+def with_max_burst(plugins: tuple[PluginAttack, ...], d: int) -> tuple[PluginAttack, ...]:
+    """The plug-ins with [attack].max_burst changed to d: those without their own bound take it."""
+    return tuple(p if p.own_burst else dataclasses.replace(p, max_burst=d) for p in plugins)
 
 
 def plugin_figures(p: PluginAttack) -> dict[str, Any]:
