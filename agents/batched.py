@@ -58,6 +58,12 @@ from testudo.model.errors import ScenarioError
 from testudo.model.scenario import Scenario
 
 
+def users_code(scenario: Scenario) -> bool:
+    """The scenario runs a user's code: its own [protocol] controller or a plug-in attacker
+    (those run on the per-agent loop, in absolute coordinates, which drivers then pick)."""
+    return scenario.controller is not None or bool(scenario.attack.plugin)
+
+
 def batchable(scenario: Scenario) -> bool:
     """The batched engine covers `scenario`: no deception attacks and no detector (those run
     per agent, by testudo.agents.simulate, which `simulate` then picks)."""
@@ -206,6 +212,11 @@ def simulate_batch(
         raise ScenarioError(
             f"{scenario.path}: attack.inject/replay, protocol.detector: the batched engine has "
             "neither deception attacks nor the detector; the reference engine has"
+        )
+    if scenario.attack.plugin:
+        raise ScenarioError(
+            f"{scenario.path}: attack.plugin: the batched engine runs only the built-in attack "
+            "models; the reference engine hosts plug-in attackers"
         )
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
     if isinstance(draws, Draws):

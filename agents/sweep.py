@@ -21,13 +21,21 @@ from typing import Literal
 
 import numpy as np
 
-from testudo.agents.batched import Draws, Frame, batchable, reference_draws, simulate_batch
+from testudo.agents.batched import (
+    Draws,
+    Frame,
+    batchable,
+    reference_draws,
+    simulate_batch,
+    users_code,
+)
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.exact_floor import exact_floor
 from testudo.agents.measures import consensus_error, finite_or_none, judge, noise_floor, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
 from testudo.model.attack_config import MarkovLoss, Reach
+from testudo.model.attacker import with_max_burst
 from testudo.model.scenario import NO_ATTACK, Scenario
 
 Engine = Literal["batched", "exact"]
@@ -63,7 +71,10 @@ def sweep_grid(
     out["attack_rate_effective"] = [[effective_attack_rate(a, d) for d in bursts] for a in alphas]
     cells = {
         (i, j): dataclasses.replace(
-            sc, attack=dataclasses.replace(base, probability=a, max_burst=d)
+            sc,
+            attack=dataclasses.replace(
+                base, probability=a, max_burst=d, plugin=with_max_burst(base.plugin, d)
+            ),
         )
         for (i, a), (j, d) in itertools.product(enumerate(alphas), enumerate(bursts))
     }
@@ -143,7 +154,7 @@ def _sweep(
     live = {ij: c for ij, c in cells.items() if c is not None}
     out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
     out["engine"] = engine
-    per_agent = not (sc.controller is None and batchable(sc))
+    per_agent = users_code(sc) or not batchable(sc)
     if engine != "exact" and per_agent and frame != "absolute":
         raise ValueError(
             f"--frame {frame}: this scenario runs on the per-agent loop, absolute only"

@@ -219,8 +219,10 @@ class ProxyStep(Message):
     over steps 0..k: sent = dropped + delivered + in_flight. `dropped_by` counts the drops per
     attacking model ("bernoulli", "schedule", "forced", or a model's name; a packet two models
     attacked counts for both). `hits`: per loss model the units it attacked at step k,
-    [receiver] or [sender, receiver], whether or not a packet was there to drop.
-    `dropped_edges` ([sender, receiver]) only for link-scope
+    [receiver] or [sender, receiver], whether or not a packet was there to drop (a plug-in
+    attacker's: the units it dropped, after the budget's clip). `clipped`: per plug-in
+    attacker the units it asked to drop and the budget spared (asked = hits + clipped,
+    done = hits). `dropped_edges` ([sender, receiver]) only for link-scope
     attacks; `missing` senders whose packet never came.
     """
 
@@ -235,6 +237,7 @@ class ProxyStep(Message):
     in_flight: int = 0
     dropped_by: dict[str, int] = {}
     hits: dict[str, list[list[int]]] = {}
+    clipped: dict[str, list[list[int]]] = {}
 
 
 class Tick(Message):
@@ -484,7 +487,8 @@ class Event(Message):
 
 class ScenarioReply(Message):
     """What the run's scenario queryable answers: the TOML text and the run's overrides, and
-    the source of its [protocol] controller file (so an agent on another host runs it too)."""
+    the source of its [protocol] controller file (so an agent on another host runs it too),
+    and of its [[attack.plugin]] files, by reference (so does a proxy)."""
 
     toml: str
     path: str
@@ -493,6 +497,7 @@ class ScenarioReply(Message):
     controller_source: str | None = None
     processes: list[list[int]] | None = None  # the agents of each agent process, fixed at launch
     realtime: bool = False  # the run's mode is real time, whatever the file says (--realtime)
+    attacker_sources: dict[str, str] | None = None  # plug-in attacker ref -> its file's source
 
 
 # --- encoding, decoding, schemas -----------------------------------------------------------------

@@ -13,6 +13,7 @@ import importlib.resources
 import math
 import tomllib
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
@@ -41,6 +42,7 @@ from testudo.model.attack_config import (
     build_schedules,
     build_timing,
 )
+from testudo.model.attacker import PluginAttack, RawPlugin, build_plugins
 from testudo.model.controller import ControllerSpec, load_controller
 from testudo.model.errors import ScenarioError
 from testudo.model.scenario_toml import data_of, dumps, merge, same
@@ -127,6 +129,7 @@ class _Attack(Table, kw_only=True):
     latency: tuple[RawLatency, ...] = ()
     stall: tuple[RawStall, ...] = ()
     schedule: tuple[RawSchedule, ...] = ()
+    plugin: tuple[RawPlugin, ...] = ()
 
 
 class _View(Table, kw_only=True):
@@ -262,6 +265,7 @@ class AttackConfig:
     latency: tuple[LatencyModel, ...] = ()  # real time only
     stall: tuple[Stall, ...] = ()  # real time only
     schedule: tuple[Schedule, ...] = ()  # [[attack.schedule]]: explicit periodic patterns
+    plugin: tuple[PluginAttack, ...] = ()  # [[attack.plugin]]: users' attackers
 
     @property
     def deceptions(self) -> tuple[Inject | Replay, ...]:
@@ -371,8 +375,10 @@ class Scenario:
         return dataclasses.replace(self, run=run)
 
     def dos_only(self) -> Scenario:
-        """The scenario less its injections, replays and detector: the DoS-only network."""
-        attack = dataclasses.replace(self.attack, inject=(), replay=())
+        """The scenario less its injections, replays, plug-in attackers and detector: the
+        network of the built-in DoS models alone (what the closed forms and the batched
+        engine's estimates cover)."""
+        attack = dataclasses.replace(self.attack, inject=(), replay=(), plugin=())
         return dataclasses.replace(self, attack=attack, detector=DetectorConfig())
 
     # -- built and changed from Python: through TOML text, so validated like a file --------
@@ -532,10 +538,12 @@ def parse_scenario(
     *,
     controller_source: str | None = None,
     realtime: bool = False,
+    attacker_sources: Mapping[str, str] | None = None,
 ) -> Scenario:
     """Validate scenario TOML text; `path` names it in error messages (and anchors a relative
     [protocol] controller file). `controller_source`: that file's text, when the scenario
-    came over the network (testudo.network.role) and the file may not exist here.
+    came over the network (testudo.network.role) and the file may not exist here;
+    `attacker_sources` the same for its [[attack.plugin]] files (ref -> text).
     `realtime`: run.mode = "realtime" whatever the file says (`--realtime` on the command
     line), applied before the file is validated, so that a lockstep file's real-time
     faults ([[attack.latency]], [[attack.stall]]) are accepted; the text stays the file's."""
@@ -549,7 +557,7 @@ def parse_scenario(
         raw = validate(data, _File)
     except ValueError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
-    return _build(raw, text, path, controller_source)
+    return _build(raw, text, path, controller_source, attacker_sources)
 
 
 def _matrix(path: str, key: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -594,7 +602,13 @@ def _covariance(path: str, key: str, value, size: int, *, definite: bool) -> np.
     return a
 
 
-def _build(raw: _File, text: str, path: str, controller_source: str | None = None) -> Scenario:
+def _build(
+    raw: _File,
+    text: str,
+    path: str,
+    controller_source: str | None = None,
+    attacker_sources: Mapping[str, str] | None = None,
+) -> Scenario:
     d = raw.dynamics
     A = _matrix(path, "dynamics.A", d.A, (None, None))
     n = A.shape[0]
@@ -640,7 +654,8 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
         agents.append(Agent(i, _ro(x0), _ro(gain), _ro(offset)))
     ids = range(len(agents))
     edges = _edges(path, raw.topology.edges, len(agents))
-    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges}, n)
+    attack = _attack(path, raw.attack, ids, {(e.sender, e.receiver) for e in edges}, n,
+                     attacker_sources)  # fmt: skip
     if raw.run.mode != "realtime" and (attack.latency or attack.stall):
         kind = "latency" if attack.latency else "stall"
         raise ScenarioError(
@@ -725,7 +740,14 @@ def _edges(path: str, raw_edges: list[list[float]], count: int) -> tuple[Edge, .
     return tuple(edges)
 
 
-def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> AttackConfig:
+def _attack(
+    path: str,
+    raw: _Attack | None,
+    ids: range,
+    edges: set,
+    n: int,
+    sources: Mapping[str, str] | None = None,
+) -> AttackConfig:
     if raw is None:
         return NO_ATTACK
     followers = tuple(i for i in ids if i > 0)
@@ -758,9 +780,12 @@ def _attack(path: str, raw: _Attack | None, ids: range, edges: set, n: int) -> A
     taken |= {m.name for kind in deceive for m in kind}
     timing = build_timing(path, raw.latency, raw.stall, len(ids), edges, taken)
     schedule = build_schedules(path, raw.schedule, followers, raw.max_burst)
+    taken |= {m.name for kind in timing[:1] for m in kind}
+    plugins = build_plugins(path, raw.plugin, followers, edges, raw.max_burst, taken,
+                            sources=sources)  # fmt: skip
     return AttackConfig(
         raw.probability, raw.max_burst, raw.scope, targets, tuple(windows), tuple(periodic),
-        *models, *deceive, *timing, schedule,
+        *models, *deceive, *timing, schedule, plugins,
     )  # fmt: skip
 
 
