@@ -51,6 +51,10 @@ from testudo.model.errors import EndpointError
 
 CREDENTIALS_ENV = "TESTUDO_CREDENTIALS"
 SERVICE_ROLES = ("proxy", "clock", "recorder", "dashboard", "cli", "launcher")
+ALL_MESSAGES = [  # every message kind of Zenoh's access control: a host router's uplink
+    "put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+]  # fmt: skip
 # RUST_LOG filter under which the router logs every denied message and every refused login.
 ACL_LOG = (
     "zenoh::net::routing::interceptor::access_control=trace,"
@@ -58,6 +62,9 @@ ACL_LOG = (
 )
 # agent-3; agent-1-2-5 or, with runs, agent-1..40-45 for a packed process (short for any N)
 _AGENT = re.compile(r"^agent-(\d+(?:\.\.\d+)?(?:-\d+(?:\.\.\d+)?)*)$")
+# a host's router under `testudo run --hosts` (router-wing-a): the hub grants it the union of
+# its agent processes' keys (access_control's `routers`)
+_ROUTER = re.compile(r"^router-[a-z][a-z0-9-]{0,15}$")
 Fragment = tuple[tuple[str, str], ...]  # (key, json5 value) pairs for Endpoints.config
 
 
@@ -106,9 +113,10 @@ def agent_role(ids: Iterable[int]) -> str:
 
 
 def check_role(role: str) -> str:
-    if role in SERVICE_ROLES or _AGENT.match(role):
+    if role in SERVICE_ROLES or _AGENT.match(role) or _ROUTER.match(role):
         return role
-    raise ValueError(f"role {role!r}: use agent-<i> or one of {', '.join(SERVICE_ROLES)}")
+    raise ValueError(f"role {role!r}: use agent-<i>, router-<host> or one of "
+                     f"{', '.join(SERVICE_ROLES)}")  # fmt: skip
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -263,13 +271,31 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
     return g
 
 
-def access_control(run_id: str, roles: Iterable[str]) -> dict[str, Any]:
-    """The router's `access_control` config: deny by default, each role its own keys."""
+def access_control(
+    run_id: str,
+    roles: Iterable[str],
+    *,
+    routers: Mapping[str, tuple[str, ...]] | None = None,
+    uplink: str | None = None,
+) -> dict[str, Any]:
+    """The router's `access_control` config: deny by default, each role its own keys.
+
+    Args:
+        run_id: the run.
+        roles: the usernames it admits.
+        routers: a host router's username -> the agent processes behind it (the hub of
+            `run --hosts`): the router is granted the union of their keys.
+        uplink: a host router's interface towards the hub: everything of the run passes it
+            (the hub's side checks it), where the host's own processes are checked here.
+    """
     names.check_run_id(run_id)
+    routers = routers or {}
     rules, subjects, policies = [], [], []
     for role in map(check_role, roles):
         ids = []
-        for n, (what, messages, flows, keys) in enumerate(_grants(run_id, role)):
+        behind = routers.get(role, ()) if _ROUTER.match(role) else (role,)
+        grants = [g for r in behind for g in _grants(run_id, check_role(r))]
+        for n, (what, messages, flows, keys) in enumerate(grants):
             rid = f"{role}/{n}-{what}"
             rules.append(
                 {
@@ -283,6 +309,18 @@ def access_control(run_id: str, roles: Iterable[str]) -> dict[str, Any]:
             ids.append(rid)
         subjects.append({"id": role, "usernames": [role]})
         policies.append({"id": role, "rules": ids, "subjects": [role]})
+    if uplink is not None:
+        rules.append(
+            {
+                "id": "uplink/all",
+                "permission": "allow",
+                "messages": ALL_MESSAGES,
+                "flows": ["ingress", "egress"],
+                "key_exprs": [names.name(run_id, "**")],
+            }
+        )
+        subjects.append({"id": "uplink", "interfaces": [uplink]})
+        policies.append({"id": "uplink", "rules": ["uplink/all"], "subjects": ["uplink"]})
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -292,12 +330,26 @@ def access_control(run_id: str, roles: Iterable[str]) -> dict[str, Any]:
     }
 
 
-def router_config(creds: Credentials, run_id: str) -> Fragment:
-    """Config fragment for the run's router: the password dictionary and the ACL."""
+def router_config(
+    creds: Credentials,
+    run_id: str,
+    *,
+    routers: Mapping[str, tuple[str, ...]] | None = None,
+    uplink: str | None = None,
+) -> Fragment:
+    """Config fragment for the run's router: the password dictionary and the ACL
+    (`routers` and `uplink` as in :func:`access_control`)."""
+    acl = access_control(run_id, creds.roles, routers=routers, uplink=uplink)
     return (
         ("transport/auth/usrpwd/dictionary_file", json.dumps(str(creds.dictionary_file))),
-        ("access_control", json.dumps(access_control(run_id, creds.roles))),
+        ("access_control", json.dumps(acl)),
     )
+
+
+def write_dictionary(path: Path, creds: Credentials, roles: Iterable[str]) -> Path:
+    """A router dictionary file (0600) with only `roles`' lines (a host router's own)."""
+    _write_private(path, "".join(f"{r}:{creds.passwords[r]}\n" for r in roles))
+    return path
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,6 +43,7 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.timing import late_rate
 from testudo.analysis.reader import read_run
+from testudo.frontend import hosts_run
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
 from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
@@ -101,6 +102,8 @@ class Launch:
     proxy_in_hub: bool = False  # the hub's process hosts the proxy (2 hops a packet, not 4)
     realtime: bool = False  # wall-clock real time (also when the file says run.mode)
     speed: float = 1.0  # real time: period dt / speed
+    hosts: bool = False  # the scenario's [[hosts]] as network namespaces (root)
+    hosts_subnet: str = "10.237.0.0/24"  # the one test subnet of --hosts
 
 
 @dataclasses.dataclass
@@ -136,6 +139,8 @@ def assignment(sc: Scenario, cfg: Launch) -> list[list[int]]:
     """The agents of each agent process of the run, fixed here: the local processes, then
     each external agent in a process of its own."""
     per = cfg.agents_per_process or default_per_process(len(sc.agents), os.cpu_count() or 1)
+    if cfg.hosts:  # no process spans two hosts
+        return hosts_run.groups(sc, per)
     return [*agent_groups(sc, per, cfg.external), *([i] for i in cfg.external)]
 
 
@@ -185,6 +190,10 @@ class _Run:
         self.horizon: int | None = None  # the float64 precision horizon (agents/precision.py)
         self.processes = assignment(sc, cfg)  # every agent process's agents, external too
         self.local = [g for g in self.processes if not set(g) & set(cfg.external)]
+        self.net = None  # network.hosts.HostNet under --hosts
+        self.where: dict[str, int] = {}  # --hosts: role -> the index of its host
+        self.local_hub = hub  # the launcher's and the dashboard's way to the hub
+        self.stamps: queue.SimpleQueue[Event] = queue.SimpleQueue()  # from other threads
 
     def scenario_args(self) -> list[str]:
         sc = self.sc
@@ -203,8 +212,9 @@ class _Run:
             child_env[PRIORITY_ENV] = str(REALTIME_NICE)  # on the step's path: first served
         if self.creds is not None and user is not None:
             child_env.update(self.creds.env(user))  # the path of its own file, no secret
+        where = self.net.exec_prefix(self.where[role]) if role in self.where else []
         proc = subprocess.Popen(
-            [sys.executable, "-P", "-m", "testudo", *argv],
+            [*where, sys.executable, "-P", "-m", "testudo", *argv],
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -218,7 +228,8 @@ class _Run:
         return child
 
     def role_args(self, role: str) -> list[str]:
-        return [role, "--connect", self.hub, "--run-id", self.run_id, *self.scenario_args()]
+        hub = self.local_hub if role == "dashboard" else self.hub
+        return [role, "--connect", hub, "--run-id", self.run_id, *self.scenario_args()]
 
     def realtime_args(self) -> list[str]:
         """The real-time flags of the proxy, the clock and the recorder (agents learn it
@@ -244,6 +255,8 @@ class _Run:
         self.flush_events()
 
     def flush_events(self) -> None:
+        while not self.stamps.empty():
+            self.held_events.append(self.stamps.get())
         if self.events_pub is None or self.watch is None or "recorder" not in self.watch.up:
             return
         for msg in self.held_events:
@@ -322,6 +335,10 @@ def launch(cfg: Launch) -> int:
         raise UsageError(f"--out: {out / 'run.mcap'} exists already; choose another folder")
     hub = f"tcp/127.0.0.1:{cfg.port or free_port()}"
     run = _Run(cfg, sc, run_id, out, hub)
+    if cfg.hosts:
+        run.net = hosts_run.open_network(sc, run_id, cfg.hosts_subnet)
+        run.where = hosts_run.placement(sc, run.processes)
+        run.local_hub = f"unixsock-stream/{hosts_run.socket_path(run_id)}"
     if cfg.agents_per_process is None and not cfg.quiet and len(run.local) < len(sc.agents):
         most = max(map(len, run.local), default=0)
         print(f"testudo run: {len(sc.agents)} agents in {len(run.local)} agent processes of at "
@@ -332,7 +349,11 @@ def launch(cfg: Launch) -> int:
     try:
         status = _drive(run, life)
     finally:
-        _shutdown(run)
+        try:
+            _shutdown(run)
+        finally:
+            if run.net is not None:
+                run.net.close()
     if life.stop.is_set():
         print("testudo run: interrupted; stopped every process", file=sys.stderr)
         status = 130
@@ -362,7 +383,8 @@ def horizon_warning(steps: int, horizon: int) -> str:
 def _users(run: _Run) -> list[str]:
     """The run's usernames: one per agent process (external agents one each) and service."""
     agents = [security.agent_role(g) for g in run.processes]
-    return [*agents, "proxy", "clock", "recorder", "dashboard", "cli", "launcher"]
+    routers = hosts_run.router_users(run.sc) if run.net is not None else []
+    return [*agents, "proxy", "clock", "recorder", "dashboard", "cli", "launcher", *routers]
 
 
 def _drive(run: _Run, life) -> int:
@@ -382,7 +404,12 @@ def _drive(run: _Run, life) -> int:
         router_env = {"RUST_LOG": log, "NO_COLOR": "1"}
     if cfg.proxy_in_hub:
         router += ["--proxy", "--step-timeout", str(cfg.step_timeout), *run.realtime_args()]
+    port = int(run.hub.rsplit(":", 1)[1])
+    if run.net is not None:
+        router += hosts_run.hub_args(run, port)
     run.start("router", router, finite=False, env=router_env)
+    if run.net is not None:
+        hosts_run.start_host_routers(run, port)
     # The roles start while the hub starts (each retries until it listens): their imports
     # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.
     _start_roles(run)
@@ -413,6 +440,8 @@ def _drive(run: _Run, life) -> int:
     run.flush_events()
     if cfg.dashboard:
         _start_dashboard(run)
+    if run.net is not None:
+        hosts_run.start_partitions(run)
     if cfg.external:
         cred = ""
         if run.creds is not None:
@@ -579,7 +608,7 @@ def _connect_hub(run: _Run, life):
     config = run.creds.client_config("launcher") if run.creds is not None else ()
     while True:
         try:
-            return open_session(Endpoints(connect=(run.hub,), config=config))
+            return open_session(Endpoints(connect=(run.local_hub,), config=config))
         except EndpointError:
             if router.proc.poll() is not None:
                 raise EndpointError(f"the hub did not start: {run.last_log_line(router)}") from None

@@ -54,3 +54,8 @@ class UsageError(TestudoError):
 class ArgumentError(TestudoError, ValueError):
     """An argument of a library function (testudo.simulate, ...) that makes no sense:
     `name: problem`, in Python's spelling (`runs=1`); the CLI respells it as its flags."""
+
+
+class HostsError(TestudoError):
+    """A host network (`run --hosts`) that cannot be made or changed: no privilege, a subnet
+    already in use, a host that is not the run's, an `ip` or `tc` command that failed."""

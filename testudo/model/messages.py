@@ -451,11 +451,13 @@ class ProxySummary(Message):
     start_step: int = 0
 
 
-EventKind = Literal["started", "exited", "died", "restarted", "missing", "rejoined"]
+EventKind = Literal["started", "exited", "died", "restarted", "missing", "rejoined",
+                    "partitioned", "reconnected"]  # fmt: skip
 
 
 class Event(Message):
-    """A process of the run came or went (from the launcher), or an agent went missing."""
+    """A process of the run came or went (from the launcher), an agent went missing, or a
+    host's link was cut or restored (role host/<name>, `run --hosts`)."""
 
     event: EventKind
     role: str

@@ -40,6 +40,14 @@ from testudo.model.attack_config import (
 )
 from testudo.model.controller import ControllerSpec, load_controller
 from testudo.model.errors import ScenarioError
+from testudo.model.hosts_config import (
+    Host,
+    Partition,
+    RawHost,
+    RawPartition,
+    build_hosts,
+    build_partitions,
+)
 from testudo.model.scenario_toml import data_of, dumps, merge, same
 from testudo.model.schema import Table, validate
 
@@ -123,6 +131,7 @@ class _Attack(Table, kw_only=True):
     replay: tuple[RawReplay, ...] = ()
     latency: tuple[RawLatency, ...] = ()
     stall: tuple[RawStall, ...] = ()
+    partition: tuple[RawPartition, ...] = ()
 
 
 class _View(Table, kw_only=True):
@@ -151,6 +160,7 @@ class _File(Table, kw_only=True):
     attack: _Attack | None = None
     view: _View | None = None
     protocol: _Protocol = _Protocol()
+    hosts: tuple[RawHost, ...] = ()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,6 +318,8 @@ class Scenario:
     state_names: tuple[str, ...] | None = None  # [view] state_names, one per component of x
     controller: ControllerSpec | None = None  # [protocol] controller; None: the paper's (9)
     detector: DetectorConfig = dataclasses.field(default_factory=lambda: DetectorConfig())
+    hosts: tuple[Host, ...] = ()  # [[hosts]]: honoured by `testudo run --hosts`
+    partitions: tuple[Partition, ...] = ()  # [[attack.partition]] (needs hosts)
 
     @property
     def state_labels(self) -> tuple[str, ...]:
@@ -636,6 +648,9 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
     run = RunConfig(raw.run.steps, raw.run.dt, raw.run.seed, raw.run.mode, raw.run.deadline,
                     raw.run.late)  # fmt: skip
     _check_span(path, run)
+    hosts = build_hosts(path, raw.hosts, ids)
+    partitions = build_partitions(path, raw.attack.partition if raw.attack else (), hosts,
+                                  run.dt)  # fmt: skip
     view = _view(path, raw.view, n)
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
@@ -657,6 +672,8 @@ def _build(raw: _File, text: str, path: str, controller_source: str | None = Non
         detector=DetectorConfig(raw.protocol.detector, raw.protocol.false_alarm),
         state_names=state_names,
         controller=controller,
+        hosts=hosts,
+        partitions=partitions,
     )
 
 

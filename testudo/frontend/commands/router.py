@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import threading
 from pathlib import Path
@@ -38,6 +39,8 @@ def router(
     processes: str | None = None,
     realtime: bool = False,
     speed: float = 1.0,
+    routers: Path | None = None,
+    uplink: str | None = None,
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.
@@ -64,6 +67,10 @@ def router(
             with the scenario, and the hosted proxy's (default: one process per agent).
         realtime: the hosted proxy runs in real time (docs/realtime.md).
         speed: real time: the run's speed (period dt / speed).
+        routers: with --auth: a JSON file mapping each host router's username to the agent
+            processes behind it (`run --hosts`); each is granted their keys.
+        uplink: with --auth: this is a host's router, and this interface leads to the hub
+            (whose ACL checks what passes it); it logs in there with TESTUDO_CREDENTIALS.
     """
     groups = processes_flag(processes)
     if scenario is not None and run_id is None:
@@ -88,7 +95,11 @@ def router(
     ep = endpoints(connect, listen, mode="router", cfg=cfg)
     extra: tuple[tuple[str, str], ...] = ()
     if auth is not None:
-        extra += security.router_config(security.load_dictionary(auth), run_id_flag(run_id))
+        behind = _routers(routers)
+        extra += security.router_config(security.load_dictionary(auth), run_id_flag(run_id),
+                                        routers=behind, uplink=uplink)  # fmt: skip
+    if uplink is not None:
+        extra += security.client_config_from_env()  # its own login on the hub
     if tls_cert is not None and tls_key is not None:
         extra += security.tls_listen_config(security.TestCA(Path(), tls_key, tls_cert))
     session = open_session(dataclasses.replace(ep, config=extra + ep.config))
@@ -98,7 +109,8 @@ def router(
             run_id = run_id_flag(run_id)
             if sc is not None:
                 held.append(serve_scenario(session, run_id, sc, processes=groups))
-            held.append(declare_alive(session, run_id, "router"))
+            if uplink is None:  # a host's router is not the hub
+                held.append(declare_alive(session, run_id, "router"))
         hosted = None
         if proxy and sc is not None and run_id is not None:
             try:
@@ -127,3 +139,13 @@ def router(
         return 0
     finally:
         session.close()
+
+
+def _routers(path: Path | None) -> dict[str, tuple[str, ...]]:
+    if path is None:
+        return {}
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return {str(k): tuple(map(str, v)) for k, v in data.items()}
+    except (OSError, ValueError, AttributeError, TypeError) as exc:
+        raise UsageError(f"--routers {path}: expected a JSON object of lists: {exc}") from None

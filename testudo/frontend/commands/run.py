@@ -35,6 +35,8 @@ def run(
     proxy_in_hub: bool = False,
     realtime: bool = False,
     speed: float = 1.0,
+    hosts: bool = False,
+    hosts_subnet: str = "10.237.0.0/24",
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -70,6 +72,11 @@ def run(
             tick every period, each packet judged against its receiver's deadline, a frozen
             agent catching up (docs/realtime.md); warns once if over 10 % come late.
         speed: real time: run this many times faster than dt (the period is dt / speed).
+        hosts: run on the scenario's [[hosts]]: one network namespace per host, joined by
+            tbf-shaped veth links, a Zenoh router on each (needs root or CAP_NET_ADMIN;
+            docs/hosts.md). Without it the same file runs on loopback.
+        hosts_subnet: --hosts: the one test subnet of the hosts' addresses (refused if any
+            address or route on the machine overlaps it).
     """
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key go together")
@@ -77,6 +84,8 @@ def run(
     run_id_flag(run_id or "x")
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
+    if hosts and external:
+        raise UsageError("--hosts and --external: an agent's host is the file's [[hosts]]")
     if step_timeout <= 0:
         raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
     return launch(
@@ -103,5 +112,7 @@ def run(
             proxy_in_hub=proxy_in_hub,
             realtime=realtime,
             speed=speed,
+            hosts=hosts,
+            hosts_subnet=hosts_subnet,
         )
     )
