@@ -39,8 +39,8 @@ FOLDERS = {
 BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 
 
-MODEL_ORDER = ("errors", "schema", "messages", "attack_config", "hosts_config", "controller", "scenario_toml",
-               "scenario")  # fmt: skip
+MODEL_ORDER = ("errors", "schema", "messages", "attack_config", "hosts_config", "controller",
+               "scenario_toml", "scenario")  # fmt: skip
 LAYERS = {"model": 1, "scenarios": 1, "logformat": 2, "agents": 3, "network": 4, "analysis": 5,
           "dashboard": 5, "api": 6, "frontend": 7, "__main__": 7}  # fmt: skip
 
