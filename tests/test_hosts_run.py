@@ -1,0 +1,109 @@
+"""`testudo run --hosts` (as root): agents on separate network stacks behind a router each.
+
+Formation-wedge on three hosts (a hub host, two wings on 2 and 0.5 Mbit/s links) in lockstep
+equals `simulate` bit for bit, also with a partition of one wing in the middle of the run;
+a killed launcher's namespaces are swept by the next run.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+from test_hosts import THREE_HOSTS, as_root
+from test_runtime import ROOT, assert_same_states, cli, finish, leftovers, read_mcap, reference
+from test_runtime import states as states_of
+
+from testudo.model.scenario import load_scenario
+from testudo.network import netns
+
+WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
+STEPS, SEED = 40, 5
+PARTITION_STEP, PARTITION_MS = 20, 500
+STARTUP_S = 120.0
+
+pytestmark = [pytest.mark.zenoh, as_root]
+
+
+def _file(tmp_path, extra: str = ""):
+    path = tmp_path / "wedge-hosts.toml"
+    path.write_text(WEDGE.read_text() + THREE_HOSTS + extra)
+    return path
+
+
+def _run(path, out, run_id: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        cli("run", str(path), "--hosts", "--steps", str(STEPS), "--seed", str(SEED),
+            "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+
+
+def _mine(run_id: str) -> list[str]:
+    return [n for n in netns.namespaces() if netns.run_of(n) == run_id]
+
+
+@pytest.mark.parametrize("partition", [False, True], ids=["plain", "partition"])
+def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition):
+    extra = ""
+    if partition:
+        extra = (f'[[attack.partition]]\nhost = "wing-b"\nstep = {PARTITION_STEP}\n'
+                 f"ms = {PARTITION_MS}\n")  # fmt: skip
+    path = _file(tmp_path, extra)
+    before = netns.namespaces()
+    run_id = f"pytesthosts{int(partition)}"
+    proc = _run(path, tmp_path / "run", run_id)
+    try:
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    sc = load_scenario(path).with_overrides(steps=STEPS, seed=SEED)
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states_of(msgs), reference(sc, tmp_path))
+    assert netns.namespaces() == before
+    assert leftovers(run_id) == []
+    events = [m for m in msgs.get(("events",), []) if m["role"].startswith("host/")]
+    if not partition:
+        assert events == []
+        return
+    got = [(e["event"], e["role"]) for e in events]
+    assert got == [("partitioned", "host/wing-b"), ("reconnected", "host/wing-b")]
+    assert events[0]["step"] >= PARTITION_STEP
+    assert events[1]["time"] - events[0]["time"] >= PARTITION_MS / 1000.0
+
+
+def test_after_kill_9_of_the_launcher_the_next_run_removes_its_namespaces(tmp_path):
+    path = _file(tmp_path)
+    before = netns.namespaces()
+    proc = _run(path, tmp_path / "killed", "pytestkilled")
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while len(_mine("pytestkilled")) < 4:  # the switch and three hosts
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert len(_mine("pytestkilled")) == 4  # nothing could delete them
+    again = _run(path, tmp_path / "next", "pytestnext")
+    try:
+        text = finish(again, timeout=240)
+    finally:
+        netns.delete(_mine("pytestkilled") + _mine("pytestnext"))
+    assert again.returncode == 0, text
+    assert "removed 4 namespaces left by a launcher that is gone" in text, text
+    assert netns.namespaces() == before
+    deadline = time.monotonic() + 30  # the killed run's children watch their parent
+    while leftovers("pytestkilled") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert leftovers("pytestkilled") == []
