@@ -12,8 +12,12 @@ Per receiver, a packet of step k is *lost* at step k unless it was on time: drop
 held, or never sent (a stalled sender). loss_rate is the lost share of its in-packets and
 longest_burst the longest run of consecutive lost steps on one of its links: the age the
 predictor (7) must bridge, which Theorem 1 assumes is at most d (attack.max_burst).
-Per agent: the steps that overran and those missed (a frozen process). `record_problems`
-counts what in a real-time record breaks the timing model (testudo.agents.timing.fate_problems).
+Per agent: the steps that overran and those missed (a frozen process). Per host (a scenario
+with [[hosts]], docs/hosts.md), over the links that start or end on one of its agents:
+late_rate, missing_rate (the share of those links' steps whose packet was not on time: a cut
+or saturated link shows here), latency_ms_p99, and partitions (its link cuts on the record).
+`record_problems` counts what in a real-time record breaks the timing model
+(testudo.agents.timing.fate_problems).
 
 A lockstep run has no clock: timing is computed from its inbox records (mode "lockstep"), where
 a packet is late only if a delay model delivered it at a later step, and nothing is missed.
@@ -27,7 +31,8 @@ from testudo.agents.attack_theory import network_check
 from testudo.agents.simulate import Trajectory
 from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
 from testudo.analysis.reader import RunData
-from testudo.model.messages import AgentStep, PacketFate
+from testudo.model.messages import AgentStep, Event, PacketFate
+from testudo.model.scenario import Scenario
 
 
 def fates_of(run: RunData) -> tuple[list[PacketFate], list[AgentStep]]:
@@ -158,7 +163,44 @@ def timing_report(run: RunData) -> dict:
         "per_receiver": per_receiver,
         "per_agent": per_agent,
     }
+    if sc.hosts:
+        out["per_host"] = per_host(sc, fate, latency, _partitions(run))
     out["sentences"] = timing_sentences(out)
+    return out
+
+
+def _partitions(run: RunData) -> dict[str, int]:
+    cuts: dict[str, int] = {}
+    for m in run.other.get("events", []):
+        if isinstance(m, Event) and m.event == "partitioned":
+            host = m.role.removeprefix("host/")
+            cuts[host] = cuts.get(host, 0) + 1
+    return cuts
+
+
+def per_host(
+    sc: Scenario, fate: np.ndarray, latency: list[list[float]], partitions: dict[str, int]
+) -> list[dict]:
+    """The timing of each host's links (those with an end on one of its agents).
+
+    Args:
+        sc: the scenario (its hosts and edges).
+        fate: (steps, edges) fates, "" where no packet was sent.
+        latency: per edge, the arrival - sent of its arrived packets (ms).
+        partitions: host name -> its number of link cuts on the record.
+    """
+    out = []
+    for h in sc.hosts:
+        cols = [j for j, e in enumerate(sc.edges) if e.sender in h.agents or e.receiver in h.agents]
+        sub = fate[:, cols]
+        passed = int(np.sum((sub != DROPPED) & (sub != "")))
+        late = int(np.sum((sub == LATE) | (sub == HELD)))
+        lat = [v for j in cols for v in latency[j]]
+        out.append({
+            "host": h.name, "late_rate": late / passed if passed else 0.0,
+            "missing_rate": float(np.mean(sub != ON_TIME)) if cols else 0.0,
+            "latency_ms_p99": _ms(lat, 99), "partitions": partitions.get(h.name, 0),
+        })  # fmt: skip
     return out
 
 

@@ -12,8 +12,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from testudo.agents.timing import DROPPED, LATE, ON_TIME
+from testudo.analysis.timing import per_host
 from testudo.frontend.cli import main
 from testudo.model.errors import HostsError, ScenarioError
 from testudo.model.hosts_config import FRAME_BYTES, Host, Link
@@ -243,3 +246,27 @@ def test_sweep_removes_only_namespaces_whose_launcher_is_gone(clean, tmp_path):
         assert netns.sweep() == ["testudo-pytest-dead-0"]
         assert set(live.all) <= set(netns.namespaces())  # a live run's are kept
     assert netns.namespaces() == before
+
+
+def test_per_host_counts_the_links_with_an_end_on_the_host():
+    """A hand-made fate table: wing-b's links cut for CUT steps, one attack drop elsewhere."""
+    sc = parse_scenario(wedge(THREE_HOSTS), "w.toml")
+    steps, cut = 100, 25
+    fate = np.full((steps, len(sc.edges)), ON_TIME, dtype=object)
+    b = [j for j, e in enumerate(sc.edges) if e.sender in (4, 5, 6) or e.receiver in (4, 5, 6)]
+    a_only = [j for j, e in enumerate(sc.edges) if j not in b and 1 in (e.sender, e.receiver)]
+    fate[40 : 40 + cut, b] = LATE
+    fate[10, a_only[0]] = DROPPED
+    latency = [[1.0] * steps for _ in sc.edges]
+    for j in b:
+        latency[j][:cut] = [500.0] * cut
+    got = {h["host"]: h for h in per_host(sc, fate, latency, {"wing-b": 1})}
+    assert got["wing-b"]["missing_rate"] == pytest.approx(cut / steps)
+    assert got["wing-b"]["late_rate"] == pytest.approx(cut / steps)
+    assert got["wing-b"]["latency_ms_p99"] == pytest.approx(500.0)
+    assert got["wing-b"]["partitions"] == 1 and got["wing-a"]["partitions"] == 0
+    a_links = [j for j, e in enumerate(sc.edges) if {e.sender, e.receiver} & {1, 2, 3}]
+    late_a = sum(1 for j in a_links if j in b) * cut
+    passed_a = len(a_links) * steps - 1
+    assert got["wing-a"]["late_rate"] == pytest.approx(late_a / passed_a)
+    assert got["wing-a"]["missing_rate"] == pytest.approx((late_a + 1) / (len(a_links) * steps))
