@@ -107,3 +107,53 @@ def test_after_kill_9_of_the_launcher_the_next_run_removes_its_namespaces(tmp_pa
     while leftovers("pytestkilled") and time.monotonic() < deadline:
         time.sleep(0.1)
     assert leftovers("pytestkilled") == []
+
+
+def test_live_link_rate_and_partition_from_the_cli(tmp_path):
+    """`testudo attack --link` reshapes a host's tbf; `--partition` cuts it, on the record;
+    the lockstep run still equals simulate."""
+    path = _file(tmp_path)
+    out, run_id = tmp_path / "live", "pytestlive"
+    proc = subprocess.Popen(
+        cli("run", str(path), "--hosts", "--steps", "60", "--seed", str(SEED), "--pace", "15",
+            "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    hub = f"unixsock-stream/{netns.OWNERS / run_id}.sock"
+    env = {**os.environ, "TESTUDO_CREDENTIALS": str(out / "credentials" / "cli.cred")}
+
+    def attack(*flags: str) -> subprocess.CompletedProcess:
+        argv = cli("attack", "--connect", hub, "--run-id", run_id, "--wait", "60", *flags)
+        return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=120)  # fmt: skip
+
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while not (out / "credentials" / "cli.cred").exists():
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        bad = attack("--partition", "ground", "--ms", "100")
+        assert bad.returncode == 2 and "'ground' is not a host of run" in bad.stderr
+        done = attack("--link", "wing-a", "--rate-mbit", "3")
+        assert done.returncode == 0, done.stderr
+        shown = netns.ip("tc", "-n", f"testudo-{run_id}-sw", "qdisc", "show", "dev", "h1")
+        deadline = time.monotonic() + 30  # the launcher applies it once the command is in
+        while "rate 3Mbit" not in shown and time.monotonic() < deadline:
+            time.sleep(0.05)
+            shown = netns.ip("tc", "-n", f"testudo-{run_id}-sw", "qdisc", "show", "dev", "h1")
+        assert "rate 3Mbit" in shown, shown
+        done = attack("--partition", "wing-a", "--ms", "300")
+        assert done.returncode == 0, done.stderr
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    msgs = read_mcap(out / "run.mcap")
+    events = [(m["event"], m["role"]) for m in msgs.get(("events",), [])
+              if m["role"].startswith("host/")]  # fmt: skip
+    assert events == [("partitioned", "host/wing-a"), ("reconnected", "host/wing-a")]
+    sc = load_scenario(path).with_overrides(steps=60, seed=SEED)
+    assert_same_states(states_of(msgs), reference(sc, tmp_path))

@@ -28,8 +28,10 @@ import threading
 import time
 from pathlib import Path
 
-from testudo.model.errors import UsageError
-from testudo.model.messages import Event
+from testudo.logformat import names
+from testudo.model.errors import HostsError, MessageError, UsageError
+from testudo.model.hosts_config import Link
+from testudo.model.messages import Cut, Event, HostCommand, LinkRate, decode
 from testudo.model.scenario import Scenario
 from testudo.network import hosts as hostnet
 from testudo.network import netns, security
@@ -149,6 +151,25 @@ def partition(run, host: str, ms: float) -> None:
     if not run.net.closed:
         run.net.set_up(host, True)
         _stamp(run, "reconnected", host)
+
+
+def listen(run, session):
+    """The launcher's subscriber to live host commands (`testudo attack --partition/--link`)."""
+
+    def on_command(sample) -> None:
+        try:
+            cmd = decode(sample.payload.to_bytes(), HostCommand)
+            if isinstance(cmd, Cut):
+                threading.Thread(target=partition, args=(run, cmd.host, cmd.ms),
+                                 name="partition", daemon=True).start()  # fmt: skip
+            elif isinstance(cmd, LinkRate):
+                old = next(h.link for h in run.sc.hosts if h.name == cmd.host)
+                queue = cmd.queue_kb or (old.queue_kb if old else Link(cmd.rate_mbit).queue_kb)
+                run.net.shape(cmd.host, Link(cmd.rate_mbit, queue))
+        except (MessageError, HostsError, StopIteration) as exc:
+            print(f"testudo run: a host command refused: {exc}", file=sys.stderr, flush=True)
+
+    return session.declare_subscriber(names.hosts_control(run.run_id), on_command)
 
 
 def _stamp(run, what: str, host: str) -> None:

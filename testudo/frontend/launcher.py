@@ -339,6 +339,9 @@ def launch(cfg: Launch) -> int:
         run.net = hosts_run.open_network(sc, run_id, cfg.hosts_subnet)
         run.where = hosts_run.placement(sc, run.processes)
         run.local_hub = f"unixsock-stream/{hosts_run.socket_path(run_id)}"
+        if not cfg.quiet:
+            print(f"run {run_id}: {len(sc.hosts)} hosts on {cfg.hosts_subnet}; the hub for "
+                  f"`testudo attack` is --connect {run.local_hub}", flush=True)  # fmt: skip
     if cfg.agents_per_process is None and not cfg.quiet and len(run.local) < len(sc.agents):
         most = max(map(len, run.local), default=0)
         print(f"testudo run: {len(sc.agents)} agents in {len(run.local)} agent processes of at "
@@ -442,6 +445,7 @@ def _drive(run: _Run, life) -> int:
         _start_dashboard(run)
     if run.net is not None:
         hosts_run.start_partitions(run)
+        run.subs.append(hosts_run.listen(run, session))
     if cfg.external:
         cred = ""
         if run.creds is not None:

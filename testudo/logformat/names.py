@@ -135,6 +135,12 @@ def attack_control(run_id: str) -> str:
     return name(run_id, "control", "attack")
 
 
+def hosts_control(run_id: str) -> str:
+    """Live partitions and link rates (`testudo attack --partition/--link`) to the launcher
+    of a `run --hosts`."""
+    return name(run_id, "control", "hosts")
+
+
 def clock_control(run_id: str) -> str:
     """Pause / resume / step / pace commands to the clock."""
     return name(run_id, "control", "clock")
@@ -209,6 +215,7 @@ _TYPES: dict[str, Any] = {
     "summary": messages.ProxySummary,
     "attack": messages.AttackCommand,
     "clock": messages.ClockCommand,
+    "hosts": messages.HostCommand,
 }
 
 

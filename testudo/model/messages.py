@@ -345,6 +345,24 @@ class Stall(Message, tag_field="op", tag="stall"):
 AttackCommand = SetMode | SetAttack | StopAll | Enable | SwitchModel | TuneModel | Stall
 
 
+class Cut(Message, tag_field="op", tag="partition"):
+    """`run --hosts`: host `host`'s link down for `ms` milliseconds, from now."""
+
+    host: str
+    ms: float
+
+
+class LinkRate(Message, tag_field="op", tag="link"):
+    """`run --hosts`: host `host`'s uplink and downlink shaped anew (tbf), from now."""
+
+    host: str
+    rate_mbit: float
+    queue_kb: float | None = None  # None: the link's queue as it is
+
+
+HostCommand = Cut | LinkRate  # to the launcher, which owns the hosts' links
+
+
 class Pause(Message, tag_field="op", tag="pause"):
     """Hold the clock's permission where it is."""
 
@@ -508,7 +526,8 @@ def decode(payload: bytes, kind: Any) -> Any:
         raise MalformedMessageError(str(exc)) from None
 
 
-_UNION_TITLES = {AttackCommand: "testudo.AttackCommand", ClockCommand: "testudo.ClockCommand"}
+_UNION_TITLES = {AttackCommand: "testudo.AttackCommand", ClockCommand: "testudo.ClockCommand",
+                 HostCommand: "testudo.HostCommand"}  # fmt: skip
 
 
 def json_schema(kind: Any) -> dict[str, Any]:

@@ -10,9 +10,12 @@ from testudo.frontend.commands.flags import endpoints, run_id_flag
 from testudo.logformat import names
 from testudo.model.attack_config import stall_problem
 from testudo.model.errors import EndpointError, UsageError
+from testudo.model.hosts_config import FRAME_BYTES
 from testudo.model.messages import (
     AttackCommand,
+    Cut,
     Enable,
+    LinkRate,
     SetAttack,
     SetMode,
     Stall,
@@ -45,6 +48,10 @@ def attack(
     set: EndpointList = (),
     stall: int | None = None,
     ms: float | None = None,
+    partition: str | None = None,
+    link: str | None = None,
+    rate_mbit: float | None = None,
+    queue_kb: float | None = None,
     wait: float = 10.0,
 ) -> int:
     """Send one live attack command to a run (its proxy; a stall to the agent's process), exit.
@@ -73,7 +80,12 @@ def attack(
             distribution).
         stall: real time: freeze this agent's process for --ms milliseconds, from now (as
             [[attack.stall]] does at a step); refused for a lockstep run.
-        ms: how long --stall freezes the agent, in milliseconds (> 0).
+        ms: how long --stall freezes the agent (or --partition cuts the host), in
+            milliseconds (> 0).
+        partition: `run --hosts`: cut this host's link for --ms milliseconds, from now.
+        link: `run --hosts`: shape this host's link anew, at --rate-mbit (and --queue-kb).
+        rate_mbit: the new rate of --link, in Mbit/s (> 0).
+        queue_kb: the new tbf queue of --link, in KiB (default: as it is).
         wait: seconds to wait for the run's proxy (and for --stall the agent) to be up, and
             for --stall its scenario (a command sent to no proxy would be recorded but never
             applied).
@@ -92,13 +104,15 @@ def attack(
         cmds.append(_model_command(model, on, off, target, set))
     elif on or off or target is not None or set:
         raise UsageError("attack: --on, --off, --target and --set need --model NAME")
+    if stall is not None and (partition is not None or link is not None):
+        raise UsageError("attack: --stall goes alone")
     if stall is not None:
         if ms is None:
             raise UsageError("attack: --stall I needs --ms T, the milliseconds to freeze it")
         cmds.append(Stall(stall, ms))
-    elif ms is not None:
-        raise UsageError("attack: --ms goes with --stall I")
-    if len(cmds) != 1:
+    elif ms is not None and partition is None:
+        raise UsageError("attack: --ms goes with --stall I or --partition HOST")
+    if len(cmds) != 1 and partition is None and link is None:
         raise UsageError(
             "attack: give exactly one of --force, --release, --exempt, "
             "--probability/--max-burst, --stop-all, --enable, --model, --stall"
@@ -110,6 +124,11 @@ def attack(
         if problem is not None:
             raise UsageError(f"attack: --ms: {problem}")
     run_id = run_id_flag(run_id)
+    if partition is not None or link is not None:
+        if cmds or stall is not None:
+            raise UsageError("attack: --partition / --link go alone")
+        return _host_command(connect, run_id, _host_cmd(partition, link, ms, rate_mbit,
+                                                        queue_kb), wait)  # fmt: skip
     session = open_client(endpoints(connect, ()), timeout=5.0)  # TESTUDO_CREDENTIALS: cli
     try:
         watch = AliveWatch(session, run_id)
@@ -129,6 +148,47 @@ def attack(
     finally:
         session.close()
     print(encode(cmds[0]).decode())
+    return 0
+
+
+def _host_cmd(partition: str | None, link: str | None, ms: float | None,
+              rate_mbit: float | None, queue_kb: float | None) -> Cut | LinkRate:  # fmt: skip
+    """The host command of --partition or --link, its numbers checked."""
+    if partition is not None and link is not None:
+        raise UsageError("attack: give one of --partition and --link")
+    if partition is not None:
+        if ms is None or not ms > 0:
+            raise UsageError("attack: --partition HOST needs --ms T, a positive duration")
+        return Cut(partition, ms)
+    if rate_mbit is None or not rate_mbit > 0:
+        raise UsageError("attack: --link HOST needs --rate-mbit R, a positive rate")
+    if queue_kb is not None and queue_kb * 1024 < FRAME_BYTES:
+        raise UsageError(f"attack: --queue-kb: {queue_kb:g} KiB is less than one packet "
+                         f"({FRAME_BYTES} bytes)")  # fmt: skip
+    return LinkRate(str(link), rate_mbit, queue_kb)
+
+
+def _host_command(connect, run_id: str, cmd: Cut | LinkRate, wait: float) -> int:
+    """Send a host command to the launcher of a `run --hosts`, its host checked first."""
+    session = open_client(endpoints(connect, ()), timeout=5.0)
+    try:
+        sc = fetch_scenario(session, run_id, timeout=wait)
+        hosts = [h.name for h in sc.hosts[1:]]
+        if cmd.host not in hosts:
+            known = ", ".join(hosts) or "it has no hosts"
+            raise UsageError(f"attack: {cmd.host!r} is not a host of run {run_id} that can be "
+                             f"cut off or shaped ({known})")  # fmt: skip
+        watch = AliveWatch(session, run_id)
+        missing = watch.wait({"launcher"}, timeout=wait)
+        watch.undeclare()
+        if missing:
+            raise EndpointError(f"attack: the launcher of run {run_id} is not up")
+        pub = reliable_publisher(session, names.hosts_control(run_id))
+        pub.put(encode(cmd))
+        pub.undeclare()
+    finally:
+        session.close()
+    print(encode(cmd).decode())
     return 0
 
 
