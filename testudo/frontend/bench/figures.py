@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime
+from testudo.frontend.bench import hosts, monte_carlo, noise_floor, realtime, runtime
 from testudo.frontend.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
@@ -60,6 +60,8 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "realtime_late_rate_2ms": ("real time", realtime.realtime_late_rate_2ms),
     "realtime_latency_p99_ms": ("real time", realtime.realtime_latency_p99_ms),
     "realtime_min_period_ms": ("real time", realtime.realtime_min_period_ms),
+    "hosts_lockstep_steps_per_s": ("hosts", hosts.hosts_lockstep_steps_per_s),
+    "hosts_realtime_latency_ms_p99": ("hosts", hosts.hosts_realtime_latency_ms_p99),
 }
 
 
