@@ -18,7 +18,7 @@ from test_runtime import ROOT, assert_same_states, cli, finish, leftovers, read_
 from test_runtime import states as states_of
 
 from testudo.model.scenario import load_scenario
-from testudo.network import netns
+from testudo.network import hosts, netns, security
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS, SEED = 40, 5
@@ -34,10 +34,10 @@ def _file(tmp_path, extra: str = ""):
     return path
 
 
-def _run(path, out, run_id: str) -> subprocess.Popen:
+def _run(path, out, run_id: str, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
         cli("run", str(path), "--hosts", "--steps", str(STEPS), "--seed", str(SEED),
-            "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet"),
+            "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet", *extra),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )  # fmt: skip
 
@@ -46,16 +46,24 @@ def _mine(run_id: str) -> list[str]:
     return [n for n in netns.namespaces() if netns.run_of(n) == run_id]
 
 
-@pytest.mark.parametrize("partition", [False, True], ids=["plain", "partition"])
-def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition):
-    extra = ""
+@pytest.mark.parametrize(
+    ("partition", "tls"), [(False, False), (True, False), (False, True)],
+    ids=["plain", "partition", "tls"],
+)  # fmt: skip
+def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
+    extra, flags = "", []
+    if tls:  # the hub listens on the test subnet on tls/ only: the wings' routers must use it
+        first = hosts.plan("x", (), hosts.DEFAULT_SUBNET).address(0)
+        ca = security.make_test_ca(tmp_path / "ca", hosts=[first])
+        flags = ["--tls-cert", str(ca.server_certificate), "--tls-key", str(ca.server_key),
+                 "--tls-ca", str(ca.ca_certificate)]  # fmt: skip
     if partition:
         extra = (f'[[attack.partition]]\nhost = "wing-b"\nstep = {PARTITION_STEP}\n'
                  f"ms = {PARTITION_MS}\n")  # fmt: skip
     path = _file(tmp_path, extra)
     before = netns.namespaces()
-    run_id = f"pytesthosts{int(partition)}"
-    proc = _run(path, tmp_path / "run", run_id)
+    run_id = f"pytesthosts{int(partition)}{int(tls)}"
+    proc = _run(path, tmp_path / "run", run_id, *flags)
     try:
         text = finish(proc, timeout=240)
     finally:

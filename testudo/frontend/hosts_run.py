@@ -73,9 +73,10 @@ def socket_path(run_id: str) -> Path:
     return netns.OWNERS / f"{run_id}.sock"
 
 
-def hub_endpoint(net: hostnet.HostNet, port: int) -> str:
-    """Where the host routers reach the hub."""
-    return f"tcp/{net.plan.address(0)}:{port}"
+def hub_endpoint(run, port: int) -> str:
+    """Where the host routers reach the hub: tls/ with --tls-ca, else tcp/."""
+    scheme = "tls" if run.cfg.tls_ca is not None else "tcp"
+    return f"{scheme}/{run.net.plan.address(0)}:{port}"
 
 
 def router_users(sc: Scenario) -> list[str]:
@@ -95,7 +96,7 @@ def placement(sc: Scenario, processes: list[list[int]]) -> dict[str, int]:
 
 def hub_args(run, port: int) -> list[str]:
     """The hub's extra flags: its test-subnet and Unix-socket endpoints, the host routers."""
-    argv = ["--listen", hub_endpoint(run.net, port),
+    argv = ["--listen", hub_endpoint(run, port),
             "--listen", f"unixsock-stream/{socket_path(run.run_id)}"]  # fmt: skip
     if run.creds is not None:
         behind = {f"router-{h.name}": [security.agent_role(g) for g in run.processes
@@ -110,8 +111,10 @@ def hub_args(run, port: int) -> list[str]:
 def start_host_routers(run, port: int) -> None:
     """One router per host but the first, on the host's loopback, connected to the hub."""
     for i, h in enumerate(run.sc.hosts[1:], start=1):
-        argv = ["router", "--listen", run.hub, "--connect", hub_endpoint(run.net, port),
+        argv = ["router", "--listen", run.hub, "--connect", hub_endpoint(run, port),
                 "--run-id", run.run_id, "--uplink", hostnet.HOST_IF]  # fmt: skip
+        if run.cfg.tls_ca is not None:
+            argv += ["--tls-ca", str(run.cfg.tls_ca)]
         user = None
         if run.creds is not None:
             mine = [security.agent_role(g) for g in run.processes if host_of(run.sc, g) == i]

@@ -104,6 +104,7 @@ class Launch:
     speed: float = 1.0  # real time: period dt / speed
     hosts: bool = False  # the scenario's [[hosts]] as network namespaces (root)
     hosts_subnet: str = "10.237.0.0/24"  # the one test subnet of --hosts
+    tls_ca: Path | None = None  # --hosts over TLS: the CA the host routers trust
 
 
 @dataclasses.dataclass

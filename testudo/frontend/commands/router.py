@@ -41,6 +41,7 @@ def router(
     speed: float = 1.0,
     routers: Path | None = None,
     uplink: str | None = None,
+    tls_ca: Path | None = None,
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.
@@ -71,6 +72,7 @@ def router(
             processes behind it (`run --hosts`); each is granted their keys.
         uplink: with --auth: this is a host's router, and this interface leads to the hub
             (whose ACL checks what passes it); it logs in there with TESTUDO_CREDENTIALS.
+        tls_ca: the CA certificate that --connect tls/... endpoints must be signed by.
     """
     groups = processes_flag(processes)
     if scenario is not None and run_id is None:
@@ -92,7 +94,7 @@ def router(
     sc = load_scenario(scenario).with_overrides(steps=steps, seed=seed) if scenario else None
     life = Lifetime()
     listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
-    ep = endpoints(connect, listen, mode="router", cfg=cfg)
+    ep = endpoints(connect, listen, mode="router", cfg=cfg, tls_ca=tls_ca)
     extra: tuple[tuple[str, str], ...] = ()
     if auth is not None:
         behind = _routers(routers)

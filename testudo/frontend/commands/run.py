@@ -37,6 +37,7 @@ def run(
     speed: float = 1.0,
     hosts: bool = False,
     hosts_subnet: str = "10.237.0.0/24",
+    tls_ca: Path | None = None,
 ) -> int:
     """Run a scenario as separate processes over Zenoh and record DIR/run.mcap.
 
@@ -77,6 +78,9 @@ def run(
             docs/hosts.md). Without it the same file runs on loopback.
         hosts_subnet: --hosts: the one test subnet of the hosts' addresses (refused if any
             address or route on the machine overlaps it).
+        tls_ca: --hosts with --tls-cert/--tls-key: the CA that signed the hub's certificate;
+            the host routers then reach the hub over tls/ (the certificate names the first
+            host's address, 10.237.0.1 by default).
     """
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key go together")
@@ -84,6 +88,8 @@ def run(
     run_id_flag(run_id or "x")
     if segment_mib < 0:
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
+    if tls_ca is not None and not (hosts and tls_cert is not None):
+        raise UsageError("--tls-ca: goes with --hosts and --tls-cert/--tls-key")
     if hosts and external:
         raise UsageError("--hosts and --external: an agent's host is the file's [[hosts]]")
     if step_timeout <= 0:
@@ -114,5 +120,6 @@ def run(
             speed=speed,
             hosts=hosts,
             hosts_subnet=hosts_subnet,
+            tls_ca=tls_ca,
         )
     )
