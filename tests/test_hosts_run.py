@@ -7,9 +7,12 @@ a killed launcher's namespaces are swept by the next run.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
+import sys
+import threading
 import time
 
 import pytest
@@ -17,8 +20,11 @@ from test_hosts import THREE_HOSTS, as_root
 from test_runtime import ROOT, assert_same_states, cli, finish, leftovers, read_mcap, reference
 from test_runtime import states as states_of
 
+from testudo.logformat import names
+from testudo.model.hosts_config import Host
 from testudo.model.scenario import load_scenario
 from testudo.network import hosts, netns, security
+from testudo.network.session import Endpoints, free_port, open_session
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS, SEED = 40, 5
@@ -165,3 +171,91 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
     assert events == [("partitioned", "host/wing-a"), ("reconnected", "host/wing-a")]
     sc = load_scenario(path).with_overrides(steps=60, seed=SEED)
     assert_same_states(states_of(msgs), reference(sc, tmp_path))
+
+
+_FORGER = """
+import sys, time, zenoh
+from testudo.logformat import names
+from testudo.network import security
+from testudo.network.session import Endpoints, open_session
+run, hub = sys.argv[1], sys.argv[2]
+s = open_session(Endpoints(connect=(hub,), config=security.client_config_from_env()))
+own, forged = names.packets(run, "1"), names.packets(run, "2")
+for k in range(400):
+    s.put(forged, b"forged %d" % k)
+    s.put(own, b"own %d" % k)
+    time.sleep(0.01)
+"""
+
+
+def test_a_host_router_passes_its_agents_own_keys_and_stops_a_forgery(tmp_path):
+    """The hub admits the wing's router as router-wing, granted its agents' keys (agents 1
+    and 2 are both on the wing); the wing's router admits agent-1 on agent-1's keys only: a
+    put of agent-1 on agent 2's key is stopped there, and never reaches the hub."""
+    run = "pytestacl"
+    roles = ["agent-1", "agent-2", "recorder", "router-wing"]
+    creds = security.make_credentials(tmp_path, roles)
+    (tmp_path / "routers.json").write_text(json.dumps({"router-wing": ["agent-1", "agent-2"]}))
+    wing = ["agent-1", "agent-2"]
+    wing_dict = security.write_dictionary(tmp_path / "wing.dict", creds, wing)
+    port = free_port()
+    sock = f"unixsock-stream/{tmp_path}/hub.sock"
+    p = hosts.plan(run, (Host("g", (0,)), Host("wing", (1,))), hosts.DEFAULT_SUBNET)
+    procs = []
+    with hosts.hosts_network(p) as net:
+        try:
+            up = f"tcp/{p.address(0)}:{port}"
+            procs.append(
+                subprocess.Popen(
+                    [
+                        *net.exec_prefix(0),
+                        *cli(
+                            "router",
+                            "--listen",
+                            up,
+                            "--listen",
+                            sock,
+                            "--run-id",
+                            run,
+                            "--auth",
+                            str(creds.dictionary_file),
+                            "--routers",
+                            str(tmp_path / "routers.json"),
+                        ),
+                    ]
+                )
+            )
+            procs.append(subprocess.Popen([*net.exec_prefix(1), *cli(
+                "router", "--listen", f"tcp/127.0.0.1:{port}", "--connect", up, "--run-id", run,
+                "--auth", str(wing_dict), "--uplink", hosts.HOST_IF)],
+                env={**os.environ, **creds.env("router-wing")}))  # fmt: skip
+            got: list[str] = []
+            enough = threading.Event()
+
+            def on(sample) -> None:
+                got.append(str(sample.key_expr))
+                if sum(k.endswith("/1/packets") for k in got) >= 50:
+                    enough.set()
+
+            deadline = time.monotonic() + STARTUP_S
+            while True:
+                try:
+                    session = open_session(
+                        Endpoints(connect=(sock,), config=creds.client_config("recorder"))
+                    )
+                    break
+                except Exception:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.1)
+            sub = session.declare_subscriber(names.name(run, "**"), on)
+            procs.append(subprocess.Popen(
+                [*net.exec_prefix(1), sys.executable, "-c", _FORGER, run,
+                 f"tcp/127.0.0.1:{port}"], env={**os.environ, **creds.env("agent-1")}))  # fmt: skip
+            assert enough.wait(STARTUP_S), got[-5:]
+            sub.undeclare()
+            session.close()
+        finally:
+            for proc in procs:
+                proc.kill()
+                proc.wait()
+    assert got and all(k == names.packets(run, "1") for k in got), sorted(set(got))
