@@ -20,6 +20,8 @@ from test_hosts import THREE_HOSTS, as_root
 from test_runtime import ROOT, assert_same_states, cli, finish, leftovers, read_mcap, reference
 from test_runtime import states as states_of
 
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import fates_of, timing_report
 from testudo.logformat import names
 from testudo.model.hosts_config import Host
 from testudo.model.scenario import load_scenario
@@ -259,3 +261,49 @@ def test_a_host_router_passes_its_agents_own_keys_and_stops_a_forgery(tmp_path):
                 proc.kill()
                 proc.wait()
     assert got and all(k == names.packets(run, "1") for k in got), sorted(set(got))
+
+
+RT_PERIOD_MS, RT_STEPS, RT_CUT_STEP = 20.0, 150, 60
+
+
+def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
+    """At a 20 ms period a 500 ms cut of wing-b loses each of its links' packets for about
+    25 consecutive steps from the cut (more until TCP's next retransmission, docs/hosts.md);
+    analyze's per_host reports the cut, and the longest bursts are reported against d. On a
+    loaded 2-core machine other links are late too: only the cut's own steps are asserted."""
+    extra = f'[[attack.partition]]\nhost = "wing-b"\nstep = {RT_CUT_STEP}\nms = {PARTITION_MS}\n'
+    path = tmp_path / "wedge-hosts.toml"
+    path.write_text(WEDGE.read_text().replace("probability = 0.3", "probability = 0.0")
+                    + THREE_HOSTS.replace("link = { rate_mbit = 0.5 }", "") + extra)  # fmt: skip
+    out, run_id = tmp_path / "rt", "pytesthostsrt"
+    proc = subprocess.Popen(
+        cli("run", str(path), "--hosts", "--realtime", "--speed", repr(100.0 / RT_PERIOD_MS),
+            "--steps", str(RT_STEPS), "--out", str(out), "--run-id", run_id,
+            "--no-dashboard", "--quiet"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    try:
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    run = read_run(out / "run.mcap")
+    t = timing_report(run)
+    per_host = {h["host"]: h for h in t["per_host"]}
+    assert per_host["wing-b"]["partitions"] == 1 and per_host["wing-a"]["partitions"] == 0
+    cut = next(e for e in run.other["events"] if e.event == "partitioned").step
+    fates, _ = fates_of(run)
+    expected = round(PARTITION_MS / RT_PERIOD_MS)  # 25 steps
+    for e in run.scenario.edges:
+        if not {e.sender, e.receiver} & {4, 5, 6}:
+            continue  # every packet passes the hub's proxy: 4 -> 5 crosses the cut twice
+        on_time = {f.step for f in fates if (f.sender, f.receiver) == (e.sender, e.receiver)
+                   and f.fate == "on_time"}  # fmt: skip
+        window = range(cut + 1, cut + int(0.8 * expected))
+        assert not on_time & set(window), (e, sorted(on_time & set(window)))
+    bursts = {r["receiver"]: r for r in t["per_receiver"]}
+    assert bursts[4]["longest_burst"] >= 0.8 * expected and bursts[4]["bound_exceeded"]
+    assert bursts[4]["burst_bound"] == run.scenario.attack.max_burst
