@@ -64,3 +64,8 @@ class ArgumentError(TestudoError, ValueError):
 class StudyError(TestudoError):
     """A task of a study (a sweep cell, a chunk of Monte Carlo runs, a design candidate) that
     failed on its worker twice: `study: task NAME failed twice: error`."""
+
+
+class HostsError(TestudoError):
+    """A host network (`run --hosts`) that cannot be made or changed: no privilege, a subnet
+    already in use, a host that is not the run's, an `ip` or `tc` command that failed."""

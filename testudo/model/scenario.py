@@ -45,6 +45,14 @@ from testudo.model.attack_config import (
 from testudo.model.attacker import PluginAttack, RawPlugin, build_plugins
 from testudo.model.controller import ControllerSpec, load_controller
 from testudo.model.errors import ScenarioError
+from testudo.model.hosts_config import (
+    Host,
+    Partition,
+    RawHost,
+    RawPartition,
+    build_hosts,
+    build_partitions,
+)
 from testudo.model.scenario_toml import data_of, dumps, merge, same
 from testudo.model.schema import Table, validate
 
@@ -130,6 +138,7 @@ class _Attack(Table, kw_only=True):
     stall: tuple[RawStall, ...] = ()
     schedule: tuple[RawSchedule, ...] = ()
     plugin: tuple[RawPlugin, ...] = ()
+    partition: tuple[RawPartition, ...] = ()
 
 
 class _View(Table, kw_only=True):
@@ -158,6 +167,7 @@ class _File(Table, kw_only=True):
     attack: _Attack | None = None
     view: _View | None = None
     protocol: _Protocol = _Protocol()
+    hosts: tuple[RawHost, ...] = ()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,6 +327,8 @@ class Scenario:
     state_names: tuple[str, ...] | None = None  # [view] state_names, one per component of x
     controller: ControllerSpec | None = None  # [protocol] controller; None: the paper's (9)
     detector: DetectorConfig = dataclasses.field(default_factory=lambda: DetectorConfig())
+    hosts: tuple[Host, ...] = ()  # [[hosts]]: honoured by `testudo run --hosts`
+    partitions: tuple[Partition, ...] = ()  # [[attack.partition]] (needs hosts)
 
     @property
     def state_labels(self) -> tuple[str, ...]:
@@ -665,6 +677,9 @@ def _build(
     run = RunConfig(raw.run.steps, raw.run.dt, raw.run.seed, raw.run.mode, raw.run.deadline,
                     raw.run.late)  # fmt: skip
     _check_span(path, run)
+    hosts = build_hosts(path, raw.hosts, ids)
+    partitions = build_partitions(path, raw.attack.partition if raw.attack else (), hosts,
+                                  run.dt)  # fmt: skip
     view = _view(path, raw.view, n)
     state_names = _state_names(path, raw.view, n)
     name = raw.name or Path(path).stem
@@ -686,6 +701,8 @@ def _build(
         detector=DetectorConfig(raw.protocol.detector, raw.protocol.false_alarm),
         state_names=state_names,
         controller=controller,
+        hosts=hosts,
+        partitions=partitions,
     )
 
 

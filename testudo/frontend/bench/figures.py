@@ -18,6 +18,7 @@ import numpy as np
 import psutil
 
 from testudo.frontend.bench import (
+    hosts,
     monte_carlo,
     noise_floor,
     realtime,
@@ -79,6 +80,8 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
         realtime_path.realtime_latency_attack_error_ms,
     ),
     "realtime_n100_min_period_ms": ("real time", realtime_path.realtime_n100_min_period_ms),
+    "hosts_lockstep_steps_per_s": ("hosts", hosts.hosts_lockstep_steps_per_s),
+    "hosts_realtime_latency_ms_p99": ("hosts", hosts.hosts_realtime_latency_ms_p99),
 }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import threading
 from pathlib import Path
@@ -38,6 +39,9 @@ def router(
     processes: str | None = None,
     realtime: bool = False,
     speed: float = 1.0,
+    routers: Path | None = None,
+    uplink: str | None = None,
+    tls_ca: Path | None = None,
 ) -> int:
     """The run's Zenoh hub (a router-mode session); with --run-id and --scenario it serves the
     scenario to processes that join without one.
@@ -65,6 +69,11 @@ def router(
         realtime: a real-time run: --scenario FILE read in real-time mode (as `testudo run
             --realtime` gives it), and the hosted proxy runs in real time (docs/realtime.md).
         speed: real time: the run's speed (period dt / speed).
+        routers: with --auth: a JSON file mapping each host router's username to the agent
+            processes behind it (`run --hosts`); each is granted their keys.
+        uplink: with --auth: this is a host's router, and this interface leads to the hub
+            (whose ACL checks what passes it); it logs in there with TESTUDO_CREDENTIALS.
+        tls_ca: the CA certificate that --connect tls/... endpoints must be signed by.
     """
     groups = processes_flag(processes)
     if scenario is not None and run_id is None:
@@ -87,10 +96,14 @@ def router(
           if scenario else None)  # fmt: skip
     life = Lifetime()
     listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
-    ep = endpoints(connect, listen, mode="router", cfg=cfg)
+    ep = endpoints(connect, listen, mode="router", cfg=cfg, tls_ca=tls_ca)
     extra: tuple[tuple[str, str], ...] = ()
     if auth is not None:
-        extra += security.router_config(security.load_dictionary(auth), run_id_flag(run_id))
+        behind = _routers(routers)
+        extra += security.router_config(security.load_dictionary(auth), run_id_flag(run_id),
+                                        routers=behind, uplink=uplink)  # fmt: skip
+    if uplink is not None:
+        extra += security.client_config_from_env()  # its own login on the hub
     if tls_cert is not None and tls_key is not None:
         extra += security.tls_listen_config(security.TestCA(Path(), tls_key, tls_cert))
     session = open_session(dataclasses.replace(ep, config=extra + ep.config))
@@ -100,7 +113,8 @@ def router(
             run_id = run_id_flag(run_id)
             if sc is not None:
                 held.append(serve_scenario(session, run_id, sc, processes=groups))
-            held.append(declare_alive(session, run_id, "router"))
+            if uplink is None:  # a host's router is not the hub
+                held.append(declare_alive(session, run_id, "router"))
         hosted = None
         if proxy and sc is not None and run_id is not None:
             try:
@@ -129,3 +143,13 @@ def router(
         return 0
     finally:
         session.close()
+
+
+def _routers(path: Path | None) -> dict[str, tuple[str, ...]]:
+    if path is None:
+        return {}
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return {str(k): tuple(map(str, v)) for k, v in data.items()}
+    except (OSError, ValueError, AttributeError, TypeError) as exc:
+        raise UsageError(f"--routers {path}: expected a JSON object of lists: {exc}") from None

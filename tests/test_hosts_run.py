@@ -1,0 +1,309 @@
+"""`testudo run --hosts` (as root): agents on separate network stacks behind a router each.
+
+Formation-wedge on three hosts (a hub host, two wings on 2 and 0.5 Mbit/s links) in lockstep
+equals `simulate` bit for bit, also with a partition of one wing in the middle of the run;
+a killed launcher's namespaces are swept by the next run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from test_hosts import THREE_HOSTS, as_root
+from test_runtime import ROOT, assert_same_states, cli, finish, leftovers, read_mcap, reference
+from test_runtime import states as states_of
+
+from testudo.analysis.reader import read_run
+from testudo.analysis.timing import fates_of, timing_report
+from testudo.logformat import names
+from testudo.model.hosts_config import Host
+from testudo.model.scenario import load_scenario
+from testudo.network import hosts, netns, security
+from testudo.network.session import Endpoints, free_port, open_session
+
+WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
+STEPS, SEED = 40, 5
+PARTITION_STEP, PARTITION_MS = 20, 500
+STARTUP_S = 120.0
+
+pytestmark = [pytest.mark.zenoh, as_root]
+
+
+def _file(tmp_path, extra: str = ""):
+    path = tmp_path / "wedge-hosts.toml"
+    path.write_text(WEDGE.read_text() + THREE_HOSTS + extra)
+    return path
+
+
+def _run(path, out, run_id: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        cli("run", str(path), "--hosts", "--steps", str(STEPS), "--seed", str(SEED),
+            "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet", *extra),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+
+
+def _mine(run_id: str) -> list[str]:
+    return [n for n in netns.namespaces() if netns.run_of(n) == run_id]
+
+
+@pytest.mark.parametrize(
+    ("partition", "tls"), [(False, False), (True, False), (False, True)],
+    ids=["plain", "partition", "tls"],
+)  # fmt: skip
+def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
+    extra, flags = "", []
+    if tls:  # the hub listens on the test subnet on tls/ only: the wings' routers must use it
+        first = hosts.plan("x", (), hosts.DEFAULT_SUBNET).address(0)
+        ca = security.make_test_ca(tmp_path / "ca", hosts=[first])
+        flags = ["--tls-cert", str(ca.server_certificate), "--tls-key", str(ca.server_key),
+                 "--tls-ca", str(ca.ca_certificate)]  # fmt: skip
+    if partition:
+        extra = (f'[[attack.partition]]\nhost = "wing-b"\nstep = {PARTITION_STEP}\n'
+                 f"ms = {PARTITION_MS}\n")  # fmt: skip
+    path = _file(tmp_path, extra)
+    before = netns.namespaces()
+    run_id = f"pytesthosts{int(partition)}{int(tls)}"
+    proc = _run(path, tmp_path / "run", run_id, *flags)
+    try:
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    sc = load_scenario(path).with_overrides(steps=STEPS, seed=SEED)
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    assert_same_states(states_of(msgs), reference(sc, tmp_path))
+    assert netns.namespaces() == before
+    assert leftovers(run_id) == []
+    events = [m for m in msgs.get(("events",), []) if m["role"].startswith("host/")]
+    if not partition:
+        assert events == []
+        return
+    got = [(e["event"], e["role"]) for e in events]
+    assert got == [("partitioned", "host/wing-b"), ("reconnected", "host/wing-b")]
+    assert events[0]["step"] >= PARTITION_STEP
+    assert events[1]["time"] - events[0]["time"] >= PARTITION_MS / 1000.0
+
+
+def test_after_kill_9_of_the_launcher_the_next_run_removes_its_namespaces(tmp_path):
+    path = _file(tmp_path)
+    before = netns.namespaces()
+    proc = _run(path, tmp_path / "killed", "pytestkilled")
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while len(_mine("pytestkilled")) < 4:  # the switch and three hosts
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert len(_mine("pytestkilled")) == 4  # nothing could delete them
+    again = _run(path, tmp_path / "next", "pytestnext")
+    try:
+        text = finish(again, timeout=240)
+    finally:
+        netns.delete(_mine("pytestkilled") + _mine("pytestnext"))
+    assert again.returncode == 0, text
+    assert "removed 4 namespaces left by a launcher that is gone" in text, text
+    assert netns.namespaces() == before
+    deadline = time.monotonic() + 30  # the killed run's children watch their parent
+    while leftovers("pytestkilled") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert leftovers("pytestkilled") == []
+
+
+def test_live_link_rate_and_partition_from_the_cli(tmp_path):
+    """`testudo attack --link` reshapes a host's tbf; `--partition` cuts it, on the record;
+    the lockstep run still equals simulate."""
+    path = _file(tmp_path)
+    out, run_id = tmp_path / "live", "pytestlive"
+    proc = subprocess.Popen(
+        cli("run", str(path), "--hosts", "--steps", "60", "--seed", str(SEED), "--pace", "15",
+            "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    hub = f"unixsock-stream/{netns.OWNERS / run_id}.sock"
+    env = {**os.environ, "TESTUDO_CREDENTIALS": str(out / "credentials" / "cli.cred")}
+
+    def attack(*flags: str) -> subprocess.CompletedProcess:
+        argv = cli("attack", "--connect", hub, "--run-id", run_id, "--wait", "60", *flags)
+        return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=120)  # fmt: skip
+
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while not (out / "credentials" / "cli.cred").exists():
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        bad = attack("--partition", "ground", "--ms", "100")
+        assert bad.returncode == 2 and "'ground' is not a host of run" in bad.stderr
+        done = attack("--link", "wing-a", "--rate-mbit", "3")
+        assert done.returncode == 0, done.stderr
+        shown = netns.ip("tc", "-n", f"testudo-{run_id}-sw", "qdisc", "show", "dev", "h1")
+        deadline = time.monotonic() + 30  # the launcher applies it once the command is in
+        while "rate 3Mbit" not in shown and time.monotonic() < deadline:
+            time.sleep(0.05)
+            shown = netns.ip("tc", "-n", f"testudo-{run_id}-sw", "qdisc", "show", "dev", "h1")
+        assert "rate 3Mbit" in shown, shown
+        done = attack("--partition", "wing-a", "--ms", "300")
+        assert done.returncode == 0, done.stderr
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    msgs = read_mcap(out / "run.mcap")
+    events = [(m["event"], m["role"]) for m in msgs.get(("events",), [])
+              if m["role"].startswith("host/")]  # fmt: skip
+    assert events == [("partitioned", "host/wing-a"), ("reconnected", "host/wing-a")]
+    sc = load_scenario(path).with_overrides(steps=60, seed=SEED)
+    assert_same_states(states_of(msgs), reference(sc, tmp_path))
+
+
+_FORGER = """
+import sys, time, zenoh
+from testudo.logformat import names
+from testudo.network import security
+from testudo.network.session import Endpoints, open_session
+run, hub = sys.argv[1], sys.argv[2]
+s = open_session(Endpoints(connect=(hub,), config=security.client_config_from_env()))
+own, forged = names.packets(run, "1"), names.packets(run, "2")
+for k in range(400):
+    s.put(forged, b"forged %d" % k)
+    s.put(own, b"own %d" % k)
+    time.sleep(0.01)
+"""
+
+
+def test_a_host_router_passes_its_agents_own_keys_and_stops_a_forgery(tmp_path):
+    """The hub admits the wing's router as router-wing, granted its agents' keys (agents 1
+    and 2 are both on the wing); the wing's router admits agent-1 on agent-1's keys only: a
+    put of agent-1 on agent 2's key is stopped there, and never reaches the hub."""
+    run = "pytestacl"
+    roles = ["agent-1", "agent-2", "recorder", "router-wing"]
+    creds = security.make_credentials(tmp_path, roles)
+    (tmp_path / "routers.json").write_text(json.dumps({"router-wing": ["agent-1", "agent-2"]}))
+    wing = ["agent-1", "agent-2"]
+    wing_dict = security.write_dictionary(tmp_path / "wing.dict", creds, wing)
+    port = free_port()
+    sock = f"unixsock-stream/{tmp_path}/hub.sock"
+    p = hosts.plan(run, (Host("g", (0,)), Host("wing", (1,))), hosts.DEFAULT_SUBNET)
+    procs = []
+    with hosts.hosts_network(p) as net:
+        try:
+            up = f"tcp/{p.address(0)}:{port}"
+            procs.append(
+                subprocess.Popen(
+                    [
+                        *net.exec_prefix(0),
+                        *cli(
+                            "router",
+                            "--listen",
+                            up,
+                            "--listen",
+                            sock,
+                            "--run-id",
+                            run,
+                            "--auth",
+                            str(creds.dictionary_file),
+                            "--routers",
+                            str(tmp_path / "routers.json"),
+                        ),
+                    ]
+                )
+            )
+            procs.append(subprocess.Popen([*net.exec_prefix(1), *cli(
+                "router", "--listen", f"tcp/127.0.0.1:{port}", "--connect", up, "--run-id", run,
+                "--auth", str(wing_dict), "--uplink", hosts.HOST_IF)],
+                env={**os.environ, **creds.env("router-wing")}))  # fmt: skip
+            got: list[str] = []
+            enough = threading.Event()
+
+            def on(sample) -> None:
+                got.append(str(sample.key_expr))
+                if sum(k.endswith("/1/packets") for k in got) >= 50:
+                    enough.set()
+
+            deadline = time.monotonic() + STARTUP_S
+            while True:
+                try:
+                    session = open_session(
+                        Endpoints(connect=(sock,), config=creds.client_config("recorder"))
+                    )
+                    break
+                except Exception:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.1)
+            sub = session.declare_subscriber(names.name(run, "**"), on)
+            procs.append(subprocess.Popen(
+                [*net.exec_prefix(1), sys.executable, "-c", _FORGER, run,
+                 f"tcp/127.0.0.1:{port}"], env={**os.environ, **creds.env("agent-1")}))  # fmt: skip
+            assert enough.wait(STARTUP_S), got[-5:]
+            sub.undeclare()
+            session.close()
+        finally:
+            for proc in procs:
+                proc.kill()
+                proc.wait()
+    assert got and all(k == names.packets(run, "1") for k in got), sorted(set(got))
+
+
+RT_PERIOD_MS, RT_STEPS, RT_CUT_STEP = 20.0, 150, 60
+
+
+def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
+    """At a 20 ms period a 500 ms cut of wing-b loses each of its links' packets for about
+    25 consecutive steps from the cut (more until TCP's next retransmission, docs/hosts.md);
+    analyze's per_host reports the cut, and the longest bursts are reported against d. On a
+    loaded 2-core machine other links are late too: only the cut's own steps are asserted."""
+    extra = f'[[attack.partition]]\nhost = "wing-b"\nstep = {RT_CUT_STEP}\nms = {PARTITION_MS}\n'
+    path = tmp_path / "wedge-hosts.toml"
+    path.write_text(WEDGE.read_text().replace("probability = 0.3", "probability = 0.0")
+                    + THREE_HOSTS.replace("link = { rate_mbit = 0.5 }", "") + extra)  # fmt: skip
+    out, run_id = tmp_path / "rt", "pytesthostsrt"
+    proc = subprocess.Popen(
+        cli("run", str(path), "--hosts", "--realtime", "--speed", repr(100.0 / RT_PERIOD_MS),
+            "--steps", str(RT_STEPS), "--out", str(out), "--run-id", run_id,
+            "--no-dashboard", "--quiet"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    try:
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    run = read_run(out / "run.mcap")
+    t = timing_report(run)
+    per_host = {h["host"]: h for h in t["per_host"]}
+    assert per_host["wing-b"]["partitions"] == 1 and per_host["wing-a"]["partitions"] == 0
+    cut = next(e for e in run.other["events"] if e.event == "partitioned").step
+    fates, _ = fates_of(run)
+    expected = round(PARTITION_MS / RT_PERIOD_MS)  # 25 steps
+    for e in run.scenario.edges:
+        if not {e.sender, e.receiver} & {4, 5, 6}:
+            continue  # every packet passes the hub's proxy: 4 -> 5 crosses the cut twice
+        on_time = {f.step for f in fates if (f.sender, f.receiver) == (e.sender, e.receiver)
+                   and f.fate == "on_time"}  # fmt: skip
+        window = range(cut + 1, cut + int(0.8 * expected))
+        assert not on_time & set(window), (e, sorted(on_time & set(window)))
+    bursts = {r["receiver"]: r for r in t["per_receiver"]}
+    assert bursts[4]["longest_burst"] >= 0.8 * expected and bursts[4]["bound_exceeded"]
+    assert bursts[4]["burst_bound"] == run.scenario.attack.max_burst
