@@ -20,18 +20,18 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
 
+from testudo.analysis.mcap_index import FileIndex, file_index
 from testudo.analysis.mcap_scan import McapScan
+from testudo.analysis.stream import RunStream
 from testudo.logformat import names
 from testudo.logformat.mcap_log import segment_files
-from testudo.model.errors import RunFileError, ScenarioError
-from testudo.model.messages import vector
+from testudo.model.errors import ArgumentError, RunFileError, ScenarioError
 from testudo.model.scenario import Scenario, parse_scenario
 
 
@@ -79,11 +79,12 @@ class RunData:
     deceived: tuple[tuple[int, int, int, tuple[str, ...], int | None], ...] = ()
     # (receiver, sender, packet step, age, statistic or None, accepted) per detector verdict
     verdicts: tuple[tuple[int, int, int, int, float | None, bool], ...] = ()
+    first_step: int = 0  # the step of row 0: a window's first step (read_run(steps=...))
 
     @property
     def t(self) -> np.ndarray:
         """Time of each step in seconds (k * dt)."""
-        return np.arange(self.steps) * self.scenario.run.dt
+        return (self.first_step + np.arange(self.steps)) * self.scenario.run.dt
 
     def to_pandas(self) -> Any:
         """One row per step and agent: step, t, agent, attacked, x0.., z0.., x_hat0.., u0..
@@ -130,49 +131,229 @@ def run_files(paths: list[Path] | tuple[Path, ...]) -> list[Path]:
     return files
 
 
-class _Raw:
-    """Decoded messages of one or more files, before they become arrays."""
+MAX_PREALLOCATED = 10_000_000  # steps; a larger "steps" in the metadata is grown to instead
 
-    def __init__(self) -> None:
+
+class _Read:
+    """One read of a run's files: metadata, the stream of its messages, what went wrong."""
+
+    def __init__(self, files: list[Path], window: tuple[int, int] | None) -> None:
+        self.files, self.window = files, window
+        self.label = files[0] if len(files) == 1 else f"{files[0]} (+{len(files) - 1} more)"
         self.metadata: dict[str, dict[str, str]] = {}
         self.attachments: dict[str, bytes] = {}
         self.run_ids: set[str] = set()
-        self.by_kind: dict[tuple, list[Any]] = defaultdict(list)
-        self.step_log_ns: dict[int, int] = {}  # proxy/step: step -> log time
+        self.other: dict[str, list[Any]] = {}
+        self.stream: RunStream | None = None
+        self.pending: list[tuple[tuple, Any, int]] = []  # messages before the scenario
         self.messages = 0
+        self.last_step = -1  # of any state or proxy record, in the window or not
         self.cut: list[str] = []
+        self.chunks_read = 0
 
+    def read(self, *, inboxes_below: int | None = None) -> None:
+        """Every file in order; `inboxes_below`: the second pass, inboxes of rows below it only."""
+        for path in self.files:
+            index = file_index(path) if self.window is not None else None
+            with McapScan(path) as scan:
+                if index is not None and index.steps is not None:
+                    self._take_index(index)
+                    kinds = {cid: self._kinds(topic) for cid, topic in index.channels.items()}
+                    records = scan.chunk_records(index.chunks_of(*self.window))
+                else:
+                    kinds, records = {}, scan.records()
+                self._file(path, scan, records, kinds, inboxes_below)
+                self.chunks_read += scan.chunks_read
 
-def _read_file(path: Path, raw: _Raw) -> None:
-    """Every testudo message of `path`, decoded as its type (testudo.analysis.mcap_scan)."""
-    scan = McapScan(path)
-    kinds: dict[int, tuple[tuple, msgspec.json.Decoder] | None] = {}
-    count = 0
-    for rec in scan.records():
-        if rec[0] == "message":
-            found = kinds.get(rec[1])
-            if found is None:
-                continue
-            kind, dec = found
-            try:
-                msg = dec.decode(rec[3])
-            except msgspec.DecodeError as exc:
-                raw.cut.append(f"{path}: unreadable message after {count} messages ({exc})")
-                break
-            raw.by_kind[kind].append(msg)
-            if kind == ("step",):
-                raw.step_log_ns[msg.step] = rec[2]
-            count += 1
-        elif rec[0] == "channel":
-            kind = _kind(rec[2], raw)
-            kinds[rec[1]] = None if kind is None else (kind, _decoder(rec[2]))
-        elif rec[0] == "attachment":
-            raw.attachments.setdefault(rec[1], rec[3])
+    def _take_index(self, index: FileIndex) -> None:
+        for name, data in index.metadata:
+            self.metadata.setdefault(name, data)
+        for name, _media, data in index.attachments:
+            self.attachments.setdefault(name, data)
+
+    def _kinds(self, topic: str) -> tuple[tuple, msgspec.json.Decoder] | None:
+        kind = _kind(topic, self.run_ids)
+        return None if kind is None else (kind, _decoder(topic))
+
+    def _file(self, path: Path, scan: McapScan, records, kinds: dict, second: int | None) -> None:
+        count = 0
+        for rec in records:
+            if rec[0] == "message":
+                found = kinds.get(rec[1])
+                if found is None:
+                    continue
+                kind, dec = found
+                if second is not None and kind[0] != "inbox":
+                    continue
+                try:
+                    msg = dec.decode(rec[3])
+                except msgspec.DecodeError as exc:
+                    self.cut.append(f"{path}: unreadable message after {count} messages ({exc})")
+                    break
+                count += 1
+                if second is not None:
+                    self.stream.inbox_of(kind[1], msg, limit=second)
+                else:
+                    self._message(kind, msg, rec[2])
+            elif rec[0] == "channel":
+                kinds[rec[1]] = self._kinds(rec[2])
+            elif rec[0] == "attachment":
+                self.attachments.setdefault(rec[1], rec[3])
+            else:
+                self.metadata.setdefault(rec[1], rec[2])
+        if second is None:
+            if scan.problem is not None:
+                self.cut.append(scan.problem)
+            self.messages += count
+
+    def _message(self, kind: tuple, msg: Any, log_ns: int) -> None:
+        if kind[0] in ("state", "step"):
+            self.last_step = max(self.last_step, msg.step)
+        if kind[0] == "other":
+            step = getattr(msg, "step", None)
+            w = self.window
+            if w is None or not isinstance(step, int) or w[0] <= step < w[1]:
+                self.other.setdefault(kind[1], []).append(msg)
+            return
+        if self.stream is None and not self._start():
+            self.pending.append((kind, msg, log_ns))
+            return
+        self._feed(kind, msg, log_ns)
+
+    def _feed(self, kind: tuple, msg: Any, log_ns: int) -> None:
+        s = self.stream
+        if kind[0] == "state":
+            s.state_of(kind[1], msg)
+        elif kind[0] == "packet":
+            s.packet_of(kind[1], msg)
+        elif kind[0] == "inbox":
+            s.inbox_of(kind[1], msg)
         else:
-            raw.metadata.setdefault(rec[1], rec[2])
-    if scan.problem is not None:
-        raw.cut.append(scan.problem)
-    raw.messages += count
+            s.proxy_step(msg, log_ns)
+
+    def _start(self) -> bool:
+        """Open the stream once the scenario is known (its metadata leads a testudo file)."""
+        if "toml" not in self.metadata.get("scenario", {}):
+            return False
+        self.stream = RunStream(self.scenario(), self.capacity(), self.window)
+        for item in self.pending:
+            self._feed(*item)
+        self.pending.clear()
+        return True
+
+    def info(self) -> dict[str, object]:
+        return {k: _json_or_text(v) for k, v in self.metadata.get("run", {}).items()}
+
+    def capacity(self) -> int:
+        steps = self.info().get("steps")
+        return steps if isinstance(steps, int) and 0 < steps <= MAX_PREALLOCATED else 1024
+
+    def scenario(self) -> Scenario:
+        try:
+            return parse_scenario(
+                self.metadata["scenario"]["toml"],
+                f"{self.label} [scenario]",
+                controller_source=_controller_source(self.metadata, self.attachments),
+            )
+        except ScenarioError as exc:
+            raise RunFileError(f"recorded scenario is unusable: {exc}") from None
+
+
+def read_run(
+    paths: list[Path] | tuple[Path, ...] | Path | str, *, steps: slice | None = None
+) -> RunData:
+    """Read one run from a file, several segment files or a directory.
+
+    Args:
+        paths: run.mcap, several segment files of one run, or the folder holding them.
+        steps: a window slice(a, b): steps a..b-1 alone, at rows 0..b-a-1 (`first_step` a).
+            A finished file's chunk indexes take the reader to the chunks that hold them;
+            a salvaged one is scanned from the start.
+
+    Returns:
+        The run's arrays (RunData). Raises RunFileError if the files are unusable, and
+        ArgumentError for a window that is not within the record's steps.
+    """
+    if isinstance(paths, str | Path):
+        paths = [Path(paths)]
+    files = run_files(paths)
+    window = None if steps is None else _window(steps)
+    r = _Read(files, window)
+    r.read()
+    if not r.run_ids:
+        raise RunFileError(f"{r.label}: no testudo channels (an MCAP file from another tool?)")
+    if "scenario" not in r.metadata or "toml" not in r.metadata["scenario"]:
+        raise RunFileError(f"{r.label}: no scenario metadata: not a testudo run file")
+    info = r.info()
+    run_id = info.get("run_id")
+    if not isinstance(run_id, str):
+        if len(r.run_ids) > 1:
+            raise RunFileError(f"{r.label}: several runs in these files: {sorted(r.run_ids)}")
+        run_id = next(iter(r.run_ids))
+    if r.stream is None:
+        r._start()
+    if window is not None:
+        _check_window(window, r.last_step, r.label)
+    return _assemble(r, run_id, info)
+
+
+def _window(steps: slice) -> tuple[int, int]:
+    a, b = steps.start, steps.stop
+    if steps.step not in (None, 1) or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in (a, b)
+    ):
+        raise ArgumentError(f"steps: a window of whole steps A:B, got {_text(steps)}")
+    if a < 0 or b <= a:
+        raise ArgumentError(f"steps: {a}:{b} is empty or reversed (A:B with 0 <= A < B)")
+    return a, b
+
+
+def _text(steps: slice) -> str:
+    return f"{steps.start}:{steps.stop}" + ("" if steps.step is None else f":{steps.step}")
+
+
+def _check_window(window: tuple[int, int], last: int, label: object) -> None:
+    if last < 0 or window[1] > last + 1:
+        have = "no steps" if last < 0 else f"steps 0:{last + 1}"
+        raise ArgumentError(
+            f"steps: {window[0]}:{window[1]} is outside the record ({label} has {have})"
+        )
+
+
+def _assemble(r: _Read, run_id: str, info: dict) -> RunData:
+    s = r.stream
+    if not s.any_state:
+        raise RunFileError(f"{r.files[0]}: no agent state channels for run {run_id!r}")
+    T, top = s.complete_steps()
+    if s.last_inbox >= T:  # an inbox beyond the complete steps: the inboxes again, up to T
+        s.reset_inboxes()
+        r.read(inboxes_below=T)
+    warnings = list(r.cut)
+    expected = info.get("steps") if r.window is None else None
+    if top > T or r.cut:
+        lo = 0 if r.window is None else r.window[0]
+        warnings.append(
+            f"salvaged {T} complete steps ({lo}..{lo + T - 1}) from {r.messages} messages"
+            + (f" of a {expected}-step run" if isinstance(expected, int) else "")
+        )
+    elif isinstance(expected, int) and expected > T:
+        warnings.append(f"the run stopped after {T} of {expected} steps")
+    if T == 0:
+        raise RunFileError(
+            f"{r.files[0]}: no complete step recorded (salvage found nothing usable)"
+        )
+    return RunData(
+        paths=tuple(str(f) for f in r.files),
+        run_id=run_id,
+        scenario=s.sc,
+        run_info=info,
+        messages=r.messages,
+        complete=not r.cut,
+        warnings=tuple(warnings),
+        other=r.other,
+        first_step=s.lo,
+        **s.arrays(T),
+    )
 
 
 _DECODERS: dict[Any, msgspec.json.Decoder] = {}
@@ -186,13 +367,13 @@ def _decoder(topic: str) -> msgspec.json.Decoder:
     return _DECODERS[kind]
 
 
-def _kind(topic: str, raw: _Raw) -> tuple | None:
+def _kind(topic: str, run_ids: set[str]) -> tuple | None:
     """("state", i), ("packet", i), ("inbox", i), ("step",) or ("other", topic); None: foreign."""
     try:
         run_id, parts = names.parse(topic)
     except ValueError:
         return None
-    raw.run_ids.add(run_id)
+    run_ids.add(run_id)
     if len(parts) == 3 and parts[0] == "agent" and parts[2] in ("state", "packet", "inbox"):
         try:
             return (parts[2], int(parts[1]))
@@ -203,41 +384,11 @@ def _kind(topic: str, raw: _Raw) -> tuple | None:
     return ("other", "/".join(parts))
 
 
-def read_run(paths: list[Path] | tuple[Path, ...] | Path | str) -> RunData:
-    """Read one run from a file, several segment files or a directory; RunFileError if unusable."""
-    if isinstance(paths, str | Path):
-        paths = [Path(paths)]
-    files = run_files(paths)
-    raw = _Raw()
-    for f in files:
-        _read_file(f, raw)
-    label = files[0] if len(files) == 1 else f"{files[0]} (+{len(files) - 1} more)"
-    if not raw.run_ids:
-        raise RunFileError(f"{label}: no testudo channels (an MCAP file from another tool?)")
-    if "scenario" not in raw.metadata or "toml" not in raw.metadata["scenario"]:
-        raise RunFileError(f"{label}: no scenario metadata: not a testudo run file")
-    info = {k: _json_or_text(v) for k, v in raw.metadata.get("run", {}).items()}
-    run_id = info.get("run_id")
-    if not isinstance(run_id, str):
-        if len(raw.run_ids) > 1:
-            raise RunFileError(f"{label}: several runs in these files: {sorted(raw.run_ids)}")
-        run_id = next(iter(raw.run_ids))
-    try:
-        scenario = parse_scenario(
-            raw.metadata["scenario"]["toml"],
-            f"{label} [scenario]",
-            controller_source=_controller_source(raw),
-        )
-    except ScenarioError as exc:
-        raise RunFileError(f"recorded scenario is unusable: {exc}") from None
-    return _assemble(files, run_id, scenario, info, raw)
-
-
-def _controller_source(raw: _Raw) -> str | None:
+def _controller_source(metadata: dict, attachments: dict) -> str | None:
     """The recorded source of the run's controller file (network/mcap_log): the record is
     read without the folder it was run from."""
-    name = raw.metadata.get("controller", {}).get("source", "")
-    data = raw.attachments.get(name) if name else None
+    name = metadata.get("controller", {}).get("source", "")
+    data = attachments.get(name) if name else None
     return None if data is None else data.decode()
 
 
@@ -246,121 +397,3 @@ def _json_or_text(v: str) -> object:
         return json.loads(v)
     except ValueError:
         return v
-
-
-def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> RunData:
-    A, n, m = len(sc.agents), sc.dynamics.n, sc.dynamics.m
-    states = [raw.by_kind.get(("state", i), []) for i in range(A)]
-    steps_msgs = raw.by_kind.get(("step",), [])
-    if not any(states):
-        raise RunFileError(f"{files[0]}: no agent state channels for run {run_id!r}")
-    top = max([o.step for s in states for o in s] + [o.step for o in steps_msgs]) + 1
-    have = np.zeros((top, A + 1), dtype=bool)  # column A: proxy/step
-    x = np.full((top, A, n), np.nan)
-    z, x_hat = np.full_like(x, np.nan), np.full_like(x, np.nan)
-    u = np.full((top, A, m), np.nan)
-    verdicts = []
-    for i, objs in enumerate(states):
-        if not objs:
-            continue
-        verdicts.extend((i, v.sender, v.step, v.age, v.statistic, v.accepted)
-                        for o in objs for v in o.verdicts)  # fmt: skip
-        k = np.fromiter((o.step for o in objs), int, len(objs))
-        have[k, i] = True
-        x[k, i] = vector([o.x for o in objs])
-        z[k, i] = vector([o.z for o in objs])
-        x_hat[k, i] = vector([o.x_hat for o in objs])
-        u[k, i] = vector([o.u for o in objs])
-    attacked = np.zeros((top, A), dtype=bool)
-    counts = np.zeros((top, 4), dtype=int)
-    hits: dict[str, list[tuple[int, tuple[int, ...]]]] = {}
-    for o in steps_msgs:
-        k = o.step
-        have[k, A] = True
-        attacked[k, o.attacked] = True
-        counts[k] = (o.sent, o.dropped, o.delivered, o.in_flight)
-        for name, units in o.hits.items():
-            hits.setdefault(name, []).extend((k, tuple(u)) for u in units)
-    missing = np.flatnonzero(~have.all(axis=1))
-    T = int(missing[0]) if missing.size else top
-    warnings = list(raw.cut)
-    expected = info.get("steps")
-    if top > T or raw.cut:
-        warnings.append(
-            f"salvaged {T} complete steps (0..{T - 1}) from {raw.messages} messages"
-            + (f" of a {expected}-step run" if isinstance(expected, int) else "")
-        )
-    elif isinstance(expected, int) and expected > T:
-        warnings.append(f"the run stopped after {T} of {expected} steps")
-    if T == 0:
-        raise RunFileError(f"{files[0]}: no complete step recorded (salvage found nothing usable)")
-    edge_index = {(e.sender, e.receiver): j for j, e in enumerate(sc.edges)}
-    fate = np.full((T, len(sc.edges)), -1, dtype=np.int8)
-    delay = np.full((T, len(sc.edges)), -1, dtype=np.int16)
-    drops = []
-    deceived = []
-    for r in range(1, A):
-        for o in raw.by_kind.get(("inbox", r), []):
-            k = o.step
-            if k >= T:
-                continue
-            deceived.extend((r, d.sender, d.step, tuple(d.attacks), d.source) for d in o.deceived)
-            for d in o.delayed:  # in flight until an inbox says otherwise
-                fate[k, edge_index[(d.sender, r)]] = 2
-            for p in o.packets:
-                e = edge_index[(p.sender, r)]
-                fate[p.step, e], delay[p.step, e] = 1, k - p.step
-            if o.drops:
-                for d in o.drops:
-                    e = edge_index[(d.sender, r)]
-                    fate[d.step, e] = 0
-                    drops.append((d.step, e, k, tuple(d.by)))
-            else:  # a record of before the fault models: the dropped packets are of step k
-                for s in o.dropped:
-                    fate[k, edge_index[(s, r)]] = 0
-                    drops.append((k, edge_index[(s, r)], k, ()))
-    pk_x = np.full((T, A, n), np.nan)
-    pk_u = np.full((T, A, m), np.nan)
-    sent_by = np.zeros(A, dtype=int)
-    for i in range(A):
-        objs = [o for o in raw.by_kind.get(("packet", i), []) if o.step < T]
-        sent_by[i] = len(objs)
-        if objs:
-            k = np.fromiter((o.step for o in objs), int, len(objs))
-            pk_x[k, i] = vector([o.x_hat for o in objs])
-            pk_u[k, i] = vector([o.u_prev for o in objs])
-    other = {k[1]: v for k, v in raw.by_kind.items() if k[0] == "other"}
-    log_ns = np.zeros(T, dtype=np.int64)
-    for k, t in raw.step_log_ns.items():
-        if k < T:
-            log_ns[k] = t
-    return RunData(
-        paths=tuple(str(f) for f in files),
-        run_id=run_id,
-        scenario=sc,
-        run_info=info,
-        steps=T,
-        x=x[:T],
-        z=z[:T],
-        x_hat=x_hat[:T],
-        u=u[:T],
-        attacked=attacked[:T],
-        sent=counts[:T, 0],
-        dropped=counts[:T, 1],
-        delivered=counts[:T, 2],
-        fate=fate,
-        delay=delay,
-        drops=tuple(sorted(drops)),
-        in_flight=counts[:T, 3],
-        model_hits={n: sorted(h for h in v if h[0] < T) for n, v in hits.items()},
-        packet_x_hat=pk_x,
-        packet_u_prev=pk_u,
-        packets_sent=sent_by,
-        step_log_ns=log_ns,
-        messages=raw.messages,
-        complete=not raw.cut,
-        warnings=tuple(warnings),
-        other=other,
-        deceived=tuple(sorted(deceived)),
-        verdicts=tuple(sorted(v for v in verdicts if v[2] < T)),
-    )

@@ -5,11 +5,29 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from legacy_reader import assert_reads_alike
 
 from testudo.network.session import Endpoints, free_port, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+
+
+@pytest.fixture(autouse=True)
+def _records_read_alike(request):
+    """Every record a test leaves in its tmp_path reads the same with the streamed reader as
+    with the reader before it (tests/legacy_reader.py): each file alone, and each folder of
+    several segments of one stem as one run."""
+    tmp = request.getfixturevalue("tmp_path") if "tmp_path" in request.fixturenames else None
+    yield
+    if tmp is None:
+        return
+    files = sorted(tmp.rglob("*.mcap"))
+    for f in files:
+        assert_reads_alike(f, analysis=False)
+    for folder in sorted({f.parent for f in files}):
+        if len(list(folder.glob("*.mcap"))) > 1:
+            assert_reads_alike(folder, analysis=False)
 
 
 @pytest.fixture

@@ -16,6 +16,12 @@ memory until the file is finished: ~1.4 KB per 32 KiB chunk, 11.6 MiB for 100,00
 file, run.mcap -> run.001.mcap -> run.002.mcap ..., each finished and whole (summary,
 scenario and run metadata of its own), so that the memory stays bounded and each segment
 opens alone in Foxglove; testudo.analysis reads a run's folder as one run.
+
+Each file also says which steps each of its chunks holds (metadata STEPS_METADATA, key
+"chunks": a JSON list of [first, last] step per chunk in file order, [-1, -1] for a chunk
+with no message of a step; a message's step is its leading `{"step":k` field, as every
+per-step message of testudo.model.messages is encoded). A reader of a window of steps seeks
+to those chunks alone (testudo.analysis.mcap_index). It costs 16 bytes a chunk while writing.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import json
 import re
 import struct
 import zlib
+from array import array
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -52,6 +59,8 @@ _INDEX = struct.Struct("<BQHI")
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
 _SEGMENT = re.compile(r"\.(\d+)\.mcap$")
 CONTROLLER_MEDIA_TYPE = "text/x-python"
+STEPS_METADATA = "chunk_steps"
+_STEP = re.compile(rb'\{"step":(-?[0-9]+)[,}]')
 
 
 def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
@@ -182,6 +191,8 @@ class McapLog:
                 )
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._chunk_steps = array("q")  # first, last step of each chunk written
+        self._first, self._last = -1, -1  # of the chunk being filled (-1: no step yet)
         # mcap's Writer.add_message builds a record object and packs it field by field: 12-17
         # us a message here, most of the recorder's time at N = 1000 (3,000 messages a step).
         # write() packs the record in one go into the same chunk, with the same statistics
@@ -242,6 +253,8 @@ class McapLog:
             )
         )
         cb.reset()
+        self._chunk_steps.extend((self._first, self._last))
+        self._first = self._last = -1
 
     def _roll(self) -> None:
         """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
@@ -294,6 +307,12 @@ class McapLog:
             cb.num_messages += 1
             buf.write(_MESSAGE.pack(0x05, _MESSAGE_FIELDS + len(payload), cid, self._seq, t, pt))
             buf.write(payload)
+            m = _STEP.match(payload)
+            if m is not None:
+                k = int(m.group(1))
+                if self._first < 0 or k < self._first:
+                    self._first = k
+                self._last = max(self._last, k)
             if buf.tell() > self._chunk_size:
                 self._finalize_chunk()
         self._seq += 1
@@ -304,6 +323,10 @@ class McapLog:
     def _finish(self) -> None:
         if self._chunk is not None:
             self._finalize_chunk()  # the last chunk too: mcap's finish then finds it empty
+            steps = self._chunk_steps
+            if any(k >= 0 for k in steps):
+                pairs = [steps[j : j + 2].tolist() for j in range(0, len(steps), 2)]
+                self._writer.add_metadata(STEPS_METADATA, {"chunks": json.dumps(pairs)})
         self._writer.finish()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
