@@ -1,18 +1,25 @@
 """Reading run.mcap back into numpy arrays indexed [step, agent, component].
 
-One sequential pass over the file (testudo.analysis.mcap_scan) collects the metadata and every
-message at once. It needs no summary section, so a file cut short by a crash (kill -9 of the
-recorder) is read up to its last complete chunk; the run is then trimmed to the steps for
-which every agent's state and the proxy's record are present, and a warning says how much was
-salvaged. Channels follow the MCAP contract of topics are parsed with
-:func:`testudo.logformat.names.parse`, never built here, and every message is decoded and
-validated as its type (testudo.logformat.names.message_type); null numbers read back as NaN.
+One pass over the file (testudo.analysis.mcap_scan: a chunk at a time, never the whole file)
+decodes each message as its type (testudo.logformat.names.message_type; null numbers read back
+as NaN) and hands it to the run's running state (testudo.analysis.stream), which writes it into
+arrays preallocated for the run's steps and keeps no object per message. The pass needs no
+summary section, so a file cut short by a crash (kill -9 of the recorder) is read up to its
+last complete chunk; the run is then trimmed to the steps for which every agent's state and
+the proxy's record are present, and a warning says how much was salvaged. Channels follow
+the MCAP contract of topics and are parsed with :func:`testudo.logformat.names.parse`, never
+built here.
 
-This is testudo's one reader of run files: analysis, the launcher's summary and the bench
-all read through :func:`read_run`. Several files of one run (segments run.mcap, run.001.mcap,
-... written when the recorder rolls over (`--segment-mib`) or is restarted, or the run's
-folder holding them) are read together, in segment order (network.mcap_log.segment_files);
-every message carries its step, so a step split across two segments is whole again.
+A window `read_run(path, steps=slice(a, b))` reads steps a..b-1 alone: in a finished file the
+chunk indexes and testudo's per-chunk step index (testudo.analysis.mcap_index) take the reader
+to the chunks that hold them, and nothing else is decompressed; a salvaged file is scanned.
+
+This is testudo's one reader of run files: analysis, replay and the bench all read through
+:func:`read_run` (the launcher's end-of-run summary reads the record's metadata only). Several
+files of one run (segments run.mcap, run.001.mcap, ... written when the recorder rolls over
+(`--segment-mib`) or is restarted, or the run's folder holding them) are read together, in
+segment order (network.mcap_log.segment_files); every message carries its step, so a step
+split across two segments is whole again.
 """
 
 from __future__ import annotations
@@ -277,7 +284,8 @@ def read_run(
     if isinstance(paths, str | Path):
         paths = [Path(paths)]
     files = run_files(paths)
-    window = None if steps is None else _window(steps)
+    label = files[0] if len(files) == 1 else f"{files[0]} (+{len(files) - 1} more)"
+    window = None if steps is None else _window(steps, files, label)
     r = _Read(files, window)
     r.read()
     if not r.run_ids:
@@ -297,27 +305,50 @@ def read_run(
     return _assemble(r, run_id, info)
 
 
-def _window(steps: slice) -> tuple[int, int]:
+def recorded_steps(files: list[Path]) -> int | None:
+    """The steps of a run's finished files by their step indexes (last step + 1), without
+    reading a message; None when a file has no index (salvaged, or of another writer)."""
+    last = -1
+    for f in files:
+        index = file_index(f)
+        top = None if index is None else index.last_step()
+        if top is None:
+            return None
+        last = max(last, top)
+    return last + 1
+
+
+def _has(label: object, steps: int | None) -> str:
+    return f"{label} has steps 0:{steps}" if steps else f"{label} has no step index: salvaged?"
+
+
+def _window(steps: slice, files: list[Path], label: object) -> tuple[int, int]:
+    """(a, b) of a window slice(a, b); ArgumentError naming the record's steps if it is not
+    one of whole steps, is empty or reversed, or is outside the record (by its index)."""
     a, b = steps.start, steps.stop
-    if steps.step not in (None, 1) or not all(
-        isinstance(v, int) and not isinstance(v, bool) for v in (a, b)
-    ):
-        raise ArgumentError(f"steps: a window of whole steps A:B, got {_text(steps)}")
+    have = recorded_steps(files)
+    whole = all(isinstance(v, int) and not isinstance(v, bool) for v in (a, b))
+    if steps.step not in (None, 1) or not whole:
+        raise ArgumentError(f"steps: {_text(steps)} is not a window A:B of whole steps "
+                            f"({_has(label, have)})")  # fmt: skip
     if a < 0 or b <= a:
-        raise ArgumentError(f"steps: {a}:{b} is empty or reversed (A:B with 0 <= A < B)")
+        raise ArgumentError(f"steps: {a}:{b} is negative, empty or reversed (A:B, 0 <= A < B; "
+                            f"{_has(label, have)})")  # fmt: skip
+    if have is not None and b > have:
+        _check_window((a, b), have - 1, label)
     return a, b
 
 
 def _text(steps: slice) -> str:
+    if steps.stop is None and isinstance(steps.start, str):
+        return repr(steps.start)
     return f"{steps.start}:{steps.stop}" + ("" if steps.step is None else f":{steps.step}")
 
 
 def _check_window(window: tuple[int, int], last: int, label: object) -> None:
     if last < 0 or window[1] > last + 1:
-        have = "no steps" if last < 0 else f"steps 0:{last + 1}"
-        raise ArgumentError(
-            f"steps: {window[0]}:{window[1]} is outside the record ({label} has {have})"
-        )
+        raise ArgumentError(f"steps: {window[0]}:{window[1]} is outside the record "
+                            f"({_has(label, last + 1 if last >= 0 else None)})")  # fmt: skip
 
 
 def _assemble(r: _Read, run_id: str, info: dict) -> RunData:

@@ -21,13 +21,19 @@ from testudo.api.results import Analysis
 RunPaths = str | Path | list[Path] | tuple[Path, ...]
 
 
-def read_run(path: RunPaths) -> RunData:
+def read_run(path: RunPaths, *, steps: slice | None = None) -> RunData:
     """One recorded run: run.mcap, several segment files of one run, or their folder.
 
+    Args:
+        path: the run's file, its segment files, or their folder.
+        steps: slice(a, b) to read steps a..b-1 alone (rows 0..b-a-1, `first_step` a); a
+            finished record's chunk indexes take the reader straight to them.
+
     Returns a Run: arrays x, z, x_hat, u [step, agent, component], attacked [step, agent],
-    the scenario, and the warnings of a salvaged file. RunFileError if it cannot be read.
+    the scenario, and the warnings of a salvaged file. RunFileError if it cannot be read,
+    ArgumentError for a window outside the record's steps.
     """
-    return _read(path)
+    return _read(path, steps=steps)
 
 
 def analyze(

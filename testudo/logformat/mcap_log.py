@@ -253,8 +253,14 @@ class McapLog:
             )
         )
         cb.reset()
-        self._chunk_steps.extend((self._first, self._last))
-        self._first = self._last = -1
+        self._sync_steps()
+
+    def _sync_steps(self) -> None:
+        """One (first, last) step per chunk finished: by us or by mcap's writer itself (it
+        finishes a chunk that a new channel's record made too big)."""
+        while len(self._chunk_steps) < 2 * len(self._chunk_indices):
+            self._chunk_steps.extend((self._first, self._last))
+            self._first = self._last = -1
 
     def _roll(self) -> None:
         """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
@@ -276,6 +282,8 @@ class McapLog:
                 self._schemas[title] = sid
             cid = self._writer.register_channel(topic=key, message_encoding="json", schema_id=sid)
             self._channels[key] = cid
+            if self._chunk is not None:
+                self._sync_steps()
         return cid
 
     def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None):

@@ -24,9 +24,20 @@ from testudo.analysis.report import (
 )
 from testudo.api.analyze import analyze as analyze_run
 from testudo.api.analyze import read_run
+from testudo.frontend.commands.arg_types import as_flags
 from testudo.model.messages import json_text
 
 RunPaths = Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN.mcap")]
+
+
+def window(text: str) -> slice:
+    """`--steps A:B` as slice(A, B); what is not two integers is passed on as text, and the
+    reader names it with the record's steps."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        return slice(text, None)
+    a, b = (int(p) if p.strip().lstrip("-").isdigit() else p for p in parts)
+    return slice(a, b)
 
 
 def _warn(run) -> None:
@@ -42,6 +53,7 @@ def analyze(
     plots: Path | None = None,
     report: Path | None = None,
     export: Path | None = None,
+    steps: str | None = None,
 ) -> int:
     """Analyse one recorded run: formation, estimation, attacks, messages, Theorem 1.
 
@@ -51,8 +63,11 @@ def analyze(
         plots: write PNG figures into this directory.
         report: write one self-contained HTML report (tables, figures, scenario) to this file.
         export: write tidy CSV tables (states.csv, messages.csv) into this directory.
+        steps: A:B to analyse steps A..B-1 alone; a finished record's chunk indexes take the
+            reader straight to them, so a window of a very long run reads in its own time.
     """
-    data = read_run(list(run))
+    with as_flags():
+        data = read_run(list(run), steps=None if steps is None else window(steps))
     _warn(data)
     metrics = analyze_run(data, plots=plots, report=report, export=export).to_dict()
     if json:
