@@ -14,6 +14,9 @@ key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.m
 file holds that many bytes (network/mcap_log: bounded index memory for very long runs). From
 the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
 the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
+Its McapLog keeps a tally of what it wrote (testudo.logformat.tally: messages, complete steps,
+the last step's states, the proxy's sums and summary) and puts it in the file's metadata at
+the end: the launcher's summary reads that, not the record.
 A copy put again (network/reconnect.py: after the hub's death, or by the agents for a restarted
 proxy) is written only if this key's last RECENT messages do not hold it already: nothing lost
 in the outage is missing from the file, and nothing is in it twice. On the per-step streams
@@ -40,6 +43,7 @@ from testudo.logformat import names
 from testudo.logformat.foxglove import DerivedChannels
 from testudo.logformat.mcap_log import McapLog
 from testudo.logformat.names import SPLIT, message_type
+from testudo.logformat.tally import RecordTally
 from testudo.model.errors import MessageError
 from testudo.model.messages import Inbox, Packet, ProxyStep, State, split
 from testudo.model.scenario import Scenario
@@ -101,7 +105,8 @@ class Recorder:
                               "deadline": sc.run.deadline, "late": sc.run.late,
                               "clock": "monotonic", "speed": speed}  # fmt: skip
         self.log = McapLog(path, scenario_text=sc.text, run_info=info, controller=sc.controller,
-                           segment_bytes=segment_bytes)  # fmt: skip
+                           segment_bytes=segment_bytes,
+                           tally=RecordTally(run_id, len(sc.agents)))  # fmt: skip
         self.derived = DerivedChannels(sc, run_id)  # the Foxglove-native channels
         self._last_prefix = b'{"step":%d,' % (
             sc.run.steps - 1

@@ -21,6 +21,7 @@ from testudo.agents.simulate import StepRecord, Trajectory, run_once
 from testudo.logformat import names
 from testudo.logformat.foxglove import DerivedChannels
 from testudo.logformat.mcap_log import McapLog
+from testudo.logformat.tally import RecordTally
 from testudo.model.messages import Message, PacketFate, encode
 from testudo.model.scenario import Scenario
 from testudo.network.proxy import inbox_record, step_record
@@ -46,8 +47,13 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
     }
     link = scenario.attack.scope == "link"
     derived = DerivedChannels(scenario, run_id)  # the Foxglove channels, as the recorder's
+    tally = RecordTally(run_id, len(scenario.agents))  # as the recorder's
     with McapLog(
-        path, scenario_text=scenario.text, run_info=info, controller=scenario.controller
+        path,
+        scenario_text=scenario.text,
+        run_info=info,
+        controller=scenario.controller,
+        tally=tally,
     ) as log:
 
         def on_step(rec: StepRecord) -> None:
@@ -95,8 +101,13 @@ def record_realtime(
     }
     link = scenario.attack.scope == "link"
     derived = DerivedChannels(scenario, run_id)
+    tally = RecordTally(run_id, len(scenario.agents))  # as the recorder's
     with McapLog(
-        path, scenario_text=scenario.text, run_info=info, controller=scenario.controller
+        path,
+        scenario_text=scenario.text,
+        run_info=info,
+        controller=scenario.controller,
+        tally=tally,
     ) as log:
         at = [0, 0]  # (step, messages written in it): log times within a step keep the order
 

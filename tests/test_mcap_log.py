@@ -207,22 +207,23 @@ def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]
 
 
 def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
-    """What the writer keeps until finish(): ~1.4 KB per chunk (12 channels), docs/faults-and-
-    security.md; with segments, only the current segment's chunks."""
+    """What the writer keeps until finish(): its chunk indexes wait on disk (mcap_log's
+    _SpilledIndexes), so only the per-chunk step index (16 bytes a chunk) grows, beside the open
+    segment's fixed cost (the chunk being built, up to 32 KiB raw, its compressed copy, the
+    file's buffer: ~144 KB, counted in full in a fresh interpreter); with segments, only the
+    current segment's."""
     src = tmp_path / "src.mcap"
     record_run(plane().with_overrides(steps=2000), src)
     held, chunks = _held_by_writer(src, tmp_path / "one.mcap", 0)
     assert chunks > 100
-    assert held < 2000 * chunks, f"{held / chunks:.0f} bytes per chunk"
+    fixed = 200 * 1024
+    assert held < fixed + 64 * chunks, f"{held / chunks:.0f} bytes per chunk"
     (tmp_path / "seg").mkdir()
     rolled, chunks_rolled = _held_by_writer(src, tmp_path / "seg" / "run.mcap", 128 * 1024)
     assert chunks_rolled >= chunks
     print(f"held {held} B ({held / chunks:.0f} B/chunk, {chunks} chunks); segments {rolled} B")
     per_segment = 128 * 1024 // 4000 + 2  # chunks of >= 4 KB compressed in a 128 KiB segment
-    # + the open segment's fixed cost, counted in full in a fresh interpreter (the chunk being
-    # built, up to 32 KiB raw, its compressed copy, the file's buffer): 144 KB measured
-    assert rolled < 2000 * per_segment + 128 * 1024, f"{rolled} bytes held with segments"
-    assert rolled < held / 3
+    assert rolled < fixed + 64 * per_segment, f"{rolled} bytes held with segments"
 
 
 def test_negative_segment_size_is_a_one_line_usage_error(tmp_path, capsys):

@@ -41,15 +41,12 @@ from rich.progress import Progress
 from testudo.agents.detector import ResidualModel
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
-from testudo.agents.timing import late_rate
-from testudo.analysis.reader import read_run
+from testudo.frontend.run_summary import counts_from_record, counts_from_tally
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
 from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
 from testudo.model.messages import (
-    AgentStep,
     Event,
-    PacketFate,
     ProxyStep,
     ProxySummary,
     State,
@@ -609,30 +606,27 @@ def _shutdown(run: _Run) -> None:
 
 
 def _print_summary(run: _Run) -> None:
-    """What the record holds (testudo.analysis.reader, the one reader of run files)."""
+    """What the record holds: the recorder's tally in its metadata (the record is read only
+    when there is none, e.g. after a restarted recorder)."""
     print(f"run {run.run_id}: {run.out / 'run.mcap'}")
     try:
-        data = read_run(run.out)
+        restarted = any(c.role == "recorder" and c.restarts for c in run.children)
+        counts = counts_from_tally(run.out, restarted=restarted) or counts_from_record(run.out)
     except RunFileError as exc:
         print(f"  steps completed: none of {run.sc.run.steps} ({exc})")
         return
     rate = ""
     first, last = run.first_step, run.last_step
     if first is not None and last is not None and last > first:
-        rate = f", {(data.steps - 1) / (last - first):.0f} steps/s after start-up"
-    print(f"  steps completed: {data.steps} of {run.sc.run.steps}{rate}")
-    print(f"  messages recorded: {data.messages}")
-    timing = data.run_info.get("timing")
-    if isinstance(timing, dict) and timing.get("mode") == "realtime":
-        # the record's fates and steps (analysis.timing has the rest; it loads SciPy)
-        got = {part: [m for key, ms in data.other.items() if key.endswith(part) for m in ms]
-               for part in ("/fate", "/timing")}  # fmt: skip
-        rate = late_rate(m for m in got["/fate"] if isinstance(m, PacketFate))
-        missed = sum(1 for m in got["/timing"] if isinstance(m, AgentStep) and m.missed)
-        print(f"  real time at {timing['period_ms']:g} ms: late rate {rate:.3f}, "
-              f"{missed} agent steps missed")  # fmt: skip
-        if rate > LATE_WARN:
-            print(late_warning(rate, timing["period_ms"]), file=sys.stderr, flush=True)
+        rate = f", {(counts.steps - 1) / (last - first):.0f} steps/s after start-up"
+    print(f"  steps completed: {counts.steps} of {run.sc.run.steps}{rate}")
+    print(f"  messages recorded: {counts.messages}")
+    if counts.late_rate is not None:
+        period_ms = counts.period_ms
+        print(f"  real time at {period_ms:g} ms: late rate {counts.late_rate:.3f}, "
+              f"{counts.missed} agent steps missed")  # fmt: skip
+        if counts.late_rate > LATE_WARN:
+            print(late_warning(counts.late_rate, period_ms), file=sys.stderr, flush=True)
     if run.summary:
         models = run.sc.attack.models
         for r, a in run.summary.receivers.items():
@@ -642,8 +636,8 @@ def _print_summary(run: _Run) -> None:
         if models:
             names = ", ".join(m.name for m in models)
             print(f"  fault models {names}: `testudo analyze` compares each with its law")
-    k = data.steps - 1
-    error = float(consensus_error(data.z[k], offsets_of(run.sc)))
+    k = counts.steps - 1
+    error = float(consensus_error(counts.z_last, offsets_of(run.sc)))
     lost = (
         ""
         if run.horizon is None or k < run.horizon

@@ -32,17 +32,19 @@ import itertools
 import json
 import re
 import struct
+import tempfile
 import zlib
 from array import array
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import zstandard
-from mcap.records import ChunkIndex, MessageIndex
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from testudo.logformat.foxglove import derived_schema
 from testudo.logformat.names import message_type
+from testudo.logformat.tally import TALLY_METADATA, RecordTally
 from testudo.model.controller import ControllerSpec
 from testudo.model.messages import json_schema
 
@@ -54,6 +56,12 @@ _MESSAGE_FIELDS = 22  # the bytes of the record after its length, before the dat
 # size and CRC, the compression's name ("zstd", length first), the data's length.
 _CHUNK = struct.Struct("<BQQQQII4sQ")
 _CHUNK_FIELDS = _CHUNK.size - 9
+# A ChunkIndex record (opcode 0x08): up to its message index offsets (channel id, offset),
+# and after them (message index length, "zstd", compressed and uncompressed size).
+_CHUNK_INDEX = struct.Struct("<BQQQQQI")
+_CHUNK_INDEX_FIELDS = _CHUNK_INDEX.size - 9
+_OFFSET = struct.Struct("<HQ")
+_CHUNK_INDEX_TAIL = struct.Struct("<QI4sQQ")
 # A MessageIndex record up to its entries: opcode 0x07, length, channel id, entries' bytes.
 _INDEX = struct.Struct("<BQHI")
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
@@ -133,6 +141,54 @@ class _FlushingFile:
         self._f.close()
 
 
+class _SpilledIndexes:
+    """The chunk indexes of a file being written, on disk until its summary is written.
+
+    mcap's Writer keeps a ChunkIndex object per chunk (with a dict of its channels' message
+    index offsets) until finish(): ~2 KB a chunk, the recorder's one growth in a long run
+    (0.3 KiB a step for formation-wedge). Here each index is packed into its record's bytes
+    as it is made and appended to an unnamed temporary file beside the record; the writer's
+    list holds one small placeholder per run of consecutive chunks (mcap's own ChunkIndex
+    objects, for a chunk its writer finishes itself, keep their place between them), whose
+    write() copies the bytes back into the summary. The file is byte for byte the same.
+    """
+
+    def __init__(self, folder: Path) -> None:
+        self._file = tempfile.TemporaryFile(dir=folder)  # noqa: SIM115 - closed in close()
+        self._end = 0
+
+    def add(self, indices: list, record: bytes) -> None:
+        """Append one chunk's ChunkIndex record; `indices`: mcap's writer's list."""
+        self._file.write(record)
+        last = indices[-1] if indices else None
+        if isinstance(last, _SpilledRun) and last.end == self._end:
+            last.end += len(record)
+        else:
+            indices.append(_SpilledRun(self, self._end, self._end + len(record)))
+        self._end += len(record)
+
+    def read(self, start: int, end: int) -> bytes:
+        self._file.seek(start)
+        data = self._file.read(end - start)
+        self._file.seek(0, 2)
+        return data
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class _SpilledRun:
+    """Consecutive chunk index records in the spill file, in mcap's writer's list."""
+
+    __slots__ = ("end", "spill", "start")
+
+    def __init__(self, spill: _SpilledIndexes, start: int, end: int) -> None:
+        self.spill, self.start, self.end = spill, start, end
+
+    def write(self, stream: Any) -> None:
+        stream.write(self.spill.read(self.start, self.end))
+
+
 class McapLog:
     """An MCAP file being written; `write` takes the raw payload of one message."""
 
@@ -145,7 +201,10 @@ class McapLog:
         controller: ControllerSpec | None = None,
         chunk_size: int = CHUNK_SIZE,
         segment_bytes: int = 0,
+        tally: RecordTally | None = None,
     ) -> None:
+        """`tally`: counts every message written (testudo.logformat.tally), put into the last
+        segment's metadata when the log is closed."""
         if segment_bytes < 0:
             raise ValueError(f"segment_bytes must be 0 (off) or positive, got {segment_bytes}")
         self.path = Path(path)
@@ -155,6 +214,7 @@ class McapLog:
         self._controller = controller
         self._chunk_size = chunk_size
         self._segment_bytes = segment_bytes
+        self.tally = tally
         self._seq = 0
         self.count = 0
         self._closed = False
@@ -191,6 +251,7 @@ class McapLog:
                 )
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._spill = _SpilledIndexes(path.parent)
         self._chunk_steps = array("q")  # first, last step of each chunk written
         self._first, self._last = -1, -1  # of the chunk being filled (-1: no step yet)
         # mcap's Writer.add_message builds a record object and packs it field by field: 12-17
@@ -239,26 +300,18 @@ class McapLog:
             pos += _INDEX.size + 16 * n
         self._records.write(b"".join(parts))
         self._flush()
-        self._chunk_indices.append(
-            ChunkIndex(
-                message_start_time=t0,
-                message_end_time=t1,
-                chunk_start_offset=start,
-                chunk_length=len(head) + len(packed),
-                message_index_offsets=offsets,
-                message_index_length=pos,
-                compression="zstd",
-                compressed_size=len(packed),
-                uncompressed_size=len(data),
-            )
-        )
+        self._spill.add(self._chunk_indices, _CHUNK_INDEX.pack(
+            0x08, _CHUNK_INDEX_FIELDS + 10 * len(offsets) + _CHUNK_INDEX_TAIL.size, t0, t1, start,
+            len(head) + len(packed), 10 * len(offsets),
+        ) + b"".join(_OFFSET.pack(c, o) for c, o in offsets.items())
+          + _CHUNK_INDEX_TAIL.pack(pos, 4, b"zstd", len(packed), len(data)))  # fmt: skip
         cb.reset()
         self._sync_steps()
 
     def _sync_steps(self) -> None:
         """One (first, last) step per chunk finished: by us or by mcap's writer itself (it
         finishes a chunk that a new channel's record made too big)."""
-        while len(self._chunk_steps) < 2 * len(self._chunk_indices):
+        while len(self._chunk_steps) < 2 * self._stats.chunk_count:
             self._chunk_steps.extend((self._first, self._last))
             self._first = self._last = -1
 
@@ -325,10 +378,18 @@ class McapLog:
                 self._finalize_chunk()
         self._seq += 1
         self.count += 1
+        if self.tally is not None:
+            self.tally.feed(key, payload)
         if self._segment_bytes and self._file.tell() >= self._segment_bytes:
             self._roll()
 
     def _finish(self) -> None:
+        try:
+            self._finish_file()
+        finally:
+            self._spill.close()
+
+    def _finish_file(self) -> None:
         if self._chunk is not None:
             self._finalize_chunk()  # the last chunk too: mcap's finish then finds it empty
             steps = self._chunk_steps
@@ -343,6 +404,8 @@ class McapLog:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            if self.tally is not None:
+                self._writer.add_metadata(TALLY_METADATA, self.tally.metadata())
             self._finish()
             self._file.close()
 

@@ -1,0 +1,79 @@
+"""The end-of-run summary's figures of a record, from the recorder's tally or from the record.
+
+`testudo run` prints them when the run ends (testudo.frontend.launcher). They come from what
+the recorder counted as it wrote (testudo.logformat.tally, in the record's metadata): the
+launcher reads the file's summary section and no message, so its memory does not grow with
+the steps. Only a record without a trustworthy tally (a restarted recorder, a file that was
+not finished) is read, with the streamed reader (testudo.analysis.reader).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from testudo.agents.timing import late_rate
+from testudo.analysis.reader import read_run
+from testudo.logformat.mcap_log import segment_files
+from testudo.logformat.tally import TALLY_METADATA, file_metadata
+from testudo.model.errors import RunFileError
+from testudo.model.messages import AgentStep, PacketFate, State, decode, vector
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordCounts:
+    """What the end-of-run summary says of the record: complete steps, messages, the agents'
+    z at the last complete step (A, n), and in real time the late rate and missed steps."""
+
+    steps: int
+    messages: int
+    z_last: np.ndarray
+    late_rate: float | None
+    missed: int
+    period_ms: float | None
+
+
+def counts_from_tally(out: Path, *, restarted: bool) -> RecordCounts | None:
+    """The recorder's own counts, from the record's metadata (testudo.logformat.tally): no
+    message is read. None when there are none to trust (the recorder was restarted, or its
+    file was not finished, or its tally gave up) and the record must be read."""
+    if restarted:
+        return None
+    files = segment_files(out)
+    found = file_metadata(files[-1]) if files else None
+    meta = None if found is None else found.get(TALLY_METADATA)
+    if meta is None or json.loads(meta["complete_steps"]) is None:
+        return None
+    steps = json.loads(meta["complete_steps"])
+    if steps == 0:
+        raise RunFileError(f"{files[0]}: no complete step recorded (salvage found nothing usable)")
+    states = sorted(decode(meta["last_states"].encode(), list[State]), key=lambda s: s.agent)
+    timing = json.loads(found.get("run", {}).get("timing", "null"))
+    realtime = isinstance(timing, dict) and timing.get("mode") == "realtime"
+    passed, late = json.loads(meta["fates_passed"]), json.loads(meta["fates_late"])
+    return RecordCounts(
+        steps=steps,
+        messages=json.loads(meta["messages"]),
+        z_last=vector([s.z for s in states]),
+        late_rate=(late / passed if passed else 0.0) if realtime else None,
+        missed=json.loads(meta["missed_steps"]),
+        period_ms=timing["period_ms"] if realtime else None,
+    )
+
+
+def counts_from_record(out: Path) -> RecordCounts:
+    """The same counts from the record itself (testudo.analysis.reader, streamed)."""
+    data = read_run(out)
+    timing = data.run_info.get("timing")
+    rate, missed, period = None, 0, None
+    if isinstance(timing, dict) and timing.get("mode") == "realtime":
+        got = {part: [m for key, ms in data.other.items() if key.endswith(part) for m in ms]
+               for part in ("/fate", "/timing")}  # fmt: skip
+        rate = late_rate(m for m in got["/fate"] if isinstance(m, PacketFate))
+        missed = sum(1 for m in got["/timing"] if isinstance(m, AgentStep) and m.missed)
+        period = timing["period_ms"]
+    return RecordCounts(steps=data.steps, messages=data.messages, z_last=data.z[data.steps - 1],
+                        late_rate=rate, missed=missed, period_ms=period)  # fmt: skip

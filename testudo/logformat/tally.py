@@ -1,0 +1,146 @@
+"""What a record's writer counts as it writes: the end-of-run summary without a second read.
+
+The recorder (and `simulate --record`) feeds every message it writes to a :class:`RecordTally`
+and, before it finishes the file, puts the tally in the last segment's metadata (TALLY_METADATA):
+
+- `messages`: the messages on testudo's channels (testudo.analysis.reader's count);
+- `complete_steps`: T, the steps 0..T-1 for which every agent's state and the proxy's step
+  record are in (the reader's rule), and `last_states`: the agents' state records of step T-1;
+- `sent`, `dropped`, `delivered`: the proxy's running sums over its step records;
+- in real time, `fates_passed`, `fates_late` (testudo.agents.timing.late_rate over every fate)
+  and `missed_steps` (the agent steps marked missed);
+- `proxy_summary`: the proxy's end-of-run report as it was put.
+
+A step's messages may come out of order (agents run ahead), so the tally keeps the steps not
+yet complete and the state records of each: at most PENDING_MAX steps, a bound that no
+lockstep run reaches (the clock lets agents run a few dozen steps ahead). Past it (a step
+that never completes: an agent that died and rejoined later) the tally stops counting steps,
+says so (`complete_steps` null), and the summary reads the record instead.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import msgspec
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from testudo.logformat import names
+from testudo.model.messages import AgentStep, PacketFate, ProxyStep
+
+TALLY_METADATA = "record_tally"
+PENDING_MAX = 4096
+_STEP = re.compile(rb'\{"step":(-?[0-9]+)[,}]')
+_LATE = ("late", "held")  # testudo.agents.timing's LATE and HELD
+_DROPPED = "dropped"
+
+
+class RecordTally:
+    """The running counts of one record (see the module docstring).
+
+    Args:
+        run_id: the run whose keys are counted.
+        agents: the scenario's number of agents.
+    """
+
+    def __init__(self, run_id: str, agents: int) -> None:
+        self.run_id, self.agents = run_id, agents
+        self.messages = 0
+        self.complete: int | None = 0
+        self.sent = self.dropped = self.delivered = 0
+        self.passed = self.late = self.missed = 0
+        self.summary: bytes | None = None
+        self.last_states: dict[int, bytes] = {}
+        self._full = (1 << (agents + 1)) - 1  # bit i: agent i's state, bit `agents`: the proxy
+        self._pending: dict[int, int] = {}
+        self._states: dict[int, dict[int, bytes]] = {}
+        self._kinds: dict[str, tuple[str, int]] = {}
+
+    def _kind(self, key: str) -> tuple[str, int]:
+        found = self._kinds.get(key)
+        if found is None:
+            found = ("", -1)
+            try:
+                run_id, parts = names.parse(key)
+            except ValueError:
+                run_id, parts = "", ()
+            if run_id:
+                found = ("message", -1)
+                if key == names.proxy_step(run_id):
+                    found = ("step", self.agents)
+                elif key == names.proxy_summary(run_id):
+                    found = ("summary", -1)
+                elif len(parts) == 3 and parts[0] == "agent" and parts[1].isdigit():
+                    i = int(parts[1])
+                    if parts[2] in ("state", "fate", "timing") and i < self.agents:
+                        found = (parts[2], i)
+            self._kinds[key] = found
+        return found
+
+    def feed(self, key: str, payload: bytes) -> None:
+        """One message written on `key` (derived and foreign topics are not counted)."""
+        kind, i = self._kind(key)
+        if not kind:
+            return
+        self.messages += 1
+        if kind in ("state", "step"):
+            m = _STEP.match(payload)
+            if m is not None:
+                if kind == "step":
+                    step = msgspec.json.decode(payload, type=ProxyStep)
+                    self.sent += step.sent
+                    self.dropped += step.dropped
+                    self.delivered += step.delivered
+                self._have(int(m.group(1)), i, payload if kind == "state" else None)
+        elif kind == "fate":
+            f = msgspec.json.decode(payload, type=PacketFate)
+            if f.fate != _DROPPED:
+                self.passed += 1
+                self.late += f.fate in _LATE
+        elif kind == "timing":
+            self.missed += msgspec.json.decode(payload, type=AgentStep).missed
+        elif kind == "summary":
+            self.summary = payload
+
+    def _have(self, step: int, i: int, state: bytes | None) -> None:
+        if self.complete is None or step < self.complete:
+            return
+        mask = self._pending.get(step, 0) | (1 << i)
+        self._pending[step] = mask
+        if state is not None:
+            self._states.setdefault(step, {})[i] = state
+        while self._pending.get(self.complete) == self._full:
+            del self._pending[self.complete]
+            self.last_states = self._states.pop(self.complete, {})
+            self.complete += 1
+        if len(self._pending) > PENDING_MAX:
+            self.complete = None  # unbounded otherwise: the summary reads the record
+            self._pending.clear()
+            self._states.clear()
+            self.last_states = {}
+
+    def metadata(self) -> dict[str, str]:
+        """The tally as MCAP metadata (string values, JSON where not a string)."""
+        states = [self.last_states[i].decode() for i in sorted(self.last_states)]
+        out = {
+            "messages": self.messages, "complete_steps": self.complete,
+            "sent": self.sent, "dropped": self.dropped, "delivered": self.delivered,
+            "fates_passed": self.passed, "fates_late": self.late, "missed_steps": self.missed,
+        }  # fmt: skip
+        meta = {k: json.dumps(v) for k, v in out.items()}
+        meta["last_states"] = "[" + ",".join(states) + "]"
+        meta["proxy_summary"] = "" if self.summary is None else self.summary.decode()
+        return meta
+
+
+def file_metadata(path: str | Path) -> dict[str, dict[str, str]] | None:
+    """Every metadata record of a finished file by name (read through its summary section, no
+    message), or None for a file without a summary (cut short, or not MCAP)."""
+    try:
+        with open(path, "rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except (McapError, OSError, ValueError, EOFError):
+        return None
