@@ -43,6 +43,9 @@ from testudo.analysis.timing import (
 from testudo.dashboard.replay import ReplayApp
 from testudo.frontend.cli import main
 from testudo.frontend.realtime_summary import resolution_warning, summary_line
+from testudo.frontend.run_summary import RecordCounts
+from testudo.logformat import names
+from testudo.logformat.tally import RecordTally
 from testudo.model.messages import AgentStep, PacketFate
 from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 from testudo.network.simulated import record_realtime, record_run
@@ -408,11 +411,23 @@ def test_the_runs_last_line_and_its_resolution_warning() -> None:
                             30_000_000))  # fmt: skip
     steps = [AgentStep(0, 1, 0, "monotonic", overrun=True),
              AgentStep(1, 1, 0, "monotonic", missed=True, overrun=True)]  # fmt: skip
-    line = summary_line(20.0, fates, steps)
-    want = float(np.percentile([1, 2, 3, 4, 5], 99))  # ms, the hold left out
-    assert line == (f"  real time at 20 ms: testbed latency p50 3 ms, p99 {want:.3g} ms, "
-                    "late rate 0.200, 1 overruns, 1 agent steps missed")  # fmt: skip
-    assert summary_line(20.0, [], []).startswith("  real time at 20 ms: testbed latency p50 n/a")
+    tally = RecordTally("r", 4)
+    for f in fates:
+        tally.feed(names.packet_fate("r", 3), msgspec.json.encode(f))
+    for a in steps:
+        tally.feed(names.agent_step("r", 1), msgspec.json.encode(a))
+    p50, p99 = (tally.latency.quantile_ms(q) for q in (50, 99))
+    assert p50 == pytest.approx(3.0, rel=0.006)  # ms, the hold left out; bins of 1/64 octave
+    assert p99 == pytest.approx(np.percentile([1, 2, 3, 4, 5], 99), rel=0.006)
+    counts = RecordCounts(steps=2, messages=0, z_last=np.zeros(0), late_rate=tally.late
+                          / tally.passed, missed=tally.missed, period_ms=20.0,
+                          overruns=tally.overruns, testbed_ms_p50=p50,
+                          testbed_ms_p99=p99)  # fmt: skip
+    assert summary_line(counts) == (f"  real time at 20 ms: testbed latency p50 {p50:.3g} ms, "
+                                    f"p99 {p99:.3g} ms, late rate 0.200, 1 overruns, "
+                                    "1 agent steps missed")  # fmt: skip
+    none = dataclasses.replace(counts, testbed_ms_p50=None, testbed_ms_p99=None)
+    assert summary_line(none).startswith("  real time at 20 ms: testbed latency p50 n/a")
     sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 5\n", run={"dt": 0.02})
     assert resolution_warning(sc, 20.0, 2.4) is None  # 5 ms and 10 ms against 4.8
     warned = resolution_warning(sc, 20.0, 2.6)

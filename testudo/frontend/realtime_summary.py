@@ -1,16 +1,15 @@
 """The end of `testudo run --realtime`: one line of what the testbed itself did, and one
 warning when the run asked for a resolution finer than that.
 
-The testbed's latency is each packet's trip less the attack's hold (testudo.analysis.hops). A
+The testbed's latency is each packet's trip less the attack's hold (testudo.analysis.hops),
+counted by the recorder as it writes (testudo.logformat.tally), so the record is not read again. A
 latency attack of a few milliseconds, or a deadline window, below twice the testbed's own p99
 cannot be told apart from the testbed's noise in that run: the warning says so, once.
 """
 
 from __future__ import annotations
 
-from testudo.agents.timing import late_rate
-from testudo.analysis.hops import hops_report
-from testudo.model.messages import AgentStep, PacketFate
+from testudo.frontend.run_summary import RecordCounts
 from testudo.model.scenario import Scenario
 
 RESOLUTION = 2.0  # warn when an attack's ms or the deadline window is under this x the p99
@@ -20,16 +19,15 @@ def _ms(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.3g} ms"
 
 
-def summary_line(period_ms: float, fates: list[PacketFate], steps: list[AgentStep]) -> str:
+def summary_line(counts: RecordCounts) -> str:
     """`  real time at P ms: testbed latency p50 .., p99 .., late rate .., N overruns, M agent
-    steps missed`: the run's one line."""
-    hops = hops_report(fates, steps, None)
-    overruns = sum(1 for a in steps if a.overrun and not a.missed)
-    missed = sum(1 for a in steps if a.missed)
+    steps missed`: the run's one line, from the record's counts (testudo.frontend.run_summary:
+    the latency quantiles to about 0.5 %, testudo.logformat.tally.LatencyHistogram)."""
     return (
-        f"  real time at {period_ms:g} ms: testbed latency p50 "
-        f"{_ms(hops['testbed_latency_ms_p50'])}, p99 {_ms(hops['testbed_latency_ms_p99'])}, "
-        f"late rate {late_rate(fates):.3f}, {overruns} overruns, {missed} agent steps missed"
+        f"  real time at {counts.period_ms:g} ms: testbed latency p50 "
+        f"{_ms(counts.testbed_ms_p50)}, p99 {_ms(counts.testbed_ms_p99)}, "
+        f"late rate {counts.late_rate:.3f}, {counts.overruns} overruns, "
+        f"{counts.missed} agent steps missed"
     )
 
 

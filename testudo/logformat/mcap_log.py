@@ -16,6 +16,12 @@ memory until the file is finished: ~1.4 KB per 32 KiB chunk, 11.6 MiB for 100,00
 file, run.mcap -> run.001.mcap -> run.002.mcap ..., each finished and whole (summary,
 scenario and run metadata of its own), so that the memory stays bounded and each segment
 opens alone in Foxglove; testudo.analysis reads a run's folder as one run.
+
+Each file also says which steps each of its chunks holds (metadata STEPS_METADATA, key
+"chunks": a JSON list of [first, last] step per chunk in file order, [-1, -1] for a chunk
+with no message of a step; a message's step is its leading `{"step":k` field, as every
+per-step message of testudo.model.messages is encoded). A reader of a window of steps seeks
+to those chunks alone (testudo.analysis.mcap_index). It costs 16 bytes a chunk while writing.
 """
 
 from __future__ import annotations
@@ -27,16 +33,19 @@ import itertools
 import json
 import re
 import struct
+import tempfile
 import zlib
+from array import array
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import zstandard
-from mcap.records import ChunkIndex, MessageIndex
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from testudo.logformat.foxglove import derived_schema
 from testudo.logformat.names import message_type
+from testudo.logformat.tally import TALLY_METADATA, RecordTally
 from testudo.model.attacker import PluginAttack
 from testudo.model.controller import ControllerSpec
 from testudo.model.messages import json_schema
@@ -49,11 +58,19 @@ _MESSAGE_FIELDS = 22  # the bytes of the record after its length, before the dat
 # size and CRC, the compression's name ("zstd", length first), the data's length.
 _CHUNK = struct.Struct("<BQQQQII4sQ")
 _CHUNK_FIELDS = _CHUNK.size - 9
+# A ChunkIndex record (opcode 0x08): up to its message index offsets (channel id, offset),
+# and after them (message index length, "zstd", compressed and uncompressed size).
+_CHUNK_INDEX = struct.Struct("<BQQQQQI")
+_CHUNK_INDEX_FIELDS = _CHUNK_INDEX.size - 9
+_OFFSET = struct.Struct("<HQ")
+_CHUNK_INDEX_TAIL = struct.Struct("<QI4sQQ")
 # A MessageIndex record up to its entries: opcode 0x07, length, channel id, entries' bytes.
 _INDEX = struct.Struct("<BQHI")
 GENERIC_SCHEMA = {"title": "testudo.Message", "type": "object"}
 _SEGMENT = re.compile(r"\.(\d+)\.mcap$")
 CONTROLLER_MEDIA_TYPE = "text/x-python"
+STEPS_METADATA = "chunk_steps"
+_STEP = re.compile(rb'\{"step":(-?[0-9]+)[,}]')
 
 
 def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
@@ -147,6 +164,54 @@ class _FlushingFile:
         self._f.close()
 
 
+class _SpilledIndexes:
+    """The chunk indexes of a file being written, on disk until its summary is written.
+
+    mcap's Writer keeps a ChunkIndex object per chunk (with a dict of its channels' message
+    index offsets) until finish(): ~2 KB a chunk, the recorder's one growth in a long run
+    (0.3 KiB a step for formation-wedge). Here each index is packed into its record's bytes
+    as it is made and appended to an unnamed temporary file beside the record; the writer's
+    list holds one small placeholder per run of consecutive chunks (mcap's own ChunkIndex
+    objects, for a chunk its writer finishes itself, keep their place between them), whose
+    write() copies the bytes back into the summary. The file is byte for byte the same.
+    """
+
+    def __init__(self, folder: Path) -> None:
+        self._file = tempfile.TemporaryFile(dir=folder)  # noqa: SIM115 - closed in close()
+        self._end = 0
+
+    def add(self, indices: list, record: bytes) -> None:
+        """Append one chunk's ChunkIndex record; `indices`: mcap's writer's list."""
+        self._file.write(record)
+        last = indices[-1] if indices else None
+        if isinstance(last, _SpilledRun) and last.end == self._end:
+            last.end += len(record)
+        else:
+            indices.append(_SpilledRun(self, self._end, self._end + len(record)))
+        self._end += len(record)
+
+    def read(self, start: int, end: int) -> bytes:
+        self._file.seek(start)
+        data = self._file.read(end - start)
+        self._file.seek(0, 2)
+        return data
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class _SpilledRun:
+    """Consecutive chunk index records in the spill file, in mcap's writer's list."""
+
+    __slots__ = ("end", "spill", "start")
+
+    def __init__(self, spill: _SpilledIndexes, start: int, end: int) -> None:
+        self.spill, self.start, self.end = spill, start, end
+
+    def write(self, stream: Any) -> None:
+        stream.write(self.spill.read(self.start, self.end))
+
+
 class McapLog:
     """An MCAP file being written; `write` takes the raw payload of one message."""
 
@@ -160,7 +225,10 @@ class McapLog:
         attackers: tuple[PluginAttack, ...] = (),
         chunk_size: int = CHUNK_SIZE,
         segment_bytes: int = 0,
+        tally: RecordTally | None = None,
     ) -> None:
+        """`tally`: counts every message written (testudo.logformat.tally), put into the last
+        segment's metadata when the log is closed."""
         if segment_bytes < 0:
             raise ValueError(f"segment_bytes must be 0 (off) or positive, got {segment_bytes}")
         self.path = Path(path)
@@ -171,6 +239,7 @@ class McapLog:
         self._attackers = attackers
         self._chunk_size = chunk_size
         self._segment_bytes = segment_bytes
+        self.tally = tally
         self._seq = 0
         self.count = 0
         self._closed = False
@@ -217,6 +286,9 @@ class McapLog:
                 )
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._spill = _SpilledIndexes(path.parent)
+        self._chunk_steps = array("q")  # first, last step of each chunk written
+        self._first, self._last = -1, -1  # of the chunk being filled (-1: no step yet)
         # mcap's Writer.add_message builds a record object and packs it field by field: 12-17
         # us a message here, most of the recorder's time at N = 1000 (3,000 messages a step).
         # write() packs the record in one go into the same chunk, with the same statistics
@@ -263,20 +335,20 @@ class McapLog:
             pos += _INDEX.size + 16 * n
         self._records.write(b"".join(parts))
         self._flush()
-        self._chunk_indices.append(
-            ChunkIndex(
-                message_start_time=t0,
-                message_end_time=t1,
-                chunk_start_offset=start,
-                chunk_length=len(head) + len(packed),
-                message_index_offsets=offsets,
-                message_index_length=pos,
-                compression="zstd",
-                compressed_size=len(packed),
-                uncompressed_size=len(data),
-            )
-        )
+        self._spill.add(self._chunk_indices, _CHUNK_INDEX.pack(
+            0x08, _CHUNK_INDEX_FIELDS + 10 * len(offsets) + _CHUNK_INDEX_TAIL.size, t0, t1, start,
+            len(head) + len(packed), 10 * len(offsets),
+        ) + b"".join(_OFFSET.pack(c, o) for c, o in offsets.items())
+          + _CHUNK_INDEX_TAIL.pack(pos, 4, b"zstd", len(packed), len(data)))  # fmt: skip
         cb.reset()
+        self._sync_steps()
+
+    def _sync_steps(self) -> None:
+        """One (first, last) step per chunk finished: by us or by mcap's writer itself (it
+        finishes a chunk that a new channel's record made too big)."""
+        while len(self._chunk_steps) < 2 * self._stats.chunk_count:
+            self._chunk_steps.extend((self._first, self._last))
+            self._first = self._last = -1
 
     def _roll(self) -> None:
         """Finish this segment and go on in the next (its own schemas, channels, metadata)."""
@@ -298,6 +370,8 @@ class McapLog:
                 self._schemas[title] = sid
             cid = self._writer.register_channel(topic=key, message_encoding="json", schema_id=sid)
             self._channels[key] = cid
+            if self._chunk is not None:
+                self._sync_steps()
         return cid
 
     def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None):
@@ -329,16 +403,34 @@ class McapLog:
             cb.num_messages += 1
             buf.write(_MESSAGE.pack(0x05, _MESSAGE_FIELDS + len(payload), cid, self._seq, t, pt))
             buf.write(payload)
+            m = _STEP.match(payload)
+            if m is not None:
+                k = int(m.group(1))
+                if self._first < 0 or k < self._first:
+                    self._first = k
+                self._last = max(self._last, k)
             if buf.tell() > self._chunk_size:
                 self._finalize_chunk()
         self._seq += 1
         self.count += 1
+        if self.tally is not None:
+            self.tally.feed(key, payload)
         if self._segment_bytes and self._file.tell() >= self._segment_bytes:
             self._roll()
 
     def _finish(self) -> None:
+        try:
+            self._finish_file()
+        finally:
+            self._spill.close()
+
+    def _finish_file(self) -> None:
         if self._chunk is not None:
             self._finalize_chunk()  # the last chunk too: mcap's finish then finds it empty
+            steps = self._chunk_steps
+            if any(k >= 0 for k in steps):
+                pairs = [steps[j : j + 2].tolist() for j in range(0, len(steps), 2)]
+                self._writer.add_metadata(STEPS_METADATA, {"chunks": json.dumps(pairs)})
         self._writer.finish()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -347,6 +439,8 @@ class McapLog:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            if self.tally is not None:
+                self._writer.add_metadata(TALLY_METADATA, self.tally.metadata())
             self._finish()
             self._file.close()
 
