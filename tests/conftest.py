@@ -1,8 +1,16 @@
-"""Shared fixtures: the shipped scenarios, and a hub with two client sessions."""
+"""Shared scaffolding: paths, waiting on a condition, the headless browser, a scenario text,
+and a hub with two client sessions.
+
+Test modules import the plain names (`from conftest import ROOT, wait_for`); the fixtures
+(`browser`, `hub_clients`, `scenario_dir`) reach every test by name.
+"""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
@@ -11,10 +19,111 @@ from testudo.network.session import Endpoints, free_port, open_session
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
 
+# Debian's Chromium, driven by playwright (no browser download); software WebGL.
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+T = TypeVar("T")
+
+
+def wait_for(cond: Callable[[], T], timeout: float = 10.0, poll: float = 0.02) -> T:
+    """Poll `cond` until it returns something truthy, or until the deadline.
+
+    Args:
+        cond: the condition, called with no argument.
+        timeout: the deadline, in seconds from now.
+        poll: the pause between two calls, in seconds (polling a condition with a deadline,
+            not synchronisation).
+
+    Returns:
+        The first truthy value of `cond`, or its last (falsy) value at the deadline: callers
+        write `assert wait_for(...), what`.
+    """
+    deadline = time.monotonic() + timeout
+    while not (got := cond()):
+        if time.monotonic() > deadline:
+            return got
+        time.sleep(poll)
+    return got
+
+
+def plane_text(*, steps: int, window: tuple[int, int]) -> str:
+    """A scenario of single integrators in the plane, as TOML text.
+
+    A = B = C = I (2 x 2), stable with G = 0.3 I; four agents on a diamond, a Bernoulli DoS
+    with burst bound d = 3, and follower 3 cut off over `window` (an attack window beyond the
+    burst bound). The compensation is the placeholder `COMP`, for the caller to replace.
+
+    Args:
+        steps: the run's steps.
+        window: (start, stop) of follower 3's attack window, in steps.
+    """
+    start, stop = window
+    return f"""
+name = "plane"
+[run]
+steps = {steps}
+dt = 0.1
+seed = 7
+[dynamics]
+A = [[1.0, 0.0], [0.0, 1.0]]
+B = [[1.0, 0.0], [0.0, 1.0]]
+C = [[1.0, 0.0], [0.0, 1.0]]
+input_delay = 1
+output_delay = 1
+Q = [[1e-4, 0.0], [0.0, 1e-4]]
+R = [[1e-4, 0.0], [0.0, 1e-4]]
+[leader]
+x0 = [0.0, 0.0]
+input = [0.05, 0.02]
+[[followers]]
+x0 = [1.0, 2.0]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-1.0, 1.0]
+[[followers]]
+x0 = [-2.0, 1.0]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-1.0, -1.0]
+[[followers]]
+x0 = [0.5, -1.5]
+gain = [[0.3, 0.0], [0.0, 0.3]]
+offset = [-2.0, 0.0]
+[topology]
+edges = [[0, 1], [0, 2], [1, 3], [2, 3]]
+[attack]
+probability = 0.3
+max_burst = 3
+windows = [{{agents = [3], start = {start}, stop = {stop}}}]
+[view]
+position = [0, 1]
+[protocol]
+compensation = "COMP"
+"""
+
 
 @pytest.fixture
 def scenario_dir() -> Path:
     return SCENARIOS
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator:
+    """Headless Chromium for one test module (a playwright `Browser`)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
 
 
 @pytest.fixture

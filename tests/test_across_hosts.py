@@ -12,8 +12,8 @@ import os
 import subprocess
 
 import pytest
+from conftest import ROOT
 from test_runtime import (
-    ROOT,
     assert_same_states,
     cli,
     finish,

@@ -17,6 +17,7 @@ from pathlib import Path
 import matplotlib.axes
 import numpy as np
 import pytest
+from conftest import ROOT, plane_text
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import Writer
 
@@ -32,50 +33,9 @@ from testudo.model.errors import RunFileError
 from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.simulated import record_run
 
-ROOT = Path(__file__).resolve().parent.parent
-
 # Single integrators in the plane (A = B = C = I): stable with G = 0.3 I; follower 3 is cut
 # off for steps 250..289 (an attack window beyond the burst bound d = 3).
-PLANE = """
-name = "plane"
-[run]
-steps = 400
-dt = 0.1
-seed = 7
-[dynamics]
-A = [[1.0, 0.0], [0.0, 1.0]]
-B = [[1.0, 0.0], [0.0, 1.0]]
-C = [[1.0, 0.0], [0.0, 1.0]]
-input_delay = 1
-output_delay = 1
-Q = [[1e-4, 0.0], [0.0, 1e-4]]
-R = [[1e-4, 0.0], [0.0, 1e-4]]
-[leader]
-x0 = [0.0, 0.0]
-input = [0.05, 0.02]
-[[followers]]
-x0 = [1.0, 2.0]
-gain = [[0.3, 0.0], [0.0, 0.3]]
-offset = [-1.0, 1.0]
-[[followers]]
-x0 = [-2.0, 1.0]
-gain = [[0.3, 0.0], [0.0, 0.3]]
-offset = [-1.0, -1.0]
-[[followers]]
-x0 = [0.5, -1.5]
-gain = [[0.3, 0.0], [0.0, 0.3]]
-offset = [-2.0, 0.0]
-[topology]
-edges = [[0, 1], [0, 2], [1, 3], [2, 3]]
-[attack]
-probability = 0.3
-max_burst = 3
-windows = [{agents = [3], start = 250, stop = 290}]
-[view]
-position = [0, 1]
-[protocol]
-compensation = "COMP"
-"""
+PLANE = plane_text(steps=400, window=(250, 290))
 MSGS_PER_STEP = 4 + 3 + 1 + 4  # packets, inboxes, proxy/step, states (record_run's order)
 
 

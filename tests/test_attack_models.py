@@ -7,11 +7,11 @@ import json
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.stats
+from conftest import ROOT
 
 from testudo.agents.attack_models import BudgetAttack, DelayDraw, GilbertElliott
 from testudo.agents.attack_theory import attacked_growth, exact_growth
@@ -32,7 +32,6 @@ from testudo.model.messages import Packet, SwitchModel, TuneModel
 from testudo.model.scenario import parse_scenario
 from testudo.network.simulated import record_run
 
-ROOT = Path(__file__).resolve().parents[1]
 EX1 = (ROOT / "scenarios" / "paper-example-1.toml").read_text()
 EVERYONE = Reach("receiver", (1,), (), 0, None)
 

@@ -6,7 +6,8 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from test_runtime import ROOT, assert_same_states, cli, finish, launch, read_mcap, states
+from conftest import ROOT
+from test_runtime import assert_same_states, cli, finish, launch, read_mcap, states
 from test_runtime_control import Watch
 
 from testudo.logformat import names
@@ -155,28 +156,67 @@ def attack_cli(port: int, rid: str, w: Watch, *flags: str) -> dict:
 
 
 def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
+    """The clock is paused at step 3 and stepped by hand: every command lands at a step the
+    test chose (the proxy applies a command as it decides the next step), not at one the wall
+    clock chose."""
     path = scenario_with(tmp_path, "combined")
     port, rid = free_port(), "livemodel"
     proc = launch(path, tmp_path / "run", rid, "--steps", "300", "--pace", "10",
                   "--port", str(port))  # fmt: skip
     step_key, applied = names.proxy_step(rid), names.applied(rid, "proxy")
-    w = Watch(port, rid, [step_key, applied])
+    clock_applied = names.applied(rid, "clock")
+    w = Watch(port, rid, [step_key, applied, clock_applied])
+    budget_hit = False
+
+    def until_step(k: int) -> None:
+        """Take the proxy's step records up to step k, noting any hit of budget[0]."""
+
+        def taken(m: dict) -> bool:
+            nonlocal budget_hit
+            budget_hit |= "budget[0]" in m.get("hits", {})
+            return m["step"] >= k
+
+        if w.last.get(step_key, {"step": -1})["step"] < k:
+            w.until(step_key, taken)
+
+    def step_once() -> int:
+        """One step of the paused clock; the step it allowed, once the proxy has done it."""
+        clock.put(b'{"op":"step"}')
+        k = w.until(clock_applied, lambda m: True)["step"]
+        until_step(k)
+        return k
 
     def send(*flags: str) -> dict:
-        return attack_cli(port, rid, w, *flags)
+        """`testudo attack FLAGS`, one step, and the proxy's applied record that answers it."""
+        sent = subprocess.run(
+            cli("attack", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", rid, *flags),
+            cwd=ROOT, capture_output=True, timeout=60,
+        )  # fmt: skip
+        assert sent.returncode == 0, sent.stderr.decode()
+        step_once()
+        return w.until(applied, lambda m: True)
 
     try:
-        w.until(step_key, lambda m: m["step"] >= 3)
+        until_step(3)
+        clock = reliable_publisher(w.session, names.clock_control(rid))
+        clock.put(b'{"op":"pause"}')
+        until_step(w.until(clock_applied, lambda m: True)["step"])
         # straight onto the control key: the change must land well before the model's stop
         pub = reliable_publisher(w.session, names.attack_control(rid))
         pub.put(b'{"op":"tune","model":"markov[0]","values":{"p":1,"r":0}}')
+        k = step_once()
         tuned = w.until(applied, lambda m: True)
         assert tuned["command"]["values"] == {"p": 1.0, "r": 0.0}
+        while not budget_hit:  # one step at a time, until budget[0] has hit once
+            assert k < 35, "budget[0] never hit"
+            k = step_once()
         off = send("--model", "budget[0]", "--off", "--target", "3")
         assert off["command"] == {"op": "model", "model": "budget[0]", "on": False, "target": 3}
         bad = send("--model", "markov[0]", "--set", "p=2")
         assert "p" in bad["error"] and "less than or equal to 1" in bad["error"]
-        w.until(step_key, lambda m: m["step"] == 299, timeout=120)
+        clock.put(b'{"op":"pace","hz":0}')
+        clock.put(b'{"op":"resume"}')
+        until_step(299)
     except BaseException:
         proc.terminate()
         raise

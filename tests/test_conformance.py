@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, event, given, settings
+from hypothesis import HealthCheck, Phase, assume, event, given, settings
 from hypothesis import strategies as st
 from strategies import GENERATED, Space, scenario_dicts, scenario_texts, scenarios, to_toml
 from test_attack_runtime import by_step
@@ -153,15 +153,21 @@ def engines_agree(sc: Scenario, *, runs: int = 2) -> None:
         np.testing.assert_array_equal(batch.dropped[r], ref.dropped)
 
 
+def frames_horizon(sc: Scenario) -> int:
+    """The steps over which the two frames can be compared: up to the precision horizon K,
+    and none where the leader frame does not run (deception, detector, an own controller)."""
+    if not batchable(sc) or sc.controller is not None:
+        return 0
+    K = precision_horizon(sc).step
+    return sc.run.steps if K is None else min(K, sc.run.steps)
+
+
 def frames_agree(sc: Scenario) -> None:
     """x_i - x_0 (absolute) is x_i (leader frame), x^_i - z_0 is x^_i, and the consensus
     errors agree, at every step before the precision horizon K (agents/precision.py), to
     1e-9 of the largest number so far (the leader frame runs without deception and detector,
     and only the built-in protocol (9): those scenarios are left out)."""
-    if not batchable(sc) or sc.controller is not None:
-        return
-    K = precision_horizon(sc).step
-    T = sc.run.steps if K is None else min(K, sc.run.steps)
+    T = frames_horizon(sc)
     if T == 0:
         return
     a = run_once(sc, frame="absolute")
@@ -187,12 +193,14 @@ def test_every_command_answers(text: str) -> None:
 @bounded(40)
 @given(sc=scenarios(Space(steps=(5, 30))))
 def test_batched_engine_equals_the_per_agent_loop(sc: Scenario) -> None:
+    assume(sc.controller is None)  # the batched engine runs only the built-in (9)
     engines_agree(sc)
 
 
 @bounded(40)
 @given(sc=scenarios(Space(steps=(5, 30), deception=False)))
 def test_leader_frame_equals_the_absolute_frame_before_the_horizon(sc: Scenario) -> None:
+    assume(frames_horizon(sc) > 0)
     frames_agree(sc)
 
 
@@ -257,8 +265,7 @@ def _mutate(d: dict, kind: str, i: int) -> tuple[dict, str] | None:
 )
 def test_bad_keys_in_generated_files_are_refused_in_one_line(d: dict, kind: str, i: int) -> None:
     bad = _mutate(d, kind, i)
-    if bad is None:
-        return
+    assume(bad is not None)
     d, key = bad
     text = to_toml(d)
     with pytest.raises(ScenarioError, match=rf"^{GENERATED}: {key}") as exc:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomlkit
+from conftest import ROOT
 from mcap.reader import make_reader
 
 import testudo
@@ -28,7 +29,6 @@ from testudo.model.scenario import NO_ATTACK, load_scenario, parse_scenario
 from testudo.network.role import scenario_from_reply, scenario_reply
 from testudo.network.simulated import record_run
 
-ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
 SMALL = """

@@ -12,10 +12,10 @@ import sys
 import threading
 import time
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT, wait_for
 
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.measures import consensus_error, offsets_of
@@ -47,7 +47,6 @@ from testudo.network.role import fetch_scenario, scenario_reply
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
 
 pytestmark = pytest.mark.zenoh
-ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper-example-1.toml"
 
 # Planar integrators (A = I): any offset is a feasible formation, the view is position.
@@ -133,16 +132,6 @@ class Feeder:
     def close(self) -> None:
         for p in self.pubs.values():
             p.undeclare()
-
-
-def wait_for(cond, timeout: float = 10.0) -> bool:
-    """Poll `cond` until true or the deadline; returns its last value."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def fed_and_drawn(app: DashboardApp, feeder: Feeder, scenario):

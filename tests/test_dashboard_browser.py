@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from testudo.logformat import names
 from testudo.model.scenario import parse_scenario
@@ -28,16 +29,6 @@ from testudo.network import security
 from testudo.network.session import Endpoints, free_port, open_session
 
 pytestmark = [pytest.mark.browser, pytest.mark.zenoh]
-ROOT = Path(__file__).resolve().parent.parent
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 PACE_HZ = 20.0
 UI_TIMEOUT_MS = 120_000
 
@@ -93,9 +84,9 @@ def save_screenshot(page, path: Path) -> None:
     img.quantize(colors=128).save(path, optimize=True)
 
 
-def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
+def test_click_dos_on_agent_3_in_a_testudo_run(browser, tmp_path, wedge):
     """`testudo run` with its dashboard: click, uncheck, then read the recorder's run.mcap."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     _sc, path = wedge
     run_id, out, hub_port = "browser", tmp_path / "run", free_port()
@@ -112,34 +103,31 @@ def test_click_dos_on_agent_3_in_a_testudo_run(tmp_path, wedge):
         cli_cred = security.client_config_from_file(out / "credentials" / "cli.cred")
         ep = open_session(Endpoints(connect=(f"tcp/127.0.0.1:{hub_port}",), config=cli_cred))
         watch = ProxyWatch(ep, run_id)
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = browser.new_page(viewport={"width": 1400, "height": 1100})
-            # software WebGL on a loaded machine: an animation frame can take seconds, and
-            # playwright waits for two of them before a click
-            page.set_default_timeout(UI_TIMEOUT_MS)
-            page.goto(url)
-            box = page.get_by_label("DoS on agent 3")
-            expect(box).to_be_visible(timeout=UI_TIMEOUT_MS)
-            # The agents are drawn: follower-blue markers appear in the rendered scene.
-            deadline = time.monotonic() + UI_TIMEOUT_MS / 1000
-            while blue_pixels(page.screenshot()) < 50:
-                assert time.monotonic() < deadline, "no follower marker on screen"
-            box.check()
-            applied = watch.wait_applied(lambda c: c.get("mode") == "force")
-            watch.wait_step(applied + 30)
-            if os.environ.get("TESTUDO_SCREENSHOT"):
-                save_screenshot(page, Path(os.environ["TESTUDO_SCREENSHOT"]))
-            # A second browser joining late sees the same state.
-            late = browser.new_page()
-            late.set_default_timeout(UI_TIMEOUT_MS)
-            late.goto(url)
-            expect(late.get_by_label("DoS on agent 3")).to_be_checked(timeout=UI_TIMEOUT_MS)
-            late.close()  # a closed tab changes nothing
-            box.uncheck()
-            released = watch.wait_applied(lambda c: c.get("mode") == "auto")
-            watch.wait_step(released + 10)
-            browser.close()
+        page = browser.new_page(viewport={"width": 1400, "height": 1100})
+        # software WebGL on a loaded machine: an animation frame can take seconds, and
+        # playwright waits for two of them before a click
+        page.set_default_timeout(UI_TIMEOUT_MS)
+        page.goto(url)
+        box = page.get_by_label("DoS on agent 3")
+        expect(box).to_be_visible(timeout=UI_TIMEOUT_MS)
+        # The agents are drawn: follower-blue markers appear in the rendered scene.
+        deadline = time.monotonic() + UI_TIMEOUT_MS / 1000
+        while blue_pixels(page.screenshot()) < 50:
+            assert time.monotonic() < deadline, "no follower marker on screen"
+        box.check()
+        applied = watch.wait_applied(lambda c: c.get("mode") == "force")
+        watch.wait_step(applied + 30)
+        if os.environ.get("TESTUDO_SCREENSHOT"):
+            save_screenshot(page, Path(os.environ["TESTUDO_SCREENSHOT"]))
+        # A second browser joining late sees the same state.
+        late = browser.new_page()
+        late.set_default_timeout(UI_TIMEOUT_MS)
+        late.goto(url)
+        expect(late.get_by_label("DoS on agent 3")).to_be_checked(timeout=UI_TIMEOUT_MS)
+        late.close()  # a closed tab changes nothing
+        box.uncheck()
+        released = watch.wait_applied(lambda c: c.get("mode") == "auto")
+        watch.wait_step(released + 10)
         watch.close()
     finally:
         if ep is not None:

@@ -5,7 +5,8 @@ and latency controls publishing their commands on names.attack_control."""
 from __future__ import annotations
 
 import pytest
-from test_dashboard import Commands, Feeder, wait_for
+from conftest import wait_for
+from test_dashboard import Commands, Feeder
 from test_dashboard_timing import LATENCY_AND_STALL, by_hand, wedge_text
 
 from testudo.analysis.reader import read_run

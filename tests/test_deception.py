@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_runtime import ROOT, cli, read_mcap
+from conftest import ROOT
+from test_runtime import cli, read_mcap
 
 from testudo.agents.dos import AttackModel
 from testudo.agents.simulate import run_once

@@ -9,7 +9,8 @@ import subprocess
 import numpy as np
 import pytest
 import scipy.linalg as sl
-from test_runtime import ROOT, cli
+from conftest import ROOT
+from test_runtime import cli
 
 from testudo.agents.detector import ResidualModel
 from testudo.agents.detector_theory import age1_rates, sigma_offset

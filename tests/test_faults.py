@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from test_runtime import ROOT, cli, leftovers, read_mcap, reference
+from conftest import ROOT, wait_for
+from test_runtime import cli, leftovers, read_mcap, reference
 
 from testudo.agents.dos import AttackModel
 from testudo.agents.measures import consensus_error, offsets_of
@@ -26,17 +27,6 @@ from testudo.network.session import Endpoints, free_port
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 pytestmark = pytest.mark.zenoh
-
-
-def wait_for(cond, timeout: float, what: str):
-    """Poll `cond` until it returns something truthy, or fail at the deadline."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.05)  # polling a condition with a deadline, not synchronisation
-    pytest.fail(f"not within {timeout:g} s: {what}")
 
 
 def role_argv(p: psutil.Process) -> list[str]:
@@ -66,7 +56,7 @@ class LiveRun:
             config: security.Fragment = ()
             if "--no-auth" not in extra:
                 cred = self.out / "credentials" / "cli.cred"
-                wait_for(cred.exists, 30, "the run's credentials")
+                assert wait_for(cred.exists, 30), "the run's credentials"
                 config = security.client_config_from_file(cred)
             ep = Endpoints(connect=(f"tcp/127.0.0.1:{self.port}",), config=config)
             self.session = open_client(ep, timeout=30)
@@ -357,7 +347,8 @@ def test_kill_9_of_the_hub_is_survived_and_the_run_equals_the_simulator(tmp_path
     hub = r.child("router")
     argv = role_argv(hub)
     hub.send_signal(signal.SIGKILL)
-    again = wait_for(lambda: _other_router(r, hub.pid), 30, "the hub started again")
+    again = wait_for(lambda: _other_router(r, hub.pid), 30)
+    assert again, "the hub started again"
     assert _without_start_step(role_argv(again)) == _without_start_step(argv), "same endpoint"
     # the watching session (a client, like every role) reconnected: the run goes on
     r.until(step_key, lambda m: m["step"] >= k + 120, timeout=60)

@@ -10,9 +10,10 @@ import subprocess
 
 import psutil
 import pytest
+from conftest import ROOT
 from mcap.reader import make_reader
 from test_faults import LiveRun, runs  # noqa: F401  (the fixture)
-from test_runtime import ROOT, assert_same_states, cli, read_mcap, reference, states
+from test_runtime import assert_same_states, cli, read_mcap, reference, states
 
 from testudo.logformat import names
 from testudo.model.errors import EndpointError

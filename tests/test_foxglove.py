@@ -18,6 +18,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from conftest import ROOT
 from mcap.reader import make_reader
 
 from testudo.analysis.reader import read_run
@@ -27,8 +28,6 @@ from testudo.model.messages import Formation, ProxyStep, State, encode, json_sch
 from testudo.model.scenario import load_scenario
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 # package -> folder of the checkout (pyproject.toml's package-dir mapping)
 FOLDERS = {
     "testudo": ROOT / "testudo",

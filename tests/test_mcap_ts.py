@@ -17,10 +17,11 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from test_faults import WEDGE, LiveRun, runs  # noqa: F401  (the fixture)
-from test_runtime import ROOT, cli
+from test_runtime import cli
 
 from testudo.analysis.mcap_scan import McapScan
 from testudo.frontend.cli import main

@@ -19,7 +19,8 @@ import threading
 import numpy as np
 import psutil
 import pytest
-from test_runtime import ROOT, cli, leftovers
+from conftest import ROOT
+from test_runtime import cli, leftovers
 
 from testudo.agents.delivery import Links
 from testudo.agents.realtime import run_realtime

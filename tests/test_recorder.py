@@ -5,8 +5,8 @@ from __future__ import annotations
 import time
 
 import pytest
+from conftest import wait_for
 from mcap.reader import make_reader
-from test_faults import wait_for
 
 from testudo.logformat import names
 from testudo.model.messages import ProxyStep, Rejected, State, encode
@@ -28,7 +28,7 @@ def test_the_same_step_twice_is_written_once_other_streams_as_often_as_they_come
     rec = Recorder(rec_session, RUN, sc, tmp_path / "run.mcap")
     state_key, rejected_key = names.state(RUN, 1), names.rejected(RUN)
     pubs = {k: reliable_publisher(me, k) for k in (state_key, rejected_key)}
-    wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "recorder")
+    assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10), "recorder"
     x = [0.5] * sc.dynamics.n
     step0 = encode(State(step=0, agent=1, x=x, z=x, x_hat=x, u=[0.0] * sc.dynamics.m))
     step1 = encode(State(step=1, agent=1, x=x, z=x, x_hat=x, u=[0.0] * sc.dynamics.m))
@@ -40,7 +40,7 @@ def test_the_same_step_twice_is_written_once_other_streams_as_often_as_they_come
     pubs[rejected_key].put(bad)
     pubs[rejected_key].put(bad)  # the same refusal twice is two refusals
     pubs[rejected_key].put(bad, attachment=RESEND)  # put again after a hub's return: a copy
-    wait_for(lambda: rec.log.count + rec.copies >= 7, 10, "7 messages")
+    assert wait_for(lambda: rec.log.count + rec.copies >= 7, 10), "7 messages"
     assert rec.finish(drain=5.0) == 4
     assert rec.copies == 3
     with open(tmp_path / "run.mcap", "rb") as f:
@@ -61,18 +61,18 @@ def test_the_recorder_says_when_the_last_step_is_in_and_a_finished_role_waits_fo
     watch = AliveWatch(me, RUN)
     keys = [names.state(RUN, a.id) for a in sc.agents]
     pubs = {k: reliable_publisher(me, k) for k in [*keys, names.proxy_summary(RUN)]}
-    wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "recorder")
+    assert wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10), "recorder"
     x, u = [0.5] * sc.dynamics.n, [0.0] * sc.dynamics.m
     for a in sc.agents:  # every state of the last step, not yet the proxy's records
         state = State(step=1, agent=a.id, x=x, z=x, x_hat=x, u=u)
         pubs[names.state(RUN, a.id)].put(encode(state))
-    wait_for(lambda: rec.log.count >= len(sc.agents), 10, "the states")
+    assert wait_for(lambda: rec.log.count >= len(sc.agents), 10), "the states"
     t0 = time.monotonic()
     linger_for_the_record(me, RUN, None)  # no word yet: the role waits its deadline
     assert time.monotonic() - t0 >= LINGER_S * 0.9
     assert names.RECORD_COMPLETE not in watch.up
     step_pub = reliable_publisher(me, names.proxy_step(RUN))
-    wait_for(lambda: step_pub.matching_status.matching, 10, "recorder")
+    assert wait_for(lambda: step_pub.matching_status.matching, 10), "recorder"
     step_pub.put(encode(ProxyStep(step=1, attacked=[], sent=0, dropped=0, delivered=0)))
     pubs[names.proxy_summary(RUN)].put(b"{}")
     assert not watch.wait({names.RECORD_COMPLETE}, 10), "the word that the record is complete"

@@ -9,10 +9,10 @@ import subprocess
 import sys
 import time
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT, plane_text, wait_for
 
 from testudo.analysis.reader import read_run
 from testudo.dashboard.replay import ReplayApp, planar_track, recorded_pace
@@ -26,48 +26,7 @@ from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
 
-ROOT = Path(__file__).resolve().parent.parent
-
-PLANE = """
-name = "plane"
-[run]
-steps = 120
-dt = 0.1
-seed = 7
-[dynamics]
-A = [[1.0, 0.0], [0.0, 1.0]]
-B = [[1.0, 0.0], [0.0, 1.0]]
-C = [[1.0, 0.0], [0.0, 1.0]]
-input_delay = 1
-output_delay = 1
-Q = [[1e-4, 0.0], [0.0, 1e-4]]
-R = [[1e-4, 0.0], [0.0, 1e-4]]
-[leader]
-x0 = [0.0, 0.0]
-input = [0.05, 0.02]
-[[followers]]
-x0 = [1.0, 2.0]
-gain = [[0.3, 0.0], [0.0, 0.3]]
-offset = [-1.0, 1.0]
-[[followers]]
-x0 = [-2.0, 1.0]
-gain = [[0.3, 0.0], [0.0, 0.3]]
-offset = [-1.0, -1.0]
-[[followers]]
-x0 = [0.5, -1.5]
-gain = [[0.3, 0.0], [0.0, 0.3]]
-offset = [-2.0, 0.0]
-[topology]
-edges = [[0, 1], [0, 2], [1, 3], [2, 3]]
-[attack]
-probability = 0.3
-max_burst = 3
-windows = [{agents = [3], start = 50, stop = 70}]
-[view]
-position = [0, 1]
-[protocol]
-compensation = "COMP"
-"""
+PLANE = plane_text(steps=120, window=(50, 70))
 
 
 def plane(comp: str = "predict"):
@@ -87,15 +46,6 @@ def recorded(tmp_path_factory):
         force = Applied(40, SetMode(2, "force"))
         log.write(names.applied("rp", "proxy"), encode(force), 2_000)
     return sc, folder
-
-
-def wait_for(cond, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def seek(app: ReplayApp, k: int) -> None:

@@ -15,11 +15,12 @@ from __future__ import annotations
 import io
 import os
 import re
-import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from test_dashboard import matched_publisher
 
 from testudo.agents.simulate import run_once
@@ -35,16 +36,6 @@ from testudo.network.session import Endpoints, free_port, open_session
 from testudo.network.simulated import record_run
 
 pytestmark = [pytest.mark.browser, pytest.mark.zenoh]
-ROOT = Path(__file__).resolve().parent.parent
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 VIEWPORT = {"width": 1200, "height": 850}
 # In the browser: the printed example (its formation diverges, to 4.6e44 by step 500: beyond
 # float32) and the attack-aware design (bounded formation, states near 1e25). Every paper
@@ -53,25 +44,8 @@ PAPER = ["paper-example-1", "paper-example-2-robust"]
 TIMEOUT_S = 120.0  # software WebGL on a loaded machine draws a frame in seconds, not ms
 
 
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
-
-
-def wait_for(cond, timeout: float = TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
+# a frame of software WebGL takes seconds on a loaded machine: the UI waits long
+wait_ui = partial(wait_for, timeout=TIMEOUT_S, poll=0.05)
 
 
 def open_page(browser, url: str):
@@ -147,9 +121,9 @@ def test_moving_the_step_slider_redraws_the_record(browser, wedge_run):
         for k in (57, 3, 88):
             box.fill(str(k))
             box.press("Enter")
-            assert wait_for(lambda k=k: app.step.value == k), app.step.value
+            assert wait_ui(lambda k=k: app.step.value == k), app.step.value
             assert app.wait_drawn(app.version, TIMEOUT_S)
-            assert wait_for(lambda k=k: f"step {k} / {T}" in page.inner_text("body"))
+            assert wait_ui(lambda k=k: f"step {k} / {T}" in page.inner_text("body"))
             scene = app.tracks[0].scene
             assert scene.shown_step == k
             for i in run.scenario.agent_ids:
@@ -157,18 +131,18 @@ def test_moving_the_step_slider_redraws_the_record(browser, wedge_run):
                 np.testing.assert_allclose(got, scene.to_scene(run.x[k, i, [0, 1]]))
         thumb.focus()
         thumb.press("End")  # the slider's own keys
-        assert wait_for(lambda: app.step.value == T - 1), app.step.value
-        assert wait_for(lambda: f"step {T - 1} / {T}" in page.inner_text("body"))
+        assert wait_ui(lambda: app.step.value == T - 1), app.step.value
+        assert wait_ui(lambda: f"step {T - 1} / {T}" in page.inner_text("body"))
         thumb.press("Home")
-        assert wait_for(lambda: app.step.value == 0)
+        assert wait_ui(lambda: app.step.value == 0)
         app.speed.value = 20.0
         page.get_by_role("button", name="Play").click()
-        assert wait_for(lambda: app.step.value >= 10), app.step.value
+        assert wait_ui(lambda: app.step.value >= 10), app.step.value
         page.get_by_role("button", name="Pause").click()
-        assert wait_for(lambda: not app.playing)
+        assert wait_ui(lambda: not app.playing)
         held = app.step.value
         assert app.wait_drawn(app.version, TIMEOUT_S) and app.step.value == held
-        assert wait_for(lambda: f"step {held} / {T}" in page.inner_text("body"))
+        assert wait_ui(lambda: f"step {held} / {T}" in page.inner_text("body"))
         page.close()
 
 
@@ -182,19 +156,19 @@ def test_paper_scenario_in_view_at_step_500_in_replay(browser, tmp_path, name):
         _box, thumb = step_box(page)
         thumb.focus()
         thumb.press("End")  # the last step, 500
-        assert wait_for(lambda: app.step.value == 500), app.step.value
+        assert wait_ui(lambda: app.step.value == 500), app.step.value
         scene = app.tracks[0].scene
-        assert wait_for(lambda: scene.shown_step == 500)
-        assert wait_for(lambda: camera_settled(app.server, scene)), "camera did not follow"
+        assert wait_ui(lambda: scene.shown_step == 500)
+        assert wait_ui(lambda: camera_settled(app.server, scene)), "camera did not follow"
         assert browser_camera_sees_all(app.server, scene.markers)
-        assert wait_for(lambda: "step 500 / 501 · t 50.00 s" in page.inner_text("body"))
+        assert wait_ui(lambda: "step 500 / 501 · t 50.00 s" in page.inner_text("body"))
         assert colour_pixels(page.screenshot(), FOLLOWER) > 20  # the markers are on screen
         shot = os.environ.get("TESTUDO_SCREENSHOT_REPLAY")
         if shot and name == "paper-example-2-robust":  # the README's figure, at step 150
             app.step.value = 150
-            assert wait_for(lambda: scene.shown_step == 150)
-            assert wait_for(lambda: camera_settled(app.server, scene))
-            assert wait_for(lambda: "step 150 / 501 · t 15.00 s" in page.inner_text("body"))
+            assert wait_ui(lambda: scene.shown_step == 150)
+            assert wait_ui(lambda: camera_settled(app.server, scene))
+            assert wait_ui(lambda: "step 150 / 501 · t 15.00 s" in page.inner_text("body"))
             save_screenshot(page, Path(shot))
         page.close()
 
@@ -254,11 +228,11 @@ def test_paper_scenario_in_view_at_step_500_live(browser, net, name):
         finally:
             feeder.close()
         want = sc.run.steps * (len(sc.agents) + 1)
-        assert wait_for(lambda: app.store.messages >= want), app.store.messages
-        assert wait_for(lambda: app.scene.shown_step == 500)
-        assert wait_for(lambda: camera_settled(app.server, app.scene)), "camera did not follow"
+        assert wait_ui(lambda: app.store.messages >= want), app.store.messages
+        assert wait_ui(lambda: app.scene.shown_step == 500)
+        assert wait_ui(lambda: camera_settled(app.server, app.scene)), "camera did not follow"
         assert browser_camera_sees_all(app.server, app.scene.markers)
-        assert wait_for(lambda: "step 500 / 501 · t 50.00 s" in page.inner_text("body"))
+        assert wait_ui(lambda: "step 500 / 501 · t 50.00 s" in page.inner_text("body"))
         assert colour_pixels(page.screenshot(), FOLLOWER) > 20  # the markers are on screen
         page.close()
 

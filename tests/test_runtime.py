@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
+from conftest import ROOT
 from mcap.reader import make_reader
 
 from testudo.agents.dos import AttackModel
@@ -31,7 +32,6 @@ from testudo.network.role import open_client
 from testudo.network.session import CLIENT_RETRY, Endpoints, free_port, zenoh_config
 from testudo.network.simulated import record_run
 
-ROOT = Path(__file__).resolve().parents[1]
 EX1 = ROOT / "scenarios" / "paper-example-1.toml"
 EX2 = ROOT / "scenarios" / "paper-example-2.toml"
 pytestmark = pytest.mark.zenoh

@@ -10,7 +10,8 @@ import subprocess
 
 import psutil
 import pytest
-from test_runtime import EX1, ROOT, cli, finish, launch, leftovers, read_mcap
+from conftest import ROOT
+from test_runtime import EX1, cli, finish, launch, leftovers, read_mcap
 
 from testudo.logformat import names
 from testudo.model.errors import CommandError, MessageError

@@ -4,13 +4,12 @@ testudo.agents.noise.stream (one seed: independent streams per tag and key)."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
+from conftest import ROOT
 
 from testudo.agents.noise import Stream, stream
 
-ROOT = Path(__file__).resolve().parents[1]
 EXPECTED = {
     "NOISE": 0,
     "ATTACK": 1,

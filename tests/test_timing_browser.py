@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 from test_dashboard import Commands
 from test_dashboard_timing import LATENCY_AND_STALL, wedge_text
-from test_replay_browser import TIMEOUT_S, browser, open_page, step_box, wait_for
+from test_replay_browser import TIMEOUT_S, open_page, step_box, wait_ui
 
 from testudo.analysis.reader import read_run
 from testudo.dashboard.app import DashboardApp
@@ -22,7 +22,6 @@ from testudo.network.session import Endpoints, free_port, open_session
 from testudo.network.simulated import record_realtime
 
 pytestmark = [pytest.mark.browser, pytest.mark.zenoh]
-__all__ = ["browser"]  # the module's Chromium fixture, shared
 SCENARIO = parse_scenario(wedge_text(LATENCY_AND_STALL, dt=0.02), "wedge-rt.toml")
 
 
@@ -35,11 +34,11 @@ def test_the_replay_of_a_real_time_record_shows_its_timing_panel(browser, tmp_pa
         for k in (30, 60):
             box.fill(str(k))
             box.press("Enter")
-            assert wait_for(lambda k=k: app.step.value == k), app.step.value
+            assert wait_ui(lambda k=k: app.step.value == k), app.step.value
             assert app.wait_drawn(app.version, TIMEOUT_S)
             view = app.timing.view(k, period_ms=app.timing_period)
             head = f"up to step {k}: {view.fates} packet fates, {view.agent_steps} agent steps"
-            assert wait_for(lambda head=head: head in page.inner_text("body")), head
+            assert wait_ui(lambda head=head: head in page.inner_text("body")), head
             body = page.inner_text("body")
             assert (
                 "timing real time" in body
@@ -62,7 +61,7 @@ def test_the_stall_button_publishes_the_command(browser):
             page = open_page(browser, app.url)
             page.get_by_role("button", name="Stall", exact=True).click()
             assert attack.take(1, timeout=TIMEOUT_S) == [{"op": "stall", "agent": 6, "ms": 500.0}]
-            assert wait_for(lambda: "sent: freeze agent 6 for 500 ms" in page.inner_text("body"))
+            assert wait_ui(lambda: "sent: freeze agent 6 for 500 ms" in page.inner_text("body"))
             page.close()
     finally:
         attack.sub.undeclare()

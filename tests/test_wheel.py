@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from testudo.analysis.reader import read_run
 
-ROOT = Path(__file__).resolve().parents[1]
 SHADOWS = ("agents", "network", "analysis", "dashboard")
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
