@@ -1,10 +1,11 @@
-# testudo: `make demo` runs the main job, `make test` the whole suite; both set up .venv first.
+# testudo: `make demo` runs the main job, `make test` the whole suite, `make check` its fast part
+# (no process, no browser); each sets up .venv first.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format setup clean bench
+.PHONY: demo test check lint format setup clean bench
 
 setup: $(STAMP)
 
@@ -31,6 +32,12 @@ test: $(STAMP)
 	bash scripts/ensure-foxglove-schemas.sh
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The fast subset: every test that starts no process, opens no Zenoh session and drives no
+# browser (tests/conftest.py fails an unmarked test that does), and no long run.
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not zenoh and not browser and not slow and not process"
 
 bench: $(STAMP)
 	$(BIN)/testudo bench

@@ -7,12 +7,14 @@ Test modules import the plain names (`from conftest import ROOT, wait_for`); the
 
 from __future__ import annotations
 
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
 import pytest
+import zenoh
 
 from testudo.network.session import Endpoints, free_port, open_session
 
@@ -106,6 +108,25 @@ position = [0, 1]
 [protocol]
 compensation = "COMP"
 """
+
+
+# A test that starts a process or opens a Zenoh session carries one of these marks, so that
+# `make check` (-m "not zenoh and not browser and not slow and not process") starts none.
+PROCESS_MARKS = frozenset({"zenoh", "browser", "slow", "process"})
+
+
+@pytest.fixture(autouse=True)
+def _processes_only_where_marked(request: pytest.FixtureRequest, monkeypatch) -> None:
+    """Fail an unmarked test that starts a process or opens a Zenoh session."""
+    if PROCESS_MARKS & {m.name for m in request.node.iter_markers()}:
+        return
+    where = request.node.nodeid
+
+    def refuse(*_args, **_kwargs):
+        pytest.fail(f"{where} starts a process or a Zenoh session: mark it `zenoh` or `process`")
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", refuse)
+    monkeypatch.setattr(zenoh, "open", refuse)
 
 
 @pytest.fixture

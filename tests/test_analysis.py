@@ -173,6 +173,7 @@ def test_plane_positions_integrate_speed_and_heading(recorded):
 # Outputs: figures, report, tables
 
 
+@pytest.mark.slow
 def test_figures_are_pngs_of_the_expected_size(recorded, tmp_path):
     _, path, _ = recorded
     run = read_run(path)
@@ -340,6 +341,7 @@ def test_not_mcap_and_foreign_mcap_are_one_line_errors(tmp_path, capsys):
 # compare, and a long run
 
 
+@pytest.mark.slow
 def test_compare_predict_hold_none_under_one_attack_sequence(tmp_path, capsys):
     paths = []
     for comp in ("predict", "hold", "none"):
@@ -358,6 +360,7 @@ def test_compare_predict_hold_none_under_one_attack_sequence(tmp_path, capsys):
     assert "at least two runs" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_long_run_reads_in_seconds(tmp_path, capsys):
     """10,000 steps of the 7-agent wedge (210k messages); the time is reported, not asserted.
 
@@ -398,6 +401,7 @@ def test_long_run_reads_in_seconds(tmp_path, capsys):
         )
 
 
+@pytest.mark.zenoh
 def test_a_run_recorded_by_the_runtime(tmp_path):
     """`testudo run` (separate processes over Zenoh): the analysis equals the simulator's."""
     import subprocess

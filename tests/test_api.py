@@ -83,6 +83,7 @@ def test_from_arrays_errors_name_the_key():
         testudo.Scenario.from_arrays(**{**base, "A": np.zeros_like(base["A"])})
 
 
+@pytest.mark.slow
 def test_check_and_design_are_what_the_commands_print(capsys):
     report = testudo.check("paper-example-1")
     assert _as_json(report) == _cli_json(capsys, "check", "paper-example-1", "--json")
@@ -117,6 +118,7 @@ def test_simulate_chooses_the_engine_and_frame():
         testudo.simulate("formation-wedge", runs=0)
 
 
+@pytest.mark.slow
 def test_sweep_is_what_the_command_prints(capsys):
     res = testudo.sweep("formation-wedge", alpha=[0.0, 0.5], max_burst=[1, 3], runs=3,
                         steps=40, modes=["predict", "hold"])  # fmt: skip
@@ -160,6 +162,7 @@ def test_the_public_names():
         _ = testudo.simulator
 
 
+@pytest.mark.process
 def test_importing_testudo_loads_no_heavy_package():
     code = (
         "import sys, testudo; "

@@ -47,6 +47,7 @@ def bursts(lost: np.ndarray) -> np.ndarray:
     return edges[1::2] - edges[::2]
 
 
+@pytest.mark.slow
 def test_gilbert_elliott_matches_its_closed_forms_over_100000_steps():
     cfg = MarkovLoss("ge", EVERYONE, p=0.05, r=0.4)
     T = 100_000
@@ -271,6 +272,7 @@ def test_bad_model_keys_name_the_file_and_the_key(tail, match):
         parse_scenario(with_models(tail), "bad.toml")
 
 
+@pytest.mark.process
 def test_bad_model_input_is_one_line_and_exit_status_2(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text(with_models("[[attack.budget]]\nkappa = 1\nT = -2\n"))
@@ -287,6 +289,7 @@ def test_bad_model_input_is_one_line_and_exit_status_2(tmp_path):
 LEAKY = "\n[[attack.markov]]\np = 0.3\nr = 0.6\nloss_good = 0.1\nloss_bad = 0.6\n"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tail", ["\n[[attack.markov]]\np = 0.1\nr = 0.6\n", LEAKY])
 def test_markov_jump_growth_matches_a_monte_carlo(tail):
     base = (ROOT / "scenarios" / "paper-example-1-designed.toml").read_text()
@@ -314,6 +317,7 @@ def test_a_leaky_gilbert_elliott_chain_has_the_stationary_loss_of_the_closed_for
     )
 
 
+@pytest.mark.process
 def test_check_reports_every_model_in_closed_form(tmp_path):
     path = tmp_path / "m.toml"
     path.write_text(with_models(LEAKY + "[[attack.budget]]\nkappa = 2\nT = 4.0\ntargets = [3]\n"))
@@ -330,6 +334,7 @@ def test_check_reports_every_model_in_closed_form(tmp_path):
     assert out["budget_greedy_growth"] > 0 and out["attack_ms_growth"] > 0
 
 
+@pytest.mark.slow
 def test_the_record_holds_every_packets_fate_and_analyze_reports_each_model(tmp_path):
     tail = DELAYED + "[[attack.budget]]\nkappa = 1\nT = 3.0\ntargets = [5]\n"
     sc = parse_scenario(with_models(tail), "rec.toml").with_overrides(steps=400)
@@ -386,6 +391,7 @@ def test_live_model_commands_are_checked_by_the_files_rules():
         assert [4] not in d.hits.get("markov[0]", [])
 
 
+@pytest.mark.slow
 def test_sweep_over_gilbert_elliott_means_equals_each_cell_run_alone():
     base = (ROOT / "scenarios" / "paper-example-1-designed.toml").read_text()
     sc = parse_scenario(base, "designed.toml").with_overrides(steps=120)
@@ -403,6 +409,7 @@ def test_sweep_over_gilbert_elliott_means_equals_each_cell_run_alone():
     assert grid[0][0] == pytest.approx(grid[0][1], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_design_against_markov_loss_gives_gains_the_exact_growth_calls_stable(tmp_path):
     text = with_models("\n[[attack.markov]]\nmean_loss = 0.15\nmean_burst = 2\n")
     sc = parse_scenario(text, str(tmp_path / "ge.toml"))
@@ -415,6 +422,7 @@ def test_design_against_markov_loss_gives_gains_the_exact_growth_calls_stable(tm
     assert again < 1.0 and "Gilbert-Elliott p = 0.0882353, r = 0.5" in written.text
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("argv", "match"),
     [

@@ -39,6 +39,7 @@ KEYS = (
 )
 
 
+@pytest.mark.process
 def test_bench_quick_json(capsys):
     assert main(["bench", "--quick", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
@@ -61,6 +62,7 @@ def test_bench_quick_json(capsys):
         assert (fig is None) == (res[key] is None)
 
 
+@pytest.mark.process
 def test_registry_functions_return_figures_or_none(scenario_dir):
     ctx = Context(quick=True, scenario=scenario_dir / "paper-example-1-designed.toml")
     ctx.cache["mc"] = {  # a canned measurement: the figure arithmetic, not the timing

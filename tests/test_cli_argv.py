@@ -123,6 +123,7 @@ def test_a_bad_value_gets_tyros_error(capsys):
     assert "--steps" in capsys.readouterr().err
 
 
+@pytest.mark.process
 def test_a_launched_role_runs_without_tyro():
     """The whole process: the plain argv reaches the role, which exits 2 on its own check."""
     argv = [sys.executable, "-X", "importtime", "-P", "-m", "testudo", "clock",

@@ -183,6 +183,7 @@ def frames_agree(sc: Scenario) -> None:
     assert np.all(np.abs(ea - eb) <= 1e-9 * X * np.sqrt(sc.n_followers))
 
 
+@pytest.mark.slow
 @bounded(15)
 @given(text=scenario_texts(SMALL))
 def test_every_command_answers(text: str) -> None:
@@ -190,6 +191,7 @@ def test_every_command_answers(text: str) -> None:
         commands_answer(written(d, text))
 
 
+@pytest.mark.slow
 @bounded(40)
 @given(sc=scenarios(Space(steps=(5, 30))))
 def test_batched_engine_equals_the_per_agent_loop(sc: Scenario) -> None:
@@ -197,6 +199,7 @@ def test_batched_engine_equals_the_per_agent_loop(sc: Scenario) -> None:
     engines_agree(sc)
 
 
+@pytest.mark.slow
 @bounded(40)
 @given(sc=scenarios(Space(steps=(5, 30), deception=False)))
 def test_leader_frame_equals_the_absolute_frame_before_the_horizon(sc: Scenario) -> None:
@@ -209,6 +212,7 @@ def test_leader_frame_equals_the_absolute_frame_before_the_horizon(sc: Scenario)
 OWN = os.environ.get("TESTUDO_CONFORMANCE_FILES", "formation-wedge").split(os.pathsep)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", OWN)
 def test_your_scenario_conforms(scenario: str) -> None:
     path = str(find_scenario(scenario))
@@ -338,6 +342,7 @@ def edited(draw) -> str:
     return text
 
 
+@pytest.mark.slow
 @bounded(150)
 @given(text=edited())
 def test_edited_generated_files_load_or_fail_in_one_line(text: str) -> None:

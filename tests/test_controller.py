@@ -325,6 +325,7 @@ def test_sweep_runs_a_user_controller_on_the_per_agent_loop():
         sweep_grid(user, **kw, frame="leader")
 
 
+@pytest.mark.slow
 def test_compare_puts_controllers_under_one_attack_in_one_table(tmp_path, capsys):
     shipped = ["wedge-controller-paper", "wedge-controller-consensus", "wedge-controller-triggered"]
     record = tmp_path / "builtin.mcap"
@@ -373,6 +374,7 @@ def test_the_dashboard_names_the_controller_and_what_theorem_1_covers():
     assert "for the built-in" not in theorem1_verdict(load_scenario("formation-wedge"))
 
 
+@pytest.mark.slow
 def test_check_says_theorem_1_covers_the_built_in_protocol_only(capsys):
     assert cli.main(["check", "wedge-controller-consensus", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)["covers"]

@@ -56,6 +56,7 @@ def test_bad_deception_keys_name_file_and_key(tmp_path, extra, match):
         load_scenario(scenario(tmp_path, extra))
 
 
+@pytest.mark.process
 def test_bad_value_is_one_line_and_exit_status_2(tmp_path):
     path = scenario(tmp_path, "[[attack.inject]]\ntargets = [2]\nvalue = [0.5]\n")
     out = subprocess.run(cli("check", str(path)), capture_output=True, text=True, timeout=60)

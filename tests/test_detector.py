@@ -54,6 +54,7 @@ def within(rate: float, p: float, n: int, z: float = 3.5) -> bool:
     return abs(rate - p) <= z * np.sqrt(p * (1 - p) / n)
 
 
+@pytest.mark.process
 def test_false_alarm_outside_0_1_is_one_line_naming_the_key(tmp_path):
     with pytest.raises(ScenarioError, match=r"wedge\.toml: protocol\.false_alarm: .*greater"):
         parse_scenario(WEDGE.read_text() + "\n[protocol]\nfalse_alarm = 0\n", "wedge.toml")
@@ -152,6 +153,7 @@ def test_detector_brings_a_large_injection_closer_to_dos_only(tmp_path):
     assert err["detector"] - err["dos"] < 0.5 * (err["inject"] - err["dos"]), err
 
 
+@pytest.mark.process
 def test_compare_and_analyze_show_the_detector_against_dos_only(tmp_path):
     extra = "\n[[attack.inject]]\nsenders = [0]\nstart = 100\nvalue = [1.0, -1.0, 0.0, 0.0]\n"
     det = '\n[protocol]\ndetector = "chi2"\nfalse_alarm = 0.01\n'

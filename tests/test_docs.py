@@ -46,12 +46,22 @@ def _run_python(code: str, where: str) -> dict:
     return namespace
 
 
-@pytest.mark.parametrize(("where", "code"), blocks("python"), ids=[w for w, _c in blocks("python")])
+SLOW_BLOCKS = ("README.md:83", "docs/python.md:64")  # tens of seconds each: not in make check
+
+
+@pytest.mark.parametrize(
+    ("where", "code"),
+    [
+        pytest.param(w, c, marks=[pytest.mark.slow] if w in SLOW_BLOCKS else [], id=w)
+        for w, c in blocks("python")
+    ],
+)
 def test_python_block_runs(where, code, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     _run_python(code, where)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("where", "code"), blocks("sh example"), ids=[w for w, _c in blocks("sh example")]
 )
@@ -66,6 +76,7 @@ def test_there_are_blocks_of_both_kinds():
     assert len(blocks("python")) >= 4 and len(blocks("sh example")) >= 2
 
 
+@pytest.mark.slow
 def test_the_python_study_gives_the_sweep_commands_numbers(tmp_path, monkeypatch, capsys):
     """docs/python.md's parameter study against `testudo sweep --json` on the same grid."""
     (study,) = [c for w, c in blocks("python") if w.startswith("docs/python.md") and "bursts" in c]

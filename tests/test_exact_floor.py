@@ -68,6 +68,7 @@ def test_attack_off_equals_the_lyapunov_floor(scenario_dir, name):
     assert res.floor == pytest.approx(attack_free_floor(sc), rel=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-example-1-robust", "formation-wedge"])
 def test_shipped_floor_inside_the_monte_carlo_interval(scenario_dir, name):
     sc = load_scenario(scenario_dir / f"{name}.toml")
@@ -81,6 +82,7 @@ def test_shipped_floor_inside_the_monte_carlo_interval(scenario_dir, name):
         [np.array(a.gain) for a in sc.agents[1:]]), rel=1e-8)  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["predict", "hold"])
 @pytest.mark.parametrize("scope", ["receiver", "link"])
 def test_modes_and_scopes_inside_the_monte_carlo_interval(scenario_dir, mode, scope):
@@ -111,6 +113,7 @@ def test_no_floor_without_mean_square_stability(scenario_dir):
     assert "not mean-square stable" in res.reason
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "why"),
     [
@@ -154,6 +157,7 @@ def test_check_json_and_precision_horizon_use_the_exact_floor(scenario_dir, caps
     assert f"exact {res.floor:.6g}" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_sweep_exact_agrees_with_batched_on_a_5x5_grid(scenario_dir, monkeypatch):
     """Every cell of `sweep --engine exact` inside the 99 % interval of the batched sweep's
     own runs (their spread taken from the very runs the sweep made)."""
@@ -231,6 +235,7 @@ scope = "{scope}"
     return parse_scenario(text, "generated.toml")
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])  # fmt: skip
 @given(applicable_scenarios())
@@ -275,6 +280,7 @@ max_burst = 2
 """
 
 
+@pytest.mark.slow
 def test_design_minimises_the_exact_floor(tmp_path, capsys):
     sc = parse_scenario(SMALL, str(tmp_path / "small.toml"))
     floor = design_attack_aware(sc, objective="floor", restarts=0, maxiter=40)
@@ -288,6 +294,7 @@ def test_design_minimises_the_exact_floor(tmp_path, capsys):
         design_attack_aware(sc, objective="noise")
 
 
+@pytest.mark.slow
 def test_bench_pair_floor_exact_s_beside_floor_mc_s(tmp_path):
     ctx = Context(quick=True, scenario=tmp_path / "unused.toml")
     exact, mc = noise_floor_bench.floor_exact_s(ctx), noise_floor_bench.floor_mc_s(ctx)

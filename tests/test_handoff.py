@@ -123,6 +123,7 @@ print("done", flush=True)
 """
 
 
+@pytest.mark.process
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGSTOP")
 def test_timed_gets_of_a_process_stopped_again_and_again_all_return() -> None:
     # The way the run's clock hung: a process held up inside a microsecond get. Stopped for

@@ -169,6 +169,7 @@ def _fresh_python(code: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     "module",
     [
@@ -190,6 +191,7 @@ def test_relay_roles_load_neither_scipy_nor_filterpy(module):
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
 
 
+@pytest.mark.process
 def test_the_launcher_loads_no_scipy_for_a_stable_a():
     """scipy.linalg cost the launcher ~0.45 s before it started the hub (issue 12); the
     precision horizon needs it only for an unstable A (agents/precision.py)."""
@@ -207,6 +209,7 @@ def test_the_launcher_loads_no_scipy_for_a_stable_a():
 LAUNCHED_ROLES = ["proxy", "clock", "record", "router", "agent"]
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("role", LAUNCHED_ROLES)
 def test_launched_roles_load_neither_pydantic_nor_tyro(role):
     """Issue 12: pydantic cost ~280 ms of each role's start-up (the scenario schema is now
@@ -222,6 +225,7 @@ def test_launched_roles_load_neither_pydantic_nor_tyro(role):
     assert out.stdout.strip() == "", f"{module} loads {out.stdout.strip()}"
 
 
+@pytest.mark.process
 def test_agent_role_loads_the_kalman_module_alone():
     """filterpy's package __init__ pulls in scipy.stats (issue 12: ~1 s per agent process)."""
     code = (
@@ -238,6 +242,7 @@ def test_agent_role_loads_the_kalman_module_alone():
     ]
 
 
+@pytest.mark.process
 def test_the_real_filterpy_still_imports_after_the_kalman_module_alone():
     code = (
         "from testudo.agents.observer import KalmanFilter; import filterpy.kalman as k; "
@@ -264,6 +269,7 @@ def test_the_models_modules_import_in_order():
     assert problems == []
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("module", ["testudo", "testudo.analysis", "testudo.logformat.mcap_log"])
 def test_the_library_and_the_record_format_load_no_zenoh_scipy_or_viser(module):
     code = (

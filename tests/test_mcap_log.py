@@ -206,6 +206,7 @@ def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]
     return held, chunks
 
 
+@pytest.mark.process
 def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
     """What the writer keeps until finish(): ~1.4 KB per chunk (12 channels), docs/faults-and-
     security.md; with segments, only the current segment's chunks."""
@@ -236,6 +237,7 @@ def test_negative_segment_size_is_a_one_line_usage_error(tmp_path, capsys):
     assert not (tmp_path / "run").exists() and not (tmp_path / "x.mcap").exists()
 
 
+@pytest.mark.slow
 def test_the_packed_write_path_writes_the_file_that_add_message_writes(tmp_path):
     """McapLog.write packs each Message record itself (mcap's add_message was most of a
     recorder's time at N = 1000): the file must be byte for byte add_message's, chunks,

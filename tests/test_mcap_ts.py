@@ -98,6 +98,7 @@ def assert_opens_whole(
     return counts
 
 
+@pytest.mark.process
 def test_simulate_record_opens_in_the_reference_readers(node_reader, tmp_path):
     path = tmp_path / "sim.mcap"
     assert main(["simulate", str(WEDGE), "--steps", "300", "--record", str(path)]) == 0
@@ -105,6 +106,7 @@ def test_simulate_record_opens_in_the_reference_readers(node_reader, tmp_path):
     assert counts[names.state("sim", 6)] == counts[names.proxy_step("sim")] == 300
 
 
+@pytest.mark.process
 def test_a_record_with_a_user_controller_opens_in_the_reference_readers(node_reader, tmp_path):
     """Its "controller" metadata and the source attachment (CRC checked by the stream reader)."""
     path = tmp_path / "byoc.mcap"

@@ -59,6 +59,7 @@ def closed_loop(sc: Scenario, groups: list[list[int]] | None, *, restart: int | 
     return out
 
 
+@pytest.mark.slow
 def test_a_fleet_packed_in_two_processes_gives_the_per_agent_numbers_bit_for_bit(tmp_path):
     sc = load_scenario(write_fleet(40, tmp_path / "fleet.toml", steps=160))
     ids = sc.agent_ids
@@ -95,6 +96,7 @@ def test_dimension_one_and_the_leader_frame_step_through_the_per_agent_core(tmp_
     assert not PackedCores(cores[:1]).packed  # a batch of one is the core itself
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios(Space(max_followers=5, attacks=True)))
 def test_generated_scenarios_packed_equal_the_per_agent_core(sc):

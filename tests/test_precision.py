@@ -90,6 +90,7 @@ def test_past_the_horizon_only_the_leader_frame_keeps_the_floor(robust):
     assert not diverged(a, valid=K) and not diverged(b)
 
 
+@pytest.mark.slow
 def test_robust_example_settles_over_2000_steps_in_the_leader_frame(robust):
     sc = robust.with_overrides(steps=2000)
     ms = simulate_batch(sc, 200, draws="fast", frame="leader").ms.mean(axis=0)
@@ -139,6 +140,7 @@ def test_check_json_horizon_against_an_independent_computation(robust, capsys):
     assert leader_scale(robust, hz.step + 1)[-1] == pytest.approx(np.linalg.norm(x), rel=1e-3)
 
 
+@pytest.mark.slow
 def test_no_horizon_for_a_stable_plant(scenario_dir, capsys):
     path = scenario_dir / "formation-wedge.toml"
     hz = precision_horizon(load_scenario(path))

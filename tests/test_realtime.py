@@ -288,6 +288,7 @@ def test_late_drop_never_uses_a_late_packet(tmp_path) -> None:
 # --- the cases and the analysis --------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_latency_on_one_followers_in_links_makes_them_all_late(tmp_path) -> None:
     sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 30\n",
                 run={"dt": 0.02, "late": '"drop"'}, steps=100)  # fmt: skip
@@ -309,6 +310,7 @@ def test_latency_on_one_followers_in_links_makes_them_all_late(tmp_path) -> None
     assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (100, 3, True)
 
 
+@pytest.mark.slow
 def test_a_stall_of_500_ms_at_20_ms(tmp_path) -> None:
     sc = _wedge("[[attack.stall]]\nagent = 2\nstep = 40\nms = 500\n",
                 run={"dt": 0.02}, steps=120)  # fmt: skip
@@ -351,6 +353,7 @@ def test_a_lockstep_run_has_timing_of_mode_lockstep(tmp_path) -> None:
     assert re.match(r"(Theorem 1 assumes|every receiver's bursts)", t["sentences"][0])
 
 
+@pytest.mark.slow
 def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> None:
     sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 30\n", run={"dt": 0.02}, steps=40)
     record_realtime(sc, tmp_path / "r.mcap")
@@ -364,6 +367,7 @@ def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> No
     assert not (tmp_path / "lock" / "latency.png").exists()  # lockstep has no clock
 
 
+@pytest.mark.slow
 def test_check_run_uses_the_networks_own_loss_and_bursts(tmp_path, capsys) -> None:
     src = tmp_path / "s.toml"
     src.write_text(PAIR.format(late="drop", ms=70))

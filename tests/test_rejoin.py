@@ -33,6 +33,8 @@ from testudo.network.proxy import Proxy
 from testudo.network.role import AliveWatch, Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
 
+pytestmark = pytest.mark.zenoh  # every test drives roles over its own hub's sessions
+
 RUN = "rejoin"
 
 

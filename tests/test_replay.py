@@ -188,6 +188,7 @@ def test_after_run_ends_by_itself_without_a_terminal(recorded, capsys, monkeypat
     assert out == [f"replay: skipped (CI or no terminal); later: testudo replay {folder}"] * 2
 
 
+@pytest.mark.process
 def test_after_run_takes_over_the_dashboards_port_until_ctrl_c(recorded, tmp_path):
     _sc, folder = recorded
     run = tmp_path / "run"

@@ -114,6 +114,7 @@ def test_matrix_form_equals_the_recursion():
     assert group_growth(sys) == pytest.approx(spectral_radius(L), rel=1e-8)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-example-1-designed", "paper-example-2-designed"])
 def test_exact_growth_agrees_with_an_independent_monte_carlo(scenario_dir, name):
     """sqrt(exact) against agents/theory.attacked_growth (seeded, 3000 paths)."""
@@ -183,6 +184,7 @@ def test_reference_runs_settle_too(scenario_dir):
 # The optimiser and `testudo design --attacks`.
 
 
+@pytest.mark.slow
 def test_design_makes_an_unstable_small_loop_stable():
     sc = parse_scenario(_small_text(), "small.toml")
     loop = AttackedLoop.of(sc)
@@ -195,6 +197,7 @@ def test_design_makes_an_unstable_small_loop_stable():
     assert res.groups == ((1, 2),)
 
 
+@pytest.mark.slow
 def test_design_cli_attacks_writes_a_stable_scenario(tmp_path, capsys, monkeypatch):
     # A shorter search than the command's default keeps the test fast; the path is the same.
     fast = functools.partial(robust_design.design_attack_aware, restarts=0, maxiter=100)

@@ -94,6 +94,7 @@ def test_loader_raises_only_one_line_scenario_errors(text: str) -> None:
     _parse(text)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [["check", "--json"], ["simulate", "--steps", "3", "--json"]])
 @FUZZ_CLI
 @given(text=mutated())
@@ -113,6 +114,7 @@ def test_cli_fails_with_one_line_and_status_2(command: list[str], text: str) -> 
         assert loaded is not None and rc in (0, 1), (rc, err)
 
 
+@pytest.mark.slow
 def test_a_shipped_file_passes_both_ways() -> None:
     """The property above is not vacuous: a valid file loads and the CLI accepts it."""
     path = SCENARIOS / "formation-wedge.toml"
