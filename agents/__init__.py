@@ -1,9 +1,10 @@
 """The control maths of the paper, transport-free, and the drivers that run it in process.
 
-Layer 2 of testudo (see the README's layout): it imports only the scenario model, the messages
-and the errors below it, never the wire. The re-exports are the parts that need only numpy;
-import the others from their modules, so that a process that needs the attack model (the
-proxy) does not pay for SciPy and filterpy at start-up (tests/test_layers.py checks it):
+Layer 3 of testudo (see the README's layout): it imports only the scenario model, the messages,
+the errors and the record's format below it, never the wire. The re-exports are the parts that
+need only numpy; import the others from their modules, so that a process that needs the attack
+model (the proxy) does not pay for SciPy and filterpy at start-up (tests/test_layers.py checks
+it):
 
 - core (filterpy): one agent, plant (1), transformation (3)-(5), observer (6), predictor
   (7)-(8), protocol (9); simulate: the reference in-process loop of cores;

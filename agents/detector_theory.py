@@ -17,7 +17,7 @@ from scipy.stats import chi2, ncx2
 
 from testudo.agents.detector import ResidualModel
 from testudo.agents.estimation import innovation_covariances
-from testudo.agents.noise import Stream, stream
+from testudo.agents.noise import Stream, TheoryKey, stream
 from testudo.agents.simulate import StepRecord, run_once
 from testudo.model.scenario import Scenario
 
@@ -56,7 +56,7 @@ def age1_rates(scenario: Scenario, offset: np.ndarray | None = None) -> dict[str
         true = float(chi2.sf(thr / lam, 1))
         hit = float(ncx2.sf(thr / lam, 1, float(d @ d) / lam)) if d.any() else true
     else:
-        rng = stream(Stream.THEORY, scenario.run.seed, 14)
+        rng = stream(Stream.THEORY, scenario.run.seed, TheoryKey.AGE1_RATES)
         w = (rng.standard_normal((400_000, size)) * np.sqrt(vals)) @ vecs.T
         true = float(((w**2).sum(axis=1) > thr).mean())
         hit = float((((w + d) ** 2).sum(axis=1) > thr).mean())

@@ -30,8 +30,17 @@ class Stream(enum.IntEnum):
     DELAY = 9  # (run, model, sender, receiver): a delay model's draws on one edge
     INJECT = 10  # (run, model, sender, receiver): an injection's draws on one edge
     CONTROLLER = 11  # (run, agent): the seed a follower's controller gets (ControllerContext)
-    THEORY = 12  # (issue,): a closed form's own Monte Carlo (14: agents/detector_theory.age1_rates)
+    THEORY = 12  # (closed form,): a closed form's own Monte Carlo, keyed by a TheoryKey
     LATENCY = 13  # (run, model, sender, receiver): a latency model's draws on one edge
+
+
+class TheoryKey(enum.IntEnum):
+    """The key of each closed form's own Monte Carlo under Stream.THEORY.
+
+    The values are fixed: a new value changes that closed form's numbers.
+    """
+
+    AGE1_RATES = 14  # agents/detector_theory.age1_rates
 
 
 def stream(tag: Stream, seed: int, *key: int) -> np.random.Generator:

@@ -13,7 +13,7 @@ costs two matrix products a step, not filterpy's whole update. Bit for bit what 
 KalmanFilter of its own gives each agent (tests/test_observer.py).
 
 As the paper does, the filter uses R as given, although the transformed measurement noise is
-coloured (see docs/paper-reading in README).
+coloured (see docs/paper.md).
 """
 
 from __future__ import annotations

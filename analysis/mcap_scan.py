@@ -74,6 +74,9 @@ class McapScan:
         self.messages = 0
 
     def records(self) -> Iterator[tuple]:
+        """Every record of the file, in file order; stops at the first corrupt one and says so
+        in `problem` (what came before it is kept).
+        """
         try:
             self.complete = yield from self._records(memoryview(self._data), len(MAGIC), True)
         except Exception as exc:  # a corrupt record: keep what came before it
@@ -119,7 +122,7 @@ class McapScan:
 
 def log_times(path: str | Path, topic: str) -> list[int]:
     """The log times (ns) of every message on `topic` in a file, or in every segment of a run's
-    folder in segment order (network.mcap_log.segment_files), in file order."""
+    folder in segment order (testudo.logformat.mcap_log.segment_files), in file order."""
     path = Path(path)
     out = []
     for f in segment_files(path) if path.is_dir() else [path]:

@@ -11,7 +11,7 @@ validated as its type (testudo.logformat.names.message_type); null numbers read 
 This is testudo's one reader of run files: analysis, the launcher's summary and the bench
 all read through :func:`read_run`. Several files of one run (segments run.mcap, run.001.mcap,
 ... written when the recorder rolls over (`--segment-mib`) or is restarted, or the run's
-folder holding them) are read together, in segment order (network.mcap_log.segment_files);
+folder holding them) are read together, in segment order (testudo.logformat.mcap_log.segment_files);
 every message carries its step, so a step split across two segments is whole again.
 """
 
@@ -234,8 +234,8 @@ def read_run(paths: list[Path] | tuple[Path, ...] | Path | str) -> RunData:
 
 
 def _controller_source(raw: _Raw) -> str | None:
-    """The recorded source of the run's controller file (network/mcap_log): the record is
-    read without the folder it was run from."""
+    """The recorded source of the run's controller file (testudo/logformat/mcap_log.py): the
+    record is read without the folder it was run from."""
     name = raw.metadata.get("controller", {}).get("source", "")
     data = raw.attachments.get(name) if name else None
     return None if data is None else data.decode()

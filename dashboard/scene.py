@@ -1,8 +1,8 @@
 """The formation in the plane: markers, labels, trails, the desired shape and the graph.
 
-Nodes are named by network/names.node ("/agent/3", "/agent/3/label", "/trail/3", "/graph"),
-the same parts as the agent's keys; an overlaid run of a replay puts its nodes under its own
-prefix ("/run/1/agent/3"). The plane is the scene's xy plane.
+Nodes are named by testudo.logformat.names.node ("/agent/3", "/agent/3/label", "/trail/3",
+"/graph"), the same parts as the agent's keys; an overlaid run of a replay puts its nodes under
+its own prefix ("/run/1/agent/3"). The plane is the scene's xy plane.
 
 Two frames (the `Frame` control):
 - World: the points of the scenario's [view] (testudo.dashboard.store);

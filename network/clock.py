@@ -6,15 +6,15 @@ the clock only caps how far ahead of the slowest agent anyone may run:
 
 - unpaced: K = done + LEAD, where done is the last step the proxy reported (proxy/step). The
   lead is the pipeline's depth: each process wakes up for several steps' messages at once
-  (fewer, warmer wake-ups). Measured in one session here, 7 agent processes: LEAD 8 -> ~400
-  steps/s, 16 -> ~500, 32 -> ~640, 64 -> ~730; 32 keeps a pause within 32 steps (~50 ms);
+  (fewer, warmer wake-ups). A deeper lead runs faster, with diminishing returns (the figures:
+  docs/performance.md); 32 keeps a pause, or a live command, within 32 steps;
 - `pace` HZ: K grows by one every 1/HZ seconds, never beyond done + 1.
 
-Commands on names.clock_control (testudo.model.messages.ClockCommand): Pause, Resume, StepOnce (one
-more step while paused), Pace (0 Hz = unpaced). Each is published on names.applied(run,
-"clock") as an Applied record with the permission K at that moment (or an error). Unpaced,
-a tick goes out every LEAD/2 steps (fewer messages); it is re-sent every second, so a late
-joiner catches up, and at once when a token comes back after the hub's death
+Commands on names.clock_control (testudo.model.messages.ClockCommand): Pause, Resume,
+StepOnce (one more step while paused), Pace (0 Hz = unpaced). Each is published on
+names.applied(run, "clock") as an Applied record with the permission K at that moment (or an
+error). Unpaced, a tick goes out every LEAD/2 steps (fewer messages); it is re-sent every
+second, so a late joiner catches up, and at once when a token comes back after the hub's death
 (network/reconnect.py).
 
 Real time (:func:`run_realtime_clock`, docs/realtime.md): once every role is alive the clock

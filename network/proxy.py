@@ -12,7 +12,7 @@ agents P hosts.
 
 The attack of step k is drawn in step order, the live commands that arrived before it applied
 first (names.attack_control, recorded on names.applied(run, "proxy") with the step):
-:class:`testudo.network.dos.AttackModel` gives the paper's alpha_i(k) (and the windows, periodic
+:class:`testudo.agents.dos.AttackModel` gives the paper's alpha_i(k) (and the windows, periodic
 attacks, link scope). A follower's inbox of step k is fixed as soon as the packets of step k
 of all its in-neighbours are in: the ORIGINAL packets it received (re-encoded; floats
 round-trip exactly through JSON), less the dropped ones: delivery is decided by

@@ -1,4 +1,4 @@
-"""The recorder: every sample on testudo/<run_id>/** into run.mcap (network/mcap_log).
+"""The recorder: every sample on testudo/<run_id>/** into run.mcap (testudo/logformat/mcap_log.py).
 
 The wire carries one batch per agent process, stream and step (names.packets, states,
 inboxes); the record stays per agent: each batch is split (testudo.model.messages.split: the
@@ -9,10 +9,10 @@ process does not host (a forgery the proxy refuses), is also written whole on it
 
 Zenoh's callback copies each sample's key and bytes into a bounded queue (:class:`Backlog`)
 and stamps it (log_time = time.time_ns() on receipt); the writer thread takes them from there
-and puts them into the file, one channel per
-key, the scenario's TOML as metadata; with `segment_bytes` it rolls to run.001.mcap, ... once a
-file holds that many bytes (network/mcap_log: bounded index memory for very long runs). From
-the states and the proxy's records it derives the Foxglove-native channels (network/foxglove:
+and puts them into the file, one channel per key, the scenario's TOML as metadata; with
+`segment_bytes` it rolls to run.001.mcap, ... once a file holds that many bytes
+(testudo/logformat/mcap_log.py: bounded index memory for very long runs). From the states and
+the proxy's records it derives the Foxglove-native channels (testudo/logformat/foxglove.py:
 the formation as a foxglove.SceneUpdate, the formation error and attack state per step).
 A copy put again (network/reconnect.py: after the hub's death, or by the agents for a restarted
 proxy) is written only if this key's last RECENT messages do not hold it already: nothing lost
@@ -269,6 +269,11 @@ class Backlog:
         self._closed = False
 
     def put(self, item: tuple[str, bytes, bool, int]) -> None:
+        """Queue one sample for the writer; blocks while the backlog is full.
+
+        Args:
+            item: (key, payload, a copy put again, log time in ns).
+        """
         with self._cond:
             while not self._closed and (
                 len(self._items) >= self._samples or self._bytes >= self._limit
@@ -294,6 +299,7 @@ class Backlog:
             return items
 
     def close(self) -> None:
+        """Take no more samples; the writer drains what is queued."""
         with self._cond:
             self._closed = True
             self._cond.notify_all()

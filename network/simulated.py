@@ -3,7 +3,8 @@
 The simulator (testudo.agents.simulate) reports every step; this writes what the processes
 of a `testudo run` would have published for it, on the same keys with the same messages:
 packets, inboxes, the proxy's step record and the agents' states, and the recorder's derived
-Foxglove channels (network/foxglove). The file reads back with testudo.analysis like any run.
+Foxglove channels (testudo/logformat/foxglove.py). The file reads back with testudo.analysis
+like any run.
 
 `simulate --realtime --record` (:func:`record_realtime`) writes the same channels and the fates
 of real time (testudo.agents.timing): every packet's PacketFate on agent/<receiver>/fate,

@@ -1,4 +1,4 @@
-"""`testudo bench --quick --json`: it runs, has every key of issue 6, and its figures are
+"""`testudo bench --quick --json`: it runs, has every key of its report, and its figures are
 consistent with each other (no speed thresholds: those belong to the bench, not the tests)."""
 
 from __future__ import annotations

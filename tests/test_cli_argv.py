@@ -2,8 +2,9 @@
 argv.
 
 The launcher starts each role with an argv it builds itself; the role parses it without tyro
-(issue 12: ~160 ms of start-up per process). Both parsers must give the same keyword
-arguments for every argv the launcher builds, and anything else must go to tyro.
+(importing tyro and building its parser is a large part of a role's start-up). Both parsers
+must give the same keyword arguments for every argv the launcher builds, and anything else
+must go to tyro.
 """
 
 from __future__ import annotations

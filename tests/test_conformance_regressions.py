@@ -1,5 +1,5 @@
-"""Named regressions: each scenario here is a failure the conformance suite (or issue 24's
-report) found, written out in full, with the test that failed on the code before the fix.
+"""Named regressions: each scenario here is a failure the conformance suite (or a
+reader's report) found, written out in full, with the test that failed on the code before the fix.
 
 docs/conformance.md lists them; tests/test_conformance.py is the property suite that finds
 them.

@@ -1,4 +1,4 @@
-"""Faults performed for real on a running `testudo run` (issue 7): agents killed (kill -9) and
+"""Faults performed for real on a running `testudo run`: agents killed (kill -9) and
 frozen (SIGSTOP), the proxy, clock and recorder killed, the launcher killed. Runs use the
 default per-run credentials; the test watches with the run's `cli` credentials."""
 

@@ -1,4 +1,4 @@
-"""Bad input and intruders on a live `testudo run` (issue 7): malformed packets refused and
+"""Bad input and intruders on a live `testudo run`: malformed packets refused and
 recorded by the proxy's guard, a rogue session refused by the run's router (credentials and
 access control), loopback-only defaults, and clear one-line CLI errors."""
 

@@ -1,4 +1,4 @@
-"""A 100,000-step `testudo run` with attacks (issue 7): every process's memory stays flat and
+"""A 100,000-step `testudo run` with attacks: every process's memory stays flat and
 nothing is lost. Chosen size: the wedge with 3 followers (4 agents in one agent process),
 unpaced, no dashboard; the RSS of every process is sampled with psutil over the run."""
 
@@ -69,7 +69,7 @@ def test_100k_steps_memory_flat_nothing_lost(tmp_path, runs):  # noqa: F811
     # The recorder's only growth is the MCAP writer's in-memory chunk index (one ChunkIndex,
     # with per-channel message index offsets, per 32 KiB chunk, kept for the summary section).
     # RSS with chunk indexes alone was ~1.3 KB per chunk; the message index offsets that
-    # Foxglove's reader needs (issue 17) add ~1 KB per chunk (tracemalloc: 405 -> 1385 B per
+    # Foxglove's reader needs add ~1 KB per chunk (tracemalloc: 405 -> 1385 B per
     # chunk, docs/faults-and-security.md). Bound it per chunk.
     chunks = len(summary.chunk_indexes)
     assert slopes.pop("record") * T < 3000 * chunks, "the recorder grows beyond its index"

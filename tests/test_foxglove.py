@@ -1,4 +1,4 @@
-"""The Foxglove-native channels (network/foxglove) against Foxglove's published schemas.
+"""The Foxglove-native channels (testudo/logformat/foxglove.py) against Foxglove's schemas.
 
 Foxglove's JSON schemas come from the npm package @foxglove/schemas (pinned in
 tests/foxglove_schemas/package-lock.json, installed by scripts/ensure-foxglove-schemas.sh);

@@ -1,16 +1,9 @@
 """The package's shape: one namespace, imports in one direction, light relay roles.
 
-Layers, bottom to top (the README's layout table); a path says its layer:
-
-1. the model (testudo.model: errors, schema, messages, attack_config, controller,
-   scenario_toml, scenario, in that order: each imports only those before it), the package
-   root testudo and the shipped scenarios (testudo.scenarios);
-2. the record's format (testudo.logformat: names, the MCAP writer, the Foxglove channels);
-3. the control maths (testudo.agents);
-4. the wire (testudo.network);
-5. analysis and the dashboard (testudo.analysis, testudo.dashboard);
-6. the library (testudo.api: testudo.check, .simulate, ...);
-7. the front end (testudo.frontend: the CLI, its commands, the launcher, the bench).
+The layers, bottom to top, are the README's layout table, read here: a package's layer is
+the number of the row that names it, and a package docstring that gives its layer says the
+same number. Within the model (layer 1), MODEL_ORDER ranks its modules: each imports only
+those before it.
 
 No module imports from a layer above its own, no import of a testudo module sits inside a
 function (that is how cycles used to be dodged), and the modules form no import cycle.
@@ -19,6 +12,7 @@ function (that is how cycles used to be dodged), and the modules form no import 
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -39,10 +33,29 @@ FOLDERS = {
 BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 
 
-MODEL_ORDER = ("errors", "schema", "messages", "attack_config", "controller", "scenario_toml",
-               "scenario")  # fmt: skip
-LAYERS = {"model": 1, "scenarios": 1, "logformat": 2, "agents": 3, "network": 4, "analysis": 5,
-          "dashboard": 5, "api": 6, "frontend": 7, "__main__": 7}  # fmt: skip
+MODEL_ORDER = (
+    "errors",
+    "schema",
+    "messages",
+    "attack_config",
+    "controller",
+    "scenario_toml",
+    "scenario",
+)
+README = (ROOT / "README.md").read_text()
+
+
+def readme_layers() -> dict[str, int]:
+    """{package below testudo ("model", "__main__", ...): layer} from the README's table."""
+    table = README[README.index("## Layout") :]
+    out = {}
+    for row in re.finditer(r"^\| (\d+) \| (.*?) \|", table, flags=re.M):
+        for name in re.findall(r"`testudo\.(\w+)`", row[2]):
+            out[name] = int(row[1])
+    return out
+
+
+LAYERS = readme_layers()
 
 
 def layer(module: str) -> int:
@@ -61,8 +74,6 @@ def modules() -> dict[str, Path]:
     for pkg, folder in FOLDERS.items():
         for path in folder.rglob("*.py"):
             rel = path.relative_to(folder).with_suffix("")
-            if pkg == "testudo" and rel.parts[0] in ("agents", "network"):
-                continue
             parts = [p for p in rel.parts if p != "__init__"]
             out[".".join([pkg, *parts])] = path
     return out
@@ -93,6 +104,24 @@ def _imports(module: str, path: Path) -> list[tuple[str, int, bool]]:
 
 
 ALL = modules()
+
+
+def test_the_readme_gives_every_package_one_layer():
+    """Every package of the checkout is in one row of the table, and the rows count 1 to 7."""
+    folders = {p.name for p in (ROOT / "testudo").iterdir() if (p / "__init__.py").exists()}
+    assert set(LAYERS) == folders | set(BARE) | {"__main__"}
+    assert sorted(set(LAYERS.values())) == list(range(1, 8))
+
+
+def test_package_docstrings_give_the_readmes_layer():
+    """A package (or module) docstring that says "layer N" says the README's number."""
+    said = []
+    for name, path in ALL.items():
+        doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+        for m in re.finditer(r"\b[Ll]ayer (\d+)\b", doc):
+            if int(m[1]) != layer(name):
+                said.append(f"{path.relative_to(ROOT)}: says layer {m[1]}, README {layer(name)}")
+    assert said == []
 
 
 def test_the_map_of_modules_is_complete():
@@ -193,8 +222,8 @@ def test_relay_roles_load_neither_scipy_nor_filterpy(module):
 
 @pytest.mark.process
 def test_the_launcher_loads_no_scipy_for_a_stable_a():
-    """scipy.linalg cost the launcher ~0.45 s before it started the hub (issue 12); the
-    precision horizon needs it only for an unstable A (agents/precision.py)."""
+    """scipy.linalg would delay the launcher before it starts the hub; the precision horizon
+    needs it only for an unstable A (agents/precision.py)."""
     code = (
         "import sys, testudo.frontend.commands.run; "
         "from testudo.frontend.launcher import precision_horizon; "
@@ -212,10 +241,10 @@ LAUNCHED_ROLES = ["proxy", "clock", "record", "router", "agent"]
 @pytest.mark.process
 @pytest.mark.parametrize("role", LAUNCHED_ROLES)
 def test_launched_roles_load_neither_pydantic_nor_tyro(role):
-    """Issue 12: pydantic cost ~280 ms of each role's start-up (the scenario schema is now
-    msgspec's, testudo/model/schema.py), tyro ~160 ms (the launcher's argv is parsed by
-    testudo/frontend/commands/argv.py). The role is loaded as the launcher starts it, through the
-    CLI."""
+    """pydantic and tyro are slow to import, and every role starts with the run: the scenario
+    schema is msgspec's (testudo/model/schema.py), the launcher's argv is parsed by
+    testudo/frontend/commands/argv.py. The role is loaded as the launcher starts it, through
+    the CLI."""
     module = f"testudo.frontend.commands.{role}"
     code = (
         f"import sys, testudo.frontend.cli, {module}; "
@@ -227,7 +256,8 @@ def test_launched_roles_load_neither_pydantic_nor_tyro(role):
 
 @pytest.mark.process
 def test_agent_role_loads_the_kalman_module_alone():
-    """filterpy's package __init__ pulls in scipy.stats (issue 12: ~1 s per agent process)."""
+    """filterpy's package __init__ pulls in scipy.stats, slow to import in every agent
+    process."""
     code = (
         "import sys, testudo.frontend.commands.agent, testudo.network.agent_host as h; "
         "from testudo.agents.observer import KalmanFilter; "

@@ -1,7 +1,8 @@
-"""The summary section of testudo's MCAP files (network/mcap_log): what indexed readers need.
+"""The summary section of testudo's MCAP files (testudo/logformat/mcap_log.py): what indexed
+readers need.
 
 Foxglove and Lichtblick open files with @mcap/core's indexed reader, which refuses a chunk
-index without message indexes (issue 17). Checked here with mcap's own Python records, against
+index without message indexes. Checked here with mcap's own Python records, against
 an independent count of the file's messages (analysis/mcap_scan, which reads no summary).
 """
 
@@ -51,7 +52,7 @@ def test_simulate_record_writes_message_indexes_and_true_statistics(tmp_path):
     counted = scanned_counts(path)
     by_topic = {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()}
     assert by_topic == dict(counted)
-    # 12 run messages per step, and the recorder's 2 derived ones (network/foxglove)
+    # 12 run messages per step, and the recorder's 2 derived ones (testudo/logformat/foxglove.py)
     assert stats.message_count == sum(counted.values()) == sc.run.steps * (12 + 2)
     assert stats.chunk_count == len(summary.chunk_indexes) > 1
     assert stats.channel_count == len(summary.channels) == len(counted)
@@ -208,8 +209,8 @@ def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]
 
 @pytest.mark.process
 def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
-    """What the writer keeps until finish(): ~1.4 KB per chunk (12 channels), docs/faults-and-
-    security.md; with segments, only the current segment's chunks."""
+    """What the writer keeps until finish(): ~1.4 KB per chunk (12 channels,
+    docs/faults-and-security.md); with segments, only the current segment's chunks."""
     src = tmp_path / "src.mcap"
     record_run(plane().with_overrides(steps=2000), src)
     held, chunks = _held_by_writer(src, tmp_path / "one.mcap", 0)

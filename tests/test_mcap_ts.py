@@ -4,7 +4,7 @@ tests/mcap_ts/read.mjs drives @mcap/core (with @mcap/nodejs and @mcap/support, p
 tests/mcap_ts/package-lock.json and installed by scripts/ensure-mcap-ts.sh, which `make test`
 and the fixture below both run: these tests never skip). Per channel it reports the message
 count, the steps and a digest of the messages; each is compared with testudo's reader
-(analysis/mcap_scan, analysis/reader) and with mcap's Python NonSeekingReader (issue 17).
+(analysis/mcap_scan, analysis/reader) and with mcap's Python NonSeekingReader.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The float64 precision horizon, the leader frame and divergence by growth rate (issue 18).
+"""The float64 precision horizon, the leader frame and divergence by growth rate.
 
 The paper's A has |eig| = 1.118: in absolute coordinates the states grow as 1.118^k and the
 consensus error, a difference of them, is swamped by rounding after a few hundred steps. The

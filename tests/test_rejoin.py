@@ -1,8 +1,8 @@
-"""Rejoining a run that went on without you (issue 7's restart, made race-free): the restarted
-agent's first step (network/agent_host.py) and the proxy's wait for a sender that catches up
-(network/proxy.py). Both races were seen under load: an agent that waited until the run's end
-for an inbox sent before its subscription reached the hub, and one whose packets all came a
-step late. The agent and the proxy are driven here by hand from a second session."""
+"""Rejoining a run that went on without you (the restart of a killed agent, made race-free): the
+restarted agent's first step (network/agent_host.py) and the proxy's wait for a sender that
+catches up (network/proxy.py). Both races were seen under load: an agent that waited until the
+run's end for an inbox sent before its subscription reached the hub, and one whose packets all
+came a step late. The agent and the proxy are driven here by hand from a second session."""
 
 from __future__ import annotations
 

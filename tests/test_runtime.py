@@ -399,7 +399,7 @@ def test_a_failing_controller_ends_the_run_cleanly_and_keeps_the_record(tmp_path
 
 
 def test_a_proxy_hosted_in_the_hub_matches_the_simulator_on_a_cyclic_graph(tmp_path):
-    """--proxy-in-hub (issue 12): formation-wedge's cycles 1 <-> 2 and 4 <-> 5, under attack,
+    """--proxy-in-hub: formation-wedge's cycles 1 <-> 2 and 4 <-> 5, under attack,
     with auth on (the hub's own session is trusted, the agents' links are not)."""
     wedge = ROOT / "scenarios" / "formation-wedge.toml"
     sc = load_scenario(wedge).with_overrides(steps=60)
@@ -443,7 +443,7 @@ def test_router_proxy_flags_are_checked_in_one_line(tmp_path):
 
 
 def test_a_client_retries_its_hub_quickly_unless_its_cfg_says_otherwise():
-    """network/session.py: a client retries a lost hub every 0.1-0.5 s (issue 12); --cfg wins;
+    """network/session.py: a client retries a lost hub every 0.1-0.5 s; --cfg wins;
     a router is left with Zenoh's own setting."""
     client = zenoh_config(Endpoints(connect=("tcp/127.0.0.1:1",)))
     assert json.loads(client.get_json("connect/retry")) == json5_retry(CLIENT_RETRY)

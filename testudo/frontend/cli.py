@@ -64,7 +64,7 @@ def command(name: str) -> Callable[..., int]:
 
 
 def _tyro() -> Any:
-    # imported here, not at the top: a role started by the launcher never needs it (~80 ms)
+    # imported here, not at the top: a role started by the launcher never needs it (slow import)
     import tyro
 
     return tyro

@@ -90,7 +90,12 @@ def next_segment(path: Path) -> Path:
 
 
 def schema_for(key: str) -> tuple[str, dict]:
-    """(schema name, JSON schema) of the messages on `key` (derived topics: network/foxglove)."""
+    """(schema name, JSON schema) of the messages on `key`.
+
+    Args:
+        key: a run's key (names.name); a derived topic's schema is Foxglove's
+            (testudo/logformat/foxglove.py).
+    """
     derived = derived_schema(key)
     if derived is not None:
         return derived

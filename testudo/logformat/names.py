@@ -183,7 +183,7 @@ def rejected(run_id: str) -> str:
     return name(run_id, "proxy", "rejected")
 
 
-# Channels the recorder derives from the streams for Foxglove / Lichtblick (network/foxglove):
+# Channels the recorder derives from the streams for Foxglove / Lichtblick (foxglove.py):
 # fixed topics, outside the run's key space (never on Zenoh), so that the layout shipped in
 # docs/foxglove-layout.json finds them in every run's file.
 SCENE_TOPIC = "/testudo/scene"  # foxglove.SceneUpdate: the formation in the leader's frame

@@ -2,9 +2,9 @@
 
 Encoding (:func:`encode`), decoding with validation (:func:`decode`) and each channel's JSON
 schema (:func:`json_schema`) all come from the classes below; nothing else in testudo writes
-or parses a message by hand. msgspec was picked by measured speed on this machine: a packet
-decodes and validates in 1.6 us (json.loads alone: 7.5 us) and encodes in 0.8 us
-(json.dumps: 12 us).
+or parses a message by hand. msgspec was picked for speed: it decodes and validates a packet
+faster than the standard library's json.loads only parses it, and encodes faster than
+json.dumps (the figures: docs/performance.md, "Figures behind choices in the code").
 
 Numbers. Floats are written as the shortest text that reads back to the same float64, so a
 packet decoded by a receiver holds bit for bit the estimate its sender computed. RFC 8259 JSON

@@ -6,9 +6,9 @@ is a valid float, an integral float a valid integer), bounds sit in the type
 (``Annotated[int, Meta(ge=1)]``). :func:`validate` turns msgspec's error into one line,
 "key.path: what is wrong".
 
-msgspec, not pydantic, because every process of a run loads the scenario: pydantic cost
-~280 ms of start-up per process (its import and building the models), msgspec's
-Structs build in well under a millisecond, and msgspec is loaded anyway for the messages.
+msgspec, not pydantic, because every process of a run loads the scenario: importing pydantic
+and building its models was a large part of each process's start-up, msgspec's Structs build
+at once, and msgspec is loaded anyway for the messages (the figures: docs/performance.md).
 """
 
 from __future__ import annotations

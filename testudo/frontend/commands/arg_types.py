@@ -2,8 +2,8 @@
 
 Kept apart from testudo/frontend/commands/flags.py so that a role process (proxy, clock, recorder,
 router, agent) does not import tyro: the launcher's argv is parsed by
-testudo/frontend/commands/argv.py
-(tyro cost ~160 ms of each role's start-up, import and parser).
+testudo/frontend/commands/argv.py (tyro's import and parser are a large part of a role's
+start-up).
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ form:
 parser takes exactly that form, typed by the role function's signature, and returns None
 for anything else (``--help``, a typo, a bad value, ``--flag=value``): testudo.frontend.cli then
 hands the argv to tyro, which parses it or prints its usual error. Importing tyro and
-building its parser cost a role ~160 ms of start-up; this costs well under a millisecond.
+building its parser is a large part of a role's start-up; this parser costs next to nothing
+(the figures: docs/performance.md).
 tests/test_cli_argv.py checks that both parse every argv the launcher builds alike.
 """
 
