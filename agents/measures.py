@@ -1,8 +1,10 @@
 """How far the formation is from consensus, the one definition every tool uses.
 
 Definition 1 of the paper asks lim E||z_i(k) - z_0(k)||^2 = 0; with formation offsets f_i the
-error of follower i is e_i(k) = ||z_i(k) - z_0(k) - f_i||^2 on the delay-free states (3). With
-persistent noise it settles at a positive floor, not at zero: :func:`noise_floor` measures it.
+error of follower i is e_i(k) = ||z_i(k) - z_0(k) - f_i||^2 on the delay-free states (3)
+(:func:`formation_errors` and :func:`consensus_error`, defined in testudo.model.formation for
+every layer, re-exported here). With persistent noise it settles at a positive floor, not at
+zero: :func:`noise_floor` measures it.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import itertools
 
 import numpy as np
 
+from testudo.model.formation import consensus_error as consensus_error
+from testudo.model.formation import formation_errors as formation_errors
 from testudo.model.scenario import Scenario
 
 DIVERGENCE_FACTOR = 1e6  # the end this many times above the start: diverged
@@ -22,20 +26,6 @@ MIN_WINDOW = 8  # fewer finite steps than this: no fit
 def offsets_of(scenario: Scenario) -> np.ndarray:
     """[agent, n] formation offsets f_i, row 0 (the leader) zero."""
     return np.array([a.offset for a in scenario.agents])
-
-
-def formation_errors(z: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """e_i(k) = ||z_i(k) - z_0(k) - f_i||^2, [..., follower] from z [..., agent, n]."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        err = z[..., 1:, :] - z[..., :1, :] - offsets[1:]
-        return np.einsum("...i,...i->...", err, err)
-
-
-def consensus_error(z: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Mean over followers of e_i(k), from z [..., agent, n] (Definition 1 with offsets)."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        err = z[..., 1:, :] - z[..., :1, :] - offsets[1:]
-        return np.einsum("...ai,...ai->...", err, err) / err.shape[-2]
 
 
 def finite_or_none(v: float) -> float | None:

@@ -12,13 +12,13 @@ from __future__ import annotations
 import collections
 import contextlib
 import sys
-import threading
 from collections.abc import Callable
 
 import viser
 import zenoh
 
 from testudo.dashboard.controls import Controls
+from testudo.dashboard.frames import FrameLoop
 from testudo.dashboard.model_controls import ModelControls
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.realtime_controls import RealtimeControls
@@ -124,12 +124,14 @@ class DashboardApp:
         self.pace_hz: float | None = None  # as the clock last reported it (ticks, applied)
         self._pace_shown = False  # the slider was set from the clock's first report
         self._applied_seen = 0
-        self.frames = 0
-        self.failed_frames = 0
-        self.drawn_version = -1
-        self._drawn = threading.Condition()
         self.faults: collections.deque[str] = collections.deque(maxlen=6)  # names.events
-        self._stop = threading.Event()
+        self._frames: FrameLoop[Snapshot] = FrameLoop(
+            "dashboard",
+            fps,
+            current=lambda: self.store.version,
+            take=self._take_snapshot,
+            draw=self.draw,
+        )
         self._subs = [
             session.declare_subscriber(  # one batch per agent process and step
                 names.states(run_id, "*"), self._cb(StateBatch, self._on_states)
@@ -149,15 +151,16 @@ class DashboardApp:
         ]
         # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
         self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
-        self._thread = threading.Thread(target=self._render_loop, name="dashboard-render")
-        self._thread.start()
+        self._frames.start()
 
     @property
     def port(self) -> int:
+        """The web server's TCP port."""
         return self.server.get_port()
 
     @property
     def url(self) -> str:
+        """The dashboard's address, http://127.0.0.1:<port>."""
         return f"http://127.0.0.1:{self.port}"
 
     @staticmethod
@@ -271,32 +274,27 @@ class DashboardApp:
         if self.follow.value:
             follow(self.server, self.scene.centre, self.scene.extent)
 
-    def _render_loop(self) -> None:
-        period = 1.0 / self.fps
-        while not self._stop.wait(period):
-            if self.store.version == self.drawn_version:
-                continue
-            snap = self.store.snapshot()
-            try:
-                self.draw(snap)
-            except Exception as exc:  # keep drawing later frames; say what went wrong once
-                self.failed_frames += 1
-                if self.failed_frames == 1:
-                    print(f"dashboard: frame failed: {exc!r}", flush=True)
-            self.frames += 1
-            with self._drawn:
-                self.drawn_version = snap.version
-                self._drawn.notify_all()
+    def _take_snapshot(self) -> tuple[int, Snapshot]:
+        snap = self.store.snapshot()
+        return snap.version, snap
+
+    @property
+    def frames(self) -> int:
+        """Frames drawn so far."""
+        return self._frames.frames
+
+    @property
+    def failed_frames(self) -> int:
+        """Frames whose drawing raised (the first is said on stdout)."""
+        return self._frames.failed_frames
 
     def wait_drawn(self, version: int, timeout: float) -> bool:
         """Block until a frame of store version >= `version` was drawn (tests, screenshots)."""
-        with self._drawn:
-            return self._drawn.wait_for(lambda: self.drawn_version >= version, timeout)
+        return self._frames.wait_drawn(version, timeout)
 
     def close(self) -> None:
         """Stop drawing, undeclare everything, stop the web server (frees its port)."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
+        self._frames.stop()
         for s in self._subs:
             s.undeclare()
         self._token.undeclare()

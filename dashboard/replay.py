@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import sys
-import threading
 import time
 
 import numpy as np
@@ -24,6 +23,7 @@ import viser
 from testudo.analysis.reader import RunData
 from testudo.analysis.timing import fates_of, is_realtime, step_lines
 from testudo.dashboard.app import add_frame_control, frame_note
+from testudo.dashboard.frames import FrameLoop
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FormationScene, follow, scene_transform
 from testudo.dashboard.sentences import command_sentence
@@ -167,24 +167,32 @@ class ReplayApp:
         self.playing = False
         self._play_from = (0, 0.0)  # (step, monotonic time) when Play was pressed
         self._setting = False  # the player moves the slider: not a user's seek
-        self.version, self.drawn_version, self.frames = 1, 0, 0
-        self._drawn = threading.Condition()
-        self._stop = threading.Event()
+        self.version = 1
+        self._frames: FrameLoop[None] = FrameLoop(
+            "replay",
+            fps,
+            current=lambda: self.version,
+            take=lambda: (self.version, None),
+            draw=lambda _none: self.draw(),
+            before=self._play_on,
+            drawn=0,
+        )
         self.step.on_update(lambda _e: self._on_seek())
         self.speed.on_update(lambda _e: self._restart_clock())
         self.frame.on_update(lambda _e: self._bump())
         self.follow.on_update(lambda _e: self._bump())
         self.play_button.on_click(lambda _e: self.play())
         self.pause_button.on_click(lambda _e: self.pause())
-        self._thread = threading.Thread(target=self._render_loop, name="replay-render")
-        self._thread.start()
+        self._frames.start()
 
     @property
     def port(self) -> int:
+        """The web server's TCP port."""
         return self.server.get_port()
 
     @property
     def url(self) -> str:
+        """The replay's address, http://127.0.0.1:<port>."""
         return f"http://127.0.0.1:{self.port}"
 
     # ------------------------------------------------------------------------ playback
@@ -200,6 +208,7 @@ class ReplayApp:
         self._play_from = (int(self.step.value), time.monotonic())
 
     def play(self) -> None:
+        """Play from the shown step (from the start when at the end), at the chosen speed."""
         if int(self.step.value) >= self.T - 1:
             self._set_step(0)  # at the end, Play starts again from the start
         self._restart_clock()
@@ -207,6 +216,7 @@ class ReplayApp:
         self._bump()
 
     def pause(self) -> None:
+        """Hold the shown step."""
         self.playing = False
         self._bump()
 
@@ -306,31 +316,22 @@ class ReplayApp:
         """The timing panel of the first run at step K, as the live dashboard had it."""
         return render_timing(self.timing.view(k, period_ms=self.timing_period))
 
-    def _render_loop(self) -> None:
-        period = 1.0 / self.fps
-        while not self._stop.wait(period):
-            if self.playing:
-                self._advance()
-            if self.version == self.drawn_version:
-                continue
-            v = self.version
-            try:
-                self.draw()
-            except Exception as exc:  # keep serving; say what went wrong
-                print(f"replay: frame failed: {exc!r}", flush=True)
-            self.frames += 1
-            with self._drawn:
-                self.drawn_version = v
-                self._drawn.notify_all()
+    def _play_on(self) -> None:
+        if self.playing:
+            self._advance()
+
+    @property
+    def frames(self) -> int:
+        """Frames drawn so far."""
+        return self._frames.frames
 
     def wait_drawn(self, version: int, timeout: float) -> bool:
         """Block until a frame of version >= `version` was drawn (tests, screenshots)."""
-        with self._drawn:
-            return self._drawn.wait_for(lambda: self.drawn_version >= version, timeout)
+        return self._frames.wait_drawn(version, timeout)
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5.0)
+        """Stop drawing and the web server (frees its port)."""
+        self._frames.stop()
         self.server.stop()
 
     def __enter__(self) -> ReplayApp:

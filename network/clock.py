@@ -27,8 +27,10 @@ word every RESEND_S for late joiners and refuses the pace commands (the period i
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import queue
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import zenoh
@@ -54,6 +56,7 @@ from testudo.network.session import reliable_publisher
 
 LEAD = 32  # see above
 RESEND_S = 1.0
+FIXED_PERIOD = "real time: the period is fixed (--speed)"  # a pace command's answer
 START_S = 0.5  # real time: tick 0 this long after every role is alive (the word must reach all)
 _BOOT_ID = Path("/proc/sys/kernel/random/boot_id")
 
@@ -79,6 +82,11 @@ class ClockState:
         self._next_tick = 0.0
 
     def progress(self, step: int) -> None:
+        """Note that the proxy finished step `step`.
+
+        Args:
+            step: the step the proxy reported (proxy/step).
+        """
         self.done = max(self.done, step)
 
     def command(self, cmd: ClockCommand) -> ClockCommand:
@@ -111,12 +119,18 @@ class ClockState:
         return self.allowed
 
     def wake_in(self, now: float) -> float:
+        """Seconds until the clock must wake up next (the next paced tick, or a re-send).
+
+        Args:
+            now: the time, in monotonic seconds.
+        """
         if self.hz > 0 and not self.paused:
             return max(0.0, min(self._next_tick - now, RESEND_S))
         return RESEND_S
 
     @property
     def finished(self) -> bool:
+        """Whether the proxy has finished the run's last step."""
         return self.done >= self.steps - 1
 
 
@@ -136,6 +150,63 @@ def _wire(session: zenoh.Session, run_id: str, events: Handoff[tuple[str, bytes]
     return pub_tick, pub_applied, subs
 
 
+class _RunStoppedError(Exception):
+    """The run was stopped (its Lifetime is done) while the clock waited."""
+
+
+@dataclasses.dataclass
+class _Wiring:
+    """The clock's keys (_wire), with the queue their callbacks fill.
+
+    Args:
+        events: ("step" | "cmd" | "hub", payload), from Zenoh's callbacks.
+        pub_tick: the tick's publisher (names.clock_tick).
+        pub_applied: the applied commands' publisher (names.applied(run, "clock")).
+        hub: the watch of the hub's death (lockstep only: real time re-sends on its own).
+    """
+
+    events: Handoff[tuple[str, bytes]]
+    pub_tick: zenoh.Publisher
+    pub_applied: zenoh.Publisher
+    hub: HubWatch | None
+
+    def next_event(self, timeout: float, life: Lifetime) -> tuple[str, bytes] | None:
+        """The next event, or None after `timeout` seconds; raises _RunStoppedError once `life` is
+        done."""
+        try:
+            return self.events.get(timeout=timeout)
+        except queue.Empty:
+            if life.done():
+                raise _RunStoppedError from None
+            return None
+
+
+@contextlib.contextmanager
+def _clock_of_run(
+    session: zenoh.Session, run_id: str, expected: set[str], life: Lifetime, *, hub: bool
+) -> Iterator[_Wiring]:
+    """The clock's keys and liveliness token, once every expected role is alive (no deadline:
+    a hand-started agent may be slow); raises _RunStoppedError if the run stops first. Everything is
+    undeclared on the way out."""
+    events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
+    pub_tick, pub_applied, subs = _wire(session, run_id, events)
+    token = declare_alive(session, run_id, "clock")
+    watch = AliveWatch(session, run_id)
+    hub_watch = HubWatch(session, run_id, lambda: events.put(("hub", b""))) if hub else None
+    try:
+        while watch.wait(expected, 1.0, life):
+            if life.done():
+                raise _RunStoppedError
+        yield _Wiring(events, pub_tick, pub_applied, hub_watch)
+    finally:
+        if hub_watch is not None:
+            hub_watch.undeclare()
+        watch.undeclare()
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+
+
 def run_clock(
     session: zenoh.Session,
     run_id: str,
@@ -146,62 +217,60 @@ def run_clock(
     hz: float = 0.0,
     done: int = -1,
 ) -> bool:
-    """Drive one run; True when the proxy reported the last step, False when stopped.
+    """Drive one lockstep run.
 
-    `done`: the last step the proxy finished before this clock started (a restarted clock).
+    Args:
+        session: the clock's Zenoh session.
+        run_id: the run's id (names.name).
+        steps: the run's steps.
+        expected: the roles that must be alive before step 0 is allowed.
+        life: the role's lifetime (stopped from outside).
+        hz: the pace in steps a second (0: unpaced).
+        done: the last step the proxy finished before this clock started (a restarted clock).
+
+    Returns:
+        True when the proxy reported the last step, False when stopped.
     """
     state = ClockState(steps, hz=hz)
     state.progress(done)
     state.allowed = max(state.allowed, done)  # paced: continue from there, not from step 0
-    events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
-    pub_tick, pub_applied, subs = _wire(session, run_id, events)
-    token = declare_alive(session, run_id, "clock")
-    watch = AliveWatch(session, run_id)
-    hub = HubWatch(session, run_id, lambda: events.put(("hub", b"")))
     out = Resend(1)  # the last tick
     try:
-        while watch.wait(expected, 1.0, life):  # no deadline: a hand-started agent may be slow
-            if life.done():
-                return False
-        last_sent, sent_at, urgent = -1, 0.0, True
-        while not state.finished:
-            now = time.monotonic()
-            k = state.update(now)
-            # unpaced, the agents are >= LEAD/2 steps from a stall: one tick per LEAD/2 steps
-            batch = 1 if state.hz > 0 or k == steps - 1 else LEAD // 2
-            if (k != last_sent and (urgent or k - last_sent >= batch)) or (
-                now - sent_at >= RESEND_S
-            ):
-                out.put(pub_tick, encode(Tick(k, state.hz)))
-                last_sent, sent_at, urgent = k, now, False
-            try:
-                kind, payload = events.get(timeout=state.wake_in(now))
-            except queue.Empty:
-                if life.done():
-                    return False
-                continue
-            if kind == "step":
-                with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
-                    state.progress(decode(payload, ProxyStep).step)
-                continue
-            if kind == "hub":
-                if hub.resend_due():
-                    out.again()
-                continue
-            try:
-                cmd = state.command(decode(payload, ClockCommand))
-                urgent = True
-                msg = Applied(state.update(time.monotonic()), cmd)
-            except (MessageError, CommandError) as exc:
-                msg = Applied(state.allowed, error=str(exc), raw=payload.decode(errors="replace"))
-            pub_applied.put(encode(msg))
-        return True
-    finally:
-        hub.undeclare()
-        watch.undeclare()
-        token.undeclare()
-        for s in subs:
-            s.undeclare()
+        with _clock_of_run(session, run_id, expected, life, hub=True) as w:
+            last_sent, sent_at, urgent = -1, 0.0, True
+            while not state.finished:
+                now = time.monotonic()
+                k = state.update(now)
+                # unpaced, the agents are >= LEAD/2 steps from a stall: one tick per LEAD/2 steps
+                batch = 1 if state.hz > 0 or k == steps - 1 else LEAD // 2
+                if (k != last_sent and (urgent or k - last_sent >= batch)) or (
+                    now - sent_at >= RESEND_S
+                ):
+                    out.put(w.pub_tick, encode(Tick(k, state.hz)))
+                    last_sent, sent_at, urgent = k, now, False
+                got = w.next_event(state.wake_in(now), life)
+                if got is None:
+                    continue
+                kind, payload = got
+                if kind == "step":
+                    with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
+                        state.progress(decode(payload, ProxyStep).step)
+                    continue
+                if kind == "hub":
+                    if w.hub is not None and w.hub.resend_due():
+                        out.again()
+                    continue
+                try:
+                    cmd = state.command(decode(payload, ClockCommand))
+                    urgent = True
+                    msg = Applied(state.update(time.monotonic()), cmd)
+                except (MessageError, CommandError) as exc:
+                    raw = payload.decode(errors="replace")
+                    msg = Applied(state.allowed, error=str(exc), raw=raw)
+                w.pub_applied.put(encode(msg))
+            return True
+    except _RunStoppedError:
+        return False
 
 
 def run_realtime_clock(
@@ -212,41 +281,41 @@ def run_realtime_clock(
     expected: set[str],
     life: Lifetime,
 ) -> bool:
-    """Real time: tick 0 fixed once every expected role is alive, every step allowed; True
-    when the proxy reported the last step, False when stopped."""
-    events: Handoff[tuple[str, bytes]] = Handoff()  # C hand-off
-    pub_tick, pub_applied, subs = _wire(session, run_id, events)
-    token = declare_alive(session, run_id, "clock")
-    watch = AliveWatch(session, run_id)
+    """Real time: tick 0 fixed once every expected role is alive, every step allowed.
+
+    Args:
+        session: the clock's Zenoh session.
+        run_id: the run's id (names.name).
+        steps: the run's steps.
+        period_ns: the tick period, in nanoseconds.
+        expected: the roles that must be alive before tick 0 is fixed.
+        life: the role's lifetime (stopped from outside).
+
+    Returns:
+        True when the proxy reported the last step, False when stopped.
+    """
     boot = boot_id()
     try:
-        while watch.wait(expected, 1.0, life):
-            if life.done():
-                return False
-        start = time.monotonic_ns() + round(START_S * 1e9)
-        done, sent_at = -1, -1.0
-        while done < steps - 1:
-            now = time.monotonic()
-            if now - sent_at >= RESEND_S:
-                tick = Tick(steps - 1, 0.0, start, period_ns, time.monotonic_ns(), boot)
-                pub_tick.put(encode(tick))
-                sent_at = now
-            try:
-                kind, payload = events.get(timeout=RESEND_S)
-            except queue.Empty:
-                if life.done():
-                    return False
-                continue
-            if kind == "step":
-                with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
-                    done = max(done, decode(payload, ProxyStep).step)
-            else:
-                msg = Applied(steps - 1, error="real time: the period is fixed (--speed)",
-                              raw=payload.decode(errors="replace"))  # fmt: skip
-                pub_applied.put(encode(msg))
-        return True
-    finally:
-        watch.undeclare()
-        token.undeclare()
-        for s in subs:
-            s.undeclare()
+        with _clock_of_run(session, run_id, expected, life, hub=False) as w:
+            start = time.monotonic_ns() + round(START_S * 1e9)
+            done, sent_at = -1, -1.0
+            while done < steps - 1:
+                now = time.monotonic()
+                if now - sent_at >= RESEND_S:
+                    tick = Tick(steps - 1, 0.0, start, period_ns, time.monotonic_ns(), boot)
+                    w.pub_tick.put(encode(tick))
+                    sent_at = now
+                got = w.next_event(RESEND_S, life)
+                if got is None:
+                    continue
+                kind, payload = got
+                if kind == "step":
+                    with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
+                        done = max(done, decode(payload, ProxyStep).step)
+                else:
+                    raw = payload.decode(errors="replace")
+                    msg = Applied(steps - 1, error=FIXED_PERIOD, raw=raw)
+                    w.pub_applied.put(encode(msg))
+            return True
+    except _RunStoppedError:
+        return False

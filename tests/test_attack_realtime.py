@@ -17,8 +17,9 @@ from test_dashboard_timing import LATENCY_AND_STALL, wedge_text
 
 from testudo.frontend.cli import main
 from testudo.frontend.commands.attack import attack
+from testudo.frontend.errors import UsageError
 from testudo.logformat import names
-from testudo.model.errors import EndpointError, UsageError
+from testudo.model.errors import EndpointError
 from testudo.model.messages import AgentStep, encode
 from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.role import serve_scenario

@@ -39,6 +39,7 @@ MODEL_ORDER = (
     "messages",
     "attack_config",
     "controller",
+    "formation",
     "scenario_toml",
     "scenario",
 )
@@ -177,7 +178,7 @@ def test_library_layers_raise_their_own_errors_not_the_clis():
     offenders = [
         str(path.relative_to(ROOT))
         for name, path in ALL.items()
-        if layer(name) < 7 and "UsageError" in path.read_text() and name != "testudo.model.errors"
+        if layer(name) < 7 and "UsageError" in path.read_text()
     ]
     assert offenders == []
 

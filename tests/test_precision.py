@@ -27,7 +27,7 @@ from testudo.dashboard.status import horizon_step, render_status
 from testudo.dashboard.store import Snapshot
 from testudo.frontend.cli import main
 from testudo.frontend.commands.simulate import resolve_frame, simulate
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.model.scenario import load_scenario, parse_scenario
 from testudo.network.simulated import record_run
 

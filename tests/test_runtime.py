@@ -24,8 +24,8 @@ from mcap.reader import make_reader
 from testudo.agents.dos import AttackModel
 from testudo.analysis.reader import read_run
 from testudo.frontend.commands.router import router
+from testudo.frontend.errors import UsageError
 from testudo.logformat import names
-from testudo.model.errors import UsageError
 from testudo.model.messages import ScenarioReply, decode
 from testudo.model.scenario import load_scenario
 from testudo.network.role import open_client

@@ -13,7 +13,7 @@ from testudo.analysis.reader import read_run
 from testudo.frontend.cli import main
 from testudo.frontend.commands.simulate import simulate
 from testudo.frontend.commands.sweep import parse_alpha, parse_bursts, sweep
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.model.scenario import load_scenario
 
 # Planar-ish double integrators (position, velocity) holding offsets along the position, with

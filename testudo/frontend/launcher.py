@@ -43,9 +43,10 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.precision import precision_horizon
 from testudo.agents.timing import late_rate
 from testudo.analysis.reader import read_run
+from testudo.frontend.errors import UsageError
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
-from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
+from testudo.model.errors import EndpointError, MessageError, RunFileError
 from testudo.model.messages import (
     AgentStep,
     Event,

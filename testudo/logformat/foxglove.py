@@ -32,6 +32,7 @@ import msgspec
 import numpy as np
 
 from testudo.logformat import names
+from testudo.model.formation import consensus_error, formation_errors
 from testudo.model.messages import Formation, ProxyStep, State, encode, json_schema, vector
 from testudo.model.scenario import Scenario
 
@@ -182,9 +183,8 @@ class DerivedChannels:
         for r in proxy.attacked:
             if 0 <= r < self.n_agents:
                 attacked[r] = 1
-        with np.errstate(over="ignore", invalid="ignore"):
-            e = ((z[1:] - z[:1] - self.offsets[1:]) ** 2).sum(axis=1)
-            mean = float(e.mean()) if len(e) else 0.0
+        e = formation_errors(z, self.offsets)
+        mean = float(consensus_error(z, self.offsets)) if len(e) else 0.0
         errors = [float(v) if math.isfinite(v) else None for v in e]
         rec = Formation(step, errors, mean if math.isfinite(mean) else None, attacked)
         out = [(names.FORMATION_TOPIC, encode(rec))]

@@ -47,10 +47,6 @@ class ControllerError(TestudoError):
     wrong shape or a non-finite value. `Class: agent i, step k: problem`."""
 
 
-class UsageError(TestudoError):
-    """A command-line flag or combination of flags that makes no sense (the CLI's own)."""
-
-
 class ArgumentError(TestudoError, ValueError):
     """An argument of a library function (testudo.simulate, ...) that makes no sense:
     `name: problem`, in Python's spelling (`runs=1`); the CLI respells it as its flags."""

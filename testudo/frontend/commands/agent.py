@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from testudo.frontend.commands.flags import Repeatable, run_role
-from testudo.model.errors import MessageError, UsageError
+from testudo.frontend.errors import UsageError
+from testudo.model.errors import MessageError
 from testudo.model.messages import State, decode
 from testudo.network.agent_host import AgentHost
 

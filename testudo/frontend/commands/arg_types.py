@@ -16,7 +16,8 @@ from typing import Annotated
 
 import tyro
 
-from testudo.model.errors import ArgumentError, UsageError
+from testudo.frontend.errors import UsageError
+from testudo.model.errors import ArgumentError
 
 ScenarioArg = Annotated[
     Path,

@@ -7,9 +7,10 @@ import threading
 
 from testudo.frontend.commands.arg_types import EndpointList
 from testudo.frontend.commands.flags import endpoints, run_id_flag
+from testudo.frontend.errors import UsageError
 from testudo.logformat import names
 from testudo.model.attack_config import stall_problem
-from testudo.model.errors import EndpointError, UsageError
+from testudo.model.errors import EndpointError
 from testudo.model.messages import (
     AttackCommand,
     Enable,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, run_role
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.network.clock import run_clock, run_realtime_clock
 
 

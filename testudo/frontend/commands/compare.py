@@ -28,7 +28,7 @@ from rich.table import Table
 from testudo.analysis.metrics import analyse, compare_table
 from testudo.analysis.plots import figure_compare
 from testudo.analysis.reader import read_run
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.model.messages import json_text
 from testudo.model.scenario import Scenario, load_scenario, parse_scenario
 from testudo.network.simulated import record_run

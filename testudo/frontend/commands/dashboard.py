@@ -6,7 +6,7 @@ from pathlib import Path
 
 from testudo.dashboard.app import DashboardApp
 from testudo.frontend.commands.flags import run_id_flag
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.model.scenario import load_scenario
 from testudo.network import security
 from testudo.network.role import Lifetime, fetch_scenario

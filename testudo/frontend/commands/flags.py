@@ -18,8 +18,8 @@ from pathlib import Path
 
 import zenoh
 
+from testudo.frontend.errors import UsageError
 from testudo.logformat import names
-from testudo.model.errors import UsageError
 from testudo.model.scenario import Scenario
 from testudo.network import security
 from testudo.network.role import (

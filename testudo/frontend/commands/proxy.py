@@ -6,7 +6,7 @@ from pathlib import Path
 
 from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, processes_flag, run_role
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.network.proxy import Proxy
 from testudo.network.proxy_realtime import RealtimeProxy
 

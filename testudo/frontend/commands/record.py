@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from testudo.frontend.commands.flags import Repeatable, processes_flag, run_role
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.network.recorder import Recorder, record_until_stopped
 
 

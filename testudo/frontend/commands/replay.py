@@ -14,7 +14,7 @@ import tyro
 
 from testudo.analysis.reader import RunData, read_run
 from testudo.dashboard.replay import ReplayApp
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 
 RunPaths = Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN.mcap")]
 _SEGMENT = re.compile(r"^(.*)\.\d+\.mcap$")

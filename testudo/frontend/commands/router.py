@@ -11,7 +11,7 @@ import zenoh
 
 from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, endpoints, processes_flag, run_id_flag
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.model.scenario import load_scenario
 from testudo.network import security
 from testudo.network.proxy import Proxy

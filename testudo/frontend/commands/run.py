@@ -6,8 +6,8 @@ from pathlib import Path
 
 from testudo.frontend.commands.arg_types import EndpointList, ScenarioArg
 from testudo.frontend.commands.flags import run_id_flag
+from testudo.frontend.errors import UsageError
 from testudo.frontend.launcher import Launch, launch
-from testudo.model.errors import UsageError
 
 
 def run(

@@ -14,7 +14,7 @@ from rich.table import Table
 from testudo.api.simulate import controller_note
 from testudo.api.sweep import sweep as sweep_grid
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
-from testudo.model.errors import UsageError
+from testudo.frontend.errors import UsageError
 from testudo.model.messages import json_text
 from testudo.model.scenario import COMPENSATION_MODES, load_scenario
 
@@ -50,6 +50,14 @@ def parse_means(text: str) -> list[float]:
 
 
 def parse_bursts(text: str) -> list[int]:
+    """The burst bounds of --max-burst, a comma list of whole numbers >= 0.
+
+    Args:
+        text: the flag's value, e.g. "1,2,4".
+
+    Raises:
+        UsageError: anything else, in one line.
+    """
     try:
         values = [int(v) for v in text.split(",")]
     except ValueError:
