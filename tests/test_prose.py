@@ -8,6 +8,7 @@ definition as in `testudo.logformat.names.node` (or `network.proxy`, below the p
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import io
 import re
 import tokenize
@@ -66,6 +67,11 @@ def _module_exists(name: str) -> bool:
     being attributes of the module."""
     parts = name.split(".")
     parts = parts if parts[0] == "testudo" else ["testudo", *parts]
+    if parts[-1] == "__main__":  # found, not run
+        try:
+            return importlib.util.find_spec(".".join(parts)) is not None
+        except ImportError:
+            return False
     for n in range(len(parts), 0, -1):
         try:
             obj = importlib.import_module(".".join(parts[:n]))
@@ -105,7 +111,8 @@ def test_the_checks_see_a_stale_name():
     assert not _path_exists("network/mcap_log") and _path_exists("testudo/logformat/mcap_log")
     assert not _module_exists("testudo.network.dos.AttackModel")
     assert _module_exists("testudo.agents.dos.AttackModel") and _module_exists("agents.dos")
-    assert HISTORY.search("as in " + "issue 12") and HISTORY.search("review of " + "2026-12-15")
+    assert _module_exists("testudo.__main__") and not _module_exists("testudo.nowhere.__main__")
+    assert HISTORY.search("as in issue" + " 12") and HISTORY.search("review of 2026" + "-12-15")
 
 
 def test_no_issue_number_or_date_of_history_in_the_source():
