@@ -26,6 +26,15 @@ _EPS = 1e-9  # budgets are sums of 1/T: let rounding not cost an allowed step
 
 
 class GilbertElliott:
+    """A Gilbert-Elliott loss chain per (run, unit): two uniforms a step (the loss, then the
+    transition), drawn whatever happens.
+
+    Args:
+        cfg: the model's frozen config (testudo.model.attack_config.MarkovLoss).
+        runs: Monte Carlo runs.
+        units: receivers or links, by the model's scope.
+    """
+
     width = 2
 
     def __init__(self, cfg: MarkovLoss, runs: int, units: int) -> None:
@@ -41,6 +50,15 @@ class GilbertElliott:
 
 
 class BudgetAttack:
+    """A budget-constrained DoS per (run, unit): at most kappa + D/T attacked steps over D and
+    eta + D/tau_D onsets; one uniform a step (the "random" strategy's draw).
+
+    Args:
+        cfg: the model's frozen config (testudo.model.attack_config.BudgetDoS).
+        runs: Monte Carlo runs.
+        units: receivers or links, by the model's scope.
+    """
+
     width = 1
 
     def __init__(self, cfg: BudgetDoS, runs: int, units: int) -> None:
@@ -50,6 +68,12 @@ class BudgetAttack:
         self.prev = np.zeros((runs, units), dtype=bool)
 
     def step(self, u: np.ndarray, on: np.ndarray) -> np.ndarray:
+        """[run, unit] bool: the attacked units of this step, within both budgets.
+
+        Args:
+            u: [run, unit, 1] this step's uniforms.
+            on: [run, unit] bool: where the model is on at this step.
+        """
         c = self.cfg
         want = on if c.strategy == "greedy" else on & (u[..., 0] < c.probability)
         room = self.duration + 1.0 - 1.0 / c.T <= c.kappa + _EPS
@@ -63,6 +87,14 @@ class BudgetAttack:
 
 
 class DelayDraw:
+    """A delay model's draw per (run, edge): one uniform a step, turned into a delay tau.
+
+    Args:
+        cfg: the model's frozen config (testudo.model.attack_config.DelayModel).
+        runs: Monte Carlo runs.
+        units: the edges.
+    """
+
     width = 1
 
     def __init__(self, cfg: DelayModel, runs: int, units: int) -> None:

@@ -41,6 +41,7 @@ class Chain:
 
     @classmethod
     def none(cls) -> Chain:
+        """The chain of an unattacked unit: one mode, never a hit."""
         return cls(np.ones((1, 1)), np.zeros(1, dtype=bool))
 
     @classmethod

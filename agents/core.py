@@ -127,14 +127,17 @@ class AgentCore:
 
     @property
     def is_leader(self) -> bool:
+        """Whether this is agent 0, the leader."""
         return self.id == 0
 
     @property
     def neighbours(self) -> tuple[tuple[int, float], ...]:
+        """((sender, weight a_ij), ...): the in-neighbours of this agent."""
         return self._neighbours
 
     @property
     def x(self) -> np.ndarray:
+        """[n] the plant's true state x_i(k)."""
         return self._x_hist[0]
 
     def z(self) -> np.ndarray:

@@ -84,6 +84,7 @@ class Deceiver:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The deception models' names, "inject[0]", "replay[0]", ..., in scenario order."""
         return tuple(m.name for m in self.models)
 
     def draw(self, k: int, *, exempt: frozenset[int] = frozenset()) -> DeceptionStep:
@@ -109,6 +110,16 @@ class Deceiver:
     def apply(
         self, d: DeceptionStep, receiver: int, packets: Mapping[int, Packet]
     ) -> tuple[Mapping[int, Packet], tuple[Deceived, ...]]:
+        """The packets a receiver gets after the deceptions of this step, and what changed.
+
+        Args:
+            d: the step's deception draws and live switches.
+            receiver: the receiving agent.
+            packets: {sender: packet} as delivered.
+
+        Returns:
+            ({sender: packet} as the receiver gets them, the ground truth of every changed packet).
+        """
         k = d.step
         todo = self._into.get(receiver, [])
         if not todo:

@@ -60,6 +60,7 @@ class Design:
     reason: str
 
     def to_json(self) -> dict[str, Any]:
+        """The design as JSON (`testudo design --json`)."""
         return {
             "gains": [G.tolist() for G in self.gains],
             "rho_closed_loop": self.rho_closed_loop,

@@ -78,6 +78,11 @@ class ResidualModel:
         # SciPy only with a detector on: an agent process without one never loads it
         # all of it at construction, before the run: a first import mid-run stalled an agent
         # past the proxy's step timeout
+        """The steady-state residual model of the scenario's chi-square detector.
+
+        Args:
+            scenario: a scenario with a [protocol] detector and a steady-state Kalman filter.
+        """
         import scipy.linalg as sl
         from scipy.stats import chi2
 
@@ -105,6 +110,7 @@ class ResidualModel:
 
     @property
     def step_cov(self) -> np.ndarray:
+        """[n, n] K S K^T: the covariance the innovation adds to the estimate in one step."""
         return self.K @ self.S @ self.K.T
 
     @functools.lru_cache(maxsize=1024)  # noqa: B019 - one model per receiver

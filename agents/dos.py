@@ -185,6 +185,7 @@ class AttackProcess:
         ]
 
     def model_names(self) -> tuple[str, ...]:
+        """The fault models' names, "markov[0]", "budget[0]", ..., in scenario order."""
         return tuple(m.name for m in self.models)
 
     def scheduled(self, step: int) -> np.ndarray:

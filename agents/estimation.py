@@ -44,6 +44,7 @@ class EstimationGap:
         return self.actual / self.optimal - 1.0 if self.optimal > 0 else 0.0
 
     def to_json(self) -> dict[str, float]:
+        """The gap as JSON (`testudo check --json`'s estimation keys)."""
         return {
             "mse_believed": self.believed,
             "mse_actual": self.actual,

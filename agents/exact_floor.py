@@ -309,6 +309,12 @@ class ClosureFamily:
 
     @classmethod
     def of(cls, scenario: Scenario, closure: Sequence[int]) -> ClosureFamily:
+        """One closure's MJLS as an affine function of the Kalman gain K.
+
+        Args:
+            scenario: the scenario.
+            closure: the agents of the closure (a receiver and what it depends on).
+        """
         dyn = scenario.dynamics
         zero = np.zeros((dyn.n, dyn.l))
         M0, c0, G0, sigma, P, e_index = _closure_parts(scenario, closure, zero)
@@ -321,6 +327,11 @@ class ClosureFamily:
         return cls((M0, c0, G0), tuple(slopes), sigma, P, e_index)
 
     def at(self, K: np.ndarray) -> NoisyJumpSystem:
+        """The MJLS at Kalman gain K: the base plus K's entries times their slopes.
+
+        Args:
+            K: [n, l] the Kalman gain of the step.
+        """
         M, c, G = (x.copy() for x in self.base)
         for k, (dM, dc, dG) in zip(K.ravel(), self.slopes, strict=True):
             if k:
@@ -375,9 +386,11 @@ class ExactFloor:
 
     @property
     def exists(self) -> bool:
+        """Whether there is an exact floor (the closures are mean-square stable)."""
         return self.floor is not None
 
     def to_json(self) -> dict[str, Any]:
+        """The floor as JSON (`testudo check --json`'s floor_exact keys)."""
         out = dataclasses.asdict(self)
         out["per_follower"] = list(self.per_follower)
         return out

@@ -59,6 +59,7 @@ class NoisyJumpSystem:
 
     @property
     def size(self) -> int:
+        """The state dimension of the jump system (the columns of M)."""
         return self.M.shape[1]
 
     @functools.cached_property
@@ -115,9 +116,12 @@ class NoisyJumpSystem:
                 if ax not in keep:
                     sub = sub.take(0, axis=ax)
             block = NoisyJumpSystem(
-                sub.reshape(-1, len(idx), len(idx)), np.zeros(0), np.zeros(0),
-                tuple(self.P[ax] for ax in keep), {},
-            )  # fmt: skip
+                sub.reshape(-1, len(idx), len(idx)),
+                np.zeros(0),
+                np.zeros(0),
+                tuple(self.P[ax] for ax in keep),
+                {},
+            )
             worst = max(worst, block.block_growth())
         return worst
 
@@ -152,8 +156,9 @@ class NoisyJumpSystem:
         )
         # The map keeps the PSD cone: start inside it, where its Perron vector lives.
         v0 = np.broadcast_to(np.eye(s), (modes, s, s)).ravel() / modes
-        vals = scipy.sparse.linalg.eigs(op, k=1, which="LM", v0=v0, tol=1e-12, ncv=24,
-                                        return_eigenvectors=False)  # fmt: skip
+        vals = scipy.sparse.linalg.eigs(
+            op, k=1, which="LM", v0=v0, tol=1e-12, ncv=24, return_eigenvectors=False
+        )
         return float(np.abs(vals).max())
 
     def _map(self, S: np.ndarray) -> np.ndarray:
@@ -301,12 +306,27 @@ class Split:
         """The blocks, or None where a is not mode-free in `sys`."""
         Ma, c, W = sys.M[:, a], sys.c[:, a], sys.W[:, a]
         Waa = W[:, :, a]
-        if not ((Ma[:1] == Ma).all() and not Ma[:, :, b].any() and (c[:1] == c).all()
-                and (Waa[:1] == Waa).all()):  # fmt: skip
+        if not (
+            (Ma[:1] == Ma).all()
+            and not Ma[:, :, b].any()
+            and (c[:1] == c).all()
+            and (Waa[:1] == Waa).all()
+        ):
             return None
         Mb, Wb = sys.M[:, b], sys.W[:, b]
-        return cls(sys, a, b, Ma[0][:, a], c[0], Waa[0], Mb[:, :, a], Mb[:, :, b],
-                   sys.c[:, b], Wb[:, :, a], Wb[:, :, b])  # fmt: skip
+        return cls(
+            sys,
+            a,
+            b,
+            Ma[0][:, a],
+            c[0],
+            Waa[0],
+            Mb[:, :, a],
+            Mb[:, :, b],
+            sys.c[:, b],
+            Wb[:, :, a],
+            Wb[:, :, b],
+        )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -326,10 +346,26 @@ class Moments:
 
     @classmethod
     def start(cls, x0: np.ndarray, pi: np.ndarray, a: np.ndarray, b: np.ndarray) -> Moments:
+        """The moments of x(0) = x0 with the modes' start distribution.
+
+        Args:
+            x0: [size] the initial state.
+            pi: [mode] the modes' start distribution.
+            a: the indices of the mode-free states.
+            b: the indices of the other states.
+        """
         xa, xb = x0[a], x0[b]
         p = pi[:, None, None]
-        return cls(a, b, pi, xa, np.outer(xa, xa), pi[:, None] * xb,
-                   p * np.outer(xb, xa), p * np.outer(xb, xb))  # fmt: skip
+        return cls(
+            a,
+            b,
+            pi,
+            xa,
+            np.outer(xa, xa),
+            pi[:, None] * xb,
+            p * np.outer(xb, xa),
+            p * np.outer(xb, xb),
+        )
 
     def step(self, sp: Split) -> Moments:
         """The moments of x(k+1): Prop. 3.35 by blocks (as `_split`, with first moments)."""

@@ -99,6 +99,14 @@ class Covariances:
         self._predict: dict[bytes, np.ndarray] = {}
 
     def update(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The measurement update of a covariance, cached by its bytes.
+
+        Args:
+            P: [n, n] the prior covariance.
+
+        Returns:
+            ([n, n] the posterior covariance, [n, p] the Kalman gain).
+        """
         key = P.tobytes()
         got = self._update.get(key)
         if got is None:
@@ -110,6 +118,14 @@ class Covariances:
         return got
 
     def predict(self, P: np.ndarray) -> np.ndarray:
+        """The time update of a covariance, cached by its bytes.
+
+        Args:
+            P: [n, n] the posterior covariance.
+
+        Returns:
+            [n, n] the prior covariance of the next step.
+        """
         key = P.tobytes()
         got = self._predict.get(key)
         if got is None:
@@ -166,10 +182,12 @@ class Observer:
 
     @property
     def x_hat(self) -> np.ndarray:
+        """[n] the current estimate x^ (a copy)."""
         return self._x[:, 0].copy()
 
     @property
     def P(self) -> np.ndarray:
+        """[n, n] the current error covariance (a copy)."""
         return self._P.copy()
 
     @property

@@ -75,6 +75,7 @@ class PrecisionHorizon:
     note: str
 
     def to_json(self) -> dict[str, Any]:
+        """The horizon as JSON (`testudo check --json`'s precision keys)."""
         return dataclasses.asdict(self)
 
 

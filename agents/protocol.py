@@ -46,5 +46,13 @@ class PaperProtocol(Controller):
         self._offset = ctx.offset
 
     def control(self, obs: Observation) -> np.ndarray:
+        """Protocol (9): u_i(k) = G_i sum_j a_ij ((x^_j - f_j) - (x^_i - f_i)) + the leader's input.
+
+        Args:
+            obs: what the follower knows at step k.
+
+        Returns:
+            [m] the input.
+        """
         terms = [(nb.weight, nb.x_hat, nb.offset) for nb in obs.neighbours if nb.x_hat is not None]
         return consensus_input(self._gain, obs.x_hat, self._offset, terms, obs.leader_input)

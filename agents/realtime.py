@@ -33,11 +33,23 @@ from testudo.model.scenario import Scenario
 class TimingSource(Protocol):
     """What the loop needs of a timing source (testudo.agents.timing)."""
 
-    def missed(self, k: int) -> frozenset[int]: ...
+    def missed(self, k: int) -> frozenset[int]:
+        """The agents that miss step k (frozen past its tick)."""
+        ...
 
-    def step(self, k: int, offered, tau) -> StepTiming: ...
+    def step(self, k: int, offered, tau) -> StepTiming:
+        """Step k's timing: what each receiver uses of what was `offered`, and the fates.
 
-    def finish(self) -> tuple[PacketFate, ...]: ...
+        Args:
+            k: the step.
+            offered: {receiver: what the attack let through to it at step k}.
+            tau: the delay models' steps per edge, or None.
+        """
+        ...
+
+    def finish(self) -> tuple[PacketFate, ...]:
+        """The fates of the packets still in flight after the last step."""
+        ...
 
 
 @dataclasses.dataclass(frozen=True)

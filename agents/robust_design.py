@@ -70,6 +70,7 @@ class JumpSystem:
 
     @property
     def size(self) -> int:
+        """The state dimension of the jump system (the columns of M)."""
         return self.M.shape[1]
 
     def step(self, S: np.ndarray) -> np.ndarray:
@@ -209,6 +210,15 @@ class AttackedLoop:
 
     @classmethod
     def of(cls, scenario: Scenario) -> AttackedLoop:
+        """The scenario's attacked closed loop, its receivers' attack chains included.
+
+        Args:
+            scenario: a scenario with 'predict' compensation and receiver-scope Bernoulli or
+                Gilbert-Elliott attacks.
+
+        Raises:
+            ValueError: for any other scenario (the exact attacked growth does not cover it).
+        """
         chains = receiver_chains(scenario)
         if chains is None:
             raise ValueError(
@@ -232,9 +242,16 @@ class AttackedLoop:
 
     @property
     def attacked(self) -> bool:
+        """Whether any chain ever attacks (a hit in some mode)."""
         return any(c.hit.any() for c in self.chains)
 
     def system(self, gains: Sequence[np.ndarray], group: Sequence[int]) -> JumpSystem:
+        """The jump system of the loop under given gains.
+
+        Args:
+            gains: [m, n] one gain G_i per follower.
+            group: the followers whose gains share one matrix (the design's grouping).
+        """
         BG = [self.B_bar @ G for G in gains]
         return chain_jump_system(self.A, BG, self.adjacency, self.b, group, self.chains)
 
@@ -243,6 +260,11 @@ class AttackedLoop:
         return max(group_growth(self.system(gains, g)) for g in self.groups)
 
     def rho_closed_loop(self, gains: Sequence[np.ndarray]) -> float:
+        """rho(A_x), the spectral radius of the attack-free closed loop of Theorem 1.
+
+        Args:
+            gains: [m, n] one gain G_i per follower.
+        """
         return spectral_radius(
             closed_loop_matrix(self.A, self.B_bar, list(gains), self.adjacency, self.b)
         )
@@ -281,10 +303,15 @@ class RobustDesign:
 
     @property
     def stable(self) -> bool:
+        """Whether the design is mean-square stable under the attack and Schur without it (both
+        with the margin SCHUR_MARGIN).
+        """
         return self.ms_growth < 1 - SCHUR_MARGIN and self.rho_closed_loop < 1 - SCHUR_MARGIN
 
     @property
     def reason(self) -> str:
+        """One sentence: how E||e||^2 grows under the attack (and from the start gains), and
+        rho(A_x)."""
         r = (
             f"E||e||^2 changes by x{self.ms_growth:.6g} per step under the attack (RMS "
             f"x{np.sqrt(self.ms_growth):.6g}; from x{self.start_ms_growth:.6g} at the start "
@@ -295,6 +322,7 @@ class RobustDesign:
         return "no mean-square stable gains found: " + r
 
     def to_json(self) -> dict:
+        """The design as JSON (`testudo design --attacks --json`)."""
         return {
             "gains": [G.tolist() for G in self.gains],
             "rho_closed_loop": self.rho_closed_loop,
@@ -362,9 +390,10 @@ def design_attack_aware(
     # further only buys aggressive, noise-amplifying gains, e.g. deadbeat for a leaf). The
     # floor objective sees the noise: every group, upstream first.
     order = (
-        sorted(loop.groups, key=lambda g: -start_growth[g]) if objective == "growth"
+        sorted(loop.groups, key=lambda g: -start_growth[g])
+        if objective == "growth"
         else list(loop.groups)
-    )  # fmt: skip
+    )
     for group in order:
         key = _group_key(loop, group)
         if objective == "growth" and start_growth[group] <= worst:
@@ -417,10 +446,13 @@ def design_attack_aware(
     gains = [np.array([[float(format(v, ".8g")) for v in r] for r in G]) for G in gains]
     per_group = tuple(group_growth(loop.system(gains, g)) for g in loop.groups)
     floors = (
-        (exact_floor(with_gains(scenario, gains), settle=False).floor,
-         exact_floor(with_gains(scenario, start), settle=False).floor)
-        if objective == "floor" else (None, None)
-    )  # fmt: skip
+        (
+            exact_floor(with_gains(scenario, gains), settle=False).floor,
+            exact_floor(with_gains(scenario, start), settle=False).floor,
+        )
+        if objective == "floor"
+        else (None, None)
+    )
     return RobustDesign(
         gains=tuple(gains),
         ms_growth=max(per_group),
@@ -438,9 +470,13 @@ def design_attack_aware(
 
 def with_gains(scenario: Scenario, gains: Sequence[np.ndarray]) -> Scenario:
     """`scenario` with these follower gains."""
-    agents = (scenario.agents[0],
-              *(dataclasses.replace(a, gain=np.array(G)) for a, G in
-                zip(scenario.agents[1:], gains, strict=True)))  # fmt: skip
+    agents = (
+        scenario.agents[0],
+        *(
+            dataclasses.replace(a, gain=np.array(G))
+            for a, G in zip(scenario.agents[1:], gains, strict=True)
+        ),
+    )
     return dataclasses.replace(scenario, agents=agents)
 
 

@@ -55,6 +55,7 @@ class TrajectoryBuffer:
         self.dropped[k] = sum(len(b.dropped) for b in boxes)
 
     def trajectory(self) -> Trajectory:
+        """The run so far as a Trajectory (arrays [step, agent, component], no copy)."""
         return Trajectory(self.x, self.z, self.x_hat, self.u, self.attacked, self.sent,
                           self.dropped)  # fmt: skip
 

@@ -35,6 +35,11 @@ SCHUR_MARGIN = 1e-9
 
 
 def spectral_radius(M: np.ndarray) -> float:
+    """The largest |eigenvalue| of M (0 for an empty matrix).
+
+    Args:
+        M: [n, n] a square matrix.
+    """
     return float(np.max(np.abs(np.linalg.eigvals(M)))) if M.size else 0.0
 
 
@@ -128,9 +133,12 @@ class TheoremCheck:
 
     @property
     def schur(self) -> bool:
+        """Whether every closed-loop matrix of Theorem 1 is Schur stable."""
         return not self.failures
 
     def to_json(self) -> dict[str, Any]:
+        """The check as JSON (`testudo check --json`): eigenvalues as [re, im] pairs."""
+
         def c(z: complex) -> list[float]:
             return [float(np.real(z)), float(np.imag(z))]
 

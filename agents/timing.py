@@ -67,13 +67,29 @@ class Timing:
 
     @classmethod
     def with_period(cls, scenario: Scenario, period_ns: int) -> Timing:
+        """The scenario's timing at another period.
+
+        Args:
+            scenario: gives the deadline (in periods), the late policy and the steps.
+            period_ns: the tick period P, in nanoseconds.
+        """
         return cls(period_ns, round(scenario.run.deadline * period_ns), scenario.run.late,
                    scenario.run.steps)  # fmt: skip
 
     def tick(self, k: int) -> int:
+        """Tick k's time, k P, in nanoseconds from tick 0.
+
+        Args:
+            k: the step.
+        """
         return k * self.period_ns
 
     def deadline(self, k: int) -> int:
+        """Step k's deadline, k P + the deadline, in nanoseconds from tick 0.
+
+        Args:
+            k: the step.
+        """
         return k * self.period_ns + self.deadline_ns
 
     @property
@@ -145,6 +161,15 @@ class LatencyDraw:
         self.names = frozenset(cfg.name for cfg in scenario.attack.latency)
 
     def ms(self, k: int) -> np.ndarray:
+        """Every link's latency at step k, in ms (0 where no latency model is on).
+
+        Args:
+            k: the step; every model draws once per link and step, on or off, so the streams stay
+                aligned.
+
+        Returns:
+            [link] the latencies, in the order of the links given at construction.
+        """
         out = np.zeros(len(self._links))
         for cfg, edges, rngs, on in self._models:
             for e, rng, live in zip(edges, rngs, on, strict=True):
@@ -233,10 +258,25 @@ class ReceiverTiming:
         self._pending: list[_Pending] = []
 
     def arrive(self, sender: int, step: int, sent_ns: int, arrival_ns: int) -> None:
+        """Note a packet that reaches this receiver (its fate is settled later).
+
+        Args:
+            sender: the sending agent.
+            step: the packet's step.
+            sent_ns: when it was sent, in ns of the run's clock.
+            arrival_ns: when it arrives, in ns of the run's clock.
+        """
         self._pending.append(_Pending(sender, step, sent_ns, arrival_ns,
                                       self.timing.deadline(step)))  # fmt: skip
 
     def dropped(self, sender: int, step: int, sent_ns: int) -> PacketFate:
+        """The fate of a packet the attack dropped on its way to this receiver.
+
+        Args:
+            sender: the sending agent.
+            step: the packet's step.
+            sent_ns: when it was sent, in ns of the run's clock.
+        """
         return PacketFate(step, sender, self.receiver, DROPPED, sent_ns,
                           self.timing.deadline(step), self.clock)  # fmt: skip
 
@@ -307,6 +347,11 @@ class VirtualTiming:
         }  # fmt: skip
 
     def missed(self, k: int) -> frozenset[int]:
+        """The agents that miss step k (frozen past its tick by a stall).
+
+        Args:
+            k: the step.
+        """
         return self._missed.get(k, frozenset())
 
     def step(self, k: int, offered: Mapping[int, Delivery], tau: np.ndarray | None) -> StepTiming:
@@ -373,15 +418,29 @@ class RecordedTiming:
         self.steps = steps
 
     def missed(self, k: int) -> frozenset[int]:
+        """The agents that missed step k, as the record says.
+
+        Args:
+            k: the step.
+        """
         return frozenset(self._missed.get(k, ()))
 
     def step(self, k: int, offered: Mapping[int, Delivery], tau: np.ndarray | None) -> StepTiming:
+        """Step k's timing as the record has it: what each receiver used, the
+        packets' fates and the agents' steps.
+
+        Args:
+            k: the step.
+            offered: {receiver: its delivery of step k} (only the receivers are read).
+            tau: ignored: the record holds the outcome.
+        """
         del tau  # the record holds the outcome
         use = {i: tuple(sorted(self._use.get(k, {}).get(i, ()))) for i in offered}
         agents = tuple(sorted(self._agents.get(k, ()), key=lambda a: a.agent))
         return StepTiming(k, use, tuple(self._fates.get(k, ())), agents)
 
     def finish(self) -> tuple[PacketFate, ...]:
+        """The fates recorded after the last step (packets still in flight)."""
         return tuple(self._left)
 
 

@@ -20,6 +20,12 @@ FATES = {1: "delivered", 0: "dropped", 2: "in_flight", -1: "missing"}
 
 
 def state_columns(run: RunData) -> list[str]:
+    """The CSV header of the states: step, t, agent, attacked, then x, z and x_hat by component
+    (the scenario's state names when it has them).
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData).
+    """
     named = run.scenario.state_names
     cols = ["step", "t", "agent", "attacked"]
     for prefix in ("x", "z", "x_hat"):

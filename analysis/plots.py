@@ -84,6 +84,15 @@ def _finite_limits(ax, values: np.ndarray) -> None:
 
 
 def figure_formation(run: RunData, path: Path) -> Path:
+    """The agents' paths in the plane of the scenario's [view], marked at six steps.
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData: arrays [step, agent, component]).
+        path: the PNG to write.
+
+    Returns:
+        The path written.
+    """
     p, how = plane_positions(run)
     fig, ax = plt.subplots(figsize=(6.0, 6.0), dpi=DPI)
     colors = plt.cm.tab10(np.arange(p.shape[1]) % 10)
@@ -102,6 +111,15 @@ def figure_formation(run: RunData, path: Path) -> Path:
 
 
 def figure_states(run: RunData, path: Path) -> Path:
+    """Every state component of every agent over time, one panel per component.
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData: arrays [step, agent, component]).
+        path: the PNG to write.
+
+    Returns:
+        The path written.
+    """
     n = run.x.shape[2]
     fig, axes = plt.subplots(n, 1, figsize=(8.0, 2.2 * n + 0.6), dpi=DPI, sharex=True)
     axes = np.atleast_1d(axes)
@@ -119,6 +137,16 @@ def figure_states(run: RunData, path: Path) -> Path:
 
 
 def figure_consensus(run: RunData, metrics: dict, path: Path) -> Path:
+    """Each follower's formation error e_i(k) and the Monte Carlo mean, on a log axis.
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData).
+        metrics: the run's analysis (testudo.analysis.metrics.analyse), for ms_consensus_error.
+        path: the PNG to write.
+
+    Returns:
+        The path written.
+    """
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     e = formation_errors(run)
     for f in range(e.shape[1]):
@@ -136,6 +164,15 @@ def figure_consensus(run: RunData, metrics: dict, path: Path) -> Path:
 
 
 def figure_attacks(run: RunData, path: Path) -> Path:
+    """Which receiver was attacked at which step, black where attacked.
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData: arrays [step, agent, component]).
+        path: the PNG to write.
+
+    Returns:
+        The path written.
+    """
     fig, ax = plt.subplots(figsize=(8.0, 0.4 * run.attacked.shape[1] + 1.2), dpi=DPI)
     ax.imshow(
         run.attacked.T,
@@ -152,6 +189,17 @@ def figure_attacks(run: RunData, path: Path) -> Path:
 
 
 def figure_blackout(run: RunData, path: Path, blackout: dict | None = None) -> Path:
+    """The squared prediction error of a missing neighbour against its age, per receiver.
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData).
+        path: the PNG to write.
+        blackout: the errors by receiver (testudo.analysis.metrics.blackout_errors), computed
+            when not given.
+
+    Returns:
+        The path written.
+    """
     blackout = blackout_errors(run) if blackout is None else blackout
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     for r, b in blackout.items():

@@ -54,11 +54,21 @@ def window_rows(m: dict) -> list[list[str]]:
 
 
 def window_headers(m: dict) -> list[str]:
+    """The header of the formation-error-by-window table: steps, mean, e_i per follower.
+
+    Args:
+        m: a run's analysis (testudo.analysis.metrics.analyse).
+    """
     fol = [a for a in m["per_agent"] if m["per_agent"][a]["role"] == "follower"]
     return ["steps", "mean", *[f"e_{a}" for a in fol]]
 
 
 def agent_rows(m: dict) -> list[list[str]]:
+    """One row per agent: role, messages sent/delivered/dropped (and missing), errors.
+
+    Args:
+        m: a run's analysis (testudo.analysis.metrics.analyse).
+    """
     rows = []
     for a, r in m["per_agent"].items():
         msg = r["messages"]
@@ -89,6 +99,12 @@ def agent_rows(m: dict) -> list[list[str]]:
 
 
 def summary_rows(m: dict) -> list[list[str]]:
+    """The (label, value) rows of the run's summary table: run, scenario, attack, proxy,
+    Theorem 1.
+
+    Args:
+        m: a run's analysis (testudo.analysis.metrics.analyse).
+    """
     att, px, th = m["attack"], m["proxy"], m["theorem1"]
     rows = [
         ["run", f"{m['run_id']} ({m['source'] or 'unknown source'})"],

@@ -67,6 +67,11 @@ def first_difference(run: RunData, replayed: Trajectory) -> str | None:
 
 
 def is_realtime(run: RunData) -> bool:
+    """Whether the run was a real-time one (its "run" metadata says so).
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData).
+    """
     info = run.run_info.get("timing")
     return isinstance(info, dict) and info.get("mode") == "realtime"
 

@@ -35,6 +35,7 @@ PACE_LIMIT_HZ = 200.0
 
 
 def dos_label(agent: int) -> str:
+    """The label of agent `agent`'s DoS checkbox, "DoS on agent <agent>"."""
     return f"DoS on agent {agent}"
 
 

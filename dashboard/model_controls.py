@@ -35,6 +35,7 @@ from testudo.model.scenario import Scenario
 
 
 def model_label(name: str) -> str:
+    """The label of a fault model's checkbox, "<name> on"."""
     return f"{name} on"
 
 
@@ -69,8 +70,9 @@ def _numbers(model: Model) -> dict[str, float]:
 class ModelControls:
     """One folder per fault model: `<name> on` and a number per parameter."""
 
-    def __init__(self, gui: viser.GuiApi, scenario: Scenario, controls: Controls,
-                 attack: Publish) -> None:  # fmt: skip
+    def __init__(
+        self, gui: viser.GuiApi, scenario: Scenario, controls: Controls, attack: Publish
+    ) -> None:
         self._controls, self._attack = controls, attack
         self.models: dict[str, Model] = {
             m.name: m

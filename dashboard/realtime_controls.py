@@ -35,8 +35,9 @@ class RealtimeControls:
                 initial_value=str(scenario.agents[-1].id),
                 disabled=off,
             )
-            self.ms = gui.add_number("Stall ms", STALL_MS, min=1.0, max=MAX_MS, step=1.0,
-                                     disabled=off)  # fmt: skip
+            self.ms = gui.add_number(
+                "Stall ms", STALL_MS, min=1.0, max=MAX_MS, step=1.0, disabled=off
+            )
             self.button = gui.add_button("Stall", disabled=off)
             self.note = gui.add_markdown(_OFF if off else "")
         self.button.on_click(lambda _e: self.stall())
@@ -44,6 +45,7 @@ class RealtimeControls:
 
     @property
     def enabled(self) -> bool:
+        """Whether the stall control can be used (a real-time run)."""
         return not self.button.disabled
 
     def enable(self) -> None:

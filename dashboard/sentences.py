@@ -56,8 +56,9 @@ def command_sentence(msg: Applied) -> str:
         who = "all its receivers" if cmd.target is None else f"agent {cmd.target}"
         what = f"model {cmd.model} switched {'on' if cmd.on else 'off'} for {who}"
     elif isinstance(cmd, TuneModel):
-        values = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
-                           for k, v in cmd.values.items())  # fmt: skip
+        values = ", ".join(
+            f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in cmd.values.items()
+        )
         what = f"model {cmd.model} set to {values}"
     elif isinstance(cmd, Stall):
         what = f"agent {cmd.agent}'s process frozen for {cmd.ms:g} ms"

@@ -142,6 +142,7 @@ class LiveStore:
             self.version += 1
 
     def snapshot(self) -> Snapshot:
+        """A consistent copy of what the store holds, for one frame (taken under its lock)."""
         with self._lock:
             present = np.flatnonzero(self._slot_step >= 0)
             order = present[np.argsort(self._slot_step[present])]

@@ -239,6 +239,7 @@ class AgentHost:
         records.clear()
 
     def close(self) -> None:
+        """Undeclare the hub watch, the agents' liveliness tokens and the subscribers."""
         self.hub.undeclare()
         for t in self._tokens:
             t.undeclare()

@@ -43,6 +43,8 @@ MAX_KEYS = 4096  # keys whose parse is kept (a flood of made-up keys is parsed e
 
 @dataclasses.dataclass(frozen=True)
 class Rejection:
+    """Why a payload or a packet was refused: a stable code and one line for a log."""
+
     code: RejectionCode
     text: str  # one line for a log or the MCAP record
 
@@ -56,6 +58,7 @@ class Verdict:
 
     @property
     def ok(self) -> bool:
+        """Whether the payload was accepted."""
         return self.rejection is None
 
 
@@ -95,6 +98,7 @@ class PacketGuard:
 
     @property
     def rejected(self) -> int:
+        """How many payloads and packets were refused so far, all codes together."""
         return sum(self.counts.values())
 
     def _no(self, code: str, text: str, packet: Packet | None = None) -> Verdict:

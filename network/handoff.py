@@ -29,6 +29,11 @@ class Handoff(Generic[T]):
         self._ready.acquire()
 
     def put(self, item: T) -> None:
+        """Hand `item` over to the consumer (from any thread; never blocks).
+
+        Args:
+            item: the item.
+        """
         self._items.append(item)  # before the release: a woken consumer finds it
         if self._ready.locked():
             try:  # noqa: SIM105 (suppress() would cost more than the rest of put)
@@ -56,10 +61,12 @@ class Handoff(Generic[T]):
             # woken by a put whose item an earlier get took: wait for the next
 
     def get_nowait(self) -> T:
+        """The oldest item; raises queue.Empty when there is none."""
         try:
             return self._items.popleft()
         except IndexError:
             raise queue.Empty from None
 
     def empty(self) -> bool:
+        """Whether no item waits."""
         return not self._items

@@ -48,6 +48,12 @@ class Resend:
         )
 
     def put(self, pub: zenoh.Publisher, data: bytes) -> None:
+        """Put `data` on `pub` and keep it, to be put again after an outage.
+
+        Args:
+            pub: the publisher.
+            data: the payload.
+        """
         pub.put(data)
         self._ring.append((pub, data))
 
@@ -119,4 +125,5 @@ class HubWatch:
             return due
 
     def undeclare(self) -> None:
+        """Stop watching."""
         self._sub.undeclare()

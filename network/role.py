@@ -101,6 +101,17 @@ def scenario_from_reply(payload: bytes) -> Scenario:
 def serve_scenario(
     session: zenoh.Session, run_id: str, sc: Scenario, *, processes: list[list[int]] | None = None
 ) -> zenoh.Queryable:
+    """Answer the run's scenario queries (names.scenario_key) with the scenario.
+
+    Args:
+        session: the serving Zenoh session.
+        run_id: the run's id.
+        sc: the scenario.
+        processes: the agents each agent process hosts (the launcher's packing), if any.
+
+    Returns:
+        The queryable; undeclare it to stop serving.
+    """
     reply = scenario_reply(sc, processes)
     key = names.scenario_key(run_id)
 
@@ -135,6 +146,16 @@ def resolve_scenario(
     seed: int | None,
     life: Lifetime | None = None,
 ) -> Scenario:
+    """A role's scenario: from its file when given, else fetched from the run.
+
+    Args:
+        session: the role's Zenoh session.
+        run_id: the run's id.
+        path: the scenario file, or None to fetch it from the run (names.scenario_key).
+        steps: the run's steps, when they override the file's.
+        seed: the run's seed, when it overrides the file's.
+        life: stops the fetch when the role is stopped.
+    """
     if path is not None:
         return load_scenario(path).with_overrides(steps=steps, seed=seed)
     return fetch_scenario(session, run_id, life=life).with_overrides(steps=steps, seed=seed)
@@ -198,4 +219,5 @@ class AliveWatch:
             return roles - self.up
 
     def undeclare(self) -> None:
+        """Stop watching."""
         self._sub.undeclare()

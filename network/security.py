@@ -74,6 +74,7 @@ class Credentials:
 
     @property
     def roles(self) -> tuple[str, ...]:
+        """The roles that have a password, in the file's order."""
         return tuple(self.passwords)
 
     def client_config(self, role: str) -> Fragment:
@@ -106,6 +107,14 @@ def agent_role(ids: Iterable[int]) -> str:
 
 
 def check_role(role: str) -> str:
+    """The role, checked: agent-<i> or one of SERVICE_ROLES.
+
+    Args:
+        role: the role's name.
+
+    Raises:
+        ValueError: for any other name.
+    """
     if role in SERVICE_ROLES or _AGENT.match(role):
         return role
     raise ValueError(f"role {role!r}: use agent-<i> or one of {', '.join(SERVICE_ROLES)}")
@@ -226,11 +235,24 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
     if m:
         process = names.process_name(ids)  # canonical: as the agent host names itself
         # real time: each hosted agent's fates, step timings and applied Stall commands
-        timing = [k for i in ids for k in (names.packet_fate(run_id, i),
-                  names.agent_step(run_id, i), names.applied(run_id, f"agent/{i}"))]  # fmt: skip
+        timing = [
+            k
+            for i in ids
+            for k in (
+                names.packet_fate(run_id, i),
+                names.agent_step(run_id, i),
+                names.applied(run_id, f"agent/{i}"),
+            )
+        ]
         publish([names.packets(run_id, process), names.states(run_id, process), *timing])
-        subscribe([names.inboxes(run_id, process), names.clock_tick(run_id),
-                   names.attack_control(run_id), *scenario])  # fmt: skip
+        subscribe(
+            [
+                names.inboxes(run_id, process),
+                names.clock_tick(run_id),
+                names.attack_control(run_id),
+                *scenario,
+            ]
+        )
         watch()  # a restarted proxy or hub: resend (network/reconnect.py)
     elif role == "proxy":
         publish([names.inboxes(run_id, "*"), names.name(run_id, "proxy", "**")])
@@ -375,12 +397,23 @@ def make_test_ca(directory: str | Path, *, hosts: Iterable[str] = (), days: int 
     d.mkdir(parents=True, exist_ok=True)
     ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
     _openssl(
-        "req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days),
-        "-subj", "/CN=testudo test CA",
-        "-addext", "basicConstraints=critical,CA:TRUE",
-        "-addext", "keyUsage=critical,keyCertSign,cRLSign",
+        "req",
+        "-x509",
+        *ec,
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        str(days),
+        "-subj",
+        "/CN=testudo test CA",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
         cwd=d,
-    )  # fmt: skip
+    )
     csr = ("-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost")
     _openssl("req", *ec, *csr, cwd=d)
     alt = ["DNS:localhost", "IP:127.0.0.1"]
@@ -391,10 +424,23 @@ def make_test_ca(directory: str | Path, *, hosts: Iterable[str] = (), days: int 
         "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n"
     )
     _openssl(
-        "x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-        "-CAcreateserial", "-out", "server.pem", "-days", str(days), "-extfile", "server.ext",
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "server.pem",
+        "-days",
+        str(days),
+        "-extfile",
+        "server.ext",
         cwd=d,
-    )  # fmt: skip
+    )
     for key in ("ca.key", "server.key"):
         os.chmod(d / key, 0o600)
     return TestCA(d / "ca.pem", d / "server.key", d / "server.pem")

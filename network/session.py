@@ -44,6 +44,16 @@ def free_port() -> int:
 
 
 def zenoh_config(ep: Endpoints) -> zenoh.Config:
+    """The Zenoh config of an endpoint set: its mode and endpoints, scouting off, the
+    client's retry, then every --cfg KEY:VALUE.
+
+    Args:
+        ep: the mode, the connect and listen endpoints and any --cfg KEY:VALUE.
+
+    Raises:
+        EndpointError: a mode that is not client, peer or router, a client with nothing to
+            connect to, or a bad --cfg (one line naming the flag).
+    """
     if ep.mode not in ("client", "peer", "router"):
         raise EndpointError(f"--mode: {ep.mode!r} is not one of client, peer, router")
     if ep.mode == "client" and not ep.connect:

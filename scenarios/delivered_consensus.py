@@ -29,6 +29,15 @@ class DeliveredConsensus(Controller):
         self.degree = sum(w for _j, w in ctx.neighbours)
 
     def control(self, obs: Observation) -> np.ndarray:
+        """The follower's input u_i(k).
+
+        Args:
+            obs: what the follower knows at step k (its estimate x^_i(k|k), its neighbours' as
+                delivered or compensated, the leader's input).
+
+        Returns:
+            [m] the input.
+        """
         fresh = [nb for nb in obs.neighbours if nb.delivered and nb.age == 0]
         if not fresh:
             return np.array(obs.leader_input, dtype=float)

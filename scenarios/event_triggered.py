@@ -35,6 +35,15 @@ class EventTriggered(Controller):
         self.triggers = 0
 
     def control(self, obs: Observation) -> np.ndarray:
+        """The follower's input u_i(k).
+
+        Args:
+            obs: what the follower knows at step k (its estimate x^_i(k|k), its neighbours' as
+                delivered or compensated, the leader's input).
+
+        Returns:
+            [m] the input.
+        """
         me = obs.x_hat - self.offset
         drive = np.zeros_like(me)
         for nb in obs.neighbours:

@@ -86,6 +86,15 @@ def tyro_cli(name: str, args: list[str], fn: Callable[..., Any] | None = None) -
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The `testudo` command.
+
+    Args:
+        argv: the arguments after `testudo` (sys.argv's when not given).
+
+    Returns:
+        The exit status: the command's (0 when it gives none), 2 for a mistake in a file or a
+        flag (said in one line on stderr), 130 on Ctrl-C.
+    """
     args = sys.argv[1:] if argv is None else list(argv)
     try:
         plain = parse_plain(command(args[0]), args[1:]) if args and args[0] in ROLES else None

@@ -65,14 +65,21 @@ def controller_metadata(spec: ControllerSpec) -> dict[str, str]:
 
 
 def controller_attachment(spec: ControllerSpec) -> str:
+    """The attachment name of a scenario's controller source, "controller/<file name>".
+
+    Args:
+        spec: the scenario's [protocol] controller.
+    """
     return f"controller/{spec.source_name}"
 
 
 def segment_key(path: Path) -> tuple[str, int]:
     """(stem, index) of a segment file: run.mcap -> ("run", 0), run.012.mcap -> ("run", 12)."""
     m = _SEGMENT.search(path.name)
-    return (path.name[: m.start()] if m else path.name.removesuffix(".mcap"),
-            int(m.group(1)) if m else 0)  # fmt: skip
+    return (
+        path.name[: m.start()] if m else path.name.removesuffix(".mcap"),
+        int(m.group(1)) if m else 0,
+    )
 
 
 def segment_files(folder: Path) -> list[Path]:
@@ -84,8 +91,11 @@ def next_segment(path: Path) -> Path:
     """The segment after `path` and after every segment of its stem already on disk."""
     path = Path(path)
     stem, index = segment_key(path)
-    taken = [segment_key(p)[1] for p in path.parent.glob(f"{glob.escape(stem)}*.mcap")
-             if segment_key(p)[0] == stem]  # fmt: skip
+    taken = [
+        segment_key(p)[1]
+        for p in path.parent.glob(f"{glob.escape(stem)}*.mcap")
+        if segment_key(p)[0] == stem
+    ]
     return path.with_name(f"{stem}.{max([index, *taken]) + 1:03d}.mcap")
 
 
@@ -219,8 +229,17 @@ class McapLog:
         self._flush()  # whatever the writer had buffered goes first, as in mcap
         start = self._stream.tell()
         t0, t1 = cb.message_start_time, cb.message_end_time
-        head = _CHUNK.pack(0x06, _CHUNK_FIELDS + len(packed), t0, t1, len(data),
-                           zlib.crc32(data), 4, b"zstd", len(packed))  # fmt: skip
+        head = _CHUNK.pack(
+            0x06,
+            _CHUNK_FIELDS + len(packed),
+            t0,
+            t1,
+            len(data),
+            zlib.crc32(data),
+            4,
+            b"zstd",
+            len(packed),
+        )
         parts = [head, packed]
         index_start = start + len(head) + len(packed)
         offsets: dict[int, int] = {}
@@ -257,6 +276,11 @@ class McapLog:
         self._open(self.path)
 
     def channel(self, key: str) -> int:
+        """The channel id of `key`, registered (with its schema) on first use.
+
+        Args:
+            key: a run's key (names.name), the channel's topic.
+        """
         cid = self._channels.get(key)
         if cid is None:
             title, schema = schema_for(key)
@@ -271,6 +295,14 @@ class McapLog:
         return cid
 
     def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None):
+        """Write one message.
+
+        Args:
+            key: its key, the channel's topic.
+            payload: the message's JSON bytes.
+            log_time_ns: when it was received, in ns since the epoch.
+            publish_time_ns: when it was sent; the log time when not given.
+        """
         cid = self.channel(key)
         t = log_time_ns
         pt = t if publish_time_ns is None else publish_time_ns
@@ -312,9 +344,16 @@ class McapLog:
         self._writer.finish()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Add a metadata record ("scenario", "run", "controller", ...).
+
+        Args:
+            name: the record's name.
+            data: its string keys and values.
+        """
         self._writer.add_metadata(name, data)
 
     def close(self) -> None:
+        """Finish the file (its summary, so indexed readers open it) and close it; twice is once."""
         if not self._closed:
             self._closed = True
             self._finish()

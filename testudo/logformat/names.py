@@ -31,6 +31,14 @@ def new_run_id() -> str:
 
 
 def check_run_id(run_id: str) -> str:
+    """The run id, checked: 1-64 letters, digits, '-' or '_' (a key segment).
+
+    Args:
+        run_id: the run id.
+
+    Raises:
+        ValueError: for any other run id.
+    """
     if not _RUN_ID.match(run_id):
         raise ValueError(f"run id {run_id!r}: use 1-64 letters, digits, '-' or '_'")
     return run_id
@@ -105,14 +113,17 @@ def inboxes(run_id: str, process: str) -> str:
 
 # The record: one MCAP channel per agent and stream, split from the batches by the recorder.
 def packet(run_id: str, agent: int) -> str:
+    """Agent `agent`'s packet topic, testudo/<run_id>/agent/<agent>/packet."""
     return name(run_id, "agent", agent, "packet")
 
 
 def inbox(run_id: str, agent: int) -> str:
+    """Agent `agent`'s inbox topic, testudo/<run_id>/agent/<agent>/inbox."""
     return name(run_id, "agent", agent, "inbox")
 
 
 def state(run_id: str, agent: int) -> str:
+    """Agent `agent`'s state topic, testudo/<run_id>/agent/<agent>/state."""
     return name(run_id, "agent", agent, "state")
 
 
@@ -127,6 +138,7 @@ def agent_step(run_id: str, agent: int) -> str:
 
 
 def proxy_step(run_id: str) -> str:
+    """The proxy's step record topic, testudo/<run_id>/proxy/step."""
     return name(run_id, "proxy", "step")
 
 

@@ -164,10 +164,12 @@ class ControllerSpec:
 
     @property
     def name(self) -> str:
+        """The controller class's qualified name."""
         return self.cls.__qualname__
 
     @property
     def kwargs(self) -> dict[str, Any]:
+        """The params, as keyword arguments of the class."""
         return dict(self.params)
 
     @property
@@ -177,6 +179,7 @@ class ControllerSpec:
 
     @property
     def is_file(self) -> bool:
+        """Whether the class comes from a .py file (recorded with the run), not a module."""
         return _split(self.ref)[0].endswith(".py")
 
 

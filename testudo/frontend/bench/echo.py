@@ -24,6 +24,14 @@ from testudo.network.session import Endpoints, open_session, reliable_publisher
 
 
 def main(spec: dict) -> int:
+    """One side of the bench's echo measurement, as a process: opens its session and answers.
+
+    Args:
+        spec: the session's endpoints and what to measure (JSON, from the bench).
+
+    Returns:
+        The exit status.
+    """
     s = spec["session"]
     ep = Endpoints(connect=tuple(s.get("connect", ())), listen=tuple(s.get("listen", ())),
                    mode=s.get("mode", "client"))  # fmt: skip

@@ -66,6 +66,12 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
 def run_all(
     ctx: Context, on_figure: Callable[[str], None] | None = None
 ) -> dict[str, Figure | None]:
+    """Every figure of the bench, in FIGURES' order (None where a figure cannot be measured).
+
+    Args:
+        ctx: the bench's context.
+        on_figure: called with each figure's key before it is measured (progress).
+    """
     out: dict[str, Figure | None] = {}
     for key, (_section, fn) in FIGURES.items():
         if on_figure is not None:

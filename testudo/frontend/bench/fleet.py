@@ -50,6 +50,11 @@ def parent(i: int) -> int:
 
 
 def edges(n_followers: int) -> list[tuple[int, int]]:
+    """The (sender, receiver) edges of the bench's fleet: each follower hears its parent.
+
+    Args:
+        n_followers: the followers.
+    """
     return [(parent(i), i) for i in range(1, n_followers + 1)]
 
 

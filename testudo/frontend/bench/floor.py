@@ -193,6 +193,15 @@ def _agent(session, spec: dict) -> None:
 
 
 def main(role: str, spec: dict) -> int:
+    """One role of the bare-wire baseline, as a process (hub, agents, proxy, recorder).
+
+    Args:
+        role: the role.
+        spec: its endpoints and the run's size (JSON, from the bench).
+
+    Returns:
+        The exit status.
+    """
     if role == "hub":
         session = open_session(Endpoints(mode="router", listen=(spec["listen"],)))
         if spec.get("proxy_in_hub"):

@@ -63,6 +63,11 @@ def measure(ctx: Context) -> dict[str, Any]:
 
 
 def agent_steps_per_s(ctx: Context) -> Figure:
+    """The batched engine's agent-steps a second, against the per-agent loop's.
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     m = measure(ctx)
     b = m["batched"]
     return Figure(
@@ -76,6 +81,11 @@ def agent_steps_per_s(ctx: Context) -> Figure:
 
 
 def speedup_vs_loop(ctx: Context) -> Figure:
+    """How many times faster the batched engine is than the per-agent loop.
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     m = measure(ctx)
     speedup = m["batched_rate"] / m["loop_rate"]
     cpu_speedup = m["batched_rate_cpu"] / m["loop_rate_cpu"]

@@ -61,6 +61,11 @@ def measure(ctx: Context) -> dict[str, Any]:
 
 
 def floor_exact_s(ctx: Context) -> Figure:
+    """The exact noise floor's time, against the Monte Carlo it replaces.
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     m = measure(ctx)
     return Figure(
         value=m["exact_s"],
@@ -77,6 +82,11 @@ def floor_exact_s(ctx: Context) -> Figure:
 
 
 def floor_mc_s(ctx: Context) -> Figure:
+    """The time of the leader-frame Monte Carlo that the exact floor replaces.
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     m = measure(ctx)
     return Figure(
         value=m["mc_s"],

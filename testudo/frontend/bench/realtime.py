@@ -71,14 +71,29 @@ def realtime_late_rate(ctx: Context) -> Figure | None:
 
 
 def realtime_late_rate_10ms(ctx: Context) -> Figure | None:
+    """The late share of the packets at a 10 ms period (100 Hz).
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     return _late(ctx, 10.0)
 
 
 def realtime_late_rate_5ms(ctx: Context) -> Figure | None:
+    """The late share of the packets at a 5 ms period (200 Hz).
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     return _late(ctx, 5.0)
 
 
 def realtime_late_rate_2ms(ctx: Context) -> Figure | None:
+    """The late share of the packets at a 2 ms period (500 Hz).
+
+    Args:
+        ctx: the bench's context (its options and cached measurements).
+    """
     return _late(ctx, 2.0)
 
 

@@ -34,6 +34,10 @@ RUN_TIMEOUT_S = 600.0
 
 @dataclasses.dataclass(frozen=True)
 class RunTiming:
+    """What one benchmarked `testudo run` took: its size, its steps and the rates read from
+    its record.
+    """
+
     agents: int
     processes: int
     steps: int

@@ -25,6 +25,14 @@ SIZES = {7: 1500, 25: 600, 100: 300, 250: 120, 1000: 50}  # followers -> steps (
 
 
 def measure(sizes: dict[int, int] = SIZES) -> list[dict]:
+    """One fleet run per size, each printed as a JSON line as it ends.
+
+    Args:
+        sizes: {followers: steps}.
+
+    Returns:
+        One dict per run: its RunTiming's fields and "followers".
+    """
     out = []
     with tempfile.TemporaryDirectory(prefix="testudo-scale-") as tmp:
         for n, steps in sizes.items():
@@ -36,6 +44,12 @@ def measure(sizes: dict[int, int] = SIZES) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path) -> None:
+    """The scale figure: time per step and peak memory against the followers, log-log.
+
+    Args:
+        rows: what `measure` gave.
+        path: the PNG to write.
+    """
     matplotlib.use("Agg")
 
     n = [r["followers"] for r in rows]

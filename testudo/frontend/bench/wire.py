@@ -82,6 +82,16 @@ def helper(argv: list[str], *, ready: str | None = None) -> Iterator[subprocess.
 
 
 def wait_line(proc: subprocess.Popen, want: str, timeout: float = READY_S) -> str:
+    """The first line of `proc`'s stdout that starts with `want`.
+
+    Args:
+        proc: a process started with stdout=PIPE (bytes).
+        want: the line's start.
+        timeout: the most seconds to wait.
+
+    Raises:
+        RuntimeError: when the line did not come in time (the lines seen are in the message).
+    """
     deadline = time.monotonic() + timeout
     seen = []
     while time.monotonic() < deadline:
