@@ -18,7 +18,7 @@ import viser
 import zenoh
 
 from testudo.dashboard.controls import Controls
-from testudo.dashboard.frames import FrameLoop
+from testudo.dashboard.frames import FramedApp, FrameLoop
 from testudo.dashboard.model_controls import ModelControls
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.realtime_controls import RealtimeControls
@@ -72,7 +72,7 @@ def frame_note(scenario, frame: str, scene: FormationScene) -> str:
     return note
 
 
-class DashboardApp:
+class DashboardApp(FramedApp):
     """Dashboard of run `run_id` of `scenario`, on `session` (a client of the run's router)."""
 
     def __init__(
@@ -152,16 +152,6 @@ class DashboardApp:
         # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
         self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
         self._frames.start()
-
-    @property
-    def port(self) -> int:
-        """The web server's TCP port."""
-        return self.server.get_port()
-
-    @property
-    def url(self) -> str:
-        """The dashboard's address, http://127.0.0.1:<port>."""
-        return f"http://127.0.0.1:{self.port}"
 
     @staticmethod
     def _publish(pub: zenoh.Publisher) -> Callable[[Message], None]:
@@ -278,20 +268,6 @@ class DashboardApp:
         snap = self.store.snapshot()
         return snap.version, snap
 
-    @property
-    def frames(self) -> int:
-        """Frames drawn so far."""
-        return self._frames.frames
-
-    @property
-    def failed_frames(self) -> int:
-        """Frames whose drawing raised (the first is said on stdout)."""
-        return self._frames.failed_frames
-
-    def wait_drawn(self, version: int, timeout: float) -> bool:
-        """Block until a frame of store version >= `version` was drawn (tests, screenshots)."""
-        return self._frames.wait_drawn(version, timeout)
-
     def close(self) -> None:
         """Stop drawing, undeclare everything, stop the web server (frees its port)."""
         self._frames.stop()
@@ -301,9 +277,3 @@ class DashboardApp:
         self._attack_pub.undeclare()
         self._clock_pub.undeclare()
         self.server.stop()
-
-    def __enter__(self) -> DashboardApp:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

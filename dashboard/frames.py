@@ -6,13 +6,17 @@ The live dashboard (dashboard/app.py) and the replay (dashboard/replay.py) both 
 wakes every 1/fps seconds, skips the wake-up when the version is the one last drawn, else takes
 what to draw and draws it. A frame that fails is counted and said once; the later frames are
 drawn as usual. Tests and screenshots wait for a version with :meth:`FrameLoop.wait_drawn`.
+:class:`FramedApp` is what the two apps share around it: their web server's address, the
+frame counts and the `with` block.
 """
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import Generic, Self, TypeVar
+
+import viser
 
 T = TypeVar("T")
 
@@ -90,3 +94,52 @@ class FrameLoop(Generic[T]):
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
+
+
+class FramedApp:
+    """The part the live dashboard and the replay share: a viser server and a FrameLoop.
+
+    A subclass sets `server` and `_frames` and defines `close` (stop the loop first).
+    """
+
+    server: viser.ViserServer
+    _frames: FrameLoop
+
+    @property
+    def port(self) -> int:
+        """The web server's TCP port."""
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        """The app's address, http://127.0.0.1:<port>."""
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def frames(self) -> int:
+        """Frames drawn so far."""
+        return self._frames.frames
+
+    @property
+    def failed_frames(self) -> int:
+        """Frames whose drawing raised (the first is said on stdout)."""
+        return self._frames.failed_frames
+
+    def wait_drawn(self, version: int, timeout: float) -> bool:
+        """Block until a frame of version >= `version` was drawn (tests, screenshots).
+
+        Args:
+            version: the version to wait for (the store's, or the replay's).
+            timeout: the most seconds to wait.
+        """
+        return self._frames.wait_drawn(version, timeout)
+
+    def close(self) -> None:
+        """Stop drawing and free what the app holds."""
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

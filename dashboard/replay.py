@@ -23,7 +23,7 @@ import viser
 from testudo.analysis.reader import RunData
 from testudo.analysis.timing import fates_of, is_realtime, step_lines
 from testudo.dashboard.app import add_frame_control, frame_note
-from testudo.dashboard.frames import FrameLoop
+from testudo.dashboard.frames import FramedApp, FrameLoop
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.scene import FormationScene, follow, scene_transform
 from testudo.dashboard.sentences import command_sentence
@@ -108,7 +108,7 @@ class _Track:
     colour: tuple[int, int, int] | None
 
 
-class ReplayApp:
+class ReplayApp(FramedApp):
     """A viser server replaying `runs` (the first drives the plots and the status table)."""
 
     def __init__(
@@ -184,16 +184,6 @@ class ReplayApp:
         self.play_button.on_click(lambda _e: self.play())
         self.pause_button.on_click(lambda _e: self.pause())
         self._frames.start()
-
-    @property
-    def port(self) -> int:
-        """The web server's TCP port."""
-        return self.server.get_port()
-
-    @property
-    def url(self) -> str:
-        """The replay's address, http://127.0.0.1:<port>."""
-        return f"http://127.0.0.1:{self.port}"
 
     # ------------------------------------------------------------------------ playback
     def _bump(self) -> None:
@@ -320,25 +310,10 @@ class ReplayApp:
         if self.playing:
             self._advance()
 
-    @property
-    def frames(self) -> int:
-        """Frames drawn so far."""
-        return self._frames.frames
-
-    def wait_drawn(self, version: int, timeout: float) -> bool:
-        """Block until a frame of version >= `version` was drawn (tests, screenshots)."""
-        return self._frames.wait_drawn(version, timeout)
-
     def close(self) -> None:
         """Stop drawing and the web server (frees its port)."""
         self._frames.stop()
         self.server.stop()
-
-    def __enter__(self) -> ReplayApp:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _as_run(run: RunData):
