@@ -93,7 +93,8 @@ class McapScan:
         self.close()
 
     def records(self) -> Iterator[tuple]:
-        """Every record of the data section, in file order (see the class)."""
+        """Every record of the data section, in file order (see the class); stops at the first
+        corrupt one and says so in `problem` (what came before it is kept)."""
         try:
             self.complete = yield from self._top(len(MAGIC))
         except Exception as exc:  # a corrupt record: keep what came before it
@@ -175,7 +176,7 @@ class McapScan:
 
 def log_times(path: str | Path, topic: str) -> list[int]:
     """The log times (ns) of every message on `topic` in a file, or in every segment of a run's
-    folder in segment order (network.mcap_log.segment_files), in file order."""
+    folder in segment order (testudo.logformat.mcap_log.segment_files), in file order."""
     path = Path(path)
     out = []
     for f in segment_files(path) if path.is_dir() else [path]:

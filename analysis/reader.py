@@ -18,8 +18,8 @@ This is testudo's one reader of run files: analysis, replay and the bench all re
 :func:`read_run` (the launcher's end-of-run summary reads the record's metadata only). Several
 files of one run (segments run.mcap, run.001.mcap, ... written when the recorder rolls over
 (`--segment-mib`) or is restarted, or the run's folder holding them) are read together, in
-segment order (network.mcap_log.segment_files); every message carries its step, so a step
-split across two segments is whole again.
+segment order (testudo.logformat.mcap_log.segment_files); every message carries its step, so a
+step split across two segments is whole again.
 """
 
 from __future__ import annotations
@@ -422,8 +422,8 @@ def _kind(topic: str, run_ids: set[str]) -> tuple | None:
 
 
 def _controller_source(metadata: dict, attachments: dict) -> str | None:
-    """The recorded source of the run's controller file (network/mcap_log): the record is
-    read without the folder it was run from."""
+    """The recorded source of the run's controller file (testudo/logformat/mcap_log.py): the
+    record is read without the folder it was run from."""
     name = metadata.get("controller", {}).get("source", "")
     data = attachments.get(name) if name else None
     return None if data is None else data.decode()

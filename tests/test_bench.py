@@ -1,4 +1,4 @@
-"""`testudo bench --quick --json`: it runs, has every key of issue 6, and its figures are
+"""`testudo bench --quick --json`: it runs, has every key of its report, and its figures are
 consistent with each other (no speed thresholds: those belong to the bench, not the tests)."""
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ KEYS = (
 )
 
 
+@pytest.mark.process
 def test_bench_quick_json(capsys):
     assert main(["bench", "--quick", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
@@ -67,6 +68,7 @@ def test_bench_quick_json(capsys):
         assert (fig is None) == (res[key] is None)
 
 
+@pytest.mark.process
 def test_registry_functions_return_figures_or_none(scenario_dir):
     ctx = Context(quick=True, scenario=scenario_dir / "paper-example-1-designed.toml")
     ctx.cache["mc"] = {  # a canned measurement: the figure arithmetic, not the timing

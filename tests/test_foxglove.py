@@ -1,4 +1,4 @@
-"""The Foxglove-native channels (network/foxglove) against Foxglove's published schemas.
+"""The Foxglove-native channels (testudo/logformat/foxglove.py) against Foxglove's schemas.
 
 Foxglove's JSON schemas come from the npm package @foxglove/schemas (pinned in
 tests/foxglove_schemas/package-lock.json, installed by scripts/ensure-foxglove-schemas.sh);
@@ -18,6 +18,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from conftest import ROOT
 from mcap.reader import make_reader
 
 from testudo.analysis.reader import read_run
@@ -27,8 +28,6 @@ from testudo.model.messages import Formation, ProxyStep, State, encode, json_sch
 from testudo.model.scenario import load_scenario
 from testudo.network.session import free_port
 from testudo.network.simulated import record_run
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,8 @@
-"""The summary section of testudo's MCAP files (network/mcap_log): what indexed readers need.
+"""The summary section of testudo's MCAP files (testudo/logformat/mcap_log.py): what indexed
+readers need.
 
 Foxglove and Lichtblick open files with @mcap/core's indexed reader, which refuses a chunk
-index without message indexes (issue 17). Checked here with mcap's own Python records, against
+index without message indexes. Checked here with mcap's own Python records, against
 an independent count of the file's messages (analysis/mcap_scan, which reads no summary).
 """
 
@@ -51,7 +52,7 @@ def test_simulate_record_writes_message_indexes_and_true_statistics(tmp_path):
     counted = scanned_counts(path)
     by_topic = {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()}
     assert by_topic == dict(counted)
-    # 12 run messages per step, and the recorder's 2 derived ones (network/foxglove)
+    # 12 run messages per step, and the recorder's 2 derived ones (testudo/logformat/foxglove.py)
     assert stats.message_count == sum(counted.values()) == sc.run.steps * (12 + 2)
     assert stats.chunk_count == len(summary.chunk_indexes) > 1
     assert stats.channel_count == len(summary.channels) == len(counted)
@@ -206,6 +207,7 @@ def _held_by_writer(src: Path, out: Path, segment_bytes: int) -> tuple[int, int]
     return held, chunks
 
 
+@pytest.mark.process
 def test_index_memory_is_bounded_per_chunk_and_by_segments(tmp_path):
     """What the writer keeps until finish(): its chunk indexes wait on disk (mcap_log's
     _SpilledIndexes), so only the per-chunk step index (16 bytes a chunk) grows, beside the open
@@ -237,6 +239,7 @@ def test_negative_segment_size_is_a_one_line_usage_error(tmp_path, capsys):
     assert not (tmp_path / "run").exists() and not (tmp_path / "x.mcap").exists()
 
 
+@pytest.mark.slow
 def test_the_packed_write_path_writes_the_file_that_add_message_writes(tmp_path):
     """McapLog.write packs each Message record itself (mcap's add_message was most of a
     recorder's time at N = 1000): the file must be byte for byte add_message's, chunks,

@@ -4,7 +4,7 @@ tests/mcap_ts/read.mjs drives @mcap/core (with @mcap/nodejs and @mcap/support, p
 tests/mcap_ts/package-lock.json and installed by scripts/ensure-mcap-ts.sh, which `make test`
 and the fixture below both run: these tests never skip). Per channel it reports the message
 count, the steps and a digest of the messages; each is compared with testudo's reader
-(analysis/mcap_scan, analysis/reader) and with mcap's Python NonSeekingReader (issue 17).
+(analysis/mcap_scan, analysis/reader) and with mcap's Python NonSeekingReader.
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from test_faults import WEDGE, LiveRun, runs  # noqa: F401  (the fixture)
-from test_runtime import ROOT, cli
+from test_runtime import cli
 
 from testudo.analysis.mcap_scan import McapScan
 from testudo.frontend.cli import main
@@ -97,6 +98,7 @@ def assert_opens_whole(
     return counts
 
 
+@pytest.mark.process
 def test_simulate_record_opens_in_the_reference_readers(node_reader, tmp_path):
     path = tmp_path / "sim.mcap"
     assert main(["simulate", str(WEDGE), "--steps", "300", "--record", str(path)]) == 0
@@ -104,6 +106,7 @@ def test_simulate_record_opens_in_the_reference_readers(node_reader, tmp_path):
     assert counts[names.state("sim", 6)] == counts[names.proxy_step("sim")] == 300
 
 
+@pytest.mark.process
 def test_a_record_with_a_user_controller_opens_in_the_reference_readers(node_reader, tmp_path):
     """Its "controller" metadata and the source attachment (CRC checked by the stream reader)."""
     path = tmp_path / "byoc.mcap"

@@ -316,6 +316,7 @@ def test_late_drop_never_uses_a_late_packet(tmp_path) -> None:
 # --- the cases and the analysis --------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_latency_on_one_followers_in_links_makes_them_all_late(tmp_path) -> None:
     sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 30\n",
                 run={"dt": 0.02, "late": '"drop"'}, steps=100)  # fmt: skip
@@ -337,6 +338,7 @@ def test_latency_on_one_followers_in_links_makes_them_all_late(tmp_path) -> None
     assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (100, 3, True)
 
 
+@pytest.mark.slow
 def test_a_stall_of_500_ms_at_20_ms(tmp_path) -> None:
     sc = _wedge("[[attack.stall]]\nagent = 2\nstep = 40\nms = 500\n",
                 run={"dt": 0.02}, steps=120)  # fmt: skip
@@ -437,6 +439,7 @@ def test_the_runs_last_line_and_its_resolution_warning() -> None:
     assert resolution_warning(sc, 20.0, None) is None  # no stamps: nothing to compare
 
 
+@pytest.mark.slow
 def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> None:
     sc = _wedge("[[attack.latency]]\ntargets = [3]\nms = 30\n", run={"dt": 0.02}, steps=40)
     record_realtime(sc, tmp_path / "r.mcap")
@@ -450,6 +453,7 @@ def test_analyze_draws_the_latency_and_the_loss_timeline(tmp_path, capsys) -> No
     assert not (tmp_path / "lock" / "latency.png").exists()  # lockstep has no clock
 
 
+@pytest.mark.slow
 def test_check_run_uses_the_networks_own_loss_and_bursts(tmp_path, capsys) -> None:
     src = tmp_path / "s.toml"
     src.write_text(PAIR.format(late="drop", ms=70))

@@ -28,8 +28,9 @@ import threading
 import time
 from pathlib import Path
 
+from testudo.frontend.errors import UsageError
 from testudo.logformat import names
-from testudo.model.errors import HostsError, MessageError, UsageError
+from testudo.model.errors import HostsError, MessageError
 from testudo.model.hosts_config import Link
 from testudo.model.messages import Cut, Event, HostCommand, LinkRate, decode
 from testudo.model.scenario import Scenario

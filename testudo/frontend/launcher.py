@@ -43,11 +43,12 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.plugin_attack import proxy_problem
 from testudo.agents.precision import precision_horizon
 from testudo.frontend import hosts_run
+from testudo.frontend.errors import UsageError
 from testudo.frontend.realtime_summary import resolution_warning, summary_line
 from testudo.frontend.run_summary import counts_from_record, counts_from_tally
 from testudo.logformat import names
 from testudo.logformat.mcap_log import next_segment
-from testudo.model.errors import EndpointError, MessageError, RunFileError, UsageError
+from testudo.model.errors import EndpointError, MessageError, RunFileError
 from testudo.model.messages import (
     Event,
     ProxyStep,

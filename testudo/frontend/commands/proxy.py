@@ -6,7 +6,8 @@ from pathlib import Path
 
 from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, processes_flag, run_role
-from testudo.model.errors import ScenarioError, UsageError
+from testudo.frontend.errors import UsageError
+from testudo.model.errors import ScenarioError
 from testudo.network.proxy import Proxy
 from testudo.network.proxy_realtime import RealtimeProxy
 
