@@ -13,12 +13,14 @@ timed wait is the length of a SIGSTOP itself.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import psutil
@@ -62,6 +64,8 @@ WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS = 60
 STALL_STEPS = 25  # a 500 ms stall at a 20 ms period: the ticks in [t_k, t_k + 500 ms)
 SLACK_STEPS = 15  # what a loaded host may add to a stall (a late wake-up, the catch-up)
+STALL_RUN = STEPS + 60  # steps of a stall test: room for a stall that lands late
+PERIOD_MS = 20
 
 
 def wedge_text(extra: str = "", *, late: str = "drop") -> str:
@@ -245,24 +249,26 @@ def _longest_miss(rec, agent: int) -> tuple[int, int]:
     return first, length
 
 
-def _stall_checks(rec, t, stalled: int, *, near: int = STALL_STEPS) -> None:
-    """The stalled process missed about `near` steps in one run (a loaded host may add to
-    it, never take from it), the others ran on, and its packets went missing meanwhile."""
+def _stall_checks(rec, t, stalled: int, *, low: int = STALL_STEPS,
+                  high: int = STALL_STEPS + SLACK_STEPS) -> None:  # fmt: skip
+    """The stalled process missed between `low` and `high` steps in one run (a loaded host
+    may add to a stall, never take from it), the others ran on, and its packets went missing
+    meanwhile."""
     per = {a["agent"]: a for a in t["per_agent"]}
     _, run = _longest_miss(rec, stalled)
-    assert near <= run <= near + SLACK_STEPS, per[stalled]
+    assert low <= run <= high, (low, run, high, per[stalled])
     for a, row in per.items():
-        assert row["steps_recorded"] == STEPS + 20  # every step of every agent
+        assert row["steps_recorded"] == STALL_RUN  # every step of every agent
         if a != stalled:
-            assert _longest_miss(rec, a)[1] < near // 2, row  # not frozen with it
+            assert _longest_miss(rec, a)[1] < low // 2, row  # not frozen with it
     for link in t["per_link"]:
         if link["sender"] == stalled:  # missing over the stall (and late on a busy host)
-            assert link["missing"] >= near, link
+            assert link["missing"] >= low, link
 
 
 def test_a_file_stall_of_500_ms_at_20_ms(tmp_path) -> None:
     path = wedge_file(tmp_path, "[[attack.stall]]\nagent = 2\nstep = 15\nms = 500\n")
-    proc, run_id = start(tmp_path, path, steps=STEPS + 20)
+    proc, run_id = start(tmp_path, path, steps=STALL_RUN)
     done(proc, run_id)
     rec, t = checked(tmp_path, path)
     _stall_checks(rec, t, 2)
@@ -298,11 +304,15 @@ class Watch:
         self.session.close()
 
 
-def _agent_pid(run_id: str, agent: int) -> int:
-    for p in psutil.process_iter(["cmdline"]):
-        cmd = p.info["cmdline"] or []
-        if "agent" in cmd and run_id in cmd and cmd[cmd.index("--ids") + 1] == str(agent):
-            return p.pid
+def _agent_pid(run_id: str, agent: int, timeout: float = 60.0) -> int:
+    """The pid of agent's process, once it is up (psutil's scan: slow on a loaded host)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for p in psutil.process_iter(["cmdline"]):
+            cmd = p.info["cmdline"] or []
+            if "agent" in cmd and run_id in cmd and cmd[cmd.index("--ids") + 1] == str(agent):
+                return p.pid
+        threading.Event().wait(0.1)  # a retry's back-off: its process is not started yet
     raise AssertionError(f"no process of agent {agent}")
 
 
@@ -311,15 +321,24 @@ def test_a_stall_by_sigstop_or_a_live_command(tmp_path, how: str) -> None:
     """500 ms frozen at 20 ms: a real SIGSTOP / SIGCONT, or the live Stall command."""
     path = wedge_file(tmp_path)
     port = free_port()
-    proc, run_id = start(tmp_path, path, steps=STEPS + 20, port=port)
+    proc, run_id = start(tmp_path, path, steps=STALL_RUN, port=port)
     watch = Watch(port, run_id)
+    low, high = STALL_STEPS, STALL_STEPS + SLACK_STEPS
     try:
+        pid = _agent_pid(run_id, 2) if how == "sigstop" else None  # found before step 15
         assert watch.reached.wait(120), "the run did not reach step 15"
-        if how == "sigstop":
-            pid = _agent_pid(run_id, 2)
+        if pid is not None:
+            before = time.monotonic()
             os.kill(pid, signal.SIGSTOP)
+            stopped = time.monotonic()  # stopped by now, and until `going` at least
             threading.Event().wait(0.5)  # the stall itself, not a synchronisation
+            going = time.monotonic()
             os.kill(pid, signal.SIGCONT)
+            after = time.monotonic()
+            # as long as it was stopped (a loaded host oversleeps): from inside a period, at
+            # least the ticks wholly in it are missed
+            low = math.floor((going - stopped) * 1e3 / PERIOD_MS) - 1
+            high = math.ceil((after - before) * 1e3 / PERIOD_MS) + 1 + SLACK_STEPS
         else:
             watch.session.put(names.attack_control(run_id), encode(Stall(2, 500.0)))
             assert watch.got_applied.wait(60)
@@ -328,8 +347,7 @@ def test_a_stall_by_sigstop_or_a_live_command(tmp_path, how: str) -> None:
     finally:
         watch.close()
     rec, t = checked(tmp_path, path)
-    # a SIGSTOP lands inside a period: at least the ticks wholly in its 500 ms are missed
-    _stall_checks(rec, t, 2, near=STALL_STEPS - 1 if how == "sigstop" else STALL_STEPS)
+    _stall_checks(rec, t, 2, low=low, high=high)
     if how == "live":
         assert any(isinstance(m, Applied) for m in rec.other["agent/2/applied"])
 
