@@ -73,6 +73,11 @@ UNSUPPORTED = (
     # design --attacks: the exact second moments cover chains per receiver only
     r"--attacks: .* has no Bernoulli attack \(attack\.probability = 0\) and no",
     r"--attacks: the exact attacked growth covers 'predict' compensation and receiver-scope",
+    # check --worst-case: bursts of at most d on the built-in loop, within the exact sizes
+    r"--worst-case: .*: the worst case is unbounded: ",
+    r"--worst-case: .*: the worst case covers the built-in loop under bursts of at most d",
+    r"--worst-case: .*: too large for the worst case: \d+ modes \(limit \d+\) and \d+ states",
+    r"--worst-case: .*: no steady-state Kalman gain",
 )
 
 
@@ -109,6 +114,11 @@ def commands_answer(path: str, *, steps: int | None = None, robust: bool = True)
     sc = load_scenario(path).with_overrides(steps=steps)
     got = assert_answer(["check", path, "--json"])
     assert got is None or got["scenario"] == sc.name
+    got = assert_answer(["check", path, "--json", "--worst-case", "--cycle-length", "4"])
+    if got is not None:
+        wc = got["worst_case"]
+        assert wc["rho_up"] >= wc["rho_low"] >= 0 and wc["cycle_length_max"] <= 4
+        assert wc["kind"] in ("stable", "broken", "undecided")
     assert_answer(["design", path, "--json"])
     if robust:  # minutes on a large fleet (formation-wedge: over 10), a second on these
         assert_answer(["design", path, "--json", "--attacks"])

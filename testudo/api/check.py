@@ -42,6 +42,7 @@ def check(
     *,
     run: str | Path | None = None,
     worst_case: bool = False,
+    cycle_length: int = CYCLE_LENGTH,
 ) -> CheckReport:
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
@@ -58,10 +59,12 @@ def check(
     nominal, closed-form true and measured false-alarm rates.
     With `run` (a recorded RUN.mcap of this scenario), also `network`: Theorem 1 and the attack
     rates with the loss rate and the bursts that run's network really gave. With
-    `worst_case`, also `worst_case`: testudo.worst_case(scenario).to_dict().
+    `worst_case`, also `worst_case`: testudo.worst_case(scenario, cycle_length=...).to_dict().
     """
     sc = as_scenario(scenario)
-    worst = _worst_case(sc) if worst_case else None
+    if cycle_length < 1:
+        raise ArgumentError(f"cycle_length: must be at least 1, got {cycle_length}")
+    worst = _worst_case(sc, cycle_length) if worst_case else None
     network = None if run is None else measured_network(read_run(run))
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the attack?

@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from testudo.agents import attack_theory
-from testudo.agents.worst_case import WorstCaseError, write_witness
+from testudo.agents.worst_case import CYCLE_LENGTH, WorstCaseError, write_witness
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
@@ -30,7 +30,7 @@ def _cplx(zs: np.ndarray) -> str:
 
 def check(
     scenario: ScenarioArg, /, *, json: bool = False, run: Path | None = None,
-    worst_case: bool = False, write_attack: Path | None = None,
+    worst_case: bool = False, write_attack: Path | None = None, cycle_length: int = CYCLE_LENGTH,
 ) -> int:  # fmt: skip
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
@@ -56,9 +56,14 @@ def check(
         write_attack: with the worst case, write its witness to this TOML file: the scenario
             with an [[attack.schedule]] in place of its random attack (JSON key
             worst_case.written).
+        cycle_length: with the worst case, the longest periodic schedule its lower bound
+            searches (L; JSON key worst_case.cycle_length_max: the length searched in full).
     """
     with as_flags():
-        report = check_scenario(scenario, run=run, worst_case=worst_case or bool(write_attack))
+        report = check_scenario(
+            scenario, run=run, worst_case=worst_case or bool(write_attack),
+            cycle_length=cycle_length,
+        )  # fmt: skip
         if write_attack is not None and report.worst_case is not None:
             try:
                 write_witness(report.scenario, report.worst_case, write_attack)
