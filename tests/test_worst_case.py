@@ -263,3 +263,13 @@ def test_a_schedule_beyond_the_bound_is_refused_at_load():
     s0, s1 = ok.attack.schedule
     assert [s0.active(k) for k in range(7)] == [True, True, True, False, False, True, True]
     assert [s1.active(k) for k in range(6)] == [True, False, True, True, False, False]
+
+
+def test_where_rho_up_is_below_one_every_monte_carlo_run_stays_bounded():
+    sc = small(2, 3, gains=(0.5, 1.0))
+    wc = worst_case(sc, cycle_length=8)
+    assert wc.kind == "stable" and wc.rho_up < 1
+    floor = exact_floor(sc, settle=False).floor
+    ms = testudo.simulate(sc, runs=40, steps=600, frame="leader").ms
+    assert np.isfinite(ms).all()
+    assert ms[:, 300:].max() < 50 * floor  # every run, not the mean: a noise floor, no growth
