@@ -40,7 +40,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -59,7 +58,7 @@ from testudo.agents.exact_floor import (
 from testudo.agents.mjls import lyapunov
 from testudo.agents.theory import check_theorem1, spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
-from testudo.model.scenario import Scenario, parse_scenario
+from testudo.model.scenario import Scenario
 
 CYCLE_LENGTH = 12  # L: the longest closed walk the lower bound searches
 MAX_ENTRIES = 10_000_000  # matrix entries of the open prefixes one level may hold (80 MB)
@@ -124,6 +123,36 @@ class BlockBounds:
 
 
 @dataclasses.dataclass(frozen=True)
+class WorstFloor:
+    """The worst E||z_i - z_0 - f_i||^2 at step `horizon` (the mean over followers).
+
+    Attributes:
+        horizon: T.
+        ms_error: the worst found (exact with method "exact").
+        method: "exact" (every admissible schedule) or "beam B" (B candidates per node).
+        schedule: (unit, attacked steps in 0..T-1) per unit attacked at least once.
+        random_ms_error: the random attacker's exact E||e||^2 at T (None where the exact
+            floor does not apply).
+    """
+
+    horizon: int
+    ms_error: float
+    method: str
+    schedule: tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]
+    random_ms_error: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The `floor` object of the worst case's JSON."""
+        return {
+            "horizon": self.horizon,
+            "ms_error": self.ms_error,
+            "method": self.method,
+            "schedule": [{"unit": list(u), "steps": list(s)} for u, s in self.schedule],
+            "random_ms_error": self.random_ms_error,
+        }
+
+
+@dataclasses.dataclass(frozen=True)
 class WorstCase:
     """The worst admissible attack's growth of the noise-free loop (module docstring).
 
@@ -142,6 +171,7 @@ class WorstCase:
             (sqrt of the MJLS's E||x||^2 factor), None where the exact method does not apply.
         theorem1: Theorem 1's verdict (schur, rho_closed_loop, rho_observer).
         note: what limited a bound (a missing solver, a size), or "".
+        floor: the finite-horizon worst with noise (agents/worst_floor.py), when computed.
     """
 
     rho_low: float
@@ -158,11 +188,13 @@ class WorstCase:
     bernoulli_growth: float | None
     theorem1: dict[str, Any]
     note: str = ""
+    floor: WorstFloor | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The `worst_case` object of `testudo check --worst-case --json`."""
         out = dataclasses.asdict(self)
         out["witness"] = self.witness.to_dict()
+        out["floor"] = None if self.floor is None else self.floor.to_dict()
         return out
 
 
@@ -439,40 +471,3 @@ def worst_case(
         },
         note="; ".join(notes),
     )
-
-
-def witness_scenario(scenario: Scenario, witness: Witness, *, name: str | None = None) -> Scenario:
-    """`scenario` with its random attack replaced by the witness: one [[attack.schedule]]
-    per attacked receiver, from step 0, for ever (its bursts are within d: the load checks).
-
-    Raises:
-        WorstCaseError: for a link-scope witness ([[attack.schedule]] names receivers).
-    """
-    if witness.scope != "receiver":
-        raise WorstCaseError(
-            "write_attack: a link-scope witness cannot be written: [[attack.schedule]] names "
-            "receivers (agents)"
-        )
-    rows = [{"agents": [u[0]], "period": witness.period, "steps": list(steps)}
-            for u, steps in witness.attacked]  # fmt: skip
-    return scenario.replace(
-        name=name or f"{scenario.name}-worst-case",
-        attack={"probability": 0.0, "schedule": rows},
-    )
-
-
-def write_witness(scenario: Scenario, result: WorstCase, out_path: str | Path) -> Scenario:
-    """Write the witness of `result` as a scenario file (a header says what it is) and
-    return it reloaded."""
-    out = Path(out_path)
-    sc = witness_scenario(scenario, result.witness, name=out.stem)
-    header = (
-        f"# Written by `testudo check --worst-case --write-attack` from {scenario.path} "
-        f"({scenario.name}):\n# the admissible schedule (bursts of at most {result.max_burst}) "
-        f"whose growth is rho_low = {result.rho_low:.6g} per step,\n# period "
-        f"{result.witness.period}, in place of the random attack (probability = 0).\n"
-    )
-    text = header + sc.to_toml()
-    reloaded = parse_scenario(text, str(out))
-    out.write_text(text, encoding="utf-8")
-    return reloaded

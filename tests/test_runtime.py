@@ -21,7 +21,8 @@ import pytest
 from mcap.reader import make_reader
 
 from testudo.agents.dos import AttackModel
-from testudo.agents.worst_case import Witness, witness_scenario
+from testudo.agents.witness import witness_scenario
+from testudo.agents.worst_case import Witness
 from testudo.analysis.reader import read_run
 from testudo.frontend.commands.router import router
 from testudo.logformat import names

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 import testudo
+from testudo.agents import exact_floor as exact_floor_module
 from testudo.agents import path_complete
+from testudo.agents import worst_floor as worst_floor_module
 from testudo.agents.exact_floor import attack_units, closure_system, exact_floor
 from testudo.agents.theory import check_theorem1, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
@@ -22,6 +24,7 @@ from testudo.agents.worst_case import (
     support_scenario,
     worst_case,
 )
+from testudo.agents.worst_floor import worst_floor
 from testudo.frontend.cli import main
 
 SEED = 3  # the random switched systems of the certificate's test
@@ -273,3 +276,45 @@ def test_where_rho_up_is_below_one_every_monte_carlo_run_stays_bounded():
     ms = testudo.simulate(sc, runs=40, steps=600, frame="leader").ms
     assert np.isfinite(ms).all()
     assert ms[:, 300:].max() < 50 * floor  # every run, not the mean: a noise floor, no growth
+
+
+@pytest.mark.parametrize(("d", "comp", "T"), [(1, "predict", 8), (2, "hold", 7), (1, "none", 8)])
+def test_the_finite_horizon_worst_equals_every_schedule_enumerated(d, comp, T):
+    sc = small(2, d, comp=comp, a=1.2 if comp != "none" else 0.9, gains=BROKEN)
+    got = worst_floor(sc, T, beam=10**6)
+    assert got.method == "exact"
+    sup = support_scenario(sc)
+    every = tuple(range(1, sup.n_followers + 1))
+    fam = exact_floor_module.ClosureFamily.of(sup, every)
+    _, _, layout, s = exact_floor_module._closure_layout(sup, every)
+    x0 = exact_floor_module.initial_state(sup, layout, s)
+    e = np.concatenate([np.arange(s)[sl] for sl in fam.e_index.values()])
+    systems = [fam.at(K) for K in worst_floor_module.gains(sup, T)]
+    units = attack_units(sup)
+    per = []  # every binary sequence of length T with runs <= d, from counters at 0
+    for bits in itertools.product((0, 1), repeat=T):
+        r, runs = 0, []
+        for b in bits:
+            r = r + 1 if b else 0
+            runs.append(r)
+        if max(runs) <= d:
+            per.append(runs)
+    best, where = 0.0, None
+    for combo in itertools.product(per, repeat=len(units)):
+        S, q = np.outer(x0, x0), x0
+        for k, step in enumerate(systems):
+            m = np.ravel_multi_index([c[k] for c in combo], [d + 1] * len(units))
+            M, c, W = step.M[m], step.c[m], step.W[m]
+            Mq = M @ q
+            S = M @ S @ M.T + np.outer(Mq, c) + np.outer(c, Mq) + np.outer(c, c) + W
+            q = Mq + c
+        value = float(np.trace(S[np.ix_(e, e)])) / sup.n_followers
+        if value > best:
+            best, where = value, combo
+    assert got.ms_error == pytest.approx(best, rel=1e-10)
+    want = {
+        (u.edges[0][0],): tuple(t for t, r in enumerate(w) if r)
+        for u, w in zip(units, where, strict=True)
+    }
+    assert dict(got.schedule) == {k: v for k, v in want.items() if v}
+    assert got.random_ms_error is not None and got.random_ms_error <= got.ms_error

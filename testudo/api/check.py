@@ -26,6 +26,7 @@ from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
 from testudo.agents.worst_case import CYCLE_LENGTH, WorstCase, WorstCaseError
 from testudo.agents.worst_case import worst_case as worst_case_bounds
+from testudo.agents.worst_floor import FLOOR_HORIZON, worst_floor
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
@@ -134,8 +135,11 @@ def worst_case(scenario: Scenario | str | Path, *, cycle_length: int = CYCLE_LEN
 
 
 def _worst_case(sc: Scenario, cycle_length: int = CYCLE_LENGTH) -> WorstCase:
+    """The bounds, and the finite-horizon worst with noise at min(run.steps, FLOOR_HORIZON)."""
     try:
-        return worst_case_bounds(sc, cycle_length=cycle_length)
+        wc = worst_case_bounds(sc, cycle_length=cycle_length)
+        floor = worst_floor(sc, min(sc.run.steps, FLOOR_HORIZON))
+        return dataclasses.replace(wc, floor=floor)
     except WorstCaseError as exc:
         raise ArgumentError(f"worst_case: {sc.path}: {exc}") from None
 

@@ -10,7 +10,8 @@ from rich.console import Console
 from rich.table import Table
 
 from testudo.agents import attack_theory
-from testudo.agents.worst_case import CYCLE_LENGTH, WorstCaseError, write_witness
+from testudo.agents.witness import write_witness
+from testudo.agents.worst_case import CYCLE_LENGTH, WorstCaseError
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
@@ -179,6 +180,13 @@ def worst_case_lines(w: dict) -> list[str]:
         f"{th['rho_closed_loop']:.6g}, rho(A - K C_bar A) = {th['rho_observer']:.6g}); the "
         f"random attacker: {random}",
     ]
+    f = w["floor"]
+    if f is not None:
+        rnd = "-" if f["random_ms_error"] is None else f"{f['random_ms_error']:.6g}"
+        lines.append(
+            f"  with noise, E||z_i - z_0 - f_i||^2 at step {f['horizon']}: worst schedule "
+            f"{f['ms_error']:.6g} ({f['method']}), the random attacker {rnd} (exact)"
+        )
     if w["note"]:
         lines.append(f"  note: {w['note']}")
     return lines
