@@ -156,6 +156,8 @@ class AttackProcess:
         self._targeted = np.isin(self.followers, cfg.targets)
         self._windows, self._periodic = cfg.windows, cfg.periodic
         self._schedules = cfg.schedule
+        # per [[attack.schedule]] table ("schedule[i]", a live switch), the receivers it may hit
+        self._schedule_on = [np.ones(len(self.followers), dtype=bool) for _ in cfg.schedule]
         self._rcv = self.links.receiver - 1  # each edge's receiver among the followers
         # In-edges per follower as a padded table; the pad points at an always-False slot.
         per = [list(range(self.links.into(r).start, self.links.into(r).stop)) for r in
@@ -199,9 +201,9 @@ class AttackProcess:
         for p in self._periodic:
             if step >= p.phase and (step - p.phase) % p.period < p.length:
                 on[[a - 1 for a in p.agents]] = True
-        for s in self._schedules:
+        for s, allowed in zip(self._schedules, self._schedule_on, strict=True):
             if s.active(step):
-                on[[a - 1 for a in s.agents]] = True
+                on[[a - 1 for a in s.agents if allowed[a - 1]]] = True
         return on
 
     def step(
@@ -292,6 +294,8 @@ class AttackProcess:
             self.mode = dict.fromkeys(self.mode, "auto")
         elif isinstance(command, Enable):
             self.enabled = True
+        elif isinstance(command, SwitchModel) and command.model in self.schedule_names():
+            self._switch_schedule(command)
         elif isinstance(command, SwitchModel):
             i = self._model_index(command.model)
             if command.target is None:
@@ -319,11 +323,25 @@ class AttackProcess:
         self._masks = self._mode_masks()
         return command
 
+    def schedule_names(self) -> tuple[str, ...]:
+        """The live names of the [[attack.schedule]] tables: schedule[0], schedule[1], ..."""
+        return tuple(f"schedule[{i}]" for i in range(len(self._schedules)))
+
+    def _switch_schedule(self, command: SwitchModel) -> None:
+        i = self.schedule_names().index(command.model)
+        if command.target is None:
+            self._schedule_on[i][:] = command.on
+        elif command.target not in self._schedules[i].agents:
+            raise CommandError(f"target: {command.model} does not reach agent {command.target}")
+        else:
+            self._schedule_on[i][command.target - 1] = command.on
+
     def _model_index(self, name: str) -> int:
         for i, m in enumerate(self.models):
             if m.name == name:
                 return i
-        known = ", ".join([m.name for m in self.models] + list(self._deception_names))
+        known = ", ".join([m.name for m in self.models] + list(self._deception_names)
+                          + list(self.schedule_names()))  # fmt: skip
         known = known or "none in this scenario"
         raise CommandError(f"model: {name!r} is not a fault model of the scenario ({known})")
 

@@ -16,6 +16,7 @@ import testudo
 from testudo.agents import exact_floor as exact_floor_module
 from testudo.agents import path_complete
 from testudo.agents import worst_floor as worst_floor_module
+from testudo.agents.dos import AttackModel
 from testudo.agents.exact_floor import attack_units, closure_system, exact_floor
 from testudo.agents.theory import check_theorem1, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
@@ -26,6 +27,8 @@ from testudo.agents.worst_case import (
 )
 from testudo.agents.worst_floor import worst_floor
 from testudo.frontend.cli import main
+from testudo.model.errors import CommandError
+from testudo.model.messages import SwitchModel
 
 SEED = 3  # the random switched systems of the certificate's test
 
@@ -318,3 +321,19 @@ def test_the_finite_horizon_worst_equals_every_schedule_enumerated(d, comp, T):
     }
     assert dict(got.schedule) == {k: v for k, v in want.items() if v}
     assert got.random_ms_error is not None and got.random_ms_error <= got.ms_error
+
+
+def test_a_schedule_is_switched_live_like_a_model():
+    sc = small(2, 2).replace(
+        attack={"probability": 0.0, "schedule": [{"agents": [1, 2], "period": 3, "steps": [1]}]}
+    )
+    model = AttackModel(sc)
+    assert [model.decide(k).attacked for k in range(3)] == [(), (1, 2), ()]
+    model.apply(SwitchModel(model="schedule[0]", on=False, target=2))
+    assert [model.decide(k).attacked for k in range(3, 6)] == [(), (1,), ()]
+    assert model.decide(6).droppers(0) == []  # edge 0 -> 1 at a step off the pattern
+    assert model.decide(7).droppers(0) == ["schedule"]  # the record's name for its drops
+    model.apply(SwitchModel(model="schedule[0]", on=False))
+    assert [model.decide(k).attacked for k in range(8, 11)] == [(), (), ()]
+    with pytest.raises(CommandError, match=r"target: schedule\[0\] does not reach agent 3"):
+        model.apply(SwitchModel(model="schedule[0]", on=True, target=3))
