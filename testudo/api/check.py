@@ -27,6 +27,7 @@ from testudo.agents.robust_design import design_attack_aware, write_robust
 from testudo.agents.theory import attacked_growth, check_theorem1
 from testudo.agents.worst_case import CYCLE_LENGTH, WorstCase, WorstCaseError
 from testudo.agents.worst_case import worst_case as worst_case_bounds
+from testudo.agents.worst_floor import FLOOR_HORIZON, worst_floor
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
@@ -45,6 +46,7 @@ def check(
     *,
     run: str | Path | None = None,
     worst_case: bool = False,
+    cycle_length: int = CYCLE_LENGTH,
 ) -> CheckReport:
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
 
@@ -61,10 +63,12 @@ def check(
     nominal, closed-form true and measured false-alarm rates.
     With `run` (a recorded RUN.mcap of this scenario), also `network`: Theorem 1 and the attack
     rates with the loss rate and the bursts that run's network really gave. With
-    `worst_case`, also `worst_case`: testudo.worst_case(scenario).to_dict().
+    `worst_case`, also `worst_case`: testudo.worst_case(scenario, cycle_length=...).to_dict().
     """
     sc = as_scenario(scenario)
-    worst = _worst_case(sc) if worst_case else None
+    if cycle_length < 1:
+        raise ArgumentError(f"cycle_length: must be at least 1, got {cycle_length}")
+    worst = _worst_case(sc, cycle_length) if worst_case else None
     network = None if run is None else measured_network(read_run(run))
     res = check_theorem1(sc)
     # Beyond Theorem 1: does the loop stay mean-square stable under the attack?
@@ -136,8 +140,11 @@ def worst_case(scenario: Scenario | str | Path, *, cycle_length: int = CYCLE_LEN
 
 
 def _worst_case(sc: Scenario, cycle_length: int = CYCLE_LENGTH) -> WorstCase:
+    """The bounds, and the finite-horizon worst with noise at min(run.steps, FLOOR_HORIZON)."""
     try:
-        return worst_case_bounds(sc, cycle_length=cycle_length)
+        wc = worst_case_bounds(sc, cycle_length=cycle_length)
+        floor = worst_floor(sc, min(sc.run.steps, FLOOR_HORIZON))
+        return dataclasses.replace(wc, floor=floor)
     except WorstCaseError as exc:
         raise ArgumentError(f"worst_case: {sc.path}: {exc}") from None
 
