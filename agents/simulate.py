@@ -96,10 +96,14 @@ def run_once(
     links = Links.of(scenario)
     buf = TrajectoryBuffer(T, n_agents, dyn.n, dyn.m)
     transit: Transit[Packet] = Transit(links)
-    truth = attack.plugins is not None and attack.plugins.sees_truth
+    plugins = attack.plugins  # users' attackers may see the packets and the true states
     for k in range(T):
         packets = {c.id: c.sense() for c in cores}
-        decision = attack.decide(k, packets, np.array([c.x for c in cores]) if truth else None)
+        if plugins is None:
+            decision = attack.decide(k)
+        else:
+            truth = np.array([c.x for c in cores]) if plugins.sees_truth else None
+            decision = attack.decide(k, packets, truth)
         boxes = tuple(transit.inbox(c.id, packets, decision, _step_of) for c in cores[1:])
         records = [cores[0].act()]
         for c, b in zip(cores[1:], boxes, strict=True):

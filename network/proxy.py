@@ -374,8 +374,11 @@ class Proxy:
         while self._next_decision <= k and self._failed is None:
             j = self._next_decision
             self._apply_commands(j)
+            seen = packets if j == k and self.model.plugins is not None else None
             try:
-                self._decisions[j] = self.model.decide(j, packets if j == k else None)
+                self._decisions[j] = (
+                    self.model.decide(j) if seen is None else self.model.decide(j, seen)
+                )
             except AttackerError as exc:
                 self._failed = (j, exc)
                 break
