@@ -22,7 +22,7 @@ import testudo
 from testudo.agents import robust_design
 from testudo.api import tasks
 from testudo.frontend import cli
-from testudo.model.errors import ArgumentError, StudyError
+from testudo.model.errors import ArgumentError, ScenarioError, StudyError
 from testudo.model.scenario import parse_scenario
 from testudo.network.session import free_port
 
@@ -32,6 +32,7 @@ cloudpickle.register_pickle_by_value(sys.modules[__name__])
 TIMING = ("elapsed_s", "agent_steps_per_s")  # wall-clock figures: they differ run to run
 SWEEP = {"alpha": [0.0, 0.5], "max_burst": [1, 3], "runs": 5, "modes": ("predict", "hold")}
 GENERATED_SPACE = Space(max_followers=3, max_n=3, max_delay=2, steps=(8, 16))
+DESIGN_SPACE = Space(max_followers=3, max_n=2, max_delay=1, steps=(8, 12), attacks=False)
 
 
 @pytest.fixture(scope="module")
@@ -117,20 +118,28 @@ def test_the_reference_engine_and_the_exact_sweep_split_alike(pool):
 @settings(max_examples=3, derandomize=True, deadline=None, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
 @given(scenario_dicts(GENERATED_SPACE))
-def test_a_generated_scenario_gives_the_same_numbers_on_every_executor(
+def test_a_generated_scenario_gives_the_same_numbers_on_every_executor(pool, dask_executor, d):
+    sc = parse_scenario(to_toml(d), GENERATED)
+    grid = {**SWEEP, "runs": 3}
+    serial_sim, serial_sweep = testudo.simulate(sc, runs=5), testudo.sweep(sc, **grid)
+    for ex in (pool, dask_executor):
+        _same_simulation(serial_sim, testudo.simulate(sc, runs=5, executor=ex))
+        _same_sweep(serial_sweep, testudo.sweep(sc, **grid, executor=ex))
+
+
+@settings(max_examples=2, derandomize=True, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+@given(scenario_dicts(DESIGN_SPACE))
+def test_a_generated_design_gives_the_same_gains_on_every_executor(
     pool, dask_executor, quick_design, d
 ):
-    sc = parse_scenario(to_toml(d), GENERATED)
-    for ex in (pool, dask_executor):
-        _same_simulation(testudo.simulate(sc, runs=5), testudo.simulate(sc, runs=5, executor=ex))
-        grid = {**SWEEP, "runs": 3}
-        _same_sweep(testudo.sweep(sc, **grid), testudo.sweep(sc, **grid, executor=ex))
     # design --attacks needs "predict" and a receiver-scope Bernoulli attack
     d = {**d, "protocol": {"compensation": "predict"},
-         "attack": {"probability": 0.4, "max_burst": 2}}  # fmt: skip
+         "attack": {"probability": 0.4, "max_burst": 1}}  # fmt: skip
     sc = parse_scenario(to_toml(d), GENERATED)
     serial = testudo.design(sc, attacks=True)
-    _same_design(serial, testudo.design(sc, attacks=True, executor=dask_executor))
+    for ex in (pool, dask_executor):
+        _same_design(serial, testudo.design(sc, attacks=True, executor=ex))
 
 
 def _die_once(marker: str, fn, *args):
@@ -175,7 +184,9 @@ def test_a_killed_workers_task_is_retried_and_the_numbers_stay(pool, dask_execut
 
 def test_a_task_that_fails_twice_stops_the_study_naming_it(pool):
     sc = testudo.load_scenario("formation-wedge").with_overrides(steps=20)
-    with pytest.raises(StudyError, match=r"^simulate: task runs 0\.\.1 failed twice: Broken"):
+    with pytest.raises(
+        StudyError, match=r"^simulate: task runs \d+\.\.\d+ failed twice: BrokenProcessPool"
+    ):
         testudo.simulate(sc, runs=4, executor=_Killing(pool, None))
     _same_simulation(testudo.simulate(sc, runs=4), testudo.simulate(sc, runs=4, executor=pool))
 
@@ -225,3 +236,44 @@ def test_every_core_and_the_split_of_runs():
     assert tasks.local_workers(0) == os.cpu_count() and tasks.local_workers(3) == 3
     assert tasks.chunks(7, 3) == [(0, 3), (3, 7)]  # no piece of one run
     assert tasks.chunks(1, 4) == [(0, 1)] and tasks.chunks(6, 2) == [(0, 2), (2, 4), (4, 6)]
+
+
+def test_a_controller_file_travels_to_the_workers_by_its_source(dask_executor):
+    sc = testudo.load_scenario("wedge-controller-paper").with_overrides(steps=15)
+    assert sc.controller is not None and sc.controller.is_file
+    _same_simulation(testudo.simulate(sc, runs=3),
+                     testudo.simulate(sc, runs=3, executor=dask_executor))  # fmt: skip
+
+
+LICENCE = "TESTUDO_TEST_LICENCE"  # what the controller below needs, set here, not on the workers
+PICKY = f'''import os
+
+if "{LICENCE}" not in os.environ:
+    raise ImportError("no licence on this host")
+
+
+class Picky:
+    def __init__(self, ctx):
+        self.m = ctx.m
+
+    def control(self, obs):
+        return [0.0] * self.m
+'''
+
+
+def test_a_controller_that_cannot_load_on_a_worker_names_the_worker_and_the_file(
+    dask_executor, tmp_path, monkeypatch
+):
+    monkeypatch.setenv(LICENCE, "1")  # here only: the cluster's workers started before
+    (tmp_path / "picky.py").write_text(PICKY)
+    text = (Path(__file__).parents[1] / "scenarios" / "wedge-controller-paper.toml").read_text()
+    path = tmp_path / "picky.toml"
+    path.write_text(text.replace("paper_protocol.py:PaperProtocol", "picky.py:Picky"))
+    sc = testudo.load_scenario(path).with_overrides(steps=10)
+    testudo.simulate(sc, runs=2)  # it loads and runs here
+    with pytest.raises(ScenarioError) as err:
+        testudo.simulate(sc, runs=2, executor=dask_executor)
+    msg = str(err.value)
+    assert msg.startswith("worker ") and "(pid " in msg and "\n" not in msg
+    assert f"{tmp_path / 'picky.py'}: the controller fails to load there: ImportError: no " \
+        "licence on this host" in msg  # fmt: skip

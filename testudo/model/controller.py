@@ -194,21 +194,35 @@ class ControllerSpec:
         return (spec_from_source, where)
 
 
+class _Unloadable:
+    """Stands for a controller whose file fails to load in this process (a worker): building
+    it raises that one line, so the task fails with it rather than the unpickling (which an
+    executor may not report)."""
+
+    said = ""
+
+    def __init__(self, ctx: Any, **params: Any) -> None:
+        raise ScenarioError(self.said)
+
+    def control(self, obs: Any) -> Any:
+        raise ScenarioError(self.said)
+
+
 def spec_from_source(
     file: str, ref: str, qualname: str, params: tuple, source: str, source_name: str
 ) -> ControllerSpec:
     """A ControllerSpec sent to another process, its file's module run again from `source`;
-    a failure is one ScenarioError line naming this worker (host and pid) and the file."""
+    where that fails, the controller raises one ScenarioError line naming this worker (host
+    and pid) and the file when it is built."""
     try:
         module = _module_from_source(Path(file), source)
         cls = module
         for part in qualname.split("."):
             cls = getattr(cls, part)
     except Exception as exc:
-        raise ScenarioError(
-            f"worker {socket.gethostname()} (pid {os.getpid()}): {file}: the controller fails "
-            f"to load there: {_one_line(exc)}"
-        ) from None
+        said = (f"worker {socket.gethostname()} (pid {os.getpid()}): {file}: the controller "
+                f"fails to load there: {_one_line(exc)}")  # fmt: skip
+        cls = type(qualname.rpartition(".")[2], (_Unloadable,), {"said": said})
     frozen = tuple((k, _frozen(v)) for k, v in params)
     return ControllerSpec(ref, cls, frozen, source, source_name)  # type: ignore[arg-type]
 
@@ -395,6 +409,8 @@ def build_controller(spec_cls: type, kwargs: Mapping[str, Any], ctx: ControllerC
     """cls(ctx, **params); a failure is one ControllerError line naming class and agent."""
     try:
         return spec_cls(ctx, **kwargs)
+    except ScenarioError:  # a controller file that failed to load here (_Unloadable)
+        raise
     except Exception as exc:
         raise ControllerError(
             f"{spec_cls.__qualname__}: agent {ctx.agent}: __init__ raised {_one_line(exc)}"
