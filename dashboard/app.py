@@ -19,6 +19,7 @@ import viser
 import zenoh
 
 from testudo.dashboard.controls import Controls
+from testudo.dashboard.host_controls import host_controls
 from testudo.dashboard.model_controls import ModelControls
 from testudo.dashboard.plots import LivePlots
 from testudo.dashboard.realtime_controls import RealtimeControls
@@ -96,6 +97,7 @@ class DashboardApp:
         self.server.gui.configure_theme(control_width="large")
         self._attack_pub = reliable_publisher(session, names.attack_control(run_id))
         self._clock_pub = reliable_publisher(session, names.clock_control(run_id))
+        self._hosts_pub = reliable_publisher(session, names.hosts_control(run_id))
         self.status = self.server.gui.add_markdown("starting")
         with self.server.gui.add_folder("Timing"):
             self.timing_panel = self.server.gui.add_markdown(render_timing(self.timing.view()))
@@ -111,6 +113,9 @@ class DashboardApp:
         )
         self.realtime_controls = RealtimeControls(
             self.server.gui, scenario, self._publish(self._attack_pub)
+        )
+        self.host_controls = host_controls(
+            self.server.gui, scenario, self._publish(self._hosts_pub)
         )
         self.follow = self.server.gui.add_checkbox("Follow formation", initial_value=True)
         self.frame = add_frame_control(self.server.gui, scenario)
@@ -182,7 +187,7 @@ class DashboardApp:
 
     def _on_event(self, msg: Event) -> None:
         """Process deaths, restarts and missing agents from the launcher (names.events)."""
-        if msg.event in ("died", "restarted", "missing", "rejoined"):
+        if msg.event in ("died", "restarted", "missing", "rejoined", "partitioned", "reconnected"):
             code = f" (exit {msg.code})" if msg.code is not None else ""
             step = "?" if msg.step is None else msg.step
             self.faults.append(f"- step {step}: {msg.role} {msg.event}{code}")
@@ -302,6 +307,7 @@ class DashboardApp:
         self._token.undeclare()
         self._attack_pub.undeclare()
         self._clock_pub.undeclare()
+        self._hosts_pub.undeclare()
         self.server.stop()
 
     def __enter__(self) -> DashboardApp:

@@ -599,3 +599,24 @@ def test_deception_controls_publish_and_mirror(net):
         assert attack.q.empty()
     feeder.close()
     attack.sub.undeclare()
+
+
+def test_the_partition_button_publishes_a_cut_of_the_chosen_host(net):
+    """A scenario with [[hosts]] gets a Hosts folder; its button sends Cut(host, ms) to the
+    launcher (names.hosts_control), as `testudo attack --partition` does."""
+    _ep, dash, feed = net
+    hosts = ('\n[[hosts]]\nname = "ground"\nagents = [0]\n[[hosts]]\nname = "wing-a"\n'
+             'agents = [1, 2, 3]\n[[hosts]]\nname = "wing-b"\nagents = [4, 5, 6]\n')  # fmt: skip
+    sc = parse_scenario(load_scenario(PAPER).text + hosts, "hosts.toml")
+    got = Commands(feed, names.hosts_control("cut"))
+    with DashboardApp(sc, "cut", dash, port=0) as app:
+        hc = app.host_controls
+        assert hc.host.value == "wing-b" and list(hc.host.options) == ["wing-a", "wing-b"]
+        hc.host.value = "wing-a"
+        hc.ms.value = 250.0
+        for cb in hc.button._impl.update_cb:
+            cb(None)
+        assert got.take(1) == [{"op": "partition", "host": "wing-a", "ms": 250.0}]
+    with DashboardApp(load_scenario(PAPER), "nohosts", dash, port=0) as app:
+        assert app.host_controls is None
+    got.sub.undeclare()
