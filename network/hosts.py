@@ -154,15 +154,22 @@ def build(p: Plan) -> HostNet:
     return net
 
 
+def _add(namespace: str) -> None:
+    """A namespace without IPv6: no link-local address, nothing outside the test subnet."""
+    netns.ip("netns", "add", namespace)
+    netns.ip("netns", "exec", namespace, "sysctl", "-q", "-w", "net.ipv6.conf.all.disable_ipv6=1",
+             "net.ipv6.conf.default.disable_ipv6=1")  # fmt: skip
+
+
 def _make(p: Plan) -> None:
     sw = p.switch
-    netns.ip("netns", "add", sw)
+    _add(sw)
     netns.ip("-n", sw, "link", "set", "lo", "up")
     netns.ip("-n", sw, "link", "add", "br0", "type", "bridge")
     netns.ip("-n", sw, "link", "set", "br0", "up")
     for i in range(len(p.hosts)):
         ns = p.namespace(i)
-        netns.ip("netns", "add", ns)
+        _add(ns)
         netns.ip("-n", sw, "link", "add", f"h{i}", "type", "veth",
                  "peer", "name", HOST_IF, "netns", ns)  # fmt: skip
         netns.ip("-n", sw, "link", "set", f"h{i}", "master", "br0")

@@ -7,6 +7,7 @@ whatever a failing test left (namespaces of this process's runs only).
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import subprocess
 import sys
@@ -177,6 +178,9 @@ def test_the_network_has_one_address_per_host_and_is_gone_after_close(clean):
             got = netns._addresses(p.namespace(i))
             assert ipaddress.IPv4Interface(f"{p.address(i)}/24") in got
             assert all(a.ip.is_loopback or a.ip in p.subnet for a in got)
+        for ns in p.all:  # no IPv6 (no link-local address): only the subnet and loopback
+            links = json.loads(netns.ip("-n", ns, "-j", "addr", "show"))
+            assert {a["family"] for link in links for a in link.get("addr_info", [])} <= {"inet"}
         qdisc = netns.ip("tc", "-n", p.switch, "qdisc", "show", "dev", "h1")
         assert "tbf" in qdisc and "rate 500Kbit" in qdisc
         assert net.exec_prefix(1) == ["ip", "netns", "exec", p.namespace(1)]

@@ -307,3 +307,28 @@ def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
     bursts = {r["receiver"]: r for r in t["per_receiver"]}
     assert bursts[4]["longest_burst"] >= 0.8 * expected and bursts[4]["bound_exceeded"]
     assert bursts[4]["burst_bound"] == run.scenario.attack.max_burst
+
+
+def test_a_partition_longer_than_the_step_timeout_steps_without_the_host(tmp_path):
+    """Lockstep, a 3 s cut of wing-b with --step-timeout 1: the proxy steps without agents 4-6,
+    and proxy/step says so for those steps; the run ends normally and leaves nothing."""
+    extra = '[[attack.partition]]\nhost = "wing-b"\nstep = 20\nms = 3000\n'
+    path = _file(tmp_path, extra)
+    before = netns.namespaces()
+    run_id = "pytesthostslong"
+    proc = _run(path, tmp_path / "run", run_id, "--step-timeout", "1")
+    try:
+        text = finish(proc, timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    cut = next(m["step"] for m in msgs[("events",)] if m["event"] == "partitioned")
+    without = {m["step"]: m["missing"] for m in msgs[("proxy", "step")] if m.get("missing")}
+    assert without and min(without) >= cut
+    assert all(set(ids) <= {4, 5, 6} for ids in without.values())
+    assert any(set(ids) == {4, 5, 6} for ids in without.values())
+    assert netns.namespaces() == before
