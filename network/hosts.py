@@ -121,6 +121,7 @@ class HostNet:
         self.closed = True
         netns.delete(self.plan.all)
         (netns.OWNERS / self.plan.run_id).unlink(missing_ok=True)
+        (netns.OWNERS / f"{self.plan.run_id}.sock").unlink(missing_ok=True)
 
 
 def _tbf(namespace: str, dev: str, link: Link) -> None:

@@ -105,6 +105,7 @@ def sweep() -> list[str]:
     delete(left)
     for rid in {run_of(n) for n in left}:
         (OWNERS / str(rid)).unlink(missing_ok=True)
+        (OWNERS / f"{rid}.sock").unlink(missing_ok=True)  # the killed hub's Unix socket
     return sorted(left)
 
 

@@ -32,6 +32,7 @@ WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS, SEED = 40, 5
 PARTITION_STEP, PARTITION_MS = 20, 500
 STARTUP_S = 120.0
+LIVE_STEPS = 150  # 15 s at --pace 10
 
 pytestmark = [pytest.mark.zenoh, as_root]
 
@@ -131,7 +132,8 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
     path = _file(tmp_path)
     out, run_id = tmp_path / "live", "pytestlive"
     proc = subprocess.Popen(
-        cli("run", str(path), "--hosts", "--steps", "60", "--seed", str(SEED), "--pace", "15",
+        cli("run", str(path), "--hosts", "--steps", str(LIVE_STEPS), "--seed", str(SEED),
+            "--pace", "10",  # long enough for three `testudo attack` start-ups
             "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )  # fmt: skip
@@ -145,7 +147,7 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
 
     try:
         deadline = time.monotonic() + STARTUP_S
-        while not (out / "credentials" / "cli.cred").exists():
+        while not (netns.OWNERS / f"{run_id}.sock").exists():  # the hub listens
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)
         bad = attack("--partition", "ground", "--ms", "100")
@@ -171,7 +173,7 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
     events = [(m["event"], m["role"]) for m in msgs.get(("events",), [])
               if m["role"].startswith("host/")]  # fmt: skip
     assert events == [("partitioned", "host/wing-a"), ("reconnected", "host/wing-a")]
-    sc = load_scenario(path).with_overrides(steps=60, seed=SEED)
+    sc = load_scenario(path).with_overrides(steps=LIVE_STEPS, seed=SEED)
     assert_same_states(states_of(msgs), reference(sc, tmp_path))
 
 
