@@ -75,6 +75,7 @@ def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
     proc = _run(path, tmp_path / "run", run_id, *flags)
     try:
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -84,7 +85,7 @@ def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
     sc = load_scenario(path).with_overrides(steps=STEPS, seed=SEED)
     msgs = read_mcap(tmp_path / "run" / "run.mcap")
     assert_same_states(states_of(msgs), reference(sc, tmp_path))
-    assert netns.namespaces() == before
+    assert after == before
     assert leftovers(run_id) == []
     events = [m for m in msgs.get(("events",), []) if m["role"].startswith("host/")]
     if not partition:
@@ -115,11 +116,12 @@ def test_after_kill_9_of_the_launcher_the_next_run_removes_its_namespaces(tmp_pa
     again = _run(path, tmp_path / "next", "pytestnext")
     try:
         text = finish(again, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         netns.delete(_mine("pytestkilled") + _mine("pytestnext"))
     assert again.returncode == 0, text
     assert "removed 4 namespaces left by a launcher that is gone" in text, text
-    assert netns.namespaces() == before
+    assert after == before
     deadline = time.monotonic() + 30  # the killed run's children watch their parent
     while leftovers("pytestkilled") and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -163,12 +165,14 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
         done = attack("--partition", "wing-a", "--ms", "300")
         assert done.returncode == 0, done.stderr
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         netns.delete(_mine(run_id))
     assert proc.returncode == 0, text
+    assert [n for n in after if netns.run_of(n) == run_id] == []
     msgs = read_mcap(out / "run.mcap")
     events = [(m["event"], m["role"]) for m in msgs.get(("events",), [])
               if m["role"].startswith("host/")]  # fmt: skip
@@ -286,12 +290,14 @@ def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
     )  # fmt: skip
     try:
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         netns.delete(_mine(run_id))
     assert proc.returncode == 0, text
+    assert [n for n in after if netns.run_of(n) == run_id] == []
     run = read_run(out / "run.mcap")
     t = timing_report(run)
     per_host = {h["host"]: h for h in t["per_host"]}
@@ -321,6 +327,7 @@ def test_a_partition_longer_than_the_step_timeout_steps_without_the_host(tmp_pat
     proc = _run(path, tmp_path / "run", run_id, "--step-timeout", "1")
     try:
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -333,4 +340,27 @@ def test_a_partition_longer_than_the_step_timeout_steps_without_the_host(tmp_pat
     assert without and min(without) >= cut
     assert all(set(ids) <= {4, 5, 6} for ids in without.values())
     assert any(set(ids) == {4, 5, 6} for ids in without.values())
-    assert netns.namespaces() == before
+    assert after == before
+
+
+def test_ctrl_c_deletes_the_namespaces(tmp_path):
+    path = _file(tmp_path)
+    before = netns.namespaces()
+    proc = _run(path, tmp_path / "int", "pytestint", "--pace", "5")
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while not (tmp_path / "int" / "run.mcap").exists():  # the recorder is writing
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.05)
+        assert len(_mine("pytestint")) == 4
+        proc.send_signal(signal.SIGINT)
+        text = finish(proc, timeout=120)
+        after = netns.namespaces()  # before the safety net below
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine("pytestint"))
+    assert proc.returncode == 130, text
+    assert "interrupted" in text
+    assert after == before
