@@ -36,6 +36,8 @@ KEYS = (
     "realtime_late_rate_2ms",
     "realtime_latency_p99_ms",
     "realtime_min_period_ms",
+    "hosts_lockstep_steps_per_s",
+    "hosts_realtime_latency_ms_p99",
 )
 
 

@@ -18,6 +18,8 @@ import pytest
 
 from testudo.agents.timing import DROPPED, LATE, ON_TIME
 from testudo.analysis.timing import per_host
+from testudo.frontend.bench import hosts as bench_hosts
+from testudo.frontend.bench.figure import Context
 from testudo.frontend.cli import main
 from testudo.model.errors import HostsError, ScenarioError
 from testudo.model.hosts_config import FRAME_BYTES, Host, Link
@@ -274,3 +276,27 @@ def test_per_host_counts_the_links_with_an_end_on_the_host():
     passed_a = len(a_links) * steps - 1
     assert got["wing-a"]["late_rate"] == pytest.approx(late_a / passed_a)
     assert got["wing-a"]["missing_rate"] == pytest.approx((late_a + 1) / (len(a_links) * steps))
+
+
+def test_the_hosts_bench_figures_are_ratios_against_loopback_in_the_same_run(tmp_path):
+    """Canned measurements: the figure arithmetic, not the timing (the bench times it)."""
+    ctx = Context(quick=True, scenario=tmp_path / "unused.toml")
+    ctx.cache["hosts"] = {
+        "loopback": {"steps_per_s": 100.0, "steps": 60},
+        "hosts": {"steps_per_s": 30.0, "steps": 60},
+        "per_host": [
+            {"host": "ground", "latency_ms_p99": 9.0, "missing_rate": 0.1},
+            {"host": "wing-b", "latency_ms_p99": 540.0, "missing_rate": 0.9},
+            {"host": "wing-a", "latency_ms_p99": None, "missing_rate": 0.0},
+        ],
+        "late_rate": 0.5,
+        "realtime_steps": 50,
+    }
+    ctx.cache["realtime"] = {20.0: {"latency_ms_p99": 6.0}}
+    lock = bench_hosts.hosts_lockstep_steps_per_s(ctx)
+    assert (lock.value, lock.baseline, lock.ratio) == (30.0, 100.0, pytest.approx(0.3))
+    rt = bench_hosts.hosts_realtime_latency_ms_p99(ctx)
+    assert (rt.value, rt.baseline, rt.ratio) == (540.0, 6.0, pytest.approx(90.0))
+    assert "host wing-b" in rt.note
+    ctx.cache["hosts"] = None  # no root: no figure, never a made-up number
+    assert bench_hosts.hosts_lockstep_steps_per_s(ctx) is None
