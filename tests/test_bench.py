@@ -42,6 +42,8 @@ KEYS = (
     "realtime_min_period_packed_ms",
     "realtime_latency_attack_error_ms",
     "realtime_n100_min_period_ms",
+    "hosts_lockstep_steps_per_s",
+    "hosts_realtime_latency_ms_p99",
 )
 
 

@@ -32,6 +32,7 @@ WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS, SEED = 40, 5
 PARTITION_STEP, PARTITION_MS = 20, 500
 STARTUP_S = 120.0
+LIVE_STEPS = 150  # 15 s at --pace 10
 
 pytestmark = [pytest.mark.zenoh, as_root]
 
@@ -74,6 +75,7 @@ def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
     proc = _run(path, tmp_path / "run", run_id, *flags)
     try:
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -83,7 +85,7 @@ def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
     sc = load_scenario(path).with_overrides(steps=STEPS, seed=SEED)
     msgs = read_mcap(tmp_path / "run" / "run.mcap")
     assert_same_states(states_of(msgs), reference(sc, tmp_path))
-    assert netns.namespaces() == before
+    assert after == before
     assert leftovers(run_id) == []
     events = [m for m in msgs.get(("events",), []) if m["role"].startswith("host/")]
     if not partition:
@@ -114,11 +116,12 @@ def test_after_kill_9_of_the_launcher_the_next_run_removes_its_namespaces(tmp_pa
     again = _run(path, tmp_path / "next", "pytestnext")
     try:
         text = finish(again, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         netns.delete(_mine("pytestkilled") + _mine("pytestnext"))
     assert again.returncode == 0, text
     assert "removed 4 namespaces left by a launcher that is gone" in text, text
-    assert netns.namespaces() == before
+    assert after == before
     deadline = time.monotonic() + 30  # the killed run's children watch their parent
     while leftovers("pytestkilled") and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -131,7 +134,8 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
     path = _file(tmp_path)
     out, run_id = tmp_path / "live", "pytestlive"
     proc = subprocess.Popen(
-        cli("run", str(path), "--hosts", "--steps", "60", "--seed", str(SEED), "--pace", "15",
+        cli("run", str(path), "--hosts", "--steps", str(LIVE_STEPS), "--seed", str(SEED),
+            "--pace", "10",  # long enough for three `testudo attack` start-ups
             "--out", str(out), "--run-id", run_id, "--no-dashboard", "--quiet"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )  # fmt: skip
@@ -145,7 +149,7 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
 
     try:
         deadline = time.monotonic() + STARTUP_S
-        while not (out / "credentials" / "cli.cred").exists():
+        while not (netns.OWNERS / f"{run_id}.sock").exists():  # the hub listens
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)
         bad = attack("--partition", "ground", "--ms", "100")
@@ -161,17 +165,19 @@ def test_live_link_rate_and_partition_from_the_cli(tmp_path):
         done = attack("--partition", "wing-a", "--ms", "300")
         assert done.returncode == 0, done.stderr
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         netns.delete(_mine(run_id))
     assert proc.returncode == 0, text
+    assert [n for n in after if netns.run_of(n) == run_id] == []
     msgs = read_mcap(out / "run.mcap")
     events = [(m["event"], m["role"]) for m in msgs.get(("events",), [])
               if m["role"].startswith("host/")]  # fmt: skip
     assert events == [("partitioned", "host/wing-a"), ("reconnected", "host/wing-a")]
-    sc = load_scenario(path).with_overrides(steps=60, seed=SEED)
+    sc = load_scenario(path).with_overrides(steps=LIVE_STEPS, seed=SEED)
     assert_same_states(states_of(msgs), reference(sc, tmp_path))
 
 
@@ -284,12 +290,14 @@ def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
     )  # fmt: skip
     try:
         text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         netns.delete(_mine(run_id))
     assert proc.returncode == 0, text
+    assert [n for n in after if netns.run_of(n) == run_id] == []
     run = read_run(out / "run.mcap")
     t = timing_report(run)
     per_host = {h["host"]: h for h in t["per_host"]}
@@ -307,3 +315,52 @@ def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
     bursts = {r["receiver"]: r for r in t["per_receiver"]}
     assert bursts[4]["longest_burst"] >= 0.8 * expected and bursts[4]["bound_exceeded"]
     assert bursts[4]["burst_bound"] == run.scenario.attack.max_burst
+
+
+def test_a_partition_longer_than_the_step_timeout_steps_without_the_host(tmp_path):
+    """Lockstep, a 3 s cut of wing-b with --step-timeout 1: the proxy steps without agents 4-6,
+    and proxy/step says so for those steps; the run ends normally and leaves nothing."""
+    extra = '[[attack.partition]]\nhost = "wing-b"\nstep = 20\nms = 3000\n'
+    path = _file(tmp_path, extra)
+    before = netns.namespaces()
+    run_id = "pytesthostslong"
+    proc = _run(path, tmp_path / "run", run_id, "--step-timeout", "1")
+    try:
+        text = finish(proc, timeout=240)
+        after = netns.namespaces()  # before the safety net below
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 0, text
+    msgs = read_mcap(tmp_path / "run" / "run.mcap")
+    cut = next(m["step"] for m in msgs[("events",)] if m["event"] == "partitioned")
+    without = {m["step"]: m["missing"] for m in msgs[("proxy", "step")] if m.get("missing")}
+    assert without and min(without) >= cut
+    assert all(set(ids) <= {4, 5, 6} for ids in without.values())
+    assert any(set(ids) == {4, 5, 6} for ids in without.values())
+    assert after == before
+
+
+def test_ctrl_c_deletes_the_namespaces(tmp_path):
+    path = _file(tmp_path)
+    before = netns.namespaces()
+    proc = _run(path, tmp_path / "int", "pytestint", "--pace", "5")
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while not (tmp_path / "int" / "run.mcap").exists():  # the recorder is writing
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.05)
+        assert len(_mine("pytestint")) == 4
+        proc.send_signal(signal.SIGINT)
+        text = finish(proc, timeout=120)
+        after = netns.namespaces()  # before the safety net below
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine("pytestint"))
+    assert proc.returncode == 130, text
+    assert "interrupted" in text
+    assert after == before
