@@ -36,7 +36,25 @@ KEYS = (
     "realtime_late_rate_2ms",
     "realtime_latency_p99_ms",
     "realtime_min_period_ms",
+    "analyze_100k_s",
+    "analyze_100k_peak_mib",
+    "summary_peak_mib",
+    "soak_rss_kib_per_kstep",
+    "soak_rss_kib_per_kstep_launcher",
+    "soak_rss_kib_per_kstep_router",
+    "soak_rss_kib_per_kstep_proxy",
+    "soak_rss_kib_per_kstep_clock",
+    "soak_rss_kib_per_kstep_record",
+    "soak_rss_kib_per_kstep_agent",
 )
+SOAK = {  # a canned soak measurement (testudo/frontend/bench/soak.py): the arithmetic only
+    "steps": 10_000, "files": [], "mib": 19.0, "wall_s": 40.0,
+    "growth": {"launcher": 1.0, "router": 3.0, "proxy": 2.0, "clock": 0.5, "record": 12.0,
+               "agent 0": 4.0, "agent 1..3": 6.0},
+    "launcher_peak": 80 * 2**20, "launcher_early": 64 * 2**20,
+    "analyze_s": 6.0, "iterate_s": 3.0, "analyze_peak": 300 * 2**20, "arrays": 100 * 2**20,
+    "imported": 120 * 2**20,
+}  # fmt: skip
 
 
 def test_bench_quick_json(capsys):
@@ -61,8 +79,26 @@ def test_bench_quick_json(capsys):
         assert (fig is None) == (res[key] is None)
 
 
+def test_the_long_run_figures_from_a_soak(scenario_dir):
+    """analyze_100k_*, summary_peak_mib and soak_rss_kib_per_kstep[_ROLE] from one soak."""
+    ctx = Context(quick=True, scenario=scenario_dir / "paper-example-1-designed.toml")
+    ctx.cache["soak"] = SOAK
+    figs = {key: fn(ctx) for key, (section, fn) in FIGURES.items() if section == "long run"}
+    assert set(figs) == {k for k in KEYS if k.startswith(("analyze_", "summary_", "soak_"))}
+    assert (figs["analyze_100k_s"].value, figs["analyze_100k_s"].ratio) == (6.0, 2.0)
+    peak = figs["analyze_100k_peak_mib"]
+    assert (peak.value, peak.baseline, peak.ratio) == (300.0, 100.0, 3.0)
+    assert "120 MiB" in peak.note
+    assert figs["summary_peak_mib"].value == 80.0 and figs["summary_peak_mib"].ratio == 1.25
+    assert figs["soak_rss_kib_per_kstep"].value == 12.0
+    assert "worst: record" in figs["soak_rss_kib_per_kstep"].note
+    assert figs["soak_rss_kib_per_kstep_agent"].value == 6.0  # the worst agent process
+    assert figs["soak_rss_kib_per_kstep_record"].value == 12.0
+
+
 def test_registry_functions_return_figures_or_none(scenario_dir):
     ctx = Context(quick=True, scenario=scenario_dir / "paper-example-1-designed.toml")
+    ctx.cache["soak"] = SOAK
     ctx.cache["mc"] = {  # a canned measurement: the figure arithmetic, not the timing
         "scenario": "s",
         "agents": 7,

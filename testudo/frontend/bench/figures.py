@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import psutil
 
-from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime
+from testudo.frontend.bench import monte_carlo, noise_floor, realtime, runtime, soak
 from testudo.frontend.bench.figure import Context, Figure
 
 FigureFn = Callable[[Context], "Figure | None"]
@@ -60,6 +60,11 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "realtime_late_rate_2ms": ("real time", realtime.realtime_late_rate_2ms),
     "realtime_latency_p99_ms": ("real time", realtime.realtime_latency_p99_ms),
     "realtime_min_period_ms": ("real time", realtime.realtime_min_period_ms),
+    "analyze_100k_s": ("long run", soak.analyze_s),
+    "analyze_100k_peak_mib": ("long run", soak.analyze_peak_mib),
+    "summary_peak_mib": ("long run", soak.summary_peak_mib),
+    "soak_rss_kib_per_kstep": ("long run", soak.soak_rss_kib_per_kstep),
+    **{key: ("long run", fn) for key, fn in soak.ROLE_FIGURES.items()},
 }
 
 

@@ -19,7 +19,7 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.timing import timing_report
 from testudo.frontend.bench import runs
 from testudo.frontend.bench.figure import Context, Figure
-from testudo.frontend.bench.runtime import _lockstep, _workdir
+from testudo.frontend.bench.runtime import _lockstep, workdir
 from testudo.model.scenario import shipped_dir
 
 PERIODS_MS = (20.0, 10.0, 5.0, 2.0)
@@ -38,8 +38,8 @@ def _measure(ctx: Context, period: float) -> dict[str, Any]:
     """One run of formation-wedge (no attack) at `period` ms: its late rate and latencies."""
     dt_ms = 100.0  # formation-wedge's dt
     steps = round(RUN_S[ctx.quick] * 1e3 / period)
-    out = _workdir(ctx) / f"realtime-{period:g}ms"
-    clean = _no_attack(shipped_dir() / "formation-wedge.toml", _workdir(ctx))
+    out = workdir(ctx) / f"realtime-{period:g}ms"
+    clean = _no_attack(shipped_dir() / "formation-wedge.toml", workdir(ctx))
     runs.timed_run(clean, out, steps=steps, per_proc=1, agents=7,
                    extra=("--realtime", "--speed", repr(dt_ms / period)))  # fmt: skip
     t = timing_report(read_run(out / "run.mcap"))

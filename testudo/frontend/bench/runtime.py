@@ -41,7 +41,7 @@ def _sizes(ctx: Context) -> dict[str, Any]:
     return QUICK if ctx.quick else FULL
 
 
-def _workdir(ctx: Context) -> Path:
+def workdir(ctx: Context) -> Path:
     if "workdir" not in ctx.cache:
         ctx.cache["_tmp"] = tmp = tempfile.TemporaryDirectory(prefix="testudo-bench-")
         ctx.cache["workdir"] = Path(tmp.name)
@@ -54,15 +54,15 @@ def _lockstep(ctx: Context) -> dict[str, Any]:
         # the chain before and after the run (the 2 cores are shared; load drifts): the faster
         # of the two is the messaging limit the ratio is taken against
         before = wire.bare_chain(_sizes(ctx)["chain_steps"])
-        one = runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=1)
-        cyclic = runs.cyclic_run(_workdir(ctx), steps=n)
-        hub = None if ctx.quick else runs.cyclic_run(_workdir(ctx), steps=n, proxy_in_hub=True)
+        one = runs.fleet_run(6, workdir(ctx), steps=n, per_proc=1)
+        cyclic = runs.cyclic_run(workdir(ctx), steps=n)
+        hub = None if ctx.quick else runs.cyclic_run(workdir(ctx), steps=n, proxy_in_hub=True)
         wedge = shipped_dir() / "formation-wedge.toml"
         floor_run = wire.cyclic_floor(wedge, n)
         floor_work = wire.cyclic_floor(wedge, n, work_us={"agent": AGENT_WORK_US})
         floor_hub = None if ctx.quick else wire.cyclic_floor(wedge, n, proxy_in_hub=True)
         # quick: no packed run (each run costs seconds of start-up)
-        packed = None if ctx.quick else runs.fleet_run(6, _workdir(ctx), steps=n, per_proc=7)
+        packed = None if ctx.quick else runs.fleet_run(6, workdir(ctx), steps=n, per_proc=7)
         after = wire.bare_chain(_sizes(ctx)["chain_steps"])
         chain = max(before, after, key=lambda c: c["steps_per_s"])
         chain["both_steps_per_s"] = [before["steps_per_s"], after["steps_per_s"]]
@@ -196,7 +196,7 @@ def _startup(ctx: Context) -> dict[str, Any]:
         # the run and its baseline alternate, best of each (load on the 2 cores drifts)
         walls, base = [], []
         for _ in range(1 if ctx.quick else 3):
-            wall, processes = runs.startup_wall(_workdir(ctx))
+            wall, processes = runs.startup_wall(workdir(ctx))
             walls.append(wall)
             base.append(runs.baseline_startup(processes))
         ctx.cache["startup"] = {"s": min(walls), "baseline_s": min(base), "processes": processes,
@@ -260,7 +260,7 @@ def _scale(ctx: Context, key: str) -> Figure:
     followers, steps = _sizes(ctx)[key]
     cache = ctx.cache.setdefault("scale", {})
     if followers not in cache:
-        cache[followers] = dataclasses.asdict(runs.fleet_run(followers, _workdir(ctx), steps=steps))
+        cache[followers] = dataclasses.asdict(runs.fleet_run(followers, workdir(ctx), steps=steps))
     t = cache[followers]
     base = _lockstep(ctx)["per_agent"]["steps_per_s"]
     stand_in = f"quick: N = {followers} stands in; " if ctx.quick else ""
@@ -321,7 +321,7 @@ def n1000_maths_floor_steps_per_s(ctx: Context) -> Figure | None:
     process (no messaging), times the cores; baseline: the end-to-end rate."""
     followers, _ = _sizes(ctx)["n1000"]
     if "maths" not in ctx.cache:
-        ctx.cache["maths"] = runs.maths_rate(followers, _workdir(ctx))
+        ctx.cache["maths"] = runs.maths_rate(followers, workdir(ctx))
     one_core, cores = ctx.cache["maths"], os.cpu_count() or 1
     end_to_end = _scale(ctx, "n1000").value
     return Figure(
@@ -337,9 +337,9 @@ def n1000_maths_floor_steps_per_s(ctx: Context) -> Figure | None:
 
 def _recorder(ctx: Context) -> dict[str, Any]:
     if "recorder" not in ctx.cache:
-        sc = write_fleet(1, _workdir(ctx) / "fleet-1.toml")
+        sc = write_fleet(1, workdir(ctx) / "fleet-1.toml")
         count = _sizes(ctx)["recorder_count"]
-        ctx.cache["recorder"] = wire.recorder_throughput(count, sc, _workdir(ctx))
+        ctx.cache["recorder"] = wire.recorder_throughput(count, sc, workdir(ctx))
     return ctx.cache["recorder"]
 
 
@@ -370,7 +370,7 @@ def recorder_lost(ctx: Context) -> Figure | None:
 
 def _proxy(ctx: Context) -> dict[str, Any]:
     if "proxy" not in ctx.cache:
-        sc = write_fleet(1, _workdir(ctx) / "fleet-1.toml")
+        sc = write_fleet(1, workdir(ctx) / "fleet-1.toml")
         ctx.cache["proxy"] = wire.proxy_latency(_sizes(ctx)["proxy_samples"], sc)
     return ctx.cache["proxy"]
 
