@@ -92,3 +92,13 @@ def test_the_tally_is_bounded_when_a_step_never_completes():
     assert not tally._pending and not tally._states
     n = PENDING_MAX + 4
     assert (tally.sent, tally.dropped, tally.delivered) == (2 * n, n, n)  # the running sums
+
+
+def test_a_message_that_does_not_decode_ends_the_tally():
+    tally = RecordTally("r", 1)
+    tally.feed("testudo/r/agent/0/state", b'{"step":0,"agent":0}')
+    tally.feed("testudo/r/proxy/step", b'{"step":0,"attacked":[],"sent":0,"dropped":0,'
+               b'"delivered":0}')  # fmt: skip
+    assert tally.complete == 1
+    tally.feed("testudo/r/proxy/step", b'{"step":1,"sent":"many"}')
+    assert tally.complete is None and tally.messages == 3

@@ -15,7 +15,8 @@ A step's messages may come out of order (agents run ahead), so the tally keeps t
 yet complete and the state records of each: at most PENDING_MAX steps, a bound that no
 lockstep run reaches (the clock lets agents run a few dozen steps ahead). Past it (a step
 that never completes: an agent that died and rejoined later) the tally stops counting steps,
-says so (`complete_steps` null), and the summary reads the record instead.
+says so (`complete_steps` null), and the summary reads the record instead; so it does after a
+message that does not decode as its type (the reader stops there).
 """
 
 from __future__ import annotations
@@ -86,6 +87,12 @@ class RecordTally:
         if not kind:
             return
         self.messages += 1
+        try:
+            self._count(kind, i, payload)
+        except msgspec.DecodeError:  # the reader stops at such a message: so must the summary
+            self._give_up()
+
+    def _count(self, kind: str, i: int, payload: bytes) -> None:
         if kind in ("state", "step"):
             m = _STEP.match(payload)
             if m is not None:
@@ -117,10 +124,13 @@ class RecordTally:
             self.last_states = self._states.pop(self.complete, {})
             self.complete += 1
         if len(self._pending) > PENDING_MAX:
-            self.complete = None  # unbounded otherwise: the summary reads the record
-            self._pending.clear()
-            self._states.clear()
-            self.last_states = {}
+            self._give_up()  # unbounded otherwise: the summary reads the record
+
+    def _give_up(self) -> None:
+        self.complete = None
+        self._pending.clear()
+        self._states.clear()
+        self.last_states = {}
 
     def metadata(self) -> dict[str, str]:
         """The tally as MCAP metadata (string values, JSON where not a string)."""
