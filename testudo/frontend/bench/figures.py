@@ -24,6 +24,7 @@ from testudo.frontend.bench import (
     realtime,
     realtime_path,
     runtime,
+    soak,
     studies,
     worst_case,
 )
@@ -82,6 +83,11 @@ FIGURES: dict[str, tuple[str, FigureFn]] = {
     "realtime_n100_min_period_ms": ("real time", realtime_path.realtime_n100_min_period_ms),
     "hosts_lockstep_steps_per_s": ("hosts", hosts.hosts_lockstep_steps_per_s),
     "hosts_realtime_latency_ms_p99": ("hosts", hosts.hosts_realtime_latency_ms_p99),
+    "analyze_100k_s": ("long run", soak.analyze_s),
+    "analyze_100k_peak_mib": ("long run", soak.analyze_peak_mib),
+    "summary_peak_mib": ("long run", soak.summary_peak_mib),
+    "soak_rss_kib_per_kstep": ("long run", soak.soak_rss_kib_per_kstep),
+    **{key: ("long run", fn) for key, fn in soak.ROLE_FIGURES.items()},
 }
 
 
