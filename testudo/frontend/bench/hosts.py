@@ -17,7 +17,7 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.timing import timing_report
 from testudo.frontend.bench import realtime, runs
 from testudo.frontend.bench.figure import Context, Figure
-from testudo.frontend.bench.runtime import _workdir
+from testudo.frontend.bench.runtime import workdir
 from testudo.model.scenario import shipped_dir
 from testudo.network import netns
 
@@ -45,7 +45,7 @@ def _measure(ctx: Context) -> dict[str, Any] | None:
     if not netns.can_admin():
         ctx.cache["hosts"] = None
         return None
-    work = _workdir(ctx)
+    work = workdir(ctx)
     path = work / "formation-wedge-hosts.toml"
     clean = realtime._no_attack(shipped_dir() / "formation-wedge.toml", work)
     path.write_text(clean.read_text() + HOSTS)

@@ -27,7 +27,7 @@ from testudo.analysis.timing import timing_report
 from testudo.frontend.bench import runs, wire
 from testudo.frontend.bench.figure import Context, Figure
 from testudo.frontend.bench.fleet import write_fleet
-from testudo.frontend.bench.runtime import _workdir
+from testudo.frontend.bench.runtime import workdir
 from testudo.model.scenario import shipped_dir
 
 LONG_STEPS = {False: 2000, True: 100}  # the testbed latency run's steps (quick: 100)
@@ -88,7 +88,7 @@ def _bare_ms(ctx: Context) -> float:
 
 def _testbed(ctx: Context) -> dict[str, Any]:
     if "rt_testbed" not in ctx.cache:
-        work = _workdir(ctx)
+        work = workdir(ctx)
         ctx.cache["rt_testbed"] = realtime_run(wedge_file(work), work / "rt-testbed",
                                                period_ms=10.0, steps=LONG_STEPS[ctx.quick],
                                                agents=7)  # fmt: skip
@@ -120,7 +120,7 @@ def realtime_testbed_latency_ms_p99(ctx: Context) -> Figure | None:
 def realtime_min_period_packed_ms(ctx: Context) -> Figure | None:
     """The shortest period held with every agent of formation-wedge in one process."""
     periods = PACKED_MS[:1] if ctx.quick else PACKED_MS
-    work = _workdir(ctx)
+    work = workdir(ctx)
     best, tried = shortest(wedge_file(work), work, periods, agents=7,
                            seconds=RUN_S[ctx.quick], per_proc=7)  # fmt: skip
     return _period_figure(ctx, best, tried, "formation-wedge, 7 agents in one process")
@@ -128,7 +128,7 @@ def realtime_min_period_packed_ms(ctx: Context) -> Figure | None:
 
 def realtime_n100_min_period_ms(ctx: Context) -> Figure | None:
     """The shortest period held by the N = 100 tree, default packing."""
-    work = _workdir(ctx)
+    work = workdir(ctx)
     path = write_fleet(100, work / "fleet-100-rt.toml", steps=10)
     best, tried = shortest(path, work, N100_MS[ctx.quick], agents=101, seconds=RUN_S[ctx.quick])
     return _period_figure(ctx, best, tried, "N = 100 tree, default packing")
@@ -147,7 +147,7 @@ def _period_figure(ctx: Context, best: float | None, tried: dict, what: str) -> 
 
 def realtime_latency_attack_error_ms(ctx: Context) -> Figure | None:
     """Under a 5 ms latency attack on receiver 3 at 10 ms: its p50 latency less 5 ms."""
-    work = _workdir(ctx)
+    work = workdir(ctx)
     path = wedge_file(work, f"[[attack.latency]]\ntargets = [3]\nms = {ATTACK_MS:g}\n",
                       name="wedge-rt-latency")  # fmt: skip
     t = realtime_run(path, work / "rt-attack", period_ms=10.0, agents=7,
