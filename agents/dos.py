@@ -10,6 +10,9 @@ receiver gets none of the packets addressed to it in that step. On top of that:
 - periodic: `length` attacked steps out of every `period` (the one-second interval figures);
 - live commands at step boundaries: force / release / exempt a receiver, change alpha and d,
   stop every attack.
+- plug-in attackers ([[attack.plugin]]): users' classes, asked per step by
+  :class:`AttackModel` (testudo.agents.plugin_attack) and held to their bounds by the burst
+  rule the Bernoulli chains use (testudo.agents.attack_models.burst_bounded).
 
 :class:`AttackProcess` is the logic, vectorised over R runs and fed one uniform per chain and
 step; the batched engine drives it with its pre-drawn uniforms. :class:`AttackModel` is one
