@@ -456,3 +456,13 @@ def test_a_sweep_over_d_moves_the_bound_of_a_plugin_that_leaves_it_to_the_attack
         want = testudo.simulate(cell, runs=1).noise_floor
         assert floors[j] == pytest.approx(want, rel=1e-12)
     assert floors[0] != floors[1]
+
+
+def test_real_time_refuses_a_plugin_that_sees_packets_in_one_line(capsys):
+    assert cli.main(["simulate", "wedge-attacker-jammer", "--realtime", "--steps", "5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith(
+        'wedge-attacker-jammer.toml: attack.plugin[0].sees: "packets" runs in lockstep only: in '
+        "real time each packet's fate is decided as it comes, before the step's other packets"
+    )
+    assert len(err) == 2 and "Traceback" not in err[-1]
