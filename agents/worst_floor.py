@@ -34,6 +34,7 @@ from testudo.model.scenario import Scenario
 BEAM = 16  # candidates kept per automaton node and step
 FLOOR_HORIZON = 60  # check --worst-case: T = min(run.steps, this)
 MAX_NODES = 1024  # joint counters of one group of closures
+MAX_ENTRIES = 4_000_000  # nodes x beam x states^2: the candidates' second moments, at most
 
 
 def _groups(scenario: Scenario, units: list) -> list[tuple[tuple[int, ...], list]]:
@@ -98,11 +99,9 @@ def _group_worst(sc: Scenario, followers, units, Ks, beam):
     """(sum over `followers` of the worst E||e_i||^2 at T, no pruning?, its schedule)."""
     sizes = [len(u.chain.hit) for u in units]
     N = int(np.prod(sizes))
-    if N > MAX_NODES:
-        raise WorstCaseError(
-            f"too large for the finite-horizon worst case: {N} modes (limit {MAX_NODES}) in "
-            f"followers {list(followers)}"
-        )
+    s = _closure_layout(sc, followers)[3]
+    if N > MAX_NODES or N * min(beam, 2) * s * s > MAX_ENTRIES:
+        raise _too_large(N, s, beam, followers)
     G = np.ones((1, 1), dtype=bool)
     hit = np.zeros((1, 0), dtype=bool)
     for u in units:
@@ -119,6 +118,8 @@ def _group_worst(sc: Scenario, followers, units, Ks, beam):
     for K in Ks:
         sys = fam.at(K)
         src, nxt = np.nonzero(G[at])
+        if len(src) * s * s > MAX_ENTRIES:  # the candidates' second moments would not fit
+            raise _too_large(N, s, beam, followers)
         M, c, W = sys.M[nxt], sys.c[nxt], sys.W[nxt]
         Mq = np.einsum("aij,aj->ai", M, q[src])
         cross = Mq[:, :, None] * c[:, None, :]
@@ -145,3 +146,10 @@ def _group_worst(sc: Scenario, followers, units, Ks, beam):
         if steps:
             rows.append((lab, steps))
     return float(score[best]), full, rows
+
+
+def _too_large(N: int, s: int, beam: int, followers) -> WorstCaseError:
+    return WorstCaseError(
+        f"too large for the finite-horizon worst case: {N} modes x {s} states x beam {beam} "
+        f"(limits {MAX_NODES} modes, {MAX_ENTRIES} entries) in followers {list(followers)}"
+    )

@@ -138,10 +138,14 @@ def _worst_case(sc: Scenario, cycle_length: int = CYCLE_LENGTH) -> WorstCase:
     """The bounds, and the finite-horizon worst with noise at min(run.steps, FLOOR_HORIZON)."""
     try:
         wc = worst_case_bounds(sc, cycle_length=cycle_length)
-        floor = worst_floor(sc, min(sc.run.steps, FLOOR_HORIZON))
-        return dataclasses.replace(wc, floor=floor)
     except WorstCaseError as exc:
         raise ArgumentError(f"worst_case: {sc.path}: {exc}") from None
+    try:
+        floor = worst_floor(sc, min(sc.run.steps, FLOOR_HORIZON))
+    except WorstCaseError as exc:  # the bounds stand; the floor says why it is missing
+        note = "; ".join(x for x in (wc.note, f"floor: {exc}") if x)
+        return dataclasses.replace(wc, note=note)
+    return dataclasses.replace(wc, floor=floor)
 
 
 def design(
