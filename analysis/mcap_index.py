@@ -16,10 +16,8 @@ import dataclasses
 import json
 from pathlib import Path
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-
 from testudo.logformat.mcap_log import STEPS_METADATA
+from testudo.logformat.mcap_summary import read_summary
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,27 +49,19 @@ class FileIndex:
 
 def file_index(path: str | Path) -> FileIndex | None:
     """The summary of a finished file, or None (cut short, unindexed, or not readable so)."""
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None or not summary.chunk_indexes:
-                return None
-            metadata = tuple((m.name, dict(m.metadata)) for m in reader.iter_metadata())
-            attachments = tuple((a.name, a.media_type, a.data) for a in reader.iter_attachments())
-    except (McapError, OSError, ValueError, EOFError):
+    summary = read_summary(path)
+    if summary is None or not summary.chunks:
         return None
-    chunks = tuple(sorted(ci.chunk_start_offset for ci in summary.chunk_indexes))
     steps = None
-    for name, data in metadata:
+    for name, data in summary.metadata:
         if name == STEPS_METADATA:
             pairs = json.loads(data["chunks"])
-            if len(pairs) == len(chunks):
+            if len(pairs) == len(summary.chunks):
                 steps = tuple((int(a), int(b)) for a, b in pairs)
     return FileIndex(
-        channels={cid: ch.topic for cid, ch in summary.channels.items()},
-        chunks=chunks,
+        channels=summary.channels,
+        chunks=summary.chunks,
         steps=steps,
-        metadata=metadata,
-        attachments=attachments,
+        metadata=summary.metadata,
+        attachments=summary.attachments,
     )

@@ -26,10 +26,9 @@ import re
 from pathlib import Path
 
 import msgspec
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 
 from testudo.logformat import names
+from testudo.logformat.mcap_summary import read_summary
 from testudo.model.messages import AgentStep, PacketFate, ProxyStep
 
 TALLY_METADATA = "record_tally"
@@ -148,9 +147,6 @@ class RecordTally:
 
 def file_metadata(path: str | Path) -> dict[str, dict[str, str]] | None:
     """Every metadata record of a finished file by name (read through its summary section, no
-    message), or None for a file without a summary (cut short, or not MCAP)."""
-    try:
-        with open(path, "rb") as f:
-            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    except (McapError, OSError, ValueError, EOFError):
-        return None
+    message and no chunk index kept), or None for a file without a summary (cut short)."""
+    summary = read_summary(path)
+    return None if summary is None else {name: data for name, data in summary.metadata}
