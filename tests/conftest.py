@@ -143,7 +143,9 @@ def _records_read_alike(request):
     for f in files:
         assert_reads_alike(f, analysis=False)
     for folder in sorted({f.parent for f in files}):
-        if len(list(folder.glob("*.mcap"))) > 1:
+        here = list(folder.glob("*.mcap"))
+        # segments of one run: run.mcap, run.001.mcap, ... (other files are other runs)
+        if len(here) > 1 and len({f.name.split(".")[0] for f in here}) == 1:
             assert_reads_alike(folder, analysis=False)
 
 

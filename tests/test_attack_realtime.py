@@ -101,7 +101,7 @@ def test_latency_models_switch_and_tune_by_name(capsys) -> None:
     ("flags", "match"),
     [
         ({"stall": 2}, r"^attack: --stall I needs --ms T"),
-        ({"ms": 5.0}, r"^attack: --ms goes with --stall I$"),
+        ({"ms": 5.0}, r"^attack: --ms goes with --stall I or --partition HOST$"),
         ({"stall": 2, "ms": 0.0}, r"^attack: --ms: ms must be > 0 and at most 1e\+09, got 0$"),
         ({"stall": 2, "ms": -3.0}, r"^attack: --ms: ms must be > 0 .*, got -3$"),
         ({"stall": 2, "ms": float("inf")}, r"^attack: --ms: ms must be > 0 .*, got inf$"),

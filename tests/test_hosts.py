@@ -121,6 +121,7 @@ def test_run_hosts_on_a_bad_file_exits_2_with_one_line(tmp_path, capsys):
     assert len(err) == 1 and "hosts[2].link.rate_mbit: must be positive" in err[0], err
 
 
+@pytest.mark.process  # `ip netns` is asked
 def test_run_hosts_without_hosts_table_or_admin_is_refused_with_exit_2(tmp_path, capsys,
                                                                      monkeypatch):  # fmt: skip
     plain = tmp_path / "plain.toml"
@@ -155,6 +156,7 @@ def clean():
 
 
 @as_root
+@pytest.mark.process  # ip and tc
 def test_a_subnet_in_use_is_refused_before_anything_is_made(clean):
     two = (Host("ground", (0,)), Host("wing", (1,)))
     before = netns.namespaces()
@@ -171,6 +173,7 @@ def test_a_subnet_in_use_is_refused_before_anything_is_made(clean):
 
 
 @as_root
+@pytest.mark.process  # ip and tc
 def test_the_network_has_one_address_per_host_and_is_gone_after_close(clean):
     p = hosts.plan("pytest-net", (Host("g", (0,)), Host("a", (1,), Link(0.5, 64))), SUBNET)
     before = netns.namespaces()
@@ -215,6 +218,7 @@ print(t0, flush=True)
 
 
 @as_root
+@pytest.mark.process  # ip and tc
 def test_a_half_megabit_link_delays_a_train_as_tbf_predicts(clean):
     link = Link(0.5, 64)
     p = hosts.plan("pytest-tbf", (Host("g", (0,)), Host("a", (1,), link)), SUBNET)
@@ -239,6 +243,7 @@ def test_a_half_megabit_link_delays_a_train_as_tbf_predicts(clean):
 
 
 @as_root
+@pytest.mark.process  # ip and tc
 def test_sweep_removes_only_namespaces_whose_launcher_is_gone(clean, tmp_path):
     live = hosts.plan("pytest-live", (Host("g", (0,)), Host("a", (1,))), SUBNET)
     before = netns.namespaces()

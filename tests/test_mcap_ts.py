@@ -87,7 +87,11 @@ def assert_opens_whole(
     [ix] = node_reader("indexed", path)
     assert ix["ok"], ix.get("error")
     assert ix["withMessageIndexes"] == ix["chunks"] == ix["statistics"]["chunkCount"] > 0
-    assert ix["metadata"] == list(metadata)
+    # then what the writer puts at the end: its per-chunk step index, and the tally (the
+    # summary's counts) in the last segment
+    opening, closing = ix["metadata"][: len(metadata)], ix["metadata"][len(metadata) :]
+    assert opening == list(metadata)
+    assert closing in (["chunk_steps"], ["record_tally", "chunk_steps"]), closing
     assert {t: c["count"] for t, c in ix["channels"].items()} == counts
     assert ix["statistics"]["channels"] == counts
     assert ix["statistics"]["messageCount"] == sum(counts.values())

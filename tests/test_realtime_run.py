@@ -173,8 +173,12 @@ def test_50_hz_runs_on_time_and_replays_bit_for_bit(tmp_path, attack: bool,
     warned = [line for line in err.splitlines() if "% of the packets were late" in line]
     assert len(warned) == (t["late_rate"] > 0.10), (warned, t["late_rate"])
     (line,) = [line for line in out.splitlines() if line.startswith("  real time at 20 ms")]
-    p50, p99 = t["testbed_latency_ms_p50"], t["testbed_latency_ms_p99"]
-    assert f"testbed latency p50 {p50:.3g} ms, p99 {p99:.3g} ms, late rate " in line, line
+    # the line's quantiles come from the recorder's log-binned tally (to about 0.5 %, no
+    # second read of the record); analyze's are exact
+    got = re.search(r"testbed latency p50 ([0-9.e+-]+) ms, p99 ([0-9.e+-]+) ms, late rate ", line)
+    assert got is not None, line
+    want = (t["testbed_latency_ms_p50"], t["testbed_latency_ms_p99"])
+    assert [float(v) for v in got.groups()] == pytest.approx(want, rel=0.01), line
     replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
     assert replay.figures["fates_replay"] == "the record's states, bit for bit"
     dropped = sum(link["dropped"] for link in t["per_link"])
@@ -231,7 +235,12 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     warned = [line for line in err.splitlines() if "warning" in line]
     late = [line for line in warned if "% of the packets were late at a period of 20 ms" in line]
     finer = resolution_warning(rec.scenario, 20.0, t["testbed_latency_ms_p99"])
-    assert len(late) == 1 and warned == late + ([finer] if finer else []), warned
+    rest = [line for line in warned if line not in late]
+    assert len(late) == 1 and len(rest) == (finer is not None), warned
+    if finer is not None:  # the run's p99 from the tally (about 0.5 %), analyze's exact
+        assert re.sub(r"\([0-9.]+ ms\)", "(P ms)", rest[0]) == re.sub(
+            r"\([0-9.]+ ms\)", "(P ms)", finer
+        ), rest
     if late == "use":  # an older packet used, with its true age, at a later step it came by
         fates = [f for f in fates_of(rec)[0] if f.receiver == 3]
         assert any(f.used is not None and f.used > f.step for f in fates)

@@ -45,8 +45,11 @@ def test_every_shipped_scenario_reads_as_before_lockstep_realtime_and_salvaged(n
     sc = load_scenario(ROOT / "scenarios" / f"{name}.toml").with_overrides(steps=120)
     lock, real = tmp_path / "lock.mcap", tmp_path / "real.mcap"
     record_run(sc, lock)
-    record_realtime(sc, real)
-    for path in (lock, real):
+    paths = [lock]
+    if all(p.sees == "nothing" for p in sc.attack.plugin):  # the others are lockstep only
+        record_realtime(sc, real)
+        paths.append(real)
+    for path in paths:
         assert_reads_alike(path)
         data = path.read_bytes()
         for frac in (0.37, 0.81):
@@ -205,6 +208,7 @@ def test_a_bad_window_names_the_record_s_steps(tmp_path, window, match):
         read_run(path, steps=window)
 
 
+@pytest.mark.process  # the CLI in a process
 def test_analyze_steps_flag(tmp_path):
     sc = load_scenario(ROOT / "scenarios" / "formation-wedge.toml").with_overrides(steps=300)
     path = tmp_path / "run.mcap"
