@@ -237,8 +237,7 @@ def legacy_read_run(paths: list[Path] | tuple[Path, ...] | Path | str) -> _RunDa
 
 def _controller_source(raw: _Raw) -> str | None:
     """The recorded source of the run's controller file (testudo/logformat/mcap_log.py): the
-    record is
-    read without the folder it was run from."""
+    record is read without the folder it was run from."""
     name = raw.metadata.get("controller", {}).get("source", "")
     data = raw.attachments.get(name) if name else None
     return None if data is None else data.decode()
