@@ -80,9 +80,9 @@ class Unit:
     run: np.ndarray  # per chain state, its Bernoulli run length (-1: not a Bernoulli state)
 
 
-def not_exact(scenario: Scenario) -> str | None:
-    """Why the exact floor does not apply to `scenario` (None: it applies)."""
-    att = scenario.attack
+def loop_outside(scenario: Scenario) -> list[str]:
+    """What of `scenario`'s loop is beyond the built-in one that the jump matrices model:
+    another compensation, a [protocol] controller, the detector."""
     why = []
     if scenario.compensation not in ("predict", "hold", "none"):
         why.append(f"compensation {scenario.compensation!r}")
@@ -90,6 +90,13 @@ def not_exact(scenario: Scenario) -> str | None:
         why.append(f"the [protocol] controller {scenario.controller.name}")
     if scenario.detector.kind != "none":
         why.append("the detector")
+    return why
+
+
+def not_exact(scenario: Scenario) -> str | None:
+    """Why the exact floor does not apply to `scenario` (None: it applies)."""
+    att = scenario.attack
+    why = loop_outside(scenario)
     for name, on in (("windows", att.windows), ("periodic attacks", att.periodic),
                      ("schedules", att.schedule),
                      ("the budget model", att.budget), ("delays", att.delay),

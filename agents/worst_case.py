@@ -54,6 +54,7 @@ from testudo.agents.exact_floor import (
     closure_system,
     closures,
     exact_floor,
+    loop_outside,
 )
 from testudo.agents.mjls import lyapunov
 from testudo.agents.theory import check_theorem1, spectral_radius, steady_state_kalman
@@ -207,13 +208,7 @@ def refusal(scenario: Scenario) -> str | None:
     if att.markov:
         return ("the worst case is unbounded: [[attack.markov]] has no burst bound, so the "
                 "attacker may cut every link for ever")  # fmt: skip
-    why = []
-    if scenario.compensation not in ("predict", "hold", "none"):
-        why.append(f"compensation {scenario.compensation!r}")
-    if scenario.controller is not None:
-        why.append(f"the [protocol] controller {scenario.controller.name}")
-    if scenario.detector.kind != "none":
-        why.append("the detector")
+    why = loop_outside(scenario)
     for name, on in (("periodic attacks", att.periodic), ("[[attack.schedule]]", att.schedule),
                      ("[[attack.budget]]", att.budget),
                      ("delays", att.delay), ("injection", att.inject),

@@ -29,19 +29,7 @@ from testudo.network import hosts, netns
 ROOT = Path(__file__).resolve().parents[1]
 WEDGE = (ROOT / "scenarios" / "formation-wedge.toml").read_text()
 SUBNET = hosts.DEFAULT_SUBNET
-THREE_HOSTS = """
-[[hosts]]
-name = "ground"
-agents = [0]
-[[hosts]]
-name = "wing-a"
-agents = [1, 2, 3]
-link = { rate_mbit = 2.0, queue_kb = 32 }
-[[hosts]]
-name = "wing-b"
-agents = [4, 5, 6]
-link = { rate_mbit = 0.5 }
-"""
+THREE_HOSTS = bench_hosts.HOSTS  # the bench's three hosts: one table for both
 as_root = pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root (CI is)")
 
 
