@@ -25,43 +25,42 @@ carry the rounding of |x_0(k)| (agents/precision.py). The consensus error is the
 The covariance recursion of (6) is the same for every agent and run (same P0, same update
 schedule), so P(k|k-1), K(k) and P(k|k) are computed once per step, not per run.
 
-Random numbers come from a :class:`Draws`. :func:`reference_draws` reads the very streams the
-per-agent reference uses (testudo.agents.noise: one generator per (seed, run, agent), l normals
-for v(k) then n for w(k) per step; one uniform per attack chain and step), so that by default
-run r of the engine equals ``agents.simulate.run_once(scenario, run=r)`` to rounding.
-:func:`fast_draws` uses one generator per chunk of runs instead: statistically the same,
-not the reference's numbers.
+Random numbers come from a :class:`Draws` (agents/batched_draws.py). :func:`reference_draws`
+reads the very streams the per-agent reference uses (testudo.agents.noise: one generator per
+(seed, run, agent), l normals for v(k) then n for w(k) per step; one uniform per attack chain
+and step), so that by default run r of the engine equals
+``agents.simulate.run_once(scenario, run=r)`` to rounding. :func:`fast_draws` uses one
+generator per chunk of runs instead: statistically the same, not the reference's numbers.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 
+from testudo.agents.batched_draws import Draws as Draws
+from testudo.agents.batched_draws import fast_draws as fast_draws
+from testudo.agents.batched_draws import reference_draws as reference_draws
 from testudo.agents.delivery import DELIVERED, DelayLine, Links, fates
-from testudo.agents.dos import (
-    AttackProcess,
-    attack_chains,
-    chain_rng,
-    model_streams,
-    model_units,
-    model_widths,
-)
+from testudo.agents.dos import AttackProcess, attack_chains, model_units, model_widths
 from testudo.agents.measures import consensus_error
-from testudo.agents.noise import Stream, noise_rng, sqrt_factor, stream
+from testudo.agents.noise import sqrt_factor
+from testudo.agents.plugin_batch import BatchedPlugins, batch_ready
+from testudo.agents.trajectory import Trajectory, freeze_arrays
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.errors import ScenarioError
 from testudo.model.scenario import Scenario
 
 
 def users_code(scenario: Scenario) -> bool:
-    """The scenario runs a user's code: its own [protocol] controller or a plug-in attacker
-    (those run on the per-agent loop, in absolute coordinates, which drivers then pick)."""
-    return scenario.controller is not None or bool(scenario.attack.plugin)
+    """The scenario runs a user's code that the batched engine cannot host: its own [protocol]
+    controller or a plug-in attacker without decide_batch (testudo.agents.plugin_batch); those
+    run on the per-agent loop, in absolute coordinates, which drivers then pick."""
+    return scenario.controller is not None or not batch_ready(scenario)
 
 
 def batchable(scenario: Scenario) -> bool:
@@ -76,69 +75,6 @@ _CHUNK_BYTES = 64 * 2**20
 Progress = Callable[[int, int], None]  # (agent-steps done, agent-steps total)
 Frame = Literal["absolute", "leader"]
 FRAMES: tuple[str, ...] = ("absolute", "leader")
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Draws:
-    """The random inputs of R runs.
-
-    Attributes:
-        normals: [run, agent, step, l + n] standard normals: v(k) in the first l, w(k) in the
-            last n, the order in which AgentCore draws them.
-        uniforms: [run, chain, step] uniforms on [0, 1): one per attack chain and step, the
-            chains in :func:`attack_chains` order.
-        models: per fault model (scenario.attack.models order), [run, unit, step, width]
-            uniforms (testudo.agents.attack_models).
-    """
-
-    normals: np.ndarray
-    uniforms: np.ndarray
-    models: tuple[np.ndarray, ...] = ()
-
-    @property
-    def runs(self) -> int:
-        return self.normals.shape[0]
-
-    def take(self, lo: int, hi: int) -> Draws:
-        return Draws(
-            self.normals[lo:hi], self.uniforms[lo:hi], tuple(m[lo:hi] for m in self.models)
-        )
-
-
-def reference_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
-    """The reference streams (agents/noise.py) of the given Monte Carlo run indices."""
-    dyn, T, seed = scenario.dynamics, scenario.run.steps, scenario.run.seed
-    chains = attack_chains(scenario)
-    normals = np.empty((len(runs), len(scenario.agents), T, dyn.l + dyn.n))
-    uniforms = np.empty((len(runs), len(chains), T))
-    for a, r in enumerate(runs):
-        for i in scenario.agent_ids:
-            normals[a, i] = noise_rng(seed, r, i).standard_normal((T, dyn.l + dyn.n))
-        for c, key in enumerate(chains):
-            uniforms[a, c] = chain_rng(scenario, r, key).random(T)
-    models = _model_arrays(scenario, len(runs))
-    for a, r in enumerate(runs):
-        for arr, gens in zip(models, model_streams(scenario, r), strict=True):
-            for u, g in enumerate(gens):
-                arr[a, u] = g.random((T, arr.shape[-1]))
-    return Draws(normals, uniforms, tuple(models))
-
-
-def _model_arrays(scenario: Scenario, runs: int) -> list[np.ndarray]:
-    T, models = scenario.run.steps, scenario.attack.models
-    widths = model_widths(scenario)
-    return [np.empty((runs, len(model_units(scenario, m)), T, w))
-            for m, w in zip(models, widths, strict=True)]  # fmt: skip
-
-
-def fast_draws(scenario: Scenario, runs: Sequence[int]) -> Draws:
-    """Draws from one generator keyed by (seed, first run, count): not the reference streams."""
-    dyn, T = scenario.dynamics, scenario.run.steps
-    rng = stream(Stream.FAST, scenario.run.seed, int(runs[0]) if len(runs) else 0, len(runs))
-    normals = rng.standard_normal((len(runs), len(scenario.agents), T, dyn.l + dyn.n))
-    uniforms = rng.random((len(runs), len(attack_chains(scenario)), T))
-    models = tuple(rng.random(a.shape) for a in _model_arrays(scenario, len(runs)))
-    return Draws(normals, uniforms, models)
 
 
 def chunk_runs(scenario: Scenario) -> int:
@@ -158,26 +94,65 @@ def chunk_runs(scenario: Scenario) -> int:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class BatchResult:
-    """R runs of one scenario.
+    """R runs of one scenario (arrays read-only).
 
     Attributes:
         ms: [run, step] mean over followers of ||z_i(k) - z_0(k) - f_i||^2 (Definition 1).
         attack_share: [run] share of (step, follower) pairs attacked.
         dropped: [run, step] number of directed edges whose packet was lost.
-        x, z, x_hat, u: [run, step, agent, component], only with ``trajectories=True``.
-        attacked: [run, step, agent] bool, only with ``trajectories=True``.
+        trajectory: the runs' states (testudo.agents.trajectory.Trajectory with a leading run
+            axis: x, z, x_hat, u [run, step, agent, component], attacked [run, step, agent]),
+            only with ``trajectories=True``, else None.
         frame: "absolute" or "leader" (then x, z, x_hat are relative to z_0 and u to u_0).
     """
 
     ms: np.ndarray
     attack_share: np.ndarray
     dropped: np.ndarray
-    x: np.ndarray | None = None
-    z: np.ndarray | None = None
-    x_hat: np.ndarray | None = None
-    u: np.ndarray | None = None
-    attacked: np.ndarray | None = None
+    trajectory: Trajectory | None = None
     frame: Frame = "absolute"
+
+    def __post_init__(self) -> None:
+        freeze_arrays(self)
+
+    @property
+    def x(self) -> np.ndarray | None:
+        """trajectory.x, or None without trajectories."""
+        return None if self.trajectory is None else self.trajectory.x
+
+    @property
+    def z(self) -> np.ndarray | None:
+        """trajectory.z, or None without trajectories."""
+        return None if self.trajectory is None else self.trajectory.z
+
+    @property
+    def x_hat(self) -> np.ndarray | None:
+        """trajectory.x_hat, or None without trajectories."""
+        return None if self.trajectory is None else self.trajectory.x_hat
+
+    @property
+    def u(self) -> np.ndarray | None:
+        """trajectory.u, or None without trajectories."""
+        return None if self.trajectory is None else self.trajectory.u
+
+    @property
+    def attacked(self) -> np.ndarray | None:
+        """trajectory.attacked, or None without trajectories."""
+        return None if self.trajectory is None else self.trajectory.attacked
+
+
+def _joined(parts: list[BatchResult]) -> BatchResult:
+    """The chunks' results as one, their runs in order."""
+    ms, share, dropped = (np.concatenate([getattr(p, k) for p in parts])
+                          for k in ("ms", "attack_share", "dropped"))  # fmt: skip
+    trajectory = None
+    if parts[0].trajectory is not None:
+        keys = ("x", "z", "x_hat", "u", "attacked")
+        trajectory = Trajectory(
+            **{k: np.concatenate([getattr(p.trajectory, k) for p in parts]) for k in keys},
+            dropped=dropped,
+        )
+    return BatchResult(ms, share, dropped, trajectory, frame=parts[0].frame)
 
 
 def simulate_batch(
@@ -213,10 +188,10 @@ def simulate_batch(
             f"{scenario.path}: attack.inject/replay, protocol.detector: the batched engine has "
             "neither deception attacks nor the detector; the reference engine has"
         )
-    if scenario.attack.plugin:
+    if scenario.attack.plugin and (not batch_ready(scenario) or frame == "leader"):
         raise ScenarioError(
-            f"{scenario.path}: attack.plugin: the batched engine runs only the built-in attack "
-            "models; the reference engine hosts plug-in attackers"
+            f"{scenario.path}: attack.plugin: the batched engine hosts only plug-in attackers "
+            "with decide_batch, in the absolute frame; the reference engine hosts every one"
         )
     dyn, T, n_agents = scenario.dynamics, scenario.run.steps, len(scenario.agents)
     if isinstance(draws, Draws):
@@ -246,14 +221,11 @@ def simulate_batch(
         else:
             make = reference_draws if draws == "reference" else fast_draws
             part = make(scenario, range(first_run + lo, first_run + hi))
-        parts.append(engine.run(part, trajectories, lambda s, w=hi - lo: tick(s, w)))
+        parts.append(engine.run(part, trajectories, lambda s, w=hi - lo: tick(s, w),
+                                first=first_run + lo))  # fmt: skip
     if len(parts) == 1:
         return parts[0]
-    fields = {}
-    for f in dataclasses.fields(BatchResult):
-        vals = [getattr(p, f.name) for p in parts]
-        fields[f.name] = vals[0] if vals[0] is None or f.name == "frame" else np.concatenate(vals)
-    return BatchResult(**fields)
+    return _joined(parts)
 
 
 class _Engine:
@@ -287,50 +259,40 @@ class _Engine:
         self.table = np.array([p + [len(links)] * (width - len(p)) for p in per]).T
         same = all(np.array_equal(a.gain, sc.agents[1].gain) for a in sc.agents[1:])
         self.G_common = np.array(sc.agents[1].gain).T if same else None  # [n, m]
+        self.ABt = [M.T for M in self.AB]
+        self.drive_u0 = self.Bb @ self.u0  # B_bar u_0, as NeighbourPredictor computes it
+        self.Ap_T = [np.linalg.matrix_power(self.A, p).T for p in range(self.h2)]
+        self.ff = np.zeros(dyn.m) if leader_frame else self.u0  # u_0 cancels in the leader frame
 
-    def run(self, draws: Draws, keep: bool, tick: Callable[[int], None]) -> BatchResult:
-        dyn, T, sc = self.dyn, self.T, self.sc
-        n, m, l = dyn.n, dyn.m, dyn.l
+    def run(
+        self, draws: Draws, keep: bool, tick: Callable[[int], None], *, first: int = 0
+    ) -> BatchResult:
+        """Runs first .. first + draws.runs - 1 of `draws`, step by step in the module doc's
+        five phases: _measure (1), the attack (2) with the plug-ins' decide_batch, _copies (3),
+        _inputs (4) with the consensus error, _advance (5).
+
+        Args:
+            draws: the chunk's random numbers.
+            keep: keep the trajectories (x, z, x_hat, u, attacked) too.
+            tick: called with the steps done since its last call.
+            first: the index of the chunk's first run (a plug-in's rng per run).
+        """
+        T, sc, n, m = self.T, self.sc, self.dyn.n, self.dyn.m
         R, n_agents = draws.runs, len(sc.agents)
         E, F = len(self.snd), n_agents - 1
-        A_T, B_T, C_T, Bb_T, Cb_T = self.A.T, self.B.T, self.C.T, self.Bb.T, self.Cb.T
-        ABt = [M.T for M in self.AB]
-        mode = sc.compensation
-        drive_u0 = self.Bb @ self.u0  # B_bar u_0, as NeighbourPredictor computes it
-        I_n = np.eye(n)
-        snd = self.snd
         attack = AttackProcess(sc, runs=R)
-
+        plugins = BatchedPlugins(sc, self.links, R, first) if sc.attack.plugin else None
         # Step-major noise: [step, run, agent, .] and [step, run, chain].
-        V = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., :l], self.Fr.T), 2, 0))
-        W = np.ascontiguousarray(np.moveaxis(_mm(draws.normals[..., l:], self.Fq.T), 2, 0))
+        V = np.ascontiguousarray(
+            np.moveaxis(_mm(draws.normals[..., : self.dyn.l], self.Fr.T), 2, 0)
+        )
+        W = np.ascontiguousarray(
+            np.moveaxis(_mm(draws.normals[..., self.dyn.l :], self.Fq.T), 2, 0)
+        )
         U = np.ascontiguousarray(np.moveaxis(draws.uniforms, 2, 0))
         MU = [np.ascontiguousarray(np.moveaxis(a, 2, 0)) for a in draws.models]  # [step, ...]
         late = DelayLine(self.sc.attack.max_delay, R, E, n, m) if attack.has_delay else None
-
-        x = np.ascontiguousarray(np.broadcast_to(self.x0, (R, n_agents, n)), dtype=float)
-        x_hist: deque[np.ndarray] = deque([x], maxlen=self.h2 + 1)  # x(k), ..., x(k-h2)
-        zero_u = np.zeros((R, n_agents, m))
-        u_hist: deque[np.ndarray] = deque([zero_u] * max(self.h, 1), maxlen=max(self.h, 1))
-        x_hat = x.copy()  # z(0) = x(0) (5)
-        P = np.array(dyn.P0)  # P(0|-1), as agents/observer.py
-        est = np.zeros((R, E, n))  # the receiver's copy of x^_sender, per edge
-        last_u = np.zeros((R, E, m))
-        heard = np.zeros((R, E), dtype=bool)
-        terms = np.zeros((R, E + 1, n))  # slot E stays zero: the pad of self.table
-        lead = self.lead
-        if lead:
-            # The leader's true z_0(k), its last step and w_0(k-1), ..., w_0(k-h2) per run.
-            z0 = np.broadcast_to(np.array(sc.agents[0].x0, dtype=float), (R, n)).copy()
-            z0_prev, z0_step = z0, np.zeros((R, n))
-            w0_hist: deque[np.ndarray] = deque(maxlen=max(self.h2, 1))
-            Ap_T = [np.linalg.matrix_power(self.A, p).T for p in range(self.h2)]
-            ff = np.zeros(m)  # the feed-forward u_0 cancels in the leader frame
-            # shifts[j]: what a copy loses when carried to step j (late packets need the past)
-            shifts = np.zeros((self.T + 1, R, n)) if late is not None else None
-        else:
-            ff = self.u0
-
+        st = self._start(R, late is not None)
         ms = np.empty((R, T))
         dropped_n = np.empty((R, T), dtype=np.int64)
         attacked_sum = np.zeros(R)
@@ -340,101 +302,193 @@ class _Engine:
             out["attacked"] = np.zeros((R, T, n_agents), dtype=bool)
         every = max(1, T // 50)
         for k in range(T):
-            x = x_hist[0]
-            # 1. measurement, y~ (4), Kalman update (6); P and K shared by every run and agent.
+            x = st.x_hist[0]
             if k >= self.h2:
-                y = _mm(x_hist[-1], C_T) + V[k]
-                past = _input_sum(u_hist, ABt, self.h)
-                y_t = y if past is None else y + _mm(past, Cb_T)
-                if lead and self.h2 > 0:  # the leader's coloured noise of (4), common to all
-                    omega = sum(_mm(w0, Ap_T[p]) for p, w0 in enumerate(w0_hist))
-                    y_t = y_t - _mm(omega, Cb_T)[:, None]
-                PHT = P @ Cb_T
-                K = PHT @ np.linalg.inv(self.Cb @ PHT + dyn.R)
-                x_hat = x_hat + _mm(y_t - _mm(x_hat, Cb_T), K.T)
-                I_KH = I_n - K @ self.Cb
-                P = I_KH @ P @ I_KH.T + K @ dyn.R @ K.T  # filterpy's Joseph form
-            u_prev = u_hist[0]
+                self._measure(st, V[k])
             # 2. DoS: one uniform per chain and step, runs capped at d; each edge's fate.
             att = attack.step(k, U[k], [a[k] for a in MU])
             attacked, drop = att.attacked, att.drop
-            # 3. predictor (7)-(8) per edge: the delivered copy, or the last one propagated.
-            if mode == "predict":
-                prop = _mm(est, A_T) + drive_u0
-            elif mode == "hold":
-                prop = _mm(est, A_T) + _mm(last_u, Bb_T)
-            else:
-                prop = est
-            if lead:  # the copies are relative to z_0: take off the leader's own step
-                shift = z0_step if mode != "none" else z0 - z0_prev
-                prop = prop - shift[:, None]
-                if late is not None:
-                    shifts[k] = shift
-            if late is None:
-                got = fates(self.links, None, drop) == DELIVERED  # in process every packet comes
-                g3 = got[..., None]
-                est = np.where(g3, np.take(x_hat, snd, axis=1), prop)
-                sent_u = np.take(u_prev, snd, axis=1)
-                if lead and k >= 1:  # hold propagates the sender's absolute u(k-1) = u' + u_0
-                    sent_u = sent_u + self.u0
-                last_u = np.where(g3, sent_u, last_u)
-                lost_n = (~got).sum(axis=1)
-            else:  # delay models: packets of earlier steps, predicted forward by their age
-                sent_u = np.take(u_prev, snd, axis=1)
-                if lead and k >= 1:
-                    sent_u = sent_u + self.u0
-                late.send(k, att.tau, np.take(x_hat, snd, axis=1), sent_u)
-                got, x_new, u_new, lost_n = late.arrive(
-                    k, drop, A_T, Bb_T, drive_u0, mode, shift=shifts if lead else None
-                )
-                g3 = got[..., None]
-                est = np.where(g3, x_new, prop)
-                last_u = np.where(g3, u_new, last_u)
-            heard |= got
-            # 4. protocol (9): G_i sum_j w_ij ((x*_j - f_j) - (x^_i - f_i)) + u_0.
-            me = x_hat - self.f
-            diff = (est - self.f[snd]) - np.take(me, self.rcv, axis=1)
-            terms[:, :E] = np.where(heard[..., None], self.wgt[:, None] * diff, 0.0)
-            drive = np.take(terms, self.table[0], axis=1)
-            for col in self.table[1:]:
-                drive = drive + np.take(terms, col, axis=1)
-            u = np.empty((R, n_agents, m))
-            u[:, 0] = ff
-            if self.G_common is not None:
-                u[:, 1:] = _mm(drive, self.G_common) + ff
-            else:
-                u[:, 1:] = (drive[..., None, :] @ self.Gt)[..., 0, :] + ff
+            if plugins is not None:  # plug-in attackers with decide_batch (plugin_batch.py)
+                attacked, drop = plugins.merge(k, st.x_hat, st.u_hist[0], x, attack, attacked, drop)
+            lost_n = self._copies(k, st, att, late, drop)
+            u = self._inputs(st)
             # Consensus error on z (3), before this step's input enters the sums.
-            past1 = _input_sum(u_hist, ABt, self.h1)
+            past1 = _input_sum(st.u_hist, self.ABt, self.h1)
             z = x if past1 is None else x + past1
             ms[:, k] = consensus_error(z, self.f)
             dropped_n[:, k] = lost_n
             attacked_sum += attacked.sum(axis=1)
             if keep:
-                out["x"][:, k], out["z"][:, k], out["x_hat"][:, k] = x, z, x_hat
+                out["x"][:, k], out["z"][:, k], out["x_hat"][:, k] = x, z, st.x_hat
                 out["u"][:, k] = u
                 out["attacked"][:, k, 1:] = attacked
-            # 5. Kalman predict; the plant applies u(k-h1) (1).
-            x_hat = _mm(x_hat, A_T) + _mm(u, Bb_T)
-            P = self.A @ P @ A_T + dyn.Q
-            applied = u if self.h1 == 0 else u_hist[self.h1 - 1]
-            if lead:  # the leader's w_0(k) moves the origin: every agent sees -w_0(k)
-                w0 = W[k][:, 0]
-                x_hat = x_hat - w0[:, None]
-                x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + (W[k] - w0[:, None]))
-                z0_step = drive_u0 + w0  # z_0(k+1) - A z_0(k), (5) with u_0(k)
-                z0_prev, z0 = z0, _mm(z0, A_T) + z0_step
-                w0_hist.appendleft(w0)
-            else:
-                x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + W[k])
-            u_hist.appendleft(u)
+            self._advance(st, x, u, W[k])
             if (k + 1) % every == 0 or k + 1 == T:
                 tick(every if (k + 1) % every == 0 else (k + 1) % every)
         share = attacked_sum / (T * max(F, 1))
-        frame = "leader" if lead else "absolute"
+        frame = "leader" if self.lead else "absolute"
         if not keep:
             return BatchResult(ms, share, dropped_n, frame=frame)
-        return BatchResult(ms, share, dropped_n, **out, frame=frame)
+        return BatchResult(ms, share, dropped_n, Trajectory(**out, dropped=dropped_n), frame=frame)
+
+    def _start(self, R: int, delayed: bool) -> _Loop:
+        """The loop's state at step 0 for R runs (`delayed`: a delay model, keep the shifts)."""
+        n, m, n_agents, E = self.dyn.n, self.dyn.m, len(self.sc.agents), len(self.snd)
+        x = np.ascontiguousarray(np.broadcast_to(self.x0, (R, n_agents, n)), dtype=float)
+        zero_u = np.zeros((R, n_agents, m))
+        st = _Loop(
+            x_hist=deque([x], maxlen=self.h2 + 1),
+            u_hist=deque([zero_u] * max(self.h, 1), maxlen=max(self.h, 1)),
+            x_hat=x.copy(),  # z(0) = x(0) (5)
+            P=np.array(self.dyn.P0),  # P(0|-1), as agents/observer.py
+            est=np.zeros((R, E, n)),
+            last_u=np.zeros((R, E, m)),
+            heard=np.zeros((R, E), dtype=bool),
+            terms=np.zeros((R, E + 1, n)),  # slot E stays zero: the pad of self.table
+        )
+        if self.lead:
+            st.z0 = np.broadcast_to(np.array(self.sc.agents[0].x0, dtype=float), (R, n)).copy()
+            st.z0_prev, st.z0_step = st.z0, np.zeros((R, n))
+            st.w0_hist = deque(maxlen=max(self.h2, 1))
+            # shifts[j]: what a copy loses when carried to step j (late packets need the past)
+            st.shifts = np.zeros((self.T + 1, R, n)) if delayed else None
+        return st
+
+    def _measure(self, st: _Loop, v: np.ndarray) -> None:
+        """1. The measurement y(k) = C x(k-h2) + v(k) (1), y~ (4), the Kalman update (6); P and
+        K shared by every run and agent."""
+        y = _mm(st.x_hist[-1], self.C.T) + v
+        past = _input_sum(st.u_hist, self.ABt, self.h)
+        y_t = y if past is None else y + _mm(past, self.Cb.T)
+        if self.lead and self.h2 > 0:  # the leader's coloured noise of (4), common to all
+            omega = sum(_mm(w0, self.Ap_T[p]) for p, w0 in enumerate(st.w0_hist))
+            y_t = y_t - _mm(omega, self.Cb.T)[:, None]
+        PHT = st.P @ self.Cb.T
+        K = PHT @ np.linalg.inv(self.Cb @ PHT + self.dyn.R)
+        st.x_hat = st.x_hat + _mm(y_t - _mm(st.x_hat, self.Cb.T), K.T)
+        I_KH = np.eye(self.dyn.n) - K @ self.Cb
+        st.P = I_KH @ st.P @ I_KH.T + K @ self.dyn.R @ K.T  # filterpy's Joseph form
+
+    def _copies(
+        self, k: int, st: _Loop, att, late: DelayLine | None, drop: np.ndarray
+    ) -> np.ndarray:
+        """3. The predictor (7)-(8) per edge: the delivered copy, or the last one propagated.
+
+        Args:
+            drop: [run, edge] the packets the attack drops at step k (a plug-in's merged in).
+
+        Returns:
+            [run] the number of edges whose packet was lost at step k.
+        """
+        A_T, Bb_T, mode, snd = self.A.T, self.Bb.T, self.sc.compensation, self.snd
+        u_prev = st.u_hist[0]
+        if mode == "predict":
+            prop = _mm(st.est, A_T) + self.drive_u0
+        elif mode == "hold":
+            prop = _mm(st.est, A_T) + _mm(st.last_u, Bb_T)
+        else:
+            prop = st.est
+        if self.lead:  # the copies are relative to z_0: take off the leader's own step
+            shift = st.z0_step if mode != "none" else st.z0 - st.z0_prev
+            prop = prop - shift[:, None]
+            if late is not None:
+                st.shifts[k] = shift
+        if late is None:
+            got = fates(self.links, None, drop) == DELIVERED  # in process every packet comes
+            g3 = got[..., None]
+            st.est = np.where(g3, np.take(st.x_hat, snd, axis=1), prop)
+            sent_u = np.take(u_prev, snd, axis=1)
+            if self.lead and k >= 1:  # hold propagates the sender's absolute u(k-1) = u' + u_0
+                sent_u = sent_u + self.u0
+            st.last_u = np.where(g3, sent_u, st.last_u)
+            lost_n = (~got).sum(axis=1)
+        else:  # delay models: packets of earlier steps, predicted forward by their age
+            sent_u = np.take(u_prev, snd, axis=1)
+            if self.lead and k >= 1:
+                sent_u = sent_u + self.u0
+            late.send(k, att.tau, np.take(st.x_hat, snd, axis=1), sent_u)
+            shifts = st.shifts if self.lead else None
+            got, x_new, u_new, lost_n = late.arrive(
+                k, drop, A_T, Bb_T, self.drive_u0, mode, shift=shifts
+            )
+            g3 = got[..., None]
+            st.est = np.where(g3, x_new, prop)
+            st.last_u = np.where(g3, u_new, st.last_u)
+        st.heard |= got
+        return lost_n
+
+    def _inputs(self, st: _Loop) -> np.ndarray:
+        """4. The protocol (9): G_i sum_j w_ij ((x*_j - f_j) - (x^_i - f_i)) + u_0.
+
+        Returns:
+            [run, agent, m] the inputs u(k) (the leader's: the feed-forward).
+        """
+        me = st.x_hat - self.f
+        diff = (st.est - self.f[self.snd]) - np.take(me, self.rcv, axis=1)
+        E = len(self.snd)
+        st.terms[:, :E] = np.where(st.heard[..., None], self.wgt[:, None] * diff, 0.0)
+        drive = np.take(st.terms, self.table[0], axis=1)
+        for col in self.table[1:]:
+            drive = drive + np.take(st.terms, col, axis=1)
+        R, n_agents = st.x_hat.shape[0], len(self.sc.agents)
+        u = np.empty((R, n_agents, self.dyn.m))
+        u[:, 0] = self.ff
+        if self.G_common is not None:
+            u[:, 1:] = _mm(drive, self.G_common) + self.ff
+        else:
+            u[:, 1:] = (drive[..., None, :] @ self.Gt)[..., 0, :] + self.ff
+        return u
+
+    def _advance(self, st: _Loop, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> None:
+        """5. The Kalman predict; the plant x(k+1) = A x(k) + B u(k-h1) + w(k) (1)."""
+        A_T, B_T = self.A.T, self.B.T
+        st.x_hat = _mm(st.x_hat, A_T) + _mm(u, self.Bb.T)
+        st.P = self.A @ st.P @ A_T + self.dyn.Q
+        applied = u if self.h1 == 0 else st.u_hist[self.h1 - 1]
+        if self.lead:  # the leader's w_0(k) moves the origin: every agent sees -w_0(k)
+            w0 = w[:, 0]
+            st.x_hat = st.x_hat - w0[:, None]
+            st.x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + (w - w0[:, None]))
+            st.z0_step = self.drive_u0 + w0  # z_0(k+1) - A z_0(k), (5) with u_0(k)
+            st.z0_prev, st.z0 = st.z0, _mm(st.z0, A_T) + st.z0_step
+            st.w0_hist.appendleft(w0)
+        else:
+            st.x_hist.appendleft(_mm(x, A_T) + _mm(applied, B_T) + w)
+        st.u_hist.appendleft(u)
+
+
+@dataclasses.dataclass(eq=False)
+class _Loop:
+    """The batched loop's state for R runs between two steps (_Engine.run's phases change it).
+
+    Args:
+        x_hist: x(k), ..., x(k-h2), each [run, agent, n].
+        u_hist: u(k-1), ..., u(k-h), each [run, agent, m].
+        x_hat: [run, agent, n] each agent's estimate x^ (5)-(6).
+        P: [n, n] the filter's covariance, shared by every run and agent.
+        est: [run, edge, n] the receiver's copy of x^_sender, per edge (7)-(8).
+        last_u: [run, edge, m] the sender's input of the last packet heard (hold).
+        heard: [run, edge] the sender was heard at least once.
+        terms: [run, edge + 1, n] the terms of (9); slot `edge` stays zero.
+        z0, z0_prev, z0_step: leader frame: the leader's true z_0(k), z_0(k-1) and its step.
+        w0_hist: leader frame: w_0(k-1), ..., w_0(k-h2).
+        shifts: leader frame with a delay model: [step, run, n] what a copy loses when
+            carried to that step.
+    """
+
+    x_hist: deque[np.ndarray]
+    u_hist: deque[np.ndarray]
+    x_hat: np.ndarray
+    P: np.ndarray
+    est: np.ndarray
+    last_u: np.ndarray
+    heard: np.ndarray
+    terms: np.ndarray
+    z0: np.ndarray | None = None
+    z0_prev: np.ndarray | None = None
+    z0_step: np.ndarray | None = None
+    w0_hist: deque[np.ndarray] | None = None
+    shifts: np.ndarray | None = None
 
 
 def _mm(X: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ from testudo.agents.delivery import Links
 from testudo.agents.noise import Stream, attack_rng, link_rng, model_rng
 from testudo.agents.plugin_attack import PluginHost, inject_step
 from testudo.model.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
+from testudo.model.attack_schedule import schedule_name
 from testudo.model.errors import CommandError
 from testudo.model.messages import (
     AttackCommand,
@@ -166,6 +167,9 @@ class AttackProcess:
         # per [[attack.schedule]] table ("schedule[i]", a live switch), the receivers it may hit
         self._schedule_on = [np.ones(len(self.followers), dtype=bool) for _ in cfg.schedule]
         self._rcv = self.links.receiver - 1  # each edge's receiver among the followers
+        edge_at = {p: e for e, p in enumerate(self.links.pairs)}
+        self._schedule_edges = [np.array([edge_at[q] for q in s.links], dtype=np.int64)
+                                for s in cfg.schedule]  # fmt: skip
         # In-edges per follower as a padded table; the pad points at an always-False slot.
         per = [list(range(self.links.into(r).start, self.links.into(r).stop)) for r in
                self.followers]  # fmt: skip
@@ -211,9 +215,23 @@ class AttackProcess:
             if step >= p.phase and (step - p.phase) % p.period < p.length:
                 on[[a - 1 for a in p.agents]] = True
         for s, allowed in zip(self._schedules, self._schedule_on, strict=True):
-            if s.active(step):
+            if s.scope == "receiver" and s.active(step):
                 on[[a - 1 for a in s.agents if allowed[a - 1]]] = True
         return on
+
+    def scheduled_links(self, step: int) -> np.ndarray | None:
+        """[edge] bool: the links a link-scope [[attack.schedule]] attacks at `step` (None:
+        no such table)."""
+        out = None
+        for s, allowed, idx in zip(self._schedules, self._schedule_on, self._schedule_edges,
+                                   strict=True):  # fmt: skip
+            if s.scope != "link":
+                continue
+            if out is None:
+                out = np.zeros(len(self.links), dtype=bool)
+            if s.active(step):
+                out[idx[allowed[self._rcv[idx]]]] = True
+        return out
 
     def step(
         self, k: int, uniforms: np.ndarray, extra: list[np.ndarray] | None = None
@@ -238,9 +256,16 @@ class AttackProcess:
             rec_hit, edge_hit = forced, hit
             if self.detail:
                 parts.append(("bernoulli", hit))
+        sched = (self.enabled & ~off & scheduled)[self._rcv]
+        on_links = self.scheduled_links(k)
+        if on_links is not None:  # link-scope schedules drop their edges alone
+            on_links &= (self.enabled & ~off)[self._rcv]
+            sched = sched | on_links
+            edge_hit = np.broadcast_to(on_links, (*hit.shape[:-1], len(self.links))) | (
+                False if edge_hit is None else edge_hit
+            )
         if self.detail:
             shape = (*hit.shape[:-1], len(self._rcv))
-            sched = (self.enabled & ~off & scheduled)[self._rcv]
             parts.append(("schedule", np.broadcast_to(sched, shape)))
             parts.append(("forced", np.broadcast_to((self.enabled & force)[self._rcv], shape)))
         self.burst = burst
@@ -334,13 +359,13 @@ class AttackProcess:
 
     def schedule_names(self) -> tuple[str, ...]:
         """The live names of the [[attack.schedule]] tables: schedule[0], schedule[1], ..."""
-        return tuple(f"schedule[{i}]" for i in range(len(self._schedules)))
+        return tuple(schedule_name(i) for i in range(len(self._schedules)))
 
     def _switch_schedule(self, command: SwitchModel) -> None:
         i = self.schedule_names().index(command.model)
         if command.target is None:
             self._schedule_on[i][:] = command.on
-        elif command.target not in self._schedules[i].agents:
+        elif command.target not in self._schedules[i].receivers:
             raise CommandError(f"target: {command.model} does not reach agent {command.target}")
         else:
             self._schedule_on[i][command.target - 1] = command.on

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,6 +38,18 @@ from testudo.model.attacker import (
 )
 from testudo.model.messages import Deceived, Packet
 from testudo.model.scenario import Scenario
+
+
+class TrueStates(NamedTuple):
+    """True states as a real-time proxy knows them (testudo.agents.plugin_sight).
+
+    Attributes:
+        x: [agent, n] each agent's newest true state received (NaN: none yet).
+        step: [agent] int, the step of each row (-1: none yet).
+    """
+
+    x: np.ndarray
+    step: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -107,14 +120,21 @@ class _Hosted:
             seen = {s: PacketView(s, got[s].step, _ro(np.array(got[s].x_hat, dtype=float)),
                                   _ro(np.array(got[s].u_prev, dtype=float)))
                     for s in self.senders if s in got}  # fmt: skip
-        states = None
+        states = at = None
         if self.cfg.sees == "truth" and truth is not None:
-            states = _ro(np.array(truth, dtype=float))
-        return AttackView(k, seen, states, _ro(self.asked[:k]), _ro(self.done[:k]))
+            if isinstance(truth, TrueStates):  # real time: the newest states the proxy had
+                states, at = _ro(truth.x.copy()), _ro(truth.step.copy())
+            else:
+                states = _ro(np.array(truth, dtype=float))
+                at = _ro(np.full(len(states), k, dtype=np.int64))
+        return AttackView(k, seen, states, _ro(self.asked[:k]), _ro(self.done[:k]), at)
 
     def step(self, k: int, packets, truth, exempt: np.ndarray) -> PluginStep:
         view = self.view(k, packets, truth)
-        asked, inject = checked_decide(self.attacker, view, self.ctx)
+        return self.clip(k, *checked_decide(self.attacker, view, self.ctx), exempt)
+
+    def clip(self, k: int, asked: np.ndarray, inject, exempt: np.ndarray) -> PluginStep:
+        """Step k's ask held to the budget (the module's steps 3), on the record."""
         on = self.switch & ~exempt[self.rcv] & self.cfg.reach.active(k)
         want = asked & on
         d = self.cfg.max_burst
@@ -223,19 +243,34 @@ def inject_step(k: int, parts: list[PluginStep], first: object | None) -> object
 
 
 def proxy_problem(sc: Scenario, *, realtime: bool = False) -> str | None:
-    """Why the proxy cannot host `sc` (None: it can): a plug-in attacker that sees "truth"
-    needs the true states, which never cross the network; in real time (`realtime`, or the
-    file's run.mode) each packet's fate is decided as it comes, before the step's other
-    packets, so a plug-in that sees packets runs in lockstep only."""
+    """Why the proxy cannot host `sc` (None: it can). In real time (`realtime`, or the file's
+    run.mode) every plug-in runs (testudo.agents.plugin_sight says what it sees). In lockstep
+    a plug-in that sees "truth" cannot: step k's inboxes are fixed before any agent has a
+    state of step k, and the lockstep proxy does not take the agents' states."""
+    if realtime or sc.run.realtime:
+        return None
     for i, p in enumerate(sc.attack.plugin):
         if p.sees == "truth":
             return (
                 f'{sc.path}: attack.plugin[{i}].sees: "truth" (an omniscient bound) runs in '
-                "`testudo simulate` only: the proxy sees the packets, not the true states"
+                "`testudo simulate` and in real time only: the lockstep proxy fixes a step's "
+                "inboxes before any true state of the step exists"
             )
-        if p.sees == "packets" and (realtime or sc.run.realtime):
+    return None
+
+
+def restart_problem(sc: Scenario, start_step: int) -> str | None:
+    """Why a proxy restarted at `start_step` would not be exact (None: it would): it rebuilds
+    a plug-in's state by asking it steps 0..start_step-1 again with nothing to see, which is
+    what a plug-in that sees nothing saw; one that saw packets or states cannot be rebuilt
+    (their record is the recorder's, not the proxy's)."""
+    if start_step <= 0:
+        return None
+    for i, p in enumerate(sc.attack.plugin):
+        if p.sees != "nothing":
             return (
-                f'{sc.path}: attack.plugin[{i}].sees: "packets" runs in lockstep only: in real '
-                "time each packet's fate is decided as it comes, before the step's other packets"
+                f'{sc.path}: attack.plugin[{i}].sees: "{p.sees}": a proxy restarted at step '
+                f"{start_step} cannot rebuild {p.spec.name}'s state (it saw the packets of the "
+                "steps before, which the new proxy never had); the run cannot go on exactly"
             )
     return None

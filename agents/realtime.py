@@ -24,10 +24,12 @@ from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Delivery, Links, inbox
 from testudo.agents.dos import AttackDecision, AttackModel
 from testudo.agents.plugin_attack import proxy_problem
-from testudo.agents.simulate import Trajectory, TrajectoryBuffer
+from testudo.agents.plugin_sight import ReplayedSight
+from testudo.agents.simulate import TrajectoryBuffer
 from testudo.agents.timing import StepTiming, VirtualTiming
+from testudo.agents.trajectory import Trajectory
 from testudo.model.errors import RunFileError, ScenarioError
-from testudo.model.messages import Packet, PacketFate, State
+from testudo.model.messages import AttackerSight, Packet, PacketFate, State
 from testudo.model.scenario import Scenario
 
 
@@ -51,6 +53,8 @@ class TimingSource(Protocol):
     def finish(self) -> tuple[PacketFate, ...]:
         """The fates of the packets still in flight after the last step."""
         ...
+
+    sights: tuple[AttackerSight, ...]  # what the plug-ins saw (empty: every packet, x(k))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +99,7 @@ def run_realtime(
     cores = [AgentCore(scenario, i, run=run) for i in scenario.agent_ids]
     attack = AttackModel(scenario, run=run)
     links = Links.of(scenario)
+    sight = ReplayedSight(scenario, timing.sights)  # what the plug-in attackers are shown
     buf = TrajectoryBuffer(T, n_agents, dyn.n, dyn.m)
     # (receiver, sender, step) -> the packet as delivered to that receiver (after deception)
     content: dict[tuple[int, int, int], Packet] = {}
@@ -102,7 +107,8 @@ def run_realtime(
         missed = timing.missed(k)
         packets = {c.id: c.sense() for c in cores if c.id not in missed}
         frozen = {c.id: c.miss() for c in cores if c.id in missed}
-        decision = attack.decide(k)
+        shown, truth = sight.view(k, packets, buf.x, cores)
+        decision = attack.decide(k, shown, truth)
         offered = tuple(inbox(links, c.id, packets, decision) for c in cores[1:])
         for b in offered:  # every packet sent to b.receiver, as the attack let it through
             for s, _ in cores[b.receiver].neighbours:

@@ -51,6 +51,7 @@ from testudo.agents.design import design_common_gain, designed_text
 from testudo.agents.exact_floor import exact_floor
 from testudo.agents.theory import SCHUR_MARGIN, closed_loop_matrix, spectral_radius
 from testudo.agents.transform import DelayFreeTransform
+from testudo.model.errors import ArgumentError, CoverageError
 from testudo.model.scenario import Scenario, parse_scenario
 
 # mapper(fn, [(task name, args), ...]) -> [fn(*args), ...] in order (testudo.api.tasks)
@@ -220,11 +221,11 @@ class AttackedLoop:
                 Gilbert-Elliott attacks.
 
         Raises:
-            ValueError: for any other scenario (the exact attacked growth does not cover it).
+            CoverageError: for any other scenario (the exact attacked growth does not cover it).
         """
         chains = receiver_chains(scenario)
         if chains is None:
-            raise ValueError(
+            raise CoverageError(
                 "the exact attacked growth covers 'predict' compensation and receiver-scope "
                 "Bernoulli and Gilbert-Elliott attacks only, with no periodic attacks, "
                 f"budget or delay models (got {scenario.compensation!r}, "
@@ -384,7 +385,7 @@ def design_attack_aware(
             sees the upstream gains, so its groups stay one after the other.
     """
     if objective not in ("growth", "floor"):
-        raise ValueError(f"objective: {objective!r} is not 'growth' or 'floor'")
+        raise ArgumentError(f"objective: {objective!r} is not 'growth' or 'floor'")
     loop = AttackedLoop.of(scenario)
     if start is None:
         start = design_common_gain(scenario).gains

@@ -18,21 +18,9 @@ from testudo.agents.core import AgentCore
 from testudo.agents.delivery import Delivery, Links, Transit
 from testudo.agents.dos import AttackDecision, AttackModel
 from testudo.agents.frame import LeaderFrame
+from testudo.agents.trajectory import Trajectory
 from testudo.model.messages import Packet, State
 from testudo.model.scenario import Scenario
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Trajectory:
-    """One run: arrays indexed [step, agent, component]; attacked[step, agent] is bool."""
-
-    x: np.ndarray
-    z: np.ndarray
-    x_hat: np.ndarray
-    u: np.ndarray
-    attacked: np.ndarray
-    sent: np.ndarray
-    dropped: np.ndarray
 
 
 class TrajectoryBuffer:
@@ -55,9 +43,9 @@ class TrajectoryBuffer:
         self.dropped[k] = sum(len(b.dropped) for b in boxes)
 
     def trajectory(self) -> Trajectory:
-        """The run so far as a Trajectory (arrays [step, agent, component], no copy)."""
-        return Trajectory(self.x, self.z, self.x_hat, self.u, self.attacked, self.sent,
-                          self.dropped)  # fmt: skip
+        """The run so far as a Trajectory (read-only views of the buffer's arrays, no copy)."""
+        return Trajectory(x=self.x, z=self.z, x_hat=self.x_hat, u=self.u, attacked=self.attacked,
+                          dropped=self.dropped, sent=self.sent)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,14 +8,17 @@ agents' own streams: the same draws in every cell again. With engine "exact" eve
 the stationary floor of agents/exact_floor.py instead: no runs, no sampling noise.
 
 With a `mapper` (testudo.api.sweep's executor) every cell is a task, all modes at once
-(:func:`cell_floors`): a task draws the same reference streams itself (keyed by seed, run and
-agent), so the split gives the serial numbers bit for bit.
+(:func:`cell_floors`): a task takes the same reference streams (keyed by seed, run and agent),
+so the split gives the serial numbers bit for bit. A worker draws them once per study and
+keeps them for its next cells (:func:`shared_draws`), as the serial sweep draws them once
+(docs/performance.md: drawn again per cell, they were a large share of a small cell's work).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import pickle
 from collections.abc import Callable, Sequence
 from typing import Literal
 
@@ -36,6 +39,7 @@ from testudo.agents.precision import precision_horizon
 from testudo.agents.simulate import run_once
 from testudo.model.attack_config import MarkovLoss, Reach
 from testudo.model.attacker import with_max_burst
+from testudo.model.errors import ArgumentError, CoverageError
 from testudo.model.scenario import NO_ATTACK, Scenario
 
 Engine = Literal["batched", "exact"]
@@ -149,15 +153,15 @@ def _sweep(
 ) -> dict:
     """Every (row, col) cell scenario (None: infeasible), per mode, on one set of draws."""
     if engine not in ENGINES:
-        raise ValueError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
+        raise ArgumentError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
     shape = (len(out[out["rows"]]), len(out[out["cols"]]))
     live = {ij: c for ij, c in cells.items() if c is not None}
     out["infeasible"] = sorted([list(ij) for ij, c in cells.items() if c is None])
     out["engine"] = engine
     per_agent = users_code(sc) or not batchable(sc)
     if engine != "exact" and per_agent and frame != "absolute":
-        raise ValueError(
-            f"--frame {frame}: this scenario runs on the per-agent loop, absolute only"
+        raise ArgumentError(
+            f"frame={frame!r}: this scenario runs on the per-agent loop, absolute only"
         )
     if mapper is not None:
         return _sweep_split(out, modes, runs, live, shape, frame, engine, per_agent, mapper)
@@ -220,9 +224,37 @@ def cell_floors(
     """
     if engine == "exact":
         return [_exact_cell(dataclasses.replace(cell, compensation=m)) for m in modes]
-    draws = None if per_agent else reference_draws(draws_of, range(runs))
+    draws = None if per_agent else shared_draws(draws_of, runs)
     return [_cell_floor(dataclasses.replace(cell, compensation=m), runs, frame, per_agent, draws)
             for m in modes]  # fmt: skip
+
+
+# The reference draws this process drew last, keyed by the pickle of (scenario, runs): a
+# worker keeps one study's common random numbers for its next cells, whatever the executor.
+_DRAWN: dict[bytes, Draws] = {}
+
+
+def shared_draws(sc: Scenario, runs: int) -> Draws:
+    """reference_draws(sc, range(runs)), drawn once per process for a run of equal calls.
+
+    A sweep's cells all take the same draws; a worker that runs several of its cells draws them
+    for the first and reuses them (read-only) for the others. Only the last set is kept, so a
+    worker holds at most one study's draws. The draws depend only on the scenario and the run
+    count, so the numbers are those drawn afresh, bit for bit.
+
+    Args:
+        sc: the scenario whose reference streams the sweep shares.
+        runs: runs 0..runs-1.
+    """
+    key = pickle.dumps((sc, runs), protocol=pickle.HIGHEST_PROTOCOL)
+    draws = _DRAWN.get(key)
+    if draws is None:
+        draws = reference_draws(sc, range(runs))
+        for a in (draws.normals, draws.uniforms, *draws.models):
+            a.flags.writeable = False  # shared by the cells: no cell may change them
+        _DRAWN.clear()
+        _DRAWN[key] = draws
+    return draws
 
 
 def _sweep_split(
@@ -305,5 +337,5 @@ def _exact_cell(cell: Scenario) -> CellFloor:
     """One cell's exact stationary floor (NaN and diverged where there is none)."""
     res = exact_floor(cell, settle=False)
     if res.method != "exact":
-        raise ValueError(f"--engine exact: {res.reason}")
+        raise CoverageError(f"engine='exact': {res.reason}")
     return (np.nan if res.floor is None else res.floor), res.floor is None, None

@@ -40,6 +40,7 @@ from testudo.model.attack_config import MAX_MS
 from testudo.model.errors import CommandError, RunFileError
 from testudo.model.messages import (
     AgentStep,
+    AttackerSight,
     ClockName,
     Fate,
     PacketFate,
@@ -352,6 +353,7 @@ class VirtualTiming:
     """
 
     clock: ClockName = "virtual"
+    sights: tuple[AttackerSight, ...] = ()  # no order of arrival: plug-ins see every packet
 
     def __init__(self, scenario: Scenario, *, run: int = 0) -> None:
         self.timing = Timing.of(scenario)
@@ -412,8 +414,14 @@ class RecordedTiming:
     receiver's inbox held at each step (PacketFate.used). What was recorded, nothing drawn."""
 
     def __init__(
-        self, fates: Iterable[PacketFate], agent_steps: Iterable[AgentStep], steps: int
+        self,
+        fates: Iterable[PacketFate],
+        agent_steps: Iterable[AgentStep],
+        steps: int,
+        *,
+        sights: Iterable[AttackerSight] = (),
     ) -> None:
+        self.sights = tuple(sights)  # what the plug-in attackers saw (agents/plugin_sight.py)
         self._missed: dict[int, set[int]] = {}
         self._agents: dict[int, list[AgentStep]] = {}
         for a in agent_steps:

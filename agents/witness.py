@@ -8,27 +8,25 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.agents.worst_case import Witness, WorstCase, WorstCaseError
+from testudo.agents import worst_budget
+from testudo.agents.worst_case import Witness, WorstCase
 from testudo.model.scenario import Scenario, parse_scenario
 
 
 def witness_scenario(scenario: Scenario, witness: Witness, *, name: str | None = None) -> Scenario:
     """`scenario` with its random attack replaced by the witness: one [[attack.schedule]]
-    per attacked receiver, from step 0, for ever (its bursts are within d: the load checks).
-
-    Raises:
-        WorstCaseError: for a link-scope witness ([[attack.schedule]] names receivers).
-    """
-    if witness.scope != "receiver":
-        raise WorstCaseError(
-            "write_attack: a link-scope witness cannot be written: [[attack.schedule]] names "
-            "receivers (agents)"
-        )
-    rows = [{"agents": [u[0]], "period": witness.period, "steps": list(steps)}
-            for u, steps in witness.attacked]  # fmt: skip
+    per attacked receiver (or link, `scope = "link"`, for a link-scope witness), from step 0,
+    for ever (its bursts are within d: the load checks). The [[attack.budget]] tables go: the
+    witness keeps them, and their own attacks are not it."""
+    if witness.scope == "receiver":
+        rows = [{"agents": [u[0]], "period": witness.period, "steps": list(steps)}
+                for u, steps in witness.attacked]  # fmt: skip
+    else:
+        rows = [{"scope": "link", "links": [list(u)], "period": witness.period,
+                 "steps": list(steps)} for u, steps in witness.attacked]  # fmt: skip
     return scenario.replace(
         name=name or f"{scenario.name}-worst-case",
-        attack={"probability": 0.0, "schedule": rows},
+        attack={"probability": 0.0, "schedule": rows, "budget": None},
     )
 
 
@@ -39,7 +37,8 @@ def write_witness(scenario: Scenario, result: WorstCase, out_path: str | Path) -
     sc = witness_scenario(scenario, result.witness, name=out.stem)
     header = (
         f"# Written by `testudo check --worst-case --write-attack` from {scenario.path} "
-        f"({scenario.name}):\n# the admissible schedule (bursts of at most {result.max_burst}) "
+        f"({scenario.name}):\n# the admissible schedule (bursts of at most {result.max_burst}"
+        f"{worst_budget.within(scenario)}) "
         f"whose growth is rho_low = {result.rho_low:.6g} per step,\n# period "
         f"{result.witness.period}, in place of the random attack (probability = 0).\n"
     )

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from testudo.agents import path_complete
+from testudo.agents import path_complete, worst_budget
 from testudo.agents.chains import Chain, follower_groups
 from testudo.agents.exact_floor import (
     MAX_MODES,
@@ -173,6 +173,7 @@ class WorstCase:
         theorem1: Theorem 1's verdict (schur, rho_closed_loop, rho_observer).
         note: what limited a bound (a missing solver, a size), or "".
         floor: the finite-horizon worst with noise (agents/worst_floor.py), when computed.
+        budgets: the [[attack.budget]] models the attacker keeps as well (agents/worst_budget.py).
     """
 
     rho_low: float
@@ -190,12 +191,14 @@ class WorstCase:
     theorem1: dict[str, Any]
     note: str = ""
     floor: WorstFloor | None = None
+    budgets: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """The `worst_case` object of `testudo check --worst-case --json`."""
         out = dataclasses.asdict(self)
         out["witness"] = self.witness.to_dict()
         out["floor"] = None if self.floor is None else self.floor.to_dict()
+        out["budgets"] = list(self.budgets)
         return out
 
 
@@ -210,7 +213,6 @@ def refusal(scenario: Scenario) -> str | None:
                 "attacker may cut every link for ever")  # fmt: skip
     why = loop_outside(scenario)
     for name, on in (("periodic attacks", att.periodic), ("[[attack.schedule]]", att.schedule),
-                     ("[[attack.budget]]", att.budget),
                      ("delays", att.delay), ("injection", att.inject),
                      ("replay", att.replay)):  # fmt: skip
         if on:
@@ -219,7 +221,7 @@ def refusal(scenario: Scenario) -> str | None:
         return "the worst case covers the built-in loop under bursts of at most d, not " + (
             ", ".join(why)
         )
-    return None
+    return worst_budget.budget_refusal(scenario)
 
 
 def support_scenario(scenario: Scenario) -> Scenario:
@@ -256,8 +258,27 @@ def blocks(scenario: Scenario) -> list[Block]:
         sys = closure_system(sup, c, K)
         labels = [_label(sup, u.edges) for u in mine]
         for b in _split_blocks(sys.M, [u.chain for u in mine], labels):
+            b = _budgeted(sup, b, states)
             out.setdefault(b.M.tobytes() + b.G.tobytes(), b)
     return list(out.values())
+
+
+def _budgeted(scenario: Scenario, b: Block, states: int) -> Block:
+    """The block over the product of its units' burst and budget automata
+    (agents/worst_budget.py); the block itself where no budget reaches its units."""
+    try:
+        refined = worst_budget.refine(scenario, b.M, b.units)
+    except ValueError as exc:
+        raise WorstCaseError(f"too large for the worst case: {exc}") from None
+    if refined is None:
+        return b
+    M, G, hit = refined
+    if len(M) > MAX_MODES:
+        raise WorstCaseError(
+            f"too large for the worst case: {len(M)} modes of the bursts and budgets' "
+            f"automaton (limit {MAX_MODES}) and {states} states in the largest closure"
+        )
+    return Block(M, G, hit, b.units)
 
 
 def _label(scenario: Scenario, edges: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
@@ -397,14 +418,14 @@ def block_bounds(b: Block, L: int = CYCLE_LENGTH, *, sdp: bool = True) -> BlockB
     return BlockBounds(low, max(up, low), method, cycle, searched, note)
 
 
-def verdict(low: float, up: float, d: int) -> tuple[str, str]:
-    """(kind, sentence) as the issue words them."""
+def verdict(low: float, up: float, d: int, within: str = "") -> tuple[str, str]:
+    """(kind, sentence) as the issue words them; `within`: the budgets kept as well, as
+    " and within budget[0]" (agents/worst_budget.py), or ""."""
+    bound = f"bursts of at most {d}{within}"
     if up < 1:
-        return "stable", (f"stable against every attack with bursts of at most {d} "
-                          f"(rho <= {up:.6g} < 1)")  # fmt: skip
+        return "stable", f"stable against every attack with {bound} (rho <= {up:.6g} < 1)"
     if low >= 1:
-        return "broken", (f"broken: this schedule, with bursts of at most {d}, grows as "
-                          f"{low:.6g} >= 1")  # fmt: skip
+        return "broken", f"broken: this schedule, with {bound}, grows as {low:.6g} >= 1"
     return "undecided", f"undecided: rho in [{low:.6g}, {up:.6g}]"
 
 
@@ -440,7 +461,7 @@ def worst_case(
     up = max(f.rho_up for f in found)
     method = max(found, key=lambda f: f.rho_up).method_up  # the method that gave rho_up
     d = scenario.attack.max_burst
-    kind, sentence = verdict(low, up, d)
+    kind, sentence = verdict(low, up, d, worst_budget.within(scenario))
     th = check_theorem1(scenario)
     floor = exact_floor(scenario, settle=False)
     growth = None if floor.ms_growth is None else math.sqrt(floor.ms_growth)
@@ -465,4 +486,5 @@ def worst_case(
             "rho_observer": th.rho_observer,
         },
         note="; ".join(notes),
+        budgets=tuple(b.name for b in scenario.attack.budget),
     )

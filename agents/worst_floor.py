@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from testudo.agents import worst_budget
 from testudo.agents.exact_floor import (
     ClosureFamily,
     _closure_layout,
     attack_units,
     closures,
     initial_state,
+    not_exact,
     transient,
 )
 from testudo.agents.transform import DelayFreeTransform
@@ -87,8 +89,9 @@ def worst_floor(scenario: Scenario, horizon: int, *, beam: int = BEAM) -> WorstF
         exact &= full
         schedule += rows
     random = None
-    try:
-        random = float(transient(scenario, horizon + 1)[horizon])
+    try:  # the random attacker's exact floor: not where a budget model attacks as well
+        if not_exact(scenario) is None:
+            random = float(transient(scenario, horizon + 1)[horizon])
     except (ValueError, np.linalg.LinAlgError):
         random = None
     return WorstFloor(horizon, total / sup.n_followers, "exact" if exact else f"beam {beam}",
@@ -97,17 +100,16 @@ def worst_floor(scenario: Scenario, horizon: int, *, beam: int = BEAM) -> WorstF
 
 def _group_worst(sc: Scenario, followers, units, Ks, beam):
     """(sum over `followers` of the worst E||e_i||^2 at T, no pruning?, its schedule)."""
-    sizes = [len(u.chain.hit) for u in units]
-    N = int(np.prod(sizes))
+    labels = [(u.edges[0][0],) if sc.attack.scope == "receiver" else (u.edges[0][1], u.edges[0][0])
+              for u in units]  # fmt: skip
+    try:  # the bursts' and budgets' joint automaton (agents/worst_budget.py)
+        G, hit, base = worst_budget.product(worst_budget.automata(sc, labels), sc.attack.max_burst)
+    except ValueError as exc:
+        raise WorstCaseError(f"too large for the finite-horizon worst case: {exc}") from None
+    N = len(hit)
     s = _closure_layout(sc, followers)[3]
     if N > MAX_NODES or N * min(beam, 2) * s * s > MAX_ENTRIES:
         raise _too_large(N, s, beam, followers)
-    G = np.ones((1, 1), dtype=bool)
-    hit = np.zeros((1, 0), dtype=bool)
-    for u in units:
-        G = np.kron(G, u.chain.P > 0).astype(bool)
-        hit = np.concatenate([np.repeat(hit, len(u.chain.hit), axis=0),
-                              np.tile(u.chain.hit, len(hit))[:, None]], axis=1)  # fmt: skip
     fam = ClosureFamily.of(sc, followers)
     _, _, layout, s = _closure_layout(sc, followers)
     x0 = initial_state(sc, layout, s)
@@ -120,7 +122,7 @@ def _group_worst(sc: Scenario, followers, units, Ks, beam):
         src, nxt = np.nonzero(G[at])
         if len(src) * s * s > MAX_ENTRIES:  # the candidates' second moments would not fit
             raise _too_large(N, s, beam, followers)
-        M, c, W = sys.M[nxt], sys.c[nxt], sys.W[nxt]
+        M, c, W = sys.M[base[nxt]], sys.c[base[nxt]], sys.W[base[nxt]]
         Mq = np.einsum("aij,aj->ai", M, q[src])
         cross = Mq[:, :, None] * c[:, None, :]
         S = M @ S[src] @ np.transpose(M, (0, 2, 1)) + cross + np.transpose(cross, (0, 2, 1))
@@ -138,8 +140,6 @@ def _group_worst(sc: Scenario, followers, units, Ks, beam):
         S, q, at, path = S[keep], q[keep], at[keep], path[keep]
     score = np.trace(S[:, e][:, :, e], axis1=1, axis2=2)
     best = int(np.argmax(score))
-    labels = [(u.edges[0][0],) if sc.attack.scope == "receiver" else (u.edges[0][1], u.edges[0][0])
-              for u in units]  # fmt: skip
     rows = []
     for k, lab in enumerate(labels):
         steps = tuple(int(t) for t, v in enumerate(path[best]) if hit[v, k])

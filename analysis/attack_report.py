@@ -11,6 +11,9 @@ From the record alone (every drop names its models, every delivered packet its d
 - plugin ([[attack.plugin]]): per unit the longest burst against the declared bound d, the
   duration budget over every window when one is declared, the units the framework clipped,
   and whether the attacker saw the true states (an omniscient bound);
+- schedule ([[attack.schedule]], a worst case's witness among them): whether the record
+  dropped every packet of its pattern, its longest burst against d, and the RMS error's
+  measured growth per step over the run's second half (a witness grows at its rho_low);
 - every model: the mean formation error on the steps it attacked (or, for delay, was active)
   and on the others.
 """
@@ -24,6 +27,7 @@ import numpy as np
 from testudo.agents.attack_theory import delay_mean
 from testudo.analysis.reader import RunData
 from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss
+from testudo.model.attack_schedule import Schedule, longest_burst, schedule_name
 from testudo.model.attacker import PluginAttack
 
 _EPS = 1e-9
@@ -155,7 +159,41 @@ def model_report(run: RunData, ms: np.ndarray) -> list[dict]:
         row.update(_error_split(ms, on_any))
         out.append(row)
     out += [plugin_row(run, p, ms) for p in run.scenario.attack.plugin]
+    out += [schedule_row(run, i, s, ms) for i, s in enumerate(run.scenario.attack.schedule)]
     return out
+
+
+def schedule_row(run: RunData, index: int, s: Schedule, ms: np.ndarray) -> dict:
+    """What an [[attack.schedule]] table did, from the record: its pattern's packets dropped
+    (fate 0) on its edges at its steps, and the error's growth over the second half."""
+    sc = run.scenario
+    cols = [j for j, e in enumerate(sc.edges)
+            if ((e.sender, e.receiver) in s.links if s.scope == "link"
+                else e.receiver in s.agents)]  # fmt: skip
+    on = np.array([s.active(k) for k in range(run.steps)], dtype=bool)
+    fates = run.fate[np.ix_(np.flatnonzero(on), cols)] if cols else np.zeros((0, 0))
+    half = ms[run.steps // 2 :]
+    good = np.isfinite(half) & (half > 0)
+    growth = None
+    if good.sum() >= 2:
+        slope = np.polyfit(np.flatnonzero(good), np.log(half[good]), 1)[0]
+        growth = _f(np.exp(slope / 2))  # ||e|| per step: half the slope of log ||e||^2
+    return {
+        "name": schedule_name(index),
+        "kind": "schedule",
+        "scope": s.scope,
+        "units": [list(q) for q in s.links] if s.scope == "link" else list(s.agents),
+        "period": s.period,
+        "steps": sorted(s.steps),
+        "scheduled_steps": int(on.sum()),
+        "packets_scheduled": int(fates.size),
+        "packets_dropped": int(np.sum(fates == 0)),
+        "as_scheduled": bool(np.all(fates == 0)),
+        "longest_burst": longest_burst(s.period, s.steps, s.repeat),
+        "max_burst": sc.attack.max_burst,
+        "rms_growth_second_half": growth,
+        **_error_split(ms, on),
+    }
 
 
 def plugin_row(run: RunData, p: PluginAttack, ms: np.ndarray) -> dict:
@@ -221,6 +259,14 @@ def report_rows(models: list[dict]) -> list[tuple[str, str]]:
                          f"{r['measured_rate']:.4f} of unit-steps, longest burst {top} "
                          f"(d = {r['max_burst']}: {held}), {r['clipped']} asks clipped"
                          f"{tail}"))  # fmt: skip
+        elif r["kind"] == "schedule":
+            held = "as scheduled" if r["as_scheduled"] else "NOT ALL DROPPED"
+            g = r["rms_growth_second_half"]
+            grow = "" if g is None else f"; RMS error x{g:.6g} per step over the second half"
+            rows.append((r["name"], f"{r['scope']} {r['units']} at steps {r['steps']} of every "
+                         f"{r['period']}: {r['packets_dropped']} of {r['packets_scheduled']} "
+                         f"packets dropped ({held}), longest burst {r['longest_burst']} "
+                         f"(d = {r['max_burst']}){grow}{tail}"))  # fmt: skip
         elif r["kind"] == "budget":
             held = "both bounds held" if r["bounds_held"] else "A BOUND WAS BROKEN"
             rows.append((r["name"], f"attacked {r['measured_rate']:.4f} of unit-steps (bound "

@@ -25,6 +25,8 @@ MAGIC = b"\x89MCAP0\r\n"
 _CHANNEL, _MESSAGE, _CHUNK, _METADATA, _DATA_END, _FOOTER = 0x04, 0x05, 0x06, 0x0C, 0x0F, 0x02
 _ATTACHMENT = 0x09
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_MESSAGE_HEAD = struct.Struct("<BQHIQ")  # opcode, length, channel id, sequence, log time
+_MESSAGE_DATA = 9 + 22  # a message record's payload starts after its opcode, length and head
 
 
 def _string(buf, pos: int) -> tuple[str, int]:
@@ -62,10 +64,20 @@ class McapScan:
     the summary) are skipped by seeking. `chunks_read` counts the chunks decompressed.
     :meth:`chunk_records` reads chosen chunks only, by their offsets (the summary's chunk
     indexes: testudo.analysis.mcap_index).
+
+    Args:
+        path: the MCAP file.
+        batch: yield each chunk's messages as one ("batch", {channel id: (log times,
+            payloads)}) record, after the chunk's channel records, in place of one
+            ("message", ...) tuple each: per channel in file order, the order across channels
+            within a chunk is not kept (:func:`chunk_messages` has it). A reader then decodes
+            a channel's messages of a chunk at once (testudo.analysis.reader); messages
+            outside chunks come one by one.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, batch: bool = False) -> None:
         self.path = Path(path)
+        self.batch = batch
         try:
             self._file = open(self.path, "rb", buffering=1 << 16)  # noqa: SIM115 - closed in close()
             self.size = os.fstat(self._file.fileno()).st_size
@@ -141,6 +153,9 @@ class McapScan:
         (n,) = _U64.unpack_from(buf, p)
         inner = memoryview(_decompress(compression, buf[p + 8 : p + 8 + n], size))
         self.chunks_read += 1
+        if self.batch:
+            yield from self._batch(inner)
+            return
         pos, end = 0, len(inner)
         while pos + 9 <= end:
             op = inner[pos]
@@ -149,6 +164,32 @@ class McapScan:
                 return
             yield from self._inner(inner, pos + 9, op, length)
             pos += 9 + length
+
+    def _batch(self, inner: memoryview) -> Iterator[tuple]:
+        """A chunk's channel records, then its messages as one ("batch", groups) record."""
+        groups: dict[int, tuple[list[int], list[memoryview]]] = {}
+        head, u64 = _MESSAGE_HEAD.unpack_from, _U64.unpack_from
+        pos, end, n = 0, len(inner), 0
+        while pos + 9 <= end:
+            op = inner[pos]
+            (length,) = u64(inner, pos + 1)
+            stop = pos + 9 + length
+            if stop > end:
+                break
+            if op == _MESSAGE:
+                _, _, cid, _, log_ns = head(inner, pos)
+                group = groups.get(cid)
+                if group is None:
+                    group = groups[cid] = ([], [])
+                group[0].append(log_ns)
+                group[1].append(inner[pos + _MESSAGE_DATA : stop])
+                n += 1
+            elif op == _CHANNEL:
+                yield from self._inner(inner, pos + 9, op, length)
+            pos = stop
+        self.messages += n
+        if groups:
+            yield ("batch", groups, inner)
 
     def _inner(self, buf: memoryview, body: int, op: int, length: int) -> Iterator[tuple]:
         """The tuple of one record whose body starts at `body` (none for other records)."""
@@ -172,6 +213,20 @@ class McapScan:
             media, p = _string(buf, p)
             (n,) = _U64.unpack_from(buf, p)
             yield ("attachment", name, media, bytes(buf[p + 8 : p + 8 + n]))
+
+
+def chunk_messages(inner: memoryview) -> Iterator[tuple[int, int, memoryview]]:
+    """(channel id, log time ns, payload) of each message of a decompressed chunk, in order."""
+    pos, end = 0, len(inner)
+    while pos + 9 <= end:
+        (length,) = _U64.unpack_from(inner, pos + 1)
+        stop = pos + 9 + length
+        if stop > end:
+            return
+        if inner[pos] == _MESSAGE:
+            _, _, cid, _, log_ns = _MESSAGE_HEAD.unpack_from(inner, pos)
+            yield cid, log_ns, inner[pos + _MESSAGE_DATA : stop]
+        pos = stop
 
 
 def log_times(path: str | Path, topic: str) -> list[int]:

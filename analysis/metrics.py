@@ -34,6 +34,7 @@ from testudo.analysis.reader import RunData
 from testudo.analysis.timing import timing_report
 from testudo.model.attacker import plugin_line
 from testudo.model.controller import describe
+from testudo.model.scenario import Scenario
 
 OUT_FACTOR = 10.0
 
@@ -144,7 +145,15 @@ def _f(v: float) -> float | None:
 
 
 def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | None = None) -> dict:
-    """Every number of one run, JSON-ready (the keys `testudo analyze --json` prints)."""
+    """Every number of one run, JSON-ready (the keys `testudo analyze --json` prints): the run's
+    verdict and windows here, each agent's row (_agent_row), the attack's and the proxy's
+    totals (_attack_totals, _proxy_totals), and the reports of the other modules.
+
+    Args:
+        run: the run's record.
+        out_factor: an agent is out of formation above this many times its reference error.
+        blackout: the prediction errors of dropped packets (blackout_errors), if computed.
+    """
     sc, T = run.scenario, run.steps
     e = formation_errors(run)
     with np.errstate(invalid="ignore"):
@@ -160,46 +169,11 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
     wins = windows(T)
     est_sq = np.sum((run.x_hat - run.z) ** 2, axis=-1)  # [step, agent]
     blackout = blackout_errors(run) if blackout is None else blackout
-    att = sc.attack
-    per_agent: dict[str, dict] = {}
+    per_agent = {}
     for a in sc.agents:
-        i = a.id
-        ins = [j for j, edge in enumerate(sc.edges) if edge.receiver == i]
-        fates = run.fate[:, ins] if ins else np.zeros((T, 0), dtype=np.int8)
-        row: dict = {
-            "role": "leader" if i == 0 else "follower",
-            "attack_rate": float(run.attacked[:, i].mean()),
-            "max_burst": longest_run(run.attacked[:, i]),
-            "attacked_steps": int(run.attacked[:, i].sum()),
-            "estimation_rmse": _f(np.sqrt(np.mean(est_sq[:, i]))),
-            "messages": {
-                "published": int(run.packets_sent[i]),
-                "sent_to": int(np.sum(fates >= 0)),
-                "delivered": int(np.sum(fates == 1)),
-                "dropped": int(np.sum(fates == 0)),
-                "missing": int(np.sum(fates < 0)),
-                "in_flight": int(np.sum(fates == 2)),
-            },
-        }
-        if i > 0:
-            ei = e[:, i - 1]
-            ref = _reference(ei[:valid], run_div)
-            b = blackout.get(i, {"sq": np.array([]), "age": np.array([], dtype=int)})
-            row.update(
-                {
-                    "formation_error_windows": [_f(np.mean(ei[lo:hi])) for lo, hi in wins],
-                    "final_error": _f(ei[-1]),
-                    "noise_floor": _f(noise_floor(ei[:valid])),
-                    "formation": formation_events(ei, out_factor * ref),
-                    "blackout": {
-                        "dropped_packets": int(b["sq"].size),
-                        "longest_age": int(b["age"].max()) if b["age"].size else 0,
-                        "prediction_rmse": _f(np.sqrt(b["sq"].mean())) if b["sq"].size else None,
-                    },
-                }
-            )
-        per_agent[str(i)] = row
-    followers = [str(a.id) for a in sc.agents[1:]]
+        per_agent[str(a.id)] = _agent_row(
+            run, a.id, e, est_sq, blackout, valid, run_div, out_factor
+        )
     return {
         "run_id": run.run_id,
         "files": list(run.paths),
@@ -225,31 +199,94 @@ def analyse(run: RunData, *, out_factor: float = OUT_FACTOR, blackout: dict | No
         "precision_lost_from": verdict["precision_lost_from"],
         "growth": growth,
         "out_factor": out_factor,
-        "attack": {
-            "probability": att.probability,
-            "max_burst_bound": att.max_burst,
-            "rate_effective": effective_attack_rate(att.probability, att.max_burst),
-            "rate_measured": float(np.mean([per_agent[f]["attack_rate"] for f in followers])),
-            "longest_burst": max(per_agent[f]["max_burst"] for f in followers),
-        },
-        "proxy": {
-            "sent": int(run.sent.sum()),
-            "dropped": int(run.dropped.sum()),
-            "delivered": int(run.delivered.sum()),
-            "in_flight": int(run.in_flight[-1]),
-            "balanced": bool(
-                np.all(
-                    np.cumsum(run.sent)
-                    == np.cumsum(run.dropped) + np.cumsum(run.delivered) + run.in_flight
-                )
-            ),
-        },
+        "attack": _attack_totals(sc, per_agent),
+        "proxy": _proxy_totals(run),
         "per_agent": per_agent,
         "attack_models": model_report(run, ms),
         "deception": deception_report(run),
         "detector": detector_report(run),
         "theorem1": theorem1(sc),
         "timing": timing_report(run),
+    }
+
+
+def _agent_row(
+    run: RunData,
+    i: int,
+    e: np.ndarray,
+    est_sq: np.ndarray,
+    blackout: dict,
+    valid: int,
+    run_div: bool,
+    out_factor: float,
+) -> dict:
+    """Agent i's row of analyse's per_agent: its attack, estimation and messages; a follower's
+    formation error too (e: [step, follower], est_sq: [step, agent])."""
+    sc, T = run.scenario, run.steps
+    ins = [j for j, edge in enumerate(sc.edges) if edge.receiver == i]
+    fates = run.fate[:, ins] if ins else np.zeros((T, 0), dtype=np.int8)
+    row: dict = {
+        "role": "leader" if i == 0 else "follower",
+        "attack_rate": float(run.attacked[:, i].mean()),
+        "max_burst": longest_run(run.attacked[:, i]),
+        "attacked_steps": int(run.attacked[:, i].sum()),
+        "estimation_rmse": _f(np.sqrt(np.mean(est_sq[:, i]))),
+        "messages": {
+            "published": int(run.packets_sent[i]),
+            "sent_to": int(np.sum(fates >= 0)),
+            "delivered": int(np.sum(fates == 1)),
+            "dropped": int(np.sum(fates == 0)),
+            "missing": int(np.sum(fates < 0)),
+            "in_flight": int(np.sum(fates == 2)),
+        },
+    }
+    if i > 0:
+        ei = e[:, i - 1]
+        ref = _reference(ei[:valid], run_div)
+        b = blackout.get(i, {"sq": np.array([]), "age": np.array([], dtype=int)})
+        row.update(
+            {
+                "formation_error_windows": [_f(np.mean(ei[lo:hi])) for lo, hi in windows(T)],
+                "final_error": _f(ei[-1]),
+                "noise_floor": _f(noise_floor(ei[:valid])),
+                "formation": formation_events(ei, out_factor * ref),
+                "blackout": {
+                    "dropped_packets": int(b["sq"].size),
+                    "longest_age": int(b["age"].max()) if b["age"].size else 0,
+                    "prediction_rmse": _f(np.sqrt(b["sq"].mean())) if b["sq"].size else None,
+                },
+            }
+        )
+    return row
+
+
+def _attack_totals(sc: Scenario, per_agent: dict[str, dict]) -> dict:
+    """analyse's attack: the scenario's DoS bounds and what the followers saw of it."""
+    att = sc.attack
+    followers = [str(a.id) for a in sc.agents[1:]]
+    return {
+        "probability": att.probability,
+        "max_burst_bound": att.max_burst,
+        "rate_effective": effective_attack_rate(att.probability, att.max_burst),
+        "rate_measured": float(np.mean([per_agent[f]["attack_rate"] for f in followers])),
+        "longest_burst": max(per_agent[f]["max_burst"] for f in followers),
+    }
+
+
+def _proxy_totals(run: RunData) -> dict:
+    """analyse's proxy: its packet totals, and whether sent = dropped + delivered + in flight
+    at every step."""
+    return {
+        "sent": int(run.sent.sum()),
+        "dropped": int(run.dropped.sum()),
+        "delivered": int(run.delivered.sum()),
+        "in_flight": int(run.in_flight[-1]),
+        "balanced": bool(
+            np.all(
+                np.cumsum(run.sent)
+                == np.cumsum(run.dropped) + np.cumsum(run.delivered) + run.in_flight
+            )
+        ),
     }
 
 

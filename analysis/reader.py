@@ -33,8 +33,9 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from testudo.agents.trajectory import Trajectory
 from testudo.analysis.mcap_index import FileIndex, file_index
-from testudo.analysis.mcap_scan import McapScan
+from testudo.analysis.mcap_scan import McapScan, chunk_messages
 from testudo.analysis.stream import RunStream
 from testudo.logformat import names
 from testudo.logformat.mcap_log import segment_files
@@ -42,11 +43,12 @@ from testudo.model.errors import ArgumentError, RunFileError, ScenarioError
 from testudo.model.scenario import Scenario, parse_scenario
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class RunData:
-    """One recorded run, trimmed to its `steps` complete steps.
+@dataclasses.dataclass(frozen=True, eq=False, kw_only=True)
+class RunData(Trajectory):
+    """One recorded run, trimmed to its `steps` complete steps (arrays read-only).
 
-    State arrays are [step, agent, component]; `attacked[k, i]` is the proxy's alpha_i(k);
+    The states x, z, x_hat, u [step, agent, component], attacked, dropped and sent are its
+    :class:`testudo.agents.trajectory.Trajectory`; `attacked[k, i]` is the proxy's alpha_i(k);
     `fate[k, e]` is the fate of the packet of step k on `scenario.edges[e]`: 1 delivered (at
     step k + delay[k, e]), 0 dropped (`drops` has by which models), 2 still in flight when the
     run ended (delay models), -1 no record of it; `in_flight[k]` the packets on their way
@@ -61,13 +63,7 @@ class RunData:
     scenario: Scenario
     run_info: dict[str, object]
     steps: int
-    x: np.ndarray
-    z: np.ndarray
-    x_hat: np.ndarray
-    u: np.ndarray
-    attacked: np.ndarray
-    sent: np.ndarray
-    dropped: np.ndarray
+    sent: np.ndarray  # the proxy's record: never None
     delivered: np.ndarray
     fate: np.ndarray
     delay: np.ndarray
@@ -161,12 +157,14 @@ class _Read:
         self.last_step = -1  # of any state or proxy record, in the window or not
         self.cut: list[str] = []
         self.chunks_read = 0
+        self.count = 0  # messages decoded in the file being read
+        self.top = 0  # the steps recorded at all (rows), complete or not
 
     def read(self, *, inboxes_below: int | None = None) -> None:
         """Every file in order; `inboxes_below`: the second pass, inboxes of rows below it only."""
         for path in self.files:
             index = file_index(path) if self.window is not None else None
-            with McapScan(path) as scan:
+            with McapScan(path, batch=True) as scan:
                 if index is not None and index.steps is not None:
                     self._take_index(index)
                     kinds = {cid: self._kinds(topic) for cid, topic in index.channels.items()}
@@ -182,40 +180,102 @@ class _Read:
         for name, _media, data in index.attachments:
             self.attachments.setdefault(name, data)
 
-    def _kinds(self, topic: str) -> tuple[tuple, msgspec.json.Decoder] | None:
+    def _kinds(self, topic: str) -> tuple[tuple, msgspec.json.Decoder, msgspec.json.Decoder] | None:
+        """(kind, its decoder of one message, its decoder of a JSON array of them)."""
         kind = _kind(topic, self.run_ids)
-        return None if kind is None else (kind, _decoder(topic))
+        return None if kind is None else (kind, *_decoders(topic))
 
     def _file(self, path: Path, scan: McapScan, records, kinds: dict, second: int | None) -> None:
-        count = 0
+        """The records of one file: a chunk's messages decoded a channel at a time."""
+        self.count = 0
         for rec in records:
-            if rec[0] == "message":
-                found = kinds.get(rec[1])
-                if found is None:
-                    continue
-                kind, dec = found
-                if second is not None and kind[0] != "inbox":
-                    continue
-                try:
-                    msg = dec.decode(rec[3])
-                except msgspec.DecodeError as exc:
-                    self.cut.append(f"{path}: unreadable message after {count} messages ({exc})")
+            tag = rec[0]
+            if tag == "batch":
+                if not self._batch(path, rec[1], rec[2], kinds, second):
                     break
-                count += 1
-                if second is not None:
-                    self.stream.inbox_of(kind[1], msg, limit=second)
-                else:
-                    self._message(kind, msg, rec[2])
-            elif rec[0] == "channel":
+            elif tag == "message":
+                if not self._one(path, kinds.get(rec[1]), rec[3], rec[2], second):
+                    break
+            elif tag == "channel":
                 kinds[rec[1]] = self._kinds(rec[2])
-            elif rec[0] == "attachment":
+            elif tag == "attachment":
                 self.attachments.setdefault(rec[1], rec[3])
             else:
                 self.metadata.setdefault(rec[1], rec[2])
         if second is None:
             if scan.problem is not None:
                 self.cut.append(scan.problem)
-            self.messages += count
+            self.messages += self.count
+
+    def _batch(self, path: Path, groups: dict, inner, kinds: dict, second: int | None) -> bool:
+        """One chunk's messages, {channel id: (log times, payloads)}: each channel's decoded
+        with one call (a JSON array of its payloads). If one does not decode, the chunk is
+        read message by message in file order instead, up to the unreadable one."""
+        decoded = []
+        for cid, (log_ns, payloads) in groups.items():
+            found = kinds.get(cid)
+            if found is None or (second is not None and found[0][0] != "inbox"):
+                continue
+            try:
+                msgs = found[2].decode(b"[" + b",".join(payloads) + b"]")
+            except msgspec.DecodeError:
+                msgs = None
+            if msgs is None or len(msgs) != len(payloads):
+                return self._one_by_one(path, inner, kinds, second)
+            decoded.append((found[0], msgs, log_ns))
+        for kind, msgs, log_ns in decoded:
+            self.count += len(msgs)
+            if second is not None:
+                for msg in msgs:
+                    self.stream.inbox_of(kind[1], msg, limit=second)
+            else:
+                self._messages(kind, msgs, log_ns)
+        return True
+
+    def _one_by_one(self, path: Path, inner, kinds: dict, second: int | None) -> bool:
+        """A chunk whose batch did not decode: its messages one at a time, in file order."""
+        for cid, log_ns, payload in chunk_messages(inner):
+            if not self._one(path, kinds.get(cid), payload, log_ns, second):
+                return False
+        return True
+
+    def _one(self, path: Path, found, payload, log_ns: int, second: int | None) -> bool:
+        """One message (False: it did not decode, and the file is read no further)."""
+        if found is None:
+            return True
+        kind, dec = found[0], found[1]
+        if second is not None and kind[0] != "inbox":
+            return True
+        try:
+            msg = dec.decode(payload)
+        except msgspec.DecodeError as exc:
+            self.cut.append(f"{path}: unreadable message after {self.count} messages ({exc})")
+            return False
+        self.count += 1
+        if second is not None:
+            self.stream.inbox_of(kind[1], msg, limit=second)
+        else:
+            self._message(kind, msg, log_ns)
+        return True
+
+    def _messages(self, kind: tuple, msgs: list, log_ns: list[int]) -> None:
+        """A channel's messages of one chunk, in order (as :meth:`_message` each)."""
+        s = self.stream
+        if s is None or kind[0] == "other":
+            for msg, t in zip(msgs, log_ns, strict=True):
+                self._message(kind, msg, t)
+        elif kind[0] == "state":
+            self.last_step = max(self.last_step, max(m.step for m in msgs))
+            s.states_of(kind[1], msgs)
+        elif kind[0] == "packet":
+            s.packets_of(kind[1], msgs)
+        elif kind[0] == "inbox":
+            for msg in msgs:
+                s.inbox_of(kind[1], msg)
+        else:
+            self.last_step = max(self.last_step, max(m.step for m in msgs))
+            for msg, t in zip(msgs, log_ns, strict=True):
+                s.proxy_step(msg, t)
 
     def _message(self, kind: tuple, msg: Any, log_ns: int) -> None:
         if kind[0] in ("state", "step"):
@@ -358,16 +418,44 @@ def _check_window(window: tuple[int, int], last: int, label: object) -> None:
 
 
 def _assemble(r: _Read, run_id: str, info: dict) -> RunData:
+    """The run's RunData: cut to its complete steps, with the warnings of what was missing."""
+    T = _complete_steps(r, run_id)
+    return RunData(
+        paths=tuple(str(f) for f in r.files),
+        run_id=run_id,
+        scenario=r.stream.sc,
+        run_info=info,
+        messages=r.messages,
+        complete=not r.cut,
+        warnings=_warnings(r, info, T),
+        other=r.other,
+        first_step=r.stream.lo,
+        **r.stream.arrays(T),
+    )
+
+
+def _complete_steps(r: _Read, run_id: str) -> int:
+    """T, the steps every agent's state and the proxy's record reached; the inboxes read
+    again up to T when one of them was beyond (a salvaged or unfinished record)."""
     s = r.stream
     if not s.any_state:
         raise RunFileError(f"{r.files[0]}: no agent state channels for run {run_id!r}")
-    T, top = s.complete_steps()
+    T, r.top = s.complete_steps()
     if s.last_inbox >= T:  # an inbox beyond the complete steps: the inboxes again, up to T
         s.reset_inboxes()
         r.read(inboxes_below=T)
+    if T == 0:
+        raise RunFileError(
+            f"{r.files[0]}: no complete step recorded (salvage found nothing usable)"
+        )
+    return T
+
+
+def _warnings(r: _Read, info: dict, T: int) -> tuple[str, ...]:
+    """What the read found wrong: cut files, a salvage, or a run stopped short of its steps."""
     warnings = list(r.cut)
     expected = info.get("steps") if r.window is None else None
-    if top > T or r.cut:
+    if r.top > T or r.cut:
         lo = 0 if r.window is None else r.window[0]
         warnings.append(
             f"salvaged {T} complete steps ({lo}..{lo + T - 1}) from {r.messages} messages"
@@ -375,32 +463,19 @@ def _assemble(r: _Read, run_id: str, info: dict) -> RunData:
         )
     elif isinstance(expected, int) and expected > T:
         warnings.append(f"the run stopped after {T} of {expected} steps")
-    if T == 0:
-        raise RunFileError(
-            f"{r.files[0]}: no complete step recorded (salvage found nothing usable)"
-        )
-    return RunData(
-        paths=tuple(str(f) for f in r.files),
-        run_id=run_id,
-        scenario=s.sc,
-        run_info=info,
-        messages=r.messages,
-        complete=not r.cut,
-        warnings=tuple(warnings),
-        other=r.other,
-        first_step=s.lo,
-        **s.arrays(T),
-    )
+    return tuple(warnings)
 
 
-_DECODERS: dict[Any, msgspec.json.Decoder] = {}
+_DECODERS: dict[Any, tuple[msgspec.json.Decoder, msgspec.json.Decoder]] = {}
 
 
-def _decoder(topic: str) -> msgspec.json.Decoder:
-    """The validating decoder of a topic's message type (untyped for a key of no stream)."""
+def _decoders(topic: str) -> tuple[msgspec.json.Decoder, msgspec.json.Decoder]:
+    """The validating decoders of a topic's message type (untyped for a key of no stream):
+    of one message, and of a list of them."""
     kind = names.message_type(topic)
     if kind not in _DECODERS:
-        _DECODERS[kind] = msgspec.json.Decoder(kind if kind is not None else Any)
+        one = kind if kind is not None else Any
+        _DECODERS[kind] = (msgspec.json.Decoder(one), msgspec.json.Decoder(list[one]))
     return _DECODERS[kind]
 
 

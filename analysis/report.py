@@ -10,6 +10,8 @@ import base64
 import html
 from pathlib import Path
 
+from testudo.analysis.attack_report import report_rows
+
 SUMMARY_HEADERS = ("quantity", "value")
 AGENT_HEADERS = (
     "agent",
@@ -191,6 +193,11 @@ def write_html(m: dict, figures: dict[str, Path], scenario_text: str, path: Path
     parts.append("<h2>Per agent</h2>" + _table(AGENT_HEADERS, agent_rows(m)))
     if timing_rows(m):
         parts.append("<h2>Timing</h2>" + _table(SUMMARY_HEADERS, timing_rows(m)))
+    if m.get("attack_models"):  # the fault models, plug-ins and schedules, one line each
+        parts.append(
+            "<h2>Attack models</h2>"
+            + _table(("model", "what it did"), report_rows(m["attack_models"]))
+        )
     parts.append(
         "<h2>Mean-square formation error by window</h2>" + _table(window_headers(m), window_rows(m))
     )

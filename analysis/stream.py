@@ -107,6 +107,48 @@ class RunStream:
         if len(buf) >= BLOCK:
             self._flush_states(i)
 
+    def states_of(self, i: int, objs: list[State]) -> None:
+        """Several states on agent i's channel, in order (as :meth:`state_of` each)."""
+        if not 0 <= i < self.A:
+            return
+        objs, lo = self._inside(objs), self.lo
+        if not objs:
+            return
+        self.any_state = True
+        for o in objs:
+            if o.verdicts:
+                self.verdicts.extend((i, v.sender, v.step - lo, v.age, v.statistic, v.accepted)
+                                     for v in o.verdicts)  # fmt: skip
+        buf = self._states[i]
+        buf.extend(objs)
+        if len(buf) >= BLOCK:
+            self._flush_states(i)
+
+    def packets_of(self, i: int, objs: list[Packet]) -> None:
+        """Several packets of sender i, in order (as :meth:`packet_of` each)."""
+        if not 0 <= i < self.A:
+            return
+        objs = self._inside(objs)
+        if not objs:
+            return
+        buf = self._packets[i]
+        buf.extend(objs)
+        if len(buf) >= BLOCK:
+            self._flush_packets(i)
+
+    def _inside(self, objs: list) -> list:
+        """The messages of steps in the window (all of steps >= 0 without one), the arrays
+        grown to hold the last of them."""
+        steps = [o.step for o in objs]
+        lo, hi = self.lo, self.hi
+        if min(steps) < lo or (hi is not None and max(steps) >= hi):
+            objs = [o for o in objs if lo <= o.step and (hi is None or o.step < hi)]
+            if not objs:
+                return objs
+            steps = [o.step for o in objs]
+        self._row(max(steps))
+        return objs
+
     def packet_of(self, i: int, o: Packet) -> None:
         """What sender i put on the wire at its step."""
         if not 0 <= i < self.A or self._row(o.step) is None:

@@ -30,8 +30,8 @@ from __future__ import annotations
 import numpy as np
 
 from testudo.agents.attack_theory import network_check
-from testudo.agents.simulate import Trajectory
 from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
+from testudo.agents.trajectory import Trajectory
 from testudo.analysis.hops import hops_report
 from testudo.analysis.reader import RunData
 from testudo.model.messages import AgentStep, Event, PacketFate
@@ -54,8 +54,10 @@ def fates_of(run: RunData) -> tuple[list[PacketFate], list[AgentStep]]:
 def recorded_timing(run: RunData) -> RecordedTiming:
     """The record's fates as a timing source for the in-process loop (simulate --fates)."""
     fates, steps = fates_of(run)
+    sights = [s for s in run.other.get("proxy/sight", []) if s.step < run.steps]
     return RecordedTiming([f for f in fates if f.step < run.steps],
-                          [a for a in steps if a.step < run.steps], run.steps)  # fmt: skip
+                          [a for a in steps if a.step < run.steps], run.steps,
+                          sights=sights)  # fmt: skip
 
 
 def first_difference(run: RunData, replayed: Trajectory) -> str | None:
@@ -140,30 +142,8 @@ def timing_report(run: RunData) -> dict:
         hops = {"per_hop": None, "testbed_latency_ms_p50": None, "testbed_latency_ms_p99": None,
                 "cpu_ms_per_step": None}  # fmt: skip
     lost = fate != ON_TIME
-    per_link = []
-    for j, e in enumerate(sc.edges):
-        col = fate[:, j]
-        passed = int(np.sum((col != DROPPED) & (col != "")))
-        late = int(np.sum((col == LATE) | (col == HELD)))
-        lat = latency[j]
-        per_link.append({
-            "sender": e.sender, "receiver": e.receiver, "packets": int(np.sum(col != "")),
-            "dropped": int(np.sum(col == DROPPED)), "late": late,
-            "missing": int(np.sum(col == "")),
-            "late_rate": late / passed if passed else 0.0,
-            "latency_ms_p50": _ms(lat, 50), "latency_ms_p99": _ms(lat, 99),
-            "latency_ms_max": max(lat) if lat else None,
-        })  # fmt: skip
-    d = sc.attack.max_burst
-    per_receiver = []
-    for a in sc.agents[1:]:
-        cols = [j for j, e in enumerate(sc.edges) if e.receiver == a.id]
-        burst = max(_longest(lost[:, j]) for j in cols)
-        per_receiver.append({
-            "receiver": a.id, "loss_rate": float(lost[:, cols].mean()),
-            "late_rate": float(np.mean([per_link[j]["late_rate"] for j in cols])),
-            "longest_burst": burst, "burst_bound": d, "bound_exceeded": burst > d,
-        })  # fmt: skip
+    per_link = _link_rows(sc, fate, latency)
+    per_receiver = _receiver_rows(sc, lost, per_link)
     per_agent = [{"agent": a.id, "overruns": int(overruns[a.id]),
                   "missed_steps": int(missed[a.id]), "steps_recorded": int(recorded[a.id])}
                  for a in sc.agents]  # fmt: skip
@@ -180,6 +160,41 @@ def timing_report(run: RunData) -> dict:
         out["per_host"] = per_host(sc, fate, latency, _partitions(run))
     out["sentences"] = timing_sentences(out)
     return out
+
+
+def _link_rows(sc: Scenario, fate: np.ndarray, latency: list[list[float]]) -> list[dict]:
+    """timing's per_link: each edge's packets by fate (fate: [step, edge]) and latencies."""
+    per_link = []
+    for j, e in enumerate(sc.edges):
+        col = fate[:, j]
+        passed = int(np.sum((col != DROPPED) & (col != "")))
+        late = int(np.sum((col == LATE) | (col == HELD)))
+        lat = latency[j]
+        per_link.append({
+            "sender": e.sender, "receiver": e.receiver, "packets": int(np.sum(col != "")),
+            "dropped": int(np.sum(col == DROPPED)), "late": late,
+            "missing": int(np.sum(col == "")),
+            "late_rate": late / passed if passed else 0.0,
+            "latency_ms_p50": _ms(lat, 50), "latency_ms_p99": _ms(lat, 99),
+            "latency_ms_max": max(lat) if lat else None,
+        })  # fmt: skip
+    return per_link
+
+
+def _receiver_rows(sc: Scenario, lost: np.ndarray, per_link: list[dict]) -> list[dict]:
+    """timing's per_receiver: each follower's loss (lost: [step, edge] not on time), late rate
+    and longest burst against the scenario's bound d."""
+    d = sc.attack.max_burst
+    per_receiver = []
+    for a in sc.agents[1:]:
+        cols = [j for j, e in enumerate(sc.edges) if e.receiver == a.id]
+        burst = max(_longest(lost[:, j]) for j in cols)
+        per_receiver.append({
+            "receiver": a.id, "loss_rate": float(lost[:, cols].mean()),
+            "late_rate": float(np.mean([per_link[j]["late_rate"] for j in cols])),
+            "longest_burst": burst, "burst_bound": d, "bound_exceeded": burst > d,
+        })  # fmt: skip
+    return per_receiver
 
 
 def _partitions(run: RunData) -> dict[str, int]:

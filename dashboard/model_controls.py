@@ -1,6 +1,7 @@
 """The dashboard's controls of the fault models ([[attack.markov]], [[attack.budget]],
 [[attack.delay]]), of the deception attacks ([[attack.inject]], [[attack.replay]]) and of the
-real-time latency models ([[attack.latency]]) and of the plug-in attackers ([[attack.plugin]]):
+real-time latency models ([[attack.latency]]), of the plug-in attackers ([[attack.plugin]]) and
+of the explicit schedules ([[attack.schedule]], a switch alone):
 per model a switch for all its receivers, and its numeric parameters (an injection's probability
 and value[c], so "inject +0.5 on x[0] now" is one number; a latency's ms, max_ms or mean_ms, by
 its distribution; a plug-in's numeric [attack.plugin.params]).
@@ -31,6 +32,7 @@ from testudo.model.attack_config import (
     retune_deception,
     tunable,
 )
+from testudo.model.attack_schedule import schedule_name
 from testudo.model.attacker import PluginAttack
 from testudo.model.messages import Applied, SwitchModel, TuneModel
 from testudo.model.scenario import Scenario
@@ -109,6 +111,11 @@ class ModelControls:
             self.switch[name].on_update(lambda _e, n=name: self._on_switch(n))
             for k, h in self.params[name].items():
                 h.on_update(lambda _e, n=name, k=k, h=h: self._on_number(n, k, float(h.value)))
+        for i, sched in enumerate(scenario.attack.schedule):  # a switch each, no numbers
+            name = schedule_name(i)
+            with gui.add_folder(f"Schedule {name} ({sched.scope}, period {sched.period})"):
+                self.switch[name] = gui.add_checkbox(model_label(name), initial_value=True)
+            self.switch[name].on_update(lambda _e, n=name: self._on_switch(n))
 
     def _on_switch(self, name: str) -> None:
         if not self._controls._muted():

@@ -8,11 +8,12 @@ time):
 - names (testudo.logformat.names, re-exported): every key, MCAP topic and dashboard node, and
   each stream's message type;
 - session: Zenoh configs (loopback, no scouting) and reliable blocking publishers;
-- proxy: the only path between agents; guard: what the proxy accepts; clock: lockstep and
-  pace; recorder, simulated: run.mcap (written by testudo.logformat.mcap_log); agent_host:
-  agents over Zenoh; role: what every process shares; security: per-run credentials, access
-  control, TLS; handoff: the queue from Zenoh's callbacks to a role's loop (not SimpleQueue:
-  see there).
+- proxy: the only path between agents (proxy_realtime: in real time; proxy_factory: either one;
+  proxy_records: its records); guard: what the proxy accepts; hub: the run's router (security,
+  the scenario served, a hosted proxy); clock: lockstep and pace; recorder, simulated: run.mcap
+  (written by testudo.logformat.mcap_log); agent_host: agents over Zenoh; role: what every
+  process shares; security: per-run credentials, access control, TLS; handoff: the queue from
+  Zenoh's callbacks to a role's loop (not SimpleQueue: see there).
 """
 
 from testudo.logformat import names as names

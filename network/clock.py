@@ -181,6 +181,20 @@ class _Wiring:
             return None
 
 
+def _proxy_step(payload: bytes) -> int:
+    """The step a proxy/step record says the proxy finished; -1 for a malformed one (only the
+    proxy publishes there: the ACL)."""
+    try:
+        return decode(payload, ProxyStep).step
+    except MessageError:
+        return -1
+
+
+def _refusal(allowed: int, error: str, payload: bytes) -> Applied:
+    """The applied record of a clock command refused with `error`, `allowed` steps allowed."""
+    return Applied(allowed, error=error, raw=payload.decode(errors="replace"))
+
+
 @contextlib.contextmanager
 def _clock_of_run(
     session: zenoh.Session, run_id: str, expected: set[str], life: Lifetime, *, hub: bool
@@ -253,8 +267,7 @@ def run_clock(
                     continue
                 kind, payload = got
                 if kind == "step":
-                    with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
-                        state.progress(decode(payload, ProxyStep).step)
+                    state.progress(_proxy_step(payload))
                     continue
                 if kind == "hub":
                     if w.hub is not None and w.hub.resend_due():
@@ -265,8 +278,7 @@ def run_clock(
                     urgent = True
                     msg = Applied(state.update(time.monotonic()), cmd)
                 except (MessageError, CommandError) as exc:
-                    raw = payload.decode(errors="replace")
-                    msg = Applied(state.allowed, error=str(exc), raw=raw)
+                    msg = _refusal(state.allowed, str(exc), payload)
                 w.pub_applied.put(encode(msg))
             return True
     except _RunStoppedError:
@@ -310,12 +322,9 @@ def run_realtime_clock(
                     continue
                 kind, payload = got
                 if kind == "step":
-                    with contextlib.suppress(MessageError):  # only the proxy publishes here (ACL)
-                        done = max(done, decode(payload, ProxyStep).step)
+                    done = max(done, _proxy_step(payload))
                 else:
-                    raw = payload.decode(errors="replace")
-                    msg = Applied(steps - 1, error=FIXED_PERIOD, raw=raw)
-                    w.pub_applied.put(encode(msg))
+                    w.pub_applied.put(encode(_refusal(steps - 1, FIXED_PERIOD, payload)))
             return True
     except _RunStoppedError:
         return False

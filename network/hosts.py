@@ -31,10 +31,15 @@ import ipaddress
 from testudo.model.errors import HostsError
 from testudo.model.hosts_config import FRAME_BYTES, Host, Link
 from testudo.network import netns
+from testudo.network.forward import Forward
 
 DEFAULT_SUBNET = "10.237.0.0/24"
 BURST_S = 0.002  # tbf's bucket: 2 ms of the rate, at least two full frames
 HOST_IF = "eth0"  # each host's interface (in its own namespace)
+# A host whose carrier went down forgets its neighbours; after the cut, what it sends waits
+# for the next ARP solicitation, 1 s apart by default (measured: every packet of a host came
+# back 0.5 s after the link was up again). 10 ms apart, the link is back at once.
+ARP_RETRANS_MS = 10
 
 
 def burst_bytes(link: Link) -> int:
@@ -99,6 +104,14 @@ class HostNet:
     def __init__(self, p: Plan) -> None:
         self.plan = p
         self.closed = False
+        self.forwards: list[Forward] = []
+
+    def forward(self, i: int, port: int) -> Forward:
+        """Forward the machine's 127.0.0.1:port (else a free port) to host i's 127.0.0.1:port
+        (the dashboard's); closed with the network."""
+        f = Forward(self.plan.namespace(i), port, listen_port=port)
+        self.forwards.append(f)
+        return f
 
     def exec_prefix(self, i: int) -> list[str]:
         """The argv prefix that runs a command in host i's namespace."""
@@ -119,6 +132,8 @@ class HostNet:
         if self.closed:
             return
         self.closed = True
+        for f in self.forwards:
+            f.close()
         netns.delete(self.plan.all)
         (netns.OWNERS / self.plan.run_id).unlink(missing_ok=True)
         (netns.OWNERS / f"{self.plan.run_id}.sock").unlink(missing_ok=True)
@@ -155,11 +170,15 @@ def build(p: Plan) -> HostNet:
     return net
 
 
-def _add(namespace: str) -> None:
+def _add(namespace: str, *sysctl: str) -> None:
     """A namespace without IPv6: no link-local address, nothing outside the test subnet."""
     netns.ip("netns", "add", namespace)
+    _no_ipv6(namespace, *sysctl)
+
+
+def _no_ipv6(namespace: str, *sysctl: str) -> None:
     netns.ip("netns", "exec", namespace, "sysctl", "-q", "-w", "net.ipv6.conf.all.disable_ipv6=1",
-             "net.ipv6.conf.default.disable_ipv6=1")  # fmt: skip
+             "net.ipv6.conf.default.disable_ipv6=1", *sysctl)  # fmt: skip
 
 
 def _make(p: Plan) -> None:
@@ -170,9 +189,10 @@ def _make(p: Plan) -> None:
     netns.ip("-n", sw, "link", "set", "br0", "up")
     for i in range(len(p.hosts)):
         ns = p.namespace(i)
-        _add(ns)
+        netns.ip("netns", "add", ns)
         netns.ip("-n", sw, "link", "add", f"h{i}", "type", "veth",
                  "peer", "name", HOST_IF, "netns", ns)  # fmt: skip
+        _no_ipv6(ns, f"net.ipv4.neigh.{HOST_IF}.retrans_time_ms={ARP_RETRANS_MS}")
         netns.ip("-n", sw, "link", "set", f"h{i}", "master", "br0")
         netns.ip("-n", sw, "link", "set", f"h{i}", "up")
         netns.ip("-n", ns, "link", "set", "lo", "up")

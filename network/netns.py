@@ -3,8 +3,9 @@
 Every namespace testudo makes is named PREFIX + the run id + a suffix, and the launcher that
 made it leaves an owner file in OWNERS (its pid and that process's start time). A launcher
 killed with SIGKILL cannot delete its namespaces; :func:`sweep`, called before any new one
-is made, deletes every testudo namespace whose owner is gone, and returns their names so
-that the caller can say so. Namespaces of a launcher that still runs are left alone.
+is made, stops what still runs in every testudo namespace whose owner is gone, deletes the
+namespace, and returns their names so that the caller can say so. Namespaces of a launcher
+that still runs are left alone.
 
 The kernel here has no `netem`; `tbf` and `htb` work (docs/hosts.md). Nothing in this module
 touches an interface, an address or a route of the machine's own (root) namespace.
@@ -12,10 +13,13 @@ touches an interface, an address or a route of the machine's own (root) namespac
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import os
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 from testudo.model.errors import HostsError
@@ -24,6 +28,7 @@ PREFIX = "testudo-"
 OWNERS = Path("/run/testudo-netns")  # one file per run: "pid starttime"
 CAP_NET_ADMIN = 12  # the capability's bit in /proc/self/status CapEff
 IP_TIMEOUT_S = 10.0
+STOP_S = 3.0  # the sweep's SIGTERM -> SIGKILL deadline for what a killed launcher left
 
 
 def ip(*args: str, check: bool = True) -> str:
@@ -62,12 +67,16 @@ def namespaces() -> list[str]:
     return [n["name"] for n in json.loads(text)] if text else []
 
 
-def _start_time(pid: int) -> str | None:
+def _stat(pid: int) -> str | None:
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        return Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    return stat.rsplit(")", 1)[1].split()[19]  # field 22: starttime, after "pid (comm)"
+
+
+def _start_time(pid: int) -> str | None:
+    stat = _stat(pid)
+    return None if stat is None else stat.rsplit(")", 1)[1].split()[19]  # field 22: starttime
 
 
 def claim(run_id: str) -> Path:
@@ -93,20 +102,49 @@ def run_of(namespace: str) -> str | None:
     return namespace[len(PREFIX) :].rsplit("-", 1)[0]
 
 
+def pids(namespace: str) -> list[int]:
+    """The processes in a namespace (`ip netns pids`)."""
+    return [int(p) for p in ip("netns", "pids", namespace, check=False).split() if p.isdigit()]
+
+
+def stop_inside(names: list[str], deadline_s: float = STOP_S) -> int:
+    """SIGTERM every process in these namespaces, SIGKILL what is left after `deadline_s`;
+    how many there were. (A namespace lives on, unnamed, while a process is in it.)"""
+    inside = [p for n in names for p in pids(n)]
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for p in inside:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, sig)
+        deadline = time.monotonic() + deadline_s
+        while sig == signal.SIGTERM and any(_alive(p) for p in inside):
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.05)  # polled: they are not our children
+    return len(inside)
+
+
+def _alive(pid: int) -> bool:
+    stat = _stat(pid)
+    return stat is not None and stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
 def delete(names: list[str]) -> None:
     """Delete these namespaces (their veths go with them); a missing one is no error."""
     for n in names:
         ip("netns", "delete", n, check=False)
 
 
-def sweep() -> list[str]:
-    """Delete the namespaces of testudo launchers that are gone; their names."""
+def sweep() -> tuple[list[str], int]:
+    """Delete the namespaces of testudo launchers that are gone, after stopping what still
+    runs in them (the roles of a killed launcher exit by themselves; this is the backstop);
+    their names, and how many processes were stopped."""
     left = [n for n in namespaces() if (rid := run_of(n)) is not None and not _owner_alive(rid)]
+    stopped = stop_inside(left)
     delete(left)
     for rid in {run_of(n) for n in left}:
         (OWNERS / str(rid)).unlink(missing_ok=True)
         (OWNERS / f"{rid}.sock").unlink(missing_ok=True)  # the killed hub's Unix socket
-    return sorted(left)
+    return sorted(left), stopped
 
 
 def _addresses(namespace: str | None) -> list[ipaddress.IPv4Interface]:

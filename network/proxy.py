@@ -52,26 +52,28 @@ from __future__ import annotations
 
 import queue
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import zenoh
 
 from testudo.agents.delivery import Delivery, Links, Transit
-from testudo.agents.dos import AttackDecision, AttackModel, effective_attack_rate
-from testudo.agents.plugin_attack import proxy_problem
+from testudo.agents.dos import AttackDecision, AttackModel
+from testudo.agents.plugin_attack import proxy_problem, restart_problem
 from testudo.logformat import names
-from testudo.model.errors import AttackerError, CommandError, MessageError, ScenarioError
+from testudo.model.errors import (
+    ArgumentError,
+    AttackerError,
+    CommandError,
+    MessageError,
+    ScenarioError,
+)
 from testudo.model.messages import (
     Applied,
     AttackCommand,
-    Delay,
-    Drop,
     Inbox,
     InboxBatch,
     Packet,
-    ProxyStep,
     ProxySummary,
-    ReceiverAttack,
     Rejected,
     decode,
     encode,
@@ -80,6 +82,9 @@ from testudo.model.scenario import Scenario
 from testudo.network.clock import LEAD
 from testudo.network.guard import PacketGuard
 from testudo.network.handoff import Handoff
+from testudo.network.proxy_records import AttackStats, step_of
+from testudo.network.proxy_records import inbox_record as inbox_record
+from testudo.network.proxy_records import step_record as step_record
 from testudo.network.reconnect import HubWatch, Resend, is_copy
 from testudo.network.role import Lifetime, declare_alive
 from testudo.network.session import reliable_publisher
@@ -93,90 +98,10 @@ GONE_GRACE_S = 0.25
 HOLD_S = 30.0  # after the hub's return, the longest wait for the agents to reconnect
 
 
-def step_record(
-    decision: AttackDecision,
-    boxes: Iterable[Delivery],
-    *,
-    link: bool,
-    missing: list[int],
-    in_flight: int = 0,
-) -> ProxyStep:
-    """The proxy/step record of one step from its inboxes (the simulator's recorder too)."""
-    boxes = list(boxes)
-    by: dict[str, int] = {}
-    for b in boxes:
-        for _, _, sources in b.drops:
-            for name in sources:
-                by[name] = by.get(name, 0) + 1
-    return ProxyStep(
-        step=decision.step,
-        attacked=list(decision.attacked),
-        sent=sum(b.sent for b in boxes),
-        dropped=sum(len(b.dropped) for b in boxes),
-        delivered=sum(len(b.delivered) for b in boxes),
-        dropped_edges=list(decision.dropped_edges) if link else None,
-        missing=missing,
-        delayed=sum(len(b.delayed) for b in boxes),
-        in_flight=in_flight,
-        dropped_by=dict(sorted(by.items())),
-        hits={name: units for name, units in decision.hits.items() if units},
-        clipped={name: units for name, units in decision.clipped.items() if units},
-    )
-
-
-def inbox_record(step: int, d: Delivery[Packet], missing: list[int], lost: list[int]) -> Inbox:
-    """The inbox message of one receiver's delivery (the simulator's recorder too)."""
-    return Inbox(
-        step,
-        d.receiver,
-        list(d.delivered),
-        list(d.dropped),
-        missing,
-        lost,
-        [Drop(s, k, list(by)) for s, k, by in d.drops],
-        [Delay(s, t) for s, t in d.delayed],
-        list(d.deceived),
-    )
-
-
-def _step_of(p: Packet) -> int:
-    return p.step
-
-
-class AttackStats:
-    """Per receiver: attacked steps and the longest run of consecutive attacked steps."""
-
-    def __init__(self, receivers: tuple[int, ...]) -> None:
-        self.steps = 0
-        self.attacked = dict.fromkeys(receivers, 0)
-        self.longest = dict.fromkeys(receivers, 0)
-        self._run = dict.fromkeys(receivers, 0)
-
-    def add(self, attacked: tuple[int, ...]) -> None:
-        self.steps += 1
-        hit = set(attacked)
-        for r in self.attacked:
-            self._run[r] = self._run[r] + 1 if r in hit else 0
-            self.attacked[r] += r in hit
-            self.longest[r] = max(self.longest[r], self._run[r])
-
-    def receivers(self, sc: Scenario) -> dict[str, ReceiverAttack]:
-        cfg = sc.attack
-        alpha, d = cfg.probability, cfg.max_burst
-        out = {}
-        for r in self.attacked:
-            targeted = r in cfg.targets
-            out[str(r)] = ReceiverAttack(
-                nominal=alpha if targeted else 0.0,
-                effective=effective_attack_rate(alpha, d) if targeted else 0.0,
-                measured=self.attacked[r] / self.steps if self.steps else 0.0,
-                longest_burst=self.longest[r],
-            )
-        return out
-
-
 class Proxy:
     """The proxy of one run on an open session; `run()` returns after the last step."""
+
+    REALTIME = False  # what plug-in attackers it can host (plugin_attack.proxy_problem)
 
     def __init__(
         self,
@@ -193,7 +118,7 @@ class Proxy:
         """`processes`: the agents of each agent process (default: one process per agent)."""
         self.sc, self.run_id, self.life = sc, run_id, life
         self.step_timeout, self.lost_after = step_timeout, lost_after
-        why = proxy_problem(sc)
+        why = proxy_problem(sc, realtime=self.REALTIME) or restart_problem(sc, start_step)
         if why is not None:
             raise ScenarioError(why)
         self.model = AttackModel(sc)
@@ -205,7 +130,7 @@ class Proxy:
         self.processes = {names.process_name(g): tuple(sorted(g)) for g in groups}
         hosted = sorted(i for g in self.processes.values() for i in g)
         if hosted != list(sc.agent_ids):
-            raise ValueError(f"processes {list(self.processes)}: host every agent once")
+            raise ArgumentError(f"processes {list(self.processes)}: host every agent once")
         self.guard = PacketGuard(sc, sc.dynamics.n, sc.dynamics.m, processes=self.processes)
         self.links = Links.of(sc)
         self.transit: Transit[Packet] = Transit(self.links)
@@ -266,10 +191,29 @@ class Proxy:
         if sample.kind == zenoh.SampleKind.DELETE:
             self._events.put(("gone", str(sample.key_expr), b""))
 
-    def _take(self, key: str, payload: bytes, k: int, *, copy: bool = False) -> None:
+    def _dispatch(self, event: tuple, k: int) -> None:
+        """One event of the queue, step k open: (kind, key, payload[, the time it came in, ns]).
+
+        A "command" waits for its step, a "gone" agent's token starts its grace (_settle_gone),
+        the "hub" back re-sends what is in flight, a "packet" or "copy" batch is taken (_take).
+        """
+        kind, key, payload, *at = event
+        if kind == "command":
+            self._commands.append(payload)
+        elif kind == "gone":
+            self._gone(key)
+        elif kind == "hub":
+            if self.hub.resend_due():
+                self._out.again()
+        else:
+            self._take(key, payload, k, copy=kind == "copy", at_ns=at[0] if at else None)
+
+    def _take(
+        self, key: str, payload: bytes, k: int, *, copy: bool = False, at_ns: int | None = None
+    ) -> None:
         """One packet batch: each packet the guard accepts is taken, each refused one recorded.
         A copy (put again) is passed over for the packets the proxy holds or no longer needs:
-        not a rejection."""
+        not a rejection. `at_ns`, when the batch came in, is real time's (proxy_realtime)."""
 
         def needless(p: Packet) -> bool:
             return p.step < k or self._pending.get(p.step, {}).get(p.sender) == p
@@ -393,7 +337,7 @@ class Proxy:
         """Receiver r's delivery of step k and its inbox message.
 
         `missing`: some sender of the step is missing (the inbox then says which of r's are)."""
-        d = self.transit.inbox(r, packets, decision, _step_of)
+        d = self.transit.inbox(r, packets, decision, step_of)
         gone = list(d.missing) if missing else []
         lost = [j for j in gone if self._missing_run[j] > self.lost_after]
         return d, inbox_record(k, d, gone, lost)
@@ -448,20 +392,12 @@ class Proxy:
             if began is not None:
                 wait = min(wait, began + self.step_timeout - time.monotonic())
             try:
-                kind, key, payload = self._events.get(timeout=max(0.0, min(0.2, wait)))
+                event = self._events.get(timeout=max(0.0, min(0.2, wait)))
             except queue.Empty:
                 if self.life.done():
                     return False
             else:
-                if kind == "command":
-                    self._commands.append(payload)
-                elif kind == "gone":
-                    self._gone(key)
-                elif kind == "hub":
-                    if self.hub.resend_due():
-                        self._out.again()
-                else:
-                    self._take(key, payload, k, copy=kind == "copy")
+                self._dispatch(event, k)
             self._settle_gone()
             if self._holding():
                 began = None  # the step timeout starts once the agents have reconnected

@@ -19,7 +19,9 @@ CLOSE_PERIODS periods after tick k + 1 (the clock's tick names tick 0; a step th
 missed, the last ones of a run on a machine that froze, gets its record too): a frozen
 agent misses steps and sends nothing, and the proxy does not wait for it (nor fall behind the
 agents when many steps miss packets: a packet beyond the guard's window would be refused).
-After the last step it forwards what it still holds (past the run's end: "held"), puts its
+After the last step it waits, at most TAIL_S, for every agent's packet of that step (what a
+held-up sender still had on its way is forwarded, late, not lost without a fate), forwards
+what it still holds (past the run's end: "held"), puts its
 end word (an InboxBatch of step T, no inbox) to every process with followers, then the
 summary. Live SwitchModel / TuneModel with a
 latency model's name switch or retune that model from the next step decided; a live Stall
@@ -41,7 +43,7 @@ import zenoh
 from testudo.agents.delivery import Delivery, inbox
 from testudo.agents.timing import LatencyDraw, Timing, start_on_my_clock
 from testudo.logformat import names
-from testudo.model.errors import CommandError, MessageError
+from testudo.model.errors import AttackerError, CommandError, MessageError
 from testudo.model.messages import (
     Applied,
     AttackCommand,
@@ -57,6 +59,7 @@ from testudo.model.messages import (
     encode,
 )
 from testudo.model.scenario import Scenario
+from testudo.network.attacker_sight import SightChannel
 from testudo.network.clock import boot_id
 from testudo.network.proxy import Proxy, inbox_record, step_record
 from testudo.network.reconnect import is_copy
@@ -65,10 +68,13 @@ from testudo.network.session import express_publisher
 
 CLOSE_PERIODS = 3
 KEEP_STEPS = 32  # a packet of a closed step this recent is still forwarded (judged late there)
+TAIL_S = 2.0  # after the last step closed, the longest wait for an agent's last packets
 
 
 class RealtimeProxy(Proxy):
     """The proxy of a real-time run of period `period_ns` on an open session."""
+
+    REALTIME = True
 
     def __init__(
         self,
@@ -101,6 +107,10 @@ class RealtimeProxy(Proxy):
         self._batch_sent: int | None = None
         self._batch_in: int | None = None  # the batch's receipt, since tick 0 (None: no tick)
         self._now: dict[str, list[Inbox]] = {}
+        self._last_step: dict[int, int] = {}  # per sender, the newest step of its packets
+        self._sight = SightChannel(session, run_id, sc, self._events.put)  # plug-ins that see
+        if self._sight.subscriber is not None:
+            self._subs.append(self._sight.subscriber)
 
     def _on_packet(self, sample: zenoh.Sample) -> None:
         """The packet batch and the time it came in: the first hop's end."""
@@ -136,7 +146,12 @@ class RealtimeProxy(Proxy):
         while self._next_decision <= k:
             j = self._next_decision
             self._apply_commands(j)
-            self._decisions[j] = d = self.model.decide(j)
+            try:
+                d = self.model.decide(j, *self._sight.view(j, self._pending.get(j)))
+            except AttackerError:
+                self._close_before(j)  # the record keeps every step before the failing one
+                raise
+            self._decisions[j] = d
             ms = self.latency.ms(j)
             tau = [0] * len(ms) if d.tau is None else [int(t) for t in d.tau]
             P = self.timing.period_ns
@@ -191,6 +206,7 @@ class RealtimeProxy(Proxy):
         """Packet p decided for each of its receivers at once: forwarded now, or held."""
         now = time.monotonic_ns()
         closed = p.step < self._open  # its record is out: forwarded, not counted
+        self._last_step[p.sender] = max(self._last_step.get(p.sender, -1), p.step)
         if not closed:
             self._pending.setdefault(p.step, {})[p.sender] = p
             self._first.setdefault(p.step, now)
@@ -208,6 +224,25 @@ class RealtimeProxy(Proxy):
             else:
                 batch = InboxBatch(p.step, [box], self._batch_sent, self._batch_in, hold_ns=wait)
                 heapq.heappush(self._held, (now + wait, next(self._seq), process, batch))
+
+    def _dispatch(self, event: tuple, k: int) -> None:
+        """The lockstep proxy's events, and the state batches a plug-in that sees truth reads
+        (network/attacker_sight.py)."""
+        if event[0] == "state":
+            self._sight.states(event[2])
+        else:
+            super()._dispatch(event, k)
+
+    def _close_before(self, j: int) -> None:
+        """Every open step before j closed, what was decided of them forwarded (a plug-in
+        attacker failed at step j: the run stops there)."""
+        for process, boxes in self._now.items():
+            self._put_inboxes(process, InboxBatch(boxes[0].step, boxes, self._batch_sent,
+                                                  self._batch_in, hold_ns=0))  # fmt: skip
+        self._now = {}
+        self._release(None)
+        while self._open < j:
+            self._close(self._open)
 
     # --- the run ----------------------------------------------------------------------------
 
@@ -245,6 +280,24 @@ class RealtimeProxy(Proxy):
             return bool(later) and now >= self._first[min(later)] + self._close_ns
         return len(have) == len(self._everyone) or now >= self._first[k] + self._close_ns
 
+    def _await_stragglers(self, T: int) -> None:
+        """Every step closed: until each agent's packet of step T - 1 came, or TAIL_S passed.
+        An agent's packets come in order, so then every earlier one of it came too: one still
+        on its way when the last step closed (its sender held up) is forwarded, and judged late
+        by its receiver, rather than lost without a fate at the run's end. An agent that
+        missed the last step sends nothing: TAIL_S bounds the wait."""
+        deadline = time.monotonic_ns() + round(TAIL_S * 1e9)
+        while any(self._last_step.get(i, -1) < T - 1 for i in self._everyone):
+            left = deadline - time.monotonic_ns()
+            if left <= 0 or self.life.done():
+                return
+            try:
+                event = self._events.get(timeout=left / 1e9)
+            except queue.Empty:
+                return
+            self._dispatch(event, T)
+            self._release(time.monotonic_ns())
+
     def _hold_to_the_end(self) -> None:
         """Every step closed: the held packets due before the run's end still go at their
         time (released early, a packet would arrive sooner than its hold says)."""
@@ -271,23 +324,18 @@ class RealtimeProxy(Proxy):
             if self._t0 is not None:
                 wake.append(self._t0 + self.timing.tick(k + 1) + self._close_ns)
             try:
-                kind, key, payload, *at = self._events.get(timeout=max(0, min(wake) - now) / 1e9)
+                event = self._events.get(timeout=max(0, min(wake) - now) / 1e9)
             except queue.Empty:
                 if self.life.done():
                     return False
             else:
-                if kind == "command":
-                    self._commands.append(payload)
-                elif kind == "hub":
-                    if self.hub.resend_due():
-                        self._out.again()
-                elif kind in ("packet", "copy"):
-                    self._take(key, payload, k, copy=kind == "copy", at_ns=at[0] if at else None)
+                self._dispatch(event, k)
             now = time.monotonic_ns()
             self._release(now)
             while k < T and self._due(k, now):
                 self._close(k)
                 k += 1
+        self._await_stragglers(T)
         self._hold_to_the_end()
         self._release(None)  # past the run's end: their receivers record them as held
         for process in self._boxes:

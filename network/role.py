@@ -1,8 +1,10 @@
 """What every runtime process (agent, proxy, clock, recorder, router) shares.
 
 - :class:`Lifetime`: a stop flag set by SIGTERM / SIGINT, and the parent watch: a process
-  started by the launcher exits when the launcher dies (even by kill -9), because its parent
-  pid changes when it is re-parented.
+  started by the launcher exits when the launcher dies (even by kill -9). The kernel sends it
+  SIGTERM then (prctl's PR_SET_PDEATHSIG), and its parent pid changes when it is re-parented.
+  The launcher names itself in PARENT_ENV: a child still importing when the launcher was
+  killed would otherwise take its new parent for the launcher, and never notice.
 - the scenario, either from a file or fetched from the run's queryable (names.scenario_key),
   so that a process started by hand on another host needs only `--connect` and `--run-id`
   (the source of a [protocol] controller file travels in the same reply);
@@ -12,6 +14,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import sys
@@ -30,6 +33,8 @@ from testudo.network.session import Endpoints, open_session
 PRIORITY_ENV = "TESTUDO_NICE"  # real time: the launcher asks its roles for this nice value
 POLICY_ENV = "TESTUDO_RT_PRIORITY"  # real time: ... and for this SCHED_FIFO priority (1-99)
 REALTIME_SWITCH_S = 200e-6  # real time: the GIL's hand-over interval (CPython's is 5 ms)
+PARENT_ENV = "TESTUDO_PARENT_PID"  # the launcher's pid, in the environment of each of its roles
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent's thread exits
 
 
 def _threads() -> list[int]:
@@ -72,16 +77,34 @@ def take_priority(environ=os.environ) -> str | None:
 
 
 class Lifetime:
-    """Stop flag (SIGTERM, SIGINT, or the parent's death) for a role's main loop."""
+    """Stop flag (SIGTERM, SIGINT, or the parent's death) for a role's main loop.
+
+    Args:
+        watch_parent: stop when the parent (PARENT_ENV's pid, else the parent at this call)
+            is gone. The variable is taken out of the environment: this process's own
+            children have another parent.
+    """
 
     def __init__(self, *, watch_parent: bool = True) -> None:
         self.stop = threading.Event()
-        self._ppid = os.getppid() if watch_parent else None
+        self._signalled = False
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
+        named = os.environ.pop(PARENT_ENV, None)
+        self._ppid = None
+        if watch_parent:
+            self._ppid = int(named) if named and named.isdigit() else os.getppid()
+            _death_signal(signal.SIGTERM)
+        if self._ppid is not None and os.getppid() != self._ppid:
+            self.stop.set()  # the parent died before the signal was asked for
 
     def _on_signal(self, signum: int, frame: object) -> None:
+        # once only: a kill -9 of the launcher brought several SIGTERMs in a row, and a handler
+        # run inside the first one's stop.set() waited for ever on that Event's own lock
+        if self._signalled:
+            return
+        self._signalled = True
         self.stop.set()
 
     def done(self) -> bool:
@@ -89,6 +112,12 @@ class Lifetime:
         if self._ppid is not None and os.getppid() != self._ppid:
             self.stop.set()  # re-parented: the launcher is gone
         return self.stop.is_set()
+
+
+def _death_signal(sig: int) -> None:
+    """Ask the kernel for `sig` when the parent dies (Linux; elsewhere the poll of done())."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
 
 
 def open_client(ep: Endpoints, *, timeout: float = 20.0, life: Lifetime | None = None):

@@ -267,6 +267,7 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
         subscribe(
             [
                 names.packets(run_id, "*"),
+                names.states(run_id, "*"),  # a plug-in attacker that sees "truth" (real time)
                 names.attack_control(run_id),
                 names.clock_tick(run_id),
                 *scenario,
@@ -317,6 +318,9 @@ def access_control(
         ids = []
         behind = routers.get(role, ()) if _ROUTER.match(role) else (role,)
         grants = [g for r in behind for g in _grants(run_id, check_role(r))]
+        if _ROUTER.match(role):  # where the scenario is served: an agent behind it may ask
+            scenario = [names.scenario_key(run_id)]
+            grants.append(("scenario-served", ["declare_queryable"], ["egress"], scenario))
         for n, (what, messages, flows, keys) in enumerate(grants):
             rid = f"{role}/{n}-{what}"
             rules.append(

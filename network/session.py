@@ -23,6 +23,15 @@ import zenoh
 
 from testudo.model.errors import EndpointError
 
+# Real time: one worker thread per Zenoh runtime (the default starts several per session).
+# With a dozen processes on a few cores, each hop woke more threads than the message needed:
+# on formation-wedge at 10 ms this cut the CPU the run's roles use and the testbed's latency
+# (docs/performance.md). The launcher gives it to a real-time run's roles (ZENOH_RUNTIME).
+REALTIME_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
+    "rx: (worker_threads: 1), net: (worker_threads: 1))"
+)
+RUNTIME_ENV = "ZENOH_RUNTIME"
 CLIENT_RETRY = "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 1.5}"
 
 

@@ -14,18 +14,21 @@ every agent step's AgentStep on agent/<agent>/timing, and in the "run" metadata 
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from testudo.agents.precision import precision_horizon
 from testudo.agents.realtime import RealtimeStep, TimingSource, run_realtime
-from testudo.agents.simulate import StepRecord, Trajectory, run_once
+from testudo.agents.simulate import StepRecord, run_once
+from testudo.agents.trajectory import Trajectory
 from testudo.logformat import names
 from testudo.logformat.foxglove import DerivedChannels
 from testudo.logformat.mcap_log import McapLog
 from testudo.logformat.tally import RecordTally
 from testudo.model.messages import Message, PacketFate, encode
 from testudo.model.scenario import Scenario
-from testudo.network.proxy import inbox_record, step_record
+from testudo.network.proxy_records import inbox_record, step_record
 
 
 def timing_metadata(scenario: Scenario, clock: str) -> dict[str, object]:
@@ -35,20 +38,26 @@ def timing_metadata(scenario: Scenario, clock: str) -> dict[str, object]:
             "late": run.late, "clock": clock}  # fmt: skip
 
 
-def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> Trajectory:
-    """Run once and write the runtime's MCAP channels to `path`."""
-    dt_ns = round(scenario.run.dt * 1e9)
-    info = {
+def _run_info(scenario: Scenario, run_id: str, source: str) -> dict[str, object]:
+    """The run's metadata (names.RUN_INFO's keys), as `testudo run` records it."""
+    return {
         "run_id": run_id,
-        "source": "simulate",
+        "source": source,
         "seed": scenario.run.seed,
         "steps": scenario.run.steps,
         "scenario_path": scenario.path,
-        "precision_horizon": precision_horizon(scenario).step,  # as `testudo run` records it
+        "precision_horizon": precision_horizon(scenario).step,
     }
-    link = scenario.attack.scope == "link"
-    derived = DerivedChannels(scenario, run_id)  # the Foxglove channels, as the recorder's
-    tally = RecordTally(run_id, len(scenario.agents))  # as the recorder's
+
+
+@contextlib.contextmanager
+def _log(
+    scenario: Scenario, path: str | Path, run_id: str, info: dict[str, object]
+) -> Iterator[Callable[[str, bytes, int], None]]:
+    """The run's MCAP log open, as put(key, data, t): a message written at log time t (ns)
+    with the Foxglove channels derived from it, and tallied, as the recorder does."""
+    derived = DerivedChannels(scenario, run_id)
+    tally = RecordTally(run_id, len(scenario.agents))
     with McapLog(
         path,
         scenario_text=scenario.text,
@@ -58,14 +67,25 @@ def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> 
         tally=tally,
     ) as log:
 
+        def put(key: str, data: bytes, t: int) -> None:
+            log.write(key, data, t)
+            for topic, more in derived.feed(key, data, t):
+                log.write(topic, more, t)
+
+        yield put
+
+
+def record_run(scenario: Scenario, path: str | Path, *, run_id: str = "sim") -> Trajectory:
+    """Run once and write the runtime's MCAP channels to `path`."""
+    dt_ns = round(scenario.run.dt * 1e9)
+    link = scenario.attack.scope == "link"
+    with _log(scenario, path, run_id, _run_info(scenario, run_id, "simulate")) as put:
+
         def on_step(rec: StepRecord) -> None:
             seq = iter(range(1 << 30))  # log times within a step keep the write order
 
             def write(key: str, msg: Message) -> None:
-                t, data = rec.step * dt_ns + next(seq), encode(msg)
-                log.write(key, data, t)
-                for topic, more in derived.feed(key, data, t):
-                    log.write(topic, more, t)
+                put(key, encode(msg), rec.step * dt_ns + next(seq))
 
             for i, p in rec.packets.items():
                 write(names.packet(run_id, i), p)
@@ -92,34 +112,15 @@ def record_realtime(
     """One in-process real-time run (testudo.agents.realtime) written as a run's channels and
     its fates. `timing`: the fates to replay (None: the virtual-time model)."""
     dt_ns = round(scenario.run.dt * 1e9)
-    info = {
-        "run_id": run_id,
-        "source": source,
-        "seed": scenario.run.seed,
-        "steps": scenario.run.steps,
-        "scenario_path": scenario.path,
-        "precision_horizon": precision_horizon(scenario).step,
-        "timing": timing_metadata(scenario, "virtual"),
-    }
+    info = _run_info(scenario, run_id, source)
+    info["timing"] = timing_metadata(scenario, "virtual")
     link = scenario.attack.scope == "link"
-    derived = DerivedChannels(scenario, run_id)
-    tally = RecordTally(run_id, len(scenario.agents))  # as the recorder's
-    with McapLog(
-        path,
-        scenario_text=scenario.text,
-        run_info=info,
-        controller=scenario.controller,
-        attackers=scenario.attack.plugin,
-        tally=tally,
-    ) as log:
+    with _log(scenario, path, run_id, info) as put:
         at = [0, 0]  # (step, messages written in it): log times within a step keep the order
 
         def write(key: str, msg: Message, step: int) -> None:
             at[:] = [step, at[1] + 1] if at[0] == step else [step, 0]
-            t, data = step * dt_ns + at[1], encode(msg)
-            log.write(key, data, t)
-            for topic, more in derived.feed(key, data, t):
-                log.write(topic, more, t)
+            put(key, encode(msg), step * dt_ns + at[1])
 
         def fates(items: tuple[PacketFate, ...], step: int) -> None:
             for f in items:

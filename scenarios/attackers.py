@@ -75,6 +75,12 @@ class LeaderCut(Attacker):
     def decide(self, view: AttackView) -> AttackAction:
         return AttackAction(self.want.copy())
 
+    @staticmethod
+    def decide_batch(attackers: list[LeaderCut], views: list[AttackView]) -> list[AttackAction]:
+        """Every run's action at once (the batched engine): the same ask in every run."""
+        want = np.array([a.want for a in attackers])
+        return [AttackAction(row) for row in want]
+
 
 class ScheduleAttacker(Attacker):
     """Replays an explicit schedule: `schedule` lists [step, unit...] to drop, a unit as
@@ -94,3 +100,13 @@ class ScheduleAttacker(Attacker):
         drop = np.zeros(len(self.ctx.units), dtype=bool)
         drop[self.at.get(view.step, [])] = True
         return AttackAction(drop)
+
+    @staticmethod
+    def decide_batch(
+        attackers: list[ScheduleAttacker], views: list[AttackView]
+    ) -> list[AttackAction]:
+        """Every run's action at once (the batched engine): one [run, unit] array."""
+        drop = np.zeros((len(attackers), len(attackers[0].ctx.units)), dtype=bool)
+        for r, (a, v) in enumerate(zip(attackers, views, strict=True)):
+            drop[r, a.at.get(v.step, [])] = True
+        return [AttackAction(row) for row in drop]

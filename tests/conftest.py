@@ -7,6 +7,7 @@ Test modules import the plain names (`from conftest import ROOT, wait_for`); the
 
 from __future__ import annotations
 
+import platform
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -114,6 +115,9 @@ compensation = "COMP"
 # A test that starts a process or opens a Zenoh session carries one of these marks, so that
 # `make check` (-m "not zenoh and not browser and not slow and not process") starts none.
 PROCESS_MARKS = frozenset({"zenoh", "browser", "slow", "process"})
+# platform.processor() runs `uname -p` once per interpreter and keeps it: run it here, before
+# the guard below, or the first test that asks (`testudo bench`'s machine line) is refused.
+platform.processor()
 
 
 @pytest.fixture(autouse=True)
@@ -130,16 +134,26 @@ def _processes_only_where_marked(request: pytest.FixtureRequest, monkeypatch) ->
     monkeypatch.setattr(zenoh, "open", refuse)
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "read_alike_skip(NAME, ...): records that _records_read_alike leaves out (the test "
+        "leaves their shape in a smaller record)",
+    )
+
+
 @pytest.fixture(autouse=True)
 def _records_read_alike(request):
     """Every record a test leaves in its tmp_path reads the same with the streamed reader as
     with the reader before it (tests/legacy_reader.py): each file alone, and each folder of
-    several segments of one stem as one run."""
+    several segments of one stem as one run. A test marked read_alike_skip(NAME, ...) leaves
+    the records of those names out: a large one whose shape it leaves in a smaller record."""
     tmp = request.getfixturevalue("tmp_path") if "tmp_path" in request.fixturenames else None
     yield
     if tmp is None:
         return
-    files = sorted(tmp.rglob("*.mcap"))
+    skip = {name for m in request.node.iter_markers("read_alike_skip") for name in m.args}
+    files = sorted(f for f in tmp.rglob("*.mcap") if f.name not in skip)
     for f in files:
         assert_reads_alike(f, analysis=False)
     for folder in sorted({f.parent for f in files}):

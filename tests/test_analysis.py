@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import matplotlib.axes
+import msgspec
 import numpy as np
 import pytest
 from conftest import ROOT, plane_text
@@ -360,32 +361,40 @@ def test_compare_predict_hold_none_under_one_attack_sequence(tmp_path, capsys):
     assert "at least two runs" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-def test_long_run_reads_in_seconds(tmp_path, capsys):
-    """10,000 steps of the 7-agent wedge (210k messages); the time is reported, not asserted.
-
-    To keep the test fast the file is a 1,000-step recorded run tiled ten times (steps
-    shifted): the same channels, sizes and message count as a real 10,000-step run.
-    """
-    sc = load_scenario(ROOT / "scenarios" / "formation-wedge.toml").with_overrides(steps=1000)
-    short = tmp_path / "short.mcap"
-    record_run(sc, short)
-    path = tmp_path / "long.mcap"
-    long_sc = sc.with_overrides(steps=10_000)
-    with McapLog(path, scenario_text=long_sc.text, run_info={"run_id": "sim"}) as log:
+def _tiled(path: Path, text: str, short: Path, tiles: int) -> None:
+    """`short`'s messages (no derived channels) written `tiles` times, steps shifted by 1,000
+    a tile, under the scenario `text` and a bare run_info."""
+    with McapLog(path, scenario_text=text, run_info={"run_id": "sim"}) as log:
         with open(short, "rb") as f:
             msgs = [
-                (c.topic, json.loads(m.data), m.log_time)
+                (c.topic, msgspec.json.decode(m.data), m.log_time)
                 for _, c, m in make_reader(f).iter_messages()
                 if c.topic not in names.DERIVED_TOPICS
             ]
-        for r in range(10):
+        for r in range(tiles):
             for topic, obj, t in msgs:
                 obj = dict(obj, step=obj["step"] + 1000 * r)
                 if "packets" in obj:  # an inbox: its packets are of the same steps
                     obj["packets"] = [dict(p, step=p["step"] + 1000 * r) for p in obj["packets"]]
                     obj["drops"] = [[s, k + 1000 * r, by] for s, k, by in obj.get("drops", [])]
-                log.write(topic, json.dumps(obj).encode(), t + r * 10**11)
+                log.write(topic, msgspec.json.encode(obj), t + r * 10**11)
+
+
+@pytest.mark.slow
+@pytest.mark.read_alike_skip("long.mcap")  # tile.mcap is its shape, at a tenth of the size
+def test_long_run_reads_in_seconds(tmp_path, capsys):
+    """10,000 steps of the 7-agent wedge (210k messages); the time is reported, not asserted.
+
+    To keep the test fast the file is a 1,000-step recorded run tiled ten times (steps
+    shifted): the same channels, sizes and message count as a real 10,000-step run. One tile
+    of it, written the same way, is left for the read-alike check (tests/conftest.py).
+    """
+    sc = load_scenario(ROOT / "scenarios" / "formation-wedge.toml").with_overrides(steps=1000)
+    short = tmp_path / "short.mcap"
+    record_run(sc, short)
+    path = tmp_path / "long.mcap"
+    _tiled(path, sc.with_overrides(steps=10_000).text, short, 10)
+    _tiled(tmp_path / "tile.mcap", sc.text, short, 1)
     t0 = time.perf_counter()
     run = read_run(path)
     t1 = time.perf_counter()

@@ -263,6 +263,16 @@ BAD = [
     (MK + "p = 0.1\nr = 0.2\ntargets = [9]\n", M_ + r"\.targets: 9 is not a follower"),
     (BU + "kappa = 1\nT = 2\n" + LINK + "links = [[5, 1]]\n", B_ + r"\.links: \[5, 1\] is not"),
     (DE + "steps = 1\nstart = 5\nstop = 5\n", D_ + r"\.stop: must be after start"),
+    (MK + 'p = 0.1\nr = 0.2\nname = "forced"\n', M_ + r"\.name: 'forced' is taken by another"),
+    (
+        MK + 'p = 0.1\nr = 0.2\nname = "jam"\n' + DE + 'steps = 1\nname = "jam"\n',
+        D_ + r"\.name: 'jam' is taken by another model",
+    ),
+    (
+        MK + 'p = 0.1\nr = 0.2\nname = "jam"\n[[attack.inject]]\nvalue = [0.0, 0.0, 0.0, 0.0]\n'
+        'name = "jam"\n',
+        r"attack\.inject\[0\]\.name: 'jam' is taken by another model",
+    ),
 ]
 
 

@@ -13,16 +13,21 @@ import pytest
 from mcap.reader import make_reader
 
 import testudo
+from testudo.agents.batched import simulate_batch, users_code
 from testudo.agents.dos import AttackModel
+from testudo.agents.plugin_attack import restart_problem
+from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
+from testudo.agents.timing import RecordedTiming
 from testudo.analysis.reader import read_run
+from testudo.analysis.timing import fates_of
 from testudo.dashboard.replay import ReplayApp
 from testudo.frontend import cli
-from testudo.model.errors import AttackerError, CommandError, ScenarioError
-from testudo.model.messages import SwitchModel, TuneModel
+from testudo.model.errors import AttackerError, CommandError, RunFileError, ScenarioError
+from testudo.model.messages import AttackerSight, SwitchModel, TuneModel
 from testudo.model.scenario import load_scenario
 from testudo.network.role import scenario_from_reply, scenario_reply
-from testudo.network.simulated import record_run
+from testudo.network.simulated import record_realtime, record_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -200,8 +205,8 @@ def test_bernoulli_again_under_the_simulate_api_and_its_notice(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
         "testudo: attacker BernoulliAgain (attackers.py:BernoulliAgain): per-agent reference "
-        "loop, absolute frame; the batched engine and the leader frame run only the built-in "
-        "attack models"
+        "loop, absolute frame; the batched engine runs only the built-in attack models and "
+        "plug-ins with decide_batch, the leader frame only the built-in ones"
     ]
 
 
@@ -458,11 +463,209 @@ def test_a_sweep_over_d_moves_the_bound_of_a_plugin_that_leaves_it_to_the_attack
     assert floors[0] != floors[1]
 
 
-def test_real_time_refuses_a_plugin_that_sees_packets_in_one_line(capsys):
-    assert cli.main(["simulate", "wedge-attacker-jammer", "--realtime", "--steps", "5"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].endswith(
-        'wedge-attacker-jammer.toml: attack.plugin[0].sees: "packets" runs in lockstep only: in '
-        "real time each packet's fate is decided as it comes, before the step's other packets"
+SPY = """
+import numpy as np
+from testudo import AttackAction
+
+
+class Spy:
+    log = []  # what each step showed it (the test reads the class's list)
+
+    def __init__(self, ctx):
+        self.ctx = ctx
+
+    def decide(self, view):
+        got = {j: p.x_hat.copy() for j, p in view.packets.items()}
+        Spy.log.append((view.step, got, view.truth.copy(), view.truth_step.copy()))
+        return AttackAction(np.array([view.step % 2 == 0 and bool(got)] * len(self.ctx.units)))
+"""
+
+
+def test_in_virtual_real_time_a_plugin_sees_every_packet_and_the_true_state_of_its_step(tmp_path):
+    """`simulate --realtime` has no order of arrival: as in lockstep, every packet of step k
+    and x(k). Behind drops a follower exactly while it truly lags the leader by more than 2."""
+    table = '[[attack.plugin]]\nattacker = "a.py:Behind"\nsees = "truth"\nmax_burst = 1000'
+    sc = load_scenario(wedge_with(tmp_path, table, BEHIND)).with_overrides(steps=STEPS)
+    tr = run_realtime(sc.as_realtime())
+    want = tr.x[:, :1, 0] - tr.x[:, 1:, 0] > 2.0
+    np.testing.assert_array_equal(tr.attacked[:, 1:], want)
+    assert want.any() and not want.all()
+    jam = testudo.simulate("wedge-attacker-jammer", realtime=True, steps=STEPS)
+    assert jam.attack_share[0] > 0
+
+
+def test_fates_show_a_plugin_what_the_record_says_it_saw(tmp_path):
+    """A real-time record's AttackerSight of step k: the plug-in is shown those senders'
+    packets of step k (as the replayed run sent them) and the true states of the steps it
+    names; a record without a step's sight is refused."""
+    table = '[[attack.plugin]]\nattacker = "a.py:Spy"\nsees = "truth"\nmax_burst = 2'
+    sc = load_scenario(wedge_with(tmp_path, table, SPY)).with_overrides(steps=30).as_realtime()
+    spy = sc.attack.plugin[0].spec.cls
+    rec = tmp_path / "virtual.mcap"
+    record_realtime(sc, rec)
+    run = read_run(rec)
+    fates, steps = fates_of(run)
+    agents = len(sc.agents)
+    sights = [AttackerSight(k, [k % agents] if k % 3 else [],
+                            [max(-1, k - 1 - i % 2) for i in range(agents)])
+              for k in range(30)]  # fmt: skip
+    spy.log.clear()
+    tr = run_realtime(sc, RecordedTiming(fates, steps, 30, sights=sights))
+    assert [e[0] for e in spy.log] == list(range(30))
+    heard = {j for i in sc.agent_ids[1:] for j, _ in sc.in_neighbours(i)}  # Spy's links
+    assert 0 < len(heard) < agents
+    for (k, got, x, at), s in zip(spy.log, sights, strict=True):
+        assert sorted(got) == [j for j in s.senders if j in heard]
+        for j, x_hat in got.items():
+            np.testing.assert_array_equal(x_hat, tr.x_hat[k, j])
+        np.testing.assert_array_equal(at, s.truth)
+        for i, t in enumerate(s.truth):
+            if t < 0:
+                assert np.isnan(x[i]).all()
+            else:
+                np.testing.assert_array_equal(x[i], tr.x[t, i])
+    dropped = tr.attacked[:, 1:].any(axis=1)
+    want = np.array([k % 2 == 0 and k % 3 != 0 and k % agents in heard for k in range(30)])
+    np.testing.assert_array_equal(dropped, want)  # asked, and d = 2 never binds here
+    with pytest.raises(RunFileError, match="fates: the record has no attacker sight of step 4"):
+        run_realtime(sc, RecordedTiming(fates, steps, 30, sights=sights[:4]))
+
+
+def test_a_restarted_proxy_refuses_a_plugin_that_saw_in_one_line():
+    jam = load_scenario("wedge-attacker-jammer")
+    assert restart_problem(jam, 0) is None
+    assert restart_problem(load_scenario("wedge-attacker-leadercut"), 40) is None
+    assert restart_problem(jam, 40) == (
+        f'{jam.path}: attack.plugin[0].sees: "packets": a proxy restarted at step 40 cannot '
+        "rebuild InnovationJammer's state (it saw the packets of the steps before, which the "
+        "new proxy never had); the run cannot go on exactly"
     )
-    assert len(err) == 2 and "Traceback" not in err[-1]
+
+
+# --- decide_batch: the batched engine ---------------------------------------------------------
+
+BATCHED = """
+import numpy as np
+from testudo import AttackAction
+
+
+class Coin:  # the paper's DoS, as BernoulliAgain, with a vectorised decide_batch
+    def __init__(self, ctx, *, probability: float = 0.3):
+        self.ctx, self.probability = ctx, probability
+
+    def decide(self, view):
+        return AttackAction(np.array([g.random() for g in self.ctx.bernoulli]) < self.probability)
+
+    @classmethod
+    def decide_batch(cls, attackers, views):
+        u = np.array([[g.random() for g in a.ctx.bernoulli] for a in attackers])
+        return [AttackAction(row) for row in u < attackers[0].probability]
+
+
+class Peek(Coin):  # sees the packets: drops a receiver while its sender 0 estimate is right of 2
+    def decide(self, view):
+        p = view.packets.get(0)
+        return AttackAction(np.full(len(self.ctx.units), p is not None and p.x_hat[0] > 2.0))
+
+    @classmethod
+    def decide_batch(cls, attackers, views):
+        return [a.decide(v) for a, v in zip(attackers, views)]
+
+
+class Short(Coin):
+    @classmethod
+    def decide_batch(cls, attackers, views):
+        return [AttackAction(np.zeros(len(attackers[0].ctx.units), dtype=bool))]
+"""
+
+
+def _like_the_loop(sc, runs: int) -> None:
+    """The batched engine's runs, run by run, against the per-agent loop's: the same attacks,
+    the states to rounding (the engine sums in another order: not bit for bit, plug-in or not)."""
+    got = simulate_batch(sc, runs, first_run=2, trajectories=True)
+    for r in range(runs):
+        want = run_once(sc, run=2 + r)
+        np.testing.assert_array_equal(got.attacked[r], want.attacked)
+        for name in ("x", "z", "x_hat", "u"):
+            np.testing.assert_allclose(getattr(got, name)[r], getattr(want, name), rtol=1e-9,
+                                       atol=1e-12, err_msg=name)  # fmt: skip
+
+
+LOOPED = """
+from testudo.scenarios.attackers import LeaderCut, ScheduleAttacker
+
+
+def looped(attackers, views):
+    return [a.decide(v) for a, v in zip(attackers, views)]
+
+
+class LoopCut(LeaderCut):
+    decide_batch = staticmethod(looped)
+
+
+class LoopSchedule(ScheduleAttacker):
+    decide_batch = staticmethod(looped)
+"""
+
+
+@pytest.mark.parametrize(
+    ("name", "cls", "loop"),
+    [("wedge-attacker-leadercut", "LeaderCut", "LoopCut"),
+     ("wedge-attacker-schedule", "ScheduleAttacker", "LoopSchedule")],
+)  # fmt: skip
+def test_decide_batch_of_the_shipped_examples_equals_decide_per_run(tmp_path, name, cls, loop):
+    """Their vectorised decide_batch against decide run by run, in the batched engine: bit for
+    bit; and the batched engine against the per-agent loop."""
+    path = SCENARIOS / f"{name}.toml"
+    sc = load_scenario(path).with_overrides(steps=STEPS)
+    assert not users_code(sc)  # no notice: the batched engine hosts them
+    (tmp_path / "a.py").write_text(LOOPED)
+    text = path.read_text().replace(f'"attackers.py:{cls}"', f'"a.py:{loop}"')
+    (tmp_path / "s.toml").write_text(text)
+    looped = load_scenario(tmp_path / "s.toml").with_overrides(steps=STEPS)
+    assert looped.attack.plugin[0].spec.name == loop
+    got = simulate_batch(sc, 3, trajectories=True)
+    want = simulate_batch(looped, 3, trajectories=True)
+    for field in ("x", "z", "x_hat", "u", "attacked"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(want, field), field)
+    assert got.attacked.any() and not got.attacked.all()
+    _like_the_loop(sc, 2)
+
+
+def test_a_vectorised_bernoulli_equals_the_built_in_dos_in_the_batched_engine(tmp_path):
+    coin = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Coin"', BATCHED)
+    sc = load_scenario(coin).with_overrides(steps=STEPS)
+    _like_the_loop(sc, 2)
+    built_in = load_scenario(WEDGE).with_overrides(steps=STEPS)
+    got = simulate_batch(sc, 4, trajectories=True)
+    want = simulate_batch(built_in, 4, trajectories=True)
+    for name in ("x", "z", "x_hat", "u", "attacked"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
+    assert want.attacked.any()
+    peek = load_scenario(
+        wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Peek"\nsees = "packets"',
+                   name="peek")
+    ).with_overrides(steps=STEPS)  # fmt: skip
+    _like_the_loop(peek, 2)
+    assert simulate_batch(peek, 2, trajectories=True).attacked.any()
+
+
+def test_a_bad_decide_batch_is_one_line_and_no_decide_batch_falls_back(tmp_path, capsys):
+    short = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "a.py:Short"', BATCHED)
+    with pytest.raises(AttackerError, match=r"^Short \(plugin\[0\]\): step 0: decide_batch\(\) "
+                       r"returned 1 actions for 3 runs$"):  # fmt: skip
+        simulate_batch(load_scenario(short).with_overrides(steps=5), 3)
+    (tmp_path / "b.py").write_text(
+        "class Own:\n    def __init__(self, ctx):\n        pass\n\n"
+        "    def decide(self, view):\n        pass\n\n"
+        "    def decide_batch(self, views):\n        pass\n"
+    )
+    own = wedge_with(tmp_path, '[[attack.plugin]]\nattacker = "b.py:Own"', name="own")
+    with pytest.raises(ScenarioError, match=r"own\.toml: attack\.plugin\[0\]\.attacker: "
+                       r"Own\.decide_batch must be a staticmethod or classmethod taking "
+                       r"\(attackers, views\)$"):  # fmt: skip
+        load_scenario(own)
+    jam = load_scenario("wedge-attacker-jammer")
+    assert users_code(jam)  # InnovationJammer has no decide_batch: the per-agent loop
+    with pytest.raises(ScenarioError, match="hosts only plug-in attackers with decide_batch"):
+        simulate_batch(jam, 2)

@@ -61,7 +61,7 @@ SOAK = {  # a canned soak measurement (testudo/frontend/bench/soak.py): the arit
                "agent 0": 4.0, "agent 1..3": 6.0},
     "launcher_peak": 80 * 2**20, "launcher_early": 64 * 2**20,
     "analyze_s": 6.0, "iterate_s": 3.0, "analyze_peak": 300 * 2**20, "arrays": 100 * 2**20,
-    "imported": 120 * 2**20,
+    "imported": 120 * 2**20, "analyze_cpu_s": 5.0, "iterate_cpu_s": 2.5, "repeats": 2,
 }  # fmt: skip
 
 
@@ -95,6 +95,7 @@ def test_the_long_run_figures_from_a_soak(scenario_dir):
     figs = {key: fn(ctx) for key, (section, fn) in FIGURES.items() if section == "long run"}
     assert set(figs) == {k for k in KEYS if k.startswith(("analyze_", "summary_", "soak_"))}
     assert (figs["analyze_100k_s"].value, figs["analyze_100k_s"].ratio) == (6.0, 2.0)
+    assert "CPU 5.0 s against 2.5 s (2.00x)" in figs["analyze_100k_s"].note
     peak = figs["analyze_100k_peak_mib"]
     assert (peak.value, peak.baseline, peak.ratio) == (300.0, 100.0, 3.0)
     assert "120 MiB" in peak.note

@@ -78,6 +78,9 @@ UNSUPPORTED = (
     r"--worst-case: .*: the worst case covers the built-in loop under bursts of at most d",
     r"--worst-case: .*: too large for the worst case: \d+ modes \(limit \d+\) and \d+ states",
     r"--worst-case: .*: no steady-state Kalman gain",
+    r"--worst-case: .*: \[\[attack\.budget\]\] .* has (scope|start/stop)",
+    r"--worst-case: .*: too large for the worst case: (more than \d+ states of one unit|\d+ "
+    r"modes of the bursts and budgets)",
 )
 
 
@@ -143,7 +146,8 @@ def engines_agree(sc: Scenario, *, runs: int = 2) -> None:
     step, wherever it runs; where it does not, `simulate --engine batched` says why in one
     line."""
     if users_code(sc):
-        return  # the batched engine runs only the built-in (9) and attacks; simulate says so
+        return  # the batched engine runs only the built-in (9), attacks and plug-ins with
+        # decide_batch; simulate says so
     if not batchable(sc):
         with tempfile.TemporaryDirectory() as d:
             rc, out, err = answer(["simulate", written(d, sc.text), "--engine", "batched"])
@@ -166,7 +170,7 @@ def engines_agree(sc: Scenario, *, runs: int = 2) -> None:
 def frames_horizon(sc: Scenario) -> int:
     """The steps over which the two frames can be compared: up to the precision horizon K,
     and none where the leader frame does not run (deception, detector, an own controller)."""
-    if not batchable(sc) or users_code(sc):
+    if not batchable(sc) or users_code(sc) or sc.attack.plugin:  # plug-ins see absolute x
         return 0
     K = precision_horizon(sc).step
     return sc.run.steps if K is None else min(K, sc.run.steps)
@@ -176,7 +180,8 @@ def frames_agree(sc: Scenario) -> None:
     """x_i - x_0 (absolute) is x_i (leader frame), x^_i - z_0 is x^_i, and the consensus
     errors agree, at every step before the precision horizon K (agents/precision.py), to
     1e-9 of the largest number so far (the leader frame runs without deception and detector,
-    and only the built-in protocol (9): those scenarios are left out)."""
+    and only the built-in protocol (9); a plug-in attacker sees absolute states: those
+    scenarios are left out)."""
     T = frames_horizon(sc)
     if T == 0:
         return

@@ -46,15 +46,24 @@ def _run_python(code: str, where: str) -> dict:
     return namespace
 
 
-SLOW_BLOCKS = ("README.md:83", "docs/python.md:64")  # tens of seconds each: not in make check
+SLOW_BLOCKS = ("README.md:85", "docs/python.md:69")  # tens of seconds each: not in make check
+STARTS_PROCESSES = ("ProcessPoolExecutor(", "LocalCluster(")  # a block with one: marked process
+
+
+def _marks(where: str, code: str) -> list[pytest.MarkDecorator]:
+    marks = [pytest.mark.slow] if where in SLOW_BLOCKS else []
+    return marks + ([pytest.mark.process] if any(s in code for s in STARTS_PROCESSES) else [])
+
+
+def test_the_blocks_marked_slow_are_blocks():
+    """SLOW_BLOCKS name blocks by line: an edit above one moves it."""
+    where = {w for w, _c in blocks("python")}
+    assert set(SLOW_BLOCKS) <= where, sorted(set(SLOW_BLOCKS) - where)
 
 
 @pytest.mark.parametrize(
     ("where", "code"),
-    [
-        pytest.param(w, c, marks=[pytest.mark.slow] if w in SLOW_BLOCKS else [], id=w)
-        for w, c in blocks("python")
-    ],
+    [pytest.param(w, c, marks=_marks(w, c), id=w) for w, c in blocks("python")],
 )
 def test_python_block_runs(where, code, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

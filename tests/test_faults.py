@@ -22,6 +22,7 @@ from testudo.agents.measures import consensus_error, offsets_of
 from testudo.logformat import names
 from testudo.model.scenario import load_scenario
 from testudo.network import security
+from testudo.network.proxy import LOST_AFTER
 from testudo.network.role import open_client
 from testudo.network.session import Endpoints, free_port
 
@@ -220,7 +221,10 @@ def test_a_packed_process_killed_takes_its_agents_down_together_and_back_with_re
     inbox = {m["step"]: m for m in msgs[("agent", "6", "inbox")]}
     k0 = down[0]
     assert inbox[k0]["missing"] == [5] and 5 not in inbox[k0].get("lost", [])
-    assert 5 in inbox[k0 + 11]["lost"]
+    # lost from its (LOST_AFTER + 1)-th missing step on, however long the restart took
+    for j in down:
+        lost = 5 in inbox[j].get("lost", [])
+        assert lost == (j - k0 + 1 > LOST_AFTER), (j, k0, inbox[j])
     ev = events_of(msgs)
     died = [e for e in ev if e["event"] == "died" and e["role"] == "agent/3..5"]
     assert len(died) == 1 and died[0]["code"] == -signal.SIGKILL

@@ -9,8 +9,10 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -230,6 +232,67 @@ def test_a_half_megabit_link_delays_a_train_as_tbf_predicts(clean):
     assert took == pytest.approx(predicted, rel=TBF_TOLERANCE), (took, predicted)
 
 
+# A host sends a datagram every PING_S through a cut of CUT_S: what it sends after the port is
+# up again must arrive at once, not at the next ARP solicitation (1 s apart by default: the
+# gap then ended about 0.5 s after the link was up; hosts.ARP_RETRANS_MS).
+PING_S, CUT_S, BACK_S = 0.005, 0.5, 0.25
+_PINGER = """
+import socket, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+end = time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    s.sendto(b"x", (sys.argv[1], 15998))
+    time.sleep({period})
+"""
+_LISTENER = """
+import socket, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind((sys.argv[1], 15998)); s.settimeout(3)
+print("ready", flush=True)
+try:
+    while True:
+        s.recv(64)
+        print(time.monotonic_ns(), flush=True)
+except TimeoutError:
+    pass
+"""
+
+
+@as_root
+@pytest.mark.process  # ip
+def test_after_a_partition_a_hosts_packets_flow_again_at_once(clean):
+    p = hosts.plan("pytest-arp", (Host("g", (0,)), Host("a", (1,))), SUBNET)
+    with hosts.hosts_network(p) as net:
+        rx = subprocess.Popen([*net.exec_prefix(0), sys.executable, "-c", _LISTENER, p.address(0)],
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            assert rx.stdout.readline().strip() == "ready"
+            tx = subprocess.Popen([*net.exec_prefix(1), sys.executable, "-c",
+                                   _PINGER.format(period=PING_S), p.address(0), "30"])  # fmt: skip
+            assert rx.stdout.readline()  # the host's neighbour is known: its packets flow
+            net.set_up("a", False)
+            down = time.monotonic_ns()
+            time.sleep(CUT_S)  # the cut's duration, not a wait for anything
+            net.set_up("a", True)
+            up = time.monotonic_ns()
+            first = int(rx.stdout.readline())
+            while first < down + PING_S * 4e9:  # those in flight when the port went down
+                first = int(rx.stdout.readline())
+        finally:
+            for proc in (rx, tx):
+                proc.kill()
+                proc.wait()
+    assert first - up < BACK_S * 1e9, (first - up) / 1e6
+
+
+_STUBBORN = """
+import signal, time
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
 @as_root
 @pytest.mark.process  # ip and tc
 def test_sweep_removes_only_namespaces_whose_launcher_is_gone(clean, tmp_path):
@@ -239,10 +302,16 @@ def test_sweep_removes_only_namespaces_whose_launcher_is_gone(clean, tmp_path):
         dead = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
         netns.ip("netns", "add", "testudo-pytest-dead-0")
         netns.OWNERS.joinpath("pytest-dead").write_text(f"{dead.pid} {netns._start_time(dead.pid)}")
-        assert "testudo-pytest-dead-0" not in netns.sweep()  # its owner lives
+        # an orphan in the dead run's namespace that ignores SIGTERM: SIGKILL after the deadline
+        stray = subprocess.Popen(["ip", "netns", "exec", "testudo-pytest-dead-0", sys.executable,
+                                  "-c", _STUBBORN], stdout=subprocess.PIPE, text=True)  # fmt: skip
+        assert stray.stdout.readline().strip() == "ready"
+        assert "testudo-pytest-dead-0" not in netns.sweep()[0]  # its owner lives
+        assert stray.poll() is None
         dead.kill()
         dead.wait()
-        assert netns.sweep() == ["testudo-pytest-dead-0"]
+        assert netns.sweep() == (["testudo-pytest-dead-0"], 1)
+        assert stray.wait(timeout=10) == -signal.SIGKILL
         assert set(live.all) <= set(netns.namespaces())  # a live run's are kept
     assert netns.namespaces() == before
 

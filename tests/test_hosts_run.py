@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 
 import pytest
 from test_hosts import THREE_HOSTS, as_root
@@ -55,6 +58,19 @@ def _mine(run_id: str) -> list[str]:
     return [n for n in netns.namespaces() if netns.run_of(n) == run_id]
 
 
+def _to_the_end(proc, run_id: str) -> tuple[str, list[str]]:
+    """The run's output once it ended, and the namespaces then; its own deleted in any case
+    (the safety net: a failed test must not leave them)."""
+    try:
+        text = finish(proc, timeout=240)
+        return text, netns.namespaces()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+
+
 @pytest.mark.parametrize(
     ("partition", "tls"), [(False, False), (True, False), (False, True)],
     ids=["plain", "partition", "tls"],
@@ -73,14 +89,7 @@ def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
     before = netns.namespaces()
     run_id = f"pytesthosts{int(partition)}{int(tls)}"
     proc = _run(path, tmp_path / "run", run_id, *flags)
-    try:
-        text = finish(proc, timeout=240)
-        after = netns.namespaces()  # before the safety net below
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        netns.delete(_mine(run_id))
+    text, after = _to_the_end(proc, run_id)
     assert proc.returncode == 0, text
     sc = load_scenario(path).with_overrides(steps=STEPS, seed=SEED)
     msgs = read_mcap(tmp_path / "run" / "run.mcap")
@@ -269,14 +278,24 @@ def test_a_host_router_passes_its_agents_own_keys_and_stops_a_forgery(tmp_path):
     assert got and all(k == names.packets(run, "1") for k in got), sorted(set(got))
 
 
-RT_PERIOD_MS, RT_STEPS, RT_CUT_STEP = 20.0, 150, 60
+RT_PERIOD_MS, RT_STEPS, RT_CUT_STEP = 20.0, 200, 60
+RECOVER_STEPS = 50  # 1 s after the reconnect: a retransmission of TCP's back-off or two
+RECONNECT_S = 1.0  # the first packet after the port is up (measured: 0.03-0.25 s, docs/hosts.md)
 
 
-def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
+def _cut_links(run):
+    return [
+        (e.sender, e.receiver) for e in run.scenario.edges if {e.sender, e.receiver} & {4, 5, 6}
+    ]
+
+
+def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps_and_they_come_back(tmp_path):
     """At a 20 ms period a 500 ms cut of wing-b loses each of its links' packets for about
     25 consecutive steps from the cut (more until TCP's next retransmission, docs/hosts.md);
-    analyze's per_host reports the cut, and the longest bursts are reported against d. On a
-    loaded 2-core machine other links are late too: only the cut's own steps are asserted."""
+    analyze's per_host reports the cut, and the longest bursts are reported against d. After
+    the reconnect the packets arrive again, the first within RECONNECT_S of the port's
+    return, and once RECOVER_STEPS are past wing-b's links are on time at least half as
+    often as wing-a's, which was never cut (the load of a 2-core machine makes both late)."""
     extra = f'[[attack.partition]]\nhost = "wing-b"\nstep = {RT_CUT_STEP}\nms = {PARTITION_MS}\n'
     path = tmp_path / "wedge-hosts.toml"
     path.write_text(WEDGE.read_text().replace("probability = 0.3", "probability = 0.0")
@@ -288,33 +307,49 @@ def test_a_realtime_partition_cuts_the_hosts_links_for_its_steps(tmp_path):
             "--no-dashboard", "--quiet"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )  # fmt: skip
-    try:
-        text = finish(proc, timeout=240)
-        after = netns.namespaces()  # before the safety net below
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        netns.delete(_mine(run_id))
+    text, after = _to_the_end(proc, run_id)
     assert proc.returncode == 0, text
     assert [n for n in after if netns.run_of(n) == run_id] == []
     run = read_run(out / "run.mcap")
     t = timing_report(run)
     per_host = {h["host"]: h for h in t["per_host"]}
     assert per_host["wing-b"]["partitions"] == 1 and per_host["wing-a"]["partitions"] == 0
-    cut = next(e for e in run.other["events"] if e.event == "partitioned").step
+    cut, back = (e for e in run.other["events"] if e.role == "host/wing-b")
+    assert (cut.event, back.event) == ("partitioned", "reconnected")
     fates, _ = fates_of(run)
+    by_link = {}
+    for f in fates:
+        by_link.setdefault((f.sender, f.receiver), {})[f.step] = f
     expected = round(PARTITION_MS / RT_PERIOD_MS)  # 25 steps
-    for e in run.scenario.edges:
-        if not {e.sender, e.receiver} & {4, 5, 6}:
-            continue  # every packet passes the hub's proxy: 4 -> 5 crosses the cut twice
-        on_time = {f.step for f in fates if (f.sender, f.receiver) == (e.sender, e.receiver)
-                   and f.fate == "on_time"}  # fmt: skip
-        window = range(cut + 1, cut + int(0.8 * expected))
-        assert not on_time & set(window), (e, sorted(on_time & set(window)))
+    for link in _cut_links(run):  # every packet passes the hub's proxy: 4 -> 5 crosses twice
+        on_time = {k for k, f in by_link[link].items() if f.fate == "on_time"}
+        window = range(cut.step + 1, cut.step + int(0.8 * expected))
+        assert not on_time & set(window), (link, sorted(on_time & set(window)))
     bursts = {r["receiver"]: r for r in t["per_receiver"]}
     assert bursts[4]["longest_burst"] >= 0.8 * expected and bursts[4]["bound_exceeded"]
     assert bursts[4]["burst_bound"] == run.scenario.attack.max_burst
+    # the reconnect: the fates' clock is the receivers' (one machine); the cut began within a
+    # period before the first packet of 0 -> 4 that was not on time
+    began = min(f.sent_ns for k, f in by_link[(0, 4)].items()
+                if k >= cut.step - 2 and f.fate != "on_time")  # fmt: skip
+    port_up = began + (back.time - cut.time) * 1e9
+    first = min(f.arrival_ns for link in _cut_links(run) for f in by_link[link].values()
+                if f.sent_ns >= began and f.arrival_ns is not None)  # fmt: skip
+    assert (first - port_up) / 1e9 < RECONNECT_S, (first - port_up) / 1e6
+    late = range(back.step + RECOVER_STEPS, RT_STEPS)
+    assert len(late) >= 20, (back.step, RT_STEPS)  # steps left to judge the links by
+
+    def share(links, fate) -> float:
+        got = [by_link[link].get(k) for link in links for k in late]
+        return sum(f is not None and fate(f) for f in got) / len(got)
+
+    arrived = share(_cut_links(run), lambda f: f.arrival_ns is not None)
+    assert arrived >= 0.9, arrived  # late perhaps, but there
+    links = [(e.sender, e.receiver) for e in run.scenario.edges]
+    wing_a = [ln for ln in links if set(ln) & {1, 2, 3} and ln not in _cut_links(run)]
+    on_b = share(_cut_links(run), lambda f: f.fate == "on_time")
+    on_a = share(wing_a, lambda f: f.fate == "on_time")
+    assert on_b > 0 and on_b >= 0.5 * on_a, (on_b, on_a)
 
 
 def test_a_partition_longer_than_the_step_timeout_steps_without_the_host(tmp_path):
@@ -325,14 +360,7 @@ def test_a_partition_longer_than_the_step_timeout_steps_without_the_host(tmp_pat
     before = netns.namespaces()
     run_id = "pytesthostslong"
     proc = _run(path, tmp_path / "run", run_id, "--step-timeout", "1")
-    try:
-        text = finish(proc, timeout=240)
-        after = netns.namespaces()  # before the safety net below
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        netns.delete(_mine(run_id))
+    text, after = _to_the_end(proc, run_id)
     assert proc.returncode == 0, text
     msgs = read_mcap(tmp_path / "run" / "run.mcap")
     cut = next(m["step"] for m in msgs[("events",)] if m["event"] == "partitioned")
@@ -364,3 +392,82 @@ def test_ctrl_c_deletes_the_namespaces(tmp_path):
     assert proc.returncode == 130, text
     assert "interrupted" in text
     assert after == before
+
+
+DASHBOARD_STEPS = 300  # 30 s at --pace 10: long enough for the dashboard's start-up
+
+
+def test_the_dashboard_runs_on_the_first_host_and_the_machine_reaches_it(tmp_path):
+    """The dashboard serves in the first host's namespace; the URL the run prints is the
+    launcher's forward on the machine's loopback, and it answers with the dashboard's page."""
+    out, run_id = tmp_path / "dash", "pytesthostsdash"
+    proc = subprocess.Popen(
+        cli("run", str(_file(tmp_path)), "--hosts", "--steps", str(DASHBOARD_STEPS),
+            "--seed", str(SEED), "--pace", "10", "--out", str(out), "--run-id", run_id,
+            "--quiet"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+    threading.Thread(target=lambda: [lines.put(ln) for ln in proc.stdout], daemon=True).start()
+    seen = []
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while not (seen and seen[-1].startswith("dashboard: http")):
+            seen.append(lines.get(timeout=max(0.1, deadline - time.monotonic())))
+        url = seen[-1].split(" ", 1)[1].strip()
+        inside = netns.pids(f"testudo-{run_id}-0")
+        dash = [p for p in leftovers(run_id) if "dashboard" in p.cmdline()]
+        assert dash and dash[0].pid in inside, (dash, inside)
+        with urllib.request.urlopen(url, timeout=30) as page:  # from the machine's namespace
+            assert page.status == 200
+            assert b"<html" in page.read().lower()
+        proc.send_signal(signal.SIGINT)  # the page is all this test wants
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        netns.delete(_mine(run_id))
+    assert proc.returncode == 130, seen
+    with pytest.raises(urllib.error.URLError):  # the forward closed with the run
+        urllib.request.urlopen(url, timeout=5)
+
+
+EXTERNAL = 5  # on wing-b: it joins through wing-b's router
+
+
+def test_an_external_agent_joins_through_its_hosts_router(tmp_path):
+    """`--external 5` on hosts: the run prints how to start agent 5 in wing-b's namespace, on
+    wing-b's router, with its own credentials; started so, the run equals simulate."""
+    path = _file(tmp_path)
+    out, run_id = tmp_path / "ext", "pytesthostsext"
+    proc = _run(path, out, run_id, "--external", str(EXTERNAL))
+    proc_lines: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    threading.Thread(target=lambda: [proc_lines.put(ln) for ln in proc.stdout], daemon=True).start()
+    seen: list[str] = []
+    agent = None
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        want = f"run {run_id}: external agent {EXTERNAL} on host wing-b: "
+        while not (seen and seen[-1].startswith(want)):
+            seen.append(proc_lines.get(timeout=max(0.1, deadline - time.monotonic())).decode())
+        cred, *command = seen[-1][len(want) :].split()
+        assert cred.startswith("TESTUDO_CREDENTIALS=") and cred.endswith(f"agent-{EXTERNAL}.cred")
+        assert command[:4] == ["ip", "netns", "exec", f"testudo-{run_id}-2"]
+        assert command[4] == "testudo"
+        env = {**os.environ, "TESTUDO_CREDENTIALS": cred.split("=", 1)[1]}
+        agent = subprocess.run([*command[:4], *cli(*command[5:])], cwd=ROOT, env=env,
+                               capture_output=True, text=True, timeout=240)  # fmt: skip
+        proc.wait(timeout=240)
+    finally:
+        for p in (proc,):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        netns.delete(_mine(run_id))
+    while not proc_lines.empty():
+        seen.append(proc_lines.get().decode())
+    assert agent is not None and agent.returncode == 0, agent and agent.stderr
+    assert proc.returncode == 0, "".join(seen)
+    sc = load_scenario(path).with_overrides(steps=STEPS, seed=SEED)
+    assert_same_states(states_of(read_mcap(out / "run.mcap")), reference(sc, tmp_path))

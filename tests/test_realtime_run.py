@@ -37,6 +37,7 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.report import timing_rows
 from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
 from testudo.api.simulate import simulate
+from testudo.frontend.launcher import REALTIME_FIFO, role_env
 from testudo.frontend.realtime_summary import resolution_warning
 from testudo.logformat import names
 from testudo.model.errors import CommandError
@@ -51,13 +52,14 @@ from testudo.model.messages import (
 )
 from testudo.model.scenario import ScenarioError, load_scenario, parse_scenario
 from testudo.network.role import (
+    PARENT_ENV,
     POLICY_ENV,
     PRIORITY_ENV,
     REALTIME_SWITCH_S,
     open_client,
     take_priority,
 )
-from testudo.network.session import Endpoints, free_port
+from testudo.network.session import REALTIME_RUNTIME, RUNTIME_ENV, Endpoints, free_port
 
 pytestmark = pytest.mark.zenoh
 
@@ -402,6 +404,25 @@ def test_a_refused_policy_is_one_line_and_the_normal_policy() -> None:
                         r"nice fast refused: .+\)", line), line  # fmt: skip
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert take_priority({}) is None and sys.getswitchinterval() == before  # not asked
+
+
+def test_the_roles_on_a_steps_path_get_the_real_time_scheduling_and_runtimes() -> None:
+    """Real time: SCHED_FIFO (hub above proxy above clock and agents) and nice for the roles on
+    a step's path, one-thread Zenoh runtimes for all but the dashboard; the launcher's own
+    settings win; lockstep adds only the launcher's pid."""
+    got = {r: role_env({}, r, realtime=True) for r in ("router", "proxy", "agent/3", "recorder",
+                                                      "dashboard")}  # fmt: skip
+    assert [got[r].get(POLICY_ENV) for r in ("router", "proxy", "agent/3")] == [
+        str(REALTIME_FIFO[r]) for r in ("router", "proxy", "agent")
+    ]
+    assert POLICY_ENV not in got["recorder"] and PRIORITY_ENV not in got["dashboard"]
+    assert all(got[r][RUNTIME_ENV] == REALTIME_RUNTIME for r in ("router", "agent/3", "recorder"))
+    assert RUNTIME_ENV not in got["dashboard"]
+    own = role_env({POLICY_ENV: "0", RUNTIME_ENV: "(app: (worker_threads: 2))"}, "proxy",
+                   realtime=True)  # fmt: skip
+    assert own[POLICY_ENV] == "0" and own[RUNTIME_ENV] == "(app: (worker_threads: 2))"
+    assert role_env({"A": "1"}, "proxy", realtime=False) == {"A": "1", PARENT_ENV:
+                                                             str(os.getpid())}  # fmt: skip
 
 
 def test_tick_zero_on_the_receivers_own_clock() -> None:

@@ -46,9 +46,8 @@ def test_every_shipped_scenario_reads_as_before_lockstep_realtime_and_salvaged(n
     lock, real = tmp_path / "lock.mcap", tmp_path / "real.mcap"
     record_run(sc, lock)
     paths = [lock]
-    if all(p.sees == "nothing" for p in sc.attack.plugin):  # the others are lockstep only
-        record_realtime(sc, real)
-        paths.append(real)
+    record_realtime(sc, real)
+    paths.append(real)
     for path in paths:
         assert_reads_alike(path)
         data = path.read_bytes()
@@ -224,3 +223,32 @@ def test_analyze_steps_flag(tmp_path):
         assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
         assert proc.stderr.startswith("testudo: error: --steps: ") and what in proc.stderr
         assert f"{path} has steps 0:300)" in proc.stderr
+
+
+BAD_STEP = 150  # the step whose state is written unreadable
+
+
+def test_an_unreadable_message_ends_the_read_there_as_before(tmp_path):
+    """A payload that does not decode, inside a chunk: that chunk's channels do not decode in
+    one call, its messages are read one by one in file order, and the read stops at the bad
+    one, as the reader before it did (the same arrays, the same warning and count)."""
+    sc = load_scenario(ROOT / "scenarios" / "formation-wedge.toml").with_overrides(steps=300)
+    good, bad = tmp_path / "good.mcap", tmp_path / "bad.mcap"
+    record_run(sc, good)
+    with open(good, "rb") as f:
+        reader = make_reader(f)
+        run = next(m for m in reader.iter_metadata() if m.name == "run")
+        msgs = [(c.topic, m.data, m.log_time)
+                for _, c, m in reader.iter_messages(log_time_order=False)
+                if c.topic not in names.DERIVED_TOPICS]  # fmt: skip
+    info = {k: msgspec.json.decode(v) for k, v in run.metadata.items()}
+    target = names.state(info["run_id"], 3)
+    with McapLog(bad, scenario_text=sc.text, run_info=info) as log:
+        for topic, data, t in msgs:
+            if topic == target and msgspec.json.decode(data)["step"] == BAD_STEP:
+                data = data[: len(data) // 2]  # cut in the middle: not JSON
+            log.write(topic, data, t)
+    got = read_run(bad)
+    assert any("unreadable message after" in w for w in got.warnings)
+    assert BAD_STEP - 2 <= got.steps <= BAD_STEP  # what came before the bad message is kept
+    assert_reads_alike(bad)

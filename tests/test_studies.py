@@ -19,12 +19,15 @@ from hypothesis import HealthCheck, given, settings
 from strategies import GENERATED, Space, scenario_dicts, to_toml
 
 import testudo
-from testudo.agents import robust_design
+from testudo.agents import batched, robust_design
+from testudo.agents import sweep as sweep_engine
 from testudo.api import tasks
 from testudo.frontend import cli
 from testudo.model.errors import ArgumentError, ScenarioError, StudyError
 from testudo.model.scenario import parse_scenario
 from testudo.network.session import free_port
+
+api_simulate = importlib.import_module("testudo.api.simulate")  # testudo.api: simulate()
 
 # The die-once wrapper below travels to Dask's workers by value: they cannot import tests/.
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -277,3 +280,43 @@ def test_a_controller_that_cannot_load_on_a_worker_names_the_worker_and_the_file
     assert msg.startswith("worker ") and "(pid " in msg and "\n" not in msg
     assert f"{tmp_path / 'picky.py'}: the controller fails to load there: ImportError: no " \
         "licence on this host" in msg  # fmt: skip
+
+
+def test_a_workers_sweep_cells_share_one_draw_of_the_reference_streams():
+    sc = testudo.load_scenario("formation-wedge").with_overrides(steps=20)
+    first = sweep_engine.shared_draws(sc, 4)
+    fresh = batched.reference_draws(sc, range(4))
+    for got, want in zip((first.normals, first.uniforms, *first.models),
+                         (fresh.normals, fresh.uniforms, *fresh.models), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(got, want)
+        assert not got.flags.writeable  # shared by the cells: read-only
+    assert sweep_engine.shared_draws(sc, 4) is first  # drawn once for the next cells
+    other = sweep_engine.shared_draws(sc, 3)  # another study: drawn afresh, the old set dropped
+    assert other is not first and other.runs == 3
+    assert sweep_engine.shared_draws(sc.with_overrides(seed=sc.run.seed + 1), 3) is not other
+
+
+def test_the_runs_split_into_equal_pieces_within_the_engines_chunks():
+    sc = testudo.load_scenario("paper-example-1-designed").with_overrides(steps=1000)
+    big = batched.chunk_runs(sc)
+    assert big < 2000 // 4  # several engine chunks: the pieces cross their borders
+    assert api_simulate.run_pieces(sc, 2000) == [(lo, lo + 250) for lo in range(0, 2000, 250)]
+    for runs in (1, 2, 13, big + 1, 3 * big + 7):
+        pieces = api_simulate.run_pieces(sc, runs)
+        assert [lo for lo, _ in pieces] == [0] + [hi for _, hi in pieces[:-1]]
+        assert pieces[-1][1] == runs and all(hi - lo <= big for lo, hi in pieces)
+        alone = [lo for lo, hi in pieces if hi - lo == 1]
+        assert alone == ([0] if runs == 1 else [runs - 1] if runs % big == 1 else [])
+
+
+def test_the_one_run_chunk_of_the_serial_study_stays_alone(pool, monkeypatch):
+    sc = testudo.load_scenario("paper-example-1-designed").with_overrides(steps=40)
+    frame = "leader"
+    # The case it guards: run 6 alone is not run 6 in a batch of two, in the last bit.
+    one = batched.simulate_batch(sc, 1, first_run=6, frame=frame).ms[0]
+    assert not np.array_equal(one, batched.simulate_batch(sc, 2, first_run=5, frame=frame).ms[1])
+    for module in (batched, api_simulate):  # engine chunks of 3 runs: 7 runs end in one alone
+        monkeypatch.setattr(module, "chunk_runs", lambda _sc: 3)
+    assert api_simulate.run_pieces(sc, 7)[-1] == (6, 7)
+    _same_simulation(testudo.simulate(sc, runs=7, frame=frame),
+                     testudo.simulate(sc, runs=7, frame=frame, executor=pool))  # fmt: skip

@@ -44,16 +44,16 @@ _LAZY = {
     "check": "check", "design": "check", "simulate": "simulate", "sweep": "sweep",
     "read_run": "analyze", "analyze": "analyze", "CheckReport": "results", "Design": "results",
     "Simulation": "results", "Sweep": "results", "Run": "results", "Analysis": "results",
-    "worst_case": "check", "WorstCase": "results",
+    "worst_case": "check", "WorstCase": "results", "RunData": "results", "Trajectory": "results",
 }  # fmt: skip
 
 __all__ = [
     "Analysis", "ArgumentError", "AttackAction", "AttackView", "Attacker", "AttackerContext",
     "AttackerError", "CheckReport", "Controller", "ControllerContext", "ControllerError", "Design",
-    "NeighbourView", "Observation", "PacketView", "Run", "Scenario", "ScenarioError", "Simulation",
-    "Sweep", "TestudoError", "WorstCase", "__version__", "analyze", "check", "design",
-    "find_scenario", "load_scenario", "parse_scenario", "read_run", "shipped_scenarios",
-    "simulate", "sweep", "worst_case",
+    "NeighbourView", "Observation", "PacketView", "Run", "RunData", "Scenario", "ScenarioError",
+    "Simulation", "Sweep", "TestudoError", "Trajectory", "WorstCase", "__version__", "analyze",
+    "check", "design", "find_scenario", "load_scenario", "parse_scenario", "read_run",
+    "shipped_scenarios", "simulate", "sweep", "worst_case",
 ]  # fmt: skip
 
 

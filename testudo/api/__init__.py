@@ -13,8 +13,10 @@ from testudo.api.results import Analysis as Analysis
 from testudo.api.results import CheckReport as CheckReport
 from testudo.api.results import Design as Design
 from testudo.api.results import Run as Run
+from testudo.api.results import RunData as RunData
 from testudo.api.results import Simulation as Simulation
 from testudo.api.results import Sweep as Sweep
+from testudo.api.results import Trajectory as Trajectory
 from testudo.api.results import WorstCase as WorstCase
 from testudo.api.simulate import simulate as simulate
 from testudo.api.sweep import sweep as sweep

@@ -29,9 +29,9 @@ def read_run(path: RunPaths, *, steps: slice | None = None) -> RunData:
         steps: slice(a, b) to read steps a..b-1 alone (rows 0..b-a-1, `first_step` a); a
             finished record's chunk indexes take the reader straight to them.
 
-    Returns a Run: arrays x, z, x_hat, u [step, agent, component], attacked [step, agent],
-    the scenario, and the warnings of a salvaged file. RunFileError if it cannot be read,
-    ArgumentError for a window outside the record's steps.
+    Returns a RunData: its Trajectory (arrays x, z, x_hat, u [step, agent, component],
+    attacked [step, agent]), the scenario, and the warnings of a salvaged file. RunFileError
+    if it cannot be read, ArgumentError for a window outside the record's steps.
     """
     return _read(path, steps=steps)
 
@@ -46,7 +46,7 @@ def analyze(
     """Every figure of one recorded run: formation, estimation, attacks, messages, Theorem 1.
 
     Args:
-        path: what read_run takes, or a Run already read.
+        path: what read_run takes, or a RunData already read.
         plots: write PNG figures into this directory.
         report: write one self-contained HTML report (tables, figures, scenario) to this file.
         export: write tidy CSV tables (states.csv, messages.csv) into this directory.
@@ -67,4 +67,4 @@ def analyze(
                 write_html(metrics, figs, data.scenario.text, report)
     if export is not None:
         export_csv(data, export)
-    return Analysis(figures=metrics, run=data, blackout=blackout)
+    return Analysis(run=data, metrics=metrics, blackout=blackout)

@@ -34,7 +34,7 @@ from testudo.api.results import CheckReport, Design
 from testudo.api.simulate import as_scenario, resolve_frame
 from testudo.api.tasks import check_executor, task_mapper
 from testudo.model.attacker import plugin_figures
-from testudo.model.errors import ArgumentError
+from testudo.model.errors import ArgumentError, CoverageError
 from testudo.model.scenario import Scenario
 
 CHECK_RUNS = 100  # runs of the Monte Carlo that checks an attack-aware design
@@ -83,27 +83,7 @@ def check(
     gap = estimation_gap(sc.dynamics) if res.rho_observer < 1 else None
     floor = exact_floor(sc)  # one solve for the horizon and the report
     horizon = precision_horizon(sc, exact=floor)
-    detector = detector_summary(sc)
-    floors = floor_summary(sc, exact=floor)
-    out = res.to_json()
-    out["attack_ms_growth"] = growth
-    if models:
-        out["attack_models"] = attack_theory.model_rates(sc)
-        out["attack_ms_growth_exact"] = exact
-        out["budget_greedy_growth"] = greedy
-    out["estimation"] = None if gap is None else gap.to_json()
-    out["precision_horizon"] = horizon.step
-    out["precision"] = horizon.to_json()
-    out["covers"] = COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}"
-    out["detector"] = detector
-    out["network"] = network
-    if sc.attack.plugin:  # users' attackers: not in the closed forms (simulate them)
-        out["attackers"] = [plugin_figures(p) for p in sc.attack.plugin]
-    out.update(floors)
-    if worst is not None:
-        out["worst_case"] = worst.to_dict()
     return CheckReport(
-        figures=out,
         scenario=sc,
         theorem=res,
         growth=growth,
@@ -111,7 +91,12 @@ def check(
         greedy_growth=greedy,
         estimation=gap,
         horizon=horizon,
-        detector=detector,
+        detector=detector_summary(sc),
+        floors=floor_summary(sc, exact=floor),
+        covers=COVERS if sc.controller is None else f"{COVERS}, not {sc.controller.name}",
+        attack_models=tuple(attack_theory.model_rates(sc)) if models else None,
+        # users' attackers: not in the closed forms (simulate them)
+        attackers=tuple(plugin_figures(p) for p in sc.attack.plugin) if sc.attack.plugin else None,
         network=network,
         worst_case=worst,
     )
@@ -192,13 +177,12 @@ def design(
         return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame),
                                objective=objective, mapper=mapper)  # fmt: skip
     res = design_common_gain(sc)
-    out = res.to_json()
+    written = None
     if res.consensusable and write is not None:
         written = write_designed(sc, list(res.gains), write)
-        out["written"] = str(write)
-        out["written_name"] = written.name
-    return Design(figures=out, scenario=sc, gains=_stack(sc, res.gains), ok=res.consensusable,
-                  result=res)  # fmt: skip
+    return Design(scenario=sc, gains=_stack(sc, res.gains), ok=res.consensusable, result=res,
+                  written=None if written is None else write,
+                  written_name=None if written is None else written.name)  # fmt: skip
 
 
 def _stack(sc: Scenario, gains: tuple[np.ndarray, ...] | list[np.ndarray]) -> np.ndarray:
@@ -239,12 +223,10 @@ def _design_attacks(
         )
     try:
         res = design_attack_aware(sc, objective=objective, mapper=mapper)
-    except ValueError as exc:
+    except CoverageError as exc:  # a scenario the exact attacked growth does not cover
         raise ArgumentError(f"attacks: {exc}") from exc
-    out = res.to_json()
-    out["simulated"] = simulated_check(sc, res.gains, frame) if res.stable else None
-    if res.stable and write is not None:
-        out["written"] = str(write)
-        out["written_name"] = write_robust(sc, res, write).name
-    return Design(figures=out, scenario=sc, gains=_stack(sc, res.gains), ok=bool(res.stable),
-                  result=res)  # fmt: skip
+    simulated = simulated_check(sc, res.gains, frame) if res.stable else None
+    written = write_robust(sc, res, write).name if res.stable and write is not None else None
+    return Design(scenario=sc, gains=_stack(sc, res.gains), ok=bool(res.stable), result=res,
+                  simulated=simulated, written=None if written is None else write,
+                  written_name=written)  # fmt: skip

@@ -27,9 +27,7 @@ from typing import Literal
 import numpy as np
 
 from testudo.agents.batched import Frame, batchable, chunk_runs, simulate_batch, users_code
-from testudo.agents.dos import effective_attack_rate
-from testudo.agents.measures import consensus_error, judge, noise_floor, offsets_of
-from testudo.agents.precision import precision_horizon
+from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import spectral_radius
@@ -77,8 +75,8 @@ def controller_note(sc: Scenario, engine: str, frame: str) -> str:
         plugin = sc.attack.plugin[0]
         return (
             f"testudo: attacker {plugin.spec.name} ({plugin.spec.ref}): per-agent reference "
-            f"loop, absolute frame{over}; the batched engine and the leader frame run only the "
-            "built-in attack models"
+            f"loop, absolute frame{over}; the batched engine runs only the built-in attack "
+            "models and plug-ins with decide_batch, the leader frame only the built-in ones"
         )
     return (
         f"testudo: controller {spec.name} ({spec.ref}): per-agent reference loop, absolute "
@@ -119,16 +117,23 @@ TASK_RUNS = (2, 256, 8)
 
 
 def run_pieces(sc: Scenario, runs: int, *, fast_draws: bool = False) -> list[tuple[int, int]]:
-    """The [lo, hi) runs of each Monte Carlo task: pieces of the engine's own chunks
-    (agents/batched.chunk_runs), none of one run unless the chunk is; with fast draws the
-    chunks themselves (their generator is keyed by the chunk)."""
+    """The [lo, hi) runs of each Monte Carlo task.
+
+    Pieces of about runs / 8 (TASK_RUNS), none wider than the engine's own chunk
+    (agents/batched.chunk_runs) and none of one run, except the run the serial study itself
+    simulates alone (a last chunk of one run: see chunk_runs). Equal pieces over all the runs,
+    not pieces of each chunk: a batch's time per step is mostly fixed, so a few wide tasks cost
+    what the serial chunks cost, where a narrow remainder of every chunk adds a step loop each.
+    With fast draws the pieces are the chunks themselves (their generator is keyed by the chunk).
+    """
     big = chunk_runs(sc)
+    if fast_draws or big == 1:
+        return [(lo, min(runs, lo + big)) for lo in range(0, runs, big)]
     lo_n, hi_n, parts = TASK_RUNS
-    size = big if fast_draws else max(lo_n, min(hi_n, math.ceil(runs / parts)))
-    out = []
-    for lo in range(0, runs, big):
-        out += [(lo + a, lo + b) for a, b in chunks(min(big, runs - lo), size)]
-    return out
+    size = min(big, max(lo_n, min(hi_n, math.ceil(runs / parts))))
+    alone = runs > big and runs % big == 1  # the serial study's last chunk: one run
+    out = chunks(runs - alone, size)
+    return [*out, (runs - 1, runs)] if alone else out
 
 
 def mc_chunk(
@@ -190,13 +195,14 @@ def _choose(
             "engine='batched': has no deception attacks nor detector; use engine='reference'"
         )
     own = users_code(sc)  # a user's controller or attacker: the per-agent loop
+    own = own or (frame == "leader" and bool(sc.attack.plugin))  # the batched: absolute only
     if fast_draws and own:
         raise ArgumentError(f"fast_draws: the batched engine cannot run {_users_name(sc)}")
     if frame == "leader" and not batchable(sc):
         # a replayed or scaled estimate is not the same shift of the leader's state
         raise ArgumentError("frame='leader': not with deception attacks or the detector")
     per_agent = record is not None or engine == "reference" or not batchable(sc) or own
-    absolute = record is not None or not batchable(sc) or own
+    absolute = record is not None or not batchable(sc) or own or bool(sc.attack.plugin)
     return ("reference" if per_agent else "batched"), resolve_frame(sc, frame, absolute=absolute)
 
 
@@ -270,14 +276,9 @@ def simulate(
                                      on_progress=on_progress, record=record,
                                      frame=chosen_frame)  # fmt: skip
     elapsed = time.perf_counter() - t0
-    figures = summary(sc, ms_runs, float(share.mean()), frame=chosen_frame)
-    figures.update(
-        engine=chosen,
-        draws="fast" if fast_draws else "reference",
-        elapsed_s=elapsed,
-        agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
-    )
-    return Simulation(figures=figures, scenario=sc, ms=ms_runs, attack_share=share)
+    return Simulation(scenario=sc, ms=ms_runs, attack_share=share, frame=chosen_frame,
+                      engine=chosen, draws="fast" if fast_draws else "reference",
+                      elapsed_s=elapsed)  # fmt: skip
 
 
 def _realtime(sc: Scenario, *, runs: int, fates: Path | None, record: Path | None,
@@ -318,44 +319,9 @@ def _realtime(sc: Scenario, *, runs: int, fates: Path | None, record: Path | Non
             ms_runs[r] = consensus_error(tr.z, offsets)
             share[r] = float(tr.attacked[:, 1:].mean())
     elapsed = time.perf_counter() - t0
-    figures = summary(sc, ms_runs, float(share.mean()), frame="absolute")
-    figures.update(engine="realtime", draws="fates" if fates is not None else "reference",
-                   elapsed_s=elapsed,
-                   agent_steps_per_s=runs * sc.run.steps * len(sc.agents) / max(elapsed, 1e-9),
-                   mode="realtime", deadline=sc.run.deadline, late=sc.run.late)  # fmt: skip
+    replay = None
     if rec is not None:
-        figures["fates_replay"] = first_difference(rec, tr) or "the record's states, bit for bit"
-    return Simulation(figures=figures, scenario=sc, ms=ms_runs, attack_share=share)
-
-
-def summary(sc: Scenario, ms_runs: np.ndarray, attack_rate: float, *, frame: Frame) -> dict:
-    """The figures of `simulate --json` from [run, step] errors (the floor: last quarter)."""
-    runs = ms_runs.shape[0]
-    verdict = judge(ms_runs.mean(axis=0), precision_horizon(sc).step, frame)
-    valid = ms_runs[:, : verdict["valid_steps"]]
-    with np.errstate(over="ignore", invalid="ignore"):
-        ms = ms_runs.mean(axis=0)
-        tail = max(1, valid.shape[1] // 4)
-        floors = valid[:, -tail:].mean(axis=1)
-        if runs > 1:
-            se = ms_runs.std(axis=0, ddof=1) / np.sqrt(runs)
-            floor_se = float(floors.std(ddof=1) / np.sqrt(runs))
-    return {
-        "scenario": sc.name,
-        "runs": runs,
-        "steps": sc.run.steps,
-        "seed": sc.run.seed,
-        "compensation": sc.compensation,
-        "controller": None if sc.controller is None else sc.controller.ref,
-        "controller_params": None if sc.controller is None else sc.controller.plain_params,
-        "frame": frame,
-        "ms_consensus_error": [float(v) for v in ms],
-        "ms_std_error": [float(v) for v in se] if runs > 1 else None,
-        "noise_floor": noise_floor(ms[: verdict["valid_steps"]]),
-        "noise_floor_std_error": floor_se if runs > 1 else None,
-        "final": float(ms[-1]),
-        **verdict,
-        "attack_rate_nominal": sc.attack.probability,
-        "attack_rate_effective": effective_attack_rate(sc.attack.probability, sc.attack.max_burst),
-        "attack_rate_measured": attack_rate,
-    }
+        replay = first_difference(rec, tr) or "the record's states, bit for bit"
+    return Simulation(scenario=sc, ms=ms_runs, attack_share=share, frame="absolute",
+                      engine="realtime", draws="fates" if fates is not None else "reference",
+                      elapsed_s=elapsed, fates_replay=replay)  # fmt: skip

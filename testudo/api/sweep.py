@@ -21,7 +21,7 @@ from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
 from testudo.api.simulate import as_scenario, resolve_frame
 from testudo.api.tasks import check_executor, task_mapper
-from testudo.model.errors import ArgumentError
+from testudo.model.errors import ArgumentError, CoverageError
 from testudo.model.scenario import COMPENSATION_MODES, Scenario
 
 
@@ -72,6 +72,62 @@ def sweep(
         A Sweep: `noise_floor[mode]` (rows, cols) and the figures of `testudo sweep --json`
         (noise_floor[row][col], null where not finite; precision_lost_from[row][col]).
     """
+    markov, rows, cols, mode_list = _axes(alpha, max_burst, mean_loss, mean_burst, modes, runs)
+    check_executor(executor)
+    sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
+    own = users_code(sc)  # its own controller or attacker: the per-agent loop, absolute
+    grid = sweep_markov if markov else sweep_grid
+    try:
+        out = grid(
+            sc,
+            rows,
+            cols,
+            mode_list,
+            runs,
+            on_cell=on_cell,
+            # auto: absolute where the per-agent loop runs (deception, detector), as
+            # `simulate` resolves it
+            frame=resolve_frame(
+                sc, "absolute" if own or sc.attack.plugin else frame, absolute=not batchable(sc)
+            ),
+            engine=engine,
+            mapper=None if executor is None else _mapper(executor, len(mode_list), on_cell),
+        )
+    except CoverageError as exc:  # a cell the exact engine does not cover: name the argument
+        raise ArgumentError(str(exc)) from None
+    plot_paths = None if plots is None else tuple(figure_sweep(out, plots))
+    return _result(sc, out, plot_paths)
+
+
+def _result(sc: Scenario, out: dict, plots: tuple[Path, ...] | None) -> Sweep:
+    """The Sweep of the grid's record `out` (agents/sweep.py): its floors as arrays."""
+    rk, ck = out["rows"], out["cols"]
+    with np.errstate(invalid="ignore"):
+        floors = {
+            m: np.array(g["noise_floor"], dtype=float)  # null (not finite) -> NaN
+            for m, g in out["modes"].items()
+        }
+    return Sweep(
+        scenario=sc,
+        rows=(rk, np.array(out[rk])),
+        cols=(ck, np.array(out[ck])),
+        noise_floor=floors,
+        diverged={m: np.array(g["diverged"], dtype=bool) for m, g in out["modes"].items()},
+        grid=out,
+        plots=plots,
+    )
+
+
+def _axes(
+    alpha: Sequence[float],
+    max_burst: Sequence[int],
+    mean_loss: Sequence[float] | None,
+    mean_burst: Sequence[float],
+    modes: Sequence[str],
+    runs: int,
+) -> tuple[bool, list[float], list, list[str]]:
+    """The grid checked (ArgumentError naming the argument): Gilbert-Elliott or not, the rows,
+    the columns and the modes."""
     markov = mean_loss is not None
     rows = [float(v) for v in (mean_loss if markov else alpha)]
     if markov:
@@ -92,42 +148,7 @@ def sweep(
         raise ArgumentError(f"modes: {bad[0]!r} is not one of {', '.join(COMPENSATION_MODES)}")
     if runs < 1:
         raise ArgumentError(f"runs: must be at least 1, got {runs}")
-    check_executor(executor)
-    sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
-    own = users_code(sc)  # its own controller or attacker: the per-agent loop, absolute
-    grid = sweep_markov if markov else sweep_grid
-    try:
-        out = grid(
-            sc,
-            rows,
-            cols,
-            mode_list,
-            runs,
-            on_cell=on_cell,
-            # auto: absolute where the per-agent loop runs (deception, detector), as
-            # `simulate` resolves it
-            frame=resolve_frame(sc, "absolute" if own else frame, absolute=not batchable(sc)),
-            engine=engine,
-            mapper=None if executor is None else _mapper(executor, len(mode_list), on_cell),
-        )
-    except ValueError as exc:  # an argument the engine refuses (e.g. frame)
-        raise ArgumentError(f"sweep: {exc}") from None
-    if plots is not None:
-        out["plots"] = [str(p) for p in figure_sweep(out, plots)]
-    rk, ck = out["rows"], out["cols"]
-    with np.errstate(invalid="ignore"):
-        floors = {
-            m: np.array(g["noise_floor"], dtype=float)  # null (not finite) -> NaN
-            for m, g in out["modes"].items()
-        }
-    return Sweep(
-        figures=out,
-        scenario=sc,
-        rows=(rk, np.array(out[rk])),
-        cols=(ck, np.array(out[ck])),
-        noise_floor=floors,
-        diverged={m: np.array(g["diverged"], dtype=bool) for m, g in out["modes"].items()},
-    )
+    return markov, rows, cols, mode_list
 
 
 def _mapper(executor: cf.Executor, modes: int, on_cell: Callable[[], None] | None):

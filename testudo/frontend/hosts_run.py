@@ -8,9 +8,11 @@ run's processes on it, and keeps the launcher's own changes to hooks:
   and its agents. In every host namespace the local router listens on the same
   `tcp/127.0.0.1:PORT` as the hub does in its own, so each role's `--connect` is unchanged;
   each host router connects to the hub at `tcp/<first host's address>:PORT`;
-- the launcher and the dashboard stay in the machine's own namespace and reach the hub over a
-  Unix socket (a path on the shared file system: no address outside the test subnet is used,
-  and a browser on the machine reaches the dashboard as on loopback);
+- the dashboard runs in the first host's namespace too, and serves on its 127.0.0.1; the
+  launcher, which stays in the machine's own namespace, forwards the machine's 127.0.0.1 at
+  the same port (else a free one) to it (network/forward.py), so a browser on the machine
+  opens the printed URL as on loopback. The launcher and the dashboard reach the hub over a
+  Unix socket (a path on the shared file system: no address outside the test subnet is used);
 - credentials: the hub admits the run's services, its first host's agent processes and one
   username per host router (`router-<host>`), granted the union of the keys of the agent
   processes behind it; each host router admits only its own agent processes, with their own
@@ -48,20 +50,34 @@ def open_network(sc: Scenario, run_id: str, subnet: str) -> hostnet.HostNet:
         raise UsageError("--hosts: needs root or CAP_NET_ADMIN (network namespaces, veth "
                          "and tc); it does not fall back to loopback")  # fmt: skip
     p = hostnet.plan(run_id, sc.hosts, subnet)
-    gone = netns.sweep()
+    gone, stopped = netns.sweep()
     if gone:
+        also = f" (and stopped {stopped} of its processes still in them)" if stopped else ""
         print(f"testudo run: removed {len(gone)} namespaces left by a launcher that is gone: "
-              f"{', '.join(gone)}", file=sys.stderr, flush=True)  # fmt: skip
+              f"{', '.join(gone)}{also}", file=sys.stderr, flush=True)  # fmt: skip
     return hostnet.build(p)
 
 
-def groups(sc: Scenario, per_process: int) -> list[list[int]]:
-    """The agent processes of a run on hosts: chunks of `per_process` within each host."""
+def groups(sc: Scenario, per_process: int, external: tuple[int, ...] = ()) -> list[list[int]]:
+    """The agent processes of a run on hosts: chunks of `per_process` within each host, then
+    each external agent in a process of its own (on its host, behind its host's router)."""
     out = []
     for h in sc.hosts:
-        ids = sorted(h.agents)
+        ids = sorted(i for i in h.agents if i not in external)
         out += [ids[a : a + per_process] for a in range(0, len(ids), per_process)]
-    return out
+    return out + [[i] for i in external]
+
+
+def external_hint(run, i: int) -> str:
+    """How to start external agent i on its host: in its namespace, on the host's router."""
+    h = host_of(run.sc, [i])
+    ns = run.net.plan.namespace(h)
+    cred = ""
+    if run.creds is not None:
+        cred = f"TESTUDO_CREDENTIALS={run.out / 'credentials'}/agent-{i}.cred "
+    return (f"run {run.run_id}: external agent {i} on host {run.sc.hosts[h].name}: "
+            f"{cred}ip netns exec {ns} testudo agent --connect {run.hub} --run-id {run.run_id} "
+            f"--id {i}")  # fmt: skip
 
 
 def host_of(sc: Scenario, group: list[int]) -> int:
@@ -86,8 +102,8 @@ def router_users(sc: Scenario) -> list[str]:
 
 
 def placement(sc: Scenario, processes: list[list[int]]) -> dict[str, int]:
-    """Role -> host index for every role that runs in a host namespace (not the dashboard)."""
-    where = {r: 0 for r in ("router", "proxy", "clock", "recorder")}
+    """Role -> host index for every role (each runs in a host namespace)."""
+    where = {r: 0 for r in ("router", "proxy", "clock", "recorder", "dashboard")}
     for g in processes:
         where["agent/" + security.compact_ids(g)] = host_of(sc, g)
     for i, h in enumerate(sc.hosts[1:], start=1):
@@ -124,6 +140,13 @@ def start_host_routers(run, port: int) -> None:
             argv += ["--auth", str(path)]
             user = f"router-{h.name}"
         run.start(ROUTER_ROLE + h.name, argv, finite=False, user=user)
+
+
+def dashboard_line(run, line: str) -> str:
+    """The dashboard's URL line ("dashboard: http://127.0.0.1:PORT", its port in the first
+    host's namespace) as the machine reaches it: through a forward of the launcher's."""
+    port = int(line.rsplit(":", 1)[1])
+    return f"dashboard: http://127.0.0.1:{run.net.forward(0, port).port}"
 
 
 def start_partitions(run) -> threading.Thread | None:

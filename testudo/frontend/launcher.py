@@ -65,13 +65,21 @@ from testudo.network import security
 from testudo.network.handoff import Handoff
 from testudo.network.reconnect import HubWatch, Resend
 from testudo.network.role import (
+    PARENT_ENV,
     POLICY_ENV,
     PRIORITY_ENV,
     AliveWatch,
     Lifetime,
     declare_alive,
 )
-from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.network.session import (
+    REALTIME_RUNTIME,
+    RUNTIME_ENV,
+    Endpoints,
+    free_port,
+    open_session,
+    reliable_publisher,
+)
 
 TERM_S = 5.0  # SIGTERM -> SIGKILL deadline per process
 RECORDER_S = 15.0  # the recorder may need to drain
@@ -150,7 +158,7 @@ def assignment(sc: Scenario, cfg: Launch) -> list[list[int]]:
     each external agent in a process of its own."""
     per = cfg.agents_per_process or default_per_process(len(sc.agents), os.cpu_count() or 1)
     if cfg.hosts:  # no process spans two hosts
-        return hosts_run.groups(sc, per)
+        return hosts_run.groups(sc, per, cfg.external)
     return [*agent_groups(sc, per, cfg.external), *([i] for i in cfg.external)]
 
 
@@ -175,6 +183,28 @@ def _check(cfg: Launch, sc: Scenario) -> None:
         if on:
             raise UsageError(f"{flag}: not in a real-time run (the period is the pace, and a "
                              "real-time agent does not rejoin)")  # fmt: skip
+
+
+def role_env(base: dict[str, str], role: str, *, realtime: bool) -> dict[str, str]:
+    """The environment of a role the launcher starts: `base`, the launcher's pid
+    (role.Lifetime), and in real time the scheduling of the roles on a step's path (nice, and
+    SCHED_FIFO unless `base` sets TESTUDO_RT_PRIORITY, 0 for none) and one worker thread per
+    Zenoh runtime for every role but the dashboard (unless `base` sets ZENOH_RUNTIME).
+
+    Args:
+        base: the environment before the role's own additions.
+        role: the role's name ("router", "proxy", "clock", "recorder", "dashboard",
+            "agent/...").
+        realtime: the run is a real-time one.
+    """
+    out = {**base, PARENT_ENV: str(os.getpid())}
+    if realtime and role not in ("dashboard", "recorder"):
+        out[PRIORITY_ENV] = str(REALTIME_NICE)  # on the step's path: first served
+        fifo = REALTIME_FIFO.get(role.split("/")[0], REALTIME_FIFO["agent"])
+        out.setdefault(POLICY_ENV, str(fifo))
+    if realtime and role != "dashboard":
+        out.setdefault(RUNTIME_ENV, REALTIME_RUNTIME)
+    return out
 
 
 class _Run:
@@ -220,12 +250,7 @@ class _Run:
     ) -> Child:  # fmt: skip
         suffix = f".{restarts}" if restarts else ""
         log = open(self.logs / f"{role.replace('/', '-')}{suffix}.log", "wb")  # noqa: SIM115
-        child_env = dict(self.env, **(env or {}))
-        if self.sc.run.realtime and role not in ("dashboard", "recorder"):
-            child_env[PRIORITY_ENV] = str(REALTIME_NICE)  # on the step's path: first served
-            # the launcher's own TESTUDO_RT_PRIORITY=0 keeps them off SCHED_FIFO (the bench)
-            fifo = REALTIME_FIFO.get(role.split("/")[0], REALTIME_FIFO["agent"])
-            child_env.setdefault(POLICY_ENV, str(fifo))
+        child_env = role_env({**self.env, **(env or {})}, role, realtime=self.sc.run.realtime)
         if self.creds is not None and user is not None:
             child_env.update(self.creds.env(user))  # the path of its own file, no secret
         where = self.net.exec_prefix(self.where[role]) if role in self.where else []
@@ -329,7 +354,7 @@ def _start_dashboard(run: _Run) -> None:
         while time.monotonic() < deadline:
             for line in log.read_text(errors="replace").splitlines():
                 if line.startswith("dashboard: http"):
-                    print(line, flush=True)
+                    print(hosts_run.dashboard_line(run, line) if run.net else line, flush=True)
                     return
             time.sleep(0.2)
 
@@ -407,7 +432,24 @@ def _users(run: _Run) -> list[str]:
 
 
 def _drive(run: _Run, life) -> int:
-    cfg, sc, rid = run.cfg, run.sc, run.run_id
+    """Start the run and follow it to its end, in four phases: the hub (_start_hub), the roles
+    (_start_roles), the launcher's own keys on the hub (_join_run), the run followed (_follow).
+
+    Returns:
+        The exit status: 0 when every finite role reported, 1 on a failure, 130 when stopped.
+    """
+    _start_hub(run)
+    # The roles start while the hub starts (each retries until it listens): their imports
+    # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.
+    _start_roles(run)
+    inbox, watch = _join_run(run, life)
+    return _follow(run, life, inbox, watch)
+
+
+def _start_hub(run: _Run) -> None:
+    """The hub's process (`testudo router`, with the run's security and, with proxy_in_hub,
+    the proxy), and the host routers of a `--hosts` run."""
+    cfg, rid = run.cfg, run.run_id
     router = ["router", "--listen", run.hub, "--run-id", rid, *run.scenario_args(),
               *run.processes_args()]  # fmt: skip
     for endpoint in cfg.listen:
@@ -429,9 +471,17 @@ def _drive(run: _Run, life) -> int:
     run.start("router", router, finite=False, env=router_env)
     if run.net is not None:
         hosts_run.start_host_routers(run, port)
-    # The roles start while the hub starts (each retries until it listens): their imports
-    # overlap the hub's. The clock waits for the launcher's token, so no step is missed here.
-    _start_roles(run)
+
+
+def _join_run(run: _Run, life) -> tuple[Handoff[tuple[str, bytes]], AliveWatch]:
+    """The launcher's session on the hub: its subscribers (the proxy's step records and
+    summary, with --restart the agents' states), its events publisher, the watches and its
+    token; then the dashboard, the host partitions and the external agents' hint.
+
+    Returns:
+        The inbox of ("step" | "summary", payload) and the watch of the roles alive.
+    """
+    cfg, rid = run.cfg, run.run_id
     session = _connect_hub(run, life)
     run.session = session
     inbox: Handoff[tuple[str, bytes]] = Handoff()
@@ -468,32 +518,50 @@ def _drive(run: _Run, life) -> int:
             cred = f"TESTUDO_CREDENTIALS={run.out / 'credentials'}/agent-I.cred "
         print(f"run {rid}: waiting for external agents {list(cfg.external)}: {cred}"
               f"testudo agent --connect {run.hub} --run-id {rid} --id I", flush=True)  # fmt: skip
+        for i in cfg.external if run.net is not None else ():
+            print(hosts_run.external_hint(run, i), flush=True)
+    return inbox, watch
 
+
+@dataclasses.dataclass
+class _Following:
+    """What _follow knows of the run so far.
+
+    Args:
+        local: the roles this launcher starts, which must come alive.
+        t0: when following began (time.monotonic; STARTUP_S counts from it).
+        started: every local role was seen alive (or a step was done).
+        finished_at: when the proxy finished the last step (None: not yet).
+    """
+
+    local: set[str]
+    t0: float
+    started: bool = False
+    finished_at: float | None = None
+
+
+def _follow(run: _Run, life, inbox: Handoff[tuple[str, bytes]], watch: AliveWatch) -> int:
+    """Follow the run: the proxy's records as they come (_take_records), the housekeeping at
+    most every HOUSEKEEP_S (_housekeep): a poll of each child per proxy/step record cost
+    more CPU than a step's agent.
+
+    Returns:
+        The exit status of _drive.
+    """
+    cfg, sc = run.cfg, run.sc
     local = {"proxy", "clock", "recorder"} | {f"agent/{i}" for g in run.local for i in g}
-    t0 = time.monotonic()
-    started = False
-    finished_at: float | None = None  # when the proxy finished the last step
+    state = _Following(local, time.monotonic())
     with Progress(transient=False, disable=cfg.quiet) as bar:
-        task = bar.add_task(f"run {rid}", total=sc.run.steps)
+        task = bar.add_task(f"run {run.run_id}", total=sc.run.steps)
         checked = 0.0
         while True:
-            # every record queued so far, then the housekeeping at most every HOUSEKEEP_S: a
-            # poll of each child per proxy/step record cost more CPU than a step's agent
-            batch = []
+            batch = []  # every record queued so far
             with contextlib.suppress(queue.Empty):
                 # once the summary is in, the roles' exits are what the run waits for
                 batch.append(inbox.get(timeout=0.2 if run.summary is None else HOUSEKEEP_S))
                 while len(batch) < 10_000:
                     batch.append(inbox.get_nowait())
-            for kind, payload in batch:
-                if kind == "step":
-                    run.first_step = run.first_step or time.monotonic()
-                    run.last_step = time.monotonic()
-                    _note_step(run, decode(payload, ProxyStep))
-                else:
-                    run.summary = decode(payload, ProxySummary)
-                    if cfg.proxy_in_hub:  # no proxy process to exit: its summary ends it
-                        finished_at = finished_at or time.monotonic()
+            _take_records(run, batch, state)
             if batch:
                 bar.update(task, completed=run.done + 1)
             if life.stop.is_set():
@@ -501,50 +569,88 @@ def _drive(run: _Run, life) -> int:
             if time.monotonic() - checked < HOUSEKEEP_S:
                 continue
             checked = time.monotonic()
-            run.flush_events()
-            if "recorder" in watch.up and run.hub_watch.resend_due():  # the flag waits for it
-                run.events_out.again()
-            if not started:
-                missing = local - watch.up
-                # a step done means the clock saw every role alive (the tokens may lag here)
-                started = not missing or run.first_step is not None
-                if missing and time.monotonic() - t0 > STARTUP_S:
-                    print(f"testudo run: not alive after {STARTUP_S:g} s: {sorted(missing)}",
-                          file=sys.stderr)  # fmt: skip
-                    return 1
-            for c in run.reap():
-                if c.proc.returncode == 0 and c.role == "proxy":
-                    finished_at = time.monotonic()
-                if c.proc.returncode == 0 or c.role == "dashboard":
-                    continue
-                if c.role == "router" and c.restarts >= HUB_RESTARTS:
-                    print(f"testudo run: the hub died {c.restarts + 1} times: "
-                          f"{run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
-                    return 1
-                if not started and c.restarts == 0:
-                    print(f"testudo run: {c.role} exited with status {c.proc.returncode} while "
-                          f"the run started: {run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
-                    return 1
-                run.event("died", c, code=c.proc.returncode, step=run.done + 1)
-                if c.role == "router":
-                    _restart(run, c)  # before the run finished too: the recorder is draining
-                    continue
-                if (c.role.startswith("agent/") or c.role == "proxy") and c.proc.returncode == 2:
-                    # a testudo error (a failing controller or attacker): no restart mends it
-                    why = run.last_log_line(c)
-                    print(f"testudo run: {c.role} stopped: {why}; ending the run (the record "
-                          "keeps every step done)", file=sys.stderr)  # fmt: skip
-                    return 1
-                if finished_at is None:
-                    _restart(run, c)
-            if finished_at is not None and time.monotonic() > finished_at + 5.0:
-                # the last step is done: a frozen agent must not hold the run open
-                run.stop([c for c in run.children if c.finite], TERM_S)
-            if all(c.reported for c in run.children if c.finite):
-                run.ended = run.ended or time.monotonic()
-                # the proxy's summary may still be on its way to us
-                if run.summary or time.monotonic() > run.ended + 2.0:
-                    return 0
+            status = _housekeep(run, watch, state)
+            if status is not None:
+                return status
+
+
+def _take_records(run: _Run, batch: list[tuple[str, bytes]], state: _Following) -> None:
+    """The proxy's step records (the run's progress) and summary, in the order they came."""
+    for kind, payload in batch:
+        if kind == "step":
+            run.first_step = run.first_step or time.monotonic()
+            run.last_step = time.monotonic()
+            _note_step(run, decode(payload, ProxyStep))
+        else:
+            run.summary = decode(payload, ProxySummary)
+            if run.cfg.proxy_in_hub:  # no proxy process to exit: its summary ends it
+                state.finished_at = state.finished_at or time.monotonic()
+
+
+def _housekeep(run: _Run, watch: AliveWatch, state: _Following) -> int | None:
+    """The events flushed, the start-up deadline, the children reaped (_reap), the end.
+
+    Returns:
+        The exit status of _drive once the run is over, None while it goes on.
+    """
+    run.flush_events()
+    if "recorder" in watch.up and run.hub_watch.resend_due():  # the flag waits for it
+        run.events_out.again()
+    if not state.started:
+        missing = state.local - watch.up
+        # a step done means the clock saw every role alive (the tokens may lag here)
+        state.started = not missing or run.first_step is not None
+        if missing and time.monotonic() - state.t0 > STARTUP_S:
+            print(f"testudo run: not alive after {STARTUP_S:g} s: {sorted(missing)}",
+                  file=sys.stderr)  # fmt: skip
+            return 1
+    status = _reap(run, state)
+    if status is not None:
+        return status
+    if state.finished_at is not None and time.monotonic() > state.finished_at + 5.0:
+        # the last step is done: a frozen agent must not hold the run open
+        run.stop([c for c in run.children if c.finite], TERM_S)
+    if all(c.reported for c in run.children if c.finite):
+        run.ended = run.ended or time.monotonic()
+        # the proxy's summary may still be on its way to us
+        if run.summary or time.monotonic() > run.ended + 2.0:
+            return 0
+    return None
+
+
+def _reap(run: _Run, state: _Following) -> int | None:
+    """The children that exited: a restart, or the run's end when none mends it.
+
+    Returns:
+        1 when the run must end (the hub died HUB_RESTARTS times, a role died while the run
+        started, a testudo error stopped an agent or the proxy), None otherwise.
+    """
+    for c in run.reap():
+        if c.proc.returncode == 0 and c.role == "proxy":
+            state.finished_at = time.monotonic()
+        if c.proc.returncode == 0 or c.role == "dashboard":
+            continue
+        if c.role == "router" and c.restarts >= HUB_RESTARTS:
+            print(f"testudo run: the hub died {c.restarts + 1} times: "
+                  f"{run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
+            return 1
+        if not state.started and c.restarts == 0:
+            print(f"testudo run: {c.role} exited with status {c.proc.returncode} while "
+                  f"the run started: {run.last_log_line(c)}", file=sys.stderr)  # fmt: skip
+            return 1
+        run.event("died", c, code=c.proc.returncode, step=run.done + 1)
+        if c.role == "router":
+            _restart(run, c)  # before the run finished too: the recorder is draining
+            continue
+        if (c.role.startswith("agent/") or c.role == "proxy") and c.proc.returncode == 2:
+            # a testudo error (a failing controller or attacker): no restart mends it
+            why = run.last_log_line(c)
+            print(f"testudo run: {c.role} stopped: {why}; ending the run (the record "
+                  "keeps every step done)", file=sys.stderr)  # fmt: skip
+            return 1
+        if state.finished_at is None:
+            _restart(run, c)
+    return None
 
 
 def _start_roles(run: _Run) -> None:

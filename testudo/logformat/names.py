@@ -142,6 +142,11 @@ def proxy_step(run_id: str) -> str:
     return name(run_id, "proxy", "step")
 
 
+def attacker_sight(run_id: str) -> str:
+    """Real time: what the plug-in attackers saw at each step (messages.AttackerSight)."""
+    return name(run_id, "proxy", "sight")
+
+
 def attack_control(run_id: str) -> str:
     """Live attack commands (dashboard, `testudo attack`) to the proxy."""
     return name(run_id, "control", "attack")
@@ -220,6 +225,7 @@ _TYPES: dict[str, Any] = {
     "states": messages.StateBatch,
     "inboxes": messages.InboxBatch,
     "step": messages.ProxyStep,
+    "sight": messages.AttackerSight,
     "tick": messages.Tick,
     "applied": messages.Applied,
     "events": messages.Event,

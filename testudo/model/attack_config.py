@@ -11,6 +11,11 @@ Every model reaches its `targets` (receivers; default all followers) or, with
 edge: raw keys are checked here once (msgspec types, testudo/model/schema.py, then the cross-field
 rules by hand), and
 :func:`retune` checks a live parameter change by the same rules.
+
+This module holds the fault models; the shared reach (testudo.model.attack_reach), the
+deceptions (testudo.model.attack_deception), the real-time faults (testudo.model.attack_timing)
+and the explicit schedules (testudo.model.attack_schedule) live beside it, and every name of
+them is re-exported here, so `from testudo.model.attack_config import X` finds them all.
 """
 
 from __future__ import annotations
@@ -21,27 +26,43 @@ from typing import Annotated, Literal
 
 from msgspec import Meta
 
+from testudo.model.attack_deception import DECEPTION_KINDS as DECEPTION_KINDS
+from testudo.model.attack_deception import Deception as Deception
+from testudo.model.attack_deception import Inject as Inject
+from testudo.model.attack_deception import InjectMode as InjectMode
+from testudo.model.attack_deception import RawInject as RawInject
+from testudo.model.attack_deception import RawReplay as RawReplay
+from testudo.model.attack_deception import Replay as Replay
+from testudo.model.attack_deception import build_deceptions as build_deceptions
+from testudo.model.attack_deception import retune_deception as retune_deception
+from testudo.model.attack_reach import NonNeg as NonNeg
+from testudo.model.attack_reach import NonNegInt as NonNegInt
+from testudo.model.attack_reach import Positive as Positive
+from testudo.model.attack_reach import Reach as Reach
+from testudo.model.attack_reach import Scope as Scope
+from testudo.model.attack_reach import StopStep as StopStep
+from testudo.model.attack_reach import Unit as Unit
+from testudo.model.attack_reach import _Reach as _Reach
+from testudo.model.attack_reach import _reach as _reach
+from testudo.model.attack_reach import claim_name
+from testudo.model.attack_schedule import RawSchedule as RawSchedule
+from testudo.model.attack_schedule import Schedule as Schedule
+from testudo.model.attack_schedule import build_schedules as build_schedules
+from testudo.model.attack_schedule import longest_burst as longest_burst
+from testudo.model.attack_timing import LATENCY_KINDS as LATENCY_KINDS
+from testudo.model.attack_timing import MAX_MS as MAX_MS
+from testudo.model.attack_timing import LatencyModel as LatencyModel
+from testudo.model.attack_timing import Millis as Millis
+from testudo.model.attack_timing import PositiveMillis as PositiveMillis
+from testudo.model.attack_timing import RawLatency as RawLatency
+from testudo.model.attack_timing import RawStall as RawStall
+from testudo.model.attack_timing import Stall as Stall
+from testudo.model.attack_timing import build_timing as build_timing
+from testudo.model.attack_timing import stall_problem as stall_problem
 from testudo.model.errors import ScenarioError
-from testudo.model.schema import Table, validate
+from testudo.model.schema import validate
 
-Scope = Literal["receiver", "link"]
 MODEL_KINDS = ("markov", "budget", "delay")
-
-
-Unit = Annotated[float, Meta(ge=0.0, le=1.0)]  # a probability
-NonNegInt = Annotated[int, Meta(ge=0)]
-NonNeg = Annotated[float, Meta(ge=0.0)]
-Positive = Annotated[float, Meta(gt=0.0)]
-StopStep = Annotated[int, Meta(ge=1)]
-
-
-class _Reach(Table, kw_only=True):
-    name: str | None = None
-    scope: Scope = "receiver"
-    targets: list[int] | None = None
-    links: list[list[int]] | None = None
-    start: NonNegInt = 0
-    stop: StopStep | None = None
 
 
 class RawMarkov(_Reach, kw_only=True):
@@ -67,26 +88,6 @@ class RawDelay(_Reach, kw_only=True):
     max_steps: NonNegInt | None = None
     distribution: Literal["uniform", "geometric"] | None = None
     mean: NonNeg | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class Reach:
-    """Who a model attacks and when: receivers (`targets`) or directed `links`, steps
-    [start, stop) (stop None: to the end)."""
-
-    scope: Scope
-    targets: tuple[int, ...]
-    links: tuple[tuple[int, int], ...]
-    start: int
-    stop: int | None
-
-    def active(self, step: int) -> bool:
-        return self.start <= step and (self.stop is None or step < self.stop)
-
-    @property
-    def units(self) -> tuple:
-        """The model's chains: receiver ids, or (sender, receiver) pairs."""
-        return self.targets if self.scope == "receiver" else self.links
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,32 +162,6 @@ class DelayModel:
 FaultModel = MarkovLoss | BudgetDoS | DelayModel
 
 
-def _reach(path: str, key: str, raw: _Reach, followers: tuple[int, ...], edges: set) -> Reach:
-    if raw.stop is not None and raw.stop <= raw.start:
-        raise ScenarioError(f"{path}: {key}.stop: must be after start ({raw.start})")
-    if raw.scope == "receiver":
-        if raw.links is not None:
-            raise ScenarioError(f'{path}: {key}.links: needs scope = "link"')
-        targets = followers if raw.targets is None else tuple(sorted(set(raw.targets)))
-        for a in targets:
-            if a not in followers:
-                raise ScenarioError(
-                    f"{path}: {key}.targets: {a} is not a follower id "
-                    f"(receivers are 1..{len(followers)})"
-                )
-        return Reach("receiver", targets, (), raw.start, raw.stop)
-    if raw.targets is not None:
-        raise ScenarioError(f'{path}: {key}.targets: scope "link" takes links, not targets')
-    if not raw.links:
-        raise ScenarioError(f'{path}: {key}.links: scope "link" needs links = [[s, r], ...]')
-    links = []
-    for pair in raw.links:
-        if len(pair) != 2 or tuple(pair) not in edges:
-            raise ScenarioError(f"{path}: {key}.links: {pair} is not an edge of topology.edges")
-        links.append((pair[0], pair[1]))
-    return Reach("link", (), tuple(sorted(set(links))), raw.start, raw.stop)
-
-
 def markov_rates(path: str, key: str, raw: RawMarkov) -> tuple[float, float]:
     """(p, r) from p and r, or from mean_loss and mean_burst (r = 1/mean_burst,
     p = mean_loss r / (1 - mean_loss))."""
@@ -239,10 +214,7 @@ def build_models(
 
     def named(kind: str, i: int, raw: _Reach) -> tuple[str, str, Reach]:
         key = f"attack.{kind}[{i}]"
-        name = raw.name or f"{kind}[{i}]"
-        if name in seen or name in ("bernoulli", "schedule", "forced"):
-            raise ScenarioError(f"{path}: {key}.name: {name!r} is taken by another model")
-        seen.add(name)
+        name = claim_name(path, key, raw.name or f"{kind}[{i}]", seen)
         return key, name, _reach(path, key, raw, followers, edges)
 
     ms = []
@@ -325,391 +297,3 @@ def retune(model: FaultModel, values: dict[str, float | str]) -> FaultModel:
         return dataclasses.replace(model, steps=steps, max_steps=max_steps, mean=mean_)
     except ScenarioError as exc:
         raise ValueError(str(exc).split(": ", 1)[-1]) from None
-
-
-# ---------------------------------------------------------------------------------------------
-# Deception: packets changed or replayed in flight (docs/attacks.md, "Deception").
-
-DECEPTION_KINDS = ("inject", "replay")
-InjectMode = Literal["offset", "ramp", "scale", "noise"]
-
-
-class RawInject(_Reach, kw_only=True):
-    senders: list[int] | None = None
-    probability: Unit = 1.0
-    mode: InjectMode = "offset"
-    value: list[float]
-
-
-class RawReplay(Table, kw_only=True):
-    name: str | None = None
-    senders: Annotated[list[int], Meta(min_length=1)]
-    targets: list[int] | None = None
-    capture: Annotated[list[int], Meta(min_length=2, max_length=2)]
-    start: NonNegInt
-    stop: StopStep | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class Inject:
-    """False-data injection on the packets of `edges` (sender, receiver) in [start, stop):
-    each packet with `probability`, x^ changed by `mode` with the n-vector `value`:
-    offset x^ + value, ramp x^ + value (k - start), scale x^ * value, noise x^ + N(0, diag value).
-    """
-
-    name: str
-    edges: tuple[tuple[int, int], ...]
-    start: int
-    stop: int | None
-    probability: float
-    mode: InjectMode
-    value: tuple[float, ...]
-
-    def active(self, step: int) -> bool:
-        return self.start <= step and (self.stop is None or step < self.stop)
-
-
-@dataclasses.dataclass(frozen=True)
-class Replay:
-    """Replay: the packets `senders` sent in steps [capture_start, capture_stop) are
-    delivered on `edges` from step `start` to `stop` instead of the live ones, in order and
-    looping, each stamped with the current step."""
-
-    name: str
-    edges: tuple[tuple[int, int], ...]
-    capture_start: int
-    capture_stop: int
-    start: int
-    stop: int | None
-
-    def active(self, step: int) -> bool:
-        return self.start <= step and (self.stop is None or step < self.stop)
-
-
-Deception = Inject | Replay
-
-
-def build_deceptions(
-    path: str,
-    inject: tuple[RawInject, ...],
-    replay: tuple[RawReplay, ...],
-    followers: tuple[int, ...],
-    edges: set[tuple[int, int]],
-    n: int,
-    taken: set[str],
-) -> tuple[tuple[Inject, ...], tuple[Replay, ...]]:
-    """The validated deception attacks; ScenarioError names the file and the key.
-
-    `taken`: the fault models' names (a name is one model's, whatever its kind)."""
-    seen = set(taken) | {"bernoulli", "schedule", "forced"}
-    agents = (0, *followers)
-
-    def name_of(kind: str, i: int, name: str | None) -> tuple[str, str]:
-        key = f"attack.{kind}[{i}]"
-        got = name or f"{kind}[{i}]"
-        if got in seen:
-            raise ScenarioError(f"{path}: {key}.name: {got!r} is taken by another model")
-        seen.add(got)
-        return key, got
-
-    def senders_of(key: str, ids: list[int]) -> set[int]:
-        for a in ids:
-            if a not in agents:
-                raise ScenarioError(
-                    f"{path}: {key}.senders: {a} is not an agent id (0..{len(followers)})"
-                )
-        return set(ids)
-
-    injects = []
-    for i, raw in enumerate(inject):
-        key, name = name_of("inject", i, raw.name)
-        reach = _reach(path, key, raw, followers, edges)
-        if len(raw.value) != n:
-            raise ScenarioError(
-                f"{path}: {key}.value: expected {n} numbers (one per state), got {len(raw.value)}"
-            )
-        if raw.mode == "noise" and any(v < 0 for v in raw.value):
-            raise ScenarioError(f"{path}: {key}.value: noise variances must be >= 0")
-        chosen = _reached_edges(path, key, raw, reach, followers, edges)
-        injects.append(
-            Inject(name, chosen, reach.start, reach.stop, raw.probability, raw.mode,
-                   tuple(float(v) for v in raw.value))
-        )  # fmt: skip
-    replays = []
-    for i, raw in enumerate(replay):
-        key, name = name_of("replay", i, raw.name)
-        c0, c1 = raw.capture
-        if c0 < 0 or c1 <= c0:
-            raise ScenarioError(f"{path}: {key}.capture: [{c0}, {c1}) is empty")
-        if c1 > raw.start:
-            raise ScenarioError(
-                f"{path}: {key}.capture: [{c0}, {c1}) must end by start ({raw.start})"
-            )
-        if raw.stop is not None and raw.stop <= raw.start:
-            raise ScenarioError(f"{path}: {key}.stop: must be after start ({raw.start})")
-        src = senders_of(key, raw.senders)
-        chosen = {e for e in edges if e[0] in src}
-        if raw.targets is not None:
-            for a in raw.targets:
-                if not any(e[1] == a for e in chosen):
-                    raise ScenarioError(
-                        f"{path}: {key}.targets: {a} hears none of the senders {sorted(src)}"
-                    )
-            chosen = {e for e in chosen if e[1] in raw.targets}
-        if not chosen:
-            raise ScenarioError(f"{path}: {key}.senders: {sorted(src)} send to no follower")
-        replays.append(
-            Replay(name, tuple(sorted(chosen, key=lambda e: (e[1], e[0]))), c0, c1, raw.start,
-                   raw.stop)
-        )  # fmt: skip
-    return tuple(injects), tuple(replays)
-
-
-def retune_deception(model: Deception, values: dict[str, float | str]) -> Deception:
-    """`model` with `probability`, `start` or `stop` changed live, or (inject) value[c] = v
-    as key `value[c]`; ValueError with one line naming the key."""
-    out = model
-    for k, v in values.items():
-        if k == "probability" and isinstance(model, Inject):
-            p = float(v)
-            if not 0.0 <= p <= 1.0:
-                raise ValueError(f"probability: {v!r} is not in [0, 1]")
-            out = dataclasses.replace(out, probability=p)
-        elif k.startswith("value[") and k.endswith("]") and isinstance(model, Inject):
-            c = k[6:-1]
-            if not c.isdecimal() or int(c) >= len(model.value):
-                raise ValueError(f"{k}: no such component (value has {len(model.value)})")
-            vals = list(out.value)  # type: ignore[union-attr]
-            vals[int(c)] = float(v)
-            out = dataclasses.replace(out, value=tuple(vals))
-        else:
-            keys = "probability, value[c]" if isinstance(model, Inject) else "none"
-            raise ValueError(f"{k}: not a live parameter of {model.name} ({keys})")
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Real-time faults (docs/realtime.md): a wall-clock delay on packets, a frozen agent process.
-
-LATENCY_KINDS = ("fixed", "uniform", "exponential", "lognormal")
-
-
-MAX_MS = 1e9  # ~11.6 days: any longer is "never" for a run, and keeps the ns in int64
-Millis = Annotated[float, Meta(ge=0.0, le=MAX_MS)]
-PositiveMillis = Annotated[float, Meta(gt=0.0, le=MAX_MS)]
-
-
-class RawLatency(_Reach, kw_only=True):
-    senders: list[int] | None = None
-    ms: Millis | None = None
-    distribution: Literal["uniform", "exponential", "lognormal"] | None = None
-    max_ms: PositiveMillis | None = None
-    mean_ms: PositiveMillis | None = None
-    sigma: Annotated[float, Meta(gt=0.0, le=10.0)] = 0.5  # lognormal: the sd of ln(latency)
-
-
-class RawStall(Table, kw_only=True):
-    agent: int
-    step: NonNegInt
-    ms: PositiveMillis
-
-
-@dataclasses.dataclass(frozen=True)
-class LatencyModel:
-    """A wall-clock delay on the packets of `edges` (sender, receiver) sent in steps
-    [start, stop): `ms` fixed, uniform on [0, max_ms], exponential with `mean_ms`, or
-    lognormal with `mean_ms` and log-standard-deviation `sigma` (so ln L ~ N(mu, sigma^2)
-    with mu = ln(mean_ms) - sigma^2 / 2)."""
-
-    name: str
-    edges: tuple[tuple[int, int], ...]
-    start: int
-    stop: int | None
-    distribution: Literal["fixed", "uniform", "exponential", "lognormal"]
-    ms: float = 0.0
-    max_ms: float = 0.0
-    mean_ms: float = 0.0
-    sigma: float = 0.5
-
-    def active(self, step: int) -> bool:
-        return self.start <= step and (self.stop is None or step < self.stop)
-
-    @property
-    def mean(self) -> float:
-        """E[latency] in ms."""
-        return {"fixed": self.ms, "uniform": self.max_ms / 2}.get(self.distribution, self.mean_ms)
-
-
-@dataclasses.dataclass(frozen=True)
-class Stall:
-    """Agent `agent`'s process frozen for `ms` milliseconds from the tick of step `step`."""
-
-    agent: int
-    step: int
-    ms: float
-
-
-def _latency(path: str, key: str, raw: RawLatency) -> dict:
-    dist = raw.distribution
-    if dist is None:
-        if raw.ms is None or raw.max_ms is not None or raw.mean_ms is not None:
-            raise ScenarioError(
-                f'{path}: {key}: give ms, or a distribution ("uniform" with max_ms, '
-                '"exponential" or "lognormal" with mean_ms)'
-            )
-        return {"distribution": "fixed", "ms": float(raw.ms)}
-    if raw.ms is not None:
-        raise ScenarioError(f"{path}: {key}.ms: not with a distribution")
-    if dist == "uniform":
-        if raw.max_ms is None or raw.mean_ms is not None:
-            raise ScenarioError(f"{path}: {key}.max_ms: uniform latency needs max_ms, not mean_ms")
-        return {"distribution": dist, "max_ms": float(raw.max_ms)}
-    if raw.mean_ms is None or raw.max_ms is not None:
-        raise ScenarioError(f"{path}: {key}.mean_ms: {dist} latency needs mean_ms, not max_ms")
-    return {"distribution": dist, "mean_ms": float(raw.mean_ms), "sigma": float(raw.sigma)}
-
-
-def _reached_edges(
-    path: str,
-    key: str,
-    raw: RawInject | RawLatency,
-    reach: Reach,
-    followers: tuple[int, ...],
-    edges: set,
-) -> tuple[tuple[int, int], ...]:
-    """The edges a per-packet model (inject, latency) acts on: its links, or the in-edges of
-    its targets, narrowed to its senders; by receiver, then sender."""
-    if reach.scope == "link":
-        chosen = set(reach.links)
-    else:
-        pool = reach.targets if raw.targets is not None or raw.senders is None else followers
-        chosen = {e for e in edges if e[1] in pool}
-    if raw.senders is not None:
-        if reach.scope == "link":
-            raise ScenarioError(f'{path}: {key}.senders: not with scope = "link"')
-        for a in raw.senders:
-            if not 0 <= a <= len(followers):
-                raise ScenarioError(
-                    f"{path}: {key}.senders: {a} is not an agent id (0..{len(followers)})"
-                )
-        chosen = {e for e in chosen if e[0] in raw.senders}
-    if not chosen:
-        raise ScenarioError(f"{path}: {key}: reaches no edge of topology.edges")
-    return tuple(sorted(chosen, key=lambda e: (e[1], e[0])))
-
-
-def stall_problem(agents: int, agent: int, ms: float) -> str | None:
-    """Why a live Stall(agent, ms) cannot go to a run of `agents` agents (None: it can), by
-    the rules of [[attack.stall]] below: an agent id, and 0 < ms <= MAX_MS."""
-    if not 0 <= agent < agents:
-        return f"{agent} is not an agent id (0..{agents - 1})"
-    if not (math.isfinite(ms) and 0 < ms <= MAX_MS):
-        return f"ms must be > 0 and at most {MAX_MS:g}, got {ms:g}"
-    return None
-
-
-def build_timing(
-    path: str,
-    latency: tuple[RawLatency, ...],
-    stall: tuple[RawStall, ...],
-    agents: int,
-    edges: set[tuple[int, int]],
-    taken: set[str],
-) -> tuple[tuple[LatencyModel, ...], tuple[Stall, ...]]:
-    """The validated real-time faults; ScenarioError names the file and the key. `taken`: the
-    names of the other models (a name is one model's)."""
-    followers = tuple(range(1, agents))
-    seen = set(taken) | {"bernoulli", "schedule", "forced"}
-    models = []
-    for i, raw in enumerate(latency):
-        key = f"attack.latency[{i}]"
-        name = raw.name or f"latency[{i}]"
-        if name in seen:
-            raise ScenarioError(f"{path}: {key}.name: {name!r} is taken by another model")
-        seen.add(name)
-        reach = _reach(path, key, raw, followers, edges)
-        ordered = _reached_edges(path, key, raw, reach, followers, edges)
-        models.append(
-            LatencyModel(name, ordered, reach.start, reach.stop, **_latency(path, key, raw))
-        )
-    stalls = []
-    for i, raw_s in enumerate(stall):
-        key = f"attack.stall[{i}]"
-        if not 0 <= raw_s.agent < agents:
-            raise ScenarioError(
-                f"{path}: {key}.agent: {raw_s.agent} is not an agent id (0..{agents - 1})"
-            )
-        stalls.append(Stall(raw_s.agent, raw_s.step, float(raw_s.ms)))
-    return tuple(models), tuple(stalls)
-
-
-# ---------------------------------------------------------------------------------------------
-# An explicit schedule (docs/worst-case.md): a periodic pattern of attacked steps per receiver,
-# the form in which `testudo check --worst-case --write-attack` writes its witness.
-
-
-class RawSchedule(Table, kw_only=True):
-    agents: Annotated[list[int], Meta(min_length=1)]
-    period: Annotated[int, Meta(ge=1)]
-    steps: list[int]
-    start: NonNegInt = 0
-    repeat: Annotated[int, Meta(ge=1)] | None = None
-    ignore_bound: bool = False
-
-
-@dataclasses.dataclass(frozen=True)
-class Schedule:
-    """Receivers `agents` attacked at the steps start + q period + s, s in `steps`, for
-    q = 0 .. repeat - 1 (repeat None: for ever)."""
-
-    agents: tuple[int, ...]
-    period: int
-    steps: frozenset[int]
-    start: int
-    repeat: int | None
-    ignore_bound: bool
-
-    def active(self, step: int) -> bool:
-        """The receivers are attacked at `step`."""
-        q, s = divmod(step - self.start, self.period)
-        return q >= 0 and (self.repeat is None or q < self.repeat) and s in self.steps
-
-
-def longest_burst(period: int, steps: frozenset[int], repeat: int | None) -> int:
-    """The longest run of attacked steps of the pattern played `repeat` times (None: for
-    ever; every step attacked then has no end, shown as the length of two periods)."""
-    times = 2 if repeat is None or repeat > 1 else 1
-    run = best = 0
-    for t in range(times * period):
-        run = run + 1 if t % period in steps else 0
-        best = max(best, run)
-    return best
-
-
-def build_schedules(
-    path: str, raw: tuple[RawSchedule, ...], followers: tuple[int, ...], max_burst: int
-) -> tuple[Schedule, ...]:
-    """The validated [[attack.schedule]] tables; ScenarioError names the file and the key. A
-    burst longer than max_burst is refused unless the table says ignore_bound = true."""
-    out = []
-    for i, r in enumerate(raw):
-        key = f"attack.schedule[{i}]"
-        for a in r.agents:
-            if a not in followers:
-                raise ScenarioError(
-                    f"{path}: {key}.agents: {a} is not a follower id "
-                    f"(receivers are 1..{len(followers)})"
-                )
-        bad = [s for s in r.steps if not 0 <= s < r.period]
-        if bad:
-            raise ScenarioError(f"{path}: {key}.steps: {bad[0]} is not in 0..{r.period - 1}")
-        steps = frozenset(r.steps)
-        burst = longest_burst(r.period, steps, r.repeat)
-        if burst > max_burst and not r.ignore_bound:
-            raise ScenarioError(
-                f"{path}: {key}.steps: a burst of {burst} attacked steps exceeds max_burst = "
-                f"{max_burst} (ignore_bound = true allows it)"
-            )
-        out.append(Schedule(tuple(sorted(set(r.agents))), r.period, steps, r.start, r.repeat,
-                            r.ignore_bound))  # fmt: skip
-    return tuple(out)

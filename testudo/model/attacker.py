@@ -32,6 +32,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from testudo.model.attack_config import NonNeg, NonNegInt, Positive, Reach, _Reach, _reach
+from testudo.model.attack_reach import claim_name
 from testudo.model.controller import ControllerSpec, check_signature, frozen_value, load_class
 from testudo.model.controller import one_line as _one_line
 from testudo.model.errors import AttackerError, ScenarioError
@@ -114,14 +115,11 @@ def build_plugins(
         taken: the other models' names (a name is one model's).
         sources: ref -> the source text of its file, when the scenario came over the network.
     """
-    seen = set(taken) | {"bernoulli", "schedule", "forced"}
+    seen = set(taken)
     out = []
     for i, raw in enumerate(raws):
         key = f"attack.{KIND}[{i}]"
-        name = raw.name or f"{KIND}[{i}]"
-        if name in seen:
-            raise ScenarioError(f"{path}: {key}.name: {name!r} is taken by another model")
-        seen.add(name)
+        name = claim_name(path, key, raw.name or f"{KIND}[{i}]", seen)
         if raw.sees not in SEES:
             raise ScenarioError(f"{path}: {key}.sees: {raw.sees!r} is not one of {', '.join(SEES)}")
         reach = _reach(path, key, raw, followers, edges)
@@ -142,6 +140,12 @@ def load_attacker(
     cls, source, source_name = load_class(path, f"{key}.attacker", ref, source=source)
     if not callable(getattr(cls, "decide", None)):
         raise ScenarioError(f"{path}: {key}.attacker: {cls.__name__} has no decide(view) method")
+    batch = inspect.getattr_static(cls, "decide_batch", None)
+    if batch is not None and not isinstance(batch, staticmethod | classmethod):
+        raise ScenarioError(
+            f"{path}: {key}.attacker: {cls.__name__}.decide_batch must be a staticmethod or "
+            "classmethod taking (attackers, views)"
+        )
     if inspect.isabstract(cls):
         missing = ", ".join(sorted(cls.__abstractmethods__))
         raise ScenarioError(f"{path}: {key}.attacker: {cls.__name__} leaves abstract: {missing}")
@@ -253,6 +257,9 @@ class AttackView(NamedTuple):
         truth: [agent, n] the true states x(k); None unless sees is "truth".
         asked: [k, unit] bool, the drops the attacker asked for at steps 0..k-1 (read-only).
         done: [k, unit] bool, the drops done after the budget's clipping (read-only).
+        truth_step: [agent] int, the step of each row of `truth` (k in `simulate` and
+            lockstep; in real time the newest state the proxy had, -1 for none yet: NaN
+            row); None when truth is.
     """
 
     step: int
@@ -260,6 +267,7 @@ class AttackView(NamedTuple):
     truth: np.ndarray | None
     asked: np.ndarray
     done: np.ndarray
+    truth_step: np.ndarray | None = None
 
 
 class AttackAction(NamedTuple):
@@ -310,6 +318,38 @@ def checked_decide(
         action = attacker.decide(view)
     except Exception as exc:
         raise AttackerError(f"{where}: decide() raised {_one_line(exc)}") from None
+    return _checked_action(attacker, action, ctx, where)
+
+
+def vectorised(cls: type) -> bool:
+    """The class declares a vectorised ``decide_batch(attackers, views)`` (a classmethod or
+    staticmethod) that the batched engine may call; a class with deception has none."""
+    return callable(getattr(cls, "decide_batch", None)) and not getattr(cls, "deception", False)
+
+
+def checked_decide_batch(
+    attackers: list[Any], views: list[AttackView], ctxs: list[AttackerContext]
+) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """``type(attackers[0]).decide_batch(attackers, views)``: the actions of every run's
+    instance at once, each checked as checked_decide checks one (AttackerError: one line
+    naming the class, the model and the step)."""
+    cls, step = type(attackers[0]), views[0].step
+    where = f"{cls.__qualname__} ({ctxs[0].name}): step {step}"
+    try:
+        actions = list(cls.decide_batch(attackers, views))
+    except Exception as exc:
+        raise AttackerError(f"{where}: decide_batch() raised {_one_line(exc)}") from None
+    if len(actions) != len(attackers):
+        raise AttackerError(
+            f"{where}: decide_batch() returned {len(actions)} actions for {len(attackers)} runs"
+        )
+    return [_checked_action(a, act, c, f"{where} (run {c.run})")
+            for a, act, c in zip(attackers, actions, ctxs, strict=True)]  # fmt: skip
+
+
+def _checked_action(
+    attacker: Any, action: Any, ctx: AttackerContext, where: str
+) -> tuple[np.ndarray, np.ndarray | None]:
     units = len(ctx.units)
     if not isinstance(action, AttackAction):
         raise AttackerError(f"{where}: decide() returned {type(action).__name__}, not AttackAction")

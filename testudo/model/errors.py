@@ -57,6 +57,12 @@ class ArgumentError(TestudoError, ValueError):
     `name: problem`, in Python's spelling (`runs=1`); the CLI respells it as its flags."""
 
 
+class CoverageError(TestudoError, ValueError):
+    """A method asked of a scenario it does not cover (the exact attacked growth of
+    testudo.agents.robust_design, the exact floor of a sweep cell): `what: why`. The library
+    catches this one alone to name the argument that asked for the method."""
+
+
 class StudyError(TestudoError):
     """A task of a study (a sweep cell, a chunk of Monte Carlo runs, a design candidate) that
     failed on its worker twice: `study: task NAME failed twice: error`."""

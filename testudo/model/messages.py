@@ -240,6 +240,20 @@ class ProxyStep(Message):
     clipped: dict[str, list[list[int]]] = {}
 
 
+class AttackerSight(Message):
+    """Real time: what the plug-in attackers saw when the proxy decided step k
+    (testudo.agents.plugin_sight.RealtimeSight), so that `simulate --fates` shows them the same.
+
+    `senders`: the agents whose packet of step k had crossed the proxy then (the step's first
+    packet and those taken before it); `truth`: per agent, the step of the newest true state
+    the proxy had then (-1: none yet), only when a plug-in sees "truth".
+    """
+
+    step: int
+    senders: list[int]
+    truth: list[int] | None = None
+
+
 class Tick(Message):
     """The clock's permission: agents may run every step up to `step`.
 

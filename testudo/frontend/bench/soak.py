@@ -12,7 +12,9 @@ each proxy/step record, testudo.analysis.mcap_scan.log_times). Then, on the same
   included, beside its RSS at step N/5;
 - analyze_N_s and analyze_N_peak_mib: `testudo.analyze` of the record in a fresh process
   (wall time, peak RSS), beside the time the mcap library alone takes to iterate the same
-  file's messages (also a fresh process) and beside the arrays' own size.
+  file's messages (also a fresh process) and beside the arrays' own size. The two alternate
+  REPEATS times and each keeps its fastest; the note gives their CPU seconds too (the
+  process's own, imports left out), the figure that a shared machine's load moves least.
 """
 
 from __future__ import annotations
@@ -37,28 +39,30 @@ from testudo.model.scenario import shipped_dir
 SAMPLE_S = 0.5
 STEPS, QUICK_STEPS = 100_000, 10_000
 TIMEOUT_S = 3600.0
+REPEATS = 2  # analyze and mcap's iteration, alternated
 _ROLES = ("router", "proxy", "clock", "record", "agent")
 _ANALYZE = """
 import json, resource, sys, time, dataclasses
 import numpy as np
 from testudo.api.analyze import analyze
 imported = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-t = time.perf_counter()
+t, cpu = time.perf_counter(), time.process_time()
 a = analyze(sys.argv[1])
-dt = time.perf_counter() - t
+dt, cpu = time.perf_counter() - t, time.process_time() - cpu
 run = a.run
 size = sum(getattr(run, f.name).nbytes for f in dataclasses.fields(run)
            if isinstance(getattr(run, f.name), np.ndarray))
-print(json.dumps([dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, size, imported]))
+print(json.dumps([dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, size, imported,
+                  cpu]))
 """
 _ITERATE = """
 import sys, time
 from mcap.reader import make_reader
-t = time.perf_counter()
+t, cpu = time.perf_counter(), time.process_time()
 for path in sys.argv[1:]:
     with open(path, "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
-print(time.perf_counter() - t)
+print(time.perf_counter() - t, time.process_time() - cpu)
 """
 
 
@@ -147,25 +151,35 @@ def _growth(samples: list, stamps: list[int], steps: int) -> dict[str, float]:
 
 
 def _analyze(files: list[Path]) -> dict:
-    run = [sys.executable, "-P", "-c", _ANALYZE, str(files[0].parent)]
-    done = subprocess.run(run, capture_output=True, text=True, timeout=TIMEOUT_S)
-    if done.returncode != 0:
-        raise RuntimeError(f"analyze of the soak record failed: {done.stderr[-800:]}")
-    seconds, peak, size, imported = json.loads(done.stdout.splitlines()[-1])
+    """testudo.analyze and mcap's iteration of the record, alternated REPEATS times."""
+    an = [sys.executable, "-P", "-c", _ANALYZE, str(files[0].parent)]
     it = [sys.executable, "-P", "-c", _ITERATE, *map(str, files)]
-    base = subprocess.run(it, capture_output=True, text=True, timeout=TIMEOUT_S)
-    if base.returncode != 0:
-        raise RuntimeError(f"mcap's iteration of the soak record failed: {base.stderr[-800:]}")
-    return {"analyze_s": seconds, "analyze_peak": peak, "arrays": size, "imported": imported,
-            "iterate_s": float(base.stdout.split()[-1])}  # fmt: skip
+    got: list[list[float]] = []
+    base: list[list[float]] = []
+    for _ in range(REPEATS):
+        done = subprocess.run(an, capture_output=True, text=True, timeout=TIMEOUT_S)
+        if done.returncode != 0:
+            raise RuntimeError(f"analyze of the soak record failed: {done.stderr[-800:]}")
+        got.append(json.loads(done.stdout.splitlines()[-1]))
+        done = subprocess.run(it, capture_output=True, text=True, timeout=TIMEOUT_S)
+        if done.returncode != 0:
+            raise RuntimeError(f"mcap's iteration of the soak record failed: {done.stderr[-800:]}")
+        base.append([float(v) for v in done.stdout.split()[-2:]])
+    return {"analyze_s": min(g[0] for g in got), "analyze_peak": max(g[1] for g in got),
+            "arrays": got[0][2], "imported": got[0][3], "analyze_cpu_s": min(g[4] for g in got),
+            "iterate_s": min(b[0] for b in base), "iterate_cpu_s": min(b[1] for b in base),
+            "repeats": REPEATS}  # fmt: skip
 
 
 def analyze_s(ctx: Context) -> Figure:
     s = soak(ctx)
+    cpu, base = s["analyze_cpu_s"], s["iterate_cpu_s"]
     return Figure(s["analyze_s"], "s", s["iterate_s"], "mcap's own iteration of the file",
                   s["analyze_s"] / s["iterate_s"],
                   f"testudo.analyze of a {s['steps']}-step formation-wedge record "
-                  f"({s['mib']:.0f} MiB); target <= 3x")  # fmt: skip
+                  f"({s['mib']:.0f} MiB), the fastest of {s['repeats']} alternated with "
+                  f"mcap's; CPU {cpu:.1f} s against {base:.1f} s ({cpu / base:.2f}x); "
+                  "target <= 3x")  # fmt: skip
 
 
 def analyze_peak_mib(ctx: Context) -> Figure:

@@ -4,7 +4,9 @@
 formation-wedge: the blocks of the loop, the cycle search, the path-complete SDP's bisection
 (Clarabel) and, where undecided, the memory-2 graph's. The baseline is the random attacker's
 exact answer on the same scenarios (exact_floor(settle=False): the MJLS growth and floor), the
-question the worst case asks for every schedule at once. The target is 60 s per scenario.
+question the worst case asks for every schedule at once. The target is 60 s per scenario. The
+note gives each scenario's CPU seconds as well (time.process_time): on a loaded machine the
+wall time is mostly waiting for a core.
 `--quick` times paper-example-1-robust alone, cycles up to QUICK_CYCLE, norms only (no SDP).
 """
 
@@ -28,16 +30,16 @@ def worst_case_s(ctx: Context) -> Figure:
     quick = {"cycle_length": QUICK_CYCLE, "sdp": False} if ctx.quick else {}
     for name in SCENARIOS[:1] if ctx.quick else SCENARIOS:
         sc = load_scenario(find_scenario(name))
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         wc = worst_case(sc, **quick)
-        spent = time.perf_counter() - t
+        spent, cpu = time.perf_counter() - t, time.process_time() - cpu
         t = time.perf_counter()
         exact_floor(sc, settle=False)
-        rows.append((spent, time.perf_counter() - t, name, wc))
-    spent, base, name, _ = max(rows, key=lambda r: r[0])
-    said = "; ".join(f"{n}: {s:.3g} s, {w.kind} (rho in [{w.rho_low:.5g}, {w.rho_up:.5g}], "
-                     f"{w.method_up}, cycles up to {w.cycle_length_max})"
-                     for s, _, n, w in rows)  # fmt: skip
+        rows.append((spent, time.perf_counter() - t, name, wc, cpu))
+    spent, base, name, _, _ = max(rows, key=lambda r: r[0])
+    said = "; ".join(f"{n}: {s:.3g} s ({c:.3g} s of CPU), {w.kind} (rho in [{w.rho_low:.5g}, "
+                     f"{w.rho_up:.5g}], {w.method_up}, cycles up to {w.cycle_length_max})"
+                     for s, _, n, w, c in rows)  # fmt: skip
     return Figure(
         value=spent,
         unit="s",

@@ -57,6 +57,9 @@ def attack(
 ) -> int:
     """Send one live attack command to a run (its proxy; a stall to the agent's process), exit.
 
+    The flags become one command (_commands), sent to the proxy (_send), or for --partition /
+    --link to the host network (_host_command).
+
     Args:
         connect: the hub's endpoint(s) (repeatable).
         run_id: the run to command.
@@ -91,6 +94,56 @@ def attack(
             for --stall its scenario (a command sent to no proxy would be recorded but never
             applied).
     """
+    cmds = _commands(
+        force=force,
+        release=release,
+        exempt=exempt,
+        probability=probability,
+        max_burst=max_burst,
+        stop_all=stop_all,
+        enable=enable,
+        model=model,
+        on=on,
+        off=off,
+        target=target,
+        set=set,
+        stall=stall,
+        ms=ms,
+        partition=partition,
+        link=link,
+    )
+    run_id = run_id_flag(run_id)
+    if partition is not None or link is not None:
+        if cmds or stall is not None:
+            raise UsageError("attack: --partition / --link go alone")
+        return _host_command(connect, run_id, _host_cmd(partition, link, ms, rate_mbit,
+                                                        queue_kb), wait)  # fmt: skip
+    _send(connect, run_id, cmds[0], wait)
+    print(encode(cmds[0]).decode())
+    return 0
+
+
+def _commands(
+    *,
+    force: int | None,
+    release: int | None,
+    exempt: int | None,
+    probability: float | None,
+    max_burst: int | None,
+    stop_all: bool,
+    enable: bool,
+    model: str | None,
+    on: bool,
+    off: bool,
+    target: int | None,
+    set: EndpointList,
+    stall: int | None,
+    ms: float | None,
+    partition: str | None,
+    link: str | None,
+) -> list[AttackCommand]:
+    """attack's flags as proxy commands, checked (the flags as in `attack`): exactly one,
+    or none with --partition / --link."""
     cmds: list[AttackCommand] = []
     for agent_id, mode in ((force, "force"), (release, "auto"), (exempt, "off")):
         if agent_id is not None:
@@ -124,12 +177,11 @@ def attack(
         problem = stall_problem(stall + 1, stall, ms)  # here the ms; the id against the run's
         if problem is not None:
             raise UsageError(f"attack: --ms: {problem}")
-    run_id = run_id_flag(run_id)
-    if partition is not None or link is not None:
-        if cmds or stall is not None:
-            raise UsageError("attack: --partition / --link go alone")
-        return _host_command(connect, run_id, _host_cmd(partition, link, ms, rate_mbit,
-                                                        queue_kb), wait)  # fmt: skip
+    return cmds
+
+
+def _send(connect: EndpointList, run_id: str, cmd: AttackCommand, wait: float) -> None:
+    """Send `cmd` to the run's proxy once it is up (a stall checked against the run first)."""
     session = open_client(endpoints(connect, ()), timeout=5.0)  # TESTUDO_CREDENTIALS: cli
     try:
         watch = AliveWatch(session, run_id)
@@ -140,16 +192,14 @@ def attack(
                 f"attack: no proxy of run {run_id} is up at {', '.join(connect)} after "
                 f"{wait:g} s (is the run started, and are --run-id and --connect right?)"
             )
-        if isinstance(cmds[0], Stall):
-            _check_stall(session, watch, run_id, cmds[0], wait)
+        if isinstance(cmd, Stall):
+            _check_stall(session, watch, run_id, cmd, wait)
         watch.undeclare()
         pub = reliable_publisher(session, names.attack_control(run_id))
-        pub.put(encode(cmds[0]))
+        pub.put(encode(cmd))
         pub.undeclare()
     finally:
         session.close()
-    print(encode(cmds[0]).decode())
-    return 0
 
 
 def _host_cmd(partition: str | None, link: str | None, ms: float | None,

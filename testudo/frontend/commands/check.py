@@ -15,6 +15,7 @@ from testudo.agents.worst_case import CYCLE_LENGTH, WorstCaseError
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
+from testudo.api.results import CheckReport
 from testudo.api.tasks import open_executor
 from testudo.frontend.commands.arg_types import ScenarioArg, as_flags
 from testudo.model.attacker import plugin_line
@@ -36,6 +37,9 @@ def check(
     worst_case: bool = False, write_attack: Path | None = None, cycle_length: int = CYCLE_LENGTH,
 ) -> int:  # fmt: skip
     """Theorem 1 for a scenario: rho(A_x) and rho(A - K C_bar A), verdict, attack rates.
+
+    The report (testudo.api.check) printed as JSON, or in three parts: Theorem 1 and its notes
+    (_print_theorem), the figures (_figure_lines), the network and the worst case.
 
     Args:
         scenario: the scenario TOML file.
@@ -78,11 +82,24 @@ def check(
             out["worst_case"]["written"] = str(write_attack)
         print(json_text(out))
         return 0
-    sc, res, models = report.scenario, report.theorem, report.scenario.attack.models
-    growth, exact, greedy = report.growth, report.exact_growth, report.greedy_growth
-    gap, horizon, detector = report.estimation, report.horizon, report.detector
-    network, floors = report.network, report.figures
     con = Console(highlight=False, soft_wrap=True)
+    _print_theorem(con, report)
+    for line in _figure_lines(report):
+        con.print(line)
+    if report.network is not None:
+        for line in _network_lines(report.network):
+            con.print(line)
+    if report.worst_case is not None:
+        for line in worst_case_lines(report.worst_case.to_dict()):
+            con.print(line)
+        if write_attack is not None:
+            con.print(f"  wrote the witness to {write_attack}")
+    return 0
+
+
+def _print_theorem(con: Console, report: CheckReport) -> None:
+    """check's first part: Theorem 1's table and verdict, and the notes on what it covers."""
+    sc, res = report.scenario, report.theorem
     t = Table(title=f"Theorem 1: {sc.name}", show_header=False)
     t.add_column("quantity")
     t.add_column("value")
@@ -116,38 +133,47 @@ def check(
     if sc.run.realtime:
         con.print("note: real-time mode: these figures leave the latency and stall attacks out; "
                   "`check --run RUN.mcap` takes the losses a run really had")  # fmt: skip
+
+
+def _figure_lines(report: CheckReport) -> list[str]:
+    """check's second part: the growth under attack, the observer's gap, the floor, the
+    precision horizon and the detector, one line each (those the report has)."""
+    growth, exact, greedy = report.growth, report.exact_growth, report.greedy_growth
+    gap, horizon, d = report.estimation, report.horizon, report.detector
+    lines = []
     if growth is not None:
         verdict = "grows (not mean-square stable)" if growth >= 1 else "decays"
-        what = "every attack of the file" if models else "the Bernoulli attack"
-        con.print(
+        what = (
+            "every attack of the file" if report.scenario.attack.models else "the Bernoulli attack"
+        )
+        lines.append(
             f"under {what} (noise-free Monte Carlo, perfect estimates) the RMS "
             f"consensus error changes by x{growth:.4f} per step: it {verdict}"
         )
     if exact is not None:
-        con.print(
+        lines.append(
             f"exact (Markov jump linear system over the attack chains): x{exact:.4f} per step"
         )
     if greedy is not None:
-        con.print(f"budget models attacking greedily (their worst case): x{greedy:.4f} per step")
+        lines.append(f"budget models attacking greedily (their worst case): x{greedy:.4f} per step")
     if gap is not None:
-        con.print(
+        lines.append(
             f"observer (6), steady state E||z - x^||^2: believes {gap.believed:.4g}, actually "
             f"{gap.actual:.4g} (coloured noise of the output delay), optimal {gap.optimal:.4g} "
             f"(+{100 * gap.excess:.2f} % for the paper's filter)"
         )
-    con.print(floor_line(floors))
+    lines.append(floor_line(report.figures))
     if horizon.step is None:
-        con.print(f"float64 precision horizon: none (rho(A) = {horizon.rho_A:.4g})")
+        lines.append(f"float64 precision horizon: none (rho(A) = {horizon.rho_A:.4g})")
     else:
-        con.print(
+        lines.append(
             f"float64 precision horizon: step {horizon.step}: from there the rounding of the "
             f"absolute states (eps |x_0(k)|, rho(A) = {horizon.rho_A:.4g}) exceeds 1 % of the "
             f"RMS floor {horizon.floor:.4g} ({horizon.note}); absolute-frame results past it "
             "are rounding: use `simulate --frame leader` (the default) for long horizons"
         )
-    if detector is not None:
-        d = detector
-        con.print(
+    if d is not None:
+        lines.append(
             f"chi2 detector: threshold {d['threshold_age1']:.4g} (age 1, {d['dof_age1']} dof); "
             f"false-alarm rate nominal {d['nominal_false_alarm']:.4g}, true at age 1 "
             f"{d['true_false_alarm_age1']:.4g} (closed form, the filter's real innovations), "
@@ -155,15 +181,7 @@ def check(
             f"packets ({d['measured_runs']} seeded runs of {d['measured_steps']} steps, this "
             f"DoS; age 1 only: {d['measured_false_alarm_age1']:.4g})"
         )
-    if network is not None:
-        for line in _network_lines(network):
-            con.print(line)
-    if report.worst_case is not None:
-        for line in worst_case_lines(report.worst_case.to_dict()):
-            con.print(line)
-        if write_attack is not None:
-            con.print(f"  wrote the witness to {write_attack}")
-    return 0
+    return lines
 
 
 def worst_case_lines(w: dict) -> list[str]:
@@ -175,7 +193,9 @@ def worst_case_lines(w: dict) -> list[str]:
     bern = w["bernoulli_growth"]
     random = "not exact here" if bern is None else f"RMS error x{bern:.6g} per step (exact MJLS)"
     lines = [
-        f"worst case, every schedule with bursts of at most {w['max_burst']}: rho in "
+        f"worst case, every schedule with bursts of at most {w['max_burst']}"
+        + "".join(f", within {b}" for b in w.get("budgets", ()))
+        + f": rho in "
         f"[{w['rho_low']:.6g}, {w['rho_up']:.6g}] (upper bound by {w['method_up']}; cycles up "
         f"to {w['cycle_length_max']} searched in full; largest block {w['modes']} modes x "
         f"{w['states']} states; {w['seconds']:.3g} s)",
@@ -187,10 +207,14 @@ def worst_case_lines(w: dict) -> list[str]:
     ]
     f = w["floor"]
     if f is not None:
-        rnd = "-" if f["random_ms_error"] is None else f"{f['random_ms_error']:.6g}"
+        rnd = (
+            "not exact here"
+            if f["random_ms_error"] is None
+            else (f"{f['random_ms_error']:.6g} (exact)")
+        )
         lines.append(
             f"  with noise, E||z_i - z_0 - f_i||^2 at step {f['horizon']}: worst schedule "
-            f"{f['ms_error']:.6g} ({f['method']}), the random attacker {rnd} (exact)"
+            f"{f['ms_error']:.6g} ({f['method']}), the random attacker {rnd}"
         )
     if w["note"]:
         lines.append(f"  note: {w['note']}")

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, processes_flag, run_role
 from testudo.frontend.errors import UsageError
-from testudo.model.errors import ScenarioError
-from testudo.network.proxy import Proxy
-from testudo.network.proxy_realtime import RealtimeProxy
+from testudo.model.errors import ArgumentError
+from testudo.network.proxy_factory import build_proxy
 
 
 def proxy(
@@ -63,17 +61,19 @@ def proxy(
 
     def body(session, sc, life):
         try:
-            if realtime or sc.run.realtime:
-                period = Timing.of(sc, speed=speed).period_ns
-                p = RealtimeProxy(session, run_id, sc, life, period_ns=period,
-                                  processes=groups)  # fmt: skip
-            else:
-                p = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
-                          lost_after=lost_after, start_step=start_step,
-                          processes=groups)  # fmt: skip
-        except ScenarioError:
-            raise  # what the proxy cannot host (testudo.agents.plugin_attack.proxy_problem)
-        except ValueError as exc:
+            p = build_proxy(
+                session,
+                run_id,
+                sc,
+                life,
+                processes=groups,
+                realtime=realtime,
+                speed=speed,
+                step_timeout=step_timeout,
+                lost_after=lost_after,
+                start_step=start_step,
+            )
+        except ArgumentError as exc:
             raise UsageError(f"--processes: {exc}") from None
         try:
             return p.run()

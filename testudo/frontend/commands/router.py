@@ -1,24 +1,19 @@
-"""`testudo router`: the run's Zenoh hub."""
+"""`testudo router`: the run's Zenoh hub (its logic: testudo.network.hub)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
-import threading
 from pathlib import Path
 
 import zenoh
 
-from testudo.agents.timing import Timing
 from testudo.frontend.commands.flags import Repeatable, endpoints, processes_flag, run_id_flag
 from testudo.frontend.errors import UsageError
+from testudo.model.errors import ArgumentError
 from testudo.model.scenario import load_scenario
-from testudo.network import security
-from testudo.network.proxy import Proxy
-from testudo.network.proxy_realtime import RealtimeProxy
-from testudo.network.role import Lifetime, declare_alive, serve_scenario, take_priority
-from testudo.network.session import open_session
+from testudo.network.hub import HostedProxy, hub_endpoints, run_hub
+from testudo.network.role import Lifetime, take_priority
 
 
 def router(
@@ -76,6 +71,44 @@ def router(
         tls_ca: the CA certificate that --connect tls/... endpoints must be signed by.
     """
     groups = processes_flag(processes)
+    tls = _check(run_id, scenario, auth, proxy, step_timeout, start_step, tls_cert, tls_key)
+    refused = take_priority()  # a real-time run's hub (before its session's threads start)
+    if refused:
+        print(refused, file=sys.stderr, flush=True)
+    zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
+    sc = (load_scenario(scenario, realtime=realtime).with_overrides(steps=steps, seed=seed)
+          if scenario else None)  # fmt: skip
+    life = Lifetime()
+    run_id = run_id_flag(run_id) if run_id is not None else None
+    listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
+    ep = hub_endpoints(
+        endpoints(connect, listen, mode="router", cfg=cfg, tls_ca=tls_ca),
+        run_id=run_id,
+        auth=auth,
+        routers=_routers(routers) if auth is not None else None,
+        uplink=uplink,
+        tls=tls,
+    )
+    hosted = HostedProxy(realtime, speed, step_timeout, start_step) if proxy else None
+    try:
+        return run_hub(
+            ep, life, run_id=run_id, sc=sc, processes=groups, hub=uplink is None, proxy=hosted
+        )
+    except ArgumentError as exc:  # the hosted proxy's processes
+        raise UsageError(f"--processes: {exc}") from None
+
+
+def _check(
+    run_id: str | None,
+    scenario: Path | None,
+    auth: Path | None,
+    proxy: bool,
+    step_timeout: float,
+    start_step: int,
+    tls_cert: Path | None,
+    tls_key: Path | None,
+) -> tuple[Path, Path] | None:
+    """router's flags that go together, checked (as in `router`); the TLS pair, if given."""
     if scenario is not None and run_id is None:
         raise UsageError("--scenario: needs --run-id (the run it belongs to)")
     if auth is not None and run_id is None:
@@ -88,64 +121,11 @@ def router(
         raise UsageError(f"--start-step: must be at least 0, got {start_step}")
     if (tls_cert is None) != (tls_key is None):
         raise UsageError("--tls-cert and --tls-key: give both or neither")
-    refused = take_priority()  # a real-time run's hub (before its session's threads start)
-    if refused:
-        print(refused, file=sys.stderr, flush=True)
-    zenoh.init_log_from_env_or("error")  # RUST_LOG=security.ACL_LOG shows every denial
-    sc = (load_scenario(scenario, realtime=realtime).with_overrides(steps=steps, seed=seed)
-          if scenario else None)  # fmt: skip
-    life = Lifetime()
-    listen = listen or ("tcp/127.0.0.1:7447",)  # not the default: append would add to it
-    ep = endpoints(connect, listen, mode="router", cfg=cfg, tls_ca=tls_ca)
-    extra: tuple[tuple[str, str], ...] = ()
-    if auth is not None:
-        behind = _routers(routers)
-        extra += security.router_config(security.load_dictionary(auth), run_id_flag(run_id),
-                                        routers=behind, uplink=uplink)  # fmt: skip
-    if uplink is not None:
-        extra += security.client_config_from_env()  # its own login on the hub
-    if tls_cert is not None and tls_key is not None:
-        extra += security.tls_listen_config(security.TestCA(Path(), tls_key, tls_cert))
-    session = open_session(dataclasses.replace(ep, config=extra + ep.config))
-    try:
-        held = []
-        if run_id is not None:
-            run_id = run_id_flag(run_id)
-            if sc is not None:
-                held.append(serve_scenario(session, run_id, sc, processes=groups))
-            if uplink is None:  # a host's router is not the hub
-                held.append(declare_alive(session, run_id, "router"))
-        hosted = None
-        if proxy and sc is not None and run_id is not None:
-            try:
-                if realtime or sc.run.realtime:
-                    hosted = RealtimeProxy(
-                        session,
-                        run_id,
-                        sc,
-                        life,
-                        processes=groups,
-                        period_ns=Timing.of(sc, speed=speed).period_ns,
-                    )
-                else:
-                    hosted = Proxy(session, run_id, sc, life, step_timeout=step_timeout,
-                                   start_step=start_step, processes=groups)  # fmt: skip
-            except ValueError as exc:
-                raise UsageError(f"--processes: {exc}") from None
-            threading.Thread(target=hosted.run, name="proxy", daemon=True).start()
-        while not life.stop.wait(0.2):
-            if life.done():
-                break
-        if hosted is not None:
-            hosted.close()
-        for h in held:
-            h.undeclare()
-        return 0
-    finally:
-        session.close()
+    return (tls_cert, tls_key) if tls_cert is not None and tls_key is not None else None
 
 
 def _routers(path: Path | None) -> dict[str, tuple[str, ...]]:
+    """--routers: each host router's username -> the agent processes behind it ({}: none)."""
     if path is None:
         return {}
     try:

@@ -90,8 +90,6 @@ def run(
         raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
     if tls_ca is not None and not (hosts and tls_cert is not None):
         raise UsageError("--tls-ca: goes with --hosts and --tls-cert/--tls-key")
-    if hosts and external:
-        raise UsageError("--hosts and --external: an agent's host is the file's [[hosts]]")
     if step_timeout <= 0:
         raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
     return launch(
