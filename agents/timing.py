@@ -2,9 +2,10 @@
 
 Transport-free, as testudo.agents.delivery is for the attacks. The in-process virtual-time
 run (:class:`VirtualTiming`) and, later, the agent processes decide a receiver's side with the
-same :class:`ReceiverTiming`; the replay of a record (:class:`RecordedTiming`) takes its
-outcome; :func:`fate_problems` checks any driver's record against the model. All times are
-integer nanoseconds on one named clock, the receiver's own.
+same :class:`ReceiverTiming`; the replay of a record (RecordedTiming, in
+testudo.agents.timing_record) takes its outcome, and fate_problems there checks any driver's
+record against the model. All times are integer nanoseconds on one named clock, the
+receiver's own.
 
 Tick k of every agent is at t_k = k P (P = run.dt). Receiver i's deadline of step k is
 D_k = t_k + deadline P, and i computes u(k) (9) at c_k = min(D_k, the arrival of the last of
@@ -35,9 +36,10 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from testudo.agents.delivery import Delivery, Links
+from testudo.agents.fate_table import FATES, FateTable
 from testudo.agents.noise import Stream, model_rng
 from testudo.model.attack_config import MAX_MS
-from testudo.model.errors import CommandError, RunFileError
+from testudo.model.errors import CommandError
 from testudo.model.messages import (
     AgentStep,
     AttackerSight,
@@ -118,14 +120,16 @@ def judge(arrival_ns: int | None, deadline_ns: int, *, dropped: bool = False) ->
     return ON_TIME if arrival_ns <= deadline_ns else LATE
 
 
-def late_rate(fates: Iterable[PacketFate]) -> float:
+def late_rate(fates: FateTable | Iterable[PacketFate]) -> float:
     """The share of the packets the attack let through that came late (or never: held), as
-    testudo.analysis.timing counts it over every link."""
-    passed = late = 0
-    for f in fates:
-        if f.fate != DROPPED:
-            passed += 1
-            late += f.fate in (LATE, HELD)
+    testudo.analysis.timing counts it over every link.
+
+    Args:
+        fates: the fates, as columns (testudo.agents.fate_table) or messages.
+    """
+    code = FateTable.of(fates).fate
+    passed = int(np.count_nonzero(code != FATES.index(DROPPED)))
+    late = int(np.count_nonzero((code == FATES.index(LATE)) | (code == FATES.index(HELD))))
     return late / passed if passed else 0.0
 
 
@@ -407,141 +411,3 @@ class VirtualTiming:
     def finish(self) -> tuple[PacketFate, ...]:
         """The fates of the packets still pending when the run ended (never used)."""
         return tuple(f for rt in self._receivers.values() for f in rt.finish())
-
-
-class RecordedTiming:
-    """The fates of a record, replayed: who missed which step, and which packets each
-    receiver's inbox held at each step (PacketFate.used). What was recorded, nothing drawn."""
-
-    def __init__(
-        self,
-        fates: Iterable[PacketFate],
-        agent_steps: Iterable[AgentStep],
-        steps: int,
-        *,
-        sights: Iterable[AttackerSight] = (),
-    ) -> None:
-        self.sights = tuple(sights)  # what the plug-in attackers saw (agents/plugin_sight.py)
-        self._missed: dict[int, set[int]] = {}
-        self._agents: dict[int, list[AgentStep]] = {}
-        for a in agent_steps:
-            self._agents.setdefault(a.step, []).append(a)
-            if a.missed:
-                self._missed.setdefault(a.step, set()).add(a.agent)
-        self._use: dict[int, dict[int, list[tuple[int, int]]]] = {}
-        self._fates: dict[int, list[PacketFate]] = {}
-        self._left: list[PacketFate] = []
-        for f in fates:
-            if f.used is not None:
-                if f.used < f.step:
-                    raise RunFileError(
-                        f"fates: the packet of step {f.step} from {f.sender} to {f.receiver} "
-                        f"is used at the earlier step {f.used}"
-                    )
-                by = self._use.setdefault(f.used, {}).setdefault(f.receiver, [])
-                by.append((f.sender, f.step))
-            at = f.used if f.used is not None else f.step
-            (self._fates.setdefault(at, []) if at < steps else self._left).append(f)
-        self.steps = steps
-
-    def missed(self, k: int) -> frozenset[int]:
-        """The agents that missed step k, as the record says.
-
-        Args:
-            k: the step.
-        """
-        return frozenset(self._missed.get(k, ()))
-
-    def step(self, k: int, offered: Mapping[int, Delivery], tau: np.ndarray | None) -> StepTiming:
-        """Step k's timing as the record has it: what each receiver used, the
-        packets' fates and the agents' steps.
-
-        Args:
-            k: the step.
-            offered: {receiver: its delivery of step k} (only the receivers are read).
-            tau: ignored: the record holds the outcome.
-        """
-        del tau  # the record holds the outcome
-        use = {i: tuple(sorted(self._use.get(k, {}).get(i, ()))) for i in offered}
-        agents = tuple(sorted(self._agents.get(k, ()), key=lambda a: a.agent))
-        return StepTiming(k, use, tuple(self._fates.get(k, ())), agents)
-
-    def finish(self) -> tuple[PacketFate, ...]:
-        """The fates recorded after the last step (packets still in flight)."""
-        return tuple(self._left)
-
-
-def fate_problems(
-    scenario: Scenario,
-    fates: Iterable[PacketFate],
-    agent_steps: Iterable[AgentStep],
-    steps: int,
-    *,
-    period_ns: int | None = None,
-) -> list[str]:
-    """What is wrong with a fates record of `steps` steps (empty: nothing), whatever made it:
-    the conformance check every driver's record must pass (tests/test_realtime.py).
-
-    Every agent has one AgentStep per step, a missed one without a computation; every edge
-    has one PacketFate per step its sender ran, none when it missed; a fate agrees with its
-    times (on_time: arrival <= deadline, late: after, dropped and held: no arrival); the
-    deadline is the receiver's tick plus the deadline share of the period; a packet is used at
-    its own step or (late = "use") later, at a step its receiver ran, and not before it came.
-    `period_ns`: the run's period when it is not the file's dt (`run --speed`).
-    """
-    timing = Timing.of(scenario) if period_ns is None else Timing.with_period(scenario, period_ns)
-    out: list[str] = []
-    at: dict[tuple[int, int], AgentStep] = {}
-    for a in agent_steps:
-        if a.step >= steps:
-            continue
-        if (a.step, a.agent) in at:
-            out.append(f"agent {a.agent}, step {a.step}: two AgentStep records")
-        at[(a.step, a.agent)] = a
-        if a.missed and (a.begin_ns is not None or not a.overrun):
-            out.append(f"agent {a.agent}, step {a.step}: missed, yet computed or no overrun")
-        if not a.missed and (a.begin_ns is None or a.end_ns is None or a.begin_ns > a.end_ns
-                             or a.begin_ns < a.tick_ns):  # fmt: skip
-            out.append(f"agent {a.agent}, step {a.step}: its computation is not within its step")
-    for k in range(steps):
-        for i in scenario.agent_ids:
-            if (k, i) not in at:
-                out.append(f"agent {i}, step {k}: no AgentStep record")
-    seen: set[tuple[int, int, int]] = set()
-    for f in fates:
-        if f.step >= steps:
-            continue
-        where = f"packet of step {f.step}, {f.sender} -> {f.receiver}"
-        key = (f.step, f.sender, f.receiver)
-        if key in seen:
-            out.append(f"{where}: two fates")
-        seen.add(key)
-        sender, receiver = at.get((f.step, f.sender)), at.get((f.step, f.receiver))
-        if sender is not None and sender.missed:
-            out.append(f"{where}: its sender missed that step")
-        if receiver is not None and f.deadline_ns != receiver.tick_ns + timing.deadline_ns:
-            out.append(f"{where}: deadline {f.deadline_ns} is not the receiver's tick + "
-                       f"{timing.deadline_ns} ns")  # fmt: skip
-        arrived = f.arrival_ns is not None
-        if f.fate in (DROPPED, HELD) and (arrived or f.used is not None):
-            out.append(f"{where}: {f.fate}, yet it arrived or was used")
-        if f.fate in (ON_TIME, LATE) and (
-            not arrived or judge(f.arrival_ns, f.deadline_ns) != f.fate
-        ):
-            out.append(f"{where}: {f.fate} does not match its arrival and deadline")
-        if f.used is not None:
-            user = at.get((f.used, f.receiver))
-            if f.used != f.step and (timing.late != "use" or f.used < f.step):
-                out.append(f"{where}: used at step {f.used} under late = {timing.late!r}")
-            elif user is None or user.missed:
-                out.append(f"{where}: used at step {f.used}, when its receiver did not run")
-            elif arrived and user.begin_ns is not None and f.arrival_ns > user.begin_ns:
-                out.append(f"{where}: used at step {f.used} before it arrived")
-        elif f.fate == ON_TIME and receiver is not None and not receiver.missed:
-            out.append(f"{where}: on time to a running receiver, yet not used")
-    for e in scenario.edges:
-        for k in range(steps):
-            sender = at.get((k, e.sender))
-            if sender is not None and not sender.missed and (k, e.sender, e.receiver) not in seen:
-                out.append(f"packet of step {k}, {e.sender} -> {e.receiver}: no fate")
-    return out

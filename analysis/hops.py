@@ -16,7 +16,9 @@ wait, the CPU time): the cross-process hops then also hold the clocks' offset.
 
 cpu_ms_per_step is the CPU time each agent process used per step (AgentStep.cpu_ns, every
 thread of the process). Older records, virtual ones and lockstep runs have no stamps: their
-figures are None.
+figures are None. :func:`hops_report` works on the record's columns
+(testudo.agents.fate_table), every hop of every packet at once; :func:`packet_hops` gives one
+packet's.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import dataclasses
 
 import numpy as np
 
-from testudo.model.messages import AgentStep, PacketFate
+from testudo.agents.fate_table import NONE, FateTable, PairIndex, StepTable
+from testudo.model.messages import PacketFate
 
 HOPS = ("sender_to_proxy", "proxy", "proxy_to_receiver", "receiver_wait")
 
@@ -68,28 +71,27 @@ def packet_hops(f: PacketFate, begin_ns: dict[tuple[int, int], int]) -> PacketHo
     )
 
 
-def _ms(values_ns: list[int], q: float) -> float | None:
-    return float(np.percentile(values_ns, q)) / 1e6 if values_ns else None
+def _ms(values_ns: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(values_ns, q)) / 1e6 if len(values_ns) else None
 
 
-def hops_report(fates: list[PacketFate], steps: list[AgentStep],
-                processes: list[list[int]] | None) -> dict:  # fmt: skip
+def hops_report(fates: FateTable, steps: StepTable, processes: list[list[int]] | None) -> dict:
     """The `timing` keys per_hop, testbed_latency_ms_p50 / _p99 and cpu_ms_per_step.
 
     Args:
-        fates: the record's packet fates.
-        steps: the record's agent steps.
+        fates: the record's packet fates (columns; a list of PacketFate is taken too).
+        steps: the record's agent steps (columns, or a list of AgentStep).
         processes: the agents of each agent process (the record's run metadata; None: one
             process per agent).
     """
-    begin = {(a.agent, a.step): a.begin_ns for a in steps if a.begin_ns is not None}
-    hops = [h for h in (packet_hops(f, begin) for f in fates) if h is not None]
+    fates, steps = FateTable.of(fates), StepTable.of(steps)
+    hops = _hops(fates, steps)
     per_hop = []
     for name in HOPS:
-        got = [v for v in (getattr(h, name) for h in hops) if v is not None]
+        got = hops[name]
         per_hop.append({"hop": name, "ms_p50": _ms(got, 50), "ms_p99": _ms(got, 99),
-                        "ms_max": max(got) / 1e6 if got else None})  # fmt: skip
-    testbed = [h.testbed for h in hops]
+                        "ms_max": int(got.max()) / 1e6 if len(got) else None})  # fmt: skip
+    testbed = hops["testbed"]
     return {
         "per_hop": per_hop,
         "testbed_latency_ms_p50": _ms(testbed, 50),
@@ -98,16 +100,41 @@ def hops_report(fates: list[PacketFate], steps: list[AgentStep],
     }
 
 
-def _cpu(steps: list[AgentStep], processes: list[list[int]] | None) -> list[dict] | None:
+def _hops(f: FateTable, steps: StepTable) -> dict[str, np.ndarray]:
+    """Every stamped packet's hops in ns, in record order (as packet_hops each), and its
+    testbed latency; receiver_wait over those used at a step whose begin is recorded."""
+    stamped = (
+        (f.arrival_ns != NONE)
+        & (f.proxy_in_ns != NONE)
+        & (f.proxy_out_ns != NONE)
+        & (f.hold_ns != NONE)
+    )
+    arrival, pin, pout = f.arrival_ns[stamped], f.proxy_in_ns[stamped], f.proxy_out_ns[stamped]
+    hold, sent = f.hold_ns[stamped], f.sent_ns[stamped]
+    began = steps.begin_ns != NONE  # the last begin of each (step, agent)
+    index = PairIndex(steps.step[began], steps.agent[began], np.flatnonzero(began))
+    row = index.find(f.used[stamped], f.receiver[stamped])
+    waited = row >= 0
+    return {
+        "sender_to_proxy": pin - sent,
+        "proxy": pout - pin - hold,
+        "proxy_to_receiver": arrival - pout,
+        "receiver_wait": steps.begin_ns[row[waited]] - arrival[waited],
+        "testbed": arrival - sent - hold,
+    }
+
+
+def _cpu(steps: StepTable, processes: list[list[int]] | None) -> list[dict] | None:
     """Per agent process: its CPU time per step (ms), p50, mean and max over its steps."""
-    if not any(a.cpu_ns is not None for a in steps):
+    measured = steps.cpu_ns != NONE
+    if not measured.any():
         return None
-    groups = processes or sorted({(a.agent,) for a in steps})
+    groups = processes or [(a,) for a in sorted(set(steps.agent.tolist()))]
     out = []
     for group in groups:
         first = min(group)  # every agent of a process has the process's figure: take one
-        got = [a.cpu_ns for a in steps if a.agent == first and a.cpu_ns is not None]
+        got = steps.cpu_ns[measured & (steps.agent == first)]
         out.append({"agents": list(group), "ms_p50": _ms(got, 50),
-                    "ms_mean": float(np.mean(got)) / 1e6 if got else None,
-                    "ms_max": max(got) / 1e6 if got else None})  # fmt: skip
+                    "ms_mean": float(np.mean(got)) / 1e6 if len(got) else None,
+                    "ms_max": int(got.max()) / 1e6 if len(got) else None})  # fmt: skip
     return out

@@ -23,6 +23,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
+from testudo.agents.fate_table import NONE, edge_of
 from testudo.agents.timing import ON_TIME
 from testudo.analysis.metrics import blackout_errors, formation_errors
 from testudo.analysis.reader import RunData
@@ -261,10 +262,12 @@ def figure_latency(run: RunData, path: Path) -> Path | None:
     """Latency histograms per link; None for a record without latencies (lockstep)."""
     if not is_realtime(run):
         return None
-    lat: dict[tuple[int, int], list[float]] = {}
-    for f in fates_of(run)[0]:
-        if f.arrival_ns is not None and f.step < run.steps:
-            lat.setdefault((f.sender, f.receiver), []).append((f.arrival_ns - f.sent_ns) / 1e6)
+    f = fates_of(run)[0]
+    came = (f.arrival_ns != NONE) & (f.step < run.steps)
+    ms = (f.arrival_ns[came] - f.sent_ns[came]) / 1e6
+    s, r = f.sender[came], f.receiver[came]
+    lat = {pair: ms[(s == pair[0]) & (r == pair[1])].tolist()
+           for pair in sorted(set(zip(s.tolist(), r.tolist(), strict=True)))}  # fmt: skip
     if not lat:
         return None
     receivers = sorted({r for _, r in lat})
@@ -293,9 +296,9 @@ def figure_losses(run: RunData, timing: dict, path: Path) -> Path:
     edge = {(e.sender, e.receiver): j for j, e in enumerate(sc.edges)}
     on_time = np.zeros((T, len(sc.edges)), dtype=bool)
     if is_realtime(run):
-        for f in fates_of(run)[0]:
-            if f.step < T and f.fate == ON_TIME:
-                on_time[f.step, edge[(f.sender, f.receiver)]] = True
+        f = fates_of(run)[0]
+        rows = (f.step < T) & (f.fate == f.code(ON_TIME))
+        on_time[f.step[rows], edge_of(edge, f.sender[rows], f.receiver[rows])] = True
     else:
         on_time = (run.fate == 1) & (run.delay == 0)
     rows = []

@@ -24,99 +24,22 @@ step split across two segments is whole again.
 
 from __future__ import annotations
 
-import dataclasses
-import importlib
 import json
 from pathlib import Path
 from typing import Any
 
 import msgspec
-import numpy as np
 
-from testudo.agents.trajectory import Trajectory
+from testudo.agents.fate_table import FateTable, StepTable, TableBuilder
 from testudo.analysis.mcap_index import FileIndex, file_index
 from testudo.analysis.mcap_scan import McapScan, chunk_messages
+from testudo.analysis.run_data import RunData as RunData
+from testudo.analysis.run_data import pandas_module as pandas_module
 from testudo.analysis.stream import RunStream
 from testudo.logformat import names
 from testudo.logformat.mcap_log import segment_files
 from testudo.model.errors import ArgumentError, RunFileError, ScenarioError
 from testudo.model.scenario import Scenario, parse_scenario
-
-
-@dataclasses.dataclass(frozen=True, eq=False, kw_only=True)
-class RunData(Trajectory):
-    """One recorded run, trimmed to its `steps` complete steps (arrays read-only).
-
-    The states x, z, x_hat, u [step, agent, component], attacked, dropped and sent are its
-    :class:`testudo.agents.trajectory.Trajectory`; `attacked[k, i]` is the proxy's alpha_i(k);
-    `fate[k, e]` is the fate of the packet of step k on `scenario.edges[e]`: 1 delivered (at
-    step k + delay[k, e]), 0 dropped (`drops` has by which models), 2 still in flight when the
-    run ended (delay models), -1 no record of it; `in_flight[k]` the packets on their way
-    after step k (so that sent = dropped + delivered + in flight over steps 0..k);
-    `packet_x_hat` / `packet_u_prev`
-    are what each sender put on the wire (NaN where not recorded); `step_log_ns[k]` is when
-    the recorder received the proxy's record of step k (its log time, ns).
-    """
-
-    paths: tuple[str, ...]
-    run_id: str
-    scenario: Scenario
-    run_info: dict[str, object]
-    steps: int
-    sent: np.ndarray  # the proxy's record: never None
-    delivered: np.ndarray
-    fate: np.ndarray
-    delay: np.ndarray
-    drops: tuple[tuple[int, int, int, tuple[str, ...]], ...]  # (step sent, edge, step, by)
-    in_flight: np.ndarray
-    model_hits: dict[str, list[tuple[int, tuple[int, ...]]]]  # model -> (step, unit) attacked
-    packet_x_hat: np.ndarray
-    packet_u_prev: np.ndarray
-    packets_sent: np.ndarray
-    step_log_ns: np.ndarray
-    messages: int
-    complete: bool
-    warnings: tuple[str, ...]
-    other: dict[str, list[Any]]
-    # (receiver, sender, packet step, attacks, replay source step or None) per changed packet
-    deceived: tuple[tuple[int, int, int, tuple[str, ...], int | None], ...] = ()
-    # (receiver, sender, packet step, age, statistic or None, accepted) per detector verdict
-    verdicts: tuple[tuple[int, int, int, int, float | None, bool], ...] = ()
-    # plug-in attacker -> (step, unit) it asked to drop and the budget spared (proxy/step)
-    model_clipped: dict[str, list[tuple[int, tuple[int, ...]]]] = dataclasses.field(
-        default_factory=dict
-    )
-    first_step: int = 0  # the step of row 0: a window's first step (read_run(steps=...))
-
-    @property
-    def t(self) -> np.ndarray:
-        """Time of each step in seconds (k * dt)."""
-        return (self.first_step + np.arange(self.steps)) * self.scenario.run.dt
-
-    def to_pandas(self) -> Any:
-        """One row per step and agent: step, t, agent, attacked, x0.., z0.., x_hat0.., u0..
-        (the columns of `analyze --export`'s states.csv, numbered by component)."""
-        steps, agents = self.x.shape[:2]
-        cols: dict[str, np.ndarray] = {
-            "step": np.repeat(np.arange(steps), agents),
-            "t": np.repeat(self.t, agents),
-            "agent": np.tile(np.arange(agents), steps),
-            "attacked": self.attacked[:steps].reshape(-1).astype(int),
-        }
-        for prefix, arr in (("x", self.x), ("z", self.z), ("x_hat", self.x_hat), ("u", self.u)):
-            flat = arr.reshape(steps * agents, -1)
-            cols.update({f"{prefix}{c}": flat[:, c] for c in range(flat.shape[1])})
-        return pandas_module().DataFrame(cols)
-
-
-def pandas_module() -> Any:
-    """pandas, an optional extra: imported only when a frame is asked for."""
-    try:
-        return importlib.import_module("pandas")
-    except ModuleNotFoundError:
-        raise ModuleNotFoundError(
-            "to_pandas() needs pandas, an optional extra: pip install 'testudo[pandas]'"
-        ) from None
 
 
 def run_files(paths: list[Path] | tuple[Path, ...]) -> list[Path]:
@@ -151,6 +74,7 @@ class _Read:
         self.attachments: dict[str, bytes] = {}
         self.run_ids: set[str] = set()
         self.other: dict[str, list[Any]] = {}
+        self.tables: dict[str, TableBuilder] = {}  # agent/<i>/fate and /timing, as columns
         self.stream: RunStream | None = None
         self.pending: list[tuple[tuple, Any, int]] = []  # messages before the scenario
         self.messages = 0
@@ -261,7 +185,9 @@ class _Read:
     def _messages(self, kind: tuple, msgs: list, log_ns: list[int]) -> None:
         """A channel's messages of one chunk, in order (as :meth:`_message` each)."""
         s = self.stream
-        if s is None or kind[0] == "other":
+        if kind[0] in ("fate", "timing"):
+            self._table(kind, msgs)
+        elif s is None or kind[0] == "other":
             for msg, t in zip(msgs, log_ns, strict=True):
                 self._message(kind, msg, t)
         elif kind[0] == "state":
@@ -280,6 +206,9 @@ class _Read:
     def _message(self, kind: tuple, msg: Any, log_ns: int) -> None:
         if kind[0] in ("state", "step"):
             self.last_step = max(self.last_step, msg.step)
+        if kind[0] in ("fate", "timing"):
+            self._table(kind, [msg])
+            return
         if kind[0] == "other":
             step = getattr(msg, "step", None)
             w = self.window
@@ -290,6 +219,22 @@ class _Read:
             self.pending.append((kind, msg, log_ns))
             return
         self._feed(kind, msg, log_ns)
+
+    def _table(self, kind: tuple, msgs: list) -> None:
+        """Fates or agent steps into their channel's columns (the window's steps alone)."""
+        w = self.window
+        if w is not None:
+            msgs = [m for m in msgs if w[0] <= m.step < w[1]]
+        if not msgs:  # a channel is first seen at its first message kept, as `other`'s are
+            return
+        b = self.tables.get(kind[1])
+        if b is None:
+            b = self.tables[kind[1]] = TableBuilder(FateTable if kind[0] == "fate" else StepTable)
+        b.extend(msgs)
+
+    def tables_of(self, kind: str) -> list:
+        """The tables of every channel of `kind` ("fate" or "timing"), in the order first seen."""
+        return [b.table() for key, b in self.tables.items() if key.endswith("/" + kind)]
 
     def _feed(self, kind: tuple, msg: Any, log_ns: int) -> None:
         s = self.stream
@@ -429,6 +374,8 @@ def _assemble(r: _Read, run_id: str, info: dict) -> RunData:
         complete=not r.cut,
         warnings=_warnings(r, info, T),
         other=r.other,
+        fates=FateTable.concat(r.tables_of("fate")),
+        agent_steps=StepTable.concat(r.tables_of("timing")),
         first_step=r.stream.lo,
         **r.stream.arrays(T),
     )
@@ -480,7 +427,8 @@ def _decoders(topic: str) -> tuple[msgspec.json.Decoder, msgspec.json.Decoder]:
 
 
 def _kind(topic: str, run_ids: set[str]) -> tuple | None:
-    """("state", i), ("packet", i), ("inbox", i), ("step",) or ("other", topic); None: foreign."""
+    """("state", i), ("packet", i), ("inbox", i), ("step",), ("fate", key), ("timing", key)
+    or ("other", key); None: foreign."""
     try:
         run_id, parts = names.parse(topic)
     except ValueError:
@@ -491,6 +439,8 @@ def _kind(topic: str, run_ids: set[str]) -> tuple | None:
             return (parts[2], int(parts[1]))
         except ValueError:
             return None
+    if len(parts) == 3 and parts[0] == "agent" and parts[2] in ("fate", "timing"):
+        return (parts[2], "/".join(parts))
     if topic == names.proxy_step(run_id):
         return ("step",)
     return ("other", "/".join(parts))

@@ -1,7 +1,9 @@
 """What the network's timing did to a run: the `timing` object of `analyze --json`.
 
 A real-time record (docs/realtime.md) has every packet's fate (testudo.model.messages.PacketFate)
-and every agent step's timing (AgentStep). Per directed link sender -> receiver:
+and every agent step's timing (AgentStep), which the reader keeps as columns
+(testudo.agents.fate_table: RunData.fates, .agent_steps); everything here is computed from
+the columns, with no object per message. Per directed link sender -> receiver:
 
 - latency_ms_p50 / p99 / max: arrival - sent over the packets that arrived (the sender's and
   the receiver's clock are one clock on one host or in the virtual model);
@@ -17,7 +19,7 @@ with [[hosts]], docs/hosts.md), over the links that start or end on one of its a
 late_rate, missing_rate (the share of those links' steps whose packet was not on time: a cut
 or saturated link shows here), latency_ms_p99, and partitions (its link cuts on the record).
 `record_problems` counts what in a real-time record breaks the timing model
-(testudo.agents.timing.fate_problems).
+(testudo.agents.timing_record.fate_problems).
 A process run's stamps split each trip into hops (testudo.analysis.hops: per_hop, the testbed's
 own latency, the CPU time per step of each agent process; None without stamps).
 
@@ -30,33 +32,32 @@ from __future__ import annotations
 import numpy as np
 
 from testudo.agents.attack_theory import network_check
-from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
+from testudo.agents.fate_table import FATES, NONE, FateTable, StepTable, edge_of, repeats
+from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME
+from testudo.agents.timing_record import RecordedTiming, fate_problems
 from testudo.agents.trajectory import Trajectory
 from testudo.analysis.hops import hops_report
 from testudo.analysis.reader import RunData
-from testudo.model.messages import AgentStep, Event, PacketFate
+from testudo.model.messages import Event
 from testudo.model.scenario import Scenario
 
 
-def fates_of(run: RunData) -> tuple[list[PacketFate], list[AgentStep]]:
-    """The run's fates and agent steps (empty for a lockstep record)."""
-    fates, steps = [], []
-    for key, msgs in run.other.items():
-        parts = key.split("/")
-        if len(parts) == 3 and parts[0] == "agent":
-            if parts[2] == "fate":
-                fates.extend(m for m in msgs if isinstance(m, PacketFate))
-            elif parts[2] == "timing":
-                steps.extend(m for m in msgs if isinstance(m, AgentStep))
-    return fates, steps
+def fates_of(run: RunData) -> tuple[FateTable, StepTable]:
+    """The run's fates and agent steps, as columns in record order (iterating a table gives
+    its rows as PacketFate / AgentStep); empty tables for a lockstep record.
+
+    Args:
+        run: the run (testudo.analysis.reader.RunData).
+    """
+    return run.fates, run.agent_steps
 
 
 def recorded_timing(run: RunData) -> RecordedTiming:
     """The record's fates as a timing source for the in-process loop (simulate --fates)."""
     fates, steps = fates_of(run)
     sights = [s for s in run.other.get("proxy/sight", []) if s.step < run.steps]
-    return RecordedTiming([f for f in fates if f.step < run.steps],
-                          [a for a in steps if a.step < run.steps], run.steps,
+    return RecordedTiming(fates.take(fates.step < run.steps),
+                          steps.take(steps.step < run.steps), run.steps,
                           sights=sights)  # fmt: skip
 
 
@@ -111,17 +112,12 @@ def timing_report(run: RunData) -> dict:
     recorded = np.zeros(len(sc.agents), dtype=int)
     if realtime:
         fates, steps = fates_of(run)
-        for f in fates:
-            if f.step < T:
-                j = edge[(f.sender, f.receiver)]
-                fate[f.step, j] = f.fate
-                if f.arrival_ns is not None:
-                    latency[j].append((f.arrival_ns - f.sent_ns) / 1e6)
-        for a in steps:
-            if a.step < T:
-                recorded[a.agent] += 1
-                overruns[a.agent] += a.overrun
-                missed[a.agent] += a.missed
+        _fill_fates(fates, edge, fate, latency)
+        inside = steps.step < T
+        agent = steps.agent[inside]
+        np.add.at(recorded, agent, 1)
+        np.add.at(overruns, agent, steps.overrun[inside])
+        np.add.at(missed, agent, steps.missed[inside])
         info = run.run_info["timing"]
         period = info.get("period_ns")  # a process run's; else the file's dt
         problems = fate_problems(sc, fates, steps, T, period_ns=period)
@@ -160,6 +156,21 @@ def timing_report(run: RunData) -> dict:
         out["per_host"] = per_host(sc, fate, latency, _partitions(run))
     out["sentences"] = timing_sentences(out)
     return out
+
+
+def _fill_fates(fates: FateTable, edge: dict, fate: np.ndarray, latency: list[list[float]]) -> None:
+    """fate[step, edge] the last fate of each packet of the run's steps (as strings), and
+    latency[edge] the arrival - sent (ms) of its arrived packets, in record order."""
+    inside = fates.step < fate.shape[0]
+    k = fates.step[inside]
+    j = edge_of(edge, fates.sender[inside], fates.receiver[inside])
+    last = ~repeats(k[::-1], j[::-1])[::-1]  # a packet recorded twice: its last fate
+    fate[k[last], j[last]] = fates.strings("fate")[inside][last]
+    arrival = fates.arrival_ns[inside]
+    came = arrival != NONE
+    ms = (arrival[came] - fates.sent_ns[inside][came]) / 1e6
+    for e, values in enumerate(latency):
+        values.extend(ms[j[came] == e].tolist())
 
 
 def _link_rows(sc: Scenario, fate: np.ndarray, latency: list[list[float]]) -> list[dict]:
@@ -279,13 +290,14 @@ def step_lines(run: RunData) -> list[str]:
     late: list[list[str]] = [[] for _ in range(run.steps)]
     missed: list[list[str]] = [[] for _ in range(run.steps)]
     fates, steps = fates_of(run)
-    for f in fates:
-        if f.step < run.steps and f.fate in (LATE, HELD):
-            used = "" if f.used is None else f" (used at {f.used})"
-            late[f.step].append(f"{f.sender}→{f.receiver}{used}")
-    for a in steps:
-        if a.step < run.steps and a.missed:
-            missed[a.step].append(str(a.agent))
+    code = np.array([f in (LATE, HELD) for f in FATES])
+    rows = np.flatnonzero((fates.step < run.steps) & code[fates.fate])
+    cols = (getattr(fates, c)[rows].tolist() for c in ("step", "sender", "receiver", "used"))
+    for k, s, r, used in zip(*cols, strict=True):
+        late[k].append(f"{s}→{r}" + ("" if used == NONE else f" (used at {used})"))
+    rows = np.flatnonzero((steps.step < run.steps) & steps.missed)
+    for k, a in zip(steps.step[rows].tolist(), steps.agent[rows].tolist(), strict=True):
+        missed[k].append(str(a))
     out = []
     for k in range(run.steps):
         parts = []

@@ -88,7 +88,7 @@ def timing_tally(run: RunData) -> tuple[TimingTally, float | None]:
     if is_realtime(run) and not sc.run.realtime:  # a lockstep file run with --realtime
         sc = sc.as_realtime()
     tally = TimingTally(sc, history=max(1, run.steps))
-    fates, steps = fates_of(run)
+    fates, steps = fates_of(run)  # columns: each row made a message as it is counted
     for f in fates:
         tally.on_fate(f)
     for a in steps:

@@ -2,7 +2,9 @@
 equal bit for bit (tests/test_stream_reader.py and the record check in conftest.py).
 
 It reads each whole file into memory and keeps one Python object per message; only its
-RunData is the library's own, so that the two results compare field by field.
+RunData is the library's own, so that the two results compare field by field. A real-time
+record's fates and agent steps stay objects here (`legacy_fates`), and the streamed reader's
+columns (RunData.fates, .agent_steps) must give them back one for one.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import pytest
 import zstandard
 
+from testudo.agents.fate_table import FateTable, StepTable
 from testudo.analysis.reader import RunData as _RunData
 from testudo.analysis.reader import read_run, run_files
 from testudo.api.analyze import analyze
@@ -335,6 +338,8 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> _RunDa
             pk_x[k, i] = vector([o.x_hat for o in objs])
             pk_u[k, i] = vector([o.u_prev for o in objs])
     other = {k[1]: v for k, v in raw.by_kind.items() if k[0] == "other"}
+    fates, agent_steps = legacy_fates(other)
+    other = {k: v for k, v in other.items() if not _timing_key(k)}
     log_ns = np.zeros(T, dtype=np.int64)
     for k, t in raw.step_log_ns.items():
         if k < T:
@@ -366,10 +371,37 @@ def _assemble(files, run_id: str, sc: Scenario, info: dict, raw: _Raw) -> _RunDa
         complete=not raw.cut,
         warnings=tuple(warnings),
         other=other,
+        fates=FateTable.of(fates),
+        agent_steps=StepTable.of(agent_steps),
         deceived=tuple(sorted(deceived)),
         verdicts=tuple(sorted(v for v in verdicts if v[2] < T)),
         model_clipped={n: sorted(h for h in v if h[0] < T) for n, v in clipped.items()},
     )
+
+
+def _timing_key(key: str) -> bool:
+    parts = key.split("/")
+    return len(parts) == 3 and parts[0] == "agent" and parts[2] in ("fate", "timing")
+
+
+def legacy_fates(other: dict[str, list]) -> tuple[list, list]:
+    """The fates and agent steps of `other` as objects, channel by channel in its order (as
+    testudo.analysis.timing.fates_of gathered them before they were columns)."""
+    fates, steps = [], []
+    for key, msgs in other.items():
+        if _timing_key(key):
+            (fates if key.endswith("/fate") else steps).extend(msgs)
+    return fates, steps
+
+
+def _by_channel(msgs) -> dict[int, list]:
+    """Fates by receiver, agent steps by agent (their channels), each in record order."""
+    out: dict[int, list] = {}
+    for m in msgs:
+        out.setdefault(getattr(m, "receiver", getattr(m, "agent", None)), []).append(
+            msgspec.to_builtins(m)
+        )
+    return out
 
 
 def assert_reads_alike(paths, *, analysis: bool = True) -> None:
@@ -391,6 +423,8 @@ def assert_reads_alike(paths, *, analysis: bool = True) -> None:
             np.testing.assert_array_equal(a, b, err_msg=field.name)
         elif field.name == "scenario":
             assert a.text == b.text
+        elif field.name in ("fates", "agent_steps"):
+            assert _by_channel(a) == _by_channel(b), field.name
         elif field.name == "other":
             assert {k: [msgspec.to_builtins(m) for m in v] for k, v in a.items()} == {
                 k: [msgspec.to_builtins(m) for m in v] for k, v in b.items()
@@ -399,3 +433,12 @@ def assert_reads_alike(paths, *, analysis: bool = True) -> None:
             assert a == b, field.name
     if analysis:
         assert analyze(got).to_dict() == analyze(want).to_dict()
+
+
+def legacy_fate_messages(paths) -> tuple[list, list]:
+    """A record's fates and agent steps as one object per message (read as this reader reads
+    every message), for the object-based reference computations (tests/legacy_timing.py)."""
+    raw = _Raw()
+    for f in run_files([Path(paths)] if isinstance(paths, str | Path) else paths):
+        _read_file(f, raw)
+    return legacy_fates({k[1]: v for k, v in raw.by_kind.items() if k[0] == "other"})

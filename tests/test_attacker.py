@@ -18,7 +18,7 @@ from testudo.agents.dos import AttackModel
 from testudo.agents.plugin_attack import restart_problem
 from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
-from testudo.agents.timing import RecordedTiming
+from testudo.agents.timing_record import RecordedTiming
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import fates_of
 from testudo.dashboard.replay import ReplayApp

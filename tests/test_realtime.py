@@ -23,12 +23,11 @@ from testudo.agents.simulate import run_once
 from testudo.agents.timing import (
     LatencyDraw,
     ReceiverTiming,
-    RecordedTiming,
     Timing,
-    fate_problems,
     judge,
     missed_steps,
 )
+from testudo.agents.timing_record import RecordedTiming, fate_problems
 from testudo.analysis.hops import HOPS, hops_report, packet_hops
 from testudo.analysis.metrics import analyse, compare_table
 from testudo.analysis.reader import read_run
@@ -298,7 +297,7 @@ def test_late_use_is_an_older_packet_predicted_by_its_age(tmp_path, ms: int, age
     x_star = A**age * rec.packet_x_hat[k - age, 0, 0] + sum(A**t for t in range(age)) * Bu0
     expected = G * (x_star - rec.x_hat[k, 1, 0]) + u0
     np.testing.assert_allclose(rec.u[k, 1, 0], expected, rtol=1e-12, atol=1e-15)
-    fates = [f for f in read_run(path).other["agent/1/fate"] if f.step < sc.run.steps - age]
+    fates = [f for f in read_run(path).fates if f.receiver == 1 and f.step < sc.run.steps - age]
     assert {f.fate for f in fates} == {"late"}
     assert all(f.used == f.step + age for f in fates)
     assert all(f.arrival_ns - f.sent_ns == ms * 1_000_000 for f in fates)
@@ -308,7 +307,7 @@ def test_late_drop_never_uses_a_late_packet(tmp_path) -> None:
     sc = parse_scenario(PAIR.format(late="drop", ms=70), "p.toml")
     record_realtime(sc, tmp_path / "p.mcap")
     rec = read_run(tmp_path / "p.mcap")
-    assert {f.used for f in rec.other["agent/1/fate"]} == {None}
+    assert {f.used for f in rec.fates if f.receiver == 1} == {None}
     # never heard: the follower's input is u_0 minus its own feedback, (9) without neighbours
     assert not np.any(np.isnan(rec.u))
 
@@ -356,8 +355,11 @@ def test_a_stall_of_500_ms_at_20_ms(tmp_path) -> None:
     for link in t["per_link"]:
         if link["sender"] == 2:
             assert link["missing"] == 25
-    fates = rec.other["agent/3/fate"] if any(e.sender == 2 and e.receiver == 3
-                                             for e in sc.edges) else []  # fmt: skip
+    fates = (
+        [f for f in rec.fates if f.receiver == 3]
+        if any(e.sender == 2 and e.receiver == 3 for e in sc.edges)
+        else []
+    )
     got = sorted({f.step for f in fates if f.sender == 2})
     assert not fates or got == [k for k in range(120) if not 40 <= k < 65]
     # the held input: u(k) = u(39) over the stall, and the agent catches up after it

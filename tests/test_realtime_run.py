@@ -30,7 +30,8 @@ from test_runtime import cli, leftovers
 
 from testudo.agents.delivery import Links
 from testudo.agents.realtime import run_realtime
-from testudo.agents.timing import LatencyDraw, fate_problems, start_on_my_clock
+from testudo.agents.timing import LatencyDraw, start_on_my_clock
+from testudo.agents.timing_record import fate_problems
 from testudo.analysis.hops import HOPS, packet_hops
 from testudo.analysis.metrics import analyse
 from testudo.analysis.reader import read_run

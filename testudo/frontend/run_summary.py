@@ -15,12 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from testudo.agents.fate_table import NONE, FateTable
 from testudo.agents.timing import late_rate
 from testudo.analysis.reader import read_run
 from testudo.logformat.mcap_log import segment_files
-from testudo.logformat.tally import TALLY_METADATA, LatencyHistogram, file_metadata, testbed_ns
+from testudo.logformat.tally import TALLY_METADATA, LatencyHistogram, file_metadata
 from testudo.model.errors import RunFileError
-from testudo.model.messages import AgentStep, PacketFate, State, decode, vector
+from testudo.model.messages import State, decode, vector
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,18 +80,23 @@ def counts_from_record(out: Path) -> RecordCounts:
     rate, missed, period, overruns = None, 0, None, 0
     latency = LatencyHistogram()
     if isinstance(timing, dict) and timing.get("mode") == "realtime":
-        got = {part: [m for key, ms in data.other.items() if key.endswith(part) for m in ms]
-               for part in ("/fate", "/timing")}  # fmt: skip
-        fates = [m for m in got["/fate"] if isinstance(m, PacketFate)]
+        fates, steps = data.fates, data.agent_steps  # columns (testudo.agents.fate_table)
         rate = late_rate(fates)
-        for ns in (testbed_ns(f) for f in fates):
-            if ns is not None:
-                latency.add(ns)
-        steps = [m for m in got["/timing"] if isinstance(m, AgentStep)]
-        missed = sum(1 for m in steps if m.missed)
-        overruns = sum(1 for m in steps if m.overrun and not m.missed)
+        for ns in testbed_ns_of(fates).tolist():
+            latency.add(ns)
+        missed = int(np.count_nonzero(steps.missed))
+        overruns = int(np.count_nonzero(steps.overrun & ~steps.missed))
         period = timing["period_ms"]
     return RecordCounts(steps=data.steps, messages=data.messages, z_last=data.z[data.steps - 1],
                         late_rate=rate, missed=missed, period_ms=period, overruns=overruns,
                         testbed_ms_p50=latency.quantile_ms(50),
                         testbed_ms_p99=latency.quantile_ms(99))  # fmt: skip
+
+
+def testbed_ns_of(fates: FateTable) -> np.ndarray:
+    """The stamped packets' trips less the attack's hold, in record order (ns; as
+    testudo.logformat.tally.testbed_ns each)."""
+    f = fates
+    stamped = (f.arrival_ns != NONE) & (f.proxy_in_ns != NONE) & (f.proxy_out_ns != NONE)
+    stamped &= f.hold_ns != NONE
+    return (f.arrival_ns - f.sent_ns - f.hold_ns)[stamped]
