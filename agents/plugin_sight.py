@@ -12,9 +12,11 @@ and a plug-in is shown what had crossed the proxy by then:
 - `truth`: per agent the newest true state x(s) the proxy had received on the agents' state
   batches (s < k as a rule: an agent puts its state of step k after its packet, and a
   follower's needs the step's inbox; only the leader's state of step k can come first, s = k;
-  NaN and step -1 before the first), in AttackView.truth and AttackView.truth_step. This is
-  what a network element that also taps the agents' state stream can know; it is still an
-  omniscient bound.
+  NaN and step -1 before the first), in AttackView.truth and AttackView.truth_step. A step
+  decided late, after some agent's states of later steps came (a loaded machine), is shown the
+  newest state of a step s <= k all the same: the proxy keeps each agent's last HISTORY states.
+  This is what a network element that also taps the agents' state stream can know; it is
+  still an omniscient bound.
 
 Each step's sight goes on the record (messages.AttackerSight, names.attacker_sight), and
 `simulate --fates` (testudo.agents.realtime) shows the plug-ins the same packets and states
@@ -25,6 +27,7 @@ of step k and x(k), as in lockstep.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -33,6 +36,8 @@ from testudo.agents.plugin_attack import TrueStates
 from testudo.model.errors import RunFileError
 from testudo.model.messages import AttackerSight, Packet, State
 from testudo.model.scenario import Scenario
+
+HISTORY = 64  # states kept per agent: a step decided this many steps late sees none (-1, NaN)
 
 
 def _seeing(sc: Scenario) -> tuple[bool, bool]:
@@ -52,20 +57,32 @@ class RealtimeSight:
     def __init__(self, sc: Scenario) -> None:
         self.packets, self.truth = _seeing(sc)
         self._ids = tuple(sc.agent_ids)
-        self._x = np.full((len(self._ids), sc.dynamics.n), np.nan)
-        self._step = np.full(len(self._ids), -1, dtype=np.int64)
+        self._n = sc.dynamics.n
+        self._kept: list[deque[tuple[int, np.ndarray]]] = [deque(maxlen=HISTORY) for _ in self._ids]
 
     def states(self, states: Iterable[State]) -> None:
-        """Keep each agent's newest true state from a state batch (an older one is ignored).
+        """Keep each agent's newest true states from a state batch (an older one is ignored).
 
         Args:
             states: the batch's records.
         """
         for s in states:
             i = s.agent
-            if 0 <= i < len(self._ids) and s.step > self._step[i]:
-                self._x[i] = np.array(s.x, dtype=float)
-                self._step[i] = s.step
+            if 0 <= i < len(self._ids):
+                kept = self._kept[i]
+                if not kept or s.step > kept[-1][0]:
+                    kept.append((s.step, np.array(s.x, dtype=float)))
+
+    def _truth(self, k: int) -> TrueStates:
+        """Per agent the newest kept state of a step s <= k (NaN and -1 without one)."""
+        x = np.full((len(self._ids), self._n), np.nan)
+        step = np.full(len(self._ids), -1, dtype=np.int64)
+        for i, kept in enumerate(self._kept):
+            for s, xs in reversed(kept):
+                if s <= k:
+                    x[i], step[i] = xs, s
+                    break
+        return TrueStates(x, step)
 
     def view(
         self, k: int, pending: Mapping[int, Packet] | None
@@ -82,9 +99,7 @@ class RealtimeSight:
         if not self.packets:
             return None, None, None
         got = dict(pending or {})
-        truth = None
-        if self.truth:
-            truth = TrueStates(self._x.copy(), self._step.copy())
+        truth = self._truth(k) if self.truth else None
         steps = None if truth is None else truth.step.tolist()
         return got, truth, AttackerSight(k, sorted(got), steps)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import queue
 import subprocess
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from testudo.network.simulated import record_run
 
 pytestmark = pytest.mark.zenoh
 EX1 = ROOT / "scenarios" / "paper-example-1.toml"
+LAND_STEPS, LAND_S = 5, 5.0  # a command lands within a few hand-made steps, each waited LAND_S
 
 MODELS = {
     "markov": """
@@ -186,15 +188,25 @@ def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
         until_step(k)
         return k
 
+    def landed() -> dict:
+        """Steps until the proxy's applied record comes: a command that reaches the proxy after
+        the next step's packets (the hub gives no order between two keys) lands a step later."""
+        for _ in range(LAND_STEPS):
+            step_once()
+            try:
+                return w.until(applied, lambda m: True, timeout=LAND_S)
+            except queue.Empty:
+                continue
+        raise AssertionError(f"no applied record within {LAND_STEPS} steps")
+
     def send(*flags: str) -> dict:
-        """`testudo attack FLAGS`, one step, and the proxy's applied record that answers it."""
+        """`testudo attack FLAGS`, then steps until the proxy's applied record answers it."""
         sent = subprocess.run(
             cli("attack", "--connect", f"tcp/127.0.0.1:{port}", "--run-id", rid, *flags),
             cwd=ROOT, capture_output=True, timeout=60,
         )  # fmt: skip
         assert sent.returncode == 0, sent.stderr.decode()
-        step_once()
-        return w.until(applied, lambda m: True)
+        return landed()
 
     try:
         until_step(3)
@@ -204,8 +216,8 @@ def test_models_switch_and_retune_live_and_every_command_is_recorded(tmp_path):
         # straight onto the control key: the change must land well before the model's stop
         pub = reliable_publisher(w.session, names.attack_control(rid))
         pub.put(b'{"op":"tune","model":"markov[0]","values":{"p":1,"r":0}}')
-        k = step_once()
-        tuned = w.until(applied, lambda m: True)
+        tuned = landed()
+        k = w.last[step_key]["step"]
         assert tuned["command"]["values"] == {"p": 1.0, "r": 0.0}
         while not budget_hit:  # one step at a time, until budget[0] has hit once
             assert k < 35, "budget[0] never hit"

@@ -152,9 +152,12 @@ def test_a_real_time_run_drops_exactly_the_schedule_and_replays_bit_for_bit(tmp_
     done(proc, run_id)
     rec, _ = checked(tmp_path, path)  # the timing model holds and run_realtime is exact
     sc = rec.scenario
-    dropped = {(f.step, f.sender, f.receiver) for f in fates_of(rec)[0] if f.fate == "dropped"}
+    fates = fates_of(rec)[0]
+    dropped = {(f.step, f.sender, f.receiver) for f in fates if f.fate == "dropped"}
+    sent = {(f.step, f.sender, f.receiver) for f in fates}  # a stalled sender sent none
     want = {(k, s, r) for k in range(rec.steps) for s, r in expected_drops(sc, k)}
-    assert dropped == want
+    assert dropped == want & sent
+    assert len(dropped) > len(want) / 2
     replay = simulate(path, fates=tmp_path / "run" / "run.mcap")  # `simulate --fates`
     assert replay.figures["fates_replay"] == "the record's states, bit for bit"
 

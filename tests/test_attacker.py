@@ -16,6 +16,7 @@ import testudo
 from testudo.agents.batched import simulate_batch, users_code
 from testudo.agents.dos import AttackModel
 from testudo.agents.plugin_attack import restart_problem
+from testudo.agents.plugin_sight import HISTORY, RealtimeSight
 from testudo.agents.realtime import run_realtime
 from testudo.agents.simulate import run_once
 from testudo.agents.timing import RecordedTiming
@@ -24,7 +25,7 @@ from testudo.analysis.timing import fates_of
 from testudo.dashboard.replay import ReplayApp
 from testudo.frontend import cli
 from testudo.model.errors import AttackerError, CommandError, RunFileError, ScenarioError
-from testudo.model.messages import AttackerSight, SwitchModel, TuneModel
+from testudo.model.messages import AttackerSight, State, SwitchModel, TuneModel
 from testudo.model.scenario import load_scenario
 from testudo.network.role import scenario_from_reply, scenario_reply
 from testudo.network.simulated import record_realtime, record_run
@@ -33,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 WEDGE = SCENARIOS / "formation-wedge.toml"
 STEPS = 80  # enough for bursts to reach the bound several times
+SIGHT_SEED = 7  # the true states shown to a plug-in in the sight test
 
 
 def wedge_with(tmp_path: Path, plugin: str, code: str | None = None, *, name: str = "s") -> Path:
@@ -669,3 +671,33 @@ def test_a_bad_decide_batch_is_one_line_and_no_decide_batch_falls_back(tmp_path,
     assert users_code(jam)  # InnovationJammer has no decide_batch: the per-agent loop
     with pytest.raises(ScenarioError, match="hosts only plug-in attackers with decide_batch"):
         simulate_batch(jam, 2)
+
+
+def test_a_step_decided_late_is_shown_the_newest_states_of_steps_up_to_its_own(tmp_path):
+    """The real-time proxy decides step k late (a loaded machine) after states of later steps
+    came: it shows each agent's newest state of a step s <= k, never a later one, and NaN and
+    -1 where it kept none (RealtimeSight, HISTORY states per agent)."""
+    table = '[[attack.plugin]]\nattacker = "a.py:Spy"\nsees = "truth"\nmax_burst = 2'
+    sc = load_scenario(wedge_with(tmp_path, table, SPY)).as_realtime()
+    sight = RealtimeSight(sc)
+    n, agents = sc.dynamics.n, len(sc.agent_ids)
+    rng = np.random.default_rng(SIGHT_SEED)
+    x = rng.normal(size=(HISTORY + 10, agents, n))
+
+    def state(k: int, i: int) -> State:
+        return State(k, i, x[k, i].tolist(), [], [], [])
+
+    for k in range(HISTORY + 10):  # agent 0 runs 3 steps ahead of the others
+        sight.states([state(k, 0)])
+        if k >= 3:
+            sight.states([state(k - 3, i) for i in range(1, agents)])
+    sight.states([state(2, 0)])  # an older one: ignored
+    _, truth, record = sight.view(HISTORY + 5, {})
+    want = [HISTORY + 5] * agents  # agent 0 has 4 later states, the others 1: not shown
+    np.testing.assert_array_equal(truth.step, want)
+    assert record.truth == want
+    for i, s in enumerate(want):
+        np.testing.assert_array_equal(truth.x[i], x[s, i])
+    _, early, _ = sight.view(9, {})  # agent 0 keeps steps 10.., the others 7..
+    assert early.step[0] == -1 and np.isnan(early.x[0]).all()
+    np.testing.assert_array_equal(early.step[1:], 9)
