@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from testudo.agents.simulate import run_once
 from testudo.agents.theory import check_theorem1, interaction_matrix
 from testudo.analysis.reader import read_run
-from testudo.frontend import launcher
+from testudo.frontend import run_processes
 from testudo.frontend.bench import Context, fleet, floor, runs, runtime, wire
 from testudo.frontend.bench.fleet import write_fleet
 from testudo.frontend.cli import main
@@ -86,13 +86,13 @@ def test_steady_rate_leaves_the_warm_up_out():
 
 
 def test_the_default_packing_keeps_small_fleets_apart_and_spreads_big_ones_over_the_cores():
-    assert launcher.default_per_process(7, 2) == 1  # one process per agent: most isolation
-    assert launcher.default_per_process(launcher.SMALL_FLEET, 2) == 1
-    per = launcher.PROCESSES_PER_CORE
+    assert run_processes.default_per_process(7, 2) == 1  # one process per agent: most isolation
+    assert run_processes.default_per_process(run_processes.SMALL_FLEET, 2) == 1
+    per = run_processes.PROCESSES_PER_CORE
     for agents, cores in [(17, 2), (101, 2), (1001, 2), (1001, 8), (201, 1)]:
-        k = launcher.default_per_process(agents, cores)
+        k = run_processes.default_per_process(agents, cores)
         assert -(-agents // k) == min(agents, per * cores), (agents, cores)  # processes
-    assert runs.per_process(1001) == launcher.default_per_process(1001, os.cpu_count())
+    assert runs.per_process(1001) == run_processes.default_per_process(1001, os.cpu_count())
 
 
 def test_figures_from_canned_measurements(tmp_path):

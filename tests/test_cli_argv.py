@@ -17,8 +17,9 @@ from pathlib import Path
 import pytest
 
 from testudo.agents.precision import precision_horizon
-from testudo.frontend import cli, launcher
+from testudo.frontend import cli, run_drive
 from testudo.frontend.commands.argv import parse_plain
+from testudo.frontend.run_processes import Child, Launch, Run
 from testudo.model.messages import State, encode
 from testudo.model.scenario import load_scenario
 
@@ -31,20 +32,20 @@ def _launcher_argvs(tmp_path: Path) -> list[list[str]]:
     unstable = load_scenario("paper-example-1").with_overrides(steps=5)  # a precision horizon
     out: list[list[str]] = []
     cases = [
-        (launcher.Launch(scenario=Path(wedge.path)), wedge),
-        (launcher.Launch(scenario=Path(unstable.path), proxy_in_hub=True, agents_per_process=3,
+        (Launch(scenario=Path(wedge.path)), wedge),
+        (Launch(scenario=Path(unstable.path), proxy_in_hub=True, agents_per_process=3,
                          segment_mib=4, pace=12.5, step_timeout=0.5, restart=True), unstable),
     ]  # fmt: skip
     for n, (cfg, sc) in enumerate(cases):
-        run = launcher._Run(cfg, sc, f"run-{n}", tmp_path / str(n), HUB)
-        started: list[launcher.Child] = []
+        run = Run(cfg, sc, f"run-{n}", tmp_path / str(n), HUB)
+        started: list[Child] = []
 
         def start(role, argv, *, finite, user=None, env=None, restarts=0, started=started):
-            started.append(launcher.Child(role, None, finite, user=user, argv=tuple(argv)))
+            started.append(Child(role, None, finite, user=user, argv=tuple(argv)))
             out.append(list(argv))
 
         run.start = start  # type: ignore[method-assign]
-        launcher._start_roles(run)
+        run_drive.start_roles(run)
         # the recorder last, with the horizon computed while the others start
         assert started[-1].role == "recorder" and run.horizon == precision_horizon(sc).step
         assert ("--precision-horizon" in started[-1].argv) == (sc is unstable)
@@ -52,15 +53,15 @@ def _launcher_argvs(tmp_path: Path) -> list[list[str]]:
         for i in sc.agent_ids:
             zero = [0.0] * sc.dynamics.n
             run.last_state[i] = encode(State(2, i, zero, zero, zero, [0.0]))
-        # the hub's argv, as launcher._drive writes it with every option
+        # the hub's argv, as run_drive._start_hub writes it with every option
         hub = ["router", "--listen", HUB, "--run-id", run.run_id, *run.scenario_args(),
                "--listen", "tls/0.0.0.0:7448", "--tls-cert", "c.pem", "--tls-key", "k.pem",
                "--auth", "users.txt", "--proxy", "--step-timeout", "0.5"]  # fmt: skip
         out.append(hub)
-        started.append(launcher.Child("router", None, False, argv=tuple(hub)))
+        started.append(Child("router", None, False, argv=tuple(hub)))
         # a restart of each: --start-step (proxy; the hub hosting it), --done, --out, --resume
         for dead in list(started):
-            launcher._restart(run, dead)
+            run_drive.restart(run, dead)
     return out
 
 

@@ -236,7 +236,7 @@ def test_the_launcher_loads_no_scipy_for_a_stable_a():
     needs it only for an unstable A (agents/precision.py)."""
     code = (
         "import sys, testudo.frontend.commands.run; "
-        "from testudo.frontend.launcher import precision_horizon; "
+        "from testudo.frontend.run_drive import precision_horizon; "
         "from testudo.model.scenario import load_scenario; "
         "h = precision_horizon(load_scenario('formation-wedge')); "
         "print(h.step, 'scipy' in sys.modules)"

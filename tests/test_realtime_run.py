@@ -37,8 +37,8 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.report import timing_rows
 from testudo.analysis.timing import fates_of, measured_network, recorded_timing, timing_report
 from testudo.api.simulate import simulate
-from testudo.frontend.launcher import REALTIME_FIFO, role_env
 from testudo.frontend.realtime_summary import resolution_warning
+from testudo.frontend.run_processes import REALTIME_FIFO, role_env
 from testudo.logformat import names
 from testudo.model.errors import CommandError
 from testudo.model.messages import (

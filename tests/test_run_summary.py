@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import testudo.frontend.run_summary as run_summary
-from testudo.frontend import launcher
+from testudo.frontend.run_report import print_summary
 from testudo.logformat.tally import PENDING_MAX, RecordTally
 from testudo.model.scenario import load_scenario
 from testudo.network.simulated import record_realtime, record_run
@@ -49,9 +49,9 @@ def test_the_summary_prints_with_the_reader_patched_to_fail(tmp_path, monkeypatc
     out, sc = _record(tmp_path, realtime)
     run = types.SimpleNamespace(run_id="sim", out=out, sc=sc, children=[], first_step=None,
                                 last_step=None, summary=None, horizon=None)  # fmt: skip
-    launcher._print_summary(run)  # from the record, the tally hidden
+    print_summary(run)  # from the record, the tally hidden
     monkeypatch.setattr(run_summary, "counts_from_tally", lambda *a, **k: None)
-    launcher._print_summary(run)
+    print_summary(run)
     from_record = capsys.readouterr().out.splitlines()
     monkeypatch.undo()
 
@@ -59,7 +59,7 @@ def test_the_summary_prints_with_the_reader_patched_to_fail(tmp_path, monkeypatc
         raise AssertionError("the summary read the record")
 
     monkeypatch.setattr(run_summary, "read_run", fail)
-    launcher._print_summary(run)
+    print_summary(run)
     from_tally = capsys.readouterr().out.splitlines()
     assert from_tally == from_record[: len(from_tally)] == from_record[len(from_tally) :]
     assert "  steps completed: 150 of 150" in from_tally

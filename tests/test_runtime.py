@@ -413,7 +413,7 @@ def test_a_proxy_hosted_in_the_hub_matches_the_simulator_on_a_cyclic_graph(tmp_p
     roles: set[str] = set()
     deadline = time.monotonic() + 60
     # until the recorder starts: the launcher starts it last
-    # (testudo.frontend.launcher._start_roles)
+    # (testudo.frontend.run_drive.start_roles)
     while "record" not in roles and time.monotonic() < deadline:
         with contextlib.suppress(psutil.Error):
             roles = {c.cmdline()[4] for c in psutil.Process(proc.pid).children() if c.cmdline()}

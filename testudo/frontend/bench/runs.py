@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 from testudo.agents.simulate import run_once
 from testudo.analysis.reader import read_run
 from testudo.frontend.bench.fleet import write_fleet
-from testudo.frontend.launcher import default_per_process
+from testudo.frontend.run_processes import default_per_process
 from testudo.model.scenario import load_scenario, shipped_dir
 
 WARM = 0.1  # leading fraction of the steps left out of the steady-state rate

@@ -1,7 +1,7 @@
 """The argv of a role started by the launcher, parsed without tyro.
 
-The launcher (testudo/frontend/launcher.py) writes each role's command line itself, in one plain
-form:
+The launcher (testudo/frontend/run_drive.py) writes each role's command line itself, in one
+plain form:
 ``--flag value`` pairs, ``--flag`` alone for a bool, a repeatable flag once per value. This
 parser takes exactly that form, typed by the role function's signature, and returns None
 for anything else (``--help``, a typo, a bad value, ``--flag=value``): testudo.frontend.cli then
