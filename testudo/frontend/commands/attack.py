@@ -94,30 +94,16 @@ def attack(
             for --stall its scenario (a command sent to no proxy would be recorded but never
             applied).
     """
-    cmds = _commands(
-        force=force,
-        release=release,
-        exempt=exempt,
-        probability=probability,
-        max_burst=max_burst,
-        stop_all=stop_all,
-        enable=enable,
-        model=model,
-        on=on,
-        off=off,
-        target=target,
-        set=set,
-        stall=stall,
-        ms=ms,
-        partition=partition,
-        link=link,
-    )
+    cmds = _commands(force=force, release=release, exempt=exempt, probability=probability,
+                     max_burst=max_burst, stop_all=stop_all, enable=enable, model=model, on=on,
+                     off=off, target=target, set=set, stall=stall, ms=ms, partition=partition,
+                     link=link)  # fmt: skip
     run_id = run_id_flag(run_id)
     if partition is not None or link is not None:
         if cmds or stall is not None:
             raise UsageError("attack: --partition / --link go alone")
-        return _host_command(connect, run_id, _host_cmd(partition, link, ms, rate_mbit,
-                                                        queue_kb), wait)  # fmt: skip
+        host_cmd = _host_cmd(partition, link, ms, rate_mbit, queue_kb)
+        return _host_command(connect, run_id, host_cmd, wait)
     _send(connect, run_id, cmds[0], wait)
     print(encode(cmds[0]).decode())
     return 0

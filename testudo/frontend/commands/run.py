@@ -82,42 +82,35 @@ def run(
             the host routers then reach the hub over tls/ (the certificate names the first
             host's address, 10.237.0.1 by default).
     """
-    if (tls_cert is None) != (tls_key is None):
-        raise UsageError("--tls-cert and --tls-key go together")
+    cfg = Launch(scenario, out=out, steps=steps, seed=seed, pace=pace, dashboard=not no_dashboard,
+                 agents_per_process=agents_per_process, run_id=run_id, port=port,
+                 external=tuple(external), quiet=quiet, restart=restart, step_timeout=step_timeout,
+                 auth=not no_auth, acl_log=acl_log, listen=tuple(listen), tls_cert=tls_cert,
+                 tls_key=tls_key, segment_mib=segment_mib, proxy_in_hub=proxy_in_hub,
+                 realtime=realtime, speed=speed, hosts=hosts, hosts_subnet=hosts_subnet,
+                 tls_ca=tls_ca)  # fmt: skip
+    return launch(_checked(cfg))
 
-    run_id_flag(run_id or "x")
-    if segment_mib < 0:
-        raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {segment_mib}")
-    if tls_ca is not None and not (hosts and tls_cert is not None):
+
+def _checked(cfg: Launch) -> Launch:
+    """`cfg`, once the flags that go together do and the run id and the numbers are valid (the
+    checks that need the scenario are the launcher's, testudo.frontend.launcher).
+
+    Args:
+        cfg: the run's options, as the flags give them.
+
+    Raises:
+        UsageError: --tls-cert without --tls-key (or the other way round), a bad --run-id, a
+            negative --segment-mib, --tls-ca without --hosts and a certificate, or a
+            --step-timeout that is not positive.
+    """
+    if (cfg.tls_cert is None) != (cfg.tls_key is None):
+        raise UsageError("--tls-cert and --tls-key go together")
+    run_id_flag(cfg.run_id or "x")
+    if cfg.segment_mib < 0:
+        raise UsageError(f"--segment-mib: must be 0 (off) or positive, got {cfg.segment_mib}")
+    if cfg.tls_ca is not None and not (cfg.hosts and cfg.tls_cert is not None):
         raise UsageError("--tls-ca: goes with --hosts and --tls-cert/--tls-key")
-    if step_timeout <= 0:
-        raise UsageError(f"--step-timeout: must be positive, got {step_timeout:g}")
-    return launch(
-        Launch(
-            scenario=scenario,
-            out=out,
-            steps=steps,
-            seed=seed,
-            pace=pace,
-            dashboard=not no_dashboard,
-            agents_per_process=agents_per_process,
-            run_id=run_id,
-            port=port,
-            external=tuple(external),
-            quiet=quiet,
-            restart=restart,
-            step_timeout=step_timeout,
-            auth=not no_auth,
-            acl_log=acl_log,
-            listen=tuple(listen),
-            tls_cert=tls_cert,
-            tls_key=tls_key,
-            segment_mib=segment_mib,
-            proxy_in_hub=proxy_in_hub,
-            realtime=realtime,
-            speed=speed,
-            hosts=hosts,
-            hosts_subnet=hosts_subnet,
-            tls_ca=tls_ca,
-        )
-    )
+    if cfg.step_timeout <= 0:
+        raise UsageError(f"--step-timeout: must be positive, got {cfg.step_timeout:g}")
+    return cfg
