@@ -73,6 +73,15 @@ def frame_note(scenario, frame: str, scene: FormationScene) -> str:
     return note
 
 
+def _start_server(host: str, port: int) -> viser.ViserServer:
+    """The dashboard's viser server on `host`:`port` (0: a free port), its banner kept off
+    stdout, which is for the URL line."""
+    with contextlib.redirect_stdout(sys.stderr):  # viser prints it whatever `verbose` says
+        server = viser.ViserServer(host=host, port=port, label="testudo", verbose=False)
+    server.gui.configure_theme(control_width="large")
+    return server
+
+
 class DashboardApp(FramedApp):
     """Dashboard of run `run_id` of `scenario`, on `session` (a client of the run's router)."""
 
@@ -91,37 +100,8 @@ class DashboardApp(FramedApp):
         self.scenario, self.run_id, self.fps = scenario, run_id, fps
         self.store = LiveStore(scenario, history=history)
         self.timing = TimingTally(scenario, history=history)  # real time: fates, agent steps
-        # viser prints a banner on stdout whatever `verbose` says; stdout is for our URL line.
-        with contextlib.redirect_stdout(sys.stderr):
-            self.server = viser.ViserServer(host=host, port=port, label="testudo", verbose=False)
-        self.server.gui.configure_theme(control_width="large")
-        self._attack_pub = reliable_publisher(session, names.attack_control(run_id))
-        self._clock_pub = reliable_publisher(session, names.clock_control(run_id))
-        self._hosts_pub = reliable_publisher(session, names.hosts_control(run_id))
-        self.status = self.server.gui.add_markdown("starting")
-        with self.server.gui.add_folder("Timing"):
-            self.timing_panel = self.server.gui.add_markdown(render_timing(self.timing.view()))
-        self.controls = Controls(
-            self.server.gui,
-            scenario,
-            attack=self._publish(self._attack_pub),
-            clock=self._publish(self._clock_pub),
-            pace_hz=pace_hz,
-        )
-        self.model_controls = ModelControls(
-            self.server.gui, scenario, self.controls, self._publish(self._attack_pub)
-        )
-        self.realtime_controls = RealtimeControls(
-            self.server.gui, scenario, self._publish(self._attack_pub)
-        )
-        self.host_controls = host_controls(
-            self.server.gui, scenario, self._publish(self._hosts_pub)
-        )
-        self.follow = self.server.gui.add_checkbox("Follow formation", initial_value=True)
-        self.frame = add_frame_control(self.server.gui, scenario)
-        self.frame.on_update(lambda _e: self._redraw())
-        self.plots = LivePlots(self.server.gui, scenario)
-        self.scene = FormationScene(self.server.scene, scenario)
+        self.server = _start_server(host, port)
+        self._add_gui(session, pace_hz)
         self.verdict = theorem1_verdict(scenario)
         self.horizon = horizon_step(scenario)
         self.modes = {a.id: "auto" for a in scenario.agents[1:]}
@@ -137,7 +117,46 @@ class DashboardApp(FramedApp):
             take=self._take_snapshot,
             draw=self.draw,
         )
-        self._subs = [
+        self._subs = self._subscribe(session)
+        # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
+        self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
+        self._frames.start()
+
+    def _add_gui(self, session: zenoh.Session, pace_hz: float) -> None:
+        """The command publishers, then the GUI in its order on the page: the status, the Timing
+        panel, the controls (attack, clock, fault models, real time, hosts), the Follow and
+        Frame controls, the plots and the scene."""
+        scenario, gui, run_id = self.scenario, self.server.gui, self.run_id
+        self._attack_pub = reliable_publisher(session, names.attack_control(run_id))
+        self._clock_pub = reliable_publisher(session, names.clock_control(run_id))
+        self._hosts_pub = reliable_publisher(session, names.hosts_control(run_id))
+        self.status = gui.add_markdown("starting")
+        with gui.add_folder("Timing"):
+            self.timing_panel = gui.add_markdown(render_timing(self.timing.view()))
+        self.controls = Controls(
+            gui,
+            scenario,
+            attack=self._publish(self._attack_pub),
+            clock=self._publish(self._clock_pub),
+            pace_hz=pace_hz,
+        )
+        self.model_controls = ModelControls(
+            gui, scenario, self.controls, self._publish(self._attack_pub)
+        )
+        self.realtime_controls = RealtimeControls(gui, scenario, self._publish(self._attack_pub))
+        self.host_controls = host_controls(gui, scenario, self._publish(self._hosts_pub))
+        self.follow = gui.add_checkbox("Follow formation", initial_value=True)
+        self.frame = add_frame_control(gui, scenario)
+        self.frame.on_update(lambda _e: self._redraw())
+        self.plots = LivePlots(gui, scenario)
+        self.scene = FormationScene(self.server.scene, scenario)
+
+    def _subscribe(self, session: zenoh.Session) -> list[zenoh.Subscriber]:
+        """The run's streams the dashboard draws: the agents' states, the proxy's steps, the
+        applied commands, in real time the fates and agent steps, the launcher's events and the
+        clock's ticks."""
+        run_id = self.run_id
+        return [
             session.declare_subscriber(  # one batch per agent process and step
                 names.states(run_id, "*"), self._cb(StateBatch, self._on_states)
             ),
@@ -154,9 +173,6 @@ class DashboardApp(FramedApp):
             session.declare_subscriber(names.events(run_id), self._cb(Event, self._on_event)),
             session.declare_subscriber(names.clock_tick(run_id), self._cb(Tick, self._on_tick)),
         ]
-        # Declared only now that the subscribers exist: a launcher waiting on it loses nothing.
-        self._token = session.liveliness().declare_token(names.alive(run_id, "dashboard"))
-        self._frames.start()
 
     @staticmethod
     def _publish(pub: zenoh.Publisher) -> Callable[[Message], None]:
