@@ -1,6 +1,6 @@
 """The end-of-run summary's figures of a record, from the recorder's tally or from the record.
 
-`testudo run` prints them when the run ends (testudo.frontend.launcher). They come from what
+`testudo run` prints them when the run ends (testudo.frontend.run_report). They come from what
 the recorder counted as it wrote (testudo.logformat.tally, in the record's metadata): the
 launcher reads the file's summary section and no message, so its memory does not grow with
 the steps. Only a record without a trustworthy tally (a restarted recorder, a file that was
