@@ -21,10 +21,10 @@ so the run goes on as if nothing happened. Ctrl-C / SIGTERM take the same way do
 after a deadline) and keep what was recorded. Every child also exits when the launcher dies (it
 watches its parent pid), so kill -9 leaves nothing behind.
 
-The launcher is three modules besides this one, which checks the options and runs a launch:
-testudo/frontend/run_processes.py (the options, the assignment, each role's environment, and
-Run: start, events, reap, stop), testudo/frontend/run_drive.py (the phases: the hub, the roles,
-the launcher's session, the run followed to its end, the shutdown) and
+This module checks the options and runs a launch (launch). The rest of the launcher is three
+modules: testudo/frontend/run_processes.py (the options, the assignment, each role's
+environment, and Run: start, events, reap, stop), testudo/frontend/run_drive.py (the phases:
+the hub, the roles, the launcher's session, the run followed to its end, the shutdown) and
 testudo/frontend/run_report.py (the summary printed at the end). Launch, role_env, the
 assignment's functions, the warnings and the constants are re-exported here.
 """

@@ -1,8 +1,8 @@
 """The phases of a `testudo run` once its options are checked (drive): the hub (_start_hub),
-the roles (start_roles), the launcher's own session on the hub (_join_run), the
-run followed to its end (_follow: the proxy's step records, the start-up deadline, a dead
-role restarted or the run ended), then the way down (shutdown: the finite roles, the
-dashboard, the recorder, which drains, and last the hub).
+the roles (start_roles), the launcher's own session on the hub (_join_run), the run followed to
+its end (_follow: the proxy's step records, the start-up deadline, a dead role restarted or the
+run ended), then the way down (shutdown: the finite roles, the dashboard, the recorder, which
+drains, and last the hub).
 
 The processes themselves (start, events, reap, stop) are testudo/frontend/run_processes.py.
 """
