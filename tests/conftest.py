@@ -16,6 +16,7 @@ from typing import TypeVar
 
 import pytest
 import zenoh
+from hypothesis import settings
 from legacy_reader import assert_reads_alike
 
 from testudo.network.session import Endpoints, free_port, open_session
@@ -35,6 +36,11 @@ CHROMIUM_ARGS = [
 ]
 
 T = TypeVar("T")
+
+# No per-example time limit: hypothesis's deadline is a timing bound, and this 2-core machine
+# is shared (a loaded run took 9.5 s for one packet round-trip example).
+settings.register_profile("shared-machine", deadline=None)
+settings.load_profile("shared-machine")
 
 
 def wait_for(cond: Callable[[], T], timeout: float = 10.0, poll: float = 0.02) -> T:

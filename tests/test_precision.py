@@ -211,6 +211,7 @@ def test_sweep_uses_the_leader_frame_by_default(robust, capsys):
     )
 
 
+@pytest.mark.slow  # a long recorded run: in make test, not make check
 def test_recorded_run_carries_the_horizon_and_analyze_says_digits_not_divergence(
     robust, scenario_dir, tmp_path, capsys
 ):

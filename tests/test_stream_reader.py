@@ -101,6 +101,7 @@ def long_record(tmp_path_factory):
     return path, run, peak
 
 
+@pytest.mark.slow  # the 20,000-step record: in make test, not make check
 def test_a_20000_step_record_reads_within_four_times_its_arrays(long_record):
     path, run, peak = long_record
     assert run.steps == TILE * TILES and not run.warnings
@@ -128,6 +129,7 @@ def _chunks_holding(path: Path, lo: int, hi: int) -> list[int]:
     return found
 
 
+@pytest.mark.slow  # the 20,000-step record: in make test, not make check
 def test_a_window_decompresses_only_the_chunks_that_hold_it(long_record, monkeypatch):
     path, full, _ = long_record
     lo, hi = WINDOW
@@ -162,6 +164,7 @@ def test_a_window_decompresses_only_the_chunks_that_hold_it(long_record, monkeyp
     )
 
 
+@pytest.mark.slow  # the 20,000-step record: in make test, not make check
 def test_a_window_of_a_salvaged_record_is_scanned_for(long_record, tmp_path_factory):
     """No summary, no index: the window is found by reading from the start, the same rows."""
     path, full, _ = long_record
