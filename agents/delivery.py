@@ -47,6 +47,7 @@ class Links:
 
     @classmethod
     def of(cls, scenario: Scenario) -> Links:
+        """The edges of `scenario`'s graph into every follower, in this order."""
         edges = [(s, a.id, w) for a in scenario.agents[1:] for s, w in scenario.in_neighbours(a.id)]
         return cls(
             sender=np.array([e[0] for e in edges], dtype=np.int64),
@@ -125,7 +126,8 @@ class Decision(Protocol):
     tau: np.ndarray | None
     deception: Any  # testudo.agents.deception.DeceptionStep | None
 
-    def droppers(self, edge: int) -> list[str]: ...
+    def droppers(self, edge: int) -> list[str]:
+        """The sources (attack models) that attack `edge` at this step."""
 
 
 def inbox(links: Links, receiver: int, packets: Mapping[int, P], decision: Decision) -> Delivery[P]:
@@ -242,6 +244,14 @@ class DelayLine:
         self._r, self._e = np.indices((R, E))
 
     def send(self, k: int, tau: np.ndarray, x: np.ndarray, u: np.ndarray) -> None:
+        """Put step k's packets in flight, to arrive at step k + tau.
+
+        Args:
+            k: the sending step.
+            tau: [R, E] int, each packet's delay (at most the depth D).
+            x: [R, E, n], the sender's state estimate in each packet.
+            u: [R, E, m], the sender's input in each packet.
+        """
         slot = (k + tau) % self.S
         r, e = self._r, self._e
         self.has[slot, r, e] = True

@@ -105,6 +105,7 @@ class Witness:
     attacked: tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]
 
     def to_dict(self) -> dict[str, Any]:
+        """The `witness` object of the worst case's JSON: one row per attacked unit."""
         key = "receiver" if self.scope == "receiver" else "link"
         rows = [{key: u[0] if key == "receiver" else list(u), "steps": list(s)}
                 for u, s in self.attacked]  # fmt: skip

@@ -93,11 +93,18 @@ class RealtimeAgents:
         gc.freeze()  # what set-up made is never collected: a step's collections stay short
 
     def now(self) -> int:
+        """The time on this process's clock, ns since tick 0."""
         return time.monotonic_ns() - self.t0
 
     # --- what comes --------------------------------------------------------------------------
 
     def on_inbox(self, batch: InboxBatch, at_ns: int) -> None:
+        """Hand an inbox batch's packets and drops to the receivers' ReceiverTiming.
+
+        Args:
+            batch: the proxy's inbox batch (of step T: the proxy's end word).
+            at_ns: when it came, on time.monotonic_ns().
+        """
         if batch.step >= self.timing.steps:
             self.ended = True  # the proxy's end word: everything it forwarded came before it
             return
@@ -118,6 +125,8 @@ class RealtimeAgents:
                 self._fates([rt.dropped(s, box.step, sent)])
 
     def on_command(self, payload: bytes) -> None:
+        """Take a live Stall for a hosted agent (applied at the next tick) and record it on
+        names.applied, or its error when `ms` is negative; other commands are the proxy's."""
         try:
             cmd = decode(payload, AttackCommand)
         except MessageError:
@@ -134,6 +143,8 @@ class RealtimeAgents:
     # --- the steps ---------------------------------------------------------------------------
 
     def run(self) -> bool:
+        """Every step at its tick (missed while frozen), then the last fates and steps; True
+        when all steps were done, False when stopped early."""
         tm, k = self.timing, 0
         while k < tm.steps:
             self.step = k

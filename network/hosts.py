@@ -57,6 +57,7 @@ class Plan:
 
     @property
     def switch(self) -> str:
+        """The name of the switch namespace (the one with the bridge)."""
         return f"{netns.PREFIX}{self.run_id}-sw"
 
     def namespace(self, i: int) -> str:
@@ -77,6 +78,7 @@ class Plan:
 
     @property
     def all(self) -> list[str]:
+        """Every namespace of the run: the switch's first, then host 0, 1, ..."""
         return [self.switch, *(self.namespace(i) for i in range(len(self.hosts)))]
 
 
@@ -129,6 +131,7 @@ class HostNet:
         _tbf(self.plan.switch, f"h{i}", link)
 
     def close(self) -> None:
+        """Close the forwards, delete the namespaces and the run's owner files (idempotent)."""
         if self.closed:
             return
         self.closed = True

@@ -447,6 +447,7 @@ class Proxy:
         return False
 
     def close(self) -> None:
+        """Undeclare the proxy's hub watch, liveliness token and subscribers."""
         self.hub.undeclare()
         self._token.undeclare()
         for s in self._subs:

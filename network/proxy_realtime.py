@@ -311,6 +311,9 @@ class RealtimeProxy(Proxy):
             self._release(time.monotonic_ns())
 
     def run(self) -> bool:
+        """Forward every step's packets as their fates are decided, close each step's record
+        when it is due, then send the end word and the summary; True when all steps were
+        done, False when stopped early."""
         gc.collect()
         gc.freeze()  # what set-up made is never collected: a step's collections stay short
         k, T = self.start_step, self.sc.run.steps

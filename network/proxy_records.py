@@ -74,6 +74,7 @@ class AttackStats:
         self._run = dict.fromkeys(receivers, 0)
 
     def add(self, attacked: tuple[int, ...]) -> None:
+        """Count one step whose attacked receivers are `attacked`."""
         self.steps += 1
         hit = set(attacked)
         for r in self.attacked:
@@ -82,6 +83,8 @@ class AttackStats:
             self.longest[r] = max(self.longest[r], self._run[r])
 
     def receivers(self, sc: Scenario) -> dict[str, ReceiverAttack]:
+        """Per receiver (its id as a string): the nominal, effective and measured attack rates
+        and the longest burst, for the run's summary."""
         cfg = sc.attack
         alpha, d = cfg.probability, cfg.max_burst
         out = {}

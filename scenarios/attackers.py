@@ -26,6 +26,7 @@ class BernoulliAgain(Attacker):
         self.probability = probability
 
     def decide(self, view: AttackView) -> AttackAction:
+        """Drop each unit whose uniform of this step is below `probability`."""
         u = np.array([g.random() for g in self.ctx.bernoulli])
         return AttackAction(u < self.probability)
 
@@ -42,6 +43,8 @@ class InnovationJammer(Attacker):
         self.before: dict[int, np.ndarray] = {}  # j -> x^_j of the previous step
 
     def decide(self, view: AttackView) -> AttackAction:
+        """Drop a receiver's packets of this step when some in-neighbour's x^ moved by more
+        than `threshold` since the last packet of it the receiver was given."""
         if view.step > 0:  # last step's packets reached the receivers that were not dropped
             for i, u in enumerate(self.ctx.units):
                 if not view.done[-1, i]:
@@ -73,6 +76,7 @@ class LeaderCut(Attacker):
         )
 
     def decide(self, view: AttackView) -> AttackAction:
+        """Ask to drop every unit that carries the leader's packets."""
         return AttackAction(self.want.copy())
 
     @staticmethod
@@ -97,6 +101,7 @@ class ScheduleAttacker(Attacker):
             self.at.setdefault(step, []).append(index[unit])
 
     def decide(self, view: AttackView) -> AttackAction:
+        """Drop the units the schedule lists for this step."""
         drop = np.zeros(len(self.ctx.units), dtype=bool)
         drop[self.at.get(view.step, [])] = True
         return AttackAction(drop)

@@ -168,6 +168,8 @@ class Run:
         self.stamps: queue.SimpleQueue[Event] = queue.SimpleQueue()  # from other threads
 
     def scenario_args(self) -> list[str]:
+        """The flags that give every role the run's scenario: the resolved file, its steps and
+        seed, and --realtime in real time."""
         sc = self.sc
         # the resolved file (a shipped scenario's name resolves here, once), in the run's mode
         return ["--scenario", sc.path, "--steps", str(sc.run.steps), "--seed", str(sc.run.seed),
@@ -177,6 +179,17 @@ class Run:
         self, role: str, argv: list[str], *, finite: bool, user: str | None = None,
         env: dict[str, str] | None = None, restarts: int = 0,
     ) -> Child:  # fmt: skip
+        """Start a role's process (`python -m testudo` with `argv`, inside its host's namespace
+        under --hosts), its output to the role's log, and publish "started" or "restarted".
+
+        Args:
+            role: the role's name ("proxy", "agent/1-2", ...), also its log's.
+            argv: the role's command line after `python -m testudo`.
+            finite: the role ends by itself after the last step.
+            user: its username on the run's router (with --auth: its credentials' file).
+            env: its own environment variables, on top of the launcher's.
+            restarts: how many times it was restarted before (its log gets the suffix).
+        """
         suffix = f".{restarts}" if restarts else ""
         log = open(self.logs / f"{role.replace('/', '-')}{suffix}.log", "wb")  # noqa: SIM115
         child_env = role_env({**self.env, **(env or {})}, role, realtime=self.sc.run.realtime)
@@ -198,6 +211,8 @@ class Run:
         return child
 
     def role_args(self, role: str) -> list[str]:
+        """The common command line of a role: its name, the hub to connect to (the dashboard:
+        the launcher's way to it), the run id and the scenario's flags."""
         hub = self.local_hub if role == "dashboard" else self.hub
         return [role, "--connect", hub, "--run-id", self.run_id, *self.scenario_args()]
 
@@ -225,6 +240,8 @@ class Run:
         self.flush_events()
 
     def flush_events(self) -> None:
+        """Publish the held lifecycle events (with the stamps other threads queued) once the
+        recorder is up to keep them; until then they stay held."""
         while not self.stamps.empty():
             self.held_events.append(self.stamps.get())
         if self.events_pub is None or self.watch is None or "recorder" not in self.watch.up:

@@ -110,6 +110,8 @@ def attacker_metadata(p: PluginAttack) -> dict[str, str]:
 
 
 def attacker_attachment(p: PluginAttack) -> str:
+    """The name of the attachment that holds a plug-in attacker's source,
+    "attacker/<model>/<file>"."""
     return f"attacker/{p.name}/{p.spec.source_name}"
 
 

@@ -76,10 +76,12 @@ class LatencyHistogram:
         raise IndexError(index)
 
     def to_json(self) -> str:
+        """The bins' counts as a JSON object, bin -> count (read back by :meth:`from_json`)."""
         return json.dumps({str(b): c for b, c in sorted(self.counts.items())})
 
     @classmethod
     def from_json(cls, text: str) -> LatencyHistogram:
+        """The histogram that :meth:`to_json` wrote as `text`."""
         return cls({int(b): c for b, c in json.loads(text).items()})
 
 

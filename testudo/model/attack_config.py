@@ -66,6 +66,9 @@ MODEL_KINDS = ("markov", "budget", "delay")
 
 
 class RawMarkov(_Reach, kw_only=True):
+    """The raw [[attack.markov]] table: Gilbert-Elliott loss given by p and r, or by
+    mean_loss and mean_burst, with the loss probabilities of the good and bad states."""
+
     p: Unit | None = None
     r: Unit | None = None
     mean_loss: Annotated[float, Meta(ge=0.0, lt=1.0)] | None = None
@@ -75,6 +78,9 @@ class RawMarkov(_Reach, kw_only=True):
 
 
 class RawBudget(_Reach, kw_only=True):
+    """The raw [[attack.budget]] table: a DoS bounded in duration (kappa, T) and optionally
+    frequency (eta, tau_D), spent greedily or at random with `probability`."""
+
     kappa: NonNeg
     T: Positive
     eta: NonNeg | None = None
@@ -84,6 +90,9 @@ class RawBudget(_Reach, kw_only=True):
 
 
 class RawDelay(_Reach, kw_only=True):
+    """The raw [[attack.delay]] table: a fixed delay of `steps`, or one drawn on
+    0..max_steps from `distribution` (geometric: with `mean`)."""
+
     steps: NonNegInt | None = None
     max_steps: NonNegInt | None = None
     distribution: Literal["uniform", "geometric"] | None = None
@@ -156,6 +165,7 @@ class DelayModel:
 
     @property
     def max_delay(self) -> int:
+        """The longest delay the model gives, in steps."""
         return self.steps if self.distribution == "fixed" else self.max_steps
 
 

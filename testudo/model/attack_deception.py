@@ -21,6 +21,9 @@ InjectMode = Literal["offset", "ramp", "scale", "noise"]
 
 
 class RawInject(_Reach, kw_only=True):
+    """The raw [[attack.inject]] table: false data added to x^ of the packets of its
+    targets, links or senders, per packet with `probability`, by `mode` with `value`."""
+
     senders: list[int] | None = None
     probability: Unit = 1.0
     mode: InjectMode = "offset"
@@ -28,6 +31,10 @@ class RawInject(_Reach, kw_only=True):
 
 
 class RawReplay(Table, kw_only=True):
+    """The raw [[attack.replay]] table: the packets `senders` sent in the steps
+    [capture[0], capture[1]) delivered to `targets` (default: every out-neighbour of the
+    senders) instead of the live ones, from `start` to `stop`."""
+
     name: str | None = None
     senders: Annotated[list[int], Meta(min_length=1)]
     targets: list[int] | None = None
@@ -52,6 +59,7 @@ class Inject:
     value: tuple[float, ...]
 
     def active(self, step: int) -> bool:
+        """Whether the injection acts on the packets of `step` (in [start, stop))."""
         return self.start <= step and (self.stop is None or step < self.stop)
 
 
@@ -69,6 +77,7 @@ class Replay:
     stop: int | None
 
     def active(self, step: int) -> bool:
+        """Whether the replay replaces the packets of `step` (in [start, stop))."""
         return self.start <= step and (self.stop is None or step < self.stop)
 
 

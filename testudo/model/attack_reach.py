@@ -43,6 +43,7 @@ class Reach:
     stop: int | None
 
     def active(self, step: int) -> bool:
+        """Whether the model attacks at `step` (in [start, stop))."""
         return self.start <= step and (self.stop is None or step < self.stop)
 
     @property

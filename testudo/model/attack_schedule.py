@@ -19,6 +19,9 @@ from testudo.model.schema import Table
 
 
 class RawSchedule(Table, kw_only=True):
+    """The raw [[attack.schedule]] table: receivers `agents` (or `links`) attacked at
+    `steps` of every `period` from `start`, `repeat` periods or for ever."""
+
     agents: Annotated[list[int], Meta(min_length=1)] | None = None
     scope: Literal["receiver", "link"] = "receiver"
     links: Annotated[list[list[int]], Meta(min_length=1)] | None = None

@@ -27,6 +27,9 @@ PositiveMillis = Annotated[float, Meta(gt=0.0, le=MAX_MS)]
 
 
 class RawLatency(_Reach, kw_only=True):
+    """The raw [[attack.latency]] table: a wall-clock delay on the packets of its targets,
+    links or senders, fixed (`ms`) or drawn from `distribution`."""
+
     senders: list[int] | None = None
     ms: Millis | None = None
     distribution: Literal["uniform", "exponential", "lognormal"] | None = None
@@ -36,6 +39,9 @@ class RawLatency(_Reach, kw_only=True):
 
 
 class RawStall(Table, kw_only=True):
+    """The raw [[attack.stall]] table: agent `agent`'s process frozen for `ms` milliseconds
+    from the tick of step `step`."""
+
     agent: int
     step: NonNegInt
     ms: PositiveMillis
@@ -59,6 +65,7 @@ class LatencyModel:
     sigma: float = 0.5
 
     def active(self, step: int) -> bool:
+        """Whether the model delays the packets sent at `step` (in [start, stop))."""
         return self.start <= step and (self.stop is None or step < self.stop)
 
     @property

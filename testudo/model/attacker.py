@@ -44,11 +44,17 @@ SEES: tuple[str, ...] = ("nothing", "packets", "truth")
 
 
 class RawPluginBudget(Table, kw_only=True):
+    """The raw `budget` table of an [[attack.plugin]]: a duration budget as in
+    [[attack.budget]] (kappa, T)."""
+
     kappa: NonNeg
     T: Positive
 
 
 class RawPlugin(_Reach, kw_only=True):
+    """The raw [[attack.plugin]] table: the attacker class, what it sees, its reach, its
+    burst bound and budget, and the class's keyword arguments (`params`)."""
+
     attacker: str
     sees: str = "nothing"  # checked by hand: the message names the three values
     max_burst: NonNegInt | None = None

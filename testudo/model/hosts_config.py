@@ -33,17 +33,24 @@ _HOST_NAME = re.compile(r"^[a-z][a-z0-9-]{0,15}$")
 
 
 class RawLink(Table, kw_only=True):
+    """The raw `link` table of a [[hosts]] entry: tbf's rate (Mbit/s) and queue (KiB)."""
+
     rate_mbit: float
     queue_kb: float = DEFAULT_QUEUE_KB
 
 
 class RawHost(Table, kw_only=True):
+    """The raw [[hosts]] table: a host's name, the agents it runs and its optional link."""
+
     name: str
     agents: list[int]
     link: RawLink | None = None
 
 
 class RawPartition(Table, kw_only=True):
+    """The raw [[attack.partition]] table: host `host`'s link down once the run reaches
+    `step`, for `ms` milliseconds or `steps` steps."""
+
     host: str
     step: Annotated[int, Meta(ge=0)]
     ms: Annotated[float, Meta(gt=0)] | None = None

@@ -82,10 +82,12 @@ class Scenario:
 
     @property
     def n_followers(self) -> int:
+        """N, the number of followers (every agent but the leader)."""
         return len(self.agents) - 1
 
     @property
     def agent_ids(self) -> tuple[int, ...]:
+        """Every agent's id, 0 (the leader) to N."""
         return tuple(a.id for a in self.agents)
 
     @property
@@ -112,6 +114,15 @@ class Scenario:
         return tuple(sorted((e.sender, e.weight) for e in self.edges if e.receiver == receiver))
 
     def with_overrides(self, *, steps: int | None = None, seed: int | None = None) -> Scenario:
+        """The scenario with another run length or seed (the command line's --steps, --seed).
+
+        Args:
+            steps: the run's steps, at least 1 (None: the file's).
+            seed: the run's seed (None: the file's).
+
+        Raises:
+            ScenarioError: fewer than one step, or a real-time span beyond int64 nanoseconds.
+        """
         run = dataclasses.replace(
             self.run,
             steps=self.run.steps if steps is None else steps,

@@ -44,6 +44,7 @@ class RunConfig:
 
     @property
     def realtime(self) -> bool:
+        """Whether the run is timed on the wall clock (mode "realtime"), not in lockstep."""
         return self.mode == "realtime"
 
 
@@ -62,14 +63,17 @@ class Dynamics:
 
     @property
     def n(self) -> int:
+        """The state dimension (A is n x n)."""
         return self.A.shape[0]
 
     @property
     def m(self) -> int:
+        """The input dimension (B is n x m)."""
         return self.B.shape[1]
 
     @property
     def l(self) -> int:  # noqa: E743 - the paper's name for the output dimension
+        """The output dimension (C is l x n)."""
         return self.C.shape[0]
 
 
@@ -85,6 +89,9 @@ class Agent:
 
 @dataclasses.dataclass(frozen=True)
 class Edge:
+    """A directed edge sender -> receiver of [topology], with its weight (a_ij in (9); b_i on
+    an edge from the leader)."""
+
     sender: int
     receiver: int
     weight: float
@@ -111,6 +118,10 @@ class PeriodicAttack:
 
 @dataclasses.dataclass(frozen=True)
 class AttackConfig:
+    """[attack]: the paper's Bernoulli DoS (alpha = `probability`, bursts of at most d =
+    `max_burst`, per receiver or per link, on `targets`), the explicit windows and periodic
+    attacks, and every further attack table ([[attack.markov]], ..., [[attack.plugin]])."""
+
     probability: float
     max_burst: int
     scope: Literal["receiver", "link"]
@@ -140,6 +151,7 @@ class AttackConfig:
 
     @property
     def max_delay(self) -> int:
+        """The longest delay, in steps, of any [[attack.delay]] model (0 without them)."""
         return max((d.max_delay for d in self.delay), default=0)
 
 
@@ -154,6 +166,10 @@ class DetectorConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ViewConfig:
+    """[view]: how an agent is drawn in the plane: "speed_heading" integrates a position from
+    the two state `components` (speed, heading) with dt; "position" takes them as the
+    position."""
+
     kind: Literal["speed_heading", "position"]
     components: tuple[int, int]
 

@@ -1,9 +1,8 @@
 """Figures of the Zenoh runtime, each with its baseline measured in the same bench run.
 
-- lockstep: `testudo run` of the 7-agent fleet (testudo/frontend/bench/fleet.py: 6 followers; its
-runs
-  stay bounded under attack, so any number of steps is safe), one process per agent, proxy,
-  clock, recorder, router, no dashboard; steady-state steps/s from the recording
+- lockstep: `testudo run` of the 7-agent fleet (testudo/frontend/bench/fleet.py: 6 followers;
+  its runs stay bounded under attack, so any number of steps is safe), one process per agent,
+  proxy, clock, recorder, router, no dashboard; steady-state steps/s from the recording
   (testudo/frontend/bench/runs.py). Baseline: the bare peer-to-peer chain with the same HOPS
   sequential hops per step (testudo/frontend/bench/wire.py). The packed run (7 agents, 1 process)
   is in the note.
@@ -42,6 +41,8 @@ def _sizes(ctx: Context) -> dict[str, Any]:
 
 
 def workdir(ctx: Context) -> Path:
+    """The bench run's scratch folder, one temporary directory shared by every figure (kept in
+    `ctx.cache`, deleted with it)."""
     if "workdir" not in ctx.cache:
         ctx.cache["_tmp"] = tmp = tempfile.TemporaryDirectory(prefix="testudo-bench-")
         ctx.cache["workdir"] = Path(tmp.name)

@@ -172,6 +172,7 @@ def _analyze(files: list[Path]) -> dict:
 
 
 def analyze_s(ctx: Context) -> Figure:
+    """testudo.analyze's wall time on the soak record (s), against mcap's own iteration."""
     s = soak(ctx)
     cpu, base = s["analyze_cpu_s"], s["iterate_cpu_s"]
     return Figure(s["analyze_s"], "s", s["iterate_s"], "mcap's own iteration of the file",
@@ -183,6 +184,7 @@ def analyze_s(ctx: Context) -> Figure:
 
 
 def analyze_peak_mib(ctx: Context) -> Figure:
+    """The analysing process's peak RSS (MiB), against the size of the run's arrays."""
     s = soak(ctx)
     peak, arrays = s["analyze_peak"] / 2**20, s["arrays"] / 2**20
     imported = s["imported"] / 2**20
@@ -192,6 +194,7 @@ def analyze_peak_mib(ctx: Context) -> Figure:
 
 
 def summary_peak_mib(ctx: Context) -> Figure:
+    """The launcher's peak RSS over the soak run (MiB), against its RSS at step N/5."""
     s = soak(ctx)
     peak, early = s["launcher_peak"] / 2**20, s["launcher_early"] / 2**20
     return Figure(
@@ -205,6 +208,8 @@ def summary_peak_mib(ctx: Context) -> Figure:
 
 
 def soak_rss_kib_per_kstep(ctx: Context) -> Figure:
+    """The worst role's RSS growth from step N/5 to N (KiB per 1,000 steps); the note gives
+    every role's."""
     g = soak(ctx)["growth"]
     worst = max(g, key=g.get)
     note = ", ".join(f"{r} {v:.1f}" for r, v in sorted(g.items()))
