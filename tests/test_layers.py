@@ -36,6 +36,9 @@ BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 MODEL_ORDER = (
     "errors",
     "schema",
+    "message_base",
+    "realtime_messages",
+    "live_commands",
     "messages",
     "attack_reach",
     "attack_deception",

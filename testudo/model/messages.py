@@ -1,15 +1,16 @@
 """Every message on the wire and in MCAP, each with one typed definition (a msgspec Struct).
 
-Encoding (:func:`encode`), decoding with validation (:func:`decode`) and each channel's JSON
-schema (:func:`json_schema`) all come from the classes below; nothing else in testudo writes
-or parses a message by hand. msgspec was picked for speed: it decodes and validates a packet
-faster than the standard library's json.loads only parses it, and encodes faster than
+Here: the control loop's messages, the wire's batches, the run's own record and each channel's
+JSON schema (:func:`json_schema`). The base class and the codec (:func:`encode`, :func:`decode`
+with validation) are testudo/model/message_base.py, the real-time fates and step timings
+testudo/model/realtime_messages.py, the live commands testudo/model/live_commands.py; this
+module re-exports all of them, so every message is imported from here. Nothing else in testudo
+writes or parses a message by hand. msgspec was picked for speed: it decodes and validates a
+packet faster than the standard library's json.loads only parses it, and encodes faster than
 json.dumps (the figures: docs/performance.md, "Figures behind choices in the code").
 
-Numbers. Floats are written as the shortest text that reads back to the same float64, so a
-packet decoded by a receiver holds bit for bit the estimate its sender computed. RFC 8259 JSON
-has no NaN or infinity: they are written as ``null``, and a :data:`Num` field reads ``null``
-back as None, which :func:`vector` turns into NaN (a diverged state stays NaN in the record).
+Numbers. Floats are written as the shortest text that reads back to the same float64; a
+number that is not finite is written as ``null`` and read back as NaN (message_base.py).
 
 Field order matters in one place: every message that has a step puts it first, so a recorder
 can spot the last step's messages by the prefix ``{"step":K,`` without decoding them.
@@ -17,25 +18,39 @@ can spot the last step's messages by the prefix ``{"step":K,`` without decoding 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any, Literal
 
 import msgspec
-import numpy as np
 
-from testudo.model.errors import InvalidMessageError, MalformedMessageError
-
-Num = float | None  # a number; None (JSON null) stands for NaN or infinity (RFC 8259)
-
-
-class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
-    """Base of every message: immutable, unknown fields refused, defaults left out."""
-
-
-def vector(values: Sequence[Num]) -> np.ndarray:
-    """A float array of a message's numbers, null read back as NaN."""
-    return np.array(values, dtype=float)
-
+from testudo.model.live_commands import Applied as Applied
+from testudo.model.live_commands import AttackCommand as AttackCommand
+from testudo.model.live_commands import ClockCommand as ClockCommand
+from testudo.model.live_commands import Cut as Cut
+from testudo.model.live_commands import Enable as Enable
+from testudo.model.live_commands import HostCommand as HostCommand
+from testudo.model.live_commands import LinkRate as LinkRate
+from testudo.model.live_commands import Mode as Mode
+from testudo.model.live_commands import Pace as Pace
+from testudo.model.live_commands import Pause as Pause
+from testudo.model.live_commands import Resume as Resume
+from testudo.model.live_commands import SetAttack as SetAttack
+from testudo.model.live_commands import SetMode as SetMode
+from testudo.model.live_commands import Stall as Stall
+from testudo.model.live_commands import StepOnce as StepOnce
+from testudo.model.live_commands import StopAll as StopAll
+from testudo.model.live_commands import SwitchModel as SwitchModel
+from testudo.model.live_commands import TuneModel as TuneModel
+from testudo.model.message_base import Message as Message
+from testudo.model.message_base import Num as Num
+from testudo.model.message_base import decode as decode
+from testudo.model.message_base import encode as encode
+from testudo.model.message_base import json_text as json_text
+from testudo.model.message_base import vector as vector
+from testudo.model.realtime_messages import AgentStep as AgentStep
+from testudo.model.realtime_messages import AttackerSight as AttackerSight
+from testudo.model.realtime_messages import ClockName as ClockName
+from testudo.model.realtime_messages import Fate as Fate
+from testudo.model.realtime_messages import PacketFate as PacketFate
 
 # --- the control loop (eq. (9)'s data) ---------------------------------------------------------
 
@@ -240,20 +255,6 @@ class ProxyStep(Message):
     clipped: dict[str, list[list[int]]] = {}
 
 
-class AttackerSight(Message):
-    """Real time: what the plug-in attackers saw when the proxy decided step k
-    (testudo.agents.plugin_sight.RealtimeSight), so that `simulate --fates` shows them the same.
-
-    `senders`: the agents whose packet of step k had crossed the proxy then (the step's first
-    packet and those taken before it); `truth`: per agent, the step of the newest true state
-    the proxy had then (-1: none yet), only when a plug-in sees "truth".
-    """
-
-    step: int
-    senders: list[int]
-    truth: list[int] | None = None
-
-
 class Tick(Message):
     """The clock's permission: agents may run every step up to `step`.
 
@@ -269,177 +270,6 @@ class Tick(Message):
     period_ns: int | None = None
     sent_ns: int | None = None
     boot: str | None = None
-
-
-# --- real time: the fates of packets and the timing of steps (docs/realtime.md) ---------------
-
-Fate = Literal["on_time", "late", "dropped", "held"]
-ClockName = Literal["virtual", "monotonic"]
-
-
-class PacketFate(Message):
-    """The fate of the packet of step k on the edge sender -> receiver, as its receiver saw it.
-
-    Times are nanoseconds on `clock` ("virtual": the in-process model's time, tick k at
-    k * period; "monotonic": the host's time.monotonic_ns()): `sent_ns` when the sender
-    published it, `arrival_ns` when it reached the receiver (None: dropped, or held to the
-    end of the run), `deadline_ns` the receiver's deadline of step k. `fate`: on_time (by the
-    deadline), late (after it), dropped (by an attack), held (by a latency attack, never
-    arrived). `used`: the receiver's step whose inbox it joined (k when on time; with
-    late = "use" a later step; None: never used).
-
-    The hops of a process run (None in older and virtual records): `proxy_in_ns` when the
-    proxy took it in, `proxy_out_ns` when the proxy put it on, `hold_ns` how long the attack
-    held it in between (a latency draw, an [[attack.delay]]'s periods), so that
-    arrival - sent = (proxy_in - sent) + (proxy_out - proxy_in - hold) + hold
-    + (arrival - proxy_out). One host's processes read one CLOCK_MONOTONIC; across hosts
-    only proxy_out - proxy_in is an interval of one clock.
-    """
-
-    step: int
-    sender: int
-    receiver: int
-    fate: Fate
-    sent_ns: int
-    deadline_ns: int
-    clock: ClockName
-    arrival_ns: int | None = None
-    used: int | None = None
-    proxy_in_ns: int | None = None
-    proxy_out_ns: int | None = None
-    hold_ns: int | None = None
-
-
-class AgentStep(Message):
-    """Agent i's step k in time: its tick, when its computation began and ended (None: the
-    step was missed, the process frozen), and whether it overran (ended after the next tick,
-    or missed). Nanoseconds on `clock`, as :class:`PacketFate`."""
-
-    step: int
-    agent: int
-    tick_ns: int
-    clock: ClockName
-    begin_ns: int | None = None
-    end_ns: int | None = None
-    missed: bool = False
-    overrun: bool = False
-    cpu_ns: int | None = None  # the CPU time its process used over the step (a process run)
-
-
-# --- live commands -------------------------------------------------------------------------------
-
-Mode = Literal["auto", "force", "off"]
-
-
-class SetMode(Message, tag_field="op", tag="agent"):
-    """Receiver `agent`: attacked as the scenario says (auto), at every step (force), or never."""
-
-    agent: int
-    mode: Mode
-
-
-class SetAttack(Message, tag_field="op", tag="set"):
-    """New Bernoulli parameters: alpha and / or the burst bound d."""
-
-    probability: float | None = None
-    max_burst: int | None = None
-
-
-class StopAll(Message, tag_field="op", tag="stop_all"):
-    """Every attack off (and every receiver back to auto) until Enable."""
-
-
-class Enable(Message, tag_field="op", tag="enable"):
-    """Attacks on again after StopAll."""
-
-
-class SwitchModel(Message, tag_field="op", tag="model"):
-    """A fault model ([[attack.markov]], ...) on or off, for one receiver or (None) all."""
-
-    model: str
-    on: bool
-    target: int | None = None
-
-
-class TuneModel(Message, tag_field="op", tag="tune"):
-    """New parameters of a fault model, checked by the scenario file's rules."""
-
-    model: str
-    values: dict[str, float | str]
-
-
-class Stall(Message, tag_field="op", tag="stall"):
-    """Real time: freeze agent `agent`'s process for `ms` milliseconds, from now."""
-
-    agent: int
-    ms: float
-
-
-AttackCommand = SetMode | SetAttack | StopAll | Enable | SwitchModel | TuneModel | Stall
-
-
-class Cut(Message, tag_field="op", tag="partition"):
-    """`run --hosts`: host `host`'s link down for `ms` milliseconds, from now."""
-
-    host: str
-    ms: float
-
-
-class LinkRate(Message, tag_field="op", tag="link"):
-    """`run --hosts`: host `host`'s uplink and downlink shaped anew (tbf), from now."""
-
-    host: str
-    rate_mbit: float
-    queue_kb: float | None = None  # None: the link's queue as it is
-
-
-HostCommand = Cut | LinkRate  # to the launcher, which owns the hosts' links
-
-
-class Pause(Message, tag_field="op", tag="pause"):
-    """Hold the clock's permission where it is."""
-
-
-class Resume(Message, tag_field="op", tag="resume"):
-    """Let the clock run again."""
-
-
-class StepOnce(Message, tag_field="op", tag="step"):
-    """One more step while paused."""
-
-
-class Pace(Message, tag_field="op", tag="pace"):
-    """Steps per second (0: as fast as lockstep goes)."""
-
-    hz: float
-
-
-ClockCommand = Pause | Resume | StepOnce | Pace
-
-
-class Applied(Message):
-    """A command as its receiver (the proxy or the clock) applied it, at step `step`.
-
-    A command that could not be applied keeps its text in `raw` and the reason in `error`.
-    """
-
-    step: int
-    command: (
-        SetMode
-        | SetAttack
-        | StopAll
-        | Enable
-        | SwitchModel
-        | TuneModel
-        | Stall
-        | Pause
-        | Resume
-        | StepOnce
-        | Pace
-        | None
-    ) = None
-    error: str | None = None
-    raw: str | None = None
 
 
 # --- the run's own record ------------------------------------------------------------------------
@@ -534,33 +364,7 @@ class ScenarioReply(Message):
     attacker_sources: dict[str, str] | None = None  # plug-in attacker ref -> its file's source
 
 
-# --- encoding, decoding, schemas -----------------------------------------------------------------
-
-_ENCODER = msgspec.json.Encoder()
-_DECODERS: dict[Any, msgspec.json.Decoder] = {}
-
-
-def encode(msg: Message) -> bytes:
-    """The JSON bytes of one message."""
-    return _ENCODER.encode(msg)
-
-
-def decode(payload: bytes, kind: Any) -> Any:
-    """Decode and validate `payload` as `kind` (a Message class or a union of them).
-
-    Raises InvalidMessageError naming the field ("Expected `int`, got `str` - at `$.step`"), or
-    MalformedMessageError for bytes that are not JSON (both are testudo.model.errors.MessageError).
-    """
-    dec = _DECODERS.get(kind)
-    if dec is None:
-        dec = _DECODERS[kind] = msgspec.json.Decoder(kind)
-    try:
-        return dec.decode(payload)
-    except msgspec.ValidationError as exc:
-        raise InvalidMessageError(str(exc)) from None
-    except msgspec.DecodeError as exc:
-        raise MalformedMessageError(str(exc)) from None
-
+# --- schemas ------------------------------------------------------------------------------------
 
 _UNION_TITLES = {AttackCommand: "testudo.AttackCommand", ClockCommand: "testudo.ClockCommand",
                  HostCommand: "testudo.HostCommand"}  # fmt: skip
@@ -584,19 +388,3 @@ def json_schema(kind: Any) -> dict[str, Any]:
         return node
 
     return inline(raw)
-
-
-def _plain(obj: Any) -> Any:
-    """numpy scalars and arrays as Python numbers and lists (for json_text)."""
-    if isinstance(obj, np.ndarray | np.generic):
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON")
-
-
-_TEXT_ENCODER = msgspec.json.Encoder(enc_hook=_plain)
-
-
-def json_text(obj: Any) -> str:
-    """Any JSON-like value (a command's --json report) as RFC 8259 text: NaN and infinity
-    become null, as on the wire."""
-    return _TEXT_ENCODER.encode(obj).decode()
