@@ -24,8 +24,9 @@ import dataclasses
 import numpy as np
 
 from testudo.agents import theory
+from testudo.agents.attack_streams import model_units, model_widths
 from testudo.agents.delivery import DelayLine, Links
-from testudo.agents.dos import AttackProcess, effective_attack_rate, model_units, model_widths
+from testudo.agents.dos import AttackProcess, effective_attack_rate
 from testudo.agents.measures import finite_or_none
 from testudo.agents.noise import Stream, stream
 from testudo.agents.robust_design import (

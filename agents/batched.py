@@ -42,11 +42,12 @@ from typing import Literal
 
 import numpy as np
 
+from testudo.agents.attack_streams import attack_chains, model_units, model_widths
 from testudo.agents.batched_draws import Draws as Draws
 from testudo.agents.batched_draws import fast_draws as fast_draws
 from testudo.agents.batched_draws import reference_draws as reference_draws
 from testudo.agents.delivery import DELIVERED, DelayLine, Links, fates
-from testudo.agents.dos import AttackProcess, attack_chains, model_units, model_widths
+from testudo.agents.dos import AttackProcess
 from testudo.agents.measures import consensus_error
 from testudo.agents.noise import sqrt_factor
 from testudo.agents.plugin_batch import BatchedPlugins, batch_ready

@@ -1,5 +1,5 @@
 """The random inputs of the batched engine (agents/batched.py): the reference streams of the
-per-agent loop (agents/noise.py, agents/dos.py) read run by run, or fast draws from one
+per-agent loop (agents/noise.py, agents/attack_streams.py) read run by run, or fast draws from one
 generator per chunk of runs (statistically the same, not the reference's numbers)."""
 
 from __future__ import annotations
@@ -9,7 +9,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from testudo.agents.dos import attack_chains, chain_rng, model_streams, model_units, model_widths
+from testudo.agents.attack_streams import (
+    attack_chains,
+    chain_rng,
+    model_streams,
+    model_units,
+    model_widths,
+)
 from testudo.agents.noise import Stream, noise_rng, stream
 from testudo.model.scenario import Scenario
 

@@ -11,14 +11,15 @@ receiver gets none of the packets addressed to it in that step. On top of that:
 - live commands at step boundaries: force / release / exempt a receiver, change alpha and d,
   stop every attack.
 - plug-in attackers ([[attack.plugin]]): users' classes, asked per step by
-  :class:`AttackModel` (testudo.agents.plugin_attack) and held to their bounds by the burst
-  rule the Bernoulli chains use (testudo.agents.attack_models.burst_bounded).
+  :class:`AttackModel` and held to their bounds by the burst rule the Bernoulli chains use
+  (testudo.agents.attack_models.burst_bounded); their hosting and their live commands are
+  testudo.agents.plugin_attack's.
 
 :class:`AttackProcess` is the logic, vectorised over R runs and fed one uniform per chain and
 step; the batched engine drives it with its pre-drawn uniforms. :class:`AttackModel` is one
-run of it with the reference streams (testudo.agents.noise), for the simulator and the proxy.
-One uniform is drawn per chain and step whatever happens, so live toggles never shift the
-random streams: the same seed gives the same draws with and without a dashboard.
+run of it with the reference streams (testudo.agents.attack_streams), for the simulator and
+the proxy. One uniform is drawn per chain and step whatever happens, so live toggles never
+shift the random streams: the same seed gives the same draws with and without a dashboard.
 """
 
 from __future__ import annotations
@@ -29,11 +30,17 @@ from collections.abc import Mapping
 import numpy as np
 
 from testudo.agents.attack_models import DelayDraw, burst_bounded, process_of
+from testudo.agents.attack_streams import (
+    attack_chains,
+    chain_rng,
+    model_streams,
+    model_units,
+    model_widths,
+)
 from testudo.agents.deception import Deceiver, DeceptionStep
 from testudo.agents.delivery import Links
-from testudo.agents.noise import Stream, attack_rng, link_rng, model_rng
 from testudo.agents.plugin_attack import PluginHost, inject_step
-from testudo.model.attack_config import BudgetDoS, DelayModel, FaultModel, MarkovLoss, retune
+from testudo.model.attack_config import DelayModel, FaultModel, retune
 from testudo.model.attack_schedule import schedule_name
 from testudo.model.errors import CommandError
 from testudo.model.messages import (
@@ -50,8 +57,6 @@ from testudo.model.messages import (
 )
 from testudo.model.scenario import Scenario
 
-_TAGS = {MarkovLoss: Stream.MARKOV, BudgetDoS: Stream.BUDGET, DelayModel: Stream.DELAY}
-
 
 def effective_attack_rate(alpha: float, d: int) -> float:
     """Stationary share of attacked steps of Bernoulli(alpha) with runs capped at d.
@@ -61,44 +66,6 @@ def effective_attack_rate(alpha: float, d: int) -> float:
     """
     powers = [alpha**r for r in range(d + 1)]
     return sum(powers[1:]) / sum(powers)
-
-
-def attack_chains(scenario: Scenario) -> tuple:
-    """The attack chains in order: followers 1..N (scope "receiver") or the directed edges
-    (sender, receiver) in :class:`Links` order (scope "link")."""
-    if scenario.attack.scope == "receiver":
-        return tuple(a.id for a in scenario.agents[1:])
-    return Links.of(scenario).pairs
-
-
-def chain_rng(scenario: Scenario, run: int, chain) -> np.random.Generator:
-    """The reference stream of one attack chain (a receiver id or a (sender, receiver) pair)."""
-    seed = scenario.run.seed
-    return attack_rng(seed, run, chain) if isinstance(chain, int) else link_rng(seed, run, *chain)
-
-
-def model_units(scenario: Scenario, cfg: FaultModel) -> tuple:
-    """The units of a fault model: its receivers or links; a delay model's are always edges
-    (in :class:`Links` order)."""
-    if not isinstance(cfg, DelayModel) or cfg.reach.scope == "link":
-        return cfg.reach.units
-    return tuple(p for p in Links.of(scenario).pairs if p[1] in cfg.reach.targets)
-
-
-def model_streams(scenario: Scenario, run: int) -> list[list[np.random.Generator]]:
-    """The reference streams of every fault model (scenario.attack.models order), per unit."""
-    out, index = [], dict.fromkeys(_TAGS, 0)
-    for cfg in scenario.attack.models:
-        kind = type(cfg)
-        out.append([model_rng(_TAGS[kind], scenario.run.seed, run, index[kind], u)
-                    for u in model_units(scenario, cfg)])  # fmt: skip
-        index[kind] += 1
-    return out
-
-
-def model_widths(scenario: Scenario) -> list[int]:
-    """Uniforms per unit and step of every fault model."""
-    return [process_of(cfg, 1, 1).width for cfg in scenario.attack.models]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -411,58 +378,19 @@ class AttackModel(AttackProcess):
 
     def apply(self, command: AttackCommand) -> AttackCommand:
         """Apply one live command (a deception attack's or a plug-in's switch or retune
-        included)."""
-        if (
-            isinstance(command, SwitchModel | TuneModel)
-            and self.plugins is not None
-            and command.model in self.plugins.names
-        ):
-            return self._plugin_command(command)
-        if (
-            isinstance(command, SwitchModel | TuneModel)
-            and self.deceiver is not None
-            and command.model in self.deceiver.names
-        ):
-            target = command.target if isinstance(command, SwitchModel) else None
-            if target is not None and target not in self.followers:
-                raise CommandError(f"target: {target!r} is not a follower id")
-            return self.deceiver.command(command)
+        included: PluginHost.command, Deceiver.command)."""
+        if isinstance(command, SwitchModel | TuneModel):
+            owner: PluginHost | Deceiver | None = None
+            if self.plugins is not None and command.model in self.plugins.names:
+                owner = self.plugins
+            elif self.deceiver is not None and command.model in self.deceiver.names:
+                owner = self.deceiver
+            if owner is not None:
+                target = command.target if isinstance(command, SwitchModel) else None
+                if target is not None and target not in self.followers:
+                    raise CommandError(f"target: {target!r} is not a follower id")
+                return owner.command(command)
         return super().apply(command)
-
-    def _plugin_command(self, command: SwitchModel | TuneModel) -> AttackCommand:
-        """A plug-in on or off (all its units, or one receiver's), or its params set live:
-        each becomes the attribute of that name, which the instance must already have."""
-        assert self.plugins is not None
-        if isinstance(command, SwitchModel):
-            if command.target is not None and command.target not in self.followers:
-                raise CommandError(f"target: {command.target!r} is not a follower id")
-            if not self.plugins.switch(command.model, command.target, command.on):
-                raise CommandError(
-                    f"target: model {command.model} does not reach agent {command.target}"
-                )
-            return command
-        hosted = self.plugins.hosted[self.plugins.names.index(command.model)]
-        params = dict(hosted.cfg.spec.params)
-        for k in command.values:
-            if k not in params or not hasattr(hosted.attacker, k):
-                known = ", ".join(p for p in params if hasattr(hosted.attacker, p)) or "none"
-                raise CommandError(f"{k}: not a live parameter of {command.model} ({known})")
-        new = {}
-        for k, v in command.values.items():  # all checked before any is set
-            was = params[k]
-            if isinstance(was, int) and not isinstance(was, bool):
-                if not (isinstance(v, int | float) and float(v).is_integer()):
-                    raise CommandError(f"{k}: {v!r} is not a whole number")
-                new[k] = int(v)
-            elif isinstance(was, float):
-                if not isinstance(v, int | float):
-                    raise CommandError(f"{k}: {v!r} is not a number")
-                new[k] = float(v)
-            else:
-                new[k] = v
-        for k, v in new.items():
-            setattr(hosted.attacker, k, v)
-        return command
 
     def decide(
         self,

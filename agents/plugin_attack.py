@@ -36,7 +36,8 @@ from testudo.model.attacker import (
     build_attacker,
     checked_decide,
 )
-from testudo.model.messages import Deceived, Packet
+from testudo.model.errors import CommandError
+from testudo.model.messages import Deceived, Packet, SwitchModel, TuneModel
 from testudo.model.scenario import Scenario
 
 
@@ -192,6 +193,52 @@ class PluginHost:
             return False
         h.switch[hit] = on
         return True
+
+    def command(self, command: SwitchModel | TuneModel) -> SwitchModel | TuneModel:
+        """A live command to plug-in `command.model`: on or off (all its units, or one
+        receiver's, a follower id the caller has checked), or its params set live, each
+        becoming the attribute of that name, which the instance must already have.
+
+        Args:
+            command: the switch or the retune.
+
+        Raises:
+            CommandError: a target the plug-in does not reach, or a value that is not a live
+                parameter or not of its parameter's type (then none is set).
+        """
+        if isinstance(command, SwitchModel):
+            if not self.switch(command.model, command.target, command.on):
+                raise CommandError(
+                    f"target: model {command.model} does not reach agent {command.target}"
+                )
+            return command
+        hosted = self.hosted[self.names.index(command.model)]
+        for k, v in _live_values(hosted, command).items():
+            setattr(hosted.attacker, k, v)
+        return command
+
+
+def _live_values(hosted: _Hosted, command: TuneModel) -> dict[str, object]:
+    """A retune's values, each checked against the plug-in's params and cast to its type."""
+    params = dict(hosted.cfg.spec.params)
+    for k in command.values:
+        if k not in params or not hasattr(hosted.attacker, k):
+            known = ", ".join(p for p in params if hasattr(hosted.attacker, p)) or "none"
+            raise CommandError(f"{k}: not a live parameter of {command.model} ({known})")
+    new: dict[str, object] = {}
+    for k, v in command.values.items():  # all checked before any is set
+        was = params[k]
+        if isinstance(was, int) and not isinstance(was, bool):
+            if not (isinstance(v, int | float) and float(v).is_integer()):
+                raise CommandError(f"{k}: {v!r} is not a whole number")
+            new[k] = int(v)
+        elif isinstance(was, float):
+            if not isinstance(v, int | float):
+                raise CommandError(f"{k}: {v!r} is not a number")
+            new[k] = float(v)
+        else:
+            new[k] = v
+    return new
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

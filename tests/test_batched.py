@@ -11,8 +11,8 @@ import itertools
 import numpy as np
 import pytest
 
+from testudo.agents.attack_streams import attack_chains
 from testudo.agents.batched import Draws, fast_draws, reference_draws, simulate_batch
-from testudo.agents.dos import attack_chains
 from testudo.agents.measures import consensus_error, offsets_of
 from testudo.agents.noise import attack_rng, link_rng, noise_rng
 from testudo.agents.simulate import run_once
