@@ -25,12 +25,13 @@ carry the rounding of |x_0(k)| (agents/precision.py). The consensus error is the
 The covariance recursion of (6) is the same for every agent and run (same P0, same update
 schedule), so P(k|k-1), K(k) and P(k|k) are computed once per step, not per run.
 
-Random numbers come from a :class:`Draws` (agents/batched_draws.py). :func:`reference_draws`
-reads the very streams the per-agent reference uses (testudo.agents.noise: one generator per
-(seed, run, agent), l normals for v(k) then n for w(k) per step; one uniform per attack chain
-and step), so that by default run r of the engine equals
-``agents.simulate.run_once(scenario, run=r)`` to rounding. :func:`fast_draws` uses one
-generator per chunk of runs instead: statistically the same, not the reference's numbers.
+The engine returns a :class:`BatchResult` (agents/batched_result.py). Random numbers come
+from a :class:`Draws` (agents/batched_draws.py). :func:`reference_draws` reads the very
+streams the per-agent reference uses (testudo.agents.noise: one generator per (seed, run,
+agent), l normals for v(k) then n for w(k) per step; one uniform per attack chain and step),
+so that by default run r of the engine equals ``agents.simulate.run_once(scenario, run=r)``
+to rounding. :func:`fast_draws` uses one generator per chunk of runs instead: statistically
+the same, not the reference's numbers.
 """
 
 from __future__ import annotations
@@ -46,12 +47,14 @@ from testudo.agents.attack_streams import attack_chains, model_units, model_widt
 from testudo.agents.batched_draws import Draws as Draws
 from testudo.agents.batched_draws import fast_draws as fast_draws
 from testudo.agents.batched_draws import reference_draws as reference_draws
+from testudo.agents.batched_result import BatchResult as BatchResult
+from testudo.agents.batched_result import Frame as Frame
 from testudo.agents.delivery import DELIVERED, DelayLine, Links, fates
 from testudo.agents.dos import AttackProcess
 from testudo.agents.measures import consensus_error
 from testudo.agents.noise import sqrt_factor
 from testudo.agents.plugin_batch import BatchedPlugins, batch_ready
-from testudo.agents.trajectory import Trajectory, freeze_arrays
+from testudo.agents.trajectory import Trajectory
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.errors import ScenarioError
 from testudo.model.scenario import Scenario
@@ -74,7 +77,6 @@ def batchable(scenario: Scenario) -> bool:
 _CHUNK_BYTES = 64 * 2**20
 
 Progress = Callable[[int, int], None]  # (agent-steps done, agent-steps total)
-Frame = Literal["absolute", "leader"]
 FRAMES: tuple[str, ...] = ("absolute", "leader")
 
 
@@ -91,69 +93,6 @@ def chunk_runs(scenario: Scenario) -> int:
                     zip(scenario.attack.models, model_widths(scenario), strict=True))  # fmt: skip
     per_run = T * (n_agents * (dyn.l + dyn.n) + len(attack_chains(scenario)) + per_model) * 8
     return max(1, _CHUNK_BYTES // per_run)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class BatchResult:
-    """R runs of one scenario (arrays read-only).
-
-    Attributes:
-        ms: [run, step] mean over followers of ||z_i(k) - z_0(k) - f_i||^2 (Definition 1).
-        attack_share: [run] share of (step, follower) pairs attacked.
-        dropped: [run, step] number of directed edges whose packet was lost.
-        trajectory: the runs' states (testudo.agents.trajectory.Trajectory with a leading run
-            axis: x, z, x_hat, u [run, step, agent, component], attacked [run, step, agent]),
-            only with ``trajectories=True``, else None.
-        frame: "absolute" or "leader" (then x, z, x_hat are relative to z_0 and u to u_0).
-    """
-
-    ms: np.ndarray
-    attack_share: np.ndarray
-    dropped: np.ndarray
-    trajectory: Trajectory | None = None
-    frame: Frame = "absolute"
-
-    def __post_init__(self) -> None:
-        freeze_arrays(self)
-
-    @property
-    def x(self) -> np.ndarray | None:
-        """trajectory.x, or None without trajectories."""
-        return None if self.trajectory is None else self.trajectory.x
-
-    @property
-    def z(self) -> np.ndarray | None:
-        """trajectory.z, or None without trajectories."""
-        return None if self.trajectory is None else self.trajectory.z
-
-    @property
-    def x_hat(self) -> np.ndarray | None:
-        """trajectory.x_hat, or None without trajectories."""
-        return None if self.trajectory is None else self.trajectory.x_hat
-
-    @property
-    def u(self) -> np.ndarray | None:
-        """trajectory.u, or None without trajectories."""
-        return None if self.trajectory is None else self.trajectory.u
-
-    @property
-    def attacked(self) -> np.ndarray | None:
-        """trajectory.attacked, or None without trajectories."""
-        return None if self.trajectory is None else self.trajectory.attacked
-
-
-def _joined(parts: list[BatchResult]) -> BatchResult:
-    """The chunks' results as one, their runs in order."""
-    ms, share, dropped = (np.concatenate([getattr(p, k) for p in parts])
-                          for k in ("ms", "attack_share", "dropped"))  # fmt: skip
-    trajectory = None
-    if parts[0].trajectory is not None:
-        keys = ("x", "z", "x_hat", "u", "attacked")
-        trajectory = Trajectory(
-            **{k: np.concatenate([getattr(p.trajectory, k) for p in parts]) for k in keys},
-            dropped=dropped,
-        )
-    return BatchResult(ms, share, dropped, trajectory, frame=parts[0].frame)
 
 
 def simulate_batch(
@@ -226,7 +165,7 @@ def simulate_batch(
                                 first=first_run + lo))  # fmt: skip
     if len(parts) == 1:
         return parts[0]
-    return _joined(parts)
+    return BatchResult.joined(parts)
 
 
 class _Engine:

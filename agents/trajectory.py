@@ -1,9 +1,9 @@
 """The closed loop's states over a run: the one trajectory type of every driver.
 
 The in-process loop (testudo.agents.simulate.run_once and the real-time loop), the batched
-engine (testudo.agents.batched.BatchResult.trajectory, with a leading run axis) and a recorded
-run read back (testudo.analysis.reader.RunData, which extends it with the record's own
-arrays) all hand their states over as a :class:`Trajectory`. Its arrays are read-only views:
+engine (testudo.agents.batched_result.BatchResult.trajectory, with a leading run axis) and a
+recorded run read back (testudo.analysis.reader.RunData, which extends it with the record's
+own arrays) all hand their states over as a :class:`Trajectory`. Its arrays are read-only views:
 a result cannot be changed behind the back of whoever computed it.
 """
 
