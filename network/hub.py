@@ -21,6 +21,7 @@ from testudo.network.proxy import STEP_TIMEOUT_S, Proxy
 from testudo.network.proxy_factory import build_proxy
 from testudo.network.role import Lifetime, declare_alive, serve_scenario
 from testudo.network.session import Endpoints, open_session
+from testudo.network.tls import TestCA, tls_listen_config
 
 POLL_S = 0.2  # how often the hub looks at its lifetime
 
@@ -74,7 +75,7 @@ def hub_endpoints(
         extra += security.client_config_from_env()  # its own login on the hub
     if tls is not None:
         cert, key = tls
-        extra += security.tls_listen_config(security.TestCA(Path(), key, cert))
+        extra += tls_listen_config(TestCA(Path(), key, cert))
     return dataclasses.replace(ep, config=extra + ep.config)
 
 

@@ -28,20 +28,16 @@ Secrets never appear on a command line (``ps`` shows it): the router gets a dict
 each child the path of its own credentials file (mode 0600) in the environment variable
 CREDENTIALS_ENV, read back by :func:`client_config_from_env`.
 
-TLS across machines: :func:`make_test_ca` makes a self-signed CA and a server certificate
-(with the ``openssl`` command; the ``cryptography`` package is not installed here);
-:func:`tls_listen_config` and :func:`tls_connect_config` are the matching config fragments.
+TLS across machines, the certificates and their config fragments, is network/tls.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import ipaddress
 import json
 import os
 import re
 import secrets
-import subprocess
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -208,39 +204,82 @@ def client_config_from_env(environ: Mapping[str, str] | None = None) -> Fragment
 # --- access control ---------------------------------------------------------------------------
 
 
-def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], list[str]]]:
-    """(what, messages, flows, key expressions) the router allows `role`."""
-    everything = [names.name(run_id, "**")]
-    scenario = [names.scenario_key(run_id)]
-    alive_all = [names.alive(run_id, "**")]
-    m = _AGENT.match(role)
+Grant = tuple[str, list[str], list[str], list[str]]  # (what, messages, flows, key expressions)
+
+
+def _grants(run_id: str, role: str) -> list[Grant]:
+    """(what, messages, flows, key expressions) the router allows `role`: its liveliness
+    token and the scenario query for every role, then what it publishes and subscribes to and
+    the run's tokens it watches (:func:`_role_keys`), then, for the launcher, the scenario it
+    serves."""
+    g = _session_grants(run_id, role)
+    keys = _role_keys(run_id, role)
+    if keys is None:
+        return g
+    publish, subscribe = keys
+    if publish:
+        g += _publish(run_id, publish)
+    g += _subscribe(subscribe) + _watch(run_id)
+    if role == "launcher":
+        scenario = [names.scenario_key(run_id)]
+        g.append(("serve", ["declare_queryable", "reply"], ["ingress"], scenario))
+        g.append(("serve-query", ["query"], ["egress"], scenario))
+    return g
+
+
+def _session_grants(run_id: str, role: str) -> list[Grant]:
+    """Every role's: its own liveliness tokens, and fetching the scenario."""
     ids = role_ids(role)
-    mine = [names.alive(run_id, f"agent/{i}") for i in ids] if m else [names.alive(run_id, role)]
+    if _AGENT.match(role):
+        mine = [names.alive(run_id, f"agent/{i}") for i in ids]
+    else:
+        mine = [names.alive(run_id, role)]
     if role == "recorder":  # and its word that the record holds the last step
         mine.append(names.alive(run_id, names.RECORD_COMPLETE))
-    g = [
+    scenario = [names.scenario_key(run_id)]
+    return [
         ("token", ["liveliness_token"], ["ingress"], mine),
         # Fetching the scenario: a query out, replies back; also a subscription to it.
         ("scenario-query", ["query"], ["ingress"], scenario),
         ("scenario-reply", ["reply"], ["egress"], scenario),
     ]
 
-    def publish(keys: list[str]) -> None:
-        g.append(("publish", ["put"], ["ingress"], keys))
-        # The router tells a publisher of the run's subscribers (matching, write filtering);
-        # a subscription may be wider than the keys (recorder: run/**), hence everything.
-        g.append(("publish-interest", ["declare_subscriber"], ["egress"], everything))
 
-    def subscribe(keys: list[str]) -> None:
-        g.append(("subscribe", ["declare_subscriber"], ["ingress"], keys))
-        g.append(("receive", ["put"], ["egress"], keys))
+def _publish(run_id: str, keys: list[str]) -> list[Grant]:
+    # The router tells a publisher of the run's subscribers (matching, write filtering);
+    # a subscription may be wider than the keys (recorder: run/**), hence everything.
+    return [
+        ("publish", ["put"], ["ingress"], keys),
+        ("publish-interest", ["declare_subscriber"], ["egress"], [names.name(run_id, "**")]),
+    ]
 
-    def watch(keys: list[str] = alive_all) -> None:
-        msgs = ["declare_liveliness_subscriber", "liveliness_query"]
-        g.append(("watch", msgs, ["ingress"], keys))
-        g.append(("watch-tokens", ["liveliness_token", "reply"], ["egress"], keys))
 
-    if m:
+def _subscribe(keys: list[str]) -> list[Grant]:
+    return [
+        ("subscribe", ["declare_subscriber"], ["ingress"], keys),
+        ("receive", ["put"], ["egress"], keys),
+    ]
+
+
+def _watch(run_id: str) -> list[Grant]:
+    """The run's liveliness tokens, watched: every role with keys of its own does (an agent:
+    a restarted proxy or hub, resend, network/reconnect.py; the proxy: a dead agent is not
+    waited for, the hub's return)."""
+    keys = [names.alive(run_id, "**")]
+    msgs = ["declare_liveliness_subscriber", "liveliness_query"]
+    return [
+        ("watch", msgs, ["ingress"], keys),
+        ("watch-tokens", ["liveliness_token", "reply"], ["egress"], keys),
+    ]
+
+
+def _role_keys(run_id: str, role: str) -> tuple[list[str], list[str]] | None:
+    """(the keys `role` publishes on, those it subscribes to); None for a role with neither
+    (a host router, granted its agents' keys by access_control)."""
+    everything = [names.name(run_id, "**")]
+    scenario = [names.scenario_key(run_id)]
+    ids = role_ids(role)
+    if _AGENT.match(role):
         process = names.process_name(ids)  # canonical: as the agent host names itself
         # real time: each hosted agent's fates, step timings and applied Stall commands
         timing = [
@@ -252,46 +291,36 @@ def _grants(run_id: str, role: str) -> list[tuple[str, list[str], list[str], lis
                 names.applied(run_id, f"agent/{i}"),
             )
         ]
-        publish([names.packets(run_id, process), names.states(run_id, process), *timing])
-        subscribe(
+        return (
+            [names.packets(run_id, process), names.states(run_id, process), *timing],
             [
                 names.inboxes(run_id, process),
                 names.clock_tick(run_id),
                 names.attack_control(run_id),
                 *scenario,
-            ]
+            ],
         )
-        watch()  # a restarted proxy or hub: resend (network/reconnect.py)
-    elif role == "proxy":
-        publish([names.inboxes(run_id, "*"), names.name(run_id, "proxy", "**")])
-        subscribe(
+    if role == "proxy":
+        return (
+            [names.inboxes(run_id, "*"), names.name(run_id, "proxy", "**")],
             [
                 names.packets(run_id, "*"),
                 names.states(run_id, "*"),  # a plug-in attacker that sees "truth" (real time)
                 names.attack_control(run_id),
                 names.clock_tick(run_id),
                 *scenario,
-            ]
+            ],
         )
-        watch()  # a dead agent is not waited for; the hub's return: resend
-    elif role == "clock":
-        publish([names.name(run_id, "clock", "**")])
-        subscribe([names.clock_control(run_id), names.proxy_step(run_id), *scenario])
-        watch()
-    elif role in ("dashboard", "cli"):
-        publish([names.name(run_id, "control", "**")])
-        subscribe(everything)
-        watch()
-    elif role == "recorder":
-        subscribe(everything)
-        watch()
-    elif role == "launcher":
-        publish([names.events(run_id)])
-        subscribe(everything)
-        watch()
-        g.append(("serve", ["declare_queryable", "reply"], ["ingress"], scenario))
-        g.append(("serve-query", ["query"], ["egress"], scenario))
-    return g
+    return {
+        "clock": (
+            [names.name(run_id, "clock", "**")],
+            [names.clock_control(run_id), names.proxy_step(run_id), *scenario],
+        ),
+        "dashboard": ([names.name(run_id, "control", "**")], everything),
+        "cli": ([names.name(run_id, "control", "**")], everything),
+        "recorder": ([], everything),
+        "launcher": ([names.events(run_id)], everything),
+    }.get(role)
 
 
 def access_control(
@@ -409,107 +438,3 @@ def refused_logins(log_text: str) -> list[str]:
     "Expected extension" (a client without credentials), one entry per attempt."""
     text = re.sub(r"\x1b\[[0-9;]*m", "", log_text)
     return [m["why"] for m in _REFUSED.finditer(text)]
-
-
-# --- TLS --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class TestCA:
-    """A self-signed CA and a server certificate for localhost / 127.0.0.1 (and `hosts`)."""
-
-    __test__ = False  # not a pytest test class, despite the name
-
-    ca_certificate: Path
-    server_key: Path
-    server_certificate: Path
-
-
-def _openssl(*args: str, cwd: Path) -> None:
-    try:
-        subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, text=True)
-    except FileNotFoundError:
-        raise EndpointError("TLS: the openssl command is not installed") from None
-    except subprocess.CalledProcessError as exc:
-        err = exc.stderr.strip().splitlines()[-1:] or ["?"]
-        raise EndpointError(f"TLS: openssl {args[0]} failed: {err[0]}") from None
-
-
-def _is_ip(host: str) -> bool:
-    try:
-        ipaddress.ip_address(host)
-    except ValueError:
-        return False
-    return True
-
-
-def make_test_ca(directory: str | Path, *, hosts: Iterable[str] = (), days: int = 30) -> TestCA:
-    """Create ca.pem, server.key and server.pem in `directory` (P-256 keys, files 0600 keys).
-
-    The server certificate names localhost and 127.0.0.1, plus `hosts` (DNS names or IPv4
-    addresses) for a router reached across machines.
-    """
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
-    _openssl(
-        "req",
-        "-x509",
-        *ec,
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-        "-days",
-        str(days),
-        "-subj",
-        "/CN=testudo test CA",
-        "-addext",
-        "basicConstraints=critical,CA:TRUE",
-        "-addext",
-        "keyUsage=critical,keyCertSign,cRLSign",
-        cwd=d,
-    )
-    csr = ("-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost")
-    _openssl("req", *ec, *csr, cwd=d)
-    alt = ["DNS:localhost", "IP:127.0.0.1"]
-    for h in hosts:
-        alt.append(f"IP:{h}" if _is_ip(h) else f"DNS:{h}")
-    (d / "server.ext").write_text(
-        f"subjectAltName={','.join(alt)}\nbasicConstraints=CA:FALSE\n"
-        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n"
-    )
-    _openssl(
-        "x509",
-        "-req",
-        "-in",
-        "server.csr",
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-out",
-        "server.pem",
-        "-days",
-        str(days),
-        "-extfile",
-        "server.ext",
-        cwd=d,
-    )
-    for key in ("ca.key", "server.key"):
-        os.chmod(d / key, 0o600)
-    return TestCA(d / "ca.pem", d / "server.key", d / "server.pem")
-
-
-def tls_listen_config(ca: TestCA) -> Fragment:
-    """Config fragment for a router listening on a `tls/HOST:PORT` endpoint."""
-    return (
-        ("transport/link/tls/listen_private_key", json.dumps(str(ca.server_key))),
-        ("transport/link/tls/listen_certificate", json.dumps(str(ca.server_certificate))),
-    )
-
-
-def tls_connect_config(ca_certificate: str | Path) -> Fragment:
-    """Config fragment for a client that trusts only `ca_certificate` on `tls/...` endpoints."""
-    return (("transport/link/tls/root_ca_certificate", json.dumps(str(ca_certificate))),)

@@ -24,8 +24,8 @@ from test_runtime import (
 )
 
 from testudo.model.scenario import load_scenario
-from testudo.network import security
 from testudo.network.session import free_port
+from testudo.network.tls import make_test_ca
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 
@@ -41,7 +41,7 @@ def test_external_agent_joins_through_an_extra_listen_endpoint_with_its_credenti
     endpoint = f"{scheme}/127.0.0.2:{port}"
     hub_tls, agent_tls = [], []
     if scheme == "tls":  # the README's multi-host recipe, with a CA made here
-        ca = security.make_test_ca(tmp_path / "ca", hosts=["127.0.0.2"])
+        ca = make_test_ca(tmp_path / "ca", hosts=["127.0.0.2"])
         hub_tls = ["--tls-cert", str(ca.server_certificate), "--tls-key", str(ca.server_key)]
         agent_tls = ["--tls-ca", str(ca.ca_certificate)]
     run_id = f"farhost{scheme}"

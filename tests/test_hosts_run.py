@@ -30,6 +30,7 @@ from testudo.model.hosts_config import Host
 from testudo.model.scenario import load_scenario
 from testudo.network import hosts, netns, security
 from testudo.network.session import Endpoints, free_port, open_session
+from testudo.network.tls import make_test_ca
 
 WEDGE = ROOT / "scenarios" / "formation-wedge.toml"
 STEPS, SEED = 40, 5
@@ -79,7 +80,7 @@ def test_three_hosts_in_lockstep_equal_simulate(tmp_path, partition, tls):
     extra, flags = "", []
     if tls:  # the hub listens on the test subnet on tls/ only: the wings' routers must use it
         first = hosts.plan("x", (), hosts.DEFAULT_SUBNET).address(0)
-        ca = security.make_test_ca(tmp_path / "ca", hosts=[first])
+        ca = make_test_ca(tmp_path / "ca", hosts=[first])
         flags = ["--tls-cert", str(ca.server_certificate), "--tls-key", str(ca.server_key),
                  "--tls-ca", str(ca.ca_certificate)]  # fmt: skip
     if partition:

@@ -32,6 +32,7 @@ from testudo.network import security
 from testudo.network.agent_host import AgentHost
 from testudo.network.role import Lifetime, fetch_scenario, open_client
 from testudo.network.session import Endpoints, free_port, open_session, reliable_publisher
+from testudo.network.tls import make_test_ca, tls_connect_config, tls_listen_config
 
 pytestmark = pytest.mark.zenoh
 
@@ -361,18 +362,16 @@ def test_runtime_flows_pass_the_acl(router: tuple[Router, str], sessions: Sessio
 
 
 def test_tls_router_admits_only_clients_that_trust_its_ca(tmp_path: Path) -> None:
-    ca = security.make_test_ca(tmp_path / "tls")
-    other = security.make_test_ca(tmp_path / "other")
+    ca = make_test_ca(tmp_path / "tls")
+    other = make_test_ca(tmp_path / "other")
     creds = security.make_credentials(tmp_path / "run", ["agent-1", "proxy"])
     endpoint = f"tls/127.0.0.1:{free_port()}"
-    router = Router(
-        tmp_path, endpoint, security.tls_listen_config(ca) + security.router_config(creds, RUN)
-    )
+    router = Router(tmp_path, endpoint, tls_listen_config(ca) + security.router_config(creds, RUN))
     opened: list[zenoh.Session] = []
     try:
 
         def client(role: str, ca_file: Path | None) -> zenoh.Session:
-            tls = security.tls_connect_config(ca_file) if ca_file else ()
+            tls = tls_connect_config(ca_file) if ca_file else ()
             ep = Endpoints(connect=(endpoint,), config=tls + creds.client_config(role))
             opened.append(open_session(ep))
             return opened[-1]
@@ -394,7 +393,7 @@ def test_tls_router_admits_only_clients_that_trust_its_ca(tmp_path: Path) -> Non
 
 
 def test_make_test_ca_names_extra_hosts(tmp_path: Path) -> None:
-    ca = security.make_test_ca(tmp_path, hosts=["10.1.2.3", "lab-pc"])
+    ca = make_test_ca(tmp_path, hosts=["10.1.2.3", "lab-pc"])
     out = subprocess.run(
         ["openssl", "x509", "-in", str(ca.server_certificate), "-noout", "-ext", "subjectAltName"],
         capture_output=True,

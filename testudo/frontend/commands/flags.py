@@ -30,6 +30,7 @@ from testudo.network.role import (
     take_priority,
 )
 from testudo.network.session import Endpoints
+from testudo.network.tls import tls_connect_config
 
 # A repeatable flag of a role (--connect A --connect B): testudo.frontend.cli parses the roles'
 # tuple
@@ -61,7 +62,7 @@ def endpoints(
     """Endpoints plus this process's credentials (TESTUDO_CREDENTIALS), --tls-ca and --cfg."""
     config = security.client_config_from_env() if mode == "client" else ()
     if tls_ca is not None:
-        config += security.tls_connect_config(tls_ca)
+        config += tls_connect_config(tls_ca)
     config += cfg_pairs(cfg)
     return Endpoints(connect=tuple(connect), listen=tuple(listen), mode=mode, config=config)
 
