@@ -12,8 +12,9 @@ time):
   proxy_records: its records); guard: what the proxy accepts; hub: the run's router (security,
   the scenario served, a hosted proxy); clock: lockstep and pace; recorder, simulated: run.mcap
   (written by testudo.logformat.mcap_log); agent_host: agents over Zenoh; role: what every
-  process shares; security: per-run credentials, access control, TLS; handoff: the queue from
-  Zenoh's callbacks to a role's loop (not SimpleQueue: see there).
+  process shares; security: per-run credentials and access control; tls: certificates across
+  machines; handoff: the queue from Zenoh's callbacks to a role's loop (not SimpleQueue: see
+  there).
 """
 
 from testudo.logformat import names as names
