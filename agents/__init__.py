@@ -8,8 +8,8 @@ it):
 
 - core (filterpy): one agent, plant (1), transformation (3)-(5), observer (6), predictor
   (7)-(8), protocol (9); simulate: the reference in-process loop of cores;
-- theory, design, robust_design, estimation (SciPy): Theorem 1, gains, the observer's honest
-  error.
+- theory, design, jump_growth, robust_design, estimation (SciPy): Theorem 1, gains, the
+  attacked loop's exact growth, the observer's honest error.
 """
 
 from testudo.agents.batched import simulate_batch as simulate_batch

@@ -4,7 +4,7 @@
   (r loss_good + p loss_bad) / (p + r) and mean burst 1/r; the budget's long-run bound min(1, 1/T)
   on the share of attacked steps; a delay's mean and maximum.
 - The mean-square growth of the attacked loop, in the error coordinates of
-  testudo.agents.robust_design (noise-free, perfect estimates, "predict" compensation):
+  testudo.agents.jump_growth (noise-free, perfect estimates, "predict" compensation):
   - exact (:func:`exact_growth`) when every attack is a chain per receiver: the Bernoulli run
     length and the Gilbert-Elliott chains (its loss draw folded into the state), combined per
     receiver; the growth is the spectral radius of the Markov jump linear system's
@@ -24,16 +24,12 @@ import dataclasses
 import numpy as np
 
 from testudo.agents import theory
+from testudo.agents.chains import follower_groups
 from testudo.agents.delivery import DelayLine, Links
 from testudo.agents.dos import AttackProcess, effective_attack_rate, model_units, model_widths
+from testudo.agents.jump_growth import chain_jump_system, group_growth, receiver_chains
 from testudo.agents.measures import finite_or_none
 from testudo.agents.noise import Stream, stream
-from testudo.agents.robust_design import (
-    chain_jump_system,
-    follower_groups,
-    group_growth,
-    receiver_chains,
-)
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss
 from testudo.model.scenario import AttackConfig, Scenario

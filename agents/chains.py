@@ -2,7 +2,7 @@
 
 A receiver's (or a link's) attack that is a Markov chain is a :class:`Chain`: the Bernoulli
 run length of the paper's DoS (at most d attacked steps in a row), a Gilbert-Elliott chain, or
-several at once. The Markov jump linear systems of agents/robust_design.py (noise-free growth)
+several at once. The Markov jump linear systems of agents/jump_growth.py (noise-free growth)
 and agents/exact_floor.py (the noise floor) jump with them. Both split the loop over
 :func:`follower_groups`. No SciPy here: the launcher's precision horizon uses the exact floor.
 """

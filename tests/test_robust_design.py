@@ -1,6 +1,6 @@
 """Attack-aware design (agents/robust_design.py): the exact mean-square growth of the attacked
-loop against closed forms and independent Monte Carlo, and the shipped robust paper scenarios
-settling under their own attacks where the Theorem 1 gains grow."""
+loop (agents/jump_growth.py) against closed forms and independent Monte Carlo, and the shipped
+robust paper scenarios settling under their own attacks where the Theorem 1 gains grow."""
 
 from __future__ import annotations
 
