@@ -46,16 +46,8 @@ import numpy as np
 
 from testudo.agents import path_complete, worst_budget
 from testudo.agents.chains import Chain, follower_groups
-from testudo.agents.exact_floor import (
-    MAX_MODES,
-    MAX_STATE,
-    _closure_layout,
-    attack_units,
-    closure_system,
-    closures,
-    exact_floor,
-    loop_outside,
-)
+from testudo.agents.closure_mjls import attack_units, closure_layout, closure_system, closures
+from testudo.agents.exact_floor import MAX_MODES, MAX_STATE, exact_floor, loop_outside
 from testudo.agents.mjls import lyapunov
 from testudo.agents.theory import check_theorem1, spectral_radius, steady_state_kalman
 from testudo.agents.transform import DelayFreeTransform
@@ -249,7 +241,7 @@ def blocks(scenario: Scenario) -> list[Block]:
         edges = {(i, j) for i in c for j, _ in sup.in_neighbours(i)}
         mine = [u for u in units if any(e in edges for e in u.edges)]
         modes = int(np.prod([len(u.chain.hit) for u in mine]))
-        states = _closure_layout(sup, c)[3]
+        states = closure_layout(sup, c)[3]
         if modes > MAX_MODES or states > MAX_STATE:
             raise WorstCaseError(
                 f"too large for the worst case: {modes} modes (limit {MAX_MODES}) and {states} "

@@ -20,15 +20,14 @@ from __future__ import annotations
 import numpy as np
 
 from testudo.agents import worst_budget
-from testudo.agents.exact_floor import (
+from testudo.agents.closure_mjls import (
     ClosureFamily,
-    _closure_layout,
     attack_units,
+    closure_layout,
     closures,
     initial_state,
-    not_exact,
-    transient,
 )
+from testudo.agents.exact_floor import not_exact, transient
 from testudo.agents.transform import DelayFreeTransform
 from testudo.agents.worst_case import WorstCaseError, WorstFloor, refusal, support_scenario
 from testudo.model.scenario import Scenario
@@ -107,11 +106,11 @@ def _group_worst(sc: Scenario, followers, units, Ks, beam):
     except ValueError as exc:
         raise WorstCaseError(f"too large for the finite-horizon worst case: {exc}") from None
     N = len(hit)
-    s = _closure_layout(sc, followers)[3]
+    s = closure_layout(sc, followers)[3]
     if N > MAX_NODES or N * min(beam, 2) * s * s > MAX_ENTRIES:
         raise _too_large(N, s, beam, followers)
     fam = ClosureFamily.of(sc, followers)
-    _, _, layout, s = _closure_layout(sc, followers)
+    _, _, layout, s = closure_layout(sc, followers)
     x0 = initial_state(sc, layout, s)
     e = np.concatenate([np.arange(s)[sl] for sl in fam.e_index.values()])
     S, q = np.outer(x0, x0)[None], x0[None]

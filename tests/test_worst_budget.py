@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import testudo
-from testudo.agents import exact_floor as exact_floor_module
+from testudo.agents import closure_mjls
 from testudo.agents import worst_floor as worst_floor_module
 from testudo.agents.exact_floor import attack_units, closure_system
 from testudo.agents.theory import steady_state_kalman
@@ -182,9 +182,9 @@ def test_the_finite_horizon_worst_equals_every_budgeted_schedule(d, budget, T):
     got = worst_floor(sc, T, beam=10**6)
     assert got.method == "exact"
     sup = support_scenario(sc)
-    fam = exact_floor_module.ClosureFamily.of(sup, (1, 2))
-    _, _, layout, s = exact_floor_module._closure_layout(sup, (1, 2))
-    x0 = exact_floor_module.initial_state(sup, layout, s)
+    fam = closure_mjls.ClosureFamily.of(sup, (1, 2))
+    _, _, layout, s = closure_mjls.closure_layout(sup, (1, 2))
+    x0 = closure_mjls.initial_state(sup, layout, s)
     e = np.concatenate([np.arange(s)[sl] for sl in fam.e_index.values()])
     systems = [fam.at(K) for K in worst_floor_module.gains(sup, T)]
     per = [bits for bits in itertools.product((0, 1), repeat=T) if _prefix_ok(bits, d, budget)]

@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 
 import testudo
-from testudo.agents import exact_floor as exact_floor_module
-from testudo.agents import path_complete
+from testudo.agents import closure_mjls, path_complete
 from testudo.agents import worst_floor as worst_floor_module
 from testudo.agents.dos import AttackModel
 from testudo.agents.exact_floor import attack_units, closure_system, exact_floor
@@ -288,9 +287,9 @@ def test_the_finite_horizon_worst_equals_every_schedule_enumerated(d, comp, T):
     assert got.method == "exact"
     sup = support_scenario(sc)
     every = tuple(range(1, sup.n_followers + 1))
-    fam = exact_floor_module.ClosureFamily.of(sup, every)
-    _, _, layout, s = exact_floor_module._closure_layout(sup, every)
-    x0 = exact_floor_module.initial_state(sup, layout, s)
+    fam = closure_mjls.ClosureFamily.of(sup, every)
+    _, _, layout, s = closure_mjls.closure_layout(sup, every)
+    x0 = closure_mjls.initial_state(sup, layout, s)
     e = np.concatenate([np.arange(s)[sl] for sl in fam.e_index.values()])
     systems = [fam.at(K) for K in worst_floor_module.gains(sup, T)]
     units = attack_units(sup)
