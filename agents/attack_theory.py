@@ -165,7 +165,37 @@ def attacked_growth(
     return float(np.exp((log_scale - half) / (steps - steps // 2) / 2))
 
 
-def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class NetworkCheck:
+    """Theorem 1 and the attack figures with the loss a network really gave (`check --run`).
+
+    Attributes:
+        loss_rate: the measured share of lost packets (attack plus late), standing in for alpha.
+        longest_burst: the longest run of consecutive lost steps, standing in for d.
+        burst_bound: the file's d (attack.max_burst), which Theorem 1 assumes.
+        bound_exceeded: longest_burst > burst_bound.
+        schur: Theorem 1 holds for that Bernoulli DoS.
+        attack_rate_effective: the effective attack rate with the measured loss and burst.
+        attack_rate_effective_file: the same with the file's alpha and d.
+        attack_ms_growth: the RMS consensus error's factor per step under that DoS (a seeded
+            noise-free Monte Carlo; None without loss).
+    """
+
+    loss_rate: float
+    longest_burst: int
+    burst_bound: int
+    bound_exceeded: bool
+    schur: bool
+    attack_rate_effective: float
+    attack_rate_effective_file: float
+    attack_ms_growth: float | None
+
+    def to_json(self) -> dict[str, float | int | bool | None]:
+        """The check as plain JSON values, keys in field order."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(NetworkCheck)}
+
+
+def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> NetworkCheck:
     """Theorem 1 and the attack figures with the loss the network really gave (check --run).
 
     The measured loss rate and longest burst (analysis/timing.py: attack plus late, the worst
@@ -179,13 +209,13 @@ def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> d
     sc = dataclasses.replace(scenario, attack=att)
     res = theory.check_theorem1(sc)
     d = scenario.attack.max_burst
-    return {
-        "loss_rate": loss_rate,
-        "longest_burst": int(longest_burst),
-        "burst_bound": d,
-        "bound_exceeded": int(longest_burst) > d,
-        "schur": res.schur,
-        "attack_rate_effective": effective_attack_rate(alpha, int(longest_burst)),
-        "attack_rate_effective_file": effective_attack_rate(scenario.attack.probability, d),
-        "attack_ms_growth": theory.attacked_growth(sc) if alpha > 0 else None,
-    }
+    return NetworkCheck(
+        loss_rate=loss_rate,
+        longest_burst=int(longest_burst),
+        burst_bound=d,
+        bound_exceeded=int(longest_burst) > d,
+        schur=res.schur,
+        attack_rate_effective=effective_attack_rate(alpha, int(longest_burst)),
+        attack_rate_effective_file=effective_attack_rate(scenario.attack.probability, d),
+        attack_ms_growth=theory.attacked_growth(sc) if alpha > 0 else None,
+    )

@@ -64,7 +64,40 @@ def age1_rates(scenario: Scenario, offset: np.ndarray | None = None) -> dict[str
             "detection_rate": hit, "largest_variance_ratio": float(vals.max())}  # fmt: skip
 
 
-def detector_summary(scenario: Scenario) -> dict | None:
+@dataclasses.dataclass(frozen=True)
+class DetectorSummary:
+    """What `testudo check` says of the [protocol] detector (its `detector` object in --json).
+
+    Attributes:
+        threshold_age1: the chi-square threshold of an age-1 packet's test.
+        dof_age1: that test's degrees of freedom.
+        nominal_false_alarm: the scenario's false_alarm.
+        true_false_alarm_age1: the age-1 test's real false-alarm rate, closed form: the filter's
+            innovations under the coloured noise of the output delay (age1_rates).
+        measured_false_alarm: the share of tested packets rejected, over every age, in
+            MEASURE_RUNS seeded runs of the DoS network after BURN_IN steps (None: none tested).
+        measured_false_alarm_age1: the same over the age-1 packets only.
+        measured_packets: the packets tested.
+        measured_runs: the seeded runs measured (MEASURE_RUNS).
+        measured_steps: each run's steps (at most MEASURE_STEPS).
+    """
+
+    threshold_age1: float
+    dof_age1: int
+    nominal_false_alarm: float
+    true_false_alarm_age1: float
+    measured_false_alarm: float | None
+    measured_false_alarm_age1: float | None
+    measured_packets: int
+    measured_runs: int
+    measured_steps: int
+
+    def to_json(self) -> dict[str, float | int | None]:
+        """The summary as plain JSON values, keys in field order (`check --json`'s detector)."""
+        return dataclasses.asdict(self)
+
+
+def detector_summary(scenario: Scenario) -> DetectorSummary | None:
     """Threshold, nominal, closed-form and measured false-alarm rates (None: no detector)."""
     if scenario.detector.kind == "none":
         return None
@@ -89,14 +122,14 @@ def detector_summary(scenario: Scenario) -> dict | None:
 
     for r in range(MEASURE_RUNS):
         run_once(sc, run=r, on_step=hook)
-    return {
-        "threshold_age1": rates["threshold"],
-        "dof_age1": one.dof,
-        "nominal_false_alarm": rates["nominal_false_alarm"],
-        "true_false_alarm_age1": rates["true_false_alarm"],
-        "measured_false_alarm": alarms / tested if tested else None,
-        "measured_false_alarm_age1": alarms1 / tested1 if tested1 else None,
-        "measured_packets": tested,
-        "measured_runs": MEASURE_RUNS,
-        "measured_steps": sc.run.steps,
-    }
+    return DetectorSummary(
+        threshold_age1=rates["threshold"],
+        dof_age1=one.dof,
+        nominal_false_alarm=rates["nominal_false_alarm"],
+        true_false_alarm_age1=rates["true_false_alarm"],
+        measured_false_alarm=alarms / tested if tested else None,
+        measured_false_alarm_age1=alarms1 / tested1 if tested1 else None,
+        measured_packets=tested,
+        measured_runs=MEASURE_RUNS,
+        measured_steps=sc.run.steps,
+    )

@@ -226,15 +226,49 @@ def precision_horizon(
     return PrecisionHorizon(None, floor, model, rho, note + f"; beyond {MAX_STEPS} steps")
 
 
-def floor_summary(scenario: Scenario, *, exact: ExactFloor | None = None) -> dict[str, Any]:
+@dataclasses.dataclass(frozen=True)
+class FloorSummary:
+    """The noise floor under the scenario's attack, exact beside measured (`testudo check`).
+
+    Its fields are `check --json`'s keys of the same names.
+
+    Attributes:
+        floor_exact: the stationary E||z_i - z_0 - f_i||^2 averaged over followers (None where
+            the exact method does not apply or the floor does not exist).
+        floor_exact_per_follower: the same per follower, ids 1..N (None: no exact floor).
+        floor_exact_settle_step: the first step from which the transient stays within 1 % of
+            the floor (None: not computed or never).
+        floor_exact_ms_growth: the noise-free loop's per-step growth of E||x||^2, the worst
+            closure's (None: not computed).
+        floor_exact_reason: one sentence on what the exact method did, or why not.
+        floor_method: "exact", or the Monte Carlo that measures the floor instead.
+        floor_measured: that short leader-frame Monte Carlo's floor (None for large fleets or
+            loops that do not settle).
+    """
+
+    floor_exact: float | None
+    floor_exact_per_follower: tuple[float, ...] | None
+    floor_exact_settle_step: int | None
+    floor_exact_ms_growth: float | None
+    floor_exact_reason: str
+    floor_method: str
+    floor_measured: float | None
+
+    def to_json(self) -> dict[str, float | int | str | list[float] | None]:
+        """The summary as plain JSON values, keys in field order (the per-follower list)."""
+        out = dataclasses.asdict(self)
+        if self.floor_exact_per_follower is not None:
+            out["floor_exact_per_follower"] = list(self.floor_exact_per_follower)
+        return out
+
+
+def floor_summary(scenario: Scenario, *, exact: ExactFloor | None = None) -> FloorSummary:
     """The noise floor under the scenario's attack, exact beside measured, for `check`.
 
-    `exact`: this scenario's exact_floor with its settle step, already solved.
-
-    Keys: floor_exact (None where the exact method does not apply or the floor does not
-    exist), floor_exact_per_follower, floor_exact_settle_step, floor_exact_ms_growth,
-    floor_exact_reason, floor_method ("exact" or the Monte Carlo that measures it instead) and
-    floor_measured (that short Monte Carlo; None for large fleets or loops that do not settle).
+    Args:
+        scenario: the scenario checked.
+        exact: this scenario's exact_floor with its settle step, already solved (None: solve
+            it here).
     """
     exact = exact or exact_floor(scenario)
     measured = measured_floor(scenario)
@@ -243,12 +277,12 @@ def floor_summary(scenario: Scenario, *, exact: ExactFloor | None = None) -> dic
         if exact.method == "exact"
         else f"monte carlo (leader frame, {MEASURE_RUNS} runs x {MEASURE_STEPS} steps, second half)"
     )
-    return {
-        "floor_exact": exact.floor,
-        "floor_exact_per_follower": list(exact.per_follower) if exact.exists else None,
-        "floor_exact_settle_step": exact.settle_step,
-        "floor_exact_ms_growth": exact.ms_growth,
-        "floor_exact_reason": exact.reason,
-        "floor_method": method,
-        "floor_measured": measured,
-    }
+    return FloorSummary(
+        floor_exact=exact.floor,
+        floor_exact_per_follower=tuple(exact.per_follower) if exact.exists else None,
+        floor_exact_settle_step=exact.settle_step,
+        floor_exact_ms_growth=exact.ms_growth,
+        floor_exact_reason=exact.reason,
+        floor_method=method,
+        floor_measured=measured,
+    )

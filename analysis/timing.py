@@ -27,9 +27,11 @@ a packet is late only if a delay model delivered it at a later step, and nothing
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-from testudo.agents.attack_theory import network_check
+from testudo.agents.attack_theory import NetworkCheck, network_check
 from testudo.agents.timing import DROPPED, HELD, LATE, ON_TIME, RecordedTiming, fate_problems
 from testudo.agents.trajectory import Trajectory
 from testudo.analysis.hops import hops_report
@@ -258,16 +260,55 @@ def timing_sentences(t: dict) -> list[str]:
     return out
 
 
-def measured_network(run: RunData) -> dict:
+@dataclasses.dataclass(frozen=True)
+class MeasuredNetwork(NetworkCheck):
+    """`check --run`'s `network`: Theorem 1 and the attack figures with a recorded run's losses
+    (the NetworkCheck fields, first), and where they were measured.
+
+    Attributes:
+        run: the record's files.
+        mode: "lockstep" or "realtime", the record's timing.
+        worst_receiver: the receiver whose loss rate (then longest burst) was the worst: its
+            loss rate stands in for alpha; the longest burst is every receiver's longest.
+        sentences: the record's timing in words (timing_sentences).
+    """
+
+    run: tuple[str, ...]
+    mode: str
+    worst_receiver: int
+    sentences: tuple[str, ...]
+
+    def to_json(self) -> dict[str, float | int | bool | str | list[str] | None]:
+        """The figures as plain JSON values: the check's, then run, mode, worst_receiver and
+        sentences."""
+        return {
+            **super().to_json(),
+            "run": list(self.run),
+            "mode": self.mode,
+            "worst_receiver": self.worst_receiver,
+            "sentences": list(self.sentences),
+        }
+
+
+def measured_network(run: RunData) -> MeasuredNetwork:
     """`check --run`: Theorem 1 and the attack rates with the network's measured loss rate and
-    longest burst (the worst receiver's), testudo.agents.attack_theory.network_check."""
+    longest burst (the worst receiver's), testudo.agents.attack_theory.network_check.
+
+    Args:
+        run: a record of the scenario (its fates or inbox records).
+    """
     t = timing_report(run)
     worst = max(t["per_receiver"], key=lambda r: (r["loss_rate"], r["longest_burst"]))
-    out = network_check(run.scenario, worst["loss_rate"],
-                        max(r["longest_burst"] for r in t["per_receiver"]))  # fmt: skip
-    out.update(run=list(run.paths), mode=t["mode"], worst_receiver=worst["receiver"],
-               sentences=t["sentences"])  # fmt: skip
-    return out
+    check = network_check(run.scenario, worst["loss_rate"],
+                          max(r["longest_burst"] for r in t["per_receiver"]))  # fmt: skip
+    theory = {f.name: getattr(check, f.name) for f in dataclasses.fields(NetworkCheck)}
+    return MeasuredNetwork(
+        **theory,
+        run=tuple(run.paths),
+        mode=t["mode"],
+        worst_receiver=worst["receiver"],
+        sentences=tuple(t["sentences"]),
+    )
 
 
 def step_lines(run: RunData) -> list[str]:

@@ -335,7 +335,7 @@ def test_latency_on_one_followers_in_links_makes_them_all_late(tmp_path) -> None
     assert r3["longest_burst"] == 100 and r3["bound_exceeded"] and r3["burst_bound"] == 3
     assert "Theorem 1 assumes bursts of at most d = 3; receiver 3 saw 100" in t["sentences"][0]
     net = measured_network(read_run(path))
-    assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (100, 3, True)
+    assert (net.longest_burst, net.worst_receiver, net.bound_exceeded) == (100, 3, True)
 
 
 @pytest.mark.slow

@@ -222,8 +222,7 @@ def test_30_ms_latency_on_one_followers_in_links(tmp_path, late: str) -> None:
     r3 = next(r for r in t["per_receiver"] if r["receiver"] == 3)
     assert r3["bound_exceeded"] and r3["burst_bound"] == 3
     net = measured_network(rec)  # `check --run`: Theorem 1 with the network's own bursts
-    assert (net["longest_burst"], net["worst_receiver"], net["bound_exceeded"]) == (STEPS, 3,
-                                                                                  True)  # fmt: skip
+    assert (net.longest_burst, net.worst_receiver, net.bound_exceeded) == (STEPS, 3, True)
     m = analyse(rec)
     words = m["timing"]["sentences"]
     rows = dict(r for r in timing_rows(m) if r[0])  # the report's timing table

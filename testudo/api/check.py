@@ -30,7 +30,7 @@ from testudo.agents.worst_case import worst_case as worst_case_bounds
 from testudo.agents.worst_floor import FLOOR_HORIZON, worst_floor
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
-from testudo.api.results import CheckReport, Design
+from testudo.api.results import CheckReport, Design, SimulatedCheck
 from testudo.api.simulate import as_scenario, resolve_frame
 from testudo.api.tasks import check_executor, task_mapper
 from testudo.model.attacker import plugin_figures
@@ -191,8 +191,14 @@ def _stack(sc: Scenario, gains: tuple[np.ndarray, ...] | list[np.ndarray]) -> np
     return np.stack([np.asarray(G, dtype=float) for G in gains])
 
 
-def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -> dict:
-    """The designed gains in a Monte Carlo of CHECK_RUNS runs (fast draws): floor and verdict."""
+def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -> SimulatedCheck:
+    """The designed gains in a Monte Carlo of CHECK_RUNS runs (fast draws): floor and verdict.
+
+    Args:
+        sc: the scenario designed for.
+        gains: one designed gain per follower.
+        frame: the frame of the runs.
+    """
     agents = (
         sc.agents[0],
         *(dataclasses.replace(a, gain=G) for a, G in zip(sc.agents[1:], gains, strict=True)),
@@ -204,13 +210,8 @@ def simulated_check(sc: Scenario, gains: tuple[np.ndarray, ...], frame: Frame) -
     horizon = precision_horizon(cell).step if frame == "absolute" else None
     verdict = judge(ms, horizon, frame)
     floor = noise_floor(ms[: verdict["valid_steps"]])
-    return {
-        "frame": frame,
-        "runs": CHECK_RUNS,
-        "steps": cell.run.steps,
-        "noise_floor": floor,
-        **verdict,
-    }
+    return SimulatedCheck(frame=frame, runs=CHECK_RUNS, steps=cell.run.steps, noise_floor=floor,
+                          **verdict)  # fmt: skip
 
 
 def _design_attacks(

@@ -19,10 +19,11 @@ from typing import Any
 import numpy as np
 
 from testudo.agents.design import Design as CommonGain
+from testudo.agents.detector_theory import DetectorSummary
 from testudo.agents.dos import effective_attack_rate
 from testudo.agents.estimation import EstimationGap
 from testudo.agents.measures import judge, noise_floor
-from testudo.agents.precision import PrecisionHorizon, precision_horizon
+from testudo.agents.precision import FloorSummary, PrecisionHorizon, precision_horizon
 from testudo.agents.robust_design import RobustDesign
 from testudo.agents.theory import TheoremCheck
 from testudo.agents.trajectory import Trajectory as Trajectory
@@ -31,6 +32,8 @@ from testudo.agents.worst_case import WorstCase as WorstCase
 from testudo.analysis.metrics import formation_errors
 from testudo.analysis.reader import RunData as RunData
 from testudo.analysis.reader import pandas_module as _pandas
+from testudo.analysis.timing import MeasuredNetwork
+from testudo.model.attacker import PluginSummary
 from testudo.model.scenario import Scenario
 
 Run = RunData
@@ -40,9 +43,9 @@ Figures = Mapping[str, Any]
 """A read-only view of what a command prints with --json (plain JSON values)."""
 
 
-def _frozen_mapping(d: Mapping[str, Any] | None) -> Figures | None:
-    """A read-only view of a record of plain JSON values (None stays None)."""
-    return None if d is None else types.MappingProxyType(dict(d))
+def _frozen_mapping(d: Mapping[str, Any]) -> Figures:
+    """A read-only view of a record of plain JSON values."""
+    return types.MappingProxyType(copy.deepcopy(dict(d)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -89,13 +92,16 @@ class CheckReport(_Result):
         detector: the [protocol] detector's threshold and false-alarm rates
             (testudo.agents.detector_theory.detector_summary), None without a detector.
         floors: the noise floor under the attack, exact beside measured
-            (testudo.agents.precision.floor_summary).
+            (testudo.agents.precision.floor_summary); its fields are top-level figures.
         covers: what every figure is about (the built-in protocol (9), not a user's controller).
         attack_models: each fault model's closed forms (testudo.agents.attack_theory.model_rates),
-            None without fault models.
-        attackers: each plug-in attacker as check reports it, None without plug-in attackers.
+            None without fault models. Open-ended: a row's keys depend on its model's kind
+            ("markov", "budget" or "delay"), so each row is a read-only mapping of plain JSON
+            values, not a typed record.
+        attackers: each plug-in attacker as check reports it
+            (testudo.model.attacker.plugin_figures), None without plug-in attackers.
         network: with `run`, Theorem 1 and the attack rates with the losses that run's
-            network really gave (analysis.timing.measured_network), else None.
+            network really gave (testudo.analysis.timing.measured_network), else None.
         worst_case: with `worst_case=True`, the worst admissible attack (testudo.worst_case).
     """
 
@@ -106,22 +112,22 @@ class CheckReport(_Result):
     greedy_growth: float | None
     estimation: EstimationGap | None
     horizon: PrecisionHorizon
-    detector: Figures | None
-    floors: Figures
+    detector: DetectorSummary | None
+    floors: FloorSummary
     covers: str
     attack_models: tuple[Figures, ...] | None = None
-    attackers: tuple[Figures, ...] | None = None
-    network: Figures | None = None
+    attackers: tuple[PluginSummary, ...] | None = None
+    network: MeasuredNetwork | None = None
     worst_case: WorstCase | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("detector", "floors", "network"):
-            object.__setattr__(self, name, _frozen_mapping(getattr(self, name)))
-        for name in ("attack_models", "attackers"):
-            rows = getattr(self, name)
-            if rows is not None:
-                object.__setattr__(self, name, tuple(_frozen_mapping(r) for r in rows))
+        if self.attack_models is not None:
+            object.__setattr__(
+                self, "attack_models", tuple(_frozen_mapping(r) for r in self.attack_models)
+            )
+        if self.attackers is not None:
+            object.__setattr__(self, "attackers", tuple(self.attackers))
 
     @property
     def schur(self) -> bool:
@@ -139,11 +145,11 @@ class CheckReport(_Result):
         out["precision_horizon"] = self.horizon.step
         out["precision"] = self.horizon.to_json()
         out["covers"] = self.covers
-        out["detector"] = None if self.detector is None else dict(self.detector)
-        out["network"] = None if self.network is None else dict(self.network)
+        out["detector"] = None if self.detector is None else self.detector.to_json()
+        out["network"] = None if self.network is None else self.network.to_json()
         if self.attackers is not None:
-            out["attackers"] = [dict(r) for r in self.attackers]
-        out.update(self.floors)
+            out["attackers"] = [r.to_json() for r in self.attackers]
+        out.update(self.floors.to_json())
         if self.worst_case is not None:
             out["worst_case"] = self.worst_case.to_dict()
         return copy.deepcopy(out)
@@ -151,6 +157,39 @@ class CheckReport(_Result):
     def to_pandas(self) -> Any:
         """One row: every scalar figure."""
         return self._scalars()
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulatedCheck:
+    """An attack-aware design's gains in a Monte Carlo of the DoS network (fast draws): the
+    floor they leave and the verdict (`design --attacks --json`'s `simulated`).
+
+    Attributes:
+        frame: "absolute" or "leader", the frame of the runs.
+        runs: the Monte Carlo's runs (testudo.api.check.CHECK_RUNS).
+        steps: each run's steps, max(the scenario's steps, 1000).
+        noise_floor: the mean of the last quarter of the valid steps (None: not finite).
+        precision_horizon: the float64 horizon of the absolute frame (None: leader frame, or
+            rho(A) <= 1).
+        precision_lost_from: the first step past that horizon within the run (None: none).
+        valid_steps: the steps the verdict and the floor look at.
+        diverged: the mean error grows, by its growth rate over the valid steps.
+        growth_per_step: that growth rate (None: not finite).
+    """
+
+    frame: str
+    runs: int
+    steps: int
+    noise_floor: float | None
+    precision_horizon: int | None
+    precision_lost_from: int | None
+    valid_steps: int
+    diverged: bool
+    growth_per_step: float | None
+
+    def to_json(self) -> dict[str, str | int | float | bool | None]:
+        """The check as plain JSON values, keys in field order."""
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -173,18 +212,14 @@ class Design(_Result):
     gains: np.ndarray
     ok: bool
     result: CommonGain | RobustDesign
-    simulated: Figures | None = None
+    simulated: SimulatedCheck | None = None
     written: Path | None = None
     written_name: str | None = None
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        object.__setattr__(self, "simulated", _frozen_mapping(self.simulated))
 
     def _figures(self) -> dict[str, Any]:
         out = self.result.to_json()
         if isinstance(self.result, RobustDesign):
-            out["simulated"] = None if self.simulated is None else dict(self.simulated)
+            out["simulated"] = None if self.simulated is None else self.simulated.to_json()
         if self.written is not None:
             out["written"] = str(self.written)
             out["written_name"] = self.written_name

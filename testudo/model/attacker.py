@@ -24,8 +24,10 @@ This module is layer 1 (numpy only): the loader's checks, the types, the checked
 from __future__ import annotations
 
 import abc
+import copy
 import dataclasses
 import inspect
+import types
 from collections.abc import Mapping
 from typing import Any, Literal, NamedTuple
 
@@ -161,18 +163,66 @@ def with_max_burst(plugins: tuple[PluginAttack, ...], d: int) -> tuple[PluginAtt
     return tuple(p if p.own_burst else dataclasses.replace(p, max_burst=d) for p in plugins)
 
 
-def plugin_figures(p: PluginAttack) -> dict[str, Any]:
-    """A plug-in attacker as `check` and `analyze` report it (plain JSON values)."""
-    return {
-        "name": p.name,
-        "attacker": p.spec.ref,
-        "class": p.spec.name,
-        "params": p.spec.plain_params,
-        "sees": p.sees,
-        "omniscient": p.omniscient,
-        "max_burst": p.max_burst,
-        "budget": None if p.kappa is None else {"kappa": p.kappa, "T": p.T},
-    }
+@dataclasses.dataclass(frozen=True)
+class PluginSummary:
+    """A plug-in attacker as `check` reports it (one row of its `attackers` in --json).
+
+    Attributes:
+        name: the model's name.
+        attacker: the class's reference ("file.py:Cls" or "pkg.mod:Cls").
+        class_name: the class's name (the JSON key "class").
+        params: the class's keyword arguments as plain JSON values, read-only; open-ended:
+            their keys are the plug-in's own.
+        sees: "nothing", "packets" or "truth".
+        omniscient: sees = "truth", an omniscient bound.
+        max_burst: d, the longest run of dropped steps per unit the framework allows.
+        kappa, T: the duration budget, or None (the JSON's budget: {kappa, T} or null).
+    """
+
+    name: str
+    attacker: str
+    class_name: str
+    params: Mapping[str, object]
+    sees: str
+    omniscient: bool
+    max_burst: int
+    kappa: float | None = None
+    T: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "params", types.MappingProxyType(copy.deepcopy(dict(self.params))))
+
+    def to_json(self) -> dict[str, object]:
+        """The row as plain JSON values (a copy)."""
+        return {
+            "name": self.name,
+            "attacker": self.attacker,
+            "class": self.class_name,
+            "params": copy.deepcopy(dict(self.params)),
+            "sees": self.sees,
+            "omniscient": self.omniscient,
+            "max_burst": self.max_burst,
+            "budget": None if self.kappa is None else {"kappa": self.kappa, "T": self.T},
+        }
+
+
+def plugin_figures(p: PluginAttack) -> PluginSummary:
+    """A plug-in attacker as `check` and `analyze` report it.
+
+    Args:
+        p: the validated [[attack.plugin]] table.
+    """
+    return PluginSummary(
+        name=p.name,
+        attacker=p.spec.ref,
+        class_name=p.spec.name,
+        params=p.spec.plain_params,
+        sees=p.sees,
+        omniscient=p.omniscient,
+        max_burst=p.max_burst,
+        kappa=p.kappa,
+        T=p.T,
+    )
 
 
 def plugin_line(p: PluginAttack) -> str:

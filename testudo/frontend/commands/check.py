@@ -12,6 +12,7 @@ from rich.table import Table
 from testudo.agents import attack_theory
 from testudo.agents.witness import write_witness
 from testudo.agents.worst_case import CYCLE_LENGTH, WorstCaseError
+from testudo.analysis.timing import MeasuredNetwork
 from testudo.api.check import COVERS
 from testudo.api.check import check as check_scenario
 from testudo.api.check import design as design_gains
@@ -174,12 +175,12 @@ def _figure_lines(report: CheckReport) -> list[str]:
         )
     if d is not None:
         lines.append(
-            f"chi2 detector: threshold {d['threshold_age1']:.4g} (age 1, {d['dof_age1']} dof); "
-            f"false-alarm rate nominal {d['nominal_false_alarm']:.4g}, true at age 1 "
-            f"{d['true_false_alarm_age1']:.4g} (closed form, the filter's real innovations), "
-            f"measured {d['measured_false_alarm']:.4g} over {d['measured_packets']} tested "
-            f"packets ({d['measured_runs']} seeded runs of {d['measured_steps']} steps, this "
-            f"DoS; age 1 only: {d['measured_false_alarm_age1']:.4g})"
+            f"chi2 detector: threshold {d.threshold_age1:.4g} (age 1, {d.dof_age1} dof); "
+            f"false-alarm rate nominal {d.nominal_false_alarm:.4g}, true at age 1 "
+            f"{d.true_false_alarm_age1:.4g} (closed form, the filter's real innovations), "
+            f"measured {d.measured_false_alarm:.4g} over {d.measured_packets} tested "
+            f"packets ({d.measured_runs} seeded runs of {d.measured_steps} steps, this "
+            f"DoS; age 1 only: {d.measured_false_alarm_age1:.4g})"
         )
     return lines
 
@@ -221,15 +222,15 @@ def worst_case_lines(w: dict) -> list[str]:
     return lines
 
 
-def _network_lines(n: dict) -> list[str]:
-    g = n["attack_ms_growth"]
+def _network_lines(n: MeasuredNetwork) -> list[str]:
+    g = n.attack_ms_growth
     grow = "" if g is None else f"; RMS error x{g:.4f} per step ({'grows' if g >= 1 else 'decays'})"
     return [
-        f"the network of {n['run'][0]} ({n['mode']}): loss rate {n['loss_rate']:.4g} (receiver "
-        f"{n['worst_receiver']}, attack plus late), longest burst {n['longest_burst']} against "
-        f"d = {n['burst_bound']}: effective rate {n['attack_rate_effective']:.4g} (the file's "
-        f"{n['attack_rate_effective_file']:.4g}){grow}",
-        *n["sentences"],
+        f"the network of {n.run[0]} ({n.mode}): loss rate {n.loss_rate:.4g} (receiver "
+        f"{n.worst_receiver}, attack plus late), longest burst {n.longest_burst} against "
+        f"d = {n.burst_bound}: effective rate {n.attack_rate_effective:.4g} (the file's "
+        f"{n.attack_rate_effective_file:.4g}){grow}",
+        *n.sentences,
     ]
 
 
