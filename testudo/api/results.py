@@ -202,8 +202,8 @@ class Design(_Result):
         ok: a common gain was found (attacks=False) or the result is mean-square stable.
         result: the design's own record: a common gain (testudo.agents.design.Design) or an
             attack-aware design (testudo.agents.robust_design.RobustDesign).
-        simulated: an attack-aware stable design's Monte Carlo check (floor and verdict);
-            None otherwise.
+        simulated: an attack-aware stable design's Monte Carlo check (floor and verdict,
+            testudo.api.check.simulated_check); None otherwise.
         written: the scenario file the gains were saved to, None when not written.
         written_name: that file's scenario name, None when not written.
     """
