@@ -4,7 +4,7 @@
   (r loss_good + p loss_bad) / (p + r) and mean burst 1/r; the budget's long-run bound min(1, 1/T)
   on the share of attacked steps; a delay's mean and maximum.
 - The mean-square growth of the attacked loop, in the error coordinates of
-  testudo.agents.robust_design (noise-free, perfect estimates, "predict" compensation):
+  testudo.agents.jump_growth (noise-free, perfect estimates, "predict" compensation):
   - exact (:func:`exact_growth`) when every attack is a chain per receiver: the Bernoulli run
     length and the Gilbert-Elliott chains (its loss draw folded into the state), combined per
     receiver; the growth is the spectral radius of the Markov jump linear system's
@@ -25,16 +25,12 @@ import numpy as np
 
 from testudo.agents import theory
 from testudo.agents.attack_streams import model_units, model_widths
+from testudo.agents.chains import follower_groups
 from testudo.agents.delivery import DelayLine, Links
 from testudo.agents.dos import AttackProcess, effective_attack_rate
+from testudo.agents.jump_growth import chain_jump_system, group_growth, receiver_chains
 from testudo.agents.measures import finite_or_none
 from testudo.agents.noise import Stream, stream
-from testudo.agents.robust_design import (
-    chain_jump_system,
-    follower_groups,
-    group_growth,
-    receiver_chains,
-)
 from testudo.agents.transform import DelayFreeTransform
 from testudo.model.attack_config import BudgetDoS, DelayModel, MarkovLoss
 from testudo.model.scenario import AttackConfig, Scenario
@@ -170,7 +166,37 @@ def attacked_growth(
     return float(np.exp((log_scale - half) / (steps - steps // 2) / 2))
 
 
-def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class NetworkCheck:
+    """Theorem 1 and the attack figures with the loss a network really gave (`check --run`).
+
+    Attributes:
+        loss_rate: the measured share of lost packets (attack plus late), standing in for alpha.
+        longest_burst: the longest run of consecutive lost steps, standing in for d.
+        burst_bound: the file's d (attack.max_burst), which Theorem 1 assumes.
+        bound_exceeded: longest_burst > burst_bound.
+        schur: Theorem 1 holds for that Bernoulli DoS.
+        attack_rate_effective: the effective attack rate with the measured loss and burst.
+        attack_rate_effective_file: the same with the file's alpha and d.
+        attack_ms_growth: the RMS consensus error's factor per step under that DoS (a seeded
+            noise-free Monte Carlo; None without loss).
+    """
+
+    loss_rate: float
+    longest_burst: int
+    burst_bound: int
+    bound_exceeded: bool
+    schur: bool
+    attack_rate_effective: float
+    attack_rate_effective_file: float
+    attack_ms_growth: float | None
+
+    def to_json(self) -> dict[str, float | int | bool | None]:
+        """The check as plain JSON values, keys in field order."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(NetworkCheck)}
+
+
+def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> NetworkCheck:
     """Theorem 1 and the attack figures with the loss the network really gave (check --run).
 
     The measured loss rate and longest burst (analysis/timing.py: attack plus late, the worst
@@ -184,13 +210,13 @@ def network_check(scenario: Scenario, loss_rate: float, longest_burst: int) -> d
     sc = dataclasses.replace(scenario, attack=att)
     res = theory.check_theorem1(sc)
     d = scenario.attack.max_burst
-    return {
-        "loss_rate": loss_rate,
-        "longest_burst": int(longest_burst),
-        "burst_bound": d,
-        "bound_exceeded": int(longest_burst) > d,
-        "schur": res.schur,
-        "attack_rate_effective": effective_attack_rate(alpha, int(longest_burst)),
-        "attack_rate_effective_file": effective_attack_rate(scenario.attack.probability, d),
-        "attack_ms_growth": theory.attacked_growth(sc) if alpha > 0 else None,
-    }
+    return NetworkCheck(
+        loss_rate=loss_rate,
+        longest_burst=int(longest_burst),
+        burst_bound=d,
+        bound_exceeded=int(longest_burst) > d,
+        schur=res.schur,
+        attack_rate_effective=effective_attack_rate(alpha, int(longest_burst)),
+        attack_rate_effective_file=effective_attack_rate(scenario.attack.probability, d),
+        attack_ms_growth=theory.attacked_growth(sc) if alpha > 0 else None,
+    )
