@@ -36,6 +36,9 @@ BARE = ("agents", "network", "analysis", "dashboard", "scenarios")
 MODEL_ORDER = (
     "errors",
     "schema",
+    "message_base",
+    "realtime_messages",
+    "live_commands",
     "messages",
     "attack_reach",
     "attack_deception",
@@ -236,7 +239,7 @@ def test_the_launcher_loads_no_scipy_for_a_stable_a():
     needs it only for an unstable A (agents/precision.py)."""
     code = (
         "import sys, testudo.frontend.commands.run; "
-        "from testudo.frontend.launcher import precision_horizon; "
+        "from testudo.frontend.run_drive import precision_horizon; "
         "from testudo.model.scenario import load_scenario; "
         "h = precision_horizon(load_scenario('formation-wedge')); "
         "print(h.step, 'scipy' in sys.modules)"
