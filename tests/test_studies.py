@@ -23,6 +23,7 @@ from testudo.agents import batched, robust_design
 from testudo.agents import sweep as sweep_engine
 from testudo.api import tasks
 from testudo.frontend import cli
+from testudo.frontend.bench.studies import blas_threads
 from testudo.model.errors import ArgumentError, ScenarioError, StudyError
 from testudo.model.scenario import parse_scenario
 from testudo.network.session import free_port
@@ -320,3 +321,16 @@ def test_the_one_run_chunk_of_the_serial_study_stays_alone(pool, monkeypatch):
     assert api_simulate.run_pieces(sc, 7)[-1] == (6, 7)
     _same_simulation(testudo.simulate(sc, runs=7, frame=frame),
                      testudo.simulate(sc, runs=7, frame=frame, executor=pool))  # fmt: skip
+
+
+def test_every_side_of_a_study_runs_its_blas_on_one_thread(pool):
+    """Serial and workers alike (testudo.api.tasks.BLAS_THREADS): a second BLAS thread only
+    spins on the engine's narrow products, and a worker's would take the other's core."""
+    before = blas_threads()
+    seen: set[int] = set()
+    sc = testudo.load_scenario("paper-example-1").with_overrides(steps=10)
+    testudo.simulate(sc, runs=3, on_progress=lambda _d, _t: seen.add(blas_threads()))
+    testudo.sweep(sc, **SWEEP, on_cell=lambda: seen.add(blas_threads()))
+    assert seen == {tasks.BLAS_THREADS} == {1}
+    assert blas_threads() == before  # the caller's own count, restored after the study
+    assert {pool.submit(blas_threads).result() for _ in range(4)} == {1}

@@ -32,7 +32,7 @@ from testudo.analysis.reader import read_run
 from testudo.analysis.timing import measured_network
 from testudo.api.results import CheckReport, Design
 from testudo.api.simulate import as_scenario, resolve_frame
-from testudo.api.tasks import check_executor, task_mapper
+from testudo.api.tasks import check_executor, study_threads, task_mapper
 from testudo.model.attacker import plugin_figures
 from testudo.model.errors import ArgumentError, CoverageError
 from testudo.model.scenario import Scenario
@@ -174,8 +174,9 @@ def design(
     sc = as_scenario(scenario)
     if attacks:
         mapper = None if executor is None else task_mapper(executor, "design")
-        return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame),
-                               objective=objective, mapper=mapper)  # fmt: skip
+        with study_threads():  # one BLAS thread, as on every worker (testudo.api.tasks)
+            return _design_attacks(sc, write=write, frame=resolve_frame(sc, frame),
+                                   objective=objective, mapper=mapper)  # fmt: skip
     res = design_common_gain(sc)
     written = None
     if res.consensusable and write is not None:

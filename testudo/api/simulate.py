@@ -34,7 +34,7 @@ from testudo.agents.theory import spectral_radius
 from testudo.analysis.reader import read_run
 from testudo.analysis.timing import first_difference, is_realtime, recorded_timing
 from testudo.api.results import Simulation
-from testudo.api.tasks import Task, check_executor, chunks, run_tasks
+from testudo.api.tasks import Task, check_executor, chunks, run_tasks, study_threads
 from testudo.model.errors import ArgumentError
 from testudo.model.scenario import Scenario, load_scenario
 from testudo.network.simulated import record_realtime, record_run
@@ -267,14 +267,15 @@ def simulate(
         except OSError as e:
             raise ArgumentError(f"record: cannot make {record.parent}: {e.strerror}") from None
     t0 = time.perf_counter()
-    if executor is not None and record is None:
-        ms_runs, share = split_monte_carlo(sc, runs, executor, engine=chosen,
-                                           fast_draws=fast_draws, on_progress=on_progress,
-                                           frame=chosen_frame)  # fmt: skip
-    else:
-        ms_runs, share = monte_carlo(sc, runs, engine=chosen, fast_draws=fast_draws,
-                                     on_progress=on_progress, record=record,
-                                     frame=chosen_frame)  # fmt: skip
+    with study_threads():  # one BLAS thread, as on every worker (testudo.api.tasks)
+        if executor is not None and record is None:
+            ms_runs, share = split_monte_carlo(sc, runs, executor, engine=chosen,
+                                               fast_draws=fast_draws, on_progress=on_progress,
+                                               frame=chosen_frame)  # fmt: skip
+        else:
+            ms_runs, share = monte_carlo(sc, runs, engine=chosen, fast_draws=fast_draws,
+                                         on_progress=on_progress, record=record,
+                                         frame=chosen_frame)  # fmt: skip
     elapsed = time.perf_counter() - t0
     return Simulation(scenario=sc, ms=ms_runs, attack_share=share, frame=chosen_frame,
                       engine=chosen, draws="fast" if fast_draws else "reference",

@@ -20,7 +20,7 @@ from testudo.agents.sweep import sweep_grid, sweep_markov
 from testudo.analysis.plots import figure_sweep
 from testudo.api.results import Sweep
 from testudo.api.simulate import as_scenario, resolve_frame
-from testudo.api.tasks import check_executor, task_mapper
+from testudo.api.tasks import check_executor, study_threads, task_mapper
 from testudo.model.errors import ArgumentError, CoverageError
 from testudo.model.scenario import COMPENSATION_MODES, Scenario
 
@@ -77,22 +77,16 @@ def sweep(
     sc = as_scenario(scenario).with_overrides(steps=steps, seed=seed)
     own = users_code(sc)  # its own controller or attacker: the per-agent loop, absolute
     grid = sweep_markov if markov else sweep_grid
+    # auto: absolute where the per-agent loop runs (deception, detector), as `simulate`
+    # resolves it
+    used = resolve_frame(
+        sc, "absolute" if own or sc.attack.plugin else frame, absolute=not batchable(sc)
+    )
+    mapper = None if executor is None else _mapper(executor, len(mode_list), on_cell)
     try:
-        out = grid(
-            sc,
-            rows,
-            cols,
-            mode_list,
-            runs,
-            on_cell=on_cell,
-            # auto: absolute where the per-agent loop runs (deception, detector), as
-            # `simulate` resolves it
-            frame=resolve_frame(
-                sc, "absolute" if own or sc.attack.plugin else frame, absolute=not batchable(sc)
-            ),
-            engine=engine,
-            mapper=None if executor is None else _mapper(executor, len(mode_list), on_cell),
-        )
+        with study_threads():  # one BLAS thread, as on every worker (testudo.api.tasks)
+            out = grid(sc, rows, cols, mode_list, runs, on_cell=on_cell, frame=used,
+                       engine=engine, mapper=mapper)  # fmt: skip
     except CoverageError as exc:  # a cell the exact engine does not cover: name the argument
         raise ArgumentError(str(exc)) from None
     plot_paths = None if plots is None else tuple(figure_sweep(out, plots))

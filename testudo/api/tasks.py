@@ -10,6 +10,12 @@ with any number of workers finishing in any order (docs/studies.md).
 
 The engine is the executor's: this module only submits, waits, retries a task once when its
 worker failed (a killed worker, a broken pool), and on an interrupt cancels what is queued.
+
+Every process of a study runs its BLAS (OpenBLAS: numpy's and scipy's) on one thread
+(BLAS_THREADS): the serial study while it runs (:func:`study_threads`), a LocalPool worker for
+its life, a Dask worker by Dask's own default. The engine's products are a few hundred rows by
+2 to 4 columns: a second BLAS thread did almost none of the work and spun waiting for it, and
+two workers with a spinning thread each oversubscribed two cores (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -23,11 +29,14 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from threadpoolctl import threadpool_limits
+
 from testudo.model.errors import ArgumentError, StudyError, TestudoError
 
 RETRIES = 1  # a task whose worker failed is submitted once more
 DASK_TIMEOUT_S = 10.0  # a --dask scheduler that does not answer within this is refused
 DASK_EXTRA = "pip install 'testudo[dask]'"
+BLAS_THREADS = 1  # BLAS threads per process of a study, serial or a worker (module docstring)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +144,17 @@ def _submit(executor: cf.Executor, task: Task) -> cf.Future:
         return f
 
 
+def study_threads() -> threadpool_limits:
+    """A context manager: BLAS_THREADS BLAS threads in this process while a study runs (as
+    each worker runs), the previous count restored after."""
+    return threadpool_limits(limits=BLAS_THREADS, user_api="blas")
+
+
+def limit_worker_threads() -> None:
+    """A LocalPool worker's initializer: BLAS_THREADS BLAS threads for the worker's life."""
+    threadpool_limits(limits=BLAS_THREADS, user_api="blas")
+
+
 def chunks(n: int, size: int) -> list[tuple[int, int]]:
     """[lo, hi) pieces of range(n), each `size` long but never 1 unless n is (a last piece of
     one joins the one before it: see agents/batched.py on one-run chunks)."""
@@ -148,18 +168,22 @@ def chunks(n: int, size: int) -> list[tuple[int, int]]:
 class LocalPool(cf.Executor):
     """`workers` local processes (a ProcessPoolExecutor) that starts a new pool when a worker
     died: a broken pool refuses every task, and the retry of a task lost with it needs a live
-    one. It is still the standard library's pool that schedules."""
+    one. It is still the standard library's pool that schedules. Each worker runs its BLAS on
+    BLAS_THREADS threads (limit_worker_threads)."""
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
-        self._pool = cf.ProcessPoolExecutor(workers)
+        self._pool = self._start()
+
+    def _start(self) -> cf.ProcessPoolExecutor:
+        return cf.ProcessPoolExecutor(self.workers, initializer=limit_worker_threads)
 
     def submit(self, fn, /, *args, **kwargs) -> cf.Future:
         try:
             return self._pool.submit(fn, *args, **kwargs)
         except BrokenProcessPool:
             self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = cf.ProcessPoolExecutor(self.workers)
+            self._pool = self._start()
             return self._pool.submit(fn, *args, **kwargs)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
