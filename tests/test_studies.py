@@ -333,4 +333,7 @@ def test_every_side_of_a_study_runs_its_blas_on_one_thread(pool):
     testudo.sweep(sc, **SWEEP, on_cell=lambda: seen.add(blas_threads()))
     assert seen == {tasks.BLAS_THREADS} == {1}
     assert blas_threads() == before  # the caller's own count, restored after the study
-    assert {pool.submit(blas_threads).result() for _ in range(4)} == {1}
+    assert {pool.submit(blas_threads).result() for _ in range(4)} == {1}  # for life
+    with cf.ProcessPoolExecutor(1) as plain:  # any executor: each task under the limit
+        assert plain.submit(blas_threads).result() == before
+        assert tasks.run_tasks([tasks.Task("t", blas_threads, ())] * 2, plain) == [1, 1]

@@ -12,10 +12,11 @@ The engine is the executor's: this module only submits, waits, retries a task on
 worker failed (a killed worker, a broken pool), and on an interrupt cancels what is queued.
 
 Every process of a study runs its BLAS (OpenBLAS: numpy's and scipy's) on one thread
-(BLAS_THREADS): the serial study while it runs (:func:`study_threads`), a LocalPool worker for
-its life, a Dask worker by Dask's own default. The engine's products are a few hundred rows by
-2 to 4 columns: a second BLAS thread did almost none of the work and spun waiting for it, and
-two workers with a spinning thread each oversubscribed two cores (docs/performance.md).
+(BLAS_THREADS): the serial study while it runs (:func:`study_threads`), every task on whatever
+executor (:func:`one_blas_thread`), and a LocalPool worker for its whole life. The engine's
+products are a few hundred rows by 2 to 4 columns: a second BLAS thread did almost none of the
+work and spun waiting for it, and two workers with a spinning thread each oversubscribed two
+cores (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def task_mapper(
 def _submit(executor: cf.Executor, task: Task) -> cf.Future:
     """executor.submit, or a failed future when the executor refuses (a broken pool)."""
     try:
-        return executor.submit(task.fn, *task.args)
+        return executor.submit(one_blas_thread, task.fn, *task.args)
     except (BrokenProcessPool, RuntimeError, OSError) as exc:
         f: cf.Future = cf.Future()
         f.set_exception(exc)
@@ -148,6 +149,12 @@ def study_threads() -> threadpool_limits:
     """A context manager: BLAS_THREADS BLAS threads in this process while a study runs (as
     each worker runs), the previous count restored after."""
     return threadpool_limits(limits=BLAS_THREADS, user_api="blas")
+
+
+def one_blas_thread(fn: Callable[..., Any], *args: Any) -> Any:
+    """fn(*args) under study_threads(): how every task runs, on any executor's worker."""
+    with study_threads():
+        return fn(*args)
 
 
 def limit_worker_threads() -> None:
