@@ -39,9 +39,16 @@ class Draws:
 
     @property
     def runs(self) -> int:
+        """R, the number of runs drawn."""
         return self.normals.shape[0]
 
     def take(self, lo: int, hi: int) -> Draws:
+        """Runs lo..hi-1 of these draws (views, not copies).
+
+        Args:
+            lo: the first run.
+            hi: one past the last run.
+        """
         return Draws(
             self.normals[lo:hi], self.uniforms[lo:hi], tuple(m[lo:hi] for m in self.models)
         )

@@ -96,6 +96,7 @@ class McapScan:
         self.chunks_read = 0
 
     def close(self) -> None:
+        """Close the record's file."""
         self._file.close()
 
     def __enter__(self) -> McapScan:

@@ -186,6 +186,8 @@ class LocalPool(cf.Executor):
         return cf.ProcessPoolExecutor(self.workers, initializer=limit_worker_threads)
 
     def submit(self, fn, /, *args, **kwargs) -> cf.Future:
+        """Executor.submit; a pool broken by a dead worker is started afresh for this task
+        (the study's retry then runs on the new pool)."""
         try:
             return self._pool.submit(fn, *args, **kwargs)
         except BrokenProcessPool:
@@ -194,6 +196,7 @@ class LocalPool(cf.Executor):
             return self._pool.submit(fn, *args, **kwargs)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Executor.shutdown of the current pool."""
         self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
 
 
