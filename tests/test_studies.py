@@ -89,6 +89,7 @@ def quick_design(monkeypatch):
     monkeypatch.setattr(api_check, "design_attack_aware", fast)
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_shipped_scenario_gives_the_same_numbers_on_every_executor(
     pool, dask_executor, quick_design
 ):
@@ -109,6 +110,7 @@ def test_a_shipped_scenario_gives_the_same_numbers_on_every_executor(
     assert len(designs[0].figures["groups"]) > 1  # more than one task in the design
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_the_reference_engine_and_the_exact_sweep_split_alike(pool):
     sc = testudo.load_scenario("formation-wedge").with_overrides(steps=30)
     ref = [testudo.simulate(sc, runs=3, engine="reference", executor=ex) for ex in (None, pool)]
@@ -122,6 +124,7 @@ def test_the_reference_engine_and_the_exact_sweep_split_alike(pool):
 @settings(max_examples=3, derandomize=True, deadline=None, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
 @given(scenario_dicts(GENERATED_SPACE))
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_generated_scenario_gives_the_same_numbers_on_every_executor(pool, dask_executor, d):
     sc = parse_scenario(to_toml(d), GENERATED)
     grid = {**SWEEP, "runs": 3}
@@ -134,6 +137,7 @@ def test_a_generated_scenario_gives_the_same_numbers_on_every_executor(pool, das
 @settings(max_examples=2, derandomize=True, deadline=None, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
 @given(scenario_dicts(DESIGN_SPACE))
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_generated_design_gives_the_same_gains_on_every_executor(
     pool, dask_executor, quick_design, d
 ):
@@ -173,6 +177,7 @@ class _Killing(cf.Executor):
         return self.inner.submit(fn, *args)
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_killed_workers_task_is_retried_and_the_numbers_stay(pool, dask_executor, tmp_path):
     sc = testudo.load_scenario("formation-wedge").with_overrides(steps=30)
     serial_sim = testudo.simulate(sc, runs=8)
@@ -186,6 +191,7 @@ def test_a_killed_workers_task_is_retried_and_the_numbers_stay(pool, dask_execut
         assert (tmp_path / f"sweep-{k}").exists()
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_task_that_fails_twice_stops_the_study_naming_it(pool):
     sc = testudo.load_scenario("formation-wedge").with_overrides(steps=20)
     with pytest.raises(
@@ -215,6 +221,7 @@ def test_bad_workers_and_dask_flags_are_one_line(capsys):
     assert capsys.readouterr().err.count("\n") == 1
 
 
+@pytest.mark.slow  # it waits out the 10 s the address is given
 def test_a_dask_address_that_does_not_answer_is_one_line(capsys):
     port = free_port()  # nothing listens there
     argv = ["simulate", "formation-wedge", "--runs", "2", "--dask", f"tcp://127.0.0.1:{port}"]
@@ -242,6 +249,7 @@ def test_every_core_and_the_split_of_runs():
     assert tasks.chunks(1, 4) == [(0, 1)] and tasks.chunks(6, 2) == [(0, 2), (2, 4), (4, 6)]
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_controller_file_travels_to_the_workers_by_its_source(dask_executor):
     sc = testudo.load_scenario("wedge-controller-paper").with_overrides(steps=15)
     assert sc.controller is not None and sc.controller.is_file
@@ -265,6 +273,7 @@ class Picky:
 '''
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_a_controller_that_cannot_load_on_a_worker_names_the_worker_and_the_file(
     dask_executor, tmp_path, monkeypatch
 ):
@@ -310,6 +319,7 @@ def test_the_runs_split_into_equal_pieces_within_the_engines_chunks():
         assert alone == ([0] if runs == 1 else [runs - 1] if runs % big == 1 else [])
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_the_one_run_chunk_of_the_serial_study_stays_alone(pool, monkeypatch):
     sc = testudo.load_scenario("paper-example-1-designed").with_overrides(steps=40)
     frame = "leader"
@@ -323,6 +333,7 @@ def test_the_one_run_chunk_of_the_serial_study_stays_alone(pool, monkeypatch):
                      testudo.simulate(sc, runs=7, frame=frame, executor=pool))  # fmt: skip
 
 
+@pytest.mark.process  # worker processes: in make test, not make check
 def test_every_side_of_a_study_runs_its_blas_on_one_thread(pool):
     """Serial and workers alike (testudo.api.tasks.BLAS_THREADS): a second BLAS thread only
     spins on the engine's narrow products, and a worker's would take the other's core."""
