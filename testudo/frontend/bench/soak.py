@@ -45,15 +45,22 @@ _ANALYZE = """
 import json, resource, sys, time, dataclasses
 import numpy as np
 from testudo.api.analyze import analyze
-imported = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+def peak():  # VmHWM: ru_maxrss keeps the forking parent's peak across exec
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) for l in f if l.startswith("VmHWM:")) * 1024
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+imported = peak()
 t, cpu = time.perf_counter(), time.process_time()
 a = analyze(sys.argv[1])
 dt, cpu = time.perf_counter() - t, time.process_time() - cpu
 run = a.run
 size = sum(getattr(run, f.name).nbytes for f in dataclasses.fields(run)
            if isinstance(getattr(run, f.name), np.ndarray))
-print(json.dumps([dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, size, imported,
-                  cpu]))
+print(json.dumps([dt, peak(), size, imported, cpu]))
 """
 _ITERATE = """
 import sys, time
