@@ -6,7 +6,7 @@ launcher, hub, proxy, clock, recorder, every agent process, found by their argv)
 each sample was taken at comes from the record afterwards (the recorder's receipt stamp of
 each proxy/step record, testudo.analysis.mcap_scan.log_times). Then, on the same record:
 
-- soak_rss_kib_per_kstep[_ROLE]: each role's RSS growth between step N/5 and step N, per
+- soak_rss_kib_per_kstep[_ROLE]: each role's RSS growth between step N/5 and step N - N/50, per
   1,000 steps (the worst role, and each role's own key; agents: the worst agent process);
 - summary_peak_mib: the launcher's own peak RSS over the run, its end-of-run summary
   included, beside its RSS at step N/5;
@@ -40,6 +40,7 @@ SAMPLE_S = 0.5
 STEPS, QUICK_STEPS = 100_000, 10_000
 TIMEOUT_S = 3600.0
 REPEATS = 2  # analyze and mcap's iteration, alternated
+END_MARGIN = 50  # the growth is taken up to step N - N/END_MARGIN, while every role runs
 _ROLES = ("router", "proxy", "clock", "record", "agent")
 _ANALYZE = """
 import json, resource, sys, time, dataclasses
@@ -151,9 +152,11 @@ def _at(samples: list, stamps: list[int], step: int) -> dict[str, int]:
 
 
 def _growth(samples: list, stamps: list[int], steps: int) -> dict[str, float]:
-    """Each role's RSS growth, KiB per 1,000 steps, between step N/5 and step N - 1."""
-    a, b = _at(samples, stamps, steps // 5), _at(samples, stamps, steps - 1)
-    k = (steps - 1 - steps // 5) / 1000
+    """Each role's RSS growth, KiB per 1,000 steps, between step N/5 and step N - N/50: at the
+    last step the roles are already exiting, and a sample then misses some of them."""
+    end = steps - steps // END_MARGIN
+    a, b = _at(samples, stamps, steps // 5), _at(samples, stamps, end)
+    k = (end - steps // 5) / 1000
     return {role: (b[role] - a[role]) / 1024 / k for role in a if role in b}
 
 
@@ -215,7 +218,7 @@ def summary_peak_mib(ctx: Context) -> Figure:
 
 
 def soak_rss_kib_per_kstep(ctx: Context) -> Figure:
-    """The worst role's RSS growth from step N/5 to N (KiB per 1,000 steps); the note gives
+    """The worst role's RSS growth from step N/5 to N - N/50 (KiB per 1,000 steps); the note gives
     every role's."""
     g = soak(ctx)["growth"]
     worst = max(g, key=g.get)
