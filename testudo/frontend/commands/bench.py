@@ -26,7 +26,7 @@ def bench(
     Args:
         json: print the figures as JSON: one top-level key per figure (its value) plus
             "figures" (value, baseline, ratio, unit, note) and "machine".
-        quick: a smoke test: smaller runs (about 4 minutes on 2 cores, a 10,000-step soak among them).
+        quick: a smoke test of smaller runs (about 4 minutes on 2 cores, a 10,000-step soak).
         scenario: the scenario for the Monte Carlo figures (default: the 7-agent
             scenarios/paper-example-1-designed.toml).
         realtime: only a quick real-time calibration (about 30 s): the shortest period
