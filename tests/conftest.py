@@ -14,11 +14,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
+import numpy as np
 import pytest
 import zenoh
 from hypothesis import settings
 from legacy_reader import assert_reads_alike
 
+import testudo
 from testudo.network.session import Endpoints, free_port, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -196,3 +198,12 @@ def hub_clients():
     yield clients
     for s in [*clients, hub]:
         s.close()
+
+
+def witness_rate(sc, period: int) -> float:
+    """The growth per step of a written worst-case witness, run without noise for 60 periods:
+    the slope of log ||e|| over the later half's period starts (checked against rho_low)."""
+    steps = 60 * period
+    ms = testudo.simulate(sc.with_overrides(steps=steps), runs=1, frame="leader").ms[0]
+    late = np.log(ms[steps // 2 :: period])
+    return float(np.exp(np.polyfit(np.arange(len(late)) * period, late, 1)[0] / 2))

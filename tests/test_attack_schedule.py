@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import ROOT, witness_rate
 from test_batched import assert_same_runs
 from test_dashboard import Commands, net  # noqa: F401 - the fixture of a router and clients
 from test_realtime_run import checked, done, start
@@ -119,12 +119,7 @@ def test_a_link_scope_witness_is_written_and_grows_at_rho_low(tmp_path):
     links = {q for s in written.attack.schedule for q in s.links}
     assert links == {tuple(u) for u, _ in wc.witness.attacked}
     assert all(s.scope == "link" for s in written.attack.schedule)
-    period = wc.witness.period
-    steps = 60 * period
-    ms = testudo.simulate(written.with_overrides(steps=steps), runs=1, frame="leader").ms[0]
-    late = np.log(ms[steps // 2 :: period])
-    rate = np.exp(np.polyfit(np.arange(len(late)) * period, late, 1)[0] / 2)
-    assert rate == pytest.approx(wc.rho_low, rel=0.01)
+    assert witness_rate(written, wc.witness.period) == pytest.approx(wc.rho_low, rel=0.01)
 
 
 @pytest.mark.zenoh

@@ -9,6 +9,7 @@ import itertools
 
 import numpy as np
 import pytest
+from conftest import witness_rate
 
 import testudo
 from testudo.agents import closure_mjls
@@ -232,9 +233,4 @@ def test_the_budgeted_witness_is_written_without_the_budget_and_grows_at_rho_low
     assert wc.budgets == ("budget[0]",) and "and within budget[0]" in wc.verdict
     written = testudo.load_scenario(out)
     assert written.attack.budget == () and written.attack.probability == 0
-    period = wc.witness.period
-    steps = 60 * period
-    ms = testudo.simulate(written.with_overrides(steps=steps), runs=1, frame="leader").ms[0]
-    late = np.log(ms[steps // 2 :: period])
-    rate = np.exp(np.polyfit(np.arange(len(late)) * period, late, 1)[0] / 2)
-    assert rate == pytest.approx(wc.rho_low, rel=0.01)
+    assert witness_rate(written, wc.witness.period) == pytest.approx(wc.rho_low, rel=0.01)
